@@ -1,0 +1,39 @@
+"""Benchmarks behind ``vitatouch bench``: each returns a JSON-able dict of figures.
+
+Timings are medians over repetitions measured in one run, with the machine's description, so
+figures from different machines are never compared by accident.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+
+def machine() -> dict:
+    """What the figures were measured on."""
+    import numpy as np
+
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "numpy": np.__version__}
+
+
+def real_data_dir() -> Path | None:
+    """The shared real captures (``$VITATOUCH_REAL_DATA`` or ``../shared/data/real``), if present."""
+    env = os.environ.get("VITATOUCH_REAL_DATA")
+    candidates = [Path(env)] if env else []
+    candidates.append(Path(__file__).resolve().parents[2] / "shared" / "data" / "real")
+    candidates.append(Path.cwd().parent / "shared" / "data" / "real")
+    return next((p for p in candidates if p.is_dir()), None)
+
+
+def run_benchmark(which: str, *, quick: bool = False) -> dict:
+    """Run one benchmark (or ``all``) and return its figures."""
+    from benchmarks import reconstruct
+
+    suites = {"reconstruct": reconstruct.run}
+    if which == "all":
+        return {"machine": machine(), **{name: fn(quick=quick) for name, fn in suites.items()}}
+    return {"machine": machine(), which: suites[which](quick=quick)}

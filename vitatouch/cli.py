@@ -1,0 +1,202 @@
+"""The ``vitatouch`` command: one entry point, each subcommand a plain function.
+
+The names and flags follow the command-line contract in ARCHITECTURE.md. Bad input ends with one
+line on stderr and exit status 2; a traceback means a bug.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from vitatouch.errors import VitaTouchError
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Fit a sensor calibration from ball presses."""
+    import csv
+
+    from vitatouch.imageio import load_rgb
+    from vitatouch.tactile.calibration import Circle, detect_contact_circle, fit_calibration
+
+    images_dir = Path(args.images)
+    if not images_dir.is_dir():
+        raise VitaTouchError(f"--images {images_dir} is not a folder")
+    background_path = Path(args.background)
+    background = load_rgb(background_path, what="background", allow_grey=False)
+    manual: dict[str, Circle] = {}
+    if args.circles:
+        try:
+            with open(args.circles, newline="") as f:
+                for row in csv.DictReader(f):
+                    name = row.get("png") or row.get("image") or row.get("file")
+                    manual[Path(name).name] = Circle(float(row["center_x_px"]),
+                                                     float(row["center_y_px"]),
+                                                     float(row["contact_radius_px"]))
+        except (OSError, KeyError, TypeError, ValueError) as exc:
+            raise VitaTouchError(
+                f"--circles {args.circles}: expected columns png, center_x_px, center_y_px, "
+                f"contact_radius_px ({exc})") from None
+    files = sorted(p for p in images_dir.iterdir()
+                   if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() != background_path.resolve())
+    if not files:
+        raise VitaTouchError(f"--images {images_dir} holds no images")
+    presses = []
+    for path in files:
+        try:
+            image = load_rgb(path, what="press image", allow_grey=False)
+            if image.shape != background.shape:
+                raise VitaTouchError(
+                    f"is {image.shape[1]}x{image.shape[0]}, the background "
+                    f"{background.shape[1]}x{background.shape[0]}")
+            circle = manual.get(path.name) or detect_contact_circle(image, background)
+        except VitaTouchError as exc:
+            print(f"calibrate: skipping {path.name}: {exc}", file=sys.stderr)
+            continue
+        presses.append((image, circle))
+        if args.verbose:
+            print(f"calibrate: {path.name}: circle x={circle.x:.1f} y={circle.y:.1f} "
+                  f"r={circle.r:.1f} px", file=sys.stderr)
+    t0 = time.perf_counter()
+    cal = fit_calibration(presses, background, args.ball_radius_mm, args.mm_per_px,
+                          epochs=args.epochs, seed=args.seed, progress=args.verbose)
+    cal.meta["sensor"] = args.sensor
+    cal.meta["background"] = background_path.name
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cal.save(out)
+    print(json.dumps({"calibration": str(out), "presses": len(presses),
+                      "skipped": len(files) - len(presses), "train_l1": round(cal.meta["train_l1"], 4),
+                      "fit_s": round(time.perf_counter() - t0, 1),
+                      "frame": [int(background.shape[1]), int(background.shape[0])],
+                      "mm_per_px": args.mm_per_px}))
+    return 0
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    """Tactile image -> heightmap (float32 .npy, mm, positive where the gel is pressed in)."""
+    import numpy as np
+
+    from vitatouch.imageio import load_rgb
+    from vitatouch.tactile.calibration import Calibration
+    from vitatouch.tactile.reconstruct import Reconstructor
+
+    cal = Calibration.load(args.calib)
+    background = load_rgb(args.background, what="background", allow_grey=False)
+    image = load_rgb(args.image, what="tactile image", allow_grey=False)
+    t0 = time.perf_counter()
+    rec = Reconstructor(cal, background)(image)
+    ms = (time.perf_counter() - t0) * 1000
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.npy")
+    np.save(tmp, rec.height_mm.astype(np.float32), allow_pickle=False)
+    tmp.replace(out)
+    if args.png:
+        from vitatouch.tactile.viz import save_depth_png
+
+        save_depth_png(args.png, rec.height_mm, rec.mm_per_px)
+    print(json.dumps({"heightmap": str(out), "shape": list(rec.height_mm.shape),
+                      "max_depth_mm": round(rec.max_depth_mm, 4),
+                      "contact_area_mm2": round(rec.contact_area_mm2, 3),
+                      "latency_ms": round(ms, 1)}))
+    return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Generate a VitaSim dataset."""
+    from vitatouch.sim.writer import SimConfig, write_dataset
+
+    cfg = SimConfig(objects=args.objects, pairs_per_object=args.pairs_per_object, seed=args.seed,
+                    sensor=args.sensor, image_format=args.format, workers=args.workers,
+                    defect_rate=args.defect_rate, baselines=not args.no_baselines)
+    summary = write_dataset(Path(args.out), cfg, progress=not args.quiet)
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Run a benchmark and write its figures as JSON."""
+    from benchmarks import run_benchmark
+
+    result = run_benchmark(args.which, quick=args.quick)
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(json.dumps(result))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vitatouch", description="VitaTouch inspection station: tactile optics, data, model.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("sim", help="generate a VitaSim paired RGB + tactile dataset")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--objects", type=int, default=186, help="number of objects (default 186)")
+    p.add_argument("--pairs-per-object", type=int, default=7, help="pairs per object (default 7)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sensor", default="gelsight_mini", help="gelsight_mini, digit or a .json spec")
+    p.add_argument("--format", choices=["jpg", "png"], default="jpg", help="image files")
+    p.add_argument("--defect-rate", type=float, default=0.5, help="share of objects with a defect")
+    p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the datasheet's baselines")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("calibrate", help="fit a tactile sensor calibration from ball presses")
+    p.add_argument("--images", required=True, help="folder of ball-press frames")
+    p.add_argument("--background", required=True, help="frame with nothing pressed")
+    p.add_argument("--ball-radius-mm", type=float, required=True)
+    p.add_argument("--mm-per-px", type=float, required=True)
+    p.add_argument("--out", required=True, help="calibration file to write (.safetensors)")
+    p.add_argument("--circles", help="CSV of manual circles: png, center_x_px, center_y_px, "
+                   "contact_radius_px (others are detected)")
+    p.add_argument("--sensor", default="custom", help="sensor name recorded in the calibration")
+    p.add_argument("--epochs", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--verbose", action="store_true")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("reconstruct", help="tactile image -> heightmap in mm (.npy)")
+    p.add_argument("--calib", required=True)
+    p.add_argument("--background", required=True)
+    p.add_argument("--image", required=True)
+    p.add_argument("--out", required=True, help="float32 .npy, mm, positive where pressed in")
+    p.add_argument("--png", help="also write a depth plot with a scale bar")
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("bench", help="benchmarks: figures as JSON")
+    p.add_argument("which", choices=["reconstruct", "all"])
+    p.add_argument("--json", required=True, help="where to write the figures")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except VitaTouchError as exc:
+        print(f"vitatouch {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk, a read-only folder, a vanished file
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"vitatouch {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vitatouch {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

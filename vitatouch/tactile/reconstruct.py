@@ -1,0 +1,94 @@
+"""Tactile image + background -> gel heightmap in millimetres.
+
+colour difference -> contact region -> gradients (calibrated MLP, only inside the contact region
+and a small border, zero elsewhere as the SDKs do) -> Poisson integration (DCT) -> mm, with the
+untouched gel at zero and positive values where the gel is pressed in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vitatouch.tactile.calibration import (
+    Calibration,
+    check_pair,
+    colour_difference,
+    contact_region,
+    remove_markers,
+)
+from vitatouch.tactile.poisson import integrate_gradients
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """A reconstructed press.
+
+    Attributes:
+        height_mm: (H, W) float32, mm, positive where the gel is pressed in.
+        contact_mask: (H, W) bool, where the object touches.
+        gx: dz/dx (mm/mm) used for the integration.
+        gy: dz/dy (mm/mm).
+        mm_per_px: pixel size, for converting areas and plotting with a scale bar.
+    """
+
+    height_mm: np.ndarray
+    contact_mask: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    mm_per_px: float
+
+    @property
+    def max_depth_mm(self) -> float:
+        return float(self.height_mm.max()) if self.height_mm.size else 0.0
+
+    @property
+    def contact_area_mm2(self) -> float:
+        return float(self.contact_mask.sum()) * self.mm_per_px**2
+
+
+class Reconstructor:
+    """Turns frames of one sensor unit into heightmaps; reuse it across a video stream.
+
+    Args:
+        calibration: the unit's fitted calibration.
+        background: the unit's frame with nothing pressed (RGB uint8).
+        threshold: contact threshold passed to :func:`contact_region` (default: automatic).
+    """
+
+    def __init__(self, calibration: Calibration, background: np.ndarray, *,
+                 threshold: float | None = None) -> None:
+        h, w = calibration.shape
+        if background.shape[:2] != (h, w):
+            from vitatouch.errors import ImageError
+
+            raise ImageError(
+                f"background is {background.shape[1]}x{background.shape[0]} but the calibration "
+                f"was fitted on {w}x{h} frames")
+        self.calibration = calibration
+        self.background = background
+        self.threshold = threshold
+        self._kernel = np.ones((7, 7), np.uint8)
+        self._clean_background = remove_markers(background)
+
+    def __call__(self, image: np.ndarray) -> Reconstruction:
+        """Reconstruct one frame (RGB uint8, same size as the background)."""
+        check_pair(image, self.background)
+        diff = colour_difference(image, self.background,
+                                 clean_background=self._clean_background)  # (H, W, 3)
+        contact = contact_region(diff, threshold=self.threshold)  # (H, W) bool
+        support = cv2.dilate(contact.astype(np.uint8), self._kernel) > 0
+        gx, gy = self.calibration.gradients(diff, support)  # mm/mm
+        p = self.calibration.mm_per_px
+        height = integrate_gradients(gx * p, gy * p)  # mm, zero mean
+        outside = ~support
+        height -= np.median(height[outside]) if outside.any() else height.min()
+        return Reconstruction(height.astype(np.float32), contact, gx, gy, p)
+
+
+def reconstruct(image: np.ndarray, background: np.ndarray, calibration: Calibration
+                ) -> Reconstruction:
+    """One-off reconstruction; for streams build a :class:`Reconstructor` once."""
+    return Reconstructor(calibration, background)(image)
