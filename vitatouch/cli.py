@@ -113,9 +113,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     """Generate a VitaSim dataset."""
     from vitatouch.sim.writer import SimConfig, write_dataset
 
-    cfg = SimConfig(objects=args.objects, pairs_per_object=args.pairs_per_object, seed=args.seed,
-                    sensor=args.sensor, image_format=args.format, workers=args.workers,
-                    defect_rate=args.defect_rate, baselines=not args.no_baselines)
+    try:
+        cfg = SimConfig(objects=args.objects, pairs_per_object=args.pairs_per_object,
+                        seed=args.seed, sensor=args.sensor, image_format=args.format,
+                        workers=args.workers, defect_rate=args.defect_rate,
+                        heightmaps=args.heightmaps, baselines=not args.no_baselines)
+    except ValueError as exc:  # the config names the field; say it as the flag
+        raise VitaTouchError(str(exc).replace("SimConfig.", "--").replace("_", "-")) from None
     summary = write_dataset(Path(args.out), cfg, progress=not args.quiet)
     print(json.dumps(summary))
     return 0
@@ -147,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["jpg", "png"], default="jpg", help="image files")
     p.add_argument("--defect-rate", type=float, default=0.5, help="share of objects with a defect")
     p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
+    p.add_argument("--heightmaps", action="store_true",
+                   help="also write ground-truth gel deformation maps (.npy, mm)")
     p.add_argument("--no-baselines", action="store_true", help="skip the datasheet's baselines")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)

@@ -67,8 +67,14 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
             if img.format in {"PNG", "TIFF"} and _is_16bit_colour(img):
                 return _decode_16bit_colour(data, name, what)
             img = ImageOps.exif_transpose(img)
-            rgb = img.convert("RGB")
-            arr = np.asarray(rgb, dtype=np.uint8)
+            if img.mode.startswith("I;16"):
+                # Pillow's convert() clips 16-bit grey to 0..255 (everything above 255 turns
+                # white); keep the high byte instead, as for 16-bit colour.
+                grey = (np.asarray(img).astype(np.uint16) >> 8).astype(np.uint8)
+                arr = np.repeat(grey[..., None], 3, axis=2)
+            else:
+                rgb = img.convert("RGB")
+                arr = np.asarray(rgb, dtype=np.uint8)
         except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
             raise ImageError(f"{what} {name} is truncated or corrupt ({exc})") from None
     return np.ascontiguousarray(arr)

@@ -296,7 +296,7 @@ class Calibration:
         try:
             with safe_open(str(path), framework="numpy") as f:
                 meta = f.metadata() or {}
-                weights = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+                weights = {k: f.get_tensor(k) for k in f.keys()}
         except Exception as exc:  # safetensors raises its own error types for damaged files
             raise CalibrationError(f"{path} is not a readable calibration file ({exc})") from None
         if meta.get("format") != "vitatouch-calibration":

@@ -142,7 +142,7 @@ def shade(normals: np.ndarray, optics: Optics) -> np.ndarray:
     """Relative brightness per channel (H, W, 3): 1 where the gel is flat."""
     flat = np.array([0.0, 0.0, 1.0])
     view = flat
-    out = np.zeros(normals.shape[:2] + (3,))
+    out = np.zeros((*normals.shape[:2], 3))
     ref = np.zeros(3)
     for lt in optics.lights:
         d = lt.direction()
