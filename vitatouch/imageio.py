@@ -48,8 +48,11 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         try:
             img = Image.open(io.BytesIO(data))
-        except (UnidentifiedImageError, Image.DecompressionBombError,
-                Image.DecompressionBombWarning) as exc:
+        except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+            # Pillow refuses headers of ~90+ megapixels before anything is decoded.
+            raise ImageError(f"{what} {name} is larger than the {max_pixels / 1e6:.0f}-megapixel "
+                             "limit") from None
+        except UnidentifiedImageError as exc:
             raise ImageError(f"{what} {name} is not an image this station can read ({exc})") from None
         width, height = img.size
         if width < 1 or height < 1:

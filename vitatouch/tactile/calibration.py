@@ -369,34 +369,42 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
         targets.append(t)
     x = torch.from_numpy(np.concatenate(feats))
     y = torch.from_numpy(np.concatenate(targets))
-    torch.manual_seed(seed)
-    net = torch.nn.Sequential(
-        torch.nn.Linear(5, hidden), torch.nn.ReLU(),
-        torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-        torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-        torch.nn.Linear(hidden, 2),
-    )
-    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
-    batch = 1024
-    steps_per_epoch = max(1, (len(x) + batch - 1) // batch)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * steps_per_epoch)
-    gen = torch.Generator().manual_seed(seed)
-    loss = torch.tensor(0.0)
-    for epoch in range(epochs):
-        perm = torch.randperm(len(x), generator=gen)
-        total = 0.0
-        for i in range(steps_per_epoch):
-            idx = perm[i * batch:(i + 1) * batch]
-            loss = torch.nn.functional.l1_loss(net(x[idx]), y[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * len(idx)
-        if progress and (epoch + 1) % 20 == 0:
-            print(f"calibrate: epoch {epoch + 1}/{epochs}  L1 {total / len(x):.4f}", flush=True)
-    with torch.no_grad():
-        train_l1 = float(torch.nn.functional.l1_loss(net(x), y))
+    # The MLP is tiny (5-32-32-32-2 on 1024-row batches): splitting its matmuls across threads
+    # costs more in synchronisation than it gains (about 3x slower on two idle cores, 10x and
+    # worse when the cores are busy with other work), so train on one thread.
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(seed)
+        net = torch.nn.Sequential(
+            torch.nn.Linear(5, hidden), torch.nn.ReLU(),
+            torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+            torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+            torch.nn.Linear(hidden, 2),
+        )
+        opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+        batch = 1024
+        steps_per_epoch = max(1, (len(x) + batch - 1) // batch)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * steps_per_epoch)
+        gen = torch.Generator().manual_seed(seed)
+        loss = torch.tensor(0.0)
+        for epoch in range(epochs):
+            perm = torch.randperm(len(x), generator=gen)
+            total = 0.0
+            for i in range(steps_per_epoch):
+                idx = perm[i * batch:(i + 1) * batch]
+                loss = torch.nn.functional.l1_loss(net(x[idx]), y[idx])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                sched.step()
+                total += float(loss.detach()) * len(idx)
+            if progress and (epoch + 1) % 20 == 0:
+                print(f"calibrate: epoch {epoch + 1}/{epochs}  L1 {total / len(x):.4f}", flush=True)
+        with torch.no_grad():
+            train_l1 = float(torch.nn.functional.l1_loss(net(x), y))
+    finally:
+        torch.set_num_threads(prev_threads)
     weights = {}
     linears = [m for m in net if isinstance(m, torch.nn.Linear)]
     for i, lin in enumerate(linears):

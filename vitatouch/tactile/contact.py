@@ -19,9 +19,9 @@ from scipy import ndimage
 from vitatouch.tactile.specs import SensorSpec
 
 #: Foundation stiffness of a Shore 00-55 gel layer, N/mm^3 (pressure per mm of compression).
-GEL_STIFFNESS = 0.4
+GEL_STIFFNESS = 0.2
 #: Width of the elastomer's smoothing kernel as a fraction of its thickness.
-GEL_SMOOTHING = 0.06
+GEL_SMOOTHING = 0.04
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ def press(surface_mm: np.ndarray, spec: SensorSpec, *, depth_mm: float | None = 
     gel = compression * share_gel
     # The elastomer spreads each indentation over about its own thickness; a soft object (low
     # ratio) adds its own spreading, so its imprint is broader and rounder.
-    sigma_mm = spec.gel_thickness_mm * GEL_SMOOTHING * (1.0 + 2.0 / (1.0 + stiffness_ratio))
+    sigma_mm = spec.gel_thickness_mm * GEL_SMOOTHING * (1.0 + 1.5 / (1.0 + stiffness_ratio))
     gel = ndimage.gaussian_filter(gel, sigma_mm / spec.mm_per_px, mode="nearest")
     gel = np.minimum(gel, spec.max_depth_mm)  # the gel bottoms out on its backing
     return Press(gel.astype(np.float32), compression > 0, delta, force_at(delta))
