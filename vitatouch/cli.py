@@ -1,7 +1,9 @@
 """The ``vitatouch`` command: one entry point, each subcommand a plain function.
 
 The names and flags follow the command-line contract in ARCHITECTURE.md. Bad input ends with one
-line on stderr and exit status 2; a traceback means a bug.
+line on stderr and exit status 2; a traceback means a bug. This module is the composition root:
+its subcommands import ``storage`` (and later ``finetune``, ``app``) inside their functions; no
+other module of ``vitatouch`` does.
 """
 
 from __future__ import annotations
@@ -125,6 +127,54 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_store(args: argparse.Namespace):
+    from storage.repository import Store
+
+    data_dir = args.data_dir
+    if data_dir is None:
+        # A SQLite file names its own data dir (blobs beside it); otherwise ./data.
+        from sqlalchemy.engine import make_url
+
+        url = make_url(args.db) if args.db else None
+        if url is not None and url.get_backend_name() == "sqlite" and url.database \
+                and url.database != ":memory:":
+            data_dir = str(Path(url.database).parent)
+        else:
+            data_dir = "data"
+    return Store(data_dir, args.db)
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Import a dataset (folder manifest, VitaSim output, TVL) into the store."""
+    from storage.importers import import_dataset
+
+    with _open_store(args) as store:
+        report = import_dataset(store, args.format, args.src, operator=args.operator,
+                                add_classes=args.add_classes)
+    for err in report.errors:
+        print(f"vitatouch import: skipped {err}", file=sys.stderr)
+    print(json.dumps(report.as_dict()))
+    return 0 if not report.errors or report.added + report.existing else 2
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export the store as JSON lines + images, or parquet tables."""
+    from storage.exporters import export
+
+    with _open_store(args) as store:
+        print(json.dumps(export(store, args.format, args.out)))
+    return 0
+
+
+def cmd_backup(args: argparse.Namespace) -> int:
+    """Consistent online backup of the database and blobs."""
+    from storage.backup import backup
+
+    with _open_store(args) as store:
+        print(json.dumps(backup(store, args.out)))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run a benchmark and write its figures as JSON."""
     from benchmarks import run_benchmark
@@ -135,6 +185,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
     return 0
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """Exceptions that are the user's to fix: ours, and the store's once it is loaded."""
+    errors: list[type[Exception]] = [VitaTouchError]
+    if "storage.errors" in sys.modules:
+        errors.append(sys.modules["storage.errors"].StorageError)
+    return tuple(errors)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -179,8 +237,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", help="also write a depth plot with a scale bar")
     p.set_defaults(func=cmd_reconstruct)
 
+    def store_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--db", help="SQLAlchemy URL (default: sqlite:///<data-dir>/vitatouch.db)")
+        p.add_argument("--data-dir", help="folder of the database, blobs and adapters "
+                       "(default: the SQLite file's folder, else ./data)")
+
+    p = sub.add_parser("import", help="import a dataset into the store")
+    store_args(p)
+    p.add_argument("--format", required=True, choices=["folder", "vitaset", "tvl"])
+    p.add_argument("--operator", help="recorded as the importer")
+    p.add_argument("--add-classes", action="store_true",
+                   help="let unknown values of existing label sets become new classes")
+    p.add_argument("src", help="manifest.csv, or the dataset's folder")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("export", help="export the store")
+    store_args(p)
+    p.add_argument("--format", required=True, choices=["jsonl", "parquet"])
+    p.add_argument("out", help="folder (jsonl) or .parquet file")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("backup", help="consistent online backup of the store")
+    store_args(p)
+    p.add_argument("--out", required=True, help="an empty or new folder")
+    p.set_defaults(func=cmd_backup)
+
     p = sub.add_parser("bench", help="benchmarks: figures as JSON")
-    p.add_argument("which", choices=["reconstruct", "all"])
+    p.add_argument("which", choices=["reconstruct", "storage", "all"])
     p.add_argument("--json", required=True, help="where to write the figures")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     p.set_defaults(func=cmd_bench)
@@ -192,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except VitaTouchError as exc:
+    except _user_errors() as exc:
         print(f"vitatouch {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full disk, a read-only folder, a vanished file

@@ -1,0 +1,159 @@
+"""Content-addressed blob store: each file once, under ``blobs/ab/cdef...`` by its sha256.
+
+Writes are atomic (temp file in the same folder, fsync, rename), so a reader never sees half a
+file. The database row for a blob is committed only after its file is in place: a crash between
+the two leaves at most a file without a row (found by :meth:`BlobStore.orphans`), never a row
+pointing at nothing.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import io
+import os
+import re
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from storage.errors import IntegrityProblem, StorageError
+
+_SHA = re.compile(r"^[0-9a-f]{64}$")
+#: Largest image the store accepts, in pixels (checked from the header, before decoding).
+MAX_PIXELS = 40_000_000
+MAX_BYTES = 200 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class BlobInfo:
+    sha256: str
+    size: int
+    format: str
+    width: int | None
+    height: int | None
+
+
+def inspect_image(data: bytes, *, what: str = "image", sha256: str | None = None) -> BlobInfo:
+    """Check that ``data`` is a whole, decodable image of sane size; return its description.
+
+    Raises:
+        StorageError: empty, not an image, truncated, or too large.
+    """
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    if not data:
+        raise StorageError(f"{what} is an empty file")
+    if len(data) > MAX_BYTES:
+        raise StorageError(f"{what} is {len(data) / 2**20:.0f} MiB; the limit is "
+                           f"{MAX_BYTES / 2**20:.0f} MiB")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        try:
+            img = Image.open(io.BytesIO(data))
+            width, height = img.size
+            if width * height > MAX_PIXELS:
+                raise StorageError(f"{what} is {width}x{height} pixels; the limit is "
+                                   f"{MAX_PIXELS / 1e6:.0f} megapixels")
+            img.load()  # decodes fully: a truncated file fails here, not later in the model
+        except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+            raise StorageError(f"{what} is larger than the {MAX_PIXELS / 1e6:.0f}-megapixel "
+                               "limit") from None
+        except UnidentifiedImageError:
+            raise StorageError(f"{what} is not an image") from None
+        except (OSError, ValueError, SyntaxError) as exc:
+            raise StorageError(f"{what} is truncated or corrupt ({exc})") from None
+    fmt = (img.format or "bin").lower()
+    return BlobInfo(sha256 or hashlib.sha256(data).hexdigest(), len(data), fmt, width, height)
+
+
+class BlobStore:
+    """Files by sha256 under ``root``.
+
+    Args:
+        root: the ``blobs`` folder (created when missing).
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, sha256: str) -> Path:
+        if not _SHA.match(sha256):
+            raise StorageError(f"not a sha256: {sha256!r}")
+        return self.root / sha256[:2] / sha256[2:]
+
+    def exists(self, sha256: str) -> bool:
+        return self.path(sha256).is_file()
+
+    def put(self, data: bytes, sha256: str | None = None) -> str:
+        """Store bytes (once); return their sha256. Atomic, and durable when it returns.
+
+        Raises:
+            StorageError: the disk is full or not writable (nothing is left behind).
+        """
+        digest = sha256 or hashlib.sha256(data).hexdigest()
+        final = self.path(digest)
+        if final.is_file() and final.stat().st_size == len(data):
+            return digest
+        final.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=final.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+            _fsync_dir(final.parent)
+        except OSError as exc:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            if exc.errno == errno.ENOSPC:
+                raise StorageError("the disk is full: the image was not saved") from None
+            raise StorageError(f"cannot write to the blob store ({exc.strerror})") from None
+        return digest
+
+    def read(self, sha256: str, *, verify: bool = False) -> bytes:
+        """The blob's bytes; with ``verify``, refuse bytes whose hash is not their name."""
+        p = self.path(sha256)
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise IntegrityProblem(f"blob {sha256[:12]} is missing from {self.root}") from None
+        if verify and hashlib.sha256(data).hexdigest() != sha256:
+            raise IntegrityProblem(f"blob {sha256[:12]} does not match its hash (tampered?)")
+        return data
+
+    def __iter__(self) -> Iterator[str]:
+        for sub in sorted(self.root.iterdir()) if self.root.is_dir() else ():
+            if sub.is_dir() and len(sub.name) == 2:
+                for f in sorted(sub.iterdir()):
+                    if not f.name.startswith(".tmp-") and _SHA.match(sub.name + f.name):
+                        yield sub.name + f.name
+
+    def orphans(self, known: set[str]) -> list[str]:
+        """Blobs on disk that no row refers to (left by a crash between file and commit)."""
+        return [sha for sha in self if sha not in known]
+
+    def temp_files(self) -> list[Path]:
+        """Half-written temp files (from a crash mid-write); safe to delete."""
+        return sorted(self.root.glob("*/.tmp-*"))
+
+
+def _fsync_dir(path: Path) -> None:
+    # The rename is durable only once the directory entry is on disk.
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

@@ -1,0 +1,170 @@
+"""Export the store for people and other tools: JSON lines + images, or parquet tables.
+
+``jsonl``: ``OUT/samples.jsonl`` (one sample per line with its current labels, the full label
+history and every turn with its corrections), ``OUT/images/<sha256>.<ext>``, and
+``OUT/manifest.csv`` in the folder import format (so an export imports back into a store).
+``parquet``: ``OUT`` (one row per sample, a column per label set: ``pd.read_parquet(OUT)``),
+plus ``OUT``'s siblings ``*.labels.parquet`` (the label history) and ``*.corrections.parquet``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+from collections import Counter
+from pathlib import Path
+
+from sqlalchemy import select
+
+from storage.errors import StorageError
+from storage.models import (
+    Blob,
+    Conversation,
+    Correction,
+    Label,
+    LabelSet,
+    Operator,
+    Part,
+    Sample,
+    Turn,
+)
+from storage.repository import Store
+
+FORMATS = ("jsonl", "parquet")
+_EXT = {"jpeg": "jpg", "png": "png", "bmp": "bmp", "webp": "webp", "tiff": "tif"}
+
+
+def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict]]:
+    with store.session() as s:
+        ops = dict(s.execute(select(Operator.id, Operator.name)).all())
+        sets = dict(s.execute(select(LabelSet.id, LabelSet.name)).all())
+        parts = dict(s.execute(select(Part.id, Part.name)).all())
+        samples = [{
+            "sample_id": x.id, "rgb_sha256": x.rgb_sha, "tactile_sha256": x.tactile_sha,
+            "background_sha256": x.background_sha, "part": parts.get(x.part_id),
+            "operator": ops.get(x.operator_id), "source": x.source.value, "origin": x.origin,
+            "notes": x.notes, "meta": json.dumps(x.meta) if x.meta else None,
+            "created_at": x.created_at.isoformat()} for x in s.scalars(select(Sample)
+                                                                       .order_by(Sample.id))]
+        labels = [{
+            "label_id": lab.id, "sample_id": lab.sample_id, "label_set": sets[lab.label_set_id],
+            "value": lab.value, "source": lab.source.value, "operator": ops.get(lab.operator_id),
+            "turn_id": lab.turn_id, "reason": lab.reason, "created_at": lab.created_at.isoformat()}
+            for lab in s.scalars(select(Label).order_by(Label.id))]
+        corrections = [{
+            "correction_id": c.id, "turn_id": c.turn_id, "sample_id": sid,
+            "question": q, "model_answer": a, "task": task, "old_answer": c.old_answer,
+            "new_answer": c.new_answer, "new_label": c.new_label, "reason": c.reason,
+            "operator": ops.get(c.operator_id), "created_at": c.created_at.isoformat()}
+            for c, sid, q, a, task in s.execute(
+                select(Correction, Conversation.sample_id, Turn.question, Turn.answer, Turn.task)
+                .join(Turn, Turn.id == Correction.turn_id)
+                .join(Conversation, Conversation.id == Turn.conversation_id)
+                .order_by(Correction.id))]
+    return samples, labels, corrections
+
+
+def export_parquet(store: Store, out: str | Path) -> dict:
+    import pandas as pd
+
+    out = Path(out)
+    if out.suffix != ".parquet":
+        out = out.with_suffix(".parquet")
+    samples, labels, corrections = _tables(store)
+    current: dict[int, dict[str, str | None]] = {}
+    for lab in labels:  # ordered by id: the last value wins
+        current.setdefault(lab["sample_id"], {})[lab["label_set"]] = lab["value"]
+    n_corr = Counter(c["sample_id"] for c in corrections)
+    for row in samples:
+        row.update({f"label_{k}": v for k, v in current.get(row["sample_id"], {}).items()})
+        row["n_corrections"] = n_corr[row["sample_id"]]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    written = []
+    for frame, path in ((pd.DataFrame(samples), out),
+                        (pd.DataFrame(labels), out.with_suffix(".labels.parquet")),
+                        (pd.DataFrame(corrections), out.with_suffix(".corrections.parquet"))):
+        tmp = path.with_name(path.name + ".tmp")
+        frame.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+        written.append(str(path))
+    return {"format": "parquet", "samples": len(samples), "labels": len(labels),
+            "corrections": len(corrections), "files": written}
+
+
+def export_jsonl(store: Store, out: str | Path) -> dict:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise StorageError(f"{out} is a file; jsonl export writes a folder")
+    images = out / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    samples, labels, corrections = _tables(store)
+    with store.session() as s:
+        fmt = dict(s.execute(select(Blob.sha256, Blob.format)).all())
+        turns: dict[int, list[dict]] = {}
+        for t, sid in s.execute(select(Turn, Conversation.sample_id)
+                                .join(Conversation, Conversation.id == Turn.conversation_id)
+                                .order_by(Turn.id)):
+            turns.setdefault(sid, []).append({
+                "turn_id": t.id, "question": t.question, "answer": t.answer, "task": t.task,
+                "label": t.label, "confidence": t.confidence, "model": t.model_id,
+                "adapter": t.adapter_id, "feedback": t.feedback,
+                "created_at": t.created_at.isoformat()})
+    by_turn: dict[int, list[dict]] = {}
+    for c in corrections:
+        by_turn.setdefault(c["turn_id"], []).append(c)
+    history: dict[int, list[dict]] = {}
+    for lab in labels:
+        history.setdefault(lab["sample_id"], []).append(lab)
+    n_images = 0
+    tmp = out / "samples.jsonl.tmp"
+    with open(tmp, "w") as f:
+        for row in samples:
+            for key in ("rgb", "tactile", "background"):
+                sha = row.pop(f"{key}_sha256")
+                rel = None
+                if sha:
+                    rel = f"images/{sha}.{_EXT.get(fmt.get(sha, ''), 'bin')}"
+                    dest = out / rel
+                    if not dest.exists():
+                        shutil.copyfile(store.blobs.path(sha), dest)
+                        n_images += 1
+                row[key] = rel
+            hist = history.get(row["sample_id"], [])
+            current: dict[str, str | None] = {}
+            for lab in hist:
+                current[lab["label_set"]] = lab["value"]
+            row["labels"] = {k: v for k, v in current.items() if v is not None}
+            row["label_history"] = hist
+            row["turns"] = [dict(t, corrections=by_turn.get(t["turn_id"], []))
+                            for t in turns.get(row["sample_id"], [])]
+            row["meta"] = json.loads(row["meta"]) if row["meta"] else None
+            f.write(json.dumps(row) + "\n")
+    os.replace(tmp, out / "samples.jsonl")
+    _write_manifest(out)
+    return {"format": "jsonl", "samples": len(samples), "images_copied": n_images,
+            "labels": len(labels), "corrections": len(corrections),
+            "files": [str(out / "samples.jsonl"), str(images)]}
+
+
+def _write_manifest(out: Path) -> None:
+    """``manifest.csv`` in the folder import format, so an export imports back as it was."""
+    rows = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+    sets = sorted({k for r in rows for k in r["labels"]})
+    tmp = out / "manifest.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["rgb", "tactile", "tactile_background", "part_id", *sets])
+        for r in rows:
+            w.writerow([r["rgb"] or "", r["tactile"] or "", r["background"] or "",
+                        r["part"] or "", *(r["labels"].get(k, "") for k in sets)])
+    os.replace(tmp, out / "manifest.csv")
+
+
+def export(store: Store, fmt: str, out: str | Path) -> dict:
+    if fmt == "jsonl":
+        return export_jsonl(store, out)
+    if fmt == "parquet":
+        return export_parquet(store, out)
+    raise StorageError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")

@@ -1,0 +1,855 @@
+"""The store's service API: what ``app`` and ``finetune`` call. No SQL leaves this module.
+
+A :class:`Store` owns an engine, a session factory and the blob store of one data dir. Every
+public method is one short transaction; values handed back are plain dataclasses, not ORM
+objects, so callers never hold a session.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import os
+from collections.abc import Iterable, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.orm import Session, aliased
+
+from storage.blobs import BlobInfo, BlobStore, inspect_image
+from storage.db import default_url, make_engine, session_factory, upgrade
+from storage.errors import NotFound, StorageError
+from storage.models import (
+    Activation,
+    AdaptationRun,
+    Adapter,
+    Blob,
+    Conversation,
+    Correction,
+    Label,
+    LabelClass,
+    LabelSet,
+    LabelSource,
+    Operator,
+    Part,
+    Role,
+    RunSample,
+    RunStatus,
+    Sample,
+    Sensor,
+    Source,
+    Turn,
+    utcnow,
+)
+
+#: Review-queue priority offsets: disliked answers come first, liked and corrected ones leave.
+_DISLIKED, _LIKED, _RESOLVED = -2.0, 2.0, 10.0
+
+
+# --------------------------------------------------------------------------------------------
+# Values handed to callers
+
+
+@dataclass(frozen=True)
+class SampleView:
+    id: int
+    rgb_sha: str | None
+    tactile_sha: str | None
+    background_sha: str | None
+    part: str | None
+    operator: str | None
+    source: str
+    origin: str | None
+    notes: str | None
+    created_at: dt.datetime
+    labels: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LabelEvent:
+    value: str | None
+    source: str
+    operator: str | None
+    reason: str | None
+    turn_id: int | None
+    created_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class LabelSetView:
+    name: str
+    description: str | None
+    open_vocabulary: bool
+    classes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class TurnView:
+    id: int
+    conversation_id: int
+    sample_id: int
+    question: str
+    answer: str  # the current answer: the newest correction, else the model's
+    model_answer: str
+    task: str
+    label: str | None
+    confidence: float | None
+    feedback: int | None
+    corrected: bool
+    model_id: str | None
+    adapter_id: str | None
+    created_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class CorrectionView:
+    id: int
+    turn_id: int
+    operator: str
+    old_answer: str
+    new_answer: str
+    new_label: str | None
+    reason: str | None
+    created_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class Page:
+    items: list
+    total: int
+    page: int
+    per_page: int
+
+
+@dataclass(frozen=True)
+class SampleFilter:
+    """Filters shared by the sample browser and the review queue (all optional)."""
+
+    part: str | None = None
+    operator: str | None = None
+    label_set: str | None = None  # samples with a current label in this set
+    label_value: str | None = None  # ... equal to this value
+    since: dt.datetime | None = None
+    until: dt.datetime | None = None
+
+
+@dataclass(frozen=True)
+class RunView:
+    id: int
+    label_set: str
+    status: str
+    base_model: str
+    hyperparameters: dict
+    progress: dict
+    metrics_before: dict | None
+    metrics_after: dict | None
+    error: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    adapter_id: int | None
+    samples: tuple[tuple[int, str, str], ...] = ()  # (sample id, split, label)
+
+
+@dataclass(frozen=True)
+class AdapterView:
+    id: int
+    name: str
+    base_model: str
+    path: str
+    sha256: str
+    run_id: int | None
+    metrics: dict | None
+    created_at: dt.datetime
+
+
+def content_key(rgb: str | None, tactile: str | None, background: str | None,
+                part: str | None) -> str:
+    """Identity of a sample's content: the same images of the same part are the same sample."""
+    return hashlib.sha256("|".join(x or "" for x in (rgb, tactile, background, part))
+                          .encode()).hexdigest()
+
+
+class Store:
+    """The inspection store of one data dir.
+
+    Args:
+        data_dir: holds ``vitatouch.db`` (the SQLite default), ``blobs/`` and ``adapters/``.
+        url: any SQLAlchemy URL (PostgreSQL for several stations); default: SQLite in data_dir.
+        migrate: bring the schema to the newest revision on open.
+    """
+
+    def __init__(self, data_dir: str | os.PathLike = "data", url: str | None = None, *,
+                 migrate: bool = True) -> None:
+        self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.url = url or default_url(self.data_dir)
+        self.engine = make_engine(self.url)
+        if migrate:
+            try:
+                upgrade(self.engine)
+            except OperationalError as exc:
+                raise StorageError(f"cannot open the database {self._safe_url()}: "
+                                   f"{exc.orig}") from None
+        self.blobs = BlobStore(self.data_dir / "blobs")
+        self._sessions = session_factory(self.engine)
+
+    def _safe_url(self) -> str:
+        from sqlalchemy.engine import make_url
+
+        return make_url(self.url).render_as_string(hide_password=True)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @contextmanager
+    def session(self):
+        """One transaction: committed on success, rolled back on any error."""
+        s = self._sessions()
+        try:
+            yield s
+            s.commit()
+        except OperationalError as exc:
+            s.rollback()
+            if "locked" in str(exc.orig).lower():
+                raise StorageError("the database is busy (locked by another writer); "
+                                   "try again") from None
+            if "disk" in str(exc.orig).lower() or "full" in str(exc.orig).lower():
+                raise StorageError("the disk is full: nothing was saved") from None
+            raise
+        except BaseException:
+            s.rollback()
+            raise
+        finally:
+            s.close()
+
+    # ---------------------------------------------------------------- people, parts, sensors
+
+    def ensure_operator(self, name: str, role: str | None = None) -> int:
+        """The operator's id, creating the operator on first use."""
+        name = _clean_name(name, "operator name")
+        with self.session() as s:
+            op = s.scalar(select(Operator).where(Operator.name == name))
+            if op is None:
+                op = Operator(name=name, role=Role(role or "operator"))
+                s.add(op)
+                s.flush()
+            elif role and op.role != Role(role):
+                op.role = Role(role)
+            return op.id
+
+    def _operator_id(self, s: Session, name: str | None) -> int | None:
+        if name is None:
+            return None
+        name = _clean_name(name, "operator name")
+        op = s.scalar(select(Operator).where(Operator.name == name))
+        if op is None:
+            op = Operator(name=name, role=Role.operator)
+            s.add(op)
+            s.flush()
+        return op.id
+
+    def _part_id(self, s: Session, name: str | None) -> int | None:
+        if not name:
+            return None
+        name = _clean_name(name, "part id")
+        part = s.scalar(select(Part).where(Part.name == name))
+        if part is None:
+            part = Part(name=name)
+            s.add(part)
+            s.flush()
+        return part.id
+
+    def ensure_sensor(self, name: str, kind: str, mm_per_px: float | None = None,
+                      spec: dict | None = None) -> int:
+        with self.session() as s:
+            sensor = s.scalar(select(Sensor).where(Sensor.name == name))
+            if sensor is None:
+                sensor = Sensor(name=name, kind=kind, mm_per_px=mm_per_px, spec=spec)
+                s.add(sensor)
+                s.flush()
+            return sensor.id
+
+    # ---------------------------------------------------------------- blobs and samples
+
+    def put_image(self, data: bytes, *, what: str = "image") -> BlobInfo:
+        """Validate and store an image; its row is written with the sample that uses it."""
+        sha = hashlib.sha256(data).hexdigest()
+        with self.session() as s:
+            known = s.get(Blob, sha)
+            if known is not None and self.blobs.exists(sha):
+                # Already validated when first stored: re-imports skip the decode.
+                return BlobInfo(sha, known.size, known.format, known.width, known.height)
+        info = inspect_image(data, what=what, sha256=sha)
+        self.blobs.put(data, sha)
+        return info
+
+    def add_sample(self, *, rgb: bytes | None = None, tactile: bytes | None = None,
+                   background: bytes | None = None, part: str | None = None,
+                   source: str = "upload", operator: str | None = None,
+                   sensor: str | None = None, origin: str | None = None,
+                   notes: str | None = None, meta: dict | None = None,
+                   dedupe: bool | None = None) -> tuple[int, bool]:
+        """Store a pair (either image may be missing, not both) and return (id, created).
+
+        With ``dedupe`` (the default for imports), a sample with the same images and part is
+        found rather than added again.
+        """
+        if rgb is None and tactile is None:
+            raise StorageError("a sample needs an RGB image, a tactile image, or both")
+        dedupe = (source == "import") if dedupe is None else dedupe
+        infos: dict[str, BlobInfo | None] = {}
+        for key, data, what in (("rgb", rgb, "RGB image"), ("tactile", tactile, "tactile image"),
+                                ("background", background, "tactile background")):
+            infos[key] = self.put_image(data, what=what) if data is not None else None
+        sha = {k: (v.sha256 if v else None) for k, v in infos.items()}
+        key = content_key(sha["rgb"], sha["tactile"], sha["background"], part) if dedupe else None
+        with self.session() as s:
+            if key is not None:
+                found = s.scalar(select(Sample.id).where(Sample.content_key == key))
+                if found is not None:
+                    return found, False
+            for info in infos.values():
+                if info is not None and s.get(Blob, info.sha256) is None:
+                    s.add(Blob(sha256=info.sha256, size=info.size, format=info.format,
+                               width=info.width, height=info.height))
+            sensor_id = None
+            if sensor:
+                sensor_id = s.scalar(select(Sensor.id).where(Sensor.name == sensor))
+            sample = Sample(content_key=key, rgb_sha=sha["rgb"], tactile_sha=sha["tactile"],
+                            background_sha=sha["background"], part_id=self._part_id(s, part),
+                            sensor_id=sensor_id, operator_id=self._operator_id(s, operator),
+                            source=Source(source), origin=origin, notes=notes, meta=meta)
+            s.add(sample)
+            try:
+                s.flush()
+            except IntegrityError:
+                # Another writer added the same content between our check and our insert.
+                s.rollback()
+                found = s.scalar(select(Sample.id).where(Sample.content_key == key))
+                if found is None:
+                    raise
+                return found, False
+            return sample.id, True
+
+    def image(self, sha256: str, *, verify: bool = True) -> bytes:
+        """A stored image's bytes (hash-checked by default)."""
+        return self.blobs.read(sha256, verify=verify)
+
+    def get_sample(self, sample_id: int) -> SampleView:
+        with self.session() as s:
+            sample = s.get(Sample, sample_id)
+            if sample is None:
+                raise NotFound(f"no sample {sample_id}")
+            return self._sample_view(s, sample, self._current_labels(s, [sample_id])
+                                     .get(sample_id, {}))
+
+    @staticmethod
+    def _sample_view(s: Session, sample: Sample, labels: dict[str, str]) -> SampleView:
+        return SampleView(sample.id, sample.rgb_sha, sample.tactile_sha, sample.background_sha,
+                          sample.part.name if sample.part else None,
+                          sample.operator.name if sample.operator else None,
+                          sample.source.value, sample.origin, sample.notes, sample.created_at,
+                          labels)
+
+    def _filtered(self, s: Session, f: SampleFilter | None):
+        """WHERE clauses on Sample for a filter."""
+        f = f or SampleFilter()
+        where = []
+        if f.part:
+            where.append(Sample.part_id == select(Part.id).where(Part.name == f.part)
+                         .scalar_subquery())
+        if f.operator:
+            where.append(Sample.operator_id == select(Operator.id)
+                         .where(Operator.name == f.operator).scalar_subquery())
+        if f.since:
+            where.append(Sample.created_at >= f.since)
+        if f.until:
+            where.append(Sample.created_at < f.until)
+        if f.label_set:
+            ls_id = self._label_set(s, f.label_set).id
+            newest = aliased(Label)
+            # The label row must be the newest of its (sample, set): correlate on the row.
+            latest_id = (select(func.max(newest.id))
+                         .where(newest.sample_id == Label.sample_id,
+                                newest.label_set_id == ls_id)
+                         .correlate(Label).scalar_subquery())
+            cond = [Label.sample_id == Sample.id, Label.label_set_id == ls_id,
+                    Label.id == latest_id, Label.value.is_not(None)]
+            if f.label_value is not None:
+                cond.append(Label.value == f.label_value)
+            where.append(exists().where(and_(*cond)))
+        return where
+
+    def page_samples(self, f: SampleFilter | None = None, *, page: int = 1,
+                     per_page: int = 50, count: bool = True) -> Page:
+        """Samples newest first, ``per_page`` at a time, with their current labels."""
+        if page < 1 or not 1 <= per_page <= 1000:
+            raise StorageError("page must be >= 1 and per_page between 1 and 1000")
+        with self.session() as s:
+            where = self._filtered(s, f)
+            q = (select(Sample).where(*where).order_by(Sample.created_at.desc(), Sample.id.desc())
+                 .limit(per_page).offset((page - 1) * per_page))
+            samples = list(s.scalars(q))
+            labels = self._current_labels(s, [x.id for x in samples])
+            total = s.scalar(select(func.count()).select_from(Sample).where(*where)) if count \
+                else -1
+            return Page([self._sample_view(s, x, labels.get(x.id, {})) for x in samples],
+                        int(total), page, per_page)
+
+    # ---------------------------------------------------------------- label sets and labels
+
+    def _label_set(self, s: Session, name: str) -> LabelSet:
+        ls = s.scalar(select(LabelSet).where(LabelSet.name == name))
+        if ls is None:
+            known = ", ".join(s.scalars(select(LabelSet.name).order_by(LabelSet.name))) or "none"
+            raise NotFound(f"unknown label set {name!r} (known: {known})")
+        return ls
+
+    def create_label_set(self, name: str, classes: Iterable[str] = (), *,
+                         description: str | None = None, open_vocabulary: bool = False,
+                         operator: str | None = None, exist_ok: bool = False) -> LabelSetView:
+        """A new label set (``defect_v2``...) with its first classes."""
+        name = _clean_name(name, "label set name")
+        with self.session() as s:
+            existing = s.scalar(select(LabelSet).where(LabelSet.name == name))
+            if existing is not None:
+                if not exist_ok:
+                    raise StorageError(f"label set {name!r} already exists")
+                ls = existing
+            else:
+                ls = LabelSet(name=name, description=description,
+                              open_vocabulary=open_vocabulary)
+                s.add(ls)
+                s.flush()
+            op_id = self._operator_id(s, operator)
+            have = {c.name for c in ls.classes}
+            for c in classes:
+                c = _clean_name(c, "class name")
+                if c not in have:
+                    s.add(LabelClass(label_set_id=ls.id, name=c, created_by=op_id))
+                    have.add(c)
+            s.flush()
+            s.refresh(ls)
+            return _label_set_view(ls)
+
+    def add_class(self, label_set: str, name: str, *, description: str | None = None,
+                  operator: str | None = None) -> LabelSetView:
+        """Add a class (a new defect type) to a label set; no code changes needed."""
+        name = _clean_name(name, "class name")
+        with self.session() as s:
+            ls = self._label_set(s, label_set)
+            if any(c.name == name for c in ls.classes):
+                raise StorageError(f"label set {label_set!r} already has class {name!r}")
+            s.add(LabelClass(label_set_id=ls.id, name=name, description=description,
+                             created_by=self._operator_id(s, operator)))
+            s.flush()
+            s.refresh(ls)
+            return _label_set_view(ls)
+
+    def label_sets(self) -> list[LabelSetView]:
+        with self.session() as s:
+            return [_label_set_view(ls) for ls in s.scalars(select(LabelSet).order_by(LabelSet.id))]
+
+    def label_set(self, name: str) -> LabelSetView:
+        with self.session() as s:
+            return _label_set_view(self._label_set(s, name))
+
+    def set_label(self, sample_id: int, label_set: str, value: str | None, *,
+                  source: str = "operator", operator: str | None = None,
+                  reason: str | None = None, turn_id: int | None = None) -> bool:
+        """Record a sample's label (``None`` withdraws it). Returns False if it was already so.
+
+        Raises:
+            NotFound: no such sample or label set.
+            StorageError: the value is not a class of a closed label set.
+        """
+        with self.session() as s:
+            return self._set_label(s, sample_id, label_set, value, source=source,
+                                   operator=operator, reason=reason, turn_id=turn_id)
+
+    def _set_label(self, s: Session, sample_id: int, label_set: str, value: str | None, *,
+                   source: str, operator: str | None, reason: str | None,
+                   turn_id: int | None) -> bool:
+        if s.get(Sample, sample_id) is None:
+            raise NotFound(f"no sample {sample_id}")
+        ls = self._label_set(s, label_set)
+        if value is not None:
+            value = value.strip()
+            if not value:
+                raise StorageError("a label cannot be empty (withdraw it instead)")
+            classes = [c.name for c in ls.classes]
+            if not ls.open_vocabulary and value not in classes:
+                raise StorageError(f"unknown class {value!r} in label set {label_set!r} "
+                                   f"(known: {', '.join(classes) or 'none'})")
+        current = s.scalar(select(Label.value).where(Label.sample_id == sample_id,
+                                                     Label.label_set_id == ls.id)
+                           .order_by(Label.id.desc()).limit(1))
+        if current == value and (current is not None or self._has_label_rows(s, sample_id, ls.id)):
+            return False
+        s.add(Label(sample_id=sample_id, label_set_id=ls.id, value=value,
+                    source=LabelSource(source), operator_id=self._operator_id(s, operator),
+                    reason=reason, turn_id=turn_id))
+        return True
+
+    @staticmethod
+    def _has_label_rows(s: Session, sample_id: int, ls_id: int) -> bool:
+        return s.scalar(select(func.count()).select_from(Label).where(
+            Label.sample_id == sample_id, Label.label_set_id == ls_id)) > 0
+
+    def _current_labels(self, s: Session, sample_ids: Sequence[int]) -> dict[int, dict[str, str]]:
+        if not sample_ids:
+            return {}
+        latest = (select(func.max(Label.id).label("id"))
+                  .where(Label.sample_id.in_(sample_ids))
+                  .group_by(Label.sample_id, Label.label_set_id).subquery())
+        rows = s.execute(select(Label.sample_id, LabelSet.name, Label.value)
+                         .join(latest, Label.id == latest.c.id)
+                         .join(LabelSet, LabelSet.id == Label.label_set_id))
+        out: dict[int, dict[str, str]] = {}
+        for sid, name, value in rows:
+            if value is not None:
+                out.setdefault(sid, {})[name] = value
+        return out
+
+    def current_labels(self, sample_id: int) -> dict[str, str]:
+        with self.session() as s:
+            return self._current_labels(s, [sample_id]).get(sample_id, {})
+
+    def label_history(self, sample_id: int, label_set: str) -> list[LabelEvent]:
+        """Every value the label has had, oldest first, with who and why."""
+        with self.session() as s:
+            ls = self._label_set(s, label_set)
+            rows = s.execute(select(Label, Operator.name).outerjoin(
+                Operator, Operator.id == Label.operator_id).where(
+                Label.sample_id == sample_id, Label.label_set_id == ls.id).order_by(Label.id))
+            return [LabelEvent(lab.value, lab.source.value, name, lab.reason, lab.turn_id,
+                               lab.created_at) for lab, name in rows]
+
+    def class_counts(self, label_set: str, *, classes: Sequence[str] | None = None
+                     ) -> dict[str, int]:
+        """How many samples currently carry each class (zero for classes nobody used yet)."""
+        with self.session() as s:
+            ls = self._label_set(s, label_set)
+            latest = (select(func.max(Label.id).label("id")).where(Label.label_set_id == ls.id)
+                      .group_by(Label.sample_id).subquery())
+            rows = dict(s.execute(select(Label.value, func.count()).join(
+                latest, Label.id == latest.c.id).where(Label.value.is_not(None))
+                .group_by(Label.value)).all())
+            names = list(classes) if classes is not None else [c.name for c in ls.classes]
+            out = {c: int(rows.get(c, 0)) for c in names}
+            if ls.open_vocabulary and classes is None:
+                out = {k: int(v) for k, v in rows.items()}
+            return out
+
+    def labelled_samples(self, label_set: str, classes: Sequence[str] | None = None
+                         ) -> list[tuple[int, str | None, str]]:
+        """(sample id, part, current value) of every sample labelled in the set."""
+        with self.session() as s:
+            ls = self._label_set(s, label_set)
+            latest = (select(func.max(Label.id).label("id")).where(Label.label_set_id == ls.id)
+                      .group_by(Label.sample_id).subquery())
+            q = (select(Label.sample_id, Part.name, Label.value)
+                 .join(latest, Label.id == latest.c.id)
+                 .join(Sample, Sample.id == Label.sample_id)
+                 .outerjoin(Part, Part.id == Sample.part_id)
+                 .where(Label.value.is_not(None)).order_by(Label.sample_id))
+            if classes is not None:
+                q = q.where(Label.value.in_(list(classes)))
+            return [(sid, part, value) for sid, part, value in s.execute(q)]
+
+    # ---------------------------------------------------------------- conversations and turns
+
+    def start_conversation(self, sample_id: int, operator: str | None = None) -> int:
+        with self.session() as s:
+            if s.get(Sample, sample_id) is None:
+                raise NotFound(f"no sample {sample_id}")
+            conv = Conversation(sample_id=sample_id, operator_id=self._operator_id(s, operator))
+            s.add(conv)
+            s.flush()
+            return conv.id
+
+    def record_turn(self, conversation_id: int, *, question: str, answer: str, task: str,
+                    label: str | None = None, confidence: float | None = None,
+                    latency_ms: float | None = None, model_id: str | None = None,
+                    adapter_id: str | None = None) -> int:
+        """Keep one question and the model's answer; returns the turn id."""
+        if confidence is not None and not 0.0 <= confidence <= 1.0:
+            raise StorageError(f"confidence must be within 0..1, got {confidence}")
+        with self.session() as s:
+            if s.get(Conversation, conversation_id) is None:
+                raise NotFound(f"no conversation {conversation_id}")
+            turn = Turn(conversation_id=conversation_id, question=question, answer=answer,
+                        task=task, label=label, confidence=confidence, latency_ms=latency_ms,
+                        model_id=model_id, adapter_id=adapter_id,
+                        review_score=confidence if confidence is not None else 0.5)
+            s.add(turn)
+            s.flush()
+            return turn.id
+
+    def set_feedback(self, turn_id: int, liked: bool | None) -> None:
+        """Like (True), dislike (False) or clear (None) an answer; dislikes go to review first."""
+        with self.session() as s:
+            turn = s.get(Turn, turn_id)
+            if turn is None:
+                raise NotFound(f"no turn {turn_id}")
+            turn.feedback = None if liked is None else (1 if liked else -1)
+            if not turn.corrections:
+                base = turn.confidence if turn.confidence is not None else 0.5
+                turn.review_score = base + (0 if liked is None else (_LIKED if liked
+                                                                    else _DISLIKED))
+
+    def correct_turn(self, turn_id: int, new_answer: str, *, operator: str,
+                     reason: str | None = None, new_label: str | None = None,
+                     label_set: str | None = None) -> int:
+        """Append a correction of a turn's answer (and, with ``new_label``, the sample's label).
+
+        Returns the correction's id. Nothing is overwritten: the model's answer stays on the turn
+        and every earlier correction stays in the history.
+        """
+        new_answer = (new_answer or "").strip()
+        if not new_answer:
+            raise StorageError("a correction needs the right answer")
+        with self.session() as s:
+            turn = s.get(Turn, turn_id)
+            if turn is None:
+                raise NotFound(f"no turn {turn_id}")
+            old = turn.corrections[-1].new_answer if turn.corrections else turn.answer
+            op_id = self._operator_id(s, operator)
+            corr = Correction(turn_id=turn_id, operator_id=op_id, old_answer=old,
+                              new_answer=new_answer, new_label=new_label, reason=reason)
+            s.add(corr)
+            turn.review_score = _RESOLVED
+            if new_label is not None:
+                self._set_label(s, turn.conversation.sample_id, label_set or turn.task,
+                                new_label, source="operator", operator=operator, reason=reason,
+                                turn_id=turn_id)
+            s.flush()
+            return corr.id
+
+    def corrections(self, turn_id: int) -> list[CorrectionView]:
+        with self.session() as s:
+            rows = s.execute(select(Correction, Operator.name).join(
+                Operator, Operator.id == Correction.operator_id)
+                .where(Correction.turn_id == turn_id).order_by(Correction.id))
+            return [CorrectionView(c.id, c.turn_id, name, c.old_answer, c.new_answer,
+                                   c.new_label, c.reason, c.created_at) for c, name in rows]
+
+    def get_turn(self, turn_id: int) -> TurnView:
+        with self.session() as s:
+            turn = s.get(Turn, turn_id)
+            if turn is None:
+                raise NotFound(f"no turn {turn_id}")
+            return _turn_view(turn)
+
+    def conversation(self, conversation_id: int) -> list[TurnView]:
+        with self.session() as s:
+            conv = s.get(Conversation, conversation_id)
+            if conv is None:
+                raise NotFound(f"no conversation {conversation_id}")
+            return [_turn_view(t) for t in conv.turns]
+
+    def review_queue(self, f: SampleFilter | None = None, *, task: str | None = None,
+                     limit: int = 50, offset: int = 0) -> list[TurnView]:
+        """Answers to review: disliked first, then lowest confidence; corrected ones drop out."""
+        with self.session() as s:
+            q = (select(Turn).join(Conversation, Conversation.id == Turn.conversation_id)
+                 .join(Sample, Sample.id == Conversation.sample_id)
+                 .where(Turn.review_score < _LIKED - 1e-9, *self._filtered(s, f))
+                 .order_by(Turn.review_score, Turn.id).limit(limit).offset(offset))
+            if task:
+                q = q.where(Turn.task == task)
+            return [_turn_view(t) for t in s.scalars(q)]
+
+    # ---------------------------------------------------------------- adaptation runs, adapters
+
+    def create_run(self, label_set: str, *, base_model: str, samples: Iterable[tuple[int, str]],
+                   hyperparameters: dict, operator: str | None = None) -> int:
+        """Queue a run with its immutable snapshot: each (sample id, split) with its label now."""
+        with self.session() as s:
+            ls = self._label_set(s, label_set)
+            pairs = list(samples)
+            if not pairs:
+                raise StorageError("an adaptation run needs at least one sample")
+            labels = self._current_labels(s, [sid for sid, _ in pairs])
+            run = AdaptationRun(label_set_id=ls.id, base_model=base_model,
+                                hyperparameters=dict(hyperparameters),
+                                requested_by=self._operator_id(s, operator))
+            s.add(run)
+            s.flush()
+            for sid, split in pairs:
+                value = labels.get(sid, {}).get(label_set)
+                if value is None:
+                    raise StorageError(f"sample {sid} has no {label_set!r} label")
+                s.add(RunSample(run_id=run.id, sample_id=sid, split=split, label=value))
+            return run.id
+
+    def update_run(self, run_id: int, *, status: str | None = None, progress: dict | None = None,
+                   metrics_before: dict | None = None, metrics_after: dict | None = None,
+                   error: str | None = None, worker_pid: int | None = None) -> None:
+        with self.session() as s:
+            run = s.get(AdaptationRun, run_id)
+            if run is None:
+                raise NotFound(f"no adaptation run {run_id}")
+            if status is not None:
+                run.status = RunStatus(status)
+                if status == "running" and run.started_at is None:
+                    run.started_at = utcnow()
+                if status in {"succeeded", "failed", "cancelled"}:
+                    run.finished_at = utcnow()
+            if progress is not None:
+                run.progress = dict(progress)
+            if metrics_before is not None:
+                run.metrics_before = metrics_before
+            if metrics_after is not None:
+                run.metrics_after = metrics_after
+            if error is not None:
+                run.error = error
+            if worker_pid is not None:
+                run.worker_pid = worker_pid
+
+    def fail_interrupted_runs(self, reason: str = "interrupted: the worker stopped") -> list[int]:
+        """Mark runs left 'running' by a dead worker as failed (call when a worker starts)."""
+        with self.session() as s:
+            ids = list(s.scalars(select(AdaptationRun.id).where(
+                AdaptationRun.status == RunStatus.running)))
+            if ids:
+                s.execute(update(AdaptationRun).where(AdaptationRun.id.in_(ids)).values(
+                    status=RunStatus.failed, error=reason, finished_at=utcnow()))
+            return ids
+
+    def get_run(self, run_id: int, *, with_samples: bool = False) -> RunView:
+        with self.session() as s:
+            run = s.get(AdaptationRun, run_id)
+            if run is None:
+                raise NotFound(f"no adaptation run {run_id}")
+            return self._run_view(s, run, with_samples)
+
+    def runs(self, limit: int = 50) -> list[RunView]:
+        with self.session() as s:
+            return [self._run_view(s, r, False) for r in s.scalars(
+                select(AdaptationRun).order_by(AdaptationRun.id.desc()).limit(limit))]
+
+    @staticmethod
+    def _run_view(s: Session, run: AdaptationRun, with_samples: bool) -> RunView:
+        adapter_id = s.scalar(select(Adapter.id).where(Adapter.run_id == run.id))
+        ls_name = s.scalar(select(LabelSet.name).where(LabelSet.id == run.label_set_id))
+        samples = tuple((r.sample_id, r.split, r.label) for r in run.samples) if with_samples \
+            else ()
+        return RunView(run.id, ls_name, run.status.value, run.base_model,
+                       dict(run.hyperparameters or {}), dict(run.progress or {}),
+                       run.metrics_before, run.metrics_after, run.error, run.created_at,
+                       run.started_at, run.finished_at, adapter_id, samples)
+
+    def register_adapter(self, *, name: str, base_model: str, path: str, sha256: str,
+                         run_id: int | None = None, metrics: dict | None = None) -> int:
+        with self.session() as s:
+            a = Adapter(name=name, base_model=base_model, path=path, sha256=sha256,
+                        run_id=run_id, metrics=metrics)
+            s.add(a)
+            try:
+                s.flush()
+            except IntegrityError:
+                raise StorageError(f"an adapter named {name!r} (or for run {run_id}) exists") \
+                    from None
+            return a.id
+
+    def adapters(self, base_model: str | None = None) -> list[AdapterView]:
+        with self.session() as s:
+            q = select(Adapter).order_by(Adapter.id.desc())
+            if base_model:
+                q = q.where(Adapter.base_model == base_model)
+            return [_adapter_view(a) for a in s.scalars(q)]
+
+    def get_adapter(self, adapter_id: int) -> AdapterView:
+        with self.session() as s:
+            a = s.get(Adapter, adapter_id)
+            if a is None:
+                raise NotFound(f"no adapter {adapter_id}")
+            return _adapter_view(a)
+
+    def activate_adapter(self, base_model: str, adapter_id: int | None, *,
+                         operator: str | None = None, reason: str | None = None) -> None:
+        """Make an adapter the active one for a base model (``None``: run without adapter)."""
+        with self.session() as s:
+            if adapter_id is not None:
+                a = s.get(Adapter, adapter_id)
+                if a is None:
+                    raise NotFound(f"no adapter {adapter_id}")
+                if a.base_model != base_model:
+                    raise StorageError(f"adapter {adapter_id} was trained on {a.base_model}, "
+                                       f"not {base_model}")
+            s.add(Activation(base_model=base_model, adapter_id=adapter_id,
+                             operator_id=self._operator_id(s, operator), reason=reason))
+
+    def active_adapter(self, base_model: str) -> AdapterView | None:
+        with self.session() as s:
+            adapter_id = s.scalar(select(Activation.adapter_id).where(
+                Activation.base_model == base_model).order_by(Activation.id.desc()).limit(1))
+            return None if adapter_id is None else _adapter_view(s.get(Adapter, adapter_id))
+
+    def activation_history(self, base_model: str) -> list[tuple[int | None, str | None,
+                                                                 dt.datetime]]:
+        with self.session() as s:
+            rows = s.execute(select(Activation.adapter_id, Operator.name, Activation.created_at)
+                             .outerjoin(Operator, Operator.id == Activation.operator_id)
+                             .where(Activation.base_model == base_model).order_by(Activation.id))
+            return [tuple(r) for r in rows]
+
+    # ---------------------------------------------------------------- integrity
+
+    def referenced_blobs(self) -> set[str]:
+        with self.session() as s:
+            return set(s.scalars(select(Blob.sha256)))
+
+    def check(self) -> dict:
+        """Rows and files agree: every blob row has its file, and the files no row uses."""
+        known = self.referenced_blobs()
+        missing = [sha for sha in known if not self.blobs.exists(sha)]
+        report = {"blobs": len(known), "missing_files": missing,
+                  "orphan_files": self.blobs.orphans(known),
+                  "temp_files": [str(p) for p in self.blobs.temp_files()]}
+        if self.engine.dialect.name == "sqlite":
+            with self.engine.connect() as conn:
+                report["integrity_check"] = conn.exec_driver_sql(
+                    "PRAGMA integrity_check").scalar()
+        return report
+
+
+def _clean_name(value: str, what: str) -> str:
+    value = (value or "").strip()
+    if not value:
+        raise StorageError(f"{what} must not be empty")
+    if len(value) > 120:
+        raise StorageError(f"{what} is longer than 120 characters")
+    if any(ord(ch) < 32 for ch in value):
+        raise StorageError(f"{what} contains control characters")
+    return value
+
+
+def _label_set_view(ls: LabelSet) -> LabelSetView:
+    return LabelSetView(ls.name, ls.description, ls.open_vocabulary,
+                        tuple(c.name for c in ls.classes))
+
+
+def _turn_view(t: Turn) -> TurnView:
+    current = t.corrections[-1].new_answer if t.corrections else t.answer
+    label = t.corrections[-1].new_label if t.corrections and t.corrections[-1].new_label \
+        else t.label
+    return TurnView(t.id, t.conversation_id, t.conversation.sample_id, t.question, current,
+                    t.answer, t.task, label, t.confidence, t.feedback, bool(t.corrections),
+                    t.model_id, t.adapter_id, t.created_at)
+
+
+def _adapter_view(a: Adapter) -> AdapterView:
+    return AdapterView(a.id, a.name, a.base_model, a.path, a.sha256, a.run_id, a.metrics,
+                       a.created_at)
