@@ -33,7 +33,19 @@ from storage.models import (
 from storage.repository import Store
 
 FORMATS = ("jsonl", "parquet")
-_EXT = {"jpeg": "jpg", "png": "png", "bmp": "bmp", "webp": "webp", "tiff": "tif"}
+# Pillow names many camera JPEGs "mpo" (a JPEG with a second, embedded frame).
+_EXT = {"jpeg": "jpg", "mpo": "jpg", "png": "png", "bmp": "bmp", "webp": "webp", "tiff": "tif",
+        "gif": "gif"}
+
+
+def _make_dir(path: Path) -> None:
+    """``mkdir -p``, saying which file is in the way rather than "File exists"."""
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise StorageError(f"{p} is a file, not a folder: cannot export to {path}")
+            break
+    path.mkdir(parents=True, exist_ok=True)
 
 
 def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict]]:
@@ -80,7 +92,9 @@ def export_parquet(store: Store, out: str | Path) -> dict:
     for row in samples:
         row.update({f"label_{k}": v for k, v in current.get(row["sample_id"], {}).items()})
         row["n_corrections"] = n_corr[row["sample_id"]]
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.is_dir():
+        raise StorageError(f"{out} is a folder; parquet export writes a file")
+    _make_dir(out.parent)
     written = []
     for frame, path in ((pd.DataFrame(samples), out),
                         (pd.DataFrame(labels), out.with_suffix(".labels.parquet")),
@@ -98,7 +112,7 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
     if out.exists() and not out.is_dir():
         raise StorageError(f"{out} is a file; jsonl export writes a folder")
     images = out / "images"
-    images.mkdir(parents=True, exist_ok=True)
+    _make_dir(images)
     samples, labels, corrections = _tables(store)
     with store.session() as s:
         fmt = dict(s.execute(select(Blob.sha256, Blob.format)).all())
@@ -127,8 +141,12 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
                 if sha:
                     rel = f"images/{sha}.{_EXT.get(fmt.get(sha, ''), 'bin')}"
                     dest = out / rel
-                    if not dest.exists():
-                        shutil.copyfile(store.blobs.path(sha), dest)
+                    if not dest.is_file():
+                        # Through a temp file: an interrupted export leaves no half image that
+                        # the next export would take for a whole one.
+                        part = dest.with_name(dest.name + ".tmp")
+                        shutil.copyfile(store.blobs.path(sha), part)
+                        os.replace(part, dest)
                         n_images += 1
                 row[key] = rel
             hist = history.get(row["sample_id"], [])

@@ -57,11 +57,14 @@ def _inside(root: Path, rel: str, what: str) -> Path:
     if p.is_absolute() or rel.startswith(("/", "\\")):
         raise StorageError(f"{what} path {rel!r} is absolute; paths must be relative to the "
                            "manifest's folder")
-    full = (root / p).resolve()
-    if not full.is_relative_to(root.resolve()):
-        raise StorageError(f"{what} path {rel!r} leaves the manifest's folder")
-    if not full.is_file():
-        raise StorageError(f"{what} file {rel!r} does not exist")
+    try:
+        full = (root / p).resolve()
+        if not full.is_relative_to(root.resolve()):
+            raise StorageError(f"{what} path {rel!r} leaves the manifest's folder")
+        if not full.is_file():
+            raise StorageError(f"{what} file {rel!r} does not exist")
+    except (OSError, ValueError) as exc:  # a NUL byte, a loop of links, a name too long
+        raise StorageError(f"{what} path {rel!r} cannot be used ({exc})") from None
     return full
 
 
@@ -72,7 +75,8 @@ def _read_manifest(path: Path) -> Iterator[Row]:
         raise StorageError(f"cannot read {path}: {exc.strerror}") from None
     with f:
         reader = csv.DictReader(f)
-        header = reader.fieldnames or []
+        # "rgb, tactile" (a space after the comma, as spreadsheets write) names column "tactile".
+        header = reader.fieldnames = [(c or "").strip() for c in reader.fieldnames or []]
         missing = [c for c in ("rgb", "tactile") if c not in header]
         if missing:
             raise StorageError(f"{path.name} has no column {', '.join(missing)} (the folder "
@@ -145,6 +149,8 @@ def tvl_rows(src: Path) -> tuple[Path, Iterator[Row]]:
     def gen() -> Iterator[Row]:
         for path in csvs:
             base = path.parent
+            # The CSV's paths are relative to its own folder (ssvtp/, hct/data1/), not to src.
+            prefix = base.relative_to(src).as_posix()
             split = path.stem  # train / test
             with open(path, newline="", encoding="utf-8-sig") as f:
                 reader = csv.DictReader(f)
@@ -159,20 +165,33 @@ def tvl_rows(src: Path) -> tuple[Path, Iterator[Row]]:
                     continue
                 for row in reader:
                     vis, tac = (row.get(v) or "").strip(), (row.get(t) or "").strip()
+                    back = (row.get(bg) or "").strip() if bg else ""
                     # Some public rows have the two folders swapped (TVL issue #9).
                     if "/tactile/" in f"/{vis}" and "/vision/" in f"/{tac}":
                         vis, tac = tac, vis
                     caption = (row.get(cap) or "").strip() if cap else ""
                     if not caption:
                         caption = _ssvtp_caption(base, vis)
-                    episode = Path(vis).parts[0] if "/" in vis else None
-                    yield Row(reader.line_num, f"{base.name}/{path.name}", vis or None,
-                              tac or None, ((row.get(bg) or "").strip() or None) if bg else None,
+                    # hct frames live in per-episode folders (EPISODE/vision/FRAME.jpg): one
+                    # episode is one part. ssvtp's images_rgb/ is a folder of many parts.
+                    parts = Path(vis).parts
+                    episode = parts[0] if len(parts) >= 3 and parts[1] == "vision" else None
+                    yield Row(reader.line_num, f"{base.name}/{path.name}", _under(prefix, vis),
+                              _under(prefix, tac), _under(prefix, back),
                               f"tvl-{base.name}-{episode}" if episode else None,
                               {"material": caption} if caption else {},
                               {"split": split, "dataset": f"tvl/{base.name}"})
 
     return src, gen()
+
+
+def _under(prefix: str, rel: str) -> str | None:
+    """``rel`` (relative to a CSV's folder) as a path relative to the dataset's root."""
+    if not rel:
+        return None
+    if prefix in ("", ".") or Path(rel).is_absolute() or rel.startswith(("/", "\\")):
+        return rel  # an absolute path is refused later, with its own message
+    return f"{prefix}/{rel}"
 
 
 def _ssvtp_caption(base: Path, vision: str) -> str:
@@ -212,19 +231,27 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
     root, rows = _READERS[fmt](src)
     rows = list(rows)
     report = ImportReport()
-    _prepare_label_sets(store, rows, add_classes=add_classes, operator=operator)
-    for row in rows:
+    # The cheap checks first (cells, paths, names), so that a row refused for them invents no
+    # label classes; the images are checked when the row is stored.
+    problems: dict[int, str] = {}
+    files: dict[int, dict[str, Path | None]] = {}
+    for i, row in enumerate(rows):
+        try:
+            files[i] = _row_files(root, row)
+        except StorageError as exc:
+            problems[i] = str(exc)
+    _prepare_label_sets(store, [r for i, r in enumerate(rows) if i not in problems],
+                        add_classes=add_classes, operator=operator)
+    label_sets = {ls.name: ls for ls in store.label_sets()}
+    for i, row in enumerate(rows):
         report.rows += 1
         where = f"{row.source} line {row.line}"
         try:
-            if "error" in row.meta:
-                raise StorageError(row.meta["error"])
-            if not row.rgb and not row.tactile:
-                raise StorageError("neither an rgb nor a tactile image")
-            data = {}
-            for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", row.tactile, "tactile"),
-                                   ("background", row.background, "tactile_background")):
-                data[key] = _inside(root, rel, what).read_bytes() if rel else None
+            if i in problems:
+                raise StorageError(problems[i])
+            # Refuse a row's labels before its sample is stored: a row is all or nothing.
+            _check_labels(row.labels, label_sets)
+            data = {key: _read(path, key) for key, path in files[i].items()}
             sid, created = store.add_sample(
                 rgb=data["rgb"], tactile=data["tactile"], background=data["background"],
                 part=row.part, source="import", operator=operator, origin=where,
@@ -244,6 +271,55 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
     return report
 
 
+#: Lengths of the columns names and labels are stored in (see storage.models).
+_MAX_SET_NAME, _MAX_NAME, _MAX_VALUE = 80, 120, 500
+
+
+def _name_problem(value: str, what: str, limit: int = _MAX_NAME) -> str | None:
+    """Why ``value`` cannot be a part, class or label set name (None: it can)."""
+    if len(value) > limit:
+        return f"{what} is longer than {limit} characters"
+    if any(ord(ch) < 32 for ch in value):
+        return f"{what} contains control characters"
+    return None
+
+
+def _row_files(root: Path, row: Row) -> dict[str, Path | None]:
+    """The row's image files (checked to exist inside ``root``); refuses a malformed row."""
+    if "error" in row.meta:
+        raise StorageError(row.meta["error"])
+    if not row.rgb and not row.tactile:
+        raise StorageError("neither an rgb nor a tactile image")
+    if row.part and (problem := _name_problem(row.part, "part_id")):
+        raise StorageError(problem)
+    return {key: _inside(root, rel, what) if rel else None
+            for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", row.tactile, "tactile"),
+                                   ("background", row.background, "tactile_background"))}
+
+
+def _read(path: Path | None, what: str) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise StorageError(f"cannot read the {what} file {path.name} ({exc.strerror})") from None
+
+
+def _check_labels(labels: dict[str, str], label_sets: dict) -> None:
+    for name, value in labels.items():
+        ls = label_sets.get(name)
+        if ls is None:
+            raise StorageError(f"unknown label set {name!r}")
+        if len(value) > _MAX_VALUE:
+            raise StorageError(f"the {name} label is longer than {_MAX_VALUE} characters")
+        if not ls.open_vocabulary and value not in ls.classes:
+            problem = _name_problem(value, f"the {name} value")
+            raise StorageError(problem or (
+                f"unknown class {value!r} in label set {name!r} (known: "
+                f"{', '.join(ls.classes) or 'none'}; import with --add-classes to add it)"))
+
+
 def _prepare_label_sets(store: Store, rows: list[Row], *, add_classes: bool,
                         operator: str | None) -> None:
     values: dict[str, set[str]] = {}
@@ -252,6 +328,11 @@ def _prepare_label_sets(store: Store, rows: list[Row], *, add_classes: bool,
             values.setdefault(k, set()).add(v)
     existing = {ls.name: ls for ls in store.label_sets()}
     for name, vals in values.items():
+        if name not in existing and (problem := _name_problem(name, f"label set name {name!r}",
+                                                              _MAX_SET_NAME)):
+            raise StorageError(f"column {problem}")
+        # Values that cannot be class names are left out; their rows are refused one by one.
+        vals = {v for v in vals if _name_problem(v, "class") is None}
         if name not in existing:
             # A label set new to the store: its classes are what the dataset uses.
             store.create_label_set(name, [] if name in OPEN_VOCABULARY else sorted(vals),

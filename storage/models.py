@@ -145,8 +145,9 @@ class Sample(Base):
 
     __tablename__ = "samples"
     __table_args__ = (
-        Index("ix_samples_part_created", "part_id", "created_at"),
-        Index("ix_samples_created", "created_at"),
+        Index("ix_samples_part_created", "part_id", "created_at", "id"),
+        Index("ix_samples_operator_created", "operator_id", "created_at", "id"),
+        Index("ix_samples_created", "created_at", "id"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -156,9 +157,9 @@ class Sample(Base):
     rgb_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
     tactile_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
     background_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
-    part_id: Mapped[int | None] = mapped_column(ForeignKey("parts.id"), index=True)
+    part_id: Mapped[int | None] = mapped_column(ForeignKey("parts.id"))
     sensor_id: Mapped[int | None] = mapped_column(ForeignKey("sensors.id"))
-    operator_id: Mapped[int | None] = mapped_column(ForeignKey("operators.id"), index=True)
+    operator_id: Mapped[int | None] = mapped_column(ForeignKey("operators.id"))
     source: Mapped[Source] = mapped_column(_enum(Source, "sample_source"))
     origin: Mapped[str | None] = mapped_column(String(500))  # import file and line, or device
     notes: Mapped[str | None] = mapped_column(Text)
@@ -270,6 +271,20 @@ class Label(Base):
     turn_id: Mapped[int | None] = mapped_column(ForeignKey("turns.id"))
     reason: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class CurrentLabel(Base):
+    """The newest value of each (sample, label set): derived from ``labels``, kept in step by the
+    store in the same transaction, so filters and counts are index lookups instead of a
+    newest-row search through the whole history."""
+
+    __tablename__ = "current_labels"
+    __table_args__ = (Index("ix_current_labels_set_value", "label_set_id", "value", "sample_id"),)
+
+    sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id"), primary_key=True)
+    label_set_id: Mapped[int] = mapped_column(ForeignKey("label_sets.id"), primary_key=True)
+    value: Mapped[str | None] = mapped_column(String(500))  # None: withdrawn
+    label_id: Mapped[int] = mapped_column(ForeignKey("labels.id"))
 
 
 class AdaptationRun(Base):

@@ -15,9 +15,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy.orm import Session, joinedload, selectinload
 
 from storage.blobs import BlobInfo, BlobStore, inspect_image
 from storage.db import default_url, make_engine, session_factory, upgrade
@@ -29,6 +29,7 @@ from storage.models import (
     Blob,
     Conversation,
     Correction,
+    CurrentLabel,
     Label,
     LabelClass,
     LabelSet,
@@ -196,13 +197,34 @@ class Store:
                                    f"{exc.orig}") from None
         self.blobs = BlobStore(self.data_dir / "blobs")
         self._sessions = session_factory(self.engine)
+        if migrate:
+            self.optimize()
 
     def _safe_url(self) -> str:
         from sqlalchemy.engine import make_url
 
         return make_url(self.url).render_as_string(hide_password=True)
 
+    def optimize(self) -> None:
+        """Refresh the query planner's statistics where they went stale.
+
+        SQLite chooses between the review-queue index and the per-operator index by them (4x
+        apart at 100,000 samples); its advice is to run this on open and before closing. Cheap
+        when nothing changed. PostgreSQL's autovacuum does the same by itself.
+        """
+        if self.engine.dialect.name == "sqlite":
+            try:
+                with self.engine.begin() as conn:
+                    # A bounded ANALYZE: each index is sampled, not read whole (milliseconds
+                    # at 100,000 samples). PRAGMA optimize alone skips tables this connection
+                    # has not queried, which at start-up is all of them.
+                    conn.exec_driver_sql("PRAGMA analysis_limit=1000")
+                    conn.exec_driver_sql("ANALYZE")
+            except OperationalError:
+                pass  # busy: the next open or close will do it
+
     def close(self) -> None:
+        self.optimize()
         self.engine.dispose()
 
     def __enter__(self) -> Store:
@@ -361,15 +383,25 @@ class Store:
                           sample.source.value, sample.origin, sample.notes, sample.created_at,
                           labels)
 
-    def _filtered(self, s: Session, f: SampleFilter | None):
-        """WHERE clauses on Sample for a filter."""
+    def _filtered(self, s: Session, f: SampleFilter | None, *, for_count: bool = False,
+                  by_sample_index: bool = True):
+        """WHERE clauses on Sample for a filter.
+
+        A page is fastest walking samples newest first and testing each (EXISTS); a count is
+        fastest starting from the label index (IN). ``for_count`` picks the second form.
+        ``by_sample_index=False`` keeps the planner off the per-part and per-operator indexes
+        (``x + 0`` is not a column): the review queue must walk its own index in review order
+        and stop after a page, not gather a whole operator's samples and sort them.
+        """
         f = f or SampleFilter()
         where = []
+        part_col = Sample.part_id if by_sample_index else Sample.part_id + 0
+        op_col = Sample.operator_id if by_sample_index else Sample.operator_id + 0
         if f.part:
-            where.append(Sample.part_id == select(Part.id).where(Part.name == f.part)
+            where.append(part_col == select(Part.id).where(Part.name == f.part)
                          .scalar_subquery())
         if f.operator:
-            where.append(Sample.operator_id == select(Operator.id)
+            where.append(op_col == select(Operator.id)
                          .where(Operator.name == f.operator).scalar_subquery())
         if f.since:
             where.append(Sample.created_at >= f.since)
@@ -377,17 +409,14 @@ class Store:
             where.append(Sample.created_at < f.until)
         if f.label_set:
             ls_id = self._label_set(s, f.label_set).id
-            newest = aliased(Label)
-            # The label row must be the newest of its (sample, set): correlate on the row.
-            latest_id = (select(func.max(newest.id))
-                         .where(newest.sample_id == Label.sample_id,
-                                newest.label_set_id == ls_id)
-                         .correlate(Label).scalar_subquery())
-            cond = [Label.sample_id == Sample.id, Label.label_set_id == ls_id,
-                    Label.id == latest_id, Label.value.is_not(None)]
-            if f.label_value is not None:
-                cond.append(Label.value == f.label_value)
-            where.append(exists().where(and_(*cond)))
+            # EXISTS (not IN): the planner then walks samples newest first and stops at a page,
+            # instead of collecting every match and sorting it.
+            value = CurrentLabel.value == f.label_value if f.label_value is not None \
+                else CurrentLabel.value.is_not(None)
+            labelled = select(CurrentLabel.sample_id).where(CurrentLabel.label_set_id == ls_id,
+                                                            value)
+            where.append(Sample.id.in_(labelled) if for_count else
+                         labelled.where(CurrentLabel.sample_id == Sample.id).exists())
         return where
 
     def page_samples(self, f: SampleFilter | None = None, *, page: int = 1,
@@ -398,11 +427,12 @@ class Store:
         with self.session() as s:
             where = self._filtered(s, f)
             q = (select(Sample).where(*where).order_by(Sample.created_at.desc(), Sample.id.desc())
+                 .options(selectinload(Sample.part), selectinload(Sample.operator))
                  .limit(per_page).offset((page - 1) * per_page))
             samples = list(s.scalars(q))
             labels = self._current_labels(s, [x.id for x in samples])
-            total = s.scalar(select(func.count()).select_from(Sample).where(*where)) if count \
-                else -1
+            total = s.scalar(select(func.count()).select_from(Sample).where(
+                *self._filtered(s, f, for_count=True))) if count else -1
             return Page([self._sample_view(s, x, labels.get(x.id, {})) for x in samples],
                         int(total), page, per_page)
 
@@ -491,34 +521,29 @@ class Store:
             if not ls.open_vocabulary and value not in classes:
                 raise StorageError(f"unknown class {value!r} in label set {label_set!r} "
                                    f"(known: {', '.join(classes) or 'none'})")
-        current = s.scalar(select(Label.value).where(Label.sample_id == sample_id,
-                                                     Label.label_set_id == ls.id)
-                           .order_by(Label.id.desc()).limit(1))
-        if current == value and (current is not None or self._has_label_rows(s, sample_id, ls.id)):
+        current = s.get(CurrentLabel, (sample_id, ls.id))
+        if (current is not None and current.value == value) or (current is None and value is None):
             return False
-        s.add(Label(sample_id=sample_id, label_set_id=ls.id, value=value,
-                    source=LabelSource(source), operator_id=self._operator_id(s, operator),
-                    reason=reason, turn_id=turn_id))
+        label = Label(sample_id=sample_id, label_set_id=ls.id, value=value,
+                      source=LabelSource(source), operator_id=self._operator_id(s, operator),
+                      reason=reason, turn_id=turn_id)
+        s.add(label)
+        s.flush()
+        _upsert_current(s, sample_id, ls.id, value, label.id)
+        if current is not None:
+            s.expire(current)  # the upsert changed the row behind the ORM's back
         return True
-
-    @staticmethod
-    def _has_label_rows(s: Session, sample_id: int, ls_id: int) -> bool:
-        return s.scalar(select(func.count()).select_from(Label).where(
-            Label.sample_id == sample_id, Label.label_set_id == ls_id)) > 0
 
     def _current_labels(self, s: Session, sample_ids: Sequence[int]) -> dict[int, dict[str, str]]:
         if not sample_ids:
             return {}
-        latest = (select(func.max(Label.id).label("id"))
-                  .where(Label.sample_id.in_(sample_ids))
-                  .group_by(Label.sample_id, Label.label_set_id).subquery())
-        rows = s.execute(select(Label.sample_id, LabelSet.name, Label.value)
-                         .join(latest, Label.id == latest.c.id)
-                         .join(LabelSet, LabelSet.id == Label.label_set_id))
+        rows = s.execute(select(CurrentLabel.sample_id, LabelSet.name, CurrentLabel.value)
+                         .join(LabelSet, LabelSet.id == CurrentLabel.label_set_id)
+                         .where(CurrentLabel.sample_id.in_(list(sample_ids)),
+                                CurrentLabel.value.is_not(None)))
         out: dict[int, dict[str, str]] = {}
         for sid, name, value in rows:
-            if value is not None:
-                out.setdefault(sid, {})[name] = value
+            out.setdefault(sid, {})[name] = value
         return out
 
     def current_labels(self, sample_id: int) -> dict[str, str]:
@@ -540,11 +565,10 @@ class Store:
         """How many samples currently carry each class (zero for classes nobody used yet)."""
         with self.session() as s:
             ls = self._label_set(s, label_set)
-            latest = (select(func.max(Label.id).label("id")).where(Label.label_set_id == ls.id)
-                      .group_by(Label.sample_id).subquery())
-            rows = dict(s.execute(select(Label.value, func.count()).join(
-                latest, Label.id == latest.c.id).where(Label.value.is_not(None))
-                .group_by(Label.value)).all())
+            rows = dict(s.execute(select(CurrentLabel.value, func.count())
+                                  .where(CurrentLabel.label_set_id == ls.id,
+                                         CurrentLabel.value.is_not(None))
+                                  .group_by(CurrentLabel.value)).all())
             names = list(classes) if classes is not None else [c.name for c in ls.classes]
             out = {c: int(rows.get(c, 0)) for c in names}
             if ls.open_vocabulary and classes is None:
@@ -556,15 +580,13 @@ class Store:
         """(sample id, part, current value) of every sample labelled in the set."""
         with self.session() as s:
             ls = self._label_set(s, label_set)
-            latest = (select(func.max(Label.id).label("id")).where(Label.label_set_id == ls.id)
-                      .group_by(Label.sample_id).subquery())
-            q = (select(Label.sample_id, Part.name, Label.value)
-                 .join(latest, Label.id == latest.c.id)
-                 .join(Sample, Sample.id == Label.sample_id)
+            q = (select(CurrentLabel.sample_id, Part.name, CurrentLabel.value)
+                 .join(Sample, Sample.id == CurrentLabel.sample_id)
                  .outerjoin(Part, Part.id == Sample.part_id)
-                 .where(Label.value.is_not(None)).order_by(Label.sample_id))
+                 .where(CurrentLabel.label_set_id == ls.id, CurrentLabel.value.is_not(None))
+                 .order_by(CurrentLabel.sample_id))
             if classes is not None:
-                q = q.where(Label.value.in_(list(classes)))
+                q = q.where(CurrentLabel.value.in_(list(classes)))
             return [(sid, part, value) for sid, part, value in s.execute(q)]
 
     # ---------------------------------------------------------------- conversations and turns
@@ -664,8 +686,10 @@ class Store:
         with self.session() as s:
             q = (select(Turn).join(Conversation, Conversation.id == Turn.conversation_id)
                  .join(Sample, Sample.id == Conversation.sample_id)
-                 .where(Turn.review_score < _LIKED - 1e-9, *self._filtered(s, f))
-                 .order_by(Turn.review_score, Turn.id).limit(limit).offset(offset))
+                 .where(Turn.review_score < _LIKED - 1e-9,
+                        *self._filtered(s, f, by_sample_index=False))
+                 .order_by(Turn.review_score, Turn.id).limit(limit).offset(offset)
+                 .options(selectinload(Turn.corrections), joinedload(Turn.conversation)))
             if task:
                 q = q.where(Turn.task == task)
             return [_turn_view(t) for t in s.scalars(q)]
@@ -823,6 +847,29 @@ class Store:
                 report["integrity_check"] = conn.exec_driver_sql(
                     "PRAGMA integrity_check").scalar()
         return report
+
+
+def _upsert_current(s: Session, sample_id: int, ls_id: int, value: str | None,
+                    label_id: int) -> None:
+    """Point (sample, set) at its newest label row, on SQLite and PostgreSQL alike.
+
+    The ``where`` keeps the newest row winning when two transactions label the same sample at
+    once: an older label committed later does not overwrite a newer one.
+    """
+    if s.get_bind().dialect.name == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    stmt = insert(CurrentLabel).values(sample_id=sample_id, label_set_id=ls_id, value=value,
+                                       label_id=label_id)
+    stmt = stmt.on_conflict_do_update(
+        index_elements=[CurrentLabel.sample_id, CurrentLabel.label_set_id],
+        set_={"value": stmt.excluded.value, "label_id": stmt.excluded.label_id},
+        where=CurrentLabel.label_id < stmt.excluded.label_id)
+    s.execute(stmt)
+    # The ORM may hold the row from the lookup above; make it reread.
+    cached = s.get(CurrentLabel, (sample_id, ls_id), populate_existing=True)
+    del cached
 
 
 def _clean_name(value: str, what: str) -> str:

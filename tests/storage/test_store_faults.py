@@ -1,0 +1,194 @@
+"""Migrations, concurrent writers, crashes and a full disk: the store keeps its word."""
+
+from __future__ import annotations
+
+import errno
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import pytest
+from sqlalchemy import inspect
+
+from storage import db
+from storage.blobs import BlobStore
+from storage.errors import IntegrityProblem, StorageError
+from storage.repository import Store
+from tests.storage.conftest import png_bytes
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _populate(store: Store, n: int = 5) -> None:
+    store.create_label_set("defect", ["Normal", "Scratch"])
+    for i in range(n):
+        sid, _ = store.add_sample(rgb=png_bytes(i), tactile=png_bytes(100 + i), part=f"P{i}")
+        store.set_label(sid, "defect", "Scratch" if i % 2 else "Normal", operator="ana")
+        conv = store.start_conversation(sid, "ana")
+        t = store.record_turn(conv, question="q", answer="Normal", task="defect", confidence=0.3)
+        store.correct_turn(t, "Scratch", operator="bob")
+
+
+@pytest.mark.parametrize("populated", [False, True], ids=["empty", "populated"])
+def test_migrations_up_and_down(store, populated: bool) -> None:
+    if populated:
+        _populate(store)
+    tables = set(inspect(store.engine).get_table_names())
+    assert {"samples", "labels", "corrections", "adaptation_runs", "alembic_version"} <= tables
+    assert db.current_revision(store.engine) == "0001"
+    db.downgrade(store.engine, "base")
+    assert set(inspect(store.engine).get_table_names()) <= {"alembic_version"}
+    db.upgrade(store.engine)
+    assert db.current_revision(store.engine) == "0001"
+    _populate(store, 2)  # usable again after the round trip
+    assert store.page_samples().total == 2
+
+
+def test_reopening_keeps_everything(tmp_path: Path) -> None:
+    with Store(tmp_path) as st:
+        _populate(st)
+    with Store(tmp_path) as st:
+        assert st.page_samples().total == 5
+        assert st.check()["integrity_check"] == "ok"
+
+
+def test_sqlite_runs_in_wal_with_foreign_keys(sqlite_store: Store) -> None:
+    with sqlite_store.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 5000
+
+
+def test_concurrent_threads_lose_nothing(store) -> None:
+    store.create_label_set("defect", ["Normal", "Scratch"])
+    sid, _ = store.add_sample(rgb=png_bytes(1), part="P")
+    conv = store.start_conversation(sid)
+    errors: list[BaseException] = []
+
+    def worker(k: int) -> None:
+        try:
+            for i in range(15):
+                t = store.record_turn(conv, question=f"q{k}-{i}", answer="a", task="defect",
+                                      confidence=0.5)
+                store.correct_turn(t, f"fixed {k}-{i}", operator=f"op{k}")
+                store.set_label(sid, "defect", "Scratch" if (k + i) % 2 else "Normal",
+                                operator=f"op{k}")
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    turns = store.conversation(conv)
+    assert len(turns) == 8 * 15
+    assert all(t.corrected and t.answer.startswith("fixed") for t in turns)
+
+
+_WRITER = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {root!r})
+    from storage.repository import Store
+    from tests.storage.conftest import png_bytes
+    k = int(sys.argv[1])
+    st = Store(sys.argv[2], sys.argv[3] or None)
+    for i in range(25):
+        sid, _ = st.add_sample(rgb=png_bytes(10_000 * k + i), part=f"proc{{k}}")
+        st.set_label(sid, "defect", "Normal", operator=f"p{{k}}")
+    st.close()
+""")
+
+
+def test_concurrent_processes_lose_nothing(store, tmp_path: Path) -> None:
+    store.create_label_set("defect", ["Normal"])
+    script = tmp_path / "writer.py"
+    script.write_text(_WRITER.format(root=str(ROOT)))
+    url = "" if store.engine.dialect.name == "sqlite" else store.url
+    procs = [subprocess.Popen([sys.executable, str(script), str(k), str(store.data_dir), url],
+                              stderr=subprocess.PIPE, text=True) for k in range(4)]
+    for p in procs:
+        _, err = p.communicate(timeout=240)
+        assert p.returncode == 0, err
+    assert store.page_samples().total == 100
+    assert store.class_counts("defect") == {"Normal": 100}
+
+
+_CRASH = textwrap.dedent("""
+    import os, signal, sys
+    sys.path.insert(0, {root!r})
+    from sqlalchemy import event
+    from sqlalchemy.orm import Session
+    from storage.models import Sample
+    from storage.repository import Store
+    from tests.storage.conftest import png_bytes
+    st = Store(sys.argv[1])
+    st.create_label_set("defect", ["Normal"])
+    @event.listens_for(Session, "after_flush")
+    def die(session, ctx):
+        # The sample's INSERT has run, its blobs are on disk; the plug is pulled before COMMIT.
+        if any(isinstance(o, Sample) for o in session.new):
+            os.kill(os.getpid(), signal.SIGKILL)
+    st.add_sample(rgb=png_bytes(1), tactile=png_bytes(2), part="P")
+""")
+
+
+def test_crash_between_blob_write_and_commit_leaves_the_store_consistent(tmp_path: Path) -> None:
+    with Store(tmp_path):
+        pass
+    script = tmp_path / "crash.py"
+    script.write_text(_CRASH.format(root=str(ROOT)))
+    done = subprocess.run([sys.executable, str(script), str(tmp_path)], timeout=120,
+                          capture_output=True, text=True)
+    assert done.returncode == -9, done.stderr
+    with Store(tmp_path) as st:
+        report = st.check()
+        assert report["integrity_check"] == "ok"
+        assert report["missing_files"] == []  # no row points at nothing
+        assert len(report["orphan_files"]) == 2  # the files written before the crash
+        assert st.page_samples().total == 0
+        # The same images stored again reuse the files and complete the sample.
+        st.add_sample(rgb=png_bytes(1), tactile=png_bytes(2), part="P")
+        assert st.check()["orphan_files"] == []
+
+
+def test_full_disk_while_saving_an_image(tmp_path: Path, monkeypatch) -> None:
+    st = Store(tmp_path)
+    real_fsync = __import__("os").fsync
+
+    def no_space(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("storage.blobs.os.fsync", no_space)
+    with pytest.raises(StorageError, match="disk is full"):
+        st.add_sample(rgb=png_bytes(3), part="P")
+    monkeypatch.setattr("storage.blobs.os.fsync", real_fsync)
+    assert st.blobs.temp_files() == [] and list(st.blobs) == []
+    assert st.page_samples().total == 0
+    st.add_sample(rgb=png_bytes(3), part="P")  # and the store keeps serving
+    assert st.page_samples().total == 1
+    st.close()
+
+
+def test_tampered_blob_is_detected(sqlite_store: Store) -> None:
+    sid, _ = sqlite_store.add_sample(rgb=png_bytes(4), part="P")
+    sha = sqlite_store.get_sample(sid).rgb_sha
+    path = sqlite_store.blobs.path(sha)
+    path.write_bytes(png_bytes(5))
+    with pytest.raises(IntegrityProblem, match="does not match its hash"):
+        sqlite_store.image(sha)
+    path.unlink()
+    with pytest.raises(IntegrityProblem, match="missing"):
+        sqlite_store.image(sha)
+    assert sqlite_store.check()["missing_files"] == [sha]
+
+
+def test_blob_paths_are_checked(tmp_path: Path) -> None:
+    bs = BlobStore(tmp_path)
+    with pytest.raises(StorageError, match="not a sha256"):
+        bs.path("../../etc/passwd")
+    sha = bs.put(b"abc")
+    assert bs.path(sha).read_bytes() == b"abc" and bs.put(b"abc") == sha
