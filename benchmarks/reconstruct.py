@@ -95,7 +95,8 @@ def _real_accuracy(epochs: int) -> dict | None:
     if root is None or not (root / "taxim_ball_presses" / "labels.csv").is_file():
         return None
     d = root / "taxim_ball_presses"
-    rows = list(csv.DictReader(open(d / "labels.csv", newline="")))
+    with open(d / "labels.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     bg = load_rgb(d / "background_f0.png")
     circles = [Circle(float(r["center_x_px"]), float(r["center_y_px"]),
                       float(r["contact_radius_px"])) for r in rows]

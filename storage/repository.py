@@ -48,6 +48,8 @@ from storage.models import (
 
 #: Review-queue priority offsets: disliked answers come first, liked and corrected ones leave.
 _DISLIKED, _LIKED, _RESOLVED = -2.0, 2.0, 10.0
+#: Below this many matching samples a part/operator filter drives the review-queue query.
+_SELECTIVE = 5000
 
 
 # --------------------------------------------------------------------------------------------
@@ -684,10 +686,18 @@ class Store:
                      limit: int = 50, offset: int = 0) -> list[TurnView]:
         """Answers to review: disliked first, then lowest confidence; corrected ones drop out."""
         with self.session() as s:
+            # Walk the queue's own index unless the part/operator filter is selective: then
+            # gathering those few samples first is faster than scanning the queue for them.
+            by_sample_index = False
+            if f is not None and (f.part or f.operator):
+                narrow = SampleFilter(part=f.part, operator=f.operator)
+                matching = s.scalar(select(func.count()).select_from(Sample)
+                                    .where(*self._filtered(s, narrow)))
+                by_sample_index = matching < _SELECTIVE
             q = (select(Turn).join(Conversation, Conversation.id == Turn.conversation_id)
                  .join(Sample, Sample.id == Conversation.sample_id)
                  .where(Turn.review_score < _LIKED - 1e-9,
-                        *self._filtered(s, f, by_sample_index=False))
+                        *self._filtered(s, f, by_sample_index=by_sample_index))
                  .order_by(Turn.review_score, Turn.id).limit(limit).offset(offset)
                  .options(selectinload(Turn.corrections), joinedload(Turn.conversation)))
             if task:

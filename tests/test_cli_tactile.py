@@ -325,8 +325,9 @@ def test_calibrate_bad_circles_file(rendered: Rendered, tmp_path: Path) -> None:
     assert_clean_error(proc, "calibrate", "--circles", "center_x_px")
 
 
-def test_calibrate_with_no_usable_press(rendered: Rendered, tmp_path: Path) -> None:
-    # Presses of another size are skipped with a note each; then too few remain.
+def test_calibrate_with_a_background_of_another_size(rendered: Rendered, tmp_path: Path) -> None:
+    # Every press disagrees with the background: one error naming both sizes, not a line per
+    # press.
     folder = tmp_path / "wrong_size"
     folder.mkdir()
     small = load_rgb(rendered.test_image)[:120, :160]
@@ -336,10 +337,9 @@ def test_calibrate_with_no_usable_press(rendered: Rendered, tmp_path: Path) -> N
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert lines[:-1] == [f"calibrate: skipping p{i}.png: is 160x120, the background 320x240"
-                          for i in range(3)]
-    assert lines[-1].startswith("vitatouch calibrate: error: ")
-    assert "at least 3" in lines[-1]
+    assert len(lines) == 1 and lines[0].startswith("vitatouch calibrate: error: ")
+    assert "160x120" in lines[0] and "background is 320x240" in lines[0]
+    assert not (tmp_path / "c.safetensors").exists()
 
 
 def test_missing_subcommand_arguments_are_usage_errors() -> None:
@@ -379,3 +379,42 @@ def test_bench_reconstruct_quick(tmp_path: Path) -> None:
         assert real["train_presses"] == 35 and real["test_presses"] == 14
         assert real["centre_error_px_median"] < 4
         assert real["radius_of_curvature_mm_median"] == pytest.approx(2.0, rel=0.2)
+
+
+def _circles_csv(path: Path, rows: list[tuple[str, str, str, str]]) -> Path:
+    path.write_text("png,center_x_px,center_y_px,contact_radius_px\n"
+                    + "".join(",".join(r) + "\n" for r in rows))
+    return path
+
+
+@pytest.mark.parametrize(("rows", "words"), [
+    ([("press_00.png", "100", "80", "0")], "not a circle inside"),
+    ([("press_00.png", "100", "80", "nan")], "not a circle inside"),
+    ([("press_00.png", "-5", "80", "20")], "not a circle inside"),
+    ([("other.png", "100", "80", "20")], "names none of the images"),
+], ids=["zero-radius", "nan-radius", "outside", "no-match"])
+def test_calibrate_refuses_bad_manual_circles(rendered: Rendered, tmp_path: Path, rows,
+                                              words: str) -> None:
+    csv_path = _circles_csv(tmp_path / "circles.csv", rows)
+    out = tmp_path / "c.safetensors"
+    proc = _calibrate(rendered.presses, rendered.background, out, "--circles", csv_path)
+    assert_clean_error(proc, "calibrate", words)
+    assert not out.exists()
+
+
+def test_calibrate_refuses_zero_epochs(rendered: Rendered, tmp_path: Path) -> None:
+    proc = vitatouch("calibrate", "--images", rendered.presses, "--background",
+                     rendered.background, "--ball-radius-mm", BALL_MM, "--mm-per-px",
+                     SPEC.mm_per_px, "--out", tmp_path / "c.safetensors", "--epochs", 0)
+    assert_clean_error(proc, "calibrate", "--epochs")
+
+
+def test_reconstruct_refuses_a_bad_plot_name_before_writing(rendered: Rendered,
+                                                            tmp_path: Path) -> None:
+    calib = tmp_path / "c.safetensors"
+    assert _calibrate(rendered.presses, rendered.background, calib).returncode == 0
+    out = tmp_path / "h.npy"
+    proc = vitatouch("reconstruct", "--calib", calib, "--background", rendered.background,
+                     "--image", rendered.test_image, "--out", out, "--png", tmp_path / "x.xyz")
+    assert_clean_error(proc, "reconstruct", "must end in .png")
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["c.safetensors"]

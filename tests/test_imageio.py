@@ -79,11 +79,13 @@ def test_save_rgb_round_trip(tmp_path: Path) -> None:
     assert np.abs(load_rgb(tmp_path / "a.jpg").astype(int) - SMOOTH).mean() < 3.0
 
 
-def test_palette_image_converts_to_rgb(tmp_path: Path) -> None:
+def test_palette_image_converts_to_rgb_but_not_as_a_tactile_image(tmp_path: Path) -> None:
     palette_img = Image.fromarray(SMOOTH).quantize(colors=16)
     assert palette_img.mode == "P"
     palette_img.save(tmp_path / "p.png")
-    out = load_rgb(tmp_path / "p.png", allow_grey=False)
+    with pytest.raises(ImageError, match="palette image"):
+        load_rgb(tmp_path / "p.png", what="tactile image", allow_grey=False)
+    out = load_rgb(tmp_path / "p.png")
     assert out.shape == SMOOTH.shape and out.dtype == np.uint8
     assert np.array_equal(out, np.asarray(palette_img.convert("RGB")))
     assert len(np.unique(out.reshape(-1, 3), axis=0)) <= 16
@@ -229,7 +231,7 @@ def test_max_pixels_is_a_parameter(tmp_path: Path) -> None:
 
 
 def test_uploaded_bytes_are_named_in_errors() -> None:
-    with pytest.raises(ImageError, match=r"^background \(uploaded\) is an empty file$"):
+    with pytest.raises(ImageError, match=r"^background \(uploaded file\) is an empty file$"):
         load_rgb(b"", what="background")
-    with pytest.raises(ImageError, match=r"\(uploaded\) is not an image"):
+    with pytest.raises(ImageError, match=r"\(uploaded file\) is not an image"):
         load_rgb(b"GIF? no")

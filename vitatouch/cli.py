@@ -17,23 +17,28 @@ from pathlib import Path
 
 from vitatouch.errors import VitaTouchError
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
-
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Fit a sensor calibration from ball presses."""
     import csv
 
-    from vitatouch.imageio import load_rgb
+    from vitatouch.errors import CalibrationError, ImageError
+    from vitatouch.imageio import IMAGE_SUFFIXES, load_rgb
     from vitatouch.tactile.calibration import Circle, detect_contact_circle, fit_calibration
 
     images_dir = Path(args.images)
     if not images_dir.is_dir():
         raise VitaTouchError(f"--images {images_dir} is not a folder")
+    if args.epochs < 1:
+        raise VitaTouchError(f"--epochs must be at least 1, got {args.epochs}")
+    out = Path(args.out)
+    _check_writable(out, "--out")  # before a fit of a minute, not after it
     background_path = Path(args.background)
     background = load_rgb(background_path, what="background", allow_grey=False)
     manual: dict[str, Circle] = {}
     if args.circles:
+        if not Path(args.circles).is_file():
+            raise VitaTouchError(f"--circles {args.circles} does not exist")
         try:
             with open(args.circles, newline="") as f:
                 for row in csv.DictReader(f):
@@ -49,16 +54,28 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                    if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() != background_path.resolve())
     if not files:
         raise VitaTouchError(f"--images {images_dir} holds no images")
+    if manual and not {p.name for p in files} & set(manual):
+        raise VitaTouchError(f"--circles {args.circles} names none of the images in {images_dir}")
     presses = []
     for path in files:
         try:
             image = load_rgb(path, what="press image", allow_grey=False)
             if image.shape != background.shape:
-                raise VitaTouchError(
-                    f"is {image.shape[1]}x{image.shape[0]}, the background "
-                    f"{background.shape[1]}x{background.shape[0]}")
+                if not presses:
+                    # The first press already disagrees: the background is the odd one out.
+                    raise VitaTouchError(
+                        f"press {path.name} is {image.shape[1]}x{image.shape[0]} but the "
+                        f"background is {background.shape[1]}x{background.shape[0]}; capture "
+                        "both with the same sensor settings")
+                print(f"calibrate: skipping {path.name}: is {image.shape[1]}x{image.shape[0]}, "
+                      f"the background {background.shape[1]}x{background.shape[0]}",
+                      file=sys.stderr)
+                continue
             circle = manual.get(path.name) or detect_contact_circle(image, background)
-        except VitaTouchError as exc:
+        except ImageError as exc:
+            print(f"calibrate: skipping {path.name}: {exc}", file=sys.stderr)
+            continue
+        except CalibrationError as exc:
             print(f"calibrate: skipping {path.name}: {exc}", file=sys.stderr)
             continue
         presses.append((image, circle))
@@ -70,8 +87,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                           epochs=args.epochs, seed=args.seed, progress=args.verbose)
     cal.meta["sensor"] = args.sensor
     cal.meta["background"] = background_path.name
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     cal.save(out)
     print(json.dumps({"calibration": str(out), "presses": len(presses),
                       "skipped": len(files) - len(presses), "train_l1": round(cal.meta["train_l1"], 4),
@@ -89,21 +104,34 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from vitatouch.tactile.calibration import Calibration
     from vitatouch.tactile.reconstruct import Reconstructor
 
+    out = Path(args.out)
+    _check_writable(out, "--out")
+    png = Path(args.png) if args.png else None
+    if png is not None:
+        if png.suffix.lower() != ".png":
+            raise VitaTouchError(f"--png {png} must end in .png")
+        _check_writable(png, "--png")
     cal = Calibration.load(args.calib)
     background = load_rgb(args.background, what="background", allow_grey=False)
     image = load_rgb(args.image, what="tactile image", allow_grey=False)
     t0 = time.perf_counter()
     rec = Reconstructor(cal, background)(image)
     ms = (time.perf_counter() - t0) * 1000
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.npy")
-    np.save(tmp, rec.height_mm.astype(np.float32), allow_pickle=False)
-    tmp.replace(out)
-    if args.png:
-        from vitatouch.tactile.viz import save_depth_png
+    # Write both outputs to temporary names first; rename only when both are complete.
+    tmp = out.with_name(f".{out.name}.tmp.npy")
+    tmp_png = png.with_name(f".{png.name}.tmp.png") if png else None
+    try:
+        np.save(tmp, rec.height_mm.astype(np.float32), allow_pickle=False)
+        if png is not None:
+            from vitatouch.tactile.viz import save_depth_png
 
-        save_depth_png(args.png, rec.height_mm, rec.mm_per_px)
+            save_depth_png(tmp_png, rec.height_mm, rec.mm_per_px)
+            tmp_png.replace(png)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+        if tmp_png is not None:
+            tmp_png.unlink(missing_ok=True)
     print(json.dumps({"heightmap": str(out), "shape": list(rec.height_mm.shape),
                       "max_depth_mm": round(rec.max_depth_mm, 4),
                       "contact_area_mm2": round(rec.contact_area_mm2, 3),
@@ -127,21 +155,62 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_line(text: object) -> str:
+    """A message as one line (database drivers add hints on lines of their own)."""
+    return " ".join(str(text).split())
+
+
+def _check_writable(path: Path, flag: str) -> None:
+    """Refuse an output path that cannot be written, before any work is done."""
+    import os
+
+    if path.is_dir():
+        raise VitaTouchError(f"{flag} {path} is a folder; give a file name")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise VitaTouchError(f"{flag}: cannot create folder {parent} ({exc.strerror})") from None
+    if not os.access(parent, os.W_OK):
+        raise VitaTouchError(f"{flag}: folder {parent} is not writable")
+
+
 def _open_store(args: argparse.Namespace):
+    """The store named by ``--db`` / ``--data-dir``; any failure to open it is one line."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
+
+    from storage.errors import StorageError
     from storage.repository import Store
 
+    try:
+        url = make_url(args.db) if args.db else None
+    except ArgumentError:
+        raise VitaTouchError(f"--db {args.db!r} is not a database URL (for example "
+                             "sqlite:///data/vitatouch.db or "
+                             "postgresql+psycopg://user@host/db)") from None
     data_dir = args.data_dir
     if data_dir is None:
         # A SQLite file names its own data dir (blobs beside it); otherwise ./data.
-        from sqlalchemy.engine import make_url
-
-        url = make_url(args.db) if args.db else None
         if url is not None and url.get_backend_name() == "sqlite" and url.database \
                 and url.database != ":memory:":
             data_dir = str(Path(url.database).parent)
         else:
             data_dir = "data"
-    return Store(data_dir, args.db)
+    shown = url.render_as_string(hide_password=True) if url is not None else "the default database"
+    try:
+        return Store(data_dir, args.db)
+    except NoSuchModuleError:
+        raise VitaTouchError(f"--db {shown}: unknown database kind "
+                             f"{url.drivername!r}") from None
+    except ImportError as exc:  # the URL's driver is not installed
+        raise VitaTouchError(f"--db {shown}: the database driver is not installed "
+                             f"({exc.name or exc})") from None
+    except StorageError as exc:
+        raise VitaTouchError(_one_line(exc)) from None
+    except SQLAlchemyError as exc:  # e.g. "file is not a database"
+        why = getattr(exc, "orig", None) or exc
+        raise VitaTouchError(f"cannot open the database {shown}: {_one_line(why)}") from None
 
 
 def cmd_import(args: argparse.Namespace) -> int:
@@ -152,7 +221,7 @@ def cmd_import(args: argparse.Namespace) -> int:
         report = import_dataset(store, args.format, args.src, operator=args.operator,
                                 add_classes=args.add_classes)
     for err in report.errors:
-        print(f"vitatouch import: skipped {err}", file=sys.stderr)
+        print(f"vitatouch import: skipped {_one_line(err)}", file=sys.stderr)
     print(json.dumps(report.as_dict()))
     return 0 if not report.errors or report.added + report.existing else 2
 

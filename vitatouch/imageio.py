@@ -17,6 +17,8 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from vitatouch.errors import ImageError
 
+#: File suffixes treated as images when a folder is read (press folders, frame folders).
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 #: Largest image accepted, in pixels (a 12-megapixel camera frame fits with room to spare).
 MAX_PIXELS = 40_000_000
 #: Largest file accepted, in bytes.
@@ -52,8 +54,8 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
             # Pillow refuses headers of ~90+ megapixels before anything is decoded.
             raise ImageError(f"{what} {name} is larger than the {max_pixels / 1e6:.0f}-megapixel "
                              "limit") from None
-        except UnidentifiedImageError as exc:
-            raise ImageError(f"{what} {name} is not an image this station can read ({exc})") from None
+        except UnidentifiedImageError:
+            raise ImageError(f"{what} {name} is not an image this station can read") from None
         width, height = img.size
         if width < 1 or height < 1:
             raise ImageError(f"{what} {name} has no pixels")
@@ -66,6 +68,11 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
             raise ImageError(
                 f"{what} {name} is a single-channel ({mode}) image; a tactile image needs its "
                 "three colour channels")
+        if mode in {"P", "PA"} and not allow_grey:
+            # A palette keeps at most 256 colours: the shading that encodes the gel's slopes is
+            # quantised away, and a reconstruction from it is wrong without looking wrong.
+            raise ImageError(f"{what} {name} is a palette image; a tactile image needs full "
+                             "colour (save it as PNG RGB or JPEG)")
         try:
             if img.format in {"PNG", "TIFF"} and _is_16bit_colour(img):
                 return _decode_16bit_colour(data, name, what)
@@ -86,7 +93,7 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
 def _read_bytes(source: str | os.PathLike | bytes, what: str) -> tuple[str, bytes]:
     if isinstance(source, bytes | bytearray | memoryview):
         data = bytes(source)
-        name = "(uploaded)"
+        name = "(uploaded file)"
     else:
         path = Path(source)
         name = str(path)
@@ -110,9 +117,9 @@ def _read_bytes(source: str | os.PathLike | bytes, what: str) -> tuple[str, byte
 def _is_16bit_colour(img: Image.Image) -> bool:
     # Pillow opens 48/64-bit PNGs as 8-bit RGB(A) and loses the low bits silently; the PNG header
     # says the true depth, so ask OpenCV to decode those.
-    bits = img.info.get("bits") or getattr(img, "bits", None)
     if img.format == "PNG":
         return img.mode in {"RGB", "RGBA"} and _png_bit_depth(img) == 16
+    bits = img.info.get("bits") or getattr(img, "bits", None)
     return bool(bits == 16 and img.mode in {"RGB", "RGBA"})
 
 

@@ -180,3 +180,29 @@ def test_cli_sim(tmp_path: Path) -> None:
                           "--objects", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "objects" in bad.stderr
+
+
+def test_a_foreign_folder_with_a_datasheet_is_left_alone(tmp_path: Path) -> None:
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "rgb" / "precious.jpg").write_bytes(b"keep")
+    (tmp_path / "datasheet.json").write_text('{"author": "someone else"}')
+    with pytest.raises(VitaTouchError, match="not a VitaSim dataset"):
+        write_dataset(tmp_path, SimConfig(objects=1, pairs_per_object=1, baselines=False),
+                      progress=False)
+    assert (tmp_path / "rgb" / "precious.jpg").read_bytes() == b"keep"
+
+
+def test_regenerating_replaces_a_dataset_whole(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    cfg = SimConfig(objects=2, pairs_per_object=1, workers=1, baselines=False)
+    write_dataset(out, cfg, progress=False)
+    write_dataset(out, dataclasses.replace(cfg, seed=5, pairs_per_object=2), progress=False)
+    pairs = (out / "pairs.jsonl").read_text().splitlines()
+    assert len(pairs) == 4 and len(list((out / "rgb").iterdir())) == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no partial or old folders
+
+
+@pytest.mark.parametrize("field", [{"seed": -1}, {"workers": -2}, {"defect_rate": 1.5}])
+def test_config_is_checked(field: dict) -> None:
+    with pytest.raises(ValueError, match=next(iter(field))):
+        SimConfig(**field)

@@ -198,8 +198,8 @@ def test_load_rejects_files_that_are_not_calibrations(tmp_path: Path) -> None:
         Calibration.load(junk)
     with pytest.raises(CalibrationError, match="does not exist"):
         Calibration.load(tmp_path / "absent.safetensors")
-    with pytest.raises(CalibrationError, match="does not exist"):
-        Calibration.load(tmp_path)  # a folder
+    with pytest.raises(CalibrationError, match="is a folder"):
+        Calibration.load(tmp_path)
 
 
 def test_frame_of_another_size_than_the_calibration(synthetic: Synthetic) -> None:

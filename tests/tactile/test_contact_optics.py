@@ -249,3 +249,21 @@ def test_get_sensor_rejects_unknown_names_and_bad_files(tmp_path: Path) -> None:
         {"name": "x", "width": 2, "height": 48, "mm_per_px": 0.1}))
     with pytest.raises(ValueError, match="width"):
         get_sensor(str(tmp_path / "narrow.json"))
+
+
+def test_markers_move_outward_where_the_gel_is_pressed() -> None:
+    from vitatouch.tactile.contact import ball_imprint
+    from vitatouch.tactile.optics import Optics, render_tactile
+    from vitatouch.tactile.specs import GELSIGHT_MINI
+
+    unit = Optics(noise_std=0.0, marker_darkness=0.9)
+    flat = render_tactile(np.zeros(GELSIGHT_MINI.shape), GELSIGHT_MINI, unit)
+    press = ball_imprint(GELSIGHT_MINI.shape, (160, 120), 3.0, 1.0, GELSIGHT_MINI.mm_per_px)
+    pressed = render_tactile(press, GELSIGHT_MINI, unit)
+    no_move = render_tactile(press, GELSIGHT_MINI, Optics(noise_std=0.0, marker_darkness=0.0))
+    # Compare the dot pattern (darkening relative to the dot-free render) on the slope.
+    ring = (slice(120 - 12, 120 + 12), slice(160 + 20, 160 + 34))
+    before = flat[ring].mean(axis=2) < flat[ring].mean() - 20
+    after = (pressed[ring].astype(float) / np.maximum(no_move[ring], 1)).mean(axis=2) < 0.5
+    assert before.any() and after.any()
+    assert (before != after).mean() > 0.05  # dots shifted by a visible fraction of a pitch

@@ -57,9 +57,10 @@ def run_baselines(out: Path, rows: list[dict], *, batch: int = 32) -> dict:
                 bg_path = r["tactile_background"]
                 if bg_path not in backgrounds:
                     backgrounds[bg_path] = load_rgb(out / bg_path)
-                tacs.append(_tactile_change(load_rgb(out / r["tactile"]), backgrounds[bg_path]))
-            hist += [np.concatenate([colour_histogram(a), colour_histogram(load_rgb(out / r["tactile"]))])
-                     for a, r in zip(rgbs, chunk, strict=True)]
+                raw = load_rgb(out / r["tactile"])
+                hist.append(np.concatenate([colour_histogram(rgbs[len(tacs)]),
+                                            colour_histogram(raw)]))
+                tacs.append(_tactile_change(raw, backgrounds[bg_path]))
             with torch.inference_mode():
                 vis.append(model.extract_features(to_tensor(rgbs)).mean((2, 3)).numpy())
                 tac.append(model.extract_features(to_tensor(tacs)).mean((2, 3)).numpy())

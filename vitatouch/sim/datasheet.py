@@ -19,8 +19,6 @@ from vitatouch.imageio import load_rgb
 from vitatouch.sim.writer import SPLITS, SimConfig, _atomic_write
 from vitatouch.tactile.specs import SensorSpec
 
-REPORTED = ("hardness", "roughness", "defect", "defect_site")
-
 
 def counts(rows: list[dict]) -> dict:
     """Pairs per class per split for every label set."""
@@ -43,8 +41,8 @@ def contact_sheet(out: Path, rows: list[dict], *, per_row: int = 5, tile: int = 
         seen.setdefault(r["labels"]["material_name"], r)
     tiles = []
     for name, r in sorted(seen.items()):
-        rgb = cv2.resize(load_rgb(out / r["rgb"]), (tile, tile * 3 // 4))
-        tac = cv2.resize(load_rgb(out / r["tactile"]), (tile, tile * 3 // 4))
+        rgb = _fit(load_rgb(out / r["rgb"]), tile, tile * 3 // 4)
+        tac = _fit(load_rgb(out / r["tactile"]), tile, tile * 3 // 4)
         pair = np.concatenate([rgb, tac], axis=1)
         band = np.full((30, pair.shape[1], 3), 255, np.uint8)
         lab = r["labels"]
@@ -61,6 +59,17 @@ def contact_sheet(out: Path, rows: list[dict], *, per_row: int = 5, tile: int = 
     path = out / "contact_sheet.png"
     cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
     return path
+
+
+def _fit(image: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Resize into a w x h tile keeping the aspect ratio (DIGIT frames are portrait)."""
+    scale = min(w / image.shape[1], h / image.shape[0])
+    small = cv2.resize(image, (max(1, round(image.shape[1] * scale)),
+                               max(1, round(image.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+    tile = np.full((h, w, 3), 255, np.uint8)
+    y0, x0 = (h - small.shape[0]) // 2, (w - small.shape[1]) // 2
+    tile[y0:y0 + small.shape[0], x0:x0 + small.shape[1]] = small
+    return tile
 
 
 def write_datasheet(out: Path, rows: list[dict], cfg: SimConfig, spec: SensorSpec) -> dict:

@@ -9,6 +9,8 @@ properties and defects read from touch, some from vision, and some need both.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -36,8 +38,6 @@ def _defect_for_site(obj: SimObject):
     d = obj.defect
     if d is not None and d.kind == "burr" and d.location == "edge":
         # A burr at an edge runs along it (the edge is the line x = E in the site frame).
-        from dataclasses import replace
-
         d = replace(d, angle=np.pi / 2)
     return d
 
@@ -181,16 +181,14 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
     d = _defect_for_site(obj)
     defect_map = np.zeros(shape)
     if d is not None:
-        from dataclasses import replace
-
         inflate = max(1.0, 1.2 * s / max(d.width_mm, 1e-3)) if d.width_mm > 0 else 1.0
         dv = replace(d, width_mm=d.width_mm * inflate, depth_mm=d.depth_mm / inflate)
         # The site frame has its x axis along the outward edge normal (phi).
         cp, sp = np.cos(phi), np.sin(phi)
         lx, ly = (x - sx) * cp + (y - sy) * sp, -(x - sx) * sp + (y - sy) * cp
+        # The site point lies edge_distance inside the outline, as in the tactile frame, so the
+        # defect sits at the same place on the part in both views.
         _, centre = _site_frame(obj, touch)
-        if touch.site == "edge":
-            centre = (-1.2, 0.0)
         defect_map = relief(dv, lx, ly, *centre)
         height += defect_map
     gy, gx = np.gradient(height, s)

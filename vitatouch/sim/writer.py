@@ -15,8 +15,8 @@ Layout::
 
 Objects are split into train / val / test (no object in two splits), stratified by material.
 Everything is a function of the seed: object ``i`` draws from ``default_rng([seed, i])``, so the
-same seed gives the same files whatever the number of worker processes. The tables are written
-last and atomically: a folder without ``datasheet.json`` is an interrupted run.
+same seed gives the same files whatever the number of worker processes. The dataset is built in a
+hidden sibling folder and moved into place when complete.
 """
 
 from __future__ import annotations
@@ -89,6 +89,10 @@ class SimConfig:
             raise ValueError("SimConfig.split must be three fractions summing to 1")
         if self.sensor_units < 1:
             raise ValueError("SimConfig.sensor_units must be at least 1")
+        if self.seed < 0:
+            raise ValueError("SimConfig.seed must be >= 0")
+        if self.workers < 0:
+            raise ValueError("SimConfig.workers must be >= 0 (0: one per CPU)")
 
 
 def sensor_units(cfg: SimConfig) -> list[optics.Optics]:
@@ -174,11 +178,17 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
     return rows
 
 
+def _is_vitasim(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "datasheet.json").read_text()).get("generator") == "VitaSim"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def _check_out_dir(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise VitaTouchError(f"--out {out} is a file, not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "datasheet.json").exists() \
-            and not (out / ".vitasim").exists():
+    if out.is_dir() and any(out.iterdir()) and not _is_vitasim(out):
         raise VitaTouchError(f"--out {out} is not empty and not a VitaSim dataset; choose a new "
                              "folder")
 
@@ -190,23 +200,25 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
-    """Generate the dataset and return a summary (counts and where things are)."""
-    out = Path(out)
+    """Generate the dataset and return a summary (counts and where things are).
+
+    The dataset is written into a hidden sibling folder and moved into place only when it is
+    complete, so an interrupted run leaves ``out`` as it was (a previous VitaSim dataset stays
+    whole until the new one replaces it).
+    """
+    final = Path(out)
     try:
         spec: SensorSpec = get_sensor(cfg.sensor)
     except ValueError as exc:
         raise VitaTouchError(str(exc)) from None
-    _check_out_dir(out)
-    for sub in ("rgb", "tactile", "heightmaps"):
-        shutil.rmtree(out / sub, ignore_errors=True)
-    for name in ("datasheet.json", "datasheet.md", "annotations.jsonl", "pairs.jsonl",
-                 "manifest.csv"):
-        (out / name).unlink(missing_ok=True)
+    _check_out_dir(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    out = final.parent / f".{final.name}.vitasim-partial"
+    shutil.rmtree(out, ignore_errors=True)  # debris of an earlier interrupted run
     (out / "rgb").mkdir(parents=True)
     (out / "tactile").mkdir()
     if cfg.heightmaps:
         (out / "heightmaps").mkdir()
-    (out / ".vitasim").write_text("incomplete\n")  # marks our folder while it is being written
 
     units = sensor_units(cfg)
     for k, unit in enumerate(units):
@@ -248,11 +260,23 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     from vitatouch.sim.datasheet import write_datasheet
 
     sheet = write_datasheet(out, rows, cfg, spec)
-    (out / ".vitasim").unlink(missing_ok=True)
-    return {"out": str(out), "objects": cfg.objects, "pairs": len(rows),
+    _swap_into_place(out, final)
+    return {"out": str(final), "objects": cfg.objects, "pairs": len(rows),
             "annotations": len(rows) * len(prompts.TASKS),
             "splits": dict(Counter(r["split"] for r in rows)),
             "baselines": sheet.get("baselines", {}).get("summary")}
+
+
+def _swap_into_place(partial: Path, final: Path) -> None:
+    old = final.parent / f".{final.name}.vitasim-old"
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        if any(final.iterdir()):
+            final.rename(old)
+        else:
+            final.rmdir()
+    partial.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _optics_dict(unit: optics.Optics) -> dict:

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from vitatouch.errors import CalibrationError, ImageError
 
@@ -102,7 +101,11 @@ def contact_region(diff: np.ndarray, *, threshold: float | None = None) -> np.nd
     k = np.ones((3, 3), np.uint8)
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
-    return ndimage.binary_fill_holes(mask > 0)
+    # Fill holes by drawing each blob's outer outline filled (several times faster than
+    # scipy's binary_fill_holes on a 320x240 frame).
+    outlines, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(mask, outlines, -1, 1, thickness=cv2.FILLED)
+    return mask > 0
 
 
 def detect_contact_circle(image: np.ndarray, background: np.ndarray, *,
@@ -113,7 +116,8 @@ def detect_contact_circle(image: np.ndarray, background: np.ndarray, *,
         CalibrationError: no blob large enough (nothing pressed, or the wrong background).
     """
     check_pair(image, background)
-    mask = contact_region(colour_difference(image, background))
+    diff = colour_difference(image, background)
+    mask = contact_region(diff)
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
                                    cv2.CHAIN_APPROX_NONE)
     if not contours:
@@ -139,7 +143,7 @@ def detect_contact_circle(image: np.ndarray, background: np.ndarray, *,
     (d, e, f), *_ = np.linalg.lstsq(a, b, rcond=None)
     cx, cy = -d / 2, -e / 2
     r = float(np.sqrt(max(cx**2 + cy**2 - f, 0.0)))
-    r = _refine_radius(np.linalg.norm(colour_difference(image, background), axis=2), cx, cy, r)
+    r = _refine_radius(np.linalg.norm(diff, axis=2), cx, cy, r)
     if r < min_radius_px:
         raise CalibrationError(f"the contact circle found is only {r:.1f} px across")
     return Circle(float(cx), float(cy), r)
@@ -151,7 +155,8 @@ def _refine_radius(dist: np.ndarray, cx: float, cy: float, r0: float) -> float:
     The blob's outline lies outside the true contact: the elastomer spreads the indentation a
     little beyond the rim and the detection blurs it further. A ball's colour change peaks just
     inside the rim (the slope is steepest there) and falls off past it, so the half-peak crossing
-    beyond the peak marks the rim.
+    beyond the peak marks the rim. On rendered presses this lands within about a pixel of the
+    true contact radius; on the shared real presses it is ~2 px larger than the hand labels.
     """
     h, w = dist.shape
     yy, xx = np.mgrid[0:h, 0:w]
@@ -277,9 +282,13 @@ class Calibration:
                 "shape": json.dumps(list(self.shape)), "mm_per_px": repr(self.mm_per_px),
                 "meta": json.dumps(self.meta)}
         tmp = path.with_name(path.name + ".tmp")
-        save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp),
-                  metadata=meta)
-        os.replace(tmp, path)
+        try:
+            save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp),
+                      metadata=meta)
+            os.replace(tmp, path)
+        except Exception as exc:  # safetensors reports I/O failures with its own error type
+            tmp.unlink(missing_ok=True)
+            raise CalibrationError(f"cannot write calibration {path} ({exc})") from None
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Calibration:
@@ -291,6 +300,8 @@ class Calibration:
         from safetensors import safe_open
 
         path = Path(path)
+        if path.is_dir():
+            raise CalibrationError(f"calibration {path} is a folder, not a file")
         if not path.is_file():
             raise CalibrationError(f"calibration {path} does not exist")
         try:
@@ -301,8 +312,11 @@ class Calibration:
             raise CalibrationError(f"{path} is not a readable calibration file ({exc})") from None
         if meta.get("format") != "vitatouch-calibration":
             raise CalibrationError(f"{path} is a safetensors file but not a tactile calibration")
-        return cls(tuple(json.loads(meta["shape"])), float(meta["mm_per_px"]), weights,
-                   json.loads(meta.get("meta", "{}")))
+        try:
+            return cls(tuple(json.loads(meta["shape"])), float(meta["mm_per_px"]), weights,
+                       json.loads(meta.get("meta", "{}")))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise CalibrationError(f"calibration {path} is damaged ({exc})") from None
 
 
 def training_pixels(image: np.ndarray, background: np.ndarray, circle: Circle,
@@ -322,7 +336,10 @@ def training_pixels(image: np.ndarray, background: np.ndarray, circle: Circle,
     _, gx, gy = ball_gradients((h, w), circle, ball_radius_mm, mm_per_px)
     yy, xx = np.mgrid[0:h, 0:w]
     dist = np.hypot(xx - circle.x, yy - circle.y)
-    inner = dist < circle.r - shrink_px
+    # ball_gradients clips a contact radius at or past the ball's own radius; pixels beyond the
+    # clipped radius have no valid target (they would read as flat), so leave them out too.
+    r_valid = 0.97 * ball_radius_mm / mm_per_px
+    inner = dist < min(circle.r - shrink_px, r_valid)
     outer = dist > circle.r + margin_px
     ys_in, xs_in = np.nonzero(inner)
     ys_out, xs_out = np.nonzero(outer)
@@ -358,8 +375,17 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
 
     if len(presses) < 3:
         raise CalibrationError(f"calibration needs at least 3 ball presses, got {len(presses)}")
-    if not ball_radius_mm > 0 or not mm_per_px > 0:
-        raise CalibrationError("ball radius and mm per pixel must be positive")
+    if not (np.isfinite(ball_radius_mm) and ball_radius_mm > 0 and np.isfinite(mm_per_px)
+            and mm_per_px > 0):
+        raise CalibrationError("ball radius and mm per pixel must be positive numbers")
+    if epochs < 1:
+        raise CalibrationError(f"epochs must be at least 1, got {epochs}")
+    h, w = background.shape[:2]
+    for _, c in presses:
+        if not (np.isfinite([c.x, c.y, c.r]).all() and c.r > 0 and 0 <= c.x < w
+                and 0 <= c.y < h):
+            raise CalibrationError(f"contact circle (x={c.x}, y={c.y}, r={c.r}) is not a "
+                                   f"circle inside the {w}x{h} frame")
     rng = np.random.default_rng(seed)
     feats, targets = [], []
     for image, circle in presses:
@@ -405,6 +431,8 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
             train_l1 = float(torch.nn.functional.l1_loss(net(x), y))
     finally:
         torch.set_num_threads(prev_threads)
+    if not np.isfinite(train_l1):
+        raise CalibrationError("the fit diverged (non-finite error); check the presses")
     weights = {}
     linears = [m for m in net if isinstance(m, torch.nn.Linear)]
     for i, lin in enumerate(linears):

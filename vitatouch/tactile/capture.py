@@ -20,13 +20,11 @@ import cv2
 import numpy as np
 
 from vitatouch.errors import SensorError
-from vitatouch.imageio import load_rgb
+from vitatouch.imageio import IMAGE_SUFFIXES, load_rgb
 from vitatouch.tactile.specs import SensorSpec
 
 #: Where Linux lists V4L2 devices: one ``videoN`` folder each, holding a ``name`` file.
 SYSFS_VIDEO = "/sys/class/video4linux"
-#: Files a folder source plays; anything else there (notes, JSON) is ignored.
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 _LINUX = sys.platform.startswith("linux")
 # A missing "press.avi" is reported as a missing file, not as a device name that matched nothing.

@@ -140,14 +140,13 @@ def marker_mask(spec: SensorSpec, optics: Optics, offset_px: tuple[float, float]
 
 def shade(normals: np.ndarray, optics: Optics) -> np.ndarray:
     """Relative brightness per channel (H, W, 3): 1 where the gel is flat."""
-    flat = np.array([0.0, 0.0, 1.0])
-    view = flat
+    flat = np.array([0.0, 0.0, 1.0])  # also the view direction: the camera looks down z
     out = np.zeros((*normals.shape[:2], 3))
     ref = np.zeros(3)
     for lt in optics.lights:
         d = lt.direction()
         col = np.asarray(lt.colour)
-        half = (d + view) / np.linalg.norm(d + view)
+        half = (d + flat) / np.linalg.norm(d + flat)
         lam = np.clip(normals @ d, 0, None)
         spec = optics.specular * np.clip(normals @ half, 0, None) ** optics.shininess
         lam0 = max(float(flat @ d), 1e-6)
@@ -157,6 +156,10 @@ def shade(normals: np.ndarray, optics: Optics) -> np.ndarray:
         out += rel[..., None] * col
         ref += col
     return out / ref
+
+
+#: Lateral marker motion per unit of depth x slope (the gel's surface stretch).
+_MARKER_STRETCH = 0.5
 
 
 def render_tactile(height_mm: np.ndarray, spec: SensorSpec, optics: Optics | None = None, *,
@@ -182,12 +185,14 @@ def render_tactile(height_mm: np.ndarray, spec: SensorSpec, optics: Optics | Non
     rng = rng or np.random.default_rng(0)
     img = background_field(spec, optics) * shade(surface_normals(height, spec.mm_per_px), optics)
     if markers and optics.marker_spacing_mm > 0:
-        # Dots are printed on the gel: they move outward a little where it is pressed in.
-        gy, gx = np.gradient(height)
+        # Dots are printed on the gel: where it is pressed in, the surface stretches and they
+        # move outward, down the slope, by roughly depth x slope x Poisson-like factor.
+        gy, gx = np.gradient(height, spec.mm_per_px)  # slopes, mm/mm
         mask = marker_mask(spec, optics)
-        shift = 0.35 * height / spec.mm_per_px  # px of lateral stretch per px of depth
-        if np.abs(shift).max() > 0.05:
-            mask = _advect(mask, -gx * shift, -gy * shift)
+        stretch = _MARKER_STRETCH * height / spec.mm_per_px  # px
+        dx, dy = -gx * stretch, -gy * stretch  # px, away from the deepest point
+        if max(np.abs(dx).max(), np.abs(dy).max()) > 0.05:
+            mask = _advect(mask, dx, dy)
         img *= (1 - optics.marker_darkness * mask)[..., None]
     if noise and optics.noise_std > 0:
         img += rng.normal(0, optics.noise_std, img.shape)
