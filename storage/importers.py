@@ -1,10 +1,12 @@
 """Import datasets into the store: the ``folder`` manifest, VitaSim output, and the TVL layout.
 
 Every format comes down to rows of (rgb, tactile, tactile_background, part, labels). A row is
-all-or-nothing: its images are validated and stored and its sample and labels committed together,
-or it is reported (with its line number and why) and skipped while the rest still imports.
-Importing the same files again adds nothing: samples are found by their content, and a label
-already current is not written twice. Paths must stay inside the dataset's folder.
+all-or-nothing: its paths, part and labels are checked before anything of it is stored, then its
+images are validated and its sample and labels written; or it is reported (with its line number
+and why) and skipped while the rest still imports. Label classes come only from rows whose cells
+and paths pass. Importing the same files again adds nothing: samples are found by their content,
+and a label already current is not written twice. Paths must stay inside the dataset's folder
+(for TVL, paths in a CSV are relative to that CSV's folder, as in the TVL loaders).
 """
 
 from __future__ import annotations
@@ -75,8 +77,11 @@ def _read_manifest(path: Path) -> Iterator[Row]:
         raise StorageError(f"cannot read {path}: {exc.strerror}") from None
     with f:
         reader = csv.DictReader(f)
-        # "rgb, tactile" (a space after the comma, as spreadsheets write) names column "tactile".
-        header = reader.fieldnames = [(c or "").strip() for c in reader.fieldnames or []]
+        try:
+            # "rgb, tactile" (a space after the comma, as spreadsheets write) is "tactile".
+            header = reader.fieldnames = [(c or "").strip() for c in reader.fieldnames or []]
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise StorageError(f"{path.name} is not a readable CSV ({exc})") from None
         missing = [c for c in ("rgb", "tactile") if c not in header]
         if missing:
             raise StorageError(f"{path.name} has no column {', '.join(missing)} (the folder "
@@ -148,41 +153,48 @@ def tvl_rows(src: Path) -> tuple[Path, Iterator[Row]]:
 
     def gen() -> Iterator[Row]:
         for path in csvs:
-            base = path.parent
-            # The CSV's paths are relative to its own folder (ssvtp/, hct/data1/), not to src.
-            prefix = base.relative_to(src).as_posix()
-            split = path.stem  # train / test
-            with open(path, newline="", encoding="utf-8-sig") as f:
-                reader = csv.DictReader(f)
-                cols = {c.lower().strip(): c for c in (reader.fieldnames or []) if c}
-                v = next((cols[c] for c in _VISION_COLS if c in cols), None)
-                t = next((cols[c] for c in _TACTILE_COLS if c in cols), None)
-                cap = next((cols[c] for c in _CAPTION_COLS if c in cols), None)
-                bg = cols.get("background")
-                if v is None or t is None:
-                    yield Row(1, f"{base.name}/{path.name}", None, None, None, None, {},
-                              {"error": "no vision/tactile columns"})
-                    continue
-                for row in reader:
-                    vis, tac = (row.get(v) or "").strip(), (row.get(t) or "").strip()
-                    back = (row.get(bg) or "").strip() if bg else ""
-                    # Some public rows have the two folders swapped (TVL issue #9).
-                    if "/tactile/" in f"/{vis}" and "/vision/" in f"/{tac}":
-                        vis, tac = tac, vis
-                    caption = (row.get(cap) or "").strip() if cap else ""
-                    if not caption:
-                        caption = _ssvtp_caption(base, vis)
-                    # hct frames live in per-episode folders (EPISODE/vision/FRAME.jpg): one
-                    # episode is one part. ssvtp's images_rgb/ is a folder of many parts.
-                    parts = Path(vis).parts
-                    episode = parts[0] if len(parts) >= 3 and parts[1] == "vision" else None
-                    yield Row(reader.line_num, f"{base.name}/{path.name}", _under(prefix, vis),
-                              _under(prefix, tac), _under(prefix, back),
-                              f"tvl-{base.name}-{episode}" if episode else None,
-                              {"material": caption} if caption else {},
-                              {"split": split, "dataset": f"tvl/{base.name}"})
+            try:
+                yield from _tvl_csv(src, path)
+            except (OSError, UnicodeDecodeError, csv.Error) as exc:
+                raise StorageError(f"cannot read {path.relative_to(src)} ({exc})") from None
 
     return src, gen()
+
+
+def _tvl_csv(src: Path, path: Path) -> Iterator[Row]:
+    base = path.parent
+    # The CSV's paths are relative to its own folder (ssvtp/, hct/data1/), not to src.
+    prefix = base.relative_to(src).as_posix()
+    split = path.stem  # train / test
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.DictReader(f)
+        cols = {c.lower().strip(): c for c in (reader.fieldnames or []) if c}
+        v = next((cols[c] for c in _VISION_COLS if c in cols), None)
+        t = next((cols[c] for c in _TACTILE_COLS if c in cols), None)
+        cap = next((cols[c] for c in _CAPTION_COLS if c in cols), None)
+        bg = cols.get("background")
+        if v is None or t is None:
+            yield Row(1, f"{base.name}/{path.name}", None, None, None, None, {},
+                      {"error": "no vision/tactile columns"})
+            return
+        for row in reader:
+            vis, tac = (row.get(v) or "").strip(), (row.get(t) or "").strip()
+            back = (row.get(bg) or "").strip() if bg else ""
+            # Some public rows have the two folders swapped (TVL issue #9).
+            if "/tactile/" in f"/{vis}" and "/vision/" in f"/{tac}":
+                vis, tac = tac, vis
+            caption = (row.get(cap) or "").strip() if cap else ""
+            if not caption:
+                caption = _ssvtp_caption(base, vis)
+            # hct frames live in per-episode folders (EPISODE/vision/FRAME.jpg): one
+            # episode is one part. ssvtp's images_rgb/ is a folder of many parts.
+            parts = Path(vis).parts
+            episode = parts[0] if len(parts) >= 3 and parts[1] == "vision" else None
+            yield Row(reader.line_num, f"{base.name}/{path.name}", _under(prefix, vis),
+                      _under(prefix, tac), _under(prefix, back),
+                      f"tvl-{base.name}-{episode}" if episode else None,
+                      {"material": caption} if caption else {},
+                      {"split": split, "dataset": f"tvl/{base.name}"})
 
 
 def _under(prefix: str, rel: str) -> str | None:

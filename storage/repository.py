@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqlalchemy import func, select, update
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, joinedload, selectinload
 
 from storage.blobs import BlobInfo, BlobStore, inspect_image
@@ -69,6 +69,7 @@ class SampleView:
     notes: str | None
     created_at: dt.datetime
     labels: dict[str, str] = field(default_factory=dict)
+    meta: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -194,9 +195,11 @@ class Store:
         if migrate:
             try:
                 upgrade(self.engine)
-            except OperationalError as exc:
+            except (OperationalError, DatabaseError) as exc:
+                self.engine.dispose()
+                reason = " ".join(str(exc.orig).split())  # drivers add hints on extra lines
                 raise StorageError(f"cannot open the database {self._safe_url()}: "
-                                   f"{exc.orig}") from None
+                                   f"{reason}") from None
         self.blobs = BlobStore(self.data_dir / "blobs")
         self._sessions = session_factory(self.engine)
         if migrate:
@@ -260,7 +263,7 @@ class Store:
 
     def ensure_operator(self, name: str, role: str | None = None) -> int:
         """The operator's id, creating the operator on first use."""
-        name = _clean_name(name, "operator name")
+        name = _clean_name(name, "operator name", max_len=80)
         with self.session() as s:
             op = s.scalar(select(Operator).where(Operator.name == name))
             if op is None:
@@ -274,7 +277,7 @@ class Store:
     def _operator_id(self, s: Session, name: str | None) -> int | None:
         if name is None:
             return None
-        name = _clean_name(name, "operator name")
+        name = _clean_name(name, "operator name", max_len=80)
         op = s.scalar(select(Operator).where(Operator.name == name))
         if op is None:
             op = Operator(name=name, role=Role.operator)
@@ -305,17 +308,14 @@ class Store:
 
     # ---------------------------------------------------------------- blobs and samples
 
-    def put_image(self, data: bytes, *, what: str = "image") -> BlobInfo:
-        """Validate and store an image; its row is written with the sample that uses it."""
+    def _inspect(self, data: bytes, what: str) -> BlobInfo:
+        """Validate an image (decoding it), or recall a blob validated when first stored."""
         sha = hashlib.sha256(data).hexdigest()
         with self.session() as s:
             known = s.get(Blob, sha)
             if known is not None and self.blobs.exists(sha):
-                # Already validated when first stored: re-imports skip the decode.
                 return BlobInfo(sha, known.size, known.format, known.width, known.height)
-        info = inspect_image(data, what=what, sha256=sha)
-        self.blobs.put(data, sha)
-        return info
+        return inspect_image(data, what=what, sha256=sha)
 
     def add_sample(self, *, rgb: bytes | None = None, tactile: bytes | None = None,
                    background: bytes | None = None, part: str | None = None,
@@ -331,10 +331,16 @@ class Store:
         if rgb is None and tactile is None:
             raise StorageError("a sample needs an RGB image, a tactile image, or both")
         dedupe = (source == "import") if dedupe is None else dedupe
-        infos: dict[str, BlobInfo | None] = {}
-        for key, data, what in (("rgb", rgb, "RGB image"), ("tactile", tactile, "tactile image"),
-                                ("background", background, "tactile background")):
-            infos[key] = self.put_image(data, what=what) if data is not None else None
+        images = (("rgb", rgb, "RGB image"), ("tactile", tactile, "tactile image"),
+                  ("background", background, "tactile background"))
+        # Check every image before writing any: a good RGB beside a corrupt tactile image must
+        # leave nothing behind, not an orphan file.
+        infos: dict[str, BlobInfo | None] = {
+            key: self._inspect(data, what) if data is not None else None
+            for key, data, what in images}
+        for key, data, _ in images:
+            if data is not None:
+                self.blobs.put(data, infos[key].sha256)
         sha = {k: (v.sha256 if v else None) for k, v in infos.items()}
         key = content_key(sha["rgb"], sha["tactile"], sha["background"], part) if dedupe else None
         with self.session() as s:
@@ -383,7 +389,7 @@ class Store:
                           sample.part.name if sample.part else None,
                           sample.operator.name if sample.operator else None,
                           sample.source.value, sample.origin, sample.notes, sample.created_at,
-                          labels)
+                          labels, sample.meta)
 
     def _filtered(self, s: Session, f: SampleFilter | None, *, for_count: bool = False,
                   by_sample_index: bool = True):
@@ -451,7 +457,7 @@ class Store:
                          description: str | None = None, open_vocabulary: bool = False,
                          operator: str | None = None, exist_ok: bool = False) -> LabelSetView:
         """A new label set (``defect_v2``...) with its first classes."""
-        name = _clean_name(name, "label set name")
+        name = _clean_name(name, "label set name", max_len=80)
         with self.session() as s:
             existing = s.scalar(select(LabelSet).where(LabelSet.name == name))
             if existing is not None:
@@ -882,12 +888,12 @@ def _upsert_current(s: Session, sample_id: int, ls_id: int, value: str | None,
     del cached
 
 
-def _clean_name(value: str, what: str) -> str:
+def _clean_name(value: str, what: str, *, max_len: int = 120) -> str:
     value = (value or "").strip()
     if not value:
         raise StorageError(f"{what} must not be empty")
-    if len(value) > 120:
-        raise StorageError(f"{what} is longer than 120 characters")
+    if len(value) > max_len:
+        raise StorageError(f"{what} is longer than {max_len} characters")
     if any(ord(ch) < 32 for ch in value):
         raise StorageError(f"{what} contains control characters")
     return value

@@ -207,3 +207,9 @@ def test_names_are_checked(store) -> None:
     with pytest.raises(StorageError, match="control characters"):
         store.create_label_set("defect\x00")
     assert store.ensure_operator("ana", "engineer") == store.ensure_operator("ana")
+
+
+def test_a_bad_second_image_leaves_no_orphan_file(store) -> None:
+    with pytest.raises(StorageError, match="tactile image is truncated"):
+        store.add_sample(rgb=png_bytes(1), tactile=png_bytes(2)[:60], part="A")
+    assert list(store.blobs) == [] and store.check()["orphan_files"] == []
