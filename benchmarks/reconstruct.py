@@ -41,7 +41,7 @@ def rendered_ball_presses(spec: SensorSpec, unit: optics.Optics, n: int, radius_
 
 def _speed(spec: SensorSpec, repeats: int, epochs: int) -> dict:
     rng = np.random.default_rng(0)
-    unit = optics.Optics()
+    unit = optics.Optics() if spec.markers else optics.Optics().without_markers()
     bg = optics.render_background(spec, unit, rng=rng)
     presses = rendered_ball_presses(spec, unit, 8, 2.5, rng)
     cal = fit_calibration([(im, c) for im, c, _ in presses], bg, 2.5, spec.mm_per_px,

@@ -54,9 +54,7 @@ def remove_markers(image: np.ndarray) -> np.ndarray:
     re-estimated from the non-marker pixels around them.
     """
     img = image.astype(np.float32)
-    grey = img.mean(axis=2)
-    local = cv2.blur(grey, (15, 15))
-    dots = grey < local - 18.0
+    dots = _marker_pixels(img)
     if not dots.any():
         return img
     dots = cv2.dilate(dots.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
@@ -67,13 +65,28 @@ def remove_markers(image: np.ndarray) -> np.ndarray:
     return np.where(dots[..., None], filled, img)
 
 
+def _marker_pixels(img: np.ndarray) -> np.ndarray:
+    grey = img.mean(axis=2)
+    return grey < cv2.blur(grey, (15, 15)) - 18.0
+
+
+def has_markers(background: np.ndarray) -> bool:
+    """Whether a sensor's flat-gel frame shows printed marker dots (GelSight Mini: yes; DIGIT:
+    no). Decided once per background, so unmarked gels skip marker removal on every frame."""
+    return bool(_marker_pixels(background.astype(np.float32)).mean() > 0.002)
+
+
 def colour_difference(image: np.ndarray, background: np.ndarray, *,
-                      clean_background: np.ndarray | None = None) -> np.ndarray:
+                      clean_background: np.ndarray | None = None,
+                      markers: bool = True) -> np.ndarray:
     """(image - background) / 255 after marker removal, float32 (H, W, 3).
 
     ``clean_background`` is ``remove_markers(background)`` when the caller already has it (a
-    stream of frames against one background).
+    stream of frames against one background); ``markers=False`` skips the removal (a gel
+    without dots).
     """
+    if not markers:
+        return (image.astype(np.float32) - background.astype(np.float32)) * np.float32(1 / 255.0)
     bg = remove_markers(background) if clean_background is None else clean_background
     return (remove_markers(image) - bg) * np.float32(1 / 255.0)
 

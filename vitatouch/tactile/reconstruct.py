@@ -17,6 +17,7 @@ from vitatouch.tactile.calibration import (
     check_pair,
     colour_difference,
     contact_region,
+    has_markers,
     remove_markers,
 )
 from vitatouch.tactile.poisson import integrate_gradients
@@ -71,13 +72,14 @@ class Reconstructor:
         self.background = background
         self.threshold = threshold
         self._kernel = np.ones((7, 7), np.uint8)
-        self._clean_background = remove_markers(background)
+        self._markers = has_markers(background)
+        self._clean_background = remove_markers(background) if self._markers else background
 
     def __call__(self, image: np.ndarray) -> Reconstruction:
         """Reconstruct one frame (RGB uint8, same size as the background)."""
         check_pair(image, self.background)
-        diff = colour_difference(image, self.background,
-                                 clean_background=self._clean_background)  # (H, W, 3)
+        diff = colour_difference(image, self.background, clean_background=self._clean_background,
+                                 markers=self._markers)  # (H, W, 3)
         contact = contact_region(diff, threshold=self.threshold)  # (H, W) bool
         support = cv2.dilate(contact.astype(np.uint8), self._kernel) > 0
         gx, gy = self.calibration.gradients(diff, support)  # mm/mm
