@@ -16,6 +16,7 @@ import socket
 import subprocess
 import tempfile
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -85,22 +86,28 @@ def pg_admin_url():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-@pytest.fixture
-def pg_url(pg_admin_url):
-    """A fresh, empty database on the PostgreSQL server; dropped afterwards."""
+@contextmanager
+def fresh_pg_database(admin_url: str, prefix: str = "vt"):
+    """A new, empty database on the server (its URL), dropped on exit."""
     from sqlalchemy import create_engine, text
 
-    name = f"vt_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(pg_admin_url, isolation_level="AUTOCOMMIT")
+    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
     with admin.connect() as conn:
         conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = pg_admin_url.rsplit("/", 1)[0] + f"/{name}"
     try:
-        yield url
+        yield admin_url.rsplit("/", 1)[0] + f"/{name}"
     finally:
         with admin.connect() as conn:
             conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+@pytest.fixture
+def pg_url(pg_admin_url):
+    """A fresh, empty database on the PostgreSQL server; dropped afterwards."""
+    with fresh_pg_database(pg_admin_url) as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

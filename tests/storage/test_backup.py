@@ -8,7 +8,6 @@ import sqlite3
 import subprocess
 import threading
 import time
-import uuid
 
 import pytest
 from sqlalchemy import create_engine, text
@@ -17,7 +16,7 @@ from storage.backup import backup
 from storage.errors import StorageError
 from storage.models import Part
 from storage.repository import Store
-from tests.storage.conftest import png_bytes
+from tests.storage.conftest import fresh_pg_database, png_bytes
 
 WRITE_FOR_S = 1.0
 #: A backup that only finishes once the writes stop is a backup a busy station never gets.
@@ -161,12 +160,7 @@ def test_postgresql_backup(pg_url, pg_admin_url, tmp_path) -> None:
         assert hashlib.sha256(f.read_bytes()).hexdigest() == sha
 
     # The dump restores into an empty database, and a store there reads it all back.
-    name = f"vt_restore_{uuid.uuid4().hex[:8]}"
-    admin = create_engine(pg_admin_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    restored_url = pg_admin_url.rsplit("/", 1)[0] + f"/{name}"
-    try:
+    with fresh_pg_database(pg_admin_url, "vt_restore") as restored_url:
         libpq = restored_url.replace("postgresql+psycopg://", "postgresql://")
         done = subprocess.run(["pg_restore", "--no-owner", f"--dbname={libpq}", str(dump)],
                               capture_output=True, text=True, timeout=120)
@@ -176,10 +170,6 @@ def test_postgresql_backup(pg_url, pg_admin_url, tmp_path) -> None:
             assert restored.current_labels(ids[0]) == {"defect": "Scratch"}
             v = restored.get_sample(ids[1])
             assert restored.image(v.rgb_sha, verify=True) == png_bytes(1)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
 
 
 def test_postgresql_backup_error_is_one_line(tmp_path, pg_url, pg_admin_url) -> None:
