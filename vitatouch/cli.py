@@ -175,8 +175,12 @@ def _check_writable(path: Path, flag: str) -> None:
         raise VitaTouchError(f"{flag}: folder {parent} is not writable")
 
 
-def _open_store(args: argparse.Namespace):
-    """The store named by ``--db`` / ``--data-dir``; any failure to open it is one line."""
+def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
+    """The store named by ``--db`` / ``--data-dir``; any failure to open it is one line.
+
+    ``must_exist``: refuse to create a new, empty SQLite store (export and backup of a mistyped
+    path would otherwise "succeed" with nothing in them).
+    """
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
 
@@ -198,6 +202,13 @@ def _open_store(args: argparse.Namespace):
         else:
             data_dir = "data"
     shown = url.render_as_string(hide_password=True) if url is not None else "the default database"
+    if must_exist:
+        from storage.db import default_url
+
+        sqlite = make_url(args.db or default_url(data_dir))
+        if sqlite.get_backend_name() == "sqlite" and sqlite.database not in (None, "", ":memory:") \
+                and not Path(sqlite.database).is_file():
+            raise VitaTouchError(f"no store at {sqlite.database} (check --db / --data-dir)")
     try:
         return Store(data_dir, args.db)
     except NoSuchModuleError:
@@ -230,7 +241,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export the store as JSON lines + images, or parquet tables."""
     from storage.exporters import export
 
-    with _open_store(args) as store:
+    with _open_store(args, must_exist=True) as store:
         print(json.dumps(export(store, args.format, args.out)))
     return 0
 
@@ -239,7 +250,7 @@ def cmd_backup(args: argparse.Namespace) -> int:
     """Consistent online backup of the database and blobs."""
     from storage.backup import backup
 
-    with _open_store(args) as store:
+    with _open_store(args, must_exist=True) as store:
         print(json.dumps(backup(store, args.out)))
     return 0
 

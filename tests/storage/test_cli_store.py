@@ -166,3 +166,18 @@ def test_unknown_format_is_argparse_usage(bad_runs) -> None:
     assert "Traceback" not in done.stderr
     assert "usage: vitatouch import" in done.stderr
     assert "invalid choice: 'coco'" in done.stderr
+
+
+def test_export_of_a_missing_store_creates_nothing(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    nowhere = tmp_path / "nowhere"
+    for cmd in (["export", "--data-dir", str(nowhere), "--format", "parquet",
+                 str(tmp_path / "x.parquet")],
+                ["backup", "--data-dir", str(nowhere), "--out", str(tmp_path / "bk")]):
+        proc = subprocess.run([sys.executable, "-m", "vitatouch.cli", *cmd], capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 2 and "no store at" in proc.stderr
+        assert proc.stderr.count("\n") == 1
+    assert not nowhere.exists()
