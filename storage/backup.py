@@ -20,7 +20,7 @@ import subprocess
 from pathlib import Path
 
 from storage.blobs import BlobStore
-from storage.errors import StorageError
+from storage.errors import IntegrityProblem, StorageError
 from storage.repository import Store
 
 
@@ -128,6 +128,9 @@ def _pg_dump(store: Store, dump: Path) -> Path:
 
 
 def _copy_file(src: Path, dst: Path) -> None:
+    if not src.is_file():
+        raise IntegrityProblem(f"blob {src.parent.name}{src.name[:10]} is missing from the store; "
+                               "run a store check before backing up")
     dst.parent.mkdir(parents=True, exist_ok=True)
     try:
         os.link(src, dst)  # same file system: no copy, blobs never change

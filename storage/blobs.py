@@ -21,6 +21,8 @@ from pathlib import Path
 from storage.errors import IntegrityProblem, StorageError
 
 _SHA = re.compile(r"^[0-9a-f]{64}$")
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 #: Largest image the store accepts, in pixels (checked from the header, before decoding).
 MAX_PIXELS = 40_000_000
 MAX_BYTES = 200 * 1024 * 1024
@@ -102,6 +104,9 @@ class BlobStore:
         final.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=final.parent)
         try:
+            # mkstemp makes 0600 files; blobs are shared read-only data (backups, other
+            # stations' workers), so give them the usual file mode.
+            os.fchmod(fd, 0o644 & ~_UMASK)
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 f.flush()

@@ -42,16 +42,22 @@ def make_engine(url: str) -> Engine:
             cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
             if db and db != ":memory:":
                 cur.execute("PRAGMA journal_mode=WAL")
-                cur.execute("PRAGMA synchronous=NORMAL")  # safe with WAL: commits survive a crash
+                # FULL: every commit is fsynced before it is acknowledged, so a correction the
+                # operator saw saved survives a pulled plug, not just a crashed process.
+                cur.execute("PRAGMA synchronous=FULL")
             cur.close()
 
         @event.listens_for(engine, "begin")
-        def _begin_immediate(conn) -> None:
-            # Take the write lock when the transaction starts, not halfway through it: in WAL
-            # mode a read-then-write transaction whose snapshot went stale fails with "database
-            # is locked" at once, without waiting for the busy timeout. Transactions here are
-            # short, so serialising them costs little; WAL readers outside them never wait.
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        def _begin(conn) -> None:
+            # A writing transaction takes the write lock when it starts, not halfway through:
+            # in WAL mode a read-then-write transaction whose snapshot went stale fails with
+            # "database is locked" at once, without waiting for the busy timeout. Read-only
+            # transactions (Store.session(write=False)) begin deferred: they take no lock, so
+            # they neither wait for writers nor hold them up.
+            if conn.get_execution_options().get("vitatouch_read_only"):
+                conn.exec_driver_sql("BEGIN")
+            else:
+                conn.exec_driver_sql("BEGIN IMMEDIATE")
 
         return engine
     return create_engine(url, pool_pre_ping=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from sqlalchemy import select
 
-from storage.errors import StorageError
+from storage.errors import IntegrityProblem, StorageError
 from storage.models import (
     Blob,
     Conversation,
@@ -145,7 +145,11 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
                         # Through a temp file: an interrupted export leaves no half image that
                         # the next export would take for a whole one.
                         part = dest.with_name(dest.name + ".tmp")
-                        shutil.copyfile(store.blobs.path(sha), part)
+                        src = store.blobs.path(sha)
+                        if not src.is_file():
+                            raise IntegrityProblem(f"sample {row['sample_id']}: its {key} image "
+                                                   f"{sha[:12]} is missing from the blob store")
+                        shutil.copyfile(src, part)
                         os.replace(part, dest)
                         n_images += 1
                 row[key] = rel

@@ -264,14 +264,12 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
             # Refuse a row's labels before its sample is stored: a row is all or nothing.
             _check_labels(row.labels, label_sets)
             data = {key: _read(path, key) for key, path in files[i].items()}
-            sid, created = store.add_sample(
+            # One transaction for the sample and its labels: the row is stored whole or not.
+            _, created, written = store.add_labelled_sample(
                 rgb=data["rgb"], tactile=data["tactile"], background=data["background"],
                 part=row.part, source="import", operator=operator, origin=where,
-                meta=row.meta or None)
-            written = 0
-            for label_set, value in row.labels.items():
-                written += store.set_label(sid, label_set, value, source="import",
-                                           operator=operator, reason=f"import {where}")
+                meta=row.meta or None, labels=row.labels, label_source="import",
+                label_reason=f"import {where}")
         except StorageError as exc:
             report.errors.append(f"{where}: {exc}")
         else:

@@ -83,10 +83,11 @@ class RunStatus(enum.StrEnum):
 
 
 def _enum(cls: type[enum.Enum], name: str) -> Enum:
-    # Store the values (what humans and other tools read), as a VARCHAR with a CHECK constraint,
-    # so adding a member later is a plain migration on SQLite and PostgreSQL alike.
+    # Store the values (what humans and other tools read), as a VARCHAR with a CHECK constraint
+    # (so raw SQL cannot write a value the ORM cannot read back); adding a member later is a
+    # plain batch migration on SQLite and PostgreSQL alike.
     return Enum(cls, name=name, native_enum=False, values_callable=lambda e: [m.value for m in e],
-                validate_strings=True, length=16)
+                validate_strings=True, length=16, create_constraint=True)
 
 
 class Operator(Base):

@@ -15,8 +15,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sqlalchemy import func, select, update
-from sqlalchemy.exc import DatabaseError, IntegrityError, OperationalError
+from sqlalchemy import func, insert, select, update
+from sqlalchemy.exc import DatabaseError, DataError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, joinedload, selectinload
 
 from storage.blobs import BlobInfo, BlobStore, inspect_image
@@ -50,6 +50,13 @@ from storage.models import (
 _DISLIKED, _LIKED, _RESOLVED = -2.0, 2.0, 10.0
 #: Below this many matching samples a part/operator filter drives the review-queue query.
 _SELECTIVE = 5000
+#: Allowed run status changes: a finished run stays finished (a late "succeeded" from a worker
+#: must not overwrite an operator's "cancelled").
+_TRANSITIONS = {
+    RunStatus.queued: {RunStatus.running, RunStatus.cancelled, RunStatus.failed},
+    RunStatus.running: {RunStatus.succeeded, RunStatus.failed, RunStatus.cancelled},
+    RunStatus.succeeded: set(), RunStatus.failed: set(), RunStatus.cancelled: set(),
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,12 +246,21 @@ class Store:
         self.close()
 
     @contextmanager
-    def session(self):
-        """One transaction: committed on success, rolled back on any error."""
+    def session(self, *, write: bool = True):
+        """One transaction: committed on success, rolled back on any error.
+
+        ``write=False`` marks a read-only transaction: on SQLite it starts deferred, so it takes
+        no write lock and neither blocks writers nor waits for them (WAL).
+        """
         s = self._sessions()
+        if not write:
+            s.connection(execution_options={"vitatouch_read_only": True})
         try:
             yield s
             s.commit()
+        except (IntegrityError, DataError) as exc:
+            s.rollback()
+            raise StorageError(f"the store refused the change: {_one_line(exc.orig)}") from None
         except OperationalError as exc:
             s.rollback()
             if "locked" in str(exc.orig).lower():
@@ -264,37 +280,26 @@ class Store:
     def ensure_operator(self, name: str, role: str | None = None) -> int:
         """The operator's id, creating the operator on first use."""
         name = _clean_name(name, "operator name", max_len=80)
+        role_ = _enum_value(Role, role or "operator", "role")
         with self.session() as s:
-            op = s.scalar(select(Operator).where(Operator.name == name))
-            if op is None:
-                op = Operator(name=name, role=Role(role or "operator"))
-                s.add(op)
-                s.flush()
-            elif role and op.role != Role(role):
-                op.role = Role(role)
-            return op.id
+            op_id = self._operator_id(s, name, role_)
+            if role is not None:
+                s.execute(update(Operator).where(Operator.id == op_id).values(role=role_))
+            return op_id
 
-    def _operator_id(self, s: Session, name: str | None) -> int | None:
+    def _operator_id(self, s: Session, name: str | None, role: Role = Role.operator
+                     ) -> int | None:
         if name is None:
             return None
         name = _clean_name(name, "operator name", max_len=80)
-        op = s.scalar(select(Operator).where(Operator.name == name))
-        if op is None:
-            op = Operator(name=name, role=Role.operator)
-            s.add(op)
-            s.flush()
-        return op.id
+        return _get_or_create(s, Operator, Operator.name, name,
+                              {"name": name, "role": role, "created_at": utcnow()})
 
     def _part_id(self, s: Session, name: str | None) -> int | None:
         if not name:
             return None
         name = _clean_name(name, "part id")
-        part = s.scalar(select(Part).where(Part.name == name))
-        if part is None:
-            part = Part(name=name)
-            s.add(part)
-            s.flush()
-        return part.id
+        return _get_or_create(s, Part, Part.name, name, {"name": name, "created_at": utcnow()})
 
     def ensure_sensor(self, name: str, kind: str, mm_per_px: float | None = None,
                       spec: dict | None = None) -> int:
@@ -311,7 +316,7 @@ class Store:
     def _inspect(self, data: bytes, what: str) -> BlobInfo:
         """Validate an image (decoding it), or recall a blob validated when first stored."""
         sha = hashlib.sha256(data).hexdigest()
-        with self.session() as s:
+        with self.session(write=False) as s:
             known = s.get(Blob, sha)
             if known is not None and self.blobs.exists(sha):
                 return BlobInfo(sha, known.size, known.format, known.width, known.height)
@@ -322,61 +327,91 @@ class Store:
                    source: str = "upload", operator: str | None = None,
                    sensor: str | None = None, origin: str | None = None,
                    notes: str | None = None, meta: dict | None = None,
-                   dedupe: bool | None = None) -> tuple[int, bool]:
+                   dedupe: bool | None = None, labels: dict[str, str] | None = None,
+                   label_source: str | None = None, label_reason: str | None = None
+                   ) -> tuple[int, bool]:
         """Store a pair (either image may be missing, not both) and return (id, created).
 
         With ``dedupe`` (the default for imports), a sample with the same images and part is
-        found rather than added again.
+        found rather than added again. ``labels`` are written in the same transaction: the
+        sample and its labels are stored together or not at all. A label an earlier import
+        already recorded is not written again, so a re-import never undoes an operator's
+        correction.
         """
+        sample_id, created, _ = self.add_labelled_sample(
+            rgb=rgb, tactile=tactile, background=background, part=part, source=source,
+            operator=operator, sensor=sensor, origin=origin, notes=notes, meta=meta,
+            dedupe=dedupe, labels=labels, label_source=label_source, label_reason=label_reason)
+        return sample_id, created
+
+    def add_labelled_sample(self, *, rgb: bytes | None = None, tactile: bytes | None = None,
+                            background: bytes | None = None, part: str | None = None,
+                            source: str = "upload", operator: str | None = None,
+                            sensor: str | None = None, origin: str | None = None,
+                            notes: str | None = None, meta: dict | None = None,
+                            dedupe: bool | None = None, labels: dict[str, str] | None = None,
+                            label_source: str | None = None, label_reason: str | None = None
+                            ) -> tuple[int, bool, int]:
+        """:meth:`add_sample`, also returning how many labels were written."""
         if rgb is None and tactile is None:
             raise StorageError("a sample needs an RGB image, a tactile image, or both")
-        dedupe = (source == "import") if dedupe is None else dedupe
+        # Every argument is checked before any file is written: a refusal leaves nothing.
+        source_ = _enum_value(Source, source, "source")
+        label_source = label_source or ("import" if source_ is Source.import_ else "operator")
+        _enum_value(LabelSource, label_source, "label source")
+        part = _clean_name(part, "part id") if part else None
+        if operator is not None:
+            operator = _clean_name(operator, "operator name", max_len=80)
+        dedupe = (source_ is Source.import_) if dedupe is None else dedupe
         images = (("rgb", rgb, "RGB image"), ("tactile", tactile, "tactile image"),
                   ("background", background, "tactile background"))
-        # Check every image before writing any: a good RGB beside a corrupt tactile image must
-        # leave nothing behind, not an orphan file.
         infos: dict[str, BlobInfo | None] = {
             key: self._inspect(data, what) if data is not None else None
             for key, data, what in images}
+        with self.session(write=False) as s:
+            sensor_id = None
+            if sensor:
+                sensor_id = s.scalar(select(Sensor.id).where(Sensor.name == sensor))
+                if sensor_id is None:
+                    raise NotFound(f"unknown sensor {sensor!r}")
+            for name in labels or {}:
+                self._label_set(s, name)
         for key, data, _ in images:
             if data is not None:
                 self.blobs.put(data, infos[key].sha256)
         sha = {k: (v.sha256 if v else None) for k, v in infos.items()}
         key = content_key(sha["rgb"], sha["tactile"], sha["background"], part) if dedupe else None
         with self.session() as s:
-            if key is not None:
-                found = s.scalar(select(Sample.id).where(Sample.content_key == key))
-                if found is not None:
-                    return found, False
             for info in infos.values():
-                if info is not None and s.get(Blob, info.sha256) is None:
-                    s.add(Blob(sha256=info.sha256, size=info.size, format=info.format,
-                               width=info.width, height=info.height))
-            sensor_id = None
-            if sensor:
-                sensor_id = s.scalar(select(Sensor.id).where(Sensor.name == sensor))
-            sample = Sample(content_key=key, rgb_sha=sha["rgb"], tactile_sha=sha["tactile"],
-                            background_sha=sha["background"], part_id=self._part_id(s, part),
-                            sensor_id=sensor_id, operator_id=self._operator_id(s, operator),
-                            source=Source(source), origin=origin, notes=notes, meta=meta)
-            s.add(sample)
-            try:
-                s.flush()
-            except IntegrityError:
-                # Another writer added the same content between our check and our insert.
-                s.rollback()
-                found = s.scalar(select(Sample.id).where(Sample.content_key == key))
-                if found is None:
-                    raise
-                return found, False
-            return sample.id, True
+                if info is not None:
+                    _insert_ignore(s, Blob, {"sha256": info.sha256, "size": info.size,
+                                             "format": info.format, "width": info.width,
+                                             "height": info.height, "created_at": utcnow()})
+            values = {"content_key": key, "rgb_sha": sha["rgb"], "tactile_sha": sha["tactile"],
+                      "background_sha": sha["background"], "part_id": self._part_id(s, part),
+                      "sensor_id": sensor_id, "operator_id": self._operator_id(s, operator),
+                      "source": source_, "origin": origin, "notes": notes, "meta": meta,
+                      "created_at": utcnow()}
+            if key is None:
+                sample_id = s.execute(insert(Sample.__table__).values(**values)
+                                      .returning(Sample.id)).scalar_one()
+                created = True
+            else:
+                # Content seen before (or being added by another writer right now): one row.
+                created = _insert_ignore(s, Sample, values, conflict=[Sample.content_key])
+                sample_id = s.scalar(select(Sample.id).where(Sample.content_key == key))
+            written = sum(self._set_label(s, sample_id, name, value, source=label_source,
+                                          operator=operator, reason=label_reason,
+                                          turn_id=None, skip_if_recorded=not created)
+                          for name, value in (labels or {}).items())
+            return sample_id, created, written
 
     def image(self, sha256: str, *, verify: bool = True) -> bytes:
         """A stored image's bytes (hash-checked by default)."""
         return self.blobs.read(sha256, verify=verify)
 
     def get_sample(self, sample_id: int) -> SampleView:
-        with self.session() as s:
+        with self.session(write=False) as s:
             sample = s.get(Sample, sample_id)
             if sample is None:
                 raise NotFound(f"no sample {sample_id}")
@@ -402,6 +437,9 @@ class Store:
         and stop after a page, not gather a whole operator's samples and sort them.
         """
         f = f or SampleFilter()
+        for when in (f.since, f.until):
+            if when is not None and when.tzinfo is None:
+                raise StorageError("dates in a filter need a time zone (use UTC)")
         where = []
         part_col = Sample.part_id if by_sample_index else Sample.part_id + 0
         op_col = Sample.operator_id if by_sample_index else Sample.operator_id + 0
@@ -432,7 +470,7 @@ class Store:
         """Samples newest first, ``per_page`` at a time, with their current labels."""
         if page < 1 or not 1 <= per_page <= 1000:
             raise StorageError("page must be >= 1 and per_page between 1 and 1000")
-        with self.session() as s:
+        with self.session(write=False) as s:
             where = self._filtered(s, f)
             q = (select(Sample).where(*where).order_by(Sample.created_at.desc(), Sample.id.desc())
                  .options(selectinload(Sample.part), selectinload(Sample.operator))
@@ -458,26 +496,20 @@ class Store:
                          operator: str | None = None, exist_ok: bool = False) -> LabelSetView:
         """A new label set (``defect_v2``...) with its first classes."""
         name = _clean_name(name, "label set name", max_len=80)
+        classes = [_clean_name(c, "class name") for c in classes]
         with self.session() as s:
-            existing = s.scalar(select(LabelSet).where(LabelSet.name == name))
-            if existing is not None:
-                if not exist_ok:
-                    raise StorageError(f"label set {name!r} already exists")
-                ls = existing
-            else:
-                ls = LabelSet(name=name, description=description,
-                              open_vocabulary=open_vocabulary)
-                s.add(ls)
-                s.flush()
+            created = _insert_ignore(s, LabelSet, {
+                "name": name, "description": description, "open_vocabulary": open_vocabulary,
+                "created_at": utcnow()}, conflict=[LabelSet.name])
+            if not created and not exist_ok:
+                raise StorageError(f"label set {name!r} already exists")
+            ls = s.scalar(select(LabelSet).where(LabelSet.name == name))
             op_id = self._operator_id(s, operator)
-            have = {c.name for c in ls.classes}
-            for c in classes:
-                c = _clean_name(c, "class name")
-                if c not in have:
-                    s.add(LabelClass(label_set_id=ls.id, name=c, created_by=op_id))
-                    have.add(c)
-            s.flush()
-            s.refresh(ls)
+            for c in dict.fromkeys(classes):
+                _insert_ignore(s, LabelClass, {"label_set_id": ls.id, "name": c,
+                                               "created_by": op_id, "created_at": utcnow()},
+                               conflict=[LabelClass.label_set_id, LabelClass.name])
+            s.expire(ls)
             return _label_set_view(ls)
 
     def add_class(self, label_set: str, name: str, *, description: str | None = None,
@@ -495,11 +527,11 @@ class Store:
             return _label_set_view(ls)
 
     def label_sets(self) -> list[LabelSetView]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             return [_label_set_view(ls) for ls in s.scalars(select(LabelSet).order_by(LabelSet.id))]
 
     def label_set(self, name: str) -> LabelSetView:
-        with self.session() as s:
+        with self.session(write=False) as s:
             return _label_set_view(self._label_set(s, name))
 
     def set_label(self, sample_id: int, label_set: str, value: str | None, *,
@@ -517,9 +549,12 @@ class Store:
 
     def _set_label(self, s: Session, sample_id: int, label_set: str, value: str | None, *,
                    source: str, operator: str | None, reason: str | None,
-                   turn_id: int | None) -> bool:
-        if s.get(Sample, sample_id) is None:
+                   turn_id: int | None, skip_if_recorded: bool = False) -> bool:
+        # Lock the sample (PostgreSQL; SQLite transactions are already serialised) so two
+        # writers labelling it at once see each other's label, not both "no change yet".
+        if s.get(Sample, sample_id, with_for_update=True) is None:
             raise NotFound(f"no sample {sample_id}")
+        source_ = _enum_value(LabelSource, source, "label source")
         ls = self._label_set(s, label_set)
         if value is not None:
             value = value.strip()
@@ -532,8 +567,12 @@ class Store:
         current = s.get(CurrentLabel, (sample_id, ls.id))
         if (current is not None and current.value == value) or (current is None and value is None):
             return False
+        if skip_if_recorded and s.scalar(select(Label.id).where(
+                Label.sample_id == sample_id, Label.label_set_id == ls.id,
+                Label.value == value, Label.source == source_).limit(1)) is not None:
+            return False  # recorded by an earlier import; someone has changed it since
         label = Label(sample_id=sample_id, label_set_id=ls.id, value=value,
-                      source=LabelSource(source), operator_id=self._operator_id(s, operator),
+                      source=source_, operator_id=self._operator_id(s, operator),
                       reason=reason, turn_id=turn_id)
         s.add(label)
         s.flush()
@@ -555,12 +594,12 @@ class Store:
         return out
 
     def current_labels(self, sample_id: int) -> dict[str, str]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             return self._current_labels(s, [sample_id]).get(sample_id, {})
 
     def label_history(self, sample_id: int, label_set: str) -> list[LabelEvent]:
         """Every value the label has had, oldest first, with who and why."""
-        with self.session() as s:
+        with self.session(write=False) as s:
             ls = self._label_set(s, label_set)
             rows = s.execute(select(Label, Operator.name).outerjoin(
                 Operator, Operator.id == Label.operator_id).where(
@@ -571,7 +610,7 @@ class Store:
     def class_counts(self, label_set: str, *, classes: Sequence[str] | None = None
                      ) -> dict[str, int]:
         """How many samples currently carry each class (zero for classes nobody used yet)."""
-        with self.session() as s:
+        with self.session(write=False) as s:
             ls = self._label_set(s, label_set)
             rows = dict(s.execute(select(CurrentLabel.value, func.count())
                                   .where(CurrentLabel.label_set_id == ls.id,
@@ -586,7 +625,7 @@ class Store:
     def labelled_samples(self, label_set: str, classes: Sequence[str] | None = None
                          ) -> list[tuple[int, str | None, str]]:
         """(sample id, part, current value) of every sample labelled in the set."""
-        with self.session() as s:
+        with self.session(write=False) as s:
             ls = self._label_set(s, label_set)
             q = (select(CurrentLabel.sample_id, Part.name, CurrentLabel.value)
                  .join(Sample, Sample.id == CurrentLabel.sample_id)
@@ -667,7 +706,7 @@ class Store:
             return corr.id
 
     def corrections(self, turn_id: int) -> list[CorrectionView]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             rows = s.execute(select(Correction, Operator.name).join(
                 Operator, Operator.id == Correction.operator_id)
                 .where(Correction.turn_id == turn_id).order_by(Correction.id))
@@ -675,14 +714,14 @@ class Store:
                                    c.new_label, c.reason, c.created_at) for c, name in rows]
 
     def get_turn(self, turn_id: int) -> TurnView:
-        with self.session() as s:
+        with self.session(write=False) as s:
             turn = s.get(Turn, turn_id)
             if turn is None:
                 raise NotFound(f"no turn {turn_id}")
             return _turn_view(turn)
 
     def conversation(self, conversation_id: int) -> list[TurnView]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             conv = s.get(Conversation, conversation_id)
             if conv is None:
                 raise NotFound(f"no conversation {conversation_id}")
@@ -691,7 +730,9 @@ class Store:
     def review_queue(self, f: SampleFilter | None = None, *, task: str | None = None,
                      limit: int = 50, offset: int = 0) -> list[TurnView]:
         """Answers to review: disliked first, then lowest confidence; corrected ones drop out."""
-        with self.session() as s:
+        if not 1 <= limit <= 1000 or offset < 0:
+            raise StorageError("limit must be between 1 and 1000 and offset >= 0")
+        with self.session(write=False) as s:
             # Walk the queue's own index unless the part/operator filter is selective: then
             # gathering those few samples first is faster than scanning the queue for them.
             by_sample_index = False
@@ -720,6 +761,11 @@ class Store:
             pairs = list(samples)
             if not pairs:
                 raise StorageError("an adaptation run needs at least one sample")
+            if len({sid for sid, _ in pairs}) != len(pairs):
+                raise StorageError("a sample appears twice in the run's snapshot")
+            bad = {split for _, split in pairs} - {"train", "val"}
+            if bad:
+                raise StorageError(f"snapshot splits must be train or val, got {sorted(bad)}")
             labels = self._current_labels(s, [sid for sid, _ in pairs])
             run = AdaptationRun(label_set_id=ls.id, base_model=base_model,
                                 hyperparameters=dict(hyperparameters),
@@ -737,11 +783,15 @@ class Store:
                    metrics_before: dict | None = None, metrics_after: dict | None = None,
                    error: str | None = None, worker_pid: int | None = None) -> None:
         with self.session() as s:
-            run = s.get(AdaptationRun, run_id)
+            run = s.get(AdaptationRun, run_id, with_for_update=True)
             if run is None:
                 raise NotFound(f"no adaptation run {run_id}")
             if status is not None:
-                run.status = RunStatus(status)
+                new = _enum_value(RunStatus, status, "run status")
+                if new is not run.status and new not in _TRANSITIONS[run.status]:
+                    raise StorageError(f"run {run_id} is {run.status.value}; it cannot become "
+                                       f"{new.value}")
+                run.status = new
                 if status == "running" and run.started_at is None:
                     run.started_at = utcnow()
                 if status in {"succeeded", "failed", "cancelled"}:
@@ -768,14 +818,14 @@ class Store:
             return ids
 
     def get_run(self, run_id: int, *, with_samples: bool = False) -> RunView:
-        with self.session() as s:
+        with self.session(write=False) as s:
             run = s.get(AdaptationRun, run_id)
             if run is None:
                 raise NotFound(f"no adaptation run {run_id}")
             return self._run_view(s, run, with_samples)
 
     def runs(self, limit: int = 50) -> list[RunView]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             return [self._run_view(s, r, False) for r in s.scalars(
                 select(AdaptationRun).order_by(AdaptationRun.id.desc()).limit(limit))]
 
@@ -793,6 +843,8 @@ class Store:
     def register_adapter(self, *, name: str, base_model: str, path: str, sha256: str,
                          run_id: int | None = None, metrics: dict | None = None) -> int:
         with self.session() as s:
+            if run_id is not None and s.get(AdaptationRun, run_id) is None:
+                raise NotFound(f"no adaptation run {run_id}")
             a = Adapter(name=name, base_model=base_model, path=path, sha256=sha256,
                         run_id=run_id, metrics=metrics)
             s.add(a)
@@ -804,14 +856,14 @@ class Store:
             return a.id
 
     def adapters(self, base_model: str | None = None) -> list[AdapterView]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             q = select(Adapter).order_by(Adapter.id.desc())
             if base_model:
                 q = q.where(Adapter.base_model == base_model)
             return [_adapter_view(a) for a in s.scalars(q)]
 
     def get_adapter(self, adapter_id: int) -> AdapterView:
-        with self.session() as s:
+        with self.session(write=False) as s:
             a = s.get(Adapter, adapter_id)
             if a is None:
                 raise NotFound(f"no adapter {adapter_id}")
@@ -832,14 +884,14 @@ class Store:
                              operator_id=self._operator_id(s, operator), reason=reason))
 
     def active_adapter(self, base_model: str) -> AdapterView | None:
-        with self.session() as s:
+        with self.session(write=False) as s:
             adapter_id = s.scalar(select(Activation.adapter_id).where(
                 Activation.base_model == base_model).order_by(Activation.id.desc()).limit(1))
             return None if adapter_id is None else _adapter_view(s.get(Adapter, adapter_id))
 
     def activation_history(self, base_model: str) -> list[tuple[int | None, str | None,
                                                                  dt.datetime]]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             rows = s.execute(select(Activation.adapter_id, Operator.name, Activation.created_at)
                              .outerjoin(Operator, Operator.id == Activation.operator_id)
                              .where(Activation.base_model == base_model).order_by(Activation.id))
@@ -848,7 +900,7 @@ class Store:
     # ---------------------------------------------------------------- integrity
 
     def referenced_blobs(self) -> set[str]:
-        with self.session() as s:
+        with self.session(write=False) as s:
             return set(s.scalars(select(Blob.sha256)))
 
     def check(self) -> dict:
@@ -865,6 +917,48 @@ class Store:
         return report
 
 
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def _enum_value(cls, value, what: str):
+    try:
+        return cls(value)
+    except ValueError:
+        raise StorageError(f"unknown {what} {value!r}; use one of "
+                           f"{', '.join(m.value for m in cls)}") from None
+
+
+def _dialect_insert(s: Session):
+    if s.get_bind().dialect.name == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert as dialect_insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert as dialect_insert
+    return dialect_insert
+
+
+def _insert_ignore(s: Session, model, values: dict, conflict=None) -> bool:
+    """INSERT ... ON CONFLICT DO NOTHING; True if the row was inserted.
+
+    Concurrent writers creating the same row (a part, an operator, a blob) all succeed and end
+    up with the one row, instead of all but one failing on the unique constraint.
+    """
+    stmt = _dialect_insert(s)(model.__table__).values(**values)
+    stmt = stmt.on_conflict_do_nothing(index_elements=conflict) if conflict \
+        else stmt.on_conflict_do_nothing()
+    # RETURNING tells whether a row went in on both backends (rowcount is not reliable here).
+    stmt = stmt.returning(*model.__table__.primary_key.columns)
+    return s.execute(stmt).first() is not None
+
+
+def _get_or_create(s: Session, model, column, key: str, values: dict) -> int:
+    found = s.scalar(select(model.id).where(column == key))
+    if found is not None:
+        return found
+    _insert_ignore(s, model, values, conflict=[column])
+    return s.scalar(select(model.id).where(column == key))
+
+
 def _upsert_current(s: Session, sample_id: int, ls_id: int, value: str | None,
                     label_id: int) -> None:
     """Point (sample, set) at its newest label row, on SQLite and PostgreSQL alike.
@@ -872,12 +966,8 @@ def _upsert_current(s: Session, sample_id: int, ls_id: int, value: str | None,
     The ``where`` keeps the newest row winning when two transactions label the same sample at
     once: an older label committed later does not overwrite a newer one.
     """
-    if s.get_bind().dialect.name == "postgresql":
-        from sqlalchemy.dialects.postgresql import insert
-    else:
-        from sqlalchemy.dialects.sqlite import insert
-    stmt = insert(CurrentLabel).values(sample_id=sample_id, label_set_id=ls_id, value=value,
-                                       label_id=label_id)
+    stmt = _dialect_insert(s)(CurrentLabel).values(sample_id=sample_id, label_set_id=ls_id,
+                                                   value=value, label_id=label_id)
     stmt = stmt.on_conflict_do_update(
         index_elements=[CurrentLabel.sample_id, CurrentLabel.label_set_id],
         set_={"value": stmt.excluded.value, "label_id": stmt.excluded.label_id},

@@ -10,7 +10,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from sqlalchemy import inspect
+from sqlalchemy import inspect, text
 
 from storage import db
 from storage.blobs import BlobStore
@@ -121,16 +121,19 @@ _CRASH = textwrap.dedent("""
     import os, signal, sys
     sys.path.insert(0, {root!r})
     from sqlalchemy import event
-    from sqlalchemy.orm import Session
-    from storage.models import Sample
     from storage.repository import Store
     from tests.storage.conftest import png_bytes
     st = Store(sys.argv[1])
     st.create_label_set("defect", ["Normal"])
-    @event.listens_for(Session, "after_flush")
-    def die(session, ctx):
+    inserted = []
+    @event.listens_for(st.engine, "after_cursor_execute")
+    def seen(conn, cursor, statement, *args):
+        if statement.lstrip().upper().startswith("INSERT INTO SAMPLES"):
+            inserted.append(statement)
+    @event.listens_for(st.engine, "commit")
+    def die(conn):
         # The sample's INSERT has run, its blobs are on disk; the plug is pulled before COMMIT.
-        if any(isinstance(o, Sample) for o in session.new):
+        if inserted:
             os.kill(os.getpid(), signal.SIGKILL)
     st.add_sample(rgb=png_bytes(1), tactile=png_bytes(2), part="P")
 """)
@@ -192,3 +195,83 @@ def test_blob_paths_are_checked(tmp_path: Path) -> None:
         bs.path("../../etc/passwd")
     sha = bs.put(b"abc")
     assert bs.path(sha).read_bytes() == b"abc" and bs.put(b"abc") == sha
+
+
+def test_concurrent_captures_sharing_a_part_and_a_background(store) -> None:
+    """Writers racing to create the same part, operator and blob all succeed, each with its own
+    sample (a lost race used to hand back another capture's id on PostgreSQL)."""
+    background = png_bytes(7)
+    results: list[int] = []
+    errors: list[BaseException] = []
+
+    def capture(k: int) -> None:
+        try:
+            sid, created = store.add_sample(rgb=png_bytes(500 + k), tactile=png_bytes(900 + k),
+                                            background=background, part="new-part",
+                                            operator="new-operator", source="capture")
+            assert created
+            results.append(sid)
+            store.create_label_set("shared", ["A"], exist_ok=True)
+            store.ensure_operator("another-new-operator")
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=capture, args=(k,)) for k in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(set(results)) == 12
+    views = [store.get_sample(i) for i in results]
+    assert {v.part for v in views} == {"new-part"}
+    assert len({v.rgb_sha for v in views}) == 12
+    assert store.check()["missing_files"] == []
+
+
+def test_reimport_does_not_undo_an_operators_correction(sqlite_store: Store) -> None:
+    sqlite_store.create_label_set("defect", ["Normal", "Scratch"])
+    kw = {"rgb": png_bytes(1), "part": "P", "source": "import", "labels": {"defect": "Scratch"}}
+    sid, created = sqlite_store.add_sample(**kw)
+    assert created and sqlite_store.current_labels(sid) == {"defect": "Scratch"}
+    sqlite_store.set_label(sid, "defect", "Normal", operator="ana", reason="looked again")
+    again, created = sqlite_store.add_sample(**kw)
+    assert again == sid and not created
+    assert sqlite_store.current_labels(sid) == {"defect": "Normal"}
+
+
+def test_a_refused_argument_writes_no_file(sqlite_store: Store) -> None:
+    with pytest.raises(StorageError, match="unknown source"):
+        sqlite_store.add_sample(rgb=png_bytes(1), source="camera")
+    with pytest.raises(StorageError, match="part id is longer"):
+        sqlite_store.add_sample(rgb=png_bytes(1), part="x" * 200)
+    with pytest.raises(StorageError, match="unknown sensor"):
+        sqlite_store.add_sample(rgb=png_bytes(1), sensor="no-such-sensor")
+    assert list(sqlite_store.blobs) == []
+
+
+def test_a_finished_run_stays_finished(sqlite_store: Store) -> None:
+    sqlite_store.create_label_set("defect", ["Normal"])
+    sid, _ = sqlite_store.add_sample(rgb=png_bytes(1), labels={"defect": "Normal"})
+    run = sqlite_store.create_run("defect", base_model="m", samples=[(sid, "train")],
+                                  hyperparameters={})
+    sqlite_store.update_run(run, status="running")
+    sqlite_store.update_run(run, status="cancelled")
+    with pytest.raises(StorageError, match="is cancelled; it cannot become succeeded"):
+        sqlite_store.update_run(run, status="succeeded")
+    with pytest.raises(StorageError, match="unknown run status"):
+        sqlite_store.update_run(run, status="done")
+    assert sqlite_store.get_run(run).status == "cancelled"
+
+
+def test_sqlite_readers_do_not_hold_the_write_lock(sqlite_store: Store) -> None:
+    import time
+
+    _sid, _ = sqlite_store.add_sample(rgb=png_bytes(1), part="P")
+    with sqlite_store.session(write=False) as s:
+        s.execute(text("SELECT count(*) FROM samples")).scalar()
+        # While this read transaction is open, a writer gets through at once.
+        t0 = time.perf_counter()
+        sqlite_store.add_sample(rgb=png_bytes(2), part="P")
+        assert time.perf_counter() - t0 < 2.0
+    assert sqlite_store.page_samples().total == 2

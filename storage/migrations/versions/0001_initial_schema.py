@@ -41,7 +41,11 @@ def upgrade() -> None:
         sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("name", sa.String(length=80), nullable=False),
         sa.Column(
-            "role", sa.Enum("operator", "engineer", name="role", native_enum=False, length=16), nullable=False
+            "role",
+            sa.Enum(
+                "operator", "engineer", name="role", native_enum=False, create_constraint=True, length=16
+            ),
+            nullable=False,
         ),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id"),
@@ -78,6 +82,7 @@ def upgrade() -> None:
                 "cancelled",
                 name="run_status",
                 native_enum=False,
+                create_constraint=True,
                 length=16,
             ),
             nullable=False,
@@ -175,7 +180,15 @@ def upgrade() -> None:
         sa.Column("operator_id", sa.Integer(), nullable=True),
         sa.Column(
             "source",
-            sa.Enum("capture", "upload", "import", name="sample_source", native_enum=False, length=16),
+            sa.Enum(
+                "capture",
+                "upload",
+                "import",
+                name="sample_source",
+                native_enum=False,
+                create_constraint=True,
+                length=16,
+            ),
             nullable=False,
         ),
         sa.Column("origin", sa.String(length=500), nullable=True),
@@ -328,7 +341,15 @@ def upgrade() -> None:
         sa.Column("value", sa.String(length=500), nullable=True),
         sa.Column(
             "source",
-            sa.Enum("operator", "model", "import", name="label_source", native_enum=False, length=16),
+            sa.Enum(
+                "operator",
+                "model",
+                "import",
+                name="label_source",
+                native_enum=False,
+                create_constraint=True,
+                length=16,
+            ),
             nullable=False,
         ),
         sa.Column("operator_id", sa.Integer(), nullable=True),
