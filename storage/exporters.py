@@ -167,7 +167,7 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
     _write_manifest(out)
     return {"format": "jsonl", "samples": len(samples), "images_copied": n_images,
             "labels": len(labels), "corrections": len(corrections),
-            "files": [str(out / "samples.jsonl"), str(images)]}
+            "files": [str(out / "samples.jsonl"), str(out / "manifest.csv"), str(images)]}
 
 
 def _write_manifest(out: Path) -> None:

@@ -84,9 +84,9 @@ def _read_manifest(path: Path) -> Iterator[Row]:
             raise StorageError(f"{path.name} is not a readable CSV ({exc})") from None
         missing = [c for c in ("rgb", "tactile") if c not in header]
         if missing:
-            raise StorageError(f"{path.name} has no column {', '.join(missing)} (the folder "
-                               f"format needs {', '.join(BASE_COLUMNS)} and one column per "
-                               "label set)")
+            raise StorageError(f"{path.name} lacks the column(s) {', '.join(missing)} (the "
+                               "folder format has rgb and tactile, optionally "
+                               "tactile_background and part_id, and a column per label set)")
         label_cols = [c for c in header if c and c not in BASE_COLUMNS]
         try:
             for row in reader:

@@ -140,7 +140,7 @@ BAD = ["missing_src", "no_rgb_tactile_columns", "unreachable_db", "not_a_url",
 
 WHY = {
     "missing_src": "does not exist",
-    "no_rgb_tactile_columns": "has no column rgb, tactile",
+    "no_rgb_tactile_columns": "lacks the column(s) rgb, tactile",
     "unreachable_db": "cannot open the database postgresql+psycopg://nobody@127.0.0.1:1/x",
     "not_a_url": "is not a database URL",
     "not_a_database_file": "file is not a database",

@@ -215,7 +215,7 @@ def test_import_refuses_what_is_not_a_dataset(sqlite_store, tmp_path) -> None:
     with pytest.raises(StorageError, match=r"has no manifest\.csv"):
         import_dataset(sqlite_store, "folder", tmp_path)
     _manifest(tmp_path / "manifest.csv", ["image", "touch", "defect"], [["a.png", "b.png", "x"]])
-    with pytest.raises(StorageError, match="has no column rgb, tactile"):
+    with pytest.raises(StorageError, match=r"lacks the column\(s\) rgb, tactile"):
         import_dataset(sqlite_store, "folder", tmp_path)
     with pytest.raises(StorageError, match="does not look like the TVL dataset"):
         import_dataset(sqlite_store, "tvl", tmp_path)
