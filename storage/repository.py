@@ -322,26 +322,9 @@ class Store:
                 return BlobInfo(sha, known.size, known.format, known.width, known.height)
         return inspect_image(data, what=what, sha256=sha)
 
-    def add_sample(self, *, rgb: bytes | None = None, tactile: bytes | None = None,
-                   background: bytes | None = None, part: str | None = None,
-                   source: str = "upload", operator: str | None = None,
-                   sensor: str | None = None, origin: str | None = None,
-                   notes: str | None = None, meta: dict | None = None,
-                   dedupe: bool | None = None, labels: dict[str, str] | None = None,
-                   label_source: str | None = None, label_reason: str | None = None
-                   ) -> tuple[int, bool]:
-        """Store a pair (either image may be missing, not both) and return (id, created).
-
-        With ``dedupe`` (the default for imports), a sample with the same images and part is
-        found rather than added again. ``labels`` are written in the same transaction: the
-        sample and its labels are stored together or not at all. A label an earlier import
-        already recorded is not written again, so a re-import never undoes an operator's
-        correction.
-        """
-        sample_id, created, _ = self.add_labelled_sample(
-            rgb=rgb, tactile=tactile, background=background, part=part, source=source,
-            operator=operator, sensor=sensor, origin=origin, notes=notes, meta=meta,
-            dedupe=dedupe, labels=labels, label_source=label_source, label_reason=label_reason)
+    def add_sample(self, **kwargs) -> tuple[int, bool]:
+        """Store a pair and return (id, created); the arguments of :meth:`add_labelled_sample`."""
+        sample_id, created, _ = self.add_labelled_sample(**kwargs)
         return sample_id, created
 
     def add_labelled_sample(self, *, rgb: bytes | None = None, tactile: bytes | None = None,
@@ -352,7 +335,14 @@ class Store:
                             dedupe: bool | None = None, labels: dict[str, str] | None = None,
                             label_source: str | None = None, label_reason: str | None = None
                             ) -> tuple[int, bool, int]:
-        """:meth:`add_sample`, also returning how many labels were written."""
+        """Store a pair (either image may be missing, not both) with its labels.
+
+        Returns (id, created, labels written). With ``dedupe`` (the default for imports), a
+        sample with the same images and part is found rather than added again. ``labels`` are
+        written in the same transaction: the sample and its labels are stored together or not
+        at all. A label an earlier import already recorded is not written again, so a re-import
+        never undoes an operator's correction.
+        """
         if rgb is None and tactile is None:
             raise StorageError("a sample needs an RGB image, a tactile image, or both")
         # Every argument is checked before any file is written: a refusal leaves nothing.
