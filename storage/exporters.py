@@ -23,6 +23,7 @@ from storage.models import (
     Blob,
     Conversation,
     Correction,
+    CurrentLabel,
     Label,
     LabelSet,
     Operator,
@@ -48,8 +49,10 @@ def _make_dir(path: Path) -> None:
     path.mkdir(parents=True, exist_ok=True)
 
 
-def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict]]:
-    with store.session() as s:
+def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict], dict[int, dict]]:
+    """Samples, label history, corrections and current labels, read in one snapshot (a
+    read-only transaction: an export never holds the station's write lock)."""
+    with store.session(write=False) as s:
         ops = dict(s.execute(select(Operator.id, Operator.name)).all())
         sets = dict(s.execute(select(LabelSet.id, LabelSet.name)).all())
         parts = dict(s.execute(select(Part.id, Part.name)).all())
@@ -75,7 +78,13 @@ def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict]]:
                 .join(Turn, Turn.id == Correction.turn_id)
                 .join(Conversation, Conversation.id == Turn.conversation_id)
                 .order_by(Correction.id))]
-    return samples, labels, corrections
+        current: dict[int, dict[str, str]] = {}
+        for sid, name, value in s.execute(
+                select(CurrentLabel.sample_id, LabelSet.name, CurrentLabel.value)
+                .join(LabelSet, LabelSet.id == CurrentLabel.label_set_id)
+                .where(CurrentLabel.value.is_not(None))):
+            current.setdefault(sid, {})[name] = value
+    return samples, labels, corrections, current
 
 
 def export_parquet(store: Store, out: str | Path) -> dict:
@@ -84,10 +93,7 @@ def export_parquet(store: Store, out: str | Path) -> dict:
     out = Path(out)
     if out.suffix != ".parquet":
         out = out.with_suffix(".parquet")
-    samples, labels, corrections = _tables(store)
-    current: dict[int, dict[str, str | None]] = {}
-    for lab in labels:  # ordered by id: the last value wins
-        current.setdefault(lab["sample_id"], {})[lab["label_set"]] = lab["value"]
+    samples, labels, corrections, current = _tables(store)
     n_corr = Counter(c["sample_id"] for c in corrections)
     for row in samples:
         row.update({f"label_{k}": v for k, v in current.get(row["sample_id"], {}).items()})
@@ -113,8 +119,8 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
         raise StorageError(f"{out} is a file; jsonl export writes a folder")
     images = out / "images"
     _make_dir(images)
-    samples, labels, corrections = _tables(store)
-    with store.session() as s:
+    samples, labels, corrections, current = _tables(store)
+    with store.session(write=False) as s:
         fmt = dict(s.execute(select(Blob.sha256, Blob.format)).all())
         turns: dict[int, list[dict]] = {}
         for t, sid in s.execute(select(Turn, Conversation.sample_id)
@@ -153,12 +159,8 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
                         os.replace(part, dest)
                         n_images += 1
                 row[key] = rel
-            hist = history.get(row["sample_id"], [])
-            current: dict[str, str | None] = {}
-            for lab in hist:
-                current[lab["label_set"]] = lab["value"]
-            row["labels"] = {k: v for k, v in current.items() if v is not None}
-            row["label_history"] = hist
+            row["labels"] = current.get(row["sample_id"], {})
+            row["label_history"] = history.get(row["sample_id"], [])
             row["turns"] = [dict(t, corrections=by_turn.get(t["turn_id"], []))
                             for t in turns.get(row["sample_id"], [])]
             row["meta"] = json.loads(row["meta"]) if row["meta"] else None

@@ -260,8 +260,7 @@ class Label(Base):
     """A sample's value in a label set, as of ``created_at``; append-only history."""
 
     __tablename__ = "labels"
-    __table_args__ = (Index("ix_labels_sample_set", "sample_id", "label_set_id", "id"),
-                      Index("ix_labels_set_value", "label_set_id", "value"))
+    __table_args__ = (Index("ix_labels_sample_set", "sample_id", "label_set_id", "id"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id"))

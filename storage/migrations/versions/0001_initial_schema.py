@@ -376,7 +376,6 @@ def upgrade() -> None:
     )
     with op.batch_alter_table("labels", schema=None) as batch_op:
         batch_op.create_index("ix_labels_sample_set", ["sample_id", "label_set_id", "id"], unique=False)
-        batch_op.create_index("ix_labels_set_value", ["label_set_id", "value"], unique=False)
 
     op.create_table(
         "current_labels",
@@ -413,7 +412,6 @@ def downgrade() -> None:
 
     op.drop_table("current_labels")
     with op.batch_alter_table("labels", schema=None) as batch_op:
-        batch_op.drop_index("ix_labels_set_value")
         batch_op.drop_index("ix_labels_sample_set")
 
     op.drop_table("labels")
