@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from storage.errors import StorageError
-from storage.repository import Store
+from storage.repository import Store, name_problem
 
 BASE_COLUMNS = ("rgb", "tactile", "tactile_background", "part_id")
 #: Label sets whose values are free text (descriptor lists), not closed classes.
@@ -282,16 +282,7 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
 
 
 #: Lengths of the columns names and labels are stored in (see storage.models).
-_MAX_SET_NAME, _MAX_NAME, _MAX_VALUE = 80, 120, 500
-
-
-def _name_problem(value: str, what: str, limit: int = _MAX_NAME) -> str | None:
-    """Why ``value`` cannot be a part, class or label set name (None: it can)."""
-    if len(value) > limit:
-        return f"{what} is longer than {limit} characters"
-    if any(ord(ch) < 32 for ch in value):
-        return f"{what} contains control characters"
-    return None
+_MAX_SET_NAME, _MAX_VALUE = 80, 500
 
 
 def _row_files(root: Path, row: Row) -> dict[str, Path | None]:
@@ -300,7 +291,7 @@ def _row_files(root: Path, row: Row) -> dict[str, Path | None]:
         raise StorageError(row.meta["error"])
     if not row.rgb and not row.tactile:
         raise StorageError("neither an rgb nor a tactile image")
-    if row.part and (problem := _name_problem(row.part, "part_id")):
+    if row.part and (problem := name_problem(row.part, "part_id")):
         raise StorageError(problem)
     return {key: _inside(root, rel, what) if rel else None
             for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", row.tactile, "tactile"),
@@ -324,7 +315,7 @@ def _check_labels(labels: dict[str, str], label_sets: dict) -> None:
         if len(value) > _MAX_VALUE:
             raise StorageError(f"the {name} label is longer than {_MAX_VALUE} characters")
         if not ls.open_vocabulary and value not in ls.classes:
-            problem = _name_problem(value, f"the {name} value")
+            problem = name_problem(value, f"the {name} value")
             raise StorageError(problem or (
                 f"unknown class {value!r} in label set {name!r} (known: "
                 f"{', '.join(ls.classes) or 'none'}; import with --add-classes to add it)"))
@@ -338,11 +329,11 @@ def _prepare_label_sets(store: Store, rows: list[Row], *, add_classes: bool,
             values.setdefault(k, set()).add(v)
     existing = {ls.name: ls for ls in store.label_sets()}
     for name, vals in values.items():
-        if name not in existing and (problem := _name_problem(name, f"label set name {name!r}",
+        if name not in existing and (problem := name_problem(name, f"label set name {name!r}",
                                                               _MAX_SET_NAME)):
             raise StorageError(f"column {problem}")
         # Values that cannot be class names are left out; their rows are refused one by one.
-        vals = {v for v in vals if _name_problem(v, "class") is None}
+        vals = {v for v in vals if name_problem(v, "class") is None}
         if name not in existing:
             # A label set new to the store: its classes are what the dataset uses.
             store.create_label_set(name, [] if name in OPEN_VOCABULARY else sorted(vals),

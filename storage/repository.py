@@ -963,19 +963,23 @@ def _upsert_current(s: Session, sample_id: int, ls_id: int, value: str | None,
         set_={"value": stmt.excluded.value, "label_id": stmt.excluded.label_id},
         where=CurrentLabel.label_id < stmt.excluded.label_id)
     s.execute(stmt)
-    # The ORM may hold the row from the lookup above; make it reread.
-    cached = s.get(CurrentLabel, (sample_id, ls_id), populate_existing=True)
-    del cached
+
+
+def name_problem(value: str, what: str, max_len: int = 120) -> str | None:
+    """Why ``value`` cannot be stored as a name (part, operator, class, label set), or None."""
+    if len(value) > max_len:
+        return f"{what} is longer than {max_len} characters"
+    if any(ord(ch) < 32 for ch in value):
+        return f"{what} contains control characters"
+    return None
 
 
 def _clean_name(value: str, what: str, *, max_len: int = 120) -> str:
     value = (value or "").strip()
     if not value:
         raise StorageError(f"{what} must not be empty")
-    if len(value) > max_len:
-        raise StorageError(f"{what} is longer than {max_len} characters")
-    if any(ord(ch) < 32 for ch in value):
-        raise StorageError(f"{what} contains control characters")
+    if problem := name_problem(value, what, max_len):
+        raise StorageError(problem)
     return value
 
 

@@ -31,6 +31,15 @@ def _populate(store: Store, n: int = 5) -> None:
         store.correct_turn(t, "Scratch", operator="bob")
 
 
+def _run_threads(target, n: int) -> None:
+    """Start n threads of target(k) together and wait for all of them."""
+    threads = [threading.Thread(target=target, args=(k,)) for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 @pytest.mark.parametrize("populated", [False, True], ids=["empty", "populated"])
 def test_migrations_up_and_down(store, populated: bool) -> None:
     if populated:
@@ -78,11 +87,7 @@ def test_concurrent_threads_lose_nothing(store) -> None:
         except BaseException as exc:
             errors.append(exc)
 
-    threads = [threading.Thread(target=worker, args=(k,)) for k in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    _run_threads(worker, 8)
     assert not errors, errors
     turns = store.conversation(conv)
     assert len(turns) == 8 * 15
@@ -216,11 +221,7 @@ def test_concurrent_captures_sharing_a_part_and_a_background(store) -> None:
         except BaseException as exc:
             errors.append(exc)
 
-    threads = [threading.Thread(target=capture, args=(k,)) for k in range(12)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    _run_threads(capture, 12)
     assert not errors, errors
     assert len(set(results)) == 12
     views = [store.get_sample(i) for i in results]
