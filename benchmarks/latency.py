@@ -1,0 +1,111 @@
+"""Answer latency of the inference engine on this machine's CPU.
+
+Pairs come from a dataset folder (``VITATOUCH_BENCH_DATA``, else a small VitaSim set generated
+into a temporary folder, test split objects of seed 1). For each pair the operator's four
+questions are asked in a random order: the first one is *cold* (it includes encoding the pair:
+both encoders, both Q-Formers and the LLM over the prefix), the others are *warm* (the pair's
+prefix cache is reused). Closed-set questions (hardness, roughness) are answered by candidate
+scoring, descriptions by generation. The paper's robot loop reached p50 278 ms and mean 633 ms per
+sample on a GPU.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+PAPER = {"p50_ms": 278.0, "mean_ms": 633.0}
+
+
+def _pairs(n: int):
+    from vitatouch.data import load_pairs
+
+    env = os.environ.get("VITATOUCH_BENCH_DATA")
+    if env:
+        return load_pairs(env)[:n], None
+    from vitatouch.sim.writer import SimConfig, write_dataset
+
+    tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-")
+    out = Path(tmp.name) / "sim"
+    write_dataset(
+        out,
+        SimConfig(objects=max(4, n // 2), pairs_per_object=2, seed=1, workers=1, baselines=False),
+        progress=False,
+    )
+    return load_pairs(out)[:n], tmp
+
+
+def _summary(ms: list[float]) -> dict:
+    ms = sorted(ms)
+    return {
+        "n": len(ms),
+        "p50_ms": round(statistics.median(ms), 1),
+        "mean_ms": round(statistics.fmean(ms), 1),
+        "p90_ms": round(ms[min(len(ms) - 1, int(0.9 * len(ms)))], 1),
+        "max_ms": round(ms[-1], 1),
+    }
+
+
+def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
+    import torch
+
+    from vitatouch.imageio import load_rgb
+    from vitatouch.inference import Engine
+
+    n = 4 if quick else 24
+    pairs, tmp = _pairs(n)
+    t0 = time.perf_counter()
+    engine = Engine.load(checkpoint)
+    load_s = time.perf_counter() - t0
+    rng = random.Random(0)
+    kinds: dict[str, list[float]] = {
+        "closed_cold": [],
+        "closed_warm": [],
+        "description_cold": [],
+        "description_warm": [],
+        "encode": [],
+    }
+    every: list[float] = []
+    try:
+        # One untimed warm-up pair: the first call pays for lazy initialisation in torch.
+        p = pairs[0]
+        engine.ask(engine.encode(load_rgb(p.rgb), load_rgb(p.tactile)), "Is it hard or soft?")
+        for pair in pairs:
+            rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
+            questions = list(pair.questions.values())
+            rng.shuffle(questions)
+            ctx = None
+            for i, q in enumerate(questions):
+                start = time.perf_counter()
+                if ctx is None:
+                    ctx = engine.encode(rgb, tac)
+                    kinds["encode"].append(ctx.encode_ms)
+                answer = engine.ask(ctx, q.instruction, task=q.task if q.task != "defect" else None)
+                ms = (time.perf_counter() - start) * 1000
+                kind = ("closed" if answer.label is not None else "description") + (
+                    "_cold" if i == 0 else "_warm"
+                )
+                kinds[kind].append(ms)
+                every.append(ms)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    result = {
+        "checkpoint": engine.version,
+        "pairs": len(pairs),
+        "questions": len(every),
+        "load_s": round(load_s, 2),
+        "torch_threads": torch.get_num_threads(),
+        "all_questions": _summary(every),
+        **{k: _summary(v) for k, v in kinds.items() if v},
+        "paper_gpu": PAPER,
+    }
+    result["meets_paper"] = (
+        result["all_questions"]["p50_ms"] <= PAPER["p50_ms"]
+        and result["all_questions"]["mean_ms"] <= PAPER["mean_ms"]
+    )
+    return result

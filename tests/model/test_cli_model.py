@@ -1,0 +1,169 @@
+"""``vitatouch pretrain``, ``eval`` and ``ask`` as a user calls them, bad input included."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from vitatouch.checkpoint import default_checkpoint
+from vitatouch.cli import main
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture()
+def images(tmp_path):
+    rng = np.random.default_rng(0)
+    rgb, tac = tmp_path / "rgb.png", tmp_path / "tac.jpg"
+    Image.fromarray(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)).save(rgb)
+    Image.fromarray(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)).save(tac)
+    return rgb, tac
+
+
+def test_ask_single_prints_the_contract_fields(capsys, test_checkpoint, images):
+    rgb, tac = images
+    code, out, err = _run(
+        capsys,
+        "ask",
+        "--rgb",
+        rgb,
+        "--tactile",
+        tac,
+        "--question",
+        "Is the surface smooth, textured or rough?",
+        "--checkpoint",
+        test_checkpoint,
+    )
+    assert code == 0, err
+    result = json.loads(out)
+    assert set(result) == {"answer", "task", "label", "confidence", "latency_ms", "model"}
+    assert result["task"] == "roughness" and result["label"] in ("Smooth", "Textured", "Rough")
+    assert result["model"]["checkpoint"].startswith("vitatouch-test-") and result["model"]["adapter"] is None
+
+
+def test_ask_batch_answers_every_line_and_reports_bad_ones(capsys, test_checkpoint, images, tmp_path):
+    rgb, tac = images
+    batch = tmp_path / "in.jsonl"
+    batch.write_text(
+        "\n".join(
+            json.dumps(r)
+            for r in [
+                {"rgb": rgb.name, "tactile": tac.name, "question": "Hard or soft?"},
+                {"rgb": rgb.name, "question": "Describe the material."},
+                {"tactile": "missing.png", "question": "Hard or soft?"},
+                {"question": "Hard or soft?"},
+            ]
+        )
+        + "\n"
+    )
+    code, out, err = _run(capsys, "ask", "--batch", batch, "--checkpoint", test_checkpoint)
+    lines = [json.loads(line) for line in out.splitlines()]
+    assert len(lines) == 4 and code == 2
+    assert lines[0]["label"] in ("Hard", "Soft") and lines[1]["task"] == "material"
+    assert "error" in lines[2] and "error" in lines[3]
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 2
+
+
+@pytest.mark.parametrize("case", ["missing", "corrupt", "empty", "none", "no_question"])
+def test_ask_bad_input_is_one_line(capsys, test_checkpoint, images, tmp_path, case):
+    rgb, tac = images
+    bad = tmp_path / "bad.png"
+    if case == "corrupt":
+        bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    elif case == "empty":
+        bad.write_bytes(b"")
+    args = {
+        "missing": ["--rgb", tmp_path / "nope.png", "--question", "Hard?"],
+        "corrupt": ["--rgb", bad, "--tactile", tac, "--question", "Hard?"],
+        "empty": ["--tactile", bad, "--question", "Hard?"],
+        "none": ["--question", "Hard?"],
+        "no_question": ["--rgb", rgb],
+    }[case]
+    code, out, err = _run(capsys, "ask", *args, "--checkpoint", test_checkpoint)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_ask_refuses_a_missing_checkpoint(capsys, images, tmp_path):
+    rgb, _ = images
+    code, _, err = _run(capsys, "ask", "--rgb", rgb, "--question", "Hard?", "--checkpoint", tmp_path / "none")
+    assert code == 2 and "does not exist" in err
+
+
+def test_eval_writes_json_markdown_and_confusions(capsys, test_checkpoint, tiny_data, tmp_path):
+    out = tmp_path / "eval" / "report.json"
+    code, _, err = _run(
+        capsys,
+        "eval",
+        "--data",
+        tiny_data,
+        "--checkpoint",
+        test_checkpoint,
+        "--json",
+        out,
+        "--ablations",
+        "--quiet",
+    )
+    assert code == 0, err
+    report = json.loads(out.read_text())
+    assert set(report["variants"]) == {"full", "vision only", "touch only"}
+    m = report["metrics"]
+    for key in (
+        "hardness_accuracy",
+        "roughness_accuracy",
+        "descriptor_recall",
+        "semantic_similarity",
+        "mean_task_score",
+    ):
+        assert 0.0 <= m[key] <= 1.0
+    assert m["hardness_n"] == report["pairs"]
+    table = out.with_suffix(".md").read_text()
+    assert "| full |" in table and "| touch only |" in table
+    assert (out.parent / "report-full-confusion.png").stat().st_size > 1000
+
+
+def test_eval_refuses_bad_modalities(capsys, test_checkpoint, tiny_data, tmp_path):
+    code, _, err = _run(
+        capsys,
+        "eval",
+        "--data",
+        tiny_data,
+        "--checkpoint",
+        test_checkpoint,
+        "--json",
+        tmp_path / "r.json",
+        "--modalities",
+        "smell",
+    )
+    assert code == 2 and "--modalities" in err
+
+
+def test_pretrain_refuses_a_folder_without_annotations(capsys, tmp_path):
+    code, _, err = _run(capsys, "pretrain", "--data", tmp_path, "--out", tmp_path / "ck", "--preset", "test")
+    assert code == 2 and "annotations.jsonl" in err
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not (default_checkpoint() / "model.safetensors").is_file(), reason="no shipped checkpoint"
+)
+def test_the_shipped_checkpoint_loads_and_answers(capsys, images):
+    rgb, tac = images
+    code, out, err = _run(
+        capsys, "ask", "--rgb", rgb, "--tactile", tac, "--question", "Is this object hard or soft?"
+    )
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["label"] in ("Hard", "Soft") and result["model"]["checkpoint"].startswith(
+        "vitatouch-default-"
+    )
+    code, out, err = _run(
+        capsys, "ask", "--tactile", tac, "--question", "Describe the material in five words."
+    )
+    assert code == 0, err
+    assert json.loads(out)["task"] == "material"

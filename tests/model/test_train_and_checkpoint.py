@@ -1,0 +1,194 @@
+"""A few steps of each stage on the ``test`` preset, and the checkpoint round trip."""
+
+import itertools
+import json
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from vitatouch.checkpoint import load_checkpoint
+from vitatouch.config import preset
+from vitatouch.data import load_pairs
+from vitatouch.errors import VitaTouchError
+from vitatouch.inference import Engine
+from vitatouch.model import VitaTouch
+from vitatouch.train import STAGE1, STAGE2, TrainConfig, TrainData, lr_at, stage1_losses, stage2_losses
+
+
+def test_schedule_warms_up_then_decays():
+    cfg = TrainConfig()
+    lrs = [lr_at(s, 100, cfg) for s in range(100)]
+    assert lrs[0] == pytest.approx(cfg.warmup_lr)
+    assert max(lrs) == pytest.approx(cfg.peak_lr, rel=0.05)
+    assert lrs[-1] < 0.02 * cfg.peak_lr
+    peak = lrs.index(max(lrs))
+    assert all(a <= b for a, b in itertools.pairwise(lrs[: peak + 1]))
+
+
+def test_stages_freeze_what_the_paper_freezes():
+    model = VitaTouch(preset("test"))
+    STAGE1.apply(model)
+    assert not any(p.requires_grad for p in model.tactile_encoder.parameters())
+    assert all(p.requires_grad for p in model.qformer_vision.parameters())
+    assert not any(p.requires_grad for p in model.llm.parameters())
+    STAGE2.apply(model)
+    assert all(p.requires_grad for p in model.tactile_encoder.parameters())
+    assert not any(p.requires_grad for p in model.vision_encoder.parameters())
+    assert not any(p.requires_grad for p in model.proj_text.parameters())
+    assert not any(p.requires_grad for p in model.llm.parameters())
+
+
+def test_a_step_of_each_stage_lowers_its_loss(tiny_data):
+    torch.manual_seed(0)
+    model = VitaTouch(preset("test"))
+    pairs = load_pairs(tiny_data)
+    train = [p for p in pairs if p.split == "train"]
+    data = TrainData(model, train, [p for p in pairs if p.split == "val"], progress=False)
+    batch = train[:8]
+    for stage in (STAGE1, STAGE2):
+        params = stage.apply(model)
+        opt = torch.optim.AdamW(params, lr=3e-3)
+        losses = []
+        for _ in range(8):
+            rng, gen = random.Random(0), torch.Generator().manual_seed(0)
+            terms = (
+                stage1_losses(model, data, batch, "hardness", gen)
+                if stage is STAGE1
+                else stage2_losses(model, data, batch[:2], rng, 0.0, autocast=False)
+            )
+            loss = sum(stage.losses[k] * v for k, v in terms.items())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+            assert set(terms) == set(stage.losses)
+        assert losses[-1] < losses[0], (stage.name, losses)
+
+
+def test_pretrain_writes_a_self_describing_checkpoint(test_checkpoint):
+    names = {p.name for p in test_checkpoint.iterdir()}
+    assert {"config.json", "model.safetensors", "meta.json", "curves.png", "history.json"} <= names
+    assert "resume.pt" not in names
+    meta = json.loads((test_checkpoint / "meta.json").read_text())
+    assert meta["tasks"]["hardness"] and meta["tasks"]["roughness"]
+    assert "defect" not in meta["tasks"]  # stage 3's business
+    assert meta["trained"]["stages"] == ["stage1", "stage2"]
+    assert meta["id"].startswith("vitatouch-test-")
+
+
+def test_checkpoint_round_trip_gives_the_same_answers(test_checkpoint, tiny_data):
+    model, meta = load_checkpoint(test_checkpoint)
+    again, _ = load_checkpoint(test_checkpoint)
+    pair = load_pairs(tiny_data, splits=("test",))[0]
+    from vitatouch.imageio import load_rgb
+
+    rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
+    a, b = Engine(model, meta), Engine(again, meta)
+    sa = a.score(a.encode(rgb, tac), "Is it hard or soft?", ["Hard", "Soft"])
+    sb = b.score(b.encode(rgb, tac), "Is it hard or soft?", ["Hard", "Soft"])
+    assert torch.allclose(sa, sb)
+
+
+def test_tampered_or_incomplete_checkpoints_are_refused(test_checkpoint, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(test_checkpoint, bad)
+    data = bytearray((bad / "model.safetensors").read_bytes())
+    data[-1] ^= 0xFF
+    (bad / "model.safetensors").write_bytes(bytes(data))
+    with pytest.raises(VitaTouchError, match="does not match the hash"):
+        load_checkpoint(bad)
+    (bad / "model.safetensors").unlink()
+    with pytest.raises(VitaTouchError, match=r"model\.safetensors is missing"):
+        load_checkpoint(bad)
+    with pytest.raises(VitaTouchError, match="does not exist"):
+        load_checkpoint(tmp_path / "nowhere")
+
+
+def test_resume_continues_an_interrupted_stage(tiny_data, tmp_path):
+    from vitatouch.train import load_resume, pretrain
+
+    cfg = TrainConfig(
+        stage1_steps=4, stage2_steps=2, stage1_batch=8, stage2_batch=2, eval_every=2, val_pairs=2
+    )
+    out = tmp_path / "ck"
+    pretrain(tiny_data, out, preset_name="test", stages="1", cfg=cfg, progress=False, max_steps=2)
+    # Simulate a kill after step 2 of 4: the resume file is what a dead run leaves.
+    assert not (out / "resume.pt").exists()
+    cfg2 = TrainConfig(
+        stage1_steps=4, stage2_steps=2, stage1_batch=8, stage2_batch=2, eval_every=2, val_pairs=2
+    )
+    from vitatouch.train import History, fit
+
+    model = VitaTouch(preset("test"))
+    pairs = load_pairs(tiny_data)
+    data = TrainData(
+        model,
+        [p for p in pairs if p.split == "train"],
+        [p for p in pairs if p.split == "val"],
+        progress=False,
+    )
+    cfg2.stage1_steps = 2
+    fit(model, STAGE1, data, cfg2, out, history=History(), progress=False)
+    snap = load_resume(out)
+    assert snap["stage"] == "stage1" and snap["step"] == 2
+    cfg2.stage1_steps = 4
+    history = History(list(snap["history"]))
+    model.load_state_dict(snap["model"], strict=False)
+    best = fit(model, STAGE1, data, cfg2, out, history=history, progress=False, resume=snap)
+    assert [r["step"] for r in history.rows if "loss" in r][-2:] == [3, 4]
+    assert best["step"] in (2, 4)
+
+
+def test_engine_answers_with_one_modality_and_refuses_none(test_checkpoint):
+    engine = Engine.load(test_checkpoint)
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    for rgb, tac in ((img, None), (None, img), (img, img)):
+        ctx = engine.encode(rgb, tac)
+        ans = engine.ask(ctx, "Is this object hard or soft?")
+        assert ans.task == "hardness" and ans.label in ("Hard", "Soft")
+        assert 0.0 < ans.confidence <= 1.0
+        assert sum(ans.scores.values()) == pytest.approx(1.0)
+    assert engine.encode(img, None).modalities == ("vision",)
+    with pytest.raises(VitaTouchError, match="RGB image, a tactile image, or both"):
+        engine.encode(None, None)
+
+
+def test_engine_multi_turn_stream_and_bounded_questions(test_checkpoint):
+    engine = Engine.load(test_checkpoint)
+    img = np.full((40, 40, 3), 128, np.uint8)
+    ctx = engine.encode(img, img)
+    first = engine.ask(ctx, "Describe the material.", max_new_tokens=4)
+    assert first.task == "material" and first.label is None and isinstance(first.answer, str)
+    follow = engine.ask(ctx, "Is it rough?", history=[("Describe the material.", first.answer)])
+    assert follow.label in engine.tasks["roughness"]
+    streamed = "".join(engine.stream(ctx, "Describe the material.", max_new_tokens=4))
+    assert streamed.strip() == engine.generate(ctx, "Describe the material.", max_new_tokens=4)
+    # 100 KB of text and control characters: bounded, answered.
+    long = engine.ask(ctx, "hard? " * 20000 + "\x00\x07\x1b[2J")
+    assert long.label in ("Hard", "Soft")
+    with pytest.raises(VitaTouchError, match="empty"):
+        engine.ask(ctx, " \x00 ")
+
+
+def test_score_matches_a_full_forward(test_checkpoint):
+    from vitatouch.model import build_inputs, tokenize_chat
+
+    engine = Engine.load(test_checkpoint)
+    m = engine.model
+    img = np.random.default_rng(1).integers(0, 255, (40, 40, 3), dtype=np.uint8)
+    ctx = engine.encode(img, img)
+    q = "Is the surface smooth, textured or rough?"
+    scores = engine.score(ctx, q, ["Smooth", "Textured", "Rough"], exact=True)
+    for cand, score in zip(["Smooth", "Textured", "Rough"], scores, strict=True):
+        chat = tokenize_chat(m.tokenizer, m.cfg.llm.system_prompt, [(q, cand)])
+        embeds, attn, labels = build_inputs(ctx.prefix, ctx.prefix_mask, [chat], m.llm.get_input_embeddings())
+        with torch.no_grad():
+            logits = m.llm(inputs_embeds=embeds, attention_mask=attn).logits[0, :-1]
+        target = labels[0, 1:]
+        keep = (target != -100).nonzero().squeeze(1)[:-1]  # the answer and its end-of-turn token
+        full = torch.log_softmax(logits, -1)[keep, target[keep]].sum()
+        assert score == pytest.approx(float(full), abs=1e-3)

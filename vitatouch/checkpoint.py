@@ -1,0 +1,128 @@
+"""Checkpoints: a folder that describes itself.
+
+``config.json`` (the model config), ``model.safetensors`` (only the weights that are not frozen
+package weights), ``meta.json`` (the closed-set tasks and their classes, the descriptor
+vocabulary, the confidence temperatures, how it was trained). Nothing here is a pickle.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from vitatouch.config import VitaTouchConfig
+from vitatouch.errors import VitaTouchError
+
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+META = "meta.json"
+
+
+def default_checkpoint() -> Path:
+    """The shipped default: ``checkpoints/default`` in the repository."""
+    return Path(__file__).resolve().parents[1] / "checkpoints" / "default"
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(model, out: str | Path, meta: dict, *, half: bool = False) -> str:
+    """Write config, weights and meta into ``out``; returns the checkpoint id.
+
+    Args:
+        half: store float weights as float16 (the shipped default, to keep the repository small).
+    """
+    from safetensors.torch import save
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        state = {
+            k: (v.half() if half and v.is_floating_point() else v).contiguous().clone()
+            for k, v in model.saved_state().items()
+        }
+        blob = save(state)
+        _atomic_write_bytes(out / WEIGHTS, blob)
+        ckpt_id = f"vitatouch-{model.cfg.preset}-{hashlib.sha256(blob).hexdigest()[:12]}"
+        meta = {**meta, "id": ckpt_id, "weights_sha256": hashlib.sha256(blob).hexdigest()}
+        _atomic_write_bytes(out / CONFIG, (json.dumps(model.cfg.to_dict(), indent=2) + "\n").encode())
+        _atomic_write_bytes(out / META, (json.dumps(meta, indent=2) + "\n").encode())
+    except OSError as exc:
+        raise VitaTouchError(f"cannot write checkpoint {out}: {exc.strerror or exc}") from None
+    return ckpt_id
+
+
+def read_meta(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        return json.loads((path / META).read_text())
+    except FileNotFoundError:
+        raise VitaTouchError(f"{path} is not a checkpoint folder (no {META})") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise VitaTouchError(f"cannot read {path / META}: {exc}") from None
+
+
+def load_checkpoint(path: str | Path, *, tokenizer=None, llm=None):
+    """Build the model a checkpoint describes and load its weights. Returns ``(model, meta)``."""
+    from safetensors.torch import load_file
+
+    from vitatouch.model import VitaTouch
+
+    path = Path(path)
+    if not path.is_dir():
+        raise VitaTouchError(f"checkpoint {path} does not exist")
+    for name in (CONFIG, WEIGHTS, META):
+        if not (path / name).is_file():
+            raise VitaTouchError(f"checkpoint {path} is incomplete: {name} is missing")
+    try:
+        cfg = VitaTouchConfig.load(path / CONFIG)
+    except ValueError as exc:
+        raise VitaTouchError(f"checkpoint {path}: {exc}") from None
+    meta = read_meta(path)
+    expected = meta.get("weights_sha256")
+    if expected and file_sha256(path / WEIGHTS) != expected:
+        raise VitaTouchError(
+            f"checkpoint {path}: {WEIGHTS} does not match the hash in {META} "
+            "(corrupt or tampered); refusing to load it"
+        )
+    model = VitaTouch(cfg, tokenizer=tokenizer, llm=llm)
+    try:
+        state = load_file(path / WEIGHTS)
+    except Exception as exc:  # safetensors raises its own error types for corrupt files
+        raise VitaTouchError(f"checkpoint {path}: cannot read {WEIGHTS} ({exc})") from None
+    own = model.state_dict()
+    unknown = sorted(set(state) - set(own))
+    missing = sorted(k for k in own if k.startswith(model.saved_prefixes()) and k not in state)
+    if unknown or missing:
+        raise VitaTouchError(
+            f"checkpoint {path} does not fit its config: "
+            f"{len(missing)} missing and {len(unknown)} unexpected weights"
+        )
+    with torch.no_grad():
+        for k, v in state.items():
+            own[k].copy_(v.to(own[k].dtype))
+    model.eval()
+    return model, meta

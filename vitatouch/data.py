@@ -1,0 +1,148 @@
+"""Training and evaluation data: VitaSim-layout folders read into pairs, images into tensors.
+
+A dataset folder holds ``annotations.jsonl`` (one instruction-answer pair per line, with the
+images of its pair and its split), as ``vitatouch sim`` writes it; any dataset in that layout
+works. Rows of one pair are grouped so a pair's images are encoded once for all its questions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vitatouch.encoders import to_tensor
+from vitatouch.errors import VitaTouchError
+from vitatouch.imageio import load_rgb
+from vitatouch.prompts import TASKS
+
+PROPERTY_TASKS = ("hardness", "roughness", "material")  # stages 1-2; defects are stage 3
+
+
+@dataclass
+class Question:
+    task: str
+    label_set: str
+    instruction: str
+    answer: str
+
+
+@dataclass
+class Pair:
+    """One RGB + tactile capture and the questions asked about it."""
+
+    pair_id: str
+    object_id: str
+    split: str
+    rgb: Path | None
+    tactile: Path | None
+    questions: dict[str, Question] = field(default_factory=dict)
+
+
+def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -> list[Pair]:
+    """Read a dataset folder's ``annotations.jsonl`` into pairs (file order kept)."""
+    root = Path(data_dir)
+    path = root / "annotations.jsonl"
+    if not path.is_file():
+        raise VitaTouchError(f"{root} has no annotations.jsonl (make one with: vitatouch sim --out {root})")
+    pairs: dict[str, Pair] = {}
+    with open(path, encoding="utf-8") as f:
+        for n, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                pid, split, task = row["pair_id"], row["split"], row["task"]
+                question = Question(task, row.get("label_set", task), row["instruction"], row["answer"])
+            except (json.JSONDecodeError, KeyError, TypeError) as exc:
+                raise VitaTouchError(f"{path}:{n}: not an annotation row ({exc})") from None
+            if task not in TASKS:
+                raise VitaTouchError(f"{path}:{n}: unknown task {task!r}; known: {', '.join(TASKS)}")
+            if splits is not None and split not in splits:
+                continue
+            pair = pairs.get(pid)
+            if pair is None:
+                rgb, tac = row.get("rgb") or None, row.get("tactile") or None
+                pair = pairs[pid] = Pair(
+                    pid,
+                    row.get("object_id", pid),
+                    split,
+                    root / rgb if rgb else None,
+                    root / tac if tac else None,
+                )
+            pair.questions[task] = question
+    if not pairs:
+        wanted = f" in split(s) {', '.join(splits)}" if splits else ""
+        raise VitaTouchError(f"{path} holds no annotations{wanted}")
+    return list(pairs.values())
+
+
+def task_labels(pairs: list[Pair]) -> dict[str, list[str]]:
+    """Closed-set tasks and their classes, in first-seen order (material is free-form)."""
+    seen: dict[str, dict[str, None]] = {}
+    for pair in pairs:
+        for task, q in pair.questions.items():
+            if task != "material":
+                seen.setdefault(task, {})[q.answer] = None
+    return {task: list(classes) for task, classes in seen.items()}
+
+
+def load_pixels(paths: list[Path | None], size: int, *, what: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images -> (N, 3, size, size) normalised tensor and an (N,) presence mask (absent: zeros)."""
+    images, present = [], []
+    for p in paths:
+        if p is None:
+            images.append(np.zeros((size, size, 3), np.uint8))
+            present.append(False)
+        else:
+            images.append(load_rgb(p, what=what))
+            present.append(True)
+    pixels = to_tensor(images, size) if images else torch.zeros(0, 3, size, size)
+    mask = torch.tensor(present, dtype=torch.bool)
+    pixels[~mask] = 0.0
+    return pixels, mask
+
+
+@torch.no_grad()
+def encode_frozen(
+    encoder, pairs: list[Pair], modality: str, size: int, batch_size: int = 32, progress=None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Encoder tokens of every pair's image of one modality, (N, L, d) float16 (cached once:
+    a frozen encoder gives the same tokens every epoch), and the presence mask."""
+    out, masks = [], []
+    for start in range(0, len(pairs), batch_size):
+        chunk = pairs[start : start + batch_size]
+        pixels, mask = load_pixels([getattr(p, modality) for p in chunk], size, what=modality)
+        out.append(encoder(pixels).to(torch.float16))
+        masks.append(mask)
+        if progress is not None:
+            progress(len(chunk))
+    return torch.cat(out), torch.cat(masks)
+
+
+def load_uint8(pairs: list[Pair], modality: str, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resized uint8 images (N, size, size, 3) for an encoder that is trained (stage 2)."""
+    import cv2
+
+    ims, mask = [], []
+    for p in pairs:
+        path = getattr(p, modality)
+        if path is None:
+            ims.append(np.zeros((size, size, 3), np.uint8))
+            mask.append(False)
+        else:
+            ims.append(cv2.resize(load_rgb(path, what=modality), (size, size), interpolation=cv2.INTER_AREA))
+            mask.append(True)
+    return torch.from_numpy(np.stack(ims)), torch.tensor(mask)
+
+
+def normalise_uint8(batch: torch.Tensor) -> torch.Tensor:
+    """(B, S, S, 3) uint8 -> (B, 3, S, S) ImageNet-normalised float."""
+    from vitatouch.encoders import IMAGENET_MEAN, IMAGENET_STD
+
+    x = batch.float().div(255.0)
+    x = (x - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
+    return x.permute(0, 3, 1, 2).contiguous()

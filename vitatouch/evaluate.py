@@ -1,0 +1,311 @@
+"""The paper's evaluation suite on a dataset's test split.
+
+Tasks: hardness and roughness accuracy (the model's closed-set label), descriptor recall (the
+generated descriptors, duplicates removed and words outside the vocabulary dropped, against the
+five references), semantic similarity (normalised MiniLM sentence embeddings of the generated and
+the reference text, mean cosine; the paper uses Qwen3-Embedding), defect accuracy where the model
+has a defect task (an adapter), and the mean task score (mean of hardness, roughness and recall,
+as in the paper's Table III).
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from vitatouch.data import Pair
+from vitatouch.imageio import load_rgb
+from vitatouch.sim.materials import VOCABULARY
+
+_WORD = re.compile(r"[a-z][a-z\-]*")
+
+
+def descriptors_in(text: str, vocabulary: Sequence[str] = VOCABULARY) -> list[str]:
+    """Valid descriptors of a generated text: vocabulary words (multi-word ones included), in
+    order, duplicates removed."""
+    vocab = set(vocabulary)
+    found: list[str] = []
+    for chunk in re.split(r"[,;\n/]+|\band\b", text.lower()):
+        chunk = chunk.strip(" .!?:\"'")
+        words = _WORD.findall(chunk)
+        candidates = [chunk] if chunk in vocab else words
+        for w in candidates:
+            if w in vocab and w not in found:
+                found.append(w)
+    return found
+
+
+def descriptor_recall(
+    prediction: str, reference: str | Sequence[str], vocabulary: Sequence[str] = VOCABULARY
+) -> float:
+    """|P ∩ G| / |G| with P the prediction's valid descriptors and G the reference's."""
+    gold = (
+        descriptors_in(reference, vocabulary)
+        if isinstance(reference, str)
+        else list(dict.fromkeys(reference))
+    )
+    if not gold:
+        return 0.0
+    pred = set(descriptors_in(prediction, vocabulary))
+    return len(pred & set(gold)) / len(gold)
+
+
+class SentenceEncoder:
+    """all-MiniLM-L6-v2 sentence embeddings (mean pooling, l2-normalised), as sentence-transformers
+    computes them."""
+
+    def __init__(self) -> None:
+        from transformers import AutoModel, AutoTokenizer
+
+        from vitatouch.encoders import minilm_folder
+
+        folder = minilm_folder()
+        self.tokenizer = AutoTokenizer.from_pretrained(folder)
+        self.model = AutoModel.from_pretrained(folder).eval()
+
+    @torch.no_grad()
+    def __call__(self, texts: Sequence[str]) -> torch.Tensor:
+        enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=128, return_tensors="pt")
+        states = self.model(**enc).last_hidden_state
+        mask = enc.attention_mask[..., None].float()
+        pooled = (states * mask).sum(1) / mask.sum(1).clamp(min=1e-9)
+        return torch.nn.functional.normalize(pooled, dim=-1)
+
+
+def semantic_similarity(
+    predictions: Sequence[str], references: Sequence[str], encoder: SentenceEncoder | None = None
+) -> list[float]:
+    """Cosine of normalised sentence embeddings, one per pair of texts."""
+    encoder = encoder or SentenceEncoder()
+    a, b = encoder([p or " " for p in predictions]), encoder(list(references))
+    return (a * b).sum(dim=1).tolist()
+
+
+def _images(pair: Pair, modalities: Sequence[str]):
+    rgb = load_rgb(pair.rgb, what="RGB image") if pair.rgb is not None and "vision" in modalities else None
+    tac = (
+        load_rgb(pair.tactile, what="tactile image")
+        if pair.tactile is not None and "tactile" in modalities
+        else None
+    )
+    return rgb, tac
+
+
+@torch.no_grad()
+def evaluate_pairs(
+    model,
+    meta: dict,
+    pairs: list[Pair],
+    *,
+    modalities: Sequence[str] = ("vision", "tactile"),
+    progress: bool = True,
+    engine=None,
+    sentence_encoder: SentenceEncoder | None = None,
+) -> dict:
+    """Ask every question of every pair through the inference engine and score the answers."""
+    from tqdm import tqdm
+
+    from vitatouch.inference import Engine
+
+    engine = engine or Engine(model, meta)
+    tasks = engine.tasks
+    rows: list[dict] = []
+    pending: list[tuple] = []  # descriptions: generated in batches at the end
+
+    def flush() -> None:
+        texts = engine.generate_many([(c, q.instruction) for c, q, _ in pending], max_new_tokens=20)
+        for (_, q, pid), text in zip(pending, texts, strict=True):
+            rows.append({"pair_id": pid, "task": "material", "truth": q.answer, "prediction": text})
+        pending.clear()
+
+    for pair in tqdm(pairs, desc="evaluating", disable=not progress, file=sys.stderr, leave=False):
+        rgb, tac = _images(pair, modalities)
+        if rgb is None and tac is None:
+            continue
+        ctx = engine.encode(rgb, tac)
+        for task, q in pair.questions.items():
+            if task == "material":
+                pending.append((ctx, q, pair.pair_id))
+            elif task in tasks and q.answer in tasks[task]:
+                scores = engine.score(ctx, q.instruction, tasks[task])
+                rows.append(
+                    {
+                        "pair_id": pair.pair_id,
+                        "task": task,
+                        "truth": q.answer,
+                        "prediction": tasks[task][int(scores.argmax())],
+                        "scores": [float(s) for s in scores],
+                    }
+                )
+        ctx.cache = None  # the batched generation needs only the prefix; free the cache
+        if len(pending) >= 16:
+            flush()
+    if pending:
+        flush()
+    return {"metrics": score_rows(rows, tasks, sentence_encoder), "rows": rows}
+
+
+def score_rows(
+    rows: list[dict], tasks: dict[str, list[str]], sentence_encoder: SentenceEncoder | None = None
+) -> dict:
+    metrics: dict[str, float | int | dict] = {}
+    for task, classes in tasks.items():
+        sub = [r for r in rows if r["task"] == task]
+        if not sub:
+            continue
+        metrics[f"{task}_accuracy"] = sum(r["prediction"] == r["truth"] for r in sub) / len(sub)
+        conf = [[0] * len(classes) for _ in classes]
+        for r in sub:
+            conf[classes.index(r["truth"])][classes.index(r["prediction"])] += 1
+        metrics[f"{task}_confusion"] = {"classes": classes, "matrix": conf}
+        metrics[f"{task}_n"] = len(sub)
+    mat = [r for r in rows if r["task"] == "material"]
+    if mat:
+        metrics["descriptor_recall"] = sum(descriptor_recall(r["prediction"], r["truth"]) for r in mat) / len(
+            mat
+        )
+        sims = semantic_similarity(
+            [r["prediction"] for r in mat], [r["truth"] for r in mat], sentence_encoder
+        )
+        for r, s in zip(mat, sims, strict=True):
+            r["similarity"] = s
+        metrics["semantic_similarity"] = sum(sims) / len(sims)
+        metrics["material_n"] = len(mat)
+    parts = [
+        metrics[k] for k in ("hardness_accuracy", "roughness_accuracy", "descriptor_recall") if k in metrics
+    ]
+    if parts:
+        metrics["mean_task_score"] = sum(parts) / len(parts)
+    return metrics
+
+
+@torch.no_grad()
+def calibrate_temperatures(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> dict[str, float]:
+    """Temperature scaling per closed-set task: the T that minimises the validation NLL of
+    softmax(scores / T), searched on a log grid (robust with a few dozen examples)."""
+    from vitatouch.inference import Engine
+
+    engine = Engine(model, {"tasks": tasks})
+    per_task: dict[str, list[tuple[torch.Tensor, int]]] = {t: [] for t in tasks}
+    for pair in pairs:
+        rgb, tac = _images(pair, ("vision", "tactile"))
+        if rgb is None and tac is None:
+            continue
+        ctx = engine.encode(rgb, tac)
+        for task, classes in tasks.items():
+            q = pair.questions.get(task)
+            if q is None or q.answer not in classes:
+                continue
+            per_task[task].append((engine.score(ctx, q.instruction, classes), classes.index(q.answer)))
+    out = {}
+    grid = torch.logspace(-1.5, 1.5, 61)
+    for task, items in per_task.items():
+        if len(items) < 4:
+            continue
+        scores = torch.stack([s for s, _ in items])
+        target = torch.tensor([y for _, y in items])
+        nll = [float(torch.nn.functional.cross_entropy(scores / t, target)) for t in grid]
+        out[task] = round(float(grid[int(torch.tensor(nll).argmin())]), 4)
+    return out
+
+
+def expected_calibration_error(
+    confidences: Sequence[float], correct: Sequence[bool], bins: int = 10
+) -> float:
+    total, ece = len(confidences), 0.0
+    for b in range(bins):
+        lo, hi = b / bins, (b + 1) / bins
+        idx = [i for i, c in enumerate(confidences) if lo < c <= hi or (b == 0 and c == 0)]
+        if idx:
+            acc = sum(correct[i] for i in idx) / len(idx)
+            conf = sum(confidences[i] for i in idx) / len(idx)
+            ece += len(idx) / total * abs(acc - conf)
+    return ece
+
+
+PAPER = {
+    "full": {
+        "hardness_accuracy": 0.8889,
+        "roughness_accuracy": 0.7513,
+        "descriptor_recall": 0.5481,
+        "mean_task_score": 0.7295,
+        "semantic_similarity": 0.9009,
+    },
+    "vision only": {
+        "hardness_accuracy": 0.7381,
+        "roughness_accuracy": 0.6111,
+        "descriptor_recall": 0.3228,
+        "mean_task_score": 0.5573,
+    },
+    "touch only": {
+        "hardness_accuracy": 0.6825,
+        "roughness_accuracy": 0.5820,
+        "descriptor_recall": 0.0840,
+        "mean_task_score": 0.4495,
+    },
+    "without stage 1": {
+        "hardness_accuracy": 0.8480,
+        "roughness_accuracy": 0.7250,
+        "descriptor_recall": 0.1746,
+        "mean_task_score": 0.5825,
+    },
+}
+
+
+def markdown_table(variants: dict[str, dict]) -> str:
+    cols = [
+        ("hardness_accuracy", "Hardness acc."),
+        ("roughness_accuracy", "Roughness acc."),
+        ("descriptor_recall", "Descriptor recall"),
+        ("semantic_similarity", "Semantic sim."),
+        ("defect_site_accuracy", "Defect acc."),
+        ("mean_task_score", "Mean task score"),
+    ]
+    present = [c for c in cols if any(c[0] in v for v in variants.values())]
+    lines = [
+        "| Variant | " + " | ".join(n for _, n in present) + " | Paper mean |",
+        "|---|" + "---|" * (len(present) + 1),
+    ]
+    for name, m in variants.items():
+        cells = []
+        for key, _ in present:
+            v = m.get(key)
+            cells.append(
+                "-" if v is None else (f"{v:.3f}" if key == "semantic_similarity" else f"{100 * v:.2f}%")
+            )
+        paper = PAPER.get(name, {}).get("mean_task_score")
+        lines.append(
+            f"| {name} | " + " | ".join(cells) + f" | {'-' if paper is None else f'{100 * paper:.2f}%'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_confusions(metrics: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mats = [(k[: -len("_confusion")], v) for k, v in metrics.items() if k.endswith("_confusion")]
+    if not mats:
+        return
+    fig, axes = plt.subplots(1, len(mats), figsize=(4.2 * len(mats), 4), squeeze=False)
+    for ax, (task, conf) in zip(axes[0], mats, strict=True):
+        m = conf["matrix"]
+        ax.imshow(m, cmap="Blues")
+        ax.set_xticks(range(len(conf["classes"])), conf["classes"], rotation=45, ha="right")
+        ax.set_yticks(range(len(conf["classes"])), conf["classes"])
+        for i, row in enumerate(m):
+            for j, v in enumerate(row):
+                ax.text(j, i, str(v), ha="center", va="center")
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+        ax.set_title(task)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

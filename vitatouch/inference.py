@@ -1,0 +1,385 @@
+"""The inference engine: encode a pair once, answer any number of questions about it.
+
+Encoding a pair runs both encoders and Q-Formers and then the LLM over the chat head and the
+prefix, whose key/value cache is kept: a question afterwards costs only its own tokens. Closed-
+set questions are answered by the model's own scores of each candidate answer (the probability
+of the candidate's tokens after the question), turned into a calibrated confidence with a
+temperature fitted on validation data; other questions are answered by greedy generation.
+"""
+
+from __future__ import annotations
+
+import copy
+import re
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vitatouch.encoders import to_tensor
+from vitatouch.errors import VitaTouchError
+from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
+from vitatouch.prompts import TASK_KEYWORDS, TASKS
+
+MAX_QUESTION_CHARS = 2000  # longer questions are cut: the prefix and the answer must still fit
+
+
+@dataclass
+class PairContext:
+    """A pair encoded once: its prefix, and the LLM's cache over head + prefix."""
+
+    modalities: tuple[str, ...]
+    prefix: torch.Tensor  # (1, P, d_llm)
+    prefix_mask: torch.Tensor  # (1, P)
+    head: list[int]
+    cache: object  # transformers Cache over head + prefix
+    encode_ms: float
+
+
+@dataclass
+class Answer:
+    answer: str
+    task: str
+    label: str | None
+    confidence: float | None
+    latency_ms: float
+    model: dict
+    scores: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "answer": self.answer,
+            "task": self.task,
+            "label": self.label,
+            "confidence": self.confidence,
+            "latency_ms": round(self.latency_ms, 1),
+            "model": self.model,
+        }
+
+
+def route_task(question: str, tasks: Sequence[str] = TASKS) -> str:
+    """The task a free question asks about (keyword routing, first match in TASKS order)."""
+    text = question.lower()
+    for task in TASKS:
+        if task in tasks and any(re.search(rf"\b{re.escape(k)}", text) for k in TASK_KEYWORDS[task]):
+            return task
+    return "other"
+
+
+def _bounded(question: str) -> str:
+    question = "".join(ch if ch.isprintable() or ch in "\n\t" else " " for ch in str(question))
+    question = question.strip()
+    if not question:
+        raise VitaTouchError("the question is empty")
+    return question[:MAX_QUESTION_CHARS]
+
+
+class Engine:
+    """A loaded model, ready to answer.
+
+    Args:
+        model: a :class:`VitaTouch` in eval mode.
+        meta: the checkpoint's ``meta.json`` (tasks, classes, temperatures, id).
+    """
+
+    def __init__(self, model: VitaTouch, meta: dict) -> None:
+        self.model = model.eval()
+        self.meta = meta
+        self.tasks: dict[str, list[str]] = dict(meta.get("tasks", {}))
+        self.temperatures: dict[str, float] = dict(meta.get("temperatures", {}))
+        self.adapter_id: str | None = None
+        self._base_llm = model.llm
+        self._lock = threading.RLock()
+        tok = model.tokenizer
+        end = tok.convert_tokens_to_ids("<|im_end|>") if "<|im_end|>" in tok.get_vocab() else None
+        self.eos_id = end if end is not None else tok.eos_token_id
+
+    @classmethod
+    def load(cls, checkpoint: str | Path | None = None, adapter: str | Path | None = None) -> Engine:
+        from vitatouch.checkpoint import default_checkpoint, load_checkpoint
+
+        model, meta = load_checkpoint(checkpoint or default_checkpoint())
+        engine = cls(model, meta)
+        if adapter:
+            engine.set_adapter(adapter)
+        return engine
+
+    @property
+    def version(self) -> dict:
+        return {"checkpoint": self.meta.get("id"), "adapter": self.adapter_id}
+
+    # -- adapters ---------------------------------------------------------------------------
+
+    def set_adapter(self, path: str | Path | None, *, adapter_id: str | None = None) -> None:
+        """Put a PEFT LoRA adapter on the LLM (or take it off with ``None``) without reloading
+        the base model. An adapter may carry its own closed-set task (``vitatouch_task.json``)."""
+        import json
+
+        with self._lock:
+            if path is None:
+                self.model.llm = self._base_llm
+                self.adapter_id = None
+                self.tasks = dict(self.meta.get("tasks", {}))
+                self.temperatures = dict(self.meta.get("temperatures", {}))
+                return
+            from peft import PeftModel
+
+            path = Path(path)
+            if not (path / "adapter_config.json").is_file():
+                raise VitaTouchError(f"{path} is not a PEFT adapter folder (no adapter_config.json)")
+            if not (path / "adapter_model.safetensors").is_file():
+                raise VitaTouchError(f"{path}: adapters load only from adapter_model.safetensors")
+            # A fresh wrapper per adapter: the frozen base weights are shared, not copied.
+            try:
+                wrapped = PeftModel.from_pretrained(self._base_llm, str(path), is_trainable=False)
+            except Exception as exc:  # peft raises many types for a bad folder
+                raise VitaTouchError(f"cannot load adapter {path}: {exc}") from None
+            wrapped.eval()
+            self.model.llm = wrapped
+            self.adapter_id = adapter_id or path.name
+            extra = path / "vitatouch_task.json"
+            self.tasks = dict(self.meta.get("tasks", {}))
+            self.temperatures = dict(self.meta.get("temperatures", {}))
+            if extra.is_file():
+                info = json.loads(extra.read_text())
+                self.tasks[info["task"]] = list(info["classes"])
+                if info.get("temperature"):
+                    self.temperatures[info["task"]] = float(info["temperature"])
+
+    # -- encoding ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def encode(self, rgb: np.ndarray | None, tactile: np.ndarray | None) -> PairContext:
+        """Encode a pair (either image may be ``None``, not both)."""
+        if rgb is None and tactile is None:
+            raise VitaTouchError("give an RGB image, a tactile image, or both")
+        t0 = time.perf_counter()
+        m, cfg = self.model, self.model.cfg
+        with self._lock:
+            q_v = m.encode_vision(to_tensor([rgb], cfg.vision.image_size)) if rgb is not None else None
+            q_t = (
+                m.encode_tactile(to_tensor([tactile], cfg.tactile.image_size))
+                if tactile is not None
+                else None
+            )
+            prefix, mask = m.prefix(Encoded(q_v, q_t))
+            keep = mask[0].bool()
+            prefix, mask = prefix[:, keep], mask[:, keep]  # an absent modality is left out
+            chat = tokenize_chat(m.tokenizer, cfg.llm.system_prompt, [("?", None)])
+            head = torch.tensor([chat.head])
+            embeds = torch.cat([m.embed_ids(head), prefix], dim=1)
+            attn = torch.ones(embeds.shape[:2], dtype=torch.long)
+            out = m.llm(inputs_embeds=embeds, attention_mask=attn, use_cache=True)
+        mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
+        return PairContext(
+            mods, prefix, mask, chat.head, out.past_key_values, (time.perf_counter() - t0) * 1000
+        )
+
+    def _continuation(self, ctx: PairContext, history: Sequence[tuple[str, str]], question: str) -> list[int]:
+        chat: ChatTokens = tokenize_chat(
+            self.model.tokenizer, self.model.cfg.llm.system_prompt, [*history, (question, None)]
+        )
+        ids: list[int] = []
+        for seg, _ in chat.segments:
+            ids.extend(seg)
+        limit = self.model.cfg.llm.max_length - len(ctx.head) - ctx.prefix.shape[1] - 48
+        if len(ids) > limit:  # keep the latest turns: drop the oldest text, never the prefix
+            ids = ids[-limit:]
+        return ids
+
+    def _run(self, ctx: PairContext, ids: list[int]):
+        """LLM over the continuation after a copy of the pair's cache: (last logits, cache)."""
+        cache = copy.deepcopy(ctx.cache)
+        past = len(ctx.head) + ctx.prefix.shape[1]
+        tok = torch.tensor([ids])
+        attn = torch.ones(1, past + len(ids), dtype=torch.long)
+        out = self.model.llm(input_ids=tok, attention_mask=attn, cache=cache, use_cache=True)
+        return out.logits[0, -1], out.past_key_values, past + len(ids)
+
+    @torch.no_grad()
+    def score(
+        self,
+        ctx: PairContext,
+        question: str,
+        candidates: Sequence[str],
+        history: Sequence[tuple[str, str]] = (),
+        *,
+        exact: bool = False,
+    ) -> torch.Tensor:
+        """Log-probability of each candidate answer.
+
+        With ``exact`` (or when two candidates start with the same token) it is the probability
+        of all the candidate's tokens and its end of turn; otherwise of its first token, which
+        already decides between candidates that start differently and saves a forward pass
+        (most of a closed-set answer's latency on a CPU).
+        """
+        tok = self.model.tokenizer
+        with self._lock:
+            logits, cache, length = self._run(ctx, self._continuation(ctx, history, _bounded(question)))
+            first = torch.log_softmax(logits.float(), dim=-1)
+            cands = [[*tok(c, add_special_tokens=False).input_ids, self.eos_id] for c in candidates]
+            scores = torch.tensor([float(first[c[0]]) for c in cands])
+            rest = [c[1:] for c in cands]
+            longest = max(len(r) for r in rest)
+            if not exact and len({c[0] for c in cands}) == len(cands):
+                longest = 0
+            if longest:
+                # Feed c[0..n-1] to score c[1..n], all candidates in one batch over copies of
+                # the cache; right padding comes after every real token, so it changes nothing.
+                k = len(cands)
+                cache.batch_repeat_interleave(k)
+                inp = torch.full((k, longest), self.eos_id, dtype=torch.long)
+                for i, c in enumerate(cands):
+                    if len(c) > 1:
+                        inp[i, : len(c) - 1] = torch.tensor(c[:-1])
+                attn = torch.ones(k, length + longest, dtype=torch.long)
+                out = self.model.llm(input_ids=inp, attention_mask=attn, cache=cache)
+                logp = torch.log_softmax(out.logits.float(), dim=-1)  # (k, longest, V)
+                for i, r in enumerate(rest):
+                    for j, t in enumerate(r):
+                        scores[i] += logp[i, j, t]
+        return scores
+
+    def _generate_ids(
+        self, ctx: PairContext, ids: list[int], max_new_tokens: int, streamer=None
+    ) -> list[int]:
+        m = self.model
+        cache = copy.deepcopy(ctx.cache)
+        # generate() is given the whole sequence as embeddings with the cache over its start.
+        embeds = torch.cat(
+            [m.embed_ids(torch.tensor([ctx.head])), ctx.prefix, m.embed_ids(torch.tensor([ids]))], dim=1
+        )
+        attn = torch.ones(1, embeds.shape[1], dtype=torch.long)
+        out = m.llm.generate(
+            inputs_embeds=embeds,
+            attention_mask=attn,
+            cache=cache,
+            max_new_tokens=max_new_tokens,
+            do_sample=False,
+            eos_token_id=self.eos_id,
+            pad_token_id=m.tokenizer.pad_token_id,
+            streamer=streamer,
+        )
+        new = out[0].tolist()  # transformers 5: only the new tokens when given inputs_embeds
+        if self.eos_id in new:
+            new = new[: new.index(self.eos_id)]
+        return new
+
+    @torch.no_grad()
+    def generate(
+        self,
+        ctx: PairContext,
+        question: str,
+        history: Sequence[tuple[str, str]] = (),
+        max_new_tokens: int = 32,
+    ) -> str:
+        with self._lock:
+            ids = self._generate_ids(
+                ctx, self._continuation(ctx, history, _bounded(question)), max_new_tokens
+            )
+        return self.model.tokenizer.decode(ids, skip_special_tokens=True).strip()
+
+    @torch.no_grad()
+    def generate_many(
+        self, items: Sequence[tuple[PairContext, str]], max_new_tokens: int = 24, batch_size: int = 16
+    ) -> list[str]:
+        """Greedy answers to many (pair, question) items, generated in left-padded batches (on a
+        CPU one decoding step of 16 sequences costs little more than one of a single sequence)."""
+        from vitatouch.model import build_inputs
+
+        m = self.model
+        out: list[str | None] = [None] * len(items)
+        groups: dict[int, list[int]] = {}
+        for i, (ctx, _) in enumerate(items):
+            groups.setdefault(ctx.prefix.shape[1], []).append(i)
+        with self._lock:
+            for idx in groups.values():
+                for start in range(0, len(idx), batch_size):
+                    chunk = idx[start : start + batch_size]
+                    chats = [
+                        tokenize_chat(m.tokenizer, m.cfg.llm.system_prompt, [(_bounded(items[i][1]), None)])
+                        for i in chunk
+                    ]
+                    prefix = torch.cat([items[i][0].prefix for i in chunk])
+                    pmask = torch.cat([items[i][0].prefix_mask for i in chunk])
+                    embeds, attn, _ = build_inputs(
+                        prefix, pmask, chats, m.llm.get_input_embeddings(), padding_side="left"
+                    )
+                    gen = m.llm.generate(
+                        inputs_embeds=embeds,
+                        attention_mask=attn,
+                        max_new_tokens=max_new_tokens,
+                        do_sample=False,
+                        eos_token_id=self.eos_id,
+                        pad_token_id=m.tokenizer.pad_token_id,
+                    )
+                    for i, row in zip(chunk, gen.tolist(), strict=True):
+                        if self.eos_id in row:
+                            row = row[: row.index(self.eos_id)]
+                        out[i] = m.tokenizer.decode(row, skip_special_tokens=True).strip()
+        return [o or "" for o in out]
+
+    def stream(
+        self,
+        ctx: PairContext,
+        question: str,
+        history: Sequence[tuple[str, str]] = (),
+        max_new_tokens: int = 64,
+    ) -> Iterator[str]:
+        """Yield the answer's text as it is generated (for the chat)."""
+        from transformers import TextIteratorStreamer
+
+        streamer = TextIteratorStreamer(self.model.tokenizer, skip_prompt=False, skip_special_tokens=True)
+        ids = self._continuation(ctx, history, _bounded(question))
+        errors: list[BaseException] = []
+
+        def work() -> None:
+            try:
+                with torch.no_grad(), self._lock:
+                    self._generate_ids(ctx, ids, max_new_tokens, streamer)
+            except BaseException as exc:  # surfaced to the caller below
+                errors.append(exc)
+                streamer.end()
+
+        thread = threading.Thread(target=work, daemon=True)
+        thread.start()
+        yield from streamer
+        thread.join()
+        if errors:
+            raise errors[0]
+
+    def confidence(self, task: str, scores: torch.Tensor) -> torch.Tensor:
+        t = float(self.temperatures.get(task, 1.0))
+        return torch.softmax(scores / t, dim=0)
+
+    def ask(
+        self,
+        ctx: PairContext,
+        question: str,
+        history: Sequence[tuple[str, str]] = (),
+        task: str | None = None,
+        max_new_tokens: int = 32,
+    ) -> Answer:
+        """Answer one question about an encoded pair."""
+        t0 = time.perf_counter()
+        question = _bounded(question)
+        task = task or route_task(question, [*self.tasks, "material"])
+        label = confidence = None
+        scores: dict[str, float] = {}
+        if task in self.tasks:
+            classes = self.tasks[task]
+            raw = self.score(ctx, question, classes, history)
+            probs = self.confidence(task, raw)
+            best = int(torch.argmax(probs))
+            label, confidence = classes[best], float(probs[best])
+            scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}
+            answer = label
+        else:
+            answer = self.generate(ctx, question, history, max_new_tokens)
+        return Answer(
+            answer, task, label, confidence, (time.perf_counter() - t0) * 1000, self.version, scores
+        )

@@ -1,0 +1,394 @@
+"""The VitaTouch model: two perception encoders, a dual Q-Former, projections, a frozen LLM.
+
+Pure ``nn.Module`` code: losses live in :mod:`vitatouch.losses`, the loop in
+:mod:`vitatouch.train`. Every path (training, evaluation, inference) encodes a modality through
+:meth:`VitaTouch.encode_vision` / :meth:`VitaTouch.encode_tactile` and builds the LLM's input
+through :func:`build_inputs`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vitatouch.config import QFormerConfig, VitaTouchConfig
+from vitatouch.encoders import ImageEncoder, load_text_encoder
+from vitatouch.llm import load_llm, load_tokenizer
+
+IGNORE_INDEX = -100
+PREFIX_SENTINEL = "\x00vitatouch-prefix\x00"
+
+
+class QFormer(nn.Module):
+    """Learnable queries that read a modality's tokens through a ``Blip2QFormerModel``."""
+
+    def __init__(self, cfg: QFormerConfig, encoder_dim: int) -> None:
+        super().__init__()
+        from transformers import Blip2QFormerConfig, Blip2QFormerModel
+
+        self.query_tokens = nn.Parameter(torch.randn(1, cfg.num_queries, cfg.hidden_size) * 0.02)
+        self.model = Blip2QFormerModel(
+            Blip2QFormerConfig(
+                hidden_size=cfg.hidden_size,
+                num_hidden_layers=cfg.num_layers,
+                num_attention_heads=cfg.num_heads,
+                intermediate_size=cfg.intermediate_size,
+                cross_attention_frequency=cfg.cross_attention_frequency,
+                encoder_hidden_size=encoder_dim,  # derived from the encoder, as Blip2Config does
+                hidden_dropout_prob=cfg.dropout,
+                attention_probs_dropout_prob=cfg.dropout,
+                use_qformer_text_input=False,
+            )
+        )
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, L, d_enc) perception tokens -> (B, L_q, d_q) query outputs."""
+        queries = self.query_tokens.expand(tokens.shape[0], -1, -1)
+        return self.model(query_embeds=queries, encoder_hidden_states=tokens).last_hidden_state
+
+    @torch.no_grad()
+    def seed_from_bert(self, bert: nn.Module) -> int:
+        """Copy self-attention and feed-forward weights from a BERT's first layers (BLIP-2's
+        initialisation); cross-attention stays random. Returns the number of layers seeded."""
+        ours = self.model.encoder.layer
+        theirs = bert.encoder.layer
+        if (
+            bert.config.hidden_size != self.model.config.hidden_size
+            or bert.config.intermediate_size != self.model.config.intermediate_size
+        ):
+            raise ValueError(
+                "QFormerConfig.hidden_size/intermediate_size must match the text encoder to seed from it"
+            )
+        n = min(len(ours), len(theirs))
+        for dst, src in zip(ours[:n], theirs[:n], strict=True):
+            dst.attention.attention.load_state_dict(src.attention.self.state_dict())
+            dst.attention.output.load_state_dict(src.attention.output.state_dict())
+            dst.intermediate_query.load_state_dict(src.intermediate.state_dict())
+            dst.output_query.load_state_dict(src.output.state_dict())
+        self.model.layernorm.load_state_dict(bert.embeddings.LayerNorm.state_dict())
+        return n
+
+
+class MatchHead(nn.Module):
+    """Perceptual-text matching: does this text describe this perception? -> one logit.
+
+    The text's token states attend to the Q-Former's query outputs (one cross-attention block and
+    a feed-forward, like the text side of BLIP-2's Q-Former in its matching pass), are pooled
+    over the text's real tokens and classified. Cross-attention from the text keeps the cost at
+    the text's length, which matters on a CPU.
+    """
+
+    def __init__(self, query_dim: int, text_dim: int, heads: int) -> None:
+        super().__init__()
+        self.text_in = nn.Linear(text_dim, query_dim)
+        self.modality = nn.Embedding(2, query_dim)  # 0 vision, 1 touch
+        self.attn = nn.MultiheadAttention(query_dim, heads, dropout=0.1, batch_first=True)
+        self.norm1 = nn.LayerNorm(query_dim)
+        self.ff = nn.Sequential(
+            nn.Linear(query_dim, 2 * query_dim), nn.GELU(), nn.Linear(2 * query_dim, query_dim)
+        )
+        self.norm2 = nn.LayerNorm(query_dim)
+        self.out = nn.Linear(query_dim, 1)
+
+    def forward(
+        self, queries: torch.Tensor, modality: int, text_states: torch.Tensor, text_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """queries (B, L_q, d_q), text_states (B, L_t, d_text), text_mask (B, L_t) -> (B,) logits."""
+        q = queries + self.modality.weight[modality]  # (B, L_q, d_q)
+        t = self.text_in(text_states)  # (B, L_t, d_q)
+        t = self.norm1(t + self.attn(t, q, q, need_weights=False)[0])
+        t = self.norm2(t + self.ff(t))
+        m = text_mask[..., None].to(t.dtype)
+        pooled = (t * m).sum(dim=1) / m.sum(dim=1).clamp(min=1.0)  # (B, d_q)
+        return self.out(pooled).squeeze(-1)
+
+
+@dataclass
+class Encoded:
+    """A modality's query outputs, or ``None`` where the modality is absent."""
+
+    vision: torch.Tensor | None  # (B, L_q, d_q)
+    tactile: torch.Tensor | None  # (B, L_q, d_q)
+
+
+class VitaTouch(nn.Module):
+    """The VitaTouch model.
+
+    Frozen components (loaded from PyPI packages or local folders, never saved): the vision
+    encoder, the text encoder and the LLM. Trained and saved: both Q-Formers, the shared-space
+    and LLM projections, the matching head, the temperature and (from stage 2 on) the tactile
+    encoder. Random components of the ``test`` preset are saved too, see :meth:`saved_state`.
+    """
+
+    def __init__(self, cfg: VitaTouchConfig, *, tokenizer=None, llm=None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        # 1. Perception encoders.
+        self.vision_encoder = ImageEncoder(cfg.vision)
+        self.tactile_encoder = ImageEncoder(cfg.tactile)
+        # 2. Text encoder (stage 1) and its tokenizer.
+        self.text_encoder, self.text_tokenizer = load_text_encoder(cfg.text)
+        d_text = self.text_encoder.config.hidden_size
+        # 3. Dual Q-Former, seeded from the text encoder like BLIP-2's from BERT.
+        self.qformer_vision = QFormer(cfg.qformer_vision, self.vision_encoder.out_dim)
+        self.qformer_tactile = QFormer(cfg.qformer_tactile, self.tactile_encoder.out_dim)
+        for qf, qcfg in (
+            (self.qformer_vision, cfg.qformer_vision),
+            (self.qformer_tactile, cfg.qformer_tactile),
+        ):
+            if qcfg.seed_from_text_encoder:
+                qf.seed_from_bert(self.text_encoder)
+        dq_v, dq_t = cfg.qformer_vision.hidden_size, cfg.qformer_tactile.hidden_size
+        # 4. Shared embedding space (W_p^v, W_p^t, W_t) and the matching head.
+        self.proj_vision = nn.Linear(dq_v, cfg.embed_dim)
+        self.proj_tactile = nn.Linear(dq_t, cfg.embed_dim)
+        self.proj_text = nn.Linear(d_text, cfg.embed_dim)
+        self.logit_scale = nn.Parameter(torch.tensor(math.log(1.0 / cfg.temperature)))
+        if dq_v != dq_t:
+            raise ValueError(
+                "qformer_vision.hidden_size and qformer_tactile.hidden_size must match "
+                "(the matching head reads both)"
+            )
+        self.match_head = MatchHead(dq_v, d_text, cfg.qformer_vision.num_heads)
+        # 5. The frozen LLM and the projections into its embedding space.
+        self.tokenizer = tokenizer if tokenizer is not None else load_tokenizer(cfg.llm)
+        self.llm = llm if llm is not None else load_llm(cfg.llm, len(self.tokenizer))
+        d_llm = self.llm.get_input_embeddings().weight.shape[1]
+        self.llm_proj_vision = nn.Linear(dq_v, d_llm)
+        self.llm_proj_tactile = nn.Linear(dq_t, d_llm)
+        # Start the prefix at the scale of the LLM's own token embeddings: a prefix far louder
+        # than any word drowns the prompt in the first steps.
+        target = float(self.llm.get_input_embeddings().weight.detach().float().pow(2).mean().sqrt())
+        with torch.no_grad():
+            for proj, dq in ((self.llm_proj_vision, dq_v), (self.llm_proj_tactile, dq_t)):
+                proj.weight.normal_(0.0, target / math.sqrt(dq))
+                proj.bias.zero_()
+        for module in (self.vision_encoder, self.text_encoder):
+            module.eval()
+            for p in module.parameters():
+                p.requires_grad_(False)
+
+    # -- what a checkpoint holds -------------------------------------------------------------
+
+    def saved_prefixes(self) -> tuple[str, ...]:
+        """State-dict prefixes a checkpoint stores: everything not loaded from frozen weights."""
+        keep = [
+            "qformer_vision.",
+            "qformer_tactile.",
+            "proj_vision.",
+            "proj_tactile.",
+            "proj_text.",
+            "logit_scale",
+            "match_head.",
+            "llm_proj_vision.",
+            "llm_proj_tactile.",
+            "tactile_encoder.",
+        ]
+        if self.cfg.vision.kind == "tiny_cnn":
+            keep.append("vision_encoder.")
+        if self.cfg.text.kind == "tiny_bert":
+            keep.append("text_encoder.")
+        if self.cfg.llm.kind == "tiny_llama":
+            keep.append("llm.")
+        return tuple(keep)
+
+    def saved_state(self) -> dict[str, torch.Tensor]:
+        prefixes = self.saved_prefixes()
+        return {k: v for k, v in self.state_dict().items() if k.startswith(prefixes)}
+
+    # -- encoding: one path per modality -----------------------------------------------------
+
+    def vision_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) -> (B, L_v, d_v) frozen vision-encoder tokens."""
+        with torch.no_grad():
+            return self.vision_encoder(pixels)
+
+    def tactile_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) -> (B, L_t, d_t); gradients flow when the tactile encoder is trained."""
+        return self.tactile_encoder(pixels)
+
+    def encode_vision(
+        self, pixels: torch.Tensor | None = None, *, tokens: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Vision -> Q-Former query outputs (B, L_q, d_q). ``tokens`` skips the frozen encoder
+        when its output is cached (training reads precomputed features)."""
+        if tokens is None:
+            tokens = self.vision_tokens(pixels)  # (B, 49, 1280)
+        return self.qformer_vision(tokens)  # (B, 32, d_q)
+
+    def encode_tactile(
+        self, pixels: torch.Tensor | None = None, *, tokens: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Touch -> Q-Former query outputs (B, L_q, d_q)."""
+        if tokens is None:
+            tokens = self.tactile_tokens(pixels)  # (B, 49, 1280)
+        return self.qformer_tactile(tokens)  # (B, 32, d_q)
+
+    def shared_embedding(self, queries: torch.Tensor, modality: str) -> torch.Tensor:
+        """Per-query projection into the shared space, l2-normalised (the paper's q-hat), then
+        averaged over queries (z-hat) and re-normalised so inner products are cosines."""
+        proj = self.proj_vision if modality == "vision" else self.proj_tactile
+        q_hat = F.normalize(proj(queries), dim=-1)  # (B, L_q, d)
+        return F.normalize(q_hat.mean(dim=1), dim=-1)  # (B, d)
+
+    def text_states(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+        """Frozen text-encoder token states (B, L, d_text)."""
+        with torch.no_grad():
+            return self.text_encoder(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+
+    def text_embedding(self, states: torch.Tensor) -> torch.Tensor:
+        """The ``[CLS]`` state projected into the shared space and normalised (t-hat), (B, d)."""
+        return F.normalize(self.proj_text(states[:, 0]), dim=-1)
+
+    def prefix(self, enc: Encoded) -> tuple[torch.Tensor, torch.Tensor]:
+        """Query outputs -> LLM prefix (B, 2 L_q, d_llm) and its mask (B, 2 L_q).
+
+        An absent modality (``None``) contributes masked zeros, so batches stay rectangular; a
+        per-sample absence (modality dropout) is a zero row in ``present``, see
+        :meth:`prefix_with_presence`.
+        """
+        batch = (enc.vision if enc.vision is not None else enc.tactile).shape[0]
+        ones = torch.ones(batch, dtype=torch.bool)
+        return self.prefix_with_presence(
+            enc, ones if enc.vision is not None else ~ones, ones if enc.tactile is not None else ~ones
+        )
+
+    def prefix_with_presence(
+        self, enc: Encoded, has_vision: torch.Tensor, has_tactile: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        parts, masks = [], []
+        for queries, proj, present, qcfg in (
+            (enc.vision, self.llm_proj_vision, has_vision, self.cfg.qformer_vision),
+            (enc.tactile, self.llm_proj_tactile, has_tactile, self.cfg.qformer_tactile),
+        ):
+            batch = has_vision.shape[0]
+            if queries is None:
+                d_llm = proj.out_features
+                parts.append(proj.weight.new_zeros(batch, qcfg.num_queries, d_llm))
+                masks.append(torch.zeros(batch, qcfg.num_queries, dtype=torch.long))
+            else:
+                parts.append(proj(queries) * present[:, None, None].to(queries.dtype))  # (B, 32, d_llm)
+                masks.append(present[:, None].long().expand(-1, qcfg.num_queries))
+        return torch.cat(parts, dim=1), torch.cat(masks, dim=1).to(parts[0].device)
+
+    def embed_ids(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.llm.get_input_embeddings()(ids)
+
+
+# -- the chat text around the prefix ----------------------------------------------------------
+
+
+@dataclass
+class ChatTokens:
+    """A conversation tokenised around the prefix.
+
+    ``head`` comes before the prefix (system message, start of the first user turn); ``segments``
+    follow it, each ``(ids, is_target)``: user turns and template glue are not targets, the
+    assistant's answers (with their end-of-turn token) are.
+    """
+
+    head: list[int]
+    segments: list[tuple[list[int], bool]]
+
+    @property
+    def length(self) -> int:
+        return len(self.head) + sum(len(ids) for ids, _ in self.segments)
+
+
+def tokenize_chat(tokenizer, system_prompt: str, turns: list[tuple[str, str | None]]) -> ChatTokens:
+    """Tokenise ``[(question, answer), ...]`` with the LLM's own chat template.
+
+    The prefix goes at the start of the first user message. The last answer may be ``None``: the
+    text then ends with the template's generation prompt. The template is rendered once per turn
+    and the differences are tokenised separately, so the answer spans are exact for any template
+    whose renderings of successive turns extend each other (ChatML, Llama, Vicuna do).
+    """
+    if not turns:
+        raise ValueError("a conversation needs at least one question")
+    messages = [{"role": "system", "content": system_prompt}] if system_prompt else []
+    rendered: list[tuple[str, bool]] = []
+    done = ""
+    for i, (question, answer) in enumerate(turns):
+        content = (PREFIX_SENTINEL if i == 0 else "") + question
+        messages.append({"role": "user", "content": content})
+        text = tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        if not text.startswith(done):
+            raise ValueError("the LLM's chat template does not render turns incrementally")
+        rendered.append((text[len(done) :], False))
+        done = text
+        if answer is None:
+            if i != len(turns) - 1:
+                raise ValueError("only the last turn may lack an answer")
+            break
+        messages.append({"role": "assistant", "content": answer})
+        text = tokenizer.apply_chat_template(messages, tokenize=False)
+        if not text.startswith(done):
+            raise ValueError("the LLM's chat template does not render turns incrementally")
+        rendered.append((text[len(done) :], True))
+        done = text
+    first = rendered[0][0]
+    head_text, after = first.split(PREFIX_SENTINEL, 1)
+    rendered[0] = (after, False)
+
+    def ids(text: str) -> list[int]:
+        return tokenizer(text, add_special_tokens=False).input_ids
+
+    return ChatTokens(head=ids(head_text), segments=[(ids(t), tgt) for t, tgt in rendered if t])
+
+
+def build_inputs(
+    prefix: torch.Tensor,
+    prefix_mask: torch.Tensor,
+    chats: list[ChatTokens],
+    embed: nn.Module,
+    *,
+    padding_side: str = "right",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Assemble the LLM's input: head text, the 2x32 prefix, the rest of the chat.
+
+    Args:
+        prefix: (B, P, d_llm) prefix embeddings.
+        prefix_mask: (B, P) 1 where a prefix token is present (an absent modality is 0).
+        chats: one tokenised conversation per sample.
+        embed: the LLM's input embedding table.
+        padding_side: ``right`` for training and scoring, ``left`` for batched generation.
+
+    Returns:
+        ``(inputs_embeds (B, T, d_llm), attention_mask (B, T), labels (B, T))``: labels hold the
+        token to predict at each position's own index (the LLM shifts them), and
+        :data:`IGNORE_INDEX` on padding, head, prefix and every non-answer token.
+    """
+    if prefix.shape[0] != len(chats):
+        raise ValueError(f"{prefix.shape[0]} prefixes but {len(chats)} conversations")
+    n_prefix = prefix.shape[1]
+    total = max(c.length for c in chats) + n_prefix
+    batch, d_llm = len(chats), prefix.shape[2]
+    device = prefix.device
+    embeds = prefix.new_zeros(batch, total, d_llm)
+    mask = torch.zeros(batch, total, dtype=torch.long, device=device)
+    labels = torch.full((batch, total), IGNORE_INDEX, dtype=torch.long, device=device)
+    for b, chat in enumerate(chats):
+        ids = list(chat.head)
+        targets = [IGNORE_INDEX] * len(chat.head)
+        for seg, is_target in chat.segments:
+            ids.extend(seg)
+            targets.extend(seg if is_target else [IGNORE_INDEX] * len(seg))
+        n_head = len(chat.head)
+        length = len(ids) + n_prefix
+        start = total - length if padding_side == "left" else 0
+        tok = torch.tensor(ids, dtype=torch.long, device=device)
+        tok_embeds = embed(tok)  # (T_b, d_llm)
+        # head | prefix | rest
+        embeds[b, start : start + n_head] = tok_embeds[:n_head]
+        embeds[b, start + n_head : start + n_head + n_prefix] = prefix[b]
+        embeds[b, start + n_head + n_prefix : start + length] = tok_embeds[n_head:]
+        mask[b, start : start + n_head] = 1
+        mask[b, start + n_head : start + n_head + n_prefix] = prefix_mask[b]
+        mask[b, start + n_head + n_prefix : start + length] = 1
+        tgt = torch.tensor(targets, dtype=torch.long, device=device)
+        labels[b, start + n_head + n_prefix : start + length] = tgt[n_head:]
+    return embeds, mask, labels  # padding: zero embeddings, mask 0, label ignored

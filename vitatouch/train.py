@@ -1,0 +1,561 @@
+"""Stages 1 and 2: one loop, the stages as data.
+
+``Stage`` names what is trainable and which losses apply; :func:`fit` runs any stage: AdamW, a
+linear warm-up from 1e-6 then cosine decay, validation every few steps with the best state kept
+(stage 1: zero-shot task score in the shared space; stage 2: the mean task score of the model's
+answers), a progress bar, a resumable checkpoint, and the curves as a plot.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_uint8, normalise_uint8, task_labels
+from vitatouch.errors import VitaTouchError
+from vitatouch.losses import infonce, matching_loss, same_matrix, sample_hard_negatives
+from vitatouch.model import Encoded, VitaTouch, build_inputs, tokenize_chat
+from vitatouch.prompts import TRAIN_INSTRUCTIONS
+
+
+@dataclass(frozen=True)
+class Stage:
+    """What one training stage trains and optimises."""
+
+    name: str
+    trainable: tuple[str, ...]
+    losses: dict[str, float]  # loss name -> weight
+    uses_llm: bool
+
+    def apply(self, model: VitaTouch) -> list[torch.nn.Parameter]:
+        """Freeze everything but this stage's modules; return the parameters to optimise."""
+        for p in model.parameters():
+            p.requires_grad_(False)
+        params = []
+        for name in self.trainable:
+            part = getattr(model, name)
+            for p in [part] if isinstance(part, torch.nn.Parameter) else part.parameters():
+                p.requires_grad_(True)
+                params.append(p)
+        return params
+
+
+STAGE1 = Stage(
+    "stage1",
+    trainable=(
+        "qformer_vision",
+        "qformer_tactile",
+        "proj_vision",
+        "proj_tactile",
+        "proj_text",
+        "logit_scale",
+        "match_head",
+    ),
+    losses={"itc": 1.0, "ptm": 1.0},
+    uses_llm=False,
+)
+STAGE2 = Stage(
+    "stage2",
+    trainable=(
+        "qformer_vision",
+        "qformer_tactile",
+        "proj_vision",
+        "proj_tactile",
+        "llm_proj_vision",
+        "llm_proj_tactile",
+        "tactile_encoder",
+    ),
+    losses={"vqa": 1.0, "vt": 0.1},
+    uses_llm=True,
+)
+STAGES = {"1": (STAGE1,), "2": (STAGE2,), "all": (STAGE1, STAGE2)}
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (the paper's: AdamW, peak 1e-4, warm-up from 1e-6, decay 0.01)."""
+
+    seed: int = 0
+    stage1_steps: int = 240
+    stage1_batch: int = 24
+    stage2_steps: int = 200
+    stage2_batch: int = 4
+    peak_lr: float = 1e-4
+    warmup_lr: float = 1e-6
+    warmup_fraction: float = 0.08
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    modality_dropout: float = 0.15  # per modality, never both at once
+    eval_every: int = 0  # 0: about six validations per stage
+    val_pairs: int = 24  # stage-2 validation subset (generation is slow on a CPU)
+    threads: int = 0  # 0: leave torch's default
+    bf16: bool = True  # autocast the LLM's forward and backward in stage 2
+
+    def __post_init__(self) -> None:
+        for name in ("stage1_steps", "stage2_steps", "stage1_batch", "stage2_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}")
+        if not 0 <= self.modality_dropout < 0.5:
+            raise ValueError(f"TrainConfig.modality_dropout must be in [0, 0.5), got {self.modality_dropout}")
+
+
+def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+    """Linear warm-up from ``warmup_lr`` to ``peak_lr``, then cosine decay to ``warmup_lr``."""
+    warm = max(1, int(total * cfg.warmup_fraction))
+    if step < warm:
+        return cfg.warmup_lr + (cfg.peak_lr - cfg.warmup_lr) * step / warm
+    progress = (step - warm) / max(1, total - warm)
+    return cfg.warmup_lr + 0.5 * (cfg.peak_lr - cfg.warmup_lr) * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+class TrainData:
+    """Everything a stage reads, prepared once: frozen encoder tokens, tactile images, texts."""
+
+    def __init__(self, model: VitaTouch, train: list[Pair], val: list[Pair], *, progress: bool = True):
+        self.train, self.val = train, val
+        self.tasks = {t: c for t, c in task_labels(train).items() if t in PROPERTY_TASKS}
+        cfg = model.cfg
+        every = train + val
+        bar = _bar(2 * len(every), "encoding images", progress)
+        self.vision_tokens, self.has_vision = encode_frozen(
+            model.vision_tokens, every, "rgb", cfg.vision.image_size, progress=bar.update
+        )
+        # Touch: frozen tokens for stage 1, images for stage 2 (where the encoder is trained).
+        with torch.no_grad():
+            self.tactile_tokens, self.has_tactile = encode_frozen(
+                model.tactile_tokens, every, "tactile", cfg.tactile.image_size, progress=bar.update
+            )
+        bar.close()
+        self.tactile_images, _ = load_uint8(every, "tactile", cfg.tactile.image_size)
+        self.index = {p.pair_id: i for i, p in enumerate(every)}
+        texts = sorted({q.answer for p in every for q in p.questions.values()})
+        self.text_id = {t: i for i, t in enumerate(texts)}
+        enc = model.text_tokenizer(texts, padding=True, truncation=True, max_length=32, return_tensors="pt")
+        self.text_mask = enc.attention_mask
+        self.text_states = model.text_states(enc.input_ids, enc.attention_mask)
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, file=sys.stderr, leave=False, dynamic_ncols=True)
+
+
+# -- one step of each stage -------------------------------------------------------------------
+
+
+def stage1_losses(
+    model: VitaTouch, data: TrainData, batch: list[Pair], task: str, gen: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """InfoNCE vision-text and touch-text on pooled queries, plus matching with hard negatives."""
+    idx = torch.tensor([data.index[p.pair_id] for p in batch])
+    answers = [p.questions[task].answer for p in batch]
+    t_idx = torch.tensor([data.text_id[a] for a in answers])
+    same = same_matrix(answers)
+    states, tmask = data.text_states[t_idx], data.text_mask[t_idx]
+    t_hat = model.text_embedding(states)  # (N, d)
+    scale = model.logit_scale.exp().clamp(max=100.0)
+    losses = {"itc": torch.zeros(()), "ptm": torch.zeros(())}
+    for modality, tokens, present, qf in (
+        ("vision", data.vision_tokens, data.has_vision, model.encode_vision),
+        ("tactile", data.tactile_tokens, data.has_tactile, model.encode_tactile),
+    ):
+        keep = present[idx]
+        if keep.sum() < 2:
+            continue
+        queries = qf(tokens=tokens[idx][keep].float())  # (n, 32, d_q)
+        z = model.shared_embedding(queries, modality)  # (n, d)
+        sub_same = same[keep][:, keep]
+        losses["itc"] = losses["itc"] + infonce(z, t_hat[keep], scale, sub_same)
+        # Matching: each perception with its own text, a hard negative text, and each text with a
+        # hard negative perception; negatives are drawn from softmax(similarity), matches zeroed.
+        sim = z @ t_hat[keep].t()
+        neg_text = sample_hard_negatives(sim, sub_same, gen)
+        neg_perc = sample_hard_negatives(sim.t(), sub_same, gen)
+        ok_t, ok_p = neg_text >= 0, neg_perc >= 0
+        s, m = states[keep], tmask[keep]
+        q_all = torch.cat([queries, queries[ok_t], queries[neg_perc[ok_p]]])
+        s_all = torch.cat([s, s[neg_text[ok_t]], s[ok_p]])
+        m_all = torch.cat([m, m[neg_text[ok_t]], m[ok_p]])
+        labels = torch.cat([torch.ones(len(queries)), torch.zeros(int(ok_t.sum()) + int(ok_p.sum()))])
+        logits = model.match_head(q_all, 0 if modality == "vision" else 1, s_all, m_all)
+        losses["ptm"] = losses["ptm"] + matching_loss(logits, labels)
+    return losses
+
+
+def _stage2_chats(model: VitaTouch, batch: list[Pair], rng: random.Random, tasks=PROPERTY_TASKS):
+    chats = []
+    for p in batch:
+        turns = []
+        order = [t for t in tasks if t in p.questions]
+        rng.shuffle(order)
+        for task in order:
+            q = p.questions[task]
+            pool = (*TRAIN_INSTRUCTIONS.get(task, ()), q.instruction)
+            turns.append((rng.choice(pool), q.answer))
+        chats.append(tokenize_chat(model.tokenizer, model.cfg.llm.system_prompt, turns))
+    return chats
+
+
+def stage2_losses(
+    model: VitaTouch,
+    data: TrainData,
+    batch: list[Pair],
+    rng: random.Random,
+    dropout: float,
+    autocast: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Autoregressive VQA through the frozen LLM, plus vision-touch InfoNCE."""
+    idx = torch.tensor([data.index[p.pair_id] for p in batch])
+    q_v = model.encode_vision(tokens=data.vision_tokens[idx].float())  # (B, 32, d_q)
+    q_t = model.encode_tactile(normalise_uint8(data.tactile_images[idx]))  # (B, 32, d_q)
+    has_v, has_t = data.has_vision[idx].clone(), data.has_tactile[idx].clone()
+    for b in range(len(batch)):  # modality dropout: learn to answer from what there is
+        r = rng.random()
+        if has_v[b] and has_t[b]:
+            if r < dropout:
+                has_v[b] = False
+            elif r < 2 * dropout:
+                has_t[b] = False
+    prefix, pmask = model.prefix_with_presence(Encoded(q_v, q_t), has_v, has_t)  # (B, 64, d_llm)
+    chats = _stage2_chats(model, batch, rng)
+    embeds, attn, labels = build_inputs(prefix, pmask, chats, model.llm.get_input_embeddings())
+    # bfloat16 autocast through the frozen LLM: 1.7x faster on a CPU with AMX, and the LLM's own
+    # weights stay float32 for inference.
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        out = model.llm(inputs_embeds=embeds, attention_mask=attn, labels=labels)
+    losses = {"vqa": out.loss.float()}
+    both = data.has_vision[idx] & data.has_tactile[idx]
+    if both.sum() >= 2:
+        z_v = model.shared_embedding(q_v[both], "vision")
+        z_t = model.shared_embedding(q_t[both], "tactile")
+        same_obj = same_matrix([p.object_id for p, k in zip(batch, both.tolist(), strict=True) if k])
+        # Two captures of one object are both true matches: not negatives of each other.
+        losses["vt"] = infonce(z_v, z_t, 1.0 / 0.1, same_obj)
+    else:
+        losses["vt"] = torch.zeros(())
+    return losses
+
+
+# -- validation -------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def validate_stage1(model: VitaTouch, data: TrainData) -> dict[str, float]:
+    """Zero-shot score in the shared space: each val pair against every candidate answer text."""
+    from vitatouch.evaluate import descriptor_recall
+
+    model.eval()
+    val = data.val
+    idx = torch.tensor([data.index[p.pair_id] for p in val])
+    z = 0
+    for modality, tokens, present, qf in (
+        ("vision", data.vision_tokens, data.has_vision, model.encode_vision),
+        ("tactile", data.tactile_tokens, data.has_tactile, model.encode_tactile),
+    ):
+        zm = model.shared_embedding(qf(tokens=tokens[idx].float()), modality)
+        z = z + zm * present[idx, None]
+    z = torch.nn.functional.normalize(z, dim=-1)
+    scores = {}
+    train_answers = {
+        t: sorted({p.questions[t].answer for p in data.train if t in p.questions}) for t in PROPERTY_TASKS
+    }
+    for task in PROPERTY_TASKS:
+        cands = train_answers[task]
+        if not cands:
+            continue
+        t_idx = torch.tensor([data.text_id[c] for c in cands])
+        t_hat = model.text_embedding(data.text_states[t_idx])
+        pred = (z @ t_hat.t()).argmax(dim=1)
+        truth = [p.questions[task].answer for p in val]
+        guesses = [cands[int(i)] for i in pred]
+        if task == "material":
+            scores["descriptor_recall"] = sum(
+                descriptor_recall(g, t) for g, t in zip(guesses, truth, strict=True)
+            ) / len(val)
+        else:
+            scores[f"{task}_accuracy"] = sum(g == t for g, t in zip(guesses, truth, strict=True)) / len(val)
+    scores["mean_task_score"] = sum(scores.values()) / len(scores)
+    return scores
+
+
+@torch.no_grad()
+def validate_stage2(
+    model: VitaTouch, data: TrainData, tasks: dict[str, list[str]], n: int
+) -> dict[str, float]:
+    """Mean task score of the model's own answers on a fixed subset of the val split."""
+    from vitatouch.evaluate import evaluate_pairs
+
+    model.eval()
+    step = max(1, len(data.val) // n)
+    subset = data.val[::step][:n]
+    report = evaluate_pairs(model, {"tasks": tasks, "id": "training"}, subset, progress=False)
+    return {k: v for k, v in report["metrics"].items() if isinstance(v, float)}
+
+
+# -- the loop ---------------------------------------------------------------------------------
+
+
+@dataclass
+class History:
+    rows: list[dict] = field(default_factory=list)
+
+    def add(self, **row) -> None:
+        self.rows.append(row)
+
+
+def fit(
+    model: VitaTouch,
+    stage: Stage,
+    data: TrainData,
+    cfg: TrainConfig,
+    out: Path,
+    *,
+    history: History,
+    progress: bool = True,
+    resume: dict | None = None,
+) -> dict:
+    """Train one stage; keep the best validation state in the model. Returns the best scores."""
+    steps = cfg.stage1_steps if stage.name == "stage1" else cfg.stage2_steps
+    batch_size = cfg.stage1_batch if stage.name == "stage1" else cfg.stage2_batch
+    eval_every = cfg.eval_every or max(1, steps // 6)
+    params = stage.apply(model)
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.warmup_lr,
+    )
+    rng = random.Random(cfg.seed * 1000 + (1 if stage.name == "stage1" else 2))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    start, best, best_state = 0, None, None
+    if resume and resume.get("stage") == stage.name:
+        opt.load_state_dict(resume["optimizer"])
+        start, best = resume["step"], resume.get("best")
+        best_state = resume.get("best_state")
+        rng.setstate(_tuple_state(resume["rng"]))
+        gen.set_state(resume["gen"])
+        print(f"pretrain: resuming {stage.name} at step {start}/{steps}", file=sys.stderr)
+    order: list[Pair] = []
+    bar = _bar(steps, stage.name, progress)
+    bar.update(start)
+    t0 = time.time()
+    for step in range(start, steps):
+        model.train()
+        model.vision_encoder.eval()
+        model.text_encoder.eval()
+        model.llm.eval()
+        # Batch norm statistics stay frozen: a batch of four cannot estimate them.
+        for mod in model.tactile_encoder.modules():
+            if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm):
+                mod.eval()
+        lr = lr_at(step, steps, cfg)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        if len(order) < batch_size:
+            fresh = list(data.train)
+            rng.shuffle(fresh)
+            order.extend(fresh)
+        batch, order = order[:batch_size], order[batch_size:]
+        if stage.name == "stage1":
+            task = PROPERTY_TASKS[step % len(PROPERTY_TASKS)]
+            batch = [p for p in batch if task in p.questions]
+            terms = stage1_losses(model, data, batch, task, gen)
+        else:
+            terms = stage2_losses(model, data, batch, rng, cfg.modality_dropout, cfg.bf16)
+        loss = sum(stage.losses[k] * v for k, v in terms.items())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        history.add(
+            stage=stage.name,
+            step=step + 1,
+            lr=lr,
+            loss=loss.item(),
+            **{k: v.item() for k, v in terms.items()},
+        )
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        bar.update(1)
+        if (step + 1) % eval_every == 0 or step + 1 == steps:
+            scores = (
+                validate_stage1(model, data)
+                if stage.name == "stage1"
+                else validate_stage2(model, data, data.tasks, cfg.val_pairs)
+            )
+            history.add(stage=stage.name, step=step + 1, val=scores)
+            if best is None or scores["mean_task_score"] > best["mean_task_score"]:
+                best = {**scores, "step": step + 1}
+                best_state = {k: v.detach().clone() for k, v in model.saved_state().items()}
+            bar.write(
+                f"{stage.name} step {step + 1}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
+            )
+            _save_resume(out, stage, step + 1, opt, rng, gen, best, best_state, history, model)
+            plot_curves(history, out / "curves.png")
+    bar.close()
+    if best_state is not None:
+        model.load_state_dict(best_state, strict=False)
+    return {**(best or {}), "wall_s": round(time.time() - t0, 1)}
+
+
+def _tuple_state(state):
+    return tuple(_tuple_state(s) if isinstance(s, list) else s for s in state)
+
+
+def _save_resume(out: Path, stage: Stage, step: int, opt, rng, gen, best, best_state, history, model) -> None:
+    """A resumable snapshot (``resume.pt``, tensors and plain values only: loads weights_only)."""
+    out.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "stage": stage.name,
+        "step": step,
+        "optimizer": opt.state_dict(),
+        "model": {k: v.detach().clone() for k, v in model.saved_state().items()},
+        "rng": _list_state(rng.getstate()),
+        "gen": gen.get_state(),
+        "best": best,
+        "best_state": best_state,
+        "history": history.rows,
+    }
+    tmp = out / ".resume.pt.tmp"
+    torch.save(blob, tmp)
+    tmp.replace(out / "resume.pt")
+
+
+def _list_state(state):
+    return [_list_state(s) if isinstance(s, tuple) else s for s in state]
+
+
+def load_resume(out: Path) -> dict | None:
+    path = out / "resume.pt"
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a torn or foreign file: say so rather than guess
+        raise VitaTouchError(f"cannot resume from {path}: {exc}; delete it to start over") from None
+
+
+def plot_curves(history: History, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stages = sorted({r["stage"] for r in history.rows})
+    fig, axes = plt.subplots(2, max(1, len(stages)), figsize=(6 * max(1, len(stages)), 7), squeeze=False)
+    for col, stage in enumerate(stages):
+        rows = [r for r in history.rows if r["stage"] == stage and "loss" in r]
+        ax = axes[0][col]
+        for key in sorted({k for r in rows for k in r} - {"stage", "step", "lr"}):
+            ax.plot([r["step"] for r in rows], [r[key] for r in rows], label=key, lw=0.8)
+        ax.set_title(f"{stage}: training losses")
+        ax.set_xlabel("step")
+        ax.legend()
+        vals = [r for r in history.rows if r["stage"] == stage and "val" in r]
+        ax = axes[1][col]
+        for key in sorted({k for r in vals for k in r["val"]}):
+            ax.plot([r["step"] for r in vals], [r["val"][key] for r in vals], marker="o", label=key)
+        ax.set_title(f"{stage}: validation")
+        ax.set_xlabel("step")
+        ax.set_ylim(0, 1)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def pretrain(
+    data_dir: Path,
+    out: Path,
+    *,
+    preset_name: str = "default",
+    stages: str = "all",
+    cfg: TrainConfig | None = None,
+    max_steps: int | None = None,
+    progress: bool = True,
+    init: Path | None = None,
+) -> dict:
+    """``vitatouch pretrain``: train the stages on a dataset and save a checkpoint in ``out``.
+
+    Args:
+        max_steps: cap on the steps of each stage (quick runs).
+        init: a checkpoint to start from (stage 2 after a separate stage-1 run).
+    """
+    from vitatouch.checkpoint import load_checkpoint, save_checkpoint
+    from vitatouch.config import preset
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import calibrate_temperatures
+    from vitatouch.sim.materials import VOCABULARY
+
+    cfg = cfg or TrainConfig()
+    if max_steps is not None:
+        cfg.stage1_steps = min(cfg.stage1_steps, max_steps)
+        cfg.stage2_steps = min(cfg.stage2_steps, max_steps)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    pairs = load_pairs(data_dir)
+    train = [p for p in pairs if p.split == "train"]
+    val = [p for p in pairs if p.split == "val"]
+    if not train or not val:
+        raise VitaTouchError(
+            f"{data_dir} needs both a train and a val split (has {len(train)} train and {len(val)} val pairs)"
+        )
+    t0 = time.time()
+    if init is not None:
+        model, _ = load_checkpoint(init)
+    else:
+        model = VitaTouch(preset(preset_name))
+    data = TrainData(model, train, val, progress=progress)
+    history = History()
+    resume = load_resume(out)
+    done: dict[str, dict] = {}
+    for stage in STAGES[stages]:
+        if (
+            resume
+            and resume.get("stage") != stage.name
+            and stage is STAGE1
+            and resume.get("stage") == "stage2"
+        ):
+            continue  # stage 1 finished before the interruption
+        if resume and resume.get("stage") == stage.name:
+            model.load_state_dict(resume["model"], strict=False)
+            history.rows = list(resume["history"])
+        done[stage.name] = fit(
+            model, stage, data, cfg, out, history=history, progress=progress, resume=resume
+        )
+        resume = None
+    temperatures = (
+        calibrate_temperatures(model, data.val[: cfg.val_pairs], data.tasks)
+        if STAGE2 in STAGES[stages]
+        else {}
+    )
+    meta = {
+        "tasks": data.tasks,
+        "temperatures": temperatures,
+        "vocabulary": list(VOCABULARY),
+        "trained": {
+            "data": str(data_dir),
+            "stages": list(done),
+            "best": done,
+            "train_config": asdict(cfg),
+            "train_pairs": len(train),
+            "val_pairs": len(val),
+            "wall_s": round(time.time() - t0, 1),
+            "torch_threads": torch.get_num_threads(),
+            "init": str(init) if init else None,
+        },
+    }
+    ckpt_id = save_checkpoint(model, out, meta, half=preset_name == "default")
+    plot_curves(history, out / "curves.png")
+    (out / "history.json").write_text(json.dumps(history.rows) + "\n")
+    (out / "resume.pt").unlink(missing_ok=True)
+    return {"checkpoint": ckpt_id, "out": str(out), **meta["trained"]}
