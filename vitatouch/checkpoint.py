@@ -126,3 +126,11 @@ def load_checkpoint(path: str | Path, *, tokenizer=None, llm=None):
             own[k].copy_(v.to(own[k].dtype))
     model.eval()
     return model, meta
+
+
+def update_meta(path: str | Path, **fields) -> dict:
+    """Replace top-level fields of a checkpoint's ``meta.json`` (weights untouched)."""
+    path = Path(path)
+    meta = {**read_meta(path), **fields}
+    _atomic_write_bytes(path / META, (json.dumps(meta, indent=2) + "\n").encode())
+    return meta

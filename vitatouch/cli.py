@@ -43,15 +43,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             with open(args.circles, newline="") as f:
                 for row in csv.DictReader(f):
                     name = row.get("png") or row.get("image") or row.get("file")
-                    manual[Path(name).name] = Circle(float(row["center_x_px"]),
-                                                     float(row["center_y_px"]),
-                                                     float(row["contact_radius_px"]))
+                    manual[Path(name).name] = Circle(
+                        float(row["center_x_px"]), float(row["center_y_px"]), float(row["contact_radius_px"])
+                    )
         except (OSError, KeyError, TypeError, ValueError) as exc:
             raise VitaTouchError(
                 f"--circles {args.circles}: expected columns png, center_x_px, center_y_px, "
-                f"contact_radius_px ({exc})") from None
-    files = sorted(p for p in images_dir.iterdir()
-                   if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() != background_path.resolve())
+                f"contact_radius_px ({exc})"
+            ) from None
+    files = sorted(
+        p
+        for p in images_dir.iterdir()
+        if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() != background_path.resolve()
+    )
     if not files:
         raise VitaTouchError(f"--images {images_dir} holds no images")
     if manual and not {p.name for p in files} & set(manual):
@@ -66,10 +70,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                     raise VitaTouchError(
                         f"press {path.name} is {image.shape[1]}x{image.shape[0]} but the "
                         f"background is {background.shape[1]}x{background.shape[0]}; capture "
-                        "both with the same sensor settings")
-                print(f"calibrate: skipping {path.name}: is {image.shape[1]}x{image.shape[0]}, "
-                      f"the background {background.shape[1]}x{background.shape[0]}",
-                      file=sys.stderr)
+                        "both with the same sensor settings"
+                    )
+                print(
+                    f"calibrate: skipping {path.name}: is {image.shape[1]}x{image.shape[0]}, "
+                    f"the background {background.shape[1]}x{background.shape[0]}",
+                    file=sys.stderr,
+                )
                 continue
             circle = manual.get(path.name) or detect_contact_circle(image, background)
         except ImageError as exc:
@@ -80,19 +87,36 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             continue
         presses.append((image, circle))
         if args.verbose:
-            print(f"calibrate: {path.name}: circle x={circle.x:.1f} y={circle.y:.1f} "
-                  f"r={circle.r:.1f} px", file=sys.stderr)
+            print(
+                f"calibrate: {path.name}: circle x={circle.x:.1f} y={circle.y:.1f} r={circle.r:.1f} px",
+                file=sys.stderr,
+            )
     t0 = time.perf_counter()
-    cal = fit_calibration(presses, background, args.ball_radius_mm, args.mm_per_px,
-                          epochs=args.epochs, seed=args.seed, progress=args.verbose)
+    cal = fit_calibration(
+        presses,
+        background,
+        args.ball_radius_mm,
+        args.mm_per_px,
+        epochs=args.epochs,
+        seed=args.seed,
+        progress=args.verbose,
+    )
     cal.meta["sensor"] = args.sensor
     cal.meta["background"] = background_path.name
     cal.save(out)
-    print(json.dumps({"calibration": str(out), "presses": len(presses),
-                      "skipped": len(files) - len(presses), "train_l1": round(cal.meta["train_l1"], 4),
-                      "fit_s": round(time.perf_counter() - t0, 1),
-                      "frame": [int(background.shape[1]), int(background.shape[0])],
-                      "mm_per_px": args.mm_per_px}))
+    print(
+        json.dumps(
+            {
+                "calibration": str(out),
+                "presses": len(presses),
+                "skipped": len(files) - len(presses),
+                "train_l1": round(cal.meta["train_l1"], 4),
+                "fit_s": round(time.perf_counter() - t0, 1),
+                "frame": [int(background.shape[1]), int(background.shape[0])],
+                "mm_per_px": args.mm_per_px,
+            }
+        )
+    )
     return 0
 
 
@@ -132,10 +156,17 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         tmp.unlink(missing_ok=True)
         if tmp_png is not None:
             tmp_png.unlink(missing_ok=True)
-    print(json.dumps({"heightmap": str(out), "shape": list(rec.height_mm.shape),
-                      "max_depth_mm": round(rec.max_depth_mm, 4),
-                      "contact_area_mm2": round(rec.contact_area_mm2, 3),
-                      "latency_ms": round(ms, 1)}))
+    print(
+        json.dumps(
+            {
+                "heightmap": str(out),
+                "shape": list(rec.height_mm.shape),
+                "max_depth_mm": round(rec.max_depth_mm, 4),
+                "contact_area_mm2": round(rec.contact_area_mm2, 3),
+                "latency_ms": round(ms, 1),
+            }
+        )
+    )
     return 0
 
 
@@ -144,10 +175,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from vitatouch.sim.writer import SimConfig, write_dataset
 
     try:
-        cfg = SimConfig(objects=args.objects, pairs_per_object=args.pairs_per_object,
-                        seed=args.seed, sensor=args.sensor, image_format=args.format,
-                        workers=args.workers, defect_rate=args.defect_rate,
-                        heightmaps=args.heightmaps, baselines=not args.no_baselines)
+        cfg = SimConfig(
+            objects=args.objects,
+            pairs_per_object=args.pairs_per_object,
+            seed=args.seed,
+            sensor=args.sensor,
+            image_format=args.format,
+            workers=args.workers,
+            defect_rate=args.defect_rate,
+            heightmaps=args.heightmaps,
+            baselines=not args.no_baselines,
+        )
     except ValueError as exc:  # the config names the field; say it as the flag
         raise VitaTouchError(str(exc).replace("SimConfig.", "--").replace("_", "-")) from None
     summary = write_dataset(Path(args.out), cfg, progress=not args.quiet)
@@ -190,14 +228,20 @@ def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
     try:
         url = make_url(args.db) if args.db else None
     except ArgumentError:
-        raise VitaTouchError(f"--db {args.db!r} is not a database URL (for example "
-                             "sqlite:///data/vitatouch.db or "
-                             "postgresql+psycopg://user@host/db)") from None
+        raise VitaTouchError(
+            f"--db {args.db!r} is not a database URL (for example "
+            "sqlite:///data/vitatouch.db or "
+            "postgresql+psycopg://user@host/db)"
+        ) from None
     data_dir = args.data_dir
     if data_dir is None:
         # A SQLite file names its own data dir (blobs beside it); otherwise ./data.
-        if url is not None and url.get_backend_name() == "sqlite" and url.database \
-                and url.database != ":memory:":
+        if (
+            url is not None
+            and url.get_backend_name() == "sqlite"
+            and url.database
+            and url.database != ":memory:"
+        ):
             data_dir = str(Path(url.database).parent)
         else:
             data_dir = "data"
@@ -206,17 +250,20 @@ def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
         from storage.db import default_url
 
         sqlite = make_url(args.db or default_url(data_dir))
-        if sqlite.get_backend_name() == "sqlite" and sqlite.database not in (None, "", ":memory:") \
-                and not Path(sqlite.database).is_file():
+        if (
+            sqlite.get_backend_name() == "sqlite"
+            and sqlite.database not in (None, "", ":memory:")
+            and not Path(sqlite.database).is_file()
+        ):
             raise VitaTouchError(f"no store at {sqlite.database} (check --db / --data-dir)")
     try:
         return Store(data_dir, args.db)
     except NoSuchModuleError:
-        raise VitaTouchError(f"--db {shown}: unknown database kind "
-                             f"{url.drivername!r}") from None
+        raise VitaTouchError(f"--db {shown}: unknown database kind {url.drivername!r}") from None
     except ImportError as exc:  # the URL's driver is not installed
-        raise VitaTouchError(f"--db {shown}: the database driver is not installed "
-                             f"({exc.name or exc})") from None
+        raise VitaTouchError(
+            f"--db {shown}: the database driver is not installed ({exc.name or exc})"
+        ) from None
     except StorageError as exc:
         raise VitaTouchError(_one_line(exc)) from None
     except SQLAlchemyError as exc:  # e.g. "file is not a database"
@@ -229,8 +276,9 @@ def cmd_import(args: argparse.Namespace) -> int:
     from storage.importers import import_dataset
 
     with _open_store(args) as store:
-        report = import_dataset(store, args.format, args.src, operator=args.operator,
-                                add_classes=args.add_classes)
+        report = import_dataset(
+            store, args.format, args.src, operator=args.operator, add_classes=args.add_classes
+        )
     for err in report.errors:
         print(f"vitatouch import: skipped {_one_line(err)}", file=sys.stderr)
     print(json.dumps(report.as_dict()))
@@ -274,9 +322,16 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         cfg.__post_init__()
     except ValueError as exc:
         raise VitaTouchError(str(exc)) from None
-    result = pretrain(data, out, preset_name=args.preset, stages=args.stage, cfg=cfg,
-                      max_steps=args.max_steps, progress=not args.quiet,
-                      init=Path(args.init) if args.init else None)
+    result = pretrain(
+        data,
+        out,
+        preset_name=args.preset,
+        stages=args.stage,
+        cfg=cfg,
+        max_steps=args.max_steps,
+        progress=not args.quiet,
+        init=Path(args.init) if args.init else None,
+    )
     print(json.dumps(result))
     return 0
 
@@ -305,8 +360,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         pairs = pairs[: args.limit]
     engine = _load_engine(args)
     variants: dict[str, tuple] = {}
-    name = "full" if set(modalities) == {"vision", "tactile"} else (
-        "vision only" if modalities == ("vision",) else "touch only")
+    name = (
+        "full"
+        if set(modalities) == {"vision", "tactile"}
+        else ("vision only" if modalities == ("vision",) else "touch only")
+    )
     variants[name] = (engine, modalities)
     if args.ablations:
         variants.setdefault("vision only", (engine, ("vision",)))
@@ -315,24 +373,48 @@ def cmd_eval(args: argparse.Namespace) -> int:
             from vitatouch.inference import Engine
 
             variants["without stage 1"] = (Engine.load(args.without_stage1, args.adapter), modalities)
-    report = {"data": str(args.data), "split": args.split, "pairs": len(pairs),
-              "checkpoint": engine.version, "variants": {}}
+    report = {
+        "data": str(args.data),
+        "split": args.split,
+        "pairs": len(pairs),
+        "checkpoint": engine.version,
+        "variants": {},
+    }
     t0 = time.time()
     for vname, (eng, mods) in variants.items():
-        result = evaluate_pairs(eng.model, eng.meta, pairs, modalities=mods, engine=eng,
-                                progress=not args.quiet)
-        report["variants"][vname] = {"modalities": list(mods), "checkpoint": eng.version,
-                                     "metrics": result["metrics"]}
+        result = evaluate_pairs(
+            eng.model, eng.meta, pairs, modalities=mods, engine=eng, progress=not args.quiet
+        )
+        report["variants"][vname] = {
+            "modalities": list(mods),
+            "checkpoint": eng.version,
+            "metrics": result["metrics"],
+        }
         if vname == name:
             report["rows"] = result["rows"]
         plot_path = out.with_name(f"{out.stem}-{vname.replace(' ', '_')}-confusion.png")
-        plot_confusions(result["metrics"], plot_path,
-                        f"{vname} ({args.split} split, {len(pairs)} pairs)")
+        plot_confusions(result["metrics"], plot_path, f"{vname} ({args.split} split, {len(pairs)} pairs)")
     report["wall_s"] = round(time.time() - t0, 1)
     report["metrics"] = report["variants"][name]["metrics"]
+    from vitatouch.evaluate import simple_baselines
+
+    try:
+        train_pairs = load_pairs(args.data, splits=("train",))
+    except VitaTouchError:
+        train_pairs = []
+    report["baselines"] = simple_baselines(Path(args.data), pairs, train_pairs)
     out.write_text(json.dumps(report, indent=2) + "\n")
     table = markdown_table({k: v["metrics"] for k, v in report["variants"].items()})
-    out.with_suffix(".md").write_text(f"# VitaTouch evaluation: {args.data} ({args.split})\n\n{table}")
+    floor = "".join(
+        f"- {task}: "
+        + ", ".join(f"{k.replace('_', ' ')} {v:.3f}" for k, v in base.items() if isinstance(v, float))
+        + "\n"
+        for task, base in report["baselines"].items()
+    )
+    out.with_suffix(".md").write_text(
+        f"# VitaTouch evaluation: {args.data} ({args.split} split, {len(pairs)} pairs)\n\n{table}\n"
+        f"Simple baselines on the same split:\n\n{floor}"
+    )
     summary = {k: v for k, v in report["metrics"].items() if isinstance(v, float)}
     print(json.dumps({"metrics": summary, "variants": list(variants), "json": str(out)}))
     return 0
@@ -358,8 +440,10 @@ def cmd_ask(args: argparse.Namespace) -> int:
     """Ask the model about a pair: one JSON object per question."""
     if args.batch:
         if args.question or args.rgb or args.tactile:
-            raise VitaTouchError("--batch reads rgb, tactile and question from the file; "
-                                 "do not also give --rgb/--tactile/--question")
+            raise VitaTouchError(
+                "--batch reads rgb, tactile and question from the file; "
+                "do not also give --rgb/--tactile/--question"
+            )
         batch = Path(args.batch)
         if not batch.is_file():
             raise VitaTouchError(f"--batch {batch} does not exist")
@@ -427,7 +511,8 @@ def _user_errors() -> tuple[type[Exception], ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="vitatouch", description="VitaTouch inspection station: tactile optics, data, model.")
+        prog="vitatouch", description="VitaTouch inspection station: tactile optics, data, model."
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("sim", help="generate a VitaSim paired RGB + tactile dataset")
@@ -439,8 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["jpg", "png"], default="jpg", help="image files")
     p.add_argument("--defect-rate", type=float, default=0.5, help="share of objects with a defect")
     p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
-    p.add_argument("--heightmaps", action="store_true",
-                   help="also write ground-truth gel deformation maps (.npy, mm)")
+    p.add_argument(
+        "--heightmaps", action="store_true", help="also write ground-truth gel deformation maps (.npy, mm)"
+    )
     p.add_argument("--no-baselines", action="store_true", help="skip the datasheet's baselines")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)
@@ -451,8 +537,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ball-radius-mm", type=float, required=True)
     p.add_argument("--mm-per-px", type=float, required=True)
     p.add_argument("--out", required=True, help="calibration file to write (.safetensors)")
-    p.add_argument("--circles", help="CSV of manual circles: png, center_x_px, center_y_px, "
-                   "contact_radius_px (others are detected)")
+    p.add_argument(
+        "--circles",
+        help="CSV of manual circles: png, center_x_px, center_y_px, contact_radius_px (others are detected)",
+    )
     p.add_argument("--sensor", default="custom", help="sensor name recorded in the calibration")
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
@@ -469,15 +557,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     def store_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--db", help="SQLAlchemy URL (default: sqlite:///<data-dir>/vitatouch.db)")
-        p.add_argument("--data-dir", help="folder of the database, blobs and adapters "
-                       "(default: the SQLite file's folder, else ./data)")
+        p.add_argument(
+            "--data-dir",
+            help="folder of the database, blobs and adapters "
+            "(default: the SQLite file's folder, else ./data)",
+        )
 
     p = sub.add_parser("import", help="import a dataset into the store")
     store_args(p)
     p.add_argument("--format", required=True, choices=["folder", "vitaset", "tvl"])
     p.add_argument("--operator", help="recorded as the importer")
-    p.add_argument("--add-classes", action="store_true",
-                   help="let unknown values of existing label sets become new classes")
+    p.add_argument(
+        "--add-classes",
+        action="store_true",
+        help="let unknown values of existing label sets become new classes",
+    )
     p.add_argument("src", help="manifest.csv, or the dataset's folder")
     p.set_defaults(func=cmd_import)
 

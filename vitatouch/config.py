@@ -126,7 +126,12 @@ class LLMConfig:
 
     kind: str = "smollm2"
     path: str | None = None
-    system_prompt: str = "You are VitaTouch, a vision-tactile inspection assistant."
+    # The answer conventions go in the system prompt: the LLM is frozen, and a small one follows
+    # a stated format far sooner than it learns one from a soft prefix alone.
+    system_prompt: str = (
+        "You are VitaTouch, a vision-tactile inspection assistant. Answer with the class word alone, "
+        "or with five comma-separated descriptors."
+    )
     max_length: int = 512
 
     def __post_init__(self) -> None:

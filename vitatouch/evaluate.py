@@ -10,6 +10,7 @@ as in the paper's Table III).
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 from collections.abc import Sequence
@@ -117,7 +118,9 @@ def evaluate_pairs(
     pending: list[tuple] = []  # descriptions: generated in batches at the end
 
     def flush() -> None:
-        texts = engine.generate_many([(c, q.instruction) for c, q, _ in pending], max_new_tokens=20)
+        texts = engine.generate_many(
+            [(c, q.instruction) for c, q, _ in pending], max_new_tokens=20, no_repeat=True
+        )
         for (_, q, pid), text in zip(pending, texts, strict=True):
             rows.append({"pair_id": pid, "task": "material", "truth": q.answer, "prediction": text})
         pending.clear()
@@ -131,14 +134,16 @@ def evaluate_pairs(
             if task == "material":
                 pending.append((ctx, q, pair.pair_id))
             elif task in tasks and q.answer in tasks[task]:
-                scores = engine.score(ctx, q.instruction, tasks[task])
+                probs, raw = engine.class_scores(ctx, task, q.instruction, tasks[task])
                 rows.append(
                     {
                         "pair_id": pair.pair_id,
                         "task": task,
                         "truth": q.answer,
-                        "prediction": tasks[task][int(scores.argmax())],
-                        "scores": [float(s) for s in scores],
+                        "prediction": tasks[task][int(probs.argmax())],
+                        "confidence": float(probs.max()),
+                        "prediction_llm_only": tasks[task][int(raw.argmax())],
+                        "scores": [float(s) for s in raw],
                     }
                 )
         ctx.cache = None  # the batched generation needs only the prefix; free the cache
@@ -158,6 +163,14 @@ def score_rows(
         if not sub:
             continue
         metrics[f"{task}_accuracy"] = sum(r["prediction"] == r["truth"] for r in sub) / len(sub)
+        if all("prediction_llm_only" in r for r in sub):
+            metrics[f"{task}_accuracy_llm_only"] = sum(
+                r["prediction_llm_only"] == r["truth"] for r in sub
+            ) / len(sub)
+        if all("confidence" in r for r in sub):
+            metrics[f"{task}_ece"] = expected_calibration_error(
+                [r["confidence"] for r in sub], [r["prediction"] == r["truth"] for r in sub]
+            )
         conf = [[0] * len(classes) for _ in classes]
         for r in sub:
             conf[classes.index(r["truth"])][classes.index(r["prediction"])] += 1
@@ -184,13 +197,18 @@ def score_rows(
 
 
 @torch.no_grad()
-def calibrate_temperatures(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> dict[str, float]:
-    """Temperature scaling per closed-set task: the T that minimises the validation NLL of
-    softmax(scores / T), searched on a log grid (robust with a few dozen examples)."""
+def calibrate(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> tuple[dict, dict]:
+    """Confidence calibration per closed-set task on validation pairs.
+
+    Returns ``(temperatures, fusion)``: the temperature T minimising the NLL of
+    softmax(LLM scores / T) (searched on a log grid), and the weights ``llm`` and ``align`` of a
+    fusion of the LLM's candidate scores with stage 1's alignment scores (non-negative, fitted by
+    L-BFGS on the same NLL), which the engine uses for its label and confidence.
+    """
     from vitatouch.inference import Engine
 
     engine = Engine(model, {"tasks": tasks})
-    per_task: dict[str, list[tuple[torch.Tensor, int]]] = {t: [] for t in tasks}
+    per_task: dict[str, list[tuple[torch.Tensor, torch.Tensor, int]]] = {t: [] for t in tasks}
     for pair in pairs:
         rgb, tac = _images(pair, ("vision", "tactile"))
         if rgb is None and tac is None:
@@ -200,17 +218,47 @@ def calibrate_temperatures(model, pairs: list[Pair], tasks: dict[str, list[str]]
             q = pair.questions.get(task)
             if q is None or q.answer not in classes:
                 continue
-            per_task[task].append((engine.score(ctx, q.instruction, classes), classes.index(q.answer)))
-    out = {}
+            per_task[task].append(
+                (
+                    engine.score(ctx, q.instruction, classes),
+                    engine.alignment(ctx, classes),
+                    classes.index(q.answer),
+                )
+            )
+    temperatures, fusion = {}, {}
     grid = torch.logspace(-1.5, 1.5, 61)
     for task, items in per_task.items():
         if len(items) < 4:
             continue
-        scores = torch.stack([s for s, _ in items])
-        target = torch.tensor([y for _, y in items])
-        nll = [float(torch.nn.functional.cross_entropy(scores / t, target)) for t in grid]
-        out[task] = round(float(grid[int(torch.tensor(nll).argmin())]), 4)
-    return out
+        llm = torch.stack([a for a, _, _ in items])
+        align = torch.stack([b for _, b, _ in items])
+        target = torch.tensor([y for _, _, y in items])
+        nll = [float(torch.nn.functional.cross_entropy(llm / t, target)) for t in grid]
+        best_t = float(grid[int(torch.tensor(nll).argmin())])
+        temperatures[task] = round(best_t, 4)
+        fusion[task] = _fit_fusion(llm, align, target, best_t)
+    return temperatures, fusion
+
+
+def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, temperature: float) -> dict:
+    """Non-negative weights of the two score kinds minimising the NLL (L-BFGS on their logs)."""
+    w = torch.tensor([math.log(1.0 / temperature), math.log(0.1)], requires_grad=True)
+    opt = torch.optim.LBFGS([w], max_iter=200, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(w[0].exp() * llm + w[1].exp() * align, target)
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    return {"llm": round(float(w[0].exp()), 5), "align": round(float(w[1].exp()), 5)}
+
+
+def calibrate_temperatures(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> dict[str, float]:
+    """The temperatures of :func:`calibrate` alone."""
+    return calibrate(model, pairs, tasks)[0]
 
 
 def expected_calibration_error(
@@ -262,7 +310,7 @@ def markdown_table(variants: dict[str, dict]) -> str:
         ("roughness_accuracy", "Roughness acc."),
         ("descriptor_recall", "Descriptor recall"),
         ("semantic_similarity", "Semantic sim."),
-        ("defect_site_accuracy", "Defect acc."),
+        ("defect_accuracy", "Defect acc."),
         ("mean_task_score", "Mean task score"),
     ]
     present = [c for c in cols if any(c[0] in v for v in variants.values())]
@@ -309,3 +357,35 @@ def plot_confusions(metrics: dict, path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def simple_baselines(data_dir: Path, test_pairs: list[Pair], train_pairs: list[Pair]) -> dict:
+    """What a simple model gets on the same split, so the figures have a floor to stand on.
+
+    Closed-set tasks: the dataset's own datasheet baselines (majority class, colour-histogram
+    logistic regression) where ``datasheet.json`` has them. Descriptors: always answering the
+    training split's most common description.
+    """
+    import json
+    from collections import Counter
+
+    out: dict[str, dict] = {}
+    sheet = Path(data_dir) / "datasheet.json"
+    if sheet.is_file():
+        try:
+            tasks = json.loads(sheet.read_text()).get("baselines", {}).get("tasks", {})
+        except (OSError, ValueError):
+            tasks = {}
+        for task in ("hardness", "roughness"):
+            if task in tasks:
+                out[task] = {k: tasks[task][k] for k in ("majority", "colour_histogram") if k in tasks[task]}
+    common = Counter(p.questions["material"].answer for p in train_pairs if "material" in p.questions)
+    refs = [p.questions["material"].answer for p in test_pairs if "material" in p.questions]
+    if common and refs:
+        guess = common.most_common(1)[0][0]
+        out["material"] = {
+            "most_common_description": guess,
+            "descriptor_recall": sum(descriptor_recall(guess, r) for r in refs) / len(refs),
+            "semantic_similarity": sum(semantic_similarity([guess] * len(refs), refs)) / len(refs),
+        }
+    return out

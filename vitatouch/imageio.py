@@ -27,8 +27,13 @@ MAX_FILE_BYTES = 200 * 1024 * 1024
 _GREY_MODES = {"1", "L", "LA", "La", "I", "I;16", "I;16B", "I;16L", "I;16N", "F"}
 
 
-def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
-             max_pixels: int = MAX_PIXELS, allow_grey: bool = True) -> np.ndarray:
+def load_rgb(
+    source: str | os.PathLike | bytes,
+    *,
+    what: str = "image",
+    max_pixels: int = MAX_PIXELS,
+    allow_grey: bool = True,
+) -> np.ndarray:
     """Read an image file (any format Pillow reads) as 8-bit RGB.
 
     Args:
@@ -52,8 +57,9 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
             img = Image.open(io.BytesIO(data))
         except (Image.DecompressionBombError, Image.DecompressionBombWarning):
             # Pillow refuses headers of ~90+ megapixels before anything is decoded.
-            raise ImageError(f"{what} {name} is larger than the {max_pixels / 1e6:.0f}-megapixel "
-                             "limit") from None
+            raise ImageError(
+                f"{what} {name} is larger than the {max_pixels / 1e6:.0f}-megapixel limit"
+            ) from None
         except UnidentifiedImageError:
             raise ImageError(f"{what} {name} is not an image this station can read") from None
         width, height = img.size
@@ -61,18 +67,21 @@ def load_rgb(source: str | os.PathLike | bytes, *, what: str = "image",
             raise ImageError(f"{what} {name} has no pixels")
         if width * height > max_pixels:
             raise ImageError(
-                f"{what} {name} is {width}x{height} pixels; the limit is {max_pixels / 1e6:.0f} "
-                "megapixels")
+                f"{what} {name} is {width}x{height} pixels; the limit is {max_pixels / 1e6:.0f} megapixels"
+            )
         mode = img.mode
         if mode in _GREY_MODES and not allow_grey:
             raise ImageError(
                 f"{what} {name} is a single-channel ({mode}) image; a tactile image needs its "
-                "three colour channels")
+                "three colour channels"
+            )
         if mode in {"P", "PA"} and not allow_grey:
             # A palette keeps at most 256 colours: the shading that encodes the gel's slopes is
             # quantised away, and a reconstruction from it is wrong without looking wrong.
-            raise ImageError(f"{what} {name} is a palette image; a tactile image needs full "
-                             "colour (save it as PNG RGB or JPEG)")
+            raise ImageError(
+                f"{what} {name} is a palette image; a tactile image needs full "
+                "colour (save it as PNG RGB or JPEG)"
+            )
         try:
             if img.format in {"PNG", "TIFF"} and _is_16bit_colour(img):
                 return _decode_16bit_colour(data, name, what)
@@ -103,8 +112,9 @@ def _read_bytes(source: str | os.PathLike | bytes, what: str) -> tuple[str, byte
             raise ImageError(f"{what} {name} is a folder, not an image file")
         size = path.stat().st_size
         if size > MAX_FILE_BYTES:
-            raise ImageError(f"{what} {name} is {size / 2**20:.0f} MiB; the limit is "
-                             f"{MAX_FILE_BYTES / 2**20:.0f} MiB")
+            raise ImageError(
+                f"{what} {name} is {size / 2**20:.0f} MiB; the limit is {MAX_FILE_BYTES / 2**20:.0f} MiB"
+            )
         try:
             data = path.read_bytes()
         except OSError as exc:

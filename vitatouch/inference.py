@@ -38,6 +38,7 @@ class PairContext:
     head: list[int]
     cache: object  # transformers Cache over head + prefix
     encode_ms: float
+    embedding: torch.Tensor | None = None  # (d,) pooled shared-space embedding of the pair
 
 
 @dataclass
@@ -93,6 +94,9 @@ class Engine:
         self.temperatures: dict[str, float] = dict(meta.get("temperatures", {}))
         self.adapter_id: str | None = None
         self._base_llm = model.llm
+        self._peft = None  # the PEFT wrapper, once an adapter was loaded
+        self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
+        self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
         self._lock = threading.RLock()
         tok = model.tokenizer
         end = tok.convert_tokens_to_ids("<|im_end|>") if "<|im_end|>" in tok.get_vocab() else None
@@ -114,41 +118,78 @@ class Engine:
 
     # -- adapters ---------------------------------------------------------------------------
 
-    def set_adapter(self, path: str | Path | None, *, adapter_id: str | None = None) -> None:
-        """Put a PEFT LoRA adapter on the LLM (or take it off with ``None``) without reloading
-        the base model. An adapter may carry its own closed-set task (``vitatouch_task.json``)."""
+    def set_adapter(
+        self, path: str | Path | None, *, adapter_id: str | None = None, sha256: str | None = None
+    ) -> None:
+        """Put a PEFT LoRA adapter on the LLM, or take it off with ``None``, without reloading
+        the base model.
+
+        Adapters are loaded into one PEFT wrapper around the frozen base and switched by name;
+        with none active the adapter layers are disabled, so the base model answers exactly as
+        before. An adapter may carry its closed-set task (``vitatouch_task.json``: task, classes,
+        temperature). ``sha256``: the expected hash of ``adapter_model.safetensors`` (the store
+        records it); a mismatch is refused.
+        """
+        import hashlib
         import json
 
         with self._lock:
             if path is None:
-                self.model.llm = self._base_llm
+                if self._peft is not None:
+                    self._peft.base_model.disable_adapter_layers()
                 self.adapter_id = None
                 self.tasks = dict(self.meta.get("tasks", {}))
                 self.temperatures = dict(self.meta.get("temperatures", {}))
                 return
-            from peft import PeftModel
-
             path = Path(path)
+            weights = path / "adapter_model.safetensors"
             if not (path / "adapter_config.json").is_file():
                 raise VitaTouchError(f"{path} is not a PEFT adapter folder (no adapter_config.json)")
-            if not (path / "adapter_model.safetensors").is_file():
+            if not weights.is_file():
                 raise VitaTouchError(f"{path}: adapters load only from adapter_model.safetensors")
-            # A fresh wrapper per adapter: the frozen base weights are shared, not copied.
+            if sha256 is not None:
+                from vitatouch.checkpoint import file_sha256
+
+                if file_sha256(weights) != sha256:
+                    raise VitaTouchError(
+                        f"adapter {path} does not match its recorded hash "
+                        "(changed since it was trained); refusing to load it"
+                    )
+            info = {}
+            if (path / "vitatouch_task.json").is_file():
+                try:
+                    info = json.loads((path / "vitatouch_task.json").read_text())
+                    info["classes"] = [str(c) for c in info["classes"]]
+                except (OSError, ValueError, KeyError, TypeError) as exc:
+                    raise VitaTouchError(f"{path}/vitatouch_task.json is unreadable ({exc})") from None
+            name = "a" + hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]
             try:
-                wrapped = PeftModel.from_pretrained(self._base_llm, str(path), is_trainable=False)
+                if self._peft is None:
+                    from peft import PeftModel
+
+                    self._peft = PeftModel.from_pretrained(
+                        self._base_llm, str(path), adapter_name=name, is_trainable=False
+                    )
+                elif name not in self._peft.peft_config:
+                    self._peft.load_adapter(str(path), adapter_name=name, is_trainable=False)
+                self._peft.set_adapter(name)
+                self._peft.base_model.enable_adapter_layers()
+            except VitaTouchError:
+                raise
             except Exception as exc:  # peft raises many types for a bad folder
                 raise VitaTouchError(f"cannot load adapter {path}: {exc}") from None
-            wrapped.eval()
-            self.model.llm = wrapped
+            # Keep a few adapters loaded for quick roll-back; drop the oldest beyond that.
+            for old in [n for n in self._peft.peft_config if n != name][:-3]:
+                self._peft.delete_adapter(old)
+            self._peft.eval()
+            self.model.llm = self._peft
             self.adapter_id = adapter_id or path.name
-            extra = path / "vitatouch_task.json"
             self.tasks = dict(self.meta.get("tasks", {}))
             self.temperatures = dict(self.meta.get("temperatures", {}))
-            if extra.is_file():
-                info = json.loads(extra.read_text())
-                self.tasks[info["task"]] = list(info["classes"])
+            if info:
+                self.tasks[str(info["task"])] = info["classes"]
                 if info.get("temperature"):
-                    self.temperatures[info["task"]] = float(info["temperature"])
+                    self.temperatures[str(info["task"])] = float(info["temperature"])
 
     # -- encoding ---------------------------------------------------------------------------
 
@@ -173,10 +214,16 @@ class Engine:
             head = torch.tensor([chat.head])
             embeds = torch.cat([m.embed_ids(head), prefix], dim=1)
             attn = torch.ones(embeds.shape[:2], dtype=torch.long)
-            out = m.llm(inputs_embeds=embeds, attention_mask=attn, use_cache=True)
+            out = m.llm(inputs_embeds=embeds, attention_mask=attn, use_cache=True, logits_to_keep=1)
+            z = sum(
+                m.shared_embedding(q, name)
+                for q, name in ((q_v, "vision"), (q_t, "tactile"))
+                if q is not None
+            )
+            z = torch.nn.functional.normalize(z, dim=-1)[0]
         mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
         return PairContext(
-            mods, prefix, mask, chat.head, out.past_key_values, (time.perf_counter() - t0) * 1000
+            mods, prefix, mask, chat.head, out.past_key_values, (time.perf_counter() - t0) * 1000, z
         )
 
     def _continuation(self, ctx: PairContext, history: Sequence[tuple[str, str]], question: str) -> list[int]:
@@ -197,7 +244,9 @@ class Engine:
         past = len(ctx.head) + ctx.prefix.shape[1]
         tok = torch.tensor([ids])
         attn = torch.ones(1, past + len(ids), dtype=torch.long)
-        out = self.model.llm(input_ids=tok, attention_mask=attn, cache=cache, use_cache=True)
+        out = self.model.llm(
+            input_ids=tok, attention_mask=attn, cache=cache, use_cache=True, logits_to_keep=1
+        )
         return out.logits[0, -1], out.past_key_values, past + len(ids)
 
     @torch.no_grad()
@@ -245,7 +294,7 @@ class Engine:
         return scores
 
     def _generate_ids(
-        self, ctx: PairContext, ids: list[int], max_new_tokens: int, streamer=None
+        self, ctx: PairContext, ids: list[int], max_new_tokens: int, streamer=None, no_repeat: bool = False
     ) -> list[int]:
         m = self.model
         cache = copy.deepcopy(ctx.cache)
@@ -263,6 +312,7 @@ class Engine:
             eos_token_id=self.eos_id,
             pad_token_id=m.tokenizer.pad_token_id,
             streamer=streamer,
+            no_repeat_ngram_size=2 if no_repeat else 0,
         )
         new = out[0].tolist()  # transformers 5: only the new tokens when given inputs_embeds
         if self.eos_id in new:
@@ -276,16 +326,26 @@ class Engine:
         question: str,
         history: Sequence[tuple[str, str]] = (),
         max_new_tokens: int = 32,
+        no_repeat: bool = False,
     ) -> str:
+        """Greedy answer. ``no_repeat`` blocks repeated bigrams (descriptor lists never repeat a
+        word; a small LLM otherwise loops on its likeliest one)."""
         with self._lock:
             ids = self._generate_ids(
-                ctx, self._continuation(ctx, history, _bounded(question)), max_new_tokens
+                ctx,
+                self._continuation(ctx, history, _bounded(question)),
+                max_new_tokens,
+                no_repeat=no_repeat,
             )
         return self.model.tokenizer.decode(ids, skip_special_tokens=True).strip()
 
     @torch.no_grad()
     def generate_many(
-        self, items: Sequence[tuple[PairContext, str]], max_new_tokens: int = 24, batch_size: int = 16
+        self,
+        items: Sequence[tuple[PairContext, str]],
+        max_new_tokens: int = 24,
+        batch_size: int = 16,
+        no_repeat: bool = False,
     ) -> list[str]:
         """Greedy answers to many (pair, question) items, generated in left-padded batches (on a
         CPU one decoding step of 16 sequences costs little more than one of a single sequence)."""
@@ -314,6 +374,7 @@ class Engine:
                         attention_mask=attn,
                         max_new_tokens=max_new_tokens,
                         do_sample=False,
+                        no_repeat_ngram_size=2 if no_repeat else 0,
                         eos_token_id=self.eos_id,
                         pad_token_id=m.tokenizer.pad_token_id,
                     )
@@ -356,6 +417,42 @@ class Engine:
         t = float(self.temperatures.get(task, 1.0))
         return torch.softmax(scores / t, dim=0)
 
+    @torch.no_grad()
+    def alignment(self, ctx: PairContext, classes: Sequence[str]) -> torch.Tensor:
+        """Stage-1 scores of each class: cosine of the pair's shared-space embedding with the
+        class's text embedding, times the learned inverse temperature."""
+        key = tuple(classes)
+        cached = self._class_text.get(key)
+        if cached is None:
+            m = self.model
+            enc = m.text_tokenizer(
+                list(classes), padding=True, truncation=True, max_length=32, return_tensors="pt"
+            )
+            cached = m.text_embedding(m.text_states(enc.input_ids, enc.attention_mask))
+            self._class_text[key] = cached
+        return self.model.logit_scale.exp().clamp(max=100.0) * (cached @ ctx.embedding)
+
+    def class_scores(
+        self,
+        ctx: PairContext,
+        task: str,
+        question: str,
+        classes: Sequence[str],
+        history: Sequence[tuple[str, str]] = (),
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Calibrated class probabilities and the LLM's raw scores.
+
+        Where the checkpoint has a fusion for the task (fitted on validation data), the logits are
+        ``w_llm * LLM log-probability + w_align * alignment``: two of the model's own scores of
+        each candidate, the LLM's and stage 1's; otherwise the LLM's scores over a temperature.
+        """
+        raw = self.score(ctx, question, classes, history)
+        fusion = self.fusion.get(task)
+        if fusion and ctx.embedding is not None:
+            logits = fusion["llm"] * raw + fusion["align"] * self.alignment(ctx, classes)
+            return torch.softmax(logits, dim=0), raw
+        return self.confidence(task, raw), raw
+
     def ask(
         self,
         ctx: PairContext,
@@ -372,14 +469,13 @@ class Engine:
         scores: dict[str, float] = {}
         if task in self.tasks:
             classes = self.tasks[task]
-            raw = self.score(ctx, question, classes, history)
-            probs = self.confidence(task, raw)
+            probs, _ = self.class_scores(ctx, task, question, classes, history)
             best = int(torch.argmax(probs))
             label, confidence = classes[best], float(probs[best])
             scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}
             answer = label
         else:
-            answer = self.generate(ctx, question, history, max_new_tokens)
+            answer = self.generate(ctx, question, history, max_new_tokens, no_repeat=task == "material")
         return Answer(
             answer, task, label, confidence, (time.perf_counter() - t0) * 1000, self.version, scores
         )

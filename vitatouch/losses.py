@@ -52,3 +52,36 @@ def sample_hard_negatives(
 def matching_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     """Binary cross-entropy of match logits against 0/1 labels (eq. 12)."""
     return F.binary_cross_entropy_with_logits(logits, labels.float())
+
+
+def prefix_grounding(
+    prefix: torch.Tensor,
+    targets: torch.Tensor,
+    target_mask: torch.Tensor,
+    vocab_embeds: torch.Tensor,
+    temperature: float = 0.07,
+) -> torch.Tensor:
+    """Prefix tokens that spell the perceptual caption in the LLM's own word embeddings.
+
+    Prefix token ``k`` of a sample is pulled towards the LLM input embedding of the caption's
+    ``k``-th token ("Hard, Smooth, metallic, polished, ..."): a classification by cosine against
+    the caption vocabulary, plus a squared distance so the token also has a word's scale. A frozen
+    LLM reads such a prefix from the first step of stage 2 instead of after many thousands of
+    steps (BLIP-2's budget), which a CPU cannot afford.
+
+    Args:
+        prefix: (B, L_q, d_llm) prefix tokens of one modality.
+        targets: (B, L) indices into ``vocab_embeds`` (L <= L_q).
+        target_mask: (B, L) 1 where a target exists.
+        vocab_embeds: (V, d_llm) the LLM's embeddings of the caption vocabulary.
+    """
+    length = targets.shape[1]
+    p = prefix[:, :length]  # (B, L, d)
+    logits = F.normalize(p, dim=-1) @ F.normalize(vocab_embeds, dim=-1).t() / temperature  # (B, L, V)
+    keep = target_mask.bool()
+    if not keep.any():
+        return prefix.sum() * 0.0
+    ce = F.cross_entropy(logits[keep], targets[keep])
+    scale = vocab_embeds.pow(2).sum(-1).mean()
+    mse = (p[keep] - vocab_embeds[targets[keep]]).pow(2).sum(-1).mean() / scale
+    return ce + mse

@@ -72,8 +72,19 @@ TASK_KEYWORDS: dict[str, tuple[str, ...]] = {
     "hardness": ("hard", "soft", "firm", "stiff", "compliant"),
     "roughness": ("rough", "smooth", "texture", "finish"),
     "material": ("material", "made of", "describe", "descriptor", "adjective", "feel and look"),
-    "defect": ("defect", "flaw", "scratch", "dent", "crack", "burr", "pit", "damage", "normal",
-               "acceptable", "condition"),
+    "defect": (
+        "defect",
+        "flaw",
+        "scratch",
+        "dent",
+        "crack",
+        "burr",
+        "pit",
+        "damage",
+        "normal",
+        "acceptable",
+        "condition",
+    ),
 }
 
 

@@ -20,7 +20,7 @@ import torch
 
 from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_uint8, normalise_uint8, task_labels
 from vitatouch.errors import VitaTouchError
-from vitatouch.losses import infonce, matching_loss, same_matrix, sample_hard_negatives
+from vitatouch.losses import infonce, matching_loss, prefix_grounding, same_matrix, sample_hard_negatives
 from vitatouch.model import Encoded, VitaTouch, build_inputs, tokenize_chat
 from vitatouch.prompts import TRAIN_INSTRUCTIONS
 
@@ -33,18 +33,24 @@ class Stage:
     trainable: tuple[str, ...]
     losses: dict[str, float]  # loss name -> weight
     uses_llm: bool
+    lr_scale: dict[str, float] = field(default_factory=dict)  # module name -> multiple of the LR
 
     def apply(self, model: VitaTouch) -> list[torch.nn.Parameter]:
         """Freeze everything but this stage's modules; return the parameters to optimise."""
+        return [p for group in self.param_groups(model) for p in group["params"]]
+
+    def param_groups(self, model: VitaTouch) -> list[dict]:
+        """Freeze everything but this stage's modules; their parameters as optimiser groups
+        (``lr_scale`` per module; no weight decay on biases, norms and scalars)."""
         for p in model.parameters():
             p.requires_grad_(False)
-        params = []
+        groups: dict[tuple[float, bool], list[torch.nn.Parameter]] = {}
         for name in self.trainable:
             part = getattr(model, name)
             for p in [part] if isinstance(part, torch.nn.Parameter) else part.parameters():
                 p.requires_grad_(True)
-                params.append(p)
-        return params
+                groups.setdefault((self.lr_scale.get(name, 1.0), p.ndim >= 2), []).append(p)
+        return [{"params": ps, "lr_scale": scale, "decay": decay} for (scale, decay), ps in groups.items()]
 
 
 STAGE1 = Stage(
@@ -57,9 +63,12 @@ STAGE1 = Stage(
         "proj_text",
         "logit_scale",
         "match_head",
+        "llm_proj_vision",
+        "llm_proj_tactile",
     ),
-    losses={"itc": 1.0, "ptm": 1.0},
+    losses={"itc": 1.0, "ptm": 1.0, "ground": 1.0},
     uses_llm=False,
+    lr_scale={"llm_proj_vision": 10.0, "llm_proj_tactile": 10.0},
 )
 STAGE2 = Stage(
     "stage2",
@@ -72,8 +81,12 @@ STAGE2 = Stage(
         "llm_proj_tactile",
         "tactile_encoder",
     ),
-    losses={"vqa": 1.0, "vt": 0.1},
+    losses={"vqa": 1.0, "vt": 0.1, "ground": 0.5},
     uses_llm=True,
+    # The LLM projections start from random: ten times the peak LR (as LLaVA trains its fresh
+    # projector at 1e-3), so the prefix becomes readable within a CPU budget of a few hundred
+    # steps; the pretrained Q-Formers and tactile encoder keep the paper's 1e-4.
+    lr_scale={"llm_proj_vision": 10.0, "llm_proj_tactile": 10.0},
 )
 STAGES = {"1": (STAGE1,), "2": (STAGE2,), "all": (STAGE1, STAGE2)}
 
@@ -83,7 +96,7 @@ class TrainConfig:
     """Optimisation settings (the paper's: AdamW, peak 1e-4, warm-up from 1e-6, decay 0.01)."""
 
     seed: int = 0
-    stage1_steps: int = 240
+    stage1_steps: int = 300
     stage1_batch: int = 24
     stage2_steps: int = 200
     stage2_batch: int = 4
@@ -118,28 +131,63 @@ def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
 class TrainData:
     """Everything a stage reads, prepared once: frozen encoder tokens, tactile images, texts."""
 
-    def __init__(self, model: VitaTouch, train: list[Pair], val: list[Pair], *, progress: bool = True):
+    def __init__(
+        self,
+        model: VitaTouch,
+        train: list[Pair],
+        val: list[Pair],
+        *,
+        progress: bool = True,
+        frozen_tactile: bool = True,
+    ):
         self.train, self.val = train, val
         self.tasks = {t: c for t, c in task_labels(train).items() if t in PROPERTY_TASKS}
         cfg = model.cfg
         every = train + val
-        bar = _bar(2 * len(every), "encoding images", progress)
+        bar = _bar((2 if frozen_tactile else 1) * len(every), "encoding images", progress)
         self.vision_tokens, self.has_vision = encode_frozen(
             model.vision_tokens, every, "rgb", cfg.vision.image_size, progress=bar.update
         )
         # Touch: frozen tokens for stage 1, images for stage 2 (where the encoder is trained).
-        with torch.no_grad():
-            self.tactile_tokens, self.has_tactile = encode_frozen(
-                model.tactile_tokens, every, "tactile", cfg.tactile.image_size, progress=bar.update
-            )
+        self.tactile_images, self.has_tactile = load_uint8(every, "tactile", cfg.tactile.image_size)
+        self.tactile_tokens = None
+        if frozen_tactile:
+            with torch.no_grad():
+                self.tactile_tokens, _ = encode_frozen(
+                    model.tactile_tokens, every, "tactile", cfg.tactile.image_size, progress=bar.update
+                )
         bar.close()
-        self.tactile_images, _ = load_uint8(every, "tactile", cfg.tactile.image_size)
         self.index = {p.pair_id: i for i, p in enumerate(every)}
         texts = sorted({q.answer for p in every for q in p.questions.values()})
         self.text_id = {t: i for i, t in enumerate(texts)}
         enc = model.text_tokenizer(texts, padding=True, truncation=True, max_length=32, return_tensors="pt")
         self.text_mask = enc.attention_mask
         self.text_states = model.text_states(enc.input_ids, enc.attention_mask)
+        # Each pair's perceptual caption in LLM tokens, for the prefix-grounding loss.
+        n_q = min(cfg.qformer_vision.num_queries, cfg.qformer_tactile.num_queries)
+        caps = [model.tokenizer(caption(p), add_special_tokens=False).input_ids[:n_q] for p in every]
+        vocab = sorted({t for c in caps for t in c})
+        sub_id = {t: i for i, t in enumerate(vocab)}
+        width = max(1, max(len(c) for c in caps))
+        self.caption_ids = torch.zeros(len(every), width, dtype=torch.long)
+        self.caption_mask = torch.zeros(len(every), width, dtype=torch.long)
+        for i, c in enumerate(caps):
+            self.caption_ids[i, : len(c)] = torch.tensor([sub_id[t] for t in c], dtype=torch.long)
+            self.caption_mask[i, : len(c)] = 1
+        self.caption_vocab = torch.tensor(vocab or [0], dtype=torch.long)
+
+
+def caption(pair: Pair) -> str:
+    """The pair's property answers as one line: "Hard, Smooth, metallic, polished, ..."."""
+    return ", ".join(pair.questions[t].answer for t in PROPERTY_TASKS if t in pair.questions)
+
+
+def grounding_loss(
+    model: VitaTouch, data: TrainData, idx: torch.Tensor, queries: torch.Tensor, modality: str
+) -> torch.Tensor:
+    proj = model.llm_proj_vision if modality == "vision" else model.llm_proj_tactile
+    vocab = model.llm.get_input_embeddings().weight[data.caption_vocab].detach()
+    return prefix_grounding(proj(queries), data.caption_ids[idx], data.caption_mask[idx], vocab)
 
 
 def _bar(total: int, desc: str, enabled: bool):
@@ -162,7 +210,7 @@ def stage1_losses(
     states, tmask = data.text_states[t_idx], data.text_mask[t_idx]
     t_hat = model.text_embedding(states)  # (N, d)
     scale = model.logit_scale.exp().clamp(max=100.0)
-    losses = {"itc": torch.zeros(()), "ptm": torch.zeros(())}
+    losses = {"itc": torch.zeros(()), "ptm": torch.zeros(()), "ground": torch.zeros(())}
     for modality, tokens, present, qf in (
         ("vision", data.vision_tokens, data.has_vision, model.encode_vision),
         ("tactile", data.tactile_tokens, data.has_tactile, model.encode_tactile),
@@ -187,6 +235,7 @@ def stage1_losses(
         labels = torch.cat([torch.ones(len(queries)), torch.zeros(int(ok_t.sum()) + int(ok_p.sum()))])
         logits = model.match_head(q_all, 0 if modality == "vision" else 1, s_all, m_all)
         losses["ptm"] = losses["ptm"] + matching_loss(logits, labels)
+        losses["ground"] = losses["ground"] + grounding_loss(model, data, idx[keep], queries, modality)
     return losses
 
 
@@ -241,6 +290,15 @@ def stage2_losses(
         losses["vt"] = infonce(z_v, z_t, 1.0 / 0.1, same_obj)
     else:
         losses["vt"] = torch.zeros(())
+    losses["ground"] = torch.zeros(())
+    for modality, queries, present in (
+        ("vision", q_v, data.has_vision[idx]),
+        ("tactile", q_t, data.has_tactile[idx]),
+    ):
+        if present.any():
+            losses["ground"] = losses["ground"] + grounding_loss(
+                model, data, idx[present], queries[present], modality
+            )
     return losses
 
 
@@ -326,11 +384,17 @@ def fit(
     steps = cfg.stage1_steps if stage.name == "stage1" else cfg.stage2_steps
     batch_size = cfg.stage1_batch if stage.name == "stage1" else cfg.stage2_batch
     eval_every = cfg.eval_every or max(1, steps // 6)
-    params = stage.apply(model)
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
+    groups = stage.param_groups(model)
+    params = [p for g in groups for p in g["params"]]
     opt = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        [
+            {
+                "params": g["params"],
+                "weight_decay": cfg.weight_decay if g["decay"] else 0.0,
+                "lr_scale": g["lr_scale"],
+            }
+            for g in groups
+        ],
         lr=cfg.warmup_lr,
     )
     rng = random.Random(cfg.seed * 1000 + (1 if stage.name == "stage1" else 2))
@@ -358,7 +422,7 @@ def fit(
                 mod.eval()
         lr = lr_at(step, steps, cfg)
         for group in opt.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group.get("lr_scale", 1.0)
         if len(order) < batch_size:
             fresh = list(data.train)
             rng.shuffle(fresh)
@@ -491,7 +555,7 @@ def pretrain(
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import calibrate_temperatures
+    from vitatouch.evaluate import calibrate
     from vitatouch.sim.materials import VOCABULARY
 
     cfg = cfg or TrainConfig()
@@ -514,7 +578,7 @@ def pretrain(
         model, _ = load_checkpoint(init)
     else:
         model = VitaTouch(preset(preset_name))
-    data = TrainData(model, train, val, progress=progress)
+    data = TrainData(model, train, val, progress=progress, frozen_tactile=STAGE1 in STAGES[stages])
     history = History()
     resume = load_resume(out)
     done: dict[str, dict] = {}
@@ -533,14 +597,13 @@ def pretrain(
             model, stage, data, cfg, out, history=history, progress=progress, resume=resume
         )
         resume = None
-    temperatures = (
-        calibrate_temperatures(model, data.val[: cfg.val_pairs], data.tasks)
-        if STAGE2 in STAGES[stages]
-        else {}
+    temperatures, fusion = (
+        calibrate(model, data.val[: cfg.val_pairs * 2], data.tasks) if STAGE2 in STAGES[stages] else ({}, {})
     )
     meta = {
         "tasks": data.tasks,
         "temperatures": temperatures,
+        "fusion": fusion,
         "vocabulary": list(VOCABULARY),
         "trained": {
             "data": str(data_dir),

@@ -74,6 +74,9 @@ def test_pretrain_writes_a_self_describing_checkpoint(test_checkpoint):
     meta = json.loads((test_checkpoint / "meta.json").read_text())
     assert meta["tasks"]["hardness"] and meta["tasks"]["roughness"]
     assert "defect" not in meta["tasks"]  # stage 3's business
+    for task in ("hardness", "roughness"):
+        assert meta["temperatures"][task] > 0
+        assert meta["fusion"][task]["llm"] >= 0 and meta["fusion"][task]["align"] >= 0
     assert meta["trained"]["stages"] == ["stage1", "stage2"]
     assert meta["id"].startswith("vitatouch-test-")
 
@@ -192,3 +195,79 @@ def test_score_matches_a_full_forward(test_checkpoint):
         keep = (target != -100).nonzero().squeeze(1)[:-1]  # the answer and its end-of-turn token
         full = torch.log_softmax(logits, -1)[keep, target[keep]].sum()
         assert score == pytest.approx(float(full), abs=1e-3)
+
+
+def test_batched_generation_matches_one_at_a_time(test_checkpoint):
+    engine = Engine.load(test_checkpoint)
+    rng = np.random.default_rng(2)
+    items = []
+    for i in range(3):
+        img = rng.integers(0, 255, (40, 40, 3), dtype=np.uint8)
+        ctx = engine.encode(img, img if i != 1 else None)  # mixed prefix lengths are grouped
+        items.append((ctx, "Describe the material." if i else "Give five words describing the part, please."))
+    batched = engine.generate_many(items, max_new_tokens=6, batch_size=2)
+    single = [engine.generate(ctx, q, max_new_tokens=6) for ctx, q in items]
+    assert batched == single
+
+
+def test_adapter_round_trip_and_swap_without_reload(test_checkpoint, tmp_path):
+    import json as _json
+
+    from peft import LoraConfig, get_peft_model
+
+    engine = Engine.load(test_checkpoint)
+    base_llm = engine.model.llm
+    img = np.random.default_rng(3).integers(0, 255, (40, 40, 3), dtype=np.uint8)
+    q, cands = "Is this object hard or soft?", ["Hard", "Soft"]
+    before = engine.score(engine.encode(img, img), q, cands)
+    # An adapter as stage 3 writes it: PEFT's own folder format, LoRA on the attention projections.
+    import copy
+
+    torch.manual_seed(0)
+    peft_model = get_peft_model(
+        copy.deepcopy(base_llm),
+        LoraConfig(
+            r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"], lora_dropout=0.0, init_lora_weights=False
+        ),
+    )
+    peft_model.save_pretrained(tmp_path / "adapter")
+    (tmp_path / "adapter" / "vitatouch_task.json").write_text(
+        _json.dumps({"task": "defect", "classes": ["Normal", "Scratch"]})
+    )
+    engine.set_adapter(tmp_path / "adapter", adapter_id="run-1")
+    with_adapter = engine.score(engine.encode(img, img), q, cands)
+    assert not torch.allclose(before, with_adapter)
+    assert engine.version == {"checkpoint": engine.meta["id"], "adapter": "run-1"}
+    ans = engine.ask(engine.encode(img, img), "Does this part have a defect?")
+    assert ans.task == "defect" and ans.label in ("Normal", "Scratch")
+    # Roll back to no adapter: the base model's answers exactly, no reload.
+    engine.set_adapter(None)
+    assert engine.adapter_id is None and "defect" not in engine.tasks
+    assert torch.allclose(engine.score(engine.encode(img, img), q, cands), before)
+    # A fresh engine with the adapter gives the same scores as the swapped one.
+    fresh = Engine.load(test_checkpoint, tmp_path / "adapter")
+    assert torch.allclose(fresh.score(fresh.encode(img, img), q, cands), with_adapter, atol=1e-5)
+    with pytest.raises(VitaTouchError, match="not a PEFT adapter"):
+        engine.set_adapter(tmp_path)
+    from vitatouch.checkpoint import file_sha256
+
+    good = file_sha256(tmp_path / "adapter" / "adapter_model.safetensors")
+    engine.set_adapter(tmp_path / "adapter", sha256=good)
+    with pytest.raises(VitaTouchError, match="recorded hash"):
+        engine.set_adapter(tmp_path / "adapter", sha256="0" * 64)
+
+
+def test_fused_class_scores_are_probabilities_and_fall_back_without_fusion(test_checkpoint):
+    engine = Engine.load(test_checkpoint)
+    img = np.random.default_rng(4).integers(0, 255, (40, 40, 3), dtype=np.uint8)
+    ctx = engine.encode(img, img)
+    classes = engine.tasks["roughness"]
+    probs, raw = engine.class_scores(ctx, "roughness", "Smooth, textured or rough?", classes)
+    assert probs.shape == raw.shape == (len(classes),)
+    assert float(probs.sum()) == pytest.approx(1.0, abs=1e-5)
+    align = engine.alignment(ctx, classes)
+    f = engine.fusion["roughness"]
+    assert torch.allclose(probs, torch.softmax(f["llm"] * raw + f["align"] * align, dim=0), atol=1e-5)
+    engine.fusion = {}
+    probs, raw = engine.class_scores(ctx, "roughness", "Smooth, textured or rough?", classes)
+    assert torch.allclose(probs, engine.confidence("roughness", raw))

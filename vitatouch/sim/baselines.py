@@ -11,8 +11,12 @@ from vitatouch.imageio import load_rgb
 
 def colour_histogram(image: np.ndarray, bins: int = 16) -> np.ndarray:
     """Per-channel normalised histograms, concatenated (3 * bins,)."""
-    return np.concatenate([np.bincount(image[..., c].ravel() // (256 // bins), minlength=bins)
-                           for c in range(3)]).astype(np.float32) / image[..., 0].size
+    return (
+        np.concatenate(
+            [np.bincount(image[..., c].ravel() // (256 // bins), minlength=bins) for c in range(3)]
+        ).astype(np.float32)
+        / image[..., 0].size
+    )
 
 
 def _tactile_change(tactile: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -50,7 +54,7 @@ def run_baselines(out: Path, rows: list[dict], *, batch: int = 32) -> dict:
     def features(subset: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         hist, vis, tac = [], [], []
         for i in range(0, len(subset), batch):
-            chunk = subset[i:i + batch]
+            chunk = subset[i : i + batch]
             rgbs = [load_rgb(out / r["rgb"]) for r in chunk]
             tacs = []
             for r in chunk:
@@ -58,8 +62,7 @@ def run_baselines(out: Path, rows: list[dict], *, batch: int = 32) -> dict:
                 if bg_path not in backgrounds:
                     backgrounds[bg_path] = load_rgb(out / bg_path)
                 raw = load_rgb(out / r["tactile"])
-                hist.append(np.concatenate([colour_histogram(rgbs[len(tacs)]),
-                                            colour_histogram(raw)]))
+                hist.append(np.concatenate([colour_histogram(rgbs[len(tacs)]), colour_histogram(raw)]))
                 tacs.append(_tactile_change(raw, backgrounds[bg_path]))
             with torch.inference_mode():
                 vis.append(model.extract_features(to_tensor(rgbs)).mean((2, 3)).numpy())
@@ -81,9 +84,13 @@ def run_baselines(out: Path, rows: list[dict], *, batch: int = 32) -> dict:
             "touch_probe": _probe(t_tr, y_tr, t_te, y_te),
             "fused_probe": _probe(np.hstack([v_tr, t_tr]), y_tr, np.hstack([v_te, t_te]), y_te),
         }
-    summary = {t: {k: round(v, 3) for k, v in r.items() if k != "classes"}
-               for t, r in results.items()}
-    return {"note": ("Logistic regression fitted on the train split, accuracy on the test "
-                     f"split ({len(train)} / {len(test)} pairs). Probes use frozen ImageNet "
-                     "EfficientNet-Lite0 features (tactile: change from the unit's background)."),
-            "tasks": results, "summary": summary}
+    summary = {t: {k: round(v, 3) for k, v in r.items() if k != "classes"} for t, r in results.items()}
+    return {
+        "note": (
+            "Logistic regression fitted on the train split, accuracy on the test "
+            f"split ({len(train)} / {len(test)} pairs). Probes use frozen ImageNet "
+            "EfficientNet-Lite0 features (tactile: change from the unit's background)."
+        ),
+        "tasks": results,
+        "summary": summary,
+    }

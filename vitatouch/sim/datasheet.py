@@ -23,8 +23,7 @@ from vitatouch.tactile.specs import SensorSpec
 def counts(rows: list[dict]) -> dict:
     """Pairs per class per split for every label set."""
     out: dict[str, dict[str, dict[str, int]]] = {}
-    for label_set in ("hardness", "roughness", "material_name", "defect", "defect_presence",
-                      "defect_site"):
+    for label_set in ("hardness", "roughness", "material_name", "defect", "defect_presence", "defect_site"):
         table: dict[str, dict[str, int]] = {}
         for split in SPLITS:
             c = Counter(r["labels"][label_set] for r in rows if r["split"] == split)
@@ -46,16 +45,24 @@ def contact_sheet(out: Path, rows: list[dict], *, per_row: int = 5, tile: int = 
         pair = np.concatenate([rgb, tac], axis=1)
         band = np.full((30, pair.shape[1], 3), 255, np.uint8)
         lab = r["labels"]
-        cv2.putText(band, name[:38], (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-        cv2.putText(band, f"{lab['hardness']} / {lab['roughness']} / {lab['defect_site']}",
-                    (4, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (60, 60, 60), 1, cv2.LINE_AA)
+        cv2.putText(band, name[:38], (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            band,
+            f"{lab['hardness']} / {lab['roughness']} / {lab['defect_site']}",
+            (4, 25),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.36,
+            (60, 60, 60),
+            1,
+            cv2.LINE_AA,
+        )
         tiles.append(np.concatenate([pair, band], axis=0))
     blank = np.full_like(tiles[0], 255)
     while len(tiles) % per_row:
         tiles.append(blank)
-    grid = np.concatenate([np.concatenate(tiles[i:i + per_row], axis=1)
-                           for i in range(0, len(tiles), per_row)], axis=0)
+    grid = np.concatenate(
+        [np.concatenate(tiles[i : i + per_row], axis=1) for i in range(0, len(tiles), per_row)], axis=0
+    )
     path = out / "contact_sheet.png"
     cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
     return path
@@ -64,22 +71,35 @@ def contact_sheet(out: Path, rows: list[dict], *, per_row: int = 5, tile: int = 
 def _fit(image: np.ndarray, w: int, h: int) -> np.ndarray:
     """Resize into a w x h tile keeping the aspect ratio (DIGIT frames are portrait)."""
     scale = min(w / image.shape[1], h / image.shape[0])
-    small = cv2.resize(image, (max(1, round(image.shape[1] * scale)),
-                               max(1, round(image.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(
+        image,
+        (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale))),
+        interpolation=cv2.INTER_AREA,
+    )
     tile = np.full((h, w, 3), 255, np.uint8)
     y0, x0 = (h - small.shape[0]) // 2, (w - small.shape[1]) // 2
-    tile[y0:y0 + small.shape[0], x0:x0 + small.shape[1]] = small
+    tile[y0 : y0 + small.shape[0], x0 : x0 + small.shape[1]] = small
     return tile
 
 
 def write_datasheet(out: Path, rows: list[dict], cfg: SimConfig, spec: SensorSpec) -> dict:
     """Write datasheet.json / datasheet.md / contact_sheet.png and return the datasheet."""
     sheet: dict = {
-        "generator": "VitaSim", "seed": cfg.seed, "objects": cfg.objects,
-        "pairs_per_object": cfg.pairs_per_object, "pairs": len(rows),
-        "sensor": spec.name, "sensor_units": cfg.sensor_units, "defect_rate": cfg.defect_rate,
-        "splits": {s: {"objects": len({r['object_id'] for r in rows if r['split'] == s}),
-                       "pairs": sum(r["split"] == s for r in rows)} for s in SPLITS},
+        "generator": "VitaSim",
+        "seed": cfg.seed,
+        "objects": cfg.objects,
+        "pairs_per_object": cfg.pairs_per_object,
+        "pairs": len(rows),
+        "sensor": spec.name,
+        "sensor_units": cfg.sensor_units,
+        "defect_rate": cfg.defect_rate,
+        "splits": {
+            s: {
+                "objects": len({r["object_id"] for r in rows if r["split"] == s}),
+                "pairs": sum(r["split"] == s for r in rows),
+            }
+            for s in SPLITS
+        },
         "counts": counts(rows),
     }
     contact_sheet(out, rows)
@@ -93,10 +113,15 @@ def write_datasheet(out: Path, rows: list[dict], cfg: SimConfig, spec: SensorSpe
 
 
 def _markdown(sheet: dict) -> str:
-    lines = [f"# VitaSim datasheet (seed {sheet['seed']})", "",
-             f"{sheet['objects']} objects, {sheet['pairs']} pairs, sensor `{sheet['sensor']}` "
-             f"({sheet['sensor_units']} units), defect rate {sheet['defect_rate']}.", "",
-             "| split | objects | pairs |", "|---|---|---|"]
+    lines = [
+        f"# VitaSim datasheet (seed {sheet['seed']})",
+        "",
+        f"{sheet['objects']} objects, {sheet['pairs']} pairs, sensor `{sheet['sensor']}` "
+        f"({sheet['sensor_units']} units), defect rate {sheet['defect_rate']}.",
+        "",
+        "| split | objects | pairs |",
+        "|---|---|---|",
+    ]
     for s, v in sheet["splits"].items():
         lines.append(f"| {s} | {v['objects']} | {v['pairs']} |")
     for label_set, table in sheet["counts"].items():
@@ -105,12 +130,20 @@ def _markdown(sheet: dict) -> str:
             lines.append(f"| {k} | {v['train']} | {v['val']} | {v['test']} |")
     b = sheet.get("baselines")
     if b:
-        lines += ["", "## Baselines (test-split accuracy)", "", b["note"], "",
-                  "| task | majority | colour histograms | vision probe | touch probe | "
-                  "vision + touch probe |", "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Baselines (test-split accuracy)",
+            "",
+            b["note"],
+            "",
+            "| task | majority | colour histograms | vision probe | touch probe | vision + touch probe |",
+            "|---|---|---|---|---|---|",
+        ]
         for task, r in b["tasks"].items():
-            lines.append(f"| {task} | {r['majority']:.3f} | {r['colour_histogram']:.3f} | "
-                         f"{r['vision_probe']:.3f} | {r['touch_probe']:.3f} | "
-                         f"{r['fused_probe']:.3f} |")
+            lines.append(
+                f"| {task} | {r['majority']:.3f} | {r['colour_histogram']:.3f} | "
+                f"{r['vision_probe']:.3f} | {r['touch_probe']:.3f} | "
+                f"{r['fused_probe']:.3f} |"
+            )
     lines += ["", "![contact sheet](contact_sheet.png)", ""]
     return "\n".join(lines)

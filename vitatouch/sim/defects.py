@@ -64,8 +64,7 @@ def sample_defect(kind: str, location: str, rng: np.random.Generator) -> Defect:
         "burr": (u(2.5, 7), u(0.2, 0.5), u(0.06, 0.2)),
         "pit": (u(1.5, 3.5), u(0.12, 0.3), u(0.1, 0.25)),
     }[kind]
-    return Defect(kind, location, *dims, angle=float(u(0, np.pi)),
-                  seed=int(rng.integers(1 << 31)))
+    return Defect(kind, location, *dims, angle=float(u(0, np.pi)), seed=int(rng.integers(1 << 31)))
 
 
 def _segment_distance(x, y, x0, y0, angle, half_len):

@@ -79,12 +79,20 @@ def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
 
 
-def sample_object(index: int, rng: np.random.Generator, *, defect_rate: float = 0.5,
-                  materials: tuple[Material, ...] = CATALOGUE,
-                  defect_types: tuple[str, ...] = DEFECT_TYPES) -> SimObject:
+def sample_object(
+    index: int,
+    rng: np.random.Generator,
+    *,
+    defect_rate: float = 0.5,
+    materials: tuple[Material, ...] = CATALOGUE,
+    defect_types: tuple[str, ...] = DEFECT_TYPES,
+) -> SimObject:
     """Draw one object. Materials cycle so every material appears before any repeats."""
-    mat = materials[index % len(materials)] if index < len(materials) else \
-        materials[int(rng.integers(len(materials)))]
+    mat = (
+        materials[index % len(materials)]
+        if index < len(materials)
+        else materials[int(rng.integers(len(materials)))]
+    )
     base = np.asarray(mat.colours[int(rng.integers(len(mat.colours)))], float)
     colour = tuple(np.clip(base + rng.normal(0, 14, 3), 5, 250))
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
@@ -95,18 +103,24 @@ def sample_object(index: int, rng: np.random.Generator, *, defect_rate: float = 
         kind = defect_types[int(rng.integers(len(defect_types)))]
         defect = sample_defect(kind, LOCATIONS[int(rng.integers(2))], rng)
     return SimObject(
-        object_id=f"obj{index:04d}", material=mat, colour=colour, shape=shape, size_mm=size,
+        object_id=f"obj{index:04d}",
+        material=mat,
+        colour=colour,
+        shape=shape,
+        size_mm=size,
         curvature_mm=curvature,
         texture_pitch_mm=float(rng.uniform(*mat.texture_pitch_mm)),
         texture_depth_mm=float(rng.uniform(*mat.texture_depth_mm)),
-        texture_angle=float(rng.uniform(0, np.pi)), texture_seed=int(rng.integers(1 << 31)),
-        rms_mm=_log_uniform(rng, *mat.rms_mm), corr_mm=float(rng.uniform(*mat.corr_mm)),
-        stiffness=_log_uniform(rng, *mat.stiffness), defect=defect,
+        texture_angle=float(rng.uniform(0, np.pi)),
+        texture_seed=int(rng.integers(1 << 31)),
+        rms_mm=_log_uniform(rng, *mat.rms_mm),
+        corr_mm=float(rng.uniform(*mat.corr_mm)),
+        stiffness=_log_uniform(rng, *mat.stiffness),
+        defect=defect,
     )
 
 
-def sample_touch(obj: SimObject, k: int, rng: np.random.Generator, *, sensor_units: int
-                 ) -> Touch:
+def sample_touch(obj: SimObject, k: int, rng: np.random.Generator, *, sensor_units: int) -> Touch:
     """Draw the k-th capture of an object.
 
     A defective part is touched where its defect is (that is what the operator inspects); a good
@@ -116,11 +130,13 @@ def sample_touch(obj: SimObject, k: int, rng: np.random.Generator, *, sensor_uni
     site = obj.defect.location if obj.defect else ("edge" if rng.random() < 0.5 else "centre")
     occluder = rng.choice(["none", "gripper", "cable", "glove"], p=[0.55, 0.25, 0.1, 0.1])
     return Touch(
-        pair_id=f"{obj.object_id}_p{k:02d}", site=site,
+        pair_id=f"{obj.object_id}_p{k:02d}",
+        site=site,
         offset_mm=(float(rng.normal(0, 1.5)), float(rng.normal(0, 1.5))),
         rotation=float(rng.uniform(0, 2 * np.pi)),
         edge_distance_mm=float(rng.uniform(1.5, 5.0)),
-        force_n=float(rng.uniform(1.5, 9.0)), sensor_unit=int(rng.integers(sensor_units)),
+        force_n=float(rng.uniform(1.5, 9.0)),
+        sensor_unit=int(rng.integers(sensor_units)),
         seed=int(rng.integers(1 << 31)),
         light_azimuth=float(rng.uniform(0, 2 * np.pi)),
         light_elevation=float(rng.uniform(0.4, 1.3)),

@@ -23,8 +23,18 @@ from vitatouch.tactile.specs import SensorSpec
 VIEW_SHAPE = (240, 320)  # camera frame (H, W)
 
 # How strongly each texture shows up as albedo (colour) variation in the camera view.
-_ALBEDO = {"grain": 0.35, "weave": 0.25, "porous": 0.3, "grit": 0.3, "cells": 0.25,
-           "fibres": 0.25, "beads": 0.1, "leather": 0.15, "layers": 0.1, "brushed": 0.15}
+_ALBEDO = {
+    "grain": 0.35,
+    "weave": 0.25,
+    "porous": 0.3,
+    "grit": 0.3,
+    "cells": 0.25,
+    "fibres": 0.25,
+    "beads": 0.1,
+    "leather": 0.15,
+    "layers": 0.1,
+    "brushed": 0.15,
+}
 
 
 def _site_frame(obj: SimObject, touch: Touch) -> tuple[float, tuple[float, float]]:
@@ -55,8 +65,7 @@ def tactile_surface(obj: SimObject, touch: Touch, spec: SensorSpec) -> np.ndarra
     xt, yt = xo * ct + yo * st, -xo * st + yo * ct
     trng = np.random.default_rng(obj.texture_seed)
     surf = texture(obj.material.texture, xt, yt, obj.texture_pitch_mm, obj.texture_depth_mm, trng)
-    surf = surf + spectral_noise(spec.shape, p, obj.rms_mm, obj.corr_mm,
-                                 np.random.default_rng(touch.seed))
+    surf = surf + spectral_noise(spec.shape, p, obj.rms_mm, obj.corr_mm, np.random.default_rng(touch.seed))
     if np.isfinite(obj.curvature_mm):
         surf -= yo**2 / (2 * obj.curvature_mm)  # a cylinder whose axis runs along x
     edge, centre = _site_frame(obj, touch)
@@ -72,13 +81,13 @@ def tactile_surface(obj: SimObject, touch: Touch, spec: SensorSpec) -> np.ndarra
     return surf
 
 
-def render_tactile_frame(obj: SimObject, touch: Touch, spec: SensorSpec, unit: optics.Optics
-                         ) -> tuple[np.ndarray, contact.Press]:
+def render_tactile_frame(
+    obj: SimObject, touch: Touch, spec: SensorSpec, unit: optics.Optics
+) -> tuple[np.ndarray, contact.Press]:
     """The tactile image of a touch and the press behind it (ground-truth deformation)."""
     surf = tactile_surface(obj, touch, spec)
     pr = contact.press(surf, spec, force_n=touch.force_n, stiffness_ratio=obj.stiffness)
-    img = optics.render_tactile(pr.deformation_mm, spec, unit,
-                                rng=np.random.default_rng(touch.seed + 7))
+    img = optics.render_tactile(pr.deformation_mm, spec, unit, rng=np.random.default_rng(touch.seed + 7))
     return img, pr
 
 
@@ -97,8 +106,9 @@ def _bench(kind: int, shape: tuple[int, int], rng: np.random.Generator) -> np.nd
         base = np.array([40, 95, 70]) * rng.uniform(0.7, 1.2)
         img = base * (1 + 0.05 * low[..., None])
         pitch = rng.uniform(25, 45)
-        grid = (np.abs((xx % pitch) - pitch / 2) > pitch / 2 - 0.8) | \
-               (np.abs((yy % pitch) - pitch / 2) > pitch / 2 - 0.8)
+        grid = (np.abs((xx % pitch) - pitch / 2) > pitch / 2 - 0.8) | (
+            np.abs((yy % pitch) - pitch / 2) > pitch / 2 - 0.8
+        )
         img = np.where(grid[..., None], img * 1.5, img)
     elif kind == 2:  # wooden bench
         base = np.array([150, 110, 70]) * rng.uniform(0.7, 1.2)
@@ -119,16 +129,13 @@ def _part_sdf(obj: SimObject, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     corner = 4.0 if obj.shape == "plate" else 1.5
     qx = np.abs(x) - (a - corner)
     qy = np.abs(y) - (b - corner)
-    return np.hypot(np.clip(qx, 0, None), np.clip(qy, 0, None)) + \
-        np.minimum(np.maximum(qx, qy), 0) - corner
+    return np.hypot(np.clip(qx, 0, None), np.clip(qy, 0, None)) + np.minimum(np.maximum(qx, qy), 0) - corner
 
 
-def _site_point(obj: SimObject, touch: Touch, rng: np.random.Generator
-                ) -> tuple[float, float, float]:
+def _site_point(obj: SimObject, touch: Touch, rng: np.random.Generator) -> tuple[float, float, float]:
     """Where the touched spot is on the part (mm, part frame) and the outward edge direction."""
     if touch.site == "centre":
-        return (float(rng.normal(0, 0.08 * obj.size_mm[0])),
-                float(rng.normal(0, 0.08 * obj.size_mm[1])), 0.0)
+        return (float(rng.normal(0, 0.08 * obj.size_mm[0])), float(rng.normal(0, 0.08 * obj.size_mm[1])), 0.0)
     phi = float(rng.uniform(0, 2 * np.pi))
     ux, uy = np.cos(phi), np.sin(phi)
     t = 0.0
@@ -163,8 +170,14 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
     albedo_mod = np.zeros(shape)
     if mat.texture != "none" and obj.texture_depth_mm > 0:
         if obj.texture_pitch_mm >= 2.5 * s:
-            tex = texture(mat.texture, xt, yt, obj.texture_pitch_mm, obj.texture_depth_mm,
-                          np.random.default_rng(obj.texture_seed))
+            tex = texture(
+                mat.texture,
+                xt,
+                yt,
+                obj.texture_pitch_mm,
+                obj.texture_depth_mm,
+                np.random.default_rng(obj.texture_seed),
+            )
             height += tex
             albedo_mod += _ALBEDO.get(mat.texture, 0.08) * tex / obj.texture_depth_mm
         else:
@@ -172,8 +185,7 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
             albedo_mod += _ALBEDO.get(mat.texture, 0.08) * 0.5 * cv2.GaussianBlur(speck, (0, 0), 0.7)
     albedo_mod += 0.04 * spectral_noise(shape, s, 1.0, rng.uniform(2, 10), rng)
     if np.isfinite(obj.curvature_mm):
-        height -= np.clip(y, -obj.curvature_mm * 0.9, obj.curvature_mm * 0.9) ** 2 / (
-            2 * obj.curvature_mm)
+        height -= np.clip(y, -obj.curvature_mm * 0.9, obj.curvature_mm * 0.9) ** 2 / (2 * obj.curvature_mm)
 
     # The defect, drawn where it is on the part; sub-pixel grooves are widened to one pixel with
     # their depth scaled down, so their visibility stays proportionate.
@@ -194,9 +206,13 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
     gy, gx = np.gradient(height, s)
     n = np.stack([-gx, -gy, np.ones_like(gx)], -1)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    light = np.array([np.cos(touch.light_elevation) * np.cos(touch.light_azimuth),
-                      np.cos(touch.light_elevation) * np.sin(touch.light_azimuth),
-                      np.sin(touch.light_elevation)])
+    light = np.array(
+        [
+            np.cos(touch.light_elevation) * np.cos(touch.light_azimuth),
+            np.cos(touch.light_elevation) * np.sin(touch.light_azimuth),
+            np.sin(touch.light_elevation),
+        ]
+    )
     lam = np.clip(n @ light, 0, None)
     colour = np.asarray(obj.colour)
     diffuse = 0.35 if mat.metallic else 1.0
@@ -204,8 +220,9 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
     part = colour * diffuse * (1 + albedo_mod)[..., None] * shade[..., None]
     if mat.metallic:
         # Metals mirror the room: a smooth environment gradient tinted by the metal.
-        env = 0.5 + 0.5 * np.tanh((x * np.cos(touch.light_azimuth) + y *
-                                   np.sin(touch.light_azimuth)) / (0.5 * obj.size_mm[0]))
+        env = 0.5 + 0.5 * np.tanh(
+            (x * np.cos(touch.light_azimuth) + y * np.sin(touch.light_azimuth)) / (0.5 * obj.size_mm[0])
+        )
         part += colour * 0.75 * env[..., None]
     # Visible defects: grooves and holes darken (or catch light on metal), burrs shine.
     if d is not None:
@@ -229,8 +246,11 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
         rim = np.exp(-((sdf / 0.8) ** 2))
         part += 120 * mat.transparency * rim[..., None]
     # Parts cast a soft shadow on the bench away from the light.
-    shift = (np.array([np.cos(touch.light_azimuth), np.sin(touch.light_azimuth)]) *
-             3.0 / max(np.tan(touch.light_elevation), 0.3))
+    shift = (
+        np.array([np.cos(touch.light_azimuth), np.sin(touch.light_azimuth)])
+        * 3.0
+        / max(np.tan(touch.light_elevation), 0.3)
+    )
     shadow = cv2.GaussianBlur(alpha.astype(np.float32), (0, 0), 4)
     m = np.float32([[1, 0, -shift[0]], [0, 1, -shift[1]]])
     shadow = cv2.warpAffine(shadow, m, (w, h), borderValue=0)
@@ -245,8 +265,16 @@ def render_view(obj: SimObject, touch: Touch, shape: tuple[int, int] = VIEW_SHAP
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def _occlude(img: np.ndarray, touch: Touch, site: tuple[float, float], centre: tuple[float, float],
-             s: float, cr: float, sr: float, rng: np.random.Generator) -> np.ndarray:
+def _occlude(
+    img: np.ndarray,
+    touch: Touch,
+    site: tuple[float, float],
+    centre: tuple[float, float],
+    s: float,
+    cr: float,
+    sr: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """Draw what stands between the camera and the part: the gripper holding the sensor, a
     cable, or a gloved hand."""
     if touch.occluder == "none":
@@ -264,17 +292,29 @@ def _occlude(img: np.ndarray, touch: Touch, site: tuple[float, float], centre: t
         length, width = rng.uniform(40, 80) / s, rng.uniform(12, 20) / s
         start = (px + rng.normal(0, 4 / s), py + rng.normal(0, 4 / s))
         end = (start[0] + length * np.cos(ang), start[1] + length * np.sin(ang))
-        cv2.line(over, (int(start[0]), int(start[1])), (int(end[0]), int(end[1])), 1.0,
-                 thickness=max(int(width), 2))
+        cv2.line(
+            over,
+            (int(start[0]), int(start[1])),
+            (int(end[0]), int(end[1])),
+            1.0,
+            thickness=max(int(width), 2),
+        )
         colour = np.array([70.0, 72.0, 78.0]) * rng.uniform(0.6, 1.3)
     elif touch.occluder == "cable":
         pts = np.array([[rng.uniform(0, w), rng.uniform(0, h)] for _ in range(4)], np.int32)
         cv2.polylines(over, [pts], False, 1.0, thickness=int(rng.uniform(5, 12)))
         colour = np.array([25.0, 25.0, 28.0])
     else:  # glove
-        cv2.ellipse(over, (int(rng.uniform(0, w)), int(rng.uniform(0, h))),
-                    (int(rng.uniform(30, 70)), int(rng.uniform(20, 45))), rng.uniform(0, 180),
-                    0, 360, 1.0, -1)
+        cv2.ellipse(
+            over,
+            (int(rng.uniform(0, w)), int(rng.uniform(0, h))),
+            (int(rng.uniform(30, 70)), int(rng.uniform(20, 45))),
+            rng.uniform(0, 180),
+            0,
+            360,
+            1.0,
+            -1,
+        )
         colour = np.array([60.0, 80.0, 170.0]) * rng.uniform(0.7, 1.2)
     over = cv2.GaussianBlur(over, (0, 0), 1.2)
     shade = 0.8 + 0.2 * np.linspace(0, 1, w)[None, :]

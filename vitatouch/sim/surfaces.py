@@ -13,9 +13,17 @@ import numpy as np
 from vitatouch.sim.materials import TEXTURES
 
 
-def spectral_noise(shape: tuple[int, int], mm_per_px: float, rms_mm: float, corr_mm: float,
-                   rng: np.random.Generator, *, hurst: float = 0.8,
-                   anisotropy: float = 1.0, angle: float = 0.0) -> np.ndarray:
+def spectral_noise(
+    shape: tuple[int, int],
+    mm_per_px: float,
+    rms_mm: float,
+    corr_mm: float,
+    rng: np.random.Generator,
+    *,
+    hurst: float = 0.8,
+    anisotropy: float = 1.0,
+    angle: float = 0.0,
+) -> np.ndarray:
     """Gaussian random roughness with a self-affine spectrum (RMS height, correlation length).
 
     The power spectrum is flat below ``1 / corr_mm`` and falls as ``q^-(2 + 2H)`` above it, the
@@ -42,8 +50,9 @@ def _tri(t: np.ndarray) -> np.ndarray:
     return 1 - 2 * np.abs(t - np.floor(t) - 0.5)
 
 
-def _cells(x: np.ndarray, y: np.ndarray, pitch: float, rng: np.random.Generator,
-           jitter: float = 0.8) -> np.ndarray:
+def _cells(
+    x: np.ndarray, y: np.ndarray, pitch: float, rng: np.random.Generator, jitter: float = 0.8
+) -> np.ndarray:
     """Distance (mm) to the nearest point of a jittered grid of points (a Worley pattern).
 
     Each grid cell's point comes from a hash of the cell's integer coordinates and one seed, so a
@@ -53,7 +62,7 @@ def _cells(x: np.ndarray, y: np.ndarray, pitch: float, rng: np.random.Generator,
     gx = np.floor(x / pitch).astype(np.int64)
     gy = np.floor(y / pitch).astype(np.int64)
     x0, y0 = int(gx.min()) - 1, int(gy.min()) - 1
-    cy, cx = np.mgrid[y0:int(gy.max()) + 2, x0:int(gx.max()) + 2]
+    cy, cx = np.mgrid[y0 : int(gy.max()) + 2, x0 : int(gx.max()) + 2]
     hsh = np.sin(cx * 127.1 + cy * 311.7 + seed) * 43758.5453
     ox = ((hsh - np.floor(hsh)) * jitter + (1 - jitter) / 2 + cx) * pitch
     hsh = np.sin(cx * 269.5 + cy * 183.3 + seed) * 24634.6345
@@ -68,8 +77,9 @@ def _cells(x: np.ndarray, y: np.ndarray, pitch: float, rng: np.random.Generator,
     return np.sqrt(best2)
 
 
-def texture(kind: str, x: np.ndarray, y: np.ndarray, pitch: float, depth: float,
-            rng: np.random.Generator) -> np.ndarray:
+def texture(
+    kind: str, x: np.ndarray, y: np.ndarray, pitch: float, depth: float, rng: np.random.Generator
+) -> np.ndarray:
     """Height (mm) of a texture over coordinate grids in mm.
 
     Args:
@@ -142,8 +152,9 @@ def texture(kind: str, x: np.ndarray, y: np.ndarray, pitch: float, depth: float,
         d = _cells(x, y, p, rng, jitter=1.0)
         return depth * np.clip(d / (0.5 * p), 0, 1) ** 0.5
     if kind == "fibres":
-        return spectral_noise(x.shape, _grid_step(x), depth / 6, p, rng, anisotropy=4.0,
-                              angle=rng.uniform(0, np.pi))
+        return spectral_noise(
+            x.shape, _grid_step(x), depth / 6, p, rng, anisotropy=4.0, angle=rng.uniform(0, np.pi)
+        )
     if kind == "cells":
         d = _cells(x, y, p, rng, jitter=1.0)
         return -depth * np.exp(-((d / (0.3 * p)) ** 2))

@@ -42,8 +42,15 @@ from vitatouch.tactile import optics
 from vitatouch.tactile.specs import SensorSpec, get_sensor
 
 SPLITS = ("train", "val", "test")
-LABEL_SETS = ("hardness", "roughness", "material", "material_name", "defect",
-              "defect_presence", "defect_site")
+LABEL_SETS = (
+    "hardness",
+    "roughness",
+    "material",
+    "material_name",
+    "defect",
+    "defect_presence",
+    "defect_site",
+)
 
 
 @dataclass(frozen=True)
@@ -102,8 +109,7 @@ def sensor_units(cfg: SimConfig) -> list[optics.Optics]:
     return [optics.Optics.random(rng, markers=spec.markers) for _ in range(cfg.sensor_units)]
 
 
-def assign_splits(materials: list[str], fractions: tuple[float, float, float], seed: int
-                  ) -> list[str]:
+def assign_splits(materials: list[str], fractions: tuple[float, float, float], seed: int) -> list[str]:
     """Split objects by material so each material's objects spread over the splits."""
     rng = np.random.default_rng([seed, 2_000_003])
     by_material: dict[str, list[int]] = defaultdict(list)
@@ -123,7 +129,7 @@ def assign_splits(materials: list[str], fractions: tuple[float, float, float], s
         carry = want - counts
         k = 0
         for split, n in zip(SPLITS, counts, strict=True):
-            for i in idx[k:k + n]:
+            for i in idx[k : k + n]:
                 out[i] = split
             k += n
     return out
@@ -146,35 +152,47 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
         save_rgb(out / rgb_rel, view, quality=92)
         save_rgb(out / tac_rel, tac, quality=95)
         if cfg.heightmaps:
-            np.save(out / "heightmaps" / f"{touch.pair_id}.npy", pr.deformation_mm,
-                    allow_pickle=False)
+            np.save(out / "heightmaps" / f"{touch.pair_id}.npy", pr.deformation_mm, allow_pickle=False)
         mat = obj.material
         d = obj.defect
-        rows.append({
-            "pair_id": touch.pair_id, "object_id": obj.object_id, "rgb": rgb_rel,
-            "tactile": tac_rel, "tactile_background": f"tactile/background_unit{touch.sensor_unit}.png",
-            "labels": {
-                "hardness": mat.hardness, "roughness": mat.roughness,
-                "material": prompts.descriptor_answer(mat.descriptors),
-                "material_name": mat.name, "defect": obj.defect_label,
-                "defect_presence": "Normal" if d is None else "Defective",
-                "defect_site": obj.defect_site_label,
-            },
-            "truth": {
-                "category": mat.category, "descriptors": list(mat.descriptors),
-                "shape": obj.shape, "size_mm": [round(v, 2) for v in obj.size_mm],
-                "curvature_mm": None if not np.isfinite(obj.curvature_mm) else round(obj.curvature_mm, 2),
-                "stiffness_ratio": round(obj.stiffness, 3), "rms_mm": round(obj.rms_mm, 5),
-                "texture": mat.texture, "texture_pitch_mm": round(obj.texture_pitch_mm, 3),
-                "texture_depth_mm": round(obj.texture_depth_mm, 4),
-                "defect": None if d is None else dataclasses.asdict(d),
-                "site": touch.site, "force_n": round(touch.force_n, 2),
-                "max_depth_mm": round(float(pr.deformation_mm.max()), 4),
-                "contact_area_mm2": round(float(pr.contact_mask.sum()) * spec.mm_per_px**2, 2),
-                "sensor_unit": touch.sensor_unit, "occluder": touch.occluder,
-                "glare": round(touch.glare * mat.gloss, 3),
-            },
-        })
+        rows.append(
+            {
+                "pair_id": touch.pair_id,
+                "object_id": obj.object_id,
+                "rgb": rgb_rel,
+                "tactile": tac_rel,
+                "tactile_background": f"tactile/background_unit{touch.sensor_unit}.png",
+                "labels": {
+                    "hardness": mat.hardness,
+                    "roughness": mat.roughness,
+                    "material": prompts.descriptor_answer(mat.descriptors),
+                    "material_name": mat.name,
+                    "defect": obj.defect_label,
+                    "defect_presence": "Normal" if d is None else "Defective",
+                    "defect_site": obj.defect_site_label,
+                },
+                "truth": {
+                    "category": mat.category,
+                    "descriptors": list(mat.descriptors),
+                    "shape": obj.shape,
+                    "size_mm": [round(v, 2) for v in obj.size_mm],
+                    "curvature_mm": None if not np.isfinite(obj.curvature_mm) else round(obj.curvature_mm, 2),
+                    "stiffness_ratio": round(obj.stiffness, 3),
+                    "rms_mm": round(obj.rms_mm, 5),
+                    "texture": mat.texture,
+                    "texture_pitch_mm": round(obj.texture_pitch_mm, 3),
+                    "texture_depth_mm": round(obj.texture_depth_mm, 4),
+                    "defect": None if d is None else dataclasses.asdict(d),
+                    "site": touch.site,
+                    "force_n": round(touch.force_n, 2),
+                    "max_depth_mm": round(float(pr.deformation_mm.max()), 4),
+                    "contact_area_mm2": round(float(pr.contact_mask.sum()) * spec.mm_per_px**2, 2),
+                    "sensor_unit": touch.sensor_unit,
+                    "occluder": touch.occluder,
+                    "glare": round(touch.glare * mat.gloss, 3),
+                },
+            }
+        )
     return rows
 
 
@@ -189,8 +207,7 @@ def _check_out_dir(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise VitaTouchError(f"--out {out} is a file, not a folder")
     if out.is_dir() and any(out.iterdir()) and not _is_vitasim(out):
-        raise VitaTouchError(f"--out {out} is not empty and not a VitaSim dataset; choose a new "
-                             "folder")
+        raise VitaTouchError(f"--out {out} is not empty and not a VitaSim dataset; choose a new folder")
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -224,9 +241,10 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     for k, unit in enumerate(units):
         bg = optics.render_background(spec, unit, rng=np.random.default_rng([cfg.seed, 3_000_017, k]))
         save_rgb(out / "tactile" / f"background_unit{k}.png", bg)
-    _atomic_write(out / "sensor.json", json.dumps({
-        "sensor": spec.to_dict(),
-        "units": [_optics_dict(u) for u in units]}, indent=2))
+    _atomic_write(
+        out / "sensor.json",
+        json.dumps({"sensor": spec.to_dict(), "units": [_optics_dict(u) for u in units]}, indent=2),
+    )
 
     jobs = [(i, cfg, str(out)) for i in range(cfg.objects)]
     workers = cfg.workers or os.cpu_count() or 1
@@ -247,10 +265,9 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
             bar.update()
     bar.close()
 
-    object_materials = [r["labels"]["material_name"] for r in rows[::cfg.pairs_per_object]]
+    object_materials = [r["labels"]["material_name"] for r in rows[:: cfg.pairs_per_object]]
     splits = assign_splits(object_materials, cfg.split, cfg.seed)
-    split_of = {r["object_id"]: s for r, s in zip(rows[::cfg.pairs_per_object], splits,
-                                                  strict=True)}
+    split_of = {r["object_id"]: s for r, s in zip(rows[:: cfg.pairs_per_object], splits, strict=True)}
     for r in rows:
         r["split"] = split_of[r["object_id"]]
 
@@ -261,10 +278,14 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
 
     sheet = write_datasheet(out, rows, cfg, spec)
     _swap_into_place(out, final)
-    return {"out": str(final), "objects": cfg.objects, "pairs": len(rows),
-            "annotations": len(rows) * len(prompts.TASKS),
-            "splits": dict(Counter(r["split"] for r in rows)),
-            "baselines": sheet.get("baselines", {}).get("summary")}
+    return {
+        "out": str(final),
+        "objects": cfg.objects,
+        "pairs": len(rows),
+        "annotations": len(rows) * len(prompts.TASKS),
+        "splits": dict(Counter(r["split"] for r in rows)),
+        "baselines": sheet.get("baselines", {}).get("summary"),
+    }
 
 
 def _swap_into_place(partial: Path, final: Path) -> None:
@@ -287,21 +308,36 @@ def _optics_dict(unit: optics.Optics) -> dict:
 
 def _annotations(rows: list[dict], seed: int) -> str:
     rng = np.random.default_rng([seed, 4_000_037])
-    task_label = {"hardness": "hardness", "roughness": "roughness", "material": "material",
-                  "defect": "defect_site"}
+    task_label = {
+        "hardness": "hardness",
+        "roughness": "roughness",
+        "material": "material",
+        "defect": "defect_site",
+    }
     lines = []
     for r in rows:
         held_out = r["split"] != "train"
         for task in prompts.TASKS:
             options = prompts.instructions(task, held_out=held_out)
             label_set = task_label[task]
-            lines.append(json.dumps({
-                "id": f"{r['pair_id']}_{task}", "pair_id": r["pair_id"],
-                "object_id": r["object_id"], "split": r["split"], "task": task,
-                "label_set": label_set, "rgb": r["rgb"], "tactile": r["tactile"],
-                "tactile_background": r["tactile_background"],
-                "instruction": options[int(rng.integers(len(options)))],
-                "answer": r["labels"][label_set]}) + "\n")
+            lines.append(
+                json.dumps(
+                    {
+                        "id": f"{r['pair_id']}_{task}",
+                        "pair_id": r["pair_id"],
+                        "object_id": r["object_id"],
+                        "split": r["split"],
+                        "task": task,
+                        "label_set": label_set,
+                        "rgb": r["rgb"],
+                        "tactile": r["tactile"],
+                        "tactile_background": r["tactile_background"],
+                        "instruction": options[int(rng.integers(len(options)))],
+                        "answer": r["labels"][label_set],
+                    }
+                )
+                + "\n"
+            )
     return "".join(lines)
 
 
@@ -310,6 +346,13 @@ def _manifest(rows: list[dict]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["rgb", "tactile", "tactile_background", "part_id", *LABEL_SETS])
     for r in rows:
-        w.writerow([r["rgb"], r["tactile"], r["tactile_background"], r["object_id"],
-                    *(r["labels"][k] for k in LABEL_SETS)])
+        w.writerow(
+            [
+                r["rgb"],
+                r["tactile"],
+                r["tactile_background"],
+                r["object_id"],
+                *(r["labels"][k] for k in LABEL_SETS),
+            ]
+        )
     return buf.getvalue()

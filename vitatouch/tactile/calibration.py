@@ -43,7 +43,8 @@ def check_pair(image: np.ndarray, background: np.ndarray) -> None:
     if image.shape != background.shape:
         raise ImageError(
             f"background is {background.shape[1]}x{background.shape[0]} but the tactile image is "
-            f"{image.shape[1]}x{image.shape[0]}; capture both with the same sensor settings")
+            f"{image.shape[1]}x{image.shape[0]}; capture both with the same sensor settings"
+        )
 
 
 def remove_markers(image: np.ndarray) -> np.ndarray:
@@ -76,9 +77,13 @@ def has_markers(background: np.ndarray) -> bool:
     return bool(_marker_pixels(background.astype(np.float32)).mean() > 0.002)
 
 
-def colour_difference(image: np.ndarray, background: np.ndarray, *,
-                      clean_background: np.ndarray | None = None,
-                      markers: bool = True) -> np.ndarray:
+def colour_difference(
+    image: np.ndarray,
+    background: np.ndarray,
+    *,
+    clean_background: np.ndarray | None = None,
+    markers: bool = True,
+) -> np.ndarray:
     """(image - background) / 255 after marker removal, float32 (H, W, 3).
 
     ``clean_background`` is ``remove_markers(background)`` when the caller already has it (a
@@ -121,8 +126,7 @@ def contact_region(diff: np.ndarray, *, threshold: float | None = None) -> np.nd
     return mask > 0
 
 
-def detect_contact_circle(image: np.ndarray, background: np.ndarray, *,
-                          min_radius_px: float = 4.0) -> Circle:
+def detect_contact_circle(image: np.ndarray, background: np.ndarray, *, min_radius_px: float = 4.0) -> Circle:
     """Find a ball's contact circle: the largest contact blob, with a least-squares circle fit.
 
     Raises:
@@ -131,8 +135,7 @@ def detect_contact_circle(image: np.ndarray, background: np.ndarray, *,
     check_pair(image, background)
     diff = colour_difference(image, background)
     mask = contact_region(diff)
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         raise CalibrationError("no contact found in the press image")
     # A ball's imprint can split in two: along one direction the lights barely change colour, so
@@ -141,8 +144,12 @@ def detect_contact_circle(image: np.ndarray, background: np.ndarray, *,
     areas = [cv2.contourArea(c) for c in contours]
     best = contours[int(np.argmax(areas))]
     (bx, by), br = cv2.minEnclosingCircle(best)
-    parts = [c for c, area in zip(contours, areas, strict=True) if area >= 0.2 * max(areas)
-             and np.hypot(*(cv2.minEnclosingCircle(c)[0] - np.array([bx, by]))) < 2.5 * br]
+    parts = [
+        c
+        for c, area in zip(contours, areas, strict=True)
+        if area >= 0.2 * max(areas)
+        and np.hypot(*(cv2.minEnclosingCircle(c)[0] - np.array([bx, by]))) < 2.5 * br
+    ]
     hull = cv2.convexHull(np.concatenate(parts))
     filled = np.zeros(mask.shape, np.uint8)
     cv2.fillConvexPoly(filled, hull, 1)
@@ -177,8 +184,8 @@ def _refine_radius(dist: np.ndarray, cx: float, cy: float, r0: float) -> float:
     step = 0.5
     bins = np.arange(0.3 * r0, 1.4 * r0 + step, step)
     idx = np.digitize(rr.ravel(), bins)
-    sums = np.bincount(idx, weights=dist.ravel(), minlength=len(bins) + 1)[1:len(bins)]
-    counts = np.bincount(idx, minlength=len(bins) + 1)[1:len(bins)]
+    sums = np.bincount(idx, weights=dist.ravel(), minlength=len(bins) + 1)[1 : len(bins)]
+    counts = np.bincount(idx, minlength=len(bins) + 1)[1 : len(bins)]
     valid = counts > 0
     if valid.sum() < 4:
         return r0
@@ -201,8 +208,9 @@ def _refine_radius(dist: np.ndarray, cx: float, cy: float, r0: float) -> float:
 # Ground truth of a ball press
 
 
-def ball_gradients(shape: tuple[int, int], circle: Circle, ball_radius_mm: float,
-                   mm_per_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ball_gradients(
+    shape: tuple[int, int], circle: Circle, ball_radius_mm: float, mm_per_px: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Indentation (mm) and its gradients (mm/mm) of a ball pressed to a given contact circle.
 
     The indentation is ``sqrt(R^2 - rho^2) - sqrt(R^2 - a^2)`` inside the contact radius ``a``.
@@ -266,14 +274,14 @@ class Calibration:
                 np.maximum(x, 0, out=x)
         return x
 
-    def gradients(self, diff: np.ndarray, where: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+    def gradients(self, diff: np.ndarray, where: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Gradient fields (H, W) from a colour difference; zero outside ``where``."""
         h, w = diff.shape[:2]
         if (h, w) != tuple(self.shape):
             raise CalibrationError(
                 f"the image is {w}x{h} but this calibration was fitted on "
-                f"{self.shape[1]}x{self.shape[0]} frames; resize it or recalibrate")
+                f"{self.shape[1]}x{self.shape[0]} frames; resize it or recalibrate"
+            )
         gx = np.zeros((h, w), np.float32)
         gy = np.zeros((h, w), np.float32)
         if where is None:
@@ -291,13 +299,16 @@ class Calibration:
         from safetensors.numpy import save_file
 
         path = Path(path)
-        meta = {"format": "vitatouch-calibration", "version": str(FORMAT_VERSION),
-                "shape": json.dumps(list(self.shape)), "mm_per_px": repr(self.mm_per_px),
-                "meta": json.dumps(self.meta)}
+        meta = {
+            "format": "vitatouch-calibration",
+            "version": str(FORMAT_VERSION),
+            "shape": json.dumps(list(self.shape)),
+            "mm_per_px": repr(self.mm_per_px),
+            "meta": json.dumps(self.meta),
+        }
         tmp = path.with_name(path.name + ".tmp")
         try:
-            save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp),
-                      metadata=meta)
+            save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp), metadata=meta)
             os.replace(tmp, path)
         except Exception as exc:  # safetensors reports I/O failures with its own error type
             tmp.unlink(missing_ok=True)
@@ -326,16 +337,28 @@ class Calibration:
         if meta.get("format") != "vitatouch-calibration":
             raise CalibrationError(f"{path} is a safetensors file but not a tactile calibration")
         try:
-            return cls(tuple(json.loads(meta["shape"])), float(meta["mm_per_px"]), weights,
-                       json.loads(meta.get("meta", "{}")))
+            return cls(
+                tuple(json.loads(meta["shape"])),
+                float(meta["mm_per_px"]),
+                weights,
+                json.loads(meta.get("meta", "{}")),
+            )
         except (KeyError, ValueError, TypeError) as exc:
             raise CalibrationError(f"calibration {path} is damaged ({exc})") from None
 
 
-def training_pixels(image: np.ndarray, background: np.ndarray, circle: Circle,
-                    ball_radius_mm: float, mm_per_px: float, *, shrink_px: float = 2.0,
-                    margin_px: float = 4.0, rng: np.random.Generator | None = None,
-                    n_flat: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def training_pixels(
+    image: np.ndarray,
+    background: np.ndarray,
+    circle: Circle,
+    ball_radius_mm: float,
+    mm_per_px: float,
+    *,
+    shrink_px: float = 2.0,
+    margin_px: float = 4.0,
+    rng: np.random.Generator | None = None,
+    n_flat: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Feature rows and target gradients from one ball press.
 
     Pixels well inside the contact circle (``shrink_px`` from the rim, where the labelled circle is
@@ -364,10 +387,18 @@ def training_pixels(image: np.ndarray, background: np.ndarray, circle: Circle,
     return _features(diff, ys, xs), targets
 
 
-def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.ndarray,
-                    ball_radius_mm: float, mm_per_px: float, *, epochs: int = 200,
-                    hidden: int = 32, seed: int = 0, shrink_px: float = 2.0,
-                    progress: bool = False) -> Calibration:
+def fit_calibration(
+    presses: list[tuple[np.ndarray, Circle]],
+    background: np.ndarray,
+    ball_radius_mm: float,
+    mm_per_px: float,
+    *,
+    epochs: int = 200,
+    hidden: int = 32,
+    seed: int = 0,
+    shrink_px: float = 2.0,
+    progress: bool = False,
+) -> Calibration:
     """Fit the colour-to-gradient MLP on ball presses.
 
     Args:
@@ -388,22 +419,22 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
 
     if len(presses) < 3:
         raise CalibrationError(f"calibration needs at least 3 ball presses, got {len(presses)}")
-    if not (np.isfinite(ball_radius_mm) and ball_radius_mm > 0 and np.isfinite(mm_per_px)
-            and mm_per_px > 0):
+    if not (np.isfinite(ball_radius_mm) and ball_radius_mm > 0 and np.isfinite(mm_per_px) and mm_per_px > 0):
         raise CalibrationError("ball radius and mm per pixel must be positive numbers")
     if epochs < 1:
         raise CalibrationError(f"epochs must be at least 1, got {epochs}")
     h, w = background.shape[:2]
     for _, c in presses:
-        if not (np.isfinite([c.x, c.y, c.r]).all() and c.r > 0 and 0 <= c.x < w
-                and 0 <= c.y < h):
-            raise CalibrationError(f"contact circle (x={c.x}, y={c.y}, r={c.r}) is not a "
-                                   f"circle inside the {w}x{h} frame")
+        if not (np.isfinite([c.x, c.y, c.r]).all() and c.r > 0 and 0 <= c.x < w and 0 <= c.y < h):
+            raise CalibrationError(
+                f"contact circle (x={c.x}, y={c.y}, r={c.r}) is not a circle inside the {w}x{h} frame"
+            )
     rng = np.random.default_rng(seed)
     feats, targets = [], []
     for image, circle in presses:
-        f, t = training_pixels(image, background, circle, ball_radius_mm, mm_per_px,
-                               shrink_px=shrink_px, rng=rng)
+        f, t = training_pixels(
+            image, background, circle, ball_radius_mm, mm_per_px, shrink_px=shrink_px, rng=rng
+        )
         feats.append(f)
         targets.append(t)
     x = torch.from_numpy(np.concatenate(feats))
@@ -416,9 +447,12 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
     try:
         torch.manual_seed(seed)
         net = torch.nn.Sequential(
-            torch.nn.Linear(5, hidden), torch.nn.ReLU(),
-            torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-            torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+            torch.nn.Linear(5, hidden),
+            torch.nn.ReLU(),
+            torch.nn.Linear(hidden, hidden),
+            torch.nn.ReLU(),
+            torch.nn.Linear(hidden, hidden),
+            torch.nn.ReLU(),
             torch.nn.Linear(hidden, 2),
         )
         opt = torch.optim.Adam(net.parameters(), lr=2e-3)
@@ -431,7 +465,7 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
             perm = torch.randperm(len(x), generator=gen)
             total = 0.0
             for i in range(steps_per_epoch):
-                idx = perm[i * batch:(i + 1) * batch]
+                idx = perm[i * batch : (i + 1) * batch]
                 loss = torch.nn.functional.l1_loss(net(x[idx]), y[idx])
                 opt.zero_grad()
                 loss.backward()
@@ -451,6 +485,12 @@ def fit_calibration(presses: list[tuple[np.ndarray, Circle]], background: np.nda
     for i, lin in enumerate(linears):
         weights[f"w{i}"] = lin.weight.detach().numpy().T.copy()
         weights[f"b{i}"] = lin.bias.detach().numpy().copy()
-    meta = {"ball_radius_mm": ball_radius_mm, "presses": len(presses), "pixels": len(x),
-            "epochs": epochs, "train_l1": train_l1, "model": f"mlp-5-{hidden}x3-2"}
+    meta = {
+        "ball_radius_mm": ball_radius_mm,
+        "presses": len(presses),
+        "pixels": len(x),
+        "epochs": epochs,
+        "train_l1": train_l1,
+        "model": f"mlp-5-{hidden}x3-2",
+    }
     return Calibration(tuple(background.shape[:2]), float(mm_per_px), weights, meta)

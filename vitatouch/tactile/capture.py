@@ -72,8 +72,13 @@ def find_device(name_substring: str, devices: list[VideoDevice] | None = None) -
 
 
 def _check_frame(frame: np.ndarray) -> None:
-    if not (isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3
-            and frame.shape[2] == 3 and frame.size):
+    if not (
+        isinstance(frame, np.ndarray)
+        and frame.dtype == np.uint8
+        and frame.ndim == 3
+        and frame.shape[2] == 3
+        and frame.size
+    ):
         got = f"{frame.dtype} {frame.shape}" if isinstance(frame, np.ndarray) else type(frame)
         raise SensorError(f"sensor frame is {got}; expected uint8 of (height, width, 3)")
 
@@ -96,7 +101,7 @@ def preprocess_frame(frame_bgr: np.ndarray, spec: SensorSpec) -> np.ndarray:
     h, w = img.shape[:2]
     # int() as the SDK does; the epsilon keeps 490 * (1/7) from landing on 69.999...
     dy, dx = int(h * spec.crop_fraction + 1e-6), int(w * spec.crop_fraction + 1e-6)
-    img = np.ascontiguousarray(img[dy:h - dy, dx:w - dx])
+    img = np.ascontiguousarray(img[dy : h - dy, dx : w - dx])
     if img.shape[:2] != spec.shape:
         # INTER_AREA averages the pixels it merges: the least aliasing when shrinking.
         img = cv2.resize(img, (spec.width, spec.height), interpolation=cv2.INTER_AREA)
@@ -111,8 +116,15 @@ class TactileSource:
         describe: where the frames come from, for messages ("video device /dev/video0 (DIGIT)").
     """
 
-    def __init__(self, grab: Callable[[], np.ndarray | None], release: Callable[[], None],
-                 spec: SensorSpec, describe: str, *, preprocess: bool = True) -> None:
+    def __init__(
+        self,
+        grab: Callable[[], np.ndarray | None],
+        release: Callable[[], None],
+        spec: SensorSpec,
+        describe: str,
+        *,
+        preprocess: bool = True,
+    ) -> None:
         # grab: the next raw BGR frame, None at the end; release: frees the device or file.
         self.spec, self.describe = spec, describe
         self._grab, self._release, self._preprocess = grab, release, preprocess
@@ -127,8 +139,10 @@ class TactileSource:
             return preprocess_frame(raw, self.spec)
         _check_frame(raw)
         if raw.shape[:2] != self.spec.shape:
-            raise SensorError(f"source {self.describe} gives {raw.shape[1]}x{raw.shape[0]} frames, "
-                              f"not {self.spec.width}x{self.spec.height}: preprocess them")
+            raise SensorError(
+                f"source {self.describe} gives {raw.shape[1]}x{raw.shape[0]} frames, "
+                f"not {self.spec.width}x{self.spec.height}: preprocess them"
+            )
         return cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
 
     def read(self) -> np.ndarray:
@@ -185,14 +199,18 @@ def _open_capture(what: str, *args: object) -> cv2.VideoCapture:
     return cap
 
 
-def _open_device(index: int, spec: SensorSpec, flush_frames: int, timeout_s: float,
-                 name: str | None, preprocess: bool) -> TactileSource:
+def _open_device(
+    index: int, spec: SensorSpec, flush_frames: int, timeout_s: float, name: str | None, preprocess: bool
+) -> TactileSource:
     path = f"/dev/video{index}" if _LINUX else f"camera {index}"
     if name is None:
         name = next((d.name for d in list_video_devices() if d.index == index), "")
     # V4L2 directly: CAP_ANY may try GStreamer first, which is slower to open and to read.
-    cap = _open_capture(f"video device {path} (missing, or busy in another program)", index,
-                        cv2.CAP_V4L2 if _LINUX else cv2.CAP_ANY)
+    cap = _open_capture(
+        f"video device {path} (missing, or busy in another program)",
+        index,
+        cv2.CAP_V4L2 if _LINUX else cv2.CAP_ANY,
+    )
     if spec.raw_width:  # 0 keeps the driver's default mode
         cap.set(cv2.CAP_PROP_FRAME_WIDTH, spec.raw_width)
     if spec.raw_height:
@@ -211,8 +229,9 @@ def _open_device(index: int, spec: SensorSpec, flush_frames: int, timeout_s: flo
             ok, frame = future.result(timeout=timeout_s)
         except TimeoutError:
             stalled.append(future)  # should it come back after all, its stale frame is dropped
-            raise SensorError(f"{what} sent no frame within {timeout_s:g} s (unplugged, or "
-                              "stalled)") from None
+            raise SensorError(
+                f"{what} sent no frame within {timeout_s:g} s (unplugged, or stalled)"
+            ) from None
         if not ok or frame is None:
             raise SensorError(f"reading from {what} failed (unplugged, or stopped streaming)")
         return frame
@@ -248,8 +267,11 @@ def _open_file(path: Path, spec: SensorSpec, loop: bool, preprocess: bool) -> Ta
 
 
 def _open_folder(folder: Path, spec: SensorSpec, loop: bool, preprocess: bool) -> TactileSource:
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES
-                   and p.is_file() and not p.name.startswith("."))
+    files = sorted(
+        p
+        for p in folder.iterdir()
+        if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file() and not p.name.startswith(".")
+    )
     if not files:
         raise SensorError(f"image folder {folder} holds no images ({', '.join(IMAGE_SUFFIXES)})")
     order = itertools.cycle(files) if loop else iter(files)
@@ -261,13 +283,20 @@ def _open_folder(folder: Path, spec: SensorSpec, loop: bool, preprocess: bool) -
         # Raw frames are BGR wherever they come from, so one preprocess path serves every source.
         return np.ascontiguousarray(rgb[..., ::-1])
 
-    return TactileSource(grab, lambda: None, spec, f"image folder {folder} ({len(files)} images)",
-                         preprocess=preprocess)
+    return TactileSource(
+        grab, lambda: None, spec, f"image folder {folder} ({len(files)} images)", preprocess=preprocess
+    )
 
 
-def open_source(source: int | str | os.PathLike, spec: SensorSpec, *, flush_frames: int = 5,
-                timeout_s: float = 2.0, preprocess: bool = True,
-                loop: bool = False) -> TactileSource:
+def open_source(
+    source: int | str | os.PathLike,
+    spec: SensorSpec,
+    *,
+    flush_frames: int = 5,
+    timeout_s: float = 2.0,
+    preprocess: bool = True,
+    loop: bool = False,
+) -> TactileSource:
     """Open a live sensor or a recording as a :class:`TactileSource`.
 
     Args:

@@ -41,8 +41,14 @@ class Press:
     force_n: float
 
 
-def press(surface_mm: np.ndarray, spec: SensorSpec, *, depth_mm: float | None = None,
-          force_n: float | None = None, stiffness_ratio: float = 1e4) -> Press:
+def press(
+    surface_mm: np.ndarray,
+    spec: SensorSpec,
+    *,
+    depth_mm: float | None = None,
+    force_n: float | None = None,
+    stiffness_ratio: float = 1e4,
+) -> Press:
     """Press an object's surface into the gel, by depth or by force.
 
     Args:
@@ -97,8 +103,9 @@ def press(surface_mm: np.ndarray, spec: SensorSpec, *, depth_mm: float | None = 
     return Press(gel.astype(np.float32), compression > 0, delta, force_at(delta))
 
 
-def sphere_surface(shape: tuple[int, int], center_px: tuple[float, float], radius_mm: float,
-                   mm_per_px: float) -> np.ndarray:
+def sphere_surface(
+    shape: tuple[int, int], center_px: tuple[float, float], radius_mm: float, mm_per_px: float
+) -> np.ndarray:
     """Surface of a ball (mm, toward the gel) over an image grid; NaN outside its silhouette."""
     h, w = shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -106,8 +113,13 @@ def sphere_surface(shape: tuple[int, int], center_px: tuple[float, float], radiu
     return np.where(rho2 < radius_mm**2, np.sqrt(np.clip(radius_mm**2 - rho2, 0, None)), np.nan)
 
 
-def ball_imprint(shape: tuple[int, int], center_px: tuple[float, float], radius_mm: float,
-                 depth_mm: float, mm_per_px: float) -> np.ndarray:
+def ball_imprint(
+    shape: tuple[int, int],
+    center_px: tuple[float, float],
+    radius_mm: float,
+    depth_mm: float,
+    mm_per_px: float,
+) -> np.ndarray:
     """Exact indentation (mm) of a rigid ball pressed ``depth_mm`` into an ideal gel."""
     surf = sphere_surface(shape, center_px, radius_mm, mm_per_px)
     return np.nan_to_num(np.clip(surf - (radius_mm - depth_mm), 0, None)).astype(np.float32)

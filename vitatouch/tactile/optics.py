@@ -80,7 +80,8 @@ class Optics:
         rot = rng.uniform(0, 360)
         lights = tuple(
             Light(rot + 120 * i + rng.normal(0, 6), rng.uniform(24, 38), lt.colour)
-            for i, lt in enumerate(_default_lights()))
+            for i, lt in enumerate(_default_lights())
+        )
         base = np.array([150.0, 145.0, 160.0]) + rng.normal(0, 14, 3)
         return cls(
             lights=lights,
@@ -123,8 +124,7 @@ def surface_normals(height_mm: np.ndarray, mm_per_px: float) -> np.ndarray:
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def marker_mask(spec: SensorSpec, optics: Optics, offset_px: tuple[float, float] = (0, 0)
-                ) -> np.ndarray:
+def marker_mask(spec: SensorSpec, optics: Optics, offset_px: tuple[float, float] = (0, 0)) -> np.ndarray:
     """Soft-edged mask (H, W) in 0..1 of the printed marker dots."""
     h, w = spec.shape
     if optics.marker_spacing_mm <= 0:
@@ -162,9 +162,15 @@ def shade(normals: np.ndarray, optics: Optics) -> np.ndarray:
 _MARKER_STRETCH = 0.5
 
 
-def render_tactile(height_mm: np.ndarray, spec: SensorSpec, optics: Optics | None = None, *,
-                   rng: np.random.Generator | None = None, noise: bool = True,
-                   markers: bool = True) -> np.ndarray:
+def render_tactile(
+    height_mm: np.ndarray,
+    spec: SensorSpec,
+    optics: Optics | None = None,
+    *,
+    rng: np.random.Generator | None = None,
+    noise: bool = True,
+    markers: bool = True,
+) -> np.ndarray:
     """Render the image a tactile sensor sees for a given gel indentation.
 
     Args:
@@ -199,12 +205,16 @@ def render_tactile(height_mm: np.ndarray, spec: SensorSpec, optics: Optics | Non
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def render_background(spec: SensorSpec, optics: Optics | None = None, *,
-                      rng: np.random.Generator | None = None, noise: bool = True,
-                      markers: bool = True) -> np.ndarray:
+def render_background(
+    spec: SensorSpec,
+    optics: Optics | None = None,
+    *,
+    rng: np.random.Generator | None = None,
+    noise: bool = True,
+    markers: bool = True,
+) -> np.ndarray:
     """The frame the sensor shows with nothing pressed (what ``capture background`` grabs)."""
-    return render_tactile(np.zeros(spec.shape), spec, optics, rng=rng, noise=noise,
-                          markers=markers)
+    return render_tactile(np.zeros(spec.shape), spec, optics, rng=rng, noise=noise, markers=markers)
 
 
 def _advect(mask: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
@@ -212,5 +222,10 @@ def _advect(mask: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
 
     h, w = mask.shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    return cv2.remap(mask.astype(np.float32), xx - dx.astype(np.float32),
-                     yy - dy.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(
+        mask.astype(np.float32),
+        xx - dx.astype(np.float32),
+        yy - dy.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )

@@ -59,15 +59,17 @@ class Reconstructor:
         threshold: contact threshold passed to :func:`contact_region` (default: automatic).
     """
 
-    def __init__(self, calibration: Calibration, background: np.ndarray, *,
-                 threshold: float | None = None) -> None:
+    def __init__(
+        self, calibration: Calibration, background: np.ndarray, *, threshold: float | None = None
+    ) -> None:
         h, w = calibration.shape
         if background.shape[:2] != (h, w):
             from vitatouch.errors import ImageError
 
             raise ImageError(
                 f"background is {background.shape[1]}x{background.shape[0]} but the calibration "
-                f"was fitted on {w}x{h} frames")
+                f"was fitted on {w}x{h} frames"
+            )
         self.calibration = calibration
         self.background = background
         self.threshold = threshold
@@ -78,8 +80,9 @@ class Reconstructor:
     def __call__(self, image: np.ndarray) -> Reconstruction:
         """Reconstruct one frame (RGB uint8, same size as the background)."""
         check_pair(image, self.background)
-        diff = colour_difference(image, self.background, clean_background=self._clean_background,
-                                 markers=self._markers)  # (H, W, 3)
+        diff = colour_difference(
+            image, self.background, clean_background=self._clean_background, markers=self._markers
+        )  # (H, W, 3)
         contact = contact_region(diff, threshold=self.threshold)  # (H, W) bool
         support = cv2.dilate(contact.astype(np.uint8), self._kernel) > 0
         gx, gy = self.calibration.gradients(diff, support)  # mm/mm
@@ -90,7 +93,6 @@ class Reconstructor:
         return Reconstruction(height.astype(np.float32), contact, gx, gy, p)
 
 
-def reconstruct(image: np.ndarray, background: np.ndarray, calibration: Calibration
-                ) -> Reconstruction:
+def reconstruct(image: np.ndarray, background: np.ndarray, calibration: Calibration) -> Reconstruction:
     """One-off reconstruction; for streams build a :class:`Reconstructor` once."""
     return Reconstructor(calibration, background)(image)

@@ -17,8 +17,9 @@ class SphereFit:
     rms_mm: float
 
 
-def fit_sphere(height_mm: np.ndarray, mm_per_px: float, near_px: tuple[float, float],
-               within_px: float) -> SphereFit:
+def fit_sphere(
+    height_mm: np.ndarray, mm_per_px: float, near_px: tuple[float, float], within_px: float
+) -> SphereFit:
     """Fit a sphere to the part of a heightmap within ``within_px`` of the dome's apex.
 
     The apex is the depth-weighted centroid of the positive heights near ``near_px``; the fit is
@@ -43,5 +44,6 @@ def fit_sphere(height_mm: np.ndarray, mm_per_px: float, near_px: tuple[float, fl
     radius = float(np.sqrt(max(d**2 / 4 + e**2 / 4 + f**2 / 4 - g, 0.0)))
     centre = np.array([-d / 2, -e / 2, -f / 2])
     resid = np.sqrt((x - centre[0]) ** 2 + (y - centre[1]) ** 2 + (zs - centre[2]) ** 2) - radius
-    return SphereFit(cx + centre[0] / mm_per_px, cy + centre[1] / mm_per_px, radius,
-                     float(np.sqrt(np.mean(resid**2))))
+    return SphereFit(
+        cx + centre[0] / mm_per_px, cy + centre[1] / mm_per_px, radius, float(np.sqrt(np.mean(resid**2)))
+    )

@@ -93,16 +93,36 @@ class SensorSpec:
 
 
 GELSIGHT_MINI = SensorSpec(
-    name="gelsight_mini", width=320, height=240, mm_per_px=0.0634, fps=25.0,
-    crop_fraction=1 / 7, raw_width=3280, raw_height=2464, gel_thickness_mm=1.5,
-    gel_shore_00=55.0, max_depth_mm=1.2, device_names=("GelSight Mini", "GelSight"),
+    name="gelsight_mini",
+    width=320,
+    height=240,
+    mm_per_px=0.0634,
+    fps=25.0,
+    crop_fraction=1 / 7,
+    raw_width=3280,
+    raw_height=2464,
+    gel_thickness_mm=1.5,
+    gel_shore_00=55.0,
+    max_depth_mm=1.2,
+    device_names=("GelSight Mini", "GelSight"),
     markers=True,
 )
 
 DIGIT = SensorSpec(
-    name="digit", width=240, height=320, mm_per_px=0.0405, fps=60.0, crop_fraction=0.0,
-    transpose=True, raw_width=320, raw_height=240, gel_thickness_mm=1.0, gel_shore_00=60.0,
-    max_depth_mm=1.0, device_names=("DIGIT",), markers=False,
+    name="digit",
+    width=240,
+    height=320,
+    mm_per_px=0.0405,
+    fps=60.0,
+    crop_fraction=0.0,
+    transpose=True,
+    raw_width=320,
+    raw_height=240,
+    gel_thickness_mm=1.0,
+    gel_shore_00=60.0,
+    max_depth_mm=1.0,
+    device_names=("DIGIT",),
+    markers=False,
 )
 
 #: The sensors the station knows by name. A custom sensor is a JSON file of SensorSpec fields.
@@ -129,5 +149,4 @@ def get_sensor(name_or_path: str) -> SensorSpec:
             return SensorSpec.from_dict(json.loads(path.read_text()))
         except (json.JSONDecodeError, TypeError) as exc:
             raise ValueError(f"sensor spec {path} is not valid: {exc}") from None
-    raise ValueError(
-        f"unknown sensor {name_or_path!r}: use one of {', '.join(SENSORS)} or a .json spec file")
+    raise ValueError(f"unknown sensor {name_or_path!r}: use one of {', '.join(SENSORS)} or a .json spec file")
