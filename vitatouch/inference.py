@@ -13,6 +13,7 @@ import copy
 import re
 import threading
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,9 @@ from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS
+
+# no_repeat_ngram_size with inputs_embeds applies to the new tokens only: exactly what is wanted.
+warnings.filterwarnings("ignore", message="Passing `no_repeat_ngram_size` with `inputs_embeds`")
 
 MAX_QUESTION_CHARS = 2000  # longer questions are cut: the prefix and the answer must still fit
 
