@@ -227,7 +227,7 @@ class Engine:
             z = torch.nn.functional.normalize(z, dim=-1)[0]
         mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
         return PairContext(
-            mods, prefix, mask, chat.head, out.past_key_values, (time.perf_counter() - t0) * 1000, z
+            mods, prefix, mask, chat.head, out.cache, (time.perf_counter() - t0) * 1000, z
         )
 
     def _continuation(self, ctx: PairContext, history: Sequence[tuple[str, str]], question: str) -> list[int]:
@@ -251,7 +251,7 @@ class Engine:
         out = self.model.llm(
             input_ids=tok, attention_mask=attn, cache=cache, use_cache=True, logits_to_keep=1
         )
-        return out.logits[0, -1], out.past_key_values, past + len(ids)
+        return out.logits[0, -1], out.cache, past + len(ids)
 
     @torch.no_grad()
     def score(
