@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vitatouch.encoders import to_tensor
+from vitatouch.encoders import normalise
 from vitatouch.errors import VitaTouchError
 from vitatouch.imageio import load_rgb
 from vitatouch.prompts import TASKS
@@ -90,41 +90,24 @@ def task_labels(pairs: list[Pair]) -> dict[str, list[str]]:
     return {task: list(classes) for task, classes in seen.items()}
 
 
-def load_pixels(paths: list[Path | None], size: int, *, what: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Images -> (N, 3, size, size) normalised tensor and an (N,) presence mask (absent: zeros)."""
-    images, present = [], []
-    for p in paths:
-        if p is None:
-            images.append(np.zeros((size, size, 3), np.uint8))
-            present.append(False)
-        else:
-            images.append(load_rgb(p, what=what))
-            present.append(True)
-    pixels = to_tensor(images, size) if images else torch.zeros(0, 3, size, size)
-    mask = torch.tensor(present, dtype=torch.bool)
-    pixels[~mask] = 0.0
-    return pixels, mask
-
-
 @torch.no_grad()
 def encode_frozen(
-    encoder, pairs: list[Pair], modality: str, size: int, batch_size: int = 32, progress=None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Encoder tokens of every pair's image of one modality, (N, L, d) float16 (cached once:
-    a frozen encoder gives the same tokens every epoch), and the presence mask."""
-    out, masks = [], []
-    for start in range(0, len(pairs), batch_size):
-        chunk = pairs[start : start + batch_size]
-        pixels, mask = load_pixels([getattr(p, modality) for p in chunk], size, what=modality)
+    encoder, images: torch.Tensor, present: torch.Tensor, batch_size: int = 32, progress=None
+) -> torch.Tensor:
+    """Encoder tokens of resized uint8 images (from :func:`load_uint8`), (N, L, d) float16
+    (cached once: a frozen encoder gives the same tokens every epoch); absent images are zeros."""
+    out = []
+    for start in range(0, len(images), batch_size):
+        pixels = normalise(images[start : start + batch_size])
+        pixels[~present[start : start + batch_size]] = 0.0
         out.append(encoder(pixels).to(torch.float16))
-        masks.append(mask)
         if progress is not None:
-            progress(len(chunk))
-    return torch.cat(out), torch.cat(masks)
+            progress(len(pixels))
+    return torch.cat(out)
 
 
 def load_uint8(pairs: list[Pair], modality: str, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Resized uint8 images (N, size, size, 3) for an encoder that is trained (stage 2)."""
+    """Resized uint8 images (N, size, size, 3) of one modality and the (N,) presence mask."""
     import cv2
 
     ims, mask = [], []
@@ -137,12 +120,3 @@ def load_uint8(pairs: list[Pair], modality: str, size: int) -> tuple[torch.Tenso
             ims.append(cv2.resize(load_rgb(path, what=modality), (size, size), interpolation=cv2.INTER_AREA))
             mask.append(True)
     return torch.from_numpy(np.stack(ims)), torch.tensor(mask)
-
-
-def normalise_uint8(batch: torch.Tensor) -> torch.Tensor:
-    """(B, S, S, 3) uint8 -> (B, 3, S, S) ImageNet-normalised float."""
-    from vitatouch.encoders import IMAGENET_MEAN, IMAGENET_STD
-
-    x = batch.float().div(255.0)
-    x = (x - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
-    return x.permute(0, 3, 1, 2).contiguous()

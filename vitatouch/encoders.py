@@ -29,14 +29,15 @@ def to_tensor(images: list[np.ndarray], size: int = 224) -> torch.Tensor:
     """RGB uint8 images -> normalised (B, 3, size, size) float tensor."""
     import cv2
 
-    batch = (
-        np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images]).astype(
-            np.float32
-        )
-        / 255.0
-    )
-    batch = (batch - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
-    return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
+    batch = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images])
+    return normalise(torch.from_numpy(batch))
+
+
+def normalise(batch: torch.Tensor) -> torch.Tensor:
+    """(B, S, S, 3) uint8 -> (B, 3, S, S) ImageNet-normalised float."""
+    x = batch.float().div(255.0)
+    x = (x - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
+    return x.permute(0, 3, 1, 2).contiguous()
 
 
 class TinyCNN(torch.nn.Module):

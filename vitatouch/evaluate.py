@@ -256,11 +256,6 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
     return {"llm": round(float(w[0].exp()), 5), "align": round(float(w[1].exp()), 5)}
 
 
-def calibrate_temperatures(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> dict[str, float]:
-    """The temperatures of :func:`calibrate` alone."""
-    return calibrate(model, pairs, tasks)[0]
-
-
 def expected_calibration_error(
     confidences: Sequence[float], correct: Sequence[bool], bins: int = 10
 ) -> float:

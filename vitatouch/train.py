@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_uint8, normalise_uint8, task_labels
+from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_uint8, task_labels
+from vitatouch.encoders import normalise
 from vitatouch.errors import VitaTouchError
 from vitatouch.losses import infonce, matching_loss, prefix_grounding, same_matrix, sample_hard_negatives
 from vitatouch.model import Encoded, VitaTouch, build_inputs, tokenize_chat
@@ -145,17 +146,16 @@ class TrainData:
         cfg = model.cfg
         every = train + val
         bar = _bar((2 if frozen_tactile else 1) * len(every), "encoding images", progress)
-        self.vision_tokens, self.has_vision = encode_frozen(
-            model.vision_tokens, every, "rgb", cfg.vision.image_size, progress=bar.update
-        )
+        rgb, self.has_vision = load_uint8(every, "rgb", cfg.vision.image_size)
+        self.vision_tokens = encode_frozen(model.vision_tokens, rgb, self.has_vision, progress=bar.update)
+        del rgb
         # Touch: frozen tokens for stage 1, images for stage 2 (where the encoder is trained).
         self.tactile_images, self.has_tactile = load_uint8(every, "tactile", cfg.tactile.image_size)
         self.tactile_tokens = None
         if frozen_tactile:
-            with torch.no_grad():
-                self.tactile_tokens, _ = encode_frozen(
-                    model.tactile_tokens, every, "tactile", cfg.tactile.image_size, progress=bar.update
-                )
+            self.tactile_tokens = encode_frozen(
+                model.tactile_tokens, self.tactile_images, self.has_tactile, progress=bar.update
+            )
         bar.close()
         self.index = {p.pair_id: i for i, p in enumerate(every)}
         texts = sorted({q.answer for p in every for q in p.questions.values()})
@@ -264,7 +264,7 @@ def stage2_losses(
     """Autoregressive VQA through the frozen LLM, plus vision-touch InfoNCE."""
     idx = torch.tensor([data.index[p.pair_id] for p in batch])
     q_v = model.encode_vision(tokens=data.vision_tokens[idx].float())  # (B, 32, d_q)
-    q_t = model.encode_tactile(normalise_uint8(data.tactile_images[idx]))  # (B, 32, d_q)
+    q_t = model.encode_tactile(normalise(data.tactile_images[idx]))  # (B, 32, d_q)
     has_v, has_t = data.has_vision[idx].clone(), data.has_tactile[idx].clone()
     for b in range(len(batch)):  # modality dropout: learn to answer from what there is
         r = rng.random()
