@@ -807,6 +807,41 @@ class Store:
                     status=RunStatus.failed, error=reason, finished_at=utcnow()))
             return ids
 
+    def next_queued_run(self, base_model: str | None = None) -> RunView | None:
+        """The oldest queued run (of a base model): the worker's queue is the table itself."""
+        with self.session(write=False) as s:
+            q = select(AdaptationRun).where(AdaptationRun.status == RunStatus.queued)
+            if base_model:
+                q = q.where(AdaptationRun.base_model == base_model)
+            run = s.scalars(q.order_by(AdaptationRun.id).limit(1)).first()
+            return None if run is None else self._run_view(s, run, True)
+
+    def complete_run(self, run_id: int, *, name: str, path: str, sha256: str,
+                     metrics_after: dict, progress: dict | None = None) -> int:
+        """Register a run's adapter and mark the run succeeded, in one transaction: a run is
+        never succeeded without its adapter, and an adapter never outlives a cancel that came
+        first (a run no longer running cannot complete). Returns the adapter's id."""
+        with self.session() as s:
+            run = s.get(AdaptationRun, run_id, with_for_update=True)
+            if run is None:
+                raise NotFound(f"no adaptation run {run_id}")
+            if run.status is not RunStatus.running:
+                raise StorageError(f"run {run_id} is {run.status.value}; it cannot complete")
+            a = Adapter(name=name, base_model=run.base_model, path=path, sha256=sha256,
+                        run_id=run_id, metrics=metrics_after)
+            s.add(a)
+            run.status = RunStatus.succeeded
+            run.finished_at = utcnow()
+            run.metrics_after = metrics_after
+            if progress is not None:
+                run.progress = dict(progress)
+            try:
+                s.flush()
+            except IntegrityError:
+                raise StorageError(f"an adapter named {name!r} (or for run {run_id}) exists") \
+                    from None
+            return a.id
+
     def get_run(self, run_id: int, *, with_samples: bool = False) -> RunView:
         with self.session(write=False) as s:
             run = s.get(AdaptationRun, run_id)

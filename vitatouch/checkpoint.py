@@ -36,6 +36,17 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def folder_sha256(path: Path) -> str:
+    """One hash of a folder's files (relative names and contents, sorted): an adapter's identity,
+    covering its weights, its PEFT config and its task file alike."""
+    path = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        rel = f.relative_to(path).as_posix()
+        h.update(f"{rel}\0{file_sha256(f)}\n".encode())
+    return h.hexdigest()
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:

@@ -183,6 +183,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             image_format=args.format,
             workers=args.workers,
             defect_rate=args.defect_rate,
+            defect_types=tuple(t.strip() for t in args.defect_types.split(",") if t.strip()),
             heightmaps=args.heightmaps,
             baselines=not args.no_baselines,
         )
@@ -269,6 +270,103 @@ def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
     except SQLAlchemyError as exc:  # e.g. "file is not a database"
         why = getattr(exc, "orig", None) or exc
         raise VitaTouchError(f"cannot open the database {shown}: {_one_line(why)}") from None
+
+
+def cmd_adapt(args: argparse.Namespace) -> int:
+    """Few-shot LoRA adaptation on a label set of the store (stage 3), in the foreground."""
+    from finetune.jobs import AdaptError, Runner, format_progress, submit
+    from finetune.lora import LoraSettings
+    from storage.errors import StorageError
+
+    if args.json:
+        _check_writable(Path(args.json), "--json")
+    store = _open_store(args, must_exist=True)
+    try:
+        try:
+            given = {"top_layers": args.top_layers, "max_epochs": args.max_epochs, "lr": args.lr}
+            settings = LoraSettings(seed=args.seed, **{k: v for k, v in given.items() if v is not None})
+        except ValueError as exc:
+            raise VitaTouchError(str(exc)) from None
+        from finetune.jobs import plan_run
+
+        plan = plan_run(store, args.label_set, args.k, seed=args.seed)  # refuse before loading
+        if not args.quiet:
+            counts = ", ".join(f"{c} {plan.counts[c]}" for c in plan.classes)
+            print(
+                f"vitatouch adapt: {args.label_set}: {len(plan.classes)} classes ({counts}); "
+                f"K={args.k}: {len(plan.train)} train, {len(plan.val)} validation",
+                file=sys.stderr,
+            )
+            if plan.skipped:
+                left = ", ".join(plan.skipped)
+                print(f"vitatouch adapt: no examples yet, left out: {left}", file=sys.stderr)
+        runner = Runner(store, args.checkpoint)
+        run_id = submit(
+            store,
+            args.label_set,
+            args.k,
+            base_model=runner.base_model,
+            operator=args.operator,
+            settings=settings,
+            seed=args.seed,
+        )
+        last = [""]
+
+        def show(info: dict) -> None:
+            line = format_progress(info)
+            if not args.quiet and line != last[0]:
+                last[0] = line
+                print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
+
+        try:
+            out = runner.execute(run_id, on_progress=show)
+        except KeyboardInterrupt:
+            store.update_run(run_id, status="cancelled", error="interrupted (Ctrl-C)")
+            raise VitaTouchError(f"run {run_id} interrupted; nothing was registered") from None
+        if args.activate:
+            store.activate_adapter(
+                runner.base_model,
+                out["adapter_id"],
+                operator=args.operator,
+                reason=f"vitatouch adapt --activate (run {run_id})",
+            )
+        b, a = out["before"], out["after"]
+        summary = {
+            "run_id": run_id,
+            "adapter": out["adapter"],
+            "adapter_id": out["adapter_id"],
+            "activated": bool(args.activate),
+            "label_set": args.label_set,
+            "k": args.k,
+            "classes": list(plan.classes),
+            "before": {k: b[k] for k in ("accuracy", "per_class_recall", "confusion", "n")},
+            "after": {
+                k: a[k]
+                for k in (
+                    "accuracy",
+                    "per_class_recall",
+                    "confusion",
+                    "n",
+                    "temperature",
+                    "best_epoch",
+                    "epochs",
+                    "wall_s",
+                )
+            },
+        }
+        if args.json:
+            Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        print(
+            f"run {run_id}: adapter {out['adapter']}: validation accuracy "
+            f"{b['accuracy']:.1%} before, {a['accuracy']:.1%} after ({a['n']} examples), "
+            f"{a['wall_s']:.0f} s"
+            + ("; activated" if args.activate else "; activate it with the app or --activate")
+        )
+        return 0
+    except (AdaptError, StorageError) as exc:
+        raise VitaTouchError(_one_line(exc)) from None
+    finally:
+        store.close()
 
 
 def cmd_import(args: argparse.Namespace) -> int:
@@ -523,6 +621,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor", default="gelsight_mini", help="gelsight_mini, digit or a .json spec")
     p.add_argument("--format", choices=["jpg", "png"], default="jpg", help="image files")
     p.add_argument("--defect-rate", type=float, default=0.5, help="share of objects with a defect")
+    p.add_argument(
+        "--defect-types",
+        default="scratch,dent,crack,burr,pit",
+        help="defect types drawn, comma-separated (default: all five)",
+    )
     p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
     p.add_argument(
         "--heightmaps", action="store_true", help="also write ground-truth gel deformation maps (.npy, mm)"
@@ -585,6 +688,21 @@ def build_parser() -> argparse.ArgumentParser:
     store_args(p)
     p.add_argument("--out", required=True, help="an empty or new folder")
     p.set_defaults(func=cmd_backup)
+
+    p = sub.add_parser("adapt", help="few-shot LoRA adaptation on a label set of the store")
+    store_args(p)
+    p.add_argument("--label-set", required=True, help="the label set to adapt to (e.g. defect)")
+    p.add_argument("--k", type=int, default=5, help="training examples per class (default 5)")
+    p.add_argument("--json", help="write the run's metrics here")
+    p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    p.add_argument("--operator", help="recorded as who asked for the run")
+    p.add_argument("--activate", action="store_true", help="activate the adapter when it succeeds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--top-layers", type=int, help="LoRA on the top N LLM layers (0: all; default 8)")
+    p.add_argument("--max-epochs", type=int, help="epochs at most (default 15; early stopping)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_adapt)
 
     p = sub.add_parser("pretrain", help="train stages 1-2 of the model on a dataset")
     p.add_argument("--data", required=True, help="dataset folder (annotations.jsonl, as `sim` writes)")

@@ -119,7 +119,7 @@ def evaluate_pairs(
 
     def flush() -> None:
         texts = engine.generate_many(
-            [(c, q.instruction) for c, q, _ in pending], max_new_tokens=20, no_repeat=True
+            [(c, q.instruction) for c, q, _ in pending], max_new_tokens=20, no_repeat=True, task="material"
         )
         for (_, q, pid), text in zip(pending, texts, strict=True):
             rows.append({"pair_id": pid, "task": "material", "truth": q.answer, "prediction": text})
@@ -146,7 +146,8 @@ def evaluate_pairs(
                         "scores": [float(s) for s in raw],
                     }
                 )
-        ctx.cache = None  # the batched generation needs only the prefix; free the cache
+        ctx.cache = None  # the batched generation needs only the prefix; free the caches
+        ctx.caches.clear()
         if len(pending) >= 16:
             flush()
     if pending:

@@ -40,9 +40,12 @@ class PairContext:
     prefix: torch.Tensor  # (1, P, d_llm)
     prefix_mask: torch.Tensor  # (1, P)
     head: list[int]
-    cache: object  # transformers Cache over head + prefix
+    cache: object  # transformers Cache over head + prefix, of the LLM as it was at encoding
     encode_ms: float
     embedding: torch.Tensor | None = None  # (d,) pooled shared-space embedding of the pair
+    # The cache under each LLM state (None: the base model; else the adapter's name): a task
+    # adapter answers its own task, the base model the others, each from its own cache.
+    caches: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -99,6 +102,9 @@ class Engine:
         self.adapter_id: str | None = None
         self._base_llm = model.llm
         self._peft = None  # the PEFT wrapper, once an adapter was loaded
+        self._adapter_name: str | None = None  # the loaded adapter's name in the wrapper
+        self._adapter_task: str | None = None  # the task it answers (None: every question)
+        self._live: str | None = None  # which adapter the wrapper runs now (None: the base)
         self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
         self._lock = threading.RLock()
@@ -131,8 +137,9 @@ class Engine:
         Adapters are loaded into one PEFT wrapper around the frozen base and switched by name;
         with none active the adapter layers are disabled, so the base model answers exactly as
         before. An adapter may carry its closed-set task (``vitatouch_task.json``: task, classes,
-        temperature). ``sha256``: the expected hash of ``adapter_model.safetensors`` (the store
-        records it); a mismatch is refused.
+        temperature). ``sha256``: the expected hash of the adapter folder
+        (:func:`vitatouch.checkpoint.folder_sha256`, as the store records it); a mismatch is
+        refused.
         """
         import hashlib
         import json
@@ -141,9 +148,10 @@ class Engine:
             if path is None:
                 if self._peft is not None:
                     self._peft.base_model.disable_adapter_layers()
-                self.adapter_id = None
+                self.adapter_id = self._adapter_name = self._adapter_task = self._live = None
                 self.tasks = dict(self.meta.get("tasks", {}))
                 self.temperatures = dict(self.meta.get("temperatures", {}))
+                self.fusion = dict(self.meta.get("fusion", {}))
                 return
             path = Path(path)
             weights = path / "adapter_model.safetensors"
@@ -152,9 +160,9 @@ class Engine:
             if not weights.is_file():
                 raise VitaTouchError(f"{path}: adapters load only from adapter_model.safetensors")
             if sha256 is not None:
-                from vitatouch.checkpoint import file_sha256
+                from vitatouch.checkpoint import folder_sha256
 
-                if file_sha256(weights) != sha256:
+                if folder_sha256(path) != sha256:
                     raise VitaTouchError(
                         f"adapter {path} does not match its recorded hash "
                         "(changed since it was trained); refusing to load it"
@@ -188,12 +196,48 @@ class Engine:
             self._peft.eval()
             self.model.llm = self._peft
             self.adapter_id = adapter_id or path.name
+            self._adapter_name = self._live = name
+            self._adapter_task = str(info["task"]) if info else None
             self.tasks = dict(self.meta.get("tasks", {}))
             self.temperatures = dict(self.meta.get("temperatures", {}))
+            self.fusion = dict(self.meta.get("fusion", {}))
             if info:
-                self.tasks[str(info["task"])] = info["classes"]
+                task = str(info["task"])
+                self.tasks[task] = info["classes"]
+                self.fusion.pop(task, None)  # the base model's fusion does not hold for the adapter
                 if info.get("temperature"):
-                    self.temperatures[str(info["task"])] = float(info["temperature"])
+                    self.temperatures[task] = float(info["temperature"])
+
+    @property
+    def adapter_task(self) -> str | None:
+        """The task the active adapter answers (None: no adapter, or one for every question)."""
+        return self._adapter_task
+
+    def _select(self, task: str | None) -> str | None:
+        """Run the LLM as the given task needs (under the lock): the adapter for its task (or for
+        everything when it names none), the base model otherwise. Returns the state's key."""
+        want = self._adapter_name
+        if want is not None and self._adapter_task is not None and task != self._adapter_task:
+            want = None
+        if want != self._live and self._peft is not None:
+            if want is None:
+                self._peft.base_model.disable_adapter_layers()
+            else:
+                self._peft.set_adapter(want)
+                self._peft.base_model.enable_adapter_layers()
+            self._live = want
+        return want
+
+    def _cache(self, ctx: PairContext, task: str | None):
+        """The pair's LLM cache for the state ``task`` needs, computed once per state."""
+        key = self._select(task)
+        if key not in ctx.caches:
+            m = self.model
+            embeds = torch.cat([m.embed_ids(torch.tensor([ctx.head])), ctx.prefix], dim=1)
+            attn = torch.ones(embeds.shape[:2], dtype=torch.long)
+            out = m.llm(inputs_embeds=embeds, attention_mask=attn, use_cache=True, logits_to_keep=1)
+            ctx.caches[key] = out.cache
+        return ctx.caches[key]
 
     # -- encoding ---------------------------------------------------------------------------
 
@@ -214,21 +258,40 @@ class Engine:
             prefix, mask = m.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
             prefix, mask = prefix[:, keep], mask[:, keep]  # an absent modality is left out
-            chat = tokenize_chat(m.tokenizer, cfg.llm.system_prompt, [("?", None)])
-            head = torch.tensor([chat.head])
-            embeds = torch.cat([m.embed_ids(head), prefix], dim=1)
-            attn = torch.ones(embeds.shape[:2], dtype=torch.long)
-            out = m.llm(inputs_embeds=embeds, attention_mask=attn, use_cache=True, logits_to_keep=1)
             z = sum(
                 m.shared_embedding(q, name)
                 for q, name in ((q_v, "vision"), (q_t, "tactile"))
                 if q is not None
             )
             z = torch.nn.functional.normalize(z, dim=-1)[0]
-        mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
-        return PairContext(
-            mods, prefix, mask, chat.head, out.cache, (time.perf_counter() - t0) * 1000, z
-        )
+            mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
+            ctx = self.context(prefix[0], mods, z)
+        ctx.encode_ms = (time.perf_counter() - t0) * 1000
+        return ctx
+
+    @torch.no_grad()
+    def context(
+        self, prefix: torch.Tensor, modalities: Sequence[str], embedding: torch.Tensor | None = None
+    ) -> PairContext:
+        """A pair's context from its prefix (P, d_llm), already encoded (adaptation encodes its
+        examples once and evaluates from the prefixes)."""
+        t0 = time.perf_counter()
+        m = self.model
+        with self._lock:
+            prefix = prefix[None] if prefix.dim() == 2 else prefix
+            chat = tokenize_chat(m.tokenizer, m.cfg.llm.system_prompt, [("?", None)])
+            ctx = PairContext(
+                tuple(modalities),
+                prefix,
+                torch.ones(prefix.shape[:2], dtype=torch.long),
+                chat.head,
+                None,
+                0.0,
+                embedding,
+            )
+            ctx.cache = self._cache(ctx, None)
+        ctx.encode_ms = (time.perf_counter() - t0) * 1000
+        return ctx
 
     def _continuation(self, ctx: PairContext, history: Sequence[tuple[str, str]], question: str) -> list[int]:
         chat: ChatTokens = tokenize_chat(
@@ -242,9 +305,9 @@ class Engine:
             ids = ids[-limit:]
         return ids
 
-    def _run(self, ctx: PairContext, ids: list[int]):
+    def _run(self, ctx: PairContext, ids: list[int], task: str | None = None):
         """LLM over the continuation after a copy of the pair's cache: (last logits, cache)."""
-        cache = copy.deepcopy(ctx.cache)
+        cache = copy.deepcopy(self._cache(ctx, task))
         past = len(ctx.head) + ctx.prefix.shape[1]
         tok = torch.tensor([ids])
         attn = torch.ones(1, past + len(ids), dtype=torch.long)
@@ -262,6 +325,7 @@ class Engine:
         history: Sequence[tuple[str, str]] = (),
         *,
         exact: bool = False,
+        task: str | None = None,
     ) -> torch.Tensor:
         """Log-probability of each candidate answer.
 
@@ -272,7 +336,9 @@ class Engine:
         """
         tok = self.model.tokenizer
         with self._lock:
-            logits, cache, length = self._run(ctx, self._continuation(ctx, history, _bounded(question)))
+            logits, cache, length = self._run(
+                ctx, self._continuation(ctx, history, _bounded(question)), task
+            )
             first = torch.log_softmax(logits.float(), dim=-1)
             cands = [[*tok(c, add_special_tokens=False).input_ids, self.eos_id] for c in candidates]
             scores = torch.tensor([float(first[c[0]]) for c in cands])
@@ -298,10 +364,16 @@ class Engine:
         return scores
 
     def _generate_ids(
-        self, ctx: PairContext, ids: list[int], max_new_tokens: int, streamer=None, no_repeat: bool = False
+        self,
+        ctx: PairContext,
+        ids: list[int],
+        max_new_tokens: int,
+        streamer=None,
+        no_repeat: bool = False,
+        task: str | None = None,
     ) -> list[int]:
         m = self.model
-        cache = copy.deepcopy(ctx.cache)
+        cache = copy.deepcopy(self._cache(ctx, task))
         # generate() is given the whole sequence as embeddings with the cache over its start.
         embeds = torch.cat(
             [m.embed_ids(torch.tensor([ctx.head])), ctx.prefix, m.embed_ids(torch.tensor([ids]))], dim=1
@@ -331,6 +403,7 @@ class Engine:
         history: Sequence[tuple[str, str]] = (),
         max_new_tokens: int = 32,
         no_repeat: bool = False,
+        task: str | None = None,
     ) -> str:
         """Greedy answer. ``no_repeat`` blocks repeated bigrams (descriptor lists never repeat a
         word; a small LLM otherwise loops on its likeliest one)."""
@@ -340,6 +413,7 @@ class Engine:
                 self._continuation(ctx, history, _bounded(question)),
                 max_new_tokens,
                 no_repeat=no_repeat,
+                task=task if task is not None else route_task(question, [*self.tasks, "material"]),
             )
         return self.model.tokenizer.decode(ids, skip_special_tokens=True).strip()
 
@@ -350,6 +424,7 @@ class Engine:
         max_new_tokens: int = 24,
         batch_size: int = 16,
         no_repeat: bool = False,
+        task: str | None = None,
     ) -> list[str]:
         """Greedy answers to many (pair, question) items, generated in left-padded batches (on a
         CPU one decoding step of 16 sequences costs little more than one of a single sequence)."""
@@ -361,6 +436,7 @@ class Engine:
         for i, (ctx, _) in enumerate(items):
             groups.setdefault(ctx.prefix.shape[1], []).append(i)
         with self._lock:
+            self._select(task)
             for idx in groups.values():
                 for start in range(0, len(idx), batch_size):
                     chunk = idx[start : start + batch_size]
@@ -394,18 +470,20 @@ class Engine:
         question: str,
         history: Sequence[tuple[str, str]] = (),
         max_new_tokens: int = 64,
+        task: str | None = None,
     ) -> Iterator[str]:
         """Yield the answer's text as it is generated (for the chat)."""
         from transformers import TextIteratorStreamer
 
         streamer = TextIteratorStreamer(self.model.tokenizer, skip_prompt=False, skip_special_tokens=True)
         ids = self._continuation(ctx, history, _bounded(question))
+        task = task if task is not None else route_task(question, [*self.tasks, "material"])
         errors: list[BaseException] = []
 
         def work() -> None:
             try:
                 with torch.no_grad(), self._lock:
-                    self._generate_ids(ctx, ids, max_new_tokens, streamer)
+                    self._generate_ids(ctx, ids, max_new_tokens, streamer, task=task)
             except BaseException as exc:  # surfaced to the caller below
                 errors.append(exc)
                 streamer.end()
@@ -450,7 +528,7 @@ class Engine:
         ``w_llm * LLM log-probability + w_align * alignment``: two of the model's own scores of
         each candidate, the LLM's and stage 1's; otherwise the LLM's scores over a temperature.
         """
-        raw = self.score(ctx, question, classes, history)
+        raw = self.score(ctx, question, classes, history, task=task)
         fusion = self.fusion.get(task)
         if fusion and ctx.embedding is not None:
             logits = fusion["llm"] * raw + fusion["align"] * self.alignment(ctx, classes)
@@ -479,7 +557,9 @@ class Engine:
             scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}
             answer = label
         else:
-            answer = self.generate(ctx, question, history, max_new_tokens, no_repeat=task == "material")
+            answer = self.generate(
+                ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task
+            )
         return Answer(
             answer, task, label, confidence, (time.perf_counter() - t0) * 1000, self.version, scores
         )

@@ -219,7 +219,9 @@ def test_adapter_round_trip_and_swap_without_reload(test_checkpoint, tmp_path):
     base_llm = engine.model.llm
     img = np.random.default_rng(3).integers(0, 255, (40, 40, 3), dtype=np.uint8)
     q, cands = "Is this object hard or soft?", ["Hard", "Soft"]
+    dq, dcands = "Does this part have a defect?", ["Normal", "Scratch"]
     before = engine.score(engine.encode(img, img), q, cands)
+    before_defect = engine.score(engine.encode(img, img), dq, dcands, task="defect")
     # An adapter as stage 3 writes it: PEFT's own folder format, LoRA on the attention projections.
     import copy
 
@@ -235,8 +237,13 @@ def test_adapter_round_trip_and_swap_without_reload(test_checkpoint, tmp_path):
         _json.dumps({"task": "defect", "classes": ["Normal", "Scratch"]})
     )
     engine.set_adapter(tmp_path / "adapter", adapter_id="run-1")
-    with_adapter = engine.score(engine.encode(img, img), q, cands)
-    assert not torch.allclose(before, with_adapter)
+    ctx = engine.encode(img, img)
+    with_adapter = engine.score(ctx, dq, dcands, task="defect")
+    assert not torch.allclose(before_defect, with_adapter)
+    # A task adapter answers its own task only: a hardness question still gets the base model,
+    # from the same encoded pair (each LLM state keeps its own cache of the pair).
+    assert torch.allclose(engine.score(ctx, q, cands, task="hardness"), before)
+    assert torch.allclose(engine.score(ctx, dq, dcands, task="defect"), with_adapter)
     assert engine.version == {"checkpoint": engine.meta["id"], "adapter": "run-1"}
     ans = engine.ask(engine.encode(img, img), "Does this part have a defect?")
     assert ans.task == "defect" and ans.label in ("Normal", "Scratch")
@@ -246,12 +253,14 @@ def test_adapter_round_trip_and_swap_without_reload(test_checkpoint, tmp_path):
     assert torch.allclose(engine.score(engine.encode(img, img), q, cands), before)
     # A fresh engine with the adapter gives the same scores as the swapped one.
     fresh = Engine.load(test_checkpoint, tmp_path / "adapter")
-    assert torch.allclose(fresh.score(fresh.encode(img, img), q, cands), with_adapter, atol=1e-5)
+    assert torch.allclose(
+        fresh.score(fresh.encode(img, img), dq, dcands, task="defect"), with_adapter, atol=1e-5
+    )
     with pytest.raises(VitaTouchError, match="not a PEFT adapter"):
         engine.set_adapter(tmp_path)
-    from vitatouch.checkpoint import file_sha256
+    from vitatouch.checkpoint import folder_sha256
 
-    good = file_sha256(tmp_path / "adapter" / "adapter_model.safetensors")
+    good = folder_sha256(tmp_path / "adapter")
     engine.set_adapter(tmp_path / "adapter", sha256=good)
     with pytest.raises(VitaTouchError, match="recorded hash"):
         engine.set_adapter(tmp_path / "adapter", sha256="0" * 64)

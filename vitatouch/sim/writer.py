@@ -36,6 +36,7 @@ import numpy as np
 from vitatouch import prompts
 from vitatouch.errors import VitaTouchError
 from vitatouch.imageio import save_rgb
+from vitatouch.sim.defects import DEFECT_TYPES
 from vitatouch.sim.objects import sample_object, sample_touch
 from vitatouch.sim.render import render_tactile_frame, render_view
 from vitatouch.tactile import optics
@@ -65,6 +66,7 @@ class SimConfig:
         sensor_units: distinct units (each its own optics and background).
         image_format: "jpg" or "png".
         defect_rate: share of objects with a defect.
+        defect_types: the defect types drawn (a defect-recognition set can keep to a taxonomy).
         split: fractions of objects for train, val, test.
         workers: processes (0: one per CPU).
         heightmaps: also write ground-truth deformation maps.
@@ -78,6 +80,7 @@ class SimConfig:
     sensor_units: int = 4
     image_format: str = "jpg"
     defect_rate: float = 0.5
+    defect_types: tuple[str, ...] = DEFECT_TYPES
     split: tuple[float, float, float] = (0.7, 0.15, 0.15)
     workers: int = 0
     heightmaps: bool = False
@@ -94,6 +97,12 @@ class SimConfig:
             raise ValueError("SimConfig.defect_rate must be in [0, 1]")
         if len(self.split) != 3 or abs(sum(self.split) - 1) > 1e-6 or min(self.split) < 0:
             raise ValueError("SimConfig.split must be three fractions summing to 1")
+        unknown = sorted(set(self.defect_types) - set(DEFECT_TYPES))
+        if unknown or not self.defect_types:
+            raise ValueError(
+                f"SimConfig.defect_types must be some of {', '.join(DEFECT_TYPES)}"
+                + (f"; unknown: {', '.join(unknown)}" if unknown else "")
+            )
         if self.sensor_units < 1:
             raise ValueError("SimConfig.sensor_units must be at least 1")
         if self.seed < 0:
@@ -141,7 +150,7 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
     spec = get_sensor(cfg.sensor)
     units = sensor_units(cfg)
     rng = np.random.default_rng([cfg.seed, index])
-    obj = sample_object(index, rng, defect_rate=cfg.defect_rate)
+    obj = sample_object(index, rng, defect_rate=cfg.defect_rate, defect_types=tuple(cfg.defect_types))
     rows = []
     for k in range(cfg.pairs_per_object):
         touch = sample_touch(obj, k, rng, sensor_units=cfg.sensor_units)

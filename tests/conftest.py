@@ -1,5 +1,5 @@
-"""Fixtures for the model tests: a tiny VitaSim dataset and a few-step ``test``-preset checkpoint,
-built once per session."""
+"""Shared fixtures: a tiny VitaSim dataset and a few-step ``test``-preset checkpoint, built once
+per session (for the model, finetune and app tests)."""
 
 from __future__ import annotations
 

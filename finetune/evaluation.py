@@ -1,0 +1,65 @@
+"""Before/after metrics of an adaptation: through the inference engine, as chat answers."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from finetune.lora import Example, instructions_for
+
+
+def classification_metrics(truth: Sequence[str], pred: Sequence[str], classes: Sequence[str]) -> dict:
+    """Accuracy, per-class recall and the confusion matrix (rows: truth, columns: prediction)."""
+    classes = list(classes)
+    matrix = [[0] * len(classes) for _ in classes]
+    for t, p in zip(truth, pred, strict=True):
+        matrix[classes.index(t)][classes.index(p)] += 1
+    recall = {c: (matrix[i][i] / sum(matrix[i]) if sum(matrix[i]) else None) for i, c in enumerate(classes)}
+    n = len(truth)
+    return {
+        "accuracy": (sum(t == p for t, p in zip(truth, pred, strict=True)) / n) if n else None,
+        "per_class_recall": recall,
+        "confusion": {"classes": classes, "matrix": matrix},
+        "n": n,
+    }
+
+
+@torch.no_grad()
+def evaluate_examples(
+    engine, examples: Sequence[Example], task: str, classes: Sequence[str]
+) -> tuple[dict, list[torch.Tensor], list[int]]:
+    """Ask each example the task's held-out question through ``engine`` (whatever adapter it has
+    on), and score the closed-set answer. Returns the metrics, the raw class scores and the true
+    class indices (for the confidence temperature)."""
+    questions = instructions_for(task, classes, held_out=True)
+    truth, pred, raws, idx = [], [], [], []
+    for i, ex in enumerate(examples):
+        ctx = engine.context(ex.prefix, ex.modalities, ex.embedding)
+        raw = engine.score(ctx, questions[i % len(questions)], classes, task=task)
+        best = int(torch.argmax(raw))
+        truth.append(ex.label)
+        pred.append(classes[best])
+        raws.append(raw)
+        idx.append(list(classes).index(ex.label))
+    return classification_metrics(truth, pred, classes), raws, idx
+
+
+def prototype_metrics(train: Sequence[Example], test: Sequence[Example], classes: Sequence[str]) -> dict:
+    """The prototypical-network baseline on the same frozen features: each class is the mean of
+    its K shots' pooled shared-space embeddings; a test pair takes the nearest by cosine."""
+    classes = list(classes)
+    protos = []
+    for c in classes:
+        z = torch.stack([e.embedding for e in train if e.label == c])
+        protos.append(torch.nn.functional.normalize(z.mean(0), dim=-1))
+    protos = torch.stack(protos)
+    pred = [classes[int(torch.argmax(protos @ e.embedding))] for e in test]
+    return classification_metrics([e.label for e in test], pred, classes)
+
+
+def plot_confusion(metrics: dict, path: str | Path, title: str) -> None:
+    from vitatouch.evaluate import plot_confusions
+
+    plot_confusions({"run_confusion": metrics["confusion"]}, Path(path), title)

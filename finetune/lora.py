@@ -1,0 +1,442 @@
+"""Stage 3: few-shot LoRA on the LLM, on the autoregressive loss of the text-form label.
+
+The encoders, Q-Formers and projections are frozen, so each example's prefix is computed once.
+LoRA (the paper's r=16, alpha=32, dropout 0.1, through peft) sits on the attention projections
+of the LLM's top ``top_layers`` decoder layers: the layers below stay frozen and unadapted, so
+their output for each example is computed once as well, and each step runs only the adapted top
+of the network. On a 2-core CPU that is what makes a few-shot run take a minute instead of ten
+(the cost of a step is that of the adapted layers); ``top_layers=0`` adapts every layer, as a
+GPU would. The adapter is saved in PEFT's own folder format, with ``vitatouch_task.json`` (the
+task, its classes and the confidence temperature fitted on validation) beside it, and the
+inference engine loads it as it is.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import random
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vitatouch import prompts
+from vitatouch.encoders import to_tensor
+from vitatouch.errors import VitaTouchError
+from vitatouch.model import Encoded, VitaTouch, tokenize_chat
+
+MODALITIES = ("vision", "tactile")
+
+
+@dataclass(frozen=True)
+class LoraSettings:
+    """How an adaptation trains (the paper's LoRA configuration by default)."""
+
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.1
+    targets: tuple[str, ...] = ("q_proj", "v_proj")
+    top_layers: int = 8  # LoRA on the top N decoder layers; 0: all of them
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    batch_size: int = 16
+    max_epochs: int = 15
+    min_epochs: int = 3
+    patience: int = 3  # epochs without a better validation loss before stopping
+    warmup_steps: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.r < 1 or self.alpha <= 0 or not 0 <= self.dropout < 1:
+            raise ValueError("LoRA needs r >= 1, alpha > 0 and dropout in [0, 1)")
+        if self.top_layers < 0 or self.batch_size < 1 or self.max_epochs < 1 or self.lr <= 0:
+            raise ValueError("top_layers >= 0, batch_size >= 1, max_epochs >= 1 and lr > 0")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["targets"] = list(self.targets)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> LoraSettings:
+        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        if "targets" in known:
+            known["targets"] = tuple(known["targets"])
+        return cls(**known)
+
+
+@dataclass
+class Example:
+    """One labelled pair, encoded: its prefix without the absent modality, and its pooled
+    shared-space embedding (the prototype baseline's feature)."""
+
+    key: object  # the sample id (or any id)
+    label: str
+    prefix: torch.Tensor  # (P, d_llm)
+    embedding: torch.Tensor  # (d,)
+    modalities: tuple[str, ...]
+
+
+def task_for(label_set: str) -> str:
+    """The chat task a label set answers: a property by its name, any defect taxonomy as
+    ``defect`` (``defect``, ``defect_site``, ``defect_v2``...), else the label set itself."""
+    name = label_set.strip().lower()
+    if name in prompts.TASKS:
+        return name
+    if name.startswith("defect"):
+        return "defect"
+    return label_set
+
+
+def instructions_for(task: str, classes: Sequence[str], *, held_out: bool) -> tuple[str, ...]:
+    """The prompts chat uses for the task; a label set chat has no prompts for gets generic ones
+    that name its classes."""
+    if task in prompts.TASKS:
+        return prompts.instructions(task, held_out=held_out)
+    listed = ", ".join(classes)
+    if held_out:
+        return (f"Which {task} class fits this part ({listed})?",)
+    return (
+        f"Classify this part's {task}: {listed}.",
+        f"What is the {task} of this part? Answer one of: {listed}.",
+        f"{task}: which of {listed} is it?",
+    )
+
+
+@torch.no_grad()
+def encode_examples(
+    model: VitaTouch,
+    items: Sequence[tuple[object, str, np.ndarray | None, np.ndarray | None]],
+    *,
+    modalities: Sequence[str] = MODALITIES,
+    batch_size: int = 16,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[Example]:
+    """Encode (key, label, rgb, tactile) items through the frozen encoders, Q-Formers and LLM
+    projections. ``modalities`` keeps only some (the unimodal variants); an item left with
+    neither image is refused."""
+    model.eval()
+    cfg = model.cfg
+    out: list[Example | None] = [None] * len(items)
+    groups: dict[tuple[bool, bool], list[int]] = {}
+    for i, (key, _, rgb, tac) in enumerate(items):
+        has = (rgb is not None and "vision" in modalities, tac is not None and "tactile" in modalities)
+        if not any(has):
+            raise VitaTouchError(f"example {key} has no image of the modalities {', '.join(modalities)}")
+        groups.setdefault(has, []).append(i)
+    done = 0
+    for (has_v, has_t), idx in groups.items():
+        for start in range(0, len(idx), batch_size):
+            chunk = idx[start : start + batch_size]
+            q_v = (
+                model.encode_vision(to_tensor([items[i][2] for i in chunk], cfg.vision.image_size))
+                if has_v
+                else None
+            )
+            q_t = (
+                model.encode_tactile(to_tensor([items[i][3] for i in chunk], cfg.tactile.image_size))
+                if has_t
+                else None
+            )
+            prefix, mask = model.prefix(Encoded(q_v, q_t))
+            keep = mask[0].bool()
+            z = sum(
+                model.shared_embedding(q, n) for q, n in ((q_v, "vision"), (q_t, "tactile")) if q is not None
+            )
+            z = F.normalize(z, dim=-1)
+            mods = tuple(n for n, h in (("vision", has_v), ("tactile", has_t)) if h)
+            for j, i in enumerate(chunk):
+                key, label = items[i][0], items[i][1]
+                out[i] = Example(key, label, prefix[j, keep].clone(), z[j].clone(), mods)
+            done += len(chunk)
+            if progress:
+                progress(done, len(items))
+    return [e for e in out if e is not None]
+
+
+# -- the split LLM: frozen bottom computed once, adapted top trained ---------------------------
+
+
+def _decoder(llm):
+    """The Llama-style decoder inside a causal LM (or a PEFT wrapper of one)."""
+    inner = llm
+    while not hasattr(inner, "layers"):
+        for name in ("base_model", "model"):
+            nxt = getattr(inner, name, None)
+            if nxt is not None and nxt is not inner:
+                inner = nxt
+                break
+        else:
+            raise VitaTouchError("adaptation needs a decoder with .layers (Llama-style)")
+    return inner
+
+
+def _lm_head(llm):
+    head = llm.get_output_embeddings()
+    if head is None:
+        raise VitaTouchError("the LLM has no output embeddings")
+    return head
+
+
+@dataclass
+class _Sequence:
+    embeds: torch.Tensor  # (T, d) input embeddings (only for the bottom pass)
+    targets: torch.Tensor  # (T,) next-token ids, -100 where nothing is predicted
+    hidden: torch.Tensor | None = None  # (T, d) after the frozen bottom layers
+
+
+def _run_layers(decoder, layers, hidden: torch.Tensor) -> torch.Tensor:
+    """Run decoder layers over right-padded sequences: with a causal mask a real token never
+    sees the padding after it, so no padding mask is needed and positions are 0..T-1 for all."""
+    from transformers.masking_utils import create_causal_mask
+
+    positions = torch.arange(hidden.shape[1])[None]
+    mask = create_causal_mask(
+        config=decoder.config, inputs_embeds=hidden, attention_mask=None, cache=None, position_ids=positions
+    )
+    pos = decoder.rotary_emb(hidden, position_ids=positions)
+    for layer in layers:
+        hidden = layer(hidden, attention_mask=mask, position_embeddings=pos, position_ids=positions)
+    return hidden
+
+
+def _pad(rows: Sequence[torch.Tensor], value: float = 0.0) -> torch.Tensor:
+    width = max(r.shape[0] for r in rows)
+    out = rows[0].new_full((len(rows), width, *rows[0].shape[1:]), value)
+    for i, r in enumerate(rows):
+        out[i, : r.shape[0]] = r
+    return out
+
+
+def build_sequences(
+    model: VitaTouch,
+    examples: Sequence[Example],
+    task: str,
+    classes: Sequence[str],
+    *,
+    held_out: bool,
+    seed: int,
+) -> list[_Sequence]:
+    """Each example as the chat the operator would have: system text, prefix, a question of the
+    task (paraphrases in turn), and the label as the assistant's answer."""
+    tok = model.tokenizer
+    emb = model.llm.get_input_embeddings()
+    questions = instructions_for(task, classes, held_out=held_out)
+    order = list(range(len(questions)))
+    random.Random(seed).shuffle(order)
+    seqs = []
+    with torch.no_grad():
+        for i, ex in enumerate(examples):
+            q = questions[order[i % len(order)]]
+            chat = tokenize_chat(tok, model.cfg.llm.system_prompt, [(q, ex.label)])
+            ids, is_target = [], []
+            for seg, target in chat.segments:
+                ids.extend(seg)
+                is_target.extend([target] * len(seg))
+            head = emb(torch.tensor(chat.head))
+            body = emb(torch.tensor(ids))
+            embeds = torch.cat([head, ex.prefix.to(head.dtype), body])
+            start = len(chat.head) + ex.prefix.shape[0]
+            targets = torch.full((embeds.shape[0],), -100, dtype=torch.long)
+            for j, (tid, t) in enumerate(zip(ids, is_target, strict=True)):
+                if t:
+                    targets[start + j - 1] = tid  # position p predicts token p + 1
+            seqs.append(_Sequence(embeds, targets))
+    return seqs
+
+
+@dataclass
+class TrainResult:
+    history: list[dict] = field(default_factory=list)
+    best_epoch: int = 0
+    best_val_loss: float = math.inf
+    stopped: str = "converged"  # converged | max_epochs | cancelled
+    wall_s: float = 0.0
+    steps: int = 0
+
+
+class Cancelled(Exception):
+    """The run was cancelled (raised out of the training loop)."""
+
+
+def train_lora(
+    model: VitaTouch,
+    train: Sequence[Example],
+    val: Sequence[Example],
+    task: str,
+    classes: Sequence[str],
+    out_dir: str | Path,
+    settings: LoraSettings = LoraSettings(),
+    *,
+    on_step: Callable[[dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> TrainResult:
+    """Train a LoRA adapter on ``train`` (early stopping on ``val``'s loss) and write it to
+    ``out_dir`` in PEFT's format. ``model.llm`` itself is not changed (a copy is adapted).
+
+    ``on_step`` gets {"phase", "step", "total", "epoch", "loss", "val_loss", "eta_s"};
+    ``should_stop`` is polled between steps, and a True ends the run with :class:`Cancelled`.
+    """
+    from peft import LoraConfig, get_peft_model, get_peft_model_state_dict, set_peft_model_state_dict
+
+    if not train:
+        raise VitaTouchError("no training examples")
+    t0 = time.perf_counter()
+    torch.manual_seed(settings.seed)
+    rng = random.Random(settings.seed)
+    decoder = _decoder(model.llm)
+    n_layers = len(decoder.layers)
+    top = n_layers if settings.top_layers in (0, None) else min(settings.top_layers, n_layers)
+    split = n_layers - top
+
+    def report(**kw) -> None:
+        if on_step:
+            on_step(kw)
+        if should_stop and should_stop():
+            raise Cancelled()
+
+    # The frozen bottom, once per example (train and validation alike).
+    train_seqs = build_sequences(model, train, task, classes, held_out=False, seed=settings.seed)
+    val_seqs = build_sequences(model, val, task, classes, held_out=True, seed=settings.seed)
+    all_seqs = train_seqs + val_seqs
+    with torch.no_grad():
+        for start in range(0, len(all_seqs), settings.batch_size):
+            chunk = all_seqs[start : start + settings.batch_size]
+            hidden = _run_layers(decoder, decoder.layers[:split], _pad([s.embeds for s in chunk]))
+            for s, h in zip(chunk, hidden, strict=True):
+                s.hidden = h[: s.embeds.shape[0]].clone()
+                s.embeds = None  # not needed any more
+            report(phase="preparing", step=start + len(chunk), total=len(all_seqs))
+
+    llm = copy.deepcopy(model.llm)
+    config = LoraConfig(
+        r=settings.r,
+        lora_alpha=settings.alpha,
+        lora_dropout=settings.dropout,
+        target_modules=list(settings.targets),
+        layers_to_transform=list(range(split, n_layers)),
+        bias="none",
+    )
+    peft_model = get_peft_model(llm, config)
+    top_decoder = _decoder(peft_model)
+    top_layers = top_decoder.layers[split:]
+    norm, head = top_decoder.norm, _lm_head(peft_model)
+    params = [p for p in peft_model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
+    steps_per_epoch = math.ceil(len(train_seqs) / settings.batch_size)
+    total = steps_per_epoch * settings.max_epochs
+
+    def lr_at(step: int) -> float:
+        if step < settings.warmup_steps:
+            return settings.lr * (step + 1) / settings.warmup_steps
+        frac = (step - settings.warmup_steps) / max(1, total - settings.warmup_steps)
+        return settings.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+    def loss_of(batch: Sequence[_Sequence]) -> torch.Tensor:
+        hidden = _run_layers(top_decoder, top_layers, _pad([s.hidden for s in batch]))
+        targets = _pad([s.targets for s in batch], -100)
+        where = targets != -100
+        logits = head(norm(hidden[where]))  # only where a label token is predicted
+        return F.cross_entropy(logits.float(), targets[where])
+
+    def val_loss() -> float:
+        if not val_seqs:
+            return math.nan
+        peft_model.eval()
+        with torch.no_grad():
+            losses = [
+                float(loss_of(val_seqs[i : i + settings.batch_size]))
+                * len(val_seqs[i : i + settings.batch_size])
+                for i in range(0, len(val_seqs), settings.batch_size)
+            ]
+        return sum(losses) / len(val_seqs)
+
+    result = TrainResult()
+    best_state = None
+    initial = val_loss()
+    result.history.append({"epoch": 0, "loss": None, "val_loss": initial})
+    result.best_val_loss = initial if not math.isnan(initial) else math.inf
+    step = 0
+    bad_epochs = 0
+    t_train = time.perf_counter()
+    for epoch in range(1, settings.max_epochs + 1):
+        peft_model.train()
+        order = list(range(len(train_seqs)))
+        rng.shuffle(order)
+        losses = []
+        for b in range(0, len(order), settings.batch_size):
+            batch = [train_seqs[i] for i in order[b : b + settings.batch_size]]
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            loss = loss_of(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            step += 1
+            losses.append(float(loss.detach()))
+            per_step = (time.perf_counter() - t_train) / step
+            report(
+                phase="training",
+                step=step,
+                total=total,
+                epoch=epoch,
+                loss=round(losses[-1], 4),
+                eta_s=round(per_step * (total - step), 1),
+            )
+        vl = val_loss()
+        result.history.append({"epoch": epoch, "loss": sum(losses) / len(losses), "val_loss": vl})
+        report(
+            phase="validating", step=step, total=total, epoch=epoch, loss=round(losses[-1], 4), val_loss=vl
+        )
+        better = math.isnan(vl) or vl < result.best_val_loss - 1e-4
+        if better:
+            result.best_val_loss = vl if not math.isnan(vl) else result.best_val_loss
+            result.best_epoch = epoch
+            best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
+            bad_epochs = 0
+        else:
+            bad_epochs += 1
+        if epoch >= settings.min_epochs and bad_epochs >= settings.patience:
+            result.stopped = "converged"
+            break
+    else:
+        result.stopped = "max_epochs"
+    result.steps = step
+    if best_state is not None:
+        set_peft_model_state_dict(peft_model, best_state)
+    peft_model.eval()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    peft_model.save_pretrained(str(out_dir), safe_serialization=True)
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def write_task_info(
+    out_dir: str | Path, *, task: str, classes: Sequence[str], temperature: float, **extra
+) -> None:
+    """``vitatouch_task.json``: what the adapter answers, read by the inference engine."""
+    info = {"task": task, "classes": list(classes), "temperature": float(temperature), **extra}
+    (Path(out_dir) / "vitatouch_task.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def fit_temperature(raw_scores: Sequence[torch.Tensor], truth: Sequence[int]) -> float:
+    """The temperature that makes softmax(score / T) best calibrated on validation (NLL, on a
+    log grid: one parameter, a few dozen examples)."""
+    if not raw_scores:
+        return 1.0
+    s = torch.stack([torch.as_tensor(r, dtype=torch.float32) for r in raw_scores])
+    y = torch.tensor(list(truth))
+    best_t, best = 1.0, math.inf
+    for t in np.exp(np.linspace(np.log(0.05), np.log(20.0), 80)):
+        nll = float(F.cross_entropy(s / float(t), y))
+        if nll < best:
+            best_t, best = float(t), nll
+    return best_t

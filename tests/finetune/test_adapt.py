@@ -1,0 +1,246 @@
+"""Stage 3 from the store, end to end on the ``test`` preset: plan, run, reload, cancel, crash."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from finetune.jobs import AdaptError, Runner, cancel, plan_run, recover, submit, worker_running
+from finetune.lora import LoraSettings
+from storage.repository import Store
+from vitatouch.errors import VitaTouchError
+from vitatouch.inference import Engine
+
+CLASSES = ("Normal", "Scratch", "Dent")
+FAST = LoraSettings(top_layers=1, max_epochs=3, min_epochs=1, batch_size=4, lr=5e-3)
+
+
+def _png(seed: int, tint: int) -> bytes:
+    a = np.random.default_rng(seed).integers(0, 120, (40, 48, 3)).astype(np.uint8)
+    a[..., tint % 3] += 120  # a class-dependent colour, so there is something to learn
+    buf = io.BytesIO()
+    Image.fromarray(a).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def _populate(store: Store, per_class: int = 4, parts_per_class: int = 2) -> None:
+    store.create_label_set("defect", CLASSES, exist_ok=True)
+    for ci, c in enumerate(CLASSES):
+        for j in range(per_class):
+            part = f"{c.lower()}-part{j % parts_per_class}"
+            store.add_labelled_sample(
+                rgb=_png(100 * ci + j, ci),
+                tactile=_png(1000 + 100 * ci + j, ci),
+                part=part,
+                labels={"defect": c},
+                operator="ana",
+            )
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = Store(tmp_path / "data")
+    _populate(s)
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def runner_factory(test_checkpoint):
+    def make(store: Store) -> Runner:
+        return Runner(store, test_checkpoint)
+
+    return make
+
+
+# -- planning --------------------------------------------------------------------------------
+
+
+def test_plan_is_balanced_and_split_by_part(store):
+    plan = plan_run(store, "defect", 2, seed=1)
+    assert plan.task == "defect" and plan.classes == CLASSES
+    train_labels = [lab for _, lab in plan.train]
+    assert sorted(train_labels) == sorted([c for c in CLASSES for _ in range(2)])
+    part_of = {sid: store.get_sample(sid).part for sid, _ in plan.train + plan.val}
+    train_parts = {part_of[sid] for sid, _ in plan.train}
+    val_parts = {part_of[sid] for sid, _ in plan.val}
+    assert train_parts.isdisjoint(val_parts)
+    assert {lab for _, lab in plan.val} == set(CLASSES)
+    assert plan_run(store, "defect", 2, seed=1) == plan  # the same seed, the same plan
+
+
+@pytest.mark.parametrize(
+    ("label_set", "k", "message"),
+    [
+        ("nope", 2, "no label set 'nope'"),
+        ("defect", 4, "needs at least 5 examples per class"),
+        ("defect", 0, "K must be"),
+        ("empty", 2, "no labelled examples"),
+        ("one", 1, "at least two"),
+    ],
+)
+def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
+    store.create_label_set("empty", ["A", "B"])
+    store.create_label_set("one", ["A", "B"])
+    sid = store.page_samples().items[0].id
+    store.set_label(sid, "one", "A", operator="ana")
+    with pytest.raises(AdaptError, match=message):
+        plan_run(store, label_set, k)
+    assert store.runs() == []  # nothing was queued
+
+
+def test_plan_needs_a_part_for_validation(tmp_path):
+    s = Store(tmp_path / "d")
+    _populate(s, per_class=3, parts_per_class=1)  # each class on a single part
+    with pytest.raises(AdaptError, match="another part or lower K"):
+        plan_run(s, "defect", 2)
+    s.close()
+
+
+# -- a run -------------------------------------------------------------------------------------
+
+
+def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory, test_checkpoint):
+    runner = runner_factory(store)
+    run_id = submit(store, "defect", 2, base_model=runner.base_model, operator="ana", settings=FAST)
+    seen = []
+    out = runner.execute(run_id, on_progress=seen.append)
+    phases = {p["phase"] for p in seen}
+    assert {"encoding", "preparing", "training", "validating"} <= phases
+    run = store.get_run(run_id, with_samples=True)
+    assert run.status == "succeeded" and run.adapter_id == out["adapter_id"]
+    assert run.metrics_before["n"] == run.metrics_after["n"] > 0
+    assert set(run.metrics_after["per_class_recall"]) == set(CLASSES)
+    assert len(run.samples) == len(plan_run(store, "defect", 2).snapshot())
+    adapter = store.get_adapter(out["adapter_id"])
+    folder = store.data_dir / adapter.path
+    assert (folder / "adapter_model.safetensors").is_file() and (folder / "confusion.png").is_file()
+    info = json.loads((folder / "vitatouch_task.json").read_text())
+    assert info["task"] == "defect" and info["classes"] == list(CLASSES)
+    # Nothing is active until someone activates it.
+    assert store.active_adapter(runner.base_model) is None
+    # The adapter as chat loads it (hash-checked, swapped in) gives the same class scores as a
+    # fresh engine that loads it from disk.
+    eng = runner.engine
+    eng.set_adapter(folder, adapter_id=adapter.name, sha256=adapter.sha256)
+    img = np.asarray(Image.open(io.BytesIO(_png(7, 1))))
+    q = "Does this part have a defect?"
+    swapped = eng.score(eng.encode(img, img), q, list(CLASSES), task="defect", exact=True)
+    fresh = Engine.load(test_checkpoint, folder)
+    loaded = fresh.score(fresh.encode(img, img), q, list(CLASSES), task="defect", exact=True)
+    assert torch.allclose(swapped, loaded, atol=1e-5)
+    base = fresh.score(fresh.encode(img, img), q, list(CLASSES), task="hardness", exact=True)
+    assert not torch.allclose(base, loaded)  # the adapter changed the defect answers only
+    # A tampered adapter is refused.
+    with open(folder / "vitatouch_task.json", "a") as f:
+        f.write(" ")
+    with pytest.raises(VitaTouchError, match="recorded hash"):
+        eng.set_adapter(folder, sha256=adapter.sha256)
+
+
+def test_split_forward_equals_the_full_model(test_model):
+    """Training runs the frozen bottom once and the adapted top per step: together they must be
+    exactly the LLM's own forward pass over the same right-padded batch."""
+    from finetune.lora import _decoder, _lm_head, _pad, _run_layers
+
+    llm = test_model.llm
+    dec = _decoder(llm)
+    torch.manual_seed(0)
+    rows = [torch.randn(9, dec.config.hidden_size), torch.randn(6, dec.config.hidden_size)]
+    x = _pad(rows)
+    with torch.no_grad():
+        full = llm(inputs_embeds=x).logits
+        mid = _run_layers(dec, dec.layers[:1], x)
+        split = _lm_head(llm)(dec.norm(_run_layers(dec, dec.layers[1:], mid)))
+    assert torch.allclose(full[0], split[0], atol=1e-5)
+    assert torch.allclose(full[1, :6], split[1, :6], atol=1e-5)  # the padding changes nothing
+
+
+def test_cancel_and_kill_leave_the_store_consistent(store, runner_factory):
+    runner = runner_factory(store)
+    # A cancelled queued run never starts.
+    rid = submit(store, "defect", 2, base_model=runner.base_model, settings=FAST)
+    cancel(store, rid)
+    assert store.get_run(rid).status == "cancelled"
+    with pytest.raises(AdaptError, match="not queued"):
+        runner.execute(rid)
+    # Cancelled while running: stops at the next step, no adapter, previous one still active.
+    first = runner.execute(submit(store, "defect", 2, base_model=runner.base_model, settings=FAST))
+    store.activate_adapter(runner.base_model, first["adapter_id"], operator="ana")
+    rid = submit(store, "defect", 2, base_model=runner.base_model, settings=FAST)
+
+    def cancel_when_training(info):
+        if info["phase"] == "training":
+            store.update_run(rid, status="cancelled")
+
+    with pytest.raises(AdaptError, match="cancelled"):
+        runner.execute(rid, on_progress=cancel_when_training)
+    assert store.get_run(rid).status == "cancelled" and store.get_run(rid).adapter_id is None
+    assert store.active_adapter(runner.base_model).id == first["adapter_id"]
+    assert sorted(p.name for p in (store.data_dir / "adapters").iterdir() if p.is_dir()) == [
+        Path(store.get_adapter(first["adapter_id"]).path).name
+    ]
+
+
+@pytest.mark.slow
+def test_killed_worker_leaves_no_adapter_and_the_run_fails_at_the_next_start(
+    store, runner_factory, test_checkpoint
+):
+    runner = runner_factory(store)
+    first = runner.execute(submit(store, "defect", 2, base_model=runner.base_model, settings=FAST))
+    store.activate_adapter(runner.base_model, first["adapter_id"], operator="ana")
+    slow = LoraSettings(top_layers=1, max_epochs=500, min_epochs=500, batch_size=1, lr=1e-4)
+    rid = submit(store, "defect", 2, base_model=runner.base_model, settings=slow)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "finetune.worker",
+            "--data-dir",
+            str(store.data_dir),
+            "--checkpoint",
+            str(test_checkpoint),
+            "--once",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            run = store.get_run(rid)
+            if run.status == "running" and run.progress.get("phase") == "training":
+                break
+            assert proc.poll() is None, proc.stdout.read().decode()
+            time.sleep(0.2)
+        else:
+            pytest.fail("the worker never started training")
+        assert worker_running(store.data_dir)
+        partial = [p for p in (store.data_dir / "adapters").iterdir() if p.name.startswith(".partial-")]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert store.get_run(rid).status == "running"  # as the dead worker left it
+    assert not worker_running(store.data_dir)  # the kernel released its lock
+    report = recover(store)  # what the next worker does first
+    assert report["failed_runs"] == [rid]
+    run = store.get_run(rid)
+    assert run.status == "failed" and "interrupted" in run.error and run.adapter_id is None
+    assert store.active_adapter(runner.base_model).id == first["adapter_id"]
+    assert not any(p.exists() for p in partial)
+    assert store.check()["integrity_check"] == "ok"
