@@ -42,11 +42,12 @@ class LoraSettings:
     alpha: int = 32
     dropout: float = 0.1
     targets: tuple[str, ...] = ("q_proj", "v_proj")
-    top_layers: int = 8  # LoRA on the top N decoder layers; 0: all of them
+    top_layers: int = 4  # LoRA on the top N decoder layers; 0: all of them
     lr: float = 1e-3
     weight_decay: float = 0.0
     batch_size: int = 16
     max_epochs: int = 15
+    max_steps: int = 60  # at most this many optimiser steps (large K: fewer, fuller epochs)
     min_epochs: int = 3
     patience: int = 3  # epochs without a better validation loss before stopping
     warmup_steps: int = 4
@@ -57,6 +58,8 @@ class LoraSettings:
             raise ValueError("LoRA needs r >= 1, alpha > 0 and dropout in [0, 1)")
         if self.top_layers < 0 or self.batch_size < 1 or self.max_epochs < 1 or self.lr <= 0:
             raise ValueError("top_layers >= 0, batch_size >= 1, max_epochs >= 1 and lr > 0")
+        if self.max_steps < 1:
+            raise ValueError("max_steps must be at least 1")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -256,7 +259,7 @@ class TrainResult:
     history: list[dict] = field(default_factory=list)
     best_epoch: int = 0
     best_val_loss: float = math.inf
-    stopped: str = "converged"  # converged | max_epochs | cancelled
+    stopped: str = "converged"  # converged | max_epochs | max_steps
     wall_s: float = 0.0
     steps: int = 0
 
@@ -330,7 +333,7 @@ def train_lora(
     params = [p for p in peft_model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
     steps_per_epoch = math.ceil(len(train_seqs) / settings.batch_size)
-    total = steps_per_epoch * settings.max_epochs
+    total = min(steps_per_epoch * settings.max_epochs, settings.max_steps)
 
     def lr_at(step: int) -> float:
         if step < settings.warmup_steps:
@@ -371,6 +374,8 @@ def train_lora(
         rng.shuffle(order)
         losses = []
         for b in range(0, len(order), settings.batch_size):
+            if step >= total:
+                break
             batch = [train_seqs[i] for i in order[b : b + settings.batch_size]]
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
@@ -405,6 +410,9 @@ def train_lora(
             bad_epochs += 1
         if epoch >= settings.min_epochs and bad_epochs >= settings.patience:
             result.stopped = "converged"
+            break
+        if step >= total:
+            result.stopped = "max_steps"
             break
     else:
         result.stopped = "max_epochs"

@@ -698,7 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--operator", help="recorded as who asked for the run")
     p.add_argument("--activate", action="store_true", help="activate the adapter when it succeeds")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--top-layers", type=int, help="LoRA on the top N LLM layers (0: all; default 8)")
+    p.add_argument("--top-layers", type=int, help="LoRA on the top N LLM layers (0: all; default 4)")
     p.add_argument("--max-epochs", type=int, help="epochs at most (default 15; early stopping)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -745,7 +745,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_ask)
 
     p = sub.add_parser("bench", help="benchmarks: figures as JSON")
-    p.add_argument("which", choices=["latency", "reconstruct", "storage", "all"])
+    p.add_argument("which", choices=["latency", "adapt", "reconstruct", "storage", "all"])
     p.add_argument("--json", required=True, help="where to write the figures")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     p.set_defaults(func=cmd_bench)
