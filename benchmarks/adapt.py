@@ -46,7 +46,11 @@ def _dataset() -> tuple[Path, object]:
     write_dataset(
         out,
         SimConfig(
-            objects=120, pairs_per_object=7, seed=7, defect_rate=0.8, defect_types=("scratch", "dent"),
+            objects=120,
+            pairs_per_object=7,
+            seed=7,
+            defect_rate=0.8,
+            defect_types=("scratch", "dent"),
             baselines=False,
         ),
         progress=False,
@@ -124,7 +128,7 @@ def run(
     test_rows = [r for r in rows if r["split"] == "test"]
     if quick:
         test_rows = test_rows[:8]
-    engine = Engine.load(checkpoint)
+    engine = Engine.load(checkpoint, default_adapter=False)
     model = engine.model
     # Adapters are trained from a copy that is never wrapped (loading one into the engine
     # injects its layers into the engine's LLM in place).
@@ -149,8 +153,12 @@ def run(
     per_mod = {}
     for mod, key in (("vision", "rgb"), ("tactile", "tactile")):
         items = [
-            (pid, "", load_rgb(data / needed[pid][key]) if mod == "vision" else None,
-             load_rgb(data / needed[pid][key]) if mod == "tactile" else None)
+            (
+                pid,
+                "",
+                load_rgb(data / needed[pid][key]) if mod == "vision" else None,
+                load_rgb(data / needed[pid][key]) if mod == "tactile" else None,
+            )
             for pid in ids
         ]
         per_mod[mod] = {e.key: e for e in encode_examples(model, items, modalities=(mod,))}
@@ -167,7 +175,9 @@ def run(
                 out.append(Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",)))
             else:
                 z = torch.nn.functional.normalize(v.embedding + t.embedding, dim=-1)
-                out.append(Example(r["pair_id"], label, torch.cat([v.prefix, t.prefix]), z, ("vision", "tactile")))
+                out.append(
+                    Example(r["pair_id"], label, torch.cat([v.prefix, t.prefix]), z, ("vision", "tactile"))
+                )
         return out
 
     cells = []
@@ -178,8 +188,15 @@ def run(
         test_sel = _balanced(test_rows, ls, seed=0) if not quick else test_rows
         for k in ks:
             tr, va = splits[(c, k)]
-            cell = {"categories": c, "label_set": ls, "k": k, "train_n": len(tr), "val_n": len(va),
-                    "test_n": len(test_sel), "paper": PAPER.get(c, {}).get(k)}
+            cell = {
+                "categories": c,
+                "label_set": ls,
+                "k": k,
+                "train_n": len(tr),
+                "val_n": len(va),
+                "test_n": len(test_sel),
+                "paper": PAPER.get(c, {}).get(k),
+            }
             for variant in variants:
                 train, val = examples(tr, ls, variant), examples(va, ls, variant)
                 test = examples(test_sel, ls, variant)
@@ -208,17 +225,26 @@ def run(
                 engine.set_adapter(None)
             if "full" in variants:
                 proto = prototype_metrics(examples(tr, ls, "full"), examples(test_sel, ls, "full"), classes)
-                cell["prototype"] = {"accuracy": proto["accuracy"], "per_class_recall": proto["per_class_recall"]}
-                others = [cell[v]["accuracy"] for v in ("vision", "tactile") if v in cell] + [proto["accuracy"]]
+                cell["prototype"] = {
+                    "accuracy": proto["accuracy"],
+                    "per_class_recall": proto["per_class_recall"],
+                }
+                others = [cell[v]["accuracy"] for v in ("vision", "tactile") if v in cell] + [
+                    proto["accuracy"]
+                ]
                 cell["full_ahead"] = all(cell["full"]["accuracy"] > o for o in others)
                 if cell["paper"] is not None:
                     cell["meets_paper"] = 100 * cell["full"]["accuracy"] >= cell["paper"]
             cells.append(cell)
     engine.set_adapter(None)
     walls = {
-        f"{c}x{k}": {"wall_s": cell["full"]["wall_s"], "target_s": WALL_TARGETS_S[(c, k)],
-                     "met": cell["full"]["wall_s"] <= WALL_TARGETS_S[(c, k)]}
-        for cell in cells for c, k in [(cell["categories"], cell["k"])]
+        f"{c}x{k}": {
+            "wall_s": cell["full"]["wall_s"],
+            "target_s": WALL_TARGETS_S[(c, k)],
+            "met": cell["full"]["wall_s"] <= WALL_TARGETS_S[(c, k)],
+        }
+        for cell in cells
+        for c, k in [(cell["categories"], cell["k"])]
         if (c, k) in WALL_TARGETS_S and "full" in cell
     }
     report = {

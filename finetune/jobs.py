@@ -251,7 +251,7 @@ class Runner:
         from vitatouch.inference import Engine
 
         self.store = store
-        self.engine = engine or Engine.load(checkpoint)
+        self.engine = engine or Engine.load(checkpoint, default_adapter=False)
         if self.engine.adapter_id is not None:
             raise VitaTouchError("the runner needs an engine without an adapter")
         self.clean_llm = copy.deepcopy(self.engine.model.llm)

@@ -437,7 +437,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
 def _load_engine(args: argparse.Namespace):
     from vitatouch.inference import Engine
 
-    if args.adapter and not Path(args.adapter).is_dir():
+    if args.adapter and args.adapter != "none" and not Path(args.adapter).is_dir():
         raise VitaTouchError(f"--adapter {args.adapter} is not a folder")
     return Engine.load(args.checkpoint, args.adapter)
 
@@ -722,7 +722,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     def model_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
-        p.add_argument("--adapter", help="PEFT LoRA adapter folder to put on the LLM")
+        p.add_argument(
+            "--adapter",
+            help="PEFT LoRA adapter folder to put on the LLM (default: the checkpoint's own, "
+            "the starter defect adapter; 'none': no adapter)",
+        )
 
     p = sub.add_parser("eval", help="the paper's task suite on a dataset's test split")
     p.add_argument("--data", required=True)

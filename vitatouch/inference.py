@@ -113,13 +113,26 @@ class Engine:
         self.eos_id = end if end is not None else tok.eos_token_id
 
     @classmethod
-    def load(cls, checkpoint: str | Path | None = None, adapter: str | Path | None = None) -> Engine:
+    def load(
+        cls,
+        checkpoint: str | Path | None = None,
+        adapter: str | Path | None = None,
+        *,
+        default_adapter: bool = True,
+    ) -> Engine:
+        """Load a checkpoint and an adapter. Without ``adapter`` the checkpoint's own default
+        adapter (``meta.json``'s ``default_adapter``: the shipped starter defect taxonomy) is put
+        on, hash-checked, unless ``default_adapter`` is False or ``adapter`` is ``"none"``."""
         from vitatouch.checkpoint import default_checkpoint, load_checkpoint
 
-        model, meta = load_checkpoint(checkpoint or default_checkpoint())
+        folder = Path(checkpoint or default_checkpoint())
+        model, meta = load_checkpoint(folder)
         engine = cls(model, meta)
-        if adapter:
+        if adapter and str(adapter) != "none":
             engine.set_adapter(adapter)
+        elif adapter is None and default_adapter and meta.get("default_adapter"):
+            info = meta["default_adapter"]
+            engine.set_adapter(folder / info["path"], adapter_id=info.get("id"), sha256=info.get("sha256"))
         return engine
 
     @property

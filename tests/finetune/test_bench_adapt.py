@@ -6,8 +6,15 @@ def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypa
     data = tmp_path / "defects"
     write_dataset(
         data,
-        SimConfig(objects=16, pairs_per_object=3, seed=7, defect_rate=0.6, defect_types=("scratch", "dent"),
-                  workers=1, baselines=False),
+        SimConfig(
+            objects=16,
+            pairs_per_object=3,
+            seed=7,
+            defect_rate=0.6,
+            defect_types=("scratch", "dent"),
+            workers=1,
+            baselines=False,
+        ),
         progress=False,
     )
     monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(data))

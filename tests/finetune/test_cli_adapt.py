@@ -1,0 +1,88 @@
+"""``vitatouch adapt`` as an engineer calls it: progress on stderr, one summary line, --json."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from storage.repository import Store
+from tests.finetune.test_adapt import _populate
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def vitatouch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(
+        [sys.executable, "-m", "vitatouch.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=300,
+    )
+
+
+@pytest.fixture
+def data_dir(tmp_path):
+    with Store(tmp_path / "data") as s:
+        _populate(s)
+        s.create_label_set("fresh", ["A", "B"])
+    return tmp_path / "data"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--label-set", "nope"], "no label set 'nope'"),
+        (["--label-set", "defect", "--k", "9"], "needs at least 10 examples per class"),
+        (["--label-set", "fresh"], "has no labelled examples yet"),
+    ],
+)
+def test_adapt_refuses_in_one_line_and_queues_nothing(data_dir, tmp_path, args, message):
+    r = vitatouch("adapt", "--data-dir", str(data_dir), *args, cwd=tmp_path)
+    assert r.returncode == 2  # the CLI's exit status for a user's error
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], r.stderr
+    with Store(data_dir) as s:
+        assert s.runs() == []
+
+
+def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoint):
+    out = tmp_path / "run.json"
+    r = vitatouch(
+        "adapt",
+        "--data-dir",
+        str(data_dir),
+        "--label-set",
+        "defect",
+        "--k",
+        "2",
+        "--json",
+        str(out),
+        "--checkpoint",
+        str(test_checkpoint),
+        "--max-epochs",
+        "2",
+        "--top-layers",
+        "1",
+        "--activate",
+        "--operator",
+        "ana",
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "training" in r.stderr and "run 1: adapter defect-run1" in r.stdout
+    summary = json.loads(out.read_text())
+    assert summary["activated"] and summary["k"] == 2
+    assert set(summary["after"]["per_class_recall"]) == {"Normal", "Scratch", "Dent"}
+    with Store(data_dir) as s:
+        run = s.get_run(1)
+        assert run.status == "succeeded"
+        active = s.active_adapter(run.base_model)
+        assert active is not None and active.id == summary["adapter_id"]
