@@ -244,3 +244,42 @@ def test_killed_worker_leaves_no_adapter_and_the_run_fails_at_the_next_start(
     assert store.active_adapter(runner.base_model).id == first["adapter_id"]
     assert not any(p.exists() for p in partial)
     assert store.check()["integrity_check"] == "ok"
+
+
+def test_a_run_that_fails_is_marked_failed_with_the_reason(store, runner_factory):
+    runner = runner_factory(store)
+    rid = submit(store, "defect", 2, base_model=runner.base_model, settings=FAST)
+    sid = store.get_run(rid, with_samples=True).samples[0][0]
+    sha = store.get_sample(sid).rgb_sha
+    path = next(p for p in (store.data_dir / "blobs").rglob("*") if p.is_file() and p.name in sha)
+    path.write_bytes(b"not the image any more")
+    with pytest.raises(AdaptError, match=f"run {rid} failed: "):
+        runner.execute(rid)
+    run = store.get_run(rid)
+    assert run.status == "failed" and run.error and "\n" not in run.error
+    assert not [p for p in (store.data_dir / "adapters").iterdir() if p.is_dir()]
+
+
+@pytest.mark.slow
+def test_the_background_worker_takes_queued_runs_and_exits_when_idle(store, test_checkpoint):
+    from finetune.jobs import spawn_worker
+
+    base = Engine.load(test_checkpoint).meta["id"]
+    ids = [submit(store, "defect", 2, base_model=base, settings=FAST) for _ in range(2)]
+    env_path = str(Path(__file__).resolve().parents[2])
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = env_path
+    try:
+        proc = spawn_worker(store.data_dir, checkpoint=test_checkpoint, idle_exit_s=1)
+    finally:
+        if old is None:
+            os.environ.pop("PYTHONPATH")
+        else:
+            os.environ["PYTHONPATH"] = old
+    assert proc is not None
+    assert proc.wait(timeout=240) == 0, (store.data_dir / "logs" / "worker.log").read_text()
+    for rid in ids:  # one at a time, oldest first, both done
+        assert store.get_run(rid).status == "succeeded"
+    first, second = (store.get_run(i) for i in ids)
+    assert first.finished_at <= second.started_at
+    assert second.progress["phase"] == "done"
