@@ -6,7 +6,7 @@ and dents). Three label spaces: 2 categories (``defect_presence``: Normal / Defe
 (``defect``: Normal / Scratch / Dent) and 5 (``defect_site``: Normal and each type at centre or
 edge). Few-shot sets take K = 5, 15, 50 examples per class from the sim's train and validation
 objects (validation examples from other objects, as :func:`finetune.jobs.plan_run` does); the
-test split's objects are held out, balanced per class (10 pairs each). Variants: the full model, vision only,
+test split's objects are held out, balanced per class (8 pairs each). Variants: the full model, vision only,
 touch only (the same LoRA code on the unimodal prefix), and a prototypical network on the same
 frozen pooled embeddings.
 
@@ -21,6 +21,7 @@ import copy
 import json
 import os
 import random
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -89,7 +90,7 @@ def _split(rows: list[dict], label_set: str, k: int, seed: int) -> tuple[list[di
     return train, val
 
 
-TEST_PER_CLASS = 10  # test pairs per class (balanced; evaluation is most of the bench's time)
+TEST_PER_CLASS = 8  # test pairs per class (balanced; evaluation is most of the bench's time)
 
 
 def _balanced(rows: list[dict], label_set: str, seed: int) -> list[dict]:
@@ -112,7 +113,10 @@ def run(
     categories: tuple[int, ...] = (2, 3, 5),
     ks: tuple[int, ...] = (5, 15, 50),
     variants: tuple[str, ...] = ("full", "vision", "tactile"),
+    partial_json: str | Path | None = None,
 ) -> dict:
+    """The table. ``partial_json`` (or ``$VITATOUCH_BENCH_PARTIAL``): rewritten after every cell,
+    so a long run that is stopped keeps what it measured; progress goes to stderr."""
     import torch
 
     from finetune.evaluation import evaluate_examples, prototype_metrics
@@ -236,6 +240,17 @@ def run(
                 if cell["paper"] is not None:
                     cell["meets_paper"] = 100 * cell["full"]["accuracy"] >= cell["paper"]
             cells.append(cell)
+            print(
+                f"bench adapt: {c} categories, K={k}: "
+                + ", ".join(
+                    f"{v} {100 * cell[v]['accuracy']:.1f}%" for v in (*variants, "prototype") if v in cell
+                ),
+                file=sys.stderr,
+                flush=True,
+            )
+            partial = partial_json or os.environ.get("VITATOUCH_BENCH_PARTIAL")
+            if partial:
+                Path(partial).write_text(json.dumps({"cells": cells, "markdown": markdown(cells)}, indent=2))
     engine.set_adapter(None)
     walls = {
         f"{c}x{k}": {

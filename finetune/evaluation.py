@@ -36,7 +36,7 @@ def evaluate_examples(
     questions = instructions_for(task, classes, held_out=True)
     truth, pred, raws, idx = [], [], [], []
     for i, ex in enumerate(examples):
-        ctx = engine.context(ex.prefix, ex.modalities, ex.embedding)
+        ctx = engine.context(ex.prefix, ex.modalities, ex.embedding, task=task)
         raw = engine.score(ctx, questions[i % len(questions)], classes, task=task)
         best = int(torch.argmax(raw))
         truth.append(ex.label)

@@ -18,6 +18,7 @@ import copy
 import math
 import os
 import random
+import re
 import shutil
 import subprocess
 import sys
@@ -93,7 +94,9 @@ def plan_run(
         raise AdaptError(f"no label set {label_set!r} (known: {known})") from None
     if ls.open_vocabulary:
         raise AdaptError(f"label set {label_set!r} is free text; adaptation needs a closed set of classes")
-    wanted = list(classes) if classes is not None else list(ls.classes)
+    if classes is not None and not list(classes):
+        raise AdaptError("choose at least two classes to adapt to")
+    wanted = list(dict.fromkeys(classes)) if classes is not None else list(ls.classes)
     unknown = [c for c in wanted if c not in ls.classes]
     if unknown:
         raise AdaptError(f"label set {label_set!r} has no class {', '.join(map(repr, unknown))}")
@@ -126,22 +129,25 @@ def plan_run(
     train: list[tuple[int, str]] = []
     val: list[tuple[int, str]] = []
     val_n = dict.fromkeys(use, 0)
-    # Rarest classes first, so a rare class's few parts go where they are needed.
+    # Training first, for every class (rarest first, so a rare class's few parts go where
+    # they are needed); then validation from the parts left, skipping parts whose classes are
+    # all at their cap so they stay free for classes that still need examples.
     for c in sorted(use, key=lambda c: counts[c]):
-        for p in [p for p in parts if any(v == c for _, v in by_part[p])]:
-            items = by_part.pop(p, None)
-            if items is None:
-                continue
-            if need[c] > 0:
-                for sid, v in items:
-                    if need.get(v, 0) > 0:
-                        train.append((sid, v))
-                        need[v] -= 1
-            else:
-                for sid, v in items:
-                    if v in val_n and val_n[v] < cap:
-                        val.append((sid, v))
-                        val_n[v] += 1
+        for p in [p for p in parts if p in by_part and any(v == c for _, v in by_part[p])]:
+            if need[c] <= 0:
+                break
+            for sid, v in by_part.pop(p):
+                if need.get(v, 0) > 0:
+                    train.append((sid, v))
+                    need[v] -= 1
+    for c in sorted(use, key=lambda c: counts[c]):
+        for p in [p for p in parts if p in by_part and any(v == c for _, v in by_part[p])]:
+            if val_n[c] >= cap:
+                break
+            for sid, v in by_part.pop(p):
+                if v in val_n and val_n[v] < cap:
+                    val.append((sid, v))
+                    val_n[v] += 1
     missing_val = [c for c in use if val_n[c] == 0]
     if missing_val:
         raise AdaptError(
@@ -214,6 +220,22 @@ def recover(store: Store) -> dict:
     return {"failed_runs": failed, "removed": removed}
 
 
+def adapter_name(run_id: int, label_set: str) -> str:
+    """A run's adapter folder name: safe whatever the label set is called (no separators, no
+    leading dot, bounded)."""
+    slug = re.sub(r"[^A-Za-z0-9_-]+", "-", label_set).strip("-_")[:60] or "labels"
+    return f"run{run_id}-{slug}"
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
 def _fsync_tree(path: Path) -> None:
     for f in path.rglob("*"):
         if f.is_file():
@@ -252,8 +274,8 @@ class Runner:
 
         self.store = store
         self.engine = engine or Engine.load(checkpoint, default_adapter=False)
-        if self.engine.adapter_id is not None:
-            raise VitaTouchError("the runner needs an engine without an adapter")
+        if self.engine.adapter_id is not None or self.engine._peft is not None:
+            raise VitaTouchError("the runner needs an engine that never had an adapter on")
         self.clean_llm = copy.deepcopy(self.engine.model.llm)
         self.base_model = str(self.engine.meta.get("id"))
 
@@ -278,10 +300,8 @@ class Runner:
             raise AdaptError(f"run {run_id} is {run.status}, not queued")
         if run.base_model != self.base_model:
             raise AdaptError(f"run {run_id} is for {run.base_model}; this worker runs {self.base_model}")
-        store.update_run(run_id, status="running", worker_pid=os.getpid(), progress={"phase": "loading"})
-        hp = run.hyperparameters
-        settings = LoraSettings.from_dict(hp.get("lora", {}))
-        task, classes = hp["task"], list(hp["classes"])
+        if not store.claim_run(run_id, os.getpid()):
+            raise AdaptError(f"run {run_id} was taken or cancelled before it started")
         partial = adapters_dir(store.data_dir) / f"{PARTIAL_PREFIX}run{run_id}-{os.getpid()}"
         t0 = time.perf_counter()
         last = [0.0]
@@ -302,7 +322,11 @@ class Runner:
             except StorageError:
                 return False
 
+        moved: Path | None = None
         try:
+            hp = run.hyperparameters
+            settings = LoraSettings.from_dict(hp.get("lora", {}))
+            task, classes = hp["task"], list(hp["classes"])
             train_ids = [(sid, label) for sid, split, label in run.samples if split == "train"]
             val_ids = [(sid, label) for sid, split, label in run.samples if split == "val"]
             progress({"phase": "encoding", "step": 0, "total": len(run.samples)}, force=True)
@@ -362,12 +386,14 @@ class Runner:
             from vitatouch.checkpoint import folder_sha256
 
             _fsync_tree(partial)
-            name = f"{run.label_set}-run{run_id}"
+            name = adapter_name(run_id, run.label_set)
             final = adapters_dir(store.data_dir) / name
-            if final.exists():  # left by a crash between the move and the commit
+            if final.exists():  # left by a crash between the move and the commit (run ids are unique)
                 shutil.rmtree(final)
             sha = folder_sha256(partial)
             os.replace(partial, final)
+            moved = final
+            _fsync_dir(final.parent)
             try:
                 adapter_id = store.complete_run(
                     run_id,
@@ -383,10 +409,10 @@ class Runner:
                     },
                 )
             except StorageError:
-                shutil.rmtree(final, ignore_errors=True)
                 if cancelled():
                     raise Cancelled() from None
                 raise
+            moved = None  # registered: the folder is the adapter's now
             return {
                 "run_id": run_id,
                 "adapter_id": adapter_id,
@@ -394,22 +420,33 @@ class Runner:
                 "before": before,
                 "after": after,
             }
-        except Cancelled:
-            shutil.rmtree(partial, ignore_errors=True)
+        except (Cancelled, KeyboardInterrupt) as exc:
+            self._discard(partial, moved)
             with contextlib.suppress(StorageError):
+                if store.get_run(run_id).status == "running":  # Ctrl-C: the operator's cancel
+                    store.update_run(run_id, status="cancelled", error="interrupted")
+            with contextlib.suppress(Exception):
                 self._activate_current()
+            if isinstance(exc, KeyboardInterrupt):
+                raise
             raise AdaptError(f"run {run_id} was cancelled") from None
         except BaseException as exc:
-            shutil.rmtree(partial, ignore_errors=True)
+            self._discard(partial, moved)
             message = " ".join(str(exc).split()) or type(exc).__name__
             with contextlib.suppress(StorageError):
                 if store.get_run(run_id).status == "running":
                     store.update_run(run_id, status="failed", error=message[:2000])
             with contextlib.suppress(Exception):
                 self._activate_current()
-            if isinstance(exc, (VitaTouchError, StorageError)):
+            if isinstance(exc, Exception):
                 raise AdaptError(f"run {run_id} failed: {message}") from None
             raise
+
+    def _discard(self, partial: Path, moved: Path | None) -> None:
+        """Remove what this run wrote: its hidden folder, and the moved one if no row names it."""
+        shutil.rmtree(partial, ignore_errors=True)
+        if moved is not None and moved.name not in {Path(a.path).name for a in self.store.adapters()}:
+            shutil.rmtree(moved, ignore_errors=True)
 
 
 # -- the worker process -------------------------------------------------------------------------
@@ -482,7 +519,18 @@ def serve(
     idle_exit_s: float = 600,
     once: bool = False,
 ) -> int:
-    """The worker loop: take the lock, recover, then run queued runs oldest first."""
+    """The worker loop: take the lock, recover, then run queued runs oldest first. A run queued
+    while this worker was leaving (it still held the lock, so none was started) is not
+    stranded: after letting the lock go the queue is looked at again."""
+    while True:
+        rc = _serve_locked(data_dir, db_url, checkpoint, poll_s, idle_exit_s, once)
+        with Store(data_dir, db_url) as store:
+            pending = store.next_queued_run() is not None
+        if rc != 0 or once or not pending or worker_running(data_dir):
+            return rc
+
+
+def _serve_locked(data_dir, db_url, checkpoint, poll_s: float, idle_exit_s: float, once: bool) -> int:
     with worker_lock(data_dir) as got:
         if not got:
             print("vitatouch worker: another worker runs for this data dir", file=sys.stderr)
@@ -508,8 +556,8 @@ def serve(
                 try:
                     out = runner.execute(run.id)
                     print(f"vitatouch worker: run {run.id} succeeded: adapter {out['adapter']}", flush=True)
-                except AdaptError as exc:
-                    print(f"vitatouch worker: {exc}", flush=True)
+                except Exception as exc:  # one run's failure never stops the queue
+                    print(f"vitatouch worker: {' '.join(str(exc).split())}", flush=True)
                 idle_since = time.monotonic()
         finally:
             store.close()

@@ -361,7 +361,9 @@ def train_lora(
         return sum(losses) / len(val_seqs)
 
     result = TrainResult()
-    best_state = None
+    # Start from the no-op adapter (LoRA's B is zero): if no epoch beats it, that is what is
+    # saved, never weights that validate worse than no adapter.
+    best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
     initial = val_loss()
     result.history.append({"epoch": 0, "loss": None, "val_loss": initial})
     result.best_val_loss = initial if not math.isnan(initial) else math.inf

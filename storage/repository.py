@@ -816,6 +816,16 @@ class Store:
             run = s.scalars(q.order_by(AdaptationRun.id).limit(1)).first()
             return None if run is None else self._run_view(s, run, True)
 
+    def claim_run(self, run_id: int, worker_pid: int) -> bool:
+        """Queued -> running for one worker, atomically: False if someone else (or a cancel)
+        got there first."""
+        with self.session() as s:
+            n = s.execute(update(AdaptationRun).where(
+                AdaptationRun.id == run_id, AdaptationRun.status == RunStatus.queued).values(
+                status=RunStatus.running, worker_pid=worker_pid, started_at=utcnow(),
+                progress={"phase": "loading"})).rowcount
+            return n == 1
+
     def complete_run(self, run_id: int, *, name: str, path: str, sha256: str,
                      metrics_after: dict, progress: dict | None = None) -> int:
         """Register a run's adapter and mark the run succeeded, in one transaction: a run is

@@ -369,6 +369,30 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         store.close()
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    """The operator app on the embedded default (SQLite under ./data, the shipped checkpoint)."""
+    if args.hash_password:
+        import getpass
+
+        from app.services import hash_password
+
+        pw = getpass.getpass("password: ")
+        if not pw or pw != getpass.getpass("again: "):
+            raise VitaTouchError("the passwords are empty or differ")
+        print(hash_password(pw))
+        return 0
+    from app.services import Station
+    from app.ui import launch
+
+    store = _open_store(args)  # one-line errors for a bad --db / --data-dir
+    data_dir, url = store.data_dir, args.db
+    store.close()
+    station = Station(data_dir, url, checkpoint=args.checkpoint, auth_file=args.auth_file)
+    print(f"vitatouch serve: http://{args.host}:{args.port} (data in {data_dir})", file=sys.stderr)
+    launch(station, host=args.host, port=args.port)
+    return 0
+
+
 def cmd_import(args: argparse.Namespace) -> int:
     """Import a dataset (folder manifest, VitaSim output, TVL) into the store."""
     from storage.importers import import_dataset
@@ -703,6 +727,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_adapt)
+
+    p = sub.add_parser("serve", help="the operator app (Gradio) at http://127.0.0.1:7860")
+    store_args(p)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=7860)
+    p.add_argument("--auth-file", help="JSON users with roles; without it the app is open on 127.0.0.1 only")
+    p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    p.add_argument("--hash-password", action="store_true", help="print a password hash for the auth file")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("pretrain", help="train stages 1-2 of the model on a dataset")
     p.add_argument("--data", required=True, help="dataset folder (annotations.jsonl, as `sim` writes)")

@@ -154,7 +154,6 @@ class Engine:
         (:func:`vitatouch.checkpoint.folder_sha256`, as the store records it); a mismatch is
         refused.
         """
-        import hashlib
         import json
 
         with self._lock:
@@ -187,7 +186,10 @@ class Engine:
                     info["classes"] = [str(c) for c in info["classes"]]
                 except (OSError, ValueError, KeyError, TypeError) as exc:
                     raise VitaTouchError(f"{path}/vitatouch_task.json is unreadable ({exc})") from None
-            name = "a" + hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]
+            from vitatouch.checkpoint import folder_sha256
+
+            # Named by content: the same folder rewritten is a new adapter, never stale weights.
+            name = "a" + folder_sha256(path)[:16]
             try:
                 if self._peft is None:
                     from peft import PeftModel
@@ -255,8 +257,11 @@ class Engine:
     # -- encoding ---------------------------------------------------------------------------
 
     @torch.no_grad()
-    def encode(self, rgb: np.ndarray | None, tactile: np.ndarray | None) -> PairContext:
-        """Encode a pair (either image may be ``None``, not both)."""
+    def encode(
+        self, rgb: np.ndarray | None, tactile: np.ndarray | None, *, task: str | None = None
+    ) -> PairContext:
+        """Encode a pair (either image may be ``None``, not both); the LLM's cache is built for
+        the state ``task`` needs (others are built when a question needs them)."""
         if rgb is None and tactile is None:
             raise VitaTouchError("give an RGB image, a tactile image, or both")
         t0 = time.perf_counter()
@@ -278,13 +283,18 @@ class Engine:
             )
             z = torch.nn.functional.normalize(z, dim=-1)[0]
             mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
-            ctx = self.context(prefix[0], mods, z)
+            ctx = self.context(prefix[0], mods, z, task=task)
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
     @torch.no_grad()
     def context(
-        self, prefix: torch.Tensor, modalities: Sequence[str], embedding: torch.Tensor | None = None
+        self,
+        prefix: torch.Tensor,
+        modalities: Sequence[str],
+        embedding: torch.Tensor | None = None,
+        *,
+        task: str | None = None,
     ) -> PairContext:
         """A pair's context from its prefix (P, d_llm), already encoded (adaptation encodes its
         examples once and evaluates from the prefixes)."""
@@ -302,7 +312,7 @@ class Engine:
                 0.0,
                 embedding,
             )
-            ctx.cache = self._cache(ctx, None)
+            ctx.cache = self._cache(ctx, task)
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -349,9 +359,7 @@ class Engine:
         """
         tok = self.model.tokenizer
         with self._lock:
-            logits, cache, length = self._run(
-                ctx, self._continuation(ctx, history, _bounded(question)), task
-            )
+            logits, cache, length = self._run(ctx, self._continuation(ctx, history, _bounded(question)), task)
             first = torch.log_softmax(logits.float(), dim=-1)
             cands = [[*tok(c, add_special_tokens=False).input_ids, self.eos_id] for c in candidates]
             scores = torch.tensor([float(first[c[0]]) for c in cands])
@@ -426,7 +434,7 @@ class Engine:
                 self._continuation(ctx, history, _bounded(question)),
                 max_new_tokens,
                 no_repeat=no_repeat,
-                task=task if task is not None else route_task(question, [*self.tasks, "material"]),
+                task=task if task is not None else self.route(question),
             )
         return self.model.tokenizer.decode(ids, skip_special_tokens=True).strip()
 
@@ -490,7 +498,7 @@ class Engine:
 
         streamer = TextIteratorStreamer(self.model.tokenizer, skip_prompt=False, skip_special_tokens=True)
         ids = self._continuation(ctx, history, _bounded(question))
-        task = task if task is not None else route_task(question, [*self.tasks, "material"])
+        task = task if task is not None else self.route(question)
         errors: list[BaseException] = []
 
         def work() -> None:
@@ -557,9 +565,23 @@ class Engine:
         max_new_tokens: int = 32,
     ) -> Answer:
         """Answer one question about an encoded pair."""
+        with self._lock:  # one consistent model state (adapter, tasks, version) per answer
+            return self._ask(ctx, question, history, task, max_new_tokens)
+
+    def route(self, question: str) -> str:
+        """The task a question asks about, as this engine answers it."""
+        task = route_task(question, [*self.tasks, "material"])
+        custom = self._adapter_task
+        if task == "other" and custom is not None and custom not in TASKS:
+            # An adapter for a label set chat has no keywords for answers questions naming it.
+            if custom.replace("_", " ").lower() in question.lower():
+                return custom
+        return task
+
+    def _ask(self, ctx, question, history, task, max_new_tokens) -> Answer:
         t0 = time.perf_counter()
         question = _bounded(question)
-        task = task or route_task(question, [*self.tasks, "material"])
+        task = task or self.route(question)
         label = confidence = None
         scores: dict[str, float] = {}
         if task in self.tasks:

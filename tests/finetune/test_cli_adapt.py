@@ -77,7 +77,7 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
         cwd=tmp_path,
     )
     assert r.returncode == 0, r.stderr
-    assert "training" in r.stderr and "run 1: adapter defect-run1" in r.stdout
+    assert "training" in r.stderr and "run 1: adapter run1-defect" in r.stdout
     summary = json.loads(out.read_text())
     assert summary["activated"] and summary["k"] == 2
     assert set(summary["after"]["per_class_recall"]) == {"Normal", "Scratch", "Dent"}

@@ -1,0 +1,7 @@
+"""``python -m app``: the same as ``vitatouch serve``."""
+
+import sys
+
+from vitatouch.cli import main
+
+sys.exit(main(["serve", *sys.argv[1:]]))

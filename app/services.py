@@ -1,0 +1,443 @@
+"""The station's services: what the UI handlers and the robot API call.
+
+One :class:`Station` per process holds the store, the inference engine (with the store's active
+adapter on it) and the access rules. Handlers in :mod:`app.ui` are thin: they turn components'
+values into these calls and the results back into components. Roles are checked here, on the
+server, for every action, whatever the page shows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from finetune import jobs
+from storage.errors import NotFound, StorageError
+from storage.repository import SampleFilter, Store
+from vitatouch.errors import VitaTouchError
+from vitatouch.imageio import load_rgb
+from vitatouch.inference import Answer, Engine, PairContext
+
+#: What each role may do (engineers may do everything operators may).
+PERMISSIONS = {
+    "operator": {"inspect", "correct", "label", "review"},
+    "engineer": {"inspect", "correct", "label", "review", "adapt", "activate", "import", "export"},
+}
+QUICK_QUESTIONS = {
+    "hardness": "Is this object hard or soft?",
+    "roughness": "Is the surface smooth, textured or rough?",
+    "material": "Describe the material and surface properties of this object in five words.",
+    "defect": "Does this part have a defect? If so, which one and where?",
+}
+MAX_UPLOAD_BYTES = 25 * 1024 * 1024
+
+
+class AccessDenied(VitaTouchError):
+    """The user's role does not allow the action."""
+
+
+@dataclass
+class User:
+    name: str
+    role: str
+
+
+def hash_password(password: str, *, iterations: int = 200_000, salt: bytes | None = None) -> str:
+    """``pbkdf2_sha256$<iterations>$<salt hex>$<hash hex>``, the form the auth file keeps."""
+    import os
+
+    salt = salt or os.urandom(16)
+    digest = hashlib.pbkdf2_hmac("sha256", password.encode(), salt, iterations)
+    return f"pbkdf2_sha256${iterations}${salt.hex()}${digest.hex()}"
+
+
+def _check_password(stored: str, given: str) -> bool:
+    try:
+        algo, iterations, salt, digest = stored.split("$")
+        if algo != "pbkdf2_sha256":
+            return False
+        got = hashlib.pbkdf2_hmac("sha256", given.encode(), bytes.fromhex(salt), int(iterations))
+        return hmac.compare_digest(got.hex(), digest)
+    except ValueError:
+        return False
+
+
+class Access:
+    """Users and roles from an auth file (JSON: ``{"users": [{"name", "role", "password_hash"}]}``),
+    or open access (everyone an engineer, on 127.0.0.1 only) without one."""
+
+    def __init__(self, auth_file: str | Path | None = None) -> None:
+        self.users: dict[str, tuple[str, str]] = {}
+        self.open = auth_file is None
+        if auth_file is None:
+            return
+        try:
+            data = json.loads(Path(auth_file).read_text())
+            for u in data["users"]:
+                name, role, pw = str(u["name"]), str(u["role"]), str(u["password_hash"])
+                if role not in PERMISSIONS:
+                    raise VitaTouchError(f"--auth-file: user {name!r} has unknown role {role!r}")
+                if not pw.startswith("pbkdf2_sha256$"):
+                    raise VitaTouchError(
+                        f"--auth-file: user {name!r}: password_hash must be pbkdf2_sha256 "
+                        "(make one with: vitatouch serve --hash-password)"
+                    )
+                self.users[name] = (role, pw)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise VitaTouchError(f"--auth-file {auth_file}: unreadable ({exc})") from None
+        if not self.users:
+            raise VitaTouchError(f"--auth-file {auth_file}: no users")
+
+    def login(self, username: str, password: str) -> bool:
+        entry = self.users.get(username)
+        return entry is not None and _check_password(entry[1], password)
+
+    def user(self, username: str | None) -> User:
+        if self.open:
+            return User(username or "operator", "engineer")
+        if not username or username not in self.users:
+            raise AccessDenied("please log in")
+        return User(username, self.users[username][0])
+
+    def require(self, username: str | None, action: str) -> User:
+        user = self.user(username)
+        if action not in PERMISSIONS[user.role]:
+            raise AccessDenied(f"{user.name} ({user.role}) may not {action}; ask an engineer")
+        return user
+
+
+@dataclass
+class Inspection:
+    """One browser session's current pair and conversation."""
+
+    sample_id: int | None = None
+    conversation_id: int | None = None
+    ctx: PairContext | None = None
+    rgb: np.ndarray | None = None
+    tactile: np.ndarray | None = None
+    history: list[tuple[str, str]] = field(default_factory=list)
+    turns: list[dict] = field(default_factory=list)  # {id, task, label, classes}
+    session_key: str = ""
+
+
+def read_upload(path: str | Path | None, what: str) -> tuple[bytes, np.ndarray] | None:
+    """An uploaded image's bytes and its decoded RGB array, or None when nothing was uploaded;
+    anything else (empty, huge, not an image, truncated) is a one-line :class:`ImageError`."""
+    if path is None or path == "":
+        return None
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except OSError:
+        raise VitaTouchError(f"the {what} upload is gone; upload it again") from None
+    if size > MAX_UPLOAD_BYTES:
+        raise VitaTouchError(
+            f"the {what} is {size / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES // 2**20} MB"
+        )
+    data = p.read_bytes()
+    return data, load_rgb(data, what=what)
+
+
+class Station:
+    """The station's state: store, engine, access."""
+
+    def __init__(
+        self,
+        data_dir: str | Path = "data",
+        db_url: str | None = None,
+        *,
+        checkpoint: str | Path | None = None,
+        auth_file: str | Path | None = None,
+        engine: Engine | None = None,
+        spawn_workers: bool = True,
+    ) -> None:
+        self.data_dir = Path(data_dir)
+        self.db_url = db_url
+        self.store = Store(self.data_dir, db_url)
+        self.access = Access(auth_file)
+        self.checkpoint = checkpoint
+        self.engine = engine or Engine.load(checkpoint, default_adapter=False)
+        self.base_model = str(self.engine.meta.get("id"))
+        self.spawn_workers = spawn_workers
+        self._lock = threading.RLock()
+        self._install_shipped_adapter()
+        self.sync_adapter()
+
+    def close(self) -> None:
+        self.store.close()
+
+    # -- adapters -----------------------------------------------------------------------------
+
+    def _install_shipped_adapter(self) -> None:
+        """First start on a store: register the checkpoint's starter adapter and activate it
+        (once; after that activations are the operators' own)."""
+        info = self.engine.meta.get("default_adapter")
+        if not info or self.store.activation_history(self.base_model):
+            return
+        from vitatouch.checkpoint import default_checkpoint, folder_sha256
+
+        src = Path(self.checkpoint or default_checkpoint()) / info["path"]
+        if not src.is_dir():
+            return
+        name = str(info.get("id") or src.name)
+        dest = jobs.adapters_dir(self.data_dir) / name
+        if not dest.exists():
+            shutil.copytree(src, dest)
+        sha = folder_sha256(dest)
+        if info.get("sha256") and sha != info["sha256"]:
+            shutil.rmtree(dest, ignore_errors=True)
+            raise VitaTouchError(f"the shipped adapter {src} does not match its recorded hash")
+        existing = {a.name: a for a in self.store.adapters(self.base_model)}
+        adapter_id = (
+            existing[name].id
+            if name in existing
+            else self.store.register_adapter(
+                name=name,
+                base_model=self.base_model,
+                path=f"{jobs.ADAPTERS}/{name}",
+                sha256=sha,
+                metrics=info.get("metrics"),
+            )
+        )
+        self.store.activate_adapter(self.base_model, adapter_id, reason="shipped starter adapter")
+
+    def sync_adapter(self) -> None:
+        """Put the store's active adapter on the engine (hash-checked), or none."""
+        active = self.store.active_adapter(self.base_model)
+        with self._lock:
+            if active is None:
+                self.engine.set_adapter(None)
+            elif self.engine.adapter_id != active.name:
+                self.engine.set_adapter(
+                    self.data_dir / active.path, adapter_id=active.name, sha256=active.sha256
+                )
+
+    def activate(self, username: str | None, adapter_id: int | None, reason: str | None = None) -> str:
+        user = self.access.require(username, "activate")
+        if adapter_id is not None:
+            a = self.store.get_adapter(adapter_id)
+            from vitatouch.checkpoint import folder_sha256
+
+            folder = self.data_dir / a.path
+            if not folder.is_dir() or folder_sha256(folder) != a.sha256:
+                raise VitaTouchError(f"adapter {a.name} does not match its recorded hash; refusing it")
+        self.store.activate_adapter(self.base_model, adapter_id, operator=user.name, reason=reason)
+        self.sync_adapter()
+        return self.engine.adapter_id or "none"
+
+    def roll_back(self, username: str | None) -> str:
+        """Activate the adapter that was active before the current one (or none)."""
+        history = self.store.activation_history(self.base_model)
+        current = history[-1][0] if history else None
+        previous = next((a for a, _, _ in reversed(history[:-1]) if a != current), None)
+        return self.activate(username, previous, reason="roll back")
+
+    # -- inspection ----------------------------------------------------------------------------
+
+    def start(
+        self,
+        username: str | None,
+        rgb_path: str | None,
+        tactile_path: str | None,
+        *,
+        part: str | None = None,
+        session_key: str = "",
+    ) -> Inspection:
+        """Store the pair as a sample and encode it: the start of an inspection."""
+        user = self.access.require(username, "inspect")
+        rgb = read_upload(rgb_path, "RGB image")
+        tac = read_upload(tactile_path, "tactile image")
+        if rgb is None and tac is None:
+            raise VitaTouchError("upload an RGB image, a tactile image, or both")
+        sid, _, _ = self.store.add_labelled_sample(
+            rgb=rgb[0] if rgb else None,
+            tactile=tac[0] if tac else None,
+            part=(part or "").strip() or None,
+            operator=user.name,
+            source="upload",
+        )
+        ctx = self.engine.encode(rgb[1] if rgb else None, tac[1] if tac else None)
+        conv = self.store.start_conversation(sid, user.name)
+        return Inspection(
+            sid, conv, ctx, rgb[1] if rgb else None, tac[1] if tac else None, session_key=session_key
+        )
+
+    def _classes(self, task: str) -> list[str] | None:
+        return self.engine.tasks.get(task)
+
+    def ask(
+        self, username: str | None, ins: Inspection, question: str, task: str | None = None
+    ) -> tuple[Answer, int]:
+        """Answer a question about the session's pair and record the turn."""
+        self.access.require(username, "inspect")
+        if ins.ctx is None:
+            raise VitaTouchError("start an inspection first: upload a pair")
+        ans = self.engine.ask(ins.ctx, question, ins.history, task=task)
+        return ans, self._record(ins, question, ans)
+
+    def _record(self, ins: Inspection, question: str, ans: Answer) -> int:
+        turn = self.store.record_turn(
+            ins.conversation_id,
+            question=question[:2000],
+            answer=ans.answer,
+            task=ans.task if ans.task in ("hardness", "roughness", "material", "defect") else "other",
+            label=ans.label,
+            confidence=ans.confidence,
+            latency_ms=ans.latency_ms,
+            model_id=ans.model.get("checkpoint"),
+            adapter_id=ans.model.get("adapter"),
+        )
+        ins.history.append((question, ans.answer))
+        ins.turns.append(
+            {"id": turn, "task": ans.task, "label": ans.label, "classes": self._classes(ans.task)}
+        )
+        return turn
+
+    def stream(self, username: str | None, ins: Inspection, question: str):
+        """Yield the growing answer text; the last item is the finished (Answer, turn id)."""
+        self.access.require(username, "inspect")
+        if ins.ctx is None:
+            raise VitaTouchError("start an inspection first: upload a pair")
+        task = self.engine.route(question)
+        if task in self.engine.tasks:  # closed-set: one scored answer, nothing to stream
+            yield self.ask(username, ins, question, task)
+            return
+        t0 = time.perf_counter()
+        text = ""
+        for piece in self.engine.stream(ins.ctx, question, ins.history, task=task):
+            text += piece
+            yield text
+        ans = Answer(text.strip(), task, None, None, (time.perf_counter() - t0) * 1000, self.engine.version)
+        yield ans, self._record(ins, question, ans)
+
+    def verdict(self, username: str | None, ins: Inspection) -> dict:
+        """The line's decision: defect or normal, with confidence, and what the sorter does."""
+        self.access.require(username, "inspect")
+        if ins.ctx is None:
+            raise VitaTouchError("start an inspection first: upload a pair")
+        if "defect" not in self.engine.tasks:
+            return {
+                "verdict": None,
+                "sort": "hold for manual inspection",
+                "why": "no defect adapter is active; adapt one or activate the starter",
+            }
+        ans = self.engine.ask(ins.ctx, QUICK_QUESTIONS["defect"], (), task="defect")
+        defective = ans.label is not None and ans.label.split(",")[0].strip().lower() not in (
+            "normal",
+            "ok",
+            "good",
+        )
+        p_normal = ans.scores.get("Normal")
+        confidence = (1 - p_normal) if (defective and p_normal is not None) else (p_normal or ans.confidence)
+        return {
+            "verdict": "defect" if defective else "normal",
+            "label": ans.label,
+            "confidence": round(float(confidence), 3) if confidence is not None else None,
+            "sort": "reject bin" if defective else "pass to the next station",
+            "model": ans.model,
+        }
+
+    def correct(
+        self,
+        username: str | None,
+        turn_id: int,
+        new_answer: str,
+        *,
+        new_label: str | None = None,
+        reason: str | None = None,
+    ) -> int:
+        user = self.access.require(username, "correct")
+        turn = self.store.get_turn(turn_id)
+        label_set = None
+        if new_label is not None:
+            classes = self._classes(turn.task)
+            if classes is None or new_label not in classes:
+                raise VitaTouchError(f"{new_label!r} is not a class of {turn.task}")
+            label_set = self._label_set_of(turn.task)
+        return self.store.correct_turn(
+            turn_id, new_answer, operator=user.name, reason=reason, new_label=new_label, label_set=label_set
+        )
+
+    def _label_set_of(self, task: str) -> str:
+        """The store's label set a task's corrections go to: the active adapter's for its task,
+        else the task's own name (created with the model's classes on first use)."""
+        if task == self.engine.adapter_task:
+            active = self.store.active_adapter(self.base_model)
+            if active is not None and active.run_id is not None:
+                return self.store.get_run(active.run_id).label_set
+            info_file = self.data_dir / (active.path if active else "") / "vitatouch_task.json"
+            if active is not None and info_file.is_file():
+                name = json.loads(info_file.read_text()).get("label_set")
+                if name:
+                    self.store.create_label_set(name, self.engine.tasks[task], exist_ok=True)
+                    return name
+        self.store.create_label_set(task, self.engine.tasks.get(task, ()), exist_ok=True)
+        return task
+
+    def feedback(self, username: str | None, turn_id: int, liked: bool | None) -> None:
+        self.access.require(username, "review")
+        self.store.set_feedback(turn_id, liked)
+
+    # -- labels ----------------------------------------------------------------------------------
+
+    def set_label(
+        self,
+        username: str | None,
+        sample_id: int,
+        label_set: str,
+        value: str | None,
+        reason: str | None = None,
+    ) -> None:
+        user = self.access.require(username, "label")
+        self.store.set_label(sample_id, label_set, value, operator=user.name, reason=reason)
+
+    def add_class(
+        self, username: str | None, label_set: str, name: str, description: str | None = None
+    ) -> None:
+        user = self.access.require(username, "label")
+        try:
+            self.store.label_set(label_set)
+        except NotFound:
+            self.store.create_label_set(label_set, [], operator=user.name)
+        self.store.add_class(label_set, name, description=description, operator=user.name)
+
+    # -- adaptation ------------------------------------------------------------------------------
+
+    def adapt(self, username: str | None, label_set: str, k: int) -> int:
+        """Queue a run and make sure a worker process takes it."""
+        user = self.access.require(username, "adapt")
+        run_id = jobs.submit(self.store, label_set, int(k), base_model=self.base_model, operator=user.name)
+        if self.spawn_workers:
+            jobs.spawn_worker(self.data_dir, db_url=self.db_url, checkpoint=self.checkpoint)
+        return run_id
+
+    def cancel(self, username: str | None, run_id: int) -> None:
+        self.access.require(username, "adapt")
+        jobs.cancel(self.store, run_id)
+
+    # -- browsing --------------------------------------------------------------------------------
+
+    def samples(self, username: str | None, f: SampleFilter, page: int = 1, per_page: int = 24):
+        self.access.require(username, "review")
+        return self.store.page_samples(f, page=page, per_page=per_page)
+
+    def thumbnail(self, sha: str | None, size: int = 96) -> np.ndarray | None:
+        if not sha:
+            return None
+        import cv2
+
+        try:
+            img = load_rgb(self.store.image(sha))
+        except (VitaTouchError, StorageError):
+            return None
+        h, w = img.shape[:2]
+        s = size / max(h, w)
+        return cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)

@@ -1,0 +1,694 @@
+"""The operator workstation: a Gradio 6 app over :class:`app.services.Station`.
+
+Tabs: Inspect (pair, chat, correction, verdict, 3D touch), Review (samples, queue), Labels,
+Adapt, Data. Every handler is a plain function of component values and the request; errors
+the operator can fix are shown as one-line messages (``gr.Warning``) and change nothing.
+Named API endpoints (``/inspect``, ``/ask``) let a robot cell call the station without a
+browser (gradio_client).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import uuid
+from pathlib import Path
+
+import gradio as gr
+import pandas as pd
+
+from app.services import QUICK_QUESTIONS, AccessDenied, Inspection, Station
+from storage.errors import StorageError
+from storage.repository import SampleFilter
+from vitatouch.errors import VitaTouchError
+
+USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
+
+SHORTCUTS_JS = """
+() => {
+  document.addEventListener('keydown', (e) => {
+    const tag = (e.target && e.target.tagName) || '';
+    if (['INPUT', 'TEXTAREA'].includes(tag)) return;
+    const id = {j: 'review-next', k: 'review-prev', l: 'review-like', d: 'review-dislike'}[e.key];
+    if (id) { const b = document.getElementById(id); if (b) { b.click(); e.preventDefault(); } }
+  });
+}
+"""
+
+
+def _user(request: gr.Request | None) -> str | None:
+    return getattr(request, "username", None) if request is not None else None
+
+
+def _fail(exc: Exception) -> None:
+    raise gr.Error(" ".join(str(exc).split()), print_exception=False)
+
+
+def _badge(label: str | None, confidence: float | None, model: dict) -> str:
+    version = model.get("checkpoint") or "?"
+    if model.get("adapter"):
+        version += f" + {model['adapter']}"
+    if label is None:
+        return f"<sub>free text · {version}</sub>"
+    colour = "green" if (confidence or 0) >= 0.8 else "orange" if (confidence or 0) >= 0.5 else "red"
+    return (
+        f"<sub><b>{label}</b> · <span style='color:{colour}'>confidence {100 * (confidence or 0):.0f}%</span>"
+        f" · {version}</sub>"
+    )
+
+
+def build(station: Station) -> gr.Blocks:
+    """The app's Blocks for a station (launch it with :func:`launch`)."""
+    viewer = _viewer()
+
+    with gr.Blocks(title="VitaTouch Workstation") as demo:
+        state = gr.State(None)
+        gr.Markdown("# VitaTouch Workstation")
+        if station.access.open:
+            gr.Markdown("*Open access: no `--auth-file`, listening on 127.0.0.1 only.*")
+
+        # ------------------------------------------------------------------------------ Inspect
+        with gr.Tab("Inspect"):
+            with gr.Row():
+                with gr.Column(scale=1):
+                    rgb = gr.Image(
+                        label="RGB image", type="filepath", sources=["upload", "clipboard", "webcam"]
+                    )
+                    tactile = gr.Image(
+                        label="Tactile image", type="filepath", sources=["upload", "clipboard"]
+                    )
+                    part = gr.Textbox(label="Part", placeholder="part number or name (optional)")
+                    inspect_btn = gr.Button("Inspect this pair", variant="primary")
+                    status = gr.Markdown()
+                    verdict = gr.HTML(label="Verdict")
+                with gr.Column(scale=2):
+                    chat = gr.Chatbot(
+                        label="VitaTouch", height=420, editable="all", feedback_options=("Like", "Dislike")
+                    )
+                    with gr.Row():
+                        quick = {t: gr.Button(t.capitalize(), size="sm") for t in QUICK_QUESTIONS}
+                    question = gr.Textbox(label="Ask about the part", placeholder="Is it hard or soft?")
+                    with gr.Accordion("Correct the last answer", open=False):
+                        correct_label = gr.Dropdown(label="Right label", choices=[], allow_custom_value=False)
+                        correct_text = gr.Textbox(label="Or the right answer, in words")
+                        correct_reason = gr.Textbox(label="Reason (optional)")
+                        correct_btn = gr.Button("Save correction")
+                        correct_status = gr.Markdown()
+            with gr.Row():
+                depth_img = gr.Image(label="Depth (mm)", interactive=False)
+                viewer_html = gr.HTML(label="3D touch")
+
+        def on_inspect(rgb_path, tac_path, part_name, request: gr.Request):
+            try:
+                ins = station.start(
+                    _user(request),
+                    rgb_path,
+                    tac_path,
+                    part=part_name,
+                    session_key=getattr(request, "session_hash", None) or uuid.uuid4().hex,
+                )
+                v = station.verdict(_user(request), ins)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            depth, html3d = _touch_views(viewer, ins)
+            msg = f"Sample {ins.sample_id} stored; encoded in {ins.ctx.encode_ms:.0f} ms."
+            return ins, [], msg, _verdict_html(v), depth, html3d, gr.update(choices=[], value=None)
+
+        inspect_btn.click(
+            on_inspect,
+            [rgb, tactile, part],
+            [state, chat, status, verdict, depth_img, viewer_html, correct_label],
+            api_name=False,
+        )
+
+        def on_ask(q, messages, ins: Inspection | None, request: gr.Request):
+            q = (q or "").strip()
+            if not q:
+                return
+            if ins is None:
+                _fail(VitaTouchError("upload a pair and press Inspect first"))
+            messages = [
+                *(messages or []),
+                {"role": "user", "content": q},
+                {"role": "assistant", "content": ""},
+            ]
+            try:
+                for item in station.stream(_user(request), ins, q):
+                    if isinstance(item, str):
+                        messages[-1]["content"] = item
+                        yield messages, ins, "", gr.update()
+                    else:
+                        ans, _turn = item
+                        messages[-1]["content"] = (
+                            f"{ans.answer}\n\n{_badge(ans.label, ans.confidence, ans.model)}"
+                        )
+                        classes = station._classes(ans.task) or []
+                        yield messages, ins, "", gr.update(choices=classes, value=ans.label)
+            except USER_ERRORS as exc:
+                _fail(exc)
+
+        question.submit(
+            on_ask, [question, chat, state], [chat, state, question, correct_label], api_name=False
+        )
+        for task, btn in quick.items():
+            btn.click(
+                _quick_handler(on_ask, QUICK_QUESTIONS[task]),
+                [chat, state],
+                [chat, state, question, correct_label],
+                api_name=False,
+            )
+
+        def on_correct(label, text, reason, ins: Inspection | None, request: gr.Request):
+            if ins is None or not ins.turns:
+                _fail(VitaTouchError("nothing to correct yet: ask a question first"))
+            turn = ins.turns[-1]
+            answer = (text or "").strip() or (label or "")
+            try:
+                cid = station.correct(
+                    _user(request),
+                    turn["id"],
+                    answer,
+                    new_label=label if label and turn["classes"] else None,
+                    reason=(reason or "").strip() or None,
+                )
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return f"Correction {cid} saved for turn {turn['id']}."
+
+        correct_btn.click(
+            on_correct, [correct_label, correct_text, correct_reason, state], correct_status, api_name=False
+        )
+
+        def on_edit(ins: Inspection | None, data: gr.EditData, request: gr.Request):
+            if ins is None or not isinstance(data.index, int):
+                return
+            # messages alternate user / assistant; the n-th assistant message is the n-th turn
+            n = data.index // 2
+            if data.index % 2 == 0 or n >= len(ins.turns):
+                return
+            text = str(data.value).split("\n\n<sub>")[0].strip()
+            turn = ins.turns[n]
+            label = text if turn["classes"] and text in turn["classes"] else None
+            try:
+                station.correct(_user(request), turn["id"], text, new_label=label)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            gr.Info(f"Correction saved for turn {turn['id']}.")
+
+        chat.edit(on_edit, [state], None, api_name=False)
+
+        def on_like(ins: Inspection | None, data: gr.LikeData, request: gr.Request):
+            if ins is None or not isinstance(data.index, int) or data.index % 2 == 0:
+                return
+            n = data.index // 2
+            if n < len(ins.turns):
+                liked = data.liked if isinstance(data.liked, bool) else None
+                try:
+                    station.feedback(_user(request), ins.turns[n]["id"], liked)
+                except USER_ERRORS as exc:
+                    _fail(exc)
+
+        chat.like(on_like, [state], None, api_name=False)
+
+        # ------------------------------------------------------------------------------- Review
+        with gr.Tab("Review"):
+            with gr.Row():
+                f_part = gr.Textbox(label="Part")
+                f_set = gr.Textbox(label="Label set")
+                f_operator = gr.Textbox(label="Operator")
+                f_since = gr.Textbox(label="Since (YYYY-MM-DD)")
+                browse_btn = gr.Button("Show samples")
+            gallery = gr.Gallery(label="Samples (RGB | touch)", columns=8, height=260)
+            samples_table = gr.Dataframe(label="Samples", interactive=False)
+            gr.Markdown("### Review queue: disliked first, then lowest confidence (keys: j next, k back)")
+            with gr.Row():
+                prev_btn = gr.Button("Previous", elem_id="review-prev", size="sm")
+                next_btn = gr.Button("Next", elem_id="review-next", size="sm")
+            queue_pos = gr.State(0)
+            queue_item = gr.Markdown()
+            queue_table = gr.Dataframe(label="Queue", interactive=False)
+
+        def on_browse(part_name, set_name, operator, since, request: gr.Request):
+            import datetime as dt
+
+            try:
+                when = dt.datetime.fromisoformat(since).replace(tzinfo=dt.UTC) if since else None
+            except ValueError:
+                _fail(VitaTouchError(f"'{since}' is not a date (YYYY-MM-DD)"))
+            f = SampleFilter(
+                part=part_name or None, operator=operator or None, label_set=set_name or None, since=when
+            )
+            try:
+                page = station.samples(_user(request), f)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            pics, rows = [], []
+            for s in page.items:
+                for sha, what in ((s.rgb_sha, "RGB"), (s.tactile_sha, "touch")):
+                    img = station.thumbnail(sha)
+                    if img is not None:
+                        pics.append((img, f"#{s.id} {what}"))
+                rows.append(
+                    {
+                        "id": s.id,
+                        "part": s.part,
+                        "operator": s.operator,
+                        "created": s.created_at.strftime("%Y-%m-%d %H:%M"),
+                        "labels": ", ".join(f"{k}={v}" for k, v in s.labels.items()),
+                    }
+                )
+            return pics, pd.DataFrame(rows)
+
+        browse_btn.click(
+            on_browse, [f_part, f_set, f_operator, f_since], [gallery, samples_table], api_name=False
+        )
+
+        def on_queue(pos, step, request: gr.Request):
+            try:
+                station.access.require(_user(request), "review")
+                items = station.store.review_queue(limit=50)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            if not items:
+                return 0, "The queue is empty.", pd.DataFrame()
+            pos = max(0, min(len(items) - 1, pos + step))
+            t = items[pos]
+            md = (
+                f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{t.question}* → "
+                f"**{t.answer}** (confidence {t.confidence if t.confidence is not None else '-'}, "
+                f"feedback {t.feedback})"
+            )
+            df = pd.DataFrame(
+                [
+                    {
+                        "turn": x.id,
+                        "sample": x.sample_id,
+                        "task": x.task,
+                        "answer": x.answer,
+                        "confidence": x.confidence,
+                        "feedback": x.feedback,
+                    }
+                    for x in items
+                ]
+            )
+            return pos, md, df
+
+        next_btn.click(
+            lambda p, r: on_queue(p, 1, r), [queue_pos], [queue_pos, queue_item, queue_table], api_name=False
+        )
+        prev_btn.click(
+            lambda p, r: on_queue(p, -1, r), [queue_pos], [queue_pos, queue_item, queue_table], api_name=False
+        )
+
+        # ------------------------------------------------------------------------------- Labels
+        with gr.Tab("Labels"):
+            with gr.Row():
+                l_sample = gr.Number(label="Sample id", precision=0)
+                l_set = gr.Dropdown(label="Label set", choices=[], allow_custom_value=True)
+                l_value = gr.Dropdown(label="Class", choices=[], allow_custom_value=False)
+                l_reason = gr.Textbox(label="Reason")
+                l_btn = gr.Button("Set label", variant="primary")
+            gr.Markdown("### New class")
+            with gr.Row():
+                c_set = gr.Textbox(label="Label set", value="defect")
+                c_name = gr.Textbox(label="Class name", placeholder="e.g. Crack, edge")
+                c_desc = gr.Textbox(label="Description")
+                c_btn = gr.Button("Create class")
+            label_status = gr.Markdown()
+            history = gr.Dataframe(label="History of this sample's label", interactive=False)
+
+        def label_sets():
+            return [ls.name for ls in station.store.label_sets()]
+
+        def on_set_choice(name):
+            try:
+                classes = list(station.store.label_set(name).classes) if name else []
+            except USER_ERRORS:
+                classes = []
+            return gr.update(choices=classes, value=None)
+
+        l_set.focus(lambda: gr.update(choices=label_sets()), None, l_set, api_name=False)
+        l_set.change(on_set_choice, l_set, l_value, api_name=False)
+
+        def _history(sample_id, name):
+            rows = station.store.label_history(int(sample_id), name)
+            return pd.DataFrame(
+                [
+                    {
+                        "value": e.value,
+                        "source": e.source,
+                        "operator": e.operator,
+                        "reason": e.reason,
+                        "when": e.created_at.strftime("%Y-%m-%d %H:%M:%S"),
+                    }
+                    for e in rows
+                ]
+            )
+
+        def on_label(sample_id, name, value, reason, request: gr.Request):
+            if sample_id is None or not name or not value:
+                _fail(VitaTouchError("give a sample id, a label set and a class"))
+            try:
+                station.set_label(_user(request), int(sample_id), name, value, reason or None)
+                return f"Sample {int(sample_id)}: {name} = {value}.", _history(sample_id, name)
+            except USER_ERRORS as exc:
+                _fail(exc)
+
+        l_btn.click(on_label, [l_sample, l_set, l_value, l_reason], [label_status, history], api_name=False)
+
+        def on_class(name, cls, desc, request: gr.Request):
+            try:
+                station.add_class(_user(request), (name or "").strip(), (cls or "").strip(), desc or None)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return f"Class {cls!r} added to {name!r}.", gr.update(choices=label_sets())
+
+        c_btn.click(on_class, [c_set, c_name, c_desc], [label_status, l_set], api_name=False)
+
+        # -------------------------------------------------------------------------------- Adapt
+        with gr.Tab("Adapt"):
+            with gr.Row():
+                a_set = gr.Dropdown(label="Label set", choices=[], allow_custom_value=True)
+                a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)")
+                a_btn = gr.Button("Adapt", variant="primary")
+                a_cancel = gr.Button("Cancel run")
+            a_counts = gr.Dataframe(label="Examples per class", interactive=False)
+            a_run = gr.State(None)
+            a_progress = gr.HTML()
+            a_curve = gr.LinePlot(x="step", y="loss", title="Training loss", height=220)
+            a_result = gr.Markdown()
+            a_confusion = gr.Image(label="Confusion (validation)", interactive=False)
+            gr.Markdown("### Runs and adapters")
+            runs_table = gr.Dataframe(interactive=False)
+            with gr.Row():
+                act_id = gr.Number(label="Adapter id", precision=0)
+                act_btn = gr.Button("Activate")
+                none_btn = gr.Button("Run without adapter")
+                back_btn = gr.Button("Roll back")
+            act_status = gr.Markdown()
+            timer = gr.Timer(1.0, active=False)
+
+        a_set.focus(lambda: gr.update(choices=label_sets()), None, a_set, api_name=False)
+
+        def on_counts(name):
+            if not name:
+                return pd.DataFrame()
+            try:
+                counts = station.store.class_counts(name)
+            except USER_ERRORS:
+                return pd.DataFrame()
+            return pd.DataFrame([{"class": c, "examples": n} for c, n in counts.items()])
+
+        a_set.change(on_counts, a_set, a_counts, api_name=False)
+
+        def runs_df():
+            adapters = {a.run_id: a for a in station.store.adapters(station.base_model)}
+            active = station.store.active_adapter(station.base_model)
+            rows = []
+            for r in station.store.runs(20):
+                a = adapters.get(r.id)
+                rows.append(
+                    {
+                        "run": r.id,
+                        "label set": r.label_set,
+                        "status": r.status,
+                        "before": _pct((r.metrics_before or {}).get("accuracy")),
+                        "after": _pct((r.metrics_after or {}).get("accuracy")),
+                        "adapter id": a.id if a else None,
+                        "adapter": a.name if a else None,
+                        "active": bool(a and active and a.id == active.id),
+                        "error": r.error,
+                    }
+                )
+            for a in station.store.adapters(station.base_model):
+                if a.run_id is None:
+                    rows.append(
+                        {
+                            "run": None,
+                            "label set": "(shipped)",
+                            "status": "",
+                            "before": "",
+                            "after": _pct((a.metrics or {}).get("accuracy")),
+                            "adapter id": a.id,
+                            "adapter": a.name,
+                            "active": bool(active and a.id == active.id),
+                            "error": None,
+                        }
+                    )
+            return pd.DataFrame(rows)
+
+        def on_adapt(name, k, request: gr.Request):
+            try:
+                run_id = station.adapt(_user(request), name, int(k))
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return run_id, f"Run {run_id} queued.", gr.Timer(active=True), runs_df()
+
+        a_btn.click(on_adapt, [a_set, a_k], [a_run, a_progress, timer, runs_table], api_name=False)
+
+        def on_cancel(run_id, request: gr.Request):
+            if run_id is None:
+                _fail(VitaTouchError("no run to cancel"))
+            try:
+                station.cancel(_user(request), int(run_id))
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return f"Run {run_id}: cancelled.", runs_df()
+
+        a_cancel.click(on_cancel, [a_run], [a_progress, runs_table], api_name=False)
+
+        def on_tick(run_id, curve):
+            if run_id is None:
+                return gr.update(), gr.update(), gr.update(), gr.update(), gr.Timer(active=False), gr.update()
+            r = station.store.get_run(int(run_id))
+            p = r.progress or {}
+            pts = (
+                curve
+                if isinstance(curve, pd.DataFrame) and not curve.empty
+                else pd.DataFrame(columns=["step", "loss"])
+            )
+            if p.get("phase") == "training" and p.get("loss") is not None:
+                pts = pd.concat(
+                    [pts, pd.DataFrame([{"step": p["step"], "loss": p["loss"]}])]
+                ).drop_duplicates("step")
+            frac = (p.get("step", 0) / p["total"]) if p.get("total") else 0
+            bar = (
+                f"<div>run {r.id}: <b>{r.status}</b> · {p.get('phase', '')} {p.get('step', '')}/"
+                f"{p.get('total', '')} · loss {p.get('loss', '-')} · eta {p.get('eta_s', '-')} s</div>"
+                f"<progress value='{frac:.3f}' max='1' style='width:100%'></progress>"
+            )
+            done = r.status in ("succeeded", "failed", "cancelled")
+            result, confusion = gr.update(), gr.update()
+            if done:
+                b, a = r.metrics_before or {}, r.metrics_after or {}
+                result = (
+                    f"**{r.status}**"
+                    + (f": {r.error}" if r.error else "")
+                    + (
+                        f" · validation accuracy {_pct(b.get('accuracy'))} before → {_pct(a.get('accuracy'))}"
+                        f" after ({a.get('n')} examples)"
+                        if a
+                        else ""
+                    )
+                )
+                if r.adapter_id is not None:
+                    folder = station.data_dir / station.store.get_adapter(r.adapter_id).path
+                    confusion = (
+                        str(folder / "confusion.png") if (folder / "confusion.png").is_file() else None
+                    )
+            return bar, pts, result, confusion, gr.Timer(active=not done), runs_df() if done else gr.update()
+
+        timer.tick(
+            on_tick,
+            [a_run, a_curve],
+            [a_progress, a_curve, a_result, a_confusion, timer, runs_table],
+            api_name=False,
+        )
+
+        def on_activate(adapter_id, request: gr.Request, none: bool = False, back: bool = False):
+            try:
+                if back:
+                    name = station.roll_back(_user(request))
+                else:
+                    name = station.activate(_user(request), None if none else int(adapter_id))
+            except (TypeError, ValueError):
+                _fail(VitaTouchError("give the adapter id from the table"))
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return f"Active adapter: {name}", runs_df()
+
+        act_btn.click(on_activate, [act_id], [act_status, runs_table], api_name=False)
+        none_btn.click(
+            lambda i, r: on_activate(i, r, none=True), [act_id], [act_status, runs_table], api_name=False
+        )
+        back_btn.click(
+            lambda i, r: on_activate(i, r, back=True), [act_id], [act_status, runs_table], api_name=False
+        )
+
+        # --------------------------------------------------------------------------------- Data
+        with gr.Tab("Data"):
+            with gr.Row():
+                d_fmt = gr.Dropdown(["folder", "vitaset", "tvl"], value="vitaset", label="Import format")
+                d_src = gr.Textbox(label="Path on the station (manifest.csv or dataset folder)")
+                d_btn = gr.Button("Import")
+            d_status = gr.Markdown()
+            with gr.Row():
+                e_fmt = gr.Dropdown(["jsonl", "parquet"], value="jsonl", label="Export format")
+                e_btn = gr.Button("Export")
+                b_btn = gr.Button("Backup")
+            e_file = gr.File(label="Export", interactive=False)
+
+        def on_import(fmt, src, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
+            from storage.importers import import_dataset
+
+            try:
+                user = station.access.require(_user(request), "import")
+                report = import_dataset(
+                    station.store,
+                    fmt,
+                    (src or "").strip(),
+                    operator=user.name,
+                    progress=lambda r: progress(None, desc=f"{r.rows} rows"),
+                )
+            except USER_ERRORS as exc:
+                _fail(exc)
+            except OSError as exc:
+                _fail(VitaTouchError(f"cannot read {src}: {exc.strerror or exc}"))
+            d = report.as_dict()
+            shown = {k: d[k] for k in ("rows", "added", "existing", "failed")}
+            return f"Imported: {json.dumps(shown)}"
+
+        d_btn.click(on_import, [d_fmt, d_src], d_status, api_name=False)
+
+        def on_export(fmt, request: gr.Request):
+            from storage.exporters import export
+
+            try:
+                station.access.require(_user(request), "export")
+                out = Path(tempfile.mkdtemp(prefix="vitatouch-export-"))
+                target = out / ("samples.parquet" if fmt == "parquet" else "export")
+                export(station.store, fmt, target)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            if target.is_dir():
+                import shutil
+
+                return shutil.make_archive(str(out / "vitatouch-export"), "zip", target)
+            return str(target)
+
+        e_btn.click(on_export, [e_fmt], e_file, api_name=False)
+
+        def on_backup(request: gr.Request):
+            import datetime as dt
+
+            from storage.backup import backup
+
+            try:
+                station.access.require(_user(request), "export")
+                dest = station.data_dir / "backups" / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+                info = backup(station.store, dest)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return f"Backup in {dest}: {json.dumps(info, default=str)[:300]}"
+
+        b_btn.click(on_backup, None, d_status, api_name=False)
+
+        # ---------------------------------------------------------------------- robot-cell API
+        def api_inspect(
+            rgb_file: str | None, tactile_file: str | None, part_name: str = "", request: gr.Request = None
+        ) -> dict:
+            """Inspect a pair: store it, answer the closed-set questions, return the verdict."""
+            try:
+                ins = station.start(_user(request), rgb_file, tactile_file, part=part_name)
+                answers = {}
+                for task in ("hardness", "roughness"):
+                    if task in station.engine.tasks:
+                        ans, turn = station.ask(_user(request), ins, QUICK_QUESTIONS[task], task)
+                        answers[task] = {"label": ans.label, "confidence": ans.confidence, "turn": turn}
+                v = station.verdict(_user(request), ins)
+            except USER_ERRORS as exc:
+                return {"error": " ".join(str(exc).split())}
+            return {"sample_id": ins.sample_id, "answers": answers, **v}
+
+        with gr.Row(visible=False):
+            api_rgb = gr.File(label="rgb")
+            api_tac = gr.File(label="tactile")
+            api_part = gr.Textbox(label="part")
+            api_out = gr.JSON()
+            api_btn = gr.Button("inspect")
+        api_btn.click(api_inspect, [api_rgb, api_tac, api_part], api_out, api_name="inspect")
+
+    return demo
+
+
+def _quick_handler(on_ask, question: str):
+    def handler(messages, ins, request: gr.Request):
+        yield from on_ask(question, messages, ins, request)
+
+    return handler
+
+
+def _pct(x) -> str:
+    return f"{100 * x:.1f}%" if isinstance(x, int | float) else ""
+
+
+def _verdict_html(v: dict) -> str:
+    if v.get("verdict") is None:
+        return f"<div style='padding:8px;border:1px solid #999'>No verdict: {v.get('why', '')}</div>"
+    colour = "#c0392b" if v["verdict"] == "defect" else "#27ae60"
+    conf = f"{100 * v['confidence']:.0f}%" if v.get("confidence") is not None else "-"
+    return (
+        f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
+        f"<b style='font-size:1.3em'>{v['verdict'].upper()}</b> · {v.get('label')} · confidence {conf}"
+        f"<br>Sorter: {v['sort']}</div>"
+    )
+
+
+def _viewer():
+    try:
+        from app.heightmap import HeightmapViewer
+    except ImportError:
+        return None
+    return HeightmapViewer()
+
+
+def _touch_views(viewer, ins: Inspection):
+    """The 2D depth plot and the 3D viewer's iframe for the session's tactile image."""
+    if ins.tactile is None:
+        return None, "<i>No tactile image: nothing to show in 3D.</i>"
+    try:
+        from app.heightmap import depth_figure_png, depth_map
+
+        result = depth_map(ins.tactile, None)
+        img = depth_figure_png(result, None)
+        if viewer is None:
+            return img, ""
+        viewer.show(ins.session_key, result, ins.tactile)
+        url = viewer.url(ins.session_key)
+        html = (
+            f"<iframe src='{url}' style='width:100%;height:420px;border:0'></iframe>"
+            f"<div><sub>{result.note or ''}</sub></div>"
+        )
+        return img, html
+    except USER_ERRORS as exc:
+        return None, f"<i>No depth: {' '.join(str(exc).split())}</i>"
+
+
+def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block: bool = True):
+    """Start the app. Without an auth file it listens on 127.0.0.1 only."""
+    if station.access.open and host not in ("127.0.0.1", "localhost", "::1"):
+        raise VitaTouchError(f"--host {host}: without --auth-file the station listens on 127.0.0.1 only")
+    demo = build(station)
+    auth = None if station.access.open else station.access.login
+    demo.queue(default_concurrency_limit=4)
+    return demo.launch(
+        server_name=host,
+        server_port=port,
+        auth=auth,
+        prevent_thread_lock=not block,
+        max_file_size=f"{25}mb",
+        js=SHORTCUTS_JS,
+        footer_links=["api"],
+        ssr_mode=False,
+        auth_message="VitaTouch Workstation: log in with your station account.",
+    )

@@ -1,0 +1,124 @@
+"""The station's services as the UI handlers call them: inspect, ask, correct, label, roles."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.services import Access, AccessDenied, Station, hash_password
+from vitatouch.errors import VitaTouchError
+
+
+def _png(path, seed, size=(48, 40)):
+    a = np.random.default_rng(seed).integers(0, 255, (size[1], size[0], 3)).astype(np.uint8)
+    Image.fromarray(a).save(path)
+    return str(path)
+
+
+@pytest.fixture
+def auth_file(tmp_path):
+    f = tmp_path / "users.json"
+    f.write_text(
+        json.dumps(
+            {
+                "users": [
+                    {
+                        "name": "ana",
+                        "role": "operator",
+                        "password_hash": hash_password("op-pass", iterations=1000),
+                    },
+                    {
+                        "name": "eve",
+                        "role": "engineer",
+                        "password_hash": hash_password("eng-pass", iterations=1000),
+                    },
+                ]
+            }
+        )
+    )
+    return f
+
+
+@pytest.fixture
+def station(tmp_path, test_checkpoint, auth_file):
+    s = Station(tmp_path / "data", checkpoint=test_checkpoint, auth_file=auth_file, spawn_workers=False)
+    yield s
+    s.close()
+
+
+def test_inspect_ask_correct_and_feedback(station, tmp_path):
+    ins = station.start("ana", _png(tmp_path / "r.png", 1), _png(tmp_path / "t.png", 2), part="P-7")
+    sample = station.store.get_sample(ins.sample_id)
+    assert sample.part == "P-7" and sample.rgb_sha and sample.tactile_sha and sample.operator == "ana"
+    ans, turn = station.ask("ana", ins, "Is this object hard or soft?")
+    assert ans.task == "hardness" and ans.label in ("Hard", "Soft") and 0 <= ans.confidence <= 1
+    stored = station.store.get_turn(turn)
+    assert stored.label == ans.label and stored.model_id == station.base_model
+    # A follow-up keeps the context (the history goes to the engine).
+    pieces = list(station.stream("ana", ins, "Describe the material and surface properties in five words."))
+    final_answer, final_turn = pieces[-1]
+    assert len(ins.history) == 2 and final_answer.task == "material"
+    other = "Soft" if ans.label == "Hard" else "Hard"
+    cid = station.correct("ana", turn, other, new_label=other, reason="pressed it")
+    assert station.store.corrections(turn)[0].id == cid
+    assert station.store.current_labels(ins.sample_id)["hardness"] == other
+    with pytest.raises(VitaTouchError, match="not a class"):
+        station.correct("ana", turn, "Squishy", new_label="Squishy")
+    station.feedback("ana", final_turn, False)
+    assert station.store.review_queue()[0].id == final_turn  # disliked first
+
+
+def test_roles_are_enforced_on_the_server(station, tmp_path):
+    assert station.access.login("ana", "op-pass") and not station.access.login("ana", "wrong")
+    assert not station.access.login("mallory", "op-pass")
+    with pytest.raises(AccessDenied, match="may not adapt"):
+        station.adapt("ana", "defect", 5)
+    with pytest.raises(AccessDenied, match="may not activate"):
+        station.activate("ana", None)
+    with pytest.raises(AccessDenied, match="please log in"):
+        station.start(None, _png(tmp_path / "r.png", 1), None)
+    station.activate("eve", None)  # an engineer may
+    assert station.store.runs() == []
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [(b"", "empty"), (b"not an image at all", "not an image"), (None, "upload an RGB image")],
+)
+def test_bad_uploads_give_one_line_and_store_nothing(station, tmp_path, content, message):
+    path = None
+    if content is not None:
+        path = tmp_path / "bad.png"
+        path.write_bytes(content)
+    with pytest.raises(VitaTouchError, match=message) as info:
+        station.start("ana", str(path) if path else None, None)
+    assert "\n" not in str(info.value)
+    assert station.store.page_samples().total == 0
+
+
+def test_auth_file_errors_are_one_line(tmp_path):
+    bad = tmp_path / "u.json"
+    bad.write_text(
+        json.dumps({"users": [{"name": "x", "role": "boss", "password_hash": "pbkdf2_sha256$1$00$00"}]})
+    )
+    with pytest.raises(VitaTouchError, match="unknown role 'boss'"):
+        Access(bad)
+    bad.write_text(json.dumps({"users": [{"name": "x", "role": "operator", "password_hash": "plain"}]}))
+    with pytest.raises(VitaTouchError, match="pbkdf2"):
+        Access(bad)
+    with pytest.raises(VitaTouchError, match="unreadable"):
+        Access(tmp_path / "missing.json")
+
+
+def test_labels_classes_and_verdict_without_a_defect_adapter(station, tmp_path):
+    ins = station.start("ana", _png(tmp_path / "r.png", 3), _png(tmp_path / "t.png", 4))
+    station.add_class("ana", "defect", "Crack, edge", "a fissure at the rim")
+    assert "Crack, edge" in station.store.label_set("defect").classes
+    station.set_label("ana", ins.sample_id, "defect", "Crack, edge", reason="seen under the lamp")
+    hist = station.store.label_history(ins.sample_id, "defect")
+    assert hist[-1].value == "Crack, edge" and hist[-1].operator == "ana"
+    v = station.verdict("ana", ins)
+    assert v["verdict"] is None and "no defect adapter" in v["why"]
