@@ -97,6 +97,8 @@ def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
     store.set_label(sid, "one", "A", operator="ana")
     with pytest.raises(AdaptError, match=message):
         plan_run(store, label_set, k)
+    with pytest.raises(AdaptError, match=message):
+        submit(store, label_set, k, base_model="any")
     assert store.runs() == []  # nothing was queued
 
 
@@ -165,6 +167,38 @@ def test_split_forward_equals_the_full_model(test_model):
         split = _lm_head(llm)(dec.norm(_run_layers(dec, dec.layers[1:], mid)))
     assert torch.allclose(full[0], split[0], atol=1e-5)
     assert torch.allclose(full[1, :6], split[1, :6], atol=1e-5)  # the padding changes nothing
+    with torch.no_grad():
+        alone = llm(inputs_embeds=rows[1][None]).logits[0]
+    assert torch.allclose(alone, split[1, :6], atol=1e-5)  # ... and equals the row on its own
+
+
+def test_training_targets_are_the_label_tokens_shifted_by_one(test_model):
+    from finetune.lora import Example, build_sequences
+
+    d = test_model.llm.get_input_embeddings().embedding_dim
+    ex = Example(1, "Scratch, edge", torch.zeros(5, d), torch.zeros(8), ("vision",))
+    (seq,) = build_sequences(test_model, [ex], "defect", ["Normal", "Scratch, edge"], held_out=False, seed=0)
+    where = (seq.targets != -100).nonzero().flatten()
+    tok = test_model.tokenizer
+    # the label, its end of turn (and the template's newline after it, as stage 2 trains it)
+    assert tok.decode(seq.targets[where]).rstrip("\n") == "Scratch, edge<|im_end|>"
+    # Each target sits one position before its token: the embedding there is the token's own.
+    emb = test_model.llm.get_input_embeddings()
+    for pos in where[:-1].tolist():
+        assert torch.allclose(seq.embeds[pos + 1], emb(seq.targets[pos]))
+
+
+def test_recover_removes_half_written_and_unregistered_folders_only(store):
+    from finetune.jobs import adapters_dir
+
+    root = adapters_dir(store.data_dir)
+    (root / ".partial-run3-123").mkdir()
+    (root / "run9-defect").mkdir()  # moved in, never registered (killed before the commit)
+    (root / "run2-defect").mkdir()
+    store.register_adapter(name="run2-defect", base_model="m", path="adapters/run2-defect", sha256="0" * 64)
+    report = recover(store)
+    assert sorted(report["removed"]) == [".partial-run3-123", "run9-defect"]
+    assert [p.name for p in root.iterdir() if p.is_dir()] == ["run2-defect"]
 
 
 def test_cancel_and_kill_leave_the_store_consistent(store, runner_factory):
