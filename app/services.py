@@ -123,6 +123,7 @@ class Inspection:
     ctx: PairContext | None = None
     rgb: np.ndarray | None = None
     tactile: np.ndarray | None = None
+    background: np.ndarray | None = None
     history: list[tuple[str, str]] = field(default_factory=list)
     turns: list[dict] = field(default_factory=list)  # {id, task, label, classes}
     session_key: str = ""
@@ -249,17 +250,22 @@ class Station:
         tactile_path: str | None,
         *,
         part: str | None = None,
+        background_path: str | None = None,
         session_key: str = "",
     ) -> Inspection:
         """Store the pair as a sample and encode it: the start of an inspection."""
         user = self.access.require(username, "inspect")
         rgb = read_upload(rgb_path, "RGB image")
         tac = read_upload(tactile_path, "tactile image")
+        bg = read_upload(background_path, "tactile background")
         if rgb is None and tac is None:
             raise VitaTouchError("upload an RGB image, a tactile image, or both")
+        if bg is not None and tac is None:
+            raise VitaTouchError("a tactile background needs its tactile image")
         sid, _, _ = self.store.add_labelled_sample(
             rgb=rgb[0] if rgb else None,
             tactile=tac[0] if tac else None,
+            background=bg[0] if bg else None,
             part=(part or "").strip() or None,
             operator=user.name,
             source="upload",
@@ -267,7 +273,13 @@ class Station:
         ctx = self.engine.encode(rgb[1] if rgb else None, tac[1] if tac else None)
         conv = self.store.start_conversation(sid, user.name)
         return Inspection(
-            sid, conv, ctx, rgb[1] if rgb else None, tac[1] if tac else None, session_key=session_key
+            sid,
+            conv,
+            ctx,
+            rgb[1] if rgb else None,
+            tac[1] if tac else None,
+            bg[1] if bg else None,
+            session_key=session_key,
         )
 
     def _classes(self, task: str) -> list[str] | None:

@@ -77,6 +77,12 @@ def build(station: Station) -> gr.Blocks:
                     tactile = gr.Image(
                         label="Tactile image", type="filepath", sources=["upload", "clipboard"]
                     )
+                    background = gr.Image(
+                        label="Tactile background (optional: the sensor with nothing pressed)",
+                        type="filepath",
+                        sources=["upload", "clipboard"],
+                        height=120,
+                    )
                     part = gr.Textbox(label="Part", placeholder="part number or name (optional)")
                     inspect_btn = gr.Button("Inspect this pair", variant="primary")
                     status = gr.Markdown()
@@ -98,13 +104,14 @@ def build(station: Station) -> gr.Blocks:
                 depth_img = gr.Image(label="Depth (mm)", interactive=False)
                 viewer_html = gr.HTML(label="3D touch")
 
-        def on_inspect(rgb_path, tac_path, part_name, request: gr.Request):
+        def on_inspect(rgb_path, tac_path, bg_path, part_name, request: gr.Request):
             try:
                 ins = station.start(
                     _user(request),
                     rgb_path,
                     tac_path,
                     part=part_name,
+                    background_path=bg_path,
                     session_key=getattr(request, "session_hash", None) or uuid.uuid4().hex,
                 )
                 v = station.verdict(_user(request), ins)
@@ -116,7 +123,7 @@ def build(station: Station) -> gr.Blocks:
 
         inspect_btn.click(
             on_inspect,
-            [rgb, tactile, part],
+            [rgb, tactile, background, part],
             [state, chat, status, verdict, depth_img, viewer_html, correct_label],
             api_name=False,
         )
@@ -608,6 +615,11 @@ def build(station: Station) -> gr.Blocks:
                 v = station.verdict(_user(request), ins)
             except USER_ERRORS as exc:
                 return {"error": " ".join(str(exc).split())}
+            except Exception as exc:  # the robot gets JSON whatever happens; the log keeps the trace
+                import logging
+
+                logging.getLogger("vitatouch.app").exception("inspect failed")
+                return {"error": f"internal error: {type(exc).__name__}"}
             return {"sample_id": ins.sample_id, "answers": answers, **v}
 
         with gr.Row(visible=False):
@@ -659,12 +671,11 @@ def _touch_views(viewer, ins: Inspection):
     try:
         from app.heightmap import depth_figure_png, depth_map
 
-        result = depth_map(ins.tactile, None)
+        result = depth_map(ins.tactile, ins.background)
         img = depth_figure_png(result, None)
         if viewer is None:
             return img, ""
-        viewer.show(ins.session_key, result, ins.tactile)
-        url = viewer.url(ins.session_key)
+        url = viewer.show(ins.session_key, result, ins.tactile, title=f"sample {ins.sample_id}")
         html = (
             f"<iframe src='{url}' style='width:100%;height:420px;border:0'></iframe>"
             f"<div><sub>{result.note or ''}</sub></div>"

@@ -62,6 +62,12 @@ def load_rgb(
             ) from None
         except UnidentifiedImageError:
             raise ImageError(f"{what} {name} is not an image this station can read") from None
+        except (OSError, ValueError, SyntaxError, AttributeError, EOFError) as exc:
+            # A file that starts like an image and breaks in its header (Pillow's chunk readers
+            # raise all of these on garbage).
+            raise ImageError(
+                f"{what} {name} is truncated or corrupt ({' '.join(str(exc).split())})"
+            ) from None
         width, height = img.size
         if width < 1 or height < 1:
             raise ImageError(f"{what} {name} has no pixels")
@@ -94,8 +100,17 @@ def load_rgb(
             else:
                 rgb = img.convert("RGB")
                 arr = np.asarray(rgb, dtype=np.uint8)
-        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
-            raise ImageError(f"{what} {name} is truncated or corrupt ({exc})") from None
+        except (
+            OSError,
+            ValueError,
+            SyntaxError,
+            AttributeError,
+            EOFError,
+            Image.DecompressionBombError,
+        ) as exc:
+            raise ImageError(
+                f"{what} {name} is truncated or corrupt ({' '.join(str(exc).split())})"
+            ) from None
     return np.ascontiguousarray(arr)
 
 

@@ -1,0 +1,90 @@
+"""The launched app through gradio_client, as a robot cell calls it; logins on every route."""
+
+from __future__ import annotations
+
+import json
+import socket
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.services import Station, hash_password
+from app.ui import launch
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _png(path, seed):
+    a = np.random.default_rng(seed).integers(0, 255, (40, 48, 3)).astype(np.uint8)
+    Image.fromarray(a).save(path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def app_url(tmp_path_factory, test_checkpoint):
+    tmp = tmp_path_factory.mktemp("app")
+    users = tmp / "users.json"
+    users.write_text(
+        json.dumps(
+            {
+                "users": [
+                    {
+                        "name": "ana",
+                        "role": "operator",
+                        "password_hash": hash_password("op-pass", iterations=1000),
+                    },
+                    {
+                        "name": "eve",
+                        "role": "engineer",
+                        "password_hash": hash_password("eng-pass", iterations=1000),
+                    },
+                ]
+            }
+        )
+    )
+    station = Station(tmp / "data", checkpoint=test_checkpoint, auth_file=users, spawn_workers=False)
+    port = _free_port()
+    demo = launch(station, host="127.0.0.1", port=port, block=False)
+    del demo
+    yield f"http://127.0.0.1:{port}/", station, tmp
+    import gradio as gr
+
+    gr.close_all()
+    station.close()
+
+
+@pytest.mark.slow
+def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
+    from gradio_client import Client, handle_file
+
+    url, station, tmp = app_url
+    client = Client(url, auth=("ana", "op-pass"), verbose=False)
+    out = client.predict(
+        handle_file(_png(tmp / "r.png", 1)), handle_file(_png(tmp / "t.png", 2)), "P-1", api_name="/inspect"
+    )
+    assert out["sample_id"] >= 1 and out["answers"]["hardness"]["label"] in ("Hard", "Soft")
+    assert "sort" in out and station.store.get_sample(out["sample_id"]).operator == "ana"
+    bad = tmp / "bad.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    err = client.predict(handle_file(str(bad)), None, "", api_name="/inspect")
+    assert "error" in err and "\n" not in err["error"]
+
+
+@pytest.mark.slow
+def test_every_route_needs_a_login(app_url):
+    """Without a login only the login page's shell is served: no config, no API, no files."""
+    url, _, _ = app_url
+    for path in ("config", "gradio_api/info", "gradio_api/queue/status", "gradio_api/file=/etc/passwd",
+                 "gradio_api/call/inspect"):
+        with pytest.raises(urllib.error.HTTPError) as info:
+            urllib.request.urlopen(url + path, timeout=10)
+        assert info.value.code in (401, 403, 404, 405), (path, info.value.code)
+    with urllib.request.urlopen(url, timeout=10) as r:  # the shell, whose config says: log in
+        assert r.status == 200
