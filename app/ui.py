@@ -72,10 +72,16 @@ def build(station: Station) -> gr.Blocks:
             with gr.Row():
                 with gr.Column(scale=1):
                     rgb = gr.Image(
-                        label="RGB image", type="filepath", sources=["upload", "clipboard", "webcam"]
+                        elem_id="rgb-input",
+                        label="RGB image",
+                        type="filepath",
+                        sources=["upload", "clipboard", "webcam"],
                     )
                     tactile = gr.Image(
-                        label="Tactile image", type="filepath", sources=["upload", "clipboard"]
+                        elem_id="tactile-input",
+                        label="Tactile image",
+                        type="filepath",
+                        sources=["upload", "clipboard"],
                     )
                     background = gr.Image(
                         label="Tactile background (optional: the sensor with nothing pressed)",
@@ -84,25 +90,34 @@ def build(station: Station) -> gr.Blocks:
                         height=120,
                     )
                     part = gr.Textbox(label="Part", placeholder="part number or name (optional)")
-                    inspect_btn = gr.Button("Inspect this pair", variant="primary")
-                    status = gr.Markdown()
-                    verdict = gr.HTML(label="Verdict")
+                    inspect_btn = gr.Button("Inspect this pair", elem_id="inspect-btn", variant="primary")
+                    status = gr.Markdown(elem_id="inspect-status")
+                    verdict = gr.HTML(label="Verdict", elem_id="verdict")
                 with gr.Column(scale=2):
                     chat = gr.Chatbot(
-                        label="VitaTouch", height=420, editable="all", feedback_options=("Like", "Dislike")
+                        elem_id="chat",
+                        label="VitaTouch",
+                        height=420,
+                        editable="all",
+                        feedback_options=("Like", "Dislike"),
                     )
                     with gr.Row():
-                        quick = {t: gr.Button(t.capitalize(), size="sm") for t in QUICK_QUESTIONS}
-                    question = gr.Textbox(label="Ask about the part", placeholder="Is it hard or soft?")
+                        quick = {
+                            t: gr.Button(t.capitalize(), size="sm", elem_id=f"quick-{t}")
+                            for t in QUICK_QUESTIONS
+                        }
+                    question = gr.Textbox(
+                        elem_id="question", label="Ask about the part", placeholder="Is it hard or soft?"
+                    )
                     with gr.Accordion("Correct the last answer", open=False):
                         correct_label = gr.Dropdown(label="Right label", choices=[], allow_custom_value=False)
                         correct_text = gr.Textbox(label="Or the right answer, in words")
                         correct_reason = gr.Textbox(label="Reason (optional)")
-                        correct_btn = gr.Button("Save correction")
-                        correct_status = gr.Markdown()
+                        correct_btn = gr.Button("Save correction", elem_id="correct-btn")
+                        correct_status = gr.Markdown(elem_id="correct-status")
             with gr.Row():
                 depth_img = gr.Image(label="Depth (mm)", interactive=False)
-                viewer_html = gr.HTML(label="3D touch")
+                viewer_html = gr.HTML(label="3D touch", elem_id="viewer")
 
         def on_inspect(rgb_path, tac_path, bg_path, part_name, request: gr.Request):
             try:
@@ -320,8 +335,8 @@ def build(station: Station) -> gr.Blocks:
                 c_set = gr.Textbox(label="Label set", value="defect")
                 c_name = gr.Textbox(label="Class name", placeholder="e.g. Crack, edge")
                 c_desc = gr.Textbox(label="Description")
-                c_btn = gr.Button("Create class")
-            label_status = gr.Markdown()
+                c_btn = gr.Button("Create class", elem_id="class-btn")
+            label_status = gr.Markdown(elem_id="label-status")
             history = gr.Dataframe(label="History of this sample's label", interactive=False)
 
         def label_sets():
@@ -377,13 +392,13 @@ def build(station: Station) -> gr.Blocks:
             with gr.Row():
                 a_set = gr.Dropdown(label="Label set", choices=[], allow_custom_value=True)
                 a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)")
-                a_btn = gr.Button("Adapt", variant="primary")
+                a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
                 a_cancel = gr.Button("Cancel run")
             a_counts = gr.Dataframe(label="Examples per class", interactive=False)
             a_run = gr.State(None)
             a_progress = gr.HTML()
             a_curve = gr.LinePlot(x="step", y="loss", title="Training loss", height=220)
-            a_result = gr.Markdown()
+            a_result = gr.Markdown(elem_id="adapt-result")
             a_confusion = gr.Image(label="Confusion (validation)", interactive=False)
             gr.Markdown("### Runs and adapters")
             runs_table = gr.Dataframe(interactive=False)
