@@ -325,11 +325,15 @@ def build(station: Station) -> gr.Blocks:
         # ------------------------------------------------------------------------------- Labels
         with gr.Tab("Labels"):
             with gr.Row():
-                l_sample = gr.Number(label="Sample id", precision=0)
-                l_set = gr.Dropdown(label="Label set", choices=[], allow_custom_value=True)
-                l_value = gr.Dropdown(label="Class", choices=[], allow_custom_value=False)
+                l_sample = gr.Number(elem_id="label-sample", label="Sample id", precision=0)
+                l_set = gr.Dropdown(
+                    elem_id="label-set", label="Label set", choices=[], allow_custom_value=True
+                )
+                l_value = gr.Dropdown(
+                    elem_id="label-value", label="Class", choices=[], allow_custom_value=False
+                )
                 l_reason = gr.Textbox(label="Reason")
-                l_btn = gr.Button("Set label", variant="primary")
+                l_btn = gr.Button("Set label", elem_id="label-btn", variant="primary")
             gr.Markdown("### New class")
             with gr.Row():
                 c_set = gr.Textbox(label="Label set", value="defect")
@@ -390,8 +394,10 @@ def build(station: Station) -> gr.Blocks:
         # -------------------------------------------------------------------------------- Adapt
         with gr.Tab("Adapt"):
             with gr.Row():
-                a_set = gr.Dropdown(label="Label set", choices=[], allow_custom_value=True)
-                a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)")
+                a_set = gr.Dropdown(
+                    elem_id="adapt-set", label="Label set", choices=[], allow_custom_value=True
+                )
+                a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
                 a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
                 a_cancel = gr.Button("Cancel run")
             a_counts = gr.Dataframe(label="Examples per class", interactive=False)
@@ -503,6 +509,14 @@ def build(station: Station) -> gr.Blocks:
             result, confusion = gr.update(), gr.update()
             if done:
                 b, a = r.metrics_before or {}, r.metrics_after or {}
+                if a.get("history") and pts.empty:  # a run faster than the timer: its epochs
+                    pts = pd.DataFrame(
+                        [
+                            {"step": h["epoch"], "loss": h["loss"]}
+                            for h in a["history"]
+                            if h.get("loss") is not None
+                        ]
+                    )
                 result = (
                     f"**{r.status}**"
                     + (f": {r.error}" if r.error else "")

@@ -1,0 +1,121 @@
+"""The operator's day in headless Chromium (Debian's, through playwright): upload a pair, ask
+the four questions, correct an answer, create a defect class, label examples, adapt on the
+``test`` preset to completion, and see the 3D viewer. Screenshots go to ``$VITATOUCH_ARTIFACTS``
+(default: the test's temporary folder)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.services import Station
+from app.ui import launch
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed"),
+]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _png(path: Path, seed: int, tint: int) -> str:
+    a = np.random.default_rng(seed).integers(0, 120, (60, 80, 3)).astype(np.uint8)
+    a[..., tint % 3] += 120
+    Image.fromarray(a).save(path)
+    return str(path)
+
+
+def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
+    from playwright.sync_api import expect, sync_playwright
+
+    shots = Path(os.environ.get("VITATOUCH_ARTIFACTS", tmp_path / "screens"))
+    shots.mkdir(parents=True, exist_ok=True)
+    station = Station(tmp_path / "data", checkpoint=test_checkpoint)
+    # Examples already on the station: Normal and Scratch on two parts each.
+    for i, cls in enumerate(["Normal", "Normal", "Scratch", "Scratch"]):
+        station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+        station.store.add_labelled_sample(
+            rgb=Path(_png(tmp_path / f"r{i}.png", i, i // 2)).read_bytes(),
+            tactile=Path(_png(tmp_path / f"t{i}.png", 10 + i, i // 2)).read_bytes(),
+            part=f"{cls}-{i % 2}",
+            labels={"defect": cls},
+            operator="ana",
+        )
+    port = _free_port()
+    launch(station, port=port, block=False)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1400})
+            page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
+            # Inspect: a pair, the four questions.
+            page.locator("#rgb-input input[type=file]").set_input_files(_png(tmp_path / "rgb.png", 99, 0))
+            page.locator("#tactile-input input[type=file]").set_input_files(_png(tmp_path / "tac.png", 98, 0))
+            page.wait_for_timeout(1500)
+            page.click("#inspect-btn")
+            expect(page.locator("#inspect-status")).to_contain_text("stored", timeout=120_000)
+            expect(page.locator("#viewer iframe")).to_be_visible(timeout=60_000)
+            for n, task in enumerate(["hardness", "roughness", "material", "defect"], 1):
+                page.click(f"#quick-{task}")
+                expect(page.locator("#chat .bot")).to_have_count(n, timeout=120_000)
+                page.wait_for_timeout(500)
+            page.wait_for_timeout(3000)
+            page.screenshot(path=str(shots / "inspect.png"), full_page=True)
+            # Correct the last answer in words.
+            page.get_by_text("Correct the last answer").click()
+            page.get_by_label("Or the right answer, in words").fill("Normal, no visible defect")
+            page.click("#correct-btn")
+            expect(page.locator("#correct-status")).to_contain_text("saved", timeout=60_000)
+            # Labels: a new defect class, then two examples of it on two parts.
+            page.get_by_role("tab", name="Labels").click()
+            page.get_by_label("Class name").fill("Dent")
+            page.click("#class-btn")
+            expect(page.locator("#label-status")).to_contain_text("added", timeout=60_000)
+            assert "Dent" in station.store.label_set("defect").classes
+            for i in range(3):  # K=1 needs 2 per class on different parts
+                sid, _, _ = station.store.add_labelled_sample(
+                    rgb=Path(_png(tmp_path / f"d{i}.png", 50 + i, 2)).read_bytes(),
+                    part=f"dent-{i}",
+                )
+                page.locator("#label-sample input").fill(str(sid))
+                page.locator("#label-set input").fill("defect")
+                page.locator("#label-set input").press("Enter")
+                page.wait_for_timeout(800)
+                page.locator("#label-value input").click()
+                page.get_by_role("option", name="Dent", exact=True).click()
+                page.click("#label-btn")
+                expect(page.locator("#label-status")).to_contain_text(f"Sample {sid}", timeout=60_000)
+            page.screenshot(path=str(shots / "labels.png"), full_page=True)
+            # Adapt: K=1 on the test preset, to completion.
+            page.get_by_role("tab", name="Adapt").click()
+            page.locator("#adapt-set input").fill("defect")
+            page.locator("#adapt-set input").press("Enter")
+            page.wait_for_timeout(800)
+            page.locator("#adapt-k input[type=number]").fill("1")
+            page.locator("#adapt-k input[type=number]").press("Enter")
+            page.click("#adapt-btn")
+            expect(page.locator("#adapt-result")).to_contain_text("succeeded", timeout=240_000)
+            page.screenshot(path=str(shots / "adapt.png"), full_page=True)
+            browser.close()
+        run = station.store.runs()[0]
+        assert run.status == "succeeded"
+        assert set(run.hyperparameters["classes"]) == {"Normal", "Scratch", "Dent"}
+        # the four questions are turns 1-4 of the conversation; the defect answer was corrected
+        assert station.store.corrections(4)[0].new_answer == "Normal, no visible defect"
+    finally:
+        import gradio as gr
+
+        gr.close_all()
+        station.close()
