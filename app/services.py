@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
+import os
 import shutil
 import threading
 import time
@@ -38,6 +39,11 @@ QUICK_QUESTIONS = {
     "defect": "Does this part have a defect? If so, which one and where?",
 }
 MAX_UPLOAD_BYTES = 25 * 1024 * 1024
+NORMAL_WORDS = ("normal", "ok", "good", "pass")
+HOLD = "hold for manual inspection"
+#: Within this of 50% defect probability the part is held for a person to look at.
+VERDICT_MARGIN = 0.15
+ROLL_BACK = "roll back"
 
 
 class AccessDenied(VitaTouchError):
@@ -126,6 +132,7 @@ class Inspection:
     background: np.ndarray | None = None
     history: list[tuple[str, str]] = field(default_factory=list)
     turns: list[dict] = field(default_factory=list)  # {id, task, label, classes}
+    turn_at: dict[int, int] = field(default_factory=dict)  # chat message index -> index in turns
     session_key: str = ""
 
 
@@ -190,12 +197,17 @@ class Station:
             return
         name = str(info.get("id") or src.name)
         dest = jobs.adapters_dir(self.data_dir) / name
-        if not dest.exists():
-            shutil.copytree(src, dest)
-        sha = folder_sha256(dest)
-        if info.get("sha256") and sha != info["sha256"]:
+        if not dest.exists() or folder_sha256(dest) != info.get("sha256"):
+            # Copied aside, checked, then moved in: a crash mid-copy leaves only a hidden folder.
+            tmp = dest.with_name(f"{jobs.PARTIAL_PREFIX}{name}")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(src, tmp)
+            if info.get("sha256") and folder_sha256(tmp) != info["sha256"]:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise VitaTouchError(f"the shipped adapter {src} does not match its recorded hash")
             shutil.rmtree(dest, ignore_errors=True)
-            raise VitaTouchError(f"the shipped adapter {src} does not match its recorded hash")
+            os.replace(tmp, dest)
+        sha = folder_sha256(dest)
         existing = {a.name: a for a in self.store.adapters(self.base_model)}
         adapter_id = (
             existing[name].id
@@ -222,24 +234,38 @@ class Station:
                 )
 
     def activate(self, username: str | None, adapter_id: int | None, reason: str | None = None) -> str:
+        """Make an adapter (or none) the active one: the engine loads it first (hash-checked), and
+        only then is the activation recorded, so the store never names an adapter that failed."""
         user = self.access.require(username, "activate")
-        if adapter_id is not None:
-            a = self.store.get_adapter(adapter_id)
-            from vitatouch.checkpoint import folder_sha256
-
-            folder = self.data_dir / a.path
-            if not folder.is_dir() or folder_sha256(folder) != a.sha256:
-                raise VitaTouchError(f"adapter {a.name} does not match its recorded hash; refusing it")
-        self.store.activate_adapter(self.base_model, adapter_id, operator=user.name, reason=reason)
-        self.sync_adapter()
+        with self._lock:
+            if adapter_id is None:
+                self.engine.set_adapter(None)
+            else:
+                a = self.store.get_adapter(adapter_id)
+                if a.base_model != self.base_model:
+                    raise VitaTouchError(
+                        f"adapter {a.name} was trained on {a.base_model}, not {self.base_model}"
+                    )
+                self.engine.set_adapter(self.data_dir / a.path, adapter_id=a.name, sha256=a.sha256)
+            try:
+                self.store.activate_adapter(self.base_model, adapter_id, operator=user.name, reason=reason)
+            except StorageError:
+                self.sync_adapter()  # back to what the store says
+                raise
         return self.engine.adapter_id or "none"
 
     def roll_back(self, username: str | None) -> str:
-        """Activate the adapter that was active before the current one (or none)."""
-        history = self.store.activation_history(self.base_model)
-        current = history[-1][0] if history else None
-        previous = next((a for a, _, _ in reversed(history[:-1]) if a != current), None)
-        return self.activate(username, previous, reason="roll back")
+        """Go back to the adapter (or none) that was active before the current one; pressing it
+        again goes further back, never to and fro (each roll back undoes one activation)."""
+        stack: list[int | None] = []
+        for adapter_id, reason in self.store.activations(self.base_model):
+            if reason == ROLL_BACK and len(stack) > 1:
+                stack.pop()
+            else:
+                stack.append(adapter_id)
+        if len(stack) < 2:
+            raise VitaTouchError("nothing to roll back to: no earlier activation")
+        return self.activate(username, stack[-2], reason=ROLL_BACK)
 
     # -- inspection ----------------------------------------------------------------------------
 
@@ -281,6 +307,14 @@ class Station:
             bg[1] if bg else None,
             session_key=session_key,
         )
+
+    def new_conversation(self, username: str | None, ins: Inspection) -> None:
+        """A cleared chat: the same pair, a new conversation with no history."""
+        user = self.access.require(username, "inspect")
+        ins.conversation_id = self.store.start_conversation(ins.sample_id, user.name)
+        ins.history.clear()
+        ins.turns.clear()
+        ins.turn_at.clear()
 
     def _classes(self, task: str) -> list[str] | None:
         return self.engine.tasks.get(task)
@@ -338,22 +372,34 @@ class Station:
         if "defect" not in self.engine.tasks:
             return {
                 "verdict": None,
-                "sort": "hold for manual inspection",
+                "sort": HOLD,
                 "why": "no defect adapter is active; adapt one or activate the starter",
             }
         ans = self.engine.ask(ins.ctx, QUICK_QUESTIONS["defect"], (), task="defect")
-        defective = ans.label is not None and ans.label.split(",")[0].strip().lower() not in (
-            "normal",
-            "ok",
-            "good",
-        )
-        p_normal = ans.scores.get("Normal")
-        confidence = (1 - p_normal) if (defective and p_normal is not None) else (p_normal or ans.confidence)
+        normal = [c for c in ans.scores if c.split(",")[0].strip().lower() in NORMAL_WORDS]
+        if not ans.scores or not normal:
+            return {
+                "verdict": None,
+                "label": ans.label,
+                "confidence": None,
+                "sort": HOLD,
+                "model": ans.model,
+                "why": "the defect adapter has no Normal class",
+            }
+        # Decide on the probability of any defect (all non-normal classes together), not on the
+        # top class: three defect classes at 0.22 each are a likely defect, not a normal part.
+        p_defect = 1.0 - sum(ans.scores[c] for c in normal)
+        if abs(p_defect - 0.5) < VERDICT_MARGIN:
+            verdict, sort, conf = "uncertain", HOLD, max(p_defect, 1 - p_defect)
+        elif p_defect > 0.5:
+            verdict, sort, conf = "defect", "reject bin", p_defect
+        else:
+            verdict, sort, conf = "normal", "pass to the next station", 1 - p_defect
         return {
-            "verdict": "defect" if defective else "normal",
+            "verdict": verdict,
             "label": ans.label,
-            "confidence": round(float(confidence), 3) if confidence is not None else None,
-            "sort": "reject bin" if defective else "pass to the next station",
+            "confidence": round(float(conf), 3),
+            "sort": sort,
             "model": ans.model,
         }
 
@@ -440,6 +486,44 @@ class Station:
     def samples(self, username: str | None, f: SampleFilter, page: int = 1, per_page: int = 24):
         self.access.require(username, "review")
         return self.store.page_samples(f, page=page, per_page=per_page)
+
+    def label_sets(self, username: str | None) -> list[str]:
+        self.access.require(username, "review")
+        return [ls.name for ls in self.store.label_sets()]
+
+    def classes(self, username: str | None, label_set: str) -> list[str]:
+        self.access.require(username, "review")
+        return list(self.store.label_set(label_set).classes)
+
+    def class_counts(self, username: str | None, label_set: str) -> dict[str, int]:
+        self.access.require(username, "review")
+        return self.store.class_counts(label_set)
+
+    def label_history(self, username: str | None, sample_id: int, label_set: str):
+        self.access.require(username, "review")
+        return self.store.label_history(sample_id, label_set)
+
+    def review_queue(self, username: str | None, limit: int = 50):
+        self.access.require(username, "review")
+        return self.store.review_queue(limit=limit)
+
+    def runs(self, username: str | None, limit: int = 20):
+        """(runs, adapters of this base model, the active adapter) for the runs table."""
+        self.access.require(username, "review")
+        return (
+            self.store.runs(limit),
+            self.store.adapters(self.base_model),
+            self.store.active_adapter(self.base_model),
+        )
+
+    def run(self, username: str | None, run_id: int):
+        self.access.require(username, "review")
+        return self.store.get_run(run_id)
+
+    def confusion_image(self, username: str | None, adapter_id: int) -> np.ndarray | None:
+        self.access.require(username, "review")
+        path = self.data_dir / self.store.get_adapter(adapter_id).path / "confusion.png"
+        return load_rgb(path) if path.is_file() else None
 
     def thumbnail(self, sha: str | None, size: int = 96) -> np.ndarray | None:
         if not sha:

@@ -3,12 +3,13 @@
 Tabs: Inspect (pair, chat, correction, verdict, 3D touch), Review (samples, queue), Labels,
 Adapt, Data. Every handler is a plain function of component values and the request; errors
 the operator can fix are shown as one-line messages (``gr.Warning``) and change nothing.
-Named API endpoints (``/inspect``, ``/ask``) let a robot cell call the station without a
-browser (gradio_client).
+The named API endpoint ``/inspect`` lets a robot cell call the station without a browser
+(gradio_client).
 """
 
 from __future__ import annotations
 
+import html
 import json
 import tempfile
 import uuid
@@ -17,7 +18,7 @@ from pathlib import Path
 import gradio as gr
 import pandas as pd
 
-from app.services import QUICK_QUESTIONS, AccessDenied, Inspection, Station
+from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station
 from storage.errors import StorageError
 from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError
@@ -29,7 +30,7 @@ SHORTCUTS_JS = """
   document.addEventListener('keydown', (e) => {
     const tag = (e.target && e.target.tagName) || '';
     if (['INPUT', 'TEXTAREA'].includes(tag)) return;
-    const id = {j: 'review-next', k: 'review-prev', l: 'review-like', d: 'review-dislike'}[e.key];
+    const id = {j: 'review-next', k: 'review-prev'}[e.key];
     if (id) { const b = document.getElementById(id); if (b) { b.click(); e.preventDefault(); } }
   });
 }
@@ -45,9 +46,10 @@ def _fail(exc: Exception) -> None:
 
 
 def _badge(label: str | None, confidence: float | None, model: dict) -> str:
-    version = model.get("checkpoint") or "?"
+    version = html.escape(str(model.get("checkpoint") or "?"))
     if model.get("adapter"):
-        version += f" + {model['adapter']}"
+        version += f" + {html.escape(str(model['adapter']))}"
+    label = html.escape(label) if label is not None else None
     if label is None:
         return f"<sub>free text · {version}</sub>"
     colour = "green" if (confidence or 0) >= 0.8 else "orange" if (confidence or 0) >= 0.5 else "red"
@@ -164,10 +166,13 @@ def build(station: Station) -> gr.Blocks:
                         messages[-1]["content"] = (
                             f"{ans.answer}\n\n{_badge(ans.label, ans.confidence, ans.model)}"
                         )
+                        ins.turn_at[len(messages) - 1] = len(ins.turns) - 1
                         classes = station._classes(ans.task) or []
                         yield messages, ins, "", gr.update(choices=classes, value=ans.label)
             except USER_ERRORS as exc:
-                _fail(exc)
+                # Take the unanswered question back out, so the chat and the turns stay in step.
+                gr.Warning(" ".join(str(exc).split()))
+                yield messages[:-2], ins, q, gr.update()
 
         question.submit(
             on_ask, [question, chat, state], [chat, state, question, correct_label], api_name=False
@@ -204,9 +209,9 @@ def build(station: Station) -> gr.Blocks:
         def on_edit(ins: Inspection | None, data: gr.EditData, request: gr.Request):
             if ins is None or not isinstance(data.index, int):
                 return
-            # messages alternate user / assistant; the n-th assistant message is the n-th turn
-            n = data.index // 2
-            if data.index % 2 == 0 or n >= len(ins.turns):
+            n = ins.turn_at.get(data.index)
+            if n is None:
+                gr.Warning("Only the model's answers can be corrected; ask the question again instead.")
                 return
             text = str(data.value).split("\n\n<sub>")[0].strip()
             turn = ins.turns[n]
@@ -220,10 +225,10 @@ def build(station: Station) -> gr.Blocks:
         chat.edit(on_edit, [state], None, api_name=False)
 
         def on_like(ins: Inspection | None, data: gr.LikeData, request: gr.Request):
-            if ins is None or not isinstance(data.index, int) or data.index % 2 == 0:
+            if ins is None or not isinstance(data.index, int):
                 return
-            n = data.index // 2
-            if n < len(ins.turns):
+            n = ins.turn_at.get(data.index)
+            if n is not None:
                 liked = data.liked if isinstance(data.liked, bool) else None
                 try:
                     station.feedback(_user(request), ins.turns[n]["id"], liked)
@@ -231,6 +236,16 @@ def build(station: Station) -> gr.Blocks:
                     _fail(exc)
 
         chat.like(on_like, [state], None, api_name=False)
+
+        def on_clear(ins: Inspection | None, request: gr.Request):
+            if ins is not None:  # a cleared chat is a new conversation about the same pair
+                try:
+                    station.new_conversation(_user(request), ins)
+                except USER_ERRORS as exc:
+                    _fail(exc)
+            return ins
+
+        chat.clear(on_clear, [state], [state], api_name=False)
 
         # ------------------------------------------------------------------------------- Review
         with gr.Tab("Review"):
@@ -246,7 +261,7 @@ def build(station: Station) -> gr.Blocks:
             with gr.Row():
                 prev_btn = gr.Button("Previous", elem_id="review-prev", size="sm")
                 next_btn = gr.Button("Next", elem_id="review-next", size="sm")
-            queue_pos = gr.State(0)
+            queue_pos = gr.State(-1)  # the first "Next" shows the first item
             queue_item = gr.Markdown()
             queue_table = gr.Dataframe(label="Queue", interactive=False)
 
@@ -287,8 +302,7 @@ def build(station: Station) -> gr.Blocks:
 
         def on_queue(pos, step, request: gr.Request):
             try:
-                station.access.require(_user(request), "review")
-                items = station.store.review_queue(limit=50)
+                items = station.review_queue(_user(request), limit=50)
             except USER_ERRORS as exc:
                 _fail(exc)
             if not items:
@@ -315,12 +329,14 @@ def build(station: Station) -> gr.Blocks:
             )
             return pos, md, df
 
-        next_btn.click(
-            lambda p, r: on_queue(p, 1, r), [queue_pos], [queue_pos, queue_item, queue_table], api_name=False
-        )
-        prev_btn.click(
-            lambda p, r: on_queue(p, -1, r), [queue_pos], [queue_pos, queue_item, queue_table], api_name=False
-        )
+        def on_next(p, request: gr.Request):
+            return on_queue(p, 1, request)
+
+        def on_prev(p, request: gr.Request):
+            return on_queue(p, -1, request)
+
+        next_btn.click(on_next, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+        prev_btn.click(on_prev, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
 
         # ------------------------------------------------------------------------------- Labels
         with gr.Tab("Labels"):
@@ -343,21 +359,24 @@ def build(station: Station) -> gr.Blocks:
             label_status = gr.Markdown(elem_id="label-status")
             history = gr.Dataframe(label="History of this sample's label", interactive=False)
 
-        def label_sets():
-            return [ls.name for ls in station.store.label_sets()]
-
-        def on_set_choice(name):
+        def label_sets(request: gr.Request):
             try:
-                classes = list(station.store.label_set(name).classes) if name else []
+                return gr.update(choices=station.label_sets(_user(request)))
+            except USER_ERRORS as exc:
+                _fail(exc)
+
+        def on_set_choice(name, request: gr.Request):
+            try:
+                classes = station.classes(_user(request), name) if name else []
             except USER_ERRORS:
                 classes = []
             return gr.update(choices=classes, value=None)
 
-        l_set.focus(lambda: gr.update(choices=label_sets()), None, l_set, api_name=False)
+        l_set.focus(label_sets, None, l_set, api_name=False)
         l_set.change(on_set_choice, l_set, l_value, api_name=False)
 
-        def _history(sample_id, name):
-            rows = station.store.label_history(int(sample_id), name)
+        def _history(sample_id, name, user):
+            rows = station.label_history(user, int(sample_id), name)
             return pd.DataFrame(
                 [
                     {
@@ -376,7 +395,9 @@ def build(station: Station) -> gr.Blocks:
                 _fail(VitaTouchError("give a sample id, a label set and a class"))
             try:
                 station.set_label(_user(request), int(sample_id), name, value, reason or None)
-                return f"Sample {int(sample_id)}: {name} = {value}.", _history(sample_id, name)
+                return f"Sample {int(sample_id)}: {name} = {value}.", _history(
+                    sample_id, name, _user(request)
+                )
             except USER_ERRORS as exc:
                 _fail(exc)
 
@@ -387,7 +408,7 @@ def build(station: Station) -> gr.Blocks:
                 station.add_class(_user(request), (name or "").strip(), (cls or "").strip(), desc or None)
             except USER_ERRORS as exc:
                 _fail(exc)
-            return f"Class {cls!r} added to {name!r}.", gr.update(choices=label_sets())
+            return f"Class {cls!r} added to {name!r}.", label_sets(request)
 
         c_btn.click(on_class, [c_set, c_name, c_desc], [label_status, l_set], api_name=False)
 
@@ -402,6 +423,7 @@ def build(station: Station) -> gr.Blocks:
                 a_cancel = gr.Button("Cancel run")
             a_counts = gr.Dataframe(label="Examples per class", interactive=False)
             a_run = gr.State(None)
+            a_points = gr.State([])  # the loss curve's points so far
             a_progress = gr.HTML()
             a_curve = gr.LinePlot(x="step", y="loss", title="Training loss", height=220)
             a_result = gr.Markdown(elem_id="adapt-result")
@@ -416,24 +438,24 @@ def build(station: Station) -> gr.Blocks:
             act_status = gr.Markdown()
             timer = gr.Timer(1.0, active=False)
 
-        a_set.focus(lambda: gr.update(choices=label_sets()), None, a_set, api_name=False)
+        a_set.focus(label_sets, None, a_set, api_name=False)
 
-        def on_counts(name):
+        def on_counts(name, request: gr.Request):
             if not name:
                 return pd.DataFrame()
             try:
-                counts = station.store.class_counts(name)
+                counts = station.class_counts(_user(request), name)
             except USER_ERRORS:
                 return pd.DataFrame()
             return pd.DataFrame([{"class": c, "examples": n} for c, n in counts.items()])
 
         a_set.change(on_counts, a_set, a_counts, api_name=False)
 
-        def runs_df():
-            adapters = {a.run_id: a for a in station.store.adapters(station.base_model)}
-            active = station.store.active_adapter(station.base_model)
+        def runs_df(user):
+            runs, all_adapters, active = station.runs(user)
+            adapters = {a.run_id: a for a in all_adapters}
             rows = []
-            for r in station.store.runs(20):
+            for r in runs:
                 a = adapters.get(r.id)
                 rows.append(
                     {
@@ -448,7 +470,7 @@ def build(station: Station) -> gr.Blocks:
                         "error": r.error,
                     }
                 )
-            for a in station.store.adapters(station.base_model):
+            for a in all_adapters:
                 if a.run_id is None:
                     rows.append(
                         {
@@ -470,9 +492,9 @@ def build(station: Station) -> gr.Blocks:
                 run_id = station.adapt(_user(request), name, int(k))
             except USER_ERRORS as exc:
                 _fail(exc)
-            return run_id, f"Run {run_id} queued.", gr.Timer(active=True), runs_df()
+            return run_id, f"Run {run_id} queued.", gr.Timer(active=True), runs_df(_user(request)), []
 
-        a_btn.click(on_adapt, [a_set, a_k], [a_run, a_progress, timer, runs_table], api_name=False)
+        a_btn.click(on_adapt, [a_set, a_k], [a_run, a_progress, timer, runs_table, a_points], api_name=False)
 
         def on_cancel(run_id, request: gr.Request):
             if run_id is None:
@@ -481,24 +503,30 @@ def build(station: Station) -> gr.Blocks:
                 station.cancel(_user(request), int(run_id))
             except USER_ERRORS as exc:
                 _fail(exc)
-            return f"Run {run_id}: cancelled.", runs_df()
+            return f"Run {run_id}: cancelled.", runs_df(_user(request))
 
         a_cancel.click(on_cancel, [a_run], [a_progress, runs_table], api_name=False)
 
-        def on_tick(run_id, curve):
+        def on_tick(run_id, points, request: gr.Request):
+            idle = (gr.update(),) * 4 + (gr.Timer(active=False), gr.update(), points)
             if run_id is None:
-                return gr.update(), gr.update(), gr.update(), gr.update(), gr.Timer(active=False), gr.update()
-            r = station.store.get_run(int(run_id))
+                return idle
+            try:
+                return _tick(int(run_id), points or [], _user(request))
+            except Exception as exc:  # never leave a timer firing an error every second
+                import logging
+
+                logging.getLogger("vitatouch.app").exception("adaptation progress")
+                gr.Warning(f"progress unavailable: {' '.join(str(exc).split())}")
+                return idle
+
+        def _tick(run_id: int, points: list, user):
+            r = station.run(user, run_id)
             p = r.progress or {}
-            pts = (
-                curve
-                if isinstance(curve, pd.DataFrame) and not curve.empty
-                else pd.DataFrame(columns=["step", "loss"])
-            )
             if p.get("phase") == "training" and p.get("loss") is not None:
-                pts = pd.concat(
-                    [pts, pd.DataFrame([{"step": p["step"], "loss": p["loss"]}])]
-                ).drop_duplicates("step")
+                if not points or points[-1]["step"] != p["step"]:
+                    points = [*points, {"step": p["step"], "loss": p["loss"]}]
+            pts = pd.DataFrame(points, columns=["step", "loss"])
             frac = (p.get("step", 0) / p["total"]) if p.get("total") else 0
             bar = (
                 f"<div>run {r.id}: <b>{r.status}</b> · {p.get('phase', '')} {p.get('step', '')}/"
@@ -528,16 +556,16 @@ def build(station: Station) -> gr.Blocks:
                     )
                 )
                 if r.adapter_id is not None:
-                    folder = station.data_dir / station.store.get_adapter(r.adapter_id).path
-                    confusion = (
-                        str(folder / "confusion.png") if (folder / "confusion.png").is_file() else None
-                    )
-            return bar, pts, result, confusion, gr.Timer(active=not done), runs_df() if done else gr.update()
+                    confusion = station.confusion_image(user, r.adapter_id)
+            runs = runs_df(user) if done else gr.update()
+            if isinstance(result, str):
+                result = html.escape(result)
+            return bar, pts, result, confusion, gr.Timer(active=not done), runs, points
 
         timer.tick(
             on_tick,
-            [a_run, a_curve],
-            [a_progress, a_curve, a_result, a_confusion, timer, runs_table],
+            [a_run, a_points],
+            [a_progress, a_curve, a_result, a_confusion, timer, runs_table, a_points],
             api_name=False,
         )
 
@@ -551,15 +579,17 @@ def build(station: Station) -> gr.Blocks:
                 _fail(VitaTouchError("give the adapter id from the table"))
             except USER_ERRORS as exc:
                 _fail(exc)
-            return f"Active adapter: {name}", runs_df()
+            return f"Active adapter: {name}", runs_df(_user(request))
+
+        def on_none(adapter_id, request: gr.Request):
+            return on_activate(adapter_id, request, none=True)
+
+        def on_back(adapter_id, request: gr.Request):
+            return on_activate(adapter_id, request, back=True)
 
         act_btn.click(on_activate, [act_id], [act_status, runs_table], api_name=False)
-        none_btn.click(
-            lambda i, r: on_activate(i, r, none=True), [act_id], [act_status, runs_table], api_name=False
-        )
-        back_btn.click(
-            lambda i, r: on_activate(i, r, back=True), [act_id], [act_status, runs_table], api_name=False
-        )
+        none_btn.click(on_none, [act_id], [act_status, runs_table], api_name=False)
+        back_btn.click(on_back, [act_id], [act_status, runs_table], api_name=False)
 
         # --------------------------------------------------------------------------------- Data
         with gr.Tab("Data"):
@@ -642,13 +672,13 @@ def build(station: Station) -> gr.Blocks:
                         ans, turn = station.ask(_user(request), ins, QUICK_QUESTIONS[task], task)
                         answers[task] = {"label": ans.label, "confidence": ans.confidence, "turn": turn}
                 v = station.verdict(_user(request), ins)
-            except USER_ERRORS as exc:
-                return {"error": " ".join(str(exc).split())}
+            except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
+                return {"verdict": None, "sort": HOLD, "error": " ".join(str(exc).split())}
             except Exception as exc:  # the robot gets JSON whatever happens; the log keeps the trace
                 import logging
 
                 logging.getLogger("vitatouch.app").exception("inspect failed")
-                return {"error": f"internal error: {type(exc).__name__}"}
+                return {"verdict": None, "sort": HOLD, "error": f"internal error: {type(exc).__name__}"}
             return {"sample_id": ins.sample_id, "answers": answers, **v}
 
         with gr.Row(visible=False):
@@ -675,13 +705,15 @@ def _pct(x) -> str:
 
 def _verdict_html(v: dict) -> str:
     if v.get("verdict") is None:
-        return f"<div style='padding:8px;border:1px solid #999'>No verdict: {v.get('why', '')}</div>"
-    colour = "#c0392b" if v["verdict"] == "defect" else "#27ae60"
+        why = html.escape(str(v.get("why") or v.get("error") or ""))
+        return f"<div style='padding:8px;border:1px solid #999'>No verdict: {why}</div>"
+    colour = {"defect": "#c0392b", "normal": "#27ae60"}.get(v["verdict"], "#e67e22")
     conf = f"{100 * v['confidence']:.0f}%" if v.get("confidence") is not None else "-"
     return (
         f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
-        f"<b style='font-size:1.3em'>{v['verdict'].upper()}</b> · {v.get('label')} · confidence {conf}"
-        f"<br>Sorter: {v['sort']}</div>"
+        f"<b style='font-size:1.3em'>{html.escape(v['verdict'].upper())}</b>"
+        f" · {html.escape(str(v.get('label')))}"
+        f" · confidence {conf}<br>Sorter: {html.escape(v['sort'])}</div>"
     )
 
 
@@ -705,13 +737,13 @@ def _touch_views(viewer, ins: Inspection):
         if viewer is None:
             return img, ""
         url = viewer.show(ins.session_key, result, ins.tactile, title=f"sample {ins.sample_id}")
-        html = (
-            f"<iframe src='{url}' style='width:100%;height:420px;border:0'></iframe>"
-            f"<div><sub>{result.note or ''}</sub></div>"
+        frame = (
+            f"<iframe src='{html.escape(url)}' style='width:100%;height:420px;border:0'></iframe>"
+            f"<div><sub>{html.escape(result.note or '')}</sub></div>"
         )
-        return img, html
+        return img, frame
     except USER_ERRORS as exc:
-        return None, f"<i>No depth: {' '.join(str(exc).split())}</i>"
+        return None, f"<i>No depth: {html.escape(' '.join(str(exc).split()))}</i>"
 
 
 def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block: bool = True):

@@ -924,6 +924,13 @@ class Store:
                 Activation.base_model == base_model).order_by(Activation.id.desc()).limit(1))
             return None if adapter_id is None else _adapter_view(s.get(Adapter, adapter_id))
 
+    def activations(self, base_model: str) -> list[tuple[int | None, str | None]]:
+        """(adapter id or None, reason) of every activation of a base model, oldest first."""
+        with self.session(write=False) as s:
+            return [tuple(r) for r in s.execute(
+                select(Activation.adapter_id, Activation.reason)
+                .where(Activation.base_model == base_model).order_by(Activation.id))]
+
     def activation_history(self, base_model: str) -> list[tuple[int | None, str | None,
                                                                  dt.datetime]]:
         with self.session(write=False) as s:

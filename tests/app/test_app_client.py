@@ -81,8 +81,13 @@ def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
 def test_every_route_needs_a_login(app_url):
     """Without a login only the login page's shell is served: no config, no API, no files."""
     url, _, _ = app_url
-    for path in ("config", "gradio_api/info", "gradio_api/queue/status", "gradio_api/file=/etc/passwd",
-                 "gradio_api/call/inspect"):
+    for path in (
+        "config",
+        "gradio_api/info",
+        "gradio_api/queue/status",
+        "gradio_api/file=/etc/passwd",
+        "gradio_api/call/inspect",
+    ):
         with pytest.raises(urllib.error.HTTPError) as info:
             urllib.request.urlopen(url + path, timeout=10)
         assert info.value.code in (401, 403, 404, 405), (path, info.value.code)

@@ -122,3 +122,59 @@ def test_labels_classes_and_verdict_without_a_defect_adapter(station, tmp_path):
     assert hist[-1].value == "Crack, edge" and hist[-1].operator == "ana"
     v = station.verdict("ana", ins)
     assert v["verdict"] is None and "no defect adapter" in v["why"]
+
+
+def _tiny_adapter(station, folder, seed):
+    """A PEFT adapter for the defect task, as stage 3 writes one (random LoRA weights)."""
+    import copy
+
+    import torch
+    from peft import LoraConfig, get_peft_model
+
+    from vitatouch.checkpoint import folder_sha256
+
+    torch.manual_seed(seed)
+    base = copy.deepcopy(station.engine._base_llm)
+    peft_model = get_peft_model(
+        base, LoraConfig(r=2, lora_alpha=4, target_modules=["q_proj", "v_proj"], init_lora_weights=False)
+    )
+    peft_model.save_pretrained(folder)
+    (folder / "vitatouch_task.json").write_text(
+        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": 1.0})
+    )
+    rel = folder.relative_to(station.data_dir)
+    return station.store.register_adapter(
+        name=folder.name, base_model=station.base_model, path=str(rel), sha256=folder_sha256(folder)
+    )
+
+
+def test_activate_roll_back_and_the_verdict(station, tmp_path):
+    a = _tiny_adapter(station, station.data_dir / "adapters" / "a", 1)
+    b = _tiny_adapter(station, station.data_dir / "adapters" / "b", 2)
+    with pytest.raises(VitaTouchError, match="nothing to roll back to"):
+        station.roll_back("eve")
+    assert station.activate("eve", a) == "a" and station.activate("eve", b) == "b"
+    assert station.roll_back("eve") == "a"  # back to the one before
+    with pytest.raises(VitaTouchError, match="nothing to roll back to"):
+        station.roll_back("eve")  # ... and not to and fro
+    assert station.engine.adapter_id == "a" and station.store.active_adapter(station.base_model).id == a
+    # A tampered adapter is refused and the active one stays.
+    (station.data_dir / "adapters" / "b" / "vitatouch_task.json").write_text("{}")
+    with pytest.raises(VitaTouchError, match="recorded hash"):
+        station.activate("eve", b)
+    assert station.store.active_adapter(station.base_model).id == a and station.engine.adapter_id == "a"
+    # The verdict decides on P(defect) = 1 - P(Normal), holding parts near 50%.
+    ins = station.start("ana", _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6))
+    v = station.verdict("ana", ins)
+    assert v["verdict"] in ("defect", "normal", "uncertain") and 0.5 <= v["confidence"] <= 1
+    expected = {
+        "defect": "reject bin",
+        "normal": "pass to the next station",
+        "uncertain": "hold for manual inspection",
+    }
+    assert v["sort"] == expected[v["verdict"]]
+    # Clearing the chat starts a new conversation about the same pair.
+    station.ask("ana", ins, "Is this object hard or soft?")
+    first = ins.conversation_id
+    station.new_conversation("ana", ins)
+    assert ins.conversation_id != first and ins.history == [] and ins.turns == []
