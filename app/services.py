@@ -166,6 +166,7 @@ class Station:
         auth_file: str | Path | None = None,
         engine: Engine | None = None,
         spawn_workers: bool = True,
+        worker_idle_exit_s: float = 600,
     ) -> None:
         self.data_dir = Path(data_dir)
         self.db_url = db_url
@@ -175,6 +176,7 @@ class Station:
         self.engine = engine or Engine.load(checkpoint, default_adapter=False)
         self.base_model = str(self.engine.meta.get("id"))
         self.spawn_workers = spawn_workers
+        self.worker_idle_exit_s = worker_idle_exit_s
         self._lock = threading.RLock()
         self._install_shipped_adapter()
         self.sync_adapter()
@@ -474,7 +476,12 @@ class Station:
         user = self.access.require(username, "adapt")
         run_id = jobs.submit(self.store, label_set, int(k), base_model=self.base_model, operator=user.name)
         if self.spawn_workers:
-            jobs.spawn_worker(self.data_dir, db_url=self.db_url, checkpoint=self.checkpoint)
+            jobs.spawn_worker(
+                self.data_dir,
+                db_url=self.db_url,
+                checkpoint=self.checkpoint,
+                idle_exit_s=self.worker_idle_exit_s,
+            )
         return run_id
 
     def cancel(self, username: str | None, run_id: int) -> None:

@@ -42,7 +42,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
 
     shots = Path(os.environ.get("VITATOUCH_ARTIFACTS", tmp_path / "screens"))
     shots.mkdir(parents=True, exist_ok=True)
-    station = Station(tmp_path / "data", checkpoint=test_checkpoint)
+    station = Station(tmp_path / "data", checkpoint=test_checkpoint, worker_idle_exit_s=2)
     # Examples already on the station: Normal and Scratch on two parts each.
     for i, cls in enumerate(["Normal", "Normal", "Scratch", "Scratch"]):
         station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
