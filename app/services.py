@@ -363,7 +363,9 @@ class Station:
         for piece in self.engine.stream(ins.ctx, question, ins.history, task=task):
             text += piece
             yield text
-        ans = Answer(text.strip(), task, None, None, (time.perf_counter() - t0) * 1000, self.engine.version)
+        ans = Answer(
+            text.strip(), task, None, None, (time.perf_counter() - t0) * 1000, self.engine.version_for(task)
+        )
         yield ans, self._record(ins, question, ans)
 
     def verdict(self, username: str | None, ins: Inspection) -> dict:
@@ -401,6 +403,7 @@ class Station:
             "verdict": verdict,
             "label": ans.label,
             "confidence": round(float(conf), 3),
+            "p_defect": round(float(p_defect), 3),
             "sort": sort,
             "model": ans.model,
         }

@@ -708,12 +708,11 @@ def _verdict_html(v: dict) -> str:
         why = html.escape(str(v.get("why") or v.get("error") or ""))
         return f"<div style='padding:8px;border:1px solid #999'>No verdict: {why}</div>"
     colour = {"defect": "#c0392b", "normal": "#27ae60"}.get(v["verdict"], "#e67e22")
-    conf = f"{100 * v['confidence']:.0f}%" if v.get("confidence") is not None else "-"
     return (
         f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
         f"<b style='font-size:1.3em'>{html.escape(v['verdict'].upper())}</b>"
-        f" · {html.escape(str(v.get('label')))}"
-        f" · confidence {conf}<br>Sorter: {html.escape(v['sort'])}</div>"
+        f" · P(defect) {100 * v.get('p_defect', 0):.0f}% · most likely {html.escape(str(v.get('label')))}"
+        f"<br>Sorter: {html.escape(v['sort'])}</div>"
     )
 
 

@@ -595,6 +595,10 @@ class Engine:
             answer = self.generate(
                 ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task
             )
-        return Answer(
-            answer, task, label, confidence, (time.perf_counter() - t0) * 1000, self.version, scores
-        )
+        ms = (time.perf_counter() - t0) * 1000
+        return Answer(answer, task, label, confidence, ms, self.version_for(task), scores)
+
+    def version_for(self, task: str) -> dict:
+        """The version that answers a task: a task adapter is named only on its own task."""
+        used = self._adapter_name is not None and self._adapter_task in (None, task)
+        return {"checkpoint": self.meta.get("id"), "adapter": self.adapter_id if used else None}
