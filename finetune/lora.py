@@ -425,8 +425,20 @@ def train_lora(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     peft_model.save_pretrained(str(out_dir), safe_serialization=True)
+    _portable(out_dir, f"vitatouch:{model.cfg.llm.kind}")
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+def _portable(out_dir: Path, base_name: str) -> None:
+    """PEFT records the base model's local folder (a path of this machine) in the adapter's
+    config and writes a hub model card; neither belongs in an adapter that moves between
+    stations. The engine loads an adapter onto its own base model, never by that path."""
+    cfg_file = out_dir / "adapter_config.json"
+    cfg = json.loads(cfg_file.read_text())
+    cfg["base_model_name_or_path"] = base_name
+    cfg_file.write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+    (out_dir / "README.md").unlink(missing_ok=True)
 
 
 def write_task_info(

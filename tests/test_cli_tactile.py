@@ -31,8 +31,14 @@ BALL_MM = 2.5
 
 
 def vitatouch(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vitatouch.cli", *map(str, args)], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "vitatouch.cli", *map(str, args)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
 
 
 def assert_clean_error(proc: subprocess.CompletedProcess, command: str, *words: str) -> str:
@@ -50,12 +56,22 @@ def assert_clean_error(proc: subprocess.CompletedProcess, command: str, *words: 
 
 def png_header_only(width: int, height: int) -> bytes:
     """A PNG claiming ``width`` x ``height`` RGB pixels that holds almost no data."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return (struct.pack(">I", len(data)) + kind + data
-                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
+
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
-            + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+        + chunk(b"IEND", b"")
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -88,8 +104,9 @@ class Rendered:
         self.test_image = root / "unseen.png"
         save_rgb(self.test_image, image)
 
-    def render(self, centre: tuple[float, float], depth: float, rng: np.random.Generator
-               ) -> tuple[np.ndarray, np.ndarray, float]:
+    def render(
+        self, centre: tuple[float, float], depth: float, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         surf = contact.sphere_surface(SPEC.shape, centre, BALL_MM, SPEC.mm_per_px)
         height = contact.press(surf, SPEC, depth_mm=depth).deformation_mm
         radius_px = np.sqrt(BALL_MM**2 - (BALL_MM - depth) ** 2) / SPEC.mm_per_px
@@ -104,9 +121,23 @@ def rendered(tmp_path_factory: pytest.TempPathFactory) -> Rendered:
 @pytest.fixture(scope="module")
 def calibration(rendered: Rendered, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("calib") / "sub" / "unit.safetensors"
-    proc = vitatouch("calibrate", "--images", rendered.presses, "--background",
-                     rendered.background, "--ball-radius-mm", BALL_MM, "--mm-per-px",
-                     SPEC.mm_per_px, "--out", out, "--epochs", 30, "--sensor", "gelsight_mini")
+    proc = vitatouch(
+        "calibrate",
+        "--images",
+        rendered.presses,
+        "--background",
+        rendered.background,
+        "--ball-radius-mm",
+        BALL_MM,
+        "--mm-per-px",
+        SPEC.mm_per_px,
+        "--out",
+        out,
+        "--epochs",
+        30,
+        "--sensor",
+        "gelsight_mini",
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     summary = json.loads(proc.stdout)
@@ -130,12 +161,22 @@ def test_calibrate_writes_a_loadable_calibration(calibration: Path) -> None:
     assert cal.meta["presses"] == 9 and cal.meta["epochs"] == 30
 
 
-def test_reconstruct_writes_heightmap_and_png(rendered: Rendered, calibration: Path,
-                                              tmp_path: Path) -> None:
+def test_reconstruct_writes_heightmap_and_png(rendered: Rendered, calibration: Path, tmp_path: Path) -> None:
     out = tmp_path / "deep" / "height.npy"
     png = tmp_path / "height.png"
-    proc = vitatouch("reconstruct", "--calib", calibration, "--background", rendered.background,
-                     "--image", rendered.test_image, "--out", out, "--png", png)
+    proc = vitatouch(
+        "reconstruct",
+        "--calib",
+        calibration,
+        "--background",
+        rendered.background,
+        "--image",
+        rendered.test_image,
+        "--out",
+        out,
+        "--png",
+        png,
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
     summary = json.loads(proc.stdout)
@@ -172,10 +213,24 @@ def test_calibrate_with_manual_circles(rendered: Rendered, tmp_path: Path) -> No
             x, y, r = rendered.circles[name]
             writer.writerow([name, f"frame_{i}.jpg", f"{x:.1f}", f"{y:.1f}", f"{r:.0f}"])
     out = tmp_path / "manual.safetensors"
-    proc = vitatouch("calibrate", "--images", rendered.presses, "--background",
-                     rendered.background, "--ball-radius-mm", BALL_MM, "--mm-per-px",
-                     SPEC.mm_per_px, "--out", out, "--epochs", 3, "--circles", labels,
-                     "--verbose")
+    proc = vitatouch(
+        "calibrate",
+        "--images",
+        rendered.presses,
+        "--background",
+        rendered.background,
+        "--ball-radius-mm",
+        BALL_MM,
+        "--mm-per-px",
+        SPEC.mm_per_px,
+        "--out",
+        out,
+        "--epochs",
+        3,
+        "--circles",
+        labels,
+        "--verbose",
+    )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.strip().splitlines()[-1])["presses"] == 9
     used = {}
@@ -189,8 +244,9 @@ def test_calibrate_with_manual_circles(rendered: Rendered, tmp_path: Path) -> No
         assert used[name] == (round(x, 1), round(y, 1), round(r)), name
 
 
-@pytest.mark.skipif(not (REAL / "labels.csv").is_file(),
-                    reason=f"the shared real captures are not present at {REAL}")
+@pytest.mark.skipif(
+    not (REAL / "labels.csv").is_file(), reason=f"the shared real captures are not present at {REAL}"
+)
 def test_calibrate_with_the_real_labels_csv(tmp_path: Path) -> None:
     with open(REAL / "labels.csv", newline="") as f:
         rows = {r["png"]: r for r in csv.DictReader(f)}
@@ -200,16 +256,33 @@ def test_calibrate_with_the_real_labels_csv(tmp_path: Path) -> None:
     for name in names:
         shutil.copy(REAL / name, folder / name)
     out = tmp_path / "real.safetensors"
-    proc = vitatouch("calibrate", "--images", folder, "--background", REAL / "background_f0.png",
-                     "--ball-radius-mm", 2.0, "--mm-per-px", 0.1245, "--out", out,
-                     "--epochs", 3, "--circles", REAL / "labels.csv", "--verbose")
+    proc = vitatouch(
+        "calibrate",
+        "--images",
+        folder,
+        "--background",
+        REAL / "background_f0.png",
+        "--ball-radius-mm",
+        2.0,
+        "--mm-per-px",
+        0.1245,
+        "--out",
+        out,
+        "--epochs",
+        3,
+        "--circles",
+        REAL / "labels.csv",
+        "--verbose",
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["presses"] == 6 and summary["frame"] == [160, 120]
     for name in names:
         r = rows[name]
-        expected = (f"calibrate: {name}: circle x={float(r['center_x_px']):.1f} "
-                    f"y={float(r['center_y_px']):.1f} r={float(r['contact_radius_px']):.1f} px")
+        expected = (
+            f"calibrate: {name}: circle x={float(r['center_x_px']):.1f} "
+            f"y={float(r['center_y_px']):.1f} r={float(r['contact_radius_px']):.1f} px"
+        )
         assert expected in proc.stderr.splitlines()
 
 
@@ -221,6 +294,7 @@ def _file(data: bytes, name: str = "input.png") -> Callable[[Path, Rendered], Pa
     def make(tmp_path: Path, rendered: Rendered) -> Path:
         (tmp_path / name).write_bytes(data)
         return tmp_path / name
+
     return make
 
 
@@ -246,14 +320,29 @@ RECONSTRUCT_BAD_IMAGE = [
 ]
 
 
-@pytest.mark.parametrize(("make", "words"), [c[1:] for c in RECONSTRUCT_BAD_IMAGE],
-                         ids=[c[0] for c in RECONSTRUCT_BAD_IMAGE])
-def test_reconstruct_bad_image(rendered: Rendered, calibration: Path, tmp_path: Path,
-                               make: Callable[[Path, Rendered], Path], words: list[str]) -> None:
+@pytest.mark.parametrize(
+    ("make", "words"), [c[1:] for c in RECONSTRUCT_BAD_IMAGE], ids=[c[0] for c in RECONSTRUCT_BAD_IMAGE]
+)
+def test_reconstruct_bad_image(
+    rendered: Rendered,
+    calibration: Path,
+    tmp_path: Path,
+    make: Callable[[Path, Rendered], Path],
+    words: list[str],
+) -> None:
     image = make(tmp_path, rendered)
     out = tmp_path / "h.npy"
-    proc = vitatouch("reconstruct", "--calib", calibration, "--background", rendered.background,
-                     "--image", image, "--out", out)
+    proc = vitatouch(
+        "reconstruct",
+        "--calib",
+        calibration,
+        "--background",
+        rendered.background,
+        "--image",
+        image,
+        "--out",
+        out,
+    )
     line = assert_clean_error(proc, "reconstruct", *words)
     if "does not exist" not in words:
         assert str(image) in line or "background is" in line
@@ -263,30 +352,77 @@ def test_reconstruct_bad_image(rendered: Rendered, calibration: Path, tmp_path: 
 def test_reconstruct_missing_or_bad_calibration(rendered: Rendered, tmp_path: Path) -> None:
     out = tmp_path / "h.npy"
     missing = tmp_path / "absent.safetensors"
-    assert_clean_error(vitatouch("reconstruct", "--calib", missing, "--background",
-                                 rendered.background, "--image", rendered.test_image,
-                                 "--out", out), "reconstruct", "does not exist", str(missing))
+    assert_clean_error(
+        vitatouch(
+            "reconstruct",
+            "--calib",
+            missing,
+            "--background",
+            rendered.background,
+            "--image",
+            rendered.test_image,
+            "--out",
+            out,
+        ),
+        "reconstruct",
+        "does not exist",
+        str(missing),
+    )
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(np.random.default_rng(0).integers(0, 256, 2048, dtype=np.uint8).tobytes())
-    assert_clean_error(vitatouch("reconstruct", "--calib", junk, "--background",
-                                 rendered.background, "--image", rendered.test_image,
-                                 "--out", out), "reconstruct", "not a readable calibration")
+    assert_clean_error(
+        vitatouch(
+            "reconstruct",
+            "--calib",
+            junk,
+            "--background",
+            rendered.background,
+            "--image",
+            rendered.test_image,
+            "--out",
+            out,
+        ),
+        "reconstruct",
+        "not a readable calibration",
+    )
     assert not out.exists()
 
 
-def test_reconstruct_background_of_another_size(rendered: Rendered, calibration: Path,
-                                                tmp_path: Path) -> None:
+def test_reconstruct_background_of_another_size(
+    rendered: Rendered, calibration: Path, tmp_path: Path
+) -> None:
     small_bg = _smaller(tmp_path, rendered)
-    proc = vitatouch("reconstruct", "--calib", calibration, "--background", small_bg,
-                     "--image", rendered.test_image, "--out", tmp_path / "h.npy")
+    proc = vitatouch(
+        "reconstruct",
+        "--calib",
+        calibration,
+        "--background",
+        small_bg,
+        "--image",
+        rendered.test_image,
+        "--out",
+        tmp_path / "h.npy",
+    )
     assert_clean_error(proc, "reconstruct", "background is 160x120", "320x240")
 
 
-def _calibrate(images: Path, background: Path, out: Path, *extra: str | Path
-               ) -> subprocess.CompletedProcess:
-    return vitatouch("calibrate", "--images", images, "--background", background,
-                     "--ball-radius-mm", BALL_MM, "--mm-per-px", SPEC.mm_per_px, "--out", out,
-                     "--epochs", 2, *extra)
+def _calibrate(images: Path, background: Path, out: Path, *extra: str | Path) -> subprocess.CompletedProcess:
+    return vitatouch(
+        "calibrate",
+        "--images",
+        images,
+        "--background",
+        background,
+        "--ball-radius-mm",
+        BALL_MM,
+        "--mm-per-px",
+        SPEC.mm_per_px,
+        "--out",
+        out,
+        "--epochs",
+        2,
+        *extra,
+    )
 
 
 def test_calibrate_images_is_a_file(rendered: Rendered, tmp_path: Path) -> None:
@@ -311,17 +447,23 @@ def test_calibrate_empty_images_folder(rendered: Rendered, tmp_path: Path) -> No
 
 def test_calibrate_bad_background(rendered: Rendered, tmp_path: Path) -> None:
     grey = _grey(tmp_path, rendered)
-    assert_clean_error(_calibrate(rendered.presses, grey, tmp_path / "c.safetensors"),
-                       "calibrate", "background", "single-channel")
-    assert_clean_error(_calibrate(rendered.presses, tmp_path / "nope.png",
-                                  tmp_path / "c.safetensors"), "calibrate", "does not exist")
+    assert_clean_error(
+        _calibrate(rendered.presses, grey, tmp_path / "c.safetensors"),
+        "calibrate",
+        "background",
+        "single-channel",
+    )
+    assert_clean_error(
+        _calibrate(rendered.presses, tmp_path / "nope.png", tmp_path / "c.safetensors"),
+        "calibrate",
+        "does not exist",
+    )
 
 
 def test_calibrate_bad_circles_file(rendered: Rendered, tmp_path: Path) -> None:
     labels = tmp_path / "labels.csv"
     labels.write_text("png,x,y\npress_00.png,1,2\n")
-    proc = _calibrate(rendered.presses, rendered.background, tmp_path / "c.safetensors",
-                      "--circles", labels)
+    proc = _calibrate(rendered.presses, rendered.background, tmp_path / "c.safetensors", "--circles", labels)
     assert_clean_error(proc, "calibrate", "--circles", "center_x_px")
 
 
@@ -382,19 +524,23 @@ def test_bench_reconstruct_quick(tmp_path: Path) -> None:
 
 
 def _circles_csv(path: Path, rows: list[tuple[str, str, str, str]]) -> Path:
-    path.write_text("png,center_x_px,center_y_px,contact_radius_px\n"
-                    + "".join(",".join(r) + "\n" for r in rows))
+    path.write_text(
+        "png,center_x_px,center_y_px,contact_radius_px\n" + "".join(",".join(r) + "\n" for r in rows)
+    )
     return path
 
 
-@pytest.mark.parametrize(("rows", "words"), [
-    ([("press_00.png", "100", "80", "0")], "not a circle inside"),
-    ([("press_00.png", "100", "80", "nan")], "not a circle inside"),
-    ([("press_00.png", "-5", "80", "20")], "not a circle inside"),
-    ([("other.png", "100", "80", "20")], "names none of the images"),
-], ids=["zero-radius", "nan-radius", "outside", "no-match"])
-def test_calibrate_refuses_bad_manual_circles(rendered: Rendered, tmp_path: Path, rows,
-                                              words: str) -> None:
+@pytest.mark.parametrize(
+    ("rows", "words"),
+    [
+        ([("press_00.png", "100", "80", "0")], "not a circle inside"),
+        ([("press_00.png", "100", "80", "nan")], "not a circle inside"),
+        ([("press_00.png", "-5", "80", "20")], "not a circle inside"),
+        ([("other.png", "100", "80", "20")], "names none of the images"),
+    ],
+    ids=["zero-radius", "nan-radius", "outside", "no-match"],
+)
+def test_calibrate_refuses_bad_manual_circles(rendered: Rendered, tmp_path: Path, rows, words: str) -> None:
     csv_path = _circles_csv(tmp_path / "circles.csv", rows)
     out = tmp_path / "c.safetensors"
     proc = _calibrate(rendered.presses, rendered.background, out, "--circles", csv_path)
@@ -403,18 +549,40 @@ def test_calibrate_refuses_bad_manual_circles(rendered: Rendered, tmp_path: Path
 
 
 def test_calibrate_refuses_zero_epochs(rendered: Rendered, tmp_path: Path) -> None:
-    proc = vitatouch("calibrate", "--images", rendered.presses, "--background",
-                     rendered.background, "--ball-radius-mm", BALL_MM, "--mm-per-px",
-                     SPEC.mm_per_px, "--out", tmp_path / "c.safetensors", "--epochs", 0)
+    proc = vitatouch(
+        "calibrate",
+        "--images",
+        rendered.presses,
+        "--background",
+        rendered.background,
+        "--ball-radius-mm",
+        BALL_MM,
+        "--mm-per-px",
+        SPEC.mm_per_px,
+        "--out",
+        tmp_path / "c.safetensors",
+        "--epochs",
+        0,
+    )
     assert_clean_error(proc, "calibrate", "--epochs")
 
 
-def test_reconstruct_refuses_a_bad_plot_name_before_writing(rendered: Rendered,
-                                                            tmp_path: Path) -> None:
+def test_reconstruct_refuses_a_bad_plot_name_before_writing(rendered: Rendered, tmp_path: Path) -> None:
     calib = tmp_path / "c.safetensors"
     assert _calibrate(rendered.presses, rendered.background, calib).returncode == 0
     out = tmp_path / "h.npy"
-    proc = vitatouch("reconstruct", "--calib", calib, "--background", rendered.background,
-                     "--image", rendered.test_image, "--out", out, "--png", tmp_path / "x.xyz")
+    proc = vitatouch(
+        "reconstruct",
+        "--calib",
+        calib,
+        "--background",
+        rendered.background,
+        "--image",
+        rendered.test_image,
+        "--out",
+        out,
+        "--png",
+        tmp_path / "x.xyz",
+    )
     assert_clean_error(proc, "reconstruct", "must end in .png")
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["c.safetensors"]

@@ -23,8 +23,9 @@ NOISY = RNG.integers(0, 256, (32, 48, 3), dtype=np.uint8)
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    return (struct.pack(">I", len(data)) + kind + data
-            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+    return (
+        struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    )
 
 
 def png_header_only(width: int, height: int) -> bytes:
@@ -33,21 +34,29 @@ def png_header_only(width: int, height: int) -> bytes:
     A decoder that trusted the header would allocate width*height bytes before finding out.
     """
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr)
-            + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + _png_chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+        + _png_chunk(b"IEND", b"")
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Good files
 
 
-@pytest.mark.parametrize(("fmt", "suffix", "lossless"), [
-    ("PNG", ".png", True),
-    ("JPEG", ".jpg", False),
-    ("BMP", ".bmp", True),
-    ("WEBP", ".webp", False),
-    ("TIFF", ".tif", True),
-], ids=["png", "jpeg", "bmp", "webp", "tiff"])
+@pytest.mark.parametrize(
+    ("fmt", "suffix", "lossless"),
+    [
+        ("PNG", ".png", True),
+        ("JPEG", ".jpg", False),
+        ("BMP", ".bmp", True),
+        ("WEBP", ".webp", False),
+        ("TIFF", ".tif", True),
+    ],
+    ids=["png", "jpeg", "bmp", "webp", "tiff"],
+)
 def test_reads_common_formats(tmp_path: Path, fmt: str, suffix: str, lossless: bool) -> None:
     src = NOISY if lossless else SMOOTH
     path = tmp_path / f"frame{suffix}"
@@ -148,6 +157,7 @@ def _write(data: bytes) -> Callable[[Path], Path]:
         path = tmp_path / "input.png"
         path.write_bytes(data)
         return path
+
     return make
 
 
@@ -163,8 +173,7 @@ def _grey_png(tmp_path: Path) -> Path:
 
 
 def _grey16_png(tmp_path: Path) -> Path:
-    (tmp_path / "grey16.png").write_bytes(
-        _encoded(".png", RNG.integers(0, 65536, (16, 16), dtype=np.uint16)))
+    (tmp_path / "grey16.png").write_bytes(_encoded(".png", RNG.integers(0, 65536, (16, 16), dtype=np.uint16)))
     return tmp_path / "grey16.png"
 
 
@@ -175,6 +184,7 @@ def _truncated(suffix: str) -> Callable[[Path], Path]:
         path = tmp_path / f"cut{suffix}"
         path.write_bytes(data[: len(data) // 2])
         return path
+
     return make
 
 
@@ -198,10 +208,12 @@ BAD_CASES = [
 ]
 
 
-@pytest.mark.parametrize(("make", "allow_grey", "words"), [c[1:] for c in BAD_CASES],
-                         ids=[c[0] for c in BAD_CASES])
-def test_bad_file_is_one_line_image_error(tmp_path: Path, make: Callable[[Path], Path],
-                                          allow_grey: bool, words: str) -> None:
+@pytest.mark.parametrize(
+    ("make", "allow_grey", "words"), [c[1:] for c in BAD_CASES], ids=[c[0] for c in BAD_CASES]
+)
+def test_bad_file_is_one_line_image_error(
+    tmp_path: Path, make: Callable[[Path], Path], allow_grey: bool, words: str
+) -> None:
     path = make(tmp_path)
     with pytest.raises(ImageError) as info:
         load_rgb(path, what="tactile image", allow_grey=allow_grey)

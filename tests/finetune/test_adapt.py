@@ -128,6 +128,10 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     adapter = store.get_adapter(out["adapter_id"])
     folder = store.data_dir / adapter.path
     assert (folder / "adapter_model.safetensors").is_file() and (folder / "confusion.png").is_file()
+    # Portable: no path of this machine in the PEFT config, no hub model card.
+    peft_cfg = json.loads((folder / "adapter_config.json").read_text())
+    assert peft_cfg["base_model_name_or_path"].startswith("vitatouch:")
+    assert not (folder / "README.md").exists()
     info = json.loads((folder / "vitatouch_task.json").read_text())
     assert info["task"] == "defect" and info["classes"] == list(CLASSES)
     # Nothing is active until someone activates it.

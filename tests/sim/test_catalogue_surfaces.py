@@ -16,8 +16,18 @@ def test_catalogue_covers_the_schema() -> None:
     assert {m.hardness for m in CATALOGUE} == set(HARDNESS)
     assert {m.roughness for m in CATALOGUE} == set(ROUGHNESS)
     categories = {m.category for m in CATALOGUE}
-    for needed in ("metal", "plastic", "rubber", "foam", "wood", "fabric", "ceramic", "glass",
-                   "paper", "abrasive"):
+    for needed in (
+        "metal",
+        "plastic",
+        "rubber",
+        "foam",
+        "wood",
+        "fabric",
+        "ceramic",
+        "glass",
+        "paper",
+        "abrasive",
+    ):
         assert needed in categories
     for m in CATALOGUE:
         assert len(set(m.descriptors)) == 5 and set(m.descriptors) <= set(VOCABULARY)

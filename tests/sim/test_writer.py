@@ -25,8 +25,7 @@ from vitatouch.tactile.specs import GELSIGHT_MINI
 
 
 def _object(name: str, seed: int = 0, **changes):
-    obj = sample_object(0, np.random.default_rng(seed), defect_rate=0.0,
-                        materials=(MATERIALS[name],))
+    obj = sample_object(0, np.random.default_rng(seed), defect_rate=0.0, materials=(MATERIALS[name],))
     return dataclasses.replace(obj, **changes)
 
 
@@ -48,8 +47,7 @@ def test_soft_material_leaves_a_shallower_broader_imprint() -> None:
     touch = _touch(obj, site="centre", force_n=5.0)
     unit = optics.Optics()
     _, hard = render_tactile_frame(obj, touch, GELSIGHT_MINI, unit)
-    _, soft = render_tactile_frame(dataclasses.replace(obj, stiffness=0.3), touch,
-                                   GELSIGHT_MINI, unit)
+    _, soft = render_tactile_frame(dataclasses.replace(obj, stiffness=0.3), touch, GELSIGHT_MINI, unit)
     assert soft.deformation_mm.max() < 0.8 * hard.deformation_mm.max()
     assert soft.contact_mask.sum() > 1.2 * hard.contact_mask.sum()
 
@@ -58,13 +56,13 @@ def test_a_dent_shows_in_the_tactile_frame() -> None:
     from vitatouch.sim.defects import sample_defect
 
     obj = _object("glossy ABS", curvature_mm=float("inf"))
-    dent = dataclasses.replace(sample_defect("dent", "centre", np.random.default_rng(0)),
-                               depth_mm=0.2, length_mm=4.0)
+    dent = dataclasses.replace(
+        sample_defect("dent", "centre", np.random.default_rng(0)), depth_mm=0.2, length_mm=4.0
+    )
     touch = _touch(obj, site="centre", offset_mm=(0.0, 0.0), force_n=8.0)
     unit = optics.Optics()
     clean, pr_clean = render_tactile_frame(obj, touch, GELSIGHT_MINI, unit)
-    dented, pr_dent = render_tactile_frame(dataclasses.replace(obj, defect=dent), touch,
-                                           GELSIGHT_MINI, unit)
+    dented, pr_dent = render_tactile_frame(dataclasses.replace(obj, defect=dent), touch, GELSIGHT_MINI, unit)
     h, w = GELSIGHT_MINI.shape
     centre = (slice(h // 2 - 10, h // 2 + 10), slice(w // 2 - 10, w // 2 + 10))
     # The gel is not pressed into the dent: less deformation at the centre than around it.
@@ -91,21 +89,34 @@ def test_splits_are_by_object_and_cover_each_material() -> None:
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("vitasim") / "ds"
-    write_dataset(out, SimConfig(objects=10, pairs_per_object=2, seed=7, workers=1,
-                                 heightmaps=True, baselines=False), progress=False)
+    write_dataset(
+        out,
+        SimConfig(objects=10, pairs_per_object=2, seed=7, workers=1, heightmaps=True, baselines=False),
+        progress=False,
+    )
     return out
 
 
 def test_dataset_layout(dataset: Path) -> None:
-    for name in ("pairs.jsonl", "annotations.jsonl", "manifest.csv", "datasheet.json",
-                 "datasheet.md", "contact_sheet.png", "sensor.json"):
+    for name in (
+        "pairs.jsonl",
+        "annotations.jsonl",
+        "manifest.csv",
+        "datasheet.json",
+        "datasheet.md",
+        "contact_sheet.png",
+        "sensor.json",
+    ):
         assert (dataset / name).is_file(), name
     assert not (dataset / ".vitasim").exists()
     pairs = [json.loads(line) for line in (dataset / "pairs.jsonl").read_text().splitlines()]
@@ -136,8 +147,7 @@ def test_annotations_use_held_out_paraphrases_outside_train(dataset: Path) -> No
             assert len(r["answer"].split(", ")) == 5
         if r["task"] == "hardness":
             assert r["answer"] in {"Hard", "Soft"}
-    assert not set(prompts.TRAIN_INSTRUCTIONS["hardness"]) & set(
-        prompts.HELD_OUT_INSTRUCTIONS["hardness"])
+    assert not set(prompts.TRAIN_INSTRUCTIONS["hardness"]) & set(prompts.HELD_OUT_INSTRUCTIONS["hardness"])
 
 
 def test_manifest_is_the_folder_import_format(dataset: Path) -> None:
@@ -154,30 +164,53 @@ def test_manifest_is_the_folder_import_format(dataset: Path) -> None:
 
 def test_same_seed_same_files_whatever_the_workers(dataset: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
-    write_dataset(again, SimConfig(objects=10, pairs_per_object=2, seed=7, workers=2,
-                                   heightmaps=True, baselines=False), progress=False)
+    write_dataset(
+        again,
+        SimConfig(objects=10, pairs_per_object=2, seed=7, workers=2, heightmaps=True, baselines=False),
+        progress=False,
+    )
     assert _tree_digest(again) == _tree_digest(dataset)
 
 
 def test_refuses_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("keep me")
     with pytest.raises(VitaTouchError, match="not empty"):
-        write_dataset(tmp_path, SimConfig(objects=1, pairs_per_object=1, baselines=False),
-                      progress=False)
+        write_dataset(tmp_path, SimConfig(objects=1, pairs_per_object=1, baselines=False), progress=False)
     assert (tmp_path / "notes.txt").read_text() == "keep me"
 
 
 def test_cli_sim(tmp_path: Path) -> None:
     out = tmp_path / "cli"
-    done = subprocess.run([sys.executable, "-m", "vitatouch.cli", "sim", "--out", str(out),
-                           "--objects", "3", "--pairs-per-object", "1", "--workers", "1",
-                           "--no-baselines", "--quiet"], capture_output=True, text=True,
-                          timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vitatouch.cli",
+            "sim",
+            "--out",
+            str(out),
+            "--objects",
+            "3",
+            "--pairs-per-object",
+            "1",
+            "--workers",
+            "1",
+            "--no-baselines",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["pairs"] == 3 and summary["annotations"] == 12
-    bad = subprocess.run([sys.executable, "-m", "vitatouch.cli", "sim", "--out", str(out),
-                          "--objects", "0"], capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "vitatouch.cli", "sim", "--out", str(out), "--objects", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "objects" in bad.stderr
 
@@ -187,8 +220,7 @@ def test_a_foreign_folder_with_a_datasheet_is_left_alone(tmp_path: Path) -> None
     (tmp_path / "rgb" / "precious.jpg").write_bytes(b"keep")
     (tmp_path / "datasheet.json").write_text('{"author": "someone else"}')
     with pytest.raises(VitaTouchError, match="not a VitaSim dataset"):
-        write_dataset(tmp_path, SimConfig(objects=1, pairs_per_object=1, baselines=False),
-                      progress=False)
+        write_dataset(tmp_path, SimConfig(objects=1, pairs_per_object=1, baselines=False), progress=False)
     assert (tmp_path / "rgb" / "precious.jpg").read_bytes() == b"keep"
 
 

@@ -56,8 +56,10 @@ def pg_admin_url():
         return
     bindir = _pg_bin()
     if bindir is None:
-        pytest.skip("PostgreSQL is not installed (apt-get install postgresql); "
-                    "PostgreSQL variants of the storage tests skipped")
+        pytest.skip(
+            "PostgreSQL is not installed (apt-get install postgresql); "
+            "PostgreSQL variants of the storage tests skipped"
+        )
     tmp = tempfile.mkdtemp(prefix="vt-pg-")
     data = os.path.join(tmp, "data")
     run_as: list[str] = []
@@ -68,21 +70,40 @@ def pg_admin_url():
         shutil.chown(tmp, "postgres")
     port = _free_port()
     try:
-        subprocess.run([*run_as, f"{bindir}/initdb", "-D", data, "-A", "trust", "-U", "postgres",
-                        "--no-sync"], check=True, capture_output=True, timeout=120)
-        subprocess.run([*run_as, f"{bindir}/pg_ctl", "-D", data, "-w", "-t", "60", "-l",
-                        os.path.join(tmp, "log"), "-o",
-                        f"-c listen_addresses=127.0.0.1 -p {port} -k {tmp} -c fsync=off",
-                        "start"], check=True, capture_output=True, timeout=120)
-    except (subprocess.CalledProcessError, subprocess.TimeoutExpired, KeyError,
-            PermissionError) as exc:
+        subprocess.run(
+            [*run_as, f"{bindir}/initdb", "-D", data, "-A", "trust", "-U", "postgres", "--no-sync"],
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
+        subprocess.run(
+            [
+                *run_as,
+                f"{bindir}/pg_ctl",
+                "-D",
+                data,
+                "-w",
+                "-t",
+                "60",
+                "-l",
+                os.path.join(tmp, "log"),
+                "-o",
+                f"-c listen_addresses=127.0.0.1 -p {port} -k {tmp} -c fsync=off",
+                "start",
+            ],
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
+    except (subprocess.CalledProcessError, subprocess.TimeoutExpired, KeyError, PermissionError) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         pytest.skip(f"could not start a PostgreSQL server: {exc}")
     try:
         yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/postgres"
     finally:
-        subprocess.run([*run_as, f"{bindir}/pg_ctl", "-D", data, "-m", "fast", "stop"],
-                       capture_output=True, timeout=60)
+        subprocess.run(
+            [*run_as, f"{bindir}/pg_ctl", "-D", data, "-m", "fast", "stop"], capture_output=True, timeout=60
+        )
         shutil.rmtree(tmp, ignore_errors=True)
 
 

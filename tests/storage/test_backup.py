@@ -33,8 +33,9 @@ class Writer(threading.Thread):
     def run(self) -> None:
         try:
             while not self.stop.is_set():
-                self.store.add_sample(rgb=png_bytes(10_000 + self.count, (8, 8)),
-                                      part=f"W{self.count % 5}", source="capture")
+                self.store.add_sample(
+                    rgb=png_bytes(10_000 + self.count, (8, 8)), part=f"W{self.count % 5}", source="capture"
+                )
                 self.count += 1
         except BaseException as exc:  # reported by the test
             self.error = exc
@@ -45,8 +46,7 @@ def _check_backup_folder(dest) -> set[str]:
     with sqlite3.connect(dest / "vitatouch.db") as conn:
         assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
         names = {r[0] for r in conn.execute("SELECT sha256 FROM blobs")}
-        referenced = {r[0] for r in conn.execute("SELECT rgb_sha FROM samples "
-                                                 "WHERE rgb_sha IS NOT NULL")}
+        referenced = {r[0] for r in conn.execute("SELECT rgb_sha FROM samples WHERE rgb_sha IS NOT NULL")}
     conn.close()
     assert referenced <= names
     for sha in names:
@@ -62,8 +62,7 @@ def test_backup_while_another_thread_writes(sqlite_store, tmp_path) -> None:
     # during which the writer commits (a backup that restarts on every write never ends).
     with store.session() as s:
         s.add(Part(name="padding", description="x" * 24_000_000))
-    base = [store.add_sample(rgb=png_bytes(i), tactile=png_bytes(i + 500), part="B")[0]
-            for i in range(5)]
+    base = [store.add_sample(rgb=png_bytes(i), tactile=png_bytes(i + 500), part="B")[0] for i in range(5)]
     writer = Writer(store)
     writer.start()
     t0 = time.monotonic()
@@ -131,8 +130,7 @@ def test_backup_copies_registered_adapters(sqlite_store, tmp_path) -> None:
     folder.mkdir(parents=True)
     (folder / "adapter_config.json").write_text('{"r": 16}')
     (folder / "adapter_model.safetensors").write_bytes(b"\0" * 64)
-    sqlite_store.register_adapter(name="defect-a", base_model="m@1", path="adapters/7",
-                                  sha256="0" * 64)
+    sqlite_store.register_adapter(name="defect-a", base_model="m@1", path="adapters/7", sha256="0" * 64)
     (sqlite_store.data_dir / "adapters" / "scratch").mkdir()  # not registered: not copied
     summary = backup(sqlite_store, tmp_path / "bk")
     assert summary["adapters"] == 1
@@ -147,8 +145,7 @@ def test_postgresql_backup(pg_url, pg_admin_url, tmp_path) -> None:
         pytest.skip("pg_dump / pg_restore are not installed")
     with Store(tmp_path / "data", pg_url) as store:
         store.create_label_set("defect", ["Normal", "Scratch"])
-        ids = [store.add_sample(rgb=png_bytes(i), tactile=png_bytes(i + 50), part="P")[0]
-               for i in range(3)]
+        ids = [store.add_sample(rgb=png_bytes(i), tactile=png_bytes(i + 50), part="P")[0] for i in range(3)]
         store.set_label(ids[0], "defect", "Scratch", operator="ana")
         summary = backup(store, tmp_path / "bk")
         shas = store.referenced_blobs()
@@ -162,8 +159,12 @@ def test_postgresql_backup(pg_url, pg_admin_url, tmp_path) -> None:
     # The dump restores into an empty database, and a store there reads it all back.
     with fresh_pg_database(pg_admin_url, "vt_restore") as restored_url:
         libpq = restored_url.replace("postgresql+psycopg://", "postgresql://")
-        done = subprocess.run(["pg_restore", "--no-owner", f"--dbname={libpq}", str(dump)],
-                              capture_output=True, text=True, timeout=120)
+        done = subprocess.run(
+            ["pg_restore", "--no-owner", f"--dbname={libpq}", str(dump)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr
         with Store(tmp_path / "bk", restored_url) as restored:
             assert restored.page_samples().total == 3

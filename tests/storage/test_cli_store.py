@@ -20,8 +20,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def vitatouch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "vitatouch.cli", *args], capture_output=True,
-                          text=True, cwd=cwd, env=env, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "vitatouch.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=120,
+    )
 
 
 def _dataset(root: Path, *, bad_rows: bool) -> Path:
@@ -29,12 +35,13 @@ def _dataset(root: Path, *, bad_rows: bool) -> Path:
     for i in range(3):
         (root / f"rgb{i}.png").write_bytes(png_bytes(700 + i))
         (root / f"tac{i}.png").write_bytes(png_bytes(800 + i))
-    rows = [[f"rgb{i}.png", f"tac{i}.png", "", f"P{i}", "Hard" if i else "Soft", "Normal"]
-            for i in range(3)]
+    rows = [[f"rgb{i}.png", f"tac{i}.png", "", f"P{i}", "Hard" if i else "Soft", "Normal"] for i in range(3)]
     if bad_rows:
         (root / "broken.png").write_bytes(png_bytes(900)[:80])  # cut short
-        rows += [["gone.png", "tac0.png", "", "P9", "Hard", "Normal"],  # line 5
-                 ["broken.png", "", "", "P9", "Hard", "Normal"]]  # line 6
+        rows += [
+            ["gone.png", "tac0.png", "", "P9", "Hard", "Normal"],  # line 5
+            ["broken.png", "", "", "P9", "Hard", "Normal"],
+        ]  # line 6
     with open(root / "manifest.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["rgb", "tactile", "tactile_background", "part_id", "hardness", "defect"])
@@ -54,12 +61,27 @@ def test_import_export_backup_succeed(tmp_path) -> None:
     db = ["--data-dir", str(data)]
 
     # --db names the SQLite file; its folder is the data dir (blobs beside it).
-    done = vitatouch("import", "--db", f"sqlite:///{data / 'vitatouch.db'}", "--format",
-                     "folder", "--operator", "robot", str(src / "manifest.csv"), cwd=tmp_path)
+    done = vitatouch(
+        "import",
+        "--db",
+        f"sqlite:///{data / 'vitatouch.db'}",
+        "--format",
+        "folder",
+        "--operator",
+        "robot",
+        str(src / "manifest.csv"),
+        cwd=tmp_path,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stderr == ""
     assert _one_json_line(done) | {"errors": []} == {
-        "rows": 3, "added": 3, "existing": 0, "labels_written": 6, "failed": 0, "errors": []}
+        "rows": 3,
+        "added": 3,
+        "existing": 0,
+        "labels_written": 6,
+        "failed": 0,
+        "errors": [],
+    }
     out = tmp_path / "exports" / "jsonl"
     done = vitatouch("export", *db, "--format", "jsonl", str(out), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
@@ -87,8 +109,9 @@ def test_import_export_backup_succeed(tmp_path) -> None:
 
 def test_import_with_bad_rows_skips_them(tmp_path) -> None:
     src = _dataset(tmp_path / "ds", bad_rows=True)
-    done = vitatouch("import", "--data-dir", str(tmp_path / "data"), "--format", "folder",
-                     str(src), cwd=tmp_path)
+    done = vitatouch(
+        "import", "--data-dir", str(tmp_path / "data"), "--format", "folder", str(src), cwd=tmp_path
+    )
     assert done.returncode == 0, done.stderr
     report = _one_json_line(done)
     assert (report["rows"], report["added"], report["failed"]) == (5, 3, 2)
@@ -115,28 +138,39 @@ def bad_runs(tmp_path_factory) -> dict[str, tuple[str, subprocess.CompletedProce
     not_a_db.write_text("this is not a database, just some text that is long enough " * 20)
     unreachable = "postgresql+psycopg://nobody@127.0.0.1:1/x"
     cases = {
-        "missing_src": ("import", ["import", "--data-dir", data, "--format", "folder",
-                                   str(tmp / "nowhere")]),
-        "no_rgb_tactile_columns": ("import", ["import", "--data-dir", data, "--format", "folder",
-                                              str(no_cols)]),
-        "unreachable_db": ("import", ["import", "--db", unreachable, "--data-dir", data,
-                                      "--format", "folder", str(no_cols)]),
-        "not_a_url": ("export", ["export", "--db", "not a url", "--format", "jsonl",
-                                 str(tmp / "out")]),
-        "not_a_database_file": ("export", ["export", "--db", f"sqlite:///{not_a_db}",
-                                           "--format", "jsonl", str(tmp / "out")]),
-        "export_parent_is_file": ("export", ["export", "--data-dir", data, "--format", "jsonl",
-                                             str(a_file / "out")]),
-        "unknown_format": ("import", ["import", "--data-dir", data, "--format", "coco",
-                                      str(no_cols)]),
+        "missing_src": ("import", ["import", "--data-dir", data, "--format", "folder", str(tmp / "nowhere")]),
+        "no_rgb_tactile_columns": (
+            "import",
+            ["import", "--data-dir", data, "--format", "folder", str(no_cols)],
+        ),
+        "unreachable_db": (
+            "import",
+            ["import", "--db", unreachable, "--data-dir", data, "--format", "folder", str(no_cols)],
+        ),
+        "not_a_url": ("export", ["export", "--db", "not a url", "--format", "jsonl", str(tmp / "out")]),
+        "not_a_database_file": (
+            "export",
+            ["export", "--db", f"sqlite:///{not_a_db}", "--format", "jsonl", str(tmp / "out")],
+        ),
+        "export_parent_is_file": (
+            "export",
+            ["export", "--data-dir", data, "--format", "jsonl", str(a_file / "out")],
+        ),
+        "unknown_format": ("import", ["import", "--data-dir", data, "--format", "coco", str(no_cols)]),
     }
     with ThreadPoolExecutor(max_workers=4) as pool:
         futures = {k: pool.submit(vitatouch, *argv, cwd=tmp) for k, (_, argv) in cases.items()}
         return {k: (cases[k][0], f.result()) for k, f in futures.items()}
 
 
-BAD = ["missing_src", "no_rgb_tactile_columns", "unreachable_db", "not_a_url",
-       "not_a_database_file", "export_parent_is_file"]
+BAD = [
+    "missing_src",
+    "no_rgb_tactile_columns",
+    "unreachable_db",
+    "not_a_url",
+    "not_a_database_file",
+    "export_parent_is_file",
+]
 
 WHY = {
     "missing_src": "does not exist",
@@ -173,11 +207,13 @@ def test_export_of_a_missing_store_creates_nothing(tmp_path) -> None:
     import sys
 
     nowhere = tmp_path / "nowhere"
-    for cmd in (["export", "--data-dir", str(nowhere), "--format", "parquet",
-                 str(tmp_path / "x.parquet")],
-                ["backup", "--data-dir", str(nowhere), "--out", str(tmp_path / "bk")]):
-        proc = subprocess.run([sys.executable, "-m", "vitatouch.cli", *cmd], capture_output=True,
-                              text=True, timeout=120)
+    for cmd in (
+        ["export", "--data-dir", str(nowhere), "--format", "parquet", str(tmp_path / "x.parquet")],
+        ["backup", "--data-dir", str(nowhere), "--out", str(tmp_path / "bk")],
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "vitatouch.cli", *cmd], capture_output=True, text=True, timeout=120
+        )
         assert proc.returncode == 2 and "no store at" in proc.stderr
         assert proc.stderr.count("\n") == 1
     assert not nowhere.exists()

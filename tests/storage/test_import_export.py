@@ -83,18 +83,22 @@ def manifest_dir(tmp_path) -> tuple[Path, dict[str, bytes]]:
         "f_rgb": _write(root / "f_rgb.png", png_bytes(8)),
         "corrupt": _write(root / "corrupt.png", np.random.default_rng(9).bytes(300)),
     }
-    _manifest(root / "manifest.csv", HEADER, [
-        ["a_rgb.png", "tac/a_tac.png", "tac/bg.png", "P1", "Hard", "Normal", "Porosity"],  # 2
-        ["b_rgb.jpg", "", "", "P2", "Soft", "", ""],  # 3: rgb only, one label
-        ["", "tac/c_tac.png", "", "P3", "", "Scratch", "Normal"],  # 4: tactile only
-        ["missing.png", "tac/a_tac.png", "", "P4", "Hard", "Crack", ""],  # 5: missing file
-        ["corrupt.png", "tac/d_tac.png", "", "P5", "Soft", "Normal", ""],  # 6: corrupt rgb
-        ["", "", "", "P6", "Hard", "Normal", ""],  # 7: no image at all
-        ["../../etc/passwd", "tac/a_tac.png", "", "P7", "Hard", "Normal", ""],  # 8: traversal
-        [str(root / "e_rgb.png"), "", "", "P8", "Hard", "", ""],  # 9: absolute (and exists)
-        ["e_rgb.png", "", "", "P9", "Hard", "Normal", "", "extra"],  # 10: too many cells
-        ["f_rgb.png", "corrupt.png", "", "P10", "Soft", "", ""],  # 11: corrupt tactile
-    ])
+    _manifest(
+        root / "manifest.csv",
+        HEADER,
+        [
+            ["a_rgb.png", "tac/a_tac.png", "tac/bg.png", "P1", "Hard", "Normal", "Porosity"],  # 2
+            ["b_rgb.jpg", "", "", "P2", "Soft", "", ""],  # 3: rgb only, one label
+            ["", "tac/c_tac.png", "", "P3", "", "Scratch", "Normal"],  # 4: tactile only
+            ["missing.png", "tac/a_tac.png", "", "P4", "Hard", "Crack", ""],  # 5: missing file
+            ["corrupt.png", "tac/d_tac.png", "", "P5", "Soft", "Normal", ""],  # 6: corrupt rgb
+            ["", "", "", "P6", "Hard", "Normal", ""],  # 7: no image at all
+            ["../../etc/passwd", "tac/a_tac.png", "", "P7", "Hard", "Normal", ""],  # 8: traversal
+            [str(root / "e_rgb.png"), "", "", "P8", "Hard", "", ""],  # 9: absolute (and exists)
+            ["e_rgb.png", "", "", "P9", "Hard", "Normal", "", "extra"],  # 10: too many cells
+            ["f_rgb.png", "corrupt.png", "", "P10", "Soft", "", ""],  # 11: corrupt tactile
+        ],
+    )
     return root, img
 
 
@@ -139,8 +143,7 @@ def test_folder_manifest_imports_good_rows_and_reports_bad_ones(store, manifest_
 
     # Nothing half-stored for the bad rows: no sample, no label, no blob row.
     assert _label_rows(store) == 6
-    assert store.referenced_blobs() == {sha(img[k]) for k in ("a_rgb", "a_tac", "bg", "b_rgb",
-                                                               "c_tac")}
+    assert store.referenced_blobs() == {sha(img[k]) for k in ("a_rgb", "a_tac", "bg", "b_rgb", "c_tac")}
     assert {v.part for v in views.values()} == {"P1", "P2", "P3"}
 
     # The label sets hold the classes the (readable) rows use; a new set name is just a column.
@@ -163,10 +166,14 @@ def test_unknown_class_of_a_closed_set_is_refused_per_row(store, tmp_path) -> No
     root = tmp_path / "new"
     g = _write(root / "g.png", png_bytes(20))
     h = _write(root / "h.png", png_bytes(21))
-    _manifest(root / "manifest.csv", ["rgb", "tactile", "part_id", "defect", "hardness"], [
-        ["g.png", "", "G", "Bubble", "Hard"],
-        ["h.png", "", "H", "Normal", "Soft"],
-    ])
+    _manifest(
+        root / "manifest.csv",
+        ["rgb", "tactile", "part_id", "defect", "hardness"],
+        [
+            ["g.png", "", "G", "Bubble", "Hard"],
+            ["h.png", "", "H", "Normal", "Soft"],
+        ],
+    )
     report = import_dataset(store, "folder", root)
     assert (report.added, report.labels_written) == (1, 2)
     assert len(report.errors) == 1
@@ -186,23 +193,25 @@ def test_unknown_class_of_a_closed_set_is_refused_per_row(store, tmp_path) -> No
     assert new.labels == {"defect": "Bubble", "hardness": "Hard"}
 
 
-def test_bad_label_cells_are_refused_per_row_not_for_the_whole_import(sqlite_store,
-                                                                      tmp_path) -> None:
+def test_bad_label_cells_are_refused_per_row_not_for_the_whole_import(sqlite_store, tmp_path) -> None:
     root = tmp_path / "cells"
     _write(root / "a.png", png_bytes(30))
     _write(root / "b.png", png_bytes(31))
     _write(root / "c.png", png_bytes(32))
-    _manifest(root / "manifest.csv", ["rgb", "tactile", "part_id", "defect", "material"], [
-        ["a.png", "", "A", "x" * 200, ""],  # too long for a class name
-        ["b.png", "", "B", "Normal", "y" * 600],  # too long for any label value
-        ["c.png", "", "C", "Normal", "smooth, glossy"],
-    ])
+    _manifest(
+        root / "manifest.csv",
+        ["rgb", "tactile", "part_id", "defect", "material"],
+        [
+            ["a.png", "", "A", "x" * 200, ""],  # too long for a class name
+            ["b.png", "", "B", "Normal", "y" * 600],  # too long for any label value
+            ["c.png", "", "C", "Normal", "smooth, glossy"],
+        ],
+    )
     report = import_dataset(sqlite_store, "folder", root)
     assert report.added == 1 and len(report.errors) == 2, report.errors
     assert report.errors[0].startswith("manifest.csv line 2: ")
     assert report.errors[1].startswith("manifest.csv line 3: ")
-    assert [v.labels for v in _samples(sqlite_store)] == [
-        {"defect": "Normal", "material": "smooth, glossy"}]
+    assert [v.labels for v in _samples(sqlite_store)] == [{"defect": "Normal", "material": "smooth, glossy"}]
     assert sqlite_store.label_set("defect").classes == ("Normal",)
     assert sqlite_store.label_set("material").open_vocabulary
 
@@ -247,8 +256,7 @@ def vitaset(tmp_path_factory) -> Path:
     from vitatouch.sim.writer import SimConfig, write_dataset
 
     out = tmp_path_factory.mktemp("vitaset") / "ds"
-    write_dataset(out, SimConfig(objects=4, pairs_per_object=1, workers=1, baselines=False),
-                  progress=False)
+    write_dataset(out, SimConfig(objects=4, pairs_per_object=1, workers=1, baselines=False), progress=False)
     return out
 
 
@@ -267,8 +275,7 @@ def test_vitaset_import(sqlite_store, vitaset) -> None:
         assert v.part == p["object_id"]
         assert v.labels == p["labels"]
         assert {"hardness", "roughness", "material", "defect"} <= set(v.labels)
-        assert meta[v.id] == {"split": p["split"], "pair_id": p["pair_id"],
-                              "dataset": "vitasim"}
+        assert meta[v.id] == {"split": p["split"], "pair_id": p["pair_id"], "dataset": "vitasim"}
     assert sqlite_store.label_set("material").open_vocabulary
     for name in ("hardness", "roughness", "defect", "defect_presence"):
         ls = sqlite_store.label_set(name)
@@ -293,33 +300,54 @@ def tvl_tree(tmp_path) -> tuple[Path, dict[str, bytes]]:
         (ss / "text" / f"labels_{i}.txt").write_text(f"from file {i}\n")
     (ss / "text" / "labels_1.txt").write_text("rough, matte, fibrous\n")
     head = ["url", "tactile", "caption"]
-    _manifest(ss / "train.csv", head, [
-        ["images_rgb/image_0_rgb.jpg", "images_tac/image_0_tac.jpg", "smooth, glossy, patterned"],
-        ["images_rgb/image_1_rgb.jpg", "images_tac/image_1_tac.jpg", ""],  # caption from text/
-    ])
-    _manifest(ss / "test.csv", head, [
-        ["images_rgb/image_2_rgb.jpg", "images_tac/image_2_tac.jpg", "hard, cold"]])
+    _manifest(
+        ss / "train.csv",
+        head,
+        [
+            ["images_rgb/image_0_rgb.jpg", "images_tac/image_0_tac.jpg", "smooth, glossy, patterned"],
+            ["images_rgb/image_1_rgb.jpg", "images_tac/image_1_tac.jpg", ""],  # caption from text/
+        ],
+    )
+    _manifest(
+        ss / "test.csv", head, [["images_rgb/image_2_rgb.jpg", "images_tac/image_2_tac.jpg", "hard, cold"]]
+    )
 
     d1 = root / "hct" / "data1"
     ep0, ep1 = "0-1702507215.6", "1-1702507342.9"
     for e, (ep, frames) in enumerate(((ep0, ("225-0.035", "226-0.041")), (ep1, ("90-0.020",)))):
         img[f"{ep}/bg"] = _write(d1 / ep / "background.jpg", jpeg_bytes(500 + e))
         for k, fr in enumerate(frames):
-            img[f"{ep}/vision/{fr}"] = _write(d1 / ep / "vision" / f"{fr}.jpg",
-                                              jpeg_bytes(300 + 10 * e + k))
-            img[f"{ep}/tactile/{fr}"] = _write(d1 / ep / "tactile" / f"{fr}.jpg",
-                                               jpeg_bytes(400 + 10 * e + k))
+            img[f"{ep}/vision/{fr}"] = _write(d1 / ep / "vision" / f"{fr}.jpg", jpeg_bytes(300 + 10 * e + k))
+            img[f"{ep}/tactile/{fr}"] = _write(
+                d1 / ep / "tactile" / f"{fr}.jpg", jpeg_bytes(400 + 10 * e + k)
+            )
     (d1 / "contact.json").write_text(json.dumps([f"{ep0}/tactile/225-0.035.jpg"]))
     (d1 / "not_contact.json").write_text("[]")
-    _manifest(d1 / "train.csv", ["vision", "tactile", "background", "caption"], [
-        [f"{ep0}/vision/225-0.035.jpg", f"{ep0}/tactile/225-0.035.jpg", f"{ep0}/background.jpg",
-         "soft, squishy"],
-        # TVL issue #9: the vision and tactile folders swapped in the CSV.
-        [f"{ep0}/tactile/226-0.041.jpg", f"{ep0}/vision/226-0.041.jpg", f"{ep0}/background.jpg",
-         "soft, smooth"],
-        [f"{ep1}/vision/90-0.020.jpg", f"{ep1}/tactile/90-0.020.jpg", f"{ep1}/background.jpg",
-         "hard, metallic"],
-    ])
+    _manifest(
+        d1 / "train.csv",
+        ["vision", "tactile", "background", "caption"],
+        [
+            [
+                f"{ep0}/vision/225-0.035.jpg",
+                f"{ep0}/tactile/225-0.035.jpg",
+                f"{ep0}/background.jpg",
+                "soft, squishy",
+            ],
+            # TVL issue #9: the vision and tactile folders swapped in the CSV.
+            [
+                f"{ep0}/tactile/226-0.041.jpg",
+                f"{ep0}/vision/226-0.041.jpg",
+                f"{ep0}/background.jpg",
+                "soft, smooth",
+            ],
+            [
+                f"{ep1}/vision/90-0.020.jpg",
+                f"{ep1}/tactile/90-0.020.jpg",
+                f"{ep1}/background.jpg",
+                "hard, metallic",
+            ],
+        ],
+    )
     return root, img
 
 
@@ -370,8 +398,14 @@ def _populate(store: Store) -> dict[str, int]:
     store.create_label_set("defect", ["Normal", "Scratch", "Dent"])
     store.create_label_set("hardness", ["Soft", "Hard"])
     store.create_label_set("material", open_vocabulary=True)
-    a, _ = store.add_sample(rgb=png_bytes(50), tactile=png_bytes(51), background=png_bytes(52),
-                            part="P1", operator="ana", meta={"note": "first"})
+    a, _ = store.add_sample(
+        rgb=png_bytes(50),
+        tactile=png_bytes(51),
+        background=png_bytes(52),
+        part="P1",
+        operator="ana",
+        meta={"note": "first"},
+    )
     b, _ = store.add_sample(rgb=jpeg_bytes(53), part="P2", operator="ana")
     c, _ = store.add_sample(tactile=png_bytes(54), part="P1", operator="bob")
     d, _ = store.add_sample(rgb=png_bytes(55), tactile=png_bytes(56), operator="bob")
@@ -383,10 +417,24 @@ def _populate(store: Store) -> dict[str, int]:
     store.set_label(d, "defect", "Scratch", operator="bob")
     store.set_label(d, "defect", None, operator="bob", reason="withdrawn")  # no current label
     conv = store.start_conversation(c, operator="bob")
-    t1 = store.record_turn(conv, question="Any defect?", answer="Normal", task="defect",
-                           label="Normal", confidence=0.4, model_id="m@1")
-    store.record_turn(conv, question="How hard?", answer="Soft", task="hardness",
-                      label="Soft", confidence=0.9, model_id="m@1")
+    t1 = store.record_turn(
+        conv,
+        question="Any defect?",
+        answer="Normal",
+        task="defect",
+        label="Normal",
+        confidence=0.4,
+        model_id="m@1",
+    )
+    store.record_turn(
+        conv,
+        question="How hard?",
+        answer="Soft",
+        task="hardness",
+        label="Soft",
+        confidence=0.9,
+        model_id="m@1",
+    )
     store.correct_turn(t1, "Scratch", operator="bob", new_label="Scratch", reason="visible")
     return {"a": a, "b": b, "c": c, "d": d, "turn": t1}
 
@@ -397,21 +445,24 @@ def test_jsonl_export_imports_back(store, tmp_path) -> None:
     summary = export(store, "jsonl", out)
     assert summary["samples"] == 4 and summary["corrections"] == 1
     assert summary["images_copied"] == 7
-    rows = {r["sample_id"]: r for r in map(json.loads, (out / "samples.jsonl").read_text()
-                                           .splitlines())}
+    rows = {r["sample_id"]: r for r in map(json.loads, (out / "samples.jsonl").read_text().splitlines())}
     assert set(rows) == {ids[k] for k in "abcd"}
     a = rows[ids["a"]]
     assert a["labels"] == {"defect": "Dent", "hardness": "Hard", "material": "metallic, brushed"}
     assert [(h["label_set"], h["value"]) for h in a["label_history"]] == [
-        ("defect", "Scratch"), ("defect", "Dent"), ("hardness", "Hard"),
-        ("material", "metallic, brushed")]
+        ("defect", "Scratch"),
+        ("defect", "Dent"),
+        ("hardness", "Hard"),
+        ("material", "metallic, brushed"),
+    ]
     assert a["meta"] == {"note": "first"}
     assert (out / a["rgb"]).read_bytes() == png_bytes(50)
     assert rows[ids["d"]]["labels"] == {}
     turns = rows[ids["c"]]["turns"]
     assert [t["answer"] for t in turns] == ["Normal", "Soft"]  # the model's answers
-    assert [(c["old_answer"], c["new_answer"], c["operator"]) for c in turns[0]["corrections"]
-            ] == [("Normal", "Scratch", "bob")]
+    assert [(c["old_answer"], c["new_answer"], c["operator"]) for c in turns[0]["corrections"]] == [
+        ("Normal", "Scratch", "bob")
+    ]
     assert turns[1]["corrections"] == []
 
     with Store(tmp_path / "fresh") as fresh:
@@ -454,7 +505,12 @@ def test_parquet_export(store, tmp_path) -> None:
     assert len(corr) == 1
     row = corr.iloc[0]
     assert (row.turn_id, row.sample_id, row.model_answer, row.new_answer, row.new_label) == (
-        ids["turn"], ids["c"], "Normal", "Scratch", "Scratch")
+        ids["turn"],
+        ids["c"],
+        "Normal",
+        "Scratch",
+        "Scratch",
+    )
     assert not list(out.parent.glob("*.tmp"))
 
 

@@ -28,12 +28,9 @@ def test_sample_with_either_modality(store) -> None:
 
 
 def test_identical_images_stored_once_and_imports_dedupe(store) -> None:
-    a, created_a = store.add_sample(rgb=png_bytes(5), tactile=png_bytes(6), source="import",
-                                    part="X")
-    b, created_b = store.add_sample(rgb=png_bytes(5), tactile=png_bytes(6), source="import",
-                                    part="X")
-    c, created_c = store.add_sample(rgb=png_bytes(5), tactile=png_bytes(6), source="upload",
-                                    part="X")
+    a, created_a = store.add_sample(rgb=png_bytes(5), tactile=png_bytes(6), source="import", part="X")
+    b, created_b = store.add_sample(rgb=png_bytes(5), tactile=png_bytes(6), source="import", part="X")
+    c, created_c = store.add_sample(rgb=png_bytes(5), tactile=png_bytes(6), source="upload", part="X")
     assert created_a and not created_b and a == b
     assert created_c and c != a  # live captures may repeat
     assert len(store.referenced_blobs()) == 2
@@ -59,8 +56,11 @@ def test_labels_are_append_only_with_history(store) -> None:
     assert store.set_label(sid, "defect", "Normal", source="model")
     history = store.label_history(sid, "defect")
     assert [(e.value, e.operator, e.source) for e in history] == [
-        ("Scratch", "ana", "operator"), ("Dent", "bob", "operator"), (None, "bob", "operator"),
-        ("Normal", None, "model")]
+        ("Scratch", "ana", "operator"),
+        ("Dent", "bob", "operator"),
+        (None, "bob", "operator"),
+        ("Normal", None, "model"),
+    ]
     assert history[1].reason == "deeper than a scratch"
     assert store.current_labels(sid) == {"defect": "Normal"}
 
@@ -94,9 +94,17 @@ def test_corrections_keep_the_model_answer_and_every_step(store) -> None:
     store.create_label_set("defect", ["Normal", "Scratch", "Dent"])
     sid = _sample(store)
     conv = store.start_conversation(sid, operator="ana")
-    t = store.record_turn(conv, question="Any defect?", answer="Normal", task="defect",
-                          label="Normal", confidence=0.55, latency_ms=310.0,
-                          model_id="vitatouch-default@1", adapter_id="defect-3cat@2")
+    t = store.record_turn(
+        conv,
+        question="Any defect?",
+        answer="Normal",
+        task="defect",
+        label="Normal",
+        confidence=0.55,
+        latency_ms=310.0,
+        model_id="vitatouch-default@1",
+        adapter_id="defect-3cat@2",
+    )
     c1 = store.correct_turn(t, "Scratch", operator="ana", new_label="Scratch", reason="visible")
     c2 = store.correct_turn(t, "Dent", operator="bob", new_label="Dent", reason="deeper")
     assert c2 > c1
@@ -105,7 +113,9 @@ def test_corrections_keep_the_model_answer_and_every_step(store) -> None:
     assert turn.label == "Dent"
     hist = store.corrections(t)
     assert [(h.old_answer, h.new_answer, h.operator) for h in hist] == [
-        ("Normal", "Scratch", "ana"), ("Scratch", "Dent", "bob")]
+        ("Normal", "Scratch", "ana"),
+        ("Scratch", "Dent", "bob"),
+    ]
     # The corrections also labelled the sample, linked to the turn.
     events = store.label_history(sid, "defect")
     assert [(e.value, e.turn_id) for e in events] == [("Scratch", t), ("Dent", t)]
@@ -118,8 +128,10 @@ def test_corrections_keep_the_model_answer_and_every_step(store) -> None:
 def test_review_queue_disliked_first_then_least_confident(store) -> None:
     sid = _sample(store)
     conv = store.start_conversation(sid)
-    turns = {c: store.record_turn(conv, question="q", answer="a", task="hardness", confidence=c)
-             for c in (0.9, 0.2, 0.6, 0.4)}
+    turns = {
+        c: store.record_turn(conv, question="q", answer="a", task="hardness", confidence=c)
+        for c in (0.9, 0.2, 0.6, 0.4)
+    }
     store.set_feedback(turns[0.9], liked=False)  # disliked: first despite its confidence
     store.set_feedback(turns[0.6], liked=True)  # liked: out of the queue
     store.correct_turn(turns[0.4], "b", operator="ana")  # corrected: done
@@ -132,8 +144,7 @@ def test_filters_and_pages(store) -> None:
     store.create_label_set("defect", ["Normal", "Scratch"])
     ids = []
     for i in range(25):
-        sid = _sample(store, seed=i, part="A" if i % 2 else "B",
-                      operator="ana" if i < 10 else "bob")
+        sid = _sample(store, seed=i, part="A" if i % 2 else "B", operator="ana" if i < 10 else "bob")
         ids.append(sid)
         if i % 5 == 0:
             store.set_label(sid, "defect", "Scratch")
@@ -164,8 +175,12 @@ def test_run_snapshot_is_immutable(store) -> None:
     a, b = _sample(store, 1), _sample(store, 2)
     store.set_label(a, "defect", "Normal")
     store.set_label(b, "defect", "Scratch")
-    run = store.create_run("defect", base_model="vitatouch-default@1",
-                           samples=[(a, "train"), (b, "val")], hyperparameters={"k": 5, "r": 16})
+    run = store.create_run(
+        "defect",
+        base_model="vitatouch-default@1",
+        samples=[(a, "train"), (b, "val")],
+        hyperparameters={"k": 5, "r": 16},
+    )
     store.set_label(a, "defect", "Scratch")  # a later relabel does not rewrite history
     view = store.get_run(run, with_samples=True)
     assert view.status == "queued" and view.hyperparameters == {"k": 5, "r": 16}
@@ -182,10 +197,10 @@ def test_run_snapshot_is_immutable(store) -> None:
 def test_adapters_activate_and_roll_back(store) -> None:
     base = "vitatouch-default@1"
     assert store.active_adapter(base) is None
-    a1 = store.register_adapter(name="defect-a", base_model=base, path="adapters/1",
-                                sha256="0" * 64)
-    a2 = store.register_adapter(name="defect-b", base_model=base, path="adapters/2",
-                                sha256="1" * 64, metrics={"accuracy": 0.9})
+    a1 = store.register_adapter(name="defect-a", base_model=base, path="adapters/1", sha256="0" * 64)
+    a2 = store.register_adapter(
+        name="defect-b", base_model=base, path="adapters/2", sha256="1" * 64, metrics={"accuracy": 0.9}
+    )
     store.activate_adapter(base, a1, operator="eng")
     store.activate_adapter(base, a2, operator="eng")
     assert store.active_adapter(base).id == a2

@@ -79,11 +79,9 @@ def test_concurrent_threads_lose_nothing(store) -> None:
     def worker(k: int) -> None:
         try:
             for i in range(15):
-                t = store.record_turn(conv, question=f"q{k}-{i}", answer="a", task="defect",
-                                      confidence=0.5)
+                t = store.record_turn(conv, question=f"q{k}-{i}", answer="a", task="defect", confidence=0.5)
                 store.correct_turn(t, f"fixed {k}-{i}", operator=f"op{k}")
-                store.set_label(sid, "defect", "Scratch" if (k + i) % 2 else "Normal",
-                                operator=f"op{k}")
+                store.set_label(sid, "defect", "Scratch" if (k + i) % 2 else "Normal", operator=f"op{k}")
         except BaseException as exc:
             errors.append(exc)
 
@@ -113,8 +111,12 @@ def test_concurrent_processes_lose_nothing(store, tmp_path: Path) -> None:
     script = tmp_path / "writer.py"
     script.write_text(_WRITER.format(root=str(ROOT)))
     url = "" if store.engine.dialect.name == "sqlite" else store.url
-    procs = [subprocess.Popen([sys.executable, str(script), str(k), str(store.data_dir), url],
-                              stderr=subprocess.PIPE, text=True) for k in range(4)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), str(k), str(store.data_dir), url], stderr=subprocess.PIPE, text=True
+        )
+        for k in range(4)
+    ]
     for p in procs:
         _, err = p.communicate(timeout=240)
         assert p.returncode == 0, err
@@ -149,8 +151,9 @@ def test_crash_between_blob_write_and_commit_leaves_the_store_consistent(tmp_pat
         pass
     script = tmp_path / "crash.py"
     script.write_text(_CRASH.format(root=str(ROOT)))
-    done = subprocess.run([sys.executable, str(script), str(tmp_path)], timeout=120,
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, str(script), str(tmp_path)], timeout=120, capture_output=True, text=True
+    )
     assert done.returncode == -9, done.stderr
     with Store(tmp_path) as st:
         report = st.check()
@@ -211,9 +214,14 @@ def test_concurrent_captures_sharing_a_part_and_a_background(store) -> None:
 
     def capture(k: int) -> None:
         try:
-            sid, created = store.add_sample(rgb=png_bytes(500 + k), tactile=png_bytes(900 + k),
-                                            background=background, part="new-part",
-                                            operator="new-operator", source="capture")
+            sid, created = store.add_sample(
+                rgb=png_bytes(500 + k),
+                tactile=png_bytes(900 + k),
+                background=background,
+                part="new-part",
+                operator="new-operator",
+                source="capture",
+            )
             assert created
             results.append(sid)
             store.create_label_set("shared", ["A"], exist_ok=True)
@@ -254,8 +262,7 @@ def test_a_refused_argument_writes_no_file(sqlite_store: Store) -> None:
 def test_a_finished_run_stays_finished(sqlite_store: Store) -> None:
     sqlite_store.create_label_set("defect", ["Normal"])
     sid, _ = sqlite_store.add_sample(rgb=png_bytes(1), labels={"defect": "Normal"})
-    run = sqlite_store.create_run("defect", base_model="m", samples=[(sid, "train")],
-                                  hyperparameters={})
+    run = sqlite_store.create_run("defect", base_model="m", samples=[(sid, "train")], hyperparameters={})
     sqlite_store.update_run(run, status="running")
     sqlite_store.update_run(run, status="cancelled")
     with pytest.raises(StorageError, match="is cancelled; it cannot become succeeded"):

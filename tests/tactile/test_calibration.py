@@ -28,8 +28,9 @@ from vitatouch.tactile.specs import GELSIGHT_MINI
 
 SPEC = GELSIGHT_MINI
 BALL_MM = 2.5
-REAL = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real"
-        / "taxim_ball_presses").resolve()
+REAL = (
+    Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "taxim_ball_presses"
+).resolve()
 REAL_MM_PER_PX = 0.1245
 REAL_BALL_MM = 2.0
 
@@ -53,8 +54,9 @@ class Synthetic:
     @property
     def calibration(self) -> Calibration:
         if self._cal is None:
-            self._cal = fit_calibration([(im, c) for im, c, _ in self.train], self.background,
-                                        BALL_MM, SPEC.mm_per_px, epochs=100)
+            self._cal = fit_calibration(
+                [(im, c) for im, c, _ in self.train], self.background, BALL_MM, SPEC.mm_per_px, epochs=100
+            )
         return self._cal
 
 
@@ -90,8 +92,7 @@ def test_calibrate_then_reconstruct_unseen_presses(synthetic: Synthetic) -> None
         assert sphere.radius_mm == pytest.approx(BALL_MM, rel=0.05)
         assert np.hypot(sphere.x_px - circle.x, sphere.y_px - circle.y) < 1.5
         # Contact area within 30% of the ball's true contact disc.
-        assert got.contact_area_mm2 == pytest.approx(
-            np.pi * (circle.r * SPEC.mm_per_px) ** 2, rel=0.3)
+        assert got.contact_area_mm2 == pytest.approx(np.pi * (circle.r * SPEC.mm_per_px) ** 2, rel=0.3)
 
 
 def test_flat_frame_reconstructs_flat(synthetic: Synthetic) -> None:
@@ -115,8 +116,9 @@ def real() -> tuple[np.ndarray, list[np.ndarray], list[Circle]]:
     assert len(rows) == 49
     background = load_rgb(REAL / "background_f0.png", what="background", allow_grey=False)
     images = [load_rgb(REAL / r["png"], allow_grey=False) for r in rows]
-    circles = [Circle(float(r["center_x_px"]), float(r["center_y_px"]),
-                      float(r["contact_radius_px"])) for r in rows]
+    circles = [
+        Circle(float(r["center_x_px"]), float(r["center_y_px"]), float(r["contact_radius_px"])) for r in rows
+    ]
     assert background.shape == (120, 160, 3)
     return background, images, circles
 
@@ -124,8 +126,9 @@ def real() -> tuple[np.ndarray, list[np.ndarray], list[Circle]]:
 @pytest.mark.slow
 def test_real_presses_calibrate_and_reconstruct(real) -> None:
     background, images, circles = real
-    cal = fit_calibration(list(zip(images[:35], circles[:35], strict=True)), background,
-                          REAL_BALL_MM, REAL_MM_PER_PX, epochs=30)
+    cal = fit_calibration(
+        list(zip(images[:35], circles[:35], strict=True)), background, REAL_BALL_MM, REAL_MM_PER_PX, epochs=30
+    )
     rec = Reconstructor(cal, background)
     radii = []
     for image, c in zip(images[35:], circles[35:], strict=True):
@@ -170,8 +173,10 @@ def test_save_load_round_trip(synthetic: Synthetic, tmp_path: Path) -> None:
     diff = colour_difference(image, synthetic.background)
     for a, b in zip(cal.gradients(diff), loaded.gradients(diff), strict=True):
         assert np.array_equal(a, b)
-    assert np.array_equal(reconstruct(image, synthetic.background, cal).height_mm,
-                          reconstruct(image, synthetic.background, loaded).height_mm)
+    assert np.array_equal(
+        reconstruct(image, synthetic.background, cal).height_mm,
+        reconstruct(image, synthetic.background, loaded).height_mm,
+    )
 
 
 def test_gradients_outside_the_support_are_zero(synthetic: Synthetic) -> None:
@@ -260,5 +265,4 @@ def test_fit_leaves_torch_threads_as_they_were(synthetic: Synthetic) -> None:
     three = [(im, c) for im, c, _ in synthetic.train[:3]]
     cal = fit_calibration(three, synthetic.background, BALL_MM, SPEC.mm_per_px, epochs=1)
     assert torch.get_num_threads() == before
-    assert cal.meta["epochs"] == 1 and set(cal.weights) == {f"{k}{i}" for k in "wb"
-                                                             for i in range(4)}
+    assert cal.meta["epochs"] == 1 and set(cal.weights) == {f"{k}{i}" for k in "wb" for i in range(4)}

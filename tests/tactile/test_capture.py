@@ -69,6 +69,7 @@ def one_line(exc: pytest.ExceptionInfo) -> str:
 
 # --- preprocess_frame ------------------------------------------------------------------------
 
+
 def test_preprocess_gelsight_crops_border_resizes_and_swaps_to_rgb() -> None:
     out = preprocess_frame(gelsight_raw(), GELSIGHT_MINI)
     assert out.shape == (240, 320, 3) and out.dtype == np.uint8
@@ -90,12 +91,15 @@ def test_preprocess_digit_transposes() -> None:
     assert out[160:].max() == 0 and out[:, 120:].max() == 0
 
 
-@pytest.mark.parametrize("frame", [
-    np.zeros((240, 320), np.uint8),
-    np.zeros((240, 320, 4), np.uint8),
-    np.zeros((240, 320, 3), np.float32),
-    np.zeros((0, 320, 3), np.uint8),
-])
+@pytest.mark.parametrize(
+    "frame",
+    [
+        np.zeros((240, 320), np.uint8),
+        np.zeros((240, 320, 4), np.uint8),
+        np.zeros((240, 320, 3), np.float32),
+        np.zeros((0, 320, 3), np.uint8),
+    ],
+)
 def test_preprocess_rejects_frames_that_are_not_8bit_colour(frame: np.ndarray) -> None:
     with pytest.raises(SensorError) as exc:
         preprocess_frame(frame, GELSIGHT_MINI)
@@ -103,6 +107,7 @@ def test_preprocess_rejects_frames_that_are_not_8bit_colour(frame: np.ndarray) -
 
 
 # --- video files -----------------------------------------------------------------------------
+
 
 def test_video_file_gelsight(tmp_path: Path) -> None:
     video = write_video(tmp_path / "press.avi", [gelsight_raw(v) for v in (0, 100, 200)])
@@ -157,6 +162,7 @@ def test_missing_file(tmp_path: Path) -> None:
 
 
 # --- image folders ---------------------------------------------------------------------------
+
 
 def test_folder_of_raw_frames_is_preprocessed(tmp_path: Path) -> None:
     raw_rgb = [cv2.cvtColor(gelsight_raw(v), cv2.COLOR_BGR2RGB) for v in (10, 20)]
@@ -239,11 +245,16 @@ def test_closed_source(tmp_path: Path) -> None:
 
 # --- devices ---------------------------------------------------------------------------------
 
+
 @pytest.fixture
 def sysfs(tmp_path: Path) -> Path:
     root = tmp_path / "video4linux"
-    names = {"video0": "GelSight Mini R0B 2BNK-CFGW", "video1": "GelSight Mini R0B 2BNK-CFGW",
-             "video2": "DIGIT: DIGIT", "video10": "Integrated Camera: Integrated C"}
+    names = {
+        "video0": "GelSight Mini R0B 2BNK-CFGW",
+        "video1": "GelSight Mini R0B 2BNK-CFGW",
+        "video2": "DIGIT: DIGIT",
+        "video10": "Integrated Camera: Integrated C",
+    }
     for node, name in names.items():
         (root / node).mkdir(parents=True)
         (root / node / "name").write_text(name + "\n")

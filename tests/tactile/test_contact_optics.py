@@ -105,14 +105,16 @@ def test_gel_bottoms_out_at_max_depth() -> None:
     # A large flat area of the dome sits at the backing.
     assert (got.deformation_mm >= SPEC.max_depth_mm - 1e-6).sum() > 100
     digit = contact.press(
-        contact.sphere_surface(DIGIT.shape, (120, 160), 2.0, DIGIT.mm_per_px), DIGIT,
-        depth_mm=1.9)
+        contact.sphere_surface(DIGIT.shape, (120, 160), 2.0, DIGIT.mm_per_px), DIGIT, depth_mm=1.9
+    )
     assert float(digit.deformation_mm.max()) == pytest.approx(DIGIT.max_depth_mm)
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"depth_mm": 0.2, "force_n": 1.0},
-                                    {"depth_mm": 0.2, "stiffness_ratio": 0.0}],
-                         ids=["neither", "both", "zero-stiffness"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"depth_mm": 0.2, "force_n": 1.0}, {"depth_mm": 0.2, "stiffness_ratio": 0.0}],
+    ids=["neither", "both", "zero-stiffness"],
+)
 def test_press_rejects_bad_arguments(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         contact.press(ball(), SPEC, **kwargs)
@@ -147,7 +149,7 @@ def test_pressed_ball_changes_colours_only_near_the_contact() -> None:
     img = optics.render_tactile(height, SPEC, unit, rng=np.random.default_rng(3))
     bg = optics.render_background(SPEC, unit, rng=np.random.default_rng(3))
     change = np.abs(img.astype(int) - bg.astype(int)).max(axis=2)
-    yy, xx = np.mgrid[0:SPEC.height, 0:SPEC.width]
+    yy, xx = np.mgrid[0 : SPEC.height, 0 : SPEC.width]
     r = np.hypot(xx - CENTRE[0], yy - CENTRE[1])
     a = contact_radius_px(depth)
     assert change[r < a].mean() > 20  # the dome's slopes shade the three lights differently
@@ -179,8 +181,7 @@ def test_markers_off_has_no_dark_dots() -> None:
 
 def test_render_is_reproducible_by_default() -> None:
     height = contact.press(ball(), SPEC, depth_mm=0.3).deformation_mm
-    assert np.array_equal(optics.render_tactile(height, SPEC),
-                          optics.render_tactile(height, SPEC))
+    assert np.array_equal(optics.render_tactile(height, SPEC), optics.render_tactile(height, SPEC))
 
 
 def test_optics_validation() -> None:
@@ -194,10 +195,19 @@ def test_optics_validation() -> None:
 # SensorSpec
 
 
-@pytest.mark.parametrize(("field", "value"), [
-    ("width", 4), ("height", 0), ("mm_per_px", 0.0), ("mm_per_px", -0.05),
-    ("crop_fraction", 0.5), ("gel_thickness_mm", 0.0), ("max_depth_mm", -1.0), ("name", ""),
-])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("width", 4),
+        ("height", 0),
+        ("mm_per_px", 0.0),
+        ("mm_per_px", -0.05),
+        ("crop_fraction", 0.5),
+        ("gel_thickness_mm", 0.0),
+        ("max_depth_mm", -1.0),
+        ("name", ""),
+    ],
+)
 def test_sensor_spec_validation_names_the_field(field: str, value: object) -> None:
     fields = {"name": "lab", "width": 64, "height": 48, "mm_per_px": 0.05, field: value}
     with pytest.raises(ValueError, match=field):
@@ -219,16 +229,16 @@ def test_get_sensor_by_name() -> None:
 
 
 def test_get_sensor_from_a_json_spec_file(tmp_path: Path) -> None:
-    spec = dataclasses.replace(GELSIGHT_MINI, name="lab_gelsight", width=400, height=300,
-                               mm_per_px=0.05)
+    spec = dataclasses.replace(GELSIGHT_MINI, name="lab_gelsight", width=400, height=300, mm_per_px=0.05)
     path = tmp_path / "lab.json"
     path.write_text(json.dumps(spec.to_dict()))
     loaded = get_sensor(str(path))
     assert loaded == spec
     assert isinstance(loaded.device_names, tuple)
     # A minimal spec: defaults fill the rest.
-    (tmp_path / "min.json").write_text(json.dumps(
-        {"name": "tiny", "width": 64, "height": 48, "mm_per_px": 0.1}))
+    (tmp_path / "min.json").write_text(
+        json.dumps({"name": "tiny", "width": 64, "height": 48, "mm_per_px": 0.1})
+    )
     tiny = get_sensor(str(tmp_path / "min.json"))
     assert tiny.shape == (48, 64) and tiny.markers is True
 
@@ -241,12 +251,14 @@ def test_get_sensor_rejects_unknown_names_and_bad_files(tmp_path: Path) -> None:
     (tmp_path / "broken.json").write_text("{not json")
     with pytest.raises(ValueError, match="not valid"):
         get_sensor(str(tmp_path / "broken.json"))
-    (tmp_path / "extra.json").write_text(json.dumps(
-        {"name": "x", "width": 64, "height": 48, "mm_per_px": 0.1, "colour": "red"}))
+    (tmp_path / "extra.json").write_text(
+        json.dumps({"name": "x", "width": 64, "height": 48, "mm_per_px": 0.1, "colour": "red"})
+    )
     with pytest.raises(ValueError, match="colour"):
         get_sensor(str(tmp_path / "extra.json"))
-    (tmp_path / "narrow.json").write_text(json.dumps(
-        {"name": "x", "width": 2, "height": 48, "mm_per_px": 0.1}))
+    (tmp_path / "narrow.json").write_text(
+        json.dumps({"name": "x", "width": 2, "height": 48, "mm_per_px": 0.1})
+    )
     with pytest.raises(ValueError, match="width"):
         get_sensor(str(tmp_path / "narrow.json"))
 

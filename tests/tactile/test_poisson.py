@@ -61,12 +61,16 @@ def test_zero_gradients_give_a_flat_surface() -> None:
     assert np.array_equal(out, np.zeros((16, 24)))
 
 
-@pytest.mark.parametrize(("gx_shape", "gy_shape"), [
-    ((10, 12), (12, 10)),
-    ((10, 12), (10, 13)),
-    ((10,), (10,)),
-    ((2, 10, 12), (2, 10, 12)),
-], ids=["transposed", "one-column-more", "1-d", "3-d"])
+@pytest.mark.parametrize(
+    ("gx_shape", "gy_shape"),
+    [
+        ((10, 12), (12, 10)),
+        ((10, 12), (10, 13)),
+        ((10,), (10,)),
+        ((2, 10, 12), (2, 10, 12)),
+    ],
+    ids=["transposed", "one-column-more", "1-d", "3-d"],
+)
 def test_mismatched_or_non_2d_fields_raise(gx_shape: tuple, gy_shape: tuple) -> None:
     with pytest.raises(ValueError, match="gradient fields"):
         integrate_gradients(np.zeros(gx_shape), np.zeros(gy_shape))
