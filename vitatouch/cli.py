@@ -274,7 +274,7 @@ def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
 
 def cmd_adapt(args: argparse.Namespace) -> int:
     """Few-shot LoRA adaptation on a label set of the store (stage 3), in the foreground."""
-    from finetune.jobs import AdaptError, Runner, format_progress, submit
+    from finetune.jobs import AdaptError, Runner, format_progress, recover, spawn_worker, submit, worker_lock
     from finetune.lora import LoraSettings
     from storage.errors import StorageError
 
@@ -300,29 +300,39 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             if plan.skipped:
                 left = ", ".join(plan.skipped)
                 print(f"vitatouch adapt: no examples yet, left out: {left}", file=sys.stderr)
-        runner = Runner(store, args.checkpoint)
-        run_id = submit(
-            store,
-            args.label_set,
-            args.k,
-            base_model=runner.base_model,
-            operator=args.operator,
-            settings=settings,
-            seed=args.seed,
-        )
-        last = [""]
+        # The run executes here, so this process is the data dir's worker for its duration: a
+        # worker started meanwhile would take this running run for a dead one.
+        with worker_lock(store.data_dir) as got:
+            if not got:
+                raise VitaTouchError(
+                    "an adaptation worker (the app's) runs for this data dir; queue the run in the "
+                    "app's Adapt tab, or run this when it has finished"
+                )
+            recover(store)
+            runner = Runner(store, args.checkpoint)
+            run_id = submit(
+                store,
+                args.label_set,
+                args.k,
+                base_model=runner.base_model,
+                operator=args.operator,
+                settings=settings,
+                seed=args.seed,
+            )
+            last = [""]
 
-        def show(info: dict) -> None:
-            line = format_progress(info)
-            if not args.quiet and line != last[0]:
-                last[0] = line
-                print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
+            def show(info: dict) -> None:
+                line = format_progress(info)
+                if not args.quiet and line != last[0]:
+                    last[0] = line
+                    print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
 
-        try:
-            out = runner.execute(run_id, on_progress=show)
-        except KeyboardInterrupt:
-            store.update_run(run_id, status="cancelled", error="interrupted (Ctrl-C)")
-            raise VitaTouchError(f"run {run_id} interrupted; nothing was registered") from None
+            try:
+                out = runner.execute(run_id, on_progress=show)
+            except KeyboardInterrupt:
+                raise VitaTouchError(f"run {run_id} interrupted; nothing was registered") from None
+        if store.next_queued_run() is not None:  # queued by the app while this ran
+            spawn_worker(store.data_dir, db_url=args.db, checkpoint=args.checkpoint)
         if args.activate:
             store.activate_adapter(
                 runner.base_model,

@@ -86,3 +86,14 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
         assert run.status == "succeeded"
         active = s.active_adapter(run.base_model)
         assert active is not None and active.id == summary["adapter_id"]
+
+
+def test_adapt_refuses_while_a_worker_runs_for_the_data_dir(data_dir, tmp_path):
+    from finetune.jobs import worker_lock
+
+    with worker_lock(data_dir) as got:  # as a running worker holds it
+        assert got
+        r = vitatouch("adapt", "--data-dir", str(data_dir), "--label-set", "defect", "--k", "2", cwd=tmp_path)
+    assert r.returncode == 2 and "worker (the app's) runs for this data dir" in r.stderr
+    with Store(data_dir) as s:
+        assert s.runs() == []
