@@ -238,7 +238,9 @@ def test_killed_worker_leaves_no_adapter_and_the_run_fails_at_the_next_start(
     runner = runner_factory(store)
     first = runner.execute(submit(store, "defect", 2, base_model=runner.base_model, settings=FAST))
     store.activate_adapter(runner.base_model, first["adapter_id"], operator="ana")
-    slow = LoraSettings(top_layers=1, max_epochs=500, min_epochs=500, batch_size=1, lr=1e-4)
+    slow = LoraSettings(
+        top_layers=1, max_epochs=500, min_epochs=500, max_steps=100_000, batch_size=1, lr=1e-4
+    )
     rid = submit(store, "defect", 2, base_model=runner.base_model, settings=slow)
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     proc = subprocess.Popen(
