@@ -37,6 +37,7 @@ from finetune.lora import (
     train_lora,
     write_task_info,
 )
+from storage.blobs import fsync_dir
 from storage.errors import NotFound, StorageError
 from storage.repository import Store
 from vitatouch.errors import VitaTouchError
@@ -227,21 +228,12 @@ def adapter_name(run_id: int, label_set: str) -> str:
     return f"run{run_id}-{slug}"
 
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def _fsync_tree(path: Path) -> None:
     for f in path.rglob("*"):
         if f.is_file():
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
-    _fsync_dir(path)
+    fsync_dir(path)
 
 
 def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]]):
@@ -388,7 +380,7 @@ class Runner:
             sha = folder_sha256(partial)
             os.replace(partial, final)
             moved = final
-            _fsync_dir(final.parent)
+            fsync_dir(final.parent)
             try:
                 adapter_id = store.complete_run(
                     run_id,

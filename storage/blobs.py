@@ -112,7 +112,7 @@ class BlobStore:
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, final)
-            _fsync_dir(final.parent)
+            fsync_dir(final.parent)
         except OSError as exc:
             try:
                 os.unlink(tmp)
@@ -150,7 +150,7 @@ class BlobStore:
         return sorted(self.root.glob("*/.tmp-*"))
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     # The rename is durable only once the directory entry is on disk.
     try:
         fd = os.open(path, os.O_RDONLY)

@@ -837,20 +837,13 @@ class Store:
                 raise NotFound(f"no adaptation run {run_id}")
             if run.status is not RunStatus.running:
                 raise StorageError(f"run {run_id} is {run.status.value}; it cannot complete")
-            a = Adapter(name=name, base_model=run.base_model, path=path, sha256=sha256,
-                        run_id=run_id, metrics=metrics_after)
-            s.add(a)
             run.status = RunStatus.succeeded
             run.finished_at = utcnow()
             run.metrics_after = metrics_after
             if progress is not None:
                 run.progress = dict(progress)
-            try:
-                s.flush()
-            except IntegrityError:
-                raise StorageError(f"an adapter named {name!r} (or for run {run_id}) exists") \
-                    from None
-            return a.id
+            return _add_adapter(s, name=name, base_model=run.base_model, path=path, sha256=sha256,
+                                run_id=run_id, metrics=metrics_after)
 
     def get_run(self, run_id: int, *, with_samples: bool = False) -> RunView:
         with self.session(write=False) as s:
@@ -880,15 +873,8 @@ class Store:
         with self.session() as s:
             if run_id is not None and s.get(AdaptationRun, run_id) is None:
                 raise NotFound(f"no adaptation run {run_id}")
-            a = Adapter(name=name, base_model=base_model, path=path, sha256=sha256,
-                        run_id=run_id, metrics=metrics)
-            s.add(a)
-            try:
-                s.flush()
-            except IntegrityError:
-                raise StorageError(f"an adapter named {name!r} (or for run {run_id}) exists") \
-                    from None
-            return a.id
+            return _add_adapter(s, name=name, base_model=base_model, path=path, sha256=sha256,
+                                run_id=run_id, metrics=metrics)
 
     def adapters(self, base_model: str | None = None) -> list[AdapterView]:
         with self.session(write=False) as s:
@@ -957,6 +943,18 @@ class Store:
                 report["integrity_check"] = conn.exec_driver_sql(
                     "PRAGMA integrity_check").scalar()
         return report
+
+
+def _add_adapter(s: Session, **fields) -> int:
+    """Insert an adapter row; a taken name (or a second adapter for one run) is refused."""
+    a = Adapter(**fields)
+    s.add(a)
+    try:
+        s.flush()
+    except IntegrityError:
+        raise StorageError(f"an adapter named {fields['name']!r} (or for run {fields['run_id']}) "
+                           "exists") from None
+    return a.id
 
 
 def _one_line(text: object) -> str:

@@ -171,10 +171,11 @@ class Engine:
                 raise VitaTouchError(f"{path} is not a PEFT adapter folder (no adapter_config.json)")
             if not weights.is_file():
                 raise VitaTouchError(f"{path}: adapters load only from adapter_model.safetensors")
-            if sha256 is not None:
-                from vitatouch.checkpoint import folder_sha256
+            from vitatouch.checkpoint import folder_sha256
 
-                if folder_sha256(path) != sha256:
+            digest = folder_sha256(path)
+            if sha256 is not None:
+                if digest != sha256:
                     raise VitaTouchError(
                         f"adapter {path} does not match its recorded hash "
                         "(changed since it was trained); refusing to load it"
@@ -186,10 +187,8 @@ class Engine:
                     info["classes"] = [str(c) for c in info["classes"]]
                 except (OSError, ValueError, KeyError, TypeError) as exc:
                     raise VitaTouchError(f"{path}/vitatouch_task.json is unreadable ({exc})") from None
-            from vitatouch.checkpoint import folder_sha256
-
             # Named by content: the same folder rewritten is a new adapter, never stale weights.
-            name = "a" + folder_sha256(path)[:16]
+            name = "a" + digest[:16]
             try:
                 if self._peft is None:
                     from peft import PeftModel
