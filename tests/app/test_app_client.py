@@ -2,55 +2,23 @@
 
 from __future__ import annotations
 
-import json
-import socket
 import urllib.error
 import urllib.request
 
-import numpy as np
 import pytest
-from PIL import Image
 
-from app.services import Station, hash_password
+from app.services import Station
 from app.ui import launch
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _png(path, seed):
-    a = np.random.default_rng(seed).integers(0, 255, (40, 48, 3)).astype(np.uint8)
-    Image.fromarray(a).save(path)
-    return str(path)
+from tests.app.helpers import free_port, write_users
+from tests.app.helpers import png as _png
 
 
 @pytest.fixture(scope="module")
 def app_url(tmp_path_factory, test_checkpoint):
     tmp = tmp_path_factory.mktemp("app")
-    users = tmp / "users.json"
-    users.write_text(
-        json.dumps(
-            {
-                "users": [
-                    {
-                        "name": "ana",
-                        "role": "operator",
-                        "password_hash": hash_password("op-pass", iterations=1000),
-                    },
-                    {
-                        "name": "eve",
-                        "role": "engineer",
-                        "password_hash": hash_password("eng-pass", iterations=1000),
-                    },
-                ]
-            }
-        )
-    )
+    users = write_users(tmp / "users.json")
     station = Station(tmp / "data", checkpoint=test_checkpoint, auth_file=users, spawn_workers=False)
-    port = _free_port()
+    port = free_port()
     demo = launch(station, host="127.0.0.1", port=port, block=False)
     del demo
     yield f"http://127.0.0.1:{port}/", station, tmp

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -16,18 +15,13 @@ from PIL import Image
 
 from app.services import Station
 from app.ui import launch
+from tests.app.helpers import free_port
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed"),
 ]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _png(path: Path, seed: int, tint: int) -> str:
@@ -53,7 +47,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             labels={"defect": cls},
             operator="ana",
         )
-    port = _free_port()
+    port = free_port()
     launch(station, port=port, block=False)
     try:
         with sync_playwright() as p:

@@ -4,42 +4,17 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
-from PIL import Image
 
-from app.services import Access, AccessDenied, Station, hash_password
+from app.services import Access, AccessDenied, Station
+from tests.app.helpers import png as _png
+from tests.app.helpers import write_users
 from vitatouch.errors import VitaTouchError
-
-
-def _png(path, seed, size=(48, 40)):
-    a = np.random.default_rng(seed).integers(0, 255, (size[1], size[0], 3)).astype(np.uint8)
-    Image.fromarray(a).save(path)
-    return str(path)
 
 
 @pytest.fixture
 def auth_file(tmp_path):
-    f = tmp_path / "users.json"
-    f.write_text(
-        json.dumps(
-            {
-                "users": [
-                    {
-                        "name": "ana",
-                        "role": "operator",
-                        "password_hash": hash_password("op-pass", iterations=1000),
-                    },
-                    {
-                        "name": "eve",
-                        "role": "engineer",
-                        "password_hash": hash_password("eng-pass", iterations=1000),
-                    },
-                ]
-            }
-        )
-    )
-    return f
+    return write_users(tmp_path / "users.json")
 
 
 @pytest.fixture

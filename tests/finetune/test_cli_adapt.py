@@ -3,29 +3,18 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from storage.repository import Store
 from tests.finetune.test_adapt import _populate
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.storage import test_cli_store as cli_store
 
 
 def vitatouch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
-        [sys.executable, "-m", "vitatouch.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        env=env,
-        timeout=300,
-    )
+    return cli_store.vitatouch(*args, cwd=cwd, timeout=300)  # adaptation takes longer than import
 
 
 @pytest.fixture

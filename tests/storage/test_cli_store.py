@@ -18,7 +18,7 @@ from tests.storage.conftest import png_bytes
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def vitatouch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+def vitatouch(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run(
         [sys.executable, "-m", "vitatouch.cli", *args],
@@ -26,7 +26,7 @@ def vitatouch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
         text=True,
         cwd=cwd,
         env=env,
-        timeout=120,
+        timeout=timeout,
     )
 
 
