@@ -21,7 +21,7 @@ import pandas as pd
 from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station
 from storage.errors import StorageError
 from storage.repository import SampleFilter
-from vitatouch.errors import VitaTouchError
+from vitatouch.errors import VitaTouchError, one_line
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
 
@@ -42,7 +42,7 @@ def _user(request: gr.Request | None) -> str | None:
 
 
 def _fail(exc: Exception) -> None:
-    raise gr.Error(" ".join(str(exc).split()), print_exception=False)
+    raise gr.Error(one_line(exc), print_exception=False)
 
 
 def _badge(label: str | None, confidence: float | None, model: dict) -> str:
@@ -171,7 +171,7 @@ def build(station: Station) -> gr.Blocks:
                         yield messages, ins, "", gr.update(choices=classes, value=ans.label)
             except USER_ERRORS as exc:
                 # Take the unanswered question back out, so the chat and the turns stay in step.
-                gr.Warning(" ".join(str(exc).split()))
+                gr.Warning(one_line(exc))
                 yield messages[:-2], ins, q, gr.update()
 
         question.submit(
@@ -517,7 +517,7 @@ def build(station: Station) -> gr.Blocks:
                 import logging
 
                 logging.getLogger("vitatouch.app").exception("adaptation progress")
-                gr.Warning(f"progress unavailable: {' '.join(str(exc).split())}")
+                gr.Warning(f"progress unavailable: {one_line(exc)}")
                 return idle
 
         def _tick(run_id: int, points: list, user):
@@ -673,7 +673,7 @@ def build(station: Station) -> gr.Blocks:
                         answers[task] = {"label": ans.label, "confidence": ans.confidence, "turn": turn}
                 v = station.verdict(_user(request), ins)
             except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
-                return {"verdict": None, "sort": HOLD, "error": " ".join(str(exc).split())}
+                return {"verdict": None, "sort": HOLD, "error": one_line(exc)}
             except Exception as exc:  # the robot gets JSON whatever happens; the log keeps the trace
                 import logging
 
@@ -742,7 +742,7 @@ def _touch_views(viewer, ins: Inspection):
         )
         return img, frame
     except USER_ERRORS as exc:
-        return None, f"<i>No depth: {html.escape(' '.join(str(exc).split()))}</i>"
+        return None, f"<i>No depth: {html.escape(one_line(exc))}</i>"
 
 
 def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block: bool = True):

@@ -40,7 +40,7 @@ from finetune.lora import (
 from storage.blobs import fsync_dir
 from storage.errors import NotFound, StorageError
 from storage.repository import Store
-from vitatouch.errors import VitaTouchError
+from vitatouch.errors import VitaTouchError, one_line
 
 ADAPTERS = "adapters"
 PARTIAL_PREFIX = ".partial-"
@@ -419,7 +419,7 @@ class Runner:
             raise AdaptError(f"run {run_id} was cancelled") from None
         except BaseException as exc:
             self._discard(partial, moved)
-            message = " ".join(str(exc).split()) or type(exc).__name__
+            message = one_line(exc) or type(exc).__name__
             with contextlib.suppress(StorageError):
                 if store.get_run(run_id).status == "running":
                     store.update_run(run_id, status="failed", error=message[:2000])
@@ -544,7 +544,7 @@ def _serve_locked(data_dir, db_url, checkpoint, poll_s: float, idle_exit_s: floa
                     out = runner.execute(run.id)
                     print(f"vitatouch worker: run {run.id} succeeded: adapter {out['adapter']}", flush=True)
                 except Exception as exc:  # one run's failure never stops the queue
-                    print(f"vitatouch worker: {' '.join(str(exc).split())}", flush=True)
+                    print(f"vitatouch worker: {one_line(exc)}", flush=True)
                 idle_since = time.monotonic()
         finally:
             store.close()

@@ -15,7 +15,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from vitatouch.errors import VitaTouchError
+from vitatouch.errors import VitaTouchError, one_line
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -194,11 +194,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def _one_line(text: object) -> str:
-    """A message as one line (database drivers add hints on lines of their own)."""
-    return " ".join(str(text).split())
-
-
 def _check_writable(path: Path, flag: str) -> None:
     """Refuse an output path that cannot be written, before any work is done."""
     import os
@@ -266,10 +261,10 @@ def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
             f"--db {shown}: the database driver is not installed ({exc.name or exc})"
         ) from None
     except StorageError as exc:
-        raise VitaTouchError(_one_line(exc)) from None
+        raise VitaTouchError(one_line(exc)) from None
     except SQLAlchemyError as exc:  # e.g. "file is not a database"
         why = getattr(exc, "orig", None) or exc
-        raise VitaTouchError(f"cannot open the database {shown}: {_one_line(why)}") from None
+        raise VitaTouchError(f"cannot open the database {shown}: {one_line(why)}") from None
 
 
 def cmd_adapt(args: argparse.Namespace) -> int:
@@ -374,7 +369,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         )
         return 0
     except (AdaptError, StorageError) as exc:
-        raise VitaTouchError(_one_line(exc)) from None
+        raise VitaTouchError(one_line(exc)) from None
     finally:
         store.close()
 
@@ -412,7 +407,7 @@ def cmd_import(args: argparse.Namespace) -> int:
             store, args.format, args.src, operator=args.operator, add_classes=args.add_classes
         )
     for err in report.errors:
-        print(f"vitatouch import: skipped {_one_line(err)}", file=sys.stderr)
+        print(f"vitatouch import: skipped {one_line(err)}", file=sys.stderr)
     print(json.dumps(report.as_dict()))
     return 0 if not report.errors or report.added + report.existing else 2
 

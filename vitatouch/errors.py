@@ -5,6 +5,11 @@ non-zero exit; app: as an operator message). Everything else is a bug and keeps 
 """
 
 
+def one_line(text: object) -> str:
+    """A message as one line (drivers and libraries add hints and tracebacks on lines of their own)."""
+    return " ".join(str(text).split())
+
+
 class VitaTouchError(Exception):
     """A problem with the user's input or environment, explained in one sentence."""
 

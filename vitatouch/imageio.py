@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from vitatouch.errors import ImageError
+from vitatouch.errors import ImageError, one_line
 
 #: File suffixes treated as images when a folder is read (press folders, frame folders).
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -65,9 +65,7 @@ def load_rgb(
         except (OSError, ValueError, SyntaxError, AttributeError, EOFError) as exc:
             # A file that starts like an image and breaks in its header (Pillow's chunk readers
             # raise all of these on garbage).
-            raise ImageError(
-                f"{what} {name} is truncated or corrupt ({' '.join(str(exc).split())})"
-            ) from None
+            raise ImageError(f"{what} {name} is truncated or corrupt ({one_line(exc)})") from None
         width, height = img.size
         if width < 1 or height < 1:
             raise ImageError(f"{what} {name} has no pixels")
@@ -108,9 +106,7 @@ def load_rgb(
             EOFError,
             Image.DecompressionBombError,
         ) as exc:
-            raise ImageError(
-                f"{what} {name} is truncated or corrupt ({' '.join(str(exc).split())})"
-            ) from None
+            raise ImageError(f"{what} {name} is truncated or corrupt ({one_line(exc)})") from None
     return np.ascontiguousarray(arr)
 
 
