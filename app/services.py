@@ -513,6 +513,11 @@ class Station:
         self.access.require(username, "review")
         return self.store.label_history(sample_id, label_set)
 
+    def audit(self, username: str | None, *, operator: str | None = None, since=None, limit: int = 200):
+        """The newest changes first: labels, corrections, classes, runs, activations."""
+        self.access.require(username, "review")
+        return self.store.audit(limit=limit, operator=operator or None, since=since)
+
     def review_queue(self, username: str | None, limit: int = 50):
         self.access.require(username, "review")
         return self.store.review_queue(limit=limit)

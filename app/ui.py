@@ -18,6 +18,7 @@ from pathlib import Path
 import gradio as gr
 import pandas as pd
 
+from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, sensor_names
 from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station
 from storage.errors import StorageError
 from storage.repository import SampleFilter
@@ -30,7 +31,7 @@ SHORTCUTS_JS = """
   document.addEventListener('keydown', (e) => {
     const tag = (e.target && e.target.tagName) || '';
     if (['INPUT', 'TEXTAREA'].includes(tag)) return;
-    const id = {j: 'review-next', k: 'review-prev'}[e.key];
+    const id = {j: 'review-next', k: 'review-prev', l: 'review-like', d: 'review-dislike'}[e.key];
     if (id) { const b = document.getElementById(id); if (b) { b.click(); e.preventDefault(); } }
   });
 }
@@ -59,9 +60,10 @@ def _badge(label: str | None, confidence: float | None, model: dict) -> str:
     )
 
 
-def build(station: Station) -> gr.Blocks:
+def build(station: Station, *, sensor_registry: SensorRegistry | None = None) -> gr.Blocks:
     """The app's Blocks for a station (launch it with :func:`launch`)."""
     viewer = _viewer()
+    sensors = sensor_registry or SensorRegistry()
 
     with gr.Blocks(title="VitaTouch Workstation") as demo:
         state = gr.State(None)
@@ -77,20 +79,45 @@ def build(station: Station) -> gr.Blocks:
                         elem_id="rgb-input",
                         label="RGB image",
                         type="filepath",
+                        format="png",
                         sources=["upload", "clipboard", "webcam"],
                     )
                     tactile = gr.Image(
                         elem_id="tactile-input",
                         label="Tactile image",
                         type="filepath",
+                        format="png",  # captured frames are stored losslessly (not webp)
                         sources=["upload", "clipboard"],
                     )
                     background = gr.Image(
                         label="Tactile background (optional: the sensor with nothing pressed)",
                         type="filepath",
+                        format="png",
                         sources=["upload", "clipboard"],
                         height=120,
                     )
+                    with gr.Accordion("Tactile sensor", open=False, elem_id="sensor-panel"):
+                        with gr.Row():
+                            s_device = gr.Dropdown(
+                                elem_id="sensor-device",
+                                label="Sensor, or a recording to play (video file or image folder)",
+                                choices=_device_choices(),
+                                allow_custom_value=True,
+                            )
+                            s_kind = gr.Dropdown(
+                                sensor_names(), value="gelsight_mini", label="Model", scale=0
+                            )
+                        with gr.Row():
+                            s_refresh = gr.Button("Refresh list", size="sm")
+                            s_connect = gr.Button("Connect", size="sm", elem_id="sensor-connect")
+                            s_bg = gr.Button("Capture background", size="sm", elem_id="sensor-bg")
+                            s_press = gr.Button("Capture press", size="sm", elem_id="sensor-press")
+                        s_live = gr.Checkbox(label="Live depth preview", elem_id="sensor-live")
+                        s_status = gr.Markdown(elem_id="sensor-status")
+                        s_preview = gr.Image(
+                            label="Live depth", interactive=False, height=220, elem_id="sensor-preview"
+                        )
+                        s_timer = gr.Timer(0.5, active=False)
                     part = gr.Textbox(label="Part", placeholder="part number or name (optional)")
                     inspect_btn = gr.Button("Inspect this pair", elem_id="inspect-btn", variant="primary")
                     status = gr.Markdown(elem_id="inspect-status")
@@ -120,6 +147,71 @@ def build(station: Station) -> gr.Blocks:
             with gr.Row():
                 depth_img = gr.Image(label="Depth (mm)", interactive=False)
                 viewer_html = gr.HTML(label="3D touch", elem_id="viewer")
+
+        # -- the tactile sensor: one connection per browser session (app.capture)
+        def _key(request: gr.Request | None) -> str:
+            return getattr(request, "session_hash", None) or "default"
+
+        def on_refresh():
+            return gr.update(choices=_device_choices())
+
+        def on_connect(source, kind, request: gr.Request):
+            try:
+                station.access.require(_user(request), "inspect")
+                sess = sensors.connect(_key(request), source, kind or "gelsight_mini")
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return f"Connected: {html.escape(sess.describe)}. Capture the background with nothing pressed."
+
+        def _sensor(request):
+            station.access.require(_user(request), "inspect")
+            return sensors.get(_key(request))
+
+        def on_background(request: gr.Request):
+            try:
+                bg = _sensor(request).capture_background()
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return bg, f"Background captured ({BACKGROUND_FRAMES} frames averaged)."
+
+        def on_press(request: gr.Request):
+            try:
+                sess = _sensor(request)
+                frame = sess.read()
+            except USER_ERRORS as exc:
+                _fail(exc)
+            bg = sess.background if sess.background is not None else gr.update()
+            note = "" if sess.background is not None else " No background yet: depth is estimated."
+            return frame, bg, f"Press captured from {html.escape(sess.describe)}.{note}"
+
+        def on_live(on):
+            return gr.Timer(active=bool(on))
+
+        def on_sensor_tick(request: gr.Request):
+            try:
+                sess = _sensor(request)
+                frame = sess.read()
+                from app.heightmap import depth_figure_png, depth_map
+
+                img = depth_figure_png(depth_map(frame, sess.background))
+            except USER_ERRORS as exc:
+                # Said on the panel, not as a pop-up every half second; the timer keeps running,
+                # so the preview comes back by itself when the sensor does.
+                return gr.update(), f"⚠ {html.escape(one_line(exc))}"
+            back = " (reconnected)" if sess.reconnects else ""
+            return img, f"Live: {html.escape(sess.describe)}, frame {sess.frames}{back}."
+
+        s_refresh.click(on_refresh, None, s_device, api_name=False)
+        s_connect.click(on_connect, [s_device, s_kind], s_status, api_name=False)
+        s_bg.click(on_background, None, [background, s_status], api_name=False)
+        s_press.click(on_press, None, [tactile, background, s_status], api_name=False)
+        s_live.change(on_live, s_live, s_timer, api_name=False)
+        s_timer.tick(on_sensor_tick, None, [s_preview, s_status], api_name=False)
+
+        def on_unload(request: gr.Request):
+            sensors.disconnect(_key(request))
+
+        demo.unload(on_unload)
 
         def on_inspect(rgb_path, tac_path, bg_path, part_name, request: gr.Request):
             try:
@@ -257,21 +349,21 @@ def build(station: Station) -> gr.Blocks:
                 browse_btn = gr.Button("Show samples")
             gallery = gr.Gallery(label="Samples (RGB | touch)", columns=8, height=260)
             samples_table = gr.Dataframe(label="Samples", interactive=False)
-            gr.Markdown("### Review queue: disliked first, then lowest confidence (keys: j next, k back)")
+            gr.Markdown(
+                "### Review queue: disliked first, then lowest confidence"
+                " (keys: j next, k back, l like, d dislike)"
+            )
             with gr.Row():
                 prev_btn = gr.Button("Previous", elem_id="review-prev", size="sm")
                 next_btn = gr.Button("Next", elem_id="review-next", size="sm")
+                like_btn = gr.Button("👍 Like", elem_id="review-like", size="sm")
+                dislike_btn = gr.Button("👎 Dislike", elem_id="review-dislike", size="sm")
             queue_pos = gr.State(-1)  # the first "Next" shows the first item
             queue_item = gr.Markdown()
             queue_table = gr.Dataframe(label="Queue", interactive=False)
 
         def on_browse(part_name, set_name, operator, since, request: gr.Request):
-            import datetime as dt
-
-            try:
-                when = dt.datetime.fromisoformat(since).replace(tzinfo=dt.UTC) if since else None
-            except ValueError:
-                _fail(VitaTouchError(f"'{since}' is not a date (YYYY-MM-DD)"))
+            when = _date(since)
             f = SampleFilter(
                 part=part_name or None, operator=operator or None, label_set=set_name or None, since=when
             )
@@ -335,6 +427,26 @@ def build(station: Station) -> gr.Blocks:
         def on_prev(p, request: gr.Request):
             return on_queue(p, -1, request)
 
+        def _rate(pos, liked: bool, request):
+            try:
+                items = station.review_queue(_user(request), limit=50)
+                if not items or pos < 0:
+                    _fail(VitaTouchError("step to a queue item first (Next)"))
+                turn = items[min(pos, len(items) - 1)]
+                station.feedback(_user(request), turn.id, liked)
+            except USER_ERRORS as exc:
+                _fail(exc)
+            gr.Info(f"Turn {turn.id}: {'liked' if liked else 'disliked'}.")
+            return on_queue(pos, 0, request)  # a liked answer leaves the queue: show what is next
+
+        def on_like_item(p, request: gr.Request):
+            return _rate(p, True, request)
+
+        def on_dislike_item(p, request: gr.Request):
+            return _rate(p, False, request)
+
+        like_btn.click(on_like_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+        dislike_btn.click(on_dislike_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
         next_btn.click(on_next, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
         prev_btn.click(on_prev, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
 
@@ -358,6 +470,12 @@ def build(station: Station) -> gr.Blocks:
                 c_btn = gr.Button("Create class", elem_id="class-btn")
             label_status = gr.Markdown(elem_id="label-status")
             history = gr.Dataframe(label="History of this sample's label", interactive=False)
+            gr.Markdown("### Audit history: every change, newest first")
+            with gr.Row():
+                au_operator = gr.Textbox(label="Operator (optional)")
+                au_since = gr.Textbox(label="Since (YYYY-MM-DD, optional)")
+                au_btn = gr.Button("Show history", elem_id="audit-btn")
+            audit_table = gr.Dataframe(elem_id="audit-table", interactive=False, wrap=True)
 
         def label_sets(request: gr.Request):
             try:
@@ -411,6 +529,28 @@ def build(station: Station) -> gr.Blocks:
             return f"Class {cls!r} added to {name!r}.", label_sets(request)
 
         c_btn.click(on_class, [c_set, c_name, c_desc], [label_status, l_set], api_name=False)
+
+        def on_audit(operator, since, request: gr.Request):
+            try:
+                events = station.audit(_user(request), operator=(operator or "").strip(), since=_date(since))
+            except USER_ERRORS as exc:
+                _fail(exc)
+            return pd.DataFrame(
+                [
+                    {
+                        "when": e.when.strftime("%Y-%m-%d %H:%M:%S"),
+                        "who": e.operator,
+                        "action": e.action,
+                        "what": e.target,
+                        "change": e.detail,
+                        "reason": e.reason,
+                    }
+                    for e in events
+                ],
+                columns=["when", "who", "action", "what", "change", "reason"],
+            )
+
+        au_btn.click(on_audit, [au_operator, au_since], audit_table, api_name=False)
 
         # -------------------------------------------------------------------------------- Adapt
         with gr.Tab("Adapt"):
@@ -690,6 +830,23 @@ def build(station: Station) -> gr.Blocks:
         api_btn.click(api_inspect, [api_rgb, api_tac, api_part], api_out, api_name="inspect")
 
     return demo
+
+
+def _date(text: str | None):
+    """A YYYY-MM-DD filter as an aware datetime, None when blank; anything else is one line."""
+    import datetime as dt
+
+    text = (text or "").strip()
+    if not text:
+        return None
+    try:
+        return dt.datetime.fromisoformat(text).replace(tzinfo=dt.UTC)
+    except ValueError:
+        _fail(VitaTouchError(f"'{text}' is not a date (YYYY-MM-DD)"))
+
+
+def _device_choices() -> list[tuple[str, str]]:
+    return [(d.label, d.value) for d in device_choices()]
 
 
 def _quick_handler(on_ask, question: str):

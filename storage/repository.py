@@ -90,6 +90,18 @@ class LabelEvent:
 
 
 @dataclass(frozen=True)
+class AuditEvent:
+    """One change an operator or engineer made, for the audit history."""
+
+    when: dt.datetime
+    operator: str | None
+    action: str  # label | correction | new class | adaptation | activation
+    target: str  # what it changed: "sample 12 / defect", "turn 40", "adapter 3" ...
+    detail: str
+    reason: str | None
+
+
+@dataclass(frozen=True)
 class LabelSetView:
     name: str
     description: str | None
@@ -925,6 +937,62 @@ class Store:
                              .where(Activation.base_model == base_model).order_by(Activation.id))
             return [tuple(r) for r in rows]
 
+    # ---------------------------------------------------------------- audit
+
+    def audit(self, *, limit: int = 200, operator: str | None = None,
+              since: dt.datetime | None = None) -> list[AuditEvent]:
+        """The newest changes first, from every append-only table: labels set or withdrawn,
+        corrections, classes created, adaptation runs requested and adapters activated.
+
+        Nothing here is a separate log that could drift: each event is the row that made the
+        change, so the history is exactly what the store holds.
+        """
+        if limit < 1:
+            raise StorageError(f"limit must be at least 1, got {limit}")
+        events: list[AuditEvent] = []
+        with self.session(write=False) as s:
+            def bounded(q, model, who):
+                if operator:
+                    q = q.where(Operator.name == operator)
+                if since is not None:
+                    q = q.where(model.created_at >= since)
+                return q.outerjoin(Operator, Operator.id == who).order_by(
+                    model.id.desc()).limit(limit)
+
+            for lab, name, ls in s.execute(bounded(
+                    select(Label, Operator.name, LabelSet.name)
+                    .join(LabelSet, LabelSet.id == Label.label_set_id), Label, Label.operator_id)):
+                what = "withdrawn" if lab.value is None else f"= {lab.value}"
+                events.append(AuditEvent(lab.created_at, name, "label",
+                                         f"sample {lab.sample_id} / {ls}",
+                                         f"{what} ({lab.source.value})", lab.reason))
+            for c, name in s.execute(bounded(select(Correction, Operator.name), Correction,
+                                             Correction.operator_id)):
+                label = f" [{c.new_label}]" if c.new_label else ""
+                events.append(AuditEvent(c.created_at, name, "correction", f"turn {c.turn_id}",
+                                         f"{_clip(c.old_answer)} -> {_clip(c.new_answer)}{label}",
+                                         c.reason))
+            for cls, name, ls in s.execute(bounded(
+                    select(LabelClass, Operator.name, LabelSet.name)
+                    .join(LabelSet, LabelSet.id == LabelClass.label_set_id), LabelClass,
+                    LabelClass.created_by)):
+                events.append(AuditEvent(cls.created_at, name, "new class", f"label set {ls}",
+                                         cls.name, cls.description))
+            for run, name, ls in s.execute(bounded(
+                    select(AdaptationRun, Operator.name, LabelSet.name)
+                    .join(LabelSet, LabelSet.id == AdaptationRun.label_set_id), AdaptationRun,
+                    AdaptationRun.requested_by)):
+                events.append(AuditEvent(run.created_at, name, "adaptation", f"run {run.id}",
+                                         f"{ls}: {run.status.value}", run.error))
+            for act, name, adapter in s.execute(bounded(
+                    select(Activation, Operator.name, Adapter.name)
+                    .outerjoin(Adapter, Adapter.id == Activation.adapter_id), Activation,
+                    Activation.operator_id)):
+                events.append(AuditEvent(act.created_at, name, "activation", act.base_model,
+                                         adapter or "no adapter", act.reason))
+        events.sort(key=lambda e: e.when, reverse=True)
+        return events[:limit]
+
     # ---------------------------------------------------------------- integrity
 
     def referenced_blobs(self) -> set[str]:
@@ -1050,3 +1118,7 @@ def _turn_view(t: Turn) -> TurnView:
 def _adapter_view(a: Adapter) -> AdapterView:
     return AdapterView(a.id, a.name, a.base_model, a.path, a.sha256, a.run_id, a.metrics,
                        a.created_at)
+
+
+def _clip(text: str, n: int = 60) -> str:
+    return text if len(text) <= n else text[: n - 1] + "\u2026"

@@ -35,3 +35,10 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def handler(demo, name: str):
+    """The app's handler function called ``name``, to call as the page would (a plain function)."""
+    fns = [f.fn for f in demo.fns.values() if getattr(f.fn, "__name__", "") == name]
+    assert fns, f"no handler {name}"
+    return fns[0]

@@ -17,6 +17,7 @@ from app.services import Station
 from app.ui import launch
 from tests.app.helpers import free_port
 
+REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = [
     pytest.mark.slow,
@@ -56,7 +57,22 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
             # Inspect: a pair, the four questions.
             page.locator("#rgb-input input[type=file]").set_input_files(_png(tmp_path / "rgb.png", 99, 0))
-            page.locator("#tactile-input input[type=file]").set_input_files(_png(tmp_path / "tac.png", 98, 0))
+            # The tactile image comes from the sensor panel: a recording of real presses plays
+            # as the sensor; background first, then a press.
+            page.get_by_text("Tactile sensor").click()
+            page.locator("#sensor-device input").fill(str(REAL))
+            page.locator("#sensor-device input").press("Enter")
+            page.click("#sensor-connect")
+            expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
+            page.click("#sensor-bg")
+            expect(page.locator("#sensor-status")).to_contain_text("Background captured", timeout=60_000)
+            page.click("#sensor-press")
+            expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
+            page.get_by_label("Live depth preview").check()
+            expect(page.locator("#sensor-status")).to_contain_text("Live:", timeout=60_000)
+            page.wait_for_timeout(1500)
+            page.screenshot(path=str(shots / "sensor.png"), full_page=True)
+            page.get_by_label("Live depth preview").uncheck()
             page.wait_for_timeout(1500)
             page.click("#inspect-btn")
             expect(page.locator("#inspect-status")).to_contain_text("stored", timeout=120_000)
@@ -91,6 +107,9 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
                 page.get_by_role("option", name="Dent", exact=True).click()
                 page.click("#label-btn")
                 expect(page.locator("#label-status")).to_contain_text(f"Sample {sid}", timeout=60_000)
+            page.click("#audit-btn")
+            expect(page.locator("#audit-table")).to_contain_text("new class", timeout=60_000)
+            expect(page.locator("#audit-table")).to_contain_text("correction")
             page.screenshot(path=str(shots / "labels.png"), full_page=True)
             # Adapt: K=1 on the test preset, to completion.
             page.get_by_role("tab", name="Adapt").click()
@@ -103,6 +122,8 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             expect(page.locator("#adapt-result")).to_contain_text("succeeded", timeout=240_000)
             page.screenshot(path=str(shots / "adapt.png"), full_page=True)
             browser.close()
+        first = station.store.get_sample(1 + 4)  # after the four examples already there
+        assert first.tactile_sha and first.background_sha  # the captured press and background
         run = station.store.runs()[0]
         assert run.status == "succeeded"
         assert set(run.hyperparameters["classes"]) == {"Normal", "Scratch", "Dent"}

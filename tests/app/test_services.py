@@ -97,6 +97,12 @@ def test_labels_classes_and_verdict_without_a_defect_adapter(station, tmp_path):
     assert hist[-1].value == "Crack, edge" and hist[-1].operator == "ana"
     v = station.verdict("ana", ins)
     assert v["verdict"] is None and "no defect adapter" in v["why"]
+    # Both changes are in the audit history, which an operator may read and a stranger may not.
+    events = station.audit("ana")
+    assert [(e.action, e.operator) for e in events[:2]] == [("label", "ana"), ("new class", "ana")]
+    assert events[0].reason == "seen under the lamp"
+    with pytest.raises(AccessDenied, match="please log in"):
+        station.audit(None)
 
 
 def _tiny_adapter(station, folder, seed):

@@ -228,3 +228,41 @@ def test_a_bad_second_image_leaves_no_orphan_file(store) -> None:
     with pytest.raises(StorageError, match="tactile image is truncated"):
         store.add_sample(rgb=png_bytes(1), tactile=png_bytes(2)[:60], part="A")
     assert list(store.blobs) == [] and store.check()["orphan_files"] == []
+
+
+def test_audit_history_lists_every_change_newest_first(store) -> None:
+    base = "vitatouch-default@1"
+    store.create_label_set("defect", ["Normal", "Scratch"])
+    sid = _sample(store, 3)
+    store.set_label(sid, "defect", "Normal", operator="ana", reason="looks clean")
+    store.add_class("defect", "Crack", description="hairline", operator="eng")
+    conv = store.start_conversation(sid, "ana")
+    turn = store.record_turn(conv, question="defect?", answer="Normal", task="defect", label="Normal")
+    store.correct_turn(turn, "Scratch", operator="bob", new_label="Scratch", reason="look closer")
+    run = store.create_run("defect", base_model=base, samples=[(sid, "train")], hyperparameters={}, operator="eng"
+    )
+    a = store.register_adapter(name="defect-a", base_model=base, path="adapters/1", sha256="0" * 64)
+    store.activate_adapter(base, a, operator="eng", reason="better")
+
+    events = store.audit()
+    assert events[0].action == "activation"
+    by_action = {}
+    for e in events:  # the newest event of each kind
+        by_action.setdefault(e.action, e)
+    assert set(by_action) == {"label", "new class", "correction", "adaptation", "activation"}
+    assert by_action["new class"].operator == "eng" and by_action["new class"].detail == "Crack"
+    assert by_action["correction"].detail == "Normal -> Scratch [Scratch]"
+    assert by_action["correction"].reason == "look closer"
+    assert by_action["adaptation"].target == f"run {run}"
+    assert by_action["activation"].detail == "defect-a" and by_action["activation"].reason == "better"
+    assert [e.when for e in events] == sorted((e.when for e in events), reverse=True)
+    # The correction also set the sample's label: both are in the history, as two events.
+    labels = [e for e in events if e.action == "label"]
+    assert {e.operator for e in labels} == {"ana", "bob"}
+
+    assert {e.operator for e in store.audit(operator="eng")} == {"eng"}
+    assert len(store.audit(limit=2)) == 2
+    future = dt.datetime.now(dt.UTC) + dt.timedelta(days=1)
+    assert store.audit(since=future) == []
+    with pytest.raises(StorageError, match="limit"):
+        store.audit(limit=0)
