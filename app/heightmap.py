@@ -519,6 +519,28 @@ class HeightmapViewer:
                 return self._url(session)
         raise VitaTouchError("the 3D viewer is too busy; try again")
 
+    def snapshot_html(
+        self,
+        session_key: str,
+        result: DepthResult,
+        colours: np.ndarray | None = None,
+        *,
+        title: str | None = None,
+    ) -> str:
+        """The session's view as one self-contained HTML page: viser's own client with the scene
+        inside, orbitable, needing no server or websocket. The app serves it as a file behind its
+        login, so operators on other machines see it too (the live servers listen on 127.0.0.1).
+        """
+        self.show(session_key, result, colours, title=title)
+        with self._lock:
+            session = self._sessions.get(session_key)
+        if session is None:
+            raise VitaTouchError("the 3D viewer is too busy; try again")
+        with session.lock:
+            if session.stopped:
+                raise VitaTouchError("the 3D viewer is too busy; try again")
+            return session.server.scene.as_html()
+
     def url(self, session_key: str) -> str:
         """The viewer URL of a session already shown (for an ``<iframe>``).
 

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import html
 import json
+import os
 import tempfile
+import urllib.parse
 import uuid
 from pathlib import Path
 
@@ -25,6 +27,8 @@ from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError, one_line
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
+#: 3D view pages kept on disk (each ~2 MB: viser's client and one mesh); older ones are removed.
+VIEWS_KEPT = 64
 
 SHORTCUTS_JS = """
 () => {
@@ -226,7 +230,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 v = station.verdict(_user(request), ins)
             except USER_ERRORS as exc:
                 _fail(exc)
-            depth, html3d = _touch_views(viewer, ins)
+            depth, html3d = _touch_views(viewer, ins, _views_dir(station))
             msg = f"Sample {ins.sample_id} stored; encoded in {ins.ctx.encode_ms:.0f} ms."
             return ins, [], msg, _verdict_html(v), depth, html3d, gr.update(choices=[], value=None)
 
@@ -881,7 +885,25 @@ def _viewer():
     return HeightmapViewer()
 
 
-def _touch_views(viewer, ins: Inspection):
+def _views_dir(station: Station) -> Path:
+    """Where the 3D views are written: the only folder the app serves files from as pages."""
+    return (station.data_dir / "views").resolve()
+
+
+def _save_view(folder: Path, page: str, keep: int = VIEWS_KEPT) -> Path:
+    """Write one view page under a random name (atomically) and drop the oldest beyond ``keep``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{uuid.uuid4().hex}.html"
+    tmp = path.with_suffix(".part")
+    tmp.write_text(page, encoding="utf-8")
+    os.replace(tmp, path)
+    pages = sorted(folder.glob("*.html"), key=lambda p: p.stat().st_mtime)
+    for old in pages[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def _touch_views(viewer, ins: Inspection, views_dir: Path):
     """The 2D depth plot and the 3D viewer's iframe for the session's tactile image."""
     if ins.tactile is None:
         return None, "<i>No tactile image: nothing to show in 3D.</i>"
@@ -892,7 +914,12 @@ def _touch_views(viewer, ins: Inspection):
         img = depth_figure_png(result, None)
         if viewer is None:
             return img, ""
-        url = viewer.show(ins.session_key, result, ins.tactile, title=f"sample {ins.sample_id}")
+        page = viewer.snapshot_html(ins.session_key, result, ins.tactile, title=f"sample {ins.sample_id}")
+        try:
+            saved = _save_view(views_dir, page)
+        except OSError as exc:  # a full disk costs the 3D view, not the inspection
+            return img, f"<i>3D view not saved: {html.escape(exc.strerror or str(exc))}</i>"
+        url = "gradio_api/file=" + urllib.parse.quote(str(saved))
         frame = (
             f"<iframe src='{html.escape(url)}' style='width:100%;height:420px;border:0'></iframe>"
             f"<div><sub>{html.escape(result.note or '')}</sub></div>"
@@ -915,6 +942,9 @@ def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block
         auth=auth,
         prevent_thread_lock=not block,
         max_file_size=f"{25}mb",
+        # Pages are served inline only from here (3D views); everything else a user might name
+        # is refused or sent as a download by Gradio's file route, behind the same login.
+        allowed_paths=[str(_views_dir(station))],
         js=SHORTCUTS_JS,
         footer_links=["api"],
         ssr_mode=False,

@@ -61,3 +61,23 @@ def test_every_route_needs_a_login(app_url):
         assert info.value.code in (401, 403, 404, 405), (path, info.value.code)
     with urllib.request.urlopen(url, timeout=10) as r:  # the shell, whose config says: log in
         assert r.status == 200
+
+
+@pytest.mark.slow
+def test_3d_views_are_served_behind_the_login_and_nothing_else_of_the_data_dir(app_url):
+    import httpx
+
+    from app.ui import _save_view, _views_dir
+
+    url, station, _ = app_url
+    view = _save_view(_views_dir(station), "<!doctype html><html><body>view</body></html>")
+    route = f"{url}gradio_api/file={view}"
+    assert httpx.get(route, timeout=10).status_code in (401, 403)  # no login, no view
+    with httpx.Client(base_url=url, timeout=10) as c:
+        assert c.post("login", data={"username": "ana", "password": "op-pass"}).status_code == 200
+        r = c.get(route)
+        assert r.status_code == 200 and r.text.endswith("view</body></html>")
+        assert r.headers["content-type"].startswith("text/html")
+        # The store itself, and a file outside the data dir, are refused even when logged in.
+        for other in (station.data_dir.resolve() / "vitatouch.db", "/etc/passwd"):
+            assert c.get(f"gradio_api/file={other}").status_code == 403, other

@@ -336,3 +336,18 @@ def test_viewer_is_safe_from_several_threads(two_results):
         assert len({next(iter(u)) for u in urls.values()}) == 4
         ports = [_port(viewer.url(k)) for k in viewer.sessions()]
     assert not any(_port_open(p) for p in ports)
+
+
+def test_snapshot_is_one_self_contained_page_per_session(two_results):
+    """The page the app serves behind its login: viser's client with the session's scene inside
+    (no server of its own needed), different for different samples."""
+    a, b = two_results
+    with HeightmapViewer() as viewer:
+        page_a = viewer.snapshot_html("session-a", a, title="sample-A")
+        page_b = viewer.snapshot_html("session-b", b, title="sample-B")
+        again = viewer.snapshot_html("session-a", a, title="sample-A")
+    for page in (page_a, page_b):
+        assert page.lstrip().lower().startswith("<!doctype html") and "</html>" in page[-200:]
+    assert page_a != page_b and page_a == again
+    with pytest.raises(VitaTouchError, match="closed"):
+        viewer.snapshot_html("session-a", a)
