@@ -23,7 +23,7 @@ import numpy as np
 from finetune import jobs
 from storage.errors import NotFound, StorageError
 from storage.repository import SampleFilter, Store
-from vitatouch.errors import VitaTouchError
+from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
 from vitatouch.inference import Answer, Engine, PairContext
 
@@ -178,11 +178,33 @@ class Station:
         self.spawn_workers = spawn_workers
         self.worker_idle_exit_s = worker_idle_exit_s
         self._lock = threading.RLock()
+        self.recovered = self._recover()
         self._install_shipped_adapter()
-        self.sync_adapter()
+        self.adapter_problem: str | None = None
+        try:
+            self.sync_adapter()
+        except VitaTouchError as exc:  # a tampered or misplaced adapter: serve without it, say so
+            self.adapter_problem = one_line(exc)
+            self.engine.set_adapter(None)
 
     def close(self) -> None:
         self.store.close()
+
+    def _recover(self) -> dict | None:
+        """After a crash (the app's or its worker's): fail the runs left running and remove
+        half-written adapter folders, unless a live worker holds the data dir (then it is
+        the worker's to do, and its runs are not interrupted)."""
+        with jobs.worker_lock(self.data_dir) as got:
+            return jobs.recover(self.store) if got else None
+
+    def _adapter_path(self, a) -> Path:
+        """An adapter's folder, which must lie in the data dir's adapters folder: a row that
+        names anything else (edited, or from another station) is refused, not loaded."""
+        root = jobs.adapters_dir(self.data_dir).resolve()
+        path = (self.data_dir / a.path).resolve()
+        if not path.is_relative_to(root) or path == root:
+            raise VitaTouchError(f"adapter {a.name}: {a.path} is not in this station's adapters folder")
+        return path
 
     # -- adapters -----------------------------------------------------------------------------
 
@@ -232,7 +254,7 @@ class Station:
                 self.engine.set_adapter(None)
             elif self.engine.adapter_id != active.name:
                 self.engine.set_adapter(
-                    self.data_dir / active.path, adapter_id=active.name, sha256=active.sha256
+                    self._adapter_path(active), adapter_id=active.name, sha256=active.sha256
                 )
 
     def activate(self, username: str | None, adapter_id: int | None, reason: str | None = None) -> str:
@@ -248,7 +270,7 @@ class Station:
                     raise VitaTouchError(
                         f"adapter {a.name} was trained on {a.base_model}, not {self.base_model}"
                     )
-                self.engine.set_adapter(self.data_dir / a.path, adapter_id=a.name, sha256=a.sha256)
+                self.engine.set_adapter(self._adapter_path(a), adapter_id=a.name, sha256=a.sha256)
             try:
                 self.store.activate_adapter(self.base_model, adapter_id, operator=user.name, reason=reason)
             except StorageError:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import html
 import json
 import os
-import tempfile
 import urllib.parse
 import uuid
 from pathlib import Path
@@ -27,6 +26,9 @@ from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError, one_line
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
+_FEEDBACK = {1: "like", -1: "dislike"}
+QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "feedback"]
+RUN_COLUMNS = ["run", "label set", "status", "before", "after", "adapter id", "adapter", "active", "error"]
 #: 3D view pages kept on disk (each ~2 MB: viser's client and one mesh); older ones are removed.
 VIEWS_KEPT = 64
 
@@ -74,6 +76,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         gr.Markdown("# VitaTouch Workstation")
         if station.access.open:
             gr.Markdown("*Open access: no `--auth-file`, listening on 127.0.0.1 only.*")
+        if station.adapter_problem:
+            gr.Markdown(
+                f"**Running without the active adapter:** {html.escape(station.adapter_problem)}",
+                elem_id="adapter-problem",
+            )
 
         # ------------------------------------------------------------------------------ Inspect
         with gr.Tab("Inspect"):
@@ -94,6 +101,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                         sources=["upload", "clipboard"],
                     )
                     background = gr.Image(
+                        elem_id="background-input",
                         label="Tactile background (optional: the sensor with nothing pressed)",
                         type="filepath",
                         format="png",
@@ -352,7 +360,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 f_since = gr.Textbox(label="Since (YYYY-MM-DD)")
                 browse_btn = gr.Button("Show samples")
             gallery = gr.Gallery(label="Samples (RGB | touch)", columns=8, height=260)
-            samples_table = gr.Dataframe(label="Samples", interactive=False)
+            samples_table = gr.Dataframe(
+                pd.DataFrame(columns=["id", "part", "operator", "created", "labels"]),
+                label="Samples",
+                interactive=False,
+            )
             gr.Markdown(
                 "### Review queue: disliked first, then lowest confidence"
                 " (keys: j next, k back, l like, d dislike)"
@@ -360,11 +372,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             with gr.Row():
                 prev_btn = gr.Button("Previous", elem_id="review-prev", size="sm")
                 next_btn = gr.Button("Next", elem_id="review-next", size="sm")
-                like_btn = gr.Button("👍 Like", elem_id="review-like", size="sm")
-                dislike_btn = gr.Button("👎 Dislike", elem_id="review-dislike", size="sm")
+                like_btn = gr.Button("Like (l)", elem_id="review-like", size="sm")
+                dislike_btn = gr.Button("Dislike (d)", elem_id="review-dislike", size="sm")
             queue_pos = gr.State(-1)  # the first "Next" shows the first item
             queue_item = gr.Markdown()
-            queue_table = gr.Dataframe(label="Queue", interactive=False)
+            queue_table = gr.Dataframe(pd.DataFrame(columns=QUEUE_COLUMNS), label="Queue", interactive=False)
 
         def on_browse(part_name, set_name, operator, since, request: gr.Request):
             when = _date(since)
@@ -402,13 +414,13 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             except USER_ERRORS as exc:
                 _fail(exc)
             if not items:
-                return 0, "The queue is empty.", pd.DataFrame()
+                return 0, "The queue is empty.", pd.DataFrame(columns=QUEUE_COLUMNS)
             pos = max(0, min(len(items) - 1, pos + step))
             t = items[pos]
             md = (
                 f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{t.question}* → "
-                f"**{t.answer}** (confidence {t.confidence if t.confidence is not None else '-'}, "
-                f"feedback {t.feedback})"
+                f"**{t.answer}** (confidence {_pct(t.confidence) or '-'}, "
+                f"feedback {_FEEDBACK.get(t.feedback, '-')})"
             )
             df = pd.DataFrame(
                 [
@@ -417,8 +429,8 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                         "sample": x.sample_id,
                         "task": x.task,
                         "answer": x.answer,
-                        "confidence": x.confidence,
-                        "feedback": x.feedback,
+                        "confidence": None if x.confidence is None else round(x.confidence, 3),
+                        "feedback": _FEEDBACK.get(x.feedback),
                     }
                     for x in items
                 ]
@@ -473,7 +485,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 c_desc = gr.Textbox(label="Description")
                 c_btn = gr.Button("Create class", elem_id="class-btn")
             label_status = gr.Markdown(elem_id="label-status")
-            history = gr.Dataframe(label="History of this sample's label", interactive=False)
+            history = gr.Dataframe(
+                pd.DataFrame(columns=["value", "source", "operator", "reason", "when"]),
+                label="History of this sample's label",
+                interactive=False,
+            )
             gr.Markdown("### Audit history: every change, newest first")
             with gr.Row():
                 au_operator = gr.Textbox(label="Operator (optional)")
@@ -557,7 +573,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         au_btn.click(on_audit, [au_operator, au_since], audit_table, api_name=False)
 
         # -------------------------------------------------------------------------------- Adapt
-        with gr.Tab("Adapt"):
+        with gr.Tab("Adapt") as adapt_tab:
             with gr.Row():
                 a_set = gr.Dropdown(
                     elem_id="adapt-set", label="Label set", choices=[], allow_custom_value=True
@@ -573,7 +589,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             a_result = gr.Markdown(elem_id="adapt-result")
             a_confusion = gr.Image(label="Confusion (validation)", interactive=False)
             gr.Markdown("### Runs and adapters")
-            runs_table = gr.Dataframe(interactive=False)
+            runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False)
             with gr.Row():
                 act_id = gr.Number(label="Adapter id", precision=0)
                 act_btn = gr.Button("Activate")
@@ -629,7 +645,15 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                             "error": None,
                         }
                     )
-            return pd.DataFrame(rows)
+            return pd.DataFrame(rows, columns=RUN_COLUMNS)
+
+        def on_adapt_tab(request: gr.Request):
+            try:
+                return runs_df(_user(request))
+            except USER_ERRORS as exc:
+                _fail(exc)
+
+        adapt_tab.select(on_adapt_tab, None, runs_table, api_name=False)
 
         def on_adapt(name, k, request: gr.Request):
             try:
@@ -771,15 +795,20 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         d_btn.click(on_import, [d_fmt, d_src], d_status, api_name=False)
 
         def on_export(fmt, request: gr.Request):
+            import datetime as dt
+
             from storage.exporters import export
 
             try:
                 station.access.require(_user(request), "export")
-                out = Path(tempfile.mkdtemp(prefix="vitatouch-export-"))
+                out = station.data_dir / "exports" / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S-%f")
+                out.mkdir(parents=True)
                 target = out / ("samples.parquet" if fmt == "parquet" else "export")
                 export(station.store, fmt, target)
             except USER_ERRORS as exc:
                 _fail(exc)
+            except OSError as exc:  # a full disk: say so; a half-written export is not offered
+                _fail(VitaTouchError(f"export failed: {exc.strerror or exc}"))
             if target.is_dir():
                 import shutil
 
@@ -799,6 +828,8 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 info = backup(station.store, dest)
             except USER_ERRORS as exc:
                 _fail(exc)
+            except OSError as exc:
+                _fail(VitaTouchError(f"backup failed: {exc.strerror or exc}"))
             return f"Backup in {dest}: {json.dumps(info, default=str)[:300]}"
 
         b_btn.click(on_backup, None, d_status, api_name=False)
@@ -930,13 +961,24 @@ def _touch_views(viewer, ins: Inspection, views_dir: Path):
 
 
 def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block: bool = True):
-    """Start the app. Without an auth file it listens on 127.0.0.1 only."""
+    """Start the app and return its Blocks (with ``block=False``, once it serves). Without an auth
+    file it listens on 127.0.0.1 only."""
     if station.access.open and host not in ("127.0.0.1", "localhost", "::1"):
         raise VitaTouchError(f"--host {host}: without --auth-file the station listens on 127.0.0.1 only")
+    # Gradio keeps uploads and the files it serves in GRADIO_TEMP_DIR: inside the data dir, so
+    # the app serves nothing from outside it (and a station's uploads stay with its data).
+    os.environ["GRADIO_TEMP_DIR"] = str((station.data_dir / "cache").resolve())
     demo = build(station)
     auth = None if station.access.open else station.access.login
+    app_kwargs = {}
+    if auth is not None:  # every route behind the login, not only those Gradio checks itself
+        from starlette.middleware import Middleware
+
+        from app.security import LoginWall
+
+        app_kwargs["middleware"] = [Middleware(LoginWall)]
     demo.queue(default_concurrency_limit=4)
-    return demo.launch(
+    demo.launch(
         server_name=host,
         server_port=port,
         auth=auth,
@@ -949,4 +991,6 @@ def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block
         footer_links=["api"],
         ssr_mode=False,
         auth_message="VitaTouch Workstation: log in with your station account.",
+        app_kwargs=app_kwargs,
     )
+    return demo

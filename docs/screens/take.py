@@ -53,10 +53,13 @@ def main() -> int:
             browser = p.chromium.launch(
                 executable_path=shutil.which("chromium") or "/usr/bin/chromium", args=["--no-sandbox"]
             )
-            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            page = browser.new_page(viewport={"width": 1400, "height": 1800})
             page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
             page.locator("#rgb-input input[type=file]").set_input_files(str(sim / pair["rgb"]))
             page.locator("#tactile-input input[type=file]").set_input_files(str(sim / pair["tactile"]))
+            page.locator("#background-input input[type=file]").set_input_files(
+                str(sim / pair["tactile_background"])
+            )
             page.wait_for_timeout(1500)
             page.click("#inspect-btn")
             expect(page.locator("#inspect-status")).to_contain_text("stored", timeout=180_000)
@@ -64,7 +67,7 @@ def main() -> int:
                 page.click(f"#quick-{task}")
                 expect(page.locator("#chat .bot")).to_have_count(n, timeout=180_000)
                 page.wait_for_timeout(1000)
-            page.wait_for_timeout(20_000)  # software WebGL draws the 3D view slowly
+            page.wait_for_timeout(45_000)  # software WebGL draws the 3D view slowly
             page.screenshot(path=str(out / "inspect.png"), full_page=True)
 
             page.get_by_role("tab", name="Review").click()
