@@ -167,6 +167,7 @@ class Station:
         engine: Engine | None = None,
         spawn_workers: bool = True,
         worker_idle_exit_s: float = 600,
+        orphan_grace_s: float = 60.0,
     ) -> None:
         self.data_dir = Path(data_dir)
         self.db_url = db_url
@@ -179,6 +180,8 @@ class Station:
         self.worker_idle_exit_s = worker_idle_exit_s
         self._lock = threading.RLock()
         self.recovered = self._recover()
+        # Files a crash left without a row (older than the grace, so no live writer's).
+        self.swept = self.store.sweep(min_age_s=orphan_grace_s)
         self._install_shipped_adapter()
         self.adapter_problem: str | None = None
         try:

@@ -100,6 +100,11 @@ class BlobStore:
         digest = sha256 or hashlib.sha256(data).hexdigest()
         final = self.path(digest)
         if final.is_file() and final.stat().st_size == len(data):
+            # Touched, so a sweep of old orphans never takes a file a writer is about to use.
+            try:
+                os.utime(final)
+            except OSError:
+                pass
             return digest
         final.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=final.parent)
@@ -148,6 +153,29 @@ class BlobStore:
     def temp_files(self) -> list[Path]:
         """Half-written temp files (from a crash mid-write); safe to delete."""
         return sorted(self.root.glob("*/.tmp-*"))
+
+    def sweep(self, known: set[str], *, min_age_s: float = 60.0) -> dict:
+        """Delete orphan blobs and temp files older than ``min_age_s`` (a crash's leftovers).
+
+        Younger files are kept: another process may have just written one and not yet
+        committed its row (files go to disk before the row, never after).
+        """
+        import time
+
+        cutoff = time.time() - min_age_s
+        removed = {"orphan_files": [], "temp_files": []}
+        for kind, paths in (
+            ("orphan_files", [self.path(sha) for sha in self.orphans(known)]),
+            ("temp_files", self.temp_files()),
+        ):
+            for p in paths:
+                try:
+                    if p.stat().st_mtime <= cutoff:
+                        p.unlink()
+                        removed[kind].append(p.name if kind == "temp_files" else p.parent.name + p.name)
+                except FileNotFoundError:
+                    continue
+        return removed
 
 
 def fsync_dir(path: Path) -> None:

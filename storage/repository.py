@@ -999,6 +999,11 @@ class Store:
         with self.session(write=False) as s:
             return set(s.scalars(select(Blob.sha256)))
 
+    def sweep(self, *, min_age_s: float = 60.0) -> dict:
+        """Remove what a crash left behind: blob files no row refers to and half-written temp
+        files, if older than ``min_age_s`` (a writer in another process may be mid-sample)."""
+        return self.blobs.sweep(self.referenced_blobs(), min_age_s=min_age_s)
+
     def check(self) -> dict:
         """Rows and files agree: every blob row has its file, and the files no row uses."""
         known = self.referenced_blobs()

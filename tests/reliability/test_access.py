@@ -26,7 +26,10 @@ pytestmark = pytest.mark.slow
 def served(tmp_path_factory, test_checkpoint):
     tmp = tmp_path_factory.mktemp("served")
     station = Station(
-        tmp / "data", checkpoint=test_checkpoint, auth_file=write_users(tmp / "users.json"), spawn_workers=False
+        tmp / "data",
+        checkpoint=test_checkpoint,
+        auth_file=write_users(tmp / "users.json"),
+        spawn_workers=False,
     )
     port = free_port()
     demo = launch(station, host="127.0.0.1", port=port, block=False)
@@ -155,7 +158,13 @@ def _call(c: httpx.Client, fn_index: int, data: list, session: str) -> dict:
     an API name are hidden, not unreachable)."""
     r = c.post(
         "gradio_api/queue/join",
-        json={"data": data, "fn_index": fn_index, "session_hash": session, "event_data": None, "trigger_id": None},
+        json={
+            "data": data,
+            "fn_index": fn_index,
+            "session_hash": session,
+            "event_data": None,
+            "trigger_id": None,
+        },
     )
     if r.status_code != 200:
         return {"refused": r.status_code, "text": r.text}

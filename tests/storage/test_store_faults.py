@@ -283,3 +283,27 @@ def test_sqlite_readers_do_not_hold_the_write_lock(sqlite_store: Store) -> None:
         sqlite_store.add_sample(rgb=png_bytes(2), part="P")
         assert time.perf_counter() - t0 < 2.0
     assert sqlite_store.page_samples().total == 2
+
+
+def test_sweep_removes_a_crashs_leftovers_but_not_a_live_writers(tmp_path: Path) -> None:
+    import os
+    import time
+
+    with Store(tmp_path) as st:
+        orphan = st.blobs.put(png_bytes(7))  # written, its row never committed
+        tmp = st.blobs.path(orphan).parent / ".tmp-halfway"
+        tmp.write_bytes(b"half")
+        kept = st.add_sample(rgb=png_bytes(8), part="P")[0]
+        assert st.sweep(min_age_s=3600) == {"orphan_files": [], "temp_files": []}  # too young
+        old = time.time() - 7200
+        for p in (st.blobs.path(orphan), tmp):
+            os.utime(p, (old, old))
+        assert st.sweep(min_age_s=3600) == {"orphan_files": [orphan], "temp_files": [".tmp-halfway"]}
+        report = st.check()
+        assert report["orphan_files"] == [] and report["temp_files"] == [] and report["missing_files"] == []
+        assert st.image(st.get_sample(kept).rgb_sha)  # what rows use is untouched
+        # A writer about to reuse an old orphan touches it first, so the sweep leaves it.
+        again = st.blobs.put(png_bytes(9))
+        os.utime(st.blobs.path(again), (old, old))
+        st.blobs.put(png_bytes(9))
+        assert st.sweep(min_age_s=3600)["orphan_files"] == []
