@@ -15,6 +15,7 @@ import os
 import shutil
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,8 @@ HOLD = "hold for manual inspection"
 #: Within this of 50% defect probability the part is held for a person to look at.
 VERDICT_MARGIN = 0.15
 ROLL_BACK = "roll back"
+#: Stored samples whose encoded pair the robot API keeps, most recent first.
+ROBOT_PAIRS = 32
 
 
 class AccessDenied(VitaTouchError):
@@ -179,6 +182,7 @@ class Station:
         self.spawn_workers = spawn_workers
         self.worker_idle_exit_s = worker_idle_exit_s
         self._lock = threading.RLock()
+        self._robot: OrderedDict[int, Inspection] = OrderedDict()  # the robot API's pairs
         self.recovered = self._recover()
         # Files a crash left without a row (older than the grace, so no live writer's).
         self.swept = self.store.sweep(min_age_s=orphan_grace_s)
@@ -355,6 +359,38 @@ class Station:
             raise VitaTouchError("start an inspection first: upload a pair")
         ans = self.engine.ask(ins.ctx, question, ins.history, task=task)
         return ans, self._record(ins, question, ans)
+
+    def ask_sample(self, username: str | None, sample_id: int, question: str) -> tuple[Answer, int]:
+        """A robot cell's question about a stored sample, without a browser session: the pair
+        is encoded once and kept (the most recent :data:`ROBOT_PAIRS` samples); each question
+        is answered on its own (no history) and recorded as a turn."""
+        user = self.access.require(username, "inspect")
+        key = int(sample_id)
+        with self._lock:
+            ins = self._robot.get(key)
+            if ins is not None:
+                self._robot.move_to_end(key)
+        if ins is None:
+            ins = self._inspection_of(user.name, key)
+            with self._lock:
+                self._robot[key] = ins
+                while len(self._robot) > ROBOT_PAIRS:
+                    self._robot.popitem(last=False)
+        ans = self.engine.ask(ins.ctx, question, (), task=None)
+        turn = self._record(ins, question, ans)
+        ins.history.clear()  # single questions: nothing carries over to the next one
+        ins.turns.clear()
+        return ans, turn
+
+    def _inspection_of(self, operator: str, sample_id: int) -> Inspection:
+        s = self.store.get_sample(sample_id)
+        rgb = load_rgb(self.store.image(s.rgb_sha), what="RGB image") if s.rgb_sha else None
+        tac = load_rgb(self.store.image(s.tactile_sha), what="tactile image") if s.tactile_sha else None
+        if rgb is None and tac is None:
+            raise VitaTouchError(f"sample {sample_id} has no image")
+        ctx = self.engine.encode(rgb, tac)
+        conv = self.store.start_conversation(sample_id, operator)
+        return Inspection(sample_id, conv, ctx, rgb, tac)
 
     def _record(self, ins: Inspection, question: str, ans: Answer) -> int:
         turn = self.store.record_turn(

@@ -856,6 +856,28 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 return {"verdict": None, "sort": HOLD, "error": f"internal error: {type(exc).__name__}"}
             return {"sample_id": ins.sample_id, "answers": answers, **v}
 
+        def api_ask(sample_id: float, question: str, request: gr.Request = None) -> dict:
+            """Ask one question about a sample that /inspect stored; JSON like ``vitatouch ask``."""
+            try:
+                ans, turn = station.ask_sample(_user(request), int(sample_id), question or "")
+            except (TypeError, ValueError):
+                return {"error": "give the sample_id that /inspect returned"}
+            except USER_ERRORS as exc:
+                return {"error": one_line(exc)}
+            except Exception as exc:
+                import logging
+
+                logging.getLogger("vitatouch.app").exception("ask failed")
+                return {"error": f"internal error: {type(exc).__name__}"}
+            return {**ans.to_dict(), "sample_id": int(sample_id), "turn": turn}
+
+        with gr.Row(visible=False):
+            ask_sid = gr.Number(label="sample_id", precision=0)
+            ask_q = gr.Textbox(label="question")
+            ask_out = gr.JSON()
+            ask_btn = gr.Button("ask")
+        ask_btn.click(api_ask, [ask_sid, ask_q], ask_out, api_name="ask")
+
         with gr.Row(visible=False):
             api_rgb = gr.File(label="rgb")
             api_tac = gr.File(label="tactile")

@@ -19,7 +19,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--idle-exit", type=float, default=600, help="exit after this many idle seconds")
     p.add_argument("--poll", type=float, default=1.0, help="seconds between looks at the queue")
     p.add_argument("--once", action="store_true", help="run what is queued, then exit")
+    p.add_argument("--nice", type=int, default=10, help="lower priority than the app's chat (0: the same)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
     args = p.parse_args(argv)
+    # Training runs beside the operators' chat on the same few cores: it yields to them, so a
+    # run slows down a little and answers hardly at all (benchmarks/load.py measures it).
+    if args.nice:
+        try:
+            os.nice(args.nice)
+        except OSError:
+            pass
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     from finetune.jobs import serve
     from vitatouch.errors import VitaTouchError
 

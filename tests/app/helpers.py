@@ -10,6 +10,8 @@ import numpy as np
 from PIL import Image
 
 from app.services import hash_password
+from vitatouch.errors import SensorError
+from vitatouch.tactile.capture import TactileSource
 
 USERS = {"ana": ("operator", "op-pass"), "eve": ("engineer", "eng-pass")}
 
@@ -42,3 +44,31 @@ def handler(demo, name: str):
     fns = [f.fn for f in demo.fns.values() if getattr(f.fn, "__name__", "") == name]
     assert fns, f"no handler {name}"
     return fns[0]
+
+
+class FlakySensor:
+    """A sensor whose cable can be pulled: reads fail and opening fails while it is out."""
+
+    def __init__(self) -> None:
+        self.plugged = True
+        self.opened = 0
+        self.closed = 0
+        self.n = 0
+
+    def open(self, source, spec, **_kw) -> TactileSource:
+        if not self.plugged:
+            raise SensorError(f"cannot open video device {source} (missing, or busy in another program)")
+        self.opened += 1
+
+        def grab():
+            if not self.plugged:
+                raise SensorError(f"reading from {source} failed (unplugged, or stopped streaming)")
+            self.n += 1
+            frame = np.full((spec.raw_height or 480, spec.raw_width or 640, 3), 100, np.uint8)
+            frame[:, :, 0] = self.n % 256  # frames differ, as a live sensor's do
+            return frame
+
+        def release():
+            self.closed += 1
+
+        return TactileSource(grab, release, spec, f"video device {source} (Flaky)")

@@ -39,6 +39,11 @@ def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
     )
     assert out["sample_id"] >= 1 and out["answers"]["hardness"]["label"] in ("Hard", "Soft")
     assert "sort" in out and station.store.get_sample(out["sample_id"]).operator == "ana"
+    # Then any question about that sample, as `vitatouch ask` answers it.
+    ans = client.predict(out["sample_id"], "Is the surface smooth, textured or rough?", api_name="/ask")
+    assert ans["task"] == "roughness" and ans["label"] in ("Smooth", "Textured", "Rough")
+    assert station.store.get_turn(ans["turn"]).question.startswith("Is the surface")
+    assert "error" in client.predict(10**6, "hard?", api_name="/ask")  # no such sample: one line
     bad = tmp / "bad.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     err = client.predict(handle_file(str(bad)), None, "", api_name="/inspect")

@@ -1,49 +1,18 @@
-"""The Inspect tab's sensor panel: a recording plays like a sensor, and a pulled cable is said
-in one line and recovered from without the operator doing anything."""
+"""The Inspect tab's sensor panel: a recording plays like a sensor, reconnects are rate-limited,
+sessions are kept apart, devices are listed by name. (A pulled cable: tests/reliability/.)"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from app.capture import SensorRegistry, SensorSession, device_choices
-from app.services import Station
-from tests.app.helpers import handler, write_users
+from tests.app.helpers import FlakySensor
 from vitatouch.errors import SensorError, VitaTouchError
-from vitatouch.tactile.capture import TactileSource
 
 REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
-
-
-class FlakySensor:
-    """A sensor whose cable can be pulled: reads fail and opening fails while it is out."""
-
-    def __init__(self) -> None:
-        self.plugged = True
-        self.opened = 0
-        self.closed = 0
-        self.n = 0
-
-    def open(self, source, spec, **_kw) -> TactileSource:
-        if not self.plugged:
-            raise SensorError(f"cannot open video device {source} (missing, or busy in another program)")
-        self.opened += 1
-
-        def grab():
-            if not self.plugged:
-                raise SensorError(f"reading from {source} failed (unplugged, or stopped streaming)")
-            self.n += 1
-            frame = np.full((spec.raw_height or 480, spec.raw_width or 640, 3), 100, np.uint8)
-            frame[:, :, 0] = self.n % 256  # frames differ, as a live sensor's do
-            return frame
-
-        def release():
-            self.closed += 1
-
-        return TactileSource(grab, release, spec, f"video device {source} (Flaky)")
 
 
 def test_a_recording_plays_as_a_sensor_and_gives_a_background():
@@ -55,21 +24,6 @@ def test_a_recording_plays_as_a_sensor_and_gives_a_background():
     bg = s.capture_background(3)
     assert bg.shape == frame.shape and s.background is bg and s.frames == 4
     s.close()
-
-
-def test_an_unplugged_sensor_is_said_and_recovers_when_it_comes_back():
-    flaky = FlakySensor()
-    s = SensorSession("/dev/video4", "digit", opener=flaky.open, retry_s=0.0)
-    assert s.read().shape == (320, 240, 3)  # DIGIT frames are portrait
-    flaky.plugged = False
-    with pytest.raises(SensorError, match="lost the sensor: reading from /dev/video4 failed"):
-        s.read()
-    assert not s.connected and flaky.closed == 1  # the dead device was released
-    with pytest.raises(SensorError, match="not back yet.*retrying"):
-        s.read()
-    flaky.plugged = True
-    assert s.read().shape == (320, 240, 3)
-    assert s.connected and s.reconnects == 1 and s.lost is None and flaky.opened == 2
 
 
 def test_reconnect_attempts_are_rate_limited():
@@ -116,47 +70,3 @@ def test_device_picker_lists_devices_by_name(tmp_path):
         ("GelSight Mini R0B (/dev/video0)", "/dev/video0"),
         ("DIGIT: DIGIT (/dev/video2)", "/dev/video2"),
     ]
-
-
-def test_the_panel_handlers_capture_and_survive_an_unplug(tmp_path, test_checkpoint):
-    """The app's own handlers, as the page calls them: the live preview says the sensor is gone
-    (no exception, so the timer keeps running) and comes back with it."""
-    from app.ui import build
-
-    flaky = FlakySensor()
-    station = Station(
-        tmp_path / "data",
-        checkpoint=test_checkpoint,
-        auth_file=write_users(tmp_path / "users.json"),
-        spawn_workers=False,
-    )
-    reg = SensorRegistry(opener=flaky.open, retry_s=0)
-    demo = build(station, sensor_registry=reg)
-    req = SimpleNamespace(username="ana", session_hash="s1")
-    try:
-        assert "Connected" in handler(demo, "on_connect")("/dev/video7", "gelsight_mini", req)
-        bg, msg = handler(demo, "on_background")(req)
-        assert bg.shape == (240, 320, 3) and "Background captured" in msg
-        frame, bg2, msg = handler(demo, "on_press")(req)
-        assert frame.shape == (240, 320, 3) and bg2 is bg and "Press captured" in msg
-        tick = handler(demo, "on_sensor_tick")
-        img, msg = tick(req)
-        assert isinstance(img, np.ndarray) and msg.startswith("Live:")
-        flaky.plugged = False
-        _, msg = tick(req)
-        assert "lost the sensor" in msg
-        _, msg = tick(req)
-        assert "not back yet" in msg
-        flaky.plugged = True
-        img, msg = tick(req)
-        assert isinstance(img, np.ndarray) and "(reconnected)" in msg
-        # Another browser session has no sensor of its own yet.
-        other = SimpleNamespace(username="eve", session_hash="s2")
-        _, msg = tick(other)
-        assert "connect a sensor first" in msg
-        # Without a login nothing is read.
-        _, msg = tick(SimpleNamespace(username=None, session_hash="s1"))
-        assert "please log in" in msg
-    finally:
-        reg.close_all()
-        station.close()

@@ -28,12 +28,12 @@ def test_review_queue_steps_likes_and_dislikes(demo_station, tmp_path):
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     turns = [station.ask("ana", ins, q)[1] for q in ("Is it hard or soft?", "Is it smooth or rough?")]
     req = SimpleNamespace(username="ana", session_hash="s")
-    pos, md, table = handler(demo, "on_next")(-1, req)
+    pos, _, table = handler(demo, "on_next")(-1, req)
     assert pos == 0 and len(table) == 2
     first = int(table.iloc[0]["turn"])
-    pos, md, table = handler(demo, "on_like_item")(pos, req)
+    pos, _, table = handler(demo, "on_like_item")(pos, req)
     assert first not in set(table["turn"])  # a liked answer leaves the queue
-    pos, md, table = handler(demo, "on_dislike_item")(pos, req)
+    pos, _, table = handler(demo, "on_dislike_item")(pos, req)
     other = next(t for t in turns if t != first)
     assert station.store.get_turn(other).feedback == -1
     with pytest.raises(Exception, match="please log in"):

@@ -239,7 +239,8 @@ def test_audit_history_lists_every_change_newest_first(store) -> None:
     conv = store.start_conversation(sid, "ana")
     turn = store.record_turn(conv, question="defect?", answer="Normal", task="defect", label="Normal")
     store.correct_turn(turn, "Scratch", operator="bob", new_label="Scratch", reason="look closer")
-    run = store.create_run("defect", base_model=base, samples=[(sid, "train")], hyperparameters={}, operator="eng"
+    run = store.create_run(
+        "defect", base_model=base, samples=[(sid, "train")], hyperparameters={}, operator="eng"
     )
     a = store.register_adapter(name="defect-a", base_model=base, path="adapters/1", sha256="0" * 64)
     store.activate_adapter(base, a, operator="eng", reason="better")
