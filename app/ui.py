@@ -249,6 +249,12 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             api_name=False,
         )
 
+        # While an answer streams, the question box and the quick buttons are off: a second
+        # question sent meanwhile would carry the chat as it was, half-streamed, and its answer
+        # would overwrite the rest of the first one on the page.
+        busy = (gr.update(interactive=False),) * len(quick)
+        ready = (gr.update(interactive=True),) * len(quick)
+
         def on_ask(q, messages, ins: Inspection | None, request: gr.Request):
             q = (q or "").strip()
             if not q:
@@ -264,7 +270,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 for item in station.stream(_user(request), ins, q):
                     if isinstance(item, str):
                         messages[-1]["content"] = item
-                        yield messages, ins, "", gr.update()
+                        yield messages, ins, gr.update(value="", interactive=False), gr.update(), *busy
                     else:
                         ans, _turn = item
                         messages[-1]["content"] = (
@@ -272,20 +278,31 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                         )
                         ins.turn_at[len(messages) - 1] = len(ins.turns) - 1
                         classes = station._classes(ans.task) or []
-                        yield messages, ins, "", gr.update(choices=classes, value=ans.label)
+                        yield (
+                            messages,
+                            ins,
+                            gr.update(value="", interactive=True),
+                            gr.update(choices=classes, value=ans.label),
+                            *ready,
+                        )
             except USER_ERRORS as exc:
                 # Take the unanswered question back out, so the chat and the turns stay in step.
                 gr.Warning(one_line(exc))
-                yield messages[:-2], ins, q, gr.update()
+                yield messages[:-2], ins, gr.update(value=q, interactive=True), gr.update(), *ready
+            except Exception as exc:  # a bug: said, logged, and the chat stays usable
+                import logging
 
-        question.submit(
-            on_ask, [question, chat, state], [chat, state, question, correct_label], api_name=False
-        )
+                logging.getLogger("vitatouch.app").exception("answer failed")
+                gr.Warning(f"internal error: {type(exc).__name__}; the question was not answered")
+                yield messages[:-2], ins, gr.update(value=q, interactive=True), gr.update(), *ready
+
+        ask_outputs = [chat, state, question, correct_label, *quick.values()]
+        question.submit(on_ask, [question, chat, state], ask_outputs, api_name=False)
         for task, btn in quick.items():
             btn.click(
                 _quick_handler(on_ask, QUICK_QUESTIONS[task]),
                 [chat, state],
-                [chat, state, question, correct_label],
+                ask_outputs,
                 api_name=False,
             )
 
