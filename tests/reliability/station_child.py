@@ -5,7 +5,8 @@ the parent knows exactly what was promised when it sends SIGKILL.
     python tests/reliability/station_child.py MODE DATA_DIR CHECKPOINT
 
 MODE: ``corrections`` (Station.correct on one turn), ``samples`` (Station.start with new
-images: blob writes), ``adapt`` (queue a long run for the background worker, print
+images: blob writes), ``samples-then-pull-the-plug`` (the same, killed on the fourth between its
+files and its commit), ``adapt`` (queue a long run for the background worker, print
 ``training <run id> <worker pid>`` once it trains, then wait to be killed).
 """
 
@@ -47,6 +48,30 @@ def main(mode: str, data_dir: str, checkpoint: str) -> None:
         for i in range(1_000_000):
             ins = station.start("ana", _png(tmp, 100 + 2 * i), _png(tmp, 101 + 2 * i), part=f"P{i}")
             print(f"ack {ins.sample_id}", flush=True)
+    elif mode == "samples-then-pull-the-plug":
+        # Three samples stored, then the plug is pulled on the fourth after its image files are
+        # on disk and its row is written, before the commit: the worst moment, every time.
+        import os
+        import signal
+
+        from sqlalchemy import event
+
+        for i in range(3):
+            ins = station.start("ana", _png(tmp, 100 + 2 * i), _png(tmp, 101 + 2 * i), part=f"P{i}")
+            print(f"ack {ins.sample_id}", flush=True)
+        inserted = []
+
+        @event.listens_for(station.store.engine, "after_cursor_execute")
+        def seen(conn, cursor, statement, *args):
+            if statement.lstrip().upper().startswith("INSERT INTO SAMPLES"):
+                inserted.append(statement)
+
+        @event.listens_for(station.store.engine, "commit")
+        def die(conn):
+            if inserted:
+                os.kill(os.getpid(), signal.SIGKILL)
+
+        station.start("ana", _png(tmp, 900), _png(tmp, 901), part="P-last")
     elif mode == "adapt":
         slow = LoraSettings(top_layers=1, max_epochs=500, min_epochs=500, max_steps=100_000, batch_size=1)
         run_id = jobs.submit(station.store, "defect", 2, base_model=station.base_model, settings=slow)

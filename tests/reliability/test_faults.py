@@ -99,6 +99,32 @@ def test_killed_during_blob_writes_leaves_no_orphan_after_restart(tmp_path, test
         station.close()
 
 
+def test_killed_between_the_image_files_and_the_commit_leaves_nothing_after_restart(
+    tmp_path, test_checkpoint
+):
+    from storage.repository import Store
+
+    data = tmp_path / "data"
+    proc = subprocess.run(
+        [sys.executable, str(CHILD), "samples-then-pull-the-plug", str(data), str(test_checkpoint)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    acked = [int(line.split()[1]) for line in proc.stdout.splitlines() if line.startswith("ack")]
+    assert len(acked) == 3
+    with Store(data) as st:  # as the plug left it: the fourth pair's files, no row for them
+        assert len(st.check()["orphan_files"]) == 2 and st.page_samples().total == 3
+    station = Station(data, checkpoint=test_checkpoint, spawn_workers=False, orphan_grace_s=0)
+    try:
+        assert len(station.swept["orphan_files"]) == 2
+        assert sorted(s.id for s in station.store.page_samples().items) == sorted(acked)
+        _consistent(station)
+    finally:
+        station.close()
+
+
 def _tiny_adapter(station: Station, name: str) -> int:
     import copy
     import json
