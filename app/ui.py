@@ -811,7 +811,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         d_btn.click(on_import, [d_fmt, d_src], d_status, api_name=False)
 
-        def on_export(fmt, request: gr.Request):
+        def on_export(fmt, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
             import datetime as dt
 
             from storage.exporters import export
@@ -821,7 +821,14 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 out = station.data_dir / "exports" / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S-%f")
                 out.mkdir(parents=True)
                 target = out / ("samples.parquet" if fmt == "parquet" else "export")
-                export(station.store, fmt, target)
+                export(
+                    station.store,
+                    fmt,
+                    target,
+                    progress=lambda done, total: progress(
+                        (done, total), desc=f"{done} of {total} samples", unit="samples"
+                    ),
+                )
             except USER_ERRORS as exc:
                 _fail(exc)
             except OSError as exc:  # a full disk: say so; a half-written export is not offered

@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 from sqlalchemy import select
@@ -87,7 +88,8 @@ def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict], dict[int,
     return samples, labels, corrections, current
 
 
-def export_parquet(store: Store, out: str | Path) -> dict:
+def export_parquet(store: Store, out: str | Path,
+                   progress: Callable[[int, int], None] | None = None) -> dict:
     import pandas as pd
 
     out = Path(out)
@@ -102,6 +104,8 @@ def export_parquet(store: Store, out: str | Path) -> dict:
         raise StorageError(f"{out} is a folder; parquet export writes a file")
     _make_dir(out.parent)
     written = []
+    if progress is not None:
+        progress(0, len(samples))
     for frame, path in ((pd.DataFrame(samples), out),
                         (pd.DataFrame(labels), out.with_suffix(".labels.parquet")),
                         (pd.DataFrame(corrections), out.with_suffix(".corrections.parquet"))):
@@ -109,11 +113,14 @@ def export_parquet(store: Store, out: str | Path) -> dict:
         frame.to_parquet(tmp, index=False)
         os.replace(tmp, path)
         written.append(str(path))
+    if progress is not None:
+        progress(len(samples), len(samples))
     return {"format": "parquet", "samples": len(samples), "labels": len(labels),
             "corrections": len(corrections), "files": written}
 
 
-def export_jsonl(store: Store, out: str | Path) -> dict:
+def export_jsonl(store: Store, out: str | Path,
+                 progress: Callable[[int, int], None] | None = None) -> dict:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise StorageError(f"{out} is a file; jsonl export writes a folder")
@@ -140,7 +147,9 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
     n_images = 0
     tmp = out / "samples.jsonl.tmp"
     with open(tmp, "w") as f:
-        for row in samples:
+        for done, row in enumerate(samples):
+            if progress is not None and done % 50 == 0:
+                progress(done, len(samples))
             for key in ("rgb", "tactile", "background"):
                 sha = row.pop(f"{key}_sha256")
                 rel = None
@@ -167,6 +176,8 @@ def export_jsonl(store: Store, out: str | Path) -> dict:
             f.write(json.dumps(row) + "\n")
     os.replace(tmp, out / "samples.jsonl")
     _write_manifest(out)
+    if progress is not None:
+        progress(len(samples), len(samples))
     return {"format": "jsonl", "samples": len(samples), "images_copied": n_images,
             "labels": len(labels), "corrections": len(corrections),
             "files": [str(out / "samples.jsonl"), str(out / "manifest.csv"), str(images)]}
@@ -186,9 +197,11 @@ def _write_manifest(out: Path) -> None:
     os.replace(tmp, out / "manifest.csv")
 
 
-def export(store: Store, fmt: str, out: str | Path) -> dict:
+def export(store: Store, fmt: str, out: str | Path,
+           progress: Callable[[int, int], None] | None = None) -> dict:
+    """Export the store; ``progress(done, total)`` is called as samples are written."""
     if fmt == "jsonl":
-        return export_jsonl(store, out)
+        return export_jsonl(store, out, progress)
     if fmt == "parquet":
-        return export_parquet(store, out)
+        return export_parquet(store, out, progress)
     raise StorageError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")

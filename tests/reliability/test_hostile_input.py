@@ -4,6 +4,7 @@ nothing crashes and nothing is stored half (the store checks clean after every b
 
 from __future__ import annotations
 
+import functools
 import io
 import struct
 import zlib
@@ -47,6 +48,7 @@ def _png_with_size(width: int, height: int) -> bytes:
     return bytes(data)
 
 
+@functools.cache
 def _images() -> st.SearchStrategy[bytes]:
     """Bytes an operator, a robot or an attacker might upload."""
     rng = np.random.default_rng(0)
@@ -75,6 +77,7 @@ def _palette(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+@functools.cache
 def _big_real_png() -> bytes:
     """A real 20000 x 20000 image (one bit per pixel, so it is small on disk)."""
     buf = io.BytesIO()

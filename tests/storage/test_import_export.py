@@ -547,3 +547,13 @@ def test_blob_rows_follow_imports(sqlite_store, tmp_path) -> None:
     assert report.added == 2
     with sqlite_store.session() as s:
         assert s.scalar(select(func.count()).select_from(Blob)) == 3
+
+
+@pytest.mark.parametrize("fmt", ["jsonl", "parquet"])
+def test_export_reports_progress_up_to_every_sample(sqlite_store, tmp_path, fmt) -> None:
+    for i in range(3):
+        sqlite_store.add_sample(rgb=png_bytes(200 + i), part=f"P{i}")
+    seen: list[tuple[int, int]] = []
+    target = tmp_path / ("out.parquet" if fmt == "parquet" else "out")
+    export(sqlite_store, fmt, target, progress=lambda done, total: seen.append((done, total)))
+    assert seen[0] == (0, 3) and seen[-1] == (3, 3)
