@@ -71,7 +71,8 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
     viewer = _viewer()
     sensors = sensor_registry or SensorRegistry()
 
-    with gr.Blocks(title="VitaTouch Workstation") as demo:
+    # Uploads are stored as blobs when used; the copies Gradio keeps in data/cache go after a day.
+    with gr.Blocks(title="VitaTouch Workstation", delete_cache=(3600, 86400)) as demo:
         state = gr.State(None)
         gr.Markdown("# VitaTouch Workstation")
         if station.access.open:
