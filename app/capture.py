@@ -68,6 +68,7 @@ class SensorSession:
         self.background: np.ndarray | None = None
         self.frames = 0
         self.reconnects = 0
+        self._closed = False
         self._open()  # the first open fails loudly: a wrong pick is the operator's to fix
 
     def _open(self) -> None:
@@ -91,6 +92,8 @@ class SensorSession:
                 panel keeps trying.
         """
         with self._lock:
+            if self._closed:
+                raise SensorError(f"sensor {self.source} was disconnected; connect it again")
             if self._src is None:
                 if time.monotonic() - self._last_try < self.retry_s:
                     raise SensorError(f"{self.lost}; retrying")
@@ -130,8 +133,8 @@ class SensorSession:
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True
             self._drop()
-            self.lost = "closed"
 
 
 class SensorRegistry:

@@ -58,6 +58,8 @@ def test_sessions_are_kept_apart(tmp_path):
         reg.get("b")
     reg.close_all()
     assert flaky.closed == 3
+    with pytest.raises(SensorError, match="was disconnected"):
+        a.read()  # a closed session stays closed: it does not reopen the device by itself
 
 
 def test_device_picker_lists_devices_by_name(tmp_path):
