@@ -211,6 +211,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 # Said on the panel, not as a pop-up every half second; the timer keeps running,
                 # so the preview comes back by itself when the sensor does.
                 return gr.update(), f"⚠ {html.escape(one_line(exc))}"
+            except Exception as exc:  # a bug: logged once per tick, said on the panel
+                import logging
+
+                logging.getLogger("vitatouch.app").exception("live depth")
+                return gr.update(), f"⚠ live depth failed: {type(exc).__name__}"
             back = " (reconnected)" if sess.reconnects else ""
             return img, f"Live: {html.escape(sess.describe)}, frame {sess.frames}{back}."
 
