@@ -29,7 +29,7 @@ USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
 _FEEDBACK = {1: "like", -1: "dislike"}
 QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "feedback"]
 RUN_COLUMNS = ["run", "label set", "status", "before", "after", "adapter id", "adapter", "active", "error"]
-#: 3D view pages kept on disk (each ~2 MB: viser's client and one mesh); older ones are removed.
+#: 3D view pages kept on disk (each ~1.2 MB: viser's client and one mesh); older ones are removed.
 VIEWS_KEPT = 64
 
 SHORTCUTS_JS = """
@@ -171,6 +171,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         def on_connect(source, kind, request: gr.Request):
             try:
                 station.access.require(_user(request), "inspect")
+                text = (source or "").strip()
+                if text and not text.startswith("/dev/") and Path(text).expanduser().exists():
+                    # A recording is a file on the station: reading one is an engineer's
+                    # import, or any operator could page through the station's disk.
+                    station.access.require(_user(request), "import")
                 sess = sensors.connect(_key(request), source, kind or "gelsight_mini")
             except USER_ERRORS as exc:
                 _fail(exc)

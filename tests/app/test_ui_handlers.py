@@ -53,3 +53,17 @@ def test_audit_table_shows_changes_and_filters(demo_station, tmp_path):
     assert handler(demo, "on_audit")("", "2999-01-01", req).empty
     with pytest.raises(Exception, match="is not a date"):
         handler(demo, "on_audit")("", "yesterday", req)
+
+
+def test_a_recording_on_the_stations_disk_is_an_engineers_to_play(demo_station):
+    from pathlib import Path
+
+    demo, _ = demo_station
+    real = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
+    if not real.is_dir():
+        pytest.skip(f"{real} is missing")
+    connect = handler(demo, "on_connect")
+    with pytest.raises(Exception, match="may not import"):
+        connect(str(real), "gelsight_mini", SimpleNamespace(username="ana", session_hash="a"))
+    eve = SimpleNamespace(username="eve", session_hash="e")
+    assert "Connected" in connect(str(real), "gelsight_mini", eve)
