@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vitatouch.errors import SensorError, VitaTouchError, one_line
-from vitatouch.tactile.capture import TactileSource, list_video_devices, open_source
+from vitatouch.tactile.capture import TactileSource, average_frames, list_video_devices, open_source
 from vitatouch.tactile.specs import SENSORS, SensorSpec, get_sensor
 
 #: Frames averaged for a background (the untouched gel): enough to cancel most sensor noise.
@@ -116,10 +116,7 @@ class SensorSession:
     def capture_background(self, n_frames: int = BACKGROUND_FRAMES) -> np.ndarray:
         """Average ``n_frames`` frames of the untouched gel and keep them as this session's
         background (the reference every depth and every captured sample uses)."""
-        total = self.read().astype(np.float64)
-        for _ in range(n_frames - 1):
-            total += self.read()
-        self.background = np.clip(np.rint(total / n_frames), 0, 255).astype(np.uint8)
+        self.background = average_frames(self.read, n_frames)
         return self.background
 
     def _drop(self) -> None:

@@ -108,6 +108,16 @@ def preprocess_frame(frame_bgr: np.ndarray, spec: SensorSpec) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def average_frames(read: Callable[[], np.ndarray], n_frames: int = 10) -> np.ndarray:
+    """The rounded mean of ``n_frames`` frames from ``read`` (a background: the untouched gel)."""
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be at least 1, got {n_frames}")
+    total = read().astype(np.float64)
+    for _ in range(n_frames - 1):
+        total += read()
+    return np.clip(np.rint(total / n_frames), 0, 255).astype(np.uint8)
+
+
 class TactileSource:
     """RGB frames of ``spec.shape`` from a sensor, video file or image folder (see open_source).
 
@@ -165,12 +175,7 @@ class TactileSource:
 
     def grab_background(self, n_frames: int = 10) -> np.ndarray:
         """Average ``n_frames`` frames of the untouched gel, which cancels most sensor noise."""
-        if n_frames < 1:
-            raise ValueError(f"n_frames must be at least 1, got {n_frames}")
-        total = self.read().astype(np.float64)
-        for _ in range(n_frames - 1):
-            total += self.read()
-        return np.clip(np.rint(total / n_frames), 0, 255).astype(np.uint8)
+        return average_frames(self.read, n_frames)
 
     def close(self) -> None:
         """Release the device or file; calling it again does nothing."""
