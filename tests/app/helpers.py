@@ -72,3 +72,28 @@ class FlakySensor:
             self.closed += 1
 
         return TactileSource(grab, release, spec, f"video device {source} (Flaky)")
+
+
+def tiny_adapter(station, name: str, seed: int = 0) -> int:
+    """A PEFT adapter for the defect task, as stage 3 writes one (random LoRA weights), in the
+    station's adapters folder and registered in its store; returns the adapter's id."""
+    import copy
+
+    import torch
+    from peft import LoraConfig, get_peft_model
+
+    from vitatouch.checkpoint import folder_sha256
+
+    folder = station.data_dir / "adapters" / name
+    torch.manual_seed(seed)
+    peft_model = get_peft_model(
+        copy.deepcopy(station.engine._base_llm),
+        LoraConfig(r=2, lora_alpha=4, target_modules=["q_proj", "v_proj"], init_lora_weights=False),
+    )
+    peft_model.save_pretrained(folder)
+    (folder / "vitatouch_task.json").write_text(
+        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": 1.0})
+    )
+    return station.store.register_adapter(
+        name=name, base_model=station.base_model, path=f"adapters/{name}", sha256=folder_sha256(folder)
+    )

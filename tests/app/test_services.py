@@ -8,7 +8,7 @@ import pytest
 
 from app.services import Access, AccessDenied, Station
 from tests.app.helpers import png as _png
-from tests.app.helpers import write_users
+from tests.app.helpers import tiny_adapter, write_users
 from vitatouch.errors import VitaTouchError
 
 
@@ -105,33 +105,9 @@ def test_labels_classes_and_verdict_without_a_defect_adapter(station, tmp_path):
         station.audit(None)
 
 
-def _tiny_adapter(station, folder, seed):
-    """A PEFT adapter for the defect task, as stage 3 writes one (random LoRA weights)."""
-    import copy
-
-    import torch
-    from peft import LoraConfig, get_peft_model
-
-    from vitatouch.checkpoint import folder_sha256
-
-    torch.manual_seed(seed)
-    base = copy.deepcopy(station.engine._base_llm)
-    peft_model = get_peft_model(
-        base, LoraConfig(r=2, lora_alpha=4, target_modules=["q_proj", "v_proj"], init_lora_weights=False)
-    )
-    peft_model.save_pretrained(folder)
-    (folder / "vitatouch_task.json").write_text(
-        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": 1.0})
-    )
-    rel = folder.relative_to(station.data_dir)
-    return station.store.register_adapter(
-        name=folder.name, base_model=station.base_model, path=str(rel), sha256=folder_sha256(folder)
-    )
-
-
 def test_activate_roll_back_and_the_verdict(station, tmp_path):
-    a = _tiny_adapter(station, station.data_dir / "adapters" / "a", 1)
-    b = _tiny_adapter(station, station.data_dir / "adapters" / "b", 2)
+    a = tiny_adapter(station, "a", 1)
+    b = tiny_adapter(station, "b", 2)
     with pytest.raises(VitaTouchError, match="nothing to roll back to"):
         station.roll_back("eve")
     assert station.activate("eve", a) == "a" and station.activate("eve", b) == "b"

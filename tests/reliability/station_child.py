@@ -17,36 +17,31 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-from PIL import Image
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from app.services import Station
 from finetune import jobs
 from finetune.lora import LoraSettings
-
-
-def _png(folder: Path, seed: int) -> str:
-    a = np.random.default_rng(seed).integers(0, 255, (40, 48, 3)).astype(np.uint8)
-    path = folder / f"{seed}.png"
-    Image.fromarray(a).save(path)
-    return str(path)
+from tests.app.helpers import png
 
 
 def main(mode: str, data_dir: str, checkpoint: str) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="vitatouch-child-"))
+
+    def image(seed: int) -> str:  # a new random PNG per seed, as an upload would arrive
+        return png(tmp / f"{seed}.png", seed)
+
     station = Station(data_dir, checkpoint=checkpoint, spawn_workers=False, orphan_grace_s=3600)
     print("ready", flush=True)
     if mode == "corrections":
-        ins = station.start("ana", _png(tmp, 1), _png(tmp, 2), part="P-kill")
+        ins = station.start("ana", image(1), image(2), part="P-kill")
         _, turn = station.ask("ana", ins, "Is this object hard or soft?")
         for i in range(1_000_000):
             cid = station.correct("ana", turn, f"answer {i}", reason=f"pass {i}")
             print(f"ack {cid}", flush=True)
     elif mode == "samples":
         for i in range(1_000_000):
-            ins = station.start("ana", _png(tmp, 100 + 2 * i), _png(tmp, 101 + 2 * i), part=f"P{i}")
+            ins = station.start("ana", image(100 + 2 * i), image(101 + 2 * i), part=f"P{i}")
             print(f"ack {ins.sample_id}", flush=True)
     elif mode == "samples-then-pull-the-plug":
         # Three samples stored, then the plug is pulled on the fourth after its image files are
@@ -57,7 +52,7 @@ def main(mode: str, data_dir: str, checkpoint: str) -> None:
         from sqlalchemy import event
 
         for i in range(3):
-            ins = station.start("ana", _png(tmp, 100 + 2 * i), _png(tmp, 101 + 2 * i), part=f"P{i}")
+            ins = station.start("ana", image(100 + 2 * i), image(101 + 2 * i), part=f"P{i}")
             print(f"ack {ins.sample_id}", flush=True)
         inserted = []
 
@@ -71,7 +66,7 @@ def main(mode: str, data_dir: str, checkpoint: str) -> None:
             if inserted:
                 os.kill(os.getpid(), signal.SIGKILL)
 
-        station.start("ana", _png(tmp, 900), _png(tmp, 901), part="P-last")
+        station.start("ana", image(900), image(901), part="P-last")
     elif mode == "adapt":
         slow = LoraSettings(top_layers=1, max_epochs=500, min_epochs=500, max_steps=100_000, batch_size=1)
         run_id = jobs.submit(station.store, "defect", 2, base_model=station.base_model, settings=slow)

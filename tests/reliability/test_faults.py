@@ -21,7 +21,7 @@ import pytest
 
 from app.services import Station
 from storage.errors import StorageError
-from tests.app.helpers import png
+from tests.app.helpers import png, tiny_adapter
 from vitatouch.errors import VitaTouchError
 
 CHILD = Path(__file__).with_name("station_child.py")
@@ -56,6 +56,15 @@ def _run_and_kill(mode: str, data_dir: Path, checkpoint: Path, *, acks: int, tim
     return seen
 
 
+def _acked(lines: list[str]) -> list[int]:
+    return [int(line.split()[1]) for line in lines if line.startswith("ack")]
+
+
+def _restart(data: Path, checkpoint: Path) -> Station:
+    """The station started again after the kill, as a supervisor would (sweeping at once)."""
+    return Station(data, checkpoint=checkpoint, spawn_workers=False, orphan_grace_s=0)
+
+
 def _consistent(station: Station) -> None:
     report = station.store.check()
     assert report["integrity_check"] == "ok"
@@ -66,8 +75,8 @@ def _consistent(station: Station) -> None:
 def test_killed_during_corrections_loses_no_acknowledged_one(tmp_path, test_checkpoint, round_):
     data = tmp_path / "data"
     seen = _run_and_kill("corrections", data, test_checkpoint, acks=5 + 7 * round_)
-    acked = [int(s.split()[1]) for s in seen if s.startswith("ack")]
-    station = Station(data, checkpoint=test_checkpoint, spawn_workers=False, orphan_grace_s=0)
+    acked = _acked(seen)
+    station = _restart(data, test_checkpoint)
     try:
         from storage.models import Correction
 
@@ -86,8 +95,8 @@ def test_killed_during_corrections_loses_no_acknowledged_one(tmp_path, test_chec
 def test_killed_during_blob_writes_leaves_no_orphan_after_restart(tmp_path, test_checkpoint, round_):
     data = tmp_path / "data"
     seen = _run_and_kill("samples", data, test_checkpoint, acks=3 + 4 * round_)
-    acked = [int(s.split()[1]) for s in seen if s.startswith("ack")]
-    station = Station(data, checkpoint=test_checkpoint, spawn_workers=False, orphan_grace_s=0)
+    acked = _acked(seen)
+    station = _restart(data, test_checkpoint)
     try:
         for sid in acked:
             sample = station.store.get_sample(sid)
@@ -112,42 +121,17 @@ def test_killed_between_the_image_files_and_the_commit_leaves_nothing_after_rest
         timeout=180,
     )
     assert proc.returncode == -signal.SIGKILL, proc.stderr
-    acked = [int(line.split()[1]) for line in proc.stdout.splitlines() if line.startswith("ack")]
+    acked = _acked(proc.stdout.splitlines())
     assert len(acked) == 3
     with Store(data) as st:  # as the plug left it: the fourth pair's files, no row for them
         assert len(st.check()["orphan_files"]) == 2 and st.page_samples().total == 3
-    station = Station(data, checkpoint=test_checkpoint, spawn_workers=False, orphan_grace_s=0)
+    station = _restart(data, test_checkpoint)
     try:
         assert len(station.swept["orphan_files"]) == 2
         assert sorted(s.id for s in station.store.page_samples().items) == sorted(acked)
         _consistent(station)
     finally:
         station.close()
-
-
-def _tiny_adapter(station: Station, name: str) -> int:
-    import copy
-    import json
-
-    import torch
-    from peft import LoraConfig, get_peft_model
-
-    from finetune import jobs
-    from vitatouch.checkpoint import folder_sha256
-
-    folder = jobs.adapters_dir(station.data_dir) / name
-    torch.manual_seed(0)
-    peft_model = get_peft_model(
-        copy.deepcopy(station.engine._base_llm),
-        LoraConfig(r=2, lora_alpha=4, target_modules=["q_proj", "v_proj"], init_lora_weights=False),
-    )
-    peft_model.save_pretrained(folder)
-    (folder / "vitatouch_task.json").write_text(
-        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": 1.0})
-    )
-    return station.store.register_adapter(
-        name=name, base_model=station.base_model, path=f"adapters/{name}", sha256=folder_sha256(folder)
-    )
 
 
 def test_killed_during_adaptation_fails_the_run_and_keeps_the_active_adapter(tmp_path, test_checkpoint):
@@ -161,7 +145,7 @@ def test_killed_during_adaptation_fails_the_run_and_keeps_the_active_adapter(tmp
             part=f"{cls}-{i}",
             labels={"defect": cls},
         )
-    before = _tiny_adapter(station, "before-the-crash")
+    before = tiny_adapter(station, "before-the-crash")
     station.activate("eve", before)
     station.close()
 
@@ -173,7 +157,7 @@ def test_killed_during_adaptation_fails_the_run_and_keeps_the_active_adapter(tmp
         pass
     time.sleep(0.5)
 
-    station = Station(data, checkpoint=test_checkpoint, spawn_workers=False, orphan_grace_s=0)
+    station = _restart(data, test_checkpoint)
     try:
         assert station.recovered["failed_runs"] == [int(run_id)]
         run = station.store.get_run(int(run_id))
@@ -227,7 +211,7 @@ def test_full_disk_while_saving_an_adapter_fails_the_run_keeping_the_active_one(
             part=f"{cls}-{i}",
             labels={"defect": cls},
         )
-    before = _tiny_adapter(station, "kept")
+    before = tiny_adapter(station, "kept")
     station.activate("eve", before)
     fast = LoraSettings(top_layers=1, max_epochs=1, min_epochs=1, max_steps=2, batch_size=2)
     run_id = jobs.submit(station.store, "defect", 2, base_model=station.base_model, settings=fast)

@@ -9,7 +9,7 @@ import shutil
 import pytest
 
 from app.services import Station
-from tests.reliability.test_faults import _tiny_adapter
+from tests.app.helpers import tiny_adapter
 from vitatouch.errors import VitaTouchError
 
 pytestmark = pytest.mark.slow
@@ -23,9 +23,9 @@ def station(tmp_path, test_checkpoint):
 
 
 def test_a_tampered_adapter_is_refused_and_the_active_one_stays(station):
-    good = _tiny_adapter(station, "good")
+    good = tiny_adapter(station, "good")
     station.activate("eve", good)
-    bad = _tiny_adapter(station, "tampered")
+    bad = tiny_adapter(station, "tampered")
     weights = station.data_dir / "adapters" / "tampered" / "adapter_model.safetensors"
     data = bytearray(weights.read_bytes())
     data[-1] ^= 0xFF  # one bit of one weight
@@ -38,7 +38,7 @@ def test_a_tampered_adapter_is_refused_and_the_active_one_stays(station):
 def test_a_tampered_active_adapter_at_start_is_refused_and_the_app_serves_without_it(
     station, test_checkpoint, tmp_path
 ):
-    good = _tiny_adapter(station, "good")
+    good = tiny_adapter(station, "good")
     station.activate("eve", good)
     station.close()
     cfg = station.data_dir / "adapters" / "good" / "adapter_config.json"
@@ -53,7 +53,7 @@ def test_a_tampered_active_adapter_at_start_is_refused_and_the_app_serves_withou
 
 def test_adapters_load_only_from_the_stations_adapters_folder(station, tmp_path):
     outside = tmp_path / "elsewhere"
-    aid = _tiny_adapter(station, "legit")
+    aid = tiny_adapter(station, "legit")
     shutil.copytree(station.data_dir / "adapters" / "legit", outside)
     from vitatouch.checkpoint import folder_sha256
 
@@ -67,7 +67,7 @@ def test_adapters_load_only_from_the_stations_adapters_folder(station, tmp_path)
 
 
 def test_adapters_load_only_as_safetensors(station):
-    _tiny_adapter(station, "pickled")
+    tiny_adapter(station, "pickled")
     folder = station.data_dir / "adapters" / "pickled"
     (folder / "adapter_model.safetensors").rename(folder / "adapter_model.bin")  # a pickle's name
     from vitatouch.checkpoint import folder_sha256
