@@ -339,6 +339,15 @@ class Station:
             session_key=session_key,
         )
 
+    def may_open_sensor(self, username: str | None, source: str) -> None:
+        """Refuse a sensor source the user may not open: devices are every operator's, but a
+        recording is a file on the station, so playing one is an engineer's import (else any
+        operator could page through the station's disk)."""
+        self.access.require(username, "inspect")
+        text = (source or "").strip()
+        if text and not text.startswith("/dev/") and Path(text).expanduser().exists():
+            self.access.require(username, "import")
+
     def new_conversation(self, username: str | None, ins: Inspection) -> None:
         """A cleared chat: the same pair, a new conversation with no history."""
         user = self.access.require(username, "inspect")

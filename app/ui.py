@@ -170,12 +170,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         def on_connect(source, kind, request: gr.Request):
             try:
-                station.access.require(_user(request), "inspect")
-                text = (source or "").strip()
-                if text and not text.startswith("/dev/") and Path(text).expanduser().exists():
-                    # A recording is a file on the station: reading one is an engineer's
-                    # import, or any operator could page through the station's disk.
-                    station.access.require(_user(request), "import")
+                station.may_open_sensor(_user(request), source)
                 sess = sensors.connect(_key(request), source, kind or "gelsight_mini")
             except USER_ERRORS as exc:
                 _fail(exc)
