@@ -41,6 +41,7 @@ import numpy as np
 
 from vitatouch.errors import CalibrationError, ImageError, VitaTouchError
 from vitatouch.tactile.calibration import Calibration, remove_markers
+from vitatouch.tactile.difference import estimate_background
 from vitatouch.tactile.reconstruct import Reconstructor
 
 #: The shipped calibrations of the simulated GelSight Mini units (see the module docstring).
@@ -174,28 +175,6 @@ def depth_map(
         image=image,
         calibration=cal_name,
     )
-
-
-def estimate_background(image: np.ndarray) -> np.ndarray:
-    """An estimate of the flat-gel frame (uint8 RGB, no marker dots) from a frame with a press.
-
-    Only approximate: the flat gel's colour varies slowly across the frame (LED falloff,
-    vignetting), so a wide median of the marker-free frame keeps that and drops a press that
-    covers less than about half the window (1/8 of the frame's short side). A press wider than
-    that, or a gentle slope across the whole frame, is partly taken for background, and the
-    estimate has no marker dots, so pass it only with a marker-free frame
-    (:func:`vitatouch.tactile.calibration.remove_markers`); :func:`depth_map` does both.
-    """
-    clean = remove_markers(image)
-    h, w = clean.shape[:2]
-    # A quarter-size frame makes a wide median affordable (medianBlur takes uint8 up to 255 px).
-    small = cv2.resize(clean, (max(w // 4, 1), max(h // 4, 1)), interpolation=cv2.INTER_AREA)
-    small = np.clip(np.rint(small), 0, 255).astype(np.uint8)
-    k = min(max(min(small.shape[:2]) // 2, 3) | 1, 255)
-    med = cv2.medianBlur(small, k).astype(np.float32)
-    med = cv2.GaussianBlur(med, (0, 0), k / 4)
-    full = cv2.resize(med, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.clip(np.rint(full), 0, 255).astype(np.uint8)
 
 
 def _clean_uint8(image: np.ndarray) -> np.ndarray:

@@ -327,7 +327,9 @@ class Station:
             operator=user.name,
             source="upload",
         )
-        ctx = self.engine.encode(rgb[1] if rgb else None, tac[1] if tac else None)
+        ctx = self.engine.encode(
+            rgb[1] if rgb else None, tac[1] if tac else None, background=bg[1] if bg else None
+        )
         conv = self.store.start_conversation(sid, user.name)
         return Inspection(
             sid,
@@ -397,7 +399,12 @@ class Station:
         tac = load_rgb(self.store.image(s.tactile_sha), what="tactile image") if s.tactile_sha else None
         if rgb is None and tac is None:
             raise VitaTouchError(f"sample {sample_id} has no image")
-        ctx = self.engine.encode(rgb, tac)
+        bg = (
+            load_rgb(self.store.image(s.background_sha), what="tactile background")
+            if s.background_sha and tac is not None
+            else None
+        )
+        ctx = self.engine.encode(rgb, tac, background=bg)
         conv = self.store.start_conversation(sample_id, operator)
         return Inspection(sample_id, conv, ctx, rgb, tac)
 
@@ -425,7 +432,7 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         task = self.engine.route(question)
-        if task in self.engine.tasks:  # closed-set: one scored answer, nothing to stream
+        if self.engine.describes(task):  # a scored answer (a label, a description): nothing to stream
             yield self.ask(username, ins, question, task)
             return
         t0 = time.perf_counter()

@@ -59,6 +59,21 @@ def _dataset() -> tuple[Path, object]:
     return out, tmp
 
 
+def _background(data: Path, row: dict):
+    """A pair's tactile background (one per sensor unit, read once), or None."""
+    from vitatouch.imageio import load_rgb
+
+    rel = row.get("tactile_background")
+    if not rel:
+        return None
+    if rel not in _BACKGROUNDS:
+        _BACKGROUNDS[rel] = load_rgb(data / rel, what="tactile background")
+    return _BACKGROUNDS[rel]
+
+
+_BACKGROUNDS: dict[str, object] = {}
+
+
 def _order(classes: set[str]) -> list[str]:
     return sorted(classes, key=lambda c: (c != "Normal", c))
 
@@ -162,6 +177,7 @@ def run(
                 "",
                 load_rgb(data / needed[pid][key]) if mod == "vision" else None,
                 load_rgb(data / needed[pid][key]) if mod == "tactile" else None,
+                _background(data, needed[pid]) if mod == "tactile" else None,
             )
             for pid in ids
         ]

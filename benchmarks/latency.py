@@ -76,13 +76,14 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         engine.ask(engine.encode(load_rgb(p.rgb), load_rgb(p.tactile)), "Is it hard or soft?")
         for pair in pairs:
             rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
+            bg = load_rgb(pair.tactile_background) if pair.tactile_background else None
             questions = list(pair.questions.values())
             rng.shuffle(questions)
             ctx = None
             for i, q in enumerate(questions):
                 start = time.perf_counter()
                 if ctx is None:
-                    ctx = engine.encode(rgb, tac)
+                    ctx = engine.encode(rgb, tac, background=bg)
                     kinds["encode"].append(ctx.encode_ms)
                 answer = engine.ask(ctx, q.instruction, task=q.task if q.task != "defect" else None)
                 ms = (time.perf_counter() - start) * 1000

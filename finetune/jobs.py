@@ -248,7 +248,12 @@ def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]]):
             if s.tactile_sha
             else None
         )
-        items.append((sid, label, rgb, tac))
+        bg = (
+            load_rgb(store.image(s.background_sha), what=f"sample {sid} tactile background")
+            if s.background_sha and tac is not None
+            else None
+        )
+        items.append((sid, label, rgb, tac, bg))
     return items
 
 

@@ -112,17 +112,23 @@ def instructions_for(task: str, classes: Sequence[str], *, held_out: bool) -> tu
     )
 
 
+def _background(item: tuple) -> np.ndarray | None:
+    return item[4] if len(item) > 4 else None
+
+
 @torch.no_grad()
 def encode_examples(
     model: VitaTouch,
-    items: Sequence[tuple[object, str, np.ndarray | None, np.ndarray | None]],
+    items: Sequence[tuple],
     *,
     modalities: Sequence[str] = MODALITIES,
     batch_size: int = 16,
     progress: Callable[[int, int], None] | None = None,
 ) -> list[Example]:
-    """Encode (key, label, rgb, tactile) items through the frozen encoders, Q-Formers and LLM
-    projections. ``modalities`` keeps only some (the unimodal variants); an item left with
+    """Encode (key, label, rgb, tactile[, tactile background]) items through the frozen
+    encoders, Q-Formers and LLM projections; touch goes through the model's own
+    :meth:`~vitatouch.model.VitaTouch.tactile_input` (a missing background is estimated).
+    ``modalities`` keeps only some (the unimodal variants); an item left with
     neither image is refused."""
     model.eval()
     cfg = model.cfg
@@ -143,7 +149,12 @@ def encode_examples(
                 else None
             )
             q_t = (
-                model.encode_tactile(to_tensor([items[i][3] for i in chunk], cfg.tactile.image_size))
+                model.encode_tactile(
+                    to_tensor(
+                        [model.tactile_input(items[i][3], _background(items[i])) for i in chunk],
+                        cfg.tactile.image_size,
+                    )
+                )
                 if has_t
                 else None
             )

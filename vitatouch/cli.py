@@ -547,7 +547,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ask_images(rgb: str | None, tactile: str | None, base: Path | None = None):
+def _ask_images(
+    rgb: str | None, tactile: str | None, base: Path | None = None, background: str | None = None
+):
+    """The RGB image, tactile image and tactile background of a question (each may be None)."""
     from vitatouch.imageio import load_rgb
 
     def load(path: str | None, what: str):
@@ -560,16 +563,18 @@ def _ask_images(rgb: str | None, tactile: str | None, base: Path | None = None):
 
     if not rgb and not tactile:
         raise VitaTouchError("give --rgb, --tactile or both (a question needs at least one image)")
-    return load(rgb, "RGB image"), load(tactile, "tactile image")
+    if background and not tactile:
+        raise VitaTouchError("a tactile background needs its tactile image (--tactile)")
+    return load(rgb, "RGB image"), load(tactile, "tactile image"), load(background, "tactile background")
 
 
 def cmd_ask(args: argparse.Namespace) -> int:
     """Ask the model about a pair: one JSON object per question."""
     if args.batch:
-        if args.question or args.rgb or args.tactile:
+        if args.question or args.rgb or args.tactile or args.background:
             raise VitaTouchError(
-                "--batch reads rgb, tactile and question from the file; "
-                "do not also give --rgb/--tactile/--question"
+                "--batch reads rgb, tactile, background and question from the file; "
+                "do not also give --rgb/--tactile/--background/--question"
             )
         batch = Path(args.batch)
         if not batch.is_file():
@@ -589,11 +594,13 @@ def cmd_ask(args: argparse.Namespace) -> int:
         failed = 0
         for n, row in rows:
             try:
-                rgb, tac = _ask_images(row.get("rgb"), row.get("tactile"), batch.parent)
+                rgb, tac, bg = _ask_images(
+                    row.get("rgb"), row.get("tactile"), batch.parent, row.get("background")
+                )
                 if not str(row.get("question") or "").strip():
                     raise VitaTouchError("no question")
                 t0 = time.perf_counter()
-                ctx = engine.encode(rgb, tac)
+                ctx = engine.encode(rgb, tac, background=bg)
                 answer = engine.ask(ctx, row["question"])
                 result = answer.to_dict()
                 result["latency_ms"] = round((time.perf_counter() - t0) * 1000, 1)
@@ -605,10 +612,10 @@ def cmd_ask(args: argparse.Namespace) -> int:
         return 0 if failed == 0 else 2
     if not args.question or not args.question.strip():
         raise VitaTouchError("--question is required (or --batch FILE)")
-    rgb, tac = _ask_images(args.rgb, args.tactile)
+    rgb, tac, bg = _ask_images(args.rgb, args.tactile, background=args.background)
     engine = _load_engine(args)
     t0 = time.perf_counter()
-    ctx = engine.encode(rgb, tac)
+    ctx = engine.encode(rgb, tac, background=bg)
     answer = engine.ask(ctx, args.question)
     result = answer.to_dict()
     result["latency_ms"] = round((time.perf_counter() - t0) * 1000, 1)
@@ -781,8 +788,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ask", help="ask the model about a pair; prints JSON")
     p.add_argument("--rgb", help="RGB image")
     p.add_argument("--tactile", help="tactile image")
+    p.add_argument(
+        "--background",
+        help="the tactile sensor's frame with nothing pressed (estimated from the tactile image if left out)",
+    )
     p.add_argument("--question")
-    p.add_argument("--batch", help="JSON lines of {rgb, tactile, question}, paths relative to the file")
+    p.add_argument(
+        "--batch",
+        help="JSON lines of {rgb, tactile, question} (and optionally background), paths relative to the file",
+    )
     model_args(p)
     p.set_defaults(func=cmd_ask)
 

@@ -23,6 +23,7 @@ from pathlib import Path
 ENCODER_KINDS = ("efficientnet_lite0", "tiny_cnn", "hf")
 TEXT_KINDS = ("minilm", "tiny_bert", "hf")
 LLM_KINDS = ("smollm2", "tiny_llama", "hf")
+ENCODER_INPUTS = ("image", "difference")
 
 
 @dataclass
@@ -36,12 +37,16 @@ class EncoderConfig:
         path: the model folder for ``hf``.
         pretrained: load the pretrained weights (``efficientnet_lite0``).
         image_size: square input size in pixels.
+        input: what the encoder is fed: ``image`` (the frame as it is) or ``difference`` (a
+            tactile frame against its sensor's flat-gel background,
+            :func:`vitatouch.tactile.difference.difference_image`; tactile encoders only).
     """
 
     kind: str = "efficientnet_lite0"
     path: str | None = None
     pretrained: bool = True
     image_size: int = 224
+    input: str = "image"
 
     def __post_init__(self) -> None:
         if self.kind not in ENCODER_KINDS:
@@ -50,6 +55,8 @@ class EncoderConfig:
             raise ValueError("EncoderConfig.path is required when kind is 'hf'")
         if self.image_size < 16:
             raise ValueError(f"EncoderConfig.image_size must be at least 16, got {self.image_size}")
+        if self.input not in ENCODER_INPUTS:
+            raise ValueError(f"EncoderConfig.input must be one of {ENCODER_INPUTS}, got {self.input!r}")
 
 
 @dataclass
@@ -172,6 +179,8 @@ class VitaTouchConfig:
             raise ValueError(f"VitaTouchConfig.embed_dim must be at least 8, got {self.embed_dim}")
         if not 0.001 <= self.temperature <= 1.0:
             raise ValueError(f"VitaTouchConfig.temperature must be in [0.001, 1], got {self.temperature}")
+        if self.vision.input != "image":
+            raise ValueError("VitaTouchConfig.vision.input must be 'image' (a difference is for touch)")
 
     @property
     def prefix_length(self) -> int:
@@ -228,7 +237,7 @@ def preset(name: str, *, paths: dict[str, str] | None = None) -> VitaTouchConfig
             ``llm`` (EVA-CLIP-G, AnyTouch ViT-L, a BERT text encoder, Vicuna-7B).
     """
     if name == "default":
-        return VitaTouchConfig(preset="default")
+        return VitaTouchConfig(tactile=EncoderConfig(input="difference"), preset="default")
     if name == "test":
         tiny = QFormerConfig(
             num_queries=4,
@@ -241,7 +250,7 @@ def preset(name: str, *, paths: dict[str, str] | None = None) -> VitaTouchConfig
         )
         return VitaTouchConfig(
             vision=EncoderConfig(kind="tiny_cnn", pretrained=False, image_size=32),
-            tactile=EncoderConfig(kind="tiny_cnn", pretrained=False, image_size=32),
+            tactile=EncoderConfig(kind="tiny_cnn", pretrained=False, image_size=32, input="difference"),
             qformer_vision=tiny,
             qformer_tactile=dataclasses.replace(tiny),
             text=TextEncoderConfig(kind="tiny_bert"),
@@ -265,7 +274,7 @@ def preset(name: str, *, paths: dict[str, str] | None = None) -> VitaTouchConfig
         )
         return VitaTouchConfig(
             vision=EncoderConfig(kind="hf", path=paths["vision"]),
-            tactile=EncoderConfig(kind="hf", path=paths["tactile"]),
+            tactile=EncoderConfig(kind="hf", path=paths["tactile"], input="difference"),
             qformer_vision=big,
             qformer_tactile=dataclasses.replace(big),
             text=TextEncoderConfig(kind="hf", path=paths["text"]),

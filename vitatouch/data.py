@@ -40,6 +40,7 @@ class Pair:
     rgb: Path | None
     tactile: Path | None
     questions: dict[str, Question] = field(default_factory=dict)
+    tactile_background: Path | None = None  # the sensor's frame with nothing pressed
 
 
 def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -> list[Pair]:
@@ -66,12 +67,14 @@ def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -
             pair = pairs.get(pid)
             if pair is None:
                 rgb, tac = row.get("rgb") or None, row.get("tactile") or None
+                bg = row.get("tactile_background") or None
                 pair = pairs[pid] = Pair(
                     pid,
                     row.get("object_id", pid),
                     split,
                     root / rgb if rgb else None,
                     root / tac if tac else None,
+                    tactile_background=root / bg if bg and tac else None,
                 )
             pair.questions[task] = question
     if not pairs:
@@ -106,17 +109,31 @@ def encode_frozen(
     return torch.cat(out)
 
 
-def load_uint8(pairs: list[Pair], modality: str, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Resized uint8 images (N, size, size, 3) of one modality and the (N,) presence mask."""
+def load_uint8(
+    pairs: list[Pair], modality: str, size: int, *, prepare=None, own_background: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resized uint8 images (N, size, size, 3) of one modality and the (N,) presence mask.
+
+    ``prepare(frame, background)`` turns a tactile frame into the encoder's input
+    (:meth:`vitatouch.model.VitaTouch.tactile_input`), with the pair's own background, or with
+    none (estimated from the frame) when ``own_background`` is False or the pair has none.
+    """
     import cv2
 
+    backgrounds: dict[Path, np.ndarray] = {}  # one per sensor unit, shared by many pairs
     ims, mask = [], []
     for p in pairs:
         path = getattr(p, modality)
         if path is None:
             ims.append(np.zeros((size, size, 3), np.uint8))
             mask.append(False)
-        else:
-            ims.append(cv2.resize(load_rgb(path, what=modality), (size, size), interpolation=cv2.INTER_AREA))
-            mask.append(True)
+            continue
+        image = load_rgb(path, what=modality)
+        if modality == "tactile" and prepare is not None:
+            bg_path = p.tactile_background if own_background else None
+            if bg_path is not None and bg_path not in backgrounds:
+                backgrounds[bg_path] = load_rgb(bg_path, what="tactile background")
+            image = prepare(image, backgrounds.get(bg_path) if bg_path is not None else None)
+        ims.append(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA))
+        mask.append(True)
     return torch.from_numpy(np.stack(ims)), torch.tensor(mask)

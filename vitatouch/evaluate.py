@@ -10,6 +10,7 @@ as in the paper's Table III).
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import sys
@@ -87,13 +88,28 @@ def semantic_similarity(
 
 
 def _images(pair: Pair, modalities: Sequence[str]):
+    """The pair's RGB image, tactile image and tactile background, each ``None`` if absent or
+    not among ``modalities``."""
     rgb = load_rgb(pair.rgb, what="RGB image") if pair.rgb is not None and "vision" in modalities else None
     tac = (
         load_rgb(pair.tactile, what="tactile image")
         if pair.tactile is not None and "tactile" in modalities
         else None
     )
-    return rgb, tac
+    bg = (
+        _background(pair.tactile_background)
+        if tac is not None and pair.tactile_background is not None
+        else None
+    )
+    return rgb, tac, bg
+
+
+@functools.lru_cache(maxsize=16)
+def _background(path: Path):
+    """One sensor unit's background, read once for the many pairs that share it."""
+    image = load_rgb(path, what="tactile background")
+    image.flags.writeable = False
+    return image
 
 
 @torch.no_grad()
@@ -119,20 +135,24 @@ def evaluate_pairs(
 
     def flush() -> None:
         texts = engine.generate_many(
-            [(c, q.instruction) for c, q, _ in pending], max_new_tokens=20, no_repeat=True, task="material"
+            [(c, q.instruction) for c, q, _, _ in pending], max_new_tokens=20, no_repeat=True, task="material"
         )
-        for (_, q, pid), text in zip(pending, texts, strict=True):
-            rows.append({"pair_id": pid, "task": "material", "truth": q.answer, "prediction": text})
+        for (_, q, pid, chosen), text in zip(pending, texts, strict=True):
+            row = {"pair_id": pid, "task": "material", "truth": q.answer, "prediction": text}
+            if chosen is not None:  # the engine's answer; the free generation is kept beside it
+                row.update(prediction=chosen, prediction_generated=text)
+            rows.append(row)
         pending.clear()
 
     for pair in tqdm(pairs, desc="evaluating", disable=not progress, file=sys.stderr, leave=False):
-        rgb, tac = _images(pair, modalities)
+        rgb, tac, bg = _images(pair, modalities)
         if rgb is None and tac is None:
             continue
-        ctx = engine.encode(rgb, tac)
+        ctx = engine.encode(rgb, tac, background=bg)
         for task, q in pair.questions.items():
             if task == "material":
-                pending.append((ctx, q, pair.pair_id))
+                chosen = engine.describe(ctx, q.instruction)[0] if engine.descriptions else None
+                pending.append((ctx, q, pair.pair_id, chosen))
             elif task in tasks and q.answer in tasks[task]:
                 probs, raw = engine.class_scores(ctx, task, q.instruction, tasks[task])
                 rows.append(
@@ -189,6 +209,14 @@ def score_rows(
             r["similarity"] = s
         metrics["semantic_similarity"] = sum(sims) / len(sims)
         metrics["material_n"] = len(mat)
+        if all("prediction_generated" in r for r in mat):  # free generation, for comparison
+            gen = [r["prediction_generated"] for r in mat]
+            metrics["descriptor_recall_generated"] = sum(
+                descriptor_recall(g, r["truth"]) for g, r in zip(gen, mat, strict=True)
+            ) / len(mat)
+            metrics["semantic_similarity_generated"] = sum(
+                semantic_similarity(gen, [r["truth"] for r in mat], sentence_encoder)
+            ) / len(mat)
     parts = [
         metrics[k] for k in ("hardness_accuracy", "roughness_accuracy", "descriptor_recall") if k in metrics
     ]
@@ -198,23 +226,41 @@ def score_rows(
 
 
 @torch.no_grad()
-def calibrate(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> tuple[dict, dict]:
+def calibrate(
+    model, pairs: list[Pair], tasks: dict[str, list[str]], descriptions: Sequence[str] = ()
+) -> tuple[dict, dict]:
     """Confidence calibration per closed-set task on validation pairs.
 
     Returns ``(temperatures, fusion)``: the temperature T minimising the NLL of
     softmax(LLM scores / T) (searched on a log grid), and the weights ``llm`` and ``align`` of a
     fusion of the LLM's candidate scores with stage 1's alignment scores (non-negative, fitted by
-    L-BFGS on the same NLL), which the engine uses for its label and confidence.
+    L-BFGS on the same NLL), which the engine uses for its label and confidence. With
+    ``descriptions``, the same fusion for choosing a material description
+    (:meth:`vitatouch.inference.Engine.describe`), fitted on each pair's shortlist plus its true
+    description where that is one of them.
     """
-    from vitatouch.inference import Engine
+    from vitatouch.inference import DESCRIPTION_SHORTLIST, Engine
 
-    engine = Engine(model, {"tasks": tasks})
+    engine = Engine(model, {"tasks": tasks, "descriptions": list(descriptions)})
     per_task: dict[str, list[tuple[torch.Tensor, torch.Tensor, int]]] = {t: [] for t in tasks}
+    if descriptions:
+        per_task["material"] = []
     for pair in pairs:
-        rgb, tac = _images(pair, ("vision", "tactile"))
+        rgb, tac, bg = _images(pair, ("vision", "tactile"))
         if rgb is None and tac is None:
             continue
-        ctx = engine.encode(rgb, tac)
+        ctx = engine.encode(rgb, tac, background=bg)
+        q = pair.questions.get("material")
+        if descriptions and q is not None and q.answer in descriptions:
+            align = engine.description_alignment(ctx)
+            top = torch.topk(align, min(DESCRIPTION_SHORTLIST, len(align))).indices.tolist()
+            truth = list(descriptions).index(q.answer)
+            if truth not in top:
+                top[-1] = truth
+            cands = [descriptions[i] for i in top]
+            per_task["material"].append(
+                (engine.description_scores(ctx, q.instruction, cands), align[top], top.index(truth))
+            )
         for task, classes in tasks.items():
             q = pair.questions.get(task)
             if q is None or q.answer not in classes:
@@ -236,7 +282,8 @@ def calibrate(model, pairs: list[Pair], tasks: dict[str, list[str]]) -> tuple[di
         target = torch.tensor([y for _, _, y in items])
         nll = [float(torch.nn.functional.cross_entropy(llm / t, target)) for t in grid]
         best_t = float(grid[int(torch.tensor(nll).argmin())])
-        temperatures[task] = round(best_t, 4)
+        if task != "material":  # a description has no confidence to calibrate, only a choice
+            temperatures[task] = round(best_t, 4)
         fusion[task] = _fit_fusion(llm, align, target, best_t)
     return temperatures, fusion
 

@@ -4,7 +4,9 @@ Encoding a pair runs both encoders and Q-Formers and then the LLM over the chat 
 prefix, whose key/value cache is kept: a question afterwards costs only its own tokens. Closed-
 set questions are answered by the model's own scores of each candidate answer (the probability
 of the candidate's tokens after the question), turned into a calibrated confidence with a
-temperature fitted on validation data; other questions are answered by greedy generation.
+temperature fitted on validation data. A material question is answered the same way among the
+descriptions the model was trained on, shortlisted in the shared space (:meth:`Engine.describe`);
+other questions are answered by greedy generation.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from vitatouch.prompts import TASK_KEYWORDS, TASKS
 warnings.filterwarnings("ignore", message="Passing `no_repeat_ngram_size` with `inputs_embeds`")
 
 MAX_QUESTION_CHARS = 2000  # longer questions are cut: the prefix and the answer must still fit
+DESCRIPTION_SHORTLIST = 6  # descriptions the LLM scores, of those the shared space ranks best
 
 
 @dataclass
@@ -107,6 +110,9 @@ class Engine:
         self._live: str | None = None  # which adapter the wrapper runs now (None: the base)
         self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
+        # The material descriptions the model was trained on: a description is chosen among them
+        # by the model's own scores (see describe); without them it is generated freely.
+        self.descriptions: list[str] = [str(d) for d in meta.get("descriptions", [])]
         self._lock = threading.RLock()
         tok = model.tokenizer
         end = tok.convert_tokens_to_ids("<|im_end|>") if "<|im_end|>" in tok.get_vocab() else None
@@ -257,18 +263,29 @@ class Engine:
 
     @torch.no_grad()
     def encode(
-        self, rgb: np.ndarray | None, tactile: np.ndarray | None, *, task: str | None = None
+        self,
+        rgb: np.ndarray | None,
+        tactile: np.ndarray | None,
+        *,
+        background: np.ndarray | None = None,
+        task: str | None = None,
     ) -> PairContext:
         """Encode a pair (either image may be ``None``, not both); the LLM's cache is built for
-        the state ``task`` needs (others are built when a question needs them)."""
+        the state ``task`` needs (others are built when a question needs them).
+
+        ``background``: the tactile sensor's frame with nothing pressed; a model that reads
+        touch as a difference (:meth:`VitaTouch.tactile_input`) estimates it when it is missing.
+        """
         if rgb is None and tactile is None:
             raise VitaTouchError("give an RGB image, a tactile image, or both")
+        if background is not None and tactile is None:
+            raise VitaTouchError("a tactile background needs its tactile image")
         t0 = time.perf_counter()
         m, cfg = self.model, self.model.cfg
         with self._lock:
             q_v = m.encode_vision(to_tensor([rgb], cfg.vision.image_size)) if rgb is not None else None
             q_t = (
-                m.encode_tactile(to_tensor([tactile], cfg.tactile.image_size))
+                m.encode_tactile(to_tensor([m.tactile_input(tactile, background)], cfg.tactile.image_size))
                 if tactile is not None
                 else None
             )
@@ -555,6 +572,60 @@ class Engine:
             return torch.softmax(logits, dim=0), raw
         return self.confidence(task, raw), raw
 
+    def describes(self, task: str) -> bool:
+        """Whether a question of ``task`` gets a whole scored answer (a closed-set label or a
+        chosen description) rather than streamed generation."""
+        return task in self.tasks or (task == "material" and bool(self.descriptions))
+
+    @torch.no_grad()
+    def describe(
+        self,
+        ctx: PairContext,
+        question: str,
+        history: Sequence[tuple[str, str]] = (),
+        *,
+        shortlist: int = DESCRIPTION_SHORTLIST,
+    ) -> tuple[str, dict[str, float]]:
+        """The pair's material description, chosen among the trained descriptions.
+
+        Stage 1's shared space ranks every description against the pair (one matrix product);
+        the LLM then scores the ``shortlist`` best as answers to the question (each the mean
+        log-probability of its tokens, in one batch over the pair's cache); the two scores are
+        fused as the closed-set tasks fuse them (weights fitted on validation pairs). Returns
+        the description and the fused probabilities of the shortlist.
+        """
+        with self._lock:
+            align = self.description_alignment(ctx)
+            top = torch.topk(align, min(shortlist, len(align))).indices.tolist()
+            cands = [self.descriptions[i] for i in top]
+            llm = self.description_scores(ctx, question, cands, history)
+            fusion = self.fusion.get("material") or {"llm": 1.0, "align": 0.0}
+            probs = torch.softmax(fusion["llm"] * llm + fusion["align"] * align[top], dim=0)
+        best = int(torch.argmax(probs))
+        return cands[best], {c: float(p) for c, p in zip(cands, probs, strict=True)}
+
+    def description_alignment(self, ctx: PairContext) -> torch.Tensor:
+        """Shared-space score of every trained description for the pair (zeros without one)."""
+        if ctx.embedding is None:
+            return torch.zeros(len(self.descriptions))
+        return self.alignment(ctx, self.descriptions)
+
+    def description_scores(
+        self,
+        ctx: PairContext,
+        question: str,
+        candidates: Sequence[str],
+        history: Sequence[tuple[str, str]] = (),
+    ) -> torch.Tensor:
+        """The LLM's mean log-probability per token of each candidate description: a sum would
+        favour the descriptions that tokenise short."""
+        llm = self.score(ctx, question, candidates, history, exact=True, task="material")
+        return llm / torch.tensor([self._answer_length(c) for c in candidates], dtype=llm.dtype)
+
+    def _answer_length(self, text: str) -> int:
+        """Tokens the LLM scores for an answer: its own and the end of turn."""
+        return len(self.model.tokenizer(text, add_special_tokens=False).input_ids) + 1
+
     def ask(
         self,
         ctx: PairContext,
@@ -590,6 +661,8 @@ class Engine:
             label, confidence = classes[best], float(probs[best])
             scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}
             answer = label
+        elif task == "material" and self.descriptions:
+            answer, scores = self.describe(ctx, question, history)
         else:
             answer = self.generate(
                 ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -18,6 +19,7 @@ from torch import nn
 from vitatouch.config import QFormerConfig, VitaTouchConfig
 from vitatouch.encoders import ImageEncoder, load_text_encoder
 from vitatouch.llm import load_llm, load_tokenizer
+from vitatouch.tactile.difference import difference_image
 
 IGNORE_INDEX = -100
 PREFIX_SENTINEL = "\x00vitatouch-prefix\x00"
@@ -201,6 +203,15 @@ class VitaTouch(nn.Module):
         return {k: v for k, v in self.state_dict().items() if k.startswith(prefixes)}
 
     # -- encoding: one path per modality -----------------------------------------------------
+
+    def tactile_input(self, frame: np.ndarray, background: np.ndarray | None = None) -> np.ndarray:
+        """A tactile frame (uint8 RGB) as this model's tactile encoder takes it: the frame itself,
+        or its difference from the sensor's flat-gel ``background`` (estimated from the frame
+        when ``None``), as ``cfg.tactile.input`` says. Every path (training, evaluation,
+        inference, adaptation) prepares touch through here."""
+        if self.cfg.tactile.input == "difference":
+            return difference_image(frame, background)
+        return frame
 
     def vision_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) -> (B, L_v, d_v) frozen vision-encoder tokens."""

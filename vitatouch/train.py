@@ -82,7 +82,12 @@ STAGE2 = Stage(
         "llm_proj_tactile",
         "tactile_encoder",
     ),
-    losses={"vqa": 1.0, "vt": 0.1, "ground": 0.5},
+    # "align" keeps stage 1's perception-text space while the Q-Formers and the tactile encoder
+    # learn to feed the LLM: the engine fuses that space's scores with the LLM's for its labels,
+    # and without this term stage 2 drifts away from it (the text side, proj_text and the
+    # temperature, stays as stage 1 left it: the anchor) (hardness 0.90 zero-shot after stage 1,
+    # 0.65 after an unregularised stage 2, on VitaSim validation pairs).
+    losses={"vqa": 1.0, "vt": 0.1, "ground": 0.5, "align": 0.5},
     uses_llm=True,
     # The LLM projections start from random: ten times the peak LR (as LLaVA trains its fresh
     # projector at 1e-3), so the prefix becomes readable within a CPU budget of a few hundred
@@ -107,6 +112,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     modality_dropout: float = 0.15  # per modality, never both at once
+    background_dropout: float = 0.2  # stage-2 touches shown with an estimated background instead
     eval_every: int = 0  # 0: about six validations per stage
     val_pairs: int = 24  # stage-2 validation subset (generation is slow on a CPU)
     threads: int = 0  # 0: leave torch's default
@@ -118,6 +124,10 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}")
         if not 0 <= self.modality_dropout < 0.5:
             raise ValueError(f"TrainConfig.modality_dropout must be in [0, 0.5), got {self.modality_dropout}")
+        if not 0 <= self.background_dropout <= 1:
+            raise ValueError(
+                f"TrainConfig.background_dropout must be in [0, 1], got {self.background_dropout}"
+            )
 
 
 def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
@@ -149,8 +159,18 @@ class TrainData:
         rgb, self.has_vision = load_uint8(every, "rgb", cfg.vision.image_size)
         self.vision_tokens = encode_frozen(model.vision_tokens, rgb, self.has_vision, progress=bar.update)
         del rgb
-        # Touch: frozen tokens for stage 1, images for stage 2 (where the encoder is trained).
-        self.tactile_images, self.has_tactile = load_uint8(every, "tactile", cfg.tactile.image_size)
+        # Touch: frozen tokens for stage 1, images for stage 2 (where the encoder is trained);
+        # each frame against its sensor's background, and (for background dropout) against one
+        # estimated from the frame, as a pair uploaded without its background is read.
+        size = cfg.tactile.image_size
+        self.tactile_images, self.has_tactile = load_uint8(
+            every, "tactile", size, prepare=model.tactile_input
+        )
+        self.tactile_images_estimated = None
+        if cfg.tactile.input == "difference":
+            self.tactile_images_estimated, _ = load_uint8(
+                every, "tactile", size, prepare=model.tactile_input, own_background=False
+            )
         self.tactile_tokens = None
         if frozen_tactile:
             self.tactile_tokens = encode_frozen(
@@ -163,6 +183,10 @@ class TrainData:
         enc = model.text_tokenizer(texts, padding=True, truncation=True, max_length=32, return_tensors="pt")
         self.text_mask = enc.attention_mask
         self.text_states = model.text_states(enc.input_ids, enc.attention_mask)
+        # Each task's candidate texts (the training split's answers), for the alignment loss.
+        self.candidates = {
+            t: sorted({p.questions[t].answer for p in train if t in p.questions}) for t in PROPERTY_TASKS
+        }
         # Each pair's perceptual caption in LLM tokens, for the prefix-grounding loss.
         n_q = min(cfg.qformer_vision.num_queries, cfg.qformer_tactile.num_queries)
         caps = [model.tokenizer(caption(p), add_special_tokens=False).input_ids[:n_q] for p in every]
@@ -260,11 +284,17 @@ def stage2_losses(
     rng: random.Random,
     dropout: float,
     autocast: bool = True,
+    background_dropout: float = 0.0,
 ) -> dict[str, torch.Tensor]:
-    """Autoregressive VQA through the frozen LLM, plus vision-touch InfoNCE."""
+    """Autoregressive VQA through the frozen LLM, plus vision-touch InfoNCE, plus the
+    alignment of the pair's shared-space embedding with its answers' texts."""
     idx = torch.tensor([data.index[p.pair_id] for p in batch])
     q_v = model.encode_vision(tokens=data.vision_tokens[idx].float())  # (B, 32, d_q)
-    q_t = model.encode_tactile(normalise(data.tactile_images[idx]))  # (B, 32, d_q)
+    images = data.tactile_images[idx]
+    if data.tactile_images_estimated is not None and background_dropout > 0:
+        est = torch.tensor([rng.random() < background_dropout for _ in batch])
+        images = torch.where(est[:, None, None, None], data.tactile_images_estimated[idx], images)
+    q_t = model.encode_tactile(normalise(images))  # (B, 32, d_q)
     has_v, has_t = data.has_vision[idx].clone(), data.has_tactile[idx].clone()
     for b in range(len(batch)):  # modality dropout: learn to answer from what there is
         r = rng.random()
@@ -290,6 +320,7 @@ def stage2_losses(
         losses["vt"] = infonce(z_v, z_t, 1.0 / 0.1, same_obj)
     else:
         losses["vt"] = torch.zeros(())
+    losses["align"] = alignment_loss(model, data, batch, q_v, q_t, has_v, has_t)
     losses["ground"] = torch.zeros(())
     for modality, queries, present in (
         ("vision", q_v, data.has_vision[idx]),
@@ -300,6 +331,39 @@ def stage2_losses(
                 model, data, idx[present], queries[present], modality
             )
     return losses
+
+
+def alignment_loss(
+    model: VitaTouch,
+    data: TrainData,
+    batch: list[Pair],
+    q_v: torch.Tensor,
+    q_t: torch.Tensor,
+    has_v: torch.Tensor,
+    has_t: torch.Tensor,
+) -> torch.Tensor:
+    """Cross-entropy of each pair's answer among its task's candidate texts, scored in the shared
+    space as the engine scores them (:meth:`vitatouch.inference.Engine.alignment`): the pooled
+    embedding of the modalities present against each candidate's text embedding."""
+    z_v = model.shared_embedding(q_v, "vision") * has_v[:, None]
+    z_t = model.shared_embedding(q_t, "tactile") * has_t[:, None]
+    z = torch.nn.functional.normalize(z_v + z_t, dim=-1)  # (B, d)
+    scale = model.logit_scale.exp().clamp(max=100.0)
+    total, n = torch.zeros(()), 0
+    for task, cands in data.candidates.items():
+        rows = [
+            (b, cands.index(p.questions[task].answer))
+            for b, p in enumerate(batch)
+            if task in p.questions and p.questions[task].answer in cands
+        ]
+        if not rows or len(cands) < 2:
+            continue
+        t_hat = model.text_embedding(data.text_states[torch.tensor([data.text_id[c] for c in cands])])
+        b_idx = torch.tensor([b for b, _ in rows])
+        target = torch.tensor([c for _, c in rows])
+        total = total + torch.nn.functional.cross_entropy(scale * z[b_idx] @ t_hat.t(), target)
+        n += 1
+    return total / max(n, 1)
 
 
 # -- validation -------------------------------------------------------------------------------
@@ -433,7 +497,9 @@ def fit(
             batch = [p for p in batch if task in p.questions]
             terms = stage1_losses(model, data, batch, task, gen)
         else:
-            terms = stage2_losses(model, data, batch, rng, cfg.modality_dropout, cfg.bf16)
+            terms = stage2_losses(
+                model, data, batch, rng, cfg.modality_dropout, cfg.bf16, cfg.background_dropout
+            )
         loss = sum(stage.losses[k] * v for k, v in terms.items())
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -597,13 +663,17 @@ def pretrain(
             model, stage, data, cfg, out, history=history, progress=progress, resume=resume
         )
         resume = None
+    descriptions = data.candidates.get("material", [])
     temperatures, fusion = (
-        calibrate(model, data.val[: cfg.val_pairs * 2], data.tasks) if STAGE2 in STAGES[stages] else ({}, {})
+        calibrate(model, data.val[: cfg.val_pairs * 2], data.tasks, descriptions)
+        if STAGE2 in STAGES[stages]
+        else ({}, {})
     )
     meta = {
         "tasks": data.tasks,
         "temperatures": temperatures,
         "fusion": fusion,
+        "descriptions": descriptions,
         "vocabulary": list(VOCABULARY),
         "trained": {
             "data": str(data_dir),

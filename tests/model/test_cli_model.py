@@ -69,7 +69,7 @@ def test_ask_batch_answers_every_line_and_reports_bad_ones(capsys, test_checkpoi
     assert "Traceback" not in err and len(err.strip().splitlines()) == 2
 
 
-@pytest.mark.parametrize("case", ["missing", "corrupt", "empty", "none", "no_question"])
+@pytest.mark.parametrize("case", ["missing", "corrupt", "empty", "none", "no_question", "background_alone"])
 def test_ask_bad_input_is_one_line(capsys, test_checkpoint, images, tmp_path, case):
     rgb, tac = images
     bad = tmp_path / "bad.png"
@@ -83,10 +83,35 @@ def test_ask_bad_input_is_one_line(capsys, test_checkpoint, images, tmp_path, ca
         "empty": ["--tactile", bad, "--question", "Hard?"],
         "none": ["--question", "Hard?"],
         "no_question": ["--rgb", rgb],
+        "background_alone": ["--rgb", rgb, "--background", tac, "--question", "Hard?"],
     }[case]
     code, out, err = _run(capsys, "ask", *args, "--checkpoint", test_checkpoint)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_ask_reads_touch_against_its_background(capsys, test_checkpoint, images, tmp_path):
+    _, tac = images
+    flat = tmp_path / "flat.png"
+    Image.fromarray(np.full((60, 80, 3), 90, np.uint8)).save(flat)
+    answers = []
+    for extra in ([], ["--background", flat], ["--background", tac]):
+        code, out, err = _run(
+            capsys,
+            "ask",
+            "--tactile",
+            tac,
+            *extra,
+            "--question",
+            "Hard or soft?",
+            "--checkpoint",
+            test_checkpoint,
+        )
+        assert code == 0, err
+        answers.append(json.loads(out))
+    # (That the background changes what the model reads is pinned on the engine's prefix in
+    # test_train_and_checkpoint; this few-step checkpoint answers 50/50 whatever it sees.)
+    assert all(a["label"] in ("Hard", "Soft") for a in answers)
 
 
 def test_ask_refuses_a_missing_checkpoint(capsys, images, tmp_path):

@@ -158,6 +158,13 @@ def test_engine_answers_with_one_modality_and_refuses_none(test_checkpoint):
     assert engine.encode(img, None).modalities == ("vision",)
     with pytest.raises(VitaTouchError, match="RGB image, a tactile image, or both"):
         engine.encode(None, None)
+    with pytest.raises(VitaTouchError, match="background needs its tactile image"):
+        engine.encode(img, None, background=img)
+    # Touch is read against its background: a different background is a different prefix.
+    flat = np.full_like(img, 100)
+    a = engine.encode(None, img, background=flat).prefix
+    b = engine.encode(None, img, background=img).prefix
+    assert not torch.allclose(a, b)
 
 
 def test_engine_multi_turn_stream_and_bounded_questions(test_checkpoint):
@@ -280,3 +287,32 @@ def test_fused_class_scores_are_probabilities_and_fall_back_without_fusion(test_
     engine.fusion = {}
     probs, raw = engine.class_scores(ctx, "roughness", "Smooth, textured or rough?", classes)
     assert torch.allclose(probs, engine.confidence("roughness", raw))
+
+
+def test_a_description_is_chosen_among_the_trained_ones(test_checkpoint, tiny_data):
+    engine = Engine.load(test_checkpoint)
+    train = {p.questions["material"].answer for p in load_pairs(tiny_data) if p.split == "train"}
+    assert engine.descriptions and set(engine.descriptions) == train
+    # Calibration fits the description fusion where the true descriptions are known ones.
+    from vitatouch.evaluate import calibrate
+
+    pairs = [p for p in load_pairs(tiny_data) if p.split == "train"][:6]
+    temps, fusion = calibrate(engine.model, pairs, engine.tasks, engine.descriptions)
+    assert set(fusion["material"]) == {"llm", "align"} and "material" not in temps
+    img = np.random.default_rng(1).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    ctx = engine.encode(img, img)
+    text, probs = engine.describe(ctx, "Describe the material.")
+    assert text in engine.descriptions and text == max(probs, key=probs.get)
+    assert 1 < len(probs) <= 6 and sum(probs.values()) == pytest.approx(1.0)
+    ans = engine.ask(ctx, "Which descriptors fit this material?")
+    assert ans.task == "material" and ans.answer in engine.descriptions and ans.label is None
+    assert engine.describes("material") and engine.describes("hardness") and not engine.describes("other")
+    # Every candidate's score is its own: the shortlist's LLM scores follow the candidates.
+    cands = list(probs)
+    s1 = engine.description_scores(ctx, "Describe the material.", cands)
+    s2 = engine.description_scores(ctx, "Describe the material.", cands[::-1])
+    assert torch.allclose(s1, s2.flip(0), atol=1e-5)
+    # A checkpoint without descriptions (older ones) generates its description.
+    engine.descriptions = []
+    assert not engine.describes("material")
+    assert isinstance(engine.ask(ctx, "Describe the material.", max_new_tokens=4).answer, str)
