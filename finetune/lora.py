@@ -134,7 +134,7 @@ def encode_examples(
     cfg = model.cfg
     out: list[Example | None] = [None] * len(items)
     groups: dict[tuple[bool, bool], list[int]] = {}
-    for i, (key, _, rgb, tac) in enumerate(items):
+    for i, (key, _, rgb, tac, *_) in enumerate(items):
         has = (rgb is not None and "vision" in modalities, tac is not None and "tactile" in modalities)
         if not any(has):
             raise VitaTouchError(f"example {key} has no image of the modalities {', '.join(modalities)}")
@@ -205,19 +205,53 @@ class _Sequence:
     hidden: torch.Tensor | None = None  # (T, d) after the frozen bottom layers
 
 
-def _run_layers(decoder, layers, hidden: torch.Tensor) -> torch.Tensor:
+def _run_layers(decoder, layers, hidden: torch.Tensor, cache=None) -> torch.Tensor:
     """Run decoder layers over right-padded sequences: with a causal mask a real token never
-    sees the padding after it, so no padding mask is needed and positions are 0..T-1 for all."""
+    sees the padding after it, so no padding mask is needed and positions are 0..T-1 for all.
+
+    ``cache``: the layers' key/value cache of a start every sequence shares (its positions
+    come first); it is extended in place.
+    """
     from transformers.masking_utils import create_causal_mask
 
-    positions = torch.arange(hidden.shape[1])[None]
+    past = cache.get_seq_length() if cache is not None else 0
+    positions = torch.arange(past, past + hidden.shape[1])[None]
     mask = create_causal_mask(
-        config=decoder.config, inputs_embeds=hidden, attention_mask=None, cache=None, position_ids=positions
+        config=decoder.config, inputs_embeds=hidden, attention_mask=None, cache=cache, position_ids=positions
     )
     pos = decoder.rotary_emb(hidden, position_ids=positions)
     for layer in layers:
-        hidden = layer(hidden, attention_mask=mask, position_embeddings=pos, position_ids=positions)
+        hidden = layer(
+            hidden, attention_mask=mask, position_embeddings=pos, position_ids=positions, cache=cache
+        )
     return hidden
+
+
+def _run_bottom(decoder, layers, seqs: Sequence[_Sequence], head_len: int) -> list[torch.Tensor]:
+    """The frozen bottom's output for each sequence (T_i, d), given that all of them start with
+    the same ``head_len`` positions (the system text and the template's start: a third of a
+    sequence). The shared start is run once and its key/value cache reused by every sequence,
+    which gives the same result as running each sequence whole (a causal model's start never
+    sees what follows it) at two thirds of the cost."""
+    from transformers import DynamicCache
+
+    if head_len == 0:
+        hidden = _run_layers(decoder, layers, _pad([s.embeds for s in seqs]))
+        return [h[: s.embeds.shape[0]] for s, h in zip(seqs, hidden, strict=True)]
+    head = seqs[0].embeds[:head_len][None]
+    shared = DynamicCache(config=decoder.config)
+    head_out = _run_layers(decoder, layers, head, shared)[0]
+    cache = copy.deepcopy(shared)
+    cache.batch_repeat_interleave(len(seqs))
+    rest = _run_layers(decoder, layers, _pad([s.embeds[head_len:] for s in seqs]), cache)
+    return [torch.cat([head_out, r[: s.embeds.shape[0] - head_len]]) for s, r in zip(seqs, rest, strict=True)]
+
+
+def _shared_head(seqs: Sequence[_Sequence], head_len: int) -> int:
+    """``head_len`` if every sequence starts with the same embeddings there, else 0."""
+    first = seqs[0].embeds[:head_len]
+    same = all(s.embeds.shape[0] > head_len and torch.equal(s.embeds[:head_len], first) for s in seqs)
+    return head_len if same else 0
 
 
 def _pad(rows: Sequence[torch.Tensor], value: float = 0.0) -> torch.Tensor:
@@ -263,6 +297,11 @@ def build_sequences(
                     targets[start + j - 1] = tid  # position p predicts token p + 1
             seqs.append(_Sequence(embeds, targets))
     return seqs
+
+
+def chat_head_length(model: VitaTouch) -> int:
+    """Tokens before the prefix in every chat (system text, the start of the user turn)."""
+    return len(tokenize_chat(model.tokenizer, model.cfg.llm.system_prompt, [("?", None)]).head)
 
 
 @dataclass
@@ -319,12 +358,13 @@ def train_lora(
     train_seqs = build_sequences(model, train, task, classes, held_out=False, seed=settings.seed)
     val_seqs = build_sequences(model, val, task, classes, held_out=True, seed=settings.seed)
     all_seqs = train_seqs + val_seqs
+    head_len = _shared_head(all_seqs, chat_head_length(model)) if split else 0
     with torch.no_grad():
         for start in range(0, len(all_seqs), settings.batch_size):
             chunk = all_seqs[start : start + settings.batch_size]
-            hidden = _run_layers(decoder, decoder.layers[:split], _pad([s.embeds for s in chunk]))
-            for s, h in zip(chunk, hidden, strict=True):
-                s.hidden = h[: s.embeds.shape[0]].clone()
+            hidden = _run_bottom(decoder, decoder.layers[:split], chunk, head_len) if split else None
+            for i, s in enumerate(chunk):
+                s.hidden = hidden[i].clone() if hidden is not None else s.embeds
                 s.embeds = None  # not needed any more
             report(phase="preparing", step=start + len(chunk), total=len(all_seqs))
 

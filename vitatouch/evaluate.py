@@ -236,8 +236,8 @@ def calibrate(
     fusion of the LLM's candidate scores with stage 1's alignment scores (non-negative, fitted by
     L-BFGS on the same NLL), which the engine uses for its label and confidence. With
     ``descriptions``, the same fusion for choosing a material description
-    (:meth:`vitatouch.inference.Engine.describe`), fitted on each pair's shortlist plus its true
-    description where that is one of them.
+    (:meth:`vitatouch.inference.Engine.describe`), fitted on the pairs whose true description is
+    on their shortlist (the choice the fusion makes).
     """
     from vitatouch.inference import DESCRIPTION_SHORTLIST, Engine
 
@@ -255,12 +255,11 @@ def calibrate(
             align = engine.description_alignment(ctx)
             top = torch.topk(align, min(DESCRIPTION_SHORTLIST, len(align))).indices.tolist()
             truth = list(descriptions).index(q.answer)
-            if truth not in top:
-                top[-1] = truth
-            cands = [descriptions[i] for i in top]
-            per_task["material"].append(
-                (engine.description_scores(ctx, q.instruction, cands), align[top], top.index(truth))
-            )
+            if truth in top:  # the fusion only decides within the shortlist
+                cands = [descriptions[i] for i in top]
+                per_task["material"].append(
+                    (engine.description_scores(ctx, q.instruction, cands), align[top], top.index(truth))
+                )
         for task, classes in tasks.items():
             q = pair.questions.get(task)
             if q is None or q.answer not in classes:

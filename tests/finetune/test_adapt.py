@@ -176,6 +176,42 @@ def test_split_forward_equals_the_full_model(test_model):
     assert torch.allclose(alone, split[1, :6], atol=1e-5)  # ... and equals the row on its own
 
 
+def test_the_shared_chat_start_is_run_once_with_the_same_result(test_model):
+    """The bottom pass runs the system text every chat starts with once and reuses its cache:
+    each sequence's output must equal that of running it whole."""
+    from finetune.lora import (
+        Example,
+        _decoder,
+        _run_bottom,
+        _run_layers,
+        _shared_head,
+        build_sequences,
+        chat_head_length,
+    )
+
+    d = test_model.llm.get_input_embeddings().embedding_dim
+    torch.manual_seed(1)
+    exs = [
+        Example(i, lab, torch.randn(n, d) * 0.1, torch.zeros(8), ("vision",))
+        for i, (lab, n) in enumerate([("Normal", 4), ("Scratch, edge", 8), ("Dent", 8)])
+    ]
+    seqs = build_sequences(
+        test_model, exs, "defect", ["Normal", "Scratch, edge", "Dent"], held_out=False, seed=0
+    )
+    head = chat_head_length(test_model)
+    assert head > 0 and _shared_head(seqs, head) == head
+    dec = _decoder(test_model.llm)
+    with torch.no_grad():
+        shared = _run_bottom(dec, dec.layers[:1], seqs, head)
+        for s, got in zip(seqs, shared, strict=True):
+            whole = _run_layers(dec, dec.layers[:1], s.embeds[None])[0]
+            assert got.shape == whole.shape and torch.allclose(got, whole, atol=1e-5)
+    # Sequences that do not share their start are run whole.
+    seqs[1].embeds = seqs[1].embeds.clone()
+    seqs[1].embeds[0] += 1.0
+    assert _shared_head(seqs, head) == 0
+
+
 def test_training_targets_are_the_label_tokens_shifted_by_one(test_model):
     from finetune.lora import Example, build_sequences
 
