@@ -866,11 +866,18 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         # ---------------------------------------------------------------------- robot-cell API
         def api_inspect(
-            rgb_file: str | None, tactile_file: str | None, part_name: str = "", request: gr.Request = None
+            rgb_file: str | None,
+            tactile_file: str | None,
+            part_name: str = "",
+            background_file: str | None = None,
+            request: gr.Request = None,
         ) -> dict:
-            """Inspect a pair: store it, answer the closed-set questions, return the verdict."""
+            """Inspect a pair: store it, answer the closed-set questions, return the verdict.
+            ``background_file``: the tactile sensor's frame with nothing pressed (optional)."""
             try:
-                ins = station.start(_user(request), rgb_file, tactile_file, part=part_name)
+                ins = station.start(
+                    _user(request), rgb_file, tactile_file, part=part_name, background_path=background_file
+                )
                 answers = {}
                 for task in ("hardness", "roughness"):
                     if task in station.engine.tasks:
@@ -912,9 +919,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             api_rgb = gr.File(label="rgb")
             api_tac = gr.File(label="tactile")
             api_part = gr.Textbox(label="part")
+            api_bg = gr.File(label="background")
             api_out = gr.JSON()
             api_btn = gr.Button("inspect")
-        api_btn.click(api_inspect, [api_rgb, api_tac, api_part], api_out, api_name="inspect")
+        api_btn.click(api_inspect, [api_rgb, api_tac, api_part, api_bg], api_out, api_name="inspect")
 
     return demo
 

@@ -592,15 +592,19 @@ class Engine:
         the LLM then scores the ``shortlist`` best as answers to the question (each the mean
         log-probability of its tokens, in one batch over the pair's cache); the two scores are
         fused as the closed-set tasks fuse them (weights fitted on validation pairs). Returns
-        the description and the fused probabilities of the shortlist.
+        the description and the fused probabilities of the shortlist. Where the fitted LLM weight
+        is negligible (the shipped default's: the shared space alone chooses better on
+        validation) the LLM is not run at all.
         """
         with self._lock:
             align = self.description_alignment(ctx)
             top = torch.topk(align, min(shortlist, len(align))).indices.tolist()
             cands = [self.descriptions[i] for i in top]
-            llm = self.description_scores(ctx, question, cands, history)
             fusion = self.fusion.get("material") or {"llm": 1.0, "align": 0.0}
-            probs = torch.softmax(fusion["llm"] * llm + fusion["align"] * align[top], dim=0)
+            logits = fusion["align"] * align[top]
+            if fusion["llm"] >= 1e-3:  # a weight fitted to ~0 says the LLM's scores do not help
+                logits = logits + fusion["llm"] * self.description_scores(ctx, question, cands, history)
+            probs = torch.softmax(logits, dim=0)
         best = int(torch.argmax(probs))
         return cands[best], {c: float(p) for c, p in zip(cands, probs, strict=True)}
 

@@ -39,6 +39,16 @@ def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
     )
     assert out["sample_id"] >= 1 and out["answers"]["hardness"]["label"] in ("Hard", "Soft")
     assert "sort" in out and station.store.get_sample(out["sample_id"]).operator == "ana"
+    assert station.store.get_sample(out["sample_id"]).background_sha is None
+    # A robot cell sends its sensor's background too: stored with the sample, read with the touch.
+    with_bg = client.predict(
+        handle_file(_png(tmp / "r.png", 1)),
+        handle_file(_png(tmp / "t.png", 2)),
+        "P-1",
+        handle_file(_png(tmp / "b.png", 3)),
+        api_name="/inspect",
+    )
+    assert station.store.get_sample(with_bg["sample_id"]).background_sha is not None
     # Then any question about that sample, as `vitatouch ask` answers it.
     ans = client.predict(out["sample_id"], "Is the surface smooth, textured or rough?", api_name="/ask")
     assert ans["task"] == "roughness" and ans["label"] in ("Smooth", "Textured", "Rough")
