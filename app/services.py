@@ -406,7 +406,7 @@ class Station:
         )
         ctx = self.engine.encode(rgb, tac, background=bg)
         conv = self.store.start_conversation(sample_id, operator)
-        return Inspection(sample_id, conv, ctx, rgb, tac)
+        return Inspection(sample_id, conv, ctx, rgb, tac, bg)
 
     def _record(self, ins: Inspection, question: str, ans: Answer) -> int:
         turn = self.store.record_turn(

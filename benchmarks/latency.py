@@ -73,7 +73,9 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
     try:
         # One untimed warm-up pair: the first call pays for lazy initialisation in torch.
         p = pairs[0]
-        engine.ask(engine.encode(load_rgb(p.rgb), load_rgb(p.tactile)), "Is it hard or soft?")
+        warm_bg = load_rgb(p.tactile_background) if p.tactile_background else None
+        warm = engine.encode(load_rgb(p.rgb), load_rgb(p.tactile), background=warm_bg)
+        engine.ask(warm, "Is it hard or soft?")
         for pair in pairs:
             rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
             bg = load_rgb(pair.tactile_background) if pair.tactile_background else None

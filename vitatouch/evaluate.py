@@ -232,9 +232,10 @@ def calibrate(
     """Confidence calibration per closed-set task on validation pairs.
 
     Returns ``(temperatures, fusion)``: the temperature T minimising the NLL of
-    softmax(LLM scores / T) (searched on a log grid), and the weights ``llm`` and ``align`` of a
-    fusion of the LLM's candidate scores with stage 1's alignment scores (non-negative, fitted by
-    L-BFGS on the same NLL), which the engine uses for its label and confidence. With
+    softmax(LLM scores / T) (searched on a log grid), and the weights ``llm``, ``vision`` and
+    ``tactile`` of a fusion of the LLM's candidate scores with stage 1's alignment scores of each
+    modality (non-negative, fitted by L-BFGS on the same NLL), which the engine uses for its label
+    and confidence. With
     ``descriptions``, the same fusion for choosing a material description
     (:meth:`vitatouch.inference.Engine.describe`), fitted on the pairs whose true description is
     on their shortlist (the choice the fusion makes).
@@ -245,6 +246,7 @@ def calibrate(
     per_task: dict[str, list[tuple[torch.Tensor, torch.Tensor, int]]] = {t: [] for t in tasks}
     if descriptions:
         per_task["material"] = []
+    single: dict[str, dict[str, list]] = {"vision": {}, "tactile": {}}
     for pair in pairs:
         rgb, tac, bg = _images(pair, ("vision", "tactile"))
         if rgb is None and tac is None:
@@ -257,17 +259,36 @@ def calibrate(
             truth = list(descriptions).index(q.answer)
             if truth in top:  # the fusion only decides within the shortlist
                 cands = [descriptions[i] for i in top]
+                parts = engine.alignment_by_modality(ctx, descriptions)
                 per_task["material"].append(
-                    (engine.description_scores(ctx, q.instruction, cands), align[top], top.index(truth))
+                    (
+                        engine.description_scores(ctx, q.instruction, cands),
+                        _stack_modalities(parts, top),
+                        top.index(truth),
+                    )
                 )
+        # The same pair with one image, for the weights a one-modality question uses.
+        alone = (
+            {"vision": engine.encode(rgb, None), "tactile": engine.encode(None, tac, background=bg)}
+            if rgb is not None and tac is not None
+            else {}
+        )
         for task, classes in tasks.items():
             q = pair.questions.get(task)
             if q is None or q.answer not in classes:
                 continue
+            for name, one in alone.items():
+                single[name].setdefault(task, []).append(
+                    (
+                        engine.score(one, q.instruction, classes),
+                        engine.alignment(one, classes)[None],
+                        classes.index(q.answer),
+                    )
+                )
             per_task[task].append(
                 (
                     engine.score(ctx, q.instruction, classes),
-                    engine.alignment(ctx, classes),
+                    _stack_modalities(engine.alignment_by_modality(ctx, classes)),
                     classes.index(q.answer),
                 )
             )
@@ -284,23 +305,55 @@ def calibrate(
         if task != "material":  # a description has no confidence to calibrate, only a choice
             temperatures[task] = round(best_t, 4)
         fusion[task] = _fit_fusion(llm, align, target, best_t)
+        # A question with one image has its own weights: those of the pair with both describe
+        # how much each modality adds to the other, and a modality that adds nothing (weight 0)
+        # would otherwise leave a one-image question with no score at all.
+        for name, by_task in single.items():
+            rows = by_task.get(task, [])
+            if len(rows) >= 4:
+                fitted = _fit_fusion(
+                    torch.stack([a for a, _, _ in rows]),
+                    torch.stack([b for _, b, _ in rows]),
+                    torch.tensor([y for _, _, y in rows]),
+                    best_t,
+                )
+                fusion[task].setdefault("alone", {})[name] = {"llm": fitted["llm"], "align": fitted["vision"]}
     return temperatures, fusion
 
 
+MODALITIES = ("vision", "tactile")
+
+
+def _stack_modalities(parts: dict[str, torch.Tensor], index: list[int] | None = None) -> torch.Tensor:
+    """(2, C) alignment scores, vision then touch (zeros for an absent modality)."""
+    some = next(iter(parts.values()))
+    rows = [parts.get(m, torch.zeros_like(some)) for m in MODALITIES]
+    out = torch.stack(rows)
+    return out[:, index] if index is not None else out
+
+
 def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, temperature: float) -> dict:
-    """Non-negative weights of the two score kinds minimising the NLL (L-BFGS on their logs)."""
-    w = torch.tensor([math.log(1.0 / temperature), math.log(0.1)], requires_grad=True)
+    """Non-negative weights of the LLM's scores (N, C) and of each modality's alignment scores
+    (N, 2, C) minimising the NLL (L-BFGS on their logs): a modality that validation finds weak
+    gets a small weight instead of diluting the other. ``align`` (N, 1, C): one alignment score
+    (a one-image question), whose weight comes back as ``vision``."""
+    if align.shape[1] == 1:
+        align = torch.cat([align, torch.zeros_like(align)], dim=1)
+    w = torch.tensor([math.log(1.0 / temperature), math.log(0.1), math.log(0.1)], requires_grad=True)
     opt = torch.optim.LBFGS([w], max_iter=200, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
-        loss = torch.nn.functional.cross_entropy(w[0].exp() * llm + w[1].exp() * align, target)
+        e = w.exp()
+        logits = e[0] * llm + e[1] * align[:, 0] + e[2] * align[:, 1]
+        loss = torch.nn.functional.cross_entropy(logits, target)
         loss.backward()
         return loss
 
     with torch.enable_grad():
         opt.step(closure)
-    return {"llm": round(float(w[0].exp()), 5), "align": round(float(w[1].exp()), 5)}
+    e = w.detach().exp()
+    return {"llm": round(float(e[0]), 5), "vision": round(float(e[1]), 5), "tactile": round(float(e[2]), 5)}
 
 
 def expected_calibration_error(

@@ -46,6 +46,8 @@ class PairContext:
     cache: object  # transformers Cache over head + prefix, of the LLM as it was at encoding
     encode_ms: float
     embedding: torch.Tensor | None = None  # (d,) pooled shared-space embedding of the pair
+    # Each present modality's own shared-space embedding (d,), for a fusion that weighs them.
+    modality_embeddings: dict = field(default_factory=dict)
     # The cache under each LLM state (None: the base model; else the adapter's name): a task
     # adapter answers its own task, the base model the others, each from its own cache.
     caches: dict = field(default_factory=dict)
@@ -292,14 +294,15 @@ class Engine:
             prefix, mask = m.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
             prefix, mask = prefix[:, keep], mask[:, keep]  # an absent modality is left out
-            z = sum(
-                m.shared_embedding(q, name)
+            parts = {
+                name: m.shared_embedding(q, name)[0]
                 for q, name in ((q_v, "vision"), (q_t, "tactile"))
                 if q is not None
-            )
-            z = torch.nn.functional.normalize(z, dim=-1)[0]
+            }
+            z = torch.nn.functional.normalize(sum(parts.values()), dim=-1)
             mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
             ctx = self.context(prefix[0], mods, z, task=task)
+            ctx.modality_embeddings = parts
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -537,6 +540,7 @@ class Engine:
         return torch.softmax(scores / t, dim=0)
 
     @torch.no_grad()
+    @torch.no_grad()
     def alignment(self, ctx: PairContext, classes: Sequence[str]) -> torch.Tensor:
         """Stage-1 scores of each class: cosine of the pair's shared-space embedding with the
         class's text embedding, times the learned inverse temperature."""
@@ -550,6 +554,24 @@ class Engine:
             cached = m.text_embedding(m.text_states(enc.input_ids, enc.attention_mask))
             self._class_text[key] = cached
         return self.model.logit_scale.exp().clamp(max=100.0) * (cached @ ctx.embedding)
+
+    @torch.no_grad()
+    def alignment_by_modality(self, ctx: PairContext, classes: Sequence[str]) -> dict[str, torch.Tensor]:
+        """:meth:`alignment` for each present modality's own embedding (vision, tactile)."""
+        self.alignment(ctx, classes)  # fills the class-text cache
+        cached = self._class_text[tuple(classes)]
+        scale = self.model.logit_scale.exp().clamp(max=100.0)
+        return {name: scale * (cached @ z) for name, z in ctx.modality_embeddings.items()}
+
+    def fused_alignment(self, ctx: PairContext, classes: Sequence[str], fusion: dict) -> torch.Tensor:
+        """The alignment part of a fusion's logits: ``align`` x the pooled pair's scores, or
+        (a fusion fitted per modality) ``vision`` and ``tactile`` x each present modality's own,
+        so a weak modality weighs what validation says it is worth."""
+        if "align" in fusion or not ctx.modality_embeddings:
+            weight = fusion.get("align", 0.5 * (fusion.get("vision", 0.0) + fusion.get("tactile", 0.0)))
+            return weight * self.alignment(ctx, classes)
+        parts = self.alignment_by_modality(ctx, classes)
+        return sum(fusion.get(name, 0.0) * score for name, score in parts.items())
 
     def class_scores(
         self,
@@ -567,9 +589,13 @@ class Engine:
         """
         raw = self.score(ctx, question, classes, history, task=task)
         fusion = self.fusion.get(task)
+        if fusion and len(ctx.modality_embeddings) == 1:
+            # One image: the weights fitted for one image, where calibration fitted them.
+            fusion = fusion.get("alone", {}).get(next(iter(ctx.modality_embeddings)), fusion)
         if fusion and ctx.embedding is not None:
-            logits = fusion["llm"] * raw + fusion["align"] * self.alignment(ctx, classes)
-            return torch.softmax(logits, dim=0), raw
+            logits = fusion["llm"] * raw + self.fused_alignment(ctx, classes, fusion)
+            if float(logits.max() - logits.min()) > 0:  # weights of 0 for all it has: no score
+                return torch.softmax(logits, dim=0), raw
         return self.confidence(task, raw), raw
 
     def describes(self, task: str) -> bool:
@@ -597,22 +623,27 @@ class Engine:
         validation) the LLM is not run at all.
         """
         with self._lock:
-            align = self.description_alignment(ctx)
+            fitted = self.fusion.get("material")
+            align = self.description_alignment(ctx, fitted)
             top = torch.topk(align, min(shortlist, len(align))).indices.tolist()
             cands = [self.descriptions[i] for i in top]
-            fusion = self.fusion.get("material") or {"llm": 1.0, "align": 0.0}
-            logits = fusion["align"] * align[top]
+            fusion = fitted or {"llm": 1.0}  # unfitted: the shared space shortlists, the LLM picks
+            logits = align[top] if fitted else torch.zeros(len(top))
             if fusion["llm"] >= 1e-3:  # a weight fitted to ~0 says the LLM's scores do not help
                 logits = logits + fusion["llm"] * self.description_scores(ctx, question, cands, history)
             probs = torch.softmax(logits, dim=0)
         best = int(torch.argmax(probs))
         return cands[best], {c: float(p) for c, p in zip(cands, probs, strict=True)}
 
-    def description_alignment(self, ctx: PairContext) -> torch.Tensor:
-        """Shared-space score of every trained description for the pair (zeros without one)."""
+    def description_alignment(self, ctx: PairContext, fusion: dict | None = None) -> torch.Tensor:
+        """Shared-space score of every trained description for the pair (zeros without one),
+        weighted as ``fusion`` says (unweighted without one)."""
         if ctx.embedding is None:
             return torch.zeros(len(self.descriptions))
-        return self.alignment(ctx, self.descriptions)
+        scores = self.fused_alignment(ctx, self.descriptions, fusion or {"align": 1.0})
+        if float(scores.max() - scores.min()) == 0:  # weight 0 for the one image it has
+            scores = self.alignment(ctx, self.descriptions)
+        return scores
 
     def description_scores(
         self,

@@ -76,7 +76,10 @@ def test_pretrain_writes_a_self_describing_checkpoint(test_checkpoint):
     assert "defect" not in meta["tasks"]  # stage 3's business
     for task in ("hardness", "roughness"):
         assert meta["temperatures"][task] > 0
-        assert meta["fusion"][task]["llm"] >= 0 and meta["fusion"][task]["align"] >= 0
+        f = meta["fusion"][task]
+        assert {"llm", "vision", "tactile"} <= set(f) and min(f[k] for k in ("llm", "vision", "tactile")) >= 0
+        assert set(f["alone"]) == {"vision", "tactile"}  # one-image weights, fitted separately
+        assert all(set(w) == {"llm", "align"} for w in f["alone"].values())
     assert meta["trained"]["stages"] == ["stage1", "stage2"]
     assert meta["id"].startswith("vitatouch-test-")
 
@@ -281,9 +284,27 @@ def test_fused_class_scores_are_probabilities_and_fall_back_without_fusion(test_
     probs, raw = engine.class_scores(ctx, "roughness", "Smooth, textured or rough?", classes)
     assert probs.shape == raw.shape == (len(classes),)
     assert float(probs.sum()) == pytest.approx(1.0, abs=1e-5)
-    align = engine.alignment(ctx, classes)
+    parts = engine.alignment_by_modality(ctx, classes)
+    assert set(parts) == {"vision", "tactile"}
     f = engine.fusion["roughness"]
-    assert torch.allclose(probs, torch.softmax(f["llm"] * raw + f["align"] * align, dim=0), atol=1e-5)
+    want = f["llm"] * raw + f["vision"] * parts["vision"] + f["tactile"] * parts["tactile"]
+    assert torch.allclose(probs, torch.softmax(want, dim=0), atol=1e-5)
+    # A pair with one image is scored with the weights fitted for one image of that modality.
+    one = engine.encode(None, img)
+    probs1, raw1 = engine.class_scores(one, "roughness", "Smooth, textured or rough?", classes)
+    g = f["alone"]["tactile"]
+    want1 = g["llm"] * raw1 + g["align"] * engine.alignment(one, classes)
+    assert torch.allclose(probs1, torch.softmax(want1, dim=0), atol=1e-5)
+    # Weights of 0 for everything a pair has would leave no score: the LLM's then answers.
+    engine.fusion = {"roughness": {"llm": 0.0, "vision": 0.0, "tactile": 1.0}}
+    rgb_only = engine.encode(img, None)
+    probs3, raw3 = engine.class_scores(rgb_only, "roughness", "Smooth, textured or rough?", classes)
+    assert torch.allclose(probs3, engine.confidence("roughness", raw3))
+    # A checkpoint fitted before the per-modality weights (one "align" weight) still loads.
+    engine.fusion = {"roughness": {"llm": 0.5, "align": 2.0}}
+    probs2, raw2 = engine.class_scores(ctx, "roughness", "Smooth, textured or rough?", classes)
+    want2 = 0.5 * raw2 + 2.0 * engine.alignment(ctx, classes)
+    assert torch.allclose(probs2, torch.softmax(want2, dim=0), atol=1e-5)
     engine.fusion = {}
     probs, raw = engine.class_scores(ctx, "roughness", "Smooth, textured or rough?", classes)
     assert torch.allclose(probs, engine.confidence("roughness", raw))
@@ -298,7 +319,7 @@ def test_a_description_is_chosen_among_the_trained_ones(test_checkpoint, tiny_da
 
     pairs = [p for p in load_pairs(tiny_data) if p.split == "train"][:6]
     temps, fusion = calibrate(engine.model, pairs, engine.tasks, engine.descriptions)
-    assert set(fusion["material"]) == {"llm", "align"} and "material" not in temps
+    assert {"llm", "vision", "tactile"} <= set(fusion["material"]) and "material" not in temps
     img = np.random.default_rng(1).integers(0, 255, (48, 64, 3), dtype=np.uint8)
     ctx = engine.encode(img, img)
     text, probs = engine.describe(ctx, "Describe the material.")
