@@ -61,17 +61,10 @@ def _dataset() -> tuple[Path, object]:
 
 def _background(data: Path, row: dict):
     """A pair's tactile background (one per sensor unit, read once), or None."""
-    from vitatouch.imageio import load_rgb
+    from vitatouch.data import read_background
 
     rel = row.get("tactile_background")
-    if not rel:
-        return None
-    if rel not in _BACKGROUNDS:
-        _BACKGROUNDS[rel] = load_rgb(data / rel, what="tactile background")
-    return _BACKGROUNDS[rel]
-
-
-_BACKGROUNDS: dict[str, object] = {}
+    return read_background(data / rel) if rel else None
 
 
 def _order(classes: set[str]) -> list[str]:

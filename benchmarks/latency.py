@@ -53,6 +53,7 @@ def _summary(ms: list[float]) -> dict:
 def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
     import torch
 
+    from vitatouch.data import read_background
     from vitatouch.imageio import load_rgb
     from vitatouch.inference import Engine
 
@@ -73,12 +74,12 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
     try:
         # One untimed warm-up pair: the first call pays for lazy initialisation in torch.
         p = pairs[0]
-        warm_bg = load_rgb(p.tactile_background) if p.tactile_background else None
+        warm_bg = read_background(p.tactile_background) if p.tactile_background else None
         warm = engine.encode(load_rgb(p.rgb), load_rgb(p.tactile), background=warm_bg)
         engine.ask(warm, "Is it hard or soft?")
         for pair in pairs:
             rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
-            bg = load_rgb(pair.tactile_background) if pair.tactile_background else None
+            bg = read_background(pair.tactile_background) if pair.tactile_background else None
             questions = list(pair.questions.values())
             rng.shuffle(questions)
             ctx = None

@@ -7,6 +7,7 @@ works. Rows of one pair are grouped so a pair's images are encoded once for all 
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,6 +110,15 @@ def encode_frozen(
     return torch.cat(out)
 
 
+@functools.lru_cache(maxsize=16)
+def read_background(path: Path) -> np.ndarray:
+    """A sensor unit's flat-gel background (read-only uint8 RGB), read once for the many pairs
+    that share it."""
+    image = load_rgb(path, what="tactile background")
+    image.flags.writeable = False
+    return image
+
+
 def load_uint8(
     pairs: list[Pair], modality: str, size: int, *, prepare=None, own_background: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,7 +130,6 @@ def load_uint8(
     """
     import cv2
 
-    backgrounds: dict[Path, np.ndarray] = {}  # one per sensor unit, shared by many pairs
     ims, mask = [], []
     for p in pairs:
         path = getattr(p, modality)
@@ -131,9 +140,7 @@ def load_uint8(
         image = load_rgb(path, what=modality)
         if modality == "tactile" and prepare is not None:
             bg_path = p.tactile_background if own_background else None
-            if bg_path is not None and bg_path not in backgrounds:
-                backgrounds[bg_path] = load_rgb(bg_path, what="tactile background")
-            image = prepare(image, backgrounds.get(bg_path) if bg_path is not None else None)
+            image = prepare(image, read_background(bg_path) if bg_path is not None else None)
         ims.append(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA))
         mask.append(True)
     return torch.from_numpy(np.stack(ims)), torch.tensor(mask)

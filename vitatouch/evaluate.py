@@ -10,7 +10,6 @@ as in the paper's Table III).
 
 from __future__ import annotations
 
-import functools
 import math
 import re
 import sys
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from vitatouch.data import Pair
+from vitatouch.data import Pair, read_background
 from vitatouch.imageio import load_rgb
 from vitatouch.sim.materials import VOCABULARY
 
@@ -97,19 +96,11 @@ def _images(pair: Pair, modalities: Sequence[str]):
         else None
     )
     bg = (
-        _background(pair.tactile_background)
+        read_background(pair.tactile_background)
         if tac is not None and pair.tactile_background is not None
         else None
     )
     return rgb, tac, bg
-
-
-@functools.lru_cache(maxsize=16)
-def _background(path: Path):
-    """One sensor unit's background, read once for the many pairs that share it."""
-    image = load_rgb(path, what="tactile background")
-    image.flags.writeable = False
-    return image
 
 
 @torch.no_grad()

@@ -540,10 +540,8 @@ class Engine:
         return torch.softmax(scores / t, dim=0)
 
     @torch.no_grad()
-    @torch.no_grad()
-    def alignment(self, ctx: PairContext, classes: Sequence[str]) -> torch.Tensor:
-        """Stage-1 scores of each class: cosine of the pair's shared-space embedding with the
-        class's text embedding, times the learned inverse temperature."""
+    def _class_embeddings(self, classes: Sequence[str]) -> torch.Tensor:
+        """The classes' text embeddings in the shared space (C, d), computed once per class set."""
         key = tuple(classes)
         cached = self._class_text.get(key)
         if cached is None:
@@ -553,15 +551,22 @@ class Engine:
             )
             cached = m.text_embedding(m.text_states(enc.input_ids, enc.attention_mask))
             self._class_text[key] = cached
-        return self.model.logit_scale.exp().clamp(max=100.0) * (cached @ ctx.embedding)
+        return cached
+
+    @torch.no_grad()
+    def alignment(self, ctx: PairContext, classes: Sequence[str]) -> torch.Tensor:
+        """Stage-1 scores of each class: cosine of the pair's shared-space embedding with the
+        class's text embedding, times the learned inverse temperature."""
+        return self.model.logit_scale.exp().clamp(max=100.0) * (
+            self._class_embeddings(classes) @ ctx.embedding
+        )
 
     @torch.no_grad()
     def alignment_by_modality(self, ctx: PairContext, classes: Sequence[str]) -> dict[str, torch.Tensor]:
         """:meth:`alignment` for each present modality's own embedding (vision, tactile)."""
-        self.alignment(ctx, classes)  # fills the class-text cache
-        cached = self._class_text[tuple(classes)]
+        text = self._class_embeddings(classes)
         scale = self.model.logit_scale.exp().clamp(max=100.0)
-        return {name: scale * (cached @ z) for name, z in ctx.modality_embeddings.items()}
+        return {name: scale * (text @ z) for name, z in ctx.modality_embeddings.items()}
 
     def fused_alignment(self, ctx: PairContext, classes: Sequence[str], fusion: dict) -> torch.Tensor:
         """The alignment part of a fusion's logits: ``align`` x the pooled pair's scores, or

@@ -386,11 +386,8 @@ def validate_stage1(model: VitaTouch, data: TrainData) -> dict[str, float]:
         z = z + zm * present[idx, None]
     z = torch.nn.functional.normalize(z, dim=-1)
     scores = {}
-    train_answers = {
-        t: sorted({p.questions[t].answer for p in data.train if t in p.questions}) for t in PROPERTY_TASKS
-    }
     for task in PROPERTY_TASKS:
-        cands = train_answers[task]
+        cands = data.candidates[task]
         if not cands:
             continue
         t_idx = torch.tensor([data.text_id[c] for c in cands])
