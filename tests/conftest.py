@@ -32,7 +32,13 @@ def test_checkpoint(tiny_data, tmp_path_factory) -> Path:
         preset_name="test",
         progress=False,
         cfg=TrainConfig(
-            stage1_steps=4, stage2_steps=3, stage1_batch=8, stage2_batch=2, eval_every=2, val_pairs=2
+            stage1_steps=4,
+            stage2_steps=3,
+            stage1_batch=8,
+            stage2_batch=2,
+            stage2_align_batch=4,
+            eval_every=2,
+            val_pairs=2,
         ),
     )
     return out

@@ -441,7 +441,14 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise VitaTouchError(f"--out {out} exists and is not a folder")
     cfg = TrainConfig(seed=args.seed)
-    for name in ("stage1_steps", "stage2_steps", "stage1_batch", "stage2_batch", "threads"):
+    for name in (
+        "stage1_steps",
+        "stage2_steps",
+        "stage1_batch",
+        "stage2_batch",
+        "stage2_align_batch",
+        "threads",
+    ):
         value = getattr(args, name)
         if value is not None:
             setattr(cfg, name, value)
@@ -758,7 +765,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage1-steps", type=int)
     p.add_argument("--stage2-steps", type=int)
     p.add_argument("--stage1-batch", type=int)
-    p.add_argument("--stage2-batch", type=int)
+    p.add_argument("--stage2-batch", type=int, help="pairs per stage-2 step through the LLM")
+    p.add_argument(
+        "--stage2-align-batch",
+        type=int,
+        help="pairs per stage-2 step for the shared-space terms and the tactile encoder",
+    )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     p.add_argument("--init", help="start from this checkpoint (for --stage 2 after a stage-1 run)")
     p.add_argument("--seed", type=int, default=0)

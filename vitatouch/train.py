@@ -105,7 +105,13 @@ class TrainConfig:
     stage1_steps: int = 300
     stage1_batch: int = 24
     stage2_steps: int = 200
-    stage2_batch: int = 4
+    stage2_batch: int = 4  # pairs per step through the LLM (the VQA loss)
+    # Pairs per stage-2 step for the shared-space terms (alignment, vision-touch InfoNCE,
+    # grounding), and so for the tactile encoder that stage 2 trains; the first stage2_batch of
+    # them also answer through the LLM. The LLM's forward and backward cost about 0.7 s a pair on
+    # this CPU, the tactile encoder's 0.05 s: sixteen touches a step give the encoder four times
+    # the training at a fifth more time.
+    stage2_align_batch: int = 16
     peak_lr: float = 1e-4
     warmup_lr: float = 1e-6
     warmup_fraction: float = 0.08
@@ -119,7 +125,7 @@ class TrainConfig:
     bf16: bool = True  # autocast the LLM's forward and backward in stage 2
 
     def __post_init__(self) -> None:
-        for name in ("stage1_steps", "stage2_steps", "stage1_batch", "stage2_batch"):
+        for name in ("stage1_steps", "stage2_steps", "stage1_batch", "stage2_batch", "stage2_align_batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}")
         if not 0 <= self.modality_dropout < 0.5:
@@ -285,9 +291,11 @@ def stage2_losses(
     dropout: float,
     autocast: bool = True,
     background_dropout: float = 0.0,
+    llm_batch: int | None = None,
 ) -> dict[str, torch.Tensor]:
     """Autoregressive VQA through the frozen LLM, plus vision-touch InfoNCE, plus the
-    alignment of the pair's shared-space embedding with its answers' texts."""
+    alignment of the pair's shared-space embedding with its answers' texts. The VQA loss takes
+    the first ``llm_batch`` pairs (all when None); the other terms take the whole batch."""
     idx = torch.tensor([data.index[p.pair_id] for p in batch])
     q_v = model.encode_vision(tokens=data.vision_tokens[idx].float())  # (B, 32, d_q)
     images = data.tactile_images[idx]
@@ -303,8 +311,11 @@ def stage2_losses(
                 has_v[b] = False
             elif r < 2 * dropout:
                 has_t[b] = False
-    prefix, pmask = model.prefix_with_presence(Encoded(q_v, q_t), has_v, has_t)  # (B, 64, d_llm)
-    chats = _stage2_chats(model, batch, rng)
+    n_llm = len(batch) if llm_batch is None else min(llm_batch, len(batch))
+    prefix, pmask = model.prefix_with_presence(
+        Encoded(q_v[:n_llm], q_t[:n_llm]), has_v[:n_llm], has_t[:n_llm]
+    )  # (n_llm, 64, d_llm)
+    chats = _stage2_chats(model, batch[:n_llm], rng)
     embeds, attn, labels = build_inputs(prefix, pmask, chats, model.llm.get_input_embeddings())
     # bfloat16 autocast through the frozen LLM: 1.7x faster on a CPU with AMX, and the LLM's own
     # weights stay float32 for inference.
@@ -443,7 +454,7 @@ def fit(
 ) -> dict:
     """Train one stage; keep the best validation state in the model. Returns the best scores."""
     steps = cfg.stage1_steps if stage.name == "stage1" else cfg.stage2_steps
-    batch_size = cfg.stage1_batch if stage.name == "stage1" else cfg.stage2_batch
+    batch_size = cfg.stage1_batch if stage.name == "stage1" else max(cfg.stage2_batch, cfg.stage2_align_batch)
     eval_every = cfg.eval_every or max(1, steps // 6)
     groups = stage.param_groups(model)
     params = [p for g in groups for p in g["params"]]
@@ -495,7 +506,14 @@ def fit(
             terms = stage1_losses(model, data, batch, task, gen)
         else:
             terms = stage2_losses(
-                model, data, batch, rng, cfg.modality_dropout, cfg.bf16, cfg.background_dropout
+                model,
+                data,
+                batch,
+                rng,
+                cfg.modality_dropout,
+                cfg.bf16,
+                cfg.background_dropout,
+                llm_batch=cfg.stage2_batch,
             )
         loss = sum(stage.losses[k] * v for k, v in terms.items())
         opt.zero_grad(set_to_none=True)

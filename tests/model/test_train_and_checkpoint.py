@@ -67,6 +67,34 @@ def test_a_step_of_each_stage_lowers_its_loss(tiny_data):
         assert losses[-1] < losses[0], (stage.name, losses)
 
 
+def test_stage2_trains_the_tactile_encoder_on_more_pairs_than_go_through_the_llm(tiny_data):
+    torch.manual_seed(0)
+    model = VitaTouch(preset("test"))
+    pairs = load_pairs(tiny_data)
+    train = [p for p in pairs if p.split == "train"]
+    data = TrainData(model, train, [p for p in pairs if p.split == "val"], progress=False)
+    STAGE2.apply(model)
+    model.eval()  # no dropout: the two calls must see the same network
+    batch = train[:6]
+
+    def terms(llm_batch):
+        return stage2_losses(model, data, batch, random.Random(0), 0.0, autocast=False, llm_batch=llm_batch)
+
+    every, first_two = terms(None), terms(2)
+    # The shared-space terms take all six pairs either way; only the VQA loss is on fewer.
+    for name in ("align", "vt", "ground"):
+        assert torch.allclose(every[name], first_two[name]), name
+    assert not torch.allclose(every["vqa"], first_two["vqa"])
+    # A pair beyond the LLM's sub-batch still trains the tactile encoder (through "align").
+    model.zero_grad()
+    only_rest = stage2_losses(model, data, batch, random.Random(0), 0.0, autocast=False, llm_batch=2)
+    (only_rest["align"]).backward()
+    grads = [p.grad for p in model.tactile_encoder.parameters() if p.grad is not None]
+    assert grads and any(g.abs().sum() > 0 for g in grads)
+    with pytest.raises(ValueError, match="stage2_align_batch"):
+        TrainConfig(stage2_align_batch=0)
+
+
 def test_pretrain_writes_a_self_describing_checkpoint(test_checkpoint):
     names = {p.name for p in test_checkpoint.iterdir()}
     assert {"config.json", "model.safetensors", "meta.json", "curves.png", "history.json"} <= names
@@ -118,14 +146,26 @@ def test_resume_continues_an_interrupted_stage(tiny_data, tmp_path):
     from vitatouch.train import load_resume, pretrain
 
     cfg = TrainConfig(
-        stage1_steps=4, stage2_steps=2, stage1_batch=8, stage2_batch=2, eval_every=2, val_pairs=2
+        stage1_steps=4,
+        stage2_steps=2,
+        stage1_batch=8,
+        stage2_batch=2,
+        stage2_align_batch=4,
+        eval_every=2,
+        val_pairs=2,
     )
     out = tmp_path / "ck"
     pretrain(tiny_data, out, preset_name="test", stages="1", cfg=cfg, progress=False, max_steps=2)
     # Simulate a kill after step 2 of 4: the resume file is what a dead run leaves.
     assert not (out / "resume.pt").exists()
     cfg2 = TrainConfig(
-        stage1_steps=4, stage2_steps=2, stage1_batch=8, stage2_batch=2, eval_every=2, val_pairs=2
+        stage1_steps=4,
+        stage2_steps=2,
+        stage1_batch=8,
+        stage2_batch=2,
+        stage2_align_batch=4,
+        eval_every=2,
+        val_pairs=2,
     )
     from vitatouch.train import History, fit
 
@@ -288,7 +328,9 @@ def test_fused_class_scores_are_probabilities_and_fall_back_without_fusion(test_
     assert set(parts) == {"vision", "tactile"}
     f = engine.fusion["roughness"]
     want = f["llm"] * raw + f["vision"] * parts["vision"] + f["tactile"] * parts["tactile"]
-    assert torch.allclose(probs, torch.softmax(want, dim=0), atol=1e-5)
+    # Fused logits reach the thousands for the random test model, where float32 sums in another
+    # order differ by 1e-4: compare at that resolution.
+    assert torch.allclose(probs, torch.softmax(want, dim=0), atol=1e-4)
     # A pair with one image is scored with the weights fitted for one image of that modality.
     one = engine.encode(None, img)
     probs1, raw1 = engine.class_scores(one, "roughness", "Smooth, textured or rough?", classes)
