@@ -6,7 +6,7 @@ and dents). Three label spaces: 2 categories (``defect_presence``: Normal / Defe
 (``defect``: Normal / Scratch / Dent) and 5 (``defect_site``: Normal and each type at centre or
 edge). Few-shot sets take K = 5, 15, 50 examples per class from the sim's train and validation
 objects (validation examples from other objects, as :func:`finetune.jobs.plan_run` does); the
-test split's objects are held out, balanced per class (8 pairs each). Variants: the full model, vision only,
+test split's objects are held out, balanced per class (14 pairs each). Variants: the full model, vision only,
 touch only (the same LoRA code on the unimodal prefix), and a prototypical network on the same
 frozen pooled embeddings.
 
@@ -98,7 +98,7 @@ def _split(rows: list[dict], label_set: str, k: int, seed: int) -> tuple[list[di
     return train, val
 
 
-TEST_PER_CLASS = 8  # test pairs per class (balanced; evaluation is most of the bench's time)
+TEST_PER_CLASS = 14  # test pairs per class (balanced): all the 5-category set has of its rarest
 
 
 def _balanced(rows: list[dict], label_set: str, seed: int) -> list[dict]:

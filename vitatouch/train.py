@@ -121,6 +121,10 @@ class TrainConfig:
     background_dropout: float = 0.2  # stage-2 touches shown with an estimated background instead
     eval_every: int = 0  # 0: about six validations per stage
     val_pairs: int = 24  # stage-2 validation subset (generation is slow on a CPU)
+    # Validation pairs the final calibration (temperatures, fusion weights) is fitted on; 0: the
+    # whole split. The split is ordered by object, so a prefix of it is a handful of objects
+    # (the first 48 pairs are 7 of VitaSim's 28): the whole split (196 pairs) took 6.5 minutes here.
+    calibration_pairs: int = 0
     threads: int = 0  # 0: leave torch's default
     bf16: bool = True  # autocast the LLM's forward and backward in stage 2
 
@@ -130,6 +134,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}")
         if not 0 <= self.modality_dropout < 0.5:
             raise ValueError(f"TrainConfig.modality_dropout must be in [0, 0.5), got {self.modality_dropout}")
+        if self.calibration_pairs < 0:
+            raise ValueError(f"TrainConfig.calibration_pairs must be 0 or more, got {self.calibration_pairs}")
         if not 0 <= self.background_dropout <= 1:
             raise ValueError(
                 f"TrainConfig.background_dropout must be in [0, 1], got {self.background_dropout}"
@@ -680,7 +686,7 @@ def pretrain(
         resume = None
     descriptions = data.candidates.get("material", [])
     temperatures, fusion = (
-        calibrate(model, data.val[: cfg.val_pairs * 2], data.tasks, descriptions)
+        calibrate(model, data.val[: cfg.calibration_pairs or None], data.tasks, descriptions)
         if STAGE2 in STAGES[stages]
         else ({}, {})
     )

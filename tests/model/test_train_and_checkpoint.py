@@ -93,6 +93,8 @@ def test_stage2_trains_the_tactile_encoder_on_more_pairs_than_go_through_the_llm
     assert grads and any(g.abs().sum() > 0 for g in grads)
     with pytest.raises(ValueError, match="stage2_align_batch"):
         TrainConfig(stage2_align_batch=0)
+    with pytest.raises(ValueError, match="calibration_pairs"):
+        TrainConfig(calibration_pairs=-1)
 
 
 def test_pretrain_writes_a_self_describing_checkpoint(test_checkpoint):
