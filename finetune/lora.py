@@ -46,13 +46,13 @@ class LoraSettings:
     lr: float = 1e-3
     weight_decay: float = 0.0
     batch_size: int = 16
-    # An adapter stopped at 60 steps was still improving at its last epoch in every cell of
-    # `bench adapt`; with these limits 3 classes x K=15 stops itself (validation loss) at epoch
-    # 18 of 23 and reads 37.5% of the held-out pairs instead of 29.2%.
-    max_epochs: int = 40
-    max_steps: int = 150  # at most this many optimiser steps (large K: fewer, fuller epochs)
+    # Longer runs were tried (40 epochs, 150 steps, patience 5): on the shipped default they
+    # moved `bench adapt` by a few test pairs a cell, within its noise, and took 5 classes x K=5
+    # past its 60 s target, so the limits stay those that meet the wall times.
+    max_epochs: int = 15
+    max_steps: int = 60  # at most this many optimiser steps (large K: fewer, fuller epochs)
     min_epochs: int = 3
-    patience: int = 5  # epochs without a better validation loss before stopping
+    patience: int = 3  # epochs without a better validation loss before stopping
     warmup_steps: int = 4
     seed: int = 0
 

@@ -742,7 +742,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--activate", action="store_true", help="activate the adapter when it succeeds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--top-layers", type=int, help="LoRA on the top N LLM layers (0: all; default 4)")
-    p.add_argument("--max-epochs", type=int, help="epochs at most (default 40; early stopping)")
+    p.add_argument("--max-epochs", type=int, help="epochs at most (default 15; early stopping)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_adapt)

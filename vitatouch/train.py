@@ -109,8 +109,8 @@ class TrainConfig:
     # Pairs per stage-2 step for the shared-space terms (alignment, vision-touch InfoNCE,
     # grounding), and so for the tactile encoder that stage 2 trains; the first stage2_batch of
     # them also answer through the LLM. The LLM's forward and backward cost about 0.7 s a pair on
-    # this CPU, the tactile encoder's 0.05 s: sixteen touches a step give the encoder four times
-    # the training at a fifth more time.
+    # this CPU, the tactile encoder's about 0.1 s: sixteen touches a step give the encoder four
+    # times the training for about a third more time (4.1 s a step against about 3 s).
     stage2_align_batch: int = 16
     peak_lr: float = 1e-4
     warmup_lr: float = 1e-6
