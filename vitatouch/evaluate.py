@@ -296,6 +296,8 @@ def calibrate(
         if task != "material":  # a description has no confidence to calibrate, only a choice
             temperatures[task] = round(best_t, 4)
         fusion[task] = _fit_fusion(llm, align, target, best_t)
+        if task == "material":
+            fusion[task] = _llm_only_if_it_helps(fusion[task], llm, align, target)
         # A question with one image has its own weights: those of the pair with both describe
         # how much each modality adds to the other, and a modality that adds nothing (weight 0)
         # would otherwise leave a one-image question with no score at all.
@@ -310,6 +312,21 @@ def calibrate(
                 )
                 fusion[task].setdefault("alone", {})[name] = {"llm": fitted["llm"], "align": fitted["vision"]}
     return temperatures, fusion
+
+
+def _llm_only_if_it_helps(
+    weights: dict, llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor
+) -> dict:
+    """The fitted description weights, with the LLM's set to 0 unless it makes more of the
+    validation choices right than the shared space alone: scoring six descriptions with the LLM
+    costs about 0.3 s a question here, and a fit can give it weight without changing a choice."""
+    if weights["llm"] <= 0:
+        return weights
+    shared = weights["vision"] * align[:, 0] + weights["tactile"] * align[:, 1]
+    right_with = int(((shared + weights["llm"] * llm).argmax(1) == target).sum())
+    if right_with > int((shared.argmax(1) == target).sum()):
+        return weights
+    return {**weights, "llm": 0.0}
 
 
 MODALITIES = ("vision", "tactile")

@@ -68,3 +68,22 @@ def test_score_rows_accuracy_confusion_and_mean():
 def test_expected_calibration_error():
     assert expected_calibration_error([1.0, 1.0], [True, True]) == pytest.approx(0.0)
     assert expected_calibration_error([0.9, 0.9], [False, False]) == pytest.approx(0.9)
+
+
+def test_the_llm_scores_descriptions_only_where_it_makes_more_choices_right():
+    import torch
+
+    from vitatouch.evaluate import _llm_only_if_it_helps
+
+    # Three validation pairs, two candidates each; the truth is candidate 0 every time.
+    target = torch.tensor([0, 0, 0])
+    align = torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[0.0, 1.0], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])
+    weights = {"llm": 0.5, "vision": 1.0, "tactile": 1.0}
+    # The LLM turns the second pair's wrong choice right: it is kept.
+    helps = torch.tensor([[0.0, 0.0], [9.0, 0.0], [0.0, 0.0]])
+    assert _llm_only_if_it_helps(weights, helps, align, target) == weights
+    # The LLM changes no choice: its weight is dropped, so inference does not run it.
+    idle = torch.tensor([[0.1, 0.0], [0.1, 0.0], [0.1, 0.0]])
+    assert _llm_only_if_it_helps(weights, idle, align, target) == {**weights, "llm": 0.0}
+    # A weight already 0 stays as it is.
+    assert _llm_only_if_it_helps({**weights, "llm": 0.0}, helps, align, target)["llm"] == 0.0
