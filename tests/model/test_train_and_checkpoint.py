@@ -144,10 +144,8 @@ def test_tampered_or_incomplete_checkpoints_are_refused(test_checkpoint, tmp_pat
         load_checkpoint(tmp_path / "nowhere")
 
 
-def test_resume_continues_an_interrupted_stage(tiny_data, tmp_path):
-    from vitatouch.train import load_resume, pretrain
-
-    cfg = TrainConfig(
+def _few_steps() -> TrainConfig:
+    return TrainConfig(
         stage1_steps=4,
         stage2_steps=2,
         stage1_batch=8,
@@ -156,19 +154,17 @@ def test_resume_continues_an_interrupted_stage(tiny_data, tmp_path):
         eval_every=2,
         val_pairs=2,
     )
+
+
+def test_resume_continues_an_interrupted_stage(tiny_data, tmp_path):
+    from vitatouch.train import load_resume, pretrain
+
+    cfg = _few_steps()
     out = tmp_path / "ck"
     pretrain(tiny_data, out, preset_name="test", stages="1", cfg=cfg, progress=False, max_steps=2)
     # Simulate a kill after step 2 of 4: the resume file is what a dead run leaves.
     assert not (out / "resume.pt").exists()
-    cfg2 = TrainConfig(
-        stage1_steps=4,
-        stage2_steps=2,
-        stage1_batch=8,
-        stage2_batch=2,
-        stage2_align_batch=4,
-        eval_every=2,
-        val_pairs=2,
-    )
+    cfg2 = _few_steps()  # pretrain capped the first one's steps in place
     from vitatouch.train import History, fit
 
     model = VitaTouch(preset("test"))
