@@ -394,16 +394,7 @@ class Station:
         return ans, turn
 
     def _inspection_of(self, operator: str, sample_id: int) -> Inspection:
-        s = self.store.get_sample(sample_id)
-        rgb = load_rgb(self.store.image(s.rgb_sha), what="RGB image") if s.rgb_sha else None
-        tac = load_rgb(self.store.image(s.tactile_sha), what="tactile image") if s.tactile_sha else None
-        if rgb is None and tac is None:
-            raise VitaTouchError(f"sample {sample_id} has no image")
-        bg = (
-            load_rgb(self.store.image(s.background_sha), what="tactile background")
-            if s.background_sha and tac is not None
-            else None
-        )
+        rgb, tac, bg = jobs.sample_images(self.store, sample_id)
         ctx = self.engine.encode(rgb, tac, background=bg)
         conv = self.store.start_conversation(sample_id, operator)
         return Inspection(sample_id, conv, ctx, rgb, tac, bg)

@@ -236,25 +236,26 @@ def _fsync_tree(path: Path) -> None:
     fsync_dir(path)
 
 
-def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]]):
+def sample_images(store: Store, sample_id: int):
+    """A stored sample's ``(rgb, tactile, background)`` images (each ``None`` where it has none;
+    a background only with its tactile image). A blob that is not a readable image raises
+    :class:`VitaTouchError` naming the sample; a sample with no image at all raises one too."""
     from vitatouch.imageio import load_rgb
 
-    items = []
-    for sid, label in ids_labels:
-        s = store.get_sample(sid)
-        rgb = load_rgb(store.image(s.rgb_sha), what=f"sample {sid} RGB image") if s.rgb_sha else None
-        tac = (
-            load_rgb(store.image(s.tactile_sha), what=f"sample {sid} tactile image")
-            if s.tactile_sha
-            else None
-        )
-        bg = (
-            load_rgb(store.image(s.background_sha), what=f"sample {sid} tactile background")
-            if s.background_sha and tac is not None
-            else None
-        )
-        items.append((sid, label, rgb, tac, bg))
-    return items
+    s = store.get_sample(sample_id)
+
+    def read(sha: str | None, what: str):
+        return load_rgb(store.image(sha), what=f"sample {sample_id} {what}") if sha else None
+
+    rgb, tac = read(s.rgb_sha, "RGB image"), read(s.tactile_sha, "tactile image")
+    if rgb is None and tac is None:
+        raise VitaTouchError(f"sample {sample_id} has no image")
+    bg = read(s.background_sha, "tactile background") if tac is not None else None
+    return rgb, tac, bg
+
+
+def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]]):
+    return [(sid, label, *sample_images(store, sid)) for sid, label in ids_labels]
 
 
 class Runner:
