@@ -113,6 +113,15 @@ def _balanced(rows: list[dict], label_set: str, seed: int) -> list[dict]:
     return out
 
 
+def _felt_by_touch(rows: list[dict]) -> float | None:
+    """Share of the defective ``rows`` whose defect the tactile frame shows at all (VitaSim's
+    ``truth.defect_footprint_px`` > 0): what bounds touch alone. None where the data does not say."""
+    defective = [r for r in rows if r["labels"]["defect"] != "Normal"]
+    if not defective or any("defect_footprint_px" not in r.get("truth", {}) for r in defective):
+        return None
+    return round(sum(r["truth"]["defect_footprint_px"] > 0 for r in defective) / len(defective), 3)
+
+
 def run(
     *,
     quick: bool = False,
@@ -208,6 +217,7 @@ def run(
                 "train_n": len(tr),
                 "val_n": len(va),
                 "test_n": len(test_sel),
+                "test_defects_felt_by_touch": _felt_by_touch(test_sel),
                 "paper": PAPER.get(c, {}).get(k),
             }
             for variant in variants:

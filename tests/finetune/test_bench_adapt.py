@@ -26,3 +26,16 @@ def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypa
     assert cell["full"]["wall_s"] > 0 and isinstance(cell["full_ahead"], bool)
     assert "| 2 | 2 |" in result["markdown"]
     assert (tmp_path / "adapters" / "defect_presence-k2-full" / "adapter_model.safetensors").is_file()
+    felt = cell["test_defects_felt_by_touch"]
+    assert felt is None or 0.0 <= felt <= 1.0
+
+
+def test_adapt_bench_says_how_many_test_defects_touch_can_feel():
+    def row(defect: str, footprint: int | None) -> dict:
+        truth = {} if footprint is None else {"defect_footprint_px": footprint}
+        return {"labels": {"defect": defect}, "truth": truth}
+
+    rows = [row("Normal", 0), row("Dent", 120), row("Scratch", 0), row("Dent", 3), row("Scratch", 40)]
+    assert adapt._felt_by_touch(rows) == 0.75  # three of the four defects leave a footprint
+    assert adapt._felt_by_touch([row("Normal", 0)]) is None  # no defect to feel
+    assert adapt._felt_by_touch([*rows, row("Dent", None)]) is None  # data from before the field

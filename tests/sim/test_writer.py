@@ -72,6 +72,32 @@ def test_a_dent_shows_in_the_tactile_frame() -> None:
     assert np.abs(dented.astype(int) - clean.astype(int))[around].mean() > 2
 
 
+def test_a_defect_footprint_counts_what_the_gel_shows_of_it() -> None:
+    from vitatouch.sim.defects import sample_defect
+    from vitatouch.sim.render import defect_footprint
+
+    dent = dataclasses.replace(
+        sample_defect("dent", "centre", np.random.default_rng(0)), depth_mm=0.2, length_mm=4.0
+    )
+    unit = optics.Optics()
+
+    def footprint(obj) -> int:
+        touch = _touch(obj, site="centre", offset_mm=(0.0, 0.0), force_n=8.0)
+        frame, _ = render_tactile_frame(obj, touch, GELSIGHT_MINI, unit)
+        return defect_footprint(obj, touch, GELSIGHT_MINI, unit, frame)
+
+    hard = _object("glossy ABS", curvature_mm=float("inf"))
+    assert footprint(hard) == 0  # no defect, nothing to show
+    deep = footprint(dataclasses.replace(hard, defect=dent))
+    # A 4 mm dent is a disc of about 1200 px at 0.063 mm/px; its rim and slopes are what shows.
+    assert 100 < deep < GELSIGHT_MINI.shape[0] * GELSIGHT_MINI.shape[1] // 4
+    shallow = footprint(dataclasses.replace(hard, defect=dataclasses.replace(dent, depth_mm=0.002)))
+    assert shallow < deep // 10
+    # The same dent in a foam: the foam gives under the gel and fills it, so touch cannot tell.
+    foam = _object("memory foam", curvature_mm=float("inf"))
+    assert footprint(dataclasses.replace(foam, defect=dent)) < deep // 10
+
+
 def test_camera_view_is_an_rgb_frame_that_varies_with_lighting() -> None:
     obj = _object("polished copper")
     a = render_view(obj, _touch(obj, light_azimuth=0.3, glare=0.2))
@@ -129,6 +155,15 @@ def test_dataset_layout(dataset: Path) -> None:
         hm = np.load(dataset / "heightmaps" / f"{p['pair_id']}.npy")
         assert hm.shape == (240, 320) and hm.min() >= 0
         assert p["truth"]["max_depth_mm"] == pytest.approx(float(hm.max()), abs=1e-4)
+        footprint = p["truth"]["defect_footprint_px"]
+        assert footprint >= 0 and (footprint == 0 or p["labels"]["defect"] != "Normal")
+    sheet = json.loads((dataset / "datasheet.json").read_text())
+    defective = [p for p in pairs if p["labels"]["defect"] != "Normal"]
+    vis = sheet["defect_visibility"]
+    assert sum(v["touches"] for v in vis.values()) == len(defective)
+    felt = sum(p["truth"]["defect_footprint_px"] > 0 for p in defective)
+    assert sum(v["felt"] for v in vis.values()) == felt
+    assert "Defects the tactile frame shows" in (dataset / "datasheet.md").read_text()
     # No object in two splits.
     split_of: dict[str, set[str]] = {}
     for p in pairs:

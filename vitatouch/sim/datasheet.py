@@ -33,6 +33,24 @@ def counts(rows: list[dict]) -> dict:
     return out
 
 
+def defect_visibility(rows: list[dict]) -> dict:
+    """Per defect type: its touches, and how many of them leave a footprint in the tactile frame
+    (``truth.defect_footprint_px`` > 0; the rest no reader of touch alone can detect), with the
+    median footprint of those that do."""
+    by_type: dict[str, list[int]] = {}
+    for r in rows:
+        if r["labels"]["defect"] != "Normal" and "defect_footprint_px" in r["truth"]:
+            by_type.setdefault(r["labels"]["defect"], []).append(int(r["truth"]["defect_footprint_px"]))
+    return {
+        kind: {
+            "touches": len(px),
+            "felt": sum(p > 0 for p in px),
+            "median_footprint_px": int(np.median([p for p in px if p > 0])) if any(px) else 0,
+        }
+        for kind, px in sorted(by_type.items())
+    }
+
+
 def contact_sheet(out: Path, rows: list[dict], *, per_row: int = 5, tile: int = 160) -> Path:
     """One pair per material (camera | tactile), labelled, as a PNG."""
     seen: dict[str, dict] = {}
@@ -101,6 +119,7 @@ def write_datasheet(out: Path, rows: list[dict], cfg: SimConfig, spec: SensorSpe
             for s in SPLITS
         },
         "counts": counts(rows),
+        "defect_visibility": defect_visibility(rows),
     }
     contact_sheet(out, rows)
     if cfg.baselines:
@@ -128,6 +147,23 @@ def _markdown(sheet: dict) -> str:
         lines += ["", f"## {label_set}", "", "| class | train | val | test |", "|---|---|---|---|"]
         for k, v in table.items():
             lines.append(f"| {k} | {v['train']} | {v['val']} | {v['test']} |")
+    vis = sheet.get("defect_visibility")
+    if vis:
+        lines += [
+            "",
+            "## Defects the tactile frame shows",
+            "",
+            "Each defective touch rendered again without its defect: a touch is felt where the "
+            "defect changes some pixels by more than the sensor's noise. The others (shallow "
+            "defects on soft or busy surfaces) only the camera can show.",
+            "",
+            "| defect | touches | felt | median footprint (px) |",
+            "|---|---|---|---|",
+        ]
+        for kind, v in vis.items():
+            share = v["felt"] / v["touches"] if v["touches"] else 0.0
+            felt = f"{v['felt']} ({share:.0%})"
+            lines.append(f"| {kind} | {v['touches']} | {felt} | {v['median_footprint_px']} |")
     b = sheet.get("baselines")
     if b:
         lines += [

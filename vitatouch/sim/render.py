@@ -91,6 +91,25 @@ def render_tactile_frame(
     return img, pr
 
 
+def defect_footprint(
+    obj: SimObject, touch: Touch, spec: SensorSpec, unit: optics.Optics, frame: np.ndarray
+) -> int:
+    """How many pixels of a touch's tactile ``frame`` its part's defect visibly changes.
+
+    The touch is rendered again with the defect taken off the part (the same press, optics and
+    noise seed), and a pixel counts where the two frames differ, averaged over its 3x3
+    neighbourhood and the three channels, by more than the unit's noise std (about three times
+    the noise such an average has). 0 for a part without a defect, and for a defect the gel
+    does not feel: a shallow dent in a foam, a scratch lost in a knit. It bounds what any
+    reader of the tactile frame alone can detect.
+    """
+    if obj.defect is None:
+        return 0
+    clean, _ = render_tactile_frame(replace(obj, defect=None), touch, spec, unit)
+    change = cv2.blur(np.abs(frame.astype(np.float32) - clean.astype(np.float32)).mean(-1), (3, 3))
+    return int((change > max(unit.noise_std, 1.0)).sum())
+
+
 # --------------------------------------------------------------------------------------------
 # Camera view
 

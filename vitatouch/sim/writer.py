@@ -38,7 +38,7 @@ from vitatouch.errors import VitaTouchError
 from vitatouch.imageio import save_rgb
 from vitatouch.sim.defects import DEFECT_TYPES
 from vitatouch.sim.objects import sample_object, sample_touch
-from vitatouch.sim.render import render_tactile_frame, render_view
+from vitatouch.sim.render import defect_footprint, render_tactile_frame, render_view
 from vitatouch.tactile import optics
 from vitatouch.tactile.specs import SensorSpec, get_sensor
 
@@ -192,6 +192,8 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
                     "texture_pitch_mm": round(obj.texture_pitch_mm, 3),
                     "texture_depth_mm": round(obj.texture_depth_mm, 4),
                     "defect": None if d is None else dataclasses.asdict(d),
+                    # Pixels of the tactile frame the defect visibly changes (0: touch cannot tell).
+                    "defect_footprint_px": defect_footprint(obj, touch, spec, units[touch.sensor_unit], tac),
                     "site": touch.site,
                     "force_n": round(touch.force_n, 2),
                     "max_depth_mm": round(float(pr.deformation_mm.max()), 4),
