@@ -28,6 +28,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from finetune.lora import (
     Cancelled,
     LoraSettings,
@@ -236,7 +238,9 @@ def _fsync_tree(path: Path) -> None:
     fsync_dir(path)
 
 
-def sample_images(store: Store, sample_id: int):
+def sample_images(
+    store: Store, sample_id: int
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """A stored sample's ``(rgb, tactile, background)`` images (each ``None`` where it has none;
     a background only with its tactile image). A blob that is not a readable image raises
     :class:`VitaTouchError` naming the sample; a sample with no image at all raises one too."""

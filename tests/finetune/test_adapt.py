@@ -228,6 +228,22 @@ def test_training_targets_are_the_label_tokens_shifted_by_one(test_model):
         assert torch.allclose(seq.embeds[pos + 1], emb(seq.targets[pos]))
 
 
+def test_a_stored_sample_is_read_back_with_its_background_only_beside_touch(tmp_path):
+    from finetune.jobs import sample_images
+
+    s = Store(tmp_path / "data")
+    try:
+        both, _ = s.add_sample(rgb=_png(1, 0), tactile=_png(2, 1), background=_png(3, 2), part="p")
+        rgb, tac, bg = sample_images(s, both)
+        assert rgb.shape == tac.shape == bg.shape == (40, 48, 3)
+        assert np.array_equal(bg, np.asarray(Image.open(io.BytesIO(_png(3, 2)))))
+        vision_only, _ = s.add_sample(rgb=_png(4, 0), part="q")
+        rgb, tac, bg = sample_images(s, vision_only)
+        assert rgb.shape == (40, 48, 3) and tac is None and bg is None
+    finally:
+        s.close()
+
+
 def test_recover_removes_half_written_and_unregistered_folders_only(store):
     from finetune.jobs import adapters_dir
 

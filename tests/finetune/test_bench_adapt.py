@@ -1,3 +1,5 @@
+import json
+
 from benchmarks import adapt
 from vitatouch.sim.writer import SimConfig, write_dataset
 
@@ -26,8 +28,11 @@ def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypa
     assert cell["full"]["wall_s"] > 0 and isinstance(cell["full_ahead"], bool)
     assert "| 2 | 2 |" in result["markdown"]
     assert (tmp_path / "adapters" / "defect_presence-k2-full" / "adapter_model.safetensors").is_file()
-    felt = cell["test_defects_felt_by_touch"]
-    assert felt is None or 0.0 <= felt <= 1.0
+    # The quick bench tests the test split's first 8 pairs; the writer recorded their footprints.
+    rows = [json.loads(line) for line in (data / "pairs.jsonl").read_text().splitlines()]
+    tested = [r for r in rows if r["split"] == "test"][:8]
+    assert cell["test_defects_felt_by_touch"] == adapt._felt_by_touch(tested)
+    assert all("defect_footprint_px" in r["truth"] for r in tested)
 
 
 def test_adapt_bench_says_how_many_test_defects_touch_can_feel():

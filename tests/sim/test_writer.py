@@ -88,8 +88,9 @@ def test_a_defect_footprint_counts_what_the_gel_shows_of_it() -> None:
 
     hard = _object("glossy ABS", curvature_mm=float("inf"))
     assert footprint(hard) == 0  # no defect, nothing to show
+    assert footprint(dataclasses.replace(hard, defect=dataclasses.replace(dent, depth_mm=0.0))) == 0
     deep = footprint(dataclasses.replace(hard, defect=dent))
-    # A 4 mm dent is a disc of about 1200 px at 0.063 mm/px; its rim and slopes are what shows.
+    # A 4 mm dent is a disc of about 3100 px at 0.063 mm/px; its rim and slopes are what shows.
     assert 100 < deep < GELSIGHT_MINI.shape[0] * GELSIGHT_MINI.shape[1] // 4
     shallow = footprint(dataclasses.replace(hard, defect=dataclasses.replace(dent, depth_mm=0.002)))
     assert shallow < deep // 10

@@ -154,8 +154,9 @@ def _markdown(sheet: dict) -> str:
             "## Defects the tactile frame shows",
             "",
             "Each defective touch rendered again without its defect: a touch is felt where the "
-            "defect changes some pixels by more than the sensor's noise. The others (shallow "
-            "defects on soft or busy surfaces) only the camera can show.",
+            "defect changes some pixels by more than the sensor's noise. In the others (shallow "
+            "defects on soft or busy surfaces) the change stays below it: touch alone can hardly "
+            "show them.",
             "",
             "| defect | touches | felt | median footprint (px) |",
             "|---|---|---|---|",

@@ -97,11 +97,12 @@ def defect_footprint(
     """How many pixels of a touch's tactile ``frame`` its part's defect visibly changes.
 
     The touch is rendered again with the defect taken off the part (the same press, optics and
-    noise seed), and a pixel counts where the two frames differ, averaged over its 3x3
-    neighbourhood and the three channels, by more than the unit's noise std (about three times
-    the noise such an average has). 0 for a part without a defect, and for a defect the gel
-    does not feel: a shallow dent in a foam, a scratch lost in a knit. It bounds what any
-    reader of the tactile frame alone can detect.
+    noise seed, so the noise cancels), and a pixel counts where the two frames differ, averaged
+    over its 3x3 neighbourhood and the three channels, by more than the unit's noise std: a
+    change as large as the noise a reader of one frame faces. 0 for a part without a defect,
+    and for a defect whose change stays below that everywhere (a shallow dent in a foam that
+    gives under the gel). The count is taken on the frame before it is saved as JPEG. It is an
+    oracle's measure: a reader of the frame alone, without the clean one, can do at most this.
     """
     if obj.defect is None:
         return 0
