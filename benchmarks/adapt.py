@@ -298,8 +298,9 @@ def run(
 def markdown(cells: list[dict]) -> str:
     """The table as the paper prints it, with the paper's figure and the wall time."""
     lines = [
-        "| categories | K | full | vision only | touch only | prototypes | paper (full) | full wall |",
-        "|---|---|---|---|---|---|---|---|",
+        "| categories | K | full | vision only | touch only | prototypes | paper (full) | full wall "
+        "| test defects touch can feel |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def pct(cell: dict, key: str) -> str:
@@ -308,8 +309,10 @@ def markdown(cells: list[dict]) -> str:
     for c in cells:
         paper = f"{c['paper']:.1f}%" if c.get("paper") is not None else "-"
         wall = f"{c['full']['wall_s']:.0f} s" if "full" in c else "-"
+        felt = c.get("test_defects_felt_by_touch")
+        felt = f"{100 * felt:.0f}%" if felt is not None else "-"
         lines.append(
             f"| {c['categories']} | {c['k']} | {pct(c, 'full')} | {pct(c, 'vision')} | "
-            f"{pct(c, 'tactile')} | {pct(c, 'prototype')} | {paper} | {wall} |"
+            f"{pct(c, 'tactile')} | {pct(c, 'prototype')} | {paper} | {wall} | {felt} |"
         )
     return "\n".join(lines)
