@@ -35,7 +35,7 @@ def counts(rows: list[dict]) -> dict:
 
 def defect_visibility(rows: list[dict]) -> dict:
     """Per defect type: its touches, and how many of them leave a footprint in the tactile frame
-    (``truth.defect_footprint_px`` > 0; the rest no reader of touch alone can detect), with the
+    (``truth.defect_footprint_px`` > 0; in the rest the change stays below the noise), with the
     median footprint of those that do."""
     by_type: dict[str, list[int]] = {}
     for r in rows:

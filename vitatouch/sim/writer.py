@@ -192,7 +192,7 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
                     "texture_pitch_mm": round(obj.texture_pitch_mm, 3),
                     "texture_depth_mm": round(obj.texture_depth_mm, 4),
                     "defect": None if d is None else dataclasses.asdict(d),
-                    # Pixels of the tactile frame the defect visibly changes (0: touch cannot tell).
+                    # Pixels of the tactile frame the defect changes beyond the noise (0: none).
                     "defect_footprint_px": defect_footprint(obj, touch, spec, units[touch.sensor_unit], tac),
                     "site": touch.site,
                     "force_n": round(touch.force_n, 2),
