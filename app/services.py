@@ -24,6 +24,7 @@ import numpy as np
 from finetune import jobs
 from storage.errors import NotFound, StorageError
 from storage.repository import SampleFilter, Store
+from vitatouch.checkpoint import default_checkpoint
 from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
 from vitatouch.inference import Answer, Engine, PairContext
@@ -188,11 +189,11 @@ class Station:
         self.swept = self.store.sweep(min_age_s=orphan_grace_s)
         self._install_shipped_adapter()
         self.adapter_problem: str | None = None
-        try:
-            self.sync_adapter()
-        except VitaTouchError as exc:  # a tampered or misplaced adapter: serve without it, say so
-            self.adapter_problem = one_line(exc)
-            self.engine.set_adapter(None)
+        self._synced_at = 0.0
+        self._follow_store(force=True)
+        # Runs queued before a crash or a restart are not left waiting for the next click.
+        if self.store.next_queued_run(station=jobs.station_of(self.data_dir)) is not None:
+            self._ensure_worker()
 
     def close(self) -> None:
         self.store.close()
@@ -221,7 +222,7 @@ class Station:
         info = self.engine.meta.get("default_adapter")
         if not info or self.store.activation_history(self.base_model):
             return
-        from vitatouch.checkpoint import default_checkpoint, folder_sha256
+        from vitatouch.checkpoint import folder_sha256
 
         src = Path(self.checkpoint or default_checkpoint()) / info["path"]
         if not src.is_dir():
@@ -263,6 +264,23 @@ class Station:
                 self.engine.set_adapter(
                     self._adapter_path(active), adapter_id=active.name, sha256=active.sha256
                 )
+
+    def _follow_store(self, force: bool = False) -> None:
+        """Answer with the adapter the store says is active, also when another process changed
+        it (``vitatouch adapt --activate``, another station on the same database): looked up at
+        most once a second, before a question. A tampered or misplaced adapter is not loaded;
+        the station serves without it and says why (``adapter_problem``)."""
+        now = time.monotonic()
+        if not force and now - self._synced_at < 1.0:
+            return
+        self._synced_at = now
+        try:
+            self.sync_adapter()
+            self.adapter_problem = None
+        except VitaTouchError as exc:
+            self.adapter_problem = one_line(exc)
+            with self._lock:
+                self.engine.set_adapter(None)
 
     def activate(self, username: str | None, adapter_id: int | None, reason: str | None = None) -> str:
         """Make an adapter (or none) the active one: the engine loads it first (hash-checked), and
@@ -368,6 +386,7 @@ class Station:
         self.access.require(username, "inspect")
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
+        self._follow_store()
         ans = self.engine.ask(ins.ctx, question, ins.history, task=task)
         return ans, self._record(ins, question, ans)
 
@@ -387,6 +406,7 @@ class Station:
                 self._robot[key] = ins
                 while len(self._robot) > ROBOT_PAIRS:
                     self._robot.popitem(last=False)
+        self._follow_store()
         ans = self.engine.ask(ins.ctx, question, (), task=None)
         turn = self._record(ins, question, ans)
         ins.history.clear()  # single questions: nothing carries over to the next one
@@ -422,6 +442,7 @@ class Station:
         self.access.require(username, "inspect")
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
+        self._follow_store()
         task = self.engine.route(question)
         if self.engine.describes(task):  # a scored answer (a label, a description): nothing to stream
             yield self.ask(username, ins, question, task)
@@ -441,6 +462,7 @@ class Station:
         self.access.require(username, "inspect")
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
+        self._follow_store()
         if "defect" not in self.engine.tasks:
             return {
                 "verdict": None,
@@ -542,10 +564,23 @@ class Station:
 
     # -- adaptation ------------------------------------------------------------------------------
 
-    def adapt(self, username: str | None, label_set: str, k: int) -> int:
-        """Queue a run and make sure a worker process takes it."""
+    def adapt(self, username: str | None, label_set: str, k: int, classes: list[str] | None = None) -> int:
+        """Queue a run (on the label set's classes, or the ``classes`` chosen) and make sure a
+        worker process takes it."""
         user = self.access.require(username, "adapt")
-        run_id = jobs.submit(self.store, label_set, int(k), base_model=self.base_model, operator=user.name)
+        run_id = jobs.submit(
+            self.store,
+            label_set,
+            int(k),
+            base_model=self.base_model,
+            operator=user.name,
+            classes=classes,
+            checkpoint=self.checkpoint or default_checkpoint(),
+        )
+        self._ensure_worker()
+        return run_id
+
+    def _ensure_worker(self) -> None:
         if self.spawn_workers:
             jobs.spawn_worker(
                 self.data_dir,
@@ -553,7 +588,6 @@ class Station:
                 checkpoint=self.checkpoint,
                 idle_exit_s=self.worker_idle_exit_s,
             )
-        return run_id
 
     def cancel(self, username: str | None, run_id: int) -> None:
         self.access.require(username, "adapt")
@@ -600,8 +634,18 @@ class Station:
         )
 
     def run(self, username: str | None, run_id: int):
+        """A run as it stands. One shown running with no worker alive for the data dir (killed,
+        or the machine restarted) is marked failed here, not left running for ever; one still
+        queued with no worker gets a worker."""
         self.access.require(username, "review")
-        return self.store.get_run(run_id)
+        r = self.store.get_run(run_id)
+        if r.status in ("running", "queued") and not jobs.worker_running(self.data_dir):
+            if r.status == "running":
+                self._recover()
+                r = self.store.get_run(run_id)
+            elif r.hyperparameters.get("station") in (None, jobs.station_of(self.data_dir)):
+                self._ensure_worker()
+        return r
 
     def confusion_image(self, username: str | None, adapter_id: int) -> np.ndarray | None:
         self.access.require(username, "review")

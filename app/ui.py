@@ -601,6 +601,9 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 a_set = gr.Dropdown(
                     elem_id="adapt-set", label="Label set", choices=[], allow_custom_value=True
                 )
+                a_classes = gr.Dropdown(
+                    elem_id="adapt-classes", label="Classes", choices=[], multiselect=True
+                )
                 a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
                 a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
                 a_cancel = gr.Button("Cancel run")
@@ -610,7 +613,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             a_progress = gr.HTML()
             a_curve = gr.LinePlot(x="step", y="loss", title="Training loss", height=220)
             a_result = gr.Markdown(elem_id="adapt-result")
-            a_confusion = gr.Image(label="Confusion (validation)", interactive=False)
+            a_confusion = gr.Image(label="Confusion (held-out test)", interactive=False)
             gr.Markdown("### Runs and adapters")
             runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False)
             with gr.Row():
@@ -625,14 +628,17 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         def on_counts(name, request: gr.Request):
             if not name:
-                return pd.DataFrame()
+                return pd.DataFrame(), gr.update(choices=[], value=[])
             try:
-                counts = station.class_counts(_user(request), name)
+                user = _user(request)
+                classes = station.classes(user, name)
+                counts = station.class_counts(user, name)
             except USER_ERRORS:
-                return pd.DataFrame()
-            return pd.DataFrame([{"class": c, "examples": n} for c, n in counts.items()])
+                return pd.DataFrame(), gr.update(choices=[], value=[])
+            df = pd.DataFrame([{"class": c, "examples": counts.get(c, 0)} for c in classes])
+            return df, gr.update(choices=classes, value=classes)
 
-        a_set.change(on_counts, a_set, a_counts, api_name=False)
+        a_set.change(on_counts, a_set, [a_counts, a_classes], api_name=False)
 
         def runs_df(user):
             runs, all_adapters, active = station.runs(user)
@@ -678,14 +684,19 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         adapt_tab.select(on_adapt_tab, None, runs_table, api_name=False)
 
-        def on_adapt(name, k, request: gr.Request):
+        def on_adapt(name, classes, k, request: gr.Request):
             try:
-                run_id = station.adapt(_user(request), name, int(k))
+                run_id = station.adapt(_user(request), name, int(k), classes=classes or None)
             except USER_ERRORS as exc:
                 _fail(exc)
             return run_id, f"Run {run_id} queued.", gr.Timer(active=True), runs_df(_user(request)), []
 
-        a_btn.click(on_adapt, [a_set, a_k], [a_run, a_progress, timer, runs_table, a_points], api_name=False)
+        a_btn.click(
+            on_adapt,
+            [a_set, a_classes, a_k],
+            [a_run, a_progress, timer, runs_table, a_points],
+            api_name=False,
+        )
 
         def on_cancel(run_id, request: gr.Request):
             if run_id is None:
@@ -740,8 +751,8 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                     f"**{r.status}**"
                     + (f": {r.error}" if r.error else "")
                     + (
-                        f" · validation accuracy {_pct(b.get('accuracy'))} before → {_pct(a.get('accuracy'))}"
-                        f" after ({a.get('n')} examples)"
+                        f" · {a.get('held_out', 'validation')} accuracy {_pct(b.get('accuracy'))} before"
+                        f" → {_pct(a.get('accuracy'))} after ({a.get('n')} examples)"
                         if a
                         else ""
                     )

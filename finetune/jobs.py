@@ -1,14 +1,16 @@
 """Adaptation runs from the store: plan, queue, execute, cancel, recover.
 
-A run is planned from a label set's current labels (K examples per class for training, from
-parts that give no example to validation), queued as a row with its immutable snapshot of
-sample ids, and executed by a worker process (``python -m finetune.worker``), one run at a time
-per data dir. Progress (phase, step, loss, ETA) is written to the run's row, where the app reads
-it. Cancelling is a status change that the worker sees between steps. The adapter is written to
-a hidden folder, moved into ``adapters/`` when complete, and registered together with the run's
-success in one transaction; a worker killed at any point leaves no adapter registered, and the
-next worker marks the run failed and removes what it left. Activating an adapter is always an
-explicit, separate action.
+A run is planned from a label set's current labels (K examples per class for training; from
+other parts, validation examples for early stopping and test examples for the before/after
+figures), queued as a row with its immutable snapshot of sample ids, the checkpoint it adapts
+and the station that queued it, and executed by a worker process (``python -m finetune.worker``),
+one run at a time per data dir, whatever base model each run adapts. Progress (phase, step,
+loss, ETA) is written to the run's row, where the app reads it. Cancelling is a status change
+that the worker sees between steps. The adapter is written to a hidden folder, moved into
+``adapters/`` when complete, and registered together with the run's success in one
+transaction; a worker killed at any point leaves no adapter registered, and the next worker
+marks the run failed and removes what it left. Activating an adapter is always an explicit,
+separate action.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class AdaptError(VitaTouchError):
 
 @dataclass(frozen=True)
 class Plan:
-    """What a run will train and validate on."""
+    """What a run will train on, stop early on (validation) and report on (test)."""
 
     label_set: str
     task: str
@@ -63,16 +65,20 @@ class Plan:
     k: int
     train: tuple[tuple[int, str], ...]  # (sample id, label)
     val: tuple[tuple[int, str], ...]
+    test: tuple[tuple[int, str], ...] = ()
     counts: dict[str, int] = field(default_factory=dict)  # labelled examples per class
-    skipped: tuple[str, ...] = ()  # classes of the set nobody has labelled yet
 
     def snapshot(self) -> list[tuple[int, str]]:
-        return [(sid, "train") for sid, _ in self.train] + [(sid, "val") for sid, _ in self.val]
+        return (
+            [(sid, "train") for sid, _ in self.train]
+            + [(sid, "val") for sid, _ in self.val]
+            + [(sid, "test") for sid, _ in self.test]
+        )
 
 
 def val_per_class(k: int) -> int:
-    """Validation examples per class: enough to stop early and to compare before/after, few
-    enough that a K=5 run stays quick."""
+    """Validation (and as many test) examples per class: enough to stop early and to compare
+    before/after, few enough that a K=5 run stays quick."""
     return min(max(3, k // 2), 15)
 
 
@@ -85,10 +91,14 @@ def plan_run(
     seed: int = 0,
     max_val_per_class: int | None = None,
 ) -> Plan:
-    """A balanced few-shot set: K training examples per class, split by part (a part gives
-    examples to training or to validation, never to both); samples without a part count as
-    parts of their own. Raises :class:`AdaptError` with what to do when it cannot be done."""
-    if not isinstance(k, int) or k < 1:
+    """A balanced few-shot set, split by part (a part gives examples to one split only;
+    samples without a part count as parts of their own): K training examples per class, then
+    validation examples (early stopping, calibration) and test examples (the before/after
+    figures the run reports, seen by nothing that shaped the adapter), at least one of each per
+    class. ``classes`` adapts to some of the set's classes; by default every class of the set,
+    and each needs its examples. Raises :class:`AdaptError` with what to do when it cannot be
+    done."""
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise AdaptError(f"K must be a whole number of at least 1, got {k!r}")
     try:
         ls = store.label_set(label_set)
@@ -97,29 +107,24 @@ def plan_run(
         raise AdaptError(f"no label set {label_set!r} (known: {known})") from None
     if ls.open_vocabulary:
         raise AdaptError(f"label set {label_set!r} is free text; adaptation needs a closed set of classes")
-    if classes is not None and not list(classes):
-        raise AdaptError("choose at least two classes to adapt to")
     wanted = list(dict.fromkeys(classes)) if classes is not None else list(ls.classes)
     unknown = [c for c in wanted if c not in ls.classes]
     if unknown:
         raise AdaptError(f"label set {label_set!r} has no class {', '.join(map(repr, unknown))}")
+    if len(wanted) < 2:
+        raise AdaptError(f"label set {label_set!r}: adaptation needs at least two classes, got {len(wanted)}")
     rows = store.labelled_samples(label_set, wanted)
     if not rows:
         raise AdaptError(f"label set {label_set!r} has no labelled examples yet; label some first")
     counts = {c: 0 for c in wanted}
     for _, _, value in rows:
         counts[value] += 1
-    skipped = tuple(c for c in wanted if counts[c] == 0) if classes is None else ()
-    use = [c for c in wanted if counts[c] > 0 or classes is not None]
-    if len(use) < 2:
-        raise AdaptError(
-            f"label set {label_set!r} has examples of {len(use)} class; adaptation needs at least two"
-        )
-    short = [f"{c} ({counts[c]})" for c in use if counts[c] < k + 1]
+    need_n = k + 2
+    short = [f"{c} ({counts[c]})" for c in wanted if counts[c] < need_n]
     if short:
         raise AdaptError(
-            f"K={k} needs at least {k + 1} examples per class ({k} to train, 1 to validate); "
-            f"too few: {', '.join(short)}"
+            f"K={k} needs at least {need_n} examples per class ({k} to train, 1 to validate, "
+            f"1 to test); too few: {', '.join(short)}"
         )
     by_part: dict[str, list[tuple[int, str]]] = defaultdict(list)
     for sid, part, value in rows:
@@ -127,42 +132,61 @@ def plan_run(
     rng = random.Random(seed)
     parts = sorted(by_part)
     rng.shuffle(parts)
-    need = dict.fromkeys(use, k)
-    cap = max_val_per_class if max_val_per_class is not None else val_per_class(k)
+    rarest_first = sorted(wanted, key=lambda c: counts[c])
+
+    def parts_with(c: str) -> list[str]:
+        return [p for p in parts if p in by_part and any(v == c for _, v in by_part[p])]
+
+    # Training first, for every class (rarest first, so a rare class's few parts go where they
+    # are needed).
+    need = dict.fromkeys(wanted, k)
     train: list[tuple[int, str]] = []
-    val: list[tuple[int, str]] = []
-    val_n = dict.fromkeys(use, 0)
-    # Training first, for every class (rarest first, so a rare class's few parts go where
-    # they are needed); then validation from the parts left, skipping parts whose classes are
-    # all at their cap so they stay free for classes that still need examples.
-    for c in sorted(use, key=lambda c: counts[c]):
-        for p in [p for p in parts if p in by_part and any(v == c for _, v in by_part[p])]:
+    for c in rarest_first:
+        for p in parts_with(c):
             if need[c] <= 0:
                 break
             for sid, v in by_part.pop(p):
-                if need.get(v, 0) > 0:
+                if need[v] > 0:
                     train.append((sid, v))
                     need[v] -= 1
-    for c in sorted(use, key=lambda c: counts[c]):
-        for p in [p for p in parts if p in by_part and any(v == c for _, v in by_part[p])]:
-            if val_n[c] >= cap:
-                break
-            for sid, v in by_part.pop(p):
-                if v in val_n and val_n[v] < cap:
-                    val.append((sid, v))
-                    val_n[v] += 1
-    missing_val = [c for c in use if val_n[c] == 0]
-    if missing_val:
-        raise AdaptError(
-            f"class {', '.join(missing_val)}: its examples all come from the parts that training "
-            f"needs for K={k}; label examples on another part or lower K"
-        )
-    short_train = [f"{c} ({k - need[c]})" for c in use if need[c] > 0]
+    short_train = [f"{c} ({k - need[c]})" for c in wanted if need[c] > 0]
     if short_train:
         raise AdaptError(
             f"not enough training examples on parts kept out of validation: {', '.join(short_train)}"
         )
-    return Plan(label_set, task_for(label_set), tuple(use), k, tuple(train), tuple(val), counts, skipped)
+    # Then the parts left go to validation and test in turn, per class, up to the cap; a part
+    # whose classes are all at their cap is skipped so it stays free for classes still short.
+    cap = max_val_per_class if max_val_per_class is not None else val_per_class(k)
+    held: dict[str, list[tuple[int, str]]] = {"val": [], "test": []}
+    n = {split: dict.fromkeys(wanted, 0) for split in held}
+    for c in rarest_first:
+        for p in parts_with(c):
+            split = "val" if n["val"][c] <= n["test"][c] else "test"
+            if n[split][c] >= cap:
+                split = "test" if split == "val" else "val"
+            if n[split][c] >= cap:
+                break
+            for sid, v in by_part.pop(p):
+                if n[split][v] < cap:
+                    held[split].append((sid, v))
+                    n[split][v] += 1
+    for split, what in (("val", "validation"), ("test", "the before/after test")):
+        missing = [c for c in wanted if n[split][c] == 0]
+        if missing:
+            raise AdaptError(
+                f"class {', '.join(missing)}: no part is left for {what} once training has the "
+                f"parts it needs for K={k}; label examples on other parts or lower K"
+            )
+    return Plan(
+        label_set,
+        task_for(label_set),
+        tuple(wanted),
+        k,
+        tuple(train),
+        tuple(held["val"]),
+        tuple(held["test"]),
+        counts,
+    )
 
 
 def submit(
@@ -175,16 +199,21 @@ def submit(
     settings: LoraSettings | None = None,
     seed: int = 0,
     classes: Sequence[str] | None = None,
+    checkpoint: str | Path | None = None,
 ) -> int:
-    """Plan and queue a run; returns its id (the worker picks it up)."""
+    """Plan and queue a run; returns its id (the worker picks it up). The run records the
+    checkpoint folder it adapts (without one, the worker's own) and the station that queued it,
+    so whichever worker of this data dir takes it loads that base model, and a station that
+    shares the database never takes it."""
     plan = plan_run(store, label_set, k, classes=classes, seed=seed)
     hp = {
         "k": k,
         "seed": seed,
         "task": plan.task,
         "classes": list(plan.classes),
-        "skipped_classes": list(plan.skipped),
         "lora": (settings or LoraSettings()).to_dict(),
+        "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None,
+        "station": station_of(store.data_dir),
     }
     return store.create_run(
         label_set, base_model=base_model, samples=plan.snapshot(), hyperparameters=hp, operator=operator
@@ -196,7 +225,19 @@ def cancel(store: Store, run_id: int) -> None:
     run = store.get_run(run_id)
     if run.status not in ("queued", "running"):
         raise AdaptError(f"run {run_id} is {run.status}; only a queued or running run can be cancelled")
-    store.update_run(run_id, status="cancelled", error="cancelled by the operator")
+    try:
+        store.update_run(run_id, status="cancelled", error="cancelled by the operator")
+    except StorageError:  # it finished between the look and the change
+        now = store.get_run(run_id).status
+        raise AdaptError(f"run {run_id} is {now}; only a queued or running run can be cancelled") from None
+
+
+def station_of(data_dir: str | Path) -> str:
+    """This station's name for its runs: host and data dir (stations may share a database, never
+    a data dir)."""
+    import socket
+
+    return f"{socket.gethostname()}:{Path(data_dir).resolve()}"
 
 
 # -- execution ----------------------------------------------------------------------------------
@@ -212,7 +253,9 @@ def recover(store: Store) -> dict:
     """After a worker stopped: fail the runs it left running, remove half-written adapter
     folders and any folder no adapter row names (moved in just before a crash, never
     registered). Call with the worker lock held."""
-    failed = store.fail_interrupted_runs("interrupted: the worker stopped before the run finished")
+    failed = store.fail_interrupted_runs(
+        "interrupted: the worker stopped before the run finished", station=station_of(store.data_dir)
+    )
     root = adapters_dir(store.data_dir)
     registered = {Path(a.path).name for a in store.adapters()}
     removed = []
@@ -324,20 +367,35 @@ class Runner:
             hp = run.hyperparameters
             settings = LoraSettings.from_dict(hp.get("lora", {}))
             task, classes = hp["task"], list(hp["classes"])
-            train_ids = [(sid, label) for sid, split, label in run.samples if split == "train"]
-            val_ids = [(sid, label) for sid, split, label in run.samples if split == "val"]
+            ids = {
+                split: [(sid, label) for sid, sp, label in run.samples if sp == split]
+                for split in ("train", "val", "test")
+            }
+            # Before and after are judged on the test examples; a run queued before runs had
+            # them reports on its validation examples, and says so.
+            held_out = "test" if ids["test"] else "validation"
             progress({"phase": "encoding", "step": 0, "total": len(run.samples)}, force=True)
             model = self.engine.model
-            items = _load_items(store, train_ids + val_ids)
-            examples = encode_examples(
-                model, items, progress=lambda d, n: progress({"phase": "encoding", "step": d, "total": n})
-            )
-            train, val = examples[: len(train_ids)], examples[len(train_ids) :]
+
+            def encoding(done: int, total: int) -> None:
+                if done % 16 == 0 and cancelled():
+                    raise Cancelled()
+                progress({"phase": "encoding", "step": done, "total": total})
+
+            items = _load_items(store, ids["train"] + ids["val"] + ids["test"])
+            examples = encode_examples(model, items, progress=encoding)
+            n_train, n_val = len(ids["train"]), len(ids["val"])
+            train, val = examples[:n_train], examples[n_train : n_train + n_val]
+            test = examples[n_train + n_val :] or val
             if cancelled():
                 raise Cancelled()
             self._activate_current()
-            before, _, _ = evaluate_examples(self.engine, val, task, classes)
+            progress({"phase": "evaluating", "step": 0, "total": len(test)}, force=True)
+            before, _, _ = evaluate_examples(self.engine, test, task, classes)
+            before["held_out"] = held_out
             store.update_run(run_id, metrics_before=before)
+            if cancelled():
+                raise Cancelled()
             if partial.exists():
                 shutil.rmtree(partial)
             original_llm = model.llm
@@ -356,10 +414,14 @@ class Runner:
                 )
             finally:
                 model.llm = original_llm
-            # Calibrate and judge the adapter as chat will load it.
+            # Calibrate on validation, then judge on test, the adapter as chat will load it.
             self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
-            after, raw, truth = evaluate_examples(self.engine, val, task, classes)
+            progress({"phase": "evaluating", "step": 0, "total": len(val) + len(test)}, force=True)
+            _, raw, truth = evaluate_examples(self.engine, val, task, classes)
             temperature = fit_temperature(raw, truth)
+            after, _, _ = evaluate_examples(self.engine, test, task, classes)  # argmax: no temperature
+            if cancelled():
+                raise Cancelled()
             write_task_info(
                 partial,
                 task=task,
@@ -370,6 +432,8 @@ class Runner:
             )
             after = {
                 **after,
+                "held_out": held_out,
+                "val_n": len(val),
                 "temperature": temperature,
                 "train_n": len(train),
                 "best_epoch": result.best_epoch,
@@ -378,7 +442,7 @@ class Runner:
                 "history": result.history,
                 "wall_s": round(time.perf_counter() - t0, 1),
             }
-            plot_confusion(after, partial / "confusion.png", f"{run.label_set}: run {run_id}, validation")
+            plot_confusion(after, partial / "confusion.png", f"{run.label_set}: run {run_id}, {held_out}")
             self._activate_current()  # back to what the station runs: activation is explicit
             from vitatouch.checkpoint import folder_sha256
 
@@ -522,7 +586,7 @@ def serve(
     while True:
         rc = _serve_locked(data_dir, db_url, checkpoint, poll_s, idle_exit_s, once)
         with Store(data_dir, db_url) as store:
-            pending = store.next_queued_run() is not None
+            pending = store.next_queued_run(station=station_of(data_dir)) is not None
         if rc != 0 or once or not pending or worker_running(data_dir):
             return rc
 
@@ -533,31 +597,92 @@ def _serve_locked(data_dir, db_url, checkpoint, poll_s: float, idle_exit_s: floa
             print("vitatouch worker: another worker runs for this data dir", file=sys.stderr)
             return 0
         store = Store(data_dir, db_url)
+        station = station_of(data_dir)
         try:
             print(f"vitatouch worker: recovered {recover(store)}", flush=True)
-            runner = None
+            runner: Runner | None = None
             idle_since = time.monotonic()
             while True:
-                run = store.next_queued_run()
+                run = store.next_queued_run(station=station)
                 if run is None:
                     if once or time.monotonic() - idle_since > idle_exit_s:
                         return 0
                     time.sleep(poll_s)
                     continue
-                runner = runner or Runner(store, checkpoint)
-                if run.base_model != runner.base_model:
-                    store.update_run(
-                        run.id, status="failed", error=f"no worker for base model {run.base_model}"
-                    )
-                    continue
                 try:
+                    if runner is None or runner.base_model != run.base_model:
+                        runner = None  # one base model in memory at a time
+                        runner = _load_runner(store, run, checkpoint)
                     out = runner.execute(run.id)
                     print(f"vitatouch worker: run {run.id} succeeded: adapter {out['adapter']}", flush=True)
                 except Exception as exc:  # one run's failure never stops the queue
-                    print(f"vitatouch worker: {one_line(exc)}", flush=True)
+                    message = one_line(exc) or type(exc).__name__
+                    with contextlib.suppress(StorageError):
+                        if store.get_run(run.id).status == "queued":  # failed before it started
+                            store.update_run(run.id, status="failed", error=message[:2000])
+                    print(f"vitatouch worker: {message}", flush=True)
                 idle_since = time.monotonic()
         finally:
             store.close()
+
+
+def _load_runner(store: Store, run, fallback: str | Path | None) -> Runner:
+    """A runner for the base model a run adapts, from the checkpoint the run names (runs queued
+    before runs named one: the worker's own)."""
+    recorded = run.hyperparameters.get("checkpoint") or fallback
+    try:
+        loaded = Runner(store, recorded)
+    except VitaTouchError as exc:
+        raise AdaptError(f"run {run.id}: cannot load its base model: {one_line(exc)}") from None
+    if loaded.base_model != run.base_model:
+        where = recorded or "the shipped checkpoint"
+        raise AdaptError(f"run {run.id} adapts {run.base_model}, but {where} is {loaded.base_model}")
+    return loaded
+
+
+def follow_run(
+    store: Store,
+    run_id: int,
+    *,
+    db_url: str | None = None,
+    checkpoint: str | Path | None = None,
+    on_progress: Callable[[dict], None] | None = None,
+    poll_s: float = 0.5,
+) -> dict:
+    """Wait for a run another process executes, passing its progress on; returns what
+    :meth:`Runner.execute` returns, or raises :class:`AdaptError` when it fails or is
+    cancelled. While it is queued with no worker alive (one left just as it was queued) a
+    worker is started. Ctrl-C cancels the run."""
+    seen: dict | None = None
+    last_spawn = -math.inf
+    try:
+        while True:
+            run = store.get_run(run_id)
+            if run.status == "succeeded":
+                adapter = store.get_adapter(run.adapter_id)
+                return {
+                    "run_id": run_id,
+                    "adapter_id": run.adapter_id,
+                    "adapter": adapter.name,
+                    "before": run.metrics_before,
+                    "after": run.metrics_after,
+                }
+            if run.status in ("failed", "cancelled"):
+                raise AdaptError(f"run {run_id} {run.status}: {run.error or 'no reason recorded'}")
+            if run.progress and run.progress != seen and on_progress:
+                seen = run.progress
+                on_progress(seen)
+            now = time.monotonic()
+            if run.status == "queued" and now - last_spawn > 5 and not worker_running(store.data_dir):
+                spawn_worker(store.data_dir, db_url=db_url, checkpoint=checkpoint)
+                last_spawn = now
+            time.sleep(poll_s)
+    except KeyboardInterrupt:
+        try:
+            cancel(store, run_id)
+        except AdaptError as exc:  # it ended meanwhile
+            raise AdaptError(f"interrupted: {exc}") from None
+        raise AdaptError(f"run {run_id} cancelled (interrupted); nothing was registered") from None
 
 
 def format_progress(info: dict) -> str:

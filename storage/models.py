@@ -316,7 +316,7 @@ class RunSample(Base):
 
     run_id: Mapped[int] = mapped_column(ForeignKey("adaptation_runs.id"), primary_key=True)
     sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id"), primary_key=True)
-    split: Mapped[str] = mapped_column(String(8))  # train | val
+    split: Mapped[str] = mapped_column(String(8))  # train | val | test
     label: Mapped[str] = mapped_column(String(500))  # the value used, frozen at snapshot time
 
 

@@ -189,6 +189,15 @@ class AdapterView:
     created_at: dt.datetime
 
 
+def _of_station(run, station: str | None) -> bool:
+    """Whether a run belongs to ``station`` (any run when None; a run that names no station,
+    queued before stations were recorded, belongs to every one)."""
+    if station is None:
+        return True
+    named = (run.hyperparameters or {}).get("station")
+    return named is None or named == station
+
+
 def content_key(rgb: str | None, tactile: str | None, background: str | None,
                 part: str | None) -> str:
     """Identity of a sample's content: the same images of the same part are the same sample."""
@@ -765,9 +774,9 @@ class Store:
                 raise StorageError("an adaptation run needs at least one sample")
             if len({sid for sid, _ in pairs}) != len(pairs):
                 raise StorageError("a sample appears twice in the run's snapshot")
-            bad = {split for _, split in pairs} - {"train", "val"}
+            bad = {split for _, split in pairs} - {"train", "val", "test"}
             if bad:
-                raise StorageError(f"snapshot splits must be train or val, got {sorted(bad)}")
+                raise StorageError(f"snapshot splits must be train, val or test, got {sorted(bad)}")
             labels = self._current_labels(s, [sid for sid, _ in pairs])
             run = AdaptationRun(label_set_id=ls.id, base_model=base_model,
                                 hyperparameters=dict(hyperparameters),
@@ -809,24 +818,31 @@ class Store:
             if worker_pid is not None:
                 run.worker_pid = worker_pid
 
-    def fail_interrupted_runs(self, reason: str = "interrupted: the worker stopped") -> list[int]:
-        """Mark runs left 'running' by a dead worker as failed (call when a worker starts)."""
+    def fail_interrupted_runs(self, reason: str = "interrupted: the worker stopped", *,
+                              station: str | None = None) -> list[int]:
+        """Mark runs left 'running' by a dead worker as failed (call when a worker starts).
+        With ``station``, only that station's runs (and runs that name no station): stations
+        that share a database each recover their own."""
         with self.session() as s:
-            ids = list(s.scalars(select(AdaptationRun.id).where(
-                AdaptationRun.status == RunStatus.running)))
+            runs = s.scalars(select(AdaptationRun).where(AdaptationRun.status == RunStatus.running))
+            ids = [r.id for r in runs if _of_station(r, station)]
             if ids:
                 s.execute(update(AdaptationRun).where(AdaptationRun.id.in_(ids)).values(
                     status=RunStatus.failed, error=reason, finished_at=utcnow()))
             return ids
 
-    def next_queued_run(self, base_model: str | None = None) -> RunView | None:
-        """The oldest queued run (of a base model): the worker's queue is the table itself."""
+    def next_queued_run(self, base_model: str | None = None, *,
+                        station: str | None = None) -> RunView | None:
+        """The oldest queued run (of a base model, of a station): the worker's queue is the
+        table itself."""
         with self.session(write=False) as s:
             q = select(AdaptationRun).where(AdaptationRun.status == RunStatus.queued)
             if base_model:
                 q = q.where(AdaptationRun.base_model == base_model)
-            run = s.scalars(q.order_by(AdaptationRun.id).limit(1)).first()
-            return None if run is None else self._run_view(s, run, True)
+            for run in s.scalars(q.order_by(AdaptationRun.id)):
+                if _of_station(run, station):
+                    return self._run_view(s, run, True)
+            return None
 
     def claim_run(self, run_id: int, worker_pid: int) -> bool:
         """Queued -> running for one worker, atomically: False if someone else (or a cancel)

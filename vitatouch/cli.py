@@ -269,7 +269,16 @@ def _open_store(args: argparse.Namespace, *, must_exist: bool = False):
 
 def cmd_adapt(args: argparse.Namespace) -> int:
     """Few-shot LoRA adaptation on a label set of the store (stage 3), in the foreground."""
-    from finetune.jobs import AdaptError, Runner, format_progress, recover, spawn_worker, submit, worker_lock
+    from finetune.jobs import (
+        AdaptError,
+        Runner,
+        follow_run,
+        format_progress,
+        recover,
+        spawn_worker,
+        submit,
+        worker_lock,
+    )
     from finetune.lora import LoraSettings
     from storage.errors import StorageError
 
@@ -284,53 +293,54 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             raise VitaTouchError(str(exc)) from None
         from finetune.jobs import plan_run
 
-        plan = plan_run(store, args.label_set, args.k, seed=args.seed)  # refuse before loading
+        classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None
+        plan = plan_run(store, args.label_set, args.k, classes=classes, seed=args.seed)  # refuse first
         if not args.quiet:
             counts = ", ".join(f"{c} {plan.counts[c]}" for c in plan.classes)
             print(
                 f"vitatouch adapt: {args.label_set}: {len(plan.classes)} classes ({counts}); "
-                f"K={args.k}: {len(plan.train)} train, {len(plan.val)} validation",
+                f"K={args.k}: {len(plan.train)} train, {len(plan.val)} validation, "
+                f"{len(plan.test)} test",
                 file=sys.stderr,
             )
-            if plan.skipped:
-                left = ", ".join(plan.skipped)
-                print(f"vitatouch adapt: no examples yet, left out: {left}", file=sys.stderr)
-        # The run executes here, so this process is the data dir's worker for its duration: a
-        # worker started meanwhile would take this running run for a dead one.
+        last = [""]
+
+        def show(run_id: int, info: dict) -> None:
+            line = format_progress(info)
+            if not args.quiet and line != last[0]:
+                last[0] = line
+                print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
+
+        queue = dict(operator=args.operator, settings=settings, seed=args.seed, classes=classes)
+        from vitatouch.checkpoint import default_checkpoint, read_meta
+
+        queue["checkpoint"] = args.checkpoint or default_checkpoint()
+        # With no worker for the data dir the run executes here, and this process is the data
+        # dir's worker for its duration (a worker started meanwhile would take this running run
+        # for a dead one). With one (the app's), the run joins its queue and is followed here.
         with worker_lock(store.data_dir) as got:
-            if not got:
-                raise VitaTouchError(
-                    "an adaptation worker (the app's) runs for this data dir; queue the run in the "
-                    "app's Adapt tab, or run this when it has finished"
-                )
-            recover(store)
-            runner = Runner(store, args.checkpoint)
-            run_id = submit(
-                store,
-                args.label_set,
-                args.k,
-                base_model=runner.base_model,
-                operator=args.operator,
-                settings=settings,
-                seed=args.seed,
+            if got:
+                recover(store)
+                runner = Runner(store, args.checkpoint)
+                base_model = runner.base_model
+                run_id = submit(store, args.label_set, args.k, base_model=base_model, **queue)
+                try:
+                    out = runner.execute(run_id, on_progress=lambda info: show(run_id, info))
+                except KeyboardInterrupt:
+                    raise VitaTouchError(f"run {run_id} interrupted; nothing was registered") from None
+        if not got:
+            base_model = str(read_meta(queue["checkpoint"]).get("id"))
+            run_id = submit(store, args.label_set, args.k, base_model=base_model, **queue)
+            print(
+                f"vitatouch adapt: a worker runs for this data dir; run {run_id} is queued there",
+                file=sys.stderr,
             )
-            last = [""]
-
-            def show(info: dict) -> None:
-                line = format_progress(info)
-                if not args.quiet and line != last[0]:
-                    last[0] = line
-                    print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
-
-            try:
-                out = runner.execute(run_id, on_progress=show)
-            except KeyboardInterrupt:
-                raise VitaTouchError(f"run {run_id} interrupted; nothing was registered") from None
-        if store.next_queued_run() is not None:  # queued by the app while this ran
-            spawn_worker(store.data_dir, db_url=args.db, checkpoint=args.checkpoint)
+            out = follow_run(store, run_id, db_url=args.db, on_progress=lambda info: show(run_id, info))
+        elif store.next_queued_run() is not None:  # queued by the app while this ran
+            spawn_worker(store.data_dir, db_url=args.db)
         if args.activate:
             store.activate_adapter(
-                runner.base_model,
+                base_model,
                 out["adapter_id"],
                 operator=args.operator,
                 reason=f"vitatouch adapt --activate (run {run_id})",
@@ -346,12 +356,14 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             "classes": list(plan.classes),
             "before": {k: b[k] for k in ("accuracy", "per_class_recall", "confusion", "n")},
             "after": {
-                k: a[k]
+                k: a.get(k)
                 for k in (
                     "accuracy",
                     "per_class_recall",
                     "confusion",
                     "n",
+                    "held_out",
+                    "val_n",
                     "temperature",
                     "best_epoch",
                     "epochs",
@@ -362,7 +374,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
         print(
-            f"run {run_id}: adapter {out['adapter']}: validation accuracy "
+            f"run {run_id}: adapter {out['adapter']}: {a.get('held_out', 'validation')} accuracy "
             f"{b['accuracy']:.1%} before, {a['accuracy']:.1%} after ({a['n']} examples), "
             f"{a['wall_s']:.0f} s"
             + ("; activated" if args.activate else "; activate it with the app or --activate")
@@ -736,6 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
     store_args(p)
     p.add_argument("--label-set", required=True, help="the label set to adapt to (e.g. defect)")
     p.add_argument("--k", type=int, default=5, help="training examples per class (default 5)")
+    p.add_argument("--classes", help="adapt to these classes of the set only (comma-separated)")
     p.add_argument("--json", help="write the run's metrics here")
     p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
     p.add_argument("--operator", help="recorded as who asked for the run")

@@ -38,13 +38,13 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
     shots = Path(os.environ.get("VITATOUCH_ARTIFACTS", tmp_path / "screens"))
     shots.mkdir(parents=True, exist_ok=True)
     station = Station(tmp_path / "data", checkpoint=test_checkpoint, worker_idle_exit_s=2)
-    # Examples already on the station: Normal and Scratch on two parts each.
-    for i, cls in enumerate(["Normal", "Normal", "Scratch", "Scratch"]):
+    # Examples already on the station: Normal and Scratch on three parts each.
+    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
         station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
         station.store.add_labelled_sample(
             rgb=Path(_png(tmp_path / f"r{i}.png", i, i // 2)).read_bytes(),
             tactile=Path(_png(tmp_path / f"t{i}.png", 10 + i, i // 2)).read_bytes(),
-            part=f"{cls}-{i % 2}",
+            part=f"{cls}-{i % 3}",
             labels={"defect": cls},
             operator="ana",
         )
@@ -94,7 +94,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             page.click("#class-btn")
             expect(page.locator("#label-status")).to_contain_text("added", timeout=60_000)
             assert "Dent" in station.store.label_set("defect").classes
-            for i in range(3):  # K=1 needs 2 per class on different parts
+            for i in range(3):  # K=1 needs 3 per class (train, validate, test) on different parts
                 sid, _, _ = station.store.add_labelled_sample(
                     rgb=Path(_png(tmp_path / f"d{i}.png", 50 + i, 2)).read_bytes(),
                     part=f"dent-{i}",
@@ -122,7 +122,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             expect(page.locator("#adapt-result")).to_contain_text("succeeded", timeout=240_000)
             page.screenshot(path=str(shots / "adapt.png"), full_page=True)
             browser.close()
-        first = station.store.get_sample(1 + 4)  # after the four examples already there
+        first = station.store.get_sample(1 + 6)  # after the six examples already there
         assert first.tactile_sha and first.background_sha  # the captured press and background
         run = station.store.runs()[0]
         assert run.status == "succeeded"

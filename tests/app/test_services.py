@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -135,3 +136,60 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
     first = ins.conversation_id
     station.new_conversation("ana", ins)
     assert ins.conversation_id != first and ins.history == [] and ins.turns == []
+
+
+def test_an_activation_made_elsewhere_is_followed_before_the_next_question(station, tmp_path):
+    """`vitatouch adapt --activate`, or another station on the same database, changes the
+    active adapter in the store: the running station answers with it from the next question."""
+    adapter = tiny_adapter(station, "from-the-cli")
+    ins = station.start("ana", _png(tmp_path / "r.png", 1), _png(tmp_path / "t.png", 2))
+    assert station.engine.adapter_id is None
+    station.store.activate_adapter(station.base_model, adapter, reason="another process")
+    station._synced_at = 0.0  # as if a second had passed
+    ans, _ = station.ask("ana", ins, "Is the component acceptable, or does it have a defect?")
+    assert station.engine.adapter_id == "from-the-cli" and ans.model["adapter"] == "from-the-cli"
+    station.store.activate_adapter(station.base_model, None, reason="another process")
+    station._synced_at = 0.0
+    station.ask("ana", ins, "Is this object hard or soft?")
+    assert station.engine.adapter_id is None
+
+
+def test_a_run_left_running_by_a_dead_worker_is_failed_when_looked_at(station, tmp_path):
+    """A killed worker leaves its run 'running'; the UI's progress poll must not wait on it
+    for ever: with no worker holding the data dir, looking at the run fails it."""
+    from finetune import jobs
+
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    for i, cls in enumerate(["Normal"] * 4 + ["Scratch"] * 4):
+        station.store.add_labelled_sample(
+            rgb=Path(_png(tmp_path / f"r{i}.png", i)).read_bytes(),
+            part=f"{cls}-{i}",
+            labels={"defect": cls},
+        )
+    rid = jobs.submit(station.store, "defect", 2, base_model=station.base_model)
+    assert station.store.claim_run(rid, worker_pid=999_999)  # a worker took it, then died
+    assert not jobs.worker_running(station.data_dir)
+    run = station.run("eve", rid)
+    assert run.status == "failed" and "interrupted" in run.error
+
+
+def test_a_station_starts_a_worker_for_runs_queued_before_it_started(tmp_path, test_checkpoint, monkeypatch):
+    from finetune import jobs
+
+    data = tmp_path / "data"
+    first = Station(data, checkpoint=test_checkpoint, spawn_workers=False)
+    first.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    for i, cls in enumerate(["Normal"] * 4 + ["Scratch"] * 4):
+        first.store.add_labelled_sample(
+            rgb=Path(_png(tmp_path / f"r{i}.png", i)).read_bytes(), part=f"{cls}-{i}", labels={"defect": cls}
+        )
+    jobs.submit(first.store, "defect", 2, base_model=first.base_model)
+    first.close()  # the station stops (a crash, a reboot) with the run still queued
+    started = []
+    monkeypatch.setattr(jobs, "spawn_worker", lambda data_dir, **kw: started.append((data_dir, kw)))
+    again = Station(data, checkpoint=test_checkpoint, engine=None)
+    try:
+        assert len(started) == 1 and started[0][0] == data
+        assert started[0][1]["checkpoint"] == test_checkpoint
+    finally:
+        again.close()

@@ -34,7 +34,7 @@ def _png(seed: int, tint: int) -> bytes:
     return buf.getvalue()
 
 
-def _populate(store: Store, per_class: int = 4, parts_per_class: int = 2) -> None:
+def _populate(store: Store, per_class: int = 6, parts_per_class: int = 3) -> None:
     store.create_label_set("defect", CLASSES, exist_ok=True)
     for ci, c in enumerate(CLASSES):
         for j in range(per_class):
@@ -72,22 +72,57 @@ def test_plan_is_balanced_and_split_by_part(store):
     assert plan.task == "defect" and plan.classes == CLASSES
     train_labels = [lab for _, lab in plan.train]
     assert sorted(train_labels) == sorted([c for c in CLASSES for _ in range(2)])
-    part_of = {sid: store.get_sample(sid).part for sid, _ in plan.train + plan.val}
-    train_parts = {part_of[sid] for sid, _ in plan.train}
-    val_parts = {part_of[sid] for sid, _ in plan.val}
-    assert train_parts.isdisjoint(val_parts)
-    assert {lab for _, lab in plan.val} == set(CLASSES)
+    part_of = {sid: store.get_sample(sid).part for sid, _ in plan.train + plan.val + plan.test}
+    parts = {
+        name: {part_of[sid] for sid, _ in split}
+        for name, split in (("train", plan.train), ("val", plan.val), ("test", plan.test))
+    }
+    assert parts["train"].isdisjoint(parts["val"]) and parts["train"].isdisjoint(parts["test"])
+    assert parts["val"].isdisjoint(parts["test"])
+    assert {lab for _, lab in plan.val} == {lab for _, lab in plan.test} == set(CLASSES)
     assert plan_run(store, "defect", 2, seed=1) == plan  # the same seed, the same plan
+    assert sorted(split for _, split in plan.snapshot()) == sorted(
+        ["train"] * len(plan.train) + ["val"] * len(plan.val) + ["test"] * len(plan.test)
+    )
+
+
+def test_plan_refuses_a_class_nobody_labelled_unless_the_classes_are_chosen(store):
+    store.add_class("defect", "Crack")  # a new class: no example yet
+    with pytest.raises(AdaptError, match=r"too few: Crack \(0\)"):
+        plan_run(store, "defect", 2)
+    plan = plan_run(store, "defect", 2, classes=["Normal", "Dent"])
+    assert plan.classes == ("Normal", "Dent")
+    assert {lab for _, lab in plan.train + plan.val + plan.test} == {"Normal", "Dent"}
+    with pytest.raises(AdaptError, match="at least two classes"):
+        plan_run(store, "defect", 2, classes=["Normal"])
+
+
+def test_plan_names_the_one_class_that_is_short(store):
+    with pytest.raises(AdaptError, match=r"too few: Normal \(6\), Scratch \(6\), Dent \(6\)$"):
+        plan_run(store, "defect", 5)
+    for j in range(2):
+        for c in ("Normal", "Scratch"):
+            store.add_labelled_sample(
+                rgb=_png(7000 + j + 10 * len(c), 0), part=f"{c}-extra{j}", labels={"defect": c}
+            )
+    with pytest.raises(AdaptError, match=r"needs at least 7 examples per class .*too few: Dent \(6\)$"):
+        plan_run(store, "defect", 5)
+
+
+@pytest.mark.parametrize("k", [-3, 0, True, 2.5])
+def test_plan_refuses_a_k_that_is_not_a_positive_whole_number(store, k):
+    with pytest.raises(AdaptError, match="K must be a whole number"):
+        plan_run(store, "defect", k)
 
 
 @pytest.mark.parametrize(
     ("label_set", "k", "message"),
     [
         ("nope", 2, "no label set 'nope'"),
-        ("defect", 4, "needs at least 5 examples per class"),
+        ("defect", 5, "needs at least 7 examples per class"),
         ("defect", 0, "K must be"),
         ("empty", 2, "no labelled examples"),
-        ("one", 1, "at least two"),
+        ("one", 1, r"too few: A \(1\), B \(0\)"),
     ],
 )
 def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
@@ -104,8 +139,8 @@ def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
 
 def test_plan_needs_a_part_for_validation(tmp_path):
     s = Store(tmp_path / "d")
-    _populate(s, per_class=3, parts_per_class=1)  # each class on a single part
-    with pytest.raises(AdaptError, match="another part or lower K"):
+    _populate(s, per_class=4, parts_per_class=1)  # each class on a single part
+    with pytest.raises(AdaptError, match="other parts or lower K"):
         plan_run(s, "defect", 2)
     s.close()
 
@@ -375,3 +410,51 @@ def test_the_background_worker_takes_queued_runs_and_exits_when_idle(store, test
     first, second = (store.get_run(i) for i in ids)
     assert first.finished_at <= second.started_at
     assert second.progress["phase"] == "done"
+
+
+def test_stations_sharing_a_database_keep_to_their_own_runs(store):
+    """Runs name the station that queued them: a worker takes only its station's, and a
+    worker's start fails only its station's interrupted runs."""
+    from finetune.jobs import station_of
+
+    mine = submit(store, "defect", 2, base_model="m")
+    theirs = submit(store, "defect", 2, base_model="m")
+    with store.session() as s:  # as the other station queued it
+        from storage.models import AdaptationRun
+
+        run = s.get(AdaptationRun, theirs)
+        run.hyperparameters = {**run.hyperparameters, "station": "other-host:/srv/data"}
+    here = station_of(store.data_dir)
+    assert store.get_run(mine).hyperparameters["station"] == here
+    assert store.next_queued_run(station=here).id == mine
+    assert store.claim_run(mine, 1) and store.claim_run(theirs, 2)
+    assert store.next_queued_run(station=here) is None
+    assert recover(store)["failed_runs"] == [mine]
+    assert store.get_run(theirs).status == "running"
+
+
+def test_a_run_whose_checkpoint_is_another_model_fails_and_the_queue_goes_on(store, test_checkpoint):
+    from finetune.jobs import serve
+
+    wrong = submit(store, "defect", 2, base_model="a-model-that-is-not-there", checkpoint=test_checkpoint)
+    serve(store.data_dir, checkpoint=test_checkpoint, once=True)
+    run = store.get_run(wrong)
+    assert run.status == "failed" and "adapts a-model-that-is-not-there, but" in run.error
+
+
+def test_cancel_racing_the_end_of_the_run_says_so_in_one_line(store, monkeypatch):
+    """The operator presses Cancel as the run finishes: the status read says running, the
+    change then finds it failed; the answer is the run's state, not a storage error."""
+    rid = submit(store, "defect", 2, base_model="m")
+    store.claim_run(rid, 1)
+    stale = store.get_run(rid)  # running, as the operator's click read it
+    store.update_run(rid, status="failed", error="boom")  # the worker got there first
+    real, calls = store.get_run, []
+
+    def get_run(i, **kw):
+        calls.append(i)
+        return stale if len(calls) == 1 else real(i, **kw)
+
+    monkeypatch.setattr(store, "get_run", get_run)
+    with pytest.raises(AdaptError, match=f"^run {rid} is failed; only a queued or running run"):
+        cancel(store, rid)

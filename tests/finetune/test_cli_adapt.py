@@ -29,7 +29,8 @@ def data_dir(tmp_path):
     ("args", "message"),
     [
         (["--label-set", "nope"], "no label set 'nope'"),
-        (["--label-set", "defect", "--k", "9"], "needs at least 10 examples per class"),
+        (["--label-set", "defect", "--k", "9"], "needs at least 11 examples per class"),
+        (["--label-set", "defect", "--classes", "Normal"], "at least two classes"),
         (["--label-set", "fresh"], "has no labelled examples yet"),
     ],
 )
@@ -77,12 +78,43 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
         assert active is not None and active.id == summary["adapter_id"]
 
 
-def test_adapt_refuses_while_a_worker_runs_for_the_data_dir(data_dir, tmp_path):
+def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_path, test_checkpoint):
+    """With the data dir's worker busy (its lock held), the run joins the queue instead of
+    being refused; when that worker goes, a worker is started for it and the CLI reports the
+    result as if it had run the job itself."""
+    import os
+    import sys
+    import time
+
     from finetune.jobs import worker_lock
 
-    with worker_lock(data_dir) as got:  # as a running worker holds it
+    env = dict(os.environ, PYTHONPATH=str(cli_store.ROOT))
+    argv = [sys.executable, "-m", "vitatouch.cli", "adapt", "--data-dir", str(data_dir)]
+    argv += ["--label-set", "defect", "--k", "2"]
+    argv += ["--classes", "Normal,Dent", "--checkpoint", str(test_checkpoint), "--max-epochs", "1"]
+    argv += ["--top-layers", "1", "--json", str(tmp_path / "run.json")]
+    with worker_lock(data_dir) as got:  # as a busy worker holds it
         assert got
-        r = vitatouch("adapt", "--data-dir", str(data_dir), "--label-set", "defect", "--k", "2", cwd=tmp_path)
-    assert r.returncode == 2 and "worker (the app's) runs for this data dir" in r.stderr
+        proc = subprocess.Popen(
+            argv, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        deadline = time.monotonic() + 120
+        with Store(data_dir) as s:
+            while not s.runs() and time.monotonic() < deadline:
+                assert proc.poll() is None, proc.communicate()
+                time.sleep(0.2)
+            run = s.runs()[0]
+            assert run.status == "queued" and run.hyperparameters["classes"] == ["Normal", "Dent"]
+    try:
+        out, err = proc.communicate(timeout=300)
+    finally:
+        subprocess.run(["pkill", "-f", f"--data-dir {data_dir}"], check=False)  # the worker it started
+    assert proc.returncode == 0, err
+    assert "is queued there" in err and "run 1: adapter run1-defect" in out
+    summary = json.loads((tmp_path / "run.json").read_text())
+    assert summary["after"]["held_out"] == "test" and set(summary["after"]["per_class_recall"]) == {
+        "Normal",
+        "Dent",
+    }
     with Store(data_dir) as s:
-        assert s.runs() == []
+        assert s.get_run(1).status == "succeeded"

@@ -138,7 +138,7 @@ def test_killed_during_adaptation_fails_the_run_and_keeps_the_active_adapter(tmp
     data = tmp_path / "data"
     station = Station(data, checkpoint=test_checkpoint, spawn_workers=False)
     station.store.create_label_set("defect", ["Normal", "Scratch"])
-    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
+    for i, cls in enumerate(["Normal"] * 4 + ["Scratch"] * 4):
         station.store.add_labelled_sample(
             rgb=Path(png(tmp_path / f"r{i}.png", i)).read_bytes(),
             tactile=Path(png(tmp_path / f"t{i}.png", 50 + i)).read_bytes(),
@@ -205,7 +205,7 @@ def test_full_disk_while_saving_an_adapter_fails_the_run_keeping_the_active_one(
     from finetune.lora import LoraSettings
 
     station.store.create_label_set("defect", ["Normal", "Scratch"])
-    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
+    for i, cls in enumerate(["Normal"] * 4 + ["Scratch"] * 4):
         station.store.add_labelled_sample(
             rgb=Path(png(tmp_path / f"r{i}.png", i)).read_bytes(),
             part=f"{cls}-{i}",
