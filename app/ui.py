@@ -601,8 +601,13 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 a_set = gr.Dropdown(
                     elem_id="adapt-set", label="Label set", choices=[], allow_custom_value=True
                 )
+                # Custom values pass to the planner, which names any class the set has not.
                 a_classes = gr.Dropdown(
-                    elem_id="adapt-classes", label="Classes", choices=[], multiselect=True
+                    elem_id="adapt-classes",
+                    label="Classes",
+                    choices=[],
+                    multiselect=True,
+                    allow_custom_value=True,
                 )
                 a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
                 a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")

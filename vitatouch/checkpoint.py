@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from vitatouch.config import VitaTouchConfig
-from vitatouch.errors import VitaTouchError
+from vitatouch.errors import VitaTouchError, one_line
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -90,11 +90,17 @@ def save_checkpoint(model, out: str | Path, meta: dict, *, half: bool = False) -
 def read_meta(path: str | Path) -> dict:
     path = Path(path)
     try:
-        return json.loads((path / META).read_text())
+        meta = json.loads((path / META).read_text())
     except FileNotFoundError:
         raise VitaTouchError(f"{path} is not a checkpoint folder (no {META})") from None
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise VitaTouchError(f"cannot read {path / META}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise VitaTouchError(f"{path / META} is not a JSON object")
+    for key, kind in (("tasks", dict), ("temperatures", dict), ("fusion", dict), ("descriptions", list)):
+        if key in meta and not isinstance(meta[key], kind):
+            raise VitaTouchError(f"{path / META}: {key!r} must be a JSON {kind.__name__}")
+    return meta
 
 
 def load_checkpoint(path: str | Path, *, tokenizer=None, llm=None):
@@ -111,8 +117,8 @@ def load_checkpoint(path: str | Path, *, tokenizer=None, llm=None):
             raise VitaTouchError(f"checkpoint {path} is incomplete: {name} is missing")
     try:
         cfg = VitaTouchConfig.load(path / CONFIG)
-    except ValueError as exc:
-        raise VitaTouchError(f"checkpoint {path}: {exc}") from None
+    except (ValueError, TypeError, AttributeError, KeyError) as exc:  # a hand-edited config.json
+        raise VitaTouchError(f"checkpoint {path}: {CONFIG} is not a valid config ({exc})") from None
     meta = read_meta(path)
     expected = meta.get("weights_sha256")
     if expected and file_sha256(path / WEIGHTS) != expected:
@@ -120,7 +126,14 @@ def load_checkpoint(path: str | Path, *, tokenizer=None, llm=None):
             f"checkpoint {path}: {WEIGHTS} does not match the hash in {META} "
             "(corrupt or tampered); refusing to load it"
         )
-    model = VitaTouch(cfg, tokenizer=tokenizer, llm=llm)
+    try:
+        model = VitaTouch(cfg, tokenizer=tokenizer, llm=llm)
+    except VitaTouchError:
+        raise
+    except (ValueError, TypeError, RuntimeError) as exc:  # sizes no model can have
+        raise VitaTouchError(
+            f"checkpoint {path}: cannot build the model {CONFIG} describes ({one_line(exc)})"
+        ) from None
     try:
         state = load_file(path / WEIGHTS)
     except Exception as exc:  # safetensors raises its own error types for corrupt files
@@ -132,6 +145,13 @@ def load_checkpoint(path: str | Path, *, tokenizer=None, llm=None):
         raise VitaTouchError(
             f"checkpoint {path} does not fit its config: "
             f"{len(missing)} missing and {len(unknown)} unexpected weights"
+        )
+    wrong = [k for k, v in state.items() if tuple(v.shape) != tuple(own[k].shape)]
+    if wrong:
+        raise VitaTouchError(
+            f"checkpoint {path} does not fit its config: {len(wrong)} weights have other shapes "
+            f"(first: {wrong[0]} {tuple(state[wrong[0]].shape)}, the config gives "
+            f"{tuple(own[wrong[0]].shape)})"
         )
     with torch.no_grad():
         for k, v in state.items():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -485,8 +486,11 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
 def _load_engine(args: argparse.Namespace):
     from vitatouch.inference import Engine
 
-    if args.adapter and args.adapter != "none" and not Path(args.adapter).is_dir():
-        raise VitaTouchError(f"--adapter {args.adapter} is not a folder")
+    if args.adapter and args.adapter != "none":  # refused before the base model loads
+        if not Path(args.adapter).is_dir():
+            raise VitaTouchError(f"--adapter {args.adapter} is not a folder")
+        if not (Path(args.adapter) / "adapter_config.json").is_file():
+            raise VitaTouchError(f"--adapter {args.adapter} is not a PEFT adapter (no adapter_config.json)")
     return Engine.load(args.checkpoint, args.adapter)
 
 
@@ -501,6 +505,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     bad = set(modalities) - {"vision", "tactile"}
     if bad or not modalities:
         raise VitaTouchError(f"--modalities takes vision, tactile or both, got {args.modalities!r}")
+    if args.without_stage1 and not args.ablations:
+        raise VitaTouchError("--without-stage1 is a row of the ablation table: give --ablations too")
     pairs = load_pairs(args.data, splits=(args.split,))
     if args.limit:
         pairs = pairs[: args.limit]
@@ -613,6 +619,13 @@ def cmd_ask(args: argparse.Namespace) -> int:
         failed = 0
         for n, row in rows:
             try:
+                odd = [
+                    k
+                    for k in ("rgb", "tactile", "background", "question")
+                    if row.get(k) is not None and not isinstance(row[k], str)
+                ]
+                if odd:
+                    raise VitaTouchError(f"{', '.join(odd)} must be a string (a path, or the question)")
                 rgb, tac, bg = _ask_images(
                     row.get("rgb"), row.get("tactile"), batch.parent, row.get("background")
                 )
@@ -834,6 +847,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # transformers' own "Loading weights" bars would bury a one-line answer or error on stderr;
+    # the commands print their own progress.
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -42,6 +42,9 @@ class Pair:
     tactile: Path | None
     questions: dict[str, Question] = field(default_factory=dict)
     tactile_background: Path | None = None  # the sensor's frame with nothing pressed
+    # Every label the dataset gives the pair, by label set (``pairs.jsonl``: VitaSim's
+    # "defect", "defect_presence", "defect_site"...), for judging an adapter on its own set.
+    labels: dict[str, str] = field(default_factory=dict)
 
 
 def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -> list[Pair]:
@@ -81,7 +84,26 @@ def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -
     if not pairs:
         wanted = f" in split(s) {', '.join(splits)}" if splits else ""
         raise VitaTouchError(f"{path} holds no annotations{wanted}")
+    _read_pair_labels(root / "pairs.jsonl", pairs)
     return list(pairs.values())
+
+
+def _read_pair_labels(path: Path, pairs: dict[str, Pair]) -> None:
+    """The ``labels`` of each pair from ``pairs.jsonl`` where the dataset has one (optional)."""
+    if not path.is_file():
+        return
+    with open(path, encoding="utf-8") as f:
+        for n, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                pair = pairs.get(row["pair_id"])
+                labels = row.get("labels") or {}
+                if pair is not None:
+                    pair.labels = {str(k): str(v) for k, v in labels.items() if isinstance(v, str)}
+            except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+                raise VitaTouchError(f"{path}:{n}: not a pair row ({exc})") from None
 
 
 def task_labels(pairs: list[Pair]) -> dict[str, list[str]]:

@@ -123,6 +123,7 @@ def evaluate_pairs(
     tasks = engine.tasks
     rows: list[dict] = []
     pending: list[tuple] = []  # descriptions: generated in batches at the end
+    skipped: dict[str, int] = {}  # per task: pairs whose truth is not among the model's classes
 
     def flush() -> None:
         texts = engine.generate_many(
@@ -144,13 +145,17 @@ def evaluate_pairs(
             if task == "material":
                 chosen = engine.describe(ctx, q.instruction)[0] if engine.descriptions else None
                 pending.append((ctx, q, pair.pair_id, chosen))
-            elif task in tasks and q.answer in tasks[task]:
+            elif task in tasks:
+                truth = _truth(engine, pair, task, q)
+                if truth not in tasks[task]:  # a class the model has no answer for
+                    skipped[task] = skipped.get(task, 0) + 1
+                    continue
                 probs, raw = engine.class_scores(ctx, task, q.instruction, tasks[task])
                 rows.append(
                     {
                         "pair_id": pair.pair_id,
                         "task": task,
-                        "truth": q.answer,
+                        "truth": truth,
                         "prediction": tasks[task][int(probs.argmax())],
                         "confidence": float(probs.max()),
                         "prediction_llm_only": tasks[task][int(raw.argmax())],
@@ -163,7 +168,20 @@ def evaluate_pairs(
             flush()
     if pending:
         flush()
-    return {"metrics": score_rows(rows, tasks, sentence_encoder), "rows": rows}
+    metrics = score_rows(rows, tasks, sentence_encoder)
+    for task, n in skipped.items():
+        metrics[f"{task}_outside_classes_n"] = n
+    return {"metrics": metrics, "rows": rows}
+
+
+def _truth(engine, pair: Pair, task: str, q) -> str:
+    """The right answer to judge a closed-set task on. An adapter is judged on the label set it
+    was trained on, where the dataset labels the pair under it (VitaSim asks its defect question
+    with the type-and-site answer, "Scratch, centre", and labels the pair "Scratch" under
+    ``defect`` too); otherwise the annotation's own answer."""
+    if task == engine.adapter_task and engine.adapter_label_set:
+        return pair.labels.get(engine.adapter_label_set, q.answer)
+    return q.answer
 
 
 def score_rows(

@@ -74,13 +74,27 @@ class Answer:
         }
 
 
+#: Keywords that say how to answer more than what about ("describe the defect"): they count
+#: half, so the subject decides.
+WEAK_KEYWORDS = frozenset({"describe"})
+
+
 def route_task(question: str, tasks: Sequence[str] = TASKS) -> str:
-    """The task a free question asks about (keyword routing, first match in TASKS order)."""
+    """The task a free question asks about: the task whose keywords it uses most (a weak
+    keyword counts half), ties going to the first in TASKS order; "other" when none."""
     text = question.lower()
+    best, best_score = "other", 0.0
     for task in TASKS:
-        if task in tasks and any(re.search(rf"\b{re.escape(k)}", text) for k in TASK_KEYWORDS[task]):
-            return task
-    return "other"
+        if task not in tasks:
+            continue
+        score = sum(
+            0.5 if k in WEAK_KEYWORDS else 1.0
+            for k in TASK_KEYWORDS[task]
+            if re.search(rf"\b{re.escape(k)}", text)
+        )
+        if score > best_score:
+            best, best_score = task, score
+    return best
 
 
 def _bounded(question: str) -> str:
@@ -109,6 +123,7 @@ class Engine:
         self._peft = None  # the PEFT wrapper, once an adapter was loaded
         self._adapter_name: str | None = None  # the loaded adapter's name in the wrapper
         self._adapter_task: str | None = None  # the task it answers (None: every question)
+        self.adapter_label_set: str | None = None  # the store's label set it was trained on
         self._live: str | None = None  # which adapter the wrapper runs now (None: the base)
         self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
@@ -169,6 +184,7 @@ class Engine:
                 if self._peft is not None:
                     self._peft.base_model.disable_adapter_layers()
                 self.adapter_id = self._adapter_name = self._adapter_task = self._live = None
+                self.adapter_label_set = None
                 self.tasks = dict(self.meta.get("tasks", {}))
                 self.temperatures = dict(self.meta.get("temperatures", {}))
                 self.fusion = dict(self.meta.get("fusion", {}))
@@ -220,6 +236,7 @@ class Engine:
             self.adapter_id = adapter_id or path.name
             self._adapter_name = self._live = name
             self._adapter_task = str(info["task"]) if info else None
+            self.adapter_label_set = str(info["label_set"]) if info.get("label_set") else None
             self.tasks = dict(self.meta.get("tasks", {}))
             self.temperatures = dict(self.meta.get("temperatures", {}))
             self.fusion = dict(self.meta.get("fusion", {}))

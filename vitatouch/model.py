@@ -351,6 +351,13 @@ def tokenize_chat(tokenizer, system_prompt: str, turns: list[tuple[str, str | No
     return ChatTokens(head=ids(head_text), segments=[(ids(t), tgt) for t, tgt in rendered if t])
 
 
+def packed_positions(attention_mask: torch.Tensor) -> torch.Tensor:
+    """Position ids that skip masked tokens (an absent modality's block, padding), as
+    ``generate`` derives them and as the inference engine runs a pair without the absent block:
+    training with these sees the same relative positions as every answer does."""
+    return (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
+
+
 def build_inputs(
     prefix: torch.Tensor,
     prefix_mask: torch.Tensor,

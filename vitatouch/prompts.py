@@ -71,7 +71,16 @@ HELD_OUT_INSTRUCTIONS: dict[str, tuple[str, ...]] = {
 TASK_KEYWORDS: dict[str, tuple[str, ...]] = {
     "hardness": ("hard", "soft", "firm", "stiff", "compliant"),
     "roughness": ("rough", "smooth", "texture", "finish"),
-    "material": ("material", "made of", "describe", "descriptor", "adjective", "feel and look"),
+    "material": (
+        "material",
+        "made of",
+        "describe",
+        "descriptor",
+        "adjective",
+        "feel and look",
+        "characteri",
+        "property words",
+    ),
     "defect": (
         "defect",
         "flaw",

@@ -22,7 +22,7 @@ from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_uint8, task
 from vitatouch.encoders import normalise
 from vitatouch.errors import VitaTouchError
 from vitatouch.losses import infonce, matching_loss, prefix_grounding, same_matrix, sample_hard_negatives
-from vitatouch.model import Encoded, VitaTouch, build_inputs, tokenize_chat
+from vitatouch.model import Encoded, VitaTouch, build_inputs, packed_positions, tokenize_chat
 from vitatouch.prompts import TRAIN_INSTRUCTIONS
 
 
@@ -102,9 +102,9 @@ class TrainConfig:
     """Optimisation settings (the paper's: AdamW, peak 1e-4, warm-up from 1e-6, decay 0.01)."""
 
     seed: int = 0
-    stage1_steps: int = 300
+    stage1_steps: int = 500  # the shipped default's recipe (checkpoints/default/meta.json)
     stage1_batch: int = 24
-    stage2_steps: int = 200
+    stage2_steps: int = 300
     stage2_batch: int = 4  # pairs per step through the LLM (the VQA loss)
     # Pairs per stage-2 step for the shared-space terms (alignment, vision-touch InfoNCE,
     # grounding), and so for the tactile encoder that stage 2 trains; the first stage2_batch of
@@ -259,8 +259,11 @@ def stage1_losses(
         sub_same = same[keep][:, keep]
         losses["itc"] = losses["itc"] + infonce(z, t_hat[keep], scale, sub_same)
         # Matching: each perception with its own text, a hard negative text, and each text with a
-        # hard negative perception; negatives are drawn from softmax(similarity), matches zeroed.
-        sim = z @ t_hat[keep].t()
+        # hard negative perception; negatives are drawn from softmax(similarity / temperature),
+        # matches zeroed, as BLIP-2 does. Cosines alone lie in [-1, 1], so their softmax is
+        # nearly uniform (the most similar text at most e^2 ~ 7 times likelier than the least):
+        # the contrastive temperature makes the draw follow similarity.
+        sim = (z @ t_hat[keep].t()).detach() * scale.detach()
         neg_text = sample_hard_negatives(sim, sub_same, gen)
         neg_perc = sample_hard_negatives(sim.t(), sub_same, gen)
         ok_t, ok_p = neg_text >= 0, neg_perc >= 0
@@ -326,7 +329,9 @@ def stage2_losses(
     # bfloat16 autocast through the frozen LLM: 1.7x faster on a CPU with AMX, and the LLM's own
     # weights stay float32 for inference.
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-        out = model.llm(inputs_embeds=embeds, attention_mask=attn, labels=labels)
+        out = model.llm(
+            inputs_embeds=embeds, attention_mask=attn, position_ids=packed_positions(attn), labels=labels
+        )
     losses = {"vqa": out.loss.float()}
     both = data.has_vision[idx] & data.has_tactile[idx]
     if both.sum() >= 2:

@@ -57,16 +57,22 @@ def test_ask_batch_answers_every_line_and_reports_bad_ones(capsys, test_checkpoi
                 {"rgb": rgb.name, "question": "Describe the material."},
                 {"tactile": "missing.png", "question": "Hard or soft?"},
                 {"question": "Hard or soft?"},
+                {"rgb": 5, "question": "Hard or soft?"},
+                {"rgb": [rgb.name], "question": "Hard or soft?"},
+                {"rgb": rgb.name, "question": {"text": "Hard?"}},
+                {"rgb": rgb.name, "tactile": tac.name, "question": "Rough or smooth?"},
             ]
         )
         + "\n"
     )
     code, out, err = _run(capsys, "ask", "--batch", batch, "--checkpoint", test_checkpoint)
     lines = [json.loads(line) for line in out.splitlines()]
-    assert len(lines) == 4 and code == 2
+    assert len(lines) == 8 and code == 2
     assert lines[0]["label"] in ("Hard", "Soft") and lines[1]["task"] == "material"
-    assert "error" in lines[2] and "error" in lines[3]
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 2
+    assert all("error" in line for line in lines[2:7])
+    assert "must be a string" in lines[4]["error"] and "must be a string" in lines[6]["error"]
+    assert lines[7]["task"] == "roughness"  # a bad line loses nothing after it
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 5
 
 
 @pytest.mark.parametrize("case", ["missing", "corrupt", "empty", "none", "no_question", "background_alone"])
@@ -132,11 +138,17 @@ def test_eval_writes_json_markdown_and_confusions(capsys, test_checkpoint, tiny_
         "--json",
         out,
         "--ablations",
+        "--without-stage1",
+        test_checkpoint,  # a stand-in: any checkpoint trained without stage 1 fills the row
         "--quiet",
     )
     assert code == 0, err
     report = json.loads(out.read_text())
-    assert set(report["variants"]) == {"full", "vision only", "touch only"}
+    assert set(report["variants"]) == {"full", "vision only", "touch only", "without stage 1"}
+    code, _, err = _run(
+        capsys, "eval", "--data", tiny_data, "--json", out, "--without-stage1", test_checkpoint
+    )
+    assert code == 2 and "give --ablations too" in err
     m = report["metrics"]
     for key in (
         "hardness_accuracy",
@@ -148,7 +160,7 @@ def test_eval_writes_json_markdown_and_confusions(capsys, test_checkpoint, tiny_
         assert 0.0 <= m[key] <= 1.0
     assert m["hardness_n"] == report["pairs"]
     table = out.with_suffix(".md").read_text()
-    assert "| full |" in table and "| touch only |" in table
+    assert "| full |" in table and "| touch only |" in table and "| without stage 1 |" in table
     assert (out.parent / "report-full-confusion.png").stat().st_size > 1000
 
 
@@ -192,3 +204,45 @@ def test_the_shipped_checkpoint_loads_and_answers(capsys, images):
     )
     assert code == 0, err
     assert json.loads(out)["task"] == "material"
+
+
+@pytest.mark.parametrize("damage", ["queries", "config_type", "config_list", "meta_tasks"])
+def test_a_damaged_checkpoint_is_refused_in_one_line(capsys, test_checkpoint, images, tmp_path, damage):
+    import shutil
+
+    rgb, _ = images
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(test_checkpoint, ckpt)
+    cfg, meta = json.loads((ckpt / "config.json").read_text()), json.loads((ckpt / "meta.json").read_text())
+    if damage == "queries":  # a config that no longer fits its weights
+        cfg["qformer_vision"]["num_queries"] = 16
+    elif damage == "config_type":
+        cfg["embed_dim"] = "wide"
+    elif damage == "config_list":
+        cfg = [cfg]
+    else:
+        meta["tasks"] = ["hardness"]
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+    (ckpt / "meta.json").write_text(json.dumps(meta))
+    code, out, err = _run(capsys, "ask", "--rgb", rgb, "--question", "Hard?", "--checkpoint", ckpt)
+    assert code == 2 and out == "", err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert str(ckpt) in err
+
+
+def test_ask_refuses_a_folder_that_is_not_an_adapter_before_loading(capsys, images, tmp_path):
+    rgb, _ = images
+    (tmp_path / "notes").mkdir()
+    code, _, err = _run(
+        capsys,
+        "ask",
+        "--rgb",
+        rgb,
+        "--question",
+        "Hard?",
+        "--adapter",
+        tmp_path / "notes",
+        "--checkpoint",
+        tmp_path / "never-loaded",
+    )
+    assert code == 2 and "is not a PEFT adapter" in err and len(err.strip().splitlines()) == 1

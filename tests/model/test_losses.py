@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import torch
 
 from vitatouch.losses import infonce, matching_loss, same_matrix, sample_hard_negatives
@@ -54,3 +55,32 @@ def test_matching_loss_is_bce():
     logits = torch.tensor([10.0, -10.0])
     assert matching_loss(logits, torch.tensor([1, 0])) < 1e-3
     assert matching_loss(logits, torch.tensor([0, 1])) > 5
+
+
+def test_stage1_draws_hard_negatives_at_the_contrastive_temperature(test_model, tiny_data, monkeypatch):
+    """BLIP-2 samples matching negatives from softmax(similarity / temperature): the sampler
+    must see the cosines times the learnt scale, not the bare cosines (whose softmax over
+    [-1, 1] is nearly uniform)."""
+    import random
+
+    from vitatouch import train
+    from vitatouch.data import load_pairs
+
+    pairs = load_pairs(tiny_data, splits=("train",))
+    data = train.TrainData(test_model, pairs, [], progress=False)
+    seen = []
+    real = train.sample_hard_negatives
+
+    def spy(sim, same, gen):
+        seen.append(sim)
+        return real(sim, same, gen)
+
+    monkeypatch.setattr(train, "sample_hard_negatives", spy)
+    with torch.no_grad():
+        test_model.logit_scale.fill_(float(np.log(50.0)))
+    batch = random.Random(0).sample([p for p in pairs if "hardness" in p.questions], 6)
+    train.stage1_losses(test_model, data, batch, "hardness", torch.Generator().manual_seed(0))
+    assert seen
+    for sim in seen:
+        assert not sim.requires_grad and sim.abs().max() <= 50.0 + 1e-4
+        assert sim.abs().max() > 1.0  # scaled: bare cosines never leave [-1, 1]

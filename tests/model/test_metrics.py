@@ -87,3 +87,69 @@ def test_the_llm_scores_descriptions_only_where_it_makes_more_choices_right():
     assert _llm_only_if_it_helps(weights, idle, align, target) == {**weights, "llm": 0.0}
     # A weight already 0 stays as it is.
     assert _llm_only_if_it_helps({**weights, "llm": 0.0}, helps, align, target)["llm"] == 0.0
+
+
+def test_an_adapter_is_judged_on_its_own_label_set(test_checkpoint, tiny_data, tmp_path):
+    """VitaSim asks its defect question with the type-and-site answer ("Scratch, centre"); an
+    adapter trained on the ``defect`` set (types) must be judged on the pair's ``defect`` label,
+    not on whether that answer happens to be one of its classes (which only "Normal" was: every
+    defective part fell out of the score). Pairs whose truth is outside its classes are counted."""
+    import copy
+    import json
+
+    from peft import LoraConfig, get_peft_model
+
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import evaluate_pairs
+    from vitatouch.inference import Engine
+
+    pairs = load_pairs(tiny_data, splits=("train", "val", "test"))
+    with_defect = [p for p in pairs if "defect" in p.questions]
+    types = sorted({p.labels["defect"] for p in with_defect})
+    assert "Normal" in types and len(types) >= 3  # VitaSim labels the pair under "defect" too
+    assert any(p.questions["defect"].answer != p.labels["defect"] for p in with_defect)
+    classes = types[:-1]  # one type the adapter has no class for
+    engine = Engine.load(test_checkpoint, default_adapter=False)
+    folder = tmp_path / "adapter"
+    get_peft_model(
+        copy.deepcopy(engine._base_llm), LoraConfig(r=2, lora_alpha=4, target_modules=["q_proj", "v_proj"])
+    ).save_pretrained(folder)
+    (folder / "vitatouch_task.json").write_text(
+        json.dumps({"task": "defect", "classes": classes, "temperature": 1.0, "label_set": "defect"})
+    )
+    engine.set_adapter(folder)
+    out = evaluate_pairs(engine.model, engine.meta, with_defect, engine=engine, progress=False)
+    rows = [r for r in out["rows"] if r["task"] == "defect"]
+    truth = {p.pair_id: p.labels["defect"] for p in with_defect}
+    assert rows and all(r["truth"] == truth[r["pair_id"]] and r["truth"] in classes for r in rows)
+    outside = sum(truth[p.pair_id] not in classes for p in with_defect)
+    assert outside > 0 and out["metrics"]["defect_outside_classes_n"] == outside
+    assert out["metrics"]["defect_n"] + outside == len(with_defect)
+    assert any(r["truth"] != "Normal" for r in rows)
+
+
+@pytest.mark.parametrize(
+    ("question", "task"),
+    [
+        ("Describe the defect on this part.", "defect"),
+        ("Describe the material and surface properties in five words.", "material"),
+        ("Is this object hard or soft?", "hardness"),
+        ("Rate the surface texture of this item as Smooth, Textured or Rough.", "roughness"),
+        ("Is the component acceptable, or does it have a defect?", "defect"),
+        ("What colour is the sky?", "other"),
+    ],
+)
+def test_questions_are_routed_by_their_subject(question, task):
+    from vitatouch.inference import route_task
+
+    assert route_task(question) == task
+
+
+def test_every_instruction_routes_to_its_own_task():
+    from vitatouch import prompts
+    from vitatouch.inference import route_task
+
+    for task in prompts.TASKS:
+        for held_out in (False, True):
+            for q in prompts.instructions(task, held_out=held_out):
+                assert route_task(q) == task, q

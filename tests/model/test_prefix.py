@@ -103,3 +103,27 @@ def test_query_and_shared_embedding_shapes(test_model):
     z = m.shared_embedding(q, "vision")
     assert z.shape == (2, m.cfg.embed_dim)
     assert torch.allclose(z.norm(dim=-1), torch.ones(2), atol=1e-5)
+
+
+@pytest.mark.parametrize("absent", ["vision", "tactile"])
+def test_training_reads_a_one_modality_pair_as_the_engine_does(test_model, absent):
+    """Training keeps an absent modality's block as masked zeros (batches stay rectangular);
+    the engine leaves the block out. With packed positions the two are the same computation:
+    the LLM's logits over the chat text agree."""
+    from vitatouch.model import packed_positions
+
+    m = test_model
+    torch.manual_seed(0)
+    x = torch.randn(1, 3, 32, 32)
+    with torch.no_grad():
+        q_v, q_t = m.encode_vision(x), m.encode_tactile(x)
+    enc = Encoded(None if absent == "vision" else q_v, None if absent == "tactile" else q_t)
+    prefix, pmask = m.prefix(enc)
+    chat = _chat(m, [("Is it hard?", "Hard")])
+    embeds, attn, _ = build_inputs(prefix, pmask, [chat], m.llm.get_input_embeddings())
+    with torch.no_grad():
+        masked = m.llm(inputs_embeds=embeds, attention_mask=attn, position_ids=packed_positions(attn)).logits
+        keep = attn[0].bool()
+        packed = m.llm(inputs_embeds=embeds[:, keep]).logits
+    n_text = int(keep.sum()) - len(chat.head) - int(pmask.sum())
+    assert torch.allclose(masked[0, keep][-n_text:], packed[0, -n_text:], atol=1e-4)

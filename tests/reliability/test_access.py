@@ -180,7 +180,7 @@ def _call(c: httpx.Client, fn_index: int, data: list, session: str) -> dict:
 @pytest.mark.parametrize(
     ("handler", "data", "refusal"),
     [
-        ("on_adapt", ["defect", 5], "may not adapt"),
+        ("on_adapt", ["defect", ["Normal", "Scratch"], 5], "may not adapt"),
         ("on_activate", [1], "may not activate"),
         ("on_import", ["folder", "/etc"], "may not import"),
         ("on_export", ["jsonl"], "may not export"),
