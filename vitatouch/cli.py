@@ -478,6 +478,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         progress=not args.quiet,
         init=Path(args.init) if args.init else None,
+        paths={k: getattr(args, f"{k}_model") for k in ("vision", "tactile", "text", "llm")},
     )
     print(json.dumps(result))
     return 0
@@ -786,6 +787,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder (annotations.jsonl, as `sim` writes)")
     p.add_argument("--out", required=True, help="checkpoint folder to write")
     p.add_argument("--preset", choices=["default", "test", "paper"], default="default")
+    for key, what in (
+        ("vision", "EVA-CLIP-G"),
+        ("tactile", "AnyTouch ViT-L"),
+        ("text", "a BERT text encoder"),
+        ("llm", "Vicuna-7B"),
+    ):
+        p.add_argument(f"--{key}-model", metavar="DIR", help=f"the paper preset's {what} folder")
     p.add_argument("--stage", choices=["1", "2", "all"], default="all")
     p.add_argument("--max-steps", type=int, help="cap the steps of each stage")
     p.add_argument("--stage1-steps", type=int)

@@ -262,7 +262,10 @@ def preset(name: str, *, paths: dict[str, str] | None = None) -> VitaTouchConfig
         paths = paths or {}
         missing = [k for k in ("vision", "tactile", "text", "llm") if not paths.get(k)]
         if missing:
-            raise ValueError(f"the paper preset needs local model folders for: {', '.join(missing)}")
+            flags = " ".join(f"--{k}-model DIR" for k in missing)
+            raise ValueError(
+                f"the paper preset needs local model folders for: {', '.join(missing)} (pretrain {flags})"
+            )
         # BLIP-2's Q-Former: BERT-base sized, cross-attention every second layer.
         big = QFormerConfig(
             num_queries=32,

@@ -84,6 +84,8 @@ class ImageEncoder(torch.nn.Module):
             from transformers import AutoModel
 
             self.backbone = AutoModel.from_pretrained(cfg.path)
+            if hasattr(self.backbone, "vision_model"):  # a CLIP-style folder (EVA-CLIP): its image tower
+                self.backbone = self.backbone.vision_model
             hidden = getattr(self.backbone.config, "hidden_size", None)
             if hidden is None:  # composite configs (CLIP-style) keep it in vision_config
                 hidden = self.backbone.config.vision_config.hidden_size

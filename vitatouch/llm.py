@@ -121,6 +121,14 @@ def load_tokenizer(cfg: LLMConfig):
     if tok.pad_token is None:
         tok.pad_token = tok.eos_token
     if not getattr(tok, "chat_template", None):
+        import warnings
+
+        warnings.warn(
+            f"the tokenizer in {folder} has no chat template; using ChatML, which an LLM not "
+            "trained on it (Vicuna's USER:/ASSISTANT: format) reads less well: add the model's own "
+            "template to its tokenizer_config.json",
+            stacklevel=2,
+        )
         tok.chat_template = CHATML_TEMPLATE
     return tok
 

@@ -637,12 +637,14 @@ def pretrain(
     max_steps: int | None = None,
     progress: bool = True,
     init: Path | None = None,
+    paths: dict[str, str] | None = None,
 ) -> dict:
     """``vitatouch pretrain``: train the stages on a dataset and save a checkpoint in ``out``.
 
     Args:
         max_steps: cap on the steps of each stage (quick runs).
         init: a checkpoint to start from (stage 2 after a separate stage-1 run).
+        paths: the ``paper`` preset's local model folders (see :func:`vitatouch.config.preset`).
     """
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
@@ -669,7 +671,11 @@ def pretrain(
     if init is not None:
         model, _ = load_checkpoint(init)
     else:
-        model = VitaTouch(preset(preset_name))
+        try:
+            config = preset(preset_name, paths=paths)
+        except ValueError as exc:
+            raise VitaTouchError(str(exc)) from None
+        model = VitaTouch(config)
     data = TrainData(model, train, val, progress=progress, frozen_tactile=STAGE1 in STAGES[stages])
     history = History()
     resume = load_resume(out)

@@ -96,3 +96,57 @@ def test_paper_preset_builds_saves_loads_and_answers(paper_folders, tmp_path):
         ref.score(ref.encode(img, img), "Hard or soft?", ["Hard", "Soft"]),
         atol=1e-5,
     )
+
+
+def test_a_clip_style_folder_gives_its_image_tower(tmp_path):
+    """EVA-CLIP ships as a CLIP-style model (text and image towers): the encoder takes the
+    image tower's tokens, not the composite model (which wants input_ids too)."""
+    from transformers import CLIPConfig, CLIPModel
+
+    from vitatouch.config import EncoderConfig
+    from vitatouch.encoders import ImageEncoder
+
+    CLIPModel(
+        CLIPConfig(
+            text_config={
+                "hidden_size": 16,
+                "num_hidden_layers": 1,
+                "num_attention_heads": 2,
+                "intermediate_size": 32,
+            },
+            vision_config={
+                "image_size": 32,
+                "patch_size": 8,
+                "hidden_size": 24,
+                "num_hidden_layers": 1,
+                "num_attention_heads": 2,
+                "intermediate_size": 48,
+            },
+            projection_dim=8,
+        )
+    ).save_pretrained(tmp_path / "clip")
+    enc = ImageEncoder(EncoderConfig(kind="hf", path=str(tmp_path / "clip"), image_size=32))
+    assert enc.out_dim == 24
+    tokens = enc(torch.randn(2, 3, 32, 32))
+    assert tokens.shape == (2, 17, 24)  # 16 patches and the class token
+
+
+def test_pretrain_paper_names_the_folders_it_needs(tmp_path, tiny_data, capsys):
+    from vitatouch.cli import main
+
+    code = main(
+        [
+            "pretrain",
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(tmp_path / "ck"),
+            "--preset",
+            "paper",
+            "--vision-model",
+            str(tmp_path),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "--tactile-model DIR --text-model DIR --llm-model DIR" in err and "--vision-model" not in err
