@@ -184,10 +184,14 @@ class Station:
         self.worker_idle_exit_s = worker_idle_exit_s
         self._lock = threading.RLock()
         self._robot: OrderedDict[int, Inspection] = OrderedDict()  # the robot API's pairs
-        self.recovered = self._recover()
-        # Files a crash left without a row (older than the grace, so no live writer's).
-        self.swept = self.store.sweep(min_age_s=orphan_grace_s)
-        self._install_shipped_adapter()
+        # Recovery and the starter's install under the worker lock when no worker holds it: a
+        # worker starting meanwhile would otherwise take the starter's folder, not yet
+        # registered, for one a crash left.
+        with jobs.worker_lock(self.data_dir) as got:
+            self.recovered = jobs.recover(self.store) if got else None
+            # Files a crash left without a row (older than the grace, so no live writer's).
+            self.swept = self.store.sweep(min_age_s=orphan_grace_s)
+            self._install_shipped_adapter()
         self.adapter_problem: str | None = None
         self._synced_at = 0.0
         self._follow_store(force=True)

@@ -315,6 +315,9 @@ class TrainResult:
     stopped: str = "converged"  # converged | max_epochs | max_steps
     wall_s: float = 0.0
     steps: int = 0
+    # The LoRA weights of the best epoch, as saved (PEFT's state-dict names; the no-op start's
+    # when no epoch beat it): what the folder must hold.
+    state: dict = field(default_factory=dict, repr=False)
 
 
 class Cancelled(Exception):
@@ -475,6 +478,7 @@ def train_lora(
     result.steps = step
     if best_state is not None:
         set_peft_model_state_dict(peft_model, best_state)
+    result.state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
     peft_model.eval()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -458,3 +458,23 @@ def test_cancel_racing_the_end_of_the_run_says_so_in_one_line(store, monkeypatch
     monkeypatch.setattr(store, "get_run", get_run)
     with pytest.raises(AdaptError, match=f"^run {rid} is failed; only a queued or running run"):
         cancel(store, rid)
+
+
+def test_the_saved_adapter_holds_the_best_epochs_weights(store, test_checkpoint, tmp_path):
+    """What training kept as its best (the weights validation chose) is what the folder holds,
+    tensor for tensor: a reload cannot be compared only with another reload."""
+    from safetensors.torch import load_file
+
+    from finetune.jobs import _load_items
+    from finetune.lora import encode_examples, train_lora
+
+    engine = Engine.load(test_checkpoint, default_adapter=False)
+    plan = plan_run(store, "defect", 2)
+    train = encode_examples(engine.model, _load_items(store, plan.train))
+    val = encode_examples(engine.model, _load_items(store, plan.val))
+    slow = LoraSettings(top_layers=1, max_epochs=4, min_epochs=4, batch_size=2, lr=5e-3)
+    result = train_lora(engine.model, train, val, "defect", CLASSES, tmp_path / "a", slow)
+    saved = load_file(tmp_path / "a" / "adapter_model.safetensors")
+    assert result.state and set(saved) == set(result.state)
+    assert all(torch.equal(saved[k], result.state[k]) for k in saved)
+    assert any(v.abs().sum() > 0 for k, v in saved.items() if "lora_B" in k)  # it learnt something

@@ -377,3 +377,21 @@ def test_a_description_is_chosen_among_the_trained_ones(test_checkpoint, tiny_da
     engine.descriptions = []
     assert not engine.describes("material")
     assert isinstance(engine.ask(ctx, "Describe the material.", max_new_tokens=4).answer, str)
+
+
+def test_a_half_precision_save_loads_back_within_float16(test_model, tmp_path):
+    """The shipped default is stored as float16 (to stay small): it loads into the float32 model
+    with every trained weight within float16's rounding, the integer buffers exact."""
+    from vitatouch.checkpoint import load_checkpoint, save_checkpoint
+
+    save_checkpoint(test_model, tmp_path / "half", {"tasks": {"hardness": ["Hard", "Soft"]}}, half=True)
+    loaded, meta = load_checkpoint(tmp_path / "half")
+    assert meta["id"].startswith("vitatouch-test-")
+    want, got = test_model.saved_state(), loaded.saved_state()
+    assert set(want) == set(got)
+    for k, v in want.items():
+        assert got[k].dtype == v.dtype
+        if v.is_floating_point():
+            assert torch.allclose(got[k], v.half().float(), atol=0, rtol=0), k
+        else:
+            assert torch.equal(got[k], v), k
