@@ -182,6 +182,7 @@ class Station:
         self.base_model = str(self.engine.meta.get("id"))
         self.spawn_workers = spawn_workers
         self.worker_idle_exit_s = worker_idle_exit_s
+        self._worker = None  # the worker process this station started last
         self._lock = threading.RLock()
         self._robot: OrderedDict[int, Inspection] = OrderedDict()  # the robot API's pairs
         # Recovery and the starter's install under the worker lock when no worker holds it: a
@@ -259,9 +260,10 @@ class Station:
         self.store.activate_adapter(self.base_model, adapter_id, reason="shipped starter adapter")
 
     def sync_adapter(self) -> None:
-        """Put the store's active adapter on the engine (hash-checked), or none."""
-        active = self.store.active_adapter(self.base_model)
+        """Put the store's active adapter on the engine (hash-checked), or none. The store is read
+        under the lock, so an activation cannot be undone by a look that began before it."""
         with self._lock:
+            active = self.store.active_adapter(self.base_model)
             if active is None:
                 self.engine.set_adapter(None)
             elif self.engine.adapter_id != active.name:
@@ -585,8 +587,15 @@ class Station:
         return run_id
 
     def _ensure_worker(self) -> None:
-        if self.spawn_workers:
-            jobs.spawn_worker(
+        """Start a worker unless one runs, or the one started last is still starting (it takes
+        the lock only after its imports, seconds later: the progress poll must not start a
+        worker a second meanwhile)."""
+        if not self.spawn_workers:
+            return
+        with self._lock:
+            if self._worker is not None and self._worker.poll() is None:
+                return
+            self._worker = jobs.spawn_worker(
                 self.data_dir,
                 db_url=self.db_url,
                 checkpoint=self.checkpoint,

@@ -640,7 +640,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 counts = station.class_counts(user, name)
             except USER_ERRORS:
                 return pd.DataFrame(), gr.update(choices=[], value=[])
-            df = pd.DataFrame([{"class": c, "examples": counts.get(c, 0)} for c in classes])
+            # Every class of the set, those nobody labelled yet at 0 (a free-text set has no
+            # classes: its values as they were labelled).
+            shown = classes or list(counts)
+            df = pd.DataFrame([{"class": c, "examples": counts.get(c, 0)} for c in shown])
             return df, gr.update(choices=classes, value=classes)
 
         a_set.change(on_counts, a_set, [a_counts, a_classes], api_name=False)
@@ -691,7 +694,8 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         def on_adapt(name, classes, k, request: gr.Request):
             try:
-                run_id = station.adapt(_user(request), name, int(k), classes=classes or None)
+                # An emptied Classes box is a choice of none (refused), not "all of them".
+                run_id = station.adapt(_user(request), name, int(k), classes=list(classes or []))
             except USER_ERRORS as exc:
                 _fail(exc)
             return run_id, f"Run {run_id} queued.", gr.Timer(active=True), runs_df(_user(request)), []

@@ -49,6 +49,7 @@ from vitatouch.errors import VitaTouchError, one_line
 ADAPTERS = "adapters"
 PARTIAL_PREFIX = ".partial-"
 LOCK_NAME = ".worker.lock"
+STATION_ID = "station-id"
 
 
 class AdaptError(VitaTouchError):
@@ -112,7 +113,9 @@ def plan_run(
     if unknown:
         raise AdaptError(f"label set {label_set!r} has no class {', '.join(map(repr, unknown))}")
     if len(wanted) < 2:
-        raise AdaptError(f"label set {label_set!r}: adaptation needs at least two classes, got {len(wanted)}")
+        raise AdaptError(
+            f"label set {label_set!r}: choose at least two classes to adapt to (got {len(wanted)})"
+        )
     rows = store.labelled_samples(label_set, wanted)
     if not rows:
         raise AdaptError(f"label set {label_set!r} has no labelled examples yet; label some first")
@@ -122,16 +125,56 @@ def plan_run(
     need_n = k + 2
     short = [f"{c} ({counts[c]})" for c in wanted if counts[c] < need_n]
     if short:
+        unlabelled = classes is None and any(counts[c] == 0 for c in wanted)
         raise AdaptError(
             f"K={k} needs at least {need_n} examples per class ({k} to train, 1 to validate, "
             f"1 to test); too few: {', '.join(short)}"
+            + ("; or leave out the classes nobody has labelled (choose the classes)" if unlabelled else "")
         )
     by_part: dict[str, list[tuple[int, str]]] = defaultdict(list)
     for sid, part, value in rows:
         by_part[part if part else f"sample:{sid}"].append((sid, value))
+    cap = max_val_per_class if max_val_per_class is not None else val_per_class(k)
     rng = random.Random(seed)
-    parts = sorted(by_part)
-    rng.shuffle(parts)
+    shuffled = sorted(by_part)
+    rng.shuffle(shuffled)
+    # The seed's shuffle first; when parts are few and uneven that can spend them badly (three
+    # small parts on training where one big one would do), so then training takes the parts
+    # richest in its class first, and then other shuffles, before saying it cannot be done.
+    orders = [(shuffled, False), (shuffled, True)]
+    for extra in range(1, 9):
+        again = sorted(by_part)
+        random.Random(seed * 1000 + extra).shuffle(again)
+        orders.append((again, extra % 2 == 0))
+    first_error: AdaptError | None = None
+    for order, richest_first in orders:
+        try:
+            train, val, test = _allocate(
+                {p: list(v) for p, v in by_part.items()}, order, wanted, counts, k, cap, richest_first
+            )
+            break
+        except AdaptError as exc:
+            first_error = first_error or exc
+    else:
+        assert first_error is not None
+        raise first_error
+    return Plan(
+        label_set, task_for(label_set), tuple(wanted), k, tuple(train), tuple(val), tuple(test), counts
+    )
+
+
+def _allocate(
+    by_part: dict[str, list[tuple[int, str]]],
+    parts: list[str],
+    wanted: list[str],
+    counts: dict[str, int],
+    k: int,
+    cap: int,
+    richest_first: bool,
+) -> tuple[list[tuple[int, str]], list[tuple[int, str]], list[tuple[int, str]]]:
+    """One attempt at :func:`plan_run`'s split, parts taken in ``parts`` order (training takes
+    the parts with most examples of its class first when ``richest_first``); consumes
+    ``by_part``. Raises :class:`AdaptError` when a split is left without a class."""
     rarest_first = sorted(wanted, key=lambda c: counts[c])
 
     def parts_with(c: str) -> list[str]:
@@ -142,7 +185,10 @@ def plan_run(
     need = dict.fromkeys(wanted, k)
     train: list[tuple[int, str]] = []
     for c in rarest_first:
-        for p in parts_with(c):
+        candidates = parts_with(c)
+        if richest_first:
+            candidates.sort(key=lambda p: -sum(v == c for _, v in by_part[p]))  # stable: order breaks ties
+        for p in candidates:
             if need[c] <= 0:
                 break
             for sid, v in by_part.pop(p):
@@ -156,7 +202,6 @@ def plan_run(
         )
     # Then the parts left go to validation and test in turn, per class, up to the cap; a part
     # whose classes are all at their cap is skipped so it stays free for classes still short.
-    cap = max_val_per_class if max_val_per_class is not None else val_per_class(k)
     held: dict[str, list[tuple[int, str]]] = {"val": [], "test": []}
     n = {split: dict.fromkeys(wanted, 0) for split in held}
     for c in rarest_first:
@@ -177,16 +222,7 @@ def plan_run(
                 f"class {', '.join(missing)}: no part is left for {what} once training has the "
                 f"parts it needs for K={k}; label examples on other parts or lower K"
             )
-    return Plan(
-        label_set,
-        task_for(label_set),
-        tuple(wanted),
-        k,
-        tuple(train),
-        tuple(held["val"]),
-        tuple(held["test"]),
-        counts,
-    )
+    return train, held["val"], held["test"]
 
 
 def submit(
@@ -233,11 +269,26 @@ def cancel(store: Store, run_id: int) -> None:
 
 
 def station_of(data_dir: str | Path) -> str:
-    """This station's name for its runs: host and data dir (stations may share a database, never
-    a data dir)."""
-    import socket
+    """This station's name for its runs: an id kept in the data dir (``station-id``), made once.
+    Stations may share a database, never a data dir; the id survives a new hostname or mount
+    point (a container recreated on the same volume is the same station)."""
+    import uuid
 
-    return f"{socket.gethostname()}:{Path(data_dir).resolve()}"
+    path = Path(data_dir) / STATION_ID
+    try:
+        return path.read_text().strip()
+    except FileNotFoundError:
+        pass
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{STATION_ID}.{os.getpid()}")
+    tmp.write_text(f"station-{uuid.uuid4().hex[:16]}\n")
+    try:
+        os.link(tmp, path)  # the first writer wins; a racing one reads its id
+    except FileExistsError:
+        pass
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path.read_text().strip()
 
 
 # -- execution ----------------------------------------------------------------------------------
@@ -652,9 +703,11 @@ def follow_run(
     """Wait for a run another process executes, passing its progress on; returns what
     :meth:`Runner.execute` returns, or raises :class:`AdaptError` when it fails or is
     cancelled. While it is queued with no worker alive (one left just as it was queued) a
-    worker is started. Ctrl-C cancels the run."""
+    worker is started, one at a time; when started workers keep ending with the run still
+    queued, it says so and points to the worker's log. Ctrl-C cancels the run."""
     seen: dict | None = None
-    last_spawn = -math.inf
+    proc: subprocess.Popen | None = None
+    tries = 0
     try:
         while True:
             run = store.get_run(run_id)
@@ -672,10 +725,18 @@ def follow_run(
             if run.progress and run.progress != seen and on_progress:
                 seen = run.progress
                 on_progress(seen)
-            now = time.monotonic()
-            if run.status == "queued" and now - last_spawn > 5 and not worker_running(store.data_dir):
-                spawn_worker(store.data_dir, db_url=db_url, checkpoint=checkpoint)
-                last_spawn = now
+            starting = proc is not None and proc.poll() is None
+            if run.status == "queued" and not starting and not worker_running(store.data_dir):
+                if tries >= 3:
+                    log = Path(store.data_dir) / "logs" / "worker.log"
+                    raise AdaptError(
+                        f"run {run_id} is still queued: {tries} workers started for it ended "
+                        f"without taking it (see {log})"
+                    )
+                proc = spawn_worker(store.data_dir, db_url=db_url, checkpoint=checkpoint)
+                tries += proc is not None
+            elif run.status == "running":
+                tries = 0
             time.sleep(poll_s)
     except KeyboardInterrupt:
         try:

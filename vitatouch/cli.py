@@ -277,6 +277,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         format_progress,
         recover,
         spawn_worker,
+        station_of,
         submit,
         worker_lock,
     )
@@ -337,7 +338,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             out = follow_run(store, run_id, db_url=args.db, on_progress=lambda info: show(run_id, info))
-        elif store.next_queued_run() is not None:  # queued by the app while this ran
+        elif store.next_queued_run(station=station_of(store.data_dir)) is not None:  # the app's, meanwhile
             spawn_worker(store.data_dir, db_url=args.db)
         if args.activate:
             store.activate_adapter(

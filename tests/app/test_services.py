@@ -193,3 +193,25 @@ def test_a_station_starts_a_worker_for_runs_queued_before_it_started(tmp_path, t
         assert started[0][1]["checkpoint"] == test_checkpoint
     finally:
         again.close()
+
+
+def test_the_progress_poll_starts_one_worker_while_it_is_starting(station, monkeypatch):
+    """The Adapt tab looks at a queued run every second; a worker takes the lock seconds after
+    it starts. One start, not one a second, until that worker has ended."""
+    from finetune import jobs
+
+    class Proc:
+        rc = None
+
+        def poll(self):
+            return self.rc
+
+    procs = []
+    monkeypatch.setattr(jobs, "spawn_worker", lambda *a, **kw: procs.append(Proc()) or procs[-1])
+    station.spawn_workers = True
+    for _ in range(5):
+        station._ensure_worker()
+    assert len(procs) == 1
+    procs[0].rc = 0  # it ended (idle, or the run done)
+    station._ensure_worker()
+    assert len(procs) == 2

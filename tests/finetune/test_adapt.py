@@ -478,3 +478,50 @@ def test_the_saved_adapter_holds_the_best_epochs_weights(store, test_checkpoint,
     assert result.state and set(saved) == set(result.state)
     assert all(torch.equal(saved[k], result.state[k]) for k in saved)
     assert any(v.abs().sum() > 0 for k, v in saved.items() if "lora_B" in k)  # it learnt something
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_plan_finds_a_split_when_parts_are_few_and_uneven(tmp_path, seed):
+    """Each class on three parts of 3, 1 and 1 examples, K=2: the big part must train, the small
+    ones validate and test; whatever the seed's shuffle, a plan that exists is found."""
+    s = Store(tmp_path / "d")
+    s.create_label_set("defect", ["Normal", "Dent"])
+    n_images = 0
+    for c in ("Normal", "Dent"):
+        for part, n in (("big", 3), ("a", 1), ("b", 1)):
+            for _ in range(n):
+                n_images += 1
+                s.add_labelled_sample(rgb=_png(9000 + n_images, 0), part=f"{c}-{part}", labels={"defect": c})
+    plan = plan_run(s, "defect", 2, seed=seed)
+    assert len(plan.train) == 4 and {lab for _, lab in plan.test} == {"Normal", "Dent"}
+    s.close()
+
+
+def test_a_station_keeps_its_id_in_its_data_dir(tmp_path):
+    from finetune.jobs import station_of
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert station_of(a) == station_of(a) != station_of(b)
+    moved = tmp_path / "remounted"
+    a.rename(moved)  # the same volume at another path (a recreated container): the same station
+    assert station_of(moved) == (moved / "station-id").read_text().strip()
+    assert station_of(moved) != station_of(b)
+
+
+class _Proc:
+    def __init__(self, rc):
+        self.rc = rc
+
+    def poll(self):
+        return self.rc
+
+
+def test_following_a_run_gives_up_when_started_workers_never_take_it(store, monkeypatch):
+    from finetune import jobs
+
+    rid = submit(store, "defect", 2, base_model="m")
+    started = []
+    monkeypatch.setattr(jobs, "spawn_worker", lambda *a, **kw: started.append(1) or _Proc(1))
+    with pytest.raises(AdaptError, match=rf"run {rid} is still queued: 3 workers .*/logs/worker.log"):
+        jobs.follow_run(store, rid, poll_s=0.01)
+    assert len(started) == 3 and store.get_run(rid).status == "queued"
