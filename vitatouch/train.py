@@ -489,8 +489,14 @@ def fit(
         best_state = resume.get("best_state")
         rng.setstate(_tuple_state(resume["rng"]))
         gen.set_state(resume["gen"])
+        if "torch_rng" in resume:  # dropout and modality dropout draw from torch's own generator
+            torch.set_rng_state(resume["torch_rng"])
         print(f"pretrain: resuming {stage.name} at step {start}/{steps}", file=sys.stderr)
     order: list[Pair] = []
+    if resume and resume.get("stage") == stage.name and resume.get("order"):
+        # The rest of the epoch the killed run was in, so the resumed run sees the same batches.
+        by_id = {p.pair_id: p for p in data.train}
+        order = [by_id[i] for i in resume["order"] if i in by_id]
     bar = _bar(steps, stage.name, progress)
     bar.update(start)
     t0 = time.time()
@@ -553,7 +559,7 @@ def fit(
             bar.write(
                 f"{stage.name} step {step + 1}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
             )
-            _save_resume(out, stage, step + 1, opt, rng, gen, best, best_state, history, model)
+            _save_resume(out, stage, step + 1, opt, rng, gen, best, best_state, history, model, order)
             plot_curves(history, out / "curves.png")
     bar.close()
     if best_state is not None:
@@ -565,8 +571,12 @@ def _tuple_state(state):
     return tuple(_tuple_state(s) if isinstance(s, list) else s for s in state)
 
 
-def _save_resume(out: Path, stage: Stage, step: int, opt, rng, gen, best, best_state, history, model) -> None:
-    """A resumable snapshot (``resume.pt``, tensors and plain values only: loads weights_only)."""
+def _save_resume(
+    out: Path, stage: Stage, step: int, opt, rng, gen, best, best_state, history, model, order=()
+) -> None:
+    """A resumable snapshot (``resume.pt``, tensors and plain values only: loads weights_only):
+    weights, optimiser, every random state and the batches left in the epoch, so a resumed run
+    takes the steps the killed one would have."""
     out.mkdir(parents=True, exist_ok=True)
     blob = {
         "stage": stage.name,
@@ -575,6 +585,8 @@ def _save_resume(out: Path, stage: Stage, step: int, opt, rng, gen, best, best_s
         "model": {k: v.detach().clone() for k, v in model.saved_state().items()},
         "rng": _list_state(rng.getstate()),
         "gen": gen.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "order": [p.pair_id for p in order],
         "best": best,
         "best_state": best_state,
         "history": history.rows,

@@ -395,3 +395,51 @@ def test_a_half_precision_save_loads_back_within_float16(test_model, tmp_path):
             assert torch.allclose(got[k], v.half().float(), atol=0, rtol=0), k
         else:
             assert torch.equal(got[k], v), k
+
+
+def test_a_resumed_stage_takes_the_steps_the_killed_one_would_have(tiny_data, tmp_path, monkeypatch):
+    """Killed after its step-2 snapshot, then resumed in a fresh model: the same batches, random
+    draws and optimiser state, so the same losses at steps 3 and 4 and the same weights as a run
+    never interrupted."""
+    from vitatouch import train
+
+    pairs = load_pairs(tiny_data)
+    split = ([p for p in pairs if p.split == "train"], [p for p in pairs if p.split == "val"])
+
+    def fresh():
+        torch.manual_seed(0)
+        model = VitaTouch(preset("test"))
+        return model, TrainData(model, *split, progress=False)
+
+    cfg = _few_steps()
+    cfg.stage1_steps = 4
+    model, data = fresh()
+    whole_history = train.History()
+    train.fit(model, STAGE1, data, cfg, tmp_path / "whole", history=whole_history, progress=False)
+    whole = {k: v.clone() for k, v in model.saved_state().items()}
+
+    real = train._save_resume
+
+    def save_then_die(out, stage, step, *args, **kw):
+        real(out, stage, step, *args, **kw)
+        if step == 2:
+            raise KeyboardInterrupt  # the plug is pulled just after the snapshot
+
+    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    model, data = fresh()
+    with pytest.raises(KeyboardInterrupt):
+        train.fit(model, STAGE1, data, cfg, tmp_path / "killed", history=train.History(), progress=False)
+    monkeypatch.setattr(train, "_save_resume", real)
+    snap = train.load_resume(tmp_path / "killed")
+    assert snap["step"] == 2 and snap["order"]
+    torch.manual_seed(123)  # a new process: whatever state torch starts in
+    model, data = fresh()
+    model.load_state_dict(snap["model"], strict=False)
+    history = train.History(list(snap["history"]))
+    train.fit(model, STAGE1, data, cfg, tmp_path / "killed", history=history, progress=False, resume=snap)
+    def losses(h):
+        return [(r["step"], r["loss"]) for r in h.rows if "loss" in r and r["step"] > 2]
+
+    assert losses(history) == losses(whole_history) and len(losses(history)) == 2
+    resumed = model.saved_state()
+    assert all(torch.equal(resumed[k], whole[k]) for k in whole)
