@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -28,14 +28,20 @@ def classification_metrics(truth: Sequence[str], pred: Sequence[str], classes: S
 
 @torch.no_grad()
 def evaluate_examples(
-    engine, examples: Sequence[Example], task: str, classes: Sequence[str]
+    engine,
+    examples: Sequence[Example],
+    task: str,
+    classes: Sequence[str],
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[dict, list[torch.Tensor], list[int]]:
     """Ask each example the task's held-out question through ``engine`` (whatever adapter it has
     on), and score the closed-set answer. Returns the metrics, the raw class scores and the true
-    class indices (for the confidence temperature)."""
+    class indices (for the confidence temperature). ``progress(done, total)`` after each."""
     questions = instructions_for(task, classes, held_out=True)
     truth, pred, raws, idx = [], [], [], []
     for i, ex in enumerate(examples):
+        if progress:
+            progress(i, len(examples))
         ctx = engine.context(ex.prefix, ex.modalities, ex.embedding, task=task)
         raw = engine.score(ctx, questions[i % len(questions)], classes, task=task)
         best = int(torch.argmax(raw))

@@ -441,8 +441,17 @@ class Runner:
             if cancelled():
                 raise Cancelled()
             self._activate_current()
+
+            def evaluating(offset: int, total: int):
+                def report(done: int, _n: int) -> None:
+                    if done % 8 == 0 and cancelled():
+                        raise Cancelled()
+                    progress({"phase": "evaluating", "step": offset + done, "total": total})
+
+                return report
+
             progress({"phase": "evaluating", "step": 0, "total": len(test)}, force=True)
-            before, _, _ = evaluate_examples(self.engine, test, task, classes)
+            before, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(0, len(test)))
             before["held_out"] = held_out
             store.update_run(run_id, metrics_before=before)
             if cancelled():
@@ -468,9 +477,11 @@ class Runner:
             # Calibrate on validation, then judge on test, the adapter as chat will load it.
             self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
             progress({"phase": "evaluating", "step": 0, "total": len(val) + len(test)}, force=True)
-            _, raw, truth = evaluate_examples(self.engine, val, task, classes)
+            both = len(val) + len(test)
+            _, raw, truth = evaluate_examples(self.engine, val, task, classes, evaluating(0, both))
             temperature = fit_temperature(raw, truth)
-            after, _, _ = evaluate_examples(self.engine, test, task, classes)  # argmax: no temperature
+            # (accuracy is the argmax: the temperature changes no answer)
+            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(val), both))
             if cancelled():
                 raise Cancelled()
             write_task_info(

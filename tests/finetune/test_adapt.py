@@ -154,7 +154,9 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     seen = []
     out = runner.execute(run_id, on_progress=seen.append)
     phases = {p["phase"] for p in seen}
-    assert {"encoding", "preparing", "training", "validating"} <= phases
+    assert {"encoding", "evaluating", "preparing", "training", "validating"} <= phases
+    evaluating = [p["step"] for p in seen if p["phase"] == "evaluating"]
+    assert max(evaluating) > 0  # it moves while the held-out examples are asked
     run = store.get_run(run_id, with_samples=True)
     assert run.status == "succeeded" and run.adapter_id == out["adapter_id"]
     assert run.metrics_before["n"] == run.metrics_after["n"] > 0
