@@ -208,7 +208,13 @@ class VitaTouch(nn.Module):
         """A tactile frame (uint8 RGB) as this model's tactile encoder takes it: the frame itself,
         or its difference from the sensor's flat-gel ``background`` (estimated from the frame
         when ``None``), as ``cfg.tactile.input`` says. Every path (training, evaluation,
-        inference, adaptation) prepares touch through here."""
+        inference, adaptation) prepares touch through here.
+
+        A frame far larger than any tactile sensor gives (a phone photo uploaded by mistake, a
+        36-megapixel export) is first reduced to :data:`MAX_TACTILE_SIDE` on its long side, with
+        its background: the encoder reads 224 px anyway, and the difference at full size took
+        seconds and gigabytes on the station's CPU."""
+        frame, background = _bounded_tactile(frame, background)
         if self.cfg.tactile.input == "difference":
             return difference_image(frame, background)
         return frame
@@ -349,6 +355,25 @@ def tokenize_chat(tokenizer, system_prompt: str, turns: list[tuple[str, str | No
         return tokenizer(text, add_special_tokens=False).input_ids
 
     return ChatTokens(head=ids(head_text), segments=[(ids(t), tgt) for t, tgt in rendered if t])
+
+
+#: The long side a tactile frame is reduced to before it is read (GelSight Mini and DIGIT frames
+#: are 320-640 px; a frame below this is read as it is).
+MAX_TACTILE_SIDE = 1280
+
+
+def _bounded_tactile(frame: np.ndarray, background: np.ndarray | None):
+    import cv2
+
+    h, w = frame.shape[:2]
+    if max(h, w) <= MAX_TACTILE_SIDE:
+        return frame, background
+    scale = MAX_TACTILE_SIDE / max(h, w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+    if background is not None:
+        background = cv2.resize(background, size, interpolation=cv2.INTER_AREA)
+    return frame, background
 
 
 def packed_positions(attention_mask: torch.Tensor) -> torch.Tensor:

@@ -127,3 +127,19 @@ def test_training_reads_a_one_modality_pair_as_the_engine_does(test_model, absen
         packed = m.llm(inputs_embeds=embeds[:, keep]).logits
     n_text = int(keep.sum()) - len(chat.head) - int(pmask.sum())
     assert torch.allclose(masked[0, keep][-n_text:], packed[0, -n_text:], atol=1e-4)
+
+
+def test_a_huge_tactile_frame_is_reduced_before_it_is_read(test_model):
+    """A 27-megapixel upload is read at 1280 px on its long side (the encoder reads 224 px;
+    the difference at full size cost seconds and gigabytes); a sensor-sized frame is read as is."""
+    import numpy as np
+
+    from vitatouch.model import MAX_TACTILE_SIDE
+    from vitatouch.tactile.difference import difference_image
+
+    rng = np.random.default_rng(0)
+    big = rng.integers(0, 255, (4500, 6000, 3), dtype=np.uint8)
+    out = test_model.tactile_input(big, rng.integers(0, 255, (4500, 6000, 3), dtype=np.uint8))
+    assert out.shape == (960, MAX_TACTILE_SIDE, 3) and out.dtype == np.uint8
+    frame = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    assert np.array_equal(test_model.tactile_input(frame), difference_image(frame))
