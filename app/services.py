@@ -196,9 +196,9 @@ class Station:
         self.adapter_problem: str | None = None
         self._synced_at = 0.0
         self._follow_store(force=True)
+        self.station = jobs.station_of(self.data_dir)
         # Runs queued before a crash or a restart are not left waiting for the next click.
-        if self.store.next_queued_run(station=jobs.station_of(self.data_dir)) is not None:
-            self._ensure_worker()
+        self._serve_waiting_runs()
 
     def close(self) -> None:
         self.store.close()
@@ -586,6 +586,11 @@ class Station:
         self._ensure_worker()
         return run_id
 
+    def _serve_waiting_runs(self) -> None:
+        """Make sure a worker runs when this station has queued runs."""
+        if self.store.next_queued_run(station=self.station) is not None:
+            self._ensure_worker()
+
     def _ensure_worker(self) -> None:
         """Start a worker unless one runs, or the one started last is still starting (it takes
         the lock only after its imports, seconds later: the progress poll must not start a
@@ -656,8 +661,8 @@ class Station:
             if r.status == "running":
                 self._recover()
                 r = self.store.get_run(run_id)
-            elif r.hyperparameters.get("station") in (None, jobs.station_of(self.data_dir)):
-                self._ensure_worker()
+            else:
+                self._serve_waiting_runs()
         return r
 
     def confusion_image(self, username: str | None, adapter_id: int) -> np.ndarray | None:

@@ -54,33 +54,29 @@ def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -
     if not path.is_file():
         raise VitaTouchError(f"{root} has no annotations.jsonl (make one with: vitatouch sim --out {root})")
     pairs: dict[str, Pair] = {}
-    with open(path, encoding="utf-8") as f:
-        for n, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-                pid, split, task = row["pair_id"], row["split"], row["task"]
-                question = Question(task, row.get("label_set", task), row["instruction"], row["answer"])
-            except (json.JSONDecodeError, KeyError, TypeError) as exc:
-                raise VitaTouchError(f"{path}:{n}: not an annotation row ({exc})") from None
-            if task not in TASKS:
-                raise VitaTouchError(f"{path}:{n}: unknown task {task!r}; known: {', '.join(TASKS)}")
-            if splits is not None and split not in splits:
-                continue
-            pair = pairs.get(pid)
-            if pair is None:
-                rgb, tac = row.get("rgb") or None, row.get("tactile") or None
-                bg = row.get("tactile_background") or None
-                pair = pairs[pid] = Pair(
-                    pid,
-                    row.get("object_id", pid),
-                    split,
-                    root / rgb if rgb else None,
-                    root / tac if tac else None,
-                    tactile_background=root / bg if bg and tac else None,
-                )
-            pair.questions[task] = question
+    for n, row in _json_lines(path, "an annotation row"):
+        try:
+            pid, split, task = row["pair_id"], row["split"], row["task"]
+            question = Question(task, row.get("label_set", task), row["instruction"], row["answer"])
+        except (KeyError, TypeError) as exc:
+            raise VitaTouchError(f"{path}:{n}: not an annotation row ({exc})") from None
+        if task not in TASKS:
+            raise VitaTouchError(f"{path}:{n}: unknown task {task!r}; known: {', '.join(TASKS)}")
+        if splits is not None and split not in splits:
+            continue
+        pair = pairs.get(pid)
+        if pair is None:
+            rgb, tac = row.get("rgb") or None, row.get("tactile") or None
+            bg = row.get("tactile_background") or None
+            pair = pairs[pid] = Pair(
+                pid,
+                row.get("object_id", pid),
+                split,
+                root / rgb if rgb else None,
+                root / tac if tac else None,
+                tactile_background=root / bg if bg and tac else None,
+            )
+        pair.questions[task] = question
     if not pairs:
         wanted = f" in split(s) {', '.join(splits)}" if splits else ""
         raise VitaTouchError(f"{path} holds no annotations{wanted}")
@@ -92,18 +88,27 @@ def _read_pair_labels(path: Path, pairs: dict[str, Pair]) -> None:
     """The ``labels`` of each pair from ``pairs.jsonl`` where the dataset has one (optional)."""
     if not path.is_file():
         return
+    for n, row in _json_lines(path, "a pair row"):
+        try:
+            pair = pairs.get(row["pair_id"])
+            labels = row.get("labels") or {}
+            if pair is not None:
+                pair.labels = {str(k): str(v) for k, v in labels.items() if isinstance(v, str)}
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise VitaTouchError(f"{path}:{n}: not a pair row ({exc})") from None
+
+
+def _json_lines(path: Path, what: str):
+    """``(line number, row)`` for each non-blank line of a JSON-lines file; a line that is not
+    JSON raises :class:`VitaTouchError` naming the file, the line and ``what`` it should be."""
     with open(path, encoding="utf-8") as f:
         for n, line in enumerate(f, 1):
             if not line.strip():
                 continue
             try:
-                row = json.loads(line)
-                pair = pairs.get(row["pair_id"])
-                labels = row.get("labels") or {}
-                if pair is not None:
-                    pair.labels = {str(k): str(v) for k, v in labels.items() if isinstance(v, str)}
-            except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
-                raise VitaTouchError(f"{path}:{n}: not a pair row ({exc})") from None
+                yield n, json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise VitaTouchError(f"{path}:{n}: not {what} ({exc})") from None
 
 
 def task_labels(pairs: list[Pair]) -> dict[str, list[str]]:
