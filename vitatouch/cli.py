@@ -480,6 +480,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         init=Path(args.init) if args.init else None,
         paths={k: getattr(args, f"{k}_model") for k in ("vision", "tactile", "text", "llm")},
+        llm_dtype=args.llm_dtype,
     )
     print(json.dumps(result))
     return 0
@@ -678,6 +679,8 @@ def _user_errors() -> tuple[type[Exception], ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vitatouch.config import LLM_DTYPES
+
     parser = argparse.ArgumentParser(
         prog="vitatouch", description="VitaTouch inspection station: tactile optics, data, model."
     )
@@ -795,6 +798,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("llm", "Vicuna-7B"),
     ):
         p.add_argument(f"--{key}-model", metavar="DIR", help=f"the paper preset's {what} folder")
+    p.add_argument(
+        "--llm-dtype",
+        choices=list(LLM_DTYPES),
+        help="precision of the frozen LLM (default: the preset's; float32 for default, bfloat16 for paper)",
+    )
     p.add_argument("--stage", choices=["1", "2", "all"], default="all")
     p.add_argument("--max-steps", type=int, help="cap the steps of each stage")
     p.add_argument("--stage1-steps", type=int)

@@ -23,6 +23,8 @@ from pathlib import Path
 ENCODER_KINDS = ("efficientnet_lite0", "tiny_cnn", "hf")
 TEXT_KINDS = ("minilm", "tiny_bert", "hf")
 LLM_KINDS = ("smollm2", "tiny_llama", "hf")
+#: The precisions the frozen LLM may be held in (torch dtype names).
+LLM_DTYPES = ("float32", "bfloat16", "float16")
 ENCODER_INPUTS = ("image", "difference")
 
 
@@ -129,6 +131,12 @@ class LLMConfig:
         path: the model folder for ``hf``.
         system_prompt: the chat's system message (short: every token costs time on a CPU).
         max_length: the longest sequence (prefix included) the model is given.
+        dtype: the precision the frozen LLM's weights are held in: ``float32`` (SmolLM2: on the
+            2-core development CPU, AMX included, a closed-set answer took 84 ms at p50 and 16
+            generated tokens 216 ms, against 142 and 523 ms in bfloat16), ``bfloat16`` (the paper preset:
+            Vicuna-7B takes about 14 GB instead of 28 GB) or ``float16`` (a GPU). Everything
+            trained (Q-Formers, projections, LoRA) stays float32; the prefix is cast to this at
+            the LLM's door and the LLM's logits are read back in float32.
     """
 
     kind: str = "smollm2"
@@ -140,8 +148,11 @@ class LLMConfig:
         "or with five comma-separated descriptors."
     )
     max_length: int = 512
+    dtype: str = "float32"
 
     def __post_init__(self) -> None:
+        if self.dtype not in LLM_DTYPES:
+            raise ValueError(f"LLMConfig.dtype must be one of {LLM_DTYPES}, got {self.dtype!r}")
         if self.kind not in LLM_KINDS:
             raise ValueError(f"LLMConfig.kind must be one of {LLM_KINDS}, got {self.kind!r}")
         if self.kind == "hf" and not self.path:
@@ -281,7 +292,7 @@ def preset(name: str, *, paths: dict[str, str] | None = None) -> VitaTouchConfig
             qformer_vision=big,
             qformer_tactile=dataclasses.replace(big),
             text=TextEncoderConfig(kind="hf", path=paths["text"]),
-            llm=LLMConfig(kind="hf", path=paths["llm"], max_length=512),
+            llm=LLMConfig(kind="hf", path=paths["llm"], max_length=512, dtype="bfloat16"),
             embed_dim=256,
             preset="paper",
         )

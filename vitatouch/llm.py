@@ -134,7 +134,7 @@ def load_tokenizer(cfg: LLMConfig):
 
 
 def load_llm(cfg: LLMConfig, vocab_size: int):
-    """The causal LM, in eval mode, every weight frozen."""
+    """The causal LM, in eval mode, every weight frozen, in ``cfg.dtype``."""
     import torch
     from transformers import AutoModelForCausalLM, LlamaConfig, LlamaForCausalLM
 
@@ -151,12 +151,12 @@ def load_llm(cfg: LLMConfig, vocab_size: int):
                 max_position_embeddings=cfg.max_length,
                 tie_word_embeddings=True,
             )
-        )
+        ).to(getattr(torch, cfg.dtype))
     else:
         folder = Path(cfg.path) if cfg.kind == "hf" else smollm2_folder()
         if not (folder / "config.json").is_file():
             raise VitaTouchError(f"LLM folder {folder} has no config.json")
-        model = AutoModelForCausalLM.from_pretrained(folder, dtype=torch.float32)
+        model = AutoModelForCausalLM.from_pretrained(folder, dtype=getattr(torch, cfg.dtype))
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)

@@ -290,7 +290,15 @@ class VitaTouch(nn.Module):
             else:
                 parts.append(proj(queries) * present[:, None, None].to(queries.dtype))  # (B, 32, d_llm)
                 masks.append(present[:, None].long().expand(-1, qcfg.num_queries))
-        return torch.cat(parts, dim=1), torch.cat(masks, dim=1).to(parts[0].device)
+        # The projections train in float32; the prefix enters the LLM in its own precision
+        # (LLMConfig.dtype), as its token embeddings do (the cast passes gradients through).
+        prefix = torch.cat(parts, dim=1).to(self.llm_dtype)
+        return prefix, torch.cat(masks, dim=1).to(parts[0].device)
+
+    @property
+    def llm_dtype(self) -> torch.dtype:
+        """The precision of the frozen LLM's weights (and so of the prefix it reads)."""
+        return self.llm.get_input_embeddings().weight.dtype
 
     def embed_ids(self, ids: torch.Tensor) -> torch.Tensor:
         return self.llm.get_input_embeddings()(ids)

@@ -13,7 +13,7 @@ import math
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -222,7 +222,7 @@ def grounding_loss(
     model: VitaTouch, data: TrainData, idx: torch.Tensor, queries: torch.Tensor, modality: str
 ) -> torch.Tensor:
     proj = model.llm_proj_vision if modality == "vision" else model.llm_proj_tactile
-    vocab = model.llm.get_input_embeddings().weight[data.caption_vocab].detach()
+    vocab = model.llm.get_input_embeddings().weight[data.caption_vocab].detach().float()
     return prefix_grounding(proj(queries), data.caption_ids[idx], data.caption_mask[idx], vocab)
 
 
@@ -650,6 +650,7 @@ def pretrain(
     progress: bool = True,
     init: Path | None = None,
     paths: dict[str, str] | None = None,
+    llm_dtype: str | None = None,
 ) -> dict:
     """``vitatouch pretrain``: train the stages on a dataset and save a checkpoint in ``out``.
 
@@ -657,6 +658,8 @@ def pretrain(
         max_steps: cap on the steps of each stage (quick runs).
         init: a checkpoint to start from (stage 2 after a separate stage-1 run).
         paths: the ``paper`` preset's local model folders (see :func:`vitatouch.config.preset`).
+        llm_dtype: hold the frozen LLM in this precision instead of the preset's
+            (:attr:`vitatouch.config.LLMConfig.dtype`).
     """
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
@@ -682,9 +685,16 @@ def pretrain(
     t0 = time.time()
     if init is not None:
         model, _ = load_checkpoint(init)
+        if llm_dtype is not None and llm_dtype != model.cfg.llm.dtype:
+            raise VitaTouchError(
+                f"--init {init} holds its LLM in {model.cfg.llm.dtype}; a different --llm-dtype "
+                "starts a new model, not a continued one"
+            )
     else:
         try:
             config = preset(preset_name, paths=paths)
+            if llm_dtype is not None:
+                config = replace(config, llm=replace(config.llm, dtype=llm_dtype))
         except ValueError as exc:
             raise VitaTouchError(str(exc)) from None
         model = VitaTouch(config)

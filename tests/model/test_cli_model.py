@@ -185,6 +185,28 @@ def test_pretrain_refuses_a_folder_without_annotations(capsys, tmp_path):
     assert code == 2 and "annotations.jsonl" in err
 
 
+def test_pretrain_holds_the_llm_in_the_precision_asked_and_ask_reads_it(capsys, tiny_data, images, tmp_path):
+    rgb, tac = images
+    ck = tmp_path / "ck"
+    args = ("--data", tiny_data, "--preset", "test", "--max-steps", 1, "--quiet")
+    code, _, err = _run(capsys, "pretrain", *args, "--out", ck, "--llm-dtype", "bfloat16")
+    assert code == 0, err
+    assert json.loads((ck / "config.json").read_text())["llm"]["dtype"] == "bfloat16"
+    code, out, err = _run(
+        capsys, "ask", "--rgb", rgb, "--tactile", tac, "--question", "Hard or soft?", "--checkpoint", ck
+    )
+    assert code == 0, err
+    assert json.loads(out)["label"] in ("Hard", "Soft")
+    # Continuing a checkpoint keeps its precision: another one is a new model, said in one line.
+    code, _, err = _run(
+        capsys, "pretrain", *args, "--out", tmp_path / "ck2", "--init", ck, "--llm-dtype", "float32"
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "bfloat16" in err
+    with pytest.raises(SystemExit) as exit_:
+        _run(capsys, "pretrain", *args, "--out", tmp_path / "ck3", "--llm-dtype", "int8")
+    assert exit_.value.code == 2 and "--llm-dtype: invalid choice" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(
     not (default_checkpoint() / "model.safetensors").is_file(), reason="no shipped checkpoint"

@@ -150,3 +150,93 @@ def test_pretrain_paper_names_the_folders_it_needs(tmp_path, tiny_data, capsys):
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "--tactile-model DIR --text-model DIR --llm-model DIR" in err and "--vision-model" not in err
+
+
+def _small_paper(paths, **llm):
+    cfg = preset("paper", paths=paths)
+    small = dataclasses.replace(
+        cfg.qformer_vision, num_queries=4, hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64
+    )
+    return dataclasses.replace(
+        cfg,
+        qformer_vision=small,
+        qformer_tactile=dataclasses.replace(small),
+        vision=dataclasses.replace(cfg.vision, image_size=32),
+        tactile=dataclasses.replace(cfg.tactile, image_size=32),
+        llm=dataclasses.replace(cfg.llm, **llm),
+    )
+
+
+def test_the_paper_llm_is_held_in_bfloat16_under_float32_trained_parts(paper_folders, tiny_data, tmp_path):
+    """Vicuna-7B takes 28 GB in float32: the paper preset holds the frozen LLM in bfloat16
+    (14 GB) while the parts that train stay float32. Stage 2, the engine and stage 3 all run
+    on it, and it answers as the float32 LLM does to bfloat16's precision."""
+    import random
+
+    from finetune.lora import LoraSettings, encode_examples, train_lora
+    from vitatouch.data import load_pairs, load_rgb
+    from vitatouch.train import STAGE2, TrainData, stage2_losses
+
+    cfg = _small_paper(paper_folders)
+    assert cfg.llm.dtype == "bfloat16"
+    torch.manual_seed(0)
+    model = VitaTouch(cfg)
+    assert model.llm_dtype == torch.bfloat16
+    assert all(p.dtype == torch.bfloat16 for p in model.llm.parameters())
+    assert model.llm_proj_tactile.weight.dtype == torch.float32
+    assert model.qformer_tactile.query_tokens.dtype == torch.float32
+
+    # Stage 2: the VQA loss through the bfloat16 LLM reaches the float32 projections.
+    pairs = load_pairs(tiny_data)
+    train = [p for p in pairs if p.split == "train"]
+    data = TrainData(model, train, [p for p in pairs if p.split == "val"], progress=False)
+    STAGE2.apply(model)
+    terms = stage2_losses(model, data, train[:2], random.Random(0), 0.0, autocast=False)
+    sum(terms.values()).backward()
+    grad = model.llm_proj_tactile.weight.grad
+    assert (
+        grad is not None
+        and grad.dtype == torch.float32
+        and torch.isfinite(grad).all()
+        and grad.abs().sum() > 0
+    )
+    model.eval()
+
+    # The engine: the same trained parts over a float32 copy of the LLM give the same scores to
+    # bfloat16's precision (8 bits of mantissa).
+    save_checkpoint(model, tmp_path / "ck", {"tasks": {"hardness": ["Hard", "Soft"]}})
+    loaded, meta = load_checkpoint(tmp_path / "ck")
+    assert loaded.cfg.llm.dtype == "bfloat16" and loaded.llm_dtype == torch.bfloat16
+    wide = VitaTouch(_small_paper(paper_folders, dtype="float32")).eval()
+    wide.load_state_dict(loaded.saved_state(), strict=False)
+    assert wide.llm_dtype == torch.float32
+    img = np.random.default_rng(0).integers(0, 255, (40, 40, 3), dtype=np.uint8)
+    narrow_engine, wide_engine = Engine(loaded, meta), Engine(wide, meta)
+    q, cands = "Is this object hard or soft?", ["Hard", "Soft"]
+    ctx = narrow_engine.encode(img, img)
+    assert ctx.prefix.dtype == torch.bfloat16
+    narrow = narrow_engine.score(ctx, q, cands, exact=True)
+    assert narrow.dtype == torch.float32 and torch.isfinite(narrow).all()
+    assert torch.allclose(
+        narrow, wide_engine.score(wide_engine.encode(img, img), q, cands, exact=True), atol=0.1
+    )
+    assert isinstance(narrow_engine.generate(ctx, "Describe the material.", max_new_tokens=4), str)
+
+    # Stage 3: LoRA trains (in float32, peft's default) on the bfloat16 LLM.
+    items = [
+        (p.pair_id, "Normal" if i % 2 else "Dent", load_rgb(p.rgb, what="rgb"), load_rgb(p.tactile, what="t"))
+        for i, p in enumerate(train[:6])
+    ]
+    examples = encode_examples(loaded, items)
+    result = train_lora(
+        loaded,
+        examples[:4],
+        examples[4:],
+        "defect",
+        ["Normal", "Dent"],
+        tmp_path / "adapter",
+        LoraSettings(max_epochs=1, min_epochs=1, batch_size=2, top_layers=0),
+    )
+    assert result.steps > 0 and np.isfinite(result.best_val_loss)
+    assert result.state and all(v.dtype == torch.float32 for v in result.state.values())
+    assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
