@@ -24,7 +24,7 @@ ENCODER_KINDS = ("efficientnet_lite0", "tiny_cnn", "hf")
 TEXT_KINDS = ("minilm", "tiny_bert", "hf")
 LLM_KINDS = ("smollm2", "tiny_llama", "hf")
 #: The precisions the frozen LLM may be held in (torch dtype names).
-LLM_DTYPES = ("float32", "bfloat16", "float16")
+LLM_DTYPES = ("float32", "bfloat16")
 ENCODER_INPUTS = ("image", "difference")
 
 
@@ -133,10 +133,10 @@ class LLMConfig:
         max_length: the longest sequence (prefix included) the model is given.
         dtype: the precision the frozen LLM's weights are held in: ``float32`` (SmolLM2: on the
             2-core development CPU, AMX included, a closed-set answer took 84 ms at p50 and 16
-            generated tokens 216 ms, against 142 and 523 ms in bfloat16), ``bfloat16`` (the paper preset:
-            Vicuna-7B takes about 14 GB instead of 28 GB) or ``float16`` (a GPU). Everything
-            trained (Q-Formers, projections, LoRA) stays float32; the prefix is cast to this at
-            the LLM's door and the LLM's logits are read back in float32.
+            generated tokens 216 ms, against 142 and 523 ms in bfloat16), or ``bfloat16`` (the paper
+            preset: Vicuna-7B takes about 14 GB instead of 28 GB). Everything trained (Q-Formers,
+            projections, LoRA) stays float32; the prefix is cast to this at the LLM's input, and
+            the LLM's logits, which it computes in this precision, are scored in float32.
     """
 
     kind: str = "smollm2"

@@ -370,7 +370,9 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
 
     def closure():
         opt.zero_grad()
-        e = w.exp()
+        # Bounded (weights e^-10 .. e^5): on a small validation set that some weighting
+        # separates, the unbounded optimum runs away (weights of 1e11, then an overflow).
+        e = w.clamp(-10.0, 5.0).exp()
         logits = e[0] * llm + e[1] * align[:, 0] + e[2] * align[:, 1]
         loss = torch.nn.functional.cross_entropy(logits, target)
         loss.backward()
@@ -378,7 +380,9 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
 
     with torch.enable_grad():
         opt.step(closure)
-    e = w.detach().exp()
+    e = w.detach().clamp(-10.0, 5.0).exp()
+    if not torch.isfinite(e).all():  # a degenerate set: the LLM's scores alone, as without fusion
+        return {"llm": round(1.0 / temperature, 5), "vision": 0.0, "tactile": 0.0}
     return {"llm": round(float(e[0]), 5), "vision": round(float(e[1]), 5), "tactile": round(float(e[2]), 5)}
 
 

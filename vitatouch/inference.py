@@ -337,7 +337,7 @@ class Engine:
         t0 = time.perf_counter()
         m = self.model
         with self._lock:
-            prefix = prefix[None] if prefix.dim() == 2 else prefix
+            prefix = (prefix[None] if prefix.dim() == 2 else prefix).to(m.llm_dtype)
             chat = tokenize_chat(m.tokenizer, m.cfg.llm.system_prompt, [("?", None)])
             ctx = PairContext(
                 tuple(modalities),

@@ -326,8 +326,8 @@ def stage2_losses(
     )  # (n_llm, 64, d_llm)
     chats = _stage2_chats(model, batch[:n_llm], rng)
     embeds, attn, labels = build_inputs(prefix, pmask, chats, model.llm.get_input_embeddings())
-    # bfloat16 autocast through the frozen LLM: 1.7x faster on a CPU with AMX, and the LLM's own
-    # weights stay float32 for inference.
+    # bfloat16 autocast through the frozen LLM: 1.7x faster on a CPU with AMX, while a float32
+    # LLM's own weights stay float32 for inference (LLMConfig.dtype).
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
         out = model.llm(
             inputs_embeds=embeds, attention_mask=attn, position_ids=packed_positions(attn), labels=labels

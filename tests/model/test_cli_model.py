@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from vitatouch.checkpoint import default_checkpoint
@@ -192,6 +193,9 @@ def test_pretrain_holds_the_llm_in_the_precision_asked_and_ask_reads_it(capsys, 
     code, _, err = _run(capsys, "pretrain", *args, "--out", ck, "--llm-dtype", "bfloat16")
     assert code == 0, err
     assert json.loads((ck / "config.json").read_text())["llm"]["dtype"] == "bfloat16"
+    from vitatouch.checkpoint import load_checkpoint
+
+    assert load_checkpoint(ck)[0].llm_dtype == torch.bfloat16
     code, out, err = _run(
         capsys, "ask", "--rgb", rgb, "--tactile", tac, "--question", "Hard or soft?", "--checkpoint", ck
     )

@@ -153,3 +153,28 @@ def test_every_instruction_routes_to_its_own_task():
         for held_out in (False, True):
             for q in prompts.instructions(task, held_out=held_out):
                 assert route_task(q) == task, q
+
+
+def test_the_fusion_fit_stays_bounded_on_a_set_it_separates():
+    """Four validation pairs whose scores differ in the fourth decimal but that some weighting
+    separates (a test-preset run with a bfloat16 LLM gave these): the unbounded optimum ran to
+    weights of 1e11 and then an overflow; the fit now stops at its bound."""
+    import torch
+
+    from vitatouch.evaluate import _fit_fusion
+
+    llm = torch.tensor([[-10.8636, -10.5680, -10.7032], [-10.8600, -10.5719, -10.6998]] * 2)
+    align = torch.tensor(
+        [
+            [[-3.3537, -3.3504, -3.3509], [8.5444, 8.5725, 8.5753]],
+            [[-3.3531, -3.3498, -3.3503], [8.5444, 8.5724, 8.5753]],
+            [[-3.3551, -3.3518, -3.3522], [8.5429, 8.5710, 8.5738]],
+            [[-3.3479, -3.3447, -3.3450], [8.5424, 8.5704, 8.5733]],
+        ]
+    )
+    w = _fit_fusion(llm, align, torch.tensor([2, 2, 1, 1]), temperature=0.1585)
+    assert all(0.0 <= v <= 150.0 for v in w.values()), w
+    # An ordinary set keeps its interior optimum.
+    noisy = torch.tensor([[2.0, 0.0], [0.0, 2.0], [1.5, 0.0], [1.0, 0.0]])
+    w = _fit_fusion(noisy, torch.zeros(4, 2, 2), torch.tensor([0, 1, 0, 1]), temperature=1.0)
+    assert 0.0 < w["llm"] < 20.0, w

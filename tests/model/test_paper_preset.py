@@ -218,7 +218,7 @@ def test_the_paper_llm_is_held_in_bfloat16_under_float32_trained_parts(paper_fol
     narrow = narrow_engine.score(ctx, q, cands, exact=True)
     assert narrow.dtype == torch.float32 and torch.isfinite(narrow).all()
     assert torch.allclose(
-        narrow, wide_engine.score(wide_engine.encode(img, img), q, cands, exact=True), atol=0.1
+        narrow, wide_engine.score(wide_engine.encode(img, img), q, cands, exact=True), atol=0.01
     )
     assert isinstance(narrow_engine.generate(ctx, "Describe the material.", max_new_tokens=4), str)
 
@@ -235,8 +235,14 @@ def test_the_paper_llm_is_held_in_bfloat16_under_float32_trained_parts(paper_fol
         "defect",
         ["Normal", "Dent"],
         tmp_path / "adapter",
-        LoraSettings(max_epochs=1, min_epochs=1, batch_size=2, top_layers=0),
+        LoraSettings(max_epochs=1, min_epochs=1, batch_size=2, top_layers=1),  # the split forward
     )
     assert result.steps > 0 and np.isfinite(result.best_val_loss)
     assert result.state and all(v.dtype == torch.float32 for v in result.state.values())
     assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
+    # ... and the engine over the bfloat16 LLM swaps it in and answers with it.
+    narrow_engine.set_adapter(tmp_path / "adapter", adapter_id="run-1")
+    with_adapter = narrow_engine.score(
+        narrow_engine.encode(img, img), "Any defect?", ["Normal", "Dent"], task="defect"
+    )
+    assert with_adapter.dtype == torch.float32 and torch.isfinite(with_adapter).all()
