@@ -374,7 +374,14 @@ def train_lora(
                 s.embeds = None  # not needed any more
             report(phase="preparing", step=start + len(chunk), total=len(all_seqs))
 
-    llm = copy.deepcopy(model.llm)
+    # LoRA goes into the LLM in place and comes out again at the end (peft's unload puts the
+    # original modules back, nothing merged), so adapting holds no second copy of the LLM (14 GB
+    # for Vicuna-7B in bfloat16). An LLM that already carries adapter layers (an engine's) is
+    # copied instead.
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    in_place = not any(isinstance(m, BaseTunerLayer) for m in model.llm.modules())
+    llm = model.llm if in_place else copy.deepcopy(model.llm)
     config = LoraConfig(
         r=settings.r,
         lora_alpha=settings.alpha,
@@ -384,108 +391,117 @@ def train_lora(
         bias="none",
     )
     peft_model = get_peft_model(llm, config)
-    top_decoder = _decoder(peft_model)
-    top_layers = top_decoder.layers[split:]
-    norm, head = top_decoder.norm, _lm_head(peft_model)
-    params = [p for p in peft_model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
-    steps_per_epoch = math.ceil(len(train_seqs) / settings.batch_size)
-    total = min(steps_per_epoch * settings.max_epochs, settings.max_steps)
+    try:
+        top_decoder = _decoder(peft_model)
+        top_layers = top_decoder.layers[split:]
+        norm, head = top_decoder.norm, _lm_head(peft_model)
+        params = [p for p in peft_model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
+        steps_per_epoch = math.ceil(len(train_seqs) / settings.batch_size)
+        total = min(steps_per_epoch * settings.max_epochs, settings.max_steps)
 
-    def lr_at(step: int) -> float:
-        if step < settings.warmup_steps:
-            return settings.lr * (step + 1) / settings.warmup_steps
-        frac = (step - settings.warmup_steps) / max(1, total - settings.warmup_steps)
-        return settings.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+        def lr_at(step: int) -> float:
+            if step < settings.warmup_steps:
+                return settings.lr * (step + 1) / settings.warmup_steps
+            frac = (step - settings.warmup_steps) / max(1, total - settings.warmup_steps)
+            return settings.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
 
-    def loss_of(batch: Sequence[_Sequence]) -> torch.Tensor:
-        hidden = _run_layers(top_decoder, top_layers, _pad([s.hidden for s in batch]))
-        targets = _pad([s.targets for s in batch], -100)
-        where = targets != -100
-        logits = head(norm(hidden[where]))  # only where a label token is predicted
-        return F.cross_entropy(logits.float(), targets[where])
+        def loss_of(batch: Sequence[_Sequence]) -> torch.Tensor:
+            hidden = _run_layers(top_decoder, top_layers, _pad([s.hidden for s in batch]))
+            targets = _pad([s.targets for s in batch], -100)
+            where = targets != -100
+            logits = head(norm(hidden[where]))  # only where a label token is predicted
+            return F.cross_entropy(logits.float(), targets[where])
 
-    def val_loss() -> float:
-        if not val_seqs:
-            return math.nan
-        peft_model.eval()
-        with torch.no_grad():
-            losses = [
-                float(loss_of(val_seqs[i : i + settings.batch_size]))
-                * len(val_seqs[i : i + settings.batch_size])
-                for i in range(0, len(val_seqs), settings.batch_size)
-            ]
-        return sum(losses) / len(val_seqs)
+        def val_loss() -> float:
+            if not val_seqs:
+                return math.nan
+            peft_model.eval()
+            with torch.no_grad():
+                losses = [
+                    float(loss_of(val_seqs[i : i + settings.batch_size]))
+                    * len(val_seqs[i : i + settings.batch_size])
+                    for i in range(0, len(val_seqs), settings.batch_size)
+                ]
+            return sum(losses) / len(val_seqs)
 
-    result = TrainResult()
-    # Start from the no-op adapter (LoRA's B is zero): if no epoch beats it, that is what is
-    # saved, never weights that validate worse than no adapter.
-    best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
-    initial = val_loss()
-    result.history.append({"epoch": 0, "loss": None, "val_loss": initial})
-    result.best_val_loss = initial if not math.isnan(initial) else math.inf
-    step = 0
-    bad_epochs = 0
-    t_train = time.perf_counter()
-    for epoch in range(1, settings.max_epochs + 1):
-        peft_model.train()
-        order = list(range(len(train_seqs)))
-        rng.shuffle(order)
-        losses = []
-        for b in range(0, len(order), settings.batch_size):
-            if step >= total:
-                break
-            batch = [train_seqs[i] for i in order[b : b + settings.batch_size]]
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step)
-            loss = loss_of(batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
-            step += 1
-            losses.append(float(loss.detach()))
-            per_step = (time.perf_counter() - t_train) / step
+        result = TrainResult()
+        # Start from the no-op adapter (LoRA's B is zero): if no epoch beats it, that is what is
+        # saved, never weights that validate worse than no adapter.
+        best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
+        initial = val_loss()
+        result.history.append({"epoch": 0, "loss": None, "val_loss": initial})
+        result.best_val_loss = initial if not math.isnan(initial) else math.inf
+        step = 0
+        bad_epochs = 0
+        t_train = time.perf_counter()
+        for epoch in range(1, settings.max_epochs + 1):
+            peft_model.train()
+            order = list(range(len(train_seqs)))
+            rng.shuffle(order)
+            losses = []
+            for b in range(0, len(order), settings.batch_size):
+                if step >= total:
+                    break
+                batch = [train_seqs[i] for i in order[b : b + settings.batch_size]]
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(step)
+                loss = loss_of(batch)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, 1.0)
+                opt.step()
+                step += 1
+                losses.append(float(loss.detach()))
+                per_step = (time.perf_counter() - t_train) / step
+                report(
+                    phase="training",
+                    step=step,
+                    total=total,
+                    epoch=epoch,
+                    loss=round(losses[-1], 4),
+                    eta_s=round(per_step * (total - step), 1),
+                )
+            vl = val_loss()
+            result.history.append({"epoch": epoch, "loss": sum(losses) / len(losses), "val_loss": vl})
             report(
-                phase="training",
+                phase="validating",
                 step=step,
                 total=total,
                 epoch=epoch,
                 loss=round(losses[-1], 4),
-                eta_s=round(per_step * (total - step), 1),
+                val_loss=vl,
             )
-        vl = val_loss()
-        result.history.append({"epoch": epoch, "loss": sum(losses) / len(losses), "val_loss": vl})
-        report(
-            phase="validating", step=step, total=total, epoch=epoch, loss=round(losses[-1], 4), val_loss=vl
-        )
-        better = math.isnan(vl) or vl < result.best_val_loss - 1e-4
-        if better:
-            result.best_val_loss = vl if not math.isnan(vl) else result.best_val_loss
-            result.best_epoch = epoch
-            best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
-            bad_epochs = 0
+            better = math.isnan(vl) or vl < result.best_val_loss - 1e-4
+            if better:
+                result.best_val_loss = vl if not math.isnan(vl) else result.best_val_loss
+                result.best_epoch = epoch
+                best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
+                bad_epochs = 0
+            else:
+                bad_epochs += 1
+            if epoch >= settings.min_epochs and bad_epochs >= settings.patience:
+                result.stopped = "converged"
+                break
+            if step >= total:
+                result.stopped = "max_steps"
+                break
         else:
-            bad_epochs += 1
-        if epoch >= settings.min_epochs and bad_epochs >= settings.patience:
-            result.stopped = "converged"
-            break
-        if step >= total:
-            result.stopped = "max_steps"
-            break
-    else:
-        result.stopped = "max_epochs"
-    result.steps = step
-    if best_state is not None:
-        set_peft_model_state_dict(peft_model, best_state)
-    result.state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
-    peft_model.eval()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    peft_model.save_pretrained(str(out_dir), safe_serialization=True)
-    _portable(out_dir, f"vitatouch:{model.cfg.llm.kind}")
-    result.wall_s = time.perf_counter() - t0
-    return result
+            result.stopped = "max_epochs"
+        result.steps = step
+        if best_state is not None:
+            set_peft_model_state_dict(peft_model, best_state)
+        result.state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
+        peft_model.eval()
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        peft_model.save_pretrained(str(out_dir), safe_serialization=True)
+        _portable(out_dir, f"vitatouch:{model.cfg.llm.kind}")
+        result.wall_s = time.perf_counter() - t0
+        return result
+    finally:
+        if in_place:
+            peft_model.unload().eval()  # the caller's LLM as it was given
 
 
 def _portable(out_dir: Path, base_name: str) -> None:

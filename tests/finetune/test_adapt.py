@@ -462,7 +462,7 @@ def test_cancel_racing_the_end_of_the_run_says_so_in_one_line(store, monkeypatch
         cancel(store, rid)
 
 
-def test_the_saved_adapter_holds_the_best_epochs_weights(store, test_checkpoint, tmp_path):
+def test_the_saved_adapter_holds_the_best_epochs_weights(store, test_checkpoint, tmp_path, monkeypatch):
     """What training kept as its best (the weights validation chose) is what the folder holds,
     tensor for tensor: a reload cannot be compared only with another reload."""
     from safetensors.torch import load_file
@@ -475,11 +475,55 @@ def test_the_saved_adapter_holds_the_best_epochs_weights(store, test_checkpoint,
     train = encode_examples(engine.model, _load_items(store, plan.train))
     val = encode_examples(engine.model, _load_items(store, plan.val))
     slow = LoraSettings(top_layers=1, max_epochs=4, min_epochs=4, batch_size=2, lr=5e-3)
+    llm = engine.model.llm
+    modules = [type(m) for m in llm.modules()]
+    ids = torch.tensor([[1, 2, 3, 4]])
+    logits = llm(ids).logits
+    import copy
+
+    real_deepcopy = copy.deepcopy
+
+    def no_llm_copies(obj, *a, **kw):
+        assert not isinstance(obj, torch.nn.Module), "train_lora copied the LLM"
+        return real_deepcopy(obj, *a, **kw)
+
+    monkeypatch.setattr(copy, "deepcopy", no_llm_copies)
     result = train_lora(engine.model, train, val, "defect", CLASSES, tmp_path / "a", slow)
     saved = load_file(tmp_path / "a" / "adapter_model.safetensors")
     assert result.state and set(saved) == set(result.state)
     assert all(torch.equal(saved[k], result.state[k]) for k in saved)
     assert any(v.abs().sum() > 0 for k, v in saved.items() if "lora_B" in k)  # it learnt something
+    # LoRA was put into the LLM itself (no copy of it held) and taken out again: the same
+    # modules, in eval mode, nothing trainable, the same logits.
+    assert engine.model.llm is llm and [type(m) for m in llm.modules()] == modules
+    assert not llm.training and not any(p.requires_grad for p in llm.parameters())
+    assert torch.equal(llm(ids).logits, logits)
+
+
+def test_a_cancelled_training_leaves_the_llm_as_it_was(store, test_checkpoint, tmp_path):
+    from finetune.jobs import _load_items
+    from finetune.lora import Cancelled, encode_examples, train_lora
+
+    engine = Engine.load(test_checkpoint, default_adapter=False)
+    plan = plan_run(store, "defect", 2)
+    train = encode_examples(engine.model, _load_items(store, plan.train))
+    llm = engine.model.llm
+    modules = [type(m) for m in llm.modules()]
+    steps = []
+    with pytest.raises(Cancelled):
+        train_lora(
+            engine.model,
+            train,
+            train,
+            "defect",
+            CLASSES,
+            tmp_path / "a",
+            LoraSettings(top_layers=1, batch_size=2),
+            on_step=steps.append,
+            should_stop=lambda: any(s["phase"] == "training" for s in steps),
+        )
+    assert [type(m) for m in llm.modules()] == modules and not llm.training
+    assert not (tmp_path / "a").exists()
 
 
 @pytest.mark.parametrize("seed", range(6))
