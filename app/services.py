@@ -607,9 +607,18 @@ class Station:
                 idle_exit_s=self.worker_idle_exit_s,
             )
 
-    def cancel(self, username: str | None, run_id: int) -> None:
+    def cancel(self, username: str | None, run_id: int | None = None) -> int:
+        """Cancel a run; without an id (a page reloaded since the run was queued), this
+        station's running run, else its newest queued one. Returns the run cancelled."""
         self.access.require(username, "adapt")
+        if run_id is None:
+            runs = self.store.open_runs(self.base_model, station=self.station)
+            if not runs:
+                raise VitaTouchError("no queued or running run to cancel")
+            running = [r for r in runs if r.status == "running"]
+            run_id = (running or runs)[-1].id
         jobs.cancel(self.store, run_id)
+        return run_id
 
     # -- browsing --------------------------------------------------------------------------------
 

@@ -21,6 +21,7 @@ import pandas as pd
 
 from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, sensor_names
 from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station
+from storage.blobs import inspect_image
 from storage.errors import StorageError
 from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError, one_line
@@ -221,8 +222,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         s_refresh.click(on_refresh, None, s_device, api_name=False)
         s_connect.click(on_connect, [s_device, s_kind], s_status, api_name=False)
-        s_bg.click(on_background, None, [background, s_status], api_name=False)
-        s_press.click(on_press, None, [tactile, background, s_status], api_name=False)
+        s_bg.click(on_background, None, [background, s_status], api_name=False, show_progress_on=s_status)
+        s_press.click(
+            on_press, None, [tactile, background, s_status], api_name=False, show_progress_on=s_status
+        )
         s_live.change(on_live, s_live, s_timer, api_name=False)
         s_timer.tick(on_sensor_tick, None, [s_preview, s_status], api_name=False)
 
@@ -253,7 +256,29 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             [rgb, tactile, background, part],
             [state, chat, status, verdict, depth_img, viewer_html, correct_label],
             api_name=False,
+            show_progress_on=status,  # a refusal is said there and in a toast; the panels stay
         )
+
+        # A file that is not an image is refused as it arrives, with its reason; Gradio would
+        # otherwise fail on it later, at Inspect, with a bare "Error" on every panel.
+        for component, what in ((rgb, "RGB image"), (tactile, "tactile image"), (background, "background")):
+            component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
+
+        def on_new_images(ins: Inspection | None):
+            # New images (uploaded, captured or cleared) are not the inspected part: the chat,
+            # verdict and views about the old one go, and questions wait for Inspect.
+            if ins is None:
+                return (gr.update(),) * 7
+            note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
+            return None, [], note, "", None, "", gr.update(choices=[], value=None)
+
+        for component in (rgb, tactile, background):
+            component.change(
+                on_new_images,
+                state,
+                [state, chat, status, verdict, depth_img, viewer_html, correct_label],
+                api_name=False,
+            )
 
         # While an answer streams, the question box and the quick buttons are off: a second
         # question sent meanwhile would carry the chat as it was, half-streamed, and its answer
@@ -263,10 +288,14 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
 
         def on_ask(q, messages, ins: Inspection | None, request: gr.Request):
             q = (q or "").strip()
-            if not q:
+            if not q:  # the chat as it was, and the buttons back on
+                gr.Warning("type a question first")
+                yield messages, ins, gr.update(value="", interactive=True), gr.update(), *ready
                 return
-            if ins is None:
-                _fail(VitaTouchError("upload a pair and press Inspect first"))
+            if ins is None:  # said, and the question stays in its box for after Inspect
+                gr.Warning("upload a pair and press Inspect first")
+                yield messages, ins, gr.update(value=q, interactive=True), gr.update(), *ready
+                return
             messages = [
                 *(messages or []),
                 {"role": "user", "content": q},
@@ -312,7 +341,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 api_name=False,
             )
 
-        def on_correct(label, text, reason, ins: Inspection | None, request: gr.Request):
+        def on_correct(label, text, reason, messages, ins: Inspection | None, request: gr.Request):
             if ins is None or not ins.turns:
                 _fail(VitaTouchError("nothing to correct yet: ask a question first"))
             turn = ins.turns[-1]
@@ -327,10 +356,24 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 )
             except USER_ERRORS as exc:
                 _fail(exc)
-            return f"Correction {cid} saved for turn {turn['id']}."
+            # The answer on the page says it was corrected (the model's own answer stays).
+            at = [i for i, n in ins.turn_at.items() if n == len(ins.turns) - 1]
+            messages = list(messages or [])
+            if at and at[0] < len(messages):
+                i = at[0]
+                body = _text_of(messages[i].get("content")).split(CORRECTED_MARK)[0].rstrip()
+                messages[i] = {
+                    **messages[i],
+                    "content": f"{body}{CORRECTED_MARK}**{html.escape(answer)}** (correction {cid})</sub>",
+                }
+            return f"Correction {cid} saved for turn {turn['id']}.", messages
 
         correct_btn.click(
-            on_correct, [correct_label, correct_text, correct_reason, state], correct_status, api_name=False
+            on_correct,
+            [correct_label, correct_text, correct_reason, chat, state],
+            [correct_status, chat],
+            api_name=False,
+            show_progress_on=correct_status,
         )
 
         def on_edit(ins: Inspection | None, data: gr.EditData, request: gr.Request):
@@ -562,7 +605,13 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             except USER_ERRORS as exc:
                 _fail(exc)
 
-        l_btn.click(on_label, [l_sample, l_set, l_value, l_reason], [label_status, history], api_name=False)
+        l_btn.click(
+            on_label,
+            [l_sample, l_set, l_value, l_reason],
+            [label_status, history],
+            api_name=False,
+            show_progress_on=label_status,
+        )
 
         def on_class(name, cls, desc, request: gr.Request):
             try:
@@ -571,7 +620,13 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 _fail(exc)
             return f"Class {cls!r} added to {name!r}.", label_sets(request)
 
-        c_btn.click(on_class, [c_set, c_name, c_desc], [label_status, l_set], api_name=False)
+        c_btn.click(
+            on_class,
+            [c_set, c_name, c_desc],
+            [label_status, l_set],
+            api_name=False,
+            show_progress_on=label_status,
+        )
 
         def on_audit(operator, since, request: gr.Request):
             try:
@@ -705,18 +760,20 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             [a_set, a_classes, a_k],
             [a_run, a_progress, timer, runs_table, a_points],
             api_name=False,
+            show_progress_on=a_progress,  # a refusal leaves the runs table in view
         )
 
         def on_cancel(run_id, request: gr.Request):
-            if run_id is None:
-                _fail(VitaTouchError("no run to cancel"))
             try:
-                station.cancel(_user(request), int(run_id))
+                # This page's run, else (reloaded since) the station's running or newest queued one.
+                run_id = station.cancel(_user(request), int(run_id) if run_id is not None else None)
             except USER_ERRORS as exc:
                 _fail(exc)
             return f"Run {run_id}: cancelled.", runs_df(_user(request))
 
-        a_cancel.click(on_cancel, [a_run], [a_progress, runs_table], api_name=False)
+        a_cancel.click(
+            on_cancel, [a_run], [a_progress, runs_table], api_name=False, show_progress_on=a_progress
+        )
 
         def on_tick(run_id, points, request: gr.Request):
             idle = (gr.update(),) * 4 + (gr.Timer(active=False), gr.update(), points)
@@ -798,9 +855,15 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         def on_back(adapter_id, request: gr.Request):
             return on_activate(adapter_id, request, back=True)
 
-        act_btn.click(on_activate, [act_id], [act_status, runs_table], api_name=False)
-        none_btn.click(on_none, [act_id], [act_status, runs_table], api_name=False)
-        back_btn.click(on_back, [act_id], [act_status, runs_table], api_name=False)
+        act_btn.click(
+            on_activate, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status
+        )
+        none_btn.click(
+            on_none, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status
+        )
+        back_btn.click(
+            on_back, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status
+        )
 
         # --------------------------------------------------------------------------------- Data
         with gr.Tab("Data"):
@@ -962,6 +1025,44 @@ def _date(text: str | None):
 
 def _device_choices() -> list[tuple[str, str]]:
     return [(d.label, d.value) for d in device_choices()]
+
+
+#: How a corrected answer is marked on the page (after the model's answer and its badge).
+CORRECTED_MARK = "\n\n<sub>corrected to "
+
+
+def _text_of(content) -> str:
+    """A chat message's text: Gradio 6 gives it back as a string or as a list of blocks."""
+    if isinstance(content, str):
+        return content
+    if isinstance(content, list):
+        return "".join(b.get("text", "") if isinstance(b, dict) else str(b) for b in content)
+    if isinstance(content, dict):
+        return str(content.get("text", ""))
+    return ""
+
+
+def _checked_upload(what: str):
+    """An ``upload`` handler (raw payload) that lets an image through and refuses anything else
+    with its one-line reason, clearing the slot."""
+
+    def check(payload):
+        path = payload.get("path") if isinstance(payload, dict) else None
+        if not path:
+            return gr.update()
+        try:
+            # Only a file Gradio itself received (the payload comes from the browser).
+            upload_root = Path(gr.utils.get_upload_folder()).resolve()
+            if not Path(path).resolve().is_relative_to(upload_root):
+                raise StorageError(f"{what} is not an uploaded file")
+            with open(path, "rb") as f:
+                inspect_image(f.read(), what=what)
+        except (StorageError, OSError) as exc:
+            gr.Warning(one_line(exc))
+            return None
+        return gr.update()
+
+    return check
 
 
 def _quick_handler(on_ask, question: str):

@@ -242,6 +242,20 @@ def submit(
     so whichever worker of this data dir takes it loads that base model, and a station that
     shares the database never takes it."""
     plan = plan_run(store, label_set, k, classes=classes, seed=seed)
+    station = station_of(store.data_dir)
+    # The same run asked twice (a double click, a second operator) is one run: the second
+    # would train the same adapter again behind it.
+    for other in store.open_runs(base_model, station=station):
+        hp_other = other.hyperparameters or {}
+        if (
+            other.label_set == label_set
+            and hp_other.get("k") == k
+            and sorted(hp_other.get("classes") or ()) == sorted(plan.classes)
+        ):
+            raise AdaptError(
+                f"run {other.id} ({label_set}, K={k}, the same classes) is already {other.status}; "
+                "cancel it to queue it again"
+            )
     hp = {
         "k": k,
         "seed": seed,
@@ -249,7 +263,7 @@ def submit(
         "classes": list(plan.classes),
         "lora": (settings or LoraSettings()).to_dict(),
         "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None,
-        "station": station_of(store.data_dir),
+        "station": station,
     }
     return store.create_run(
         label_set, base_model=base_model, samples=plan.snapshot(), hyperparameters=hp, operator=operator

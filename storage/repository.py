@@ -694,7 +694,8 @@ class Store:
         """Append a correction of a turn's answer (and, with ``new_label``, the sample's label).
 
         Returns the correction's id. Nothing is overwritten: the model's answer stays on the turn
-        and every earlier correction stays in the history.
+        and every earlier correction stays in the history. The same correction saved again by the
+        same operator (a double click) is the one already there: its id, no second row.
         """
         new_answer = (new_answer or "").strip()
         if not new_answer:
@@ -705,6 +706,10 @@ class Store:
                 raise NotFound(f"no turn {turn_id}")
             old = turn.corrections[-1].new_answer if turn.corrections else turn.answer
             op_id = self._operator_id(s, operator)
+            last = turn.corrections[-1] if turn.corrections else None
+            if last is not None and (last.operator_id, last.new_answer, last.new_label,
+                                     last.reason) == (op_id, new_answer, new_label, reason):
+                return last.id
             corr = Correction(turn_id=turn_id, operator_id=op_id, old_answer=old,
                               new_answer=new_answer, new_label=new_label, reason=reason)
             s.add(corr)
@@ -843,6 +848,17 @@ class Store:
                 if _of_station(run, station):
                     return self._run_view(s, run, True)
             return None
+
+    def open_runs(self, base_model: str | None = None, *,
+                  station: str | None = None) -> list[RunView]:
+        """Runs queued or running (of a base model, of a station), oldest first."""
+        with self.session(write=False) as s:
+            q = select(AdaptationRun).where(
+                AdaptationRun.status.in_([RunStatus.queued, RunStatus.running]))
+            if base_model:
+                q = q.where(AdaptationRun.base_model == base_model)
+            return [self._run_view(s, run, False)
+                    for run in s.scalars(q.order_by(AdaptationRun.id)) if _of_station(run, station)]
 
     def claim_run(self, run_id: int, worker_pid: int) -> bool:
         """Queued -> running for one worker, atomically: False if someone else (or a cancel)

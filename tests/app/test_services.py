@@ -173,6 +173,30 @@ def test_a_run_left_running_by_a_dead_worker_is_failed_when_looked_at(station, t
     assert run.status == "failed" and "interrupted" in run.error
 
 
+def test_cancel_without_a_run_id_takes_the_stations_running_run_else_its_newest_queued(station, tmp_path):
+    """A page reloaded since its run was queued has no run id: Cancel still reaches the run."""
+    import os
+
+    from finetune import jobs
+
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    for i, cls in enumerate(["Normal"] * 5 + ["Scratch"] * 5):
+        station.store.add_labelled_sample(
+            rgb=Path(_png(tmp_path / f"r{i}.png", i)).read_bytes(), part=f"{cls}-{i}", labels={"defect": cls}
+        )
+    with pytest.raises(VitaTouchError, match="no queued or running run to cancel"):
+        station.cancel("eve", None)
+    older, running, newest = (
+        jobs.submit(station.store, "defect", k, base_model=station.base_model) for k in (1, 2, 3)
+    )
+    assert station.store.claim_run(running, worker_pid=os.getpid())
+    assert station.cancel("eve", None) == running
+    assert station.cancel("eve", None) == newest
+    assert station.store.get_run(older).status == "queued"
+    with pytest.raises(AccessDenied):
+        station.cancel("ana", None)
+
+
 def test_a_station_starts_a_worker_for_runs_queued_before_it_started(tmp_path, test_checkpoint, monkeypatch):
     from finetune import jobs
 

@@ -67,3 +67,79 @@ def test_a_recording_on_the_stations_disk_is_an_engineers_to_play(demo_station):
         connect(str(real), "gelsight_mini", SimpleNamespace(username="ana", session_hash="a"))
     eve = SimpleNamespace(username="eve", session_hash="e")
     assert "Connected" in connect(str(real), "gelsight_mini", eve)
+
+
+def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
+    demo_station, tmp_path, monkeypatch
+):
+    import gradio as gr
+
+    demo, station = demo_station
+    warned = []
+    monkeypatch.setattr(gr, "Warning", warned.append)
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    state, chat, note, verdict, depth, view, _ = handler(demo, "on_new_images")(ins)
+    assert state is None and chat == [] and verdict == "" and depth is None and view == ""
+    assert "Inspect" in note and str(ins.sample_id) in note
+    out = list(
+        handler(demo, "on_ask")(
+            "Is it hard or soft?", [], state, SimpleNamespace(username="ana", session_hash="s")
+        )
+    )
+    assert warned == ["upload a pair and press Inspect first"]
+    assert (
+        len(out) == 1 and out[0][0] == [] and out[0][2]["value"] == "Is it hard or soft?"
+    )  # kept to ask again
+    # Nothing inspected yet: nothing changes.
+    assert all(isinstance(v, dict) for v in handler(demo, "on_new_images")(None))
+
+
+def test_an_empty_question_keeps_the_chat(demo_station, tmp_path, monkeypatch):
+    import gradio as gr
+
+    monkeypatch.setattr(gr, "Warning", lambda msg: None)
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    chat = [{"role": "user", "content": "Is it hard?"}, {"role": "assistant", "content": "Hard"}]
+    out = list(handler(demo, "on_ask")("  ", chat, ins, SimpleNamespace(username="ana", session_hash="s")))
+    assert len(out) == 1 and out[0][0] == chat and out[0][1] is ins
+    assert not ins.turns
+
+
+def test_a_file_that_is_not_an_image_is_refused_as_it_arrives(tmp_path, monkeypatch):
+    import gradio as gr
+
+    from app.ui import _checked_upload
+
+    monkeypatch.setenv("GRADIO_TEMP_DIR", str(tmp_path))
+    warned = []
+    monkeypatch.setattr(gr, "Warning", warned.append)
+    check = _checked_upload("RGB image")
+    (tmp_path / "text.png").write_text("not an image")
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    assert check({"path": str(tmp_path / "text.png")}) is None
+    assert check({"path": str(tmp_path / "empty.jpg")}) is None
+    assert warned == ["RGB image is not an image", "RGB image is an empty file"]
+    good = png(tmp_path / "ok.png", 1)
+    assert check({"path": good}) == gr.update() and len(warned) == 2
+    # Only files Gradio received: a path elsewhere on the station is not read.
+    elsewhere = tmp_path.parent / "elsewhere.png"
+    png(elsewhere, 2)
+    assert check({"path": str(elsewhere)}) is None and "not an uploaded file" in warned[-1]
+
+
+def test_a_correction_shows_on_the_answer_and_a_double_click_saves_it_once(demo_station, tmp_path):
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    req = SimpleNamespace(username="ana", session_hash="s")
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    chat = last[0]
+    correct = handler(demo, "on_correct")
+    msg, chat = correct("Soft", "", "", chat, ins, req)
+    again, chat = correct("Soft", "", "", chat, ins, req)
+    assert msg == again  # the same correction, not a second one
+    assert len(station.store.corrections(ins.turns[-1]["id"])) == 1
+    assert chat[-1]["content"].count("corrected to") == 1 and "**Soft**" in chat[-1]["content"]
+    _, chat = correct("Hard", "", "on a second look", chat, ins, req)
+    assert len(station.store.corrections(ins.turns[-1]["id"])) == 2
+    assert chat[-1]["content"].count("corrected to") == 1 and "**Hard**" in chat[-1]["content"]

@@ -394,7 +394,7 @@ def test_the_background_worker_takes_queued_runs_and_exits_when_idle(store, test
     from finetune.jobs import spawn_worker
 
     base = Engine.load(test_checkpoint).meta["id"]
-    ids = [submit(store, "defect", 2, base_model=base, settings=FAST) for _ in range(2)]
+    ids = [submit(store, "defect", k, base_model=base, settings=FAST) for k in (2, 1)]
     env_path = str(Path(__file__).resolve().parents[2])
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = env_path
@@ -420,7 +420,7 @@ def test_stations_sharing_a_database_keep_to_their_own_runs(store):
     from finetune.jobs import station_of
 
     mine = submit(store, "defect", 2, base_model="m")
-    theirs = submit(store, "defect", 2, base_model="m")
+    theirs = submit(store, "defect", 1, base_model="m")
     with store.session() as s:  # as the other station queued it
         from storage.models import AdaptationRun
 
@@ -571,3 +571,21 @@ def test_following_a_run_gives_up_when_started_workers_never_take_it(store, monk
     with pytest.raises(AdaptError, match=rf"run {rid} is still queued: 3 workers .*/logs/worker.log"):
         jobs.follow_run(store, rid, poll_s=0.01)
     assert len(started) == 3 and store.get_run(rid).status == "queued"
+
+
+def test_the_same_run_asked_twice_is_queued_once(store):
+    from finetune.jobs import AdaptError
+
+    first = submit(store, "defect", 2, base_model="m", operator="ana", settings=FAST)
+    with pytest.raises(
+        AdaptError, match=f"run {first} \\(defect, K=2, the same classes\\) is already queued"
+    ):
+        submit(store, "defect", 2, base_model="m", operator="bob", settings=FAST)
+    # Another K, other classes or another base model is another run.
+    other_k = submit(store, "defect", 1, base_model="m", settings=FAST)
+    fewer = submit(store, "defect", 2, base_model="m", settings=FAST, classes=["Normal", "Dent"])
+    other_model = submit(store, "defect", 2, base_model="n", settings=FAST)
+    assert len({first, other_k, fewer, other_model}) == 4
+    # Once cancelled (or finished), it may be asked for again.
+    cancel(store, first)
+    assert submit(store, "defect", 2, base_model="m", settings=FAST) > other_model

@@ -108,7 +108,8 @@ def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_
     try:
         out, err = proc.communicate(timeout=300)
     finally:
-        subprocess.run(["pkill", "-f", f"--data-dir {data_dir}"], check=False)  # the worker it started
+        # The worker it started ("--": the pattern itself starts with dashes).
+        subprocess.run(["pkill", "-f", "--", f"--data-dir {data_dir}"], check=False)
     assert proc.returncode == 0, err
     assert "is queued there" in err and "run 1: adapter run1-defect" in out
     summary = json.loads((tmp_path / "run.json").read_text())

@@ -119,6 +119,12 @@ def test_corrections_keep_the_model_answer_and_every_step(store) -> None:
     # The corrections also labelled the sample, linked to the turn.
     events = store.label_history(sid, "defect")
     assert [(e.value, e.turn_id) for e in events] == [("Scratch", t), ("Dent", t)]
+    # The same correction again by the same operator (a double click) is the one already there;
+    # another operator's, or the same with a reason, is a new step.
+    assert store.correct_turn(t, "Dent", operator="bob", new_label="Dent", reason="deeper") == c2
+    assert store.correct_turn(t, "Dent", operator="ana", new_label="Dent", reason="deeper") > c2
+    assert len(store.corrections(t)) == 3
+    assert len(store.label_history(sid, "defect")) == 2  # the label was Dent already
     with pytest.raises(StorageError, match="needs the right answer"):
         store.correct_turn(t, "  ", operator="ana")
     with pytest.raises(StorageError, match="confidence"):
