@@ -642,10 +642,13 @@ class Station:
         self.access.require(username, "review")
         return self.store.label_history(sample_id, label_set)
 
-    def audit(self, username: str | None, *, operator: str | None = None, since=None, limit: int = 200):
-        """The newest changes first: labels, corrections, classes, runs, activations."""
+    def audit(
+        self, username: str | None, *, operator: str | None = None, since=None, actions=None, limit: int = 200
+    ):
+        """The newest changes first: labels, corrections, classes, runs, activations (``actions``:
+        only these kinds)."""
         self.access.require(username, "review")
-        return self.store.audit(limit=limit, operator=operator or None, since=since)
+        return self.store.audit(limit=limit, operator=operator or None, since=since, actions=actions or None)
 
     def review_queue(self, username: str | None, limit: int = 50):
         self.access.require(username, "review")

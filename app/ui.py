@@ -23,13 +23,15 @@ from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, senso
 from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station
 from storage.blobs import inspect_image
 from storage.errors import StorageError
-from storage.repository import SampleFilter
+from storage.repository import AUDIT_ACTIONS, SampleFilter
 from vitatouch.errors import VitaTouchError, one_line
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
 _FEEDBACK = {1: "like", -1: "dislike"}
 QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "feedback"]
 RUN_COLUMNS = ["run", "label set", "status", "before", "after", "adapter id", "adapter", "active", "error"]
+#: Changes the audit history shows at a time (newest first).
+AUDIT_SHOWN = 200
 #: 3D view pages kept on disk (each ~1.2 MB: viser's client and one mesh); older ones are removed.
 VIEWS_KEPT = 64
 
@@ -560,7 +562,14 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             with gr.Row():
                 au_operator = gr.Textbox(label="Operator (optional)")
                 au_since = gr.Textbox(label="Since (YYYY-MM-DD, optional)")
+                au_actions = gr.Dropdown(
+                    list(AUDIT_ACTIONS),
+                    multiselect=True,
+                    label="Changes (all when empty)",
+                    elem_id="audit-actions",
+                )
                 au_btn = gr.Button("Show history", elem_id="audit-btn")
+            audit_note = gr.Markdown(elem_id="audit-note")
             audit_table = gr.Dataframe(elem_id="audit-table", interactive=False, wrap=True)
 
         def label_sets(request: gr.Request):
@@ -628,12 +637,24 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             show_progress_on=label_status,
         )
 
-        def on_audit(operator, since, request: gr.Request):
+        def on_audit(operator, since, actions, request: gr.Request):
             try:
-                events = station.audit(_user(request), operator=(operator or "").strip(), since=_date(since))
+                events = station.audit(
+                    _user(request),
+                    operator=(operator or "").strip(),
+                    since=_date(since),
+                    actions=list(actions or []),
+                    limit=AUDIT_SHOWN,
+                )
             except USER_ERRORS as exc:
                 _fail(exc)
-            return pd.DataFrame(
+            # A full page says so: older changes are there, past the newest AUDIT_SHOWN.
+            note = (
+                f"The newest {AUDIT_SHOWN} changes; older ones: narrow by operator, date or kind of change."
+                if len(events) >= AUDIT_SHOWN
+                else f"{len(events)} change(s)."
+            )
+            return note, pd.DataFrame(
                 [
                     {
                         "when": e.when.strftime("%Y-%m-%d %H:%M:%S"),
@@ -648,7 +669,13 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 columns=["when", "who", "action", "what", "change", "reason"],
             )
 
-        au_btn.click(on_audit, [au_operator, au_since], audit_table, api_name=False)
+        au_btn.click(
+            on_audit,
+            [au_operator, au_since, au_actions],
+            [audit_note, audit_table],
+            api_name=False,
+            show_progress_on=audit_note,
+        )
 
         # -------------------------------------------------------------------------------- Adapt
         with gr.Tab("Adapt") as adapt_tab:
@@ -677,7 +704,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             gr.Markdown("### Runs and adapters")
             runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False)
             with gr.Row():
-                act_id = gr.Number(label="Adapter id", precision=0)
+                act_id = gr.Number(label="Adapter id (from the table)", precision=0, value=None)
                 act_btn = gr.Button("Activate")
                 none_btn = gr.Button("Run without adapter")
                 back_btn = gr.Button("Roll back")
@@ -847,7 +874,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 _fail(VitaTouchError("give the adapter id from the table"))
             except USER_ERRORS as exc:
                 _fail(exc)
-            return f"Active adapter: {name}", runs_df(_user(request))
+            msg = f"Active adapter: {name}"
+            if not back and not none:
+                msg += _worse_note(station, int(adapter_id))
+            return msg, runs_df(_user(request))
 
         def on_none(adapter_id, request: gr.Request):
             return on_activate(adapter_id, request, none=True)
@@ -870,15 +900,18 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             with gr.Row():
                 d_fmt = gr.Dropdown(["folder", "vitaset", "tvl"], value="vitaset", label="Import format")
                 d_src = gr.Textbox(label="Path on the station (manifest.csv or dataset folder)")
+                d_add = gr.Checkbox(
+                    label="Add new classes (label values the store does not know; off: such a row is refused)"
+                )
                 d_btn = gr.Button("Import")
-            d_status = gr.Markdown()
+            d_status = gr.Markdown(elem_id="import-status")
             with gr.Row():
                 e_fmt = gr.Dropdown(["jsonl", "parquet"], value="jsonl", label="Export format")
                 e_btn = gr.Button("Export")
                 b_btn = gr.Button("Backup")
             e_file = gr.File(label="Export", interactive=False)
 
-        def on_import(fmt, src, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
+        def on_import(fmt, src, add_classes, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
             from storage.importers import import_dataset
 
             try:
@@ -888,17 +921,16 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                     fmt,
                     (src or "").strip(),
                     operator=user.name,
+                    add_classes=bool(add_classes),
                     progress=lambda r: progress(None, desc=f"{r.rows} rows"),
                 )
             except USER_ERRORS as exc:
                 _fail(exc)
             except OSError as exc:
                 _fail(VitaTouchError(f"cannot read {src}: {exc.strerror or exc}"))
-            d = report.as_dict()
-            shown = {k: d[k] for k in ("rows", "added", "existing", "failed")}
-            return f"Imported: {json.dumps(shown)}"
+            return _import_summary(report.as_dict())
 
-        d_btn.click(on_import, [d_fmt, d_src], d_status, api_name=False)
+        d_btn.click(on_import, [d_fmt, d_src, d_add], d_status, api_name=False)
 
         def on_export(fmt, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
             import datetime as dt
@@ -1063,6 +1095,39 @@ def _checked_upload(what: str):
         return gr.update()
 
     return check
+
+
+def _worse_note(station: Station, adapter_id: int) -> str:
+    """A warning for an adapter whose own run measured it below the model without it."""
+    a = station.store.get_adapter(adapter_id)
+    if a.run_id is None:
+        return ""
+    run = station.store.get_run(a.run_id)
+    before = (run.metrics_before or {}).get("accuracy")
+    after = (run.metrics_after or {}).get("accuracy")
+    if before is None or after is None or after >= before:
+        return ""
+    return (
+        f". Careful: on its held-out test it scored {100 * after:.1f}%, below the "
+        f"{100 * before:.1f}% without it; *Roll back* returns to the previous one."
+    )
+
+
+def _import_summary(d: dict, shown: int = 8) -> str:
+    """An import's counts and, when rows failed, why (the first few, in the page's words)."""
+    counts = {k: d[k] for k in ("rows", "added", "existing", "failed")}
+    text = f"Imported: {json.dumps(counts)}"
+    errors = d.get("errors") or []
+    if errors:
+        lines = [
+            "- " + html.escape(e.replace("import with --add-classes", "tick *Add new classes*"), quote=False)
+            for e in errors[:shown]
+        ]
+        more = d["failed"] - len(lines)
+        if more > 0:
+            lines.append(f"- ... and {more} more")
+        text += "\n\nRows not imported:\n" + "\n".join(lines)
+    return text
 
 
 def _quick_handler(on_ask, question: str):

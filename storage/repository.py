@@ -10,7 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -203,6 +203,10 @@ def content_key(rgb: str | None, tactile: str | None, background: str | None,
     """Identity of a sample's content: the same images of the same part are the same sample."""
     return hashlib.sha256("|".join(x or "" for x in (rgb, tactile, background, part))
                           .encode()).hexdigest()
+
+
+#: What the audit history lists, by kind of change (:meth:`Store.audit`).
+AUDIT_ACTIONS = ("label", "correction", "new class", "adaptation", "activation")
 
 
 class Store:
@@ -972,17 +976,26 @@ class Store:
     # ---------------------------------------------------------------- audit
 
     def audit(self, *, limit: int = 200, operator: str | None = None,
-              since: dt.datetime | None = None) -> list[AuditEvent]:
+              since: dt.datetime | None = None,
+              actions: Collection[str] | None = None) -> list[AuditEvent]:
         """The newest changes first, from every append-only table: labels set or withdrawn,
-        corrections, classes created, adaptation runs requested and adapters activated.
+        corrections, classes created, adaptation runs requested and adapters activated
+        (``actions``: only these of :data:`AUDIT_ACTIONS`).
 
         Nothing here is a separate log that could drift: each event is the row that made the
         change, so the history is exactly what the store holds.
         """
         if limit < 1:
             raise StorageError(f"limit must be at least 1, got {limit}")
+        wanted = set(AUDIT_ACTIONS if actions is None else actions)
+        if wanted - set(AUDIT_ACTIONS):
+            raise StorageError(f"unknown audit action(s) {', '.join(sorted(wanted - set(AUDIT_ACTIONS)))}"
+                               f"; known: {', '.join(AUDIT_ACTIONS)}")
         events: list[AuditEvent] = []
         with self.session(write=False) as s:
+            def rows(action, q, model, who):
+                return s.execute(bounded(q, model, who)) if action in wanted else ()
+
             def bounded(q, model, who):
                 if operator:
                     q = q.where(Operator.name == operator)
@@ -991,35 +1004,35 @@ class Store:
                 return q.outerjoin(Operator, Operator.id == who).order_by(
                     model.id.desc()).limit(limit)
 
-            for lab, name, ls in s.execute(bounded(
+            for lab, name, ls in rows("label",
                     select(Label, Operator.name, LabelSet.name)
-                    .join(LabelSet, LabelSet.id == Label.label_set_id), Label, Label.operator_id)):
+                    .join(LabelSet, LabelSet.id == Label.label_set_id), Label, Label.operator_id):
                 what = "withdrawn" if lab.value is None else f"= {lab.value}"
                 events.append(AuditEvent(lab.created_at, name, "label",
                                          f"sample {lab.sample_id} / {ls}",
                                          f"{what} ({lab.source.value})", lab.reason))
-            for c, name in s.execute(bounded(select(Correction, Operator.name), Correction,
-                                             Correction.operator_id)):
+            for c, name in rows("correction", select(Correction, Operator.name), Correction,
+                                    Correction.operator_id):
                 label = f" [{c.new_label}]" if c.new_label else ""
                 events.append(AuditEvent(c.created_at, name, "correction", f"turn {c.turn_id}",
                                          f"{_clip(c.old_answer)} -> {_clip(c.new_answer)}{label}",
                                          c.reason))
-            for cls, name, ls in s.execute(bounded(
+            for cls, name, ls in rows("new class",
                     select(LabelClass, Operator.name, LabelSet.name)
                     .join(LabelSet, LabelSet.id == LabelClass.label_set_id), LabelClass,
-                    LabelClass.created_by)):
+                    LabelClass.created_by):
                 events.append(AuditEvent(cls.created_at, name, "new class", f"label set {ls}",
                                          cls.name, cls.description))
-            for run, name, ls in s.execute(bounded(
+            for run, name, ls in rows("adaptation",
                     select(AdaptationRun, Operator.name, LabelSet.name)
                     .join(LabelSet, LabelSet.id == AdaptationRun.label_set_id), AdaptationRun,
-                    AdaptationRun.requested_by)):
+                    AdaptationRun.requested_by):
                 events.append(AuditEvent(run.created_at, name, "adaptation", f"run {run.id}",
                                          f"{ls}: {run.status.value}", run.error))
-            for act, name, adapter in s.execute(bounded(
+            for act, name, adapter in rows("activation",
                     select(Activation, Operator.name, Adapter.name)
                     .outerjoin(Adapter, Adapter.id == Activation.adapter_id), Activation,
-                    Activation.operator_id)):
+                    Activation.operator_id):
                 events.append(AuditEvent(act.created_at, name, "activation", act.base_model,
                                          adapter or "no adapter", act.reason))
         events.sort(key=lambda e: e.when, reverse=True)

@@ -40,19 +40,26 @@ def test_review_queue_steps_likes_and_dislikes(demo_station, tmp_path):
         handler(demo, "on_like_item")(0, SimpleNamespace(username=None, session_hash="s"))
 
 
-def test_audit_table_shows_changes_and_filters(demo_station, tmp_path):
+def test_audit_table_shows_changes_and_filters(demo_station, tmp_path, monkeypatch):
     demo, station = demo_station
     station.add_class("eve", "defect", "Burr", "raised metal at an edge")
     ins = station.start("ana", png(tmp_path / "r.png", 3), None)
     station.set_label("ana", ins.sample_id, "defect", "Burr")
     req = SimpleNamespace(username="ana", session_hash="s")
-    table = handler(demo, "on_audit")("", "", req)
+    note, table = handler(demo, "on_audit")("", "", [], req)
     assert list(table.columns) == ["when", "who", "action", "what", "change", "reason"]
-    assert {"new class", "label"} <= set(table["action"])
-    assert set(handler(demo, "on_audit")("eve", "", req)["who"]) == {"eve"}
-    assert handler(demo, "on_audit")("", "2999-01-01", req).empty
+    assert {"new class", "label"} <= set(table["action"]) and note == f"{len(table)} change(s)."
+    assert set(handler(demo, "on_audit")("eve", "", [], req)[1]["who"]) == {"eve"}
+    assert set(handler(demo, "on_audit")("", "", ["new class"], req)[1]["action"]) == {"new class"}
+    assert handler(demo, "on_audit")("", "2999-01-01", [], req)[1].empty
     with pytest.raises(Exception, match="is not a date"):
-        handler(demo, "on_audit")("", "yesterday", req)
+        handler(demo, "on_audit")("", "yesterday", [], req)
+    # A full page says that older changes are past it.
+    import app.ui
+
+    monkeypatch.setattr(app.ui, "AUDIT_SHOWN", 1)
+    note, table = handler(demo, "on_audit")("", "", [], req)
+    assert len(table) == 1 and "newest 1 changes" in note
 
 
 def test_a_recording_on_the_stations_disk_is_an_engineers_to_play(demo_station):
@@ -143,3 +150,41 @@ def test_a_correction_shows_on_the_answer_and_a_double_click_saves_it_once(demo_
     _, chat = correct("Hard", "", "on a second look", chat, ins, req)
     assert len(station.store.corrections(ins.turns[-1]["id"])) == 2
     assert chat[-1]["content"].count("corrected to") == 1 and "**Hard**" in chat[-1]["content"]
+
+
+def test_an_import_says_why_rows_failed_and_can_add_new_classes(demo_station, tmp_path):
+    demo, station = demo_station
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    src = tmp_path / "in"
+    src.mkdir()
+    rows = ["rgb,tactile,tactile_background,part_id,defect"]
+    for i, cls in enumerate(["Normal", "Crack", "Crack"]):
+        png(src / f"r{i}.png", 10 + i)
+        rows.append(f"r{i}.png,,,P-{i},{cls}")
+    rows.append("missing.png,,,P-9,Normal")
+    (src / "manifest.csv").write_text("\n".join(rows) + "\n")
+    eve = SimpleNamespace(username="eve", session_hash="e")
+    out = handler(demo, "on_import")("folder", str(src / "manifest.csv"), False, eve)
+    assert '"added": 1' in out and '"failed": 3' in out
+    assert "Rows not imported:" in out and "unknown class 'Crack'" in out and "tick *Add new classes*" in out
+    assert "missing.png" in out and "--add-classes" not in out
+    out = handler(demo, "on_import")("folder", str(src / "manifest.csv"), True, eve)
+    assert '"added": 2' in out and '"failed": 1' in out
+    assert "Crack" in station.store.label_set("defect").classes
+
+
+def test_activating_an_adapter_its_run_measured_worse_says_so():
+    from app.ui import _worse_note
+
+    runs = {
+        1: SimpleNamespace(metrics_before={"accuracy": 0.444}, metrics_after={"accuracy": 0.222}),
+        2: SimpleNamespace(metrics_before={"accuracy": 0.4}, metrics_after={"accuracy": 0.6}),
+    }
+    adapters = {
+        10: SimpleNamespace(run_id=1),
+        11: SimpleNamespace(run_id=2),
+        12: SimpleNamespace(run_id=None),
+    }
+    station = SimpleNamespace(store=SimpleNamespace(get_adapter=adapters.get, get_run=runs.get))
+    assert "22.2%, below the 44.4% without it" in _worse_note(station, 10)
+    assert _worse_note(station, 11) == _worse_note(station, 12) == ""

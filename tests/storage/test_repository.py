@@ -273,3 +273,9 @@ def test_audit_history_lists_every_change_newest_first(store) -> None:
     assert store.audit(since=future) == []
     with pytest.raises(StorageError, match="limit"):
         store.audit(limit=0)
+    # Only some kinds of change: the others' tables are not read.
+    some = store.audit(actions=["correction", "activation"])
+    assert {e.action for e in some} == {"correction", "activation"}
+    assert store.audit(actions=[]) == []
+    with pytest.raises(StorageError, match="unknown audit action"):
+        store.audit(actions=["labels"])
