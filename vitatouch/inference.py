@@ -691,7 +691,9 @@ class Engine:
         task: str | None = None,
         max_new_tokens: int = 32,
     ) -> Answer:
-        """Answer one question about an encoded pair."""
+        """Answer one question about an encoded pair. ``history`` (earlier turns) conditions
+        free-text answers; a closed-set label and a chosen description are scored on the
+        question alone, so they do not depend on what was asked before."""
         with self._lock:  # one consistent model state (adapter, tasks, version) per answer
             return self._ask(ctx, question, history, task, max_new_tokens)
 
@@ -711,15 +713,19 @@ class Engine:
         task = task or self.route(question)
         label = confidence = None
         scores: dict[str, float] = {}
+        # A closed-set label and a chosen description are properties of the pair, scored on the
+        # question alone (as their confidences were calibrated): the same question gets the
+        # same label first or fifth in a chat, and agrees with the station's verdict. Free
+        # text follows the conversation.
         if task in self.tasks:
             classes = self.tasks[task]
-            probs, _ = self.class_scores(ctx, task, question, classes, history)
+            probs, _ = self.class_scores(ctx, task, question, classes)
             best = int(torch.argmax(probs))
             label, confidence = classes[best], float(probs[best])
             scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}
             answer = label
         elif task == "material" and self.descriptions:
-            answer, scores = self.describe(ctx, question, history)
+            answer, scores = self.describe(ctx, question)
         else:
             answer = self.generate(
                 ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task

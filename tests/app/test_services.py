@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from app.services import Access, AccessDenied, Station
+from app.services import QUICK_QUESTIONS, Access, AccessDenied, Station
 from tests.app.helpers import png as _png
 from tests.app.helpers import tiny_adapter, write_users
 from vitatouch.errors import VitaTouchError
@@ -131,6 +131,11 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
         "uncertain": "hold for manual inspection",
     }
     assert v["sort"] == expected[v["verdict"]]
+    # The chat's defect answer, after other questions, is the verdict's: the same scores.
+    for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
+        station.ask("ana", ins, q)
+    ans, _ = station.ask("ana", ins, QUICK_QUESTIONS["defect"])  # the Defect button's question
+    assert ans.task == "defect" and round(1.0 - ans.scores["Normal"], 3) == v["p_defect"]
     # Clearing the chat starts a new conversation about the same pair.
     station.ask("ana", ins, "Is this object hard or soft?")
     first = ins.conversation_id

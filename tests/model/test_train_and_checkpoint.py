@@ -216,6 +216,14 @@ def test_engine_multi_turn_stream_and_bounded_questions(test_checkpoint):
     assert first.task == "material" and first.label is None and isinstance(first.answer, str)
     follow = engine.ask(ctx, "Is it rough?", history=[("Describe the material.", first.answer)])
     assert follow.label in engine.tasks["roughness"]
+    # A closed-set label is the pair's, not the conversation's: the same first or after others.
+    alone = engine.ask(ctx, "Is it rough?")
+    assert (follow.label, follow.scores) == (alone.label, alone.scores)
+    # Free text follows the conversation.
+    assert (
+        engine.score(ctx, "Why?", ["Yes", "No"], [("Is it rough?", "Rough")]).tolist()
+        != engine.score(ctx, "Why?", ["Yes", "No"]).tolist()
+    )
     streamed = "".join(engine.stream(ctx, "Describe the material.", max_new_tokens=4))
     assert streamed.strip() == engine.generate(ctx, "Describe the material.", max_new_tokens=4)
     # 100 KB of text and control characters: bounded, answered.
@@ -437,6 +445,7 @@ def test_a_resumed_stage_takes_the_steps_the_killed_one_would_have(tiny_data, tm
     model.load_state_dict(snap["model"], strict=False)
     history = train.History(list(snap["history"]))
     train.fit(model, STAGE1, data, cfg, tmp_path / "killed", history=history, progress=False, resume=snap)
+
     def losses(h):
         return [(r["step"], r["loss"]) for r in h.rows if "loss" in r and r["step"] > 2]
 
