@@ -43,6 +43,7 @@ from vitatouch.errors import CalibrationError, ImageError, VitaTouchError
 from vitatouch.tactile.calibration import Calibration, remove_markers
 from vitatouch.tactile.difference import estimate_background
 from vitatouch.tactile.reconstruct import Reconstructor
+from vitatouch.tactile.specs import SENSORS
 
 #: The shipped calibrations of the simulated GelSight Mini units (see the module docstring).
 DEFAULT_CALIBRATION_DIR = (
@@ -66,6 +67,12 @@ _MIN_SIDE_PX = 16
 
 # --------------------------------------------------------------------------------------------
 # Depth
+
+
+#: The deepest press any known sensor's gel takes before it bottoms out, mm; a reconstruction
+#: beyond half as much again is flagged as implausible (:func:`depth_map`'s note).
+GEL_DEPTH_MM = max(s.max_depth_mm for s in SENSORS.values())
+PLAUSIBLE_DEPTH_MM = 1.5 * GEL_DEPTH_MM
 
 
 @dataclass(frozen=True)
@@ -167,10 +174,18 @@ def depth_map(
     # 3. Reconstruct.
     rec = Reconstructor(cal, bg, threshold=threshold)(image)
     height = np.ascontiguousarray(rec.height_mm, dtype=np.float32)
+    deepest = max(float(height.max()), 0.0)
+    if deepest > PLAUSIBLE_DEPTH_MM:
+        # No gel takes this: the usual cause is a background of another unit, or one captured
+        # with something on the gel.
+        notes.append(
+            f"a depth of {deepest:.2f} mm is more than any known gel takes ({GEL_DEPTH_MM:.1f} mm): "
+            "is the background this sensor's, captured with nothing pressed?"
+        )
     return DepthResult(
         height_mm=height,
         mm_per_px=float(px),
-        max_depth_mm=max(float(height.max()), 0.0),
+        max_depth_mm=deepest,
         note="; ".join(notes),
         image=image,
         calibration=cal_name,

@@ -71,6 +71,15 @@ def test_depth_of_a_rendered_ball_press_is_a_plausible_dent(press_unit2):
     assert np.corrcoef(r.height_mm.ravel(), truth.ravel())[0, 1] > 0.9
 
 
+def test_a_background_of_another_unit_gives_an_implausible_depth_and_says_so(press_unit2):
+    """An operator uploaded unit 3's background for a unit 2 press and read 4.5 mm: deeper than
+    any gel takes. The note says what is likely wrong."""
+    image, _, _ = press_unit2
+    r = depth_map(image, _unit_background(0))
+    assert r.max_depth_mm > 2.0
+    assert "more than any known gel takes" in r.note and "background" in r.note
+
+
 def test_missing_background_is_estimated_and_said(press_unit2):
     image, truth, _ = press_unit2
     r = depth_map(image, None)
