@@ -420,7 +420,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         chat.clear(on_clear, [state], [state], api_name=False)
 
         # ------------------------------------------------------------------------------- Review
-        with gr.Tab("Review"):
+        with gr.Tab("Review") as review_tab:
             with gr.Row():
                 f_part = gr.Textbox(label="Part")
                 f_set = gr.Textbox(label="Label set")
@@ -523,12 +523,17 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             gr.Info(f"Turn {turn.id}: {'liked' if liked else 'disliked'}.")
             return on_queue(pos, 0, request)  # a liked answer leaves the queue: show what is next
 
+        def on_review_tab(p, request: gr.Request):
+            # Opening the tab shows the queue where the operator left it (its first item at first).
+            return on_queue(max(p, 0), 0, request)
+
         def on_like_item(p, request: gr.Request):
             return _rate(p, True, request)
 
         def on_dislike_item(p, request: gr.Request):
             return _rate(p, False, request)
 
+        review_tab.select(on_review_tab, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
         like_btn.click(on_like_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
         dislike_btn.click(on_dislike_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
         next_btn.click(on_next, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
@@ -601,6 +606,20 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                     }
                     for e in rows
                 ]
+            )
+
+        def on_pick_sample(sample_id, name, request: gr.Request):
+            # A sample and a label set chosen: their history, before anything is changed.
+            if sample_id is None or not name:
+                return gr.update()
+            try:
+                return _history(sample_id, name, _user(request))
+            except USER_ERRORS:
+                return gr.update()  # not a sample (yet): Set label says why
+
+        for component in (l_sample, l_set):
+            component.change(
+                on_pick_sample, [l_sample, l_set], history, api_name=False, show_progress="hidden"
             )
 
         def on_label(sample_id, name, value, reason, request: gr.Request):

@@ -28,6 +28,9 @@ def test_review_queue_steps_likes_and_dislikes(demo_station, tmp_path):
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     turns = [station.ask("ana", ins, q)[1] for q in ("Is it hard or soft?", "Is it smooth or rough?")]
     req = SimpleNamespace(username="ana", session_hash="s")
+    pos, item, table = handler(demo, "on_review_tab")(-1, req)  # opening the tab shows the first
+    assert pos == 0 and item.startswith("**1/2**") and len(table) == 2
+    assert handler(demo, "on_review_tab")(pos, req)[0] == pos  # and does not step on
     pos, _, table = handler(demo, "on_next")(-1, req)
     assert pos == 0 and len(table) == 2
     first = int(table.iloc[0]["turn"])
@@ -188,3 +191,18 @@ def test_activating_an_adapter_its_run_measured_worse_says_so():
     station = SimpleNamespace(store=SimpleNamespace(get_adapter=adapters.get, get_run=runs.get))
     assert "22.2%, below the 44.4% without it" in _worse_note(station, 10)
     assert _worse_note(station, 11) == _worse_note(station, 12) == ""
+
+
+def test_choosing_a_sample_and_label_set_shows_its_history(demo_station, tmp_path):
+    demo, station = demo_station
+    station.add_class("eve", "defect", "Burr", "raised metal at an edge")
+    ins = station.start("ana", png(tmp_path / "r.png", 3), None)
+    station.set_label("ana", ins.sample_id, "defect", "Burr", reason="seen at the edge")
+    req = SimpleNamespace(username="ana", session_hash="s")
+    table = handler(demo, "on_pick_sample")(ins.sample_id, "defect", req)
+    assert list(table["value"]) == ["Burr"] and list(table["reason"]) == ["seen at the edge"]
+    import gradio as gr
+
+    assert handler(demo, "on_pick_sample")(None, "defect", req) == gr.update()
+    unknown = handler(demo, "on_pick_sample")(99999, "defect", req)
+    assert not isinstance(unknown, dict) and unknown.empty  # nothing yet: an empty history
