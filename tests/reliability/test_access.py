@@ -182,7 +182,7 @@ def _call(c: httpx.Client, fn_index: int, data: list, session: str) -> dict:
     [
         ("on_adapt", ["defect", ["Normal", "Scratch"], 5], "may not adapt"),
         ("on_activate", [1], "may not activate"),
-        ("on_import", ["folder", "/etc"], "may not import"),
+        ("on_import", ["folder", "/etc", False], "may not import"),
         ("on_export", ["jsonl"], "may not export"),
     ],
 )
