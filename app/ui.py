@@ -314,6 +314,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                             f"{ans.answer}\n\n{_badge(ans.label, ans.confidence, ans.model)}"
                         )
                         ins.turn_at[len(messages) - 1] = len(ins.turns) - 1
+                        ins.turns[-1]["shown"] = messages[-1]["content"]  # for a correction made by editing
                         classes = station._classes(ans.task) or []
                         yield (
                             messages,
@@ -368,6 +369,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                     **messages[i],
                     "content": f"{body}{CORRECTED_MARK}**{html.escape(answer)}** (correction {cid})</sub>",
                 }
+                turn["shown"] = messages[i]["content"]
             return f"Correction {cid} saved for turn {turn['id']}.", messages
 
         correct_btn.click(
@@ -378,23 +380,34 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             show_progress_on=correct_status,
         )
 
-        def on_edit(ins: Inspection | None, data: gr.EditData, request: gr.Request):
+        def on_edit(messages, ins: Inspection | None, data: gr.EditData, request: gr.Request):
             if ins is None or not isinstance(data.index, int):
-                return
+                return gr.update()
             n = ins.turn_at.get(data.index)
             if n is None:
                 gr.Warning("Only the model's answers can be corrected; ask the question again instead.")
-                return
-            text = str(data.value).split("\n\n<sub>")[0].strip()
+                return gr.update()
+            text = _text_of(data.value).split("\n\n<sub>")[0].strip()
             turn = ins.turns[n]
             label = text if turn["classes"] and text in turn["classes"] else None
             try:
-                station.correct(_user(request), turn["id"], text, new_label=label)
+                cid = station.correct(_user(request), turn["id"], text, new_label=label)
             except USER_ERRORS as exc:
                 _fail(exc)
             gr.Info(f"Correction saved for turn {turn['id']}.")
+            # The model's answer and badge come back, with the correction under them: the edited
+            # text alone would read as if the model had said it.
+            messages = list(messages or [])
+            if data.index < len(messages):
+                body = str(turn.get("shown") or text).split(CORRECTED_MARK)[0].rstrip()
+                messages[data.index] = {
+                    **messages[data.index],
+                    "content": f"{body}{CORRECTED_MARK}**{html.escape(text)}** (correction {cid})</sub>",
+                }
+                turn["shown"] = messages[data.index]["content"]
+            return messages
 
-        chat.edit(on_edit, [state], None, api_name=False)
+        chat.edit(on_edit, [chat, state], chat, api_name=False, show_progress_on=correct_status)
 
         def on_like(ins: Inspection | None, data: gr.LikeData, request: gr.Request):
             if ins is None or not isinstance(data.index, int):

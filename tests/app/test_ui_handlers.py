@@ -206,3 +206,20 @@ def test_choosing_a_sample_and_label_set_shows_its_history(demo_station, tmp_pat
     assert handler(demo, "on_pick_sample")(None, "defect", req) == gr.update()
     unknown = handler(demo, "on_pick_sample")(99999, "defect", req)
     assert not isinstance(unknown, dict) and unknown.empty  # nothing yet: an empty history
+
+
+def test_a_correction_by_editing_the_answer_keeps_the_models_answer_and_badge(demo_station, tmp_path):
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    req = SimpleNamespace(username="ana", session_hash="s")
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    chat = last[0]
+    model_said = chat[1]["content"]
+    edited = [chat[0], {**chat[1], "content": "Soft"}]  # what the page sends after the edit
+    chat = handler(demo, "on_edit")(edited, ins, SimpleNamespace(index=1, value="Soft"), req)
+    assert chat[1]["content"].startswith(model_said) and "corrected to **Soft**" in chat[1]["content"]
+    assert station.store.corrections(ins.turns[-1]["id"])[-1].new_answer == "Soft"
+    # The question itself is not the model's to correct: nothing changes.
+    assert handler(demo, "on_edit")(edited, ins, SimpleNamespace(index=0, value="Hard?"), req) == {
+        "__type__": "update"
+    }
