@@ -55,11 +55,15 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             page = browser.new_page(viewport={"width": 1400, "height": 1400})
             page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
+            # The page is drawn before the first click, and the sensor panel open before it is
+            # filled: on a loaded machine the panel once stayed shut for the whole 30 s.
+            expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
             # Inspect: a pair, the four questions.
             page.locator("#rgb-input input[type=file]").set_input_files(_png(tmp_path / "rgb.png", 99, 0))
             # The tactile image comes from the sensor panel: a recording of real presses plays
             # as the sensor; background first, then a press.
             page.get_by_text("Tactile sensor").click()
+            expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
             page.locator("#sensor-device input").fill(str(REAL))
             page.locator("#sensor-device input").press("Enter")
             page.click("#sensor-connect")
