@@ -726,7 +726,9 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
                 a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
                 a_cancel = gr.Button("Cancel run")
-            a_counts = gr.Dataframe(label="Examples per class", interactive=False)
+            a_counts = gr.Dataframe(
+                pd.DataFrame(columns=["class", "examples"]), label="Examples per class", interactive=False
+            )
             a_run = gr.State(None)
             a_points = gr.State([])  # the loss curve's points so far
             a_progress = gr.HTML()
@@ -746,14 +748,15 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         a_set.focus(label_sets, None, a_set, api_name=False)
 
         def on_counts(name, request: gr.Request):
+            empty = pd.DataFrame(columns=["class", "examples"])
             if not name:
-                return pd.DataFrame(), gr.update(choices=[], value=[])
+                return empty, gr.update(choices=[], value=[])
             try:
                 user = _user(request)
                 classes = station.classes(user, name)
                 counts = station.class_counts(user, name)
             except USER_ERRORS:
-                return pd.DataFrame(), gr.update(choices=[], value=[])
+                return empty, gr.update(choices=[], value=[])
             # Every class of the set, those nobody labelled yet at 0 (a free-text set has no
             # classes: its values as they were labelled).
             shown = classes or list(counts)
