@@ -259,6 +259,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             [state, chat, status, verdict, depth_img, viewer_html, correct_label],
             api_name=False,
             show_progress_on=status,  # a refusal is said there and in a toast; the panels stay
+            # One after the other with the new-images reset below: an image changed while Inspect
+            # runs retires that inspection when it lands, instead of being overtaken by it.
+            concurrency_id="inspection",
+            concurrency_limit=1,
         )
 
         # A file that is not an image is refused as it arrives, with its reason; Gradio would
@@ -280,6 +284,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 state,
                 [state, chat, status, verdict, depth_img, viewer_html, correct_label],
                 api_name=False,
+                concurrency_id="inspection",
             )
 
         # While an answer streams, the question box and the quick buttons are off: a second
@@ -348,7 +353,13 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             if ins is None or not ins.turns:
                 _fail(VitaTouchError("nothing to correct yet: ask a question first"))
             turn = ins.turns[-1]
-            answer = (text or "").strip() or (label or "")
+            text = (text or "").strip()
+            answer = text or (label or "")
+            # The dropdown starts at the model's own answer: with a written answer it labels the
+            # sample only when the operator changed it (or wrote a class), so a text-only
+            # correction never confirms the label it corrects.
+            if text:
+                label = text if text in (turn["classes"] or ()) else label if label != turn["label"] else None
             try:
                 cid = station.correct(
                     _user(request),
@@ -386,6 +397,11 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             n = ins.turn_at.get(data.index)
             if n is None:
                 gr.Warning("Only the model's answers can be corrected; ask the question again instead.")
+                messages = list(messages or [])
+                previous = getattr(data, "previous_value", None)
+                if previous is not None and data.index < len(messages):  # the question as it was asked
+                    messages[data.index] = {**messages[data.index], "content": previous}
+                    return messages
                 return gr.update()
             text = _text_of(data.value).split("\n\n<sub>")[0].strip()
             turn = ins.turns[n]
@@ -813,8 +829,12 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             try:
                 # An emptied Classes box is a choice of none (refused), not "all of them".
                 run_id = station.adapt(_user(request), name, int(k), classes=list(classes or []))
-            except USER_ERRORS as exc:
+            except AccessDenied as exc:  # a role refusal is the call's failure
                 _fail(exc)
+            except USER_ERRORS as exc:  # a plan refused: said where the run's progress goes, and kept there
+                gr.Warning(one_line(exc))
+                keep = gr.update()
+                return keep, f"**Not queued:** {html.escape(one_line(exc), quote=False)}", keep, keep, keep
             return run_id, f"Run {run_id} queued.", gr.Timer(active=True), runs_df(_user(request)), []
 
         a_btn.click(
@@ -904,6 +924,8 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 if back:
                     name = station.roll_back(_user(request))
                 else:
+                    if not none and not adapter_id:  # empty (shown as 0): ids start at 1
+                        raise ValueError("no adapter id")
                     name = station.activate(_user(request), None if none else int(adapter_id))
             except (TypeError, ValueError):
                 _fail(VitaTouchError("give the adapter id from the table"))

@@ -223,3 +223,43 @@ def test_a_correction_by_editing_the_answer_keeps_the_models_answer_and_badge(de
     assert handler(demo, "on_edit")(edited, ins, SimpleNamespace(index=0, value="Hard?"), req) == {
         "__type__": "update"
     }
+
+
+def test_a_written_correction_does_not_confirm_the_label_it_corrects(demo_station, tmp_path):
+    """The Right-label box starts at the model's answer: a correction written in words leaves
+    the label alone unless the box was changed (or the words are a class)."""
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    req = SimpleNamespace(username="ana", session_hash="s")
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    said = ins.turns[-1]["label"]
+    other = next(c for c in ins.turns[-1]["classes"] if c != said)
+    correct = handler(demo, "on_correct")
+    correct(said, "squashes under a finger", "", last[0], ins, req)
+    c = station.store.corrections(ins.turns[-1]["id"])[-1]
+    assert c.new_answer == "squashes under a finger" and c.new_label is None
+    correct(said, other, "", last[0], ins, req)  # the words are a class: that is the label
+    assert station.store.corrections(ins.turns[-1]["id"])[-1].new_label == other
+    correct(other, "it gives", "", last[0], ins, req)  # the box changed: its class
+    assert station.store.corrections(ins.turns[-1]["id"])[-1].new_label == other
+
+
+def test_an_edited_question_is_put_back(demo_station, tmp_path):
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    req = SimpleNamespace(username="ana", session_hash="s")
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    edited = [{**last[0][0], "content": "Is it squishy?"}, last[0][1]]
+    data = SimpleNamespace(index=0, value="Is it squishy?", previous_value="Is it hard or soft?")
+    chat = handler(demo, "on_edit")(edited, ins, data, req)
+    assert chat[0]["content"] == "Is it hard or soft?" and not station.store.corrections(ins.turns[-1]["id"])
+
+
+def test_an_adaptation_refusal_stays_on_the_status_line(demo_station, monkeypatch):
+    import gradio as gr
+
+    monkeypatch.setattr(gr, "Warning", lambda msg: None)
+    demo, _ = demo_station
+    eve = SimpleNamespace(username="eve", session_hash="e")
+    run, status, *_ = handler(demo, "on_adapt")("defect", ["Normal", "Scratch"], 50, eve)
+    assert run == gr.update() and status == "**Not queued:** no label set 'defect' (known: none yet)"
