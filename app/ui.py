@@ -374,13 +374,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             at = [i for i, n in ins.turn_at.items() if n == len(ins.turns) - 1]
             messages = list(messages or [])
             if at and at[0] < len(messages):
-                i = at[0]
-                body = _text_of(messages[i].get("content")).split(CORRECTED_MARK)[0].rstrip()
-                messages[i] = {
-                    **messages[i],
-                    "content": f"{body}{CORRECTED_MARK}**{html.escape(answer)}** (correction {cid})</sub>",
-                }
-                turn["shown"] = messages[i]["content"]
+                _show_correction(messages, at[0], turn, answer, cid, _text_of(messages[at[0]].get("content")))
             return f"Correction {cid} saved for turn {turn['id']}.", messages
 
         correct_btn.click(
@@ -415,12 +409,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             # text alone would read as if the model had said it.
             messages = list(messages or [])
             if data.index < len(messages):
-                body = str(turn.get("shown") or text).split(CORRECTED_MARK)[0].rstrip()
-                messages[data.index] = {
-                    **messages[data.index],
-                    "content": f"{body}{CORRECTED_MARK}**{html.escape(text)}** (correction {cid})</sub>",
-                }
-                turn["shown"] = messages[data.index]["content"]
+                _show_correction(messages, data.index, turn, text, cid, text)
             return messages
 
         chat.edit(on_edit, [chat, state], chat, api_name=False, show_progress_on=correct_status)
@@ -1118,6 +1107,17 @@ def _device_choices() -> list[tuple[str, str]]:
 
 #: How a corrected answer is marked on the page (after the model's answer and its badge).
 CORRECTED_MARK = "\n\n<sub>corrected to "
+
+
+def _show_correction(messages: list, i: int, turn: dict, answer: str, cid: int, fallback: str) -> None:
+    """Message ``i`` as the model gave it (the turn's ``shown`` content, else ``fallback``) with
+    the correction under it; the turn keeps what is now shown, for the next correction."""
+    body = str(turn.get("shown") or fallback).split(CORRECTED_MARK)[0].rstrip()
+    messages[i] = {
+        **messages[i],
+        "content": f"{body}{CORRECTED_MARK}**{html.escape(answer)}** (correction {cid})</sub>",
+    }
+    turn["shown"] = messages[i]["content"]
 
 
 def _text_of(content) -> str:

@@ -988,21 +988,22 @@ class Store:
         if limit < 1:
             raise StorageError(f"limit must be at least 1, got {limit}")
         wanted = set(AUDIT_ACTIONS if actions is None else actions)
-        if wanted - set(AUDIT_ACTIONS):
-            raise StorageError(f"unknown audit action(s) {', '.join(sorted(wanted - set(AUDIT_ACTIONS)))}"
+        unknown = wanted - set(AUDIT_ACTIONS)
+        if unknown:
+            raise StorageError(f"unknown audit action(s) {', '.join(sorted(unknown))}"
                                f"; known: {', '.join(AUDIT_ACTIONS)}")
         events: list[AuditEvent] = []
         with self.session(write=False) as s:
             def rows(action, q, model, who):
-                return s.execute(bounded(q, model, who)) if action in wanted else ()
-
-            def bounded(q, model, who):
+                """The newest ``limit`` rows of one kind of change (none if not wanted)."""
+                if action not in wanted:
+                    return ()
                 if operator:
                     q = q.where(Operator.name == operator)
                 if since is not None:
                     q = q.where(model.created_at >= since)
-                return q.outerjoin(Operator, Operator.id == who).order_by(
-                    model.id.desc()).limit(limit)
+                return s.execute(q.outerjoin(Operator, Operator.id == who).order_by(
+                    model.id.desc()).limit(limit))
 
             for lab, name, ls in rows("label",
                     select(Label, Operator.name, LabelSet.name)

@@ -358,6 +358,11 @@ def _stack_modalities(parts: dict[str, torch.Tensor], index: list[int] | None = 
     return out[:, index] if index is not None else out
 
 
+#: Bounds of the fusion's log-weights (weights e^-10 .. e^5): on a small validation set that some
+#: weighting separates, the unbounded optimum runs away (weights of 1e11, then an overflow).
+_LOG_WEIGHT_BOUNDS = (-10.0, 5.0)
+
+
 def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, temperature: float) -> dict:
     """Non-negative weights of the LLM's scores (N, C) and of each modality's alignment scores
     (N, 2, C) minimising the NLL (L-BFGS on their logs): a modality that validation finds weak
@@ -370,9 +375,7 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
 
     def closure():
         opt.zero_grad()
-        # Bounded (weights e^-10 .. e^5): on a small validation set that some weighting
-        # separates, the unbounded optimum runs away (weights of 1e11, then an overflow).
-        e = w.clamp(-10.0, 5.0).exp()
+        e = w.clamp(*_LOG_WEIGHT_BOUNDS).exp()
         logits = e[0] * llm + e[1] * align[:, 0] + e[2] * align[:, 1]
         loss = torch.nn.functional.cross_entropy(logits, target)
         loss.backward()
@@ -380,7 +383,7 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
 
     with torch.enable_grad():
         opt.step(closure)
-    e = w.detach().clamp(-10.0, 5.0).exp()
+    e = w.detach().clamp(*_LOG_WEIGHT_BOUNDS).exp()
     if not torch.isfinite(e).all():  # a degenerate set: the LLM's scores alone, as without fusion
         return {"llm": round(1.0 / temperature, 5), "vision": 0.0, "tactile": 0.0}
     return {"llm": round(float(e[0]), 5), "vision": round(float(e[1]), 5), "tactile": round(float(e[2]), 5)}
