@@ -45,6 +45,10 @@ NORMAL_WORDS = ("normal", "ok", "good", "pass")
 HOLD = "hold for manual inspection"
 #: Within this of 50% defect probability the part is held for a person to look at.
 VERDICT_MARGIN = 0.15
+#: The held-out accuracy a defect adapter must have measured for the sorter to act on its
+#: verdict; below it (or unmeasured) the verdict is shown but every part is held for a person.
+#: A model right on 57% of its held-out parts would reject good parts and pass bad ones.
+MIN_SORT_ACCURACY = 0.8
 ROLL_BACK = "roll back"
 #: Stored samples whose encoded pair the robot API keeps, most recent first.
 ROBOT_PAIRS = 32
@@ -172,7 +176,13 @@ class Station:
         spawn_workers: bool = True,
         worker_idle_exit_s: float = 600,
         orphan_grace_s: float = 60.0,
+        min_sort_accuracy: float = MIN_SORT_ACCURACY,
     ) -> None:
+        if not 0.0 <= min_sort_accuracy <= 1.0:
+            raise VitaTouchError(
+                f"the minimum sorting accuracy must be between 0 and 1, not {min_sort_accuracy}"
+            )
+        self.min_sort_accuracy = min_sort_accuracy
         self.data_dir = Path(data_dir)
         self.db_url = db_url
         self.store = Store(self.data_dir, db_url)
@@ -495,14 +505,51 @@ class Station:
             verdict, sort, conf = "defect", "reject bin", p_defect
         else:
             verdict, sort, conf = "normal", "pass to the next station", 1 - p_defect
-        return {
+        out = {
             "verdict": verdict,
             "label": ans.label,
             "confidence": round(float(conf), 3),
             "p_defect": round(float(p_defect), 3),
             "sort": sort,
             "model": ans.model,
+            "adapter_measured": self.adapter_measured(ans.model.get("adapter")),
         }
+        why = self.hold_reason(out["adapter_measured"], ans.model.get("adapter"))
+        if why and sort != HOLD:
+            out["sort"], out["why"] = HOLD, why
+        return out
+
+    def adapter_measured(self, name: str | None) -> dict | None:
+        """What the active adapter ``name`` measured on its held-out parts: ``accuracy``, ``n``
+        and ``accuracy_before`` (the model without it), or None when it has no measurement."""
+        active = self.store.active_adapter(self.base_model)
+        if name is None or active is None or active.name != name:
+            return None
+        m = active.metrics or {}
+        if not isinstance(m.get("accuracy"), int | float):
+            return None
+        before = m.get("accuracy_before")  # the shipped starter records it beside its own
+        if before is None and active.run_id is not None:
+            before = (self.store.get_run(active.run_id).metrics_before or {}).get("accuracy")
+        return {"accuracy": float(m["accuracy"]), "n": m.get("n"), "accuracy_before": before}
+
+    def hold_reason(self, measured: dict | None, name: str | None) -> str | None:
+        """Why the sorter holds a part whatever the verdict (None: it may act on the verdict)."""
+        need = self.min_sort_accuracy
+        if need <= 0:
+            return None
+        if measured is None:
+            return (
+                f"the defect adapter {name} has no held-out measurement; this station sorts on its "
+                f"own only with one measured at {100 * need:.0f}% or better"
+            )
+        if measured["accuracy"] < need:
+            n = f" of {measured['n']}" if measured.get("n") else ""
+            return (
+                f"the defect adapter {name} was right on {100 * measured['accuracy']:.0f}%{n} held-out "
+                f"parts, under the {100 * need:.0f}% this station needs to sort on its own"
+            )
+        return None
 
     def correct(
         self,

@@ -923,6 +923,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
             msg = f"Active adapter: {name}"
             if not back and not none:
                 msg += _worse_note(station, int(adapter_id))
+            if name != "none":  # the sorter will hold every part: said where it is chosen
+                why = station.hold_reason(station.adapter_measured(name), name)
+                if why:
+                    msg += f". The sorter holds every part with it: {why}."
             return msg, runs_df(_user(request))
 
         def on_none(adapter_id, request: gr.Request):
@@ -1203,11 +1207,30 @@ def _verdict_html(v: dict) -> str:
         why = html.escape(str(v.get("why") or v.get("error") or ""))
         return f"<div style='padding:8px;border:1px solid #999'>No verdict: {why}</div>"
     colour = {"defect": "#c0392b", "normal": "#27ae60"}.get(v["verdict"], "#e67e22")
+    sorter = html.escape(v["sort"])
+    if v.get("why"):  # the sorter holds whatever the verdict: say so, and why
+        sorter = f"<b>{sorter}</b> ({html.escape(v['why'])})"
     return (
         f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
         f"<b style='font-size:1.3em'>{html.escape(v['verdict'].upper())}</b>"
         f" · P(defect) {100 * v.get('p_defect', 0):.0f}% · most likely {html.escape(str(v.get('label')))}"
-        f"<br>Sorter: {html.escape(v['sort'])}</div>"
+        f"<br>Sorter: {sorter}{_measured_line(v)}</div>"
+    )
+
+
+def _measured_line(v: dict) -> str:
+    """How far the verdict's adapter can be trusted: what it measured on its held-out parts."""
+    m, name = v.get("adapter_measured"), (v.get("model") or {}).get("adapter")
+    if not name:
+        return ""
+    if not m:
+        return f"<br><small>Adapter {html.escape(str(name))}: not measured on held-out parts</small>"
+    n = f" of {m['n']}" if m.get("n") else ""
+    before = m.get("accuracy_before")
+    without = f" ({100 * before:.0f}% without it)" if isinstance(before, int | float) else ""
+    return (
+        f"<br><small>Adapter {html.escape(str(name))}: right on {100 * m['accuracy']:.0f}%{n} "
+        f"held-out parts{without}</small>"
     )
 
 

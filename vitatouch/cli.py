@@ -406,7 +406,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     store = _open_store(args)  # one-line errors for a bad --db / --data-dir
     data_dir, url = store.data_dir, args.db
     store.close()
-    station = Station(data_dir, url, checkpoint=args.checkpoint, auth_file=args.auth_file)
+    extra = {} if args.min_sort_accuracy is None else {"min_sort_accuracy": args.min_sort_accuracy}
+    station = Station(data_dir, url, checkpoint=args.checkpoint, auth_file=args.auth_file, **extra)
     print(f"vitatouch serve: http://{args.host}:{args.port} (data in {data_dir})", file=sys.stderr)
     launch(station, host=args.host, port=args.port)
     return 0
@@ -785,6 +786,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--auth-file", help="JSON users with roles; without it the app is open on 127.0.0.1 only")
     p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
     p.add_argument("--hash-password", action="store_true", help="print a password hash for the auth file")
+    p.add_argument(
+        "--min-sort-accuracy",
+        type=float,
+        default=None,
+        metavar="FRACTION",
+        help="held-out accuracy the active defect adapter must have measured for the sorter to act on "
+        "its verdict (default 0.8; below it every part is held for a person; 0: always act)",
+    )
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("pretrain", help="train stages 1-2 of the model on a dataset")

@@ -74,9 +74,13 @@ class FlakySensor:
         return TactileSource(grab, release, spec, f"video device {source} (Flaky)")
 
 
-def tiny_adapter(station, name: str, seed: int = 0) -> int:
+def tiny_adapter(
+    station, name: str, seed: int = 0, metrics: dict | None = None, temperature: float = 1.0
+) -> int:
     """A PEFT adapter for the defect task, as stage 3 writes one (random LoRA weights), in the
-    station's adapters folder and registered in its store; returns the adapter's id."""
+    station's adapters folder and registered in its store (with ``metrics``, what its run
+    measured on held-out parts; a small ``temperature`` makes its answers decided); returns the
+    adapter's id."""
     import copy
 
     import torch
@@ -92,8 +96,12 @@ def tiny_adapter(station, name: str, seed: int = 0) -> int:
     )
     peft_model.save_pretrained(folder)
     (folder / "vitatouch_task.json").write_text(
-        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": 1.0})
+        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": temperature})
     )
     return station.store.register_adapter(
-        name=name, base_model=station.base_model, path=f"adapters/{name}", sha256=folder_sha256(folder)
+        name=name,
+        base_model=station.base_model,
+        path=f"adapters/{name}",
+        sha256=folder_sha256(folder),
+        metrics=metrics,
     )

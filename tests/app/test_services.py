@@ -107,7 +107,7 @@ def test_labels_classes_and_verdict_without_a_defect_adapter(station, tmp_path):
 
 
 def test_activate_roll_back_and_the_verdict(station, tmp_path):
-    a = tiny_adapter(station, "a", 1)
+    a = tiny_adapter(station, "a", 1, metrics={"accuracy": 0.95, "n": 40})
     b = tiny_adapter(station, "b", 2)
     with pytest.raises(VitaTouchError, match="nothing to roll back to"):
         station.roll_back("eve")
@@ -130,7 +130,8 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
         "normal": "pass to the next station",
         "uncertain": "hold for manual inspection",
     }
-    assert v["sort"] == expected[v["verdict"]]
+    assert v["sort"] == expected[v["verdict"]] and "why" not in v
+    assert v["adapter_measured"] == {"accuracy": 0.95, "n": 40, "accuracy_before": None}
     # The chat's defect answer, after other questions, is the verdict's: the same scores.
     for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
         station.ask("ana", ins, q)
@@ -141,6 +142,57 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
     first = ins.conversation_id
     station.new_conversation("ana", ins)
     assert ins.conversation_id != first and ins.history == [] and ins.turns == []
+
+
+def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_path, test_checkpoint):
+    """A verdict from an adapter that measured below the station's minimum (or never measured)
+    is shown, but the sorter holds the part for a person, and says why."""
+    ins = station.start("ana", _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6))
+    measured = {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.52}
+    weak = tiny_adapter(station, "weak", 1, metrics=measured, temperature=1e-4)  # a decided verdict
+    station.activate("eve", weak)
+    v = station.verdict("ana", ins)
+    assert v["verdict"] in ("defect", "normal") and v["sort"] == "hold for manual inspection"
+    assert v["adapter_measured"] == measured
+    assert v["why"] == (
+        "the defect adapter weak was right on 57% of 21 held-out parts, under the 80% this "
+        "station needs to sort on its own"
+    )
+    unmeasured = tiny_adapter(station, "unmeasured", 1, temperature=1e-4)  # the same weights
+    station.activate("eve", unmeasured)
+    u = station.verdict("ana", ins)
+    assert u["verdict"] == v["verdict"] and u["sort"] == "hold for manual inspection"
+    assert u["adapter_measured"] is None and "has no held-out measurement" in u["why"]
+    # A run's adapter: "without it" comes from the run's own before-adapting measurement.
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    station.set_label("ana", ins.sample_id, "defect", "Normal")
+    run = station.store.create_run(
+        "defect", base_model=station.base_model, samples=[(ins.sample_id, "train")], hyperparameters={}
+    )
+    station.store.update_run(run, status="running", metrics_before={"accuracy": 0.4})
+    good = station.store.complete_run(
+        run,
+        name="good",
+        path="adapters/unmeasured",
+        sha256=station.store.get_adapter(unmeasured).sha256,
+        metrics_after={"accuracy": 0.9, "n": 30},
+    )
+    station.activate("eve", good)
+    g = station.verdict("ana", ins)
+    assert g["adapter_measured"] == {"accuracy": 0.9, "n": 30, "accuracy_before": 0.4}
+    assert g["verdict"] == v["verdict"] and "why" not in g
+    assert g["sort"] == {"defect": "reject bin", "normal": "pass to the next station"}[g["verdict"]]
+    # A station told to act on every verdict (0) sorts on the weak one too.
+    station.close()
+    lax = Station(station.data_dir, checkpoint=test_checkpoint, spawn_workers=False, min_sort_accuracy=0)
+    try:
+        lax.activate(None, weak)
+        w = lax.verdict(None, lax.start(None, _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6)))
+        assert w["verdict"] == v["verdict"] and "why" not in w and w["sort"] == g["sort"]
+    finally:
+        lax.close()
+    with pytest.raises(VitaTouchError, match="between 0 and 1"):
+        Station(station.data_dir, checkpoint=test_checkpoint, spawn_workers=False, min_sort_accuracy=80)
 
 
 def test_an_activation_made_elsewhere_is_followed_before_the_next_question(station, tmp_path):
@@ -244,3 +296,35 @@ def test_the_progress_poll_starts_one_worker_while_it_is_starting(station, monke
     procs[0].rc = 0  # it ended (idle, or the run done)
     station._ensure_worker()
     assert len(procs) == 2
+
+
+def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tmp_path):
+    """Out of the box the station runs the shipped starter adapter, which measured 57% on its
+    21 validation pairs: its verdict is shown with that figure, and the sorter holds."""
+    station = Station(tmp_path / "data", spawn_workers=False)
+    try:
+        assert station.engine.adapter_id == "defect-starter"
+        measured = station.adapter_measured("defect-starter")
+        assert measured["n"] == 21 and round(measured["accuracy"], 3) == 0.571
+        assert round(measured["accuracy_before"], 3) == 0.524
+        assert station.hold_reason(measured, "defect-starter") == (
+            "the defect adapter defect-starter was right on 57% of 21 held-out parts, under the 80% "
+            "this station needs to sort on its own"
+        )
+        ins = station.start(None, _png(tmp_path / "r.png", 3), _png(tmp_path / "t.png", 4))
+        v = station.verdict(None, ins)
+        assert v["sort"] == "hold for manual inspection" and v["adapter_measured"] == measured
+    finally:
+        station.close()
+
+
+def test_serve_refuses_a_minimum_sorting_accuracy_outside_0_to_1(tmp_path, test_checkpoint, capsys):
+    from vitatouch.cli import main
+
+    argv = ["serve", "--data-dir", tmp_path / "data", "--checkpoint", test_checkpoint]
+    argv += ["--min-sort-accuracy", "80"]
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and err.strip().splitlines() == [
+        "vitatouch serve: error: the minimum sorting accuracy must be between 0 and 1, not 80.0"
+    ]

@@ -8,7 +8,7 @@ import pytest
 
 from app.services import Station
 from app.ui import build
-from tests.app.helpers import handler, png, write_users
+from tests.app.helpers import handler, png, tiny_adapter, write_users
 
 
 @pytest.fixture
@@ -193,6 +193,20 @@ def test_activating_an_adapter_its_run_measured_worse_says_so():
     assert _worse_note(station, 11) == _worse_note(station, 12) == ""
 
 
+def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_station):
+    demo, station = demo_station
+    weak = tiny_adapter(station, "weak", metrics={"accuracy": 0.6, "n": 15})
+    good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 15})
+    eve = SimpleNamespace(username="eve", session_hash="s")
+    msg, _ = handler(demo, "on_activate")(weak, eve)
+    assert msg == (
+        "Active adapter: weak. The sorter holds every part with it: the defect adapter weak was right "
+        "on 60% of 15 held-out parts, under the 80% this station needs to sort on its own."
+    )
+    msg, _ = handler(demo, "on_activate")(good, eve)
+    assert msg == "Active adapter: good"
+
+
 def test_choosing_a_sample_and_label_set_shows_its_history(demo_station, tmp_path):
     demo, station = demo_station
     station.add_class("eve", "defect", "Burr", "raised metal at an edge")
@@ -263,3 +277,25 @@ def test_an_adaptation_refusal_stays_on_the_status_line(demo_station, monkeypatc
     eve = SimpleNamespace(username="eve", session_hash="e")
     run, status, *_ = handler(demo, "on_adapt")("defect", ["Normal", "Scratch"], 50, eve)
     assert run == gr.update() and status == "**Not queued:** no label set 'defect' (known: none yet)"
+
+
+def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds():
+    from app.ui import _verdict_html
+
+    v = {
+        "verdict": "defect",
+        "label": "Dent",
+        "p_defect": 0.83,
+        "sort": "hold for manual inspection",
+        "model": {"checkpoint": "c", "adapter": "defect-starter"},
+        "adapter_measured": {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.5238},
+        "why": "the defect adapter defect-starter was right on 57% of 21 held-out parts, under the 80% "
+        "this station needs to sort on its own",
+    }
+    page = _verdict_html(v)
+    assert "DEFECT" in page and "P(defect) 83%" in page
+    assert "<b>hold for manual inspection</b> (the defect adapter defect-starter was right on 57%" in page
+    assert "Adapter defect-starter: right on 57% of 21 held-out parts (52% without it)" in page
+    sorted_part = _verdict_html({**v, "sort": "reject bin", "why": None, "adapter_measured": None})
+    assert "Sorter: reject bin<br>" in sorted_part and "not measured on held-out parts" in sorted_part
+    assert "Adapter" not in _verdict_html({**v, "model": {"checkpoint": "c", "adapter": None}})
