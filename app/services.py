@@ -47,7 +47,7 @@ HOLD = "hold for manual inspection"
 VERDICT_MARGIN = 0.15
 #: The held-out accuracy a defect adapter must have measured for the sorter to act on its
 #: verdict; below it (or unmeasured) the verdict is shown but every part is held for a person.
-#: A model right on 57% of its held-out parts would reject good parts and pass bad ones.
+#: A model right on 57% of its held-out pairs would reject good parts and pass bad ones.
 MIN_SORT_ACCURACY = 0.8
 ROLL_BACK = "roll back"
 #: Stored samples whose encoded pair the robot API keeps, most recent first.
@@ -520,7 +520,7 @@ class Station:
         return out
 
     def adapter_measured(self, name: str | None) -> dict | None:
-        """What the active adapter ``name`` measured on its held-out parts: ``accuracy``, ``n``
+        """What the active adapter ``name`` measured on its held-out pairs: ``accuracy``, ``n``
         and ``accuracy_before`` (the model without it), or None when it has no measurement."""
         active = self.store.active_adapter(self.base_model)
         if name is None or active is None or active.name != name:
@@ -546,8 +546,8 @@ class Station:
         if measured["accuracy"] < need:
             n = f" of {measured['n']}" if measured.get("n") else ""
             return (
-                f"the defect adapter {name} was right on {100 * measured['accuracy']:.0f}%{n} held-out "
-                f"parts, under the {100 * need:.0f}% this station needs to sort on its own"
+                f"the defect adapter {name} was right on {100 * measured['accuracy']:.1f}%{n} held-out "
+                f"pairs, under the {100 * need:.0f}% this station needs to sort on its own"
             )
         return None
 

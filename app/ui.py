@@ -1219,18 +1219,18 @@ def _verdict_html(v: dict) -> str:
 
 
 def _measured_line(v: dict) -> str:
-    """How far the verdict's adapter can be trusted: what it measured on its held-out parts."""
+    """How far the verdict's adapter can be trusted: what it measured on its held-out pairs."""
     m, name = v.get("adapter_measured"), (v.get("model") or {}).get("adapter")
     if not name:
         return ""
     if not m:
-        return f"<br><small>Adapter {html.escape(str(name))}: not measured on held-out parts</small>"
+        return f"<br><small>Adapter {html.escape(str(name))}: not measured on held-out pairs</small>"
     n = f" of {m['n']}" if m.get("n") else ""
     before = m.get("accuracy_before")
     without = f" ({100 * before:.0f}% without it)" if isinstance(before, int | float) else ""
     return (
-        f"<br><small>Adapter {html.escape(str(name))}: right on {100 * m['accuracy']:.0f}%{n} "
-        f"held-out parts{without}</small>"
+        f"<br><small>Adapter {html.escape(str(name))}: right on {100 * m['accuracy']:.1f}%{n} "
+        f"held-out pairs{without}</small>"
     )
 
 

@@ -155,7 +155,7 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     assert v["verdict"] in ("defect", "normal") and v["sort"] == "hold for manual inspection"
     assert v["adapter_measured"] == measured
     assert v["why"] == (
-        "the defect adapter weak was right on 57% of 21 held-out parts, under the 80% this "
+        "the defect adapter weak was right on 57.1% of 21 held-out pairs, under the 80% this "
         "station needs to sort on its own"
     )
     unmeasured = tiny_adapter(station, "unmeasured", 1, temperature=1e-4)  # the same weights
@@ -308,7 +308,7 @@ def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tm
         assert measured["n"] == 21 and round(measured["accuracy"], 3) == 0.571
         assert round(measured["accuracy_before"], 3) == 0.524
         assert station.hold_reason(measured, "defect-starter") == (
-            "the defect adapter defect-starter was right on 57% of 21 held-out parts, under the 80% "
+            "the defect adapter defect-starter was right on 57.1% of 21 held-out pairs, under the 80% "
             "this station needs to sort on its own"
         )
         ins = station.start(None, _png(tmp_path / "r.png", 3), _png(tmp_path / "t.png", 4))

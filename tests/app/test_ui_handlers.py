@@ -201,7 +201,7 @@ def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_s
     msg, _ = handler(demo, "on_activate")(weak, eve)
     assert msg == (
         "Active adapter: weak. The sorter holds every part with it: the defect adapter weak was right "
-        "on 60% of 15 held-out parts, under the 80% this station needs to sort on its own."
+        "on 60.0% of 15 held-out pairs, under the 80% this station needs to sort on its own."
     )
     msg, _ = handler(demo, "on_activate")(good, eve)
     assert msg == "Active adapter: good"
@@ -289,13 +289,13 @@ def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds
         "sort": "hold for manual inspection",
         "model": {"checkpoint": "c", "adapter": "defect-starter"},
         "adapter_measured": {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.5238},
-        "why": "the defect adapter defect-starter was right on 57% of 21 held-out parts, under the 80% "
+        "why": "the defect adapter defect-starter was right on 57.1% of 21 held-out pairs, under the 80% "
         "this station needs to sort on its own",
     }
     page = _verdict_html(v)
     assert "DEFECT" in page and "P(defect) 83%" in page
-    assert "<b>hold for manual inspection</b> (the defect adapter defect-starter was right on 57%" in page
-    assert "Adapter defect-starter: right on 57% of 21 held-out parts (52% without it)" in page
+    assert "<b>hold for manual inspection</b> (the defect adapter defect-starter was right on 57.1%" in page
+    assert "Adapter defect-starter: right on 57.1% of 21 held-out pairs (52% without it)" in page
     sorted_part = _verdict_html({**v, "sort": "reject bin", "why": None, "adapter_measured": None})
-    assert "Sorter: reject bin<br>" in sorted_part and "not measured on held-out parts" in sorted_part
+    assert "Sorter: reject bin<br>" in sorted_part and "not measured on held-out pairs" in sorted_part
     assert "Adapter" not in _verdict_html({**v, "model": {"checkpoint": "c", "adapter": None}})
