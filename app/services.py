@@ -54,6 +54,13 @@ ROLL_BACK = "roll back"
 ROBOT_PAIRS = 32
 
 
+def check_min_sort_accuracy(value: float) -> None:
+    """Refuse a minimum sorting accuracy that is not a fraction between 0 and 1."""
+    if not 0.0 <= value <= 1.0:  # also NaN
+        hint = f" (a fraction: {value / 100:g} for {value:g}%)" if 1 < value <= 100 else ""
+        raise VitaTouchError(f"the minimum sorting accuracy must be between 0 and 1, not {value:g}{hint}")
+
+
 class AccessDenied(VitaTouchError):
     """The user's role does not allow the action."""
 
@@ -178,10 +185,7 @@ class Station:
         orphan_grace_s: float = 60.0,
         min_sort_accuracy: float = MIN_SORT_ACCURACY,
     ) -> None:
-        if not 0.0 <= min_sort_accuracy <= 1.0:
-            raise VitaTouchError(
-                f"the minimum sorting accuracy must be between 0 and 1, not {min_sort_accuracy}"
-            )
+        check_min_sort_accuracy(min_sort_accuracy)
         self.min_sort_accuracy = min_sort_accuracy
         self.data_dir = Path(data_dir)
         self.db_url = db_url
@@ -483,6 +487,7 @@ class Station:
             return {
                 "verdict": None,
                 "sort": HOLD,
+                "adapter_measured": None,
                 "why": "no defect adapter is active; adapt one or activate the starter",
             }
         ans = self.engine.ask(ins.ctx, QUICK_QUESTIONS["defect"], (), task="defect")
@@ -494,6 +499,7 @@ class Station:
                 "confidence": None,
                 "sort": HOLD,
                 "model": ans.model,
+                "adapter_measured": self.adapter_measured(ans.model.get("adapter")),
                 "why": "the defect adapter has no Normal class",
             }
         # Decide on the probability of any defect (all non-normal classes together), not on the

@@ -796,7 +796,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                             "run": None,
                             "label set": "(shipped)",
                             "status": "",
-                            "before": "",
+                            "before": _pct((a.metrics or {}).get("accuracy_before")),
                             "after": _pct((a.metrics or {}).get("accuracy")),
                             "adapter id": a.id,
                             "adapter": a.name,
@@ -1206,13 +1206,16 @@ def _verdict_html(v: dict) -> str:
     if v.get("verdict") is None:
         why = html.escape(str(v.get("why") or v.get("error") or ""))
         return f"<div style='padding:8px;border:1px solid #999'>No verdict: {why}</div>"
-    colour = {"defect": "#c0392b", "normal": "#27ae60"}.get(v["verdict"], "#e67e22")
+    # The colour says what happens to the part: rejected, passed, or held for a person (also a
+    # verdict the sorter may not act on). Inline colours: the page's styles would make <b> and
+    # <small> dark grey on the coloured box.
+    colour = {"reject bin": "#c0392b", "pass to the next station": "#27ae60"}.get(v["sort"], "#e67e22")
     sorter = html.escape(v["sort"])
     if v.get("why"):  # the sorter holds whatever the verdict: say so, and why
-        sorter = f"<b>{sorter}</b> ({html.escape(v['why'])})"
+        sorter = f"<b style='color:inherit'>{sorter}</b> ({html.escape(v['why'])})"
     return (
         f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
-        f"<b style='font-size:1.3em'>{html.escape(v['verdict'].upper())}</b>"
+        f"<b style='font-size:1.3em;color:inherit'>{html.escape(v['verdict'].upper())}</b>"
         f" · P(defect) {100 * v.get('p_defect', 0):.0f}% · most likely {html.escape(str(v.get('label')))}"
         f"<br>Sorter: {sorter}{_measured_line(v)}</div>"
     )
@@ -1223,14 +1226,14 @@ def _measured_line(v: dict) -> str:
     m, name = v.get("adapter_measured"), (v.get("model") or {}).get("adapter")
     if not name:
         return ""
+    line = "<br><small style='color:inherit'>Adapter {}: {}</small>"
     if not m:
-        return f"<br><small>Adapter {html.escape(str(name))}: not measured on held-out pairs</small>"
+        return line.format(html.escape(str(name)), "not measured on held-out pairs")
     n = f" of {m['n']}" if m.get("n") else ""
     before = m.get("accuracy_before")
-    without = f" ({100 * before:.0f}% without it)" if isinstance(before, int | float) else ""
-    return (
-        f"<br><small>Adapter {html.escape(str(name))}: right on {100 * m['accuracy']:.1f}%{n} "
-        f"held-out pairs{without}</small>"
+    without = f" ({100 * before:.1f}% without it)" if isinstance(before, int | float) else ""
+    return line.format(
+        html.escape(str(name)), f"right on {100 * m['accuracy']:.1f}%{n} held-out pairs{without}"
     )
 
 

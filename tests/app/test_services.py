@@ -326,5 +326,7 @@ def test_serve_refuses_a_minimum_sorting_accuracy_outside_0_to_1(tmp_path, test_
     code = main([str(a) for a in argv])
     err = capsys.readouterr().err
     assert code == 2 and err.strip().splitlines() == [
-        "vitatouch serve: error: the minimum sorting accuracy must be between 0 and 1, not 80.0"
+        "vitatouch serve: error: the minimum sorting accuracy must be between 0 and 1, not 80 "
+        "(a fraction: 0.8 for 80%)"
     ]
+    assert not (tmp_path / "data").exists()  # refused before the store is opened or created

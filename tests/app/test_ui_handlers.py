@@ -294,8 +294,11 @@ def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds
     }
     page = _verdict_html(v)
     assert "DEFECT" in page and "P(defect) 83%" in page
-    assert "<b>hold for manual inspection</b> (the defect adapter defect-starter was right on 57.1%" in page
-    assert "Adapter defect-starter: right on 57.1% of 21 held-out pairs (52% without it)" in page
+    held = "<b style='color:inherit'>hold for manual inspection</b> (the defect adapter defect-starter"
+    assert f"{held} was right on 57.1%" in page
+    assert "Adapter defect-starter: right on 57.1% of 21 held-out pairs (52.4% without it)" in page
+    assert "background:#e67e22" in page  # held: orange, whatever the verdict says
     sorted_part = _verdict_html({**v, "sort": "reject bin", "why": None, "adapter_measured": None})
     assert "Sorter: reject bin<br>" in sorted_part and "not measured on held-out pairs" in sorted_part
+    assert "background:#c0392b" in sorted_part
     assert "Adapter" not in _verdict_html({**v, "model": {"checkpoint": "c", "adapter": None}})
