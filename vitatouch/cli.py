@@ -867,7 +867,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_ask)
 
     p = sub.add_parser("bench", help="benchmarks: figures as JSON")
-    p.add_argument("which", choices=["latency", "adapt", "reconstruct", "storage", "load", "all"])
+    p.add_argument("which", choices=["latency", "adapt", "reconstruct", "storage", "load", "ceiling", "all"])
     p.add_argument("--json", required=True, help="where to write the figures")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     p.set_defaults(func=cmd_bench)

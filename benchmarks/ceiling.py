@@ -1,0 +1,287 @@
+"""What the data allows: supervised ceilings on the splits the targets are judged on.
+
+``vitatouch bench ceiling`` trains plain supervised models with more freedom and far more labels
+than the paper's design permits, to tell a model that falls short of a target from data that
+cannot reach it:
+
+- **properties**: two EfficientNet-Lite0 encoders (the RGB image, and the touch difference the
+  model reads), both fine-tuned end to end from ImageNet (the paper freezes vision), with heads for
+  hardness, roughness and the material, on the default VitaSim set's training split; accuracy on
+  its validation and test splits (held-out objects) after each epoch.
+  Data: ``VITATOUCH_BENCH_PROPERTY_DATA``, else ``vitatouch sim``'s default set (seed 0) generated
+  into a temporary folder.
+- **defects**: EfficientNet-Lite0 on the touch difference at the frame's full size, fine-tuned end
+  to end for defect presence on every labelled pair there is (the ``bench adapt`` defect set's
+  train and validation pairs plus the whole property set), tested on the defect set's held-out
+  pairs: balanced accuracy and AUROC after each epoch. Data: ``VITATOUCH_BENCH_DEFECT_DATA``, else
+  generated as ``bench adapt`` does.
+
+Few-shot adaptation reads frozen features from 5-50 examples a class, so it cannot pass what
+full supervision of the encoder reaches on the same pairs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _property_data() -> tuple[Path, object]:
+    env = os.environ.get("VITATOUCH_BENCH_PROPERTY_DATA")
+    if env:
+        return Path(env), None
+    from vitatouch.sim.writer import SimConfig, write_dataset
+
+    tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-ceiling-")
+    out = Path(tmp.name) / "default"
+    write_dataset(out, SimConfig(seed=0, baselines=False), progress=False)
+    return out, tmp
+
+
+def _rows(data: Path) -> list[dict]:
+    return [json.loads(line) for line in open(data / "pairs.jsonl", encoding="utf-8") if line.strip()]
+
+
+def _touch(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
+    """The touch difference the model reads, resized to ``size`` (width, height)."""
+    import cv2
+
+    from vitatouch.data import read_background
+    from vitatouch.imageio import load_rgb
+    from vitatouch.tactile.difference import difference_image
+
+    rel = row.get("tactile_background")
+    image = difference_image(load_rgb(data / row["tactile"]), read_background(data / rel) if rel else None)
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def _rgb(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    from vitatouch.imageio import load_rgb
+
+    return cv2.resize(load_rgb(data / row["rgb"]), size, interpolation=cv2.INTER_AREA)
+
+
+def _batch(images: np.ndarray, idx: np.ndarray, rng: random.Random | None, vflip: bool):
+    """ImageNet-normalised tensors of ``images[idx]``; with ``rng``, random flips."""
+    import torch
+
+    from vitatouch.encoders import normalise
+
+    b = images[idx].copy()
+    if rng is not None:
+        for i in range(len(b)):
+            if rng.random() < 0.5:
+                b[i] = b[i][:, ::-1]
+            if vflip and rng.random() < 0.5:  # a touch has no up; a camera view has
+                b[i] = b[i][::-1]
+    return normalise(torch.from_numpy(np.ascontiguousarray(b)))
+
+
+def properties(*, quick: bool = False, epochs: int = 6, size: int = 224, seed: int = 0) -> dict:
+    """Hardness, roughness and material with both encoders trained (see the module's text)."""
+    import torch
+
+    from vitatouch.encoders import efficientnet_lite0
+
+    torch.manual_seed(seed)
+    rng, nprng = random.Random(seed), np.random.default_rng(seed)
+    data, tmp = _property_data()
+    try:
+        rows = _rows(data)
+        splits = {s: [r for r in rows if r["split"] == s] for s in ("train", "val", "test")}
+        if quick:
+            splits = {s: v[:12] for s, v in splits.items()}
+            epochs, size = 1, 64
+        tasks = {
+            "hardness": sorted({r["labels"]["hardness"] for r in rows}),
+            "roughness": sorted({r["labels"]["roughness"] for r in rows}),
+            "material": sorted({r["labels"]["material_name"] for r in rows}),
+        }
+        wh = (size, size)
+        images = {
+            s: {
+                "vision": np.stack([_rgb(data, r, wh) for r in v]),
+                "tactile": np.stack([_touch(data, r, wh) for r in v]),
+            }
+            for s, v in splits.items()
+        }
+        truth = {
+            s: {t: np.array([c.index(r["labels"][_key(t)]) for r in v]) for t, c in tasks.items()}
+            for s, v in splits.items()
+        }
+
+        class Net(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.enc = torch.nn.ModuleDict({m: efficientnet_lite0() for m in ("vision", "tactile")})
+                self.drop = torch.nn.Dropout(0.3)
+                self.heads = torch.nn.ModuleDict(
+                    {t: torch.nn.Linear(2 * 1280, len(c)) for t, c in tasks.items()}
+                )
+
+            def forward(self, xs: dict) -> dict:
+                f = torch.cat(
+                    [self.enc[m].extract_features(xs[m]).mean((2, 3)) for m in ("vision", "tactile")], 1
+                )
+                f = self.drop(f)
+                return {t: h(f) for t, h in self.heads.items()}
+
+        net = Net()
+        opt = torch.optim.AdamW(net.parameters(), lr=2e-4, weight_decay=0.01)
+
+        def inputs(split: str, idx: np.ndarray, train: bool) -> dict:
+            return {
+                m: _batch(images[split][m], idx, rng if train else None, vflip=m == "tactile")
+                for m in ("vision", "tactile")
+            }
+
+        def accuracy(split: str) -> dict:
+            net.eval()
+            n = len(splits[split])
+            with torch.no_grad():
+                outs = [net(inputs(split, np.arange(i, min(i + 32, n)), False)) for i in range(0, n, 32)]
+            return {
+                t: round(
+                    float((torch.cat([o[t] for o in outs]).argmax(1).numpy() == truth[split][t]).mean()), 3
+                )
+                for t in tasks
+            }
+
+        history, t0 = [], time.perf_counter()
+        for epoch in range(1, epochs + 1):
+            net.train()
+            order = nprng.permutation(len(splits["train"]))
+            for i in range(0, len(order), 16):
+                idx = order[i : i + 16]
+                out = net(inputs("train", idx, True))
+                loss = sum(
+                    torch.nn.functional.cross_entropy(out[t], torch.from_numpy(truth["train"][t][idx]))
+                    for t in tasks
+                )
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            history.append(
+                {
+                    "epoch": epoch,
+                    "val": accuracy("val"),
+                    "test": accuracy("test"),
+                    "wall_s": round(time.perf_counter() - t0),
+                }
+            )
+            print(f"bench ceiling: properties, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
+        return {
+            "data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
+            "pairs": {s: len(v) for s, v in splits.items()},
+            "epochs": history,
+            "best_test": {t: max(h["test"][t] for h in history) for t in tasks},
+        }
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _key(task: str) -> str:
+    return "material_name" if task == "material" else task
+
+
+def defects(*, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
+    """Defect presence from touch alone, on every labelled pair (see the module's text)."""
+    import torch
+    from sklearn.metrics import balanced_accuracy_score, roc_auc_score
+
+    from benchmarks.adapt import _dataset
+    from vitatouch.encoders import efficientnet_lite0
+
+    torch.manual_seed(seed)
+    rng, nprng = random.Random(seed), np.random.default_rng(seed)
+    defect_data, tmp_d = _dataset()
+    prop_data, tmp_p = _property_data()
+    try:
+        d_rows, p_rows = _rows(defect_data), _rows(prop_data)
+        train = [(defect_data, r) for r in d_rows if r["split"] != "test"] + [(prop_data, r) for r in p_rows]
+        test = [(defect_data, r) for r in d_rows if r["split"] == "test"]
+        wh = (320, 240)  # the GelSight Mini frame's size (width, height)
+        if quick:
+            train, test, epochs, wh = train[:16], test[:8], 1, (80, 60)
+        x_train = np.stack([_touch(d, r, wh) for d, r in train])
+        x_test = np.stack([_touch(d, r, wh) for d, r in test])
+        y_train = np.array([r["labels"]["defect"] != "Normal" for _, r in train], dtype=np.float32)
+        y_test = np.array([r["labels"]["defect"] != "Normal" for _, r in test], dtype=np.float32)
+
+        class Net(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.enc = efficientnet_lite0()
+                self.head = torch.nn.Linear(2 * 1280, 1)
+
+            def forward(self, x):
+                f = self.enc.extract_features(x)  # mean and max: a small defect is a local peak
+                return self.head(torch.cat([f.mean((2, 3)), f.amax((2, 3))], 1)).squeeze(1)
+
+        net = Net()
+        opt = torch.optim.AdamW(net.parameters(), lr=3e-4, weight_decay=0.01)
+        share = float(y_train.mean()) if len(y_train) else 0.5
+        pos_weight = torch.tensor((1 - share) / share if 0 < share < 1 else 1.0)
+
+        def scores() -> np.ndarray:
+            net.eval()
+            with torch.no_grad():
+                out = [
+                    torch.sigmoid(net(_batch(x_test, np.arange(i, min(i + 32, len(x_test))), None, True)))
+                    for i in range(0, len(x_test), 32)
+                ]
+            return torch.cat(out).numpy()
+
+        history, t0 = [], time.perf_counter()
+        for epoch in range(1, epochs + 1):
+            net.train()
+            order = nprng.permutation(len(x_train))
+            for i in range(0, len(order), 16):
+                idx = order[i : i + 16]
+                loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                    net(_batch(x_train, idx, rng, True)),
+                    torch.from_numpy(y_train[idx]),
+                    pos_weight=pos_weight,
+                )
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            p = scores()
+            two = len(set(y_test.tolist())) == 2
+            history.append(
+                {
+                    "epoch": epoch,
+                    "balanced_accuracy": round(float(balanced_accuracy_score(y_test, p > 0.5)), 3),
+                    "auroc": round(float(roc_auc_score(y_test, p)), 3) if two else None,
+                    "wall_s": round(time.perf_counter() - t0),
+                }
+            )
+            print(f"bench ceiling: defects, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
+        return {
+            "train_pairs": len(train),
+            "train_defective": int(y_train.sum()),
+            "test_pairs": len(test),
+            "test_defective": int(y_test.sum()),
+            "frame": list(wh),
+            "epochs": history,
+            "best_balanced_accuracy": max(h["balanced_accuracy"] for h in history),
+            "paper_two_categories_k5": 0.9,
+        }
+    finally:
+        for tmp in (tmp_d, tmp_p):
+            if tmp is not None:
+                tmp.cleanup()
+
+
+def run(*, quick: bool = False) -> dict:
+    return {"properties": properties(quick=quick), "defects": defects(quick=quick)}
