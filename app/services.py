@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
+import math
 import os
 import shutil
 import threading
@@ -52,6 +53,18 @@ MIN_SORT_ACCURACY = 0.8
 ROLL_BACK = "roll back"
 #: Stored samples whose encoded pair the robot API keeps, most recent first.
 ROBOT_PAIRS = 32
+
+
+def _fraction(x) -> float | None:
+    """A stored accuracy if it is one (a finite number in [0, 1]), else None."""
+    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or not 0 <= x <= 1:
+        return None
+    return float(x)
+
+
+def pairs_word(measured: dict) -> str:
+    """Which pairs a measurement counts, in words: "test pairs", "validation pairs"."""
+    return f"{measured['held_out']} pairs" if measured.get("held_out") else "held-out pairs"
 
 
 def check_min_sort_accuracy(value: float) -> None:
@@ -526,18 +539,26 @@ class Station:
         return out
 
     def adapter_measured(self, name: str | None) -> dict | None:
-        """What the active adapter ``name`` measured on its held-out pairs: ``accuracy``, ``n``
-        and ``accuracy_before`` (the model without it), or None when it has no measurement."""
-        active = self.store.active_adapter(self.base_model)
-        if name is None or active is None or active.name != name:
+        """What the adapter ``name`` (of this base model) measured on its held-out pairs:
+        ``accuracy``, ``n``, ``accuracy_before`` (the model without it) and ``held_out`` (which
+        pairs: "test", "validation" or None), or None when it has no usable measurement."""
+        if name is None:
             return None
-        m = active.metrics or {}
-        if not isinstance(m.get("accuracy"), int | float):
+        found = [a for a in self.store.adapters(self.base_model) if a.name == name]
+        if not found:
             return None
-        before = m.get("accuracy_before")  # the shipped starter records it beside its own
-        if before is None and active.run_id is not None:
-            before = (self.store.get_run(active.run_id).metrics_before or {}).get("accuracy")
-        return {"accuracy": float(m["accuracy"]), "n": m.get("n"), "accuracy_before": before}
+        a = found[0]
+        m = a.metrics if isinstance(a.metrics, dict) else {}
+        accuracy = _fraction(m.get("accuracy"))
+        if accuracy is None:
+            return None
+        before = _fraction(m.get("accuracy_before"))  # the shipped starter records it beside its own
+        if before is None and a.run_id is not None:
+            run_before = self.store.get_run(a.run_id).metrics_before
+            before = _fraction(run_before.get("accuracy")) if isinstance(run_before, dict) else None
+        n = m.get("n") if isinstance(m.get("n"), int) and not isinstance(m.get("n"), bool) else None
+        held_out = m.get("held_out") if m.get("held_out") in ("test", "validation") else None
+        return {"accuracy": accuracy, "n": n, "accuracy_before": before, "held_out": held_out}
 
     def hold_reason(self, measured: dict | None, name: str | None) -> str | None:
         """Why the sorter holds a part whatever the verdict (None: it may act on the verdict)."""
@@ -547,13 +568,13 @@ class Station:
         if measured is None:
             return (
                 f"the defect adapter {name} has no held-out measurement; this station sorts on its "
-                f"own only with one measured at {100 * need:.0f}% or better"
+                f"own only with one measured at {100 * need:g}% or better"
             )
         if measured["accuracy"] < need:
             n = f" of {measured['n']}" if measured.get("n") else ""
             return (
-                f"the defect adapter {name} was right on {100 * measured['accuracy']:.1f}%{n} held-out "
-                f"pairs, under the {100 * need:.0f}% this station needs to sort on its own"
+                f"the defect adapter {name} was right on {100 * measured['accuracy']:.1f}%{n} "
+                f"{pairs_word(measured)}, under the {100 * need:g}% this station needs to sort on its own"
             )
         return None
 

@@ -20,7 +20,7 @@ import gradio as gr
 import pandas as pd
 
 from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, sensor_names
-from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station
+from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station, pairs_word
 from storage.blobs import inspect_image
 from storage.errors import StorageError
 from storage.repository import AUDIT_ACTIONS, SampleFilter
@@ -920,14 +920,15 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 _fail(VitaTouchError("give the adapter id from the table"))
             except USER_ERRORS as exc:
                 _fail(exc)
-            msg = f"Active adapter: {name}"
+            notes = [f"Active adapter: {name}"]
             if not back and not none:
-                msg += _worse_note(station, int(adapter_id))
-            if name != "none":  # the sorter will hold every part: said where it is chosen
+                notes.append(_worse_note(station, int(adapter_id)))
+            if name != "none" and station.engine.adapter_task == "defect":  # what the sorter uses
                 why = station.hold_reason(station.adapter_measured(name), name)
                 if why:
-                    msg += f". The sorter holds every part with it: {why}."
-            return msg, runs_df(_user(request))
+                    notes.append(f"The sorter holds every part with it: {why}.")
+            said = [n.rstrip(".") for n in notes if n]
+            return ". ".join(said) + ("." if len(said) > 1 else ""), runs_df(_user(request))
 
         def on_none(adapter_id, request: gr.Request):
             return on_activate(adapter_id, request, none=True)
@@ -1050,12 +1051,17 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                         answers[task] = {"label": ans.label, "confidence": ans.confidence, "turn": turn}
                 v = station.verdict(_user(request), ins)
             except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
-                return {"verdict": None, "sort": HOLD, "error": one_line(exc)}
+                return {"verdict": None, "sort": HOLD, "adapter_measured": None, "error": one_line(exc)}
             except Exception as exc:  # the robot gets JSON whatever happens; the log keeps the trace
                 import logging
 
                 logging.getLogger("vitatouch.app").exception("inspect failed")
-                return {"verdict": None, "sort": HOLD, "error": f"internal error: {type(exc).__name__}"}
+                return {
+                    "verdict": None,
+                    "sort": HOLD,
+                    "adapter_measured": None,
+                    "error": f"internal error: {type(exc).__name__}",
+                }
             return {"sample_id": ins.sample_id, "answers": answers, **v}
 
         def api_ask(sample_id: float, question: str, request: gr.Request = None) -> dict:
@@ -1169,7 +1175,7 @@ def _worse_note(station: Station, adapter_id: int) -> str:
     if before is None or after is None or after >= before:
         return ""
     return (
-        f". Careful: on its held-out test it scored {100 * after:.1f}%, below the "
+        f"Careful: on its held-out test it scored {100 * after:.1f}%, below the "
         f"{100 * before:.1f}% without it; *Roll back* returns to the previous one."
     )
 
@@ -1230,11 +1236,9 @@ def _measured_line(v: dict) -> str:
     if not m:
         return line.format(html.escape(str(name)), "not measured on held-out pairs")
     n = f" of {m['n']}" if m.get("n") else ""
-    before = m.get("accuracy_before")
-    without = f" ({100 * before:.1f}% without it)" if isinstance(before, int | float) else ""
-    return line.format(
-        html.escape(str(name)), f"right on {100 * m['accuracy']:.1f}%{n} held-out pairs{without}"
-    )
+    without = f" ({_pct(m['accuracy_before'])} without it)" if m.get("accuracy_before") is not None else ""
+    said = f"right on {_pct(m['accuracy'])}{n} {pairs_word(m)}{without}"
+    return line.format(html.escape(str(name)), html.escape(said))
 
 
 def _viewer():

@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 
-def _property_data() -> tuple[Path, object]:
+def _property_data(quick: bool = False) -> tuple[Path, object]:
+    """The property set: ``$VITATOUCH_BENCH_PROPERTY_DATA``, else generated (the default set, or
+    a small one for ``quick``); the second value is the temporary folder to clean up, or None."""
     env = os.environ.get("VITATOUCH_BENCH_PROPERTY_DATA")
     if env:
         return Path(env), None
@@ -41,7 +43,8 @@ def _property_data() -> tuple[Path, object]:
 
     tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-ceiling-")
     out = Path(tmp.name) / "default"
-    write_dataset(out, SimConfig(seed=0, baselines=False), progress=False)
+    small = {"objects": 12, "pairs_per_object": 3} if quick else {}
+    write_dataset(out, SimConfig(seed=0, baselines=False, **small), progress=False)
     return out, tmp
 
 
@@ -86,7 +89,7 @@ def _batch(images: np.ndarray, idx: np.ndarray, rng: random.Random | None, vflip
     return normalise(torch.from_numpy(np.ascontiguousarray(b)))
 
 
-def properties(*, quick: bool = False, epochs: int = 6, size: int = 224, seed: int = 0) -> dict:
+def properties(data: Path, *, quick: bool = False, epochs: int = 6, size: int = 224, seed: int = 0) -> dict:
     """Hardness, roughness and material with both encoders trained (see the module's text)."""
     import torch
 
@@ -94,107 +97,106 @@ def properties(*, quick: bool = False, epochs: int = 6, size: int = 224, seed: i
 
     torch.manual_seed(seed)
     rng, nprng = random.Random(seed), np.random.default_rng(seed)
-    data, tmp = _property_data()
-    try:
-        rows = _rows(data)
-        splits = {s: [r for r in rows if r["split"] == s] for s in ("train", "val", "test")}
-        if quick:
-            splits = {s: v[:12] for s, v in splits.items()}
-            epochs, size = 1, 64
-        tasks = {
-            "hardness": sorted({r["labels"]["hardness"] for r in rows}),
-            "roughness": sorted({r["labels"]["roughness"] for r in rows}),
-            "material": sorted({r["labels"]["material_name"] for r in rows}),
+    rows = _rows(data)
+    splits = {s: [r for r in rows if r["split"] == s] for s in ("train", "val", "test")}
+    if quick:
+        splits = {s: v[:12] for s, v in splits.items()}
+        epochs, size = 1, 64
+    tasks = {
+        "hardness": sorted({r["labels"]["hardness"] for r in rows}),
+        "roughness": sorted({r["labels"]["roughness"] for r in rows}),
+        "material": sorted({r["labels"]["material_name"] for r in rows}),
+    }
+    wh = (size, size)
+    images = {
+        s: {
+            "vision": np.stack([_rgb(data, r, wh) for r in v]),
+            "tactile": np.stack([_touch(data, r, wh) for r in v]),
         }
-        wh = (size, size)
-        images = {
-            s: {
-                "vision": np.stack([_rgb(data, r, wh) for r in v]),
-                "tactile": np.stack([_touch(data, r, wh) for r in v]),
-            }
-            for s, v in splits.items()
-        }
-        truth = {
-            s: {t: np.array([c.index(r["labels"][_key(t)]) for r in v]) for t, c in tasks.items()}
-            for s, v in splits.items()
-        }
+        for s, v in splits.items()
+    }
+    truth = {
+        s: {t: np.array([c.index(r["labels"][_key(t)]) for r in v]) for t, c in tasks.items()}
+        for s, v in splits.items()
+    }
 
-        class Net(torch.nn.Module):
-            def __init__(self) -> None:
-                super().__init__()
-                self.enc = torch.nn.ModuleDict({m: efficientnet_lite0() for m in ("vision", "tactile")})
-                self.drop = torch.nn.Dropout(0.3)
-                self.heads = torch.nn.ModuleDict(
-                    {t: torch.nn.Linear(2 * 1280, len(c)) for t, c in tasks.items()}
-                )
+    class Net(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.enc = torch.nn.ModuleDict({m: efficientnet_lite0() for m in ("vision", "tactile")})
+            self.drop = torch.nn.Dropout(0.3)
+            self.heads = torch.nn.ModuleDict({t: torch.nn.Linear(2 * 1280, len(c)) for t, c in tasks.items()})
 
-            def forward(self, xs: dict) -> dict:
-                f = torch.cat(
-                    [self.enc[m].extract_features(xs[m]).mean((2, 3)) for m in ("vision", "tactile")], 1
-                )
-                f = self.drop(f)
-                return {t: h(f) for t, h in self.heads.items()}
-
-        net = Net()
-        opt = torch.optim.AdamW(net.parameters(), lr=2e-4, weight_decay=0.01)
-
-        def inputs(split: str, idx: np.ndarray, train: bool) -> dict:
-            return {
-                m: _batch(images[split][m], idx, rng if train else None, vflip=m == "tactile")
-                for m in ("vision", "tactile")
-            }
-
-        def accuracy(split: str) -> dict:
-            net.eval()
-            n = len(splits[split])
-            with torch.no_grad():
-                outs = [net(inputs(split, np.arange(i, min(i + 32, n)), False)) for i in range(0, n, 32)]
-            return {
-                t: round(
-                    float((torch.cat([o[t] for o in outs]).argmax(1).numpy() == truth[split][t]).mean()), 3
-                )
-                for t in tasks
-            }
-
-        history, t0 = [], time.perf_counter()
-        for epoch in range(1, epochs + 1):
-            net.train()
-            order = nprng.permutation(len(splits["train"]))
-            for i in range(0, len(order), 16):
-                idx = order[i : i + 16]
-                out = net(inputs("train", idx, True))
-                loss = sum(
-                    torch.nn.functional.cross_entropy(out[t], torch.from_numpy(truth["train"][t][idx]))
-                    for t in tasks
-                )
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            history.append(
-                {
-                    "epoch": epoch,
-                    "val": accuracy("val"),
-                    "test": accuracy("test"),
-                    "wall_s": round(time.perf_counter() - t0),
-                }
+        def forward(self, xs: dict) -> dict:
+            f = torch.cat(
+                [self.enc[m].extract_features(xs[m]).mean((2, 3)) for m in ("vision", "tactile")], 1
             )
-            print(f"bench ceiling: properties, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
+            f = self.drop(f)
+            return {t: h(f) for t, h in self.heads.items()}
+
+    net = Net()
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-4, weight_decay=0.01)
+
+    def inputs(split: str, idx: np.ndarray, train: bool) -> dict:
         return {
-            "data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
-            "pairs": {s: len(v) for s, v in splits.items()},
-            "epochs": history,
-            "best_test": {t: max(h["test"][t] for h in history) for t in tasks},
+            m: _batch(images[split][m], idx, rng if train else None, vflip=m == "tactile")
+            for m in ("vision", "tactile")
         }
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+
+    def accuracy(split: str) -> dict:
+        net.eval()
+        n = len(splits[split])
+        with torch.no_grad():
+            outs = [net(inputs(split, np.arange(i, min(i + 32, n)), False)) for i in range(0, n, 32)]
+        return {
+            t: round(float((torch.cat([o[t] for o in outs]).argmax(1).numpy() == truth[split][t]).mean()), 3)
+            for t in tasks
+        }
+
+    history, t0 = [], time.perf_counter()
+    for epoch in range(1, epochs + 1):
+        net.train()
+        order = nprng.permutation(len(splits["train"]))
+        for i in range(0, len(order), 16):
+            idx = order[i : i + 16]
+            out = net(inputs("train", idx, True))
+            loss = sum(
+                torch.nn.functional.cross_entropy(out[t], torch.from_numpy(truth["train"][t][idx]))
+                for t in tasks
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        history.append(
+            {
+                "epoch": epoch,
+                "val": accuracy("val"),
+                "test": accuracy("test"),
+                "wall_s": round(time.perf_counter() - t0),
+            }
+        )
+        print(f"bench ceiling: properties, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
+    best_val = {t: max(history, key=lambda h, t=t: h["val"][t]) for t in tasks}
+    return {
+        "pairs": {s: len(v) for s, v in splits.items()},
+        "epochs": history,
+        # test accuracy at the epoch that validation picks (what a run could report), and
+        # the best epoch on test itself (optimistic: chosen on the figures it reports)
+        "test_at_best_val": {t: best_val[t]["test"][t] for t in tasks},
+        "test_max_over_epochs": {t: max(h["test"][t] for h in history) for t in tasks},
+    }
+
+
+def _objects(pairs: list[tuple[Path, dict]]) -> list[str]:
+    """The objects of (dataset folder, row) pairs, as "folder/object_id"."""
+    return sorted({f"{d.name}/{r['object_id']}" for d, r in pairs})
 
 
 def _key(task: str) -> str:
     return "material_name" if task == "material" else task
 
 
-def defects(*, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
+def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
     """Defect presence from touch alone, on every labelled pair (see the module's text)."""
     import torch
     from sklearn.metrics import balanced_accuracy_score, roc_auc_score
@@ -205,14 +207,25 @@ def defects(*, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
     torch.manual_seed(seed)
     rng, nprng = random.Random(seed), np.random.default_rng(seed)
     defect_data, tmp_d = _dataset()
-    prop_data, tmp_p = _property_data()
     try:
-        d_rows, p_rows = _rows(defect_data), _rows(prop_data)
-        train = [(defect_data, r) for r in d_rows if r["split"] != "test"] + [(prop_data, r) for r in p_rows]
+        d_rows = _rows(defect_data)
         test = [(defect_data, r) for r in d_rows if r["split"] == "test"]
+        held = {(defect_data.resolve(), r["object_id"]) for _, r in test}
+        # Every other labelled pair trains, but never one of a test object (the two sets may be
+        # the same folder, or overlap, when given by the environment).
+        train = [
+            (d, r)
+            for d, rows in (
+                (defect_data, [r for r in d_rows if r["split"] != "test"]),
+                (prop_data, _rows(prop_data)),
+            )
+            for r in rows
+            if (d.resolve(), r["object_id"]) not in held
+        ]
         wh = (320, 240)  # the GelSight Mini frame's size (width, height)
-        if quick:
-            train, test, epochs, wh = train[:16], test[:8], 1, (80, 60)
+        objects = {"train": _objects(train), "test": _objects(test)}  # all of them, before quick's cut
+        if quick:  # a few pairs of each set, small frames, one epoch
+            train, test, epochs, wh = train[:8] + train[-8:], test[:8], 1, (80, 60)
         x_train = np.stack([_touch(d, r, wh) for d, r in train])
         x_test = np.stack([_touch(d, r, wh) for d, r in test])
         y_train = np.array([r["labels"]["defect"] != "Normal" for _, r in train], dtype=np.float32)
@@ -270,18 +283,31 @@ def defects(*, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
         return {
             "train_pairs": len(train),
             "train_defective": int(y_train.sum()),
+            "train_objects": objects["train"],
             "test_pairs": len(test),
             "test_defective": int(y_test.sum()),
+            "test_objects": objects["test"],
             "frame": list(wh),
             "epochs": history,
-            "best_balanced_accuracy": max(h["balanced_accuracy"] for h in history),
+            # no validation split here: the last epoch, and the best one on test (optimistic)
+            "balanced_accuracy_last": history[-1]["balanced_accuracy"],
+            "balanced_accuracy_max_over_epochs": max(h["balanced_accuracy"] for h in history),
             "paper_two_categories_k5": 0.9,
         }
     finally:
-        for tmp in (tmp_d, tmp_p):
-            if tmp is not None:
-                tmp.cleanup()
+        if tmp_d is not None:
+            tmp_d.cleanup()
 
 
 def run(*, quick: bool = False) -> dict:
-    return {"properties": properties(quick=quick), "defects": defects(quick=quick)}
+    """Both measurements on one property set (generated once when not given)."""
+    data, tmp = _property_data(quick)
+    try:
+        return {
+            "property_data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
+            "properties": properties(data, quick=quick),
+            "defects": defects(data, quick=quick),
+        }
+    finally:
+        if tmp is not None:
+            tmp.cleanup()

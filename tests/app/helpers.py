@@ -75,7 +75,13 @@ class FlakySensor:
 
 
 def tiny_adapter(
-    station, name: str, seed: int = 0, metrics: dict | None = None, temperature: float = 1.0
+    station,
+    name: str,
+    seed: int = 0,
+    metrics: dict | None = None,
+    temperature: float = 1.0,
+    task: str = "defect",
+    classes: tuple[str, ...] = ("Normal", "Scratch"),
 ) -> int:
     """A PEFT adapter for the defect task, as stage 3 writes one (random LoRA weights), in the
     station's adapters folder and registered in its store (with ``metrics``, what its run
@@ -96,7 +102,7 @@ def tiny_adapter(
     )
     peft_model.save_pretrained(folder)
     (folder / "vitatouch_task.json").write_text(
-        json.dumps({"task": "defect", "classes": ["Normal", "Scratch"], "temperature": temperature})
+        json.dumps({"task": task, "classes": list(classes), "temperature": temperature})
     )
     return station.store.register_adapter(
         name=name,

@@ -131,7 +131,7 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
         "uncertain": "hold for manual inspection",
     }
     assert v["sort"] == expected[v["verdict"]] and "why" not in v
-    assert v["adapter_measured"] == {"accuracy": 0.95, "n": 40, "accuracy_before": None}
+    assert v["adapter_measured"] == {"accuracy": 0.95, "n": 40, "accuracy_before": None, "held_out": None}
     # The chat's defect answer, after other questions, is the verdict's: the same scores.
     for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
         station.ask("ana", ins, q)
@@ -148,14 +148,14 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     """A verdict from an adapter that measured below the station's minimum (or never measured)
     is shown, but the sorter holds the part for a person, and says why."""
     ins = station.start("ana", _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6))
-    measured = {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.52}
+    measured = {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.52, "held_out": "test"}
     weak = tiny_adapter(station, "weak", 1, metrics=measured, temperature=1e-4)  # a decided verdict
     station.activate("eve", weak)
     v = station.verdict("ana", ins)
     assert v["verdict"] in ("defect", "normal") and v["sort"] == "hold for manual inspection"
     assert v["adapter_measured"] == measured
     assert v["why"] == (
-        "the defect adapter weak was right on 57.1% of 21 held-out pairs, under the 80% this "
+        "the defect adapter weak was right on 57.1% of 21 test pairs, under the 80% this "
         "station needs to sort on its own"
     )
     unmeasured = tiny_adapter(station, "unmeasured", 1, temperature=1e-4)  # the same weights
@@ -163,6 +163,14 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     u = station.verdict("ana", ins)
     assert u["verdict"] == v["verdict"] and u["sort"] == "hold for manual inspection"
     assert u["adapter_measured"] is None and "has no held-out measurement" in u["why"]
+    # Stored figures that are no accuracy (NaN, out of range, a string, a bool, no dict) count as
+    # no measurement: the part is held, never sorted on them.
+    bad = [{"accuracy": float("nan")}, {"accuracy": 1.7}, {"accuracy": "0.9"}, {"accuracy": True}, [0.9]]
+    for i, metrics in enumerate(bad):
+        tiny_adapter(station, f"bad{i}", 1, metrics=metrics, temperature=1e-4)
+        station.activate("eve", station.store.adapters(station.base_model)[0].id)
+        b = station.verdict("ana", ins)
+        assert b["adapter_measured"] is None and b["sort"] == "hold for manual inspection", metrics
     # A run's adapter: "without it" comes from the run's own before-adapting measurement.
     station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
     station.set_label("ana", ins.sample_id, "defect", "Normal")
@@ -179,7 +187,7 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     )
     station.activate("eve", good)
     g = station.verdict("ana", ins)
-    assert g["adapter_measured"] == {"accuracy": 0.9, "n": 30, "accuracy_before": 0.4}
+    assert g["adapter_measured"] == {"accuracy": 0.9, "n": 30, "accuracy_before": 0.4, "held_out": None}
     assert g["verdict"] == v["verdict"] and "why" not in g
     assert g["sort"] == {"defect": "reject bin", "normal": "pass to the next station"}[g["verdict"]]
     # A station told to act on every verdict (0) sorts on the weak one too.
@@ -298,6 +306,7 @@ def test_the_progress_poll_starts_one_worker_while_it_is_starting(station, monke
     assert len(procs) == 2
 
 
+@pytest.mark.slow  # the shipped checkpoint
 def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tmp_path):
     """Out of the box the station runs the shipped starter adapter, which measured 57% on its
     21 validation pairs: its verdict is shown with that figure, and the sorter holds."""
@@ -306,9 +315,9 @@ def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tm
         assert station.engine.adapter_id == "defect-starter"
         measured = station.adapter_measured("defect-starter")
         assert measured["n"] == 21 and round(measured["accuracy"], 3) == 0.571
-        assert round(measured["accuracy_before"], 3) == 0.524
+        assert round(measured["accuracy_before"], 3) == 0.524 and measured["held_out"] == "validation"
         assert station.hold_reason(measured, "defect-starter") == (
-            "the defect adapter defect-starter was right on 57.1% of 21 held-out pairs, under the 80% "
+            "the defect adapter defect-starter was right on 57.1% of 21 validation pairs, under the 80% "
             "this station needs to sort on its own"
         )
         ins = station.start(None, _png(tmp_path / "r.png", 3), _png(tmp_path / "t.png", 4))

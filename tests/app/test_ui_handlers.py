@@ -193,7 +193,7 @@ def test_activating_an_adapter_its_run_measured_worse_says_so():
     assert _worse_note(station, 11) == _worse_note(station, 12) == ""
 
 
-def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_station):
+def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_station, tmp_path):
     demo, station = demo_station
     weak = tiny_adapter(station, "weak", metrics={"accuracy": 0.6, "n": 15})
     good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 15})
@@ -205,6 +205,32 @@ def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_s
     )
     msg, _ = handler(demo, "on_activate")(good, eve)
     assert msg == "Active adapter: good"
+    # An adapter of another task is not what the sorter uses: nothing said about sorting.
+    hard = tiny_adapter(station, "hard", metrics={"accuracy": 0.6}, task="hardness", classes=("Hard", "Soft"))
+    msg, _ = handler(demo, "on_activate")(hard, eve)
+    assert msg == "Active adapter: hard"
+    # Measured worse than without it and too weak to sort: both said, in one sentence each.
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    ins = station.start("ana", png(tmp_path / "r.png", 1), None)
+    station.set_label("ana", ins.sample_id, "defect", "Normal")
+    run = station.store.create_run(
+        "defect", base_model=station.base_model, samples=[(ins.sample_id, "train")], hyperparameters={}
+    )
+    station.store.update_run(run, status="running", metrics_before={"accuracy": 0.7})
+    worse = station.store.complete_run(
+        run,
+        name="worse",
+        path="adapters/weak",
+        sha256=station.store.get_adapter(weak).sha256,
+        metrics_after={"accuracy": 0.6, "n": 10, "held_out": "test"},
+    )
+    msg, _ = handler(demo, "on_activate")(worse, eve)
+    assert msg == (
+        "Active adapter: worse. Careful: on its held-out test it scored 60.0%, below the 70.0% without "
+        "it; *Roll back* returns to the previous one. The sorter holds every part with it: the defect "
+        "adapter worse was right on 60.0% of 10 test pairs, under the 80% this station needs to sort "
+        "on its own."
+    )
 
 
 def test_choosing_a_sample_and_label_set_shows_its_history(demo_station, tmp_path):

@@ -2,21 +2,36 @@ from benchmarks import ceiling
 from vitatouch.sim.writer import SimConfig, write_dataset
 
 
+def _sim(path, seed):
+    cfg = SimConfig(objects=12, pairs_per_object=3, seed=seed, defect_rate=0.6, workers=1, baselines=False)
+    write_dataset(path, cfg, progress=False)
+    return path
+
+
 def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_path, monkeypatch):
-    data = tmp_path / "sim"
-    cfg = SimConfig(objects=12, pairs_per_object=3, seed=3, defect_rate=0.6, workers=1, baselines=False)
-    write_dataset(data, cfg, progress=False)
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(data))
-    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(data))
+    props, defects = _sim(tmp_path / "props", 3), _sim(tmp_path / "defects", 4)
+    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(props))
+    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(defects))
     result = ceiling.run(quick=True)
-    props, defects = result["properties"], result["defects"]
-    (epoch,) = props["epochs"]
+    p, d = result["properties"], result["defects"]
+    (epoch,) = p["epochs"]
     for split in ("val", "test"):
         assert set(epoch[split]) == {"hardness", "roughness", "material"}
         assert all(0.0 <= a <= 1.0 for a in epoch[split].values())
-    assert props["best_test"] == epoch["test"] and props["pairs"]["train"] == 12
-    (d_epoch,) = defects["epochs"]
-    assert 0.0 <= d_epoch["balanced_accuracy"] <= 1.0
-    assert d_epoch["auroc"] is None or 0.0 <= d_epoch["auroc"] <= 1.0
-    assert defects["train_pairs"] == 16 and defects["test_pairs"] <= 8 and defects["frame"] == [80, 60]
-    assert 0 < defects["train_defective"] < 16  # both classes in training (defect rate 0.6)
+    assert p["test_at_best_val"] == p["test_max_over_epochs"] == epoch["test"] and p["pairs"]["train"] == 12
+    (d_epoch,) = d["epochs"]
+    assert 0.0 <= d_epoch["balanced_accuracy"] == d["balanced_accuracy_last"] <= 1.0
+    assert d["train_pairs"] == 16 and d["frame"] == [80, 60]
+    assert {o.split("/")[0] for o in d["test_objects"]} == {"defects"}
+    assert {o.split("/")[0] for o in d["train_objects"]} == {"defects", "props"}  # both sets train
+
+
+def test_the_defect_ceiling_never_trains_on_a_test_object(tmp_path, monkeypatch):
+    """Given the same folder as both sets, the property set's pairs of the defect set's test
+    objects stay out of training."""
+    data = _sim(tmp_path / "both", 5)
+    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(data))
+    result = ceiling.defects(data, quick=True)
+    tested, trained = set(result["test_objects"]), set(result["train_objects"])
+    assert tested and not tested & trained
+    assert len(trained) == 12 - len(tested)  # every other object trains
