@@ -59,6 +59,11 @@ def _dataset() -> tuple[Path, object]:
     return out, tmp
 
 
+def pair_rows(data: Path) -> list[dict]:
+    """A VitaSim folder's ``pairs.jsonl`` rows (labels, split, physical truth)."""
+    return [json.loads(line) for line in open(data / "pairs.jsonl", encoding="utf-8") if line.strip()]
+
+
 def _background(data: Path, row: dict):
     """A pair's tactile background (one per sensor unit, read once), or None."""
     from vitatouch.data import read_background
@@ -144,7 +149,7 @@ def run(
     if quick:
         categories, ks = (2,), (2,)
     data, tmp = _dataset()
-    rows = [json.loads(line) for line in open(data / "pairs.jsonl", encoding="utf-8") if line.strip()]
+    rows = pair_rows(data)
     pool = [r for r in rows if r["split"] != "test"]
     test_rows = [r for r in rows if r["split"] == "test"]
     if quick:

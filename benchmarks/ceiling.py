@@ -22,7 +22,6 @@ full supervision of the encoder reaches on the same pairs.
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import sys
@@ -48,20 +47,15 @@ def _property_data(quick: bool = False) -> tuple[Path, object]:
     return out, tmp
 
 
-def _rows(data: Path) -> list[dict]:
-    return [json.loads(line) for line in open(data / "pairs.jsonl", encoding="utf-8") if line.strip()]
-
-
 def _touch(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
     """The touch difference the model reads, resized to ``size`` (width, height)."""
     import cv2
 
-    from vitatouch.data import read_background
+    from benchmarks.adapt import _background
     from vitatouch.imageio import load_rgb
     from vitatouch.tactile.difference import difference_image
 
-    rel = row.get("tactile_background")
-    image = difference_image(load_rgb(data / row["tactile"]), read_background(data / rel) if rel else None)
+    image = difference_image(load_rgb(data / row["tactile"]), _background(data, row))
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
@@ -93,11 +87,12 @@ def properties(data: Path, *, quick: bool = False, epochs: int = 6, size: int = 
     """Hardness, roughness and material with both encoders trained (see the module's text)."""
     import torch
 
+    from benchmarks.adapt import pair_rows
     from vitatouch.encoders import efficientnet_lite0
 
     torch.manual_seed(seed)
     rng, nprng = random.Random(seed), np.random.default_rng(seed)
-    rows = _rows(data)
+    rows = pair_rows(data)
     splits = {s: [r for r in rows if r["split"] == s] for s in ("train", "val", "test")}
     if quick:
         splits = {s: v[:12] for s, v in splits.items()}
@@ -201,14 +196,14 @@ def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int 
     import torch
     from sklearn.metrics import balanced_accuracy_score, roc_auc_score
 
-    from benchmarks.adapt import _dataset
+    from benchmarks.adapt import _dataset, pair_rows
     from vitatouch.encoders import efficientnet_lite0
 
     torch.manual_seed(seed)
     rng, nprng = random.Random(seed), np.random.default_rng(seed)
     defect_data, tmp_d = _dataset()
     try:
-        d_rows = _rows(defect_data)
+        d_rows = pair_rows(defect_data)
         test = [(defect_data, r) for r in d_rows if r["split"] == "test"]
         held = {(defect_data.resolve(), r["object_id"]) for _, r in test}
         # Every other labelled pair trains, but never one of a test object (the two sets may be
@@ -217,7 +212,7 @@ def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int 
             (d, r)
             for d, rows in (
                 (defect_data, [r for r in d_rows if r["split"] != "test"]),
-                (prop_data, _rows(prop_data)),
+                (prop_data, pair_rows(prop_data)),
             )
             for r in rows
             if (d.resolve(), r["object_id"]) not in held

@@ -111,3 +111,19 @@ def tiny_adapter(
         sha256=folder_sha256(folder),
         metrics=metrics,
     )
+
+
+def run_adapter(station, name: str, like: int, *, before: dict, after: dict) -> int:
+    """An adapter as a finished run registers it (the run measured ``before`` without it and
+    ``after`` with it), sharing the weights folder of adapter ``like``; returns its id."""
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    sample = station.start("ana", png(station.data_dir.parent / f"{name}-rgb.png", 1), None).sample_id
+    station.set_label("ana", sample, "defect", "Normal")
+    run = station.store.create_run(
+        "defect", base_model=station.base_model, samples=[(sample, "train")], hyperparameters={}
+    )
+    station.store.update_run(run, status="running", metrics_before=before)
+    like_view = station.store.get_adapter(like)
+    return station.store.complete_run(
+        run, name=name, path=like_view.path, sha256=like_view.sha256, metrics_after=after
+    )

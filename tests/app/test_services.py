@@ -9,7 +9,7 @@ import pytest
 
 from app.services import QUICK_QUESTIONS, Access, AccessDenied, Station
 from tests.app.helpers import png as _png
-from tests.app.helpers import tiny_adapter, write_users
+from tests.app.helpers import run_adapter, tiny_adapter, write_users
 from vitatouch.errors import VitaTouchError
 
 
@@ -172,18 +172,8 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
         b = station.verdict("ana", ins)
         assert b["adapter_measured"] is None and b["sort"] == "hold for manual inspection", metrics
     # A run's adapter: "without it" comes from the run's own before-adapting measurement.
-    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
-    station.set_label("ana", ins.sample_id, "defect", "Normal")
-    run = station.store.create_run(
-        "defect", base_model=station.base_model, samples=[(ins.sample_id, "train")], hyperparameters={}
-    )
-    station.store.update_run(run, status="running", metrics_before={"accuracy": 0.4})
-    good = station.store.complete_run(
-        run,
-        name="good",
-        path="adapters/unmeasured",
-        sha256=station.store.get_adapter(unmeasured).sha256,
-        metrics_after={"accuracy": 0.9, "n": 30},
+    good = run_adapter(
+        station, "good", unmeasured, before={"accuracy": 0.4}, after={"accuracy": 0.9, "n": 30}
     )
     station.activate("eve", good)
     g = station.verdict("ana", ins)

@@ -8,7 +8,7 @@ import pytest
 
 from app.services import Station
 from app.ui import build
-from tests.app.helpers import handler, png, tiny_adapter, write_users
+from tests.app.helpers import handler, png, run_adapter, tiny_adapter, write_users
 
 
 @pytest.fixture
@@ -193,7 +193,7 @@ def test_activating_an_adapter_its_run_measured_worse_says_so():
     assert _worse_note(station, 11) == _worse_note(station, 12) == ""
 
 
-def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_station, tmp_path):
+def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_station):
     demo, station = demo_station
     weak = tiny_adapter(station, "weak", metrics={"accuracy": 0.6, "n": 15})
     good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 15})
@@ -210,20 +210,8 @@ def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_s
     msg, _ = handler(demo, "on_activate")(hard, eve)
     assert msg == "Active adapter: hard"
     # Measured worse than without it and too weak to sort: both said, in one sentence each.
-    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
-    ins = station.start("ana", png(tmp_path / "r.png", 1), None)
-    station.set_label("ana", ins.sample_id, "defect", "Normal")
-    run = station.store.create_run(
-        "defect", base_model=station.base_model, samples=[(ins.sample_id, "train")], hyperparameters={}
-    )
-    station.store.update_run(run, status="running", metrics_before={"accuracy": 0.7})
-    worse = station.store.complete_run(
-        run,
-        name="worse",
-        path="adapters/weak",
-        sha256=station.store.get_adapter(weak).sha256,
-        metrics_after={"accuracy": 0.6, "n": 10, "held_out": "test"},
-    )
+    after = {"accuracy": 0.6, "n": 10, "held_out": "test"}
+    worse = run_adapter(station, "worse", weak, before={"accuracy": 0.7}, after=after)
     msg, _ = handler(demo, "on_activate")(worse, eve)
     assert msg == (
         "Active adapter: worse. Careful: on its held-out test it scored 60.0%, below the 70.0% without "
