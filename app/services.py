@@ -420,8 +420,17 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
-        ans = self.engine.ask(ins.ctx, question, ins.history, task=task)
+        task = task or self.engine.route(question)
+        ans = self.engine.ask(ins.ctx, self._scored_question(task, question), ins.history, task=task)
         return ans, self._record(ins, question, ans)
+
+    @staticmethod
+    def _scored_question(task: str, question: str) -> str:
+        """The question a closed-set answer is scored on. A defect question, however it is typed
+        ("any flaws?", "is there a dent?"), is scored as the verdict's: the chat and the verdict
+        box then give one answer about one part (the adapter was trained on that phrasing too).
+        Other questions are scored as asked."""
+        return QUICK_QUESTIONS["defect"] if task == "defect" else question
 
     def ask_sample(self, username: str | None, sample_id: int, question: str) -> tuple[Answer, int]:
         """A robot cell's question about a stored sample, without a browser session: the pair
@@ -440,7 +449,8 @@ class Station:
                 while len(self._robot) > ROBOT_PAIRS:
                     self._robot.popitem(last=False)
         self._follow_store()
-        ans = self.engine.ask(ins.ctx, question, (), task=None)
+        task = self.engine.route(question)
+        ans = self.engine.ask(ins.ctx, self._scored_question(task, question), (), task=task)
         turn = self._record(ins, question, ans)
         ins.history.clear()  # single questions: nothing carries over to the next one
         ins.turns.clear()

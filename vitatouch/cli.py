@@ -281,7 +281,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         submit,
         worker_lock,
     )
-    from finetune.lora import LoraSettings
+    from finetune.lora import LoraSettings, task_for
     from storage.errors import StorageError
 
     if args.json:
@@ -381,6 +381,16 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             f"{a['wall_s']:.0f} s"
             + ("; activated" if args.activate else "; activate it with the app or --activate")
         )
+        if args.activate and task_for(args.label_set) == "defect":  # what a station sorts on
+            from app.services import MIN_SORT_ACCURACY
+
+            if not a["accuracy"] >= MIN_SORT_ACCURACY:
+                print(
+                    f"note: a station's sorter holds every part for a person with this adapter: "
+                    f"{a['accuracy']:.1%} is under the {MIN_SORT_ACCURACY:.0%} `vitatouch serve` "
+                    "needs by default (--min-sort-accuracy)",
+                    file=sys.stderr,
+                )
         return 0
     except (AdaptError, StorageError) as exc:
         raise VitaTouchError(one_line(exc)) from None

@@ -137,6 +137,10 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
         station.ask("ana", ins, q)
     ans, _ = station.ask("ana", ins, QUICK_QUESTIONS["defect"])  # the Defect button's question
     assert ans.task == "defect" and round(1.0 - ans.scores["Normal"], 3) == v["p_defect"]
+    # ... and so is a defect question typed in other words: one answer about one part.
+    typed, turn = station.ask("ana", ins, "Are there any defects on it?")
+    assert typed.task == "defect" and typed.scores == ans.scores
+    assert station.store.get_turn(turn).question == "Are there any defects on it?"  # as asked
     # Clearing the chat starts a new conversation about the same pair.
     station.ask("ana", ins, "Is this object hard or soft?")
     first = ins.conversation_id

@@ -70,6 +70,9 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
     assert "training" in r.stderr and "run 1: adapter run1-defect" in r.stdout
     summary = json.loads(out.read_text())
     assert summary["activated"] and summary["k"] == 2
+    # An adapter under the sorter's default bar is activated, and the engineer told what that means.
+    weak = summary["after"]["accuracy"] < 0.8
+    assert ("sorter holds every part" in r.stderr) == weak, r.stderr
     assert set(summary["after"]["per_class_recall"]) == {"Normal", "Scratch", "Dent"}
     with Store(data_dir) as s:
         run = s.get_run(1)
