@@ -28,7 +28,7 @@ from storage.repository import SampleFilter, Store
 from vitatouch.checkpoint import default_checkpoint
 from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
-from vitatouch.inference import Answer, Engine, PairContext
+from vitatouch.inference import SCORED_AS, Answer, Engine, PairContext
 
 #: What each role may do (engineers may do everything operators may).
 PERMISSIONS = {
@@ -39,7 +39,7 @@ QUICK_QUESTIONS = {
     "hardness": "Is this object hard or soft?",
     "roughness": "Is the surface smooth, textured or rough?",
     "material": "Describe the material and surface properties of this object in five words.",
-    "defect": "Does this part have a defect? If so, which one and where?",
+    "defect": SCORED_AS["defect"],  # the question the engine scores every defect question on
 }
 MAX_UPLOAD_BYTES = 25 * 1024 * 1024
 NORMAL_WORDS = ("normal", "ok", "good", "pass")
@@ -420,17 +420,8 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
-        task = task or self.engine.route(question)
-        ans = self.engine.ask(ins.ctx, self._scored_question(task, question), ins.history, task=task)
+        ans = self.engine.ask(ins.ctx, question, ins.history, task=task)
         return ans, self._record(ins, question, ans)
-
-    @staticmethod
-    def _scored_question(task: str, question: str) -> str:
-        """The question a closed-set answer is scored on. A defect question, however it is typed
-        ("any flaws?", "is there a dent?"), is scored as the verdict's: the chat and the verdict
-        box then give one answer about one part (the adapter was trained on that phrasing too).
-        Other questions are scored as asked."""
-        return QUICK_QUESTIONS["defect"] if task == "defect" else question
 
     def ask_sample(self, username: str | None, sample_id: int, question: str) -> tuple[Answer, int]:
         """A robot cell's question about a stored sample, without a browser session: the pair
@@ -449,8 +440,7 @@ class Station:
                 while len(self._robot) > ROBOT_PAIRS:
                     self._robot.popitem(last=False)
         self._follow_store()
-        task = self.engine.route(question)
-        ans = self.engine.ask(ins.ctx, self._scored_question(task, question), (), task=task)
+        ans = self.engine.ask(ins.ctx, question, (), task=None)
         turn = self._record(ins, question, ans)
         ins.history.clear()  # single questions: nothing carries over to the next one
         ins.turns.clear()

@@ -386,9 +386,9 @@ def cmd_adapt(args: argparse.Namespace) -> int:
 
             if not a["accuracy"] >= MIN_SORT_ACCURACY:
                 print(
-                    f"note: a station's sorter holds every part for a person with this adapter: "
-                    f"{a['accuracy']:.1%} is under the {MIN_SORT_ACCURACY:.0%} `vitatouch serve` "
-                    "needs by default (--min-sort-accuracy)",
+                    "note: a station served with the default bar holds every part for a person "
+                    f"with this adapter: {a['accuracy']:.1%} is under its {MIN_SORT_ACCURACY:.0%} "
+                    "(set by `vitatouch serve --min-sort-accuracy`)",
                     file=sys.stderr,
                 )
         return 0

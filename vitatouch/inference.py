@@ -26,12 +26,17 @@ import torch
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
-from vitatouch.prompts import TASK_KEYWORDS, TASKS
+from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 
 # no_repeat_ngram_size with inputs_embeds applies to the new tokens only: exactly what is wanted.
 warnings.filterwarnings("ignore", message="Passing `no_repeat_ngram_size` with `inputs_embeds`")
 
 MAX_QUESTION_CHARS = 2000  # longer questions are cut: the prefix and the answer must still fit
+#: Closed-set tasks whose label is scored on one fixed question, however it was asked: a part's
+#: defect is what the station's verdict says (it asks this question), so a chat question routed to
+#: the defect task ("any flaws?", "is there a dent?") gets the verdict's scores, not a reading of
+#: its wording. The first training phrasing, which an adapter was trained on.
+SCORED_AS = {"defect": TRAIN_INSTRUCTIONS["defect"][0]}
 DESCRIPTION_SHORTLIST = 6  # descriptions the LLM scores, of those the shared space ranks best
 
 
@@ -719,7 +724,7 @@ class Engine:
         # text follows the conversation.
         if task in self.tasks:
             classes = self.tasks[task]
-            probs, _ = self.class_scores(ctx, task, question, classes)
+            probs, _ = self.class_scores(ctx, task, SCORED_AS.get(task, question), classes)
             best = int(torch.argmax(probs))
             label, confidence = classes[best], float(probs[best])
             scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}

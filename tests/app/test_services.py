@@ -141,6 +141,8 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
     typed, turn = station.ask("ana", ins, "Are there any defects on it?")
     assert typed.task == "defect" and typed.scores == ans.scores
     assert station.store.get_turn(turn).question == "Are there any defects on it?"  # as asked
+    robot, _ = station.ask_sample("ana", ins.sample_id, "Is there a defect on the part?")
+    assert robot.task == "defect" and robot.scores == ans.scores  # the robot API's too
     # Clearing the chat starts a new conversation about the same pair.
     station.ask("ana", ins, "Is this object hard or soft?")
     first = ins.conversation_id

@@ -70,9 +70,12 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
     assert "training" in r.stderr and "run 1: adapter run1-defect" in r.stdout
     summary = json.loads(out.read_text())
     assert summary["activated"] and summary["k"] == 2
-    # An adapter under the sorter's default bar is activated, and the engineer told what that means.
-    weak = summary["after"]["accuracy"] < 0.8
-    assert ("sorter holds every part" in r.stderr) == weak, r.stderr
+    # A tiny random base adapted on two examples a class is under the sorter's default bar: it
+    # is activated, and the engineer is told what that means for the line.
+    from app.services import MIN_SORT_ACCURACY
+
+    assert summary["after"]["accuracy"] < MIN_SORT_ACCURACY
+    assert f"holds every part for a person with this adapter: {summary['after']['accuracy']:.1%}" in r.stderr
     assert set(summary["after"]["per_class_recall"]) == {"Normal", "Scratch", "Dent"}
     with Store(data_dir) as s:
         run = s.get_run(1)
@@ -115,6 +118,7 @@ def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_
         subprocess.run(["pkill", "-f", "--", f"--data-dir {data_dir}"], check=False)
     assert proc.returncode == 0, err
     assert "is queued there" in err and "run 1: adapter run1-defect" in out
+    assert "holds every part" not in err  # not activated: nothing changes on the line
     summary = json.loads((tmp_path / "run.json").read_text())
     assert summary["after"]["held_out"] == "test" and set(summary["after"]["per_class_recall"]) == {
         "Normal",
