@@ -304,16 +304,16 @@ def test_the_progress_poll_starts_one_worker_while_it_is_starting(station, monke
 
 @pytest.mark.slow  # the shipped checkpoint
 def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tmp_path):
-    """Out of the box the station runs the shipped starter adapter, which measured 57% on its
-    21 validation pairs: its verdict is shown with that figure, and the sorter holds."""
+    """Out of the box the station runs the shipped starter adapter, which measured 52% on its
+    21 test pairs: its verdict is shown with that figure, and the sorter holds."""
     station = Station(tmp_path / "data", spawn_workers=False)
     try:
         assert station.engine.adapter_id == "defect-starter"
         measured = station.adapter_measured("defect-starter")
-        assert measured["n"] == 21 and round(measured["accuracy"], 3) == 0.571
-        assert round(measured["accuracy_before"], 3) == 0.524 and measured["held_out"] == "validation"
+        assert measured["n"] == 21 and round(measured["accuracy"], 3) == 0.524
+        assert round(measured["accuracy_before"], 3) == 0.286 and measured["held_out"] == "test"
         assert station.hold_reason(measured, "defect-starter") == (
-            "the defect adapter defect-starter was right on 57.1% of 21 validation pairs, under the 80% "
+            "the defect adapter defect-starter was right on 52.4% of 21 test pairs, under the 80% "
             "this station needs to sort on its own"
         )
         ins = station.start(None, _png(tmp_path / "r.png", 3), _png(tmp_path / "t.png", 4))
