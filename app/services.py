@@ -62,9 +62,11 @@ def _fraction(x) -> float | None:
     return float(x)
 
 
-def pairs_word(measured: dict) -> str:
-    """Which pairs a measurement counts, in words: "test pairs", "validation pairs"."""
-    return f"{measured['held_out']} pairs" if measured.get("held_out") else "held-out pairs"
+def measured_words(measured: dict) -> str:
+    """What an adapter measured, in words: "right on 57.1% of 21 validation pairs"."""
+    n = f" of {measured['n']}" if measured.get("n") else ""
+    pairs = f"{measured['held_out']} pairs" if measured.get("held_out") else "held-out pairs"
+    return f"right on {100 * measured['accuracy']:.1f}%{n} {pairs}"
 
 
 def check_min_sort_accuracy(value: float) -> None:
@@ -571,10 +573,9 @@ class Station:
                 f"own only with one measured at {100 * need:g}% or better"
             )
         if measured["accuracy"] < need:
-            n = f" of {measured['n']}" if measured.get("n") else ""
             return (
-                f"the defect adapter {name} was right on {100 * measured['accuracy']:.1f}%{n} "
-                f"{pairs_word(measured)}, under the {100 * need:g}% this station needs to sort on its own"
+                f"the defect adapter {name} was {measured_words(measured)}, under the {100 * need:g}% "
+                "this station needs to sort on its own"
             )
         return None
 

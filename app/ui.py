@@ -20,7 +20,7 @@ import gradio as gr
 import pandas as pd
 
 from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, sensor_names
-from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station, pairs_word
+from app.services import HOLD, QUICK_QUESTIONS, AccessDenied, Inspection, Station, measured_words
 from storage.blobs import inspect_image
 from storage.errors import StorageError
 from storage.repository import AUDIT_ACTIONS, SampleFilter
@@ -1235,10 +1235,8 @@ def _measured_line(v: dict) -> str:
     line = "<br><small style='color:inherit'>Adapter {}: {}</small>"
     if not m:
         return line.format(html.escape(str(name)), "not measured on held-out pairs")
-    n = f" of {m['n']}" if m.get("n") else ""
     without = f" ({_pct(m['accuracy_before'])} without it)" if m.get("accuracy_before") is not None else ""
-    said = f"right on {_pct(m['accuracy'])}{n} {pairs_word(m)}{without}"
-    return line.format(html.escape(str(name)), html.escape(said))
+    return line.format(html.escape(str(name)), html.escape(measured_words(m) + without))
 
 
 def _viewer():
