@@ -2,6 +2,6 @@
 
 import sys
 
-from vitatouch.cli import main
+from app.cli import main
 
 sys.exit(main(["serve", *sys.argv[1:]]))

@@ -3,12 +3,35 @@ per session (for the model, finetune and app tests)."""
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 from vitatouch.sim.writer import SimConfig, write_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _beside_the_clone(path) -> bool:
+    """Whether ``path`` lies beside the repository (``../shared`` and the like), not in it."""
+    try:
+        p = Path(os.fsdecode(path)).resolve() if not isinstance(path, int) else None
+    except (TypeError, ValueError, OSError):
+        return False
+    return p is not None and p.is_relative_to(REPO.parent) and not p.is_relative_to(REPO)
+
+
+def _refuse_reads_beside_the_clone(event: str, args: tuple) -> None:
+    # A clone stands alone: a test that opens a file next to the repository (the shared real
+    # captures, say) passes here and fails on a fresh clone, so it fails here too.
+    if event == "open" and args and _beside_the_clone(args[0]):
+        raise PermissionError(f"a test read {args[0]}, outside the repository; keep test data in tests/data")
+
+
+sys.addaudithook(_refuse_reads_beside_the_clone)
 
 
 @pytest.fixture(scope="session")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import struct
 import subprocess
@@ -20,20 +21,24 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from tests.realdata import TAXIM
 from vitatouch.imageio import load_rgb, save_rgb
 from vitatouch.tactile import contact, optics
 from vitatouch.tactile.specs import GELSIGHT_MINI
 
 REPO = Path(__file__).resolve().parents[1]
-REAL = (REPO / ".." / "shared" / "data" / "real" / "taxim_ball_presses").resolve()
+REAL = TAXIM
 SPEC = GELSIGHT_MINI
 BALL_MM = 2.5
 
 
 def vitatouch(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    # The benchmark reads its real presses from the tests' own copy, never from beside the clone.
+    env = {**os.environ, "VITATOUCH_REAL_DATA": str(REAL.parent)}
     return subprocess.run(
-        [sys.executable, "-m", "vitatouch.cli", *map(str, args)],
+        [sys.executable, "-m", "app.cli", *map(str, args)],
         cwd=REPO,
+        env=env,
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -244,9 +249,6 @@ def test_calibrate_with_manual_circles(rendered: Rendered, tmp_path: Path) -> No
         assert used[name] == (round(x, 1), round(y, 1), round(r)), name
 
 
-@pytest.mark.skipif(
-    not (REAL / "labels.csv").is_file(), reason=f"the shared real captures are not present at {REAL}"
-)
 def test_calibrate_with_the_real_labels_csv(tmp_path: Path) -> None:
     with open(REAL / "labels.csv", newline="") as f:
         rows = {r["png"]: r for r in csv.DictReader(f)}
@@ -516,11 +518,10 @@ def test_bench_reconstruct_quick(tmp_path: Path) -> None:
     assert synthetic["test_presses"] == 6
     assert 0 < synthetic["height_rmse_mm_median"] < 0.03
     assert synthetic["radius_error_pct_median"] < 5
-    if (REAL / "labels.csv").is_file():
-        real = rec["real_ball"]
-        assert real["train_presses"] == 35 and real["test_presses"] == 14
-        assert real["centre_error_px_median"] < 4
-        assert real["radius_of_curvature_mm_median"] == pytest.approx(2.0, rel=0.2)
+    real = rec["real_ball"]
+    assert real["train_presses"] == 35 and real["test_presses"] == 14
+    assert real["centre_error_px_median"] < 4
+    assert real["radius_of_curvature_mm_median"] == pytest.approx(2.0, rel=0.2)
 
 
 def _circles_csv(path: Path, rows: list[tuple[str, str, str, str]]) -> Path:

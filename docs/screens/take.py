@@ -1,10 +1,13 @@
 """Take the README's screenshots from the running app, one per tab, on the shipped checkpoint.
 
-    .venv/bin/python docs/screens/take.py [--out docs/screens]
+    .venv/bin/python docs/screens/take.py [--out docs/screens] [--checkpoint DIR] [--draw-wait S]
 
 Simulates a small VitaSim set with defects, imports it into a fresh data dir, starts the app on
-a free port of 127.0.0.1 and walks through the tabs in headless Chromium (Debian's). Takes a few
-minutes on two cores; nothing is left running.
+a free port of 127.0.0.1 and walks through the tabs in headless Chromium (Debian's). Before the
+first screenshot it checks that the page names the checkpoint the station serves, so a picture of
+another model is never taken. Takes a few minutes on two cores; nothing is left running. The
+browser test runs it on the ``test`` preset with a short draw wait, so it fails when this script
+no longer runs against the app.
 """
 
 from __future__ import annotations
@@ -21,10 +24,14 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "screens"))
-    args = ap.parse_args()
+    ap.add_argument("--checkpoint", help="checkpoint to serve (default: the shipped one)")
+    ap.add_argument(
+        "--draw-wait", type=float, default=45.0, help="seconds for software WebGL to draw the 3D view"
+    )
+    args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -38,12 +45,12 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="vitatouch-screens-"))
     sim = tmp / "sim"
     subprocess.run(
-        [sys.executable, "-m", "vitatouch.cli", "sim", "--out", str(sim), "--objects", "16",
+        [sys.executable, "-m", "app.cli", "sim", "--out", str(sim), "--objects", "16",
          "--pairs-per-object", "2", "--seed", "11", "--defect-types", "scratch,dent",
          "--defect-rate", "0.6", "--no-baselines", "--quiet"],
         check=True,
     )
-    station = Station(tmp / "data", worker_idle_exit_s=5)
+    station = Station(tmp / "data", checkpoint=args.checkpoint, worker_idle_exit_s=5)
     import_dataset(station.store, "vitaset", str(sim), operator="ana")
     pair = json.loads((sim / "pairs.jsonl").read_text().splitlines()[0])
     port = free_port()
@@ -67,7 +74,9 @@ def main() -> int:
                 page.click(f"#quick-{task}")
                 expect(page.locator("#chat .bot")).to_have_count(n, timeout=180_000)
                 page.wait_for_timeout(1000)
-            page.wait_for_timeout(45_000)  # software WebGL draws the 3D view slowly
+            # Every answer's badge names the checkpoint it came from: the pictures show this one.
+            expect(page.locator("#chat")).to_contain_text(station.base_model, timeout=10_000)
+            page.wait_for_timeout(args.draw_wait * 1000)  # software WebGL draws the 3D view slowly
             page.screenshot(path=str(out / "inspect.png"), full_page=True)
 
             page.get_by_role("tab", name="Review").click()
@@ -102,7 +111,9 @@ def main() -> int:
         gr.close_all()
         station.close()
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"screenshots in {out}")
+    # What the pictures show, for the test that finds them stale when the default is retrained.
+    (out / "model.txt").write_text(station.base_model + "\n")
+    print(f"screenshots of {station.base_model} in {out}")
     return 0
 
 

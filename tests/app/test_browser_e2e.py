@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +18,9 @@ from PIL import Image
 from app.services import Station
 from app.ui import launch
 from tests.app.helpers import free_port
+from tests.realdata import TAXIM
 
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
+REAL = TAXIM
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = [
     pytest.mark.slow,
@@ -138,3 +141,20 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
 
         gr.close_all()
         station.close()
+
+
+def test_the_readme_screenshots_are_taken_by_a_script_that_runs(tmp_path, test_checkpoint):
+    """docs/screens/take.py walks the current page: it fails here when a tab it visits changes."""
+    out = tmp_path / "screens"
+    script = Path(__file__).resolve().parents[2] / "docs" / "screens" / "take.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), "--out", str(out), "--checkpoint", str(test_checkpoint),
+         "--draw-wait", "1"],
+        capture_output=True, text=True, timeout=900, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "adapt.png", "data.png", "inspect.png", "labels.png", "review.png"
+    ]  # fmt: skip
+    assert (out / "model.txt").read_text().strip() in proc.stdout
+

@@ -3,21 +3,18 @@ sessions are kept apart, devices are listed by name. (A pulled cable: tests/reli
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from app.capture import SensorRegistry, SensorSession, device_choices
 from tests.app.helpers import FlakySensor
+from tests.realdata import TAXIM
 from vitatouch.errors import SensorError, VitaTouchError
 
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
+REAL = TAXIM
 
 
 def test_a_recording_plays_as_a_sensor_and_gives_a_background():
-    if not REAL.is_dir():
-        pytest.skip(f"{REAL} is missing")
     s = SensorSession(str(REAL), "gelsight_mini")
     frame = s.read()
     assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8

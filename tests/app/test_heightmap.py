@@ -7,7 +7,6 @@ import socket
 import threading
 import time
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,12 +20,13 @@ from app.heightmap import (
     estimate_background,
     heightmap_mesh,
 )
+from tests.realdata import TAXIM
 from vitatouch.errors import ImageError, VitaTouchError
 from vitatouch.sim.writer import SimConfig, sensor_units
 from vitatouch.tactile import contact, optics
 from vitatouch.tactile.specs import GELSIGHT_MINI
 
-REAL = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "taxim_ball_presses"
+REAL = TAXIM
 SPEC = GELSIGHT_MINI
 
 
@@ -169,8 +169,6 @@ def test_float_and_rgba_frames_are_accepted(press_unit2):
 
 
 def test_real_gelsight_press_gives_a_dent_at_the_labelled_circle():
-    if not (REAL / "labels.csv").is_file():
-        pytest.skip(f"the shared real captures are not present at {REAL}")
     from vitatouch.imageio import load_rgb
     from vitatouch.tactile.calibration import Circle, fit_calibration
 

@@ -324,7 +324,7 @@ def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tm
 
 
 def test_serve_refuses_a_minimum_sorting_accuracy_outside_0_to_1(tmp_path, test_checkpoint, capsys):
-    from vitatouch.cli import main
+    from app.cli import main
 
     argv = ["serve", "--data-dir", tmp_path / "data", "--checkpoint", test_checkpoint]
     argv += ["--min-sort-accuracy", "80"]

@@ -66,12 +66,9 @@ def test_audit_table_shows_changes_and_filters(demo_station, tmp_path, monkeypat
 
 
 def test_a_recording_on_the_stations_disk_is_an_engineers_to_play(demo_station):
-    from pathlib import Path
+    from tests.realdata import TAXIM as real
 
     demo, _ = demo_station
-    real = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
-    if not real.is_dir():
-        pytest.skip(f"{real} is missing")
     connect = handler(demo, "on_connect")
     with pytest.raises(Exception, match="may not import"):
         connect(str(real), "gelsight_mini", SimpleNamespace(username="ana", session_hash="a"))

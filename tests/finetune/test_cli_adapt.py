@@ -95,7 +95,7 @@ def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_
     from finetune.jobs import worker_lock
 
     env = dict(os.environ, PYTHONPATH=str(cli_store.ROOT))
-    argv = [sys.executable, "-m", "vitatouch.cli", "adapt", "--data-dir", str(data_dir)]
+    argv = [sys.executable, "-m", "app.cli", "adapt", "--data-dir", str(data_dir)]
     argv += ["--label-set", "defect", "--k", "2"]
     argv += ["--classes", "Normal,Dent", "--checkpoint", str(test_checkpoint), "--max-epochs", "1"]
     argv += ["--top-layers", "1", "--json", str(tmp_path / "run.json")]

@@ -7,8 +7,8 @@ import pytest
 import torch
 from PIL import Image
 
+from app.cli import main
 from vitatouch.checkpoint import default_checkpoint
-from vitatouch.cli import main
 
 
 def _run(capsys, *argv):

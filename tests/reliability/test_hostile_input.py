@@ -19,6 +19,7 @@ from PIL import Image
 from app.services import Station
 from storage.errors import StorageError
 from storage.importers import import_dataset
+from tests.realdata import TAXIM
 from vitatouch import cli
 from vitatouch.errors import VitaTouchError
 
@@ -30,7 +31,7 @@ FAST = settings(
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
     derandomize=True,  # the same inputs on every run: a failure here is reproducible in CI
 )
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "taxim_ball_presses"
+REAL = TAXIM
 
 
 def _encode(a: np.ndarray, fmt: str, **kw) -> bytes:
@@ -244,8 +245,6 @@ def test_ask_on_any_image_is_json_or_one_line(tmp_path, test_checkpoint, capsys,
 @settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(data=_images(), which=st.sampled_from(["image", "background"]))
 def test_reconstruct_on_any_image_is_an_array_or_one_line(tmp_path, capsys, data, which):
-    if not REAL.is_dir():
-        pytest.skip(f"{REAL} is missing")
     calib = tmp_path / "calib.safetensors"
     if not calib.exists():
         _fit_calibration(calib, capsys)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from benchmarks.reconstruct import rendered_ball_presses
+from tests.realdata import TAXIM
 from vitatouch.errors import CalibrationError, ImageError
 from vitatouch.imageio import load_rgb
 from vitatouch.tactile import optics
@@ -28,9 +29,7 @@ from vitatouch.tactile.specs import GELSIGHT_MINI
 
 SPEC = GELSIGHT_MINI
 BALL_MM = 2.5
-REAL = (
-    Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "taxim_ball_presses"
-).resolve()
+REAL = TAXIM
 REAL_MM_PER_PX = 0.1245
 REAL_BALL_MM = 2.0
 
@@ -109,8 +108,6 @@ def test_flat_frame_reconstructs_flat(synthetic: Synthetic) -> None:
 
 @pytest.fixture(scope="module")
 def real() -> tuple[np.ndarray, list[np.ndarray], list[Circle]]:
-    if not (REAL / "labels.csv").is_file():
-        pytest.skip(f"the shared real captures are not present at {REAL}")
     with open(REAL / "labels.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 49

@@ -304,3 +304,24 @@ def test_device_name_that_matches_nothing() -> None:
 def test_dev_path_that_is_not_a_video_node() -> None:
     with pytest.raises(SensorError, match="not a video device"):
         open_source("/dev/null", DIGIT)
+
+
+def test_a_real_digit_frame_plays_as_a_digit_recording_and_is_its_own_background(tmp_path: Path) -> None:
+    from tests.realdata import DIGIT_BACKGROUND
+    from vitatouch.imageio import load_rgb
+    from vitatouch.tactile.difference import difference_image
+
+    real = load_rgb(DIGIT_BACKGROUND)
+    assert real.shape == (*DIGIT.shape, 3)  # DIGIT's portrait frame: 320 tall, 240 wide
+    folder = tmp_path / "digit"
+    folder.mkdir()
+    (folder / DIGIT_BACKGROUND.name).write_bytes(DIGIT_BACKGROUND.read_bytes())
+    with open_source(folder, DIGIT, preprocess=False, loop=True) as src:
+        background = src.grab_background(n_frames=3)
+        frame = src.read()
+    assert np.array_equal(frame, real) and np.array_equal(background, real)
+    assert np.abs(difference_image(frame, background).astype(int) - 128).max() <= 1
+    # The same frame as a GelSight Mini's is the wrong shape and is refused in one line.
+    with open_source(folder, GELSIGHT_MINI, preprocess=False) as src, pytest.raises(SensorError) as exc:
+        src.read()
+    one_line(exc)

@@ -2,17 +2,17 @@
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.realdata import TAXIM
 from vitatouch.config import EncoderConfig, VitaTouchConfig, preset
 from vitatouch.data import load_pairs, load_uint8
 from vitatouch.imageio import load_rgb
 from vitatouch.tactile.difference import difference_image, estimate_background
 
-REAL = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "taxim_ball_presses"
+REAL = TAXIM
 
 
 def _presses():

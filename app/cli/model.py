@@ -1,0 +1,299 @@
+"""``vitatouch pretrain``, ``eval`` and ``ask``: the model's training, task suite and questions."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from app.cli.common import check_writable
+from vitatouch.errors import VitaTouchError
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    """Train stages 1-2 on a dataset folder and write a checkpoint."""
+    from vitatouch.train import TrainConfig, pretrain
+
+    data = Path(args.data)
+    if not data.is_dir():
+        raise VitaTouchError(f"--data {data} is not a folder")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise VitaTouchError(f"--out {out} exists and is not a folder")
+    cfg = TrainConfig(seed=args.seed)
+    for name in (
+        "stage1_steps",
+        "stage2_steps",
+        "stage1_batch",
+        "stage2_batch",
+        "stage2_align_batch",
+        "threads",
+    ):
+        value = getattr(args, name)
+        if value is not None:
+            setattr(cfg, name, value)
+    try:
+        cfg.__post_init__()
+    except ValueError as exc:
+        raise VitaTouchError(str(exc)) from None
+    result = pretrain(
+        data,
+        out,
+        preset_name=args.preset,
+        stages=args.stage,
+        cfg=cfg,
+        max_steps=args.max_steps,
+        progress=not args.quiet,
+        init=Path(args.init) if args.init else None,
+        paths={k: getattr(args, f"{k}_model") for k in ("vision", "tactile", "text", "llm")},
+        llm_dtype=args.llm_dtype,
+    )
+    print(json.dumps(result))
+    return 0
+
+
+def _load_engine(args: argparse.Namespace):
+    from vitatouch.inference import Engine
+
+    if args.adapter and args.adapter != "none":  # refused before the base model loads
+        if not Path(args.adapter).is_dir():
+            raise VitaTouchError(f"--adapter {args.adapter} is not a folder")
+        if not (Path(args.adapter) / "adapter_config.json").is_file():
+            raise VitaTouchError(f"--adapter {args.adapter} is not a PEFT adapter (no adapter_config.json)")
+    return Engine.load(args.checkpoint, args.adapter)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """The paper's task suite (and ablations) on a dataset's test split."""
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import evaluate_pairs, markdown_table, plot_confusions
+
+    out = Path(args.json)
+    check_writable(out, "--json")
+    modalities = tuple(m.strip() for m in args.modalities.split(",") if m.strip())
+    bad = set(modalities) - {"vision", "tactile"}
+    if bad or not modalities:
+        raise VitaTouchError(f"--modalities takes vision, tactile or both, got {args.modalities!r}")
+    if args.without_stage1 and not args.ablations:
+        raise VitaTouchError("--without-stage1 is a row of the ablation table: give --ablations too")
+    pairs = load_pairs(args.data, splits=(args.split,))
+    if args.limit:
+        pairs = pairs[: args.limit]
+    engine = _load_engine(args)
+    variants: dict[str, tuple] = {}
+    name = (
+        "full"
+        if set(modalities) == {"vision", "tactile"}
+        else ("vision only" if modalities == ("vision",) else "touch only")
+    )
+    variants[name] = (engine, modalities)
+    if args.ablations:
+        variants.setdefault("vision only", (engine, ("vision",)))
+        variants.setdefault("touch only", (engine, ("tactile",)))
+        if args.without_stage1:
+            from vitatouch.inference import Engine
+
+            variants["without stage 1"] = (Engine.load(args.without_stage1, args.adapter), modalities)
+    report = {
+        "data": str(args.data),
+        "split": args.split,
+        "pairs": len(pairs),
+        "checkpoint": engine.version,
+        "variants": {},
+    }
+    t0 = time.time()
+    for vname, (eng, mods) in variants.items():
+        result = evaluate_pairs(
+            eng.model, eng.meta, pairs, modalities=mods, engine=eng, progress=not args.quiet
+        )
+        report["variants"][vname] = {
+            "modalities": list(mods),
+            "checkpoint": eng.version,
+            "metrics": result["metrics"],
+        }
+        if vname == name:
+            report["rows"] = result["rows"]
+        plot_path = out.with_name(f"{out.stem}-{vname.replace(' ', '_')}-confusion.png")
+        plot_confusions(result["metrics"], plot_path, f"{vname} ({args.split} split, {len(pairs)} pairs)")
+    report["wall_s"] = round(time.time() - t0, 1)
+    report["metrics"] = report["variants"][name]["metrics"]
+    from vitatouch.evaluate import simple_baselines
+
+    try:
+        train_pairs = load_pairs(args.data, splits=("train",))
+    except VitaTouchError:
+        train_pairs = []
+    report["baselines"] = simple_baselines(Path(args.data), pairs, train_pairs)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    table = markdown_table({k: v["metrics"] for k, v in report["variants"].items()})
+    floor = "".join(
+        f"- {task}: "
+        + ", ".join(f"{k.replace('_', ' ')} {v:.3f}" for k, v in base.items() if isinstance(v, float))
+        + "\n"
+        for task, base in report["baselines"].items()
+    )
+    out.with_suffix(".md").write_text(
+        f"# VitaTouch evaluation: {args.data} ({args.split} split, {len(pairs)} pairs)\n\n{table}\n"
+        f"Simple baselines on the same split:\n\n{floor}"
+    )
+    summary = {k: v for k, v in report["metrics"].items() if isinstance(v, float)}
+    print(json.dumps({"metrics": summary, "variants": list(variants), "json": str(out)}))
+    return 0
+
+
+def _ask_images(
+    rgb: str | None, tactile: str | None, base: Path | None = None, background: str | None = None
+):
+    """The RGB image, tactile image and tactile background of a question (each may be None)."""
+    from vitatouch.imageio import load_rgb
+
+    def load(path: str | None, what: str):
+        if not path:
+            return None
+        p = Path(path)
+        if base is not None and not p.is_absolute():
+            p = base / p
+        return load_rgb(p, what=what)
+
+    if not rgb and not tactile:
+        raise VitaTouchError("give --rgb, --tactile or both (a question needs at least one image)")
+    if background and not tactile:
+        raise VitaTouchError("a tactile background needs its tactile image (--tactile)")
+    return load(rgb, "RGB image"), load(tactile, "tactile image"), load(background, "tactile background")
+
+
+def cmd_ask(args: argparse.Namespace) -> int:
+    """Ask the model about a pair: one JSON object per question."""
+    if args.batch:
+        if args.question or args.rgb or args.tactile or args.background:
+            raise VitaTouchError(
+                "--batch reads rgb, tactile, background and question from the file; "
+                "do not also give --rgb/--tactile/--background/--question"
+            )
+        batch = Path(args.batch)
+        if not batch.is_file():
+            raise VitaTouchError(f"--batch {batch} does not exist")
+        rows = []
+        for n, line in enumerate(batch.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                if not isinstance(row, dict):
+                    raise TypeError("not an object")
+            except (json.JSONDecodeError, TypeError) as exc:
+                raise VitaTouchError(f"{batch}:{n}: not a JSON object ({exc})") from None
+            rows.append((n, row))
+        engine = _load_engine(args)
+        failed = 0
+        for n, row in rows:
+            try:
+                odd = [
+                    k
+                    for k in ("rgb", "tactile", "background", "question")
+                    if row.get(k) is not None and not isinstance(row[k], str)
+                ]
+                if odd:
+                    raise VitaTouchError(f"{', '.join(odd)} must be a string (a path, or the question)")
+                rgb, tac, bg = _ask_images(
+                    row.get("rgb"), row.get("tactile"), batch.parent, row.get("background")
+                )
+                if not str(row.get("question") or "").strip():
+                    raise VitaTouchError("no question")
+                t0 = time.perf_counter()
+                ctx = engine.encode(rgb, tac, background=bg)
+                answer = engine.ask(ctx, row["question"])
+                result = answer.to_dict()
+                result["latency_ms"] = round((time.perf_counter() - t0) * 1000, 1)
+            except VitaTouchError as exc:
+                failed += 1
+                print(f"vitatouch ask: {batch}:{n}: {exc}", file=sys.stderr)
+                result = {"error": str(exc), "line": n}
+            print(json.dumps(result), flush=True)
+        return 0 if failed == 0 else 2
+    if not args.question or not args.question.strip():
+        raise VitaTouchError("--question is required (or --batch FILE)")
+    rgb, tac, bg = _ask_images(args.rgb, args.tactile, background=args.background)
+    engine = _load_engine(args)
+    t0 = time.perf_counter()
+    ctx = engine.encode(rgb, tac, background=bg)
+    answer = engine.ask(ctx, args.question)
+    result = answer.to_dict()
+    result["latency_ms"] = round((time.perf_counter() - t0) * 1000, 1)
+    print(json.dumps(result))
+    return 0
+
+
+def register(sub) -> None:
+    """Add this group's subcommands to the ``vitatouch`` parser."""
+    from vitatouch.config import LLM_DTYPES
+
+    p = sub.add_parser("pretrain", help="train stages 1-2 of the model on a dataset")
+    p.add_argument("--data", required=True, help="dataset folder (annotations.jsonl, as `sim` writes)")
+    p.add_argument("--out", required=True, help="checkpoint folder to write")
+    p.add_argument("--preset", choices=["default", "test", "paper"], default="default")
+    for key, what in (
+        ("vision", "EVA-CLIP-G"),
+        ("tactile", "AnyTouch ViT-L"),
+        ("text", "a BERT text encoder"),
+        ("llm", "Vicuna-7B"),
+    ):
+        p.add_argument(f"--{key}-model", metavar="DIR", help=f"the paper preset's {what} folder")
+    p.add_argument(
+        "--llm-dtype",
+        choices=list(LLM_DTYPES),
+        help="precision of the frozen LLM (default: the preset's; float32 for default, bfloat16 for paper)",
+    )
+    p.add_argument("--stage", choices=["1", "2", "all"], default="all")
+    p.add_argument("--max-steps", type=int, help="cap the steps of each stage")
+    p.add_argument("--stage1-steps", type=int)
+    p.add_argument("--stage2-steps", type=int)
+    p.add_argument("--stage1-batch", type=int)
+    p.add_argument("--stage2-batch", type=int, help="pairs per stage-2 step through the LLM")
+    p.add_argument(
+        "--stage2-align-batch",
+        type=int,
+        help="pairs per stage-2 step for the shared-space terms and the tactile encoder",
+    )
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument("--init", help="start from this checkpoint (for --stage 2 after a stage-1 run)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_pretrain)
+
+    def model_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
+        p.add_argument(
+            "--adapter",
+            help="PEFT LoRA adapter folder to put on the LLM (default: the checkpoint's own, "
+            "the starter defect adapter; 'none': no adapter)",
+        )
+
+    p = sub.add_parser("eval", help="the paper's task suite on a dataset's test split")
+    p.add_argument("--data", required=True)
+    model_args(p)
+    p.add_argument("--modalities", default="vision,tactile", help="vision, tactile or both")
+    p.add_argument("--json", required=True, help="report to write (a .md table and plots go beside it)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--limit", type=int, help="only the first N pairs")
+    p.add_argument("--ablations", action="store_true", help="also vision only and touch only")
+    p.add_argument("--without-stage1", help="with --ablations: the checkpoint trained without stage 1")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("ask", help="ask the model about a pair; prints JSON")
+    p.add_argument("--rgb", help="RGB image")
+    p.add_argument("--tactile", help="tactile image")
+    p.add_argument(
+        "--background",
+        help="the tactile sensor's frame with nothing pressed (estimated from the tactile image if left out)",
+    )
+    p.add_argument("--question")
+    p.add_argument(
+        "--batch",
+        help="JSON lines of {rgb, tactile, question} (and optionally background), paths relative to the file",
+    )
+    model_args(p)
+    p.set_defaults(func=cmd_ask)

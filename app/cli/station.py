@@ -1,0 +1,204 @@
+"""``vitatouch adapt`` and ``serve``: stage-3 adaptation runs and the operator app."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from app.cli.common import check_writable, open_store, store_args
+from vitatouch.errors import VitaTouchError, one_line
+
+
+def cmd_adapt(args: argparse.Namespace) -> int:
+    """Few-shot LoRA adaptation on a label set of the store (stage 3), in the foreground."""
+    from finetune.jobs import (
+        AdaptError,
+        Runner,
+        follow_run,
+        format_progress,
+        recover,
+        spawn_worker,
+        station_of,
+        submit,
+        worker_lock,
+    )
+    from finetune.lora import LoraSettings, task_for
+    from storage.errors import StorageError
+
+    if args.json:
+        check_writable(Path(args.json), "--json")
+    store = open_store(args, must_exist=True)
+    try:
+        try:
+            given = {"top_layers": args.top_layers, "max_epochs": args.max_epochs, "lr": args.lr}
+            settings = LoraSettings(seed=args.seed, **{k: v for k, v in given.items() if v is not None})
+        except ValueError as exc:
+            raise VitaTouchError(str(exc)) from None
+        from finetune.jobs import plan_run
+
+        classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None
+        plan = plan_run(store, args.label_set, args.k, classes=classes, seed=args.seed)  # refuse first
+        if not args.quiet:
+            counts = ", ".join(f"{c} {plan.counts[c]}" for c in plan.classes)
+            print(
+                f"vitatouch adapt: {args.label_set}: {len(plan.classes)} classes ({counts}); "
+                f"K={args.k}: {len(plan.train)} train, {len(plan.val)} validation, "
+                f"{len(plan.test)} test",
+                file=sys.stderr,
+            )
+        last = [""]
+
+        def show(run_id: int, info: dict) -> None:
+            line = format_progress(info)
+            if not args.quiet and line != last[0]:
+                last[0] = line
+                print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
+
+        queue = dict(operator=args.operator, settings=settings, seed=args.seed, classes=classes)
+        from vitatouch.checkpoint import default_checkpoint, read_meta
+
+        queue["checkpoint"] = args.checkpoint or default_checkpoint()
+        # With no worker for the data dir the run executes here, and this process is the data
+        # dir's worker for its duration (a worker started meanwhile would take this running run
+        # for a dead one). With one (the app's), the run joins its queue and is followed here.
+        with worker_lock(store.data_dir) as got:
+            if got:
+                recover(store)
+                runner = Runner(store, args.checkpoint)
+                base_model = runner.base_model
+                run_id = submit(store, args.label_set, args.k, base_model=base_model, **queue)
+                try:
+                    out = runner.execute(run_id, on_progress=lambda info: show(run_id, info))
+                except KeyboardInterrupt:
+                    raise VitaTouchError(f"run {run_id} interrupted; nothing was registered") from None
+        if not got:
+            base_model = str(read_meta(queue["checkpoint"]).get("id"))
+            run_id = submit(store, args.label_set, args.k, base_model=base_model, **queue)
+            print(
+                f"vitatouch adapt: a worker runs for this data dir; run {run_id} is queued there",
+                file=sys.stderr,
+            )
+            out = follow_run(store, run_id, db_url=args.db, on_progress=lambda info: show(run_id, info))
+        elif store.next_queued_run(station=station_of(store.data_dir)) is not None:  # the app's, meanwhile
+            spawn_worker(store.data_dir, db_url=args.db)
+        if args.activate:
+            store.activate_adapter(
+                base_model,
+                out["adapter_id"],
+                operator=args.operator,
+                reason=f"vitatouch adapt --activate (run {run_id})",
+            )
+        b, a = out["before"], out["after"]
+        summary = {
+            "run_id": run_id,
+            "adapter": out["adapter"],
+            "adapter_id": out["adapter_id"],
+            "activated": bool(args.activate),
+            "label_set": args.label_set,
+            "k": args.k,
+            "classes": list(plan.classes),
+            "before": {k: b[k] for k in ("accuracy", "per_class_recall", "confusion", "n")},
+            "after": {
+                k: a.get(k)
+                for k in (
+                    "accuracy",
+                    "per_class_recall",
+                    "confusion",
+                    "n",
+                    "held_out",
+                    "val_n",
+                    "temperature",
+                    "best_epoch",
+                    "epochs",
+                    "wall_s",
+                )
+            },
+        }
+        if args.json:
+            Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        print(
+            f"run {run_id}: adapter {out['adapter']}: {a.get('held_out', 'validation')} accuracy "
+            f"{b['accuracy']:.1%} before, {a['accuracy']:.1%} after ({a['n']} examples), "
+            f"{a['wall_s']:.0f} s"
+            + ("; activated" if args.activate else "; activate it with the app or --activate")
+        )
+        if args.activate and task_for(args.label_set) == "defect":  # what a station sorts on
+            from app.services import MIN_SORT_ACCURACY
+
+            if not a["accuracy"] >= MIN_SORT_ACCURACY:
+                print(
+                    "note: a station served with the default bar holds every part for a person "
+                    f"with this adapter: {a['accuracy']:.1%} is under its {MIN_SORT_ACCURACY:.0%} "
+                    "(set by `vitatouch serve --min-sort-accuracy`)",
+                    file=sys.stderr,
+                )
+        return 0
+    except (AdaptError, StorageError) as exc:
+        raise VitaTouchError(one_line(exc)) from None
+    finally:
+        store.close()
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """The operator app on the embedded default (SQLite under ./data, the shipped checkpoint)."""
+    if args.hash_password:
+        import getpass
+
+        from app.services import hash_password
+
+        pw = getpass.getpass("password: ")
+        if not pw or pw != getpass.getpass("again: "):
+            raise VitaTouchError("the passwords are empty or differ")
+        print(hash_password(pw))
+        return 0
+    from app.services import Station, check_min_sort_accuracy
+    from app.ui import launch
+
+    if args.min_sort_accuracy is not None:  # before anything is opened or created
+        check_min_sort_accuracy(args.min_sort_accuracy)
+    store = open_store(args)  # one-line errors for a bad --db / --data-dir
+    data_dir, url = store.data_dir, args.db
+    store.close()
+    extra = {} if args.min_sort_accuracy is None else {"min_sort_accuracy": args.min_sort_accuracy}
+    station = Station(data_dir, url, checkpoint=args.checkpoint, auth_file=args.auth_file, **extra)
+    print(f"vitatouch serve: http://{args.host}:{args.port} (data in {data_dir})", file=sys.stderr)
+    launch(station, host=args.host, port=args.port)
+    return 0
+
+
+def register(sub) -> None:
+    """Add this group's subcommands to the ``vitatouch`` parser."""
+    p = sub.add_parser("adapt", help="few-shot LoRA adaptation on a label set of the store")
+    store_args(p)
+    p.add_argument("--label-set", required=True, help="the label set to adapt to (e.g. defect)")
+    p.add_argument("--k", type=int, default=5, help="training examples per class (default 5)")
+    p.add_argument("--classes", help="adapt to these classes of the set only (comma-separated)")
+    p.add_argument("--json", help="write the run's metrics here")
+    p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    p.add_argument("--operator", help="recorded as who asked for the run")
+    p.add_argument("--activate", action="store_true", help="activate the adapter when it succeeds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--top-layers", type=int, help="LoRA on the top N LLM layers (0: all; default 4)")
+    p.add_argument("--max-epochs", type=int, help="epochs at most (default 15; early stopping)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_adapt)
+
+    p = sub.add_parser("serve", help="the operator app (Gradio) at http://127.0.0.1:7860")
+    store_args(p)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=7860)
+    p.add_argument("--auth-file", help="JSON users with roles; without it the app is open on 127.0.0.1 only")
+    p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    p.add_argument("--hash-password", action="store_true", help="print a password hash for the auth file")
+    p.add_argument(
+        "--min-sort-accuracy",
+        type=float,
+        default=None,
+        metavar="FRACTION",
+        help="held-out accuracy the active defect adapter must have measured for the sorter to act on "
+        "its verdict (default 0.8; below it every part is held for a person; 0: always act)",
+    )
+    p.set_defaults(func=cmd_serve)
