@@ -60,7 +60,7 @@ def test_audit_table_shows_changes_and_filters(demo_station, tmp_path, monkeypat
     # A full page says that older changes are past it.
     import app.ui
 
-    monkeypatch.setattr(app.ui, "AUDIT_SHOWN", 1)
+    monkeypatch.setattr(app.ui.labels_tab, "AUDIT_SHOWN", 1)
     note, table = handler(demo, "on_audit")("", "", [], req)
     assert len(table) == 1 and "newest 1 changes" in note
 

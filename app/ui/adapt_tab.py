@@ -1,0 +1,332 @@
+"""The Adapt tab: plan and run an adaptation on a label set (progress, loss curve, result), and
+the runs and adapters with activate / run without / roll back."""
+
+from __future__ import annotations
+
+import html
+from dataclasses import dataclass
+
+import gradio as gr
+import pandas as pd
+
+from app.services import AccessDenied, Station
+from app.ui.common import USER_ERRORS, _fail, _pct, _user
+from vitatouch.errors import VitaTouchError, one_line
+
+RUN_COLUMNS = ["run", "label set", "status", "before", "after", "adapter id", "adapter", "active", "error"]
+
+
+@dataclass
+class AdaptTab:
+    """The Adapt tab's components."""
+
+    tab: gr.Tab
+    label_set: gr.Dropdown
+    classes: gr.Dropdown
+    k: gr.Slider
+    adapt_btn: gr.Button
+    cancel_btn: gr.Button
+    counts: gr.Dataframe
+    run: gr.State
+    points: gr.State
+    progress: gr.HTML
+    curve: gr.LinePlot
+    result: gr.Markdown
+    confusion: gr.Image
+    runs_table: gr.Dataframe
+    act_id: gr.Number
+    act_btn: gr.Button
+    none_btn: gr.Button
+    back_btn: gr.Button
+    act_status: gr.Markdown
+    timer: gr.Timer
+
+
+def build_adapt_tab(station: Station, label_sets) -> AdaptTab:
+    """The Adapt tab and its events; ``label_sets`` fills a label-set dropdown (the page's one
+    handler, shared with the Labels tab)."""
+    t = _layout()
+    _wire_plan(station, t, label_sets)
+    _wire_runs(station, t)
+    _wire_adapters(station, t)
+    return t
+
+
+def _layout() -> AdaptTab:
+    with gr.Tab("Adapt") as adapt_tab:
+        with gr.Row():
+            a_set = gr.Dropdown(elem_id="adapt-set", label="Label set", choices=[], allow_custom_value=True)
+            # Custom values pass to the planner, which names any class the set has not.
+            a_classes = gr.Dropdown(
+                elem_id="adapt-classes",
+                label="Classes",
+                choices=[],
+                multiselect=True,
+                allow_custom_value=True,
+            )
+            a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
+            a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
+            a_cancel = gr.Button("Cancel run")
+        a_counts = gr.Dataframe(
+            pd.DataFrame(columns=["class", "examples"]), label="Examples per class", interactive=False
+        )
+        a_run = gr.State(None)
+        a_points = gr.State([])  # the loss curve's points so far
+        a_progress = gr.HTML()
+        a_curve = gr.LinePlot(x="step", y="loss", title="Training loss", height=220)
+        a_result = gr.Markdown(elem_id="adapt-result")
+        a_confusion = gr.Image(label="Confusion (held-out test)", interactive=False)
+        gr.Markdown("### Runs and adapters")
+        runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False)
+        with gr.Row():
+            act_id = gr.Number(label="Adapter id (from the table)", precision=0, value=None)
+            act_btn = gr.Button("Activate")
+            none_btn = gr.Button("Run without adapter")
+            back_btn = gr.Button("Roll back")
+        act_status = gr.Markdown()
+        timer = gr.Timer(1.0, active=False)
+    return AdaptTab(
+        tab=adapt_tab,
+        label_set=a_set,
+        classes=a_classes,
+        k=a_k,
+        adapt_btn=a_btn,
+        cancel_btn=a_cancel,
+        counts=a_counts,
+        run=a_run,
+        points=a_points,
+        progress=a_progress,
+        curve=a_curve,
+        result=a_result,
+        confusion=a_confusion,
+        runs_table=runs_table,
+        act_id=act_id,
+        act_btn=act_btn,
+        none_btn=none_btn,
+        back_btn=back_btn,
+        act_status=act_status,
+        timer=timer,
+    )
+
+
+def _wire_plan(station: Station, t: AdaptTab, label_sets) -> None:
+    """The label set's classes and counts, and the runs table when the tab opens."""
+    a_set, a_classes, a_counts, runs_table = t.label_set, t.classes, t.counts, t.runs_table
+
+    a_set.focus(label_sets, None, a_set, api_name=False)
+
+    def on_counts(name, request: gr.Request):
+        empty = pd.DataFrame(columns=["class", "examples"])
+        if not name:
+            return empty, gr.update(choices=[], value=[])
+        try:
+            user = _user(request)
+            classes = station.classes(user, name)
+            counts = station.class_counts(user, name)
+        except USER_ERRORS:
+            return empty, gr.update(choices=[], value=[])
+        # Every class of the set, those nobody labelled yet at 0 (a free-text set has no
+        # classes: its values as they were labelled).
+        shown = classes or list(counts)
+        df = pd.DataFrame([{"class": c, "examples": counts.get(c, 0)} for c in shown])
+        return df, gr.update(choices=classes, value=classes)
+
+    a_set.change(on_counts, a_set, [a_counts, a_classes], api_name=False)
+
+    def on_adapt_tab(request: gr.Request):
+        try:
+            return _runs_df(station, _user(request))
+        except USER_ERRORS as exc:
+            _fail(exc)
+
+    t.tab.select(on_adapt_tab, None, runs_table, api_name=False)
+
+
+def _wire_runs(station: Station, t: AdaptTab) -> None:
+    """Start a run, cancel it, and follow it on the timer."""
+    a_run, a_points, a_progress, timer, runs_table = t.run, t.points, t.progress, t.timer, t.runs_table
+
+    def on_adapt(name, classes, k, request: gr.Request):
+        try:
+            # An emptied Classes box is a choice of none (refused), not "all of them".
+            run_id = station.adapt(_user(request), name, int(k), classes=list(classes or []))
+        except AccessDenied as exc:  # a role refusal is the call's failure
+            _fail(exc)
+        except USER_ERRORS as exc:  # a plan refused: said where the run's progress goes, and kept there
+            gr.Warning(one_line(exc))
+            keep = gr.update()
+            return keep, f"**Not queued:** {html.escape(one_line(exc), quote=False)}", keep, keep, keep
+        return run_id, f"Run {run_id} queued.", gr.Timer(active=True), _runs_df(station, _user(request)), []
+
+    t.adapt_btn.click(
+        on_adapt,
+        [t.label_set, t.classes, t.k],
+        [a_run, a_progress, timer, runs_table, a_points],
+        api_name=False,
+        show_progress_on=a_progress,  # a refusal leaves the runs table in view
+    )
+
+    def on_cancel(run_id, request: gr.Request):
+        try:
+            # This page's run, else (reloaded since) the station's running or newest queued one.
+            run_id = station.cancel(_user(request), int(run_id) if run_id is not None else None)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        return f"Run {run_id}: cancelled.", _runs_df(station, _user(request))
+
+    t.cancel_btn.click(
+        on_cancel, [a_run], [a_progress, runs_table], api_name=False, show_progress_on=a_progress
+    )
+
+    def on_tick(run_id, points, request: gr.Request):
+        idle = (gr.update(),) * 4 + (gr.Timer(active=False), gr.update(), points)
+        if run_id is None:
+            return idle
+        try:
+            return _tick(station, int(run_id), points or [], _user(request))
+        except Exception as exc:  # never leave a timer firing an error every second
+            import logging
+
+            logging.getLogger("vitatouch.app").exception("adaptation progress")
+            gr.Warning(f"progress unavailable: {one_line(exc)}")
+            return idle
+
+    timer.tick(
+        on_tick,
+        [a_run, a_points],
+        [a_progress, t.curve, t.result, t.confusion, timer, runs_table, a_points],
+        api_name=False,
+    )
+
+
+def _wire_adapters(station: Station, t: AdaptTab) -> None:
+    """Activate an adapter from the table, run without one, or roll back."""
+    act_id, act_status, runs_table = t.act_id, t.act_status, t.runs_table
+
+    def on_activate(adapter_id, request: gr.Request, none: bool = False, back: bool = False):
+        try:
+            if back:
+                name = station.roll_back(_user(request))
+            else:
+                if not none and not adapter_id:  # empty (shown as 0): ids start at 1
+                    raise ValueError("no adapter id")
+                name = station.activate(_user(request), None if none else int(adapter_id))
+        except (TypeError, ValueError):
+            _fail(VitaTouchError("give the adapter id from the table"))
+        except USER_ERRORS as exc:
+            _fail(exc)
+        notes = [f"Active adapter: {name}"]
+        if not back and not none:
+            notes.append(_worse_note(station, int(adapter_id)))
+        if name != "none" and station.engine.adapter_task == "defect":  # what the sorter uses
+            why = station.hold_reason(station.adapter_measured(name), name)
+            if why:
+                notes.append(f"The sorter holds every part with it: {why}.")
+        said = [n.rstrip(".") for n in notes if n]
+        return ". ".join(said) + ("." if len(said) > 1 else ""), _runs_df(station, _user(request))
+
+    def on_none(adapter_id, request: gr.Request):
+        return on_activate(adapter_id, request, none=True)
+
+    def on_back(adapter_id, request: gr.Request):
+        return on_activate(adapter_id, request, back=True)
+
+    t.act_btn.click(
+        on_activate, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status
+    )
+    t.none_btn.click(on_none, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status)
+    t.back_btn.click(on_back, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status)
+
+
+def _runs_df(station: Station, user) -> pd.DataFrame:
+    """The runs and the adapters (shipped ones too), which one is active, as the table shows them."""
+    runs, all_adapters, active = station.runs(user)
+    adapters = {a.run_id: a for a in all_adapters}
+    rows = []
+    for r in runs:
+        a = adapters.get(r.id)
+        rows.append(
+            {
+                "run": r.id,
+                "label set": r.label_set,
+                "status": r.status,
+                "before": _pct((r.metrics_before or {}).get("accuracy")),
+                "after": _pct((r.metrics_after or {}).get("accuracy")),
+                "adapter id": a.id if a else None,
+                "adapter": a.name if a else None,
+                "active": bool(a and active and a.id == active.id),
+                "error": r.error,
+            }
+        )
+    for a in all_adapters:
+        if a.run_id is None:
+            rows.append(
+                {
+                    "run": None,
+                    "label set": "(shipped)",
+                    "status": "",
+                    "before": _pct((a.metrics or {}).get("accuracy_before")),
+                    "after": _pct((a.metrics or {}).get("accuracy")),
+                    "adapter id": a.id,
+                    "adapter": a.name,
+                    "active": bool(active and a.id == active.id),
+                    "error": None,
+                }
+            )
+    return pd.DataFrame(rows, columns=RUN_COLUMNS)
+
+
+def _tick(station: Station, run_id: int, points: list, user):
+    """One timer tick of a run: its progress bar, loss curve and, once done, result and confusion."""
+    r = station.run(user, run_id)
+    p = r.progress or {}
+    if p.get("phase") == "training" and p.get("loss") is not None:
+        if not points or points[-1]["step"] != p["step"]:
+            points = [*points, {"step": p["step"], "loss": p["loss"]}]
+    pts = pd.DataFrame(points, columns=["step", "loss"])
+    frac = (p.get("step", 0) / p["total"]) if p.get("total") else 0
+    bar = (
+        f"<div>run {r.id}: <b>{r.status}</b> · {p.get('phase', '')} {p.get('step', '')}/"
+        f"{p.get('total', '')} · loss {p.get('loss', '-')} · eta {p.get('eta_s', '-')} s</div>"
+        f"<progress value='{frac:.3f}' max='1' style='width:100%'></progress>"
+    )
+    done = r.status in ("succeeded", "failed", "cancelled")
+    result, confusion = gr.update(), gr.update()
+    if done:
+        b, a = r.metrics_before or {}, r.metrics_after or {}
+        if a.get("history") and pts.empty:  # a run faster than the timer: its epochs
+            pts = pd.DataFrame(
+                [{"step": h["epoch"], "loss": h["loss"]} for h in a["history"] if h.get("loss") is not None]
+            )
+        result = (
+            f"**{r.status}**"
+            + (f": {r.error}" if r.error else "")
+            + (
+                f" · {a.get('held_out', 'validation')} accuracy {_pct(b.get('accuracy'))} before"
+                f" → {_pct(a.get('accuracy'))} after ({a.get('n')} examples)"
+                if a
+                else ""
+            )
+        )
+        if r.adapter_id is not None:
+            confusion = station.confusion_image(user, r.adapter_id)
+    runs = _runs_df(station, user) if done else gr.update()
+    if isinstance(result, str):
+        result = html.escape(result)
+    return bar, pts, result, confusion, gr.Timer(active=not done), runs, points
+
+
+def _worse_note(station: Station, adapter_id: int) -> str:
+    """A warning for an adapter whose own run measured it below the model without it."""
+    a = station.store.get_adapter(adapter_id)
+    if a.run_id is None:
+        return ""
+    run = station.store.get_run(a.run_id)
+    before = (run.metrics_before or {}).get("accuracy")
+    after = (run.metrics_after or {}).get("accuracy")
+    if before is None or after is None or after >= before:
+        return ""
+    return (
+        f"Careful: on its held-out test it scored {100 * after:.1f}%, below the "
+        f"{100 * before:.1f}% without it; *Roll back* returns to the previous one."
+    )

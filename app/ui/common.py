@@ -1,0 +1,179 @@
+"""What the tabs share: errors said in one line, badges and the verdict box, upload checks, and
+the depth/3D viewer helpers."""
+
+from __future__ import annotations
+
+import html
+import os
+import urllib.parse
+import uuid
+from pathlib import Path
+
+import gradio as gr
+
+from app.services import AccessDenied, Inspection, Station, measured_words
+from storage.blobs import inspect_image
+from storage.errors import StorageError
+from vitatouch.errors import VitaTouchError, one_line
+
+USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
+#: 3D view pages kept on disk (each ~1.2 MB: viser's client and one mesh); older ones are removed.
+VIEWS_KEPT = 64
+
+
+def _user(request: gr.Request | None) -> str | None:
+    return getattr(request, "username", None) if request is not None else None
+
+
+def _fail(exc: Exception) -> None:
+    raise gr.Error(one_line(exc), print_exception=False)
+
+
+def _badge(label: str | None, confidence: float | None, model: dict) -> str:
+    version = html.escape(str(model.get("checkpoint") or "?"))
+    if model.get("adapter"):
+        version += f" + {html.escape(str(model['adapter']))}"
+    label = html.escape(label) if label is not None else None
+    if label is None:
+        return f"<sub>free text · {version}</sub>"
+    colour = "green" if (confidence or 0) >= 0.8 else "orange" if (confidence or 0) >= 0.5 else "red"
+    return (
+        f"<sub><b>{label}</b> · <span style='color:{colour}'>confidence {100 * (confidence or 0):.0f}%</span>"
+        f" · {version}</sub>"
+    )
+
+
+def _date(text: str | None):
+    """A YYYY-MM-DD filter as an aware datetime, None when blank; anything else is one line."""
+    import datetime as dt
+
+    text = (text or "").strip()
+    if not text:
+        return None
+    try:
+        return dt.datetime.fromisoformat(text).replace(tzinfo=dt.UTC)
+    except ValueError:
+        _fail(VitaTouchError(f"'{text}' is not a date (YYYY-MM-DD)"))
+
+
+def _pct(x) -> str:
+    return f"{100 * x:.1f}%" if isinstance(x, int | float) else ""
+
+
+def _label_sets(station: Station):
+    """The handler that fills a label-set dropdown with the store's sets: one for the page, given
+    to the Labels and Adapt tabs (one function, so one concurrency group, as it always was)."""
+
+    def label_sets(request: gr.Request):
+        try:
+            return gr.update(choices=station.label_sets(_user(request)))
+        except USER_ERRORS as exc:
+            _fail(exc)
+
+    return label_sets
+
+
+def _checked_upload(what: str):
+    """An ``upload`` handler (raw payload) that lets an image through and refuses anything else
+    with its one-line reason, clearing the slot."""
+
+    def check(payload):
+        path = payload.get("path") if isinstance(payload, dict) else None
+        if not path:
+            return gr.update()
+        try:
+            # Only a file Gradio itself received (the payload comes from the browser).
+            upload_root = Path(gr.utils.get_upload_folder()).resolve()
+            if not Path(path).resolve().is_relative_to(upload_root):
+                raise StorageError(f"{what} is not an uploaded file")
+            with open(path, "rb") as f:
+                inspect_image(f.read(), what=what)
+        except (StorageError, OSError) as exc:
+            gr.Warning(one_line(exc))
+            return None
+        return gr.update()
+
+    return check
+
+
+def _verdict_html(v: dict) -> str:
+    if v.get("verdict") is None:
+        why = html.escape(str(v.get("why") or v.get("error") or ""))
+        return f"<div style='padding:8px;border:1px solid #999'>No verdict: {why}</div>"
+    # The colour says what happens to the part: rejected, passed, or held for a person (also a
+    # verdict the sorter may not act on). Inline colours: the page's styles would make <b> and
+    # <small> dark grey on the coloured box.
+    colour = {"reject bin": "#c0392b", "pass to the next station": "#27ae60"}.get(v["sort"], "#e67e22")
+    sorter = html.escape(v["sort"])
+    if v.get("why"):  # the sorter holds whatever the verdict: say so, and why
+        sorter = f"<b style='color:inherit'>{sorter}</b> ({html.escape(v['why'])})"
+    return (
+        f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
+        f"<b style='font-size:1.3em;color:inherit'>{html.escape(v['verdict'].upper())}</b>"
+        f" · P(defect) {100 * v.get('p_defect', 0):.0f}% · most likely {html.escape(str(v.get('label')))}"
+        f"<br>Sorter: {sorter}{_measured_line(v)}</div>"
+    )
+
+
+def _measured_line(v: dict) -> str:
+    """How far the verdict's adapter can be trusted: what it measured on its held-out pairs."""
+    m, name = v.get("adapter_measured"), (v.get("model") or {}).get("adapter")
+    if not name:
+        return ""
+    line = "<br><small style='color:inherit'>Adapter {}: {}</small>"
+    if not m:
+        return line.format(html.escape(str(name)), "not measured on held-out pairs")
+    without = f" ({_pct(m['accuracy_before'])} without it)" if m.get("accuracy_before") is not None else ""
+    return line.format(html.escape(str(name)), html.escape(measured_words(m) + without))
+
+
+def _viewer():
+    try:
+        from app.heightmap import HeightmapViewer
+    except ImportError:
+        return None
+    return HeightmapViewer()
+
+
+def _views_dir(station: Station) -> Path:
+    """Where the 3D views are written: the only folder the app serves files from as pages."""
+    return (station.data_dir / "views").resolve()
+
+
+def _save_view(folder: Path, page: str, keep: int = VIEWS_KEPT) -> Path:
+    """Write one view page under a random name (atomically) and drop the oldest beyond ``keep``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{uuid.uuid4().hex}.html"
+    tmp = path.with_suffix(".part")
+    tmp.write_text(page, encoding="utf-8")
+    os.replace(tmp, path)
+    pages = sorted(folder.glob("*.html"), key=lambda p: p.stat().st_mtime)
+    for old in pages[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def _touch_views(viewer, ins: Inspection, views_dir: Path):
+    """The 2D depth plot and the 3D viewer's iframe for the session's tactile image."""
+    if ins.tactile is None:
+        return None, "<i>No tactile image: nothing to show in 3D.</i>"
+    try:
+        from app.heightmap import depth_figure_png, depth_map
+
+        result = depth_map(ins.tactile, ins.background)
+        img = depth_figure_png(result, None)
+        if viewer is None:
+            return img, ""
+        page = viewer.snapshot_html(ins.session_key, result, ins.tactile, title=f"sample {ins.sample_id}")
+        try:
+            saved = _save_view(views_dir, page)
+        except OSError as exc:  # a full disk costs the 3D view, not the inspection
+            return img, f"<i>3D view not saved: {html.escape(exc.strerror or str(exc))}</i>"
+        url = "gradio_api/file=" + urllib.parse.quote(str(saved))
+        frame = (
+            f"<iframe src='{html.escape(url)}' style='width:100%;height:420px;border:0'></iframe>"
+            f"<div><sub>{html.escape(result.note or '')}</sub></div>"
+        )
+        return img, frame
+    except USER_ERRORS as exc:
+        return None, f"<i>No depth: {html.escape(one_line(exc))}</i>"

@@ -1,0 +1,115 @@
+"""The Data tab: import a dataset from the station's disk, export the store, back it up."""
+
+from __future__ import annotations
+
+import html
+import json
+
+import gradio as gr
+
+from app.services import Station
+from app.ui.common import USER_ERRORS, _fail, _user
+from vitatouch.errors import VitaTouchError
+
+
+def build_data_tab(station: Station) -> None:
+    """The Data tab and its events."""
+    with gr.Tab("Data"):
+        with gr.Row():
+            d_fmt = gr.Dropdown(["folder", "vitaset", "tvl"], value="vitaset", label="Import format")
+            d_src = gr.Textbox(label="Path on the station (manifest.csv or dataset folder)")
+            d_add = gr.Checkbox(
+                label="Add new classes (label values the store does not know; off: such a row is refused)"
+            )
+            d_btn = gr.Button("Import")
+        d_status = gr.Markdown(elem_id="import-status")
+        with gr.Row():
+            e_fmt = gr.Dropdown(["jsonl", "parquet"], value="jsonl", label="Export format")
+            e_btn = gr.Button("Export")
+            b_btn = gr.Button("Backup")
+        e_file = gr.File(label="Export", interactive=False)
+
+    def on_import(fmt, src, add_classes, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
+        from storage.importers import import_dataset
+
+        try:
+            user = station.access.require(_user(request), "import")
+            report = import_dataset(
+                station.store,
+                fmt,
+                (src or "").strip(),
+                operator=user.name,
+                add_classes=bool(add_classes),
+                progress=lambda r: progress(None, desc=f"{r.rows} rows"),
+            )
+        except USER_ERRORS as exc:
+            _fail(exc)
+        except OSError as exc:
+            _fail(VitaTouchError(f"cannot read {src}: {exc.strerror or exc}"))
+        return _import_summary(report.as_dict())
+
+    d_btn.click(on_import, [d_fmt, d_src, d_add], d_status, api_name=False)
+
+    def on_export(fmt, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
+        import datetime as dt
+
+        from storage.exporters import export
+
+        try:
+            station.access.require(_user(request), "export")
+            out = station.data_dir / "exports" / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S-%f")
+            out.mkdir(parents=True)
+            target = out / ("samples.parquet" if fmt == "parquet" else "export")
+            export(
+                station.store,
+                fmt,
+                target,
+                progress=lambda done, total: progress(
+                    (done, total), desc=f"{done} of {total} samples", unit="samples"
+                ),
+            )
+        except USER_ERRORS as exc:
+            _fail(exc)
+        except OSError as exc:  # a full disk: say so; a half-written export is not offered
+            _fail(VitaTouchError(f"export failed: {exc.strerror or exc}"))
+        if target.is_dir():
+            import shutil
+
+            return shutil.make_archive(str(out / "vitatouch-export"), "zip", target)
+        return str(target)
+
+    e_btn.click(on_export, [e_fmt], e_file, api_name=False)
+
+    def on_backup(request: gr.Request):
+        import datetime as dt
+
+        from storage.backup import backup
+
+        try:
+            station.access.require(_user(request), "export")
+            dest = station.data_dir / "backups" / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+            info = backup(station.store, dest)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        except OSError as exc:
+            _fail(VitaTouchError(f"backup failed: {exc.strerror or exc}"))
+        return f"Backup in {dest}: {json.dumps(info, default=str)[:300]}"
+
+    b_btn.click(on_backup, None, d_status, api_name=False)
+
+
+def _import_summary(d: dict, shown: int = 8) -> str:
+    """An import's counts and, when rows failed, why (the first few, in the page's words)."""
+    counts = {k: d[k] for k in ("rows", "added", "existing", "failed")}
+    text = f"Imported: {json.dumps(counts)}"
+    errors = d.get("errors") or []
+    if errors:
+        lines = [
+            "- " + html.escape(e.replace("import with --add-classes", "tick *Add new classes*"), quote=False)
+            for e in errors[:shown]
+        ]
+        more = d["failed"] - len(lines)
+        if more > 0:
+            lines.append(f"- ... and {more} more")
+        text += "\n\nRows not imported:\n" + "\n".join(lines)
+    return text

@@ -1,0 +1,517 @@
+"""The Inspect tab: the image pair with the tactile sensor panel, the chat and its corrections,
+the verdict and the depth/3D views."""
+
+from __future__ import annotations
+
+import html
+import uuid
+from dataclasses import dataclass
+
+import gradio as gr
+
+from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, sensor_names
+from app.services import QUICK_QUESTIONS, Inspection, Station
+from app.ui.common import (
+    USER_ERRORS,
+    _badge,
+    _checked_upload,
+    _fail,
+    _touch_views,
+    _user,
+    _verdict_html,
+    _views_dir,
+)
+from vitatouch.errors import VitaTouchError, one_line
+
+
+@dataclass
+class SensorPanel:
+    """The tactile sensor's controls (one connection per browser session, :mod:`app.capture`)."""
+
+    device: gr.Dropdown
+    kind: gr.Dropdown
+    refresh: gr.Button
+    connect: gr.Button
+    background: gr.Button
+    press: gr.Button
+    live: gr.Checkbox
+    status: gr.Markdown
+    preview: gr.Image
+    timer: gr.Timer
+
+
+@dataclass
+class InspectTab:
+    """The Inspect tab's components."""
+
+    rgb: gr.Image
+    tactile: gr.Image
+    background: gr.Image
+    sensor: SensorPanel
+    part: gr.Textbox
+    inspect_btn: gr.Button
+    status: gr.Markdown
+    verdict: gr.HTML
+    chat: gr.Chatbot
+    quick: dict[str, gr.Button]
+    question: gr.Textbox
+    correct_label: gr.Dropdown
+    correct_text: gr.Textbox
+    correct_reason: gr.Textbox
+    correct_btn: gr.Button
+    correct_status: gr.Markdown
+    depth_img: gr.Image
+    viewer_html: gr.HTML
+
+
+def build_inspect_tab(
+    demo: gr.Blocks, station: Station, state: gr.State, viewer, sensors: SensorRegistry
+) -> InspectTab:
+    """The Inspect tab and its events. ``state`` holds the page's :class:`Inspection` (None until
+    Inspect); ``viewer`` draws the 3D touch (None without viser)."""
+    with gr.Tab("Inspect"):
+        tab = _layout()
+    _wire_sensor(demo, station, sensors, tab)
+    _wire_inspection(station, viewer, state, tab)
+    _wire_questions(station, state, tab)
+    _wire_corrections(station, state, tab)
+    return tab
+
+
+def _layout() -> InspectTab:
+    with gr.Row():
+        with gr.Column(scale=1):
+            rgb = gr.Image(
+                elem_id="rgb-input",
+                label="RGB image",
+                type="filepath",
+                format="png",
+                sources=["upload", "clipboard", "webcam"],
+            )
+            tactile = gr.Image(
+                elem_id="tactile-input",
+                label="Tactile image",
+                type="filepath",
+                format="png",  # captured frames are stored losslessly (not webp)
+                sources=["upload", "clipboard"],
+            )
+            background = gr.Image(
+                elem_id="background-input",
+                label="Tactile background (optional: the sensor with nothing pressed)",
+                type="filepath",
+                format="png",
+                sources=["upload", "clipboard"],
+                height=120,
+            )
+            sensor = _sensor_panel()
+            part = gr.Textbox(label="Part", placeholder="part number or name (optional)")
+            inspect_btn = gr.Button("Inspect this pair", elem_id="inspect-btn", variant="primary")
+            status = gr.Markdown(elem_id="inspect-status")
+            verdict = gr.HTML(label="Verdict", elem_id="verdict")
+        with gr.Column(scale=2):
+            chat = gr.Chatbot(
+                elem_id="chat",
+                label="VitaTouch",
+                height=420,
+                editable="all",
+                feedback_options=("Like", "Dislike"),
+            )
+            with gr.Row():
+                quick = {
+                    t: gr.Button(t.capitalize(), size="sm", elem_id=f"quick-{t}") for t in QUICK_QUESTIONS
+                }
+            question = gr.Textbox(
+                elem_id="question", label="Ask about the part", placeholder="Is it hard or soft?"
+            )
+            with gr.Accordion("Correct the last answer", open=False):
+                correct_label = gr.Dropdown(label="Right label", choices=[], allow_custom_value=False)
+                correct_text = gr.Textbox(label="Or the right answer, in words")
+                correct_reason = gr.Textbox(label="Reason (optional)")
+                correct_btn = gr.Button("Save correction", elem_id="correct-btn")
+                correct_status = gr.Markdown(elem_id="correct-status")
+    with gr.Row():
+        depth_img = gr.Image(label="Depth (mm)", interactive=False)
+        viewer_html = gr.HTML(label="3D touch", elem_id="viewer")
+    return InspectTab(
+        rgb=rgb,
+        tactile=tactile,
+        background=background,
+        sensor=sensor,
+        part=part,
+        inspect_btn=inspect_btn,
+        status=status,
+        verdict=verdict,
+        chat=chat,
+        quick=quick,
+        question=question,
+        correct_label=correct_label,
+        correct_text=correct_text,
+        correct_reason=correct_reason,
+        correct_btn=correct_btn,
+        correct_status=correct_status,
+        depth_img=depth_img,
+        viewer_html=viewer_html,
+    )
+
+
+def _sensor_panel() -> SensorPanel:
+    with gr.Accordion("Tactile sensor", open=False, elem_id="sensor-panel"):
+        with gr.Row():
+            s_device = gr.Dropdown(
+                elem_id="sensor-device",
+                label="Sensor, or a recording to play (video file or image folder)",
+                choices=_device_choices(),
+                allow_custom_value=True,
+            )
+            s_kind = gr.Dropdown(sensor_names(), value="gelsight_mini", label="Model", scale=0)
+        with gr.Row():
+            s_refresh = gr.Button("Refresh list", size="sm")
+            s_connect = gr.Button("Connect", size="sm", elem_id="sensor-connect")
+            s_bg = gr.Button("Capture background", size="sm", elem_id="sensor-bg")
+            s_press = gr.Button("Capture press", size="sm", elem_id="sensor-press")
+        s_live = gr.Checkbox(label="Live depth preview", elem_id="sensor-live")
+        s_status = gr.Markdown(elem_id="sensor-status")
+        s_preview = gr.Image(label="Live depth", interactive=False, height=220, elem_id="sensor-preview")
+        s_timer = gr.Timer(0.5, active=False)
+    return SensorPanel(
+        device=s_device,
+        kind=s_kind,
+        refresh=s_refresh,
+        connect=s_connect,
+        background=s_bg,
+        press=s_press,
+        live=s_live,
+        status=s_status,
+        preview=s_preview,
+        timer=s_timer,
+    )
+
+
+def _key(request: gr.Request | None) -> str:
+    return getattr(request, "session_hash", None) or "default"
+
+
+def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab: InspectTab) -> None:
+    """The sensor panel's events: connect, capture the background and a press, live depth."""
+    p, background, tactile = tab.sensor, tab.background, tab.tactile
+
+    def on_refresh():
+        return gr.update(choices=_device_choices())
+
+    def on_connect(source, kind, request: gr.Request):
+        try:
+            station.may_open_sensor(_user(request), source)
+            sess = sensors.connect(_key(request), source, kind or "gelsight_mini")
+        except USER_ERRORS as exc:
+            _fail(exc)
+        return f"Connected: {html.escape(sess.describe)}. Capture the background with nothing pressed."
+
+    def _sensor(request):
+        station.access.require(_user(request), "inspect")
+        return sensors.get(_key(request))
+
+    def on_background(request: gr.Request):
+        try:
+            bg = _sensor(request).capture_background()
+        except USER_ERRORS as exc:
+            _fail(exc)
+        return bg, f"Background captured ({BACKGROUND_FRAMES} frames averaged)."
+
+    def on_press(request: gr.Request):
+        try:
+            sess = _sensor(request)
+            frame = sess.read()
+        except USER_ERRORS as exc:
+            _fail(exc)
+        bg = sess.background if sess.background is not None else gr.update()
+        note = "" if sess.background is not None else " No background yet: depth is estimated."
+        return frame, bg, f"Press captured from {html.escape(sess.describe)}.{note}"
+
+    def on_live(on):
+        return gr.Timer(active=bool(on))
+
+    def on_sensor_tick(request: gr.Request):
+        try:
+            sess = _sensor(request)
+            frame = sess.read()
+            from app.heightmap import depth_figure_png, depth_map
+
+            img = depth_figure_png(depth_map(frame, sess.background))
+        except USER_ERRORS as exc:
+            # Said on the panel, not as a pop-up every half second; the timer keeps running,
+            # so the preview comes back by itself when the sensor does.
+            return gr.update(), f"⚠ {html.escape(one_line(exc))}"
+        except Exception as exc:  # a bug: logged once per tick, said on the panel
+            import logging
+
+            logging.getLogger("vitatouch.app").exception("live depth")
+            return gr.update(), f"⚠ live depth failed: {type(exc).__name__}"
+        back = " (reconnected)" if sess.reconnects else ""
+        return img, f"Live: {html.escape(sess.describe)}, frame {sess.frames}{back}."
+
+    p.refresh.click(on_refresh, None, p.device, api_name=False)
+    p.connect.click(on_connect, [p.device, p.kind], p.status, api_name=False)
+    p.background.click(on_background, None, [background, p.status], api_name=False, show_progress_on=p.status)
+    p.press.click(on_press, None, [tactile, background, p.status], api_name=False, show_progress_on=p.status)
+    p.live.change(on_live, p.live, p.timer, api_name=False)
+    p.timer.tick(on_sensor_tick, None, [p.preview, p.status], api_name=False)
+
+    def on_unload(request: gr.Request):
+        sensors.disconnect(_key(request))
+
+    demo.unload(on_unload)
+
+
+def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab) -> None:
+    """Inspect this pair, and new images retiring the inspected part."""
+    rgb, tactile, background = tab.rgb, tab.tactile, tab.background
+    panels = [state, tab.chat, tab.status, tab.verdict, tab.depth_img, tab.viewer_html, tab.correct_label]
+
+    def on_inspect(rgb_path, tac_path, bg_path, part_name, request: gr.Request):
+        try:
+            ins = station.start(
+                _user(request),
+                rgb_path,
+                tac_path,
+                part=part_name,
+                background_path=bg_path,
+                session_key=getattr(request, "session_hash", None) or uuid.uuid4().hex,
+            )
+            v = station.verdict(_user(request), ins)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        depth, html3d = _touch_views(viewer, ins, _views_dir(station))
+        msg = f"Sample {ins.sample_id} stored; encoded in {ins.ctx.encode_ms:.0f} ms."
+        return ins, [], msg, _verdict_html(v), depth, html3d, gr.update(choices=[], value=None)
+
+    tab.inspect_btn.click(
+        on_inspect,
+        [rgb, tactile, background, tab.part],
+        panels,
+        api_name=False,
+        show_progress_on=tab.status,  # a refusal is said there and in a toast; the panels stay
+        # One after the other with the new-images reset below: an image changed while Inspect
+        # runs retires that inspection when it lands, instead of being overtaken by it.
+        concurrency_id="inspection",
+        concurrency_limit=1,
+    )
+
+    # A file that is not an image is refused as it arrives, with its reason; Gradio would
+    # otherwise fail on it later, at Inspect, with a bare "Error" on every panel.
+    for component, what in ((rgb, "RGB image"), (tactile, "tactile image"), (background, "background")):
+        component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
+
+    def on_new_images(ins: Inspection | None):
+        # New images (uploaded, captured or cleared) are not the inspected part: the chat,
+        # verdict and views about the old one go, and questions wait for Inspect.
+        if ins is None:
+            return (gr.update(),) * 7
+        note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
+        return None, [], note, "", None, "", gr.update(choices=[], value=None)
+
+    for component in (rgb, tactile, background):
+        component.change(
+            on_new_images,
+            state,
+            panels,
+            api_name=False,
+            concurrency_id="inspection",
+        )
+
+
+def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
+    """Questions, typed or from the quick buttons, answered as they stream."""
+    chat, question, quick, correct_label = tab.chat, tab.question, tab.quick, tab.correct_label
+
+    # While an answer streams, the question box and the quick buttons are off: a second
+    # question sent meanwhile would carry the chat as it was, half-streamed, and its answer
+    # would overwrite the rest of the first one on the page.
+    busy = (gr.update(interactive=False),) * len(quick)
+    ready = (gr.update(interactive=True),) * len(quick)
+
+    def on_ask(q, messages, ins: Inspection | None, request: gr.Request):
+        q = (q or "").strip()
+        if not q:  # the chat as it was, and the buttons back on
+            gr.Warning("type a question first")
+            yield messages, ins, gr.update(value="", interactive=True), gr.update(), *ready
+            return
+        if ins is None:  # said, and the question stays in its box for after Inspect
+            gr.Warning("upload a pair and press Inspect first")
+            yield messages, ins, gr.update(value=q, interactive=True), gr.update(), *ready
+            return
+        messages = [
+            *(messages or []),
+            {"role": "user", "content": q},
+            {"role": "assistant", "content": ""},
+        ]
+        try:
+            for item in station.stream(_user(request), ins, q):
+                if isinstance(item, str):
+                    messages[-1]["content"] = item
+                    yield messages, ins, gr.update(value="", interactive=False), gr.update(), *busy
+                else:
+                    ans, _turn = item
+                    messages[-1]["content"] = (
+                        f"{ans.answer}\n\n{_badge(ans.label, ans.confidence, ans.model)}"
+                    )
+                    ins.turn_at[len(messages) - 1] = len(ins.turns) - 1
+                    ins.turns[-1]["shown"] = messages[-1]["content"]  # for a correction made by editing
+                    classes = station._classes(ans.task) or []
+                    yield (
+                        messages,
+                        ins,
+                        gr.update(value="", interactive=True),
+                        gr.update(choices=classes, value=ans.label),
+                        *ready,
+                    )
+        except USER_ERRORS as exc:
+            # Take the unanswered question back out, so the chat and the turns stay in step.
+            gr.Warning(one_line(exc))
+            yield messages[:-2], ins, gr.update(value=q, interactive=True), gr.update(), *ready
+        except Exception as exc:  # a bug: said, logged, and the chat stays usable
+            import logging
+
+            logging.getLogger("vitatouch.app").exception("answer failed")
+            gr.Warning(f"internal error: {type(exc).__name__}; the question was not answered")
+            yield messages[:-2], ins, gr.update(value=q, interactive=True), gr.update(), *ready
+
+    ask_outputs = [chat, state, question, correct_label, *quick.values()]
+    question.submit(on_ask, [question, chat, state], ask_outputs, api_name=False)
+    for task, btn in quick.items():
+        btn.click(
+            _quick_handler(on_ask, QUICK_QUESTIONS[task]),
+            [chat, state],
+            ask_outputs,
+            api_name=False,
+        )
+
+
+def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> None:
+    """Corrections (the form or an edited answer), likes, and a cleared chat."""
+    chat, correct_status = tab.chat, tab.correct_status
+    correct_label, correct_text, correct_reason = tab.correct_label, tab.correct_text, tab.correct_reason
+
+    def on_correct(label, text, reason, messages, ins: Inspection | None, request: gr.Request):
+        if ins is None or not ins.turns:
+            _fail(VitaTouchError("nothing to correct yet: ask a question first"))
+        turn = ins.turns[-1]
+        text = (text or "").strip()
+        answer = text or (label or "")
+        # The dropdown starts at the model's own answer: with a written answer it labels the
+        # sample only when the operator changed it (or wrote a class), so a text-only
+        # correction never confirms the label it corrects.
+        if text:
+            label = text if text in (turn["classes"] or ()) else label if label != turn["label"] else None
+        try:
+            cid = station.correct(
+                _user(request),
+                turn["id"],
+                answer,
+                new_label=label if label and turn["classes"] else None,
+                reason=(reason or "").strip() or None,
+            )
+        except USER_ERRORS as exc:
+            _fail(exc)
+        # The answer on the page says it was corrected (the model's own answer stays).
+        at = [i for i, n in ins.turn_at.items() if n == len(ins.turns) - 1]
+        messages = list(messages or [])
+        if at and at[0] < len(messages):
+            _show_correction(messages, at[0], turn, answer, cid, _text_of(messages[at[0]].get("content")))
+        return f"Correction {cid} saved for turn {turn['id']}.", messages
+
+    tab.correct_btn.click(
+        on_correct,
+        [correct_label, correct_text, correct_reason, chat, state],
+        [correct_status, chat],
+        api_name=False,
+        show_progress_on=correct_status,
+    )
+
+    def on_edit(messages, ins: Inspection | None, data: gr.EditData, request: gr.Request):
+        if ins is None or not isinstance(data.index, int):
+            return gr.update()
+        n = ins.turn_at.get(data.index)
+        if n is None:
+            gr.Warning("Only the model's answers can be corrected; ask the question again instead.")
+            messages = list(messages or [])
+            previous = getattr(data, "previous_value", None)
+            if previous is not None and data.index < len(messages):  # the question as it was asked
+                messages[data.index] = {**messages[data.index], "content": previous}
+                return messages
+            return gr.update()
+        text = _text_of(data.value).split("\n\n<sub>")[0].strip()
+        turn = ins.turns[n]
+        label = text if turn["classes"] and text in turn["classes"] else None
+        try:
+            cid = station.correct(_user(request), turn["id"], text, new_label=label)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        gr.Info(f"Correction saved for turn {turn['id']}.")
+        # The model's answer and badge come back, with the correction under them: the edited
+        # text alone would read as if the model had said it.
+        messages = list(messages or [])
+        if data.index < len(messages):
+            _show_correction(messages, data.index, turn, text, cid, text)
+        return messages
+
+    chat.edit(on_edit, [chat, state], chat, api_name=False, show_progress_on=correct_status)
+
+    def on_like(ins: Inspection | None, data: gr.LikeData, request: gr.Request):
+        if ins is None or not isinstance(data.index, int):
+            return
+        n = ins.turn_at.get(data.index)
+        if n is not None:
+            liked = data.liked if isinstance(data.liked, bool) else None
+            try:
+                station.feedback(_user(request), ins.turns[n]["id"], liked)
+            except USER_ERRORS as exc:
+                _fail(exc)
+
+    chat.like(on_like, [state], None, api_name=False)
+
+    def on_clear(ins: Inspection | None, request: gr.Request):
+        if ins is not None:  # a cleared chat is a new conversation about the same pair
+            try:
+                station.new_conversation(_user(request), ins)
+            except USER_ERRORS as exc:
+                _fail(exc)
+        return ins
+
+    chat.clear(on_clear, [state], [state], api_name=False)
+
+
+def _device_choices() -> list[tuple[str, str]]:
+    return [(d.label, d.value) for d in device_choices()]
+
+
+#: How a corrected answer is marked on the page (after the model's answer and its badge).
+CORRECTED_MARK = "\n\n<sub>corrected to "
+
+
+def _show_correction(messages: list, i: int, turn: dict, answer: str, cid: int, fallback: str) -> None:
+    """Message ``i`` as the model gave it (the turn's ``shown`` content, else ``fallback``) with
+    the correction under it; the turn keeps what is now shown, for the next correction."""
+    body = str(turn.get("shown") or fallback).split(CORRECTED_MARK)[0].rstrip()
+    messages[i] = {
+        **messages[i],
+        "content": f"{body}{CORRECTED_MARK}**{html.escape(answer)}** (correction {cid})</sub>",
+    }
+    turn["shown"] = messages[i]["content"]
+
+
+def _text_of(content) -> str:
+    """A chat message's text: Gradio 6 gives it back as a string or as a list of blocks."""
+    if isinstance(content, str):
+        return content
+    if isinstance(content, list):
+        return "".join(b.get("text", "") if isinstance(b, dict) else str(b) for b in content)
+    if isinstance(content, dict):
+        return str(content.get("text", ""))
+    return ""
+
+
+def _quick_handler(on_ask, question: str):
+    def handler(messages, ins, request: gr.Request):
+        yield from on_ask(question, messages, ins, request)
+
+    return handler

@@ -1,0 +1,160 @@
+"""The Labels tab: set a sample's label, add a class, and the audit history of every change."""
+
+from __future__ import annotations
+
+import gradio as gr
+import pandas as pd
+
+from app.services import Station
+from app.ui.common import USER_ERRORS, _date, _fail, _user
+from storage.repository import AUDIT_ACTIONS
+from vitatouch.errors import VitaTouchError
+
+#: Changes the audit history shows at a time (newest first).
+AUDIT_SHOWN = 200
+
+
+def build_labels_tab(station: Station, label_sets) -> None:
+    """The Labels tab and its events; ``label_sets`` fills a label-set dropdown (the page's one
+    handler, shared with the Adapt tab)."""
+    with gr.Tab("Labels"):
+        with gr.Row():
+            l_sample = gr.Number(elem_id="label-sample", label="Sample id", precision=0)
+            l_set = gr.Dropdown(elem_id="label-set", label="Label set", choices=[], allow_custom_value=True)
+            l_value = gr.Dropdown(elem_id="label-value", label="Class", choices=[], allow_custom_value=False)
+            l_reason = gr.Textbox(label="Reason")
+            l_btn = gr.Button("Set label", elem_id="label-btn", variant="primary")
+        gr.Markdown("### New class")
+        with gr.Row():
+            c_set = gr.Textbox(label="Label set", value="defect")
+            c_name = gr.Textbox(label="Class name", placeholder="e.g. Crack, edge")
+            c_desc = gr.Textbox(label="Description")
+            c_btn = gr.Button("Create class", elem_id="class-btn")
+        label_status = gr.Markdown(elem_id="label-status")
+        history = gr.Dataframe(
+            pd.DataFrame(columns=["value", "source", "operator", "reason", "when"]),
+            label="History of this sample's label",
+            interactive=False,
+        )
+        gr.Markdown("### Audit history: every change, newest first")
+        with gr.Row():
+            au_operator = gr.Textbox(label="Operator (optional)")
+            au_since = gr.Textbox(label="Since (YYYY-MM-DD, optional)")
+            au_actions = gr.Dropdown(
+                list(AUDIT_ACTIONS),
+                multiselect=True,
+                label="Changes (all when empty)",
+                elem_id="audit-actions",
+            )
+            au_btn = gr.Button("Show history", elem_id="audit-btn")
+        audit_note = gr.Markdown(elem_id="audit-note")
+        audit_table = gr.Dataframe(elem_id="audit-table", interactive=False, wrap=True)
+
+    def on_set_choice(name, request: gr.Request):
+        try:
+            classes = station.classes(_user(request), name) if name else []
+        except USER_ERRORS:
+            classes = []
+        return gr.update(choices=classes, value=None)
+
+    l_set.focus(label_sets, None, l_set, api_name=False)
+    l_set.change(on_set_choice, l_set, l_value, api_name=False)
+
+    def _history(sample_id, name, user):
+        rows = station.label_history(user, int(sample_id), name)
+        return pd.DataFrame(
+            [
+                {
+                    "value": e.value,
+                    "source": e.source,
+                    "operator": e.operator,
+                    "reason": e.reason,
+                    "when": e.created_at.strftime("%Y-%m-%d %H:%M:%S"),
+                }
+                for e in rows
+            ]
+        )
+
+    def on_pick_sample(sample_id, name, request: gr.Request):
+        # A sample and a label set chosen: their history, before anything is changed.
+        if sample_id is None or not name:
+            return gr.update()
+        try:
+            return _history(sample_id, name, _user(request))
+        except USER_ERRORS:
+            return gr.update()  # not a sample (yet): Set label says why
+
+    for component in (l_sample, l_set):
+        component.change(on_pick_sample, [l_sample, l_set], history, api_name=False, show_progress="hidden")
+
+    def on_label(sample_id, name, value, reason, request: gr.Request):
+        if sample_id is None or not name or not value:
+            _fail(VitaTouchError("give a sample id, a label set and a class"))
+        try:
+            station.set_label(_user(request), int(sample_id), name, value, reason or None)
+            return f"Sample {int(sample_id)}: {name} = {value}.", _history(sample_id, name, _user(request))
+        except USER_ERRORS as exc:
+            _fail(exc)
+
+    l_btn.click(
+        on_label,
+        [l_sample, l_set, l_value, l_reason],
+        [label_status, history],
+        api_name=False,
+        show_progress_on=label_status,
+    )
+
+    def on_class(name, cls, desc, request: gr.Request):
+        try:
+            station.add_class(_user(request), (name or "").strip(), (cls or "").strip(), desc or None)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        return f"Class {cls!r} added to {name!r}.", label_sets(request)
+
+    c_btn.click(
+        on_class,
+        [c_set, c_name, c_desc],
+        [label_status, l_set],
+        api_name=False,
+        show_progress_on=label_status,
+    )
+
+    def on_audit(operator, since, actions, request: gr.Request):
+        try:
+            events = station.audit(
+                _user(request),
+                operator=(operator or "").strip(),
+                since=_date(since),
+                actions=list(actions or []),
+                limit=AUDIT_SHOWN,
+            )
+        except USER_ERRORS as exc:
+            _fail(exc)
+        # A full page says so: older changes are there, past the newest AUDIT_SHOWN.
+        note = (
+            f"The newest {AUDIT_SHOWN} changes; older ones: narrow by operator, date or kind of change."
+            if len(events) >= AUDIT_SHOWN
+            else f"{len(events)} change(s)."
+        )
+        return note, pd.DataFrame(
+            [
+                {
+                    "when": e.when.strftime("%Y-%m-%d %H:%M:%S"),
+                    "who": e.operator,
+                    "action": e.action,
+                    "what": e.target,
+                    "change": e.detail,
+                    "reason": e.reason,
+                }
+                for e in events
+            ],
+            columns=["when", "who", "action", "what", "change", "reason"],
+        )
+
+    au_btn.click(
+        on_audit,
+        [au_operator, au_since, au_actions],
+        [audit_note, audit_table],
+        api_name=False,
+        show_progress_on=audit_note,
+    )

@@ -1,0 +1,83 @@
+"""The page: the header and the tabs composed into one Blocks (:func:`build`), and :func:`launch`."""
+
+from __future__ import annotations
+
+import html
+import os
+
+import gradio as gr
+
+from app.capture import SensorRegistry
+from app.services import Station
+from app.ui.adapt_tab import build_adapt_tab
+from app.ui.common import _label_sets, _viewer, _views_dir
+from app.ui.data_tab import build_data_tab
+from app.ui.inspect_tab import build_inspect_tab
+from app.ui.labels_tab import build_labels_tab
+from app.ui.review_tab import SHORTCUTS_JS, build_review_tab
+from app.ui.robot_api import build_robot_api
+from vitatouch.errors import VitaTouchError
+
+
+def build(station: Station, *, sensor_registry: SensorRegistry | None = None) -> gr.Blocks:
+    """The app's Blocks for a station (launch it with :func:`launch`)."""
+    viewer = _viewer()
+    sensors = sensor_registry or SensorRegistry()
+
+    # Uploads are stored as blobs when used; the copies Gradio keeps in data/cache go after a day.
+    with gr.Blocks(title="VitaTouch Workstation", delete_cache=(3600, 86400)) as demo:
+        state = gr.State(None)
+        gr.Markdown("# VitaTouch Workstation")
+        if station.access.open:
+            gr.Markdown("*Open access: no `--auth-file`, listening on 127.0.0.1 only.*")
+        if station.adapter_problem:
+            gr.Markdown(
+                f"**Running without the active adapter:** {html.escape(station.adapter_problem)}",
+                elem_id="adapter-problem",
+            )
+
+        build_inspect_tab(demo, station, state, viewer, sensors)
+        build_review_tab(station)
+        label_sets = _label_sets(station)  # the Labels and Adapt tabs' label-set dropdowns
+        build_labels_tab(station, label_sets)
+        build_adapt_tab(station, label_sets)
+        build_data_tab(station)
+        build_robot_api(station)
+
+    return demo
+
+
+def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block: bool = True):
+    """Start the app and return its Blocks (with ``block=False``, once it serves). Without an auth
+    file it listens on 127.0.0.1 only."""
+    if station.access.open and host not in ("127.0.0.1", "localhost", "::1"):
+        raise VitaTouchError(f"--host {host}: without --auth-file the station listens on 127.0.0.1 only")
+    # Gradio keeps uploads and the files it serves in GRADIO_TEMP_DIR: inside the data dir, so
+    # the app serves nothing from outside it (and a station's uploads stay with its data).
+    os.environ["GRADIO_TEMP_DIR"] = str((station.data_dir / "cache").resolve())
+    demo = build(station)
+    auth = None if station.access.open else station.access.login
+    app_kwargs = {}
+    if auth is not None:  # every route behind the login, not only those Gradio checks itself
+        from starlette.middleware import Middleware
+
+        from app.security import LoginWall
+
+        app_kwargs["middleware"] = [Middleware(LoginWall)]
+    demo.queue(default_concurrency_limit=4)
+    demo.launch(
+        server_name=host,
+        server_port=port,
+        auth=auth,
+        prevent_thread_lock=not block,
+        max_file_size=f"{25}mb",
+        # Pages are served inline only from here (3D views); everything else a user might name
+        # is refused or sent as a download by Gradio's file route, behind the same login.
+        allowed_paths=[str(_views_dir(station))],
+        js=SHORTCUTS_JS,
+        footer_links=["api"],
+        ssr_mode=False,
+        auth_message="VitaTouch Workstation: log in with your station account.",
+        app_kwargs=app_kwargs,
+    )
+    return demo

@@ -1,0 +1,149 @@
+"""The Review tab: stored samples by filter, and the review queue (disliked first, then the
+least confident answers) with its keyboard shortcuts."""
+
+from __future__ import annotations
+
+import gradio as gr
+import pandas as pd
+
+from app.services import Station
+from app.ui.common import USER_ERRORS, _date, _fail, _pct, _user
+from storage.repository import SampleFilter
+from vitatouch.errors import VitaTouchError
+
+_FEEDBACK = {1: "like", -1: "dislike"}
+QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "feedback"]
+
+#: The queue's keys (j next, k back, l like, d dislike), for the page's ``js``: they click its buttons.
+SHORTCUTS_JS = """
+() => {
+  document.addEventListener('keydown', (e) => {
+    const tag = (e.target && e.target.tagName) || '';
+    if (['INPUT', 'TEXTAREA'].includes(tag)) return;
+    const id = {j: 'review-next', k: 'review-prev', l: 'review-like', d: 'review-dislike'}[e.key];
+    if (id) { const b = document.getElementById(id); if (b) { b.click(); e.preventDefault(); } }
+  });
+}
+"""
+
+
+def build_review_tab(station: Station) -> None:
+    """The Review tab and its events."""
+    with gr.Tab("Review") as review_tab:
+        with gr.Row():
+            f_part = gr.Textbox(label="Part")
+            f_set = gr.Textbox(label="Label set")
+            f_operator = gr.Textbox(label="Operator")
+            f_since = gr.Textbox(label="Since (YYYY-MM-DD)")
+            browse_btn = gr.Button("Show samples")
+        gallery = gr.Gallery(label="Samples (RGB | touch)", columns=8, height=260)
+        samples_table = gr.Dataframe(
+            pd.DataFrame(columns=["id", "part", "operator", "created", "labels"]),
+            label="Samples",
+            interactive=False,
+        )
+        gr.Markdown(
+            "### Review queue: disliked first, then lowest confidence"
+            " (keys: j next, k back, l like, d dislike)"
+        )
+        with gr.Row():
+            prev_btn = gr.Button("Previous", elem_id="review-prev", size="sm")
+            next_btn = gr.Button("Next", elem_id="review-next", size="sm")
+            like_btn = gr.Button("Like (l)", elem_id="review-like", size="sm")
+            dislike_btn = gr.Button("Dislike (d)", elem_id="review-dislike", size="sm")
+        queue_pos = gr.State(-1)  # the first "Next" shows the first item
+        queue_item = gr.Markdown()
+        queue_table = gr.Dataframe(pd.DataFrame(columns=QUEUE_COLUMNS), label="Queue", interactive=False)
+
+    def on_browse(part_name, set_name, operator, since, request: gr.Request):
+        when = _date(since)
+        f = SampleFilter(
+            part=part_name or None, operator=operator or None, label_set=set_name or None, since=when
+        )
+        try:
+            page = station.samples(_user(request), f)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        pics, rows = [], []
+        for s in page.items:
+            for sha, what in ((s.rgb_sha, "RGB"), (s.tactile_sha, "touch")):
+                img = station.thumbnail(sha)
+                if img is not None:
+                    pics.append((img, f"#{s.id} {what}"))
+            rows.append(
+                {
+                    "id": s.id,
+                    "part": s.part,
+                    "operator": s.operator,
+                    "created": s.created_at.strftime("%Y-%m-%d %H:%M"),
+                    "labels": ", ".join(f"{k}={v}" for k, v in s.labels.items()),
+                }
+            )
+        return pics, pd.DataFrame(rows)
+
+    browse_btn.click(
+        on_browse, [f_part, f_set, f_operator, f_since], [gallery, samples_table], api_name=False
+    )
+
+    def on_queue(pos, step, request: gr.Request):
+        try:
+            items = station.review_queue(_user(request), limit=50)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        if not items:
+            return 0, "The queue is empty.", pd.DataFrame(columns=QUEUE_COLUMNS)
+        pos = max(0, min(len(items) - 1, pos + step))
+        t = items[pos]
+        md = (
+            f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{t.question}* → "
+            f"**{t.answer}** (confidence {_pct(t.confidence) or '-'}, "
+            f"feedback {_FEEDBACK.get(t.feedback, '-')})"
+        )
+        df = pd.DataFrame(
+            [
+                {
+                    "turn": x.id,
+                    "sample": x.sample_id,
+                    "task": x.task,
+                    "answer": x.answer,
+                    "confidence": None if x.confidence is None else round(x.confidence, 3),
+                    "feedback": _FEEDBACK.get(x.feedback),
+                }
+                for x in items
+            ]
+        )
+        return pos, md, df
+
+    def on_next(p, request: gr.Request):
+        return on_queue(p, 1, request)
+
+    def on_prev(p, request: gr.Request):
+        return on_queue(p, -1, request)
+
+    def _rate(pos, liked: bool, request):
+        try:
+            items = station.review_queue(_user(request), limit=50)
+            if not items or pos < 0:
+                _fail(VitaTouchError("step to a queue item first (Next)"))
+            turn = items[min(pos, len(items) - 1)]
+            station.feedback(_user(request), turn.id, liked)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        gr.Info(f"Turn {turn.id}: {'liked' if liked else 'disliked'}.")
+        return on_queue(pos, 0, request)  # a liked answer leaves the queue: show what is next
+
+    def on_review_tab(p, request: gr.Request):
+        # Opening the tab shows the queue where the operator left it (its first item at first).
+        return on_queue(max(p, 0), 0, request)
+
+    def on_like_item(p, request: gr.Request):
+        return _rate(p, True, request)
+
+    def on_dislike_item(p, request: gr.Request):
+        return _rate(p, False, request)
+
+    review_tab.select(on_review_tab, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+    like_btn.click(on_like_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+    dislike_btn.click(on_dislike_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+    next_btn.click(on_next, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+    prev_btn.click(on_prev, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)

@@ -1,0 +1,78 @@
+"""The robot cell's named endpoints (``/inspect``, ``/ask``) on hidden components, for
+gradio_client: JSON in every case, a refusal included."""
+
+from __future__ import annotations
+
+import gradio as gr
+
+from app.services import HOLD, QUICK_QUESTIONS, Station
+from app.ui.common import USER_ERRORS, _user
+from vitatouch.errors import one_line
+
+
+def build_robot_api(station: Station) -> None:
+    """The hidden rows behind ``/inspect`` and ``/ask``."""
+
+    def api_inspect(
+        rgb_file: str | None,
+        tactile_file: str | None,
+        part_name: str = "",
+        background_file: str | None = None,
+        request: gr.Request = None,
+    ) -> dict:
+        """Inspect a pair: store it, answer the closed-set questions, return the verdict.
+        ``background_file``: the tactile sensor's frame with nothing pressed (optional)."""
+        try:
+            ins = station.start(
+                _user(request), rgb_file, tactile_file, part=part_name, background_path=background_file
+            )
+            answers = {}
+            for task in ("hardness", "roughness"):
+                if task in station.engine.tasks:
+                    ans, turn = station.ask(_user(request), ins, QUICK_QUESTIONS[task], task)
+                    answers[task] = {"label": ans.label, "confidence": ans.confidence, "turn": turn}
+            v = station.verdict(_user(request), ins)
+        except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
+            return {"verdict": None, "sort": HOLD, "adapter_measured": None, "error": one_line(exc)}
+        except Exception as exc:  # the robot gets JSON whatever happens; the log keeps the trace
+            import logging
+
+            logging.getLogger("vitatouch.app").exception("inspect failed")
+            return {
+                "verdict": None,
+                "sort": HOLD,
+                "adapter_measured": None,
+                "error": f"internal error: {type(exc).__name__}",
+            }
+        return {"sample_id": ins.sample_id, "answers": answers, **v}
+
+    def api_ask(sample_id: float, question: str, request: gr.Request = None) -> dict:
+        """Ask one question about a sample that /inspect stored; JSON like ``vitatouch ask``."""
+        try:
+            ans, turn = station.ask_sample(_user(request), int(sample_id), question or "")
+        except (TypeError, ValueError):
+            return {"error": "give the sample_id that /inspect returned"}
+        except USER_ERRORS as exc:
+            return {"error": one_line(exc)}
+        except Exception as exc:
+            import logging
+
+            logging.getLogger("vitatouch.app").exception("ask failed")
+            return {"error": f"internal error: {type(exc).__name__}"}
+        return {**ans.to_dict(), "sample_id": int(sample_id), "turn": turn}
+
+    with gr.Row(visible=False):
+        ask_sid = gr.Number(label="sample_id", precision=0)
+        ask_q = gr.Textbox(label="question")
+        ask_out = gr.JSON()
+        ask_btn = gr.Button("ask")
+    ask_btn.click(api_ask, [ask_sid, ask_q], ask_out, api_name="ask")
+
+    with gr.Row(visible=False):
+        api_rgb = gr.File(label="rgb")
+        api_tac = gr.File(label="tactile")
+        api_part = gr.Textbox(label="part")
+        api_bg = gr.File(label="background")
+        api_out = gr.JSON()
+        api_btn = gr.Button("inspect")
+    api_btn.click(api_inspect, [api_rgb, api_tac, api_part, api_bg], api_out, api_name="inspect")
