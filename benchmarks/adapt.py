@@ -36,26 +36,32 @@ LABEL_SETS = {2: "defect_presence", 3: "defect", 5: "defect_site"}
 WALL_TARGETS_S = {(5, 5): 60.0, (5, 50): 300.0}
 
 
-def _dataset() -> tuple[Path, object]:
-    env = os.environ.get("VITATOUCH_BENCH_DEFECT_DATA")
-    if env:
-        return Path(env), None
+DEFAULT_LINES = ("machined_aluminium", "sheet_steel_panel", "ceramic_tile", "cast_iron_housing")
+
+
+def _dataset(line: str | None = None) -> tuple[Path, object]:
+    """The bench's defect set: a product line's (``line``) or the mixed-material hard row.
+
+    ``$VITATOUCH_BENCH_DEFECT_DATA`` names a ready mixed set and ``$VITATOUCH_BENCH_LINES_DIR`` a
+    folder of ready line sets (one sub-folder per line, as this writes them); otherwise each is
+    generated into a temporary folder: 120 objects x 7 pairs, seed 7, 80% defective.
+    """
     from vitatouch.sim.writer import SimConfig, write_dataset
 
-    tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-adapt-")
-    out = Path(tmp.name) / "defects"
-    write_dataset(
-        out,
-        SimConfig(
-            objects=120,
-            pairs_per_object=7,
-            seed=7,
-            defect_rate=0.8,
-            defect_types=("scratch", "dent"),
-            baselines=False,
-        ),
-        progress=False,
-    )
+    if line is None and (env := os.environ.get("VITATOUCH_BENCH_DEFECT_DATA")):
+        return Path(env), None
+    lines_dir = os.environ.get("VITATOUCH_BENCH_LINES_DIR")
+    if line is not None and lines_dir and (Path(lines_dir) / line / "pairs.jsonl").is_file():
+        return Path(lines_dir) / line, None
+    tmp = None
+    if line is not None and lines_dir:
+        out = Path(lines_dir) / line  # kept for the next run
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-adapt-")
+        out = Path(tmp.name) / (line or "defects")
+    kinds = {"line": line} if line else {"defect_types": ("scratch", "dent")}
+    cfg = SimConfig(objects=120, pairs_per_object=7, seed=7, defect_rate=0.8, baselines=False, **kinds)
+    write_dataset(out, cfg, progress=False)
     return out, tmp
 
 
@@ -127,40 +133,34 @@ def _felt_by_touch(rows: list[dict]) -> float | None:
     return round(sum(r["truth"]["defect_footprint_px"] > 0 for r in defective) / len(defective), 3)
 
 
-def run(
+def _table(
+    data: Path,
+    engine,
+    clean_llm,
     *,
-    quick: bool = False,
-    checkpoint: str | None = None,
-    out_dir: str | Path | None = None,
-    categories: tuple[int, ...] = (2, 3, 5),
-    ks: tuple[int, ...] = (5, 15, 50),
-    variants: tuple[str, ...] = ("full", "vision", "tactile"),
-    partial_json: str | Path | None = None,
-) -> dict:
-    """The table. ``partial_json`` (or ``$VITATOUCH_BENCH_PARTIAL``): rewritten after every cell,
-    so a long run that is stopped keeps what it measured; progress goes to stderr."""
+    tag: str,
+    quick: bool,
+    categories: tuple[int, ...],
+    ks: tuple[int, ...],
+    variants: tuple[str, ...],
+    settings,
+    work: Path,
+    partial=None,
+) -> tuple[list[dict], float]:
+    """One defect set's cells (``tag`` names it: a line, or ``mixed``), and its encode rate."""
     import torch
 
     from finetune.evaluation import evaluate_examples, prototype_metrics
-    from finetune.lora import Example, LoraSettings, encode_examples, fit_temperature, train_lora
+    from finetune.heads import fit_adapter
+    from finetune.lora import Example, encode_examples
     from vitatouch.imageio import load_rgb
-    from vitatouch.inference import Engine
 
-    if quick:
-        categories, ks = (2,), (2,)
-    data, tmp = _dataset()
+    model = engine.model
     rows = pair_rows(data)
     pool = [r for r in rows if r["split"] != "test"]
     test_rows = [r for r in rows if r["split"] == "test"]
     if quick:
         test_rows = test_rows[:8]
-    engine = Engine.load(checkpoint, default_adapter=False)
-    model = engine.model
-    # Adapters are trained from a copy that is never wrapped (loading one into the engine
-    # injects its layers into the engine's LLM in place).
-    clean_llm = copy.deepcopy(model.llm)
-    settings = LoraSettings(max_epochs=2, min_epochs=1, top_layers=1) if quick else LoraSettings()
-
     # Encode every pair needed once per modality; the full model's prefix is the two side by
     # side (vision then touch), as the model builds it, and its embedding their normalised sum.
     needed: dict[str, dict] = {}
@@ -197,18 +197,21 @@ def run(
             v, t = per_mod["vision"][r["pair_id"]], per_mod["tactile"][r["pair_id"]]
             label = r["labels"][label_set]
             if variant == "vision":
-                out.append(Example(r["pair_id"], label, v.prefix, v.embedding, ("vision",)))
+                out.append(Example(r["pair_id"], label, v.prefix, v.embedding, ("vision",), v.features))
             elif variant == "tactile":
-                out.append(Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",)))
+                out.append(Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",), t.features))
             else:
                 z = torch.nn.functional.normalize(v.embedding + t.embedding, dim=-1)
+                # The pair's own shared feature is its joint embedding, not either modality's.
+                feats = {**v.features, **t.features, "shared": z}
                 out.append(
-                    Example(r["pair_id"], label, torch.cat([v.prefix, t.prefix]), z, ("vision", "tactile"))
+                    Example(
+                        r["pair_id"], label, torch.cat([v.prefix, t.prefix]), z, ("vision", "tactile"), feats
+                    )
                 )
         return out
 
     cells = []
-    work = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="vitatouch-adapters-"))
     for c in categories:
         ls = LABEL_SETS[c]
         classes = _order({r["labels"][ls] for r in rows})
@@ -216,6 +219,7 @@ def run(
         for k in ks:
             tr, va = splits[(c, k)]
             cell = {
+                "set": tag,
                 "categories": c,
                 "label_set": ls,
                 "k": k,
@@ -228,28 +232,28 @@ def run(
             for variant in variants:
                 train, val = examples(tr, ls, variant), examples(va, ls, variant)
                 test = examples(test_sel, ls, variant)
-                folder = work / f"{ls}-k{k}-{variant}"
+                folder = work / f"{tag}-{ls}-k{k}-{variant}"
                 t1 = time.perf_counter()
-                engine.set_adapter(None)
-                served, model.llm = model.llm, clean_llm
-                try:
-                    result = train_lora(model, train, val, "defect", classes, folder, settings)
-                finally:
-                    model.llm = served
-                engine.set_adapter(folder, adapter_id=folder.name)
-                val_m, raw, truth = evaluate_examples(engine, val, "defect", classes)
-                fit_temperature(raw, truth)
+                result, _, heads = fit_adapter(
+                    engine, clean_llm, train, val, "defect", classes, folder, settings
+                )
                 wall = time.perf_counter() - t1 + encode_s_per_pair * (len(tr) + len(va))
                 test_m, _, _ = evaluate_examples(engine, test, "defect", classes)
                 cell[variant] = {
                     "accuracy": test_m["accuracy"],
                     "per_class_recall": test_m["per_class_recall"],
                     "confusion": test_m["confusion"],
-                    "val_accuracy": val_m["accuracy"],
+                    "fusion": heads.weights if heads is not None else {"llm": 1.0},
                     "best_epoch": result.best_epoch,
                     "epochs": len(result.history) - 1,
                     "wall_s": round(wall, 1),
                 }
+                if variant == "full":  # the paper's stage 3: the same LoRA, its scores alone
+                    lora_m, _, _ = evaluate_examples(engine, test, "defect", classes, fused=False)
+                    cell["lora_only"] = {
+                        "accuracy": lora_m["accuracy"],
+                        "per_class_recall": lora_m["per_class_recall"],
+                    }
                 engine.set_adapter(None)
             if "full" in variants:
                 proto = prototype_metrics(examples(tr, ls, "full"), examples(test_sel, ls, "full"), classes)
@@ -257,55 +261,135 @@ def run(
                     "accuracy": proto["accuracy"],
                     "per_class_recall": proto["per_class_recall"],
                 }
-                others = [cell[v]["accuracy"] for v in ("vision", "tactile") if v in cell] + [
-                    proto["accuracy"]
-                ]
+                others = [cell[v]["accuracy"] for v in ("vision", "tactile") if v in cell]
                 cell["full_ahead"] = all(cell["full"]["accuracy"] > o for o in others)
                 if cell["paper"] is not None:
                     cell["meets_paper"] = 100 * cell["full"]["accuracy"] >= cell["paper"]
             cells.append(cell)
             print(
-                f"bench adapt: {c} categories, K={k}: "
+                f"bench adapt: {tag}, {c} categories, K={k}: "
                 + ", ".join(
-                    f"{v} {100 * cell[v]['accuracy']:.1f}%" for v in (*variants, "prototype") if v in cell
+                    f"{v} {100 * cell[v]['accuracy']:.1f}%"
+                    for v in (*variants, "lora_only", "prototype")
+                    if v in cell
                 ),
                 file=sys.stderr,
                 flush=True,
             )
-            partial = partial_json or os.environ.get("VITATOUCH_BENCH_PARTIAL")
             if partial:
-                Path(partial).write_text(json.dumps({"cells": cells, "markdown": markdown(cells)}, indent=2))
+                partial(cell)
+    return cells, encode_s_per_pair
+
+
+ROW_KEYS = ("full", "lora_only", "vision", "tactile", "prototype")
+
+
+def average(cells: list[dict]) -> list[dict]:
+    """The lines' cells averaged per (categories, K): the table the paper's is held against."""
+    groups: dict[tuple[int, int], list[dict]] = defaultdict(list)
+    for cell in cells:
+        groups[(cell["categories"], cell["k"])].append(cell)
+    out = []
+    for (c, k), group in sorted(groups.items()):
+        avg = {"set": "lines", "categories": c, "k": k, "lines": [g["set"] for g in group],
+               "paper": PAPER.get(c, {}).get(k)}  # fmt: skip
+        for key in ROW_KEYS:
+            vals = [g[key]["accuracy"] for g in group if key in g]
+            if vals:
+                avg[key] = {"accuracy": sum(vals) / len(vals)}
+        walls = [g["full"]["wall_s"] for g in group if "full" in g]
+        if walls:
+            avg["full"]["wall_s"] = max(walls)
+            others = [avg[v]["accuracy"] for v in ("vision", "tactile") if v in avg]
+            avg["full_ahead"] = all(avg["full"]["accuracy"] > o for o in others)
+            if avg["paper"] is not None:
+                avg["meets_paper"] = 100 * avg["full"]["accuracy"] >= avg["paper"]
+        out.append(avg)
+    return out
+
+
+def run(
+    *,
+    quick: bool = False,
+    checkpoint: str | None = None,
+    out_dir: str | Path | None = None,
+    categories: tuple[int, ...] = (2, 3, 5),
+    ks: tuple[int, ...] = (5, 15, 50),
+    variants: tuple[str, ...] = ("full", "vision", "tactile"),
+    lines: tuple[str, ...] | None = None,
+    mixed: bool = True,
+    partial_json: str | Path | None = None,
+) -> dict:
+    """The table on each product line (``lines``, default :data:`DEFAULT_LINES`; ``--quick``:
+    none), averaged over the lines, with the mixed-material set (``mixed``) as the hard row.
+    ``partial_json`` (or ``$VITATOUCH_BENCH_PARTIAL``): rewritten after every cell, so a long
+    run that is stopped keeps what it measured; progress goes to stderr."""
+    from finetune.lora import LoraSettings
+    from vitatouch.inference import Engine
+
+    if quick:
+        categories, ks = (2,), (2,)
+    if lines is None:
+        lines = () if quick else DEFAULT_LINES
+    engine = Engine.load(checkpoint, default_adapter=False)
+    # Adapters are trained from a copy that is never wrapped (loading one into the engine
+    # injects its layers into the engine's LLM in place).
+    clean_llm = copy.deepcopy(engine.model.llm)
+    settings = LoraSettings(max_epochs=2, min_epochs=1, top_layers=1) if quick else LoraSettings()
+    work = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="vitatouch-adapters-"))
+    done: list[dict] = []
+    target = partial_json or os.environ.get("VITATOUCH_BENCH_PARTIAL")
+
+    def keep(cell: dict) -> None:
+        done.append(cell)
+        if target:
+            Path(target).write_text(json.dumps({"cells": done, "markdown": markdown(done)}, indent=2))
+
+    per_set: dict[str, list[dict]] = {}
+    rates = {}
+    for name in (*lines, *(["mixed"] if mixed else [])):
+        data, tmp = _dataset(None if name == "mixed" else name)
+        try:
+            per_set[name], rates[name] = _table(
+                data, engine, clean_llm, tag=name, quick=quick, categories=categories, ks=ks,
+                variants=variants, settings=settings, work=work, partial=keep,
+            )  # fmt: skip
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
     engine.set_adapter(None)
+    line_cells = [c for n in lines for c in per_set.get(n, [])]
+    table = average(line_cells) if line_cells else per_set.get("mixed", [])
     walls = {
         f"{c}x{k}": {
-            "wall_s": cell["full"]["wall_s"],
+            "wall_s": max(x["full"]["wall_s"] for x in done if (x["categories"], x["k"]) == (c, k)),
             "target_s": WALL_TARGETS_S[(c, k)],
-            "met": cell["full"]["wall_s"] <= WALL_TARGETS_S[(c, k)],
         }
-        for cell in cells
-        for c, k in [(cell["categories"], cell["k"])]
-        if (c, k) in WALL_TARGETS_S and "full" in cell
+        for c, k in WALL_TARGETS_S
+        if any((x["categories"], x["k"]) == (c, k) and "full" in x for x in done)
     }
-    report = {
-        "data": str(data) if tmp is None else "generated (120 objects x 7, seed 7)",
+    for w in walls.values():
+        w["met"] = w["wall_s"] <= w["target_s"]
+    return {
+        "data": "generated (120 objects x 7 per set, seed 7, 80% defective)",
         "checkpoint": engine.meta.get("id"),
         "settings": settings.to_dict(),
-        "encode_s_per_pair": round(encode_s_per_pair, 3),
-        "cells": cells,
+        "encode_s_per_pair": {k: round(v, 3) for k, v in rates.items()},
+        "lines": list(lines),
+        "cells": table,
+        "sets": per_set,
         "wall_targets": walls,
-        "markdown": markdown(cells),
+        "markdown": markdown(table) + "".join(f"\n\n{n}:\n\n{markdown(cs)}" for n, cs in per_set.items()),
     }
-    if tmp is not None:
-        tmp.cleanup()
-    return report
 
 
 def markdown(cells: list[dict]) -> str:
-    """The table as the paper prints it, with the paper's figure and the wall time."""
+    """The table as the paper prints it, with the paper's LoRA-only row, the prototypes, the
+    paper's figure and the wall time."""
     lines = [
-        "| categories | K | full | vision only | touch only | prototypes | paper (full) | full wall "
-        "| test defects touch can feel |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| set | categories | K | full (fused) | LoRA only (paper's stage 3) | vision only | touch only "
+        "| prototypes | paper (full) | full wall | test defects touch can feel |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def pct(cell: dict, key: str) -> str:
@@ -313,11 +397,12 @@ def markdown(cells: list[dict]) -> str:
 
     for c in cells:
         paper = f"{c['paper']:.1f}%" if c.get("paper") is not None else "-"
-        wall = f"{c['full']['wall_s']:.0f} s" if "full" in c else "-"
+        wall = f"{c['full']['wall_s']:.0f} s" if "full" in c and "wall_s" in c["full"] else "-"
         felt = c.get("test_defects_felt_by_touch")
         felt = f"{100 * felt:.0f}%" if felt is not None else "-"
         lines.append(
-            f"| {c['categories']} | {c['k']} | {pct(c, 'full')} | {pct(c, 'vision')} | "
-            f"{pct(c, 'tactile')} | {pct(c, 'prototype')} | {paper} | {wall} | {felt} |"
+            f"| {c.get('set', '')} | {c['categories']} | {c['k']} | {pct(c, 'full')} | "
+            f"{pct(c, 'lora_only')} | {pct(c, 'vision')} | {pct(c, 'tactile')} | "
+            f"{pct(c, 'prototype')} | {paper} | {wall} | {felt} |"
         )
     return "\n".join(lines)

@@ -33,18 +33,26 @@ def evaluate_examples(
     task: str,
     classes: Sequence[str],
     progress: Callable[[int, int], None] | None = None,
+    *,
+    fused: bool = True,
 ) -> tuple[dict, list[torch.Tensor], list[int]]:
     """Ask each example the task's held-out question through ``engine`` (whatever adapter it has
-    on), and score the closed-set answer. Returns the metrics, the raw class scores and the true
-    class indices (for the confidence temperature). ``progress(done, total)`` after each."""
+    on), and score the closed-set answer as chat does (an adapter's fusion of its heads and the
+    LLM included). Returns the metrics, the LLM's raw class scores and the true class indices
+    (for the confidence temperature and the fusion). ``progress(done, total)`` after each.
+    ``fused=False``: the LLM's scores alone decide (the paper's LoRA-only stage 3)."""
     questions = instructions_for(task, classes, held_out=True)
     truth, pred, raws, idx = [], [], [], []
     for i, ex in enumerate(examples):
         if progress:
             progress(i, len(examples))
         ctx = engine.context(ex.prefix, ex.modalities, ex.embedding, task=task)
-        raw = engine.score(ctx, questions[i % len(questions)], classes, task=task)
-        best = int(torch.argmax(raw))
+        ctx.features = ex.features
+        if fused:
+            probs, raw = engine.class_scores(ctx, task, questions[i % len(questions)], classes)
+        else:
+            probs = raw = engine.score(ctx, questions[i % len(questions)], classes, task=task)
+        best = int(torch.argmax(probs))
         truth.append(ex.label)
         pred.append(classes[best])
         raws.append(raw)

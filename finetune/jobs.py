@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from finetune.heads import fit_fusion
 from finetune.lora import (
     Cancelled,
     LoraSettings,
@@ -494,10 +495,9 @@ class Runner:
             both = len(val) + len(test)
             _, raw, truth = evaluate_examples(self.engine, val, task, classes, evaluating(0, both))
             temperature = fit_temperature(raw, truth)
-            # (accuracy is the argmax: the temperature changes no answer)
-            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(val), both))
-            if cancelled():
-                raise Cancelled()
+            # The heads on the frozen features, and the fusion of them with the adapted LLM,
+            # fitted on validation; then the adapter is judged on test as chat will load it.
+            heads = fit_fusion(train, val, classes, raw, seed=settings.seed) if val else None
             write_task_info(
                 partial,
                 task=task,
@@ -505,12 +505,19 @@ class Runner:
                 temperature=temperature,
                 label_set=run.label_set,
                 run_id=run_id,
+                **({"fusion": heads.save(partial)} if heads is not None else {}),
             )
+            self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
+            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(val), both))
+            if cancelled():
+                raise Cancelled()
             after = {
                 **after,
                 "held_out": held_out,
                 "val_n": len(val),
                 "temperature": temperature,
+                "fusion": heads.weights if heads is not None else {"llm": 1.0},
+                "components": heads.report if heads is not None else {},
                 "train_n": len(train),
                 "best_epoch": result.best_epoch,
                 "epochs": len(result.history) - 1,

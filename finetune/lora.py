@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from vitatouch import prompts
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
+from vitatouch.heads import pair_features
 from vitatouch.model import Encoded, VitaTouch, tokenize_chat
 
 MODALITIES = ("vision", "tactile")
@@ -79,14 +80,16 @@ class LoraSettings:
 
 @dataclass
 class Example:
-    """One labelled pair, encoded: its prefix without the absent modality, and its pooled
-    shared-space embedding (the prototype baseline's feature)."""
+    """One labelled pair, encoded: its prefix without the absent modality, its pooled
+    shared-space embedding (the prototype baseline's feature), and the frozen features the
+    few-shot heads read (:data:`vitatouch.heads.FEATURES`, those of its present modalities)."""
 
     key: object  # the sample id (or any id)
     label: str
     prefix: torch.Tensor  # (P, d_llm)
     embedding: torch.Tensor  # (d,)
     modalities: tuple[str, ...]
+    features: dict = field(default_factory=dict)
 
 
 def task_for(label_set: str) -> str:
@@ -146,13 +149,13 @@ def encode_examples(
     for (has_v, has_t), idx in groups.items():
         for start in range(0, len(idx), batch_size):
             chunk = idx[start : start + batch_size]
-            q_v = (
-                model.encode_vision(to_tensor([items[i][2] for i in chunk], cfg.vision.image_size))
+            tok_v = (
+                model.vision_tokens(to_tensor([items[i][2] for i in chunk], cfg.vision.image_size))
                 if has_v
                 else None
             )
-            q_t = (
-                model.encode_tactile(
+            tok_t = (
+                model.tactile_tokens(
                     to_tensor(
                         [model.tactile_input(items[i][3], _background(items[i])) for i in chunk],
                         cfg.tactile.image_size,
@@ -161,16 +164,20 @@ def encode_examples(
                 if has_t
                 else None
             )
+            q_v = model.encode_vision(tokens=tok_v) if has_v else None
+            q_t = model.encode_tactile(tokens=tok_t) if has_t else None
             prefix, mask = model.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
             z = sum(
                 model.shared_embedding(q, n) for q, n in ((q_v, "vision"), (q_t, "tactile")) if q is not None
             )
             z = F.normalize(z, dim=-1)
+            raw_t = to_tensor([items[i][3] for i in chunk], cfg.vision.image_size) if has_t else None
+            feats = pair_features(model, tok_v, tok_t, raw_t, z)
             mods = tuple(n for n, h in (("vision", has_v), ("tactile", has_t)) if h)
             for j, i in enumerate(chunk):
                 key, label = items[i][0], items[i][1]
-                out[i] = Example(key, label, prefix[j, keep].clone(), z[j].clone(), mods)
+                out[i] = Example(key, label, prefix[j, keep].clone(), z[j].clone(), mods, feats[j])
             done += len(chunk)
             if progress:
                 progress(done, len(items))

@@ -25,6 +25,7 @@ import torch
 
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
+from vitatouch.heads import HeadSet, pair_features
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 
@@ -56,6 +57,8 @@ class PairContext:
     # The cache under each LLM state (None: the base model; else the adapter's name): a task
     # adapter answers its own task, the base model the others, each from its own cache.
     caches: dict = field(default_factory=dict)
+    # The frozen features an adapter's few-shot heads read (vitatouch.heads.FEATURES).
+    features: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -131,6 +134,7 @@ class Engine:
         self.adapter_label_set: str | None = None  # the store's label set it was trained on
         self._live: str | None = None  # which adapter the wrapper runs now (None: the base)
         self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
+        self.heads: HeadSet | None = None  # the active adapter's few-shot heads and fusion
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
         # The material descriptions the model was trained on: a description is chosen among them
         # by the model's own scores (see describe); without them it is generated freely.
@@ -190,6 +194,7 @@ class Engine:
                     self._peft.base_model.disable_adapter_layers()
                 self.adapter_id = self._adapter_name = self._adapter_task = self._live = None
                 self.adapter_label_set = None
+                self.heads = None
                 self.tasks = dict(self.meta.get("tasks", {}))
                 self.temperatures = dict(self.meta.get("temperatures", {}))
                 self.fusion = dict(self.meta.get("fusion", {}))
@@ -216,6 +221,7 @@ class Engine:
                     info["classes"] = [str(c) for c in info["classes"]]
                 except (OSError, ValueError, KeyError, TypeError) as exc:
                     raise VitaTouchError(f"{path}/vitatouch_task.json is unreadable ({exc})") from None
+            heads = HeadSet.load(path, info["fusion"]) if info.get("fusion") else None
             # Named by content: the same folder rewritten is a new adapter, never stale weights.
             name = "a" + digest[:16]
             try:
@@ -242,6 +248,7 @@ class Engine:
             self._adapter_name = self._live = name
             self._adapter_task = str(info["task"]) if info else None
             self.adapter_label_set = str(info["label_set"]) if info.get("label_set") else None
+            self.heads = heads
             self.tasks = dict(self.meta.get("tasks", {}))
             self.temperatures = dict(self.meta.get("temperatures", {}))
             self.fusion = dict(self.meta.get("fusion", {}))
@@ -307,12 +314,14 @@ class Engine:
         t0 = time.perf_counter()
         m, cfg = self.model, self.model.cfg
         with self._lock:
-            q_v = m.encode_vision(to_tensor([rgb], cfg.vision.image_size)) if rgb is not None else None
-            q_t = (
-                m.encode_tactile(to_tensor([m.tactile_input(tactile, background)], cfg.tactile.image_size))
+            tok_v = m.vision_tokens(to_tensor([rgb], cfg.vision.image_size)) if rgb is not None else None
+            tok_t = (
+                m.tactile_tokens(to_tensor([m.tactile_input(tactile, background)], cfg.tactile.image_size))
                 if tactile is not None
                 else None
             )
+            q_v = m.encode_vision(tokens=tok_v) if tok_v is not None else None
+            q_t = m.encode_tactile(tokens=tok_t) if tok_t is not None else None
             prefix, mask = m.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
             prefix, mask = prefix[:, keep], mask[:, keep]  # an absent modality is left out
@@ -325,6 +334,15 @@ class Engine:
             mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
             ctx = self.context(prefix[0], mods, z, task=task)
             ctx.modality_embeddings = parts
+            # The heads' features: pooling what was encoded costs nothing; the raw tactile
+            # frame through the frozen encoder only when the active heads read it.
+            wanted = self.heads.needs() if self.heads is not None else set()
+            raw_t = (
+                to_tensor([tactile], cfg.vision.image_size)
+                if tactile is not None and "tactile_raw" in wanted
+                else None
+            )
+            ctx.features = pair_features(m, tok_v, tok_t, raw_t, z[None])[0]
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -615,6 +633,11 @@ class Engine:
         each candidate, the LLM's and stage 1's; otherwise the LLM's scores over a temperature.
         """
         raw = self.score(ctx, question, classes, history, task=task)
+        heads = self.heads
+        if heads is not None and task == self._adapter_task and list(classes) == heads.classes:
+            logits = heads.logits(raw, ctx.features)  # the adapter's fusion of heads and LLM
+            if logits is not None:
+                return torch.softmax(logits, dim=0), raw
         fusion = self.fusion.get(task)
         if fusion and len(ctx.modality_embeddings) == 1:
             # One image: the weights fitted for one image, where calibration fitted them.

@@ -6,14 +6,46 @@ import argparse
 import json
 from pathlib import Path
 
+from app.cli.common import check_writable
+from vitatouch.errors import VitaTouchError
+
+
+def _ks(text: str) -> tuple[int, ...]:
+    try:
+        ks = tuple(int(k) for k in text.split(",") if k.strip())
+    except ValueError:
+        raise VitaTouchError(f"--k takes whole numbers separated by commas, got {text!r}") from None
+    if not ks or min(ks) < 1:
+        raise VitaTouchError(f"--k needs at least one K of 1 or more, got {text!r}")
+    return ks
+
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Run a benchmark and write its figures as JSON."""
-    from benchmarks import run_benchmark
-
-    result = run_benchmark(args.which, quick=args.quick)
+    """Run a benchmark and write its figures as JSON (and, for ``real``, a Markdown table)."""
     out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    check_writable(out, "--json")
+    if args.which == "real":
+        if not args.data or not args.label_set:
+            raise VitaTouchError("bench real needs --data DIR and --label-set NAME")
+        if not Path(args.data).is_dir():
+            raise VitaTouchError(f"--data {args.data} is not a folder")
+        from benchmarks import machine
+        from benchmarks.real import run
+
+        figures = run(
+            data=args.data,
+            label_set=args.label_set,
+            ks=_ks(args.k),
+            split_by=args.split_by,
+            checkpoint=args.checkpoint,
+            quick=args.quick,
+        )
+        result = {"machine": machine(), "real": figures}
+        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
+    else:
+        from benchmarks import run_benchmark
+
+        result = run_benchmark(args.which, quick=args.quick)
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
     return 0
@@ -22,7 +54,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     p = sub.add_parser("bench", help="benchmarks: figures as JSON")
-    p.add_argument("which", choices=["latency", "adapt", "reconstruct", "storage", "load", "ceiling", "all"])
+    p.add_argument(
+        "which", choices=["latency", "adapt", "reconstruct", "storage", "load", "ceiling", "real", "all"]
+    )
     p.add_argument("--json", required=True, help="where to write the figures")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    real = p.add_argument_group("bench real: adaptation on a labelled real folder")
+    real.add_argument("--data", help="a folder in the folder import format (manifest.csv)")
+    real.add_argument("--label-set", help="the manifest's label column to adapt to (e.g. roughness)")
+    real.add_argument(
+        "--k", default="5,10", help="training examples per class, comma-separated (default 5,10)"
+    )
+    real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
+    real.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
     p.set_defaults(func=cmd_bench)

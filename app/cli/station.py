@@ -110,6 +110,8 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                     "held_out",
                     "val_n",
                     "temperature",
+                    "fusion",
+                    "components",
                     "best_epoch",
                     "epochs",
                     "wall_s",

@@ -166,7 +166,14 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """Generate a VitaSim dataset."""
+    from vitatouch.sim.lines import get_line
     from vitatouch.sim.writer import SimConfig, write_dataset
+
+    if args.line:
+        try:
+            get_line(args.line)
+        except ValueError as exc:
+            raise VitaTouchError(f"--line: {exc}") from None
 
     try:
         cfg = SimConfig(
@@ -178,6 +185,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             workers=args.workers,
             defect_rate=args.defect_rate,
             defect_types=tuple(t.strip() for t in args.defect_types.split(",") if t.strip()),
+            line=args.line or "",
             heightmaps=args.heightmaps,
             baselines=not args.no_baselines,
         )
@@ -202,6 +210,11 @@ def register(sub) -> None:
         "--defect-types",
         default="scratch,dent,crack,burr,pit",
         help="defect types drawn, comma-separated (default: all five)",
+    )
+    p.add_argument(
+        "--line",
+        help="one product line's parts and its two defects (machined_aluminium, sheet_steel_panel, "
+        "ceramic_tile, cast_iron_housing, moulded_abs_cover, float_glass_pane); default: every material",
     )
     p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
     p.add_argument(

@@ -307,6 +307,7 @@ def _tick(station: Station, run_id: int, points: list, user):
                 if a
                 else ""
             )
+            + (f" · {fusion_words(a)}" if a.get("components") else "")
         )
         if r.adapter_id is not None:
             confusion = station.confusion_image(user, r.adapter_id)
@@ -314,6 +315,28 @@ def _tick(station: Station, run_id: int, points: list, user):
     if isinstance(result, str):
         result = html.escape(result)
     return bar, pts, result, confusion, gr.Timer(active=not done), runs, points
+
+
+COMPONENT_NAMES = {
+    "vision": "RGB features",
+    "tactile": "touch encoder",
+    "tactile_raw": "touch (ImageNet features)",
+    "shared": "shared space",
+    "llm": "LLM with LoRA",
+}
+
+
+def fusion_words(after: dict) -> str:
+    """What an adaptation chose and why, in words: the components it weighs (with their
+    weights) and each one's accuracy on the run's validation split."""
+    comps = after.get("components") or {}
+    weights = after.get("fusion") or {}
+    used = [c for c in COMPONENT_NAMES if weights.get(c, 0) > 0]
+    chose = ", ".join(f"{COMPONENT_NAMES[c]} x{weights[c]:.2f}" for c in used) or "the LLM alone"
+    measured = ", ".join(
+        f"{COMPONENT_NAMES[c]} {_pct(comps[c].get('val_accuracy'))}" for c in COMPONENT_NAMES if c in comps
+    )
+    return f"answers with {chose}; on validation: {measured}" if measured else f"answers with {chose}"
 
 
 def _worse_note(station: Station, adapter_id: int) -> str:

@@ -313,3 +313,21 @@ def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds
     assert "Sorter: reject bin<br>" in sorted_part and "not measured on held-out pairs" in sorted_part
     assert "background:#c0392b" in sorted_part
     assert "Adapter" not in _verdict_html({**v, "model": {"checkpoint": "c", "adapter": None}})
+
+
+def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():
+    from app.ui.adapt_tab import fusion_words
+
+    after = {
+        "fusion": {"vision": 0.0, "tactile_raw": 2.5, "llm": 0.4, "shared": 0.0},
+        "components": {
+            "vision": {"val_accuracy": 0.5, "weight": 0.0},
+            "tactile_raw": {"val_accuracy": 1.0, "weight": 2.5},
+            "llm": {"val_accuracy": 0.6667, "weight": 0.4},
+        },
+    }
+    words = fusion_words(after)
+    assert words.startswith("answers with touch (ImageNet features) x2.50, LLM with LoRA x0.40;")
+    assert "RGB features 50" in words and "touch (ImageNet features) 100" in words
+    assert "RGB features x" not in words  # a component with no weight is not said to answer
+    assert fusion_words({"fusion": {"llm": 1.0}}) == "answers with LLM with LoRA x1.00"

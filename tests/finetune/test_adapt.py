@@ -171,6 +171,13 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     assert not (folder / "README.md").exists()
     info = json.loads((folder / "vitatouch_task.json").read_text())
     assert info["task"] == "defect" and info["classes"] == list(CLASSES)
+    # The run says what each component measured on validation and the weight it was given.
+    after = run.metrics_after
+    assert {"vision", "tactile", "tactile_raw", "shared", "llm"} <= set(after["components"])
+    for name, measured in after["components"].items():
+        if name != "fused":
+            assert 0 <= measured["val_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
+    assert info["fusion"]["weights"] == after["fusion"]
     # Nothing is active until someone activates it.
     assert store.active_adapter(runner.base_model) is None
     # The adapter as chat loads it (hash-checked, swapped in) gives the same class scores as a
@@ -183,6 +190,10 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     fresh = Engine.load(test_checkpoint, folder)
     loaded = fresh.score(fresh.encode(img, img), q, list(CLASSES), task="defect", exact=True)
     assert torch.allclose(swapped, loaded, atol=1e-5)
+    # And the fused closed-set answer (heads and LLM) is the same after a reload.
+    p_swapped, _ = eng.class_scores(eng.encode(img, img), "defect", q, list(CLASSES))
+    p_loaded, _ = fresh.class_scores(fresh.encode(img, img), "defect", q, list(CLASSES))
+    assert torch.allclose(p_swapped, p_loaded, atol=1e-5)
     base = fresh.score(fresh.encode(img, img), q, list(CLASSES), task="hardness", exact=True)
     assert not torch.allclose(base, loaded)  # the adapter changed the defect answers only
     # A tampered adapter is refused.

@@ -23,11 +23,13 @@ def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypa
     result = adapt.run(quick=True, checkpoint=str(test_checkpoint), out_dir=tmp_path / "adapters")
     (cell,) = result["cells"]
     assert cell["categories"] == 2 and cell["k"] == 2 and cell["paper"] is None
-    for variant in ("full", "vision", "tactile", "prototype"):
+    assert cell["set"] == "mixed" and result["lines"] == []
+    for variant in ("full", "lora_only", "vision", "tactile", "prototype"):
         assert 0.0 <= cell[variant]["accuracy"] <= 1.0
+    assert set(cell["full"]["fusion"]) >= {"llm"}
     assert cell["full"]["wall_s"] > 0 and isinstance(cell["full_ahead"], bool)
     assert "| 2 | 2 |" in result["markdown"]
-    assert (tmp_path / "adapters" / "defect_presence-k2-full" / "adapter_model.safetensors").is_file()
+    assert (tmp_path / "adapters" / "mixed-defect_presence-k2-full" / "adapter_model.safetensors").is_file()
     # The quick bench tests the test split's first 8 pairs; the writer recorded their footprints.
     rows = [json.loads(line) for line in (data / "pairs.jsonl").read_text().splitlines()]
     tested = [r for r in rows if r["split"] == "test"][:8]
@@ -44,3 +46,15 @@ def test_adapt_bench_says_how_many_test_defects_touch_can_feel():
     assert adapt._felt_by_touch(rows) == 0.75  # three of the four defects leave a footprint
     assert adapt._felt_by_touch([row("Normal", 0)]) is None  # no defect to feel
     assert adapt._felt_by_touch([*rows, row("Dent", None)]) is None  # data from before the field
+
+
+def test_the_lines_table_is_the_mean_of_the_lines_cells():
+    def cell(line, full, vision):
+        return {"set": line, "categories": 2, "k": 5, "paper": 90.0,
+                "full": {"accuracy": full, "wall_s": 10.0}, "vision": {"accuracy": vision},
+                "lora_only": {"accuracy": 0.5}}  # fmt: skip
+
+    (avg,) = adapt.average([cell("a", 1.0, 0.5), cell("b", 0.8, 0.9)])
+    assert avg["full"]["accuracy"] == 0.9 and avg["vision"]["accuracy"] == 0.7
+    assert avg["lines"] == ["a", "b"] and avg["full_ahead"] and avg["meets_paper"]
+    assert "| lines | 2 | 5 | 90.0% | 50.0% | 70.0% |" in adapt.markdown([avg])

@@ -50,8 +50,9 @@ class Defect:
         return f"{self.label}, {self.location}"
 
 
-def sample_defect(kind: str, location: str, rng: np.random.Generator) -> Defect:
-    """A defect of the given type and location with plausible random dimensions."""
+def sample_defect(kind: str, location: str, rng: np.random.Generator, sizes=None) -> Defect:
+    """A defect of the given type and location with plausible random dimensions, or within
+    ``sizes`` (a product line's :class:`~vitatouch.sim.lines.DefectSize` for the type)."""
     if kind not in DEFECT_TYPES:
         raise ValueError(f"unknown defect type {kind!r}; known: {', '.join(DEFECT_TYPES)}")
     if location not in LOCATIONS:
@@ -64,6 +65,8 @@ def sample_defect(kind: str, location: str, rng: np.random.Generator) -> Defect:
         "burr": (u(2.5, 7), u(0.2, 0.5), u(0.06, 0.2)),
         "pit": (u(1.5, 3.5), u(0.12, 0.3), u(0.1, 0.25)),
     }[kind]
+    if sizes is not None:
+        dims = tuple(u(*r) for r in (sizes.length_mm, sizes.width_mm, sizes.depth_mm))
     return Defect(kind, location, *dims, angle=float(u(0, np.pi)), seed=int(rng.integers(1 << 31)))
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vitatouch.sim.defects import DEFECT_TYPES, LOCATIONS, Defect, sample_defect
+from vitatouch.sim.lines import ProductLine
 from vitatouch.sim.materials import CATALOGUE, Material
 
 SHAPES = ("plate", "disc", "block")
@@ -86,8 +87,17 @@ def sample_object(
     defect_rate: float = 0.5,
     materials: tuple[Material, ...] = CATALOGUE,
     defect_types: tuple[str, ...] = DEFECT_TYPES,
+    line: ProductLine | None = None,
 ) -> SimObject:
-    """Draw one object. Materials cycle so every material appears before any repeats."""
+    """Draw one object. Materials cycle so every material appears before any repeats.
+
+    ``line``: a product line's part (its materials, shapes, sizes, curvature, and its two
+    defect types at its sizes) instead of any catalogue material with any defect.
+    """
+    if line is not None:
+        by_name = {m.name: m for m in CATALOGUE}
+        materials = tuple(by_name[n] for n in line.materials)
+        defect_types = line.defect_types
     mat = (
         materials[index % len(materials)]
         if index < len(materials)
@@ -95,13 +105,20 @@ def sample_object(
     )
     base = np.asarray(mat.colours[int(rng.integers(len(mat.colours)))], float)
     colour = tuple(np.clip(base + rng.normal(0, 14, 3), 5, 250))
-    shape = SHAPES[int(rng.integers(len(SHAPES)))]
-    size = (float(rng.uniform(35, 80)), float(rng.uniform(30, 70)))
-    curvature = float("inf") if rng.random() < 0.55 else _log_uniform(rng, 12, 90)
+    shapes = line.shapes if line is not None else SHAPES
+    shape = shapes[int(rng.integers(len(shapes)))]
+    if line is not None:
+        size = (float(rng.uniform(*line.size_mm)), float(rng.uniform(*line.size_mm)))
+        flat = rng.random() >= line.curved
+        curvature = float("inf") if flat else _log_uniform(rng, *line.curvature_mm)
+    else:
+        size = (float(rng.uniform(35, 80)), float(rng.uniform(30, 70)))
+        curvature = float("inf") if rng.random() < 0.55 else _log_uniform(rng, 12, 90)
     defect = None
     if rng.random() < defect_rate:
         kind = defect_types[int(rng.integers(len(defect_types)))]
-        defect = sample_defect(kind, LOCATIONS[int(rng.integers(2))], rng)
+        sizes = line.defects[kind] if line is not None else None
+        defect = sample_defect(kind, LOCATIONS[int(rng.integers(2))], rng, sizes)
     return SimObject(
         object_id=f"obj{index:04d}",
         material=mat,

@@ -67,6 +67,8 @@ class SimConfig:
         image_format: "jpg" or "png".
         defect_rate: share of objects with a defect.
         defect_types: the defect types drawn (a defect-recognition set can keep to a taxonomy).
+        line: a product line's name (:mod:`vitatouch.sim.lines`): its parts and its two defects
+            only, instead of every catalogue material; empty for the mixed set.
         split: fractions of objects for train, val, test.
         workers: processes (0: one per CPU).
         heightmaps: also write ground-truth deformation maps.
@@ -81,6 +83,7 @@ class SimConfig:
     image_format: str = "jpg"
     defect_rate: float = 0.5
     defect_types: tuple[str, ...] = DEFECT_TYPES
+    line: str = ""
     split: tuple[float, float, float] = (0.7, 0.15, 0.15)
     workers: int = 0
     heightmaps: bool = False
@@ -103,6 +106,13 @@ class SimConfig:
                 f"SimConfig.defect_types must be some of {', '.join(DEFECT_TYPES)}"
                 + (f"; unknown: {', '.join(unknown)}" if unknown else "")
             )
+        if self.line:
+            from vitatouch.sim.lines import get_line
+
+            try:
+                get_line(self.line)
+            except ValueError as exc:
+                raise ValueError(f"SimConfig.line: {exc}") from None
         if self.sensor_units < 1:
             raise ValueError("SimConfig.sensor_units must be at least 1")
         if self.seed < 0:
@@ -150,7 +160,12 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
     spec = get_sensor(cfg.sensor)
     units = sensor_units(cfg)
     rng = np.random.default_rng([cfg.seed, index])
-    obj = sample_object(index, rng, defect_rate=cfg.defect_rate, defect_types=tuple(cfg.defect_types))
+    from vitatouch.sim.lines import get_line
+
+    line = get_line(cfg.line) if cfg.line else None
+    obj = sample_object(
+        index, rng, defect_rate=cfg.defect_rate, defect_types=tuple(cfg.defect_types), line=line
+    )
     rows = []
     for k in range(cfg.pairs_per_object):
         touch = sample_touch(obj, k, rng, sensor_units=cfg.sensor_units)
@@ -168,6 +183,7 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
             {
                 "pair_id": touch.pair_id,
                 "object_id": obj.object_id,
+                "line": cfg.line or "mixed",
                 "rgb": rgb_rel,
                 "tactile": tac_rel,
                 "tactile_background": f"tactile/background_unit{touch.sensor_unit}.png",

@@ -1,0 +1,260 @@
+"""Adaptation on a labelled real folder (``vitatouch bench real``): zero-shot, adapted, and a
+logistic probe on the frozen ImageNet features, each group of ``--split-by`` held out in turn.
+
+The folder is the station's ``folder`` import format (``manifest.csv``: ``rgb``, ``tactile``,
+``tactile_background``, ``part_id``, a column per label set, and the grouping column). For each
+held-out group and each K: K examples per class for training and up to
+:func:`finetune.jobs.val_per_class` (K) for validation, drawn from the other groups; the held-out
+group is the test. Rows:
+
+- ``zero_shot``: the checkpoint as shipped (no adapter), on the task's closed set where the
+  checkpoint has one (a label outside the label set's classes counts as wrong);
+- ``adapted``: stage 3 as the station runs it (LoRA on the LLM, the heads on the frozen
+  features, fused on validation), and ``lora_only``: the paper's LoRA-only stage 3 of the same run;
+- ``probe_rgb``, ``probe_touch``: L2 logistic regression on the frozen EfficientNet-Lite0
+  (ImageNet) features, mean and max pooled, of the RGB image and of the raw tactile frame, on the
+  same training examples: the reference the issue holds adaptation against.
+
+Scores are balanced accuracy (the mean of the per-class recalls) over the held-out group, then
+averaged over the groups.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import random
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+
+def _rows(data: Path, label_set: str, split_by: str) -> list[dict]:
+    from vitatouch.errors import VitaTouchError
+
+    manifest = data / "manifest.csv"
+    if not manifest.is_file():
+        raise VitaTouchError(f"--data {data} has no manifest.csv (the folder import format)")
+    with open(manifest, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise VitaTouchError(f"{manifest} has no rows")
+    for column in (label_set, split_by):
+        if column not in rows[0]:
+            raise VitaTouchError(f"{manifest} has no column {column!r} (columns: {', '.join(rows[0])})")
+    rows = [r for r in rows if (r.get(label_set) or "").strip()]
+    if len({r[split_by] for r in rows}) < 2:
+        raise VitaTouchError(f"--split-by {split_by}: at least two groups are needed to hold one out")
+    return rows
+
+
+def balanced_accuracy(truth: list[str], pred: list[str], classes: list[str]) -> float:
+    """The mean over classes present in ``truth`` of the share predicted right."""
+    recalls = []
+    for c in classes:
+        idx = [i for i, t in enumerate(truth) if t == c]
+        if idx:
+            recalls.append(sum(pred[i] == c for i in idx) / len(idx))
+    return sum(recalls) / len(recalls) if recalls else float("nan")
+
+
+def _draw(rows: list[dict], label_set: str, classes: list[str], k: int, seed: int):
+    from finetune.jobs import val_per_class
+
+    rng = random.Random(seed)
+    train, val = [], []
+    for c in classes:
+        pool = [r for r in rows if r[label_set] == c]
+        rng.shuffle(pool)
+        if len(pool) < k + 1:
+            return None
+        train += pool[:k]
+        val += pool[k : k + val_per_class(k)]
+    return train, val
+
+
+def _probe(train, test, feature: str, classes: list[str]) -> list[str]:
+    import numpy as np
+
+    from finetune.heads import fit_head
+
+    x = np.stack([e.features[feature].numpy() for e in train])
+    y = np.array([classes.index(e.label) for e in train])
+    head = fit_head(x, y, len(classes), c=1.0)
+    import torch
+
+    xt = torch.stack([e.features[feature] for e in test])
+    return [classes[int(i)] for i in head.log_probs(xt).argmax(1)]
+
+
+def run(
+    *,
+    data: str | Path,
+    label_set: str,
+    ks: tuple[int, ...] = (5, 10),
+    split_by: str = "part_id",
+    checkpoint: str | None = None,
+    quick: bool = False,
+    seed: int = 0,
+) -> dict:
+    """The figures as a dict (``markdown`` holds the table)."""
+    import torch
+
+    from finetune.evaluation import evaluate_examples
+    from finetune.heads import fit_adapter
+    from finetune.lora import LoraSettings, encode_examples, instructions_for, task_for
+    from vitatouch.imageio import load_rgb
+    from vitatouch.inference import Engine
+
+    data = Path(data)
+    rows = _rows(data, label_set, split_by)
+    classes = sorted({r[label_set] for r in rows})
+    task = task_for(label_set)
+    t0 = time.perf_counter()
+    engine = Engine.load(checkpoint, default_adapter=False)
+    model = engine.model
+    clean_llm = copy.deepcopy(model.llm)
+
+    def image(rel: str, what: str):
+        return load_rgb(data / rel, what=what) if rel else None
+
+    items = [
+        (i, r[label_set], image(r["rgb"], "RGB image"), image(r["tactile"], "tactile image"),
+         image(r.get("tactile_background", ""), "tactile background"))
+        for i, r in enumerate(rows)
+    ]  # fmt: skip
+    examples = encode_examples(model, items)
+    encode_s = (time.perf_counter() - t0) / len(rows)
+    by_id = {e.key: e for e in examples}
+    for i, r in enumerate(rows):
+        r["_i"] = i
+    settings = LoraSettings(max_epochs=2, min_epochs=1, top_layers=1) if quick else LoraSettings(seed=seed)
+
+    # Zero-shot: the shipped model's closed set for the task, where it has one.
+    zero_classes = engine.tasks.get(task)
+    zero = {}
+    if zero_classes:
+        pred = []
+        for e in examples:
+            ctx = engine.context(e.prefix, e.modalities, e.embedding, task=task)
+            probs, _ = engine.class_scores(
+                ctx, task, instructions_for(task, zero_classes, held_out=True)[0], zero_classes
+            )
+            pred.append(zero_classes[int(torch.argmax(probs))])
+        for g in sorted({r[split_by] for r in rows}):
+            idx = [r["_i"] for r in rows if r[split_by] == g]
+            zero[g] = balanced_accuracy([examples[i].label for i in idx], [pred[i] for i in idx], classes)
+
+    groups = sorted({r[split_by] for r in rows})
+    folds = []
+    work = Path(tempfile.mkdtemp(prefix="vitatouch-bench-real-"))
+    for g in groups:
+        rest = [r for r in rows if r[split_by] != g]
+        test = [by_id[r["_i"]] for r in rows if r[split_by] == g]
+        truth = [e.label for e in test]
+        for k in ks:
+            drawn = _draw(rest, label_set, classes, k, seed)
+            if drawn is None:
+                folds.append({"held_out": g, "k": k, "skipped": f"fewer than {k + 1} of a class elsewhere"})
+                continue
+            train = [by_id[r["_i"]] for r in drawn[0]]
+            val = [by_id[r["_i"]] for r in drawn[1]]
+            t1 = time.perf_counter()
+            folder = work / f"{g}-k{k}"
+            result, _, heads = fit_adapter(engine, clean_llm, train, val, task, classes, folder, settings)
+            wall = time.perf_counter() - t1 + encode_s * (len(train) + len(val))
+            adapted, _, _ = evaluate_examples(engine, test, task, classes)
+            lora_only, _, _ = evaluate_examples(engine, test, task, classes, fused=False)
+            engine.set_adapter(None)
+            fold = {
+                "held_out": g,
+                "k": k,
+                "train_n": len(train),
+                "val_n": len(val),
+                "test_n": len(test),
+                "adapted": _balanced_from_confusion(adapted["confusion"]),
+                "lora_only": _balanced_from_confusion(lora_only["confusion"]),
+                "probe_rgb": balanced_accuracy(truth, _probe(train, test, "vision", classes), classes)
+                if all("vision" in e.features for e in train + test)
+                else None,
+                "probe_touch": balanced_accuracy(truth, _probe(train, test, "tactile_raw", classes), classes)
+                if all("tactile_raw" in e.features for e in train + test)
+                else None,
+                "zero_shot": zero.get(g),
+                "fusion": heads.weights if heads is not None else {"llm": 1.0},
+                "components": heads.report if heads is not None else {},
+                "best_epoch": result.best_epoch,
+                "wall_s": round(wall, 1),
+            }
+            folds.append(fold)
+            print(
+                f"bench real: {split_by}={g} held out, K={k}: adapted {fold['adapted']:.3f}, "
+                f"LoRA only {fold['lora_only']:.3f}, probe RGB {fold['probe_rgb']}, "
+                f"probe touch {fold['probe_touch']}, zero-shot {fold['zero_shot']}",
+                file=sys.stderr,
+                flush=True,
+            )
+    import shutil
+
+    shutil.rmtree(work, ignore_errors=True)
+    summary = _summary(folds, ks)
+    return {
+        "data": data.name,
+        "label_set": label_set,
+        "classes": classes,
+        "split_by": split_by,
+        "groups": groups,
+        "pairs": len(rows),
+        "checkpoint": engine.meta.get("id"),
+        "zero_shot_classes": zero_classes,
+        "settings": settings.to_dict(),
+        "folds": folds,
+        "summary": summary,
+        "markdown": markdown(summary, label_set, split_by),
+    }
+
+
+def _balanced_from_confusion(confusion: dict) -> float:
+    recalls = [row[i] / sum(row) for i, row in enumerate(confusion["matrix"]) if sum(row)]
+    return sum(recalls) / len(recalls) if recalls else float("nan")
+
+
+ROWS = ("zero_shot", "lora_only", "adapted", "probe_rgb", "probe_touch")
+
+
+def _summary(folds: list[dict], ks: tuple[int, ...]) -> dict:
+    out: dict = defaultdict(dict)
+    for k in ks:
+        done = [f for f in folds if f["k"] == k and "skipped" not in f]
+        for row in ROWS:
+            vals = [f[row] for f in done if f.get(row) is not None]
+            out[f"k{k}"][row] = round(sum(vals) / len(vals), 4) if vals else None
+        out[f"k{k}"]["folds"] = len(done)
+        adapted, probe = out[f"k{k}"]["adapted"], [out[f"k{k}"][p] for p in ("probe_rgb", "probe_touch")]
+        best = max((p for p in probe if p is not None), default=None)
+        out[f"k{k}"]["adapted_minus_probe"] = (
+            round(adapted - best, 4) if adapted is not None and best is not None else None
+        )
+    return dict(out)
+
+
+def markdown(summary: dict, label_set: str, split_by: str) -> str:
+    """The table: one row per K, balanced accuracy averaged over the held-out groups."""
+    head = (
+        f"{label_set}, balanced accuracy, each {split_by} held out in turn\n\n"
+        "| K | zero-shot | LoRA only (paper) | adapted (fused) | probe RGB | probe touch | folds |\n"
+        "|---|---|---|---|---|---|---|"
+    )
+
+    def f(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = [head]
+    for key, s in summary.items():
+        lines.append(
+            f"| {key[1:]} | {f(s['zero_shot'])} | {f(s['lora_only'])} | {f(s['adapted'])} | "
+            f"{f(s['probe_rgb'])} | {f(s['probe_touch'])} | {s['folds']} |"
+        )
+    return "\n".join(lines)

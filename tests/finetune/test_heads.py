@@ -1,0 +1,92 @@
+"""Stage 3's few-shot heads on the frozen features and the fusion that weighs them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from finetune.heads import fit_fusion, fit_head
+from finetune.lora import Example
+from vitatouch.errors import VitaTouchError
+from vitatouch.heads import HEADS_FILE, HeadSet, pool_tokens, read_fusion
+
+CLASSES = ["Normal", "Scratch", "Dent"]
+
+
+def _examples(n_per_class: int, seed: int, *, informative: str = "tactile_raw") -> list[Example]:
+    """Pairs whose ``informative`` feature separates the classes and whose others are noise."""
+    rng = np.random.default_rng(seed)
+    centres = np.random.default_rng(99).normal(0, 1, (len(CLASSES), 64))
+    out = []
+    for ci, c in enumerate(CLASSES):
+        for i in range(n_per_class):
+            feats = {name: torch.from_numpy(rng.normal(0, 1, 64)).float() for name in ("vision", "shared")}
+            feats[informative] = torch.from_numpy(centres[ci] + 0.3 * rng.normal(0, 1, 64)).float()
+            out.append(Example((seed, ci, i), c, torch.zeros(2, 4), torch.zeros(4), ("vision", "tactile"), feats))
+    return out
+
+
+def test_pooling_is_mean_then_max():
+    tokens = torch.tensor([[[1.0, 4.0], [3.0, 0.0]]])
+    assert pool_tokens(tokens).tolist() == [[2.0, 2.0, 3.0, 4.0]]
+
+
+def test_a_head_learns_a_separable_feature_and_a_missing_class_gets_no_probability():
+    train = _examples(5, 0)
+    x = torch.stack([e.features["tactile_raw"] for e in train]).numpy()
+    y = np.array([CLASSES.index(e.label) for e in train])
+    head = fit_head(x, y, 3, c=1.0)
+    test = _examples(4, 1)
+    xt = torch.stack([e.features["tactile_raw"] for e in test])
+    pred = head.log_probs(xt).argmax(1).tolist()
+    assert pred == [CLASSES.index(e.label) for e in test]
+    # Two classes seen, three asked: the unseen one is never the answer.
+    two = y != 2
+    head2 = fit_head(x[two], y[two], 3, c=1.0)
+    assert float(head2.log_probs(xt).exp()[:, 2].max()) < 1e-6
+
+
+def test_the_fusion_weighs_what_helps_on_validation_and_gives_noise_no_weight():
+    train, val = _examples(5, 0), _examples(3, 1)
+    # The LLM's scores on validation: no better than chance.
+    llm = [torch.randn(3) for _ in val]
+    heads = fit_fusion(train, val, CLASSES, llm)
+    assert heads.weights["tactile_raw"] > 0
+    assert heads.weights["vision"] == 0 and heads.weights["shared"] == 0 and heads.weights["llm"] == 0
+    assert heads.used == ["tactile_raw"] and set(heads.heads) == {"tactile_raw"}
+    report = heads.report
+    assert report["tactile_raw"]["val_accuracy"] == 1.0 and report["tactile_raw"]["weight"] > 0
+    assert report["vision"]["val_accuracy"] < 0.9 and report["vision"]["weight"] == 0
+    assert report["fused"]["val_accuracy"] == 1.0
+    # A pair that lacks the chosen component is not scored by the fusion (the LLM answers).
+    assert heads.logits(torch.randn(3), {"vision": torch.zeros(64)}) is None
+
+
+def test_nothing_that_helps_means_no_weight_at_all():
+    train = _examples(4, 0, informative="nothing")
+    val = _examples(3, 1, informative="nothing")
+    heads = fit_fusion(train, val, CLASSES, None)
+    assert heads.used == []
+    assert heads.logits(None, val[0].features) is None
+
+
+def test_heads_save_and_reload_with_the_same_scores(tmp_path):
+    train, val = _examples(5, 0), _examples(3, 1)
+    heads = fit_fusion(train, val, CLASSES, [torch.randn(3) for _ in val])
+    assert "tactile_raw" in heads.heads
+    info = {"task": "defect", "classes": CLASSES, "temperature": 1.0, "fusion": heads.save(tmp_path)}
+    (tmp_path / "vitatouch_task.json").write_text(json.dumps(info))
+    back = read_fusion(tmp_path)
+    assert back.weights == heads.weights and back.classes == CLASSES
+    for e in _examples(2, 5):
+        scores = torch.randn(3)
+        assert torch.allclose(heads.logits(scores, e.features), back.logits(scores, e.features))
+    # A fusion that names a head whose file is gone is refused in one line.
+    (tmp_path / HEADS_FILE).unlink()
+    with pytest.raises(VitaTouchError, match="missing"):
+        read_fusion(tmp_path)
+    with pytest.raises(VitaTouchError, match="negative"):
+        HeadSet.load(tmp_path, {"classes": CLASSES, "weights": {"llm": -1.0}})

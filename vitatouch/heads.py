@@ -1,0 +1,191 @@
+"""Few-shot heads on the frozen features, and the fused closed-set score of an adapter.
+
+Stage 3 as the paper writes it trains LoRA on the LLM alone, and the LLM has to learn a new
+distinction from a prefix that was never trained to carry it. The frozen features already hold
+many such distinctions (a logistic probe on the ImageNet encoder's pooled features separates
+rough from ground steel on a real GelSight Mini with ten examples a class). So an adapter also
+carries linear heads on those features, one per component, and a fusion: its closed-set logits
+are ``sum_c w_c * log p_c(class)`` over the components it chose (the LLM's own class scores
+among them), with weights fitted on the run's validation split. A component that did not help
+on validation has no weight, and a pair that lacks a component's modality is scored by the rest.
+
+The components (what :func:`pair_features` computes for a pair):
+
+- ``vision``: the frozen vision encoder's tokens of the RGB image, mean and max pooled;
+- ``tactile``: the tactile encoder's tokens of the touch as the model reads it (the difference
+  from the background, for the default), mean and max pooled;
+- ``tactile_raw``: the frozen (ImageNet) vision encoder's tokens of the raw tactile frame, mean
+  and max pooled: features no VitaSim training shaped, which carry over to real sensors;
+- ``shared``: the pooled shared-space embedding of the pair (the prototype baseline's feature);
+- ``llm``: not a feature, the LLM's (adapted) scores of the class names.
+
+This module is pure: arrays in, arrays out; fitting lives in :mod:`finetune.heads`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from vitatouch.errors import VitaTouchError
+
+FEATURES = ("vision", "tactile", "tactile_raw", "shared")
+COMPONENTS = (*FEATURES, "llm")
+HEADS_FILE = "heads.safetensors"
+# Which image each feature is computed from (a pair without it is scored without the head).
+NEEDS = {"vision": "vision", "tactile": "tactile", "tactile_raw": "tactile", "shared": None}
+
+
+def pool_tokens(tokens: torch.Tensor) -> torch.Tensor:
+    """(B, L, d) encoder tokens -> (B, 2d): their mean and their max, side by side."""
+    return torch.cat([tokens.mean(dim=1), tokens.amax(dim=1)], dim=-1)
+
+
+@dataclass
+class LinearHead:
+    """A multinomial logistic head on standardised features: ``softmax(W ((x - mean) / scale) + b)``."""
+
+    mean: torch.Tensor  # (D,)
+    scale: torch.Tensor  # (D,)
+    weight: torch.Tensor  # (C, D)
+    bias: torch.Tensor  # (C,)
+
+    def log_probs(self, x: torch.Tensor) -> torch.Tensor:
+        """(D,) or (B, D) features -> (C,) or (B, C) log-probabilities."""
+        z = (x.float() - self.mean) / self.scale
+        return torch.log_softmax(z @ self.weight.T + self.bias, dim=-1)
+
+
+@dataclass
+class HeadSet:
+    """An adapter's heads and the fusion that combines them with the LLM.
+
+    Attributes:
+        classes: the closed set, in the order of every head's outputs.
+        heads: one :class:`LinearHead` per feature component it fitted.
+        weights: the fusion's weight of each component (0 or missing: not used).
+        report: what the run measured of each component (validation accuracy, NLL), kept so an
+            engineer sees what the adaptation chose and why.
+    """
+
+    classes: list[str]
+    heads: dict[str, LinearHead] = field(default_factory=dict)
+    weights: dict[str, float] = field(default_factory=dict)
+    report: dict = field(default_factory=dict)
+
+    @property
+    def used(self) -> list[str]:
+        """The components with a weight, in :data:`COMPONENTS` order."""
+        return [c for c in COMPONENTS if self.weights.get(c, 0.0) > 0]
+
+    def needs(self) -> set[str]:
+        """The features a pair must carry for this fusion (the heads with a weight)."""
+        return {c for c in self.used if c != "llm"}
+
+    def logits(
+        self, llm_scores: torch.Tensor | None, features: Mapping[str, torch.Tensor]
+    ) -> torch.Tensor | None:
+        """Fused logits (C,) of one pair; components the pair lacks are left out. None when the
+        pair has none of the components with a weight (the caller falls back to the LLM)."""
+        parts = []
+        for c in self.used:
+            w = float(self.weights[c])
+            if c == "llm":
+                if llm_scores is not None:
+                    parts.append(w * torch.log_softmax(llm_scores.float(), dim=-1))
+            elif c in features and features[c] is not None:
+                parts.append(w * self.heads[c].log_probs(features[c]))
+        return sum(parts) if parts else None
+
+    # -- files ------------------------------------------------------------------------------
+
+    def save(self, folder: str | Path) -> dict:
+        """Write the heads to ``folder/heads.safetensors``; returns the JSON part (classes,
+        weights, report) for ``vitatouch_task.json``."""
+        from safetensors.torch import save_file
+
+        tensors = {
+            f"{name}.{part}": getattr(head, part).float().contiguous()
+            for name, head in self.heads.items()
+            for part in ("mean", "scale", "weight", "bias")
+        }
+        if tensors:
+            save_file(tensors, str(Path(folder) / HEADS_FILE))
+        return {"classes": list(self.classes), "weights": dict(self.weights), "report": self.report}
+
+    @classmethod
+    def load(cls, folder: str | Path, info: Mapping) -> HeadSet:
+        """The heads of an adapter folder, as ``info`` (``vitatouch_task.json``'s ``fusion``) names them.
+
+        Raises:
+            VitaTouchError: the file is missing or does not match the classes.
+        """
+        from safetensors.torch import load_file
+
+        try:
+            classes = [str(c) for c in info["classes"]]
+            weights = {str(k): float(v) for k, v in dict(info["weights"]).items() if k in COMPONENTS}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise VitaTouchError(f"{folder}: the adapter's fusion is unreadable ({exc})") from None
+        if any(not (w >= 0) for w in weights.values()):
+            raise VitaTouchError(f"{folder}: the adapter's fusion has a negative or undefined weight")
+        heads: dict[str, LinearHead] = {}
+        wanted = [c for c, w in weights.items() if c != "llm" and w > 0]
+        if wanted:
+            path = Path(folder) / HEADS_FILE
+            if not path.is_file():
+                raise VitaTouchError(
+                    f"{folder}: the adapter's fusion names heads but {HEADS_FILE} is missing"
+                )
+            t = load_file(str(path))
+            for name in wanted:
+                try:
+                    head = LinearHead(*(t[f"{name}.{p}"] for p in ("mean", "scale", "weight", "bias")))
+                except KeyError:
+                    raise VitaTouchError(f"{folder}: {HEADS_FILE} has no head {name!r}") from None
+                if head.weight.shape[0] != len(classes):
+                    raise VitaTouchError(f"{folder}: head {name!r} does not have one output per class")
+                heads[name] = head
+        return cls(classes, heads, weights, dict(info.get("report", {})))
+
+
+def read_fusion(folder: str | Path) -> HeadSet | None:
+    """The :class:`HeadSet` of an adapter folder, or None for an adapter of the LLM alone."""
+    path = Path(folder) / "vitatouch_task.json"
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise VitaTouchError(f"{path} is unreadable ({exc})") from None
+    return HeadSet.load(folder, info["fusion"]) if isinstance(info, dict) and info.get("fusion") else None
+
+
+def pair_features(
+    model,
+    vision_tokens: torch.Tensor | None,
+    tactile_tokens: torch.Tensor | None,
+    raw_tactile_pixels: torch.Tensor | None,
+    shared: torch.Tensor | None,
+    wanted: Sequence[str] = FEATURES,
+) -> list[dict[str, torch.Tensor]]:
+    """Each pair's features of a batch, from what the encoders already computed.
+
+    ``raw_tactile_pixels`` (B, 3, S, S): the raw tactile frames at the vision encoder's size;
+    only encoded when ``tactile_raw`` is wanted (one more pass of the frozen encoder).
+    """
+    cols: dict[str, torch.Tensor] = {}
+    if vision_tokens is not None and "vision" in wanted:
+        cols["vision"] = pool_tokens(vision_tokens)
+    if tactile_tokens is not None and "tactile" in wanted:
+        cols["tactile"] = pool_tokens(tactile_tokens)
+    if raw_tactile_pixels is not None and "tactile_raw" in wanted:
+        cols["tactile_raw"] = pool_tokens(model.vision_tokens(raw_tactile_pixels))
+    if shared is not None and "shared" in wanted:
+        cols["shared"] = shared
+    n = next(iter(cols.values())).shape[0] if cols else 0
+    return [{k: v[i].detach().float().clone() for k, v in cols.items()} for i in range(n)]
