@@ -560,7 +560,14 @@ class Station:
             before = _fraction(run_before.get("accuracy")) if isinstance(run_before, dict) else None
         n = m.get("n") if isinstance(m.get("n"), int) and not isinstance(m.get("n"), bool) else None
         held_out = m.get("held_out") if m.get("held_out") in ("test", "validation") else None
-        return {"accuracy": accuracy, "n": n, "accuracy_before": before, "held_out": held_out}
+        product = m.get("product") if isinstance(m.get("product"), str) and m.get("product") else None
+        return {
+            "accuracy": accuracy,
+            "n": n,
+            "accuracy_before": before,
+            "held_out": held_out,
+            "product": product,
+        }
 
     def hold_reason(self, measured: dict | None, name: str | None) -> str | None:
         """Why the sorter holds a part whatever the verdict (None: it may act on the verdict)."""

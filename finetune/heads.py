@@ -1,11 +1,12 @@
 """Fitting an adapter's few-shot heads and the fusion that weighs them (stage 3 beyond LoRA).
 
 Each feature component (:data:`vitatouch.heads.FEATURES`) gets an L2-regularised multinomial
-logistic regression on its standardised features of the training examples, its strength chosen
-by the validation split's log-loss. The fusion then adds components one at a time, as long as
-the validation log-loss of ``softmax(sum_c w_c log p_c)`` falls by a margin, with non-negative
+logistic regression on its standardised features, its strength chosen by the out-of-fold
+log-loss over every labelled example of the run. The fusion then adds components one at a time,
+as long as the log-loss of ``softmax(sum_c w_c log p_c)`` falls by a margin, with non-negative
 weights refitted at each step; what never helped keeps a weight of 0. Every component's own
-validation accuracy and log-loss are recorded with the weights chosen.
+accuracy and log-loss are recorded with the weights chosen. (The folds are over examples, not
+parts: two captures of one part may fall on both sides, which flatters every head alike.)
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import torch
 from finetune.lora import Example
 from vitatouch.heads import FEATURES, HeadSet, LinearHead
 
-STRENGTHS = (0.01, 0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
+STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
 MIN_GAIN = 0.01  # nats per validation example a component must take off the log-loss to be added
 MAX_WEIGHT = 8.0
 
@@ -91,6 +92,34 @@ def fit_weights(parts: Mapping[str, torch.Tensor], y: torch.Tensor) -> dict[str,
     return {n: round(float(w), 5) for n, w in zip(names, weights().detach(), strict=True)}
 
 
+def _folds(y: np.ndarray, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Stratified folds over the examples (at most 5; as many as the rarest class allows)."""
+    from sklearn.model_selection import StratifiedKFold
+
+    n = int(min(5, np.bincount(y).min())) if len(y) else 0
+    if n < 2:
+        return []
+    return list(StratifiedKFold(n_splits=n, shuffle=True, random_state=seed).split(np.zeros(len(y)), y))
+
+
+def _forward(parts: Mapping[str, torch.Tensor], y: torch.Tensor, start: dict, bar: float, names):
+    """Add components of ``names`` to ``start`` while the log-loss falls by :data:`MIN_GAIN`."""
+    chosen, current = dict(start), bar
+    while True:
+        best_gain, best = 0.0, None
+        for name in names:
+            if name in chosen:
+                continue
+            trial = [*chosen, name]
+            w = fit_weights({n: parts[n] for n in trial}, y)
+            gain = current - _nll(sum(w[n] * parts[n] for n in trial), y)
+            if gain > best_gain + 1e-9:
+                best_gain, best = gain, (w, current - gain)
+        if best is None or best_gain < MIN_GAIN:
+            return chosen, current
+        chosen, current = best
+
+
 def fit_fusion(
     train: Sequence[Example],
     val: Sequence[Example],
@@ -100,62 +129,75 @@ def fit_fusion(
     components: Sequence[str] = FEATURES,
     seed: int = 0,
 ) -> HeadSet:
-    """Fit a head per feature component on ``train`` and the fusion weights on ``val``.
+    """Fit a head per feature component and the fusion's weights.
 
-    ``llm_val_scores``: the adapted LLM's raw class scores of each validation example (the
-    ``llm`` component), or None to fuse the heads alone.
+    The heads learn from every labelled example the run has (``train`` and ``val``): each
+    component's strength and its worth are judged on out-of-fold predictions over them, the
+    heads are chosen by forward selection on those, and the final heads are fitted on all of
+    them. The LLM was trained on ``train``, so its honest scores are ``val``'s alone
+    (``llm_val_scores``, or None to fuse the heads alone): it joins the heads, with every weight
+    refitted, only where that lowers the log-loss on ``val``.
     """
     classes = list(classes)
     index = {c: i for i, c in enumerate(classes)}
-    y_tr = np.array([index[e.label] for e in train])
-    y_va = torch.tensor([index[e.label] for e in val])
+    pool = [*train, *val]
+    y_pool = np.array([index[e.label] for e in pool])
+    is_val = np.arange(len(pool)) >= len(train)
+    folds = _folds(y_pool, seed)
     heads: dict[str, LinearHead] = {}
-    val_logp: dict[str, torch.Tensor] = {}
+    oof: dict[str, torch.Tensor] = {}
     report: dict[str, dict] = {}
     for name in components:
-        x_tr, x_va = _matrix(train, name), _matrix(val, name)
-        if x_tr is None or x_va is None:
+        x = _matrix(pool, name)
+        if x is None or not folds:
             continue
         best = None
         for c in STRENGTHS:
-            head = fit_head(x_tr, y_tr, len(classes), c, seed)
-            logp = head.log_probs(torch.from_numpy(x_va))
-            nll = _nll(logp, y_va)
+            logp = torch.zeros(len(pool), len(classes))
+            for tr, te in folds:
+                logp[te] = fit_head(x[tr], y_pool[tr], len(classes), c, seed).log_probs(
+                    torch.from_numpy(x[te])
+                )
+            nll = _nll(logp, torch.from_numpy(y_pool))
             if best is None or nll < best[0] - 1e-6:
-                best = (nll, c, head, logp)
-        nll, c, head, logp = best
-        heads[name], val_logp[name] = head, logp
-        report[name] = {"val_accuracy": round(_accuracy(logp, y_va), 4), "val_nll": round(nll, 4), "C": c}
-    if llm_val_scores is not None and len(llm_val_scores) == len(val):
+                best = (nll, c, logp)
+        nll, c, logp = best
+        heads[name] = fit_head(x, y_pool, len(classes), c, seed)
+        oof[name] = logp
+        report[name] = {
+            "val_accuracy": round(_accuracy(logp[is_val], torch.from_numpy(y_pool[is_val])), 4),
+            "cv_accuracy": round(_accuracy(logp, torch.from_numpy(y_pool)), 4),
+            "cv_nll": round(nll, 4),
+            "C": c,
+        }
+    y_all = torch.from_numpy(y_pool)
+    # The heads, on every example's out-of-fold prediction; the chance log-loss is the bar.
+    chosen, _ = _forward(oof, y_all, {}, math.log(len(classes)), list(oof))
+    y_va = y_all[is_val]
+    parts_val = {n: v[is_val] for n, v in oof.items()}
+    if llm_val_scores is not None and len(llm_val_scores) == len(val) and len(val):
         logp = torch.log_softmax(torch.stack([torch.as_tensor(s).float() for s in llm_val_scores]), dim=1)
-        val_logp["llm"] = logp
+        parts_val["llm"] = logp
         report["llm"] = {
             "val_accuracy": round(_accuracy(logp, y_va), 4),
             "val_nll": round(_nll(logp, y_va), 4),
         }
-    # Forward selection: the chance log-loss (uniform over the classes) is the bar to beat.
-    chosen: dict[str, float] = {}
-    current = math.log(len(classes))
-    while True:
-        best_gain, best = 0.0, None
-        for name in val_logp:
-            if name in chosen:
-                continue
-            trial = [*chosen, name]
-            w = fit_weights({n: val_logp[n] for n in trial}, y_va)
-            logits = sum(w[n] * val_logp[n] for n in trial)
-            gain = current - _nll(logits, y_va)
-            if gain > best_gain + 1e-9:
-                best_gain, best = gain, (name, w, current - gain)
-        if best is None or best_gain < MIN_GAIN:
-            break
-        name, chosen, current = best
-    weights = {n: float(chosen.get(n, 0.0)) for n in val_logp}
+    if len(val):
+        # The LLM joins only if it helps on validation, where its scores are honest; the
+        # weights are refitted there with it.
+        bar = _nll(sum(chosen[n] * parts_val[n] for n in chosen), y_va) if chosen else math.log(len(classes))
+        with_llm, _ = _forward(parts_val, y_va, chosen, bar, ["llm"] if "llm" in parts_val else [])
+        if "llm" in with_llm:
+            chosen = with_llm
+    weights = {n: float(chosen.get(n, 0.0)) for n in (*oof, *(["llm"] if "llm" in report else []))}
     for name in report:
         report[name]["weight"] = weights.get(name, 0.0)
-    if chosen:
-        fused = sum(chosen[n] * val_logp[n] for n in chosen)
-        report["fused"] = {"val_accuracy": round(_accuracy(fused, y_va), 4), "val_nll": round(current, 4)}
+    if chosen and len(val):
+        fused = sum(chosen[n] * parts_val[n] for n in chosen)
+        report["fused"] = {
+            "val_accuracy": round(_accuracy(fused, y_va), 4),
+            "val_nll": round(_nll(fused, y_va), 4),
+        }
     return HeadSet(classes, {n: h for n, h in heads.items() if weights.get(n, 0) > 0}, weights, report)
 
 

@@ -237,8 +237,11 @@ def submit(
     seed: int = 0,
     classes: Sequence[str] | None = None,
     checkpoint: str | Path | None = None,
+    product: str | None = None,
 ) -> int:
-    """Plan and queue a run; returns its id (the worker picks it up). The run records the
+    """Plan and queue a run; returns its id (the worker picks it up). ``product``: the product
+    line its examples come from, in words, recorded with the adapter and named by the verdict
+    it gives. The run records the
     checkpoint folder it adapts (without one, the worker's own) and the station that queued it,
     so whichever worker of this data dir takes it loads that base model, and a station that
     shares the database never takes it."""
@@ -266,6 +269,8 @@ def submit(
         "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None,
         "station": station,
     }
+    if product and product.strip():
+        hp["product"] = " ".join(product.split())[:120]
     return store.create_run(
         label_set, base_model=base_model, samples=plan.snapshot(), hyperparameters=hp, operator=operator
     )
@@ -505,6 +510,7 @@ class Runner:
                 temperature=temperature,
                 label_set=run.label_set,
                 run_id=run_id,
+                **({"product": hp["product"]} if hp.get("product") else {}),
                 **({"fusion": heads.save(partial)} if heads is not None else {}),
             )
             self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
@@ -516,6 +522,7 @@ class Runner:
                 "held_out": held_out,
                 "val_n": len(val),
                 "temperature": temperature,
+                "product": hp.get("product"),
                 "fusion": heads.weights if heads is not None else {"llm": 1.0},
                 "components": heads.report if heads is not None else {},
                 "train_n": len(train),

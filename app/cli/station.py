@@ -56,7 +56,9 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                 last[0] = line
                 print(f"run {run_id}: {line}", file=sys.stderr, flush=True)
 
-        queue = dict(operator=args.operator, settings=settings, seed=args.seed, classes=classes)
+        queue = dict(
+            operator=args.operator, settings=settings, seed=args.seed, classes=classes, product=args.product
+        )
         from vitatouch.checkpoint import default_checkpoint, read_meta
 
         queue["checkpoint"] = args.checkpoint or default_checkpoint()
@@ -108,6 +110,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                     "confusion",
                     "n",
                     "held_out",
+                    "product",
                     "val_n",
                     "temperature",
                     "fusion",
@@ -181,6 +184,9 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
     p.add_argument("--operator", help="recorded as who asked for the run")
     p.add_argument("--activate", action="store_true", help="activate the adapter when it succeeds")
+    p.add_argument(
+        "--product", help="the product line the examples come from, in words (named by the verdict)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--top-layers", type=int, help="LoRA on the top N LLM layers (0: all; default 4)")
     p.add_argument("--max-epochs", type=int, help="epochs at most (default 15; early stopping)")

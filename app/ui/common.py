@@ -123,6 +123,8 @@ def _measured_line(v: dict) -> str:
     line = "<br><small style='color:inherit'>Adapter {}: {}</small>"
     if not m:
         return line.format(html.escape(str(name)), "not measured on held-out pairs")
+    if m.get("product"):  # the product line the adapter was adapted to: its verdicts hold there
+        name = f"{name} (knows {m['product']})"
     without = f" ({_pct(m['accuracy_before'])} without it)" if m.get("accuracy_before") is not None else ""
     return line.format(html.escape(str(name)), html.escape(measured_words(m) + without))
 

@@ -131,7 +131,9 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
         "uncertain": "hold for manual inspection",
     }
     assert v["sort"] == expected[v["verdict"]] and "why" not in v
-    assert v["adapter_measured"] == {"accuracy": 0.95, "n": 40, "accuracy_before": None, "held_out": None}
+    assert v["adapter_measured"] == {
+        "accuracy": 0.95, "n": 40, "accuracy_before": None, "held_out": None, "product": None
+    }  # fmt: skip
     # The chat's defect answer, after other questions, is the verdict's: the same scores.
     for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
         station.ask("ana", ins, q)
@@ -154,7 +156,7 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     """A verdict from an adapter that measured below the station's minimum (or never measured)
     is shown, but the sorter holds the part for a person, and says why."""
     ins = station.start("ana", _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6))
-    measured = {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.52, "held_out": "test"}
+    measured = {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.52, "held_out": "test", "product": None}
     weak = tiny_adapter(station, "weak", 1, metrics=measured, temperature=1e-4)  # a decided verdict
     station.activate("eve", weak)
     v = station.verdict("ana", ins)
@@ -183,7 +185,9 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     )
     station.activate("eve", good)
     g = station.verdict("ana", ins)
-    assert g["adapter_measured"] == {"accuracy": 0.9, "n": 30, "accuracy_before": 0.4, "held_out": None}
+    assert g["adapter_measured"] == {
+        "accuracy": 0.9, "n": 30, "accuracy_before": 0.4, "held_out": None, "product": None
+    }  # fmt: skip
     assert g["verdict"] == v["verdict"] and "why" not in g
     assert g["sort"] == {"defect": "reject bin", "normal": "pass to the next station"}[g["verdict"]]
     # A station told to act on every verdict (0) sorts on the weak one too.

@@ -313,6 +313,9 @@ def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds
     assert "Sorter: reject bin<br>" in sorted_part and "not measured on held-out pairs" in sorted_part
     assert "background:#c0392b" in sorted_part
     assert "Adapter" not in _verdict_html({**v, "model": {"checkpoint": "c", "adapter": None}})
+    # An adapter adapted to one product line says which: its verdicts hold there.
+    knows = _verdict_html({**v, "adapter_measured": {**v["adapter_measured"], "product": "machined blocks"}})
+    assert "Adapter defect-starter (knows machined blocks): right on 57.1%" in knows
 
 
 def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():

@@ -70,12 +70,16 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
     assert "training" in r.stderr and "run 1: adapter run1-defect" in r.stdout
     summary = json.loads(out.read_text())
     assert summary["activated"] and summary["k"] == 2
-    # A tiny random base adapted on two examples a class is under the sorter's default bar: it
-    # is activated, and the engineer is told what that means for the line.
+    # An adapter under the sorter's default bar is activated, and the engineer is told what
+    # that means for the line; one at or over it is not warned about.
     from app.services import MIN_SORT_ACCURACY
 
-    assert summary["after"]["accuracy"] < MIN_SORT_ACCURACY
-    assert f"holds every part for a person with this adapter: {summary['after']['accuracy']:.1%}" in r.stderr
+    note = f"holds every part for a person with this adapter: {summary['after']['accuracy']:.1%}"
+    assert (note in r.stderr) == (summary["after"]["accuracy"] < MIN_SORT_ACCURACY), r.stderr
+    # The JSON says what the adaptation chose: each component's validation accuracy and weight.
+    components, fusion = summary["after"]["components"], summary["after"]["fusion"]
+    assert {"vision", "tactile", "tactile_raw", "shared", "llm"} <= set(components)
+    assert all(components[c]["weight"] == fusion[c] for c in fusion)
     assert set(summary["after"]["per_class_recall"]) == {"Normal", "Scratch", "Dent"}
     with Store(data_dir) as s:
         run = s.get_run(1)
