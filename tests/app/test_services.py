@@ -307,22 +307,37 @@ def test_the_progress_poll_starts_one_worker_while_it_is_starting(station, monke
 
 
 @pytest.mark.slow  # the shipped checkpoint
-def test_the_shipped_starter_is_shown_with_what_it_measured_and_does_not_sort(tmp_path):
-    """Out of the box the station runs the shipped starter adapter, which measured 52% on its
-    21 test pairs: its verdict is shown with that figure, and the sorter holds."""
+def test_the_shipped_starter_knows_its_product_line_and_sorts_its_parts(tmp_path):
+    """Out of the box the station runs the shipped starter, adapted to one product line and
+    measured at 98% on its 50 test pairs: the verdict names the line, and the sorter acts on it."""
+    from app.ui.common import _verdict_html
+    from vitatouch.sim.writer import SimConfig, write_dataset
+
     station = Station(tmp_path / "data", spawn_workers=False)
     try:
-        assert station.engine.adapter_id == "defect-starter"
-        measured = station.adapter_measured("defect-starter")
-        assert measured["n"] == 21 and round(measured["accuracy"], 3) == 0.524
-        assert round(measured["accuracy_before"], 3) == 0.286 and measured["held_out"] == "test"
-        assert station.hold_reason(measured, "defect-starter") == (
-            "the defect adapter defect-starter was right on 52.4% of 21 test pairs, under the 80% "
-            "this station needs to sort on its own"
+        name = "defect-starter-machined"
+        assert station.engine.adapter_id == name
+        measured = station.adapter_measured(name)
+        assert measured["n"] == 50 and measured["accuracy"] >= 0.9 and measured["held_out"] == "test"
+        assert measured["product"] == "machined aluminium and steel blocks"
+        assert station.hold_reason(measured, name) is None  # measured well enough to sort
+        sim = tmp_path / "line"
+        cfg = SimConfig(
+            objects=3, pairs_per_object=1, seed=99, line="machined_aluminium", workers=1, baselines=False
         )
-        ins = station.start(None, _png(tmp_path / "r.png", 3), _png(tmp_path / "t.png", 4))
+        write_dataset(sim, cfg, progress=False)
+        pair = json.loads((sim / "pairs.jsonl").read_text().splitlines()[0])
+        ins = station.start(
+            None, str(sim / pair["rgb"]), str(sim / pair["tactile"]),
+            background_path=str(sim / pair["tactile_background"]),
+        )  # fmt: skip
         v = station.verdict(None, ins)
-        assert v["sort"] == "hold for manual inspection" and v["adapter_measured"] == measured
+        assert v["adapter_measured"] == measured and "why" not in v
+        assert v["label"] in station.engine.tasks["defect"]
+        assert v["sort"] in ("reject bin", "pass to the next station") or v["verdict"] == "uncertain"
+        assert "Adapter defect-starter-machined (knows machined aluminium and steel blocks)" in _verdict_html(
+            v
+        )
     finally:
         station.close()
 
