@@ -43,7 +43,9 @@ def test_bench_real_holds_each_group_out_and_reports_every_row(tmp_path, test_ch
     from benchmarks.real import ROWS, run
 
     data = _folder(tmp_path / "lots")
-    out = run(data=data, label_set="roughness", ks=(2,), split_by="lot", checkpoint=test_checkpoint, quick=True)
+    out = run(
+        data=data, label_set="roughness", ks=(2,), split_by="lot", checkpoint=test_checkpoint, quick=True
+    )
     assert out["groups"] == ["A", "B", "C"] and out["classes"] == ["Rough", "Smooth"]
     assert [f["held_out"] for f in out["folds"]] == ["A", "B", "C"]
     for fold in out["folds"]:
@@ -63,7 +65,10 @@ def test_bench_real_refuses_a_folder_it_cannot_split_in_one_line(tmp_path):
     for args, words in (
         (["--data", str(data), "--label-set", "roughness", "--split-by", "shift"], "no column 'shift'"),
         (["--data", str(tmp_path / "none"), "--label-set", "roughness"], "is not a folder"),
-        (["--data", str(data), "--label-set", "roughness", "--split-by", "lot", "--k", "two"], "whole numbers"),
+        (
+            ["--data", str(data), "--label-set", "roughness", "--split-by", "lot", "--k", "two"],
+            "whole numbers",
+        ),
     ):
         proc = subprocess.run(
             [sys.executable, "-m", "app.cli", "bench", "real", "--json", str(out), *args],

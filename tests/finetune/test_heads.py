@@ -25,7 +25,9 @@ def _examples(n_per_class: int, seed: int, *, informative: str = "tactile_raw") 
         for i in range(n_per_class):
             feats = {name: torch.from_numpy(rng.normal(0, 1, 64)).float() for name in ("vision", "shared")}
             feats[informative] = torch.from_numpy(centres[ci] + 0.3 * rng.normal(0, 1, 64)).float()
-            out.append(Example((seed, ci, i), c, torch.zeros(2, 4), torch.zeros(4), ("vision", "tactile"), feats))
+            out.append(
+                Example((seed, ci, i), c, torch.zeros(2, 4), torch.zeros(4), ("vision", "tactile"), feats)
+            )
     return out
 
 
