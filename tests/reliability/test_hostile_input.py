@@ -16,11 +16,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
+from app import cli
 from app.services import Station
 from storage.errors import StorageError
 from storage.importers import import_dataset
 from tests.realdata import TAXIM
-from vitatouch import cli
 from vitatouch.errors import VitaTouchError
 
 pytestmark = pytest.mark.slow
