@@ -536,6 +536,14 @@ class Station:
             "adapter_measured": self.adapter_measured(ans.model.get("adapter")),
         }
         why = self.hold_reason(out["adapter_measured"], ans.model.get("adapter"))
+        if why is None and not self.engine.fusion_covers(ins.ctx):
+            # The adapter was measured on pairs with both images through its heads; this pair's
+            # answer came from what is left, which nothing measured.
+            have = " and ".join(ins.ctx.modalities) or "no image"
+            why = (
+                f"the defect adapter {ans.model.get('adapter')} was measured on pairs like those it "
+                f"was adapted on; this pair has {have} only, so its verdict was not measured"
+            )
         if why and sort != HOLD:
             out["sort"], out["why"] = HOLD, why
         return out

@@ -256,7 +256,9 @@ def _table(
                     }
                 engine.set_adapter(None)
             if "full" in variants:
-                proto = prototype_metrics(examples(tr, ls, "full"), examples(test_sel, ls, "full"), classes)
+                # On every labelled example the run had, as the heads learn from both splits.
+                labelled = examples(tr + va, ls, "full")
+                proto = prototype_metrics(labelled, examples(test_sel, ls, "full"), classes)
                 cell["prototype"] = {
                     "accuracy": proto["accuracy"],
                     "per_class_recall": proto["per_class_recall"],

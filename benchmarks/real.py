@@ -13,7 +13,8 @@ group is the test. Rows:
   features, fused on validation), and ``lora_only``: the paper's LoRA-only stage 3 of the same run;
 - ``probe_rgb``, ``probe_touch``: L2 logistic regression on the frozen EfficientNet-Lite0
   (ImageNet) features, mean and max pooled, of the RGB image and of the raw tactile frame, on the
-  same training examples: the reference the issue holds adaptation against.
+  same labelled examples the adaptation had (its training and validation ones, as the heads
+  learn from both): the reference the issue holds adaptation against.
 
 Scores are balanced accuracy (the mean of the per-class recalls) over the held-out group, then
 averaged over the groups.
@@ -176,11 +177,13 @@ def run(
                 "test_n": len(test),
                 "adapted": _balanced_from_confusion(adapted["confusion"]),
                 "lora_only": _balanced_from_confusion(lora_only["confusion"]),
-                "probe_rgb": balanced_accuracy(truth, _probe(train, test, "vision", classes), classes)
-                if all("vision" in e.features for e in train + test)
+                "probe_rgb": balanced_accuracy(truth, _probe(train + val, test, "vision", classes), classes)
+                if all("vision" in e.features for e in train + val + test)
                 else None,
-                "probe_touch": balanced_accuracy(truth, _probe(train, test, "tactile_raw", classes), classes)
-                if all("tactile_raw" in e.features for e in train + test)
+                "probe_touch": balanced_accuracy(
+                    truth, _probe(train + val, test, "tactile_raw", classes), classes
+                )
+                if all("tactile_raw" in e.features for e in train + val + test)
                 else None,
                 "zero_shot": zero.get(g),
                 "fusion": heads.weights if heads is not None else {"llm": 1.0},

@@ -198,7 +198,10 @@ def fit_fusion(
             "val_accuracy": round(_accuracy(fused, y_va), 4),
             "val_nll": round(_nll(fused, y_va), 4),
         }
-    return HeadSet(classes, {n: h for n, h in heads.items() if weights.get(n, 0) > 0}, weights, report)
+    # The images the examples had (the fusion scores pairs like them; see HeadSet.covers).
+    modalities = tuple(m for m in ("vision", "tactile") if all(m in e.modalities for e in pool))
+    kept = {n: h for n, h in heads.items() if weights.get(n, 0) > 0}
+    return HeadSet(classes, kept, weights, report, modalities)
 
 
 def fit_adapter(
@@ -216,11 +219,14 @@ def fit_adapter(
     """Outside the job runner (benchmarks): LoRA on the clean LLM, the temperature and the
     fusion fitted on ``val``, everything written to ``folder``, and the adapter left active on
     ``engine``. Returns (the LoRA run's result, the temperature, the :class:`HeadSet`)."""
+    import shutil
+
     from finetune.evaluation import evaluate_examples
     from finetune.lora import LoraSettings, fit_temperature, train_lora, write_task_info
 
     model = engine.model
     engine.set_adapter(None)
+    shutil.rmtree(folder, ignore_errors=True)  # nothing of an earlier fit in a reused folder
     served, model.llm = model.llm, clean_llm
     try:
         result = train_lora(model, train, val, task, classes, folder, settings or LoraSettings())

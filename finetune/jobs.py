@@ -502,7 +502,10 @@ class Runner:
             temperature = fit_temperature(raw, truth)
             # The heads on the frozen features, and the fusion of them with the adapted LLM,
             # fitted on validation; then the adapter is judged on test as chat will load it.
-            heads = fit_fusion(train, val, classes, raw, seed=settings.seed) if val else None
+            # (A run queued before runs had a test split is judged on validation: no fusion is
+            # fitted there, so that figure stays one no part of the adapter was fitted on.)
+            fits = val and ids["test"]
+            heads = fit_fusion(train, val, classes, raw, seed=settings.seed) if fits else None
             write_task_info(
                 partial,
                 task=task,

@@ -25,6 +25,7 @@ This module is pure: arrays in, arrays out; fitting lives in :mod:`finetune.head
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,8 +37,6 @@ from vitatouch.errors import VitaTouchError
 FEATURES = ("vision", "tactile", "tactile_raw", "shared")
 COMPONENTS = (*FEATURES, "llm")
 HEADS_FILE = "heads.safetensors"
-# Which image each feature is computed from (a pair without it is scored without the head).
-NEEDS = {"vision": "vision", "tactile": "tactile", "tactile_raw": "tactile", "shared": None}
 
 
 def pool_tokens(tokens: torch.Tensor) -> torch.Tensor:
@@ -70,12 +69,16 @@ class HeadSet:
         weights: the fusion's weight of each component (0 or missing: not used).
         report: what the run measured of each component (validation accuracy, NLL), kept so an
             engineer sees what the adaptation chose and why.
+        modalities: the images of the pairs it was fitted on; it scores only pairs like them
+            (the shared-space feature of one image is not that of a pair, and a weight fitted
+            beside a head the pair lacks does not hold without it).
     """
 
     classes: list[str]
     heads: dict[str, LinearHead] = field(default_factory=dict)
     weights: dict[str, float] = field(default_factory=dict)
     report: dict = field(default_factory=dict)
+    modalities: tuple[str, ...] = ("vision", "tactile")
 
     @property
     def used(self) -> list[str]:
@@ -86,20 +89,35 @@ class HeadSet:
         """The features a pair must carry for this fusion (the heads with a weight)."""
         return {c for c in self.used if c != "llm"}
 
+    def covers(self, modalities: Sequence[str], features: Mapping[str, torch.Tensor]) -> bool:
+        """Whether the fusion scores this pair: it has every feature a weighted head reads, and
+        where the shared-space head is weighted, the same images the fusion was fitted on (one
+        image's embedding is not a pair's)."""
+        needs = self.needs()
+        same_images = set(modalities) == set(self.modalities)
+        return needs <= set(features) and ("shared" not in needs or same_images)
+
     def logits(
-        self, llm_scores: torch.Tensor | None, features: Mapping[str, torch.Tensor]
+        self,
+        llm_scores: torch.Tensor | None,
+        features: Mapping[str, torch.Tensor],
+        modalities: Sequence[str] | None = None,
     ) -> torch.Tensor | None:
-        """Fused logits (C,) of one pair; components the pair lacks are left out. None when the
-        pair has none of the components with a weight (the caller falls back to the LLM)."""
+        """Fused logits (C,) of one pair, or None when the fusion does not cover it (another set
+        of images than it was fitted on, a feature a weighted head reads missing, or no
+        component with a weight): the caller then falls back to the LLM's calibrated scores."""
+        if not self.used or not self.covers(modalities or self.modalities, features):
+            return None
+        if "llm" in self.used and llm_scores is None:
+            return None
         parts = []
         for c in self.used:
             w = float(self.weights[c])
             if c == "llm":
-                if llm_scores is not None:
-                    parts.append(w * torch.log_softmax(llm_scores.float(), dim=-1))
-            elif c in features and features[c] is not None:
+                parts.append(w * torch.log_softmax(llm_scores.float(), dim=-1))
+            else:
                 parts.append(w * self.heads[c].log_probs(features[c]))
-        return sum(parts) if parts else None
+        return sum(parts)
 
     # -- files ------------------------------------------------------------------------------
 
@@ -115,7 +133,12 @@ class HeadSet:
         }
         if tensors:
             save_file(tensors, str(Path(folder) / HEADS_FILE))
-        return {"classes": list(self.classes), "weights": dict(self.weights), "report": self.report}
+        return {
+            "classes": list(self.classes),
+            "weights": dict(self.weights),
+            "report": self.report,
+            "modalities": list(self.modalities),
+        }
 
     @classmethod
     def load(cls, folder: str | Path, info: Mapping) -> HeadSet:
@@ -131,8 +154,9 @@ class HeadSet:
             weights = {str(k): float(v) for k, v in dict(info["weights"]).items() if k in COMPONENTS}
         except (KeyError, TypeError, ValueError) as exc:
             raise VitaTouchError(f"{folder}: the adapter's fusion is unreadable ({exc})") from None
-        if any(not (w >= 0) for w in weights.values()):
+        if any(not (math.isfinite(w) and w >= 0) for w in weights.values()):
             raise VitaTouchError(f"{folder}: the adapter's fusion has a negative or undefined weight")
+        modalities = tuple(str(m) for m in info.get("modalities", ("vision", "tactile")))
         heads: dict[str, LinearHead] = {}
         wanted = [c for c, w in weights.items() if c != "llm" and w > 0]
         if wanted:
@@ -147,10 +171,18 @@ class HeadSet:
                     head = LinearHead(*(t[f"{name}.{p}"] for p in ("mean", "scale", "weight", "bias")))
                 except KeyError:
                     raise VitaTouchError(f"{folder}: {HEADS_FILE} has no head {name!r}") from None
-                if head.weight.shape[0] != len(classes):
+                d = head.mean.shape[-1]
+                shapes_ok = (
+                    head.mean.shape == head.scale.shape == (d,)
+                    and head.weight.shape == (len(classes), d)
+                    and head.bias.shape == (len(classes),)
+                )
+                if not shapes_ok:
                     raise VitaTouchError(f"{folder}: head {name!r} does not have one output per class")
+                if not all(torch.isfinite(t).all() for t in (head.mean, head.scale, head.weight, head.bias)):
+                    raise VitaTouchError(f"{folder}: head {name!r} holds values that are not finite")
                 heads[name] = head
-        return cls(classes, heads, weights, dict(info.get("report", {})))
+        return cls(classes, heads, weights, dict(info.get("report", {})), modalities)
 
 
 def read_fusion(folder: str | Path) -> HeadSet | None:

@@ -25,7 +25,7 @@ import torch
 
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
-from vitatouch.heads import HeadSet, pair_features
+from vitatouch.heads import HeadSet, pair_features, pool_tokens
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 
@@ -57,8 +57,10 @@ class PairContext:
     # The cache under each LLM state (None: the base model; else the adapter's name): a task
     # adapter answers its own task, the base model the others, each from its own cache.
     caches: dict = field(default_factory=dict)
-    # The frozen features an adapter's few-shot heads read (vitatouch.heads.FEATURES).
+    # The frozen features an adapter's few-shot heads read (vitatouch.heads.FEATURES), and the
+    # raw tactile frame (1, 3, S, S) that ``tactile_raw`` is computed from when first needed.
     features: dict = field(default_factory=dict)
+    raw_tactile: torch.Tensor | None = None
 
 
 @dataclass
@@ -334,15 +336,12 @@ class Engine:
             mods = tuple(n for n, x in (("vision", q_v), ("tactile", q_t)) if x is not None)
             ctx = self.context(prefix[0], mods, z, task=task)
             ctx.modality_embeddings = parts
-            # The heads' features: pooling what was encoded costs nothing; the raw tactile
-            # frame through the frozen encoder only when the active heads read it.
-            wanted = self.heads.needs() if self.heads is not None else set()
-            raw_t = (
-                to_tensor([tactile], cfg.vision.image_size)
-                if tactile is not None and "tactile_raw" in wanted
-                else None
-            )
-            ctx.features = pair_features(m, tok_v, tok_t, raw_t, z[None])[0]
+            # The heads' features: pooling what was encoded costs nothing; the raw tactile frame
+            # through the frozen encoder is computed when a head first reads it (whichever
+            # adapter is active by then), from the frame kept here.
+            ctx.features = pair_features(m, tok_v, tok_t, None, z[None])[0]
+            if tactile is not None:
+                ctx.raw_tactile = to_tensor([tactile], cfg.vision.image_size)
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -635,7 +634,8 @@ class Engine:
         raw = self.score(ctx, question, classes, history, task=task)
         heads = self.heads
         if heads is not None and task == self._adapter_task and list(classes) == heads.classes:
-            logits = heads.logits(raw, ctx.features)  # the adapter's fusion of heads and LLM
+            self._complete_features(ctx, heads.needs())
+            logits = heads.logits(raw, ctx.features, ctx.modalities)  # the adapter's fusion
             if logits is not None:
                 return torch.softmax(logits, dim=0), raw
         fusion = self.fusion.get(task)
@@ -647,6 +647,22 @@ class Engine:
             if float(logits.max() - logits.min()) > 0:  # weights of 0 for all it has: no score
                 return torch.softmax(logits, dim=0), raw
         return self.confidence(task, raw), raw
+
+    @torch.no_grad()
+    def _complete_features(self, ctx: PairContext, needed: set[str]) -> None:
+        """Compute a feature the heads read that the pair's encoding left out (the raw tactile
+        frame through the frozen encoder), once per pair."""
+        if "tactile_raw" in needed and "tactile_raw" not in ctx.features and ctx.raw_tactile is not None:
+            with self._lock:
+                ctx.features["tactile_raw"] = pool_tokens(self.model.vision_tokens(ctx.raw_tactile))[0]
+
+    def fusion_covers(self, ctx: PairContext) -> bool:
+        """Whether the active adapter's fused score (if it has one) covers this pair; an adapter
+        without heads covers every pair its LLM does."""
+        if self.heads is None or not self.heads.used:
+            return True
+        self._complete_features(ctx, self.heads.needs())
+        return self.heads.covers(ctx.modalities, ctx.features)
 
     def describes(self, task: str) -> bool:
         """Whether a question of ``task`` gets a whole scored answer (a closed-set label or a

@@ -178,6 +178,7 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
         if name != "fused":
             assert 0 <= measured["val_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
     assert info["fusion"]["weights"] == after["fusion"]
+    assert any(w > 0 for c, w in after["fusion"].items() if c != "llm"), after["components"]
     # Nothing is active until someone activates it.
     assert store.active_adapter(runner.base_model) is None
     # The adapter as chat loads it (hash-checked, swapped in) gives the same class scores as a

@@ -49,6 +49,9 @@ def test_a_head_learns_a_separable_feature_and_a_missing_class_gets_no_probabili
     two = y != 2
     head2 = fit_head(x[two], y[two], 3, c=1.0)
     assert float(head2.log_probs(xt).exp()[:, 2].max()) < 1e-6
+    # The binary form sklearn returns, turned into two rows: the two seen classes read right.
+    seen = [i for i, e in enumerate(test) if CLASSES.index(e.label) < 2]
+    assert head2.log_probs(xt[seen]).argmax(1).tolist() == [CLASSES.index(test[i].label) for i in seen]
 
 
 def test_the_fusion_weighs_what_helps_on_validation_and_gives_noise_no_weight():
@@ -92,3 +95,36 @@ def test_heads_save_and_reload_with_the_same_scores(tmp_path):
         read_fusion(tmp_path)
     with pytest.raises(VitaTouchError, match="negative"):
         HeadSet.load(tmp_path, {"classes": CLASSES, "weights": {"llm": -1.0}})
+
+
+def test_the_fusion_scores_only_pairs_like_those_it_was_fitted_on():
+    train, val = _examples(5, 0), _examples(3, 1)
+    heads = fit_fusion(train, val, CLASSES, None)
+    assert heads.modalities == ("vision", "tactile") and heads.needs() == {"tactile_raw"}
+    pair = _examples(1, 7)[0]
+    both = ("vision", "tactile")
+    assert heads.covers(both, pair.features) and heads.logits(None, pair.features, both) is not None
+    # A weighted head's feature missing (a pair without touch): not covered, the LLM answers.
+    no_touch = {k: v for k, v in pair.features.items() if k != "tactile_raw"}
+    assert not heads.covers(("vision",), no_touch) and heads.logits(None, no_touch, ("vision",)) is None
+    # The shared-space head reads a pair's joint embedding: one image's embedding is not covered.
+    shared = fit_fusion(_examples(5, 0, informative="shared"), _examples(3, 1, informative="shared"),
+                        CLASSES, None)  # fmt: skip
+    assert shared.needs() == {"shared"}
+    assert shared.covers(both, pair.features) and not shared.covers(("vision",), pair.features)
+
+
+def test_heads_that_do_not_fit_their_classes_or_hold_non_finite_values_are_refused(tmp_path):
+    heads = fit_fusion(_examples(5, 0), _examples(3, 1), CLASSES, None)
+    info = heads.save(tmp_path)
+    with pytest.raises(VitaTouchError, match="negative or undefined"):
+        HeadSet.load(tmp_path, {**info, "weights": {"tactile_raw": float("inf")}})
+    with pytest.raises(VitaTouchError, match="one output per class"):
+        HeadSet.load(tmp_path, {**info, "classes": CLASSES[:2]})
+    from safetensors.torch import load_file, save_file
+
+    t = load_file(str(tmp_path / HEADS_FILE))
+    t["tactile_raw.bias"][0] = float("nan")
+    save_file(t, str(tmp_path / HEADS_FILE))
+    with pytest.raises(VitaTouchError, match="not finite"):
+        HeadSet.load(tmp_path, info)
