@@ -13,20 +13,24 @@ import torch
 from vitatouch.sim.writer import SimConfig, write_dataset
 
 REPO = Path(__file__).resolve().parents[1]
+# What lies beside a clone in this project's layout: the shared data, paper and notes. A clone
+# elsewhere has none of it, so a test that reads it passes here and fails there.
+BESIDE = REPO.parent / "shared"
 
 
 def _beside_the_clone(path) -> bool:
-    """Whether ``path`` lies beside the repository (``../shared`` and the like), not in it."""
+    """Whether ``path`` lies in the folder beside the repository (``../shared``)."""
+    if isinstance(path, int):
+        return False
     try:
-        p = Path(os.fsdecode(path)).resolve() if not isinstance(path, int) else None
+        return Path(os.fsdecode(path)).resolve().is_relative_to(BESIDE)
     except (TypeError, ValueError, OSError):
         return False
-    return p is not None and p.is_relative_to(REPO.parent) and not p.is_relative_to(REPO)
 
 
 def _refuse_reads_beside_the_clone(event: str, args: tuple) -> None:
-    # A clone stands alone: a test that opens a file next to the repository (the shared real
-    # captures, say) passes here and fails on a fresh clone, so it fails here too.
+    # A clone stands alone: a test that opens a file of ../shared (the real captures, say)
+    # passes here and fails on a fresh clone, so it fails here too.
     if event == "open" and args and _beside_the_clone(args[0]):
         raise PermissionError(f"a test read {args[0]}, outside the repository; keep test data in tests/data")
 

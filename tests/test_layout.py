@@ -102,3 +102,12 @@ def test_the_shipped_screenshots_show_the_shipped_model():
     assert shown == read_meta(default_checkpoint())["id"], (
         "docs/screens/ show another model than checkpoints/default: retake them with docs/screens/take.py"
     )
+
+
+def test_a_test_that_reads_beside_the_clone_fails_here_as_it_would_on_a_fresh_clone(tmp_path):
+    from tests.conftest import BESIDE
+
+    with pytest.raises(PermissionError, match="outside the repository"):
+        open(BESIDE / "data" / "real" / "README.md")
+    (tmp_path / "ok.txt").write_text("inside the test's own folder")  # elsewhere is fine
+    assert (tmp_path / "ok.txt").read_text()
