@@ -45,9 +45,26 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="vitatouch-screens-"))
     sim = tmp / "sim"
     subprocess.run(
-        [sys.executable, "-m", "app.cli", "sim", "--out", str(sim), "--objects", "16",
-         "--pairs-per-object", "2", "--seed", "11", "--defect-types", "scratch,dent",
-         "--defect-rate", "0.6", "--no-baselines", "--quiet"],
+        [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "sim",
+            "--out",
+            str(sim),
+            "--objects",
+            "16",
+            "--pairs-per-object",
+            "2",
+            "--seed",
+            "11",
+            "--defect-types",
+            "scratch,dent",
+            "--defect-rate",
+            "0.6",
+            "--no-baselines",
+            "--quiet",
+        ],
         check=True,
     )
     station = Station(tmp / "data", checkpoint=args.checkpoint, worker_idle_exit_s=5)
@@ -104,6 +121,26 @@ def main(argv: list[str] | None = None) -> int:
             page.get_by_role("tab", name="Data").click()
             page.wait_for_timeout(1500)
             page.screenshot(path=str(out / "data.png"), full_page=True)
+
+            # The sensor panel: the tests' real GelSight presses played as a sensor.
+            page.get_by_role("tab", name="Inspect").click()
+            page.get_by_text("Tactile sensor").click()
+            expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
+            page.locator("#sensor-device input").fill(
+                str(ROOT / "tests" / "data" / "real" / "taxim_ball_presses")
+            )
+            page.locator("#sensor-device input").press("Enter")
+            page.click("#sensor-connect")
+            expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
+            page.click("#sensor-bg")
+            expect(page.locator("#sensor-status")).to_contain_text("Background captured", timeout=60_000)
+            page.click("#sensor-press")
+            expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
+            page.get_by_label("Live depth preview").check()
+            expect(page.locator("#sensor-status")).to_contain_text("Live:", timeout=60_000)
+            page.wait_for_timeout(1500)
+            page.screenshot(path=str(out / "sensor.png"), full_page=True)
+            page.get_by_label("Live depth preview").uncheck()
             browser.close()
     finally:
         import gradio as gr

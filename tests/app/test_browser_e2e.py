@@ -154,7 +154,7 @@ def test_the_readme_screenshots_are_taken_by_a_script_that_runs(tmp_path, test_c
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert sorted(p.name for p in out.glob("*.png")) == [
-        "adapt.png", "data.png", "inspect.png", "labels.png", "review.png"
+        "adapt.png", "data.png", "inspect.png", "labels.png", "review.png", "sensor.png"
     ]  # fmt: skip
     assert (out / "model.txt").read_text().strip() in proc.stdout
 
