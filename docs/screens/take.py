@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -126,9 +127,10 @@ def main(argv: list[str] | None = None) -> int:
             page.get_by_role("tab", name="Inspect").click()
             page.get_by_text("Tactile sensor").click()
             expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
-            page.locator("#sensor-device input").fill(
-                str(ROOT / "tests" / "data" / "real" / "taxim_ball_presses")
-            )
+            # A path relative to the repository, where the station runs, so the picture shows
+            # no folder of this machine.
+            os.chdir(ROOT)
+            page.locator("#sensor-device input").fill("tests/data/real/taxim_ball_presses")
             page.locator("#sensor-device input").press("Enter")
             page.click("#sensor-connect")
             expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
