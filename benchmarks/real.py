@@ -175,8 +175,8 @@ def run(
                 "train_n": len(train),
                 "val_n": len(val),
                 "test_n": len(test),
-                "adapted": _balanced_from_confusion(adapted["confusion"]),
-                "lora_only": _balanced_from_confusion(lora_only["confusion"]),
+                "adapted": _mean_recall(adapted),
+                "lora_only": _mean_recall(lora_only),
                 "probe_rgb": balanced_accuracy(truth, _probe(train + val, test, "vision", classes), classes)
                 if all("vision" in e.features for e in train + val + test)
                 else None,
@@ -219,8 +219,10 @@ def run(
     }
 
 
-def _balanced_from_confusion(confusion: dict) -> float:
-    recalls = [row[i] / sum(row) for i, row in enumerate(confusion["matrix"]) if sum(row)]
+def _mean_recall(metrics: dict) -> float:
+    """Balanced accuracy from :func:`finetune.evaluation.classification_metrics`' per-class
+    recall (the classes present in the truth), as :func:`balanced_accuracy` computes it."""
+    recalls = [r for r in metrics["per_class_recall"].values() if r is not None]
     return sum(recalls) / len(recalls) if recalls else float("nan")
 
 

@@ -222,7 +222,7 @@ def fit_adapter(
     import shutil
 
     from finetune.evaluation import evaluate_examples
-    from finetune.lora import LoraSettings, fit_temperature, train_lora, write_task_info
+    from finetune.lora import LoraSettings, train_lora
 
     model = engine.model
     engine.set_adapter(None)
@@ -234,9 +234,37 @@ def fit_adapter(
         model.llm = served
     engine.set_adapter(folder, adapter_id=str(folder))
     _, raw, truth = evaluate_examples(engine, val, task, classes)
-    temperature = fit_temperature(raw, truth)
-    heads = fit_fusion(train, val, classes, raw, seed=getattr(settings, "seed", 0)) if val else None
-    fusion = {"fusion": heads.save(folder)} if heads is not None else {}
-    write_task_info(folder, task=task, classes=classes, temperature=temperature, **fusion, **(extra or {}))
-    engine.set_adapter(folder, adapter_id=str(folder))
+    temperature, heads = finish_adapter(
+        engine, folder, train, val, raw, truth, task, classes, seed=getattr(settings, "seed", 0),
+        adapter_id=str(folder), **(extra or {}),
+    )  # fmt: skip
     return result, temperature, heads
+
+
+def finish_adapter(
+    engine,
+    folder,
+    train: Sequence[Example],
+    val: Sequence[Example],
+    raw: Sequence[torch.Tensor],
+    truth: Sequence[int],
+    task: str,
+    classes: Sequence[str],
+    *,
+    seed: int = 0,
+    fuse: bool = True,
+    adapter_id: str,
+    **extra,
+):
+    """After LoRA: the confidence temperature from the adapted LLM's validation scores (``raw``,
+    ``truth``), the heads and their fusion (unless ``fuse`` is False or there is no validation),
+    ``vitatouch_task.json`` written with ``extra``, and the finished adapter put on ``engine``
+    as chat will load it. Returns (the temperature, the :class:`HeadSet` or None)."""
+    from finetune.lora import fit_temperature, write_task_info
+
+    temperature = fit_temperature(raw, truth)
+    heads = fit_fusion(train, val, classes, raw, seed=seed) if fuse and val else None
+    fusion = {"fusion": heads.save(folder)} if heads is not None else {}
+    write_task_info(folder, task=task, classes=classes, temperature=temperature, **extra, **fusion)
+    engine.set_adapter(folder, adapter_id=adapter_id)
+    return temperature, heads

@@ -32,15 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from finetune.heads import fit_fusion
+from finetune.heads import finish_adapter
 from finetune.lora import (
     Cancelled,
     LoraSettings,
     encode_examples,
-    fit_temperature,
     task_for,
     train_lora,
-    write_task_info,
 )
 from storage.blobs import fsync_dir
 from storage.errors import NotFound, StorageError
@@ -499,24 +497,16 @@ class Runner:
             progress({"phase": "evaluating", "step": 0, "total": len(val) + len(test)}, force=True)
             both = len(val) + len(test)
             _, raw, truth = evaluate_examples(self.engine, val, task, classes, evaluating(0, both))
-            temperature = fit_temperature(raw, truth)
             # The heads on the frozen features, and the fusion of them with the adapted LLM,
             # fitted on validation; then the adapter is judged on test as chat will load it.
             # (A run queued before runs had a test split is judged on validation: no fusion is
             # fitted there, so that figure stays one no part of the adapter was fitted on.)
-            fits = val and ids["test"]
-            heads = fit_fusion(train, val, classes, raw, seed=settings.seed) if fits else None
-            write_task_info(
-                partial,
-                task=task,
-                classes=classes,
-                temperature=temperature,
-                label_set=run.label_set,
-                run_id=run_id,
+            temperature, heads = finish_adapter(
+                self.engine, partial, train, val, raw, truth, task, classes,
+                seed=settings.seed, fuse=bool(ids["test"]), adapter_id=f"run{run_id}",
+                label_set=run.label_set, run_id=run_id,
                 **({"product": hp["product"]} if hp.get("product") else {}),
-                **({"fusion": heads.save(partial)} if heads is not None else {}),
-            )
-            self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
+            )  # fmt: skip
             after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(val), both))
             if cancelled():
                 raise Cancelled()

@@ -58,9 +58,9 @@ class PairContext:
     # adapter answers its own task, the base model the others, each from its own cache.
     caches: dict = field(default_factory=dict)
     # The frozen features an adapter's few-shot heads read (vitatouch.heads.FEATURES), and the
-    # raw tactile frame (1, 3, S, S) that ``tactile_raw`` is computed from when first needed.
+    # raw tactile frame (H, W, 3) that ``tactile_raw`` is computed from when first needed.
     features: dict = field(default_factory=dict)
-    raw_tactile: torch.Tensor | None = None
+    raw_tactile: np.ndarray | None = None
 
 
 @dataclass
@@ -340,8 +340,7 @@ class Engine:
             # through the frozen encoder is computed when a head first reads it (whichever
             # adapter is active by then), from the frame kept here.
             ctx.features = pair_features(m, tok_v, tok_t, None, z[None])[0]
-            if tactile is not None:
-                ctx.raw_tactile = to_tensor([tactile], cfg.vision.image_size)
+            ctx.raw_tactile = tactile
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -653,8 +652,9 @@ class Engine:
         """Compute a feature the heads read that the pair's encoding left out (the raw tactile
         frame through the frozen encoder), once per pair."""
         if "tactile_raw" in needed and "tactile_raw" not in ctx.features and ctx.raw_tactile is not None:
+            pixels = to_tensor([ctx.raw_tactile], self.model.cfg.vision.image_size)
             with self._lock:
-                ctx.features["tactile_raw"] = pool_tokens(self.model.vision_tokens(ctx.raw_tactile))[0]
+                ctx.features["tactile_raw"] = pool_tokens(self.model.vision_tokens(pixels))[0]
 
     def fusion_covers(self, ctx: PairContext) -> bool:
         """Whether the active adapter's fused score (if it has one) covers this pair; an adapter

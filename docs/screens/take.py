@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.services import Station
     from app.ui import launch
     from storage.importers import import_dataset
-    from tests.app.helpers import free_port
+    from tests.app.helpers import free_port, play_recording_as_sensor
 
     tmp = Path(tempfile.mkdtemp(prefix="vitatouch-screens-"))
     sim = tmp / "sim"
@@ -125,21 +125,10 @@ def main(argv: list[str] | None = None) -> int:
 
             # The sensor panel: the tests' real GelSight presses played as a sensor.
             page.get_by_role("tab", name="Inspect").click()
-            page.get_by_text("Tactile sensor").click()
-            expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
             # A path relative to the repository, where the station runs, so the picture shows
             # no folder of this machine.
             os.chdir(ROOT)
-            page.locator("#sensor-device input").fill("tests/data/real/taxim_ball_presses")
-            page.locator("#sensor-device input").press("Enter")
-            page.click("#sensor-connect")
-            expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
-            page.click("#sensor-bg")
-            expect(page.locator("#sensor-status")).to_contain_text("Background captured", timeout=60_000)
-            page.click("#sensor-press")
-            expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
-            page.get_by_label("Live depth preview").check()
-            expect(page.locator("#sensor-status")).to_contain_text("Live:", timeout=60_000)
+            play_recording_as_sensor(page, "tests/data/real/taxim_ball_presses")
             page.wait_for_timeout(1500)
             page.screenshot(path=str(out / "sensor.png"), full_page=True)
             page.get_by_label("Live depth preview").uncheck()

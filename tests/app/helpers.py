@@ -127,3 +127,22 @@ def run_adapter(station, name: str, like: int, *, before: dict, after: dict) -> 
     return station.store.complete_run(
         run, name=name, path=like_view.path, sha256=like_view.sha256, metrics_after=after
     )
+
+
+def play_recording_as_sensor(page, recording: str) -> None:
+    """In the browser, open the Inspect tab's sensor panel, play ``recording`` (a folder of
+    frames) as the sensor, capture its background and a press, and turn the live depth on."""
+    from playwright.sync_api import expect
+
+    page.get_by_text("Tactile sensor").click()
+    expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
+    page.locator("#sensor-device input").fill(recording)
+    page.locator("#sensor-device input").press("Enter")
+    page.click("#sensor-connect")
+    expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
+    page.click("#sensor-bg")
+    expect(page.locator("#sensor-status")).to_contain_text("Background captured", timeout=60_000)
+    page.click("#sensor-press")
+    expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
+    page.get_by_label("Live depth preview").check()
+    expect(page.locator("#sensor-status")).to_contain_text("Live:", timeout=60_000)

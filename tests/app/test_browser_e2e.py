@@ -17,7 +17,7 @@ from PIL import Image
 
 from app.services import Station
 from app.ui import launch
-from tests.app.helpers import free_port
+from tests.app.helpers import free_port, play_recording_as_sensor
 from tests.realdata import TAXIM
 
 REAL = TAXIM
@@ -65,18 +65,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             page.locator("#rgb-input input[type=file]").set_input_files(_png(tmp_path / "rgb.png", 99, 0))
             # The tactile image comes from the sensor panel: a recording of real presses plays
             # as the sensor; background first, then a press.
-            page.get_by_text("Tactile sensor").click()
-            expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
-            page.locator("#sensor-device input").fill(str(REAL))
-            page.locator("#sensor-device input").press("Enter")
-            page.click("#sensor-connect")
-            expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
-            page.click("#sensor-bg")
-            expect(page.locator("#sensor-status")).to_contain_text("Background captured", timeout=60_000)
-            page.click("#sensor-press")
-            expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
-            page.get_by_label("Live depth preview").check()
-            expect(page.locator("#sensor-status")).to_contain_text("Live:", timeout=60_000)
+            play_recording_as_sensor(page, str(REAL))
             page.wait_for_timeout(1500)
             page.screenshot(path=str(shots / "sensor.png"), full_page=True)
             page.get_by_label("Live depth preview").uncheck()
@@ -157,4 +146,3 @@ def test_the_readme_screenshots_are_taken_by_a_script_that_runs(tmp_path, test_c
         "adapt.png", "data.png", "inspect.png", "labels.png", "review.png", "sensor.png"
     ]  # fmt: skip
     assert (out / "model.txt").read_text().strip() in proc.stdout
-
