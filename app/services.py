@@ -48,7 +48,9 @@ HOLD = "hold for manual inspection"
 VERDICT_MARGIN = 0.15
 #: The held-out accuracy a defect adapter must have measured for the sorter to act on its
 #: verdict; below it (or unmeasured) the verdict is shown but every part is held for a person.
-#: A model right on 57% of its held-out pairs would reject good parts and pass bad ones.
+#: A model right on 57% of its held-out pairs would reject good parts and pass bad ones. The
+#: measurement is a sample: the sorter goes by its Wilson 95% lower bound, so 20 of 21 held-out
+#: pairs (95%, bound 77%) is not yet enough, 49 of 50 (bound 89%) is.
 MIN_SORT_ACCURACY = 0.8
 ROLL_BACK = "roll back"
 #: Stored samples whose encoded pair the robot API keeps, most recent first.
@@ -60,6 +62,16 @@ def _fraction(x) -> float | None:
     if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or not 0 <= x <= 1:
         return None
     return float(x)
+
+
+def wilson_lower(accuracy: float, n: int, z: float = 1.96) -> float:
+    """The Wilson score interval's lower bound of a proportion measured on ``n`` trials (95%
+    by default): what an accuracy of 0.95 on 21 pairs can be trusted to be at least."""
+    if n <= 0:
+        return 0.0
+    centre = accuracy + z * z / (2 * n)
+    spread = z * math.sqrt(accuracy * (1 - accuracy) / n + z * z / (4 * n * n))
+    return max(0.0, (centre - spread) / (1 + z * z / n))
 
 
 def measured_words(measured: dict) -> str:
@@ -465,6 +477,7 @@ class Station:
             latency_ms=ans.latency_ms,
             model_id=ans.model.get("checkpoint"),
             adapter_id=ans.model.get("adapter"),
+            familiar=ans.familiar,
         )
         ins.history.append((question, ans.answer))
         ins.turns.append(
@@ -488,7 +501,13 @@ class Station:
             text += piece
             yield text
         ans = Answer(
-            text.strip(), task, None, None, (time.perf_counter() - t0) * 1000, self.engine.version_for(task)
+            text.strip(),
+            task,
+            None,
+            None,
+            (time.perf_counter() - t0) * 1000,
+            self.engine.version_for(task),
+            familiarity=self.engine.familiarity(ins.ctx, task),
         )
         yield ans, self._record(ins, question, ans)
 
@@ -534,7 +553,20 @@ class Station:
             "sort": sort,
             "model": ans.model,
             "adapter_measured": self.adapter_measured(ans.model.get("adapter")),
+            "familiar": ans.familiar,
+            "familiarity": ans.familiarity,
         }
+        if ans.familiar is False:
+            # Nothing the model or the adapter learnt is like this pair: its verdict is a guess,
+            # and the sorter holds it whatever the verdict (an uncertain one too), saying why.
+            odd = [m for m, v in ans.familiarity["images"].items() if not v["familiar"]]
+            names = " and ".join({"vision": "RGB", "tactile": "touch"}.get(m, m) for m in odd)
+            out["sort"] = HOLD
+            out["why"] = (
+                f"the {names} image is unlike anything the model or the adapter learnt; label a few "
+                "examples of this sensor or product and adapt"
+            )
+            return out
         why = self.hold_reason(out["adapter_measured"], ans.model.get("adapter"))
         if why is None and not self.engine.fusion_covers(ins.ctx):
             # The adapter was measured on pairs with both images through its heads; this pair's
@@ -591,6 +623,14 @@ class Station:
             return (
                 f"the defect adapter {name} was {measured_words(measured)}, under the {100 * need:g}% "
                 "this station needs to sort on its own"
+            )
+        # A sample's accuracy: its lower bound must clear the bar (unknown n: no bound at all).
+        bound = wilson_lower(measured["accuracy"], measured["n"] or 0)
+        if bound < need:
+            return (
+                f"the defect adapter {name} was {measured_words(measured)}: on so few pairs that is "
+                f"at least {100 * bound:.0f}% (95% confidence), under the {100 * need:g}% this station "
+                "needs to sort on its own; measure it on more held-out pairs"
             )
         return None
 

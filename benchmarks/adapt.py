@@ -150,7 +150,7 @@ def _table(
     """One defect set's cells (``tag`` names it: a line, or ``mixed``), and its encode rate."""
     import torch
 
-    from finetune.evaluation import evaluate_examples, prototype_metrics
+    from finetune.evaluation import evaluate_examples, llm_only_metrics, prototype_metrics
     from finetune.heads import fit_adapter
     from finetune.lora import Example, encode_examples
     from vitatouch.imageio import load_rgb
@@ -238,7 +238,7 @@ def _table(
                     engine, clean_llm, train, val, "defect", classes, folder, settings
                 )
                 wall = time.perf_counter() - t1 + encode_s_per_pair * (len(tr) + len(va))
-                test_m, _, _ = evaluate_examples(engine, test, "defect", classes)
+                test_m, test_raw, _ = evaluate_examples(engine, test, "defect", classes)
                 cell[variant] = {
                     "accuracy": test_m["accuracy"],
                     "per_class_recall": test_m["per_class_recall"],
@@ -249,7 +249,7 @@ def _table(
                     "wall_s": round(wall, 1),
                 }
                 if variant == "full":  # the paper's stage 3: the same LoRA, its scores alone
-                    lora_m, _, _ = evaluate_examples(engine, test, "defect", classes, fused=False)
+                    lora_m = llm_only_metrics(test_raw, test, classes)
                     cell["lora_only"] = {
                         "accuracy": lora_m["accuracy"],
                         "per_class_recall": lora_m["per_class_recall"],

@@ -54,6 +54,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
     import torch
 
     from vitatouch.data import read_background
+    from vitatouch.familiarity import judge
     from vitatouch.imageio import load_rgb
     from vitatouch.inference import Engine
 
@@ -69,6 +70,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         "description_cold": [],
         "description_warm": [],
         "encode": [],
+        "familiarity": [],
     }
     every: list[float] = []
     try:
@@ -88,6 +90,10 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
                 if ctx is None:
                     ctx = engine.encode(rgb, tac, background=bg)
                     kinds["encode"].append(ctx.encode_ms)
+                    # What judging the pair's familiarity adds (the engine does it once a pair).
+                    t1 = time.perf_counter()
+                    judge(ctx.features, ctx.modalities, engine.model_familiarity, engine.adapter_familiarity)
+                    kinds["familiarity"].append((time.perf_counter() - t1) * 1000)
                 answer = engine.ask(ctx, q.instruction, task=q.task if q.task != "defect" else None)
                 ms = (time.perf_counter() - start) * 1000
                 kind = ("closed" if answer.label is not None else "description") + (

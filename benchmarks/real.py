@@ -103,7 +103,7 @@ def run(
     """The figures as a dict (``markdown`` holds the table)."""
     import torch
 
-    from finetune.evaluation import evaluate_examples
+    from finetune.evaluation import evaluate_examples, llm_only_metrics
     from finetune.heads import fit_adapter
     from finetune.lora import LoraSettings, encode_examples, instructions_for, task_for
     from vitatouch.imageio import load_rgb
@@ -166,8 +166,8 @@ def run(
             folder = work / f"{g}-k{k}"
             result, _, heads = fit_adapter(engine, clean_llm, train, val, task, classes, folder, settings)
             wall = time.perf_counter() - t1 + encode_s * (len(train) + len(val))
-            adapted, _, _ = evaluate_examples(engine, test, task, classes)
-            lora_only, _, _ = evaluate_examples(engine, test, task, classes, fused=False)
+            adapted, raws, _ = evaluate_examples(engine, test, task, classes)
+            lora_only = llm_only_metrics(raws, test, classes)
             engine.set_adapter(None)
             fold = {
                 "held_out": g,

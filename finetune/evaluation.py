@@ -33,31 +33,43 @@ def evaluate_examples(
     task: str,
     classes: Sequence[str],
     progress: Callable[[int, int], None] | None = None,
-    *,
-    fused: bool = True,
 ) -> tuple[dict, list[torch.Tensor], list[int]]:
     """Ask each example the task's held-out question through ``engine`` (whatever adapter it has
     on), and score the closed-set answer as chat does (an adapter's fusion of its heads and the
-    LLM included). Returns the metrics, the LLM's raw class scores and the true class indices
-    (for the confidence temperature and the fusion). ``progress(done, total)`` after each.
-    ``fused=False``: the LLM's scores alone decide (the paper's LoRA-only stage 3)."""
+    LLM included). Returns the metrics (with ``familiar``: the share of the pairs within the
+    familiarity references), the LLM's raw class scores and the true class indices
+    (for the confidence temperature and the fusion, and :func:`llm_only_metrics`).
+    ``progress(done, total)`` after each."""
     questions = instructions_for(task, classes, held_out=True)
-    truth, pred, raws, idx = [], [], [], []
+    truth, pred, raws, idx, known = [], [], [], [], []
     for i, ex in enumerate(examples):
         if progress:
             progress(i, len(examples))
         ctx = engine.context(ex.prefix, ex.modalities, ex.embedding, task=task)
         ctx.features = ex.features
-        if fused:
-            probs, raw = engine.class_scores(ctx, task, questions[i % len(questions)], classes)
-        else:
-            probs = raw = engine.score(ctx, questions[i % len(questions)], classes, task=task)
+        probs, raw = engine.class_scores(ctx, task, questions[i % len(questions)], classes)
         best = int(torch.argmax(probs))
         truth.append(ex.label)
         pred.append(classes[best])
         raws.append(raw)
         idx.append(list(classes).index(ex.label))
-    return classification_metrics(truth, pred, classes), raws, idx
+        fam = engine.familiarity(ctx, task)
+        if fam is not None:
+            known.append(fam["familiar"])
+    metrics = classification_metrics(truth, pred, classes)
+    # The share of these pairs the answering model (and adapter) finds familiar.
+    metrics["familiar"] = round(sum(known) / len(known), 4) if known else None
+    return metrics, raws, idx
+
+
+def llm_only_metrics(
+    raws: Sequence[torch.Tensor], examples: Sequence[Example], classes: Sequence[str]
+) -> dict:
+    """The paper's LoRA-only stage 3 from an :func:`evaluate_examples` pass's raw LLM scores:
+    the LLM's own answers, without a second pass through it."""
+    classes = list(classes)
+    pred = [classes[int(torch.argmax(r))] for r in raws]
+    return classification_metrics([e.label for e in examples], pred, classes)
 
 
 def prototype_metrics(train: Sequence[Example], test: Sequence[Example], classes: Sequence[str]) -> dict:

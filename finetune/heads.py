@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from finetune.lora import Example
+from vitatouch.familiarity import fit_familiarity
 from vitatouch.heads import FEATURES, HeadSet, LinearHead
 
 STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
@@ -258,13 +259,19 @@ def finish_adapter(
 ):
     """After LoRA: the confidence temperature from the adapted LLM's validation scores (``raw``,
     ``truth``), the heads and their fusion (unless ``fuse`` is False or there is no validation),
-    ``vitatouch_task.json`` written with ``extra``, and the finished adapter put on ``engine``
+    the familiarity references of the examples' images, ``vitatouch_task.json`` written with
+    ``extra``, and the finished adapter put on ``engine``
     as chat will load it. Returns (the temperature, the :class:`HeadSet` or None)."""
     from finetune.lora import fit_temperature, write_task_info
 
     temperature = fit_temperature(raw, truth)
     heads = fit_fusion(train, val, classes, raw, seed=seed) if fuse and val else None
     fusion = {"fusion": heads.save(folder)} if heads is not None else {}
+    # What the adapter was fitted on, so its sensor and product become familiar (thresholds
+    # out of fold: every labelled example is part of the fit).
+    known = fit_familiarity([e.features for e in [*train, *val]], source="adapter")
+    if known is not None:
+        fusion["familiarity"] = known.save(folder)
     write_task_info(folder, task=task, classes=classes, temperature=temperature, **extra, **fusion)
     engine.set_adapter(folder, adapter_id=adapter_id)
     return temperature, heads

@@ -224,10 +224,18 @@ def _run_layers(decoder, layers, hidden: torch.Tensor, cache=None) -> torch.Tens
     """
     from transformers.masking_utils import create_causal_mask
 
-    past = cache.get_seq_length() if cache is not None else 0
+    # The cache is sized by the first of these layers' own slot (the top layers' slots are
+    # filled when the bottom's are not).
+    first = getattr(layers[0].self_attn, "layer_idx", 0) if len(layers) else 0
+    past = cache.get_seq_length(first) if cache is not None else 0
     positions = torch.arange(past, past + hidden.shape[1])[None]
     mask = create_causal_mask(
-        config=decoder.config, inputs_embeds=hidden, attention_mask=None, cache=cache, position_ids=positions
+        config=decoder.config,
+        inputs_embeds=hidden,
+        attention_mask=None,
+        cache=cache,
+        position_ids=positions,
+        layer_idx=first if cache is not None else None,
     )
     pos = decoder.rotary_emb(hidden, position_ids=positions)
     for layer in layers:
@@ -237,23 +245,30 @@ def _run_layers(decoder, layers, hidden: torch.Tensor, cache=None) -> torch.Tens
     return hidden
 
 
+def _run_shared_start(decoder, layers, start: torch.Tensor, rest: torch.Tensor):
+    """``layers`` over sequences that all begin with ``start`` (S, d), followed by their own
+    right-padded ``rest`` (B, T, d): the start runs once and its key/value cache serves the
+    batch (gradients flow through it). Returns (the start's output (S, d), the rest's (B, T, d))."""
+    from transformers import DynamicCache
+
+    shared = DynamicCache(config=decoder.config)
+    head_out = _run_layers(decoder, layers, start[None], shared)[0]
+    shared.batch_repeat_interleave(rest.shape[0])
+    return head_out, _run_layers(decoder, layers, rest, shared)
+
+
 def _run_bottom(decoder, layers, seqs: Sequence[_Sequence], head_len: int) -> list[torch.Tensor]:
     """The frozen bottom's output for each sequence (T_i, d), given that all of them start with
     the same ``head_len`` positions (the system text and the template's start: a third of a
     sequence). The shared start is run once and its key/value cache reused by every sequence,
     which gives the same result as running each sequence whole (a causal model's start never
     sees what follows it) at two thirds of the cost."""
-    from transformers import DynamicCache
-
     if head_len == 0:
         hidden = _run_layers(decoder, layers, _pad([s.embeds for s in seqs]))
         return [h[: s.embeds.shape[0]] for s, h in zip(seqs, hidden, strict=True)]
-    head = seqs[0].embeds[:head_len][None]
-    shared = DynamicCache(config=decoder.config)
-    head_out = _run_layers(decoder, layers, head, shared)[0]
-    cache = copy.deepcopy(shared)
-    cache.batch_repeat_interleave(len(seqs))
-    rest = _run_layers(decoder, layers, _pad([s.embeds[head_len:] for s in seqs]), cache)
+    head_out, rest = _run_shared_start(
+        decoder, layers, seqs[0].embeds[:head_len], _pad([s.embeds[head_len:] for s in seqs])
+    )
     return [torch.cat([head_out, r[: s.embeds.shape[0] - head_len]]) for s, r in zip(seqs, rest, strict=True)]
 
 
@@ -414,8 +429,19 @@ def train_lora(
             return settings.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
 
         def loss_of(batch: Sequence[_Sequence]) -> torch.Tensor:
-            hidden = _run_layers(top_decoder, top_layers, _pad([s.hidden for s in batch]))
-            targets = _pad([s.targets for s in batch], -100)
+            # The chat's head is the same in every sequence and predicts nothing: the top layers
+            # run it once a batch (a third of a sequence), as the bottom pass did.
+            if head_len:
+                _, hidden = _run_shared_start(
+                    top_decoder,
+                    top_layers,
+                    batch[0].hidden[:head_len],
+                    _pad([s.hidden[head_len:] for s in batch]),
+                )
+                targets = _pad([s.targets[head_len:] for s in batch], -100)
+            else:
+                hidden = _run_layers(top_decoder, top_layers, _pad([s.hidden for s in batch]))
+                targets = _pad([s.targets for s in batch], -100)
             where = targets != -100
             logits = head(norm(hidden[where]))  # only where a label token is predicted
             return F.cross_entropy(logits.float(), targets[where])

@@ -200,8 +200,12 @@ class Turn(Base):
     model_id: Mapped[str | None] = mapped_column(String(120))
     adapter_id: Mapped[str | None] = mapped_column(String(120))
     feedback: Mapped[int | None] = mapped_column(Integer)  # +1 like, -1 dislike, newest wins
-    # Review order, kept up to date so the queue is one index scan: the confidence, minus 2 when
-    # disliked, plus 2 when liked, 10 once corrected (out of the queue).
+    # Whether the pair was like what the answering model learnt (vitatouch.familiarity); NULL:
+    # not judged.
+    familiar: Mapped[bool | None] = mapped_column(Boolean)
+    # Review order, kept up to date so the queue is one index scan: the confidence, minus 4 when
+    # the pair was unfamiliar, minus 2 when disliked; liked: 2 plus the confidence, 10 once
+    # corrected (both out of the queue).
     review_score: Mapped[float] = mapped_column(Float, default=0.5)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 

@@ -47,7 +47,16 @@ from storage.models import (
 )
 
 #: Review-queue priority offsets: disliked answers come first, liked and corrected ones leave.
-_DISLIKED, _LIKED, _RESOLVED = -2.0, 2.0, 10.0
+_DISLIKED, _LIKED, _RESOLVED, _UNFAMILIAR = -2.0, 2.0, 10.0, -4.0
+
+
+def _review_score(confidence: float | None, familiar: bool | None, liked: bool | None) -> float:
+    """A turn's place in the review queue (lowest first): answers about unfamiliar pairs first,
+    disliked ones next, then by confidence; a liked answer leaves the queue."""
+    base = confidence if confidence is not None else 0.5
+    if liked:
+        return _LIKED + base
+    return base + (_UNFAMILIAR if familiar is False else 0.0) + (_DISLIKED if liked is False else 0.0)
 #: Below this many matching samples a part/operator filter drives the review-queue query.
 _SELECTIVE = 5000
 #: Allowed run status changes: a finished run stays finished (a late "succeeded" from a worker
@@ -125,6 +134,7 @@ class TurnView:
     model_id: str | None
     adapter_id: str | None
     created_at: dt.datetime
+    familiar: bool | None = None  # the pair was like what the model learnt (None: not judged)
 
 
 @dataclass(frozen=True)
@@ -665,8 +675,9 @@ class Store:
     def record_turn(self, conversation_id: int, *, question: str, answer: str, task: str,
                     label: str | None = None, confidence: float | None = None,
                     latency_ms: float | None = None, model_id: str | None = None,
-                    adapter_id: str | None = None) -> int:
-        """Keep one question and the model's answer; returns the turn id."""
+                    adapter_id: str | None = None, familiar: bool | None = None) -> int:
+        """Keep one question and the model's answer; returns the turn id. ``familiar``: whether
+        the pair was like what the answering model learnt (None: not judged)."""
         if confidence is not None and not 0.0 <= confidence <= 1.0:
             raise StorageError(f"confidence must be within 0..1, got {confidence}")
         with self.session() as s:
@@ -674,8 +685,8 @@ class Store:
                 raise NotFound(f"no conversation {conversation_id}")
             turn = Turn(conversation_id=conversation_id, question=question, answer=answer,
                         task=task, label=label, confidence=confidence, latency_ms=latency_ms,
-                        model_id=model_id, adapter_id=adapter_id,
-                        review_score=confidence if confidence is not None else 0.5)
+                        model_id=model_id, adapter_id=adapter_id, familiar=familiar,
+                        review_score=_review_score(confidence, familiar, None))
             s.add(turn)
             s.flush()
             return turn.id
@@ -688,9 +699,7 @@ class Store:
                 raise NotFound(f"no turn {turn_id}")
             turn.feedback = None if liked is None else (1 if liked else -1)
             if not turn.corrections:
-                base = turn.confidence if turn.confidence is not None else 0.5
-                turn.review_score = base + (0 if liked is None else (_LIKED if liked
-                                                                    else _DISLIKED))
+                turn.review_score = _review_score(turn.confidence, turn.familiar, liked)
 
     def correct_turn(self, turn_id: int, new_answer: str, *, operator: str,
                      reason: str | None = None, new_label: str | None = None,
@@ -749,7 +758,8 @@ class Store:
 
     def review_queue(self, f: SampleFilter | None = None, *, task: str | None = None,
                      limit: int = 50, offset: int = 0) -> list[TurnView]:
-        """Answers to review: disliked first, then lowest confidence; corrected ones drop out."""
+        """Answers to review: about unfamiliar pairs first, disliked next, then lowest
+        confidence; corrected and liked ones drop out."""
         if not 1 <= limit <= 1000 or offset < 0:
             raise StorageError("limit must be between 1 and 1000 and offset >= 0")
         with self.session(write=False) as s:
@@ -1163,7 +1173,7 @@ def _turn_view(t: Turn) -> TurnView:
         else t.label
     return TurnView(t.id, t.conversation_id, t.conversation.sample_id, t.question, current,
                     t.answer, t.task, label, t.confidence, t.feedback, bool(t.corrections),
-                    t.model_id, t.adapter_id, t.created_at)
+                    t.model_id, t.adapter_id, t.created_at, t.familiar)
 
 
 def _adapter_view(a: Adapter) -> AdapterView:

@@ -117,6 +117,7 @@ def evaluate_pairs(
     """Ask every question of every pair through the inference engine and score the answers."""
     from tqdm import tqdm
 
+    from vitatouch.familiarity import temper
     from vitatouch.inference import Engine
 
     engine = engine or Engine(model, meta)
@@ -151,6 +152,8 @@ def evaluate_pairs(
                     skipped[task] = skipped.get(task, 0) + 1
                     continue
                 probs, raw = engine.class_scores(ctx, task, q.instruction, tasks[task])
+                known = engine.familiarity(ctx, task)
+                probs = temper(probs, known)  # the confidence the station shows
                 rows.append(
                     {
                         "pair_id": pair.pair_id,
@@ -158,6 +161,7 @@ def evaluate_pairs(
                         "truth": truth,
                         "prediction": tasks[task][int(probs.argmax())],
                         "confidence": float(probs.max()),
+                        "familiar": None if known is None else known["familiar"],
                         "prediction_llm_only": tasks[task][int(raw.argmax())],
                         "scores": [float(s) for s in raw],
                     }
@@ -198,14 +202,18 @@ def score_rows(
                 r["prediction_llm_only"] == r["truth"] for r in sub
             ) / len(sub)
         if all("confidence" in r for r in sub):
-            metrics[f"{task}_ece"] = expected_calibration_error(
-                [r["confidence"] for r in sub], [r["prediction"] == r["truth"] for r in sub]
-            )
+            confidences = [r["confidence"] for r in sub]
+            correct = [r["prediction"] == r["truth"] for r in sub]
+            metrics[f"{task}_ece"] = expected_calibration_error(confidences, correct)
+            metrics[f"{task}_reliability"] = reliability_bins(confidences, correct)
         conf = [[0] * len(classes) for _ in classes]
         for r in sub:
             conf[classes.index(r["truth"])][classes.index(r["prediction"])] += 1
         metrics[f"{task}_confusion"] = {"classes": classes, "matrix": conf}
         metrics[f"{task}_n"] = len(sub)
+        judged = [r["familiar"] for r in sub if r.get("familiar") is not None]
+        if judged:  # the share of the pairs the model finds like what it learnt
+            metrics[f"{task}_familiar"] = sum(judged) / len(judged)
     mat = [r for r in rows if r["task"] == "material"]
     if mat:
         metrics["descriptor_recall"] = sum(descriptor_recall(r["prediction"], r["truth"]) for r in mat) / len(
@@ -235,6 +243,59 @@ def score_rows(
 
 
 @torch.no_grad()
+def image_features(model, images: Sequence[tuple], batch: int = 16) -> list[dict[str, torch.Tensor]]:
+    """Each (rgb, tactile, background) triple's pooled encoder features of its images (``vision``,
+    ``tactile``: what the familiarity references and the adapter heads read; either image may
+    be None), batched, without the LLM."""
+    from vitatouch.encoders import to_tensor
+    from vitatouch.heads import pool_tokens
+
+    cfg = model.cfg
+    out: list[dict[str, torch.Tensor]] = []
+    was_training = model.training
+    model.eval()
+    for start in range(0, len(images), batch):
+        chunk = list(images[start : start + batch])
+        feats: list[dict[str, torch.Tensor]] = [{} for _ in chunk]
+        have_v = [i for i, (rgb, _, _) in enumerate(chunk) if rgb is not None]
+        have_t = [i for i, (_, tac, _) in enumerate(chunk) if tac is not None]
+        if have_v:
+            tok = model.vision_tokens(to_tensor([chunk[i][0] for i in have_v], cfg.vision.image_size))
+            for j, i in enumerate(have_v):
+                feats[i]["vision"] = pool_tokens(tok[j : j + 1])[0].float()
+        if have_t:
+            frames = [model.tactile_input(chunk[i][1], chunk[i][2]) for i in have_t]
+            tok = model.tactile_tokens(to_tensor(frames, cfg.tactile.image_size))
+            for j, i in enumerate(have_t):
+                feats[i]["tactile"] = pool_tokens(tok[j : j + 1])[0].float()
+        out += feats
+    model.train(was_training)
+    return out
+
+
+def pair_image_features(model, pairs: Sequence[Pair]) -> list[dict[str, torch.Tensor]]:
+    """:func:`image_features` of a dataset's pairs (their images read 64 pairs at a time)."""
+    out: list[dict[str, torch.Tensor]] = []
+    for start in range(0, len(pairs), 64):
+        out += image_features(model, [_images(p, ("vision", "tactile")) for p in pairs[start : start + 64]])
+    return out
+
+
+def fit_checkpoint_familiarity(
+    model, train: Sequence[Pair], val: Sequence[Pair], out: str | Path
+) -> dict | None:
+    """The checkpoint's familiarity references (:mod:`vitatouch.familiarity`), fitted on its
+    training pairs with thresholds on its validation pairs, written into ``out``; returns what
+    ``meta.json`` keeps of them (None when there is too little to fit)."""
+    from vitatouch.familiarity import fit_familiarity
+
+    known = fit_familiarity(pair_image_features(model, train), pair_image_features(model, val))
+    if known is None:
+        return None
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return {**known.save(out), "fitted_on": {"train_pairs": len(train), "val_pairs": len(val)}}
+
+
 def calibrate(
     model, pairs: list[Pair], tasks: dict[str, list[str]], descriptions: Sequence[str] = ()
 ) -> tuple[dict, dict]:
@@ -389,18 +450,71 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
     return {"llm": round(float(e[0]), 5), "vision": round(float(e[1]), 5), "tactile": round(float(e[2]), 5)}
 
 
-def expected_calibration_error(
-    confidences: Sequence[float], correct: Sequence[bool], bins: int = 10
-) -> float:
-    total, ece = len(confidences), 0.0
+def reliability_bins(confidences: Sequence[float], correct: Sequence[bool], bins: int = 10) -> list[dict]:
+    """The reliability diagram's bins: for each confidence interval ``(lo, hi]`` with answers in
+    it, how many, their mean confidence and the share right (a calibrated model's lie on the
+    diagonal)."""
+    out = []
     for b in range(bins):
         lo, hi = b / bins, (b + 1) / bins
         idx = [i for i, c in enumerate(confidences) if lo < c <= hi or (b == 0 and c == 0)]
         if idx:
-            acc = sum(correct[i] for i in idx) / len(idx)
-            conf = sum(confidences[i] for i in idx) / len(idx)
-            ece += len(idx) / total * abs(acc - conf)
-    return ece
+            out.append(
+                {
+                    "lo": lo,
+                    "hi": hi,
+                    "n": len(idx),
+                    "confidence": round(sum(confidences[i] for i in idx) / len(idx), 4),
+                    "accuracy": round(sum(correct[i] for i in idx) / len(idx), 4),
+                }
+            )
+    return out
+
+
+def expected_calibration_error(
+    confidences: Sequence[float], correct: Sequence[bool], bins: int = 10
+) -> float:
+    """The answers' share-weighted gap between confidence and accuracy over the bins."""
+    total = len(confidences)
+    return sum(
+        b["n"] / total * abs(b["accuracy"] - b["confidence"])
+        for b in reliability_bins(confidences, correct, bins)
+    )
+
+
+def plot_reliability(metrics: dict, path: Path, title: str) -> None:
+    """Each closed-set task's reliability diagram (accuracy against confidence per bin, the
+    bar's width its share of answers) with its expected calibration error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [k[: -len("_reliability")] for k in metrics if k.endswith("_reliability")]
+    if not tasks:
+        return
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        bins = metrics[f"{task}_reliability"]
+        total = sum(b["n"] for b in bins) or 1
+        ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1)
+        ax.bar(
+            [(b["lo"] + b["hi"]) / 2 for b in bins],
+            [b["accuracy"] for b in bins],
+            width=[0.1 * max(0.15, b["n"] / total * len(bins)) for b in bins],
+            color="tab:blue",
+            alpha=0.7,
+        )
+        ax.plot([b["confidence"] for b in bins], [b["accuracy"] for b in bins], "o-", color="tab:orange")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("confidence")
+        ax.set_ylabel("accuracy")
+        ax.set_title(f"{task}: ECE {metrics.get(f'{task}_ece', float('nan')):.3f} (n={total})")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 PAPER = {
@@ -440,6 +554,8 @@ def markdown_table(variants: dict[str, dict]) -> str:
         ("semantic_similarity", "Semantic sim."),
         ("defect_accuracy", "Defect acc."),
         ("mean_task_score", "Mean task score"),
+        ("hardness_ece", "Hardness ECE"),
+        ("roughness_ece", "Roughness ECE"),
     ]
     present = [c for c in cols if any(c[0] in v for v in variants.values())]
     lines = [
@@ -451,7 +567,11 @@ def markdown_table(variants: dict[str, dict]) -> str:
         for key, _ in present:
             v = m.get(key)
             cells.append(
-                "-" if v is None else (f"{v:.3f}" if key == "semantic_similarity" else f"{100 * v:.2f}%")
+                "-"
+                if v is None
+                else (
+                    f"{v:.3f}" if key == "semantic_similarity" or key.endswith("_ece") else f"{100 * v:.2f}%"
+                )
             )
         paper = PAPER.get(name, {}).get("mean_task_score")
         lines.append(

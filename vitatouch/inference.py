@@ -25,6 +25,7 @@ import torch
 
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
+from vitatouch.familiarity import Familiarity, judge, temper
 from vitatouch.heads import HeadSet, pair_features, pool_tokens
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
@@ -61,6 +62,8 @@ class PairContext:
     # raw tactile frame (H, W, 3) that ``tactile_raw`` is computed from when first needed.
     features: dict = field(default_factory=dict)
     raw_tactile: np.ndarray | None = None
+    # Its familiarity (vitatouch.familiarity.judge) under each set of references, computed once.
+    familiarity: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -72,6 +75,13 @@ class Answer:
     latency_ms: float
     model: dict
     scores: dict[str, float] = field(default_factory=dict)
+    # How like what the answering model learnt the pair is (vitatouch.familiarity.judge); None:
+    # not judged (a checkpoint without references).
+    familiarity: dict | None = None
+
+    @property
+    def familiar(self) -> bool | None:
+        return None if self.familiarity is None else bool(self.familiarity["familiar"])
 
     def to_dict(self) -> dict:
         return {
@@ -81,6 +91,8 @@ class Answer:
             "confidence": self.confidence,
             "latency_ms": round(self.latency_ms, 1),
             "model": self.model,
+            "familiar": self.familiar,
+            "familiarity": self.familiarity,
         }
 
 
@@ -136,7 +148,11 @@ class Engine:
         self.adapter_label_set: str | None = None  # the store's label set it was trained on
         self._live: str | None = None  # which adapter the wrapper runs now (None: the base)
         self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
+        self._head_caches: dict = {}  # (LLM state, head ids) -> its cache (see _head_cache)
         self.heads: HeadSet | None = None  # the active adapter's few-shot heads and fusion
+        # What the checkpoint and the active adapter were fitted on (vitatouch.familiarity).
+        self.model_familiarity: Familiarity | None = None
+        self.adapter_familiarity: Familiarity | None = None
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
         # The material descriptions the model was trained on: a description is chosen among them
         # by the model's own scores (see describe); without them it is generated freely.
@@ -162,6 +178,7 @@ class Engine:
         folder = Path(checkpoint or default_checkpoint())
         model, meta = load_checkpoint(folder)
         engine = cls(model, meta)
+        engine.model_familiarity = Familiarity.load(folder, meta.get("familiarity"))
         if adapter and str(adapter) != "none":
             engine.set_adapter(adapter)
         elif adapter is None and default_adapter and meta.get("default_adapter"):
@@ -197,6 +214,7 @@ class Engine:
                 self.adapter_id = self._adapter_name = self._adapter_task = self._live = None
                 self.adapter_label_set = None
                 self.heads = None
+                self.adapter_familiarity = None
                 self.tasks = dict(self.meta.get("tasks", {}))
                 self.temperatures = dict(self.meta.get("temperatures", {}))
                 self.fusion = dict(self.meta.get("fusion", {}))
@@ -224,6 +242,7 @@ class Engine:
                 except (OSError, ValueError, KeyError, TypeError) as exc:
                     raise VitaTouchError(f"{path}/vitatouch_task.json is unreadable ({exc})") from None
             heads = HeadSet.load(path, info["fusion"]) if info.get("fusion") else None
+            known = Familiarity.load(path, info.get("familiarity"), source="adapter")
             # Named by content: the same folder rewritten is a new adapter, never stale weights.
             name = "a" + digest[:16]
             try:
@@ -251,6 +270,7 @@ class Engine:
             self._adapter_task = str(info["task"]) if info else None
             self.adapter_label_set = str(info["label_set"]) if info.get("label_set") else None
             self.heads = heads
+            self.adapter_familiarity = known
             self.tasks = dict(self.meta.get("tasks", {}))
             self.temperatures = dict(self.meta.get("temperatures", {}))
             self.fusion = dict(self.meta.get("fusion", {}))
@@ -286,11 +306,29 @@ class Engine:
         key = self._select(task)
         if key not in ctx.caches:
             m = self.model
-            embeds = torch.cat([m.embed_ids(torch.tensor([ctx.head])), ctx.prefix], dim=1)
-            attn = torch.ones(embeds.shape[:2], dtype=torch.long)
-            out = m.llm(inputs_embeds=embeds, attention_mask=attn, use_cache=True, logits_to_keep=1)
+            cache = copy.deepcopy(self._head_cache(key, ctx.head))
+            attn = torch.ones(1, len(ctx.head) + ctx.prefix.shape[1], dtype=torch.long)
+            out = m.llm(
+                inputs_embeds=ctx.prefix, attention_mask=attn, cache=cache, use_cache=True, logits_to_keep=1
+            )
             ctx.caches[key] = out.cache
         return ctx.caches[key]
+
+    @torch.no_grad()
+    def _head_cache(self, key: str | None, head: list[int]):
+        """The LLM's cache over the chat's head alone (the system text and the turn's start, 41
+        of a pair's 105 positions), once per LLM state: every pair's cache starts from a copy,
+        as a causal model's start never sees what follows it. States are named by content
+        (an adapter by its weights' hash), so an entry never goes stale."""
+        k = (key, tuple(head))
+        if k not in self._head_caches:
+            if len(self._head_caches) >= 8:
+                self._head_caches.pop(next(iter(self._head_caches)))
+            m = self.model
+            attn = torch.ones(1, len(head), dtype=torch.long)
+            out = m.llm(input_ids=torch.tensor([head]), attention_mask=attn, use_cache=True, logits_to_keep=1)
+            self._head_caches[k] = out.cache
+        return self._head_caches[k]
 
     # -- encoding ---------------------------------------------------------------------------
 
@@ -656,6 +694,15 @@ class Engine:
             with self._lock:
                 ctx.features["tactile_raw"] = pool_tokens(self.model.vision_tokens(pixels))[0]
 
+    def familiarity(self, ctx: PairContext, task: str | None = None) -> dict | None:
+        """How like what answers ``task`` learnt the pair is: the checkpoint's references, and
+        the active adapter's where it answers the task (see :func:`vitatouch.familiarity.judge`)."""
+        adapter = self.adapter_familiarity if self.version_for(task or "")["adapter"] else None
+        key = (id(self.model_familiarity), self._adapter_name if adapter is not None else None)
+        if key not in ctx.familiarity:
+            ctx.familiarity[key] = judge(ctx.features, ctx.modalities, self.model_familiarity, adapter)
+        return ctx.familiarity[key]
+
     def fusion_covers(self, ctx: PairContext) -> bool:
         """Whether the active adapter's fused score (if it has one) covers this pair; an adapter
         without heads covers every pair its LLM does."""
@@ -761,9 +808,12 @@ class Engine:
         # question alone (as their confidences were calibrated): the same question gets the
         # same label first or fifth in a chat, and agrees with the station's verdict. Free
         # text follows the conversation.
+        known = self.familiarity(ctx, task)
         if task in self.tasks:
             classes = self.tasks[task]
             probs, _ = self.class_scores(ctx, task, SCORED_AS.get(task, question), classes)
+            # An input the calibration never covered does not get its confidence.
+            probs = temper(probs, known)
             best = int(torch.argmax(probs))
             label, confidence = classes[best], float(probs[best])
             scores = {c: float(p) for c, p in zip(classes, probs, strict=True)}
@@ -775,7 +825,7 @@ class Engine:
                 ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task
             )
         ms = (time.perf_counter() - t0) * 1000
-        return Answer(answer, task, label, confidence, ms, self.version_for(task), scores)
+        return Answer(answer, task, label, confidence, ms, self.version_for(task), scores, known)
 
     def version_for(self, task: str) -> dict:
         """The version that answers a task: a task adapter is named only on its own task."""

@@ -664,7 +664,7 @@ def pretrain(
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import calibrate
+    from vitatouch.evaluate import calibrate, fit_checkpoint_familiarity
     from vitatouch.sim.materials import VOCABULARY
 
     cfg = cfg or TrainConfig()
@@ -723,10 +723,13 @@ def pretrain(
         if STAGE2 in STAGES[stages]
         else ({}, {})
     )
+    # What the model learnt from, so the station can say when an input is unlike it.
+    familiarity = fit_checkpoint_familiarity(model, train, val, out)
     meta = {
         "tasks": data.tasks,
         "temperatures": temperatures,
         "fusion": fusion,
+        **({"familiarity": familiarity} if familiarity else {}),
         "descriptions": descriptions,
         "vocabulary": list(VOCABULARY),
         "trained": {

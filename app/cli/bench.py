@@ -21,7 +21,8 @@ def _ks(text: str) -> tuple[int, ...]:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Run a benchmark and write its figures as JSON (and, for ``real``, a Markdown table)."""
+    """Run a benchmark and write its figures as JSON (and, for ``real`` and ``familiarity``, a
+    Markdown table beside it)."""
     out = Path(args.json)
     check_writable(out, "--json")
     if args.which == "real":
@@ -42,6 +43,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
         result = {"machine": machine(), "real": figures}
         out.with_suffix(".md").write_text(figures["markdown"] + "\n")
+    elif args.which == "familiarity":
+        from benchmarks import machine
+        from benchmarks.familiarity import run
+
+        figures = run(quick=args.quick, checkpoint=args.checkpoint, k=max(_ks(args.k)))
+        result = {"machine": machine(), "familiarity": figures}
+        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
     else:
         from benchmarks import run_benchmark
 
@@ -55,7 +63,18 @@ def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     p = sub.add_parser("bench", help="benchmarks: figures as JSON")
     p.add_argument(
-        "which", choices=["latency", "adapt", "reconstruct", "storage", "load", "ceiling", "real", "all"]
+        "which",
+        choices=[
+            "latency",
+            "adapt",
+            "reconstruct",
+            "storage",
+            "load",
+            "ceiling",
+            "real",
+            "familiarity",
+            "all",
+        ],
     )
     p.add_argument("--json", required=True, help="where to write the figures")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
@@ -63,8 +82,12 @@ def register(sub) -> None:
     real.add_argument("--data", help="a folder in the folder import format (manifest.csv)")
     real.add_argument("--label-set", help="the manifest's label column to adapt to (e.g. roughness)")
     real.add_argument(
-        "--k", default="5,10", help="training examples per class, comma-separated (default 5,10)"
+        "--k",
+        default="5,10",
+        help="training examples per class, comma-separated (default 5,10; familiarity: the largest)",
     )
     real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
-    real.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    real.add_argument(
+        "--checkpoint", help="base checkpoint, for real and familiarity (default: the shipped one)"
+    )
     p.set_defaults(func=cmd_bench)

@@ -68,7 +68,7 @@ def _load_engine(args: argparse.Namespace):
 def cmd_eval(args: argparse.Namespace) -> int:
     """The paper's task suite (and ablations) on a dataset's test split."""
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import evaluate_pairs, markdown_table, plot_confusions
+    from vitatouch.evaluate import evaluate_pairs, markdown_table, plot_confusions, plot_reliability
 
     out = Path(args.json)
     check_writable(out, "--json")
@@ -117,6 +117,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             report["rows"] = result["rows"]
         plot_path = out.with_name(f"{out.stem}-{vname.replace(' ', '_')}-confusion.png")
         plot_confusions(result["metrics"], plot_path, f"{vname} ({args.split} split, {len(pairs)} pairs)")
+        plot_reliability(
+            result["metrics"],
+            out.with_name(f"{out.stem}-{vname.replace(' ', '_')}-reliability.png"),
+            f"{vname}: reliability ({args.split} split)",
+        )
     report["wall_s"] = round(time.time() - t0, 1)
     report["metrics"] = report["variants"][name]["metrics"]
     from vitatouch.evaluate import simple_baselines
@@ -226,6 +231,29 @@ def cmd_ask(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_familiarity(args: argparse.Namespace) -> int:
+    """Fit a checkpoint's familiarity references on the dataset it was trained on (its train
+    split; the thresholds on its val split) and write them into the checkpoint folder."""
+    from vitatouch.checkpoint import default_checkpoint, load_checkpoint, update_meta
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import fit_checkpoint_familiarity
+
+    folder = Path(args.checkpoint or default_checkpoint())
+    pairs = load_pairs(args.data, splits=("train", "val"))
+    train = [p for p in pairs if p.split == "train"]
+    val = [p for p in pairs if p.split == "val"]
+    if len(train) < 3 or not val:
+        raise VitaTouchError(f"{args.data} needs a train and a val split (has {len(train)} and {len(val)})")
+    model, _ = load_checkpoint(folder)
+    info = fit_checkpoint_familiarity(model, train, val, folder)
+    if info is None:
+        raise VitaTouchError(f"{args.data}: too few images to fit familiarity references")
+    info["fitted_on"]["data"] = args.describe or str(args.data)
+    update_meta(folder, familiarity=info)
+    print(json.dumps({"checkpoint": str(folder), "familiarity": info}, indent=2))
+    return 0
+
+
 def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     from vitatouch.config import LLM_DTYPES
@@ -282,6 +310,15 @@ def register(sub) -> None:
     p.add_argument("--without-stage1", help="with --ablations: the checkpoint trained without stage 1")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "familiarity",
+        help="fit a checkpoint's familiarity references on its training data (pretrain does it too)",
+    )
+    p.add_argument("--data", required=True, help="the dataset the checkpoint was trained on")
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
+    p.add_argument("--describe", help="how meta.json names the data (default: the folder given)")
+    p.set_defaults(func=cmd_familiarity)
 
     p = sub.add_parser("ask", help="ask the model about a pair; prints JSON")
     p.add_argument("--rgb", help="RGB image")

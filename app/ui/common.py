@@ -29,18 +29,33 @@ def _fail(exc: Exception) -> None:
     raise gr.Error(one_line(exc), print_exception=False)
 
 
-def _badge(label: str | None, confidence: float | None, model: dict) -> str:
+def _badge(label: str | None, confidence: float | None, model: dict, familiarity: dict | None = None) -> str:
     version = html.escape(str(model.get("checkpoint") or "?"))
     if model.get("adapter"):
         version += f" + {html.escape(str(model['adapter']))}"
+    # An input unlike what the model learnt is marked on the badge itself, in red.
+    odd = ""
+    if familiarity is not None and not familiarity["familiar"]:
+        worst = max(v["score"] for v in familiarity["images"].values())
+        odd = f" · <span style='color:red'><b>unfamiliar input</b> ({worst:.1f}x)</span>"
     label = html.escape(label) if label is not None else None
     if label is None:
-        return f"<sub>free text · {version}</sub>"
+        return f"<sub>free text{odd} · {version}</sub>"
     colour = "green" if (confidence or 0) >= 0.8 else "orange" if (confidence or 0) >= 0.5 else "red"
     return (
         f"<sub><b>{label}</b> · <span style='color:{colour}'>confidence {100 * (confidence or 0):.0f}%</span>"
-        f" · {version}</sub>"
+        f"{odd} · {version}</sub>"
     )
+
+
+def _answer_text(ans) -> str:
+    """A chat answer as the page shows it: the answer, what an unfamiliar input means (in plain
+    words, with the remedy), and the badge."""
+    from vitatouch.familiarity import words
+
+    warning = words(ans.familiarity)
+    body = f"{ans.answer}\n\n*{warning}*" if warning else ans.answer
+    return f"{body}\n\n{_badge(ans.label, ans.confidence, ans.model, ans.familiarity)}"
 
 
 def _date(text: str | None):

@@ -13,7 +13,7 @@ from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, senso
 from app.services import QUICK_QUESTIONS, Inspection, Station
 from app.ui.common import (
     USER_ERRORS,
-    _badge,
+    _answer_text,
     _checked_upload,
     _fail,
     _touch_views,
@@ -351,9 +351,7 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
                     yield messages, ins, gr.update(value="", interactive=False), gr.update(), *busy
                 else:
                     ans, _turn = item
-                    messages[-1]["content"] = (
-                        f"{ans.answer}\n\n{_badge(ans.label, ans.confidence, ans.model)}"
-                    )
+                    messages[-1]["content"] = _answer_text(ans)
                     ins.turn_at[len(messages) - 1] = len(ins.turns) - 1
                     ins.turns[-1]["shown"] = messages[-1]["content"]  # for a correction made by editing
                     classes = station._classes(ans.task) or []

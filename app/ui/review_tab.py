@@ -12,7 +12,9 @@ from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError
 
 _FEEDBACK = {1: "like", -1: "dislike"}
-QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "feedback"]
+QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "input", "feedback"]
+#: How the queue names a turn's pair: unlike what the model learnt, like it, or not judged.
+_INPUT = {False: "unfamiliar", True: "familiar", None: "-"}
 
 #: The queue's keys (j next, k back, l like, d dislike), for the page's ``js``: they click its buttons.
 SHORTCUTS_JS = """
@@ -43,7 +45,7 @@ def build_review_tab(station: Station) -> None:
             interactive=False,
         )
         gr.Markdown(
-            "### Review queue: disliked first, then lowest confidence"
+            "### Review queue: unfamiliar inputs first, then disliked, then lowest confidence"
             " (keys: j next, k back, l like, d dislike)"
         )
         with gr.Row():
@@ -97,6 +99,7 @@ def build_review_tab(station: Station) -> None:
         md = (
             f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{t.question}* → "
             f"**{t.answer}** (confidence {_pct(t.confidence) or '-'}, "
+            f"{'**unfamiliar input**, ' if t.familiar is False else ''}"
             f"feedback {_FEEDBACK.get(t.feedback, '-')})"
         )
         df = pd.DataFrame(
@@ -107,6 +110,7 @@ def build_review_tab(station: Station) -> None:
                     "task": x.task,
                     "answer": x.answer,
                     "confidence": None if x.confidence is None else round(x.confidence, 3),
+                    "input": _INPUT[x.familiar],
                     "feedback": _FEEDBACK.get(x.feedback),
                 }
                 for x in items

@@ -30,7 +30,12 @@ def build_robot_api(station: Station) -> None:
             for task in ("hardness", "roughness"):
                 if task in station.engine.tasks:
                     ans, turn = station.ask(_user(request), ins, QUICK_QUESTIONS[task], task)
-                    answers[task] = {"label": ans.label, "confidence": ans.confidence, "turn": turn}
+                    answers[task] = {
+                        "label": ans.label,
+                        "confidence": ans.confidence,
+                        "familiar": ans.familiar,
+                        "turn": turn,
+                    }
             v = station.verdict(_user(request), ins)
         except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
             return {"verdict": None, "sort": HOLD, "adapter_measured": None, "error": one_line(exc)}

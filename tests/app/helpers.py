@@ -23,6 +23,14 @@ def png(path: Path, seed: int, size: tuple[int, int] = (48, 40)) -> str:
     return str(path)
 
 
+def sim_pair(data: Path, index: int = 0, split: str = "train") -> tuple[str, str, str]:
+    """A VitaSim folder's pair (RGB, tactile and background paths): an input the checkpoint
+    trained on that folder finds familiar, where :func:`png`'s noise is not."""
+    rows = [json.loads(line) for line in (data / "pairs.jsonl").read_text().splitlines() if line.strip()]
+    row = [r for r in rows if r["split"] == split][index]
+    return str(data / row["rgb"]), str(data / row["tactile"]), str(data / row["tactile_background"])
+
+
 def write_users(path: Path) -> Path:
     """An auth file with an operator (ana) and an engineer (eve); passwords in :data:`USERS`."""
     users = [

@@ -9,7 +9,7 @@ import pytest
 
 from app.services import QUICK_QUESTIONS, Access, AccessDenied, Station
 from tests.app.helpers import png as _png
-from tests.app.helpers import run_adapter, tiny_adapter, write_users
+from tests.app.helpers import run_adapter, sim_pair, tiny_adapter, write_users
 from vitatouch.errors import VitaTouchError
 
 
@@ -106,8 +106,8 @@ def test_labels_classes_and_verdict_without_a_defect_adapter(station, tmp_path):
         station.audit(None)
 
 
-def test_activate_roll_back_and_the_verdict(station, tmp_path):
-    a = tiny_adapter(station, "a", 1, metrics={"accuracy": 0.95, "n": 40})
+def test_activate_roll_back_and_the_verdict(station, tmp_path, tiny_data):
+    a = tiny_adapter(station, "a", 1, metrics={"accuracy": 0.95, "n": 100})
     b = tiny_adapter(station, "b", 2)
     with pytest.raises(VitaTouchError, match="nothing to roll back to"):
         station.roll_back("eve")
@@ -121,8 +121,10 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
     with pytest.raises(VitaTouchError, match="recorded hash"):
         station.activate("eve", b)
     assert station.store.active_adapter(station.base_model).id == a and station.engine.adapter_id == "a"
-    # The verdict decides on P(defect) = 1 - P(Normal), holding parts near 50%.
-    ins = station.start("ana", _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6))
+    # The verdict decides on P(defect) = 1 - P(Normal), holding parts near 50% (a pair like
+    # those the model learnt from: an unfamiliar one is held whatever, tests/app/test_honest_station.py).
+    rgb, tac, bg = sim_pair(tiny_data, 0)
+    ins = station.start("ana", rgb, tac, background_path=bg)
     v = station.verdict("ana", ins)
     assert v["verdict"] in ("defect", "normal", "uncertain") and 0.5 <= v["confidence"] <= 1
     expected = {
@@ -132,7 +134,7 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
     }
     assert v["sort"] == expected[v["verdict"]] and "why" not in v
     assert v["adapter_measured"] == {
-        "accuracy": 0.95, "n": 40, "accuracy_before": None, "held_out": None, "product": None
+        "accuracy": 0.95, "n": 100, "accuracy_before": None, "held_out": None, "product": None
     }  # fmt: skip
     # The chat's defect answer, after other questions, is the verdict's: the same scores.
     for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
@@ -152,10 +154,13 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path):
     assert ins.conversation_id != first and ins.history == [] and ins.turns == []
 
 
-def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_path, test_checkpoint):
+def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(
+    station, tmp_path, test_checkpoint, tiny_data
+):
     """A verdict from an adapter that measured below the station's minimum (or never measured)
     is shown, but the sorter holds the part for a person, and says why."""
-    ins = station.start("ana", _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6))
+    rgb, tac, bg = sim_pair(tiny_data, 0)
+    ins = station.start("ana", rgb, tac, background_path=bg)
     measured = {"accuracy": 0.5714, "n": 21, "accuracy_before": 0.52, "held_out": "test", "product": None}
     weak = tiny_adapter(station, "weak", 1, metrics=measured, temperature=1e-4)  # a decided verdict
     station.activate("eve", weak)
@@ -181,12 +186,12 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
         assert b["adapter_measured"] is None and b["sort"] == "hold for manual inspection", metrics
     # A run's adapter: "without it" comes from the run's own before-adapting measurement.
     good = run_adapter(
-        station, "good", unmeasured, before={"accuracy": 0.4}, after={"accuracy": 0.9, "n": 30}
+        station, "good", unmeasured, before={"accuracy": 0.4}, after={"accuracy": 0.95, "n": 120}
     )
     station.activate("eve", good)
     g = station.verdict("ana", ins)
     assert g["adapter_measured"] == {
-        "accuracy": 0.9, "n": 30, "accuracy_before": 0.4, "held_out": None, "product": None
+        "accuracy": 0.95, "n": 120, "accuracy_before": 0.4, "held_out": None, "product": None
     }  # fmt: skip
     assert g["verdict"] == v["verdict"] and "why" not in g
     assert g["sort"] == {"defect": "reject bin", "normal": "pass to the next station"}[g["verdict"]]
@@ -195,7 +200,7 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(station, tmp_pa
     lax = Station(station.data_dir, checkpoint=test_checkpoint, spawn_workers=False, min_sort_accuracy=0)
     try:
         lax.activate(None, weak)
-        w = lax.verdict(None, lax.start(None, _png(tmp_path / "r.png", 5), _png(tmp_path / "t.png", 6)))
+        w = lax.verdict(None, lax.start(None, rgb, tac, background_path=bg))
         assert w["verdict"] == v["verdict"] and "why" not in w and w["sort"] == g["sort"]
     finally:
         lax.close()

@@ -193,12 +193,20 @@ def test_activating_an_adapter_its_run_measured_worse_says_so():
 def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_station):
     demo, station = demo_station
     weak = tiny_adapter(station, "weak", metrics={"accuracy": 0.6, "n": 15})
-    good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 15})
+    few = tiny_adapter(station, "few", metrics={"accuracy": 0.9, "n": 15})
+    good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 100})
     eve = SimpleNamespace(username="eve", session_hash="s")
     msg, _ = handler(demo, "on_activate")(weak, eve)
     assert msg == (
         "Active adapter: weak. The sorter holds every part with it: the defect adapter weak was right "
         "on 60.0% of 15 held-out pairs, under the 80% this station needs to sort on its own."
+    )
+    # 90% of 15 pairs is known to be at least 66% only: too few pairs to sort on.
+    msg, _ = handler(demo, "on_activate")(few, eve)
+    assert msg == (
+        "Active adapter: few. The sorter holds every part with it: the defect adapter few was right "
+        "on 90.0% of 15 held-out pairs: on so few pairs that is at least 66% (95% confidence), under "
+        "the 80% this station needs to sort on its own; measure it on more held-out pairs."
     )
     msg, _ = handler(demo, "on_activate")(good, eve)
     assert msg == "Active adapter: good"

@@ -179,6 +179,11 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
             assert 0 <= measured["val_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
     assert info["fusion"]["weights"] == after["fusion"]
     assert any(w > 0 for c, w in after["fusion"].items() if c != "llm"), after["components"]
+    # What the run's examples look like is kept, so their sensor and product become familiar;
+    # the run says how many of its held-out pairs are.
+    assert (folder / "familiarity.safetensors").is_file()
+    assert set(info["familiarity"]["references"]) == {"vision", "tactile"}
+    assert 0 <= after["familiar"] <= 1
     # Nothing is active until someone activates it.
     assert store.active_adapter(runner.base_model) is None
     # The adapter as chat loads it (hash-checked, swapped in) gives the same class scores as a
@@ -189,6 +194,10 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     q = "Does this part have a defect?"
     swapped = eng.score(eng.encode(img, img), q, list(CLASSES), task="defect", exact=True)
     fresh = Engine.load(test_checkpoint, folder)
+    assert fresh.adapter_familiarity is not None and set(fresh.adapter_familiarity.references) == {
+        "vision",
+        "tactile",
+    }
     loaded = fresh.score(fresh.encode(img, img), q, list(CLASSES), task="defect", exact=True)
     assert torch.allclose(swapped, loaded, atol=1e-5)
     # And the fused closed-set answer (heads and LLM) is the same after a reload.
@@ -231,8 +240,10 @@ def test_the_shared_chat_start_is_run_once_with_the_same_result(test_model):
     from finetune.lora import (
         Example,
         _decoder,
+        _pad,
         _run_bottom,
         _run_layers,
+        _run_shared_start,
         _shared_head,
         build_sequences,
         chat_head_length,
@@ -255,6 +266,16 @@ def test_the_shared_chat_start_is_run_once_with_the_same_result(test_model):
         for s, got in zip(seqs, shared, strict=True):
             whole = _run_layers(dec, dec.layers[:1], s.embeds[None])[0]
             assert got.shape == whole.shape and torch.allclose(got, whole, atol=1e-5)
+    # The top layers do the same in training (their cache slots are not the first), with the
+    # gradient reaching the shared start.
+    top = dec.layers[1:]
+    start = shared[0][:head].clone().requires_grad_(True)
+    _, rest = _run_shared_start(dec, top, start, _pad([h[head:] for h in shared]))
+    for h, got in zip(shared, rest, strict=True):
+        whole = _run_layers(dec, top, h[None].detach())[0][head:]
+        assert torch.allclose(got[: whole.shape[0]], whole, atol=1e-5)
+    rest.sum().backward()
+    assert start.grad is not None and float(start.grad.abs().sum()) > 0
     # Sequences that do not share their start are run whole.
     seqs[1].embeds = seqs[1].embeds.clone()
     seqs[1].embeds[0] += 1.0
@@ -368,7 +389,7 @@ def test_killed_worker_leaves_no_adapter_and_the_run_fails_at_the_next_start(
             assert proc.poll() is None, proc.stdout.read().decode()
             time.sleep(0.2)
         else:
-            pytest.fail("the worker never started training")
+            pytest.fail(f"the worker never started training: {run.status} {run.progress}")
         assert worker_running(store.data_dir)
         partial = [p for p in (store.data_dir / "adapters").iterdir() if p.name.startswith(".partial-")]
         proc.send_signal(signal.SIGKILL)

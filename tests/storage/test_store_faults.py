@@ -46,11 +46,18 @@ def test_migrations_up_and_down(store, populated: bool) -> None:
         _populate(store)
     tables = set(inspect(store.engine).get_table_names())
     assert {"samples", "labels", "corrections", "adaptation_runs", "alembic_version"} <= tables
-    assert db.current_revision(store.engine) == "0001"
+    assert db.current_revision(store.engine) == "0002"
+    # One step back: the turns lose the familiarity column and keep their rows.
+    turns = store.review_queue(limit=1000) if populated else []
+    db.downgrade(store.engine, "0001")
+    assert "familiar" not in {c["name"] for c in inspect(store.engine).get_columns("turns")}
+    db.upgrade(store.engine)
+    assert "familiar" in {c["name"] for c in inspect(store.engine).get_columns("turns")}
+    assert [t.id for t in store.review_queue(limit=1000)] == [t.id for t in turns]
     db.downgrade(store.engine, "base")
     assert set(inspect(store.engine).get_table_names()) <= {"alembic_version"}
     db.upgrade(store.engine)
-    assert db.current_revision(store.engine) == "0001"
+    assert db.current_revision(store.engine) == "0002"
     _populate(store, 2)  # usable again after the round trip
     assert store.page_samples().total == 2
 
