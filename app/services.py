@@ -64,6 +64,15 @@ def _fraction(x) -> float | None:
     return float(x)
 
 
+def defect_probability(scores: dict[str, float]) -> float | None:
+    """P(any defect) of a defect answer's class probabilities: one minus the normal classes'
+    (None without a normal class). Three defect classes at 0.22 each are a likely defect."""
+    normal = [c for c in scores if c.split(",")[0].strip().lower() in NORMAL_WORDS]
+    if not scores or not normal:
+        return None
+    return 1.0 - sum(scores[c] for c in normal)
+
+
 def wilson_lower(accuracy: float, n: int, z: float = 1.96) -> float:
     """The Wilson score interval's lower bound of a proportion measured on ``n`` trials (95%
     by default): what an accuracy of 0.95 on 21 pairs can be trusted to be at least."""
@@ -424,7 +433,18 @@ class Station:
         ins.turn_at.clear()
 
     def _classes(self, task: str) -> list[str] | None:
-        return self.engine.tasks.get(task)
+        """The classes a correction of a ``task`` answer may name (None: not a closed-set task):
+        the model's, then every other class of the store's label set the correction goes to,
+        so a class the operator created ("Crack, edge") or one the adapter was not trained on
+        can be the right answer."""
+        model = self.engine.tasks.get(task)
+        if model is None:
+            return None
+        try:
+            stored = self.store.label_set(self._label_set_of(task, create=False)).classes
+        except StorageError:  # not created yet: the model's classes are all there is
+            stored = ()
+        return [*model, *(c for c in stored if c not in model)]
 
     def ask(
         self, username: str | None, ins: Inspection, question: str, task: str | None = None
@@ -525,8 +545,8 @@ class Station:
                 "why": "no defect adapter is active; adapt one or activate the starter",
             }
         ans = self.engine.ask(ins.ctx, QUICK_QUESTIONS["defect"], (), task="defect")
-        normal = [c for c in ans.scores if c.split(",")[0].strip().lower() in NORMAL_WORDS]
-        if not ans.scores or not normal:
+        p_defect = defect_probability(ans.scores)
+        if p_defect is None:
             return {
                 "verdict": None,
                 "label": ans.label,
@@ -538,7 +558,6 @@ class Station:
             }
         # Decide on the probability of any defect (all non-normal classes together), not on the
         # top class: three defect classes at 0.22 each are a likely defect, not a normal part.
-        p_defect = 1.0 - sum(ans.scores[c] for c in normal)
         if abs(p_defect - 0.5) < VERDICT_MARGIN:
             verdict, sort, conf = "uncertain", HOLD, max(p_defect, 1 - p_defect)
         elif p_defect > 0.5:
@@ -550,6 +569,7 @@ class Station:
             "label": ans.label,
             "confidence": round(float(conf), 3),
             "p_defect": round(float(p_defect), 3),
+            "scores": {c: round(float(p), 3) for c, p in ans.scores.items()},
             "sort": sort,
             "model": ans.model,
             "adapter_measured": self.adapter_measured(ans.model.get("adapter")),
@@ -655,9 +675,10 @@ class Station:
             turn_id, new_answer, operator=user.name, reason=reason, new_label=new_label, label_set=label_set
         )
 
-    def _label_set_of(self, task: str) -> str:
+    def _label_set_of(self, task: str, *, create: bool = True) -> str:
         """The store's label set a task's corrections go to: the active adapter's for its task,
-        else the task's own name (created with the model's classes on first use)."""
+        else the task's own name (created with the model's classes on first use, unless
+        ``create`` is False)."""
         if task == self.engine.adapter_task:
             active = self.store.active_adapter(self.base_model)
             if active is not None and active.run_id is not None:
@@ -666,9 +687,11 @@ class Station:
             if active is not None and info_file.is_file():
                 name = json.loads(info_file.read_text()).get("label_set")
                 if name:
-                    self.store.create_label_set(name, self.engine.tasks[task], exist_ok=True)
+                    if create:
+                        self.store.create_label_set(name, self.engine.tasks[task], exist_ok=True)
                     return name
-        self.store.create_label_set(task, self.engine.tasks.get(task, ()), exist_ok=True)
+        if create:
+            self.store.create_label_set(task, self.engine.tasks.get(task, ()), exist_ok=True)
         return task
 
     def feedback(self, username: str | None, turn_id: int, liked: bool | None) -> None:

@@ -25,6 +25,9 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 #: Largest image the store accepts, in pixels (checked from the header, before decoding).
 MAX_PIXELS = 40_000_000
+#: Fewer pixels a side than this is no image of a part (vitatouch.imageio.MIN_SIDE: the
+#: model's encoders read nothing from it); refused on arrival, like a file that is no image.
+MIN_SIDE = 32
 MAX_BYTES = 200 * 1024 * 1024
 
 
@@ -41,7 +44,7 @@ def inspect_image(data: bytes, *, what: str = "image", sha256: str | None = None
     """Check that ``data`` is a whole, decodable image of sane size; return its description.
 
     Raises:
-        StorageError: empty, not an image, truncated, or too large.
+        StorageError: empty, not an image, truncated, too large or too small.
     """
     import warnings
 
@@ -60,6 +63,9 @@ def inspect_image(data: bytes, *, what: str = "image", sha256: str | None = None
             if width * height > MAX_PIXELS:
                 raise StorageError(f"{what} is {width}x{height} pixels; the limit is "
                                    f"{MAX_PIXELS / 1e6:.0f} megapixels")
+            if min(width, height) < MIN_SIDE:
+                raise StorageError(f"{what} is {width}x{height} pixels; the model needs at least "
+                                   f"{MIN_SIDE} on each side")
             img.load()  # decodes fully: a truncated file fails here, not later in the model
         except (Image.DecompressionBombError, Image.DecompressionBombWarning):
             raise StorageError(f"{what} is larger than the {MAX_PIXELS / 1e6:.0f}-megapixel "

@@ -1015,17 +1015,26 @@ class Store:
                 return s.execute(q.outerjoin(Operator, Operator.id == who).order_by(
                     model.id.desc()).limit(limit))
 
-            for lab, name, ls in rows("label",
-                    select(Label, Operator.name, LabelSet.name)
-                    .join(LabelSet, LabelSet.id == Label.label_set_id), Label, Label.operator_id):
+            # Every label and correction names the sample and the part it is about.
+            for lab, name, ls, part in rows("label",
+                    select(Label, Operator.name, LabelSet.name, Part.name)
+                    .join(LabelSet, LabelSet.id == Label.label_set_id)
+                    .join(Sample, Sample.id == Label.sample_id)
+                    .outerjoin(Part, Part.id == Sample.part_id), Label, Label.operator_id):
                 what = "withdrawn" if lab.value is None else f"= {lab.value}"
                 events.append(AuditEvent(lab.created_at, name, "label",
-                                         f"sample {lab.sample_id} / {ls}",
+                                         f"{_sample_words(lab.sample_id, part)} / {ls}",
                                          f"{what} ({lab.source.value})", lab.reason))
-            for c, name in rows("correction", select(Correction, Operator.name), Correction,
-                                    Correction.operator_id):
+            for c, name, sid, part in rows("correction",
+                    select(Correction, Operator.name, Conversation.sample_id, Part.name)
+                    .join(Turn, Turn.id == Correction.turn_id)
+                    .join(Conversation, Conversation.id == Turn.conversation_id)
+                    .join(Sample, Sample.id == Conversation.sample_id)
+                    .outerjoin(Part, Part.id == Sample.part_id), Correction,
+                    Correction.operator_id):
                 label = f" [{c.new_label}]" if c.new_label else ""
-                events.append(AuditEvent(c.created_at, name, "correction", f"turn {c.turn_id}",
+                events.append(AuditEvent(c.created_at, name, "correction",
+                                         f"turn {c.turn_id} of {_sample_words(sid, part)}",
                                          f"{_clip(c.old_answer)} -> {_clip(c.new_answer)}{label}",
                                          c.reason))
             for cls, name, ls in rows("new class",
@@ -1179,6 +1188,11 @@ def _turn_view(t: Turn) -> TurnView:
 def _adapter_view(a: Adapter) -> AdapterView:
     return AdapterView(a.id, a.name, a.base_model, a.path, a.sha256, a.run_id, a.metrics,
                        a.created_at)
+
+
+def _sample_words(sample_id: int, part: str | None) -> str:
+    """How the audit history names a sample: by id, and by part where it has one."""
+    return f"sample {sample_id} (part {part})" if part else f"sample {sample_id}"
 
 
 def _clip(text: str, n: int = 60) -> str:

@@ -77,7 +77,7 @@ def test_reads_bytes_and_keeps_rgb_order() -> None:
     red[..., 0] = 255
     ok, buf = cv2.imencode(".png", red[..., ::-1])  # OpenCV writes BGR
     assert ok
-    out = load_rgb(buf.tobytes())
+    out = load_rgb(buf.tobytes(), min_side=1)
     assert (out[..., 0] == 255).all() and (out[..., 1:] == 0).all()
 
 
@@ -114,7 +114,7 @@ def test_16bit_colour_png_keeps_the_high_byte(tmp_path: Path) -> None:
     assert ok
     path = tmp_path / "deep.png"
     path.write_bytes(buf.tobytes())
-    out = load_rgb(path, allow_grey=False)
+    out = load_rgb(path, allow_grey=False, min_side=1)
     assert out.dtype == np.uint8 and out.shape == (20, 30, 3)
     assert np.array_equal(out, (rgb16 >> 8).astype(np.uint8))
 
@@ -123,7 +123,7 @@ def test_16bit_rgba_png_keeps_the_high_byte(tmp_path: Path) -> None:
     bgra16 = RNG.integers(0, 65536, (10, 12, 4), dtype=np.uint16)
     ok, buf = cv2.imencode(".png", bgra16)
     assert ok
-    out = load_rgb(buf.tobytes())
+    out = load_rgb(buf.tobytes(), min_side=1)
     assert np.array_equal(out, (bgra16[..., 2::-1] >> 8).astype(np.uint8))
 
 
@@ -141,7 +141,7 @@ def test_16bit_grey_keeps_the_high_byte_when_allowed(tmp_path: Path) -> None:
     ok, buf = cv2.imencode(".png", grey16)
     assert ok
     (tmp_path / "g16.png").write_bytes(buf.tobytes())
-    out = load_rgb(tmp_path / "g16.png", allow_grey=True)
+    out = load_rgb(tmp_path / "g16.png", allow_grey=True, min_side=1)
     assert out.shape == (4, 6, 3)
     expected = (grey16 >> 8).astype(np.uint8)  # [0, 0, 1, 3, 156, 255], not clipped to white
     for c in range(3):
@@ -216,7 +216,7 @@ def test_bad_file_is_one_line_image_error(
 ) -> None:
     path = make(tmp_path)
     with pytest.raises(ImageError) as info:
-        load_rgb(path, what="tactile image", allow_grey=allow_grey)
+        load_rgb(path, what="tactile image", allow_grey=allow_grey, min_side=1)
     msg = str(info.value)
     assert "\n" not in msg
     assert str(path) in msg
@@ -247,3 +247,20 @@ def test_uploaded_bytes_are_named_in_errors() -> None:
         load_rgb(b"", what="background")
     with pytest.raises(ImageError, match=r"\(uploaded file\) is not an image"):
         load_rgb(b"GIF? no")
+
+
+@pytest.mark.parametrize("size", [(1, 1), (31, 200), (200, 20)])
+def test_an_image_too_small_for_the_encoders_is_refused_in_one_line(tmp_path: Path, size) -> None:
+    """A 1x1 upload once got a full verdict ("DEFECT 66%"): under 32 pixels a side it is refused,
+    on arrival (the store's check) and when read, with the reason."""
+    from storage.blobs import inspect_image
+    from storage.errors import StorageError
+
+    path = tmp_path / "tiny.png"
+    Image.fromarray(np.zeros((size[1], size[0], 3), np.uint8)).save(path)
+    with pytest.raises(ImageError, match=rf"{size[0]}x{size[1]} pixels; the model needs at least 32"):
+        load_rgb(path, what="RGB image")
+    with pytest.raises(StorageError, match="needs at least 32 on each side"):
+        inspect_image(path.read_bytes(), what="RGB image")
+    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(path)
+    assert load_rgb(path).shape == (32, 32, 3)

@@ -7,8 +7,9 @@ the RGB image, the tactile encoder's of the touch) are compared with the feature
 model or an adapter was fitted on. The features are standardised and projected onto their
 leading principal directions; the distance is the Mahalanobis distance inside that subspace
 plus the residual outside it, each per feature so the two weigh alike. It is divided by the
-distance that :data:`QUANTILE` of held-out fitting data stays within, so a score of 1 is the
-edge of what was seen and above 1 the input is unfamiliar.
+distance that :data:`QUANTILE` of held-out fitting data stays within (the conformal quantile,
+so the share holds for new data like it however few examples there were), so a score of 1 is
+the edge of what was seen and above 1 the input is unfamiliar.
 
 A checkpoint's reference is fitted at pretraining (on its training pairs, the threshold on its
 validation pairs); an adapter's on its run's labelled examples (the threshold out of fold). A
@@ -112,7 +113,10 @@ def fit_reference(
                 for i, part in enumerate(parts)
             ]
         )
-    ref.threshold = max(float(torch.quantile(held, quantile)), 1e-6)
+    # The conformal quantile: the ceil((n + 1) q)-th smallest held-out distance, which at least a
+    # share q of new examples like them stays within (for 99% and up to 99 examples: the largest).
+    k = min(len(held), math.ceil((len(held) + 1) * quantile))
+    ref.threshold = max(float(torch.sort(held).values[k - 1]), 1e-6)
     return ref
 
 

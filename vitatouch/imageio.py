@@ -21,6 +21,9 @@ from vitatouch.errors import ImageError, one_line
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 #: Largest image accepted, in pixels (a 12-megapixel camera frame fits with room to spare).
 MAX_PIXELS = 40_000_000
+#: Fewer pixels a side than this carry nothing the encoders can read (they resize to 224-240):
+#: a 1x1 image would get a full verdict made of one colour.
+MIN_SIDE = 32
 #: Largest file accepted, in bytes.
 MAX_FILE_BYTES = 200 * 1024 * 1024
 
@@ -33,6 +36,7 @@ def load_rgb(
     what: str = "image",
     max_pixels: int = MAX_PIXELS,
     allow_grey: bool = True,
+    min_side: int = MIN_SIDE,
 ) -> np.ndarray:
     """Read an image file (any format Pillow reads) as 8-bit RGB.
 
@@ -40,6 +44,7 @@ def load_rgb(
         source: a path, or the file's bytes.
         what: how to name the image in error messages ("tactile image", "background").
         max_pixels: refuse images with more pixels than this, before decoding them.
+        min_side: refuse images with fewer pixels than this on either side.
         allow_grey: when False, a single-channel image is refused (a tactile image needs the three
             colour channels that photometric stereo reads); when True it is replicated to RGB.
 
@@ -47,8 +52,8 @@ def load_rgb(
         ``uint8`` array (H, W, 3), RGB, with EXIF orientation applied.
 
     Raises:
-        ImageError: the file is missing, empty, not an image, truncated, too large, or grey where
-            colour is required.
+        ImageError: the file is missing, empty, not an image, truncated, too large, too small, or
+            grey where colour is required.
     """
     name, data = _read_bytes(source, what)
     with warnings.catch_warnings():
@@ -69,6 +74,10 @@ def load_rgb(
         width, height = img.size
         if width < 1 or height < 1:
             raise ImageError(f"{what} {name} has no pixels")
+        if min(width, height) < min_side:
+            raise ImageError(
+                f"{what} {name} is {width}x{height} pixels; the model needs at least {min_side} on each side"
+            )
         if width * height > max_pixels:
             raise ImageError(
                 f"{what} {name} is {width}x{height} pixels; the limit is {max_pixels / 1e6:.0f} megapixels"

@@ -155,7 +155,8 @@ def _wire_runs(station: Station, t: AdaptTab) -> None:
         except USER_ERRORS as exc:  # a plan refused: said where the run's progress goes, and kept there
             gr.Warning(one_line(exc))
             keep = gr.update()
-            return keep, f"**Not queued:** {html.escape(one_line(exc), quote=False)}", keep, keep, keep
+            # The progress box is HTML: markdown's asterisks would show as they are.
+            return keep, f"<b>Not queued:</b> {html.escape(one_line(exc), quote=False)}", keep, keep, keep
         return run_id, f"Run {run_id} queued.", gr.Timer(active=True), _runs_df(station, _user(request)), []
 
     t.adapt_btn.click(
@@ -276,6 +277,35 @@ def _runs_df(station: Station, user) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=RUN_COLUMNS)
 
 
+def _loss_frame(points: list[dict]) -> pd.DataFrame:
+    """The loss curve's points as numbers: an empty or mixed frame is of objects, which the plot
+    draws as categories (each loss a tick, a falling loss drawn rising)."""
+    return pd.DataFrame(points, columns=["step", "loss"]).astype({"step": float, "loss": float})
+
+
+def _progress_html(run_id: int, status: str, p: dict) -> str:
+    """A run's progress line and bar. The bar fills with the training steps only: the phases
+    before (encoding, evaluating, preparing) count their own items, and a bar full at
+    "preparing 24/24" would say the run is done when it has just begun; the bar is indeterminate
+    then, and empty while the run waits in the queue."""
+    phase = p.get("phase") if status == "running" else None
+    words = [f"run {run_id}: <b>{html.escape(status)}</b>"]
+    if phase:
+        words.append(f"{html.escape(str(phase))} {p.get('step', '')}/{p.get('total', '')}")
+    if p.get("loss") is not None and phase in ("training", "validating"):
+        words.append(f"loss {p['loss']}")
+    if p.get("eta_s") is not None and phase == "training":
+        words.append(f"about {p['eta_s']:.0f} s left")
+    if phase in ("training", "validating") and p.get("total"):
+        bar = f"<progress value='{p.get('step', 0) / p['total']:.3f}' max='1' style='width:100%'></progress>"
+    elif phase:
+        bar = "<progress max='1' style='width:100%'></progress>"  # indeterminate: under way
+    else:
+        done = 1.0 if status == "succeeded" else 0.0
+        bar = f"<progress value='{done}' max='1' style='width:100%'></progress>"
+    return f"<div>{' · '.join(words)}</div>{bar}"
+
+
 def _tick(station: Station, run_id: int, points: list, user):
     """One timer tick of a run: its progress bar, loss curve and, once done, result and confusion."""
     r = station.run(user, run_id)
@@ -283,19 +313,14 @@ def _tick(station: Station, run_id: int, points: list, user):
     if p.get("phase") == "training" and p.get("loss") is not None:
         if not points or points[-1]["step"] != p["step"]:
             points = [*points, {"step": p["step"], "loss": p["loss"]}]
-    pts = pd.DataFrame(points, columns=["step", "loss"])
-    frac = (p.get("step", 0) / p["total"]) if p.get("total") else 0
-    bar = (
-        f"<div>run {r.id}: <b>{r.status}</b> · {p.get('phase', '')} {p.get('step', '')}/"
-        f"{p.get('total', '')} · loss {p.get('loss', '-')} · eta {p.get('eta_s', '-')} s</div>"
-        f"<progress value='{frac:.3f}' max='1' style='width:100%'></progress>"
-    )
+    pts = _loss_frame(points)
+    bar = _progress_html(r.id, str(r.status), p)
     done = r.status in ("succeeded", "failed", "cancelled")
     result, confusion = gr.update(), gr.update()
     if done:
         b, a = r.metrics_before or {}, r.metrics_after or {}
         if a.get("history") and pts.empty:  # a run faster than the timer: its epochs
-            pts = pd.DataFrame(
+            pts = _loss_frame(
                 [{"step": h["epoch"], "loss": h["loss"]} for h in a["history"] if h.get("loss") is not None]
             )
         result = (

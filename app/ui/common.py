@@ -11,7 +11,7 @@ from pathlib import Path
 
 import gradio as gr
 
-from app.services import AccessDenied, Inspection, Station, measured_words
+from app.services import AccessDenied, Inspection, Station, defect_probability, measured_words
 from storage.blobs import inspect_image
 from storage.errors import StorageError
 from vitatouch.errors import VitaTouchError, one_line
@@ -29,7 +29,13 @@ def _fail(exc: Exception) -> None:
     raise gr.Error(one_line(exc), print_exception=False)
 
 
-def _badge(label: str | None, confidence: float | None, model: dict, familiarity: dict | None = None) -> str:
+def _badge(
+    label: str | None,
+    confidence: float | None,
+    model: dict,
+    familiarity: dict | None = None,
+    p_defect: float | None = None,
+) -> str:
     version = html.escape(str(model.get("checkpoint") or "?"))
     if model.get("adapter"):
         version += f" + {html.escape(str(model['adapter']))}"
@@ -42,9 +48,12 @@ def _badge(label: str | None, confidence: float | None, model: dict, familiarity
     if label is None:
         return f"<sub>free text{odd} · {version}</sub>"
     colour = "green" if (confidence or 0) >= 0.8 else "orange" if (confidence or 0) >= 0.5 else "red"
+    # A defect answer's confidence is its class's; the verdict decides on any defect at all, so
+    # both figures are named (Scratch 36% and any defect 68% are one answer, not two).
+    any_defect = f" · any defect {100 * p_defect:.0f}%" if p_defect is not None else ""
     return (
         f"<sub><b>{label}</b> · <span style='color:{colour}'>confidence {100 * (confidence or 0):.0f}%</span>"
-        f"{odd} · {version}</sub>"
+        f"{any_defect}{odd} · {version}</sub>"
     )
 
 
@@ -55,7 +64,8 @@ def _answer_text(ans) -> str:
 
     warning = words(ans.familiarity)
     body = f"{ans.answer}\n\n*{warning}*" if warning else ans.answer
-    return f"{body}\n\n{_badge(ans.label, ans.confidence, ans.model, ans.familiarity)}"
+    p_defect = defect_probability(ans.scores) if ans.task == "defect" else None
+    return f"{body}\n\n{_badge(ans.label, ans.confidence, ans.model, ans.familiarity, p_defect)}"
 
 
 def _date(text: str | None):
@@ -126,8 +136,15 @@ def _verdict_html(v: dict) -> str:
         f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
         f"<b style='font-size:1.3em;color:inherit'>{html.escape(v['verdict'].upper())}</b>"
         f" · P(defect) {100 * v.get('p_defect', 0):.0f}% · most likely {html.escape(str(v.get('label')))}"
+        f"{_label_share(v)}"
         f"<br>Sorter: {sorter}{_measured_line(v)}</div>"
     )
+
+
+def _label_share(v: dict) -> str:
+    """The most likely class's own probability, beside P(defect) (the chat's figure for it)."""
+    share = (v.get("scores") or {}).get(v.get("label"))
+    return f" ({100 * share:.0f}%)" if isinstance(share, float) else ""
 
 
 def _measured_line(v: dict) -> str:

@@ -265,7 +265,21 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
 def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab) -> None:
     """Inspect this pair, and new images retiring the inspected part."""
     rgb, tactile, background = tab.rgb, tab.tactile, tab.background
-    panels = [state, tab.chat, tab.status, tab.verdict, tab.depth_img, tab.viewer_html, tab.correct_label]
+    # Everything about the inspected part, the correction form whole among it: a correction
+    # typed for one part must never be saved against the next one's answer.
+    panels = [
+        state,
+        tab.chat,
+        tab.status,
+        tab.verdict,
+        tab.depth_img,
+        tab.viewer_html,
+        tab.correct_label,
+        tab.correct_text,
+        tab.correct_reason,
+        tab.correct_status,
+    ]
+    cleared_form = (gr.update(choices=[], value=None), "", "", "")
 
     def on_inspect(rgb_path, tac_path, bg_path, part_name, request: gr.Request):
         try:
@@ -282,7 +296,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
             _fail(exc)
         depth, html3d = _touch_views(viewer, ins, _views_dir(station))
         msg = f"Sample {ins.sample_id} stored; encoded in {ins.ctx.encode_ms:.0f} ms."
-        return ins, [], msg, _verdict_html(v), depth, html3d, gr.update(choices=[], value=None)
+        return ins, [], msg, _verdict_html(v), depth, html3d, *cleared_form
 
     tab.inspect_btn.click(
         on_inspect,
@@ -305,9 +319,9 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         # New images (uploaded, captured or cleared) are not the inspected part: the chat,
         # verdict and views about the old one go, and questions wait for Inspect.
         if ins is None:
-            return (gr.update(),) * 7
+            return (gr.update(),) * len(panels)
         note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
-        return None, [], note, "", None, "", gr.update(choices=[], value=None)
+        return None, [], note, "", None, "", *cleared_form
 
     for component in (rgb, tactile, background):
         component.change(

@@ -1,5 +1,5 @@
-"""The Review tab: stored samples by filter, and the review queue (disliked first, then the
-least confident answers) with its keyboard shortcuts."""
+"""The Review tab: stored samples by filter, and the review queue (answers about unfamiliar
+pairs first, then disliked ones, then the least confident) with its keyboard shortcuts."""
 
 from __future__ import annotations
 

@@ -7,10 +7,11 @@ import urllib.request
 
 import pytest
 
-from app.services import Station
+from app.services import HOLD, Station
 from app.ui import launch
 from tests.app.helpers import free_port, write_users
 from tests.app.helpers import png as _png
+from tests.realdata import TAXIM
 
 
 @pytest.fixture(scope="module")
@@ -49,9 +50,21 @@ def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
         api_name="/inspect",
     )
     assert station.store.get_sample(with_bg["sample_id"]).background_sha is not None
+    # A real GelSight frame, unlike anything the model learnt: every answer and the verdict say
+    # so, and the part is held.
+    real = client.predict(
+        handle_file(_png(tmp / "r.png", 1)),
+        handle_file(str(TAXIM / "press_10.png")),
+        "P-2",
+        api_name="/inspect",
+    )
+    assert real["answers"]["hardness"]["familiar"] is False and real["familiar"] is False
+    assert real["sort"] == HOLD and "unlike anything" in real["why"]
+    assert real["familiarity"]["images"]["tactile"]["score"] > 1
     # Then any question about that sample, as `vitatouch ask` answers it.
     ans = client.predict(out["sample_id"], "Is the surface smooth, textured or rough?", api_name="/ask")
     assert ans["task"] == "roughness" and ans["label"] in ("Smooth", "Textured", "Rough")
+    assert ans["familiar"] in (True, False) and "familiarity" in ans
     assert station.store.get_turn(ans["turn"]).question.startswith("Is the surface")
     assert "error" in client.predict(10**6, "hard?", api_name="/ask")  # no such sample: one line
     bad = tmp / "bad.png"

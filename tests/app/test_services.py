@@ -359,3 +359,23 @@ def test_serve_refuses_a_minimum_sorting_accuracy_outside_0_to_1(tmp_path, test_
         "(a fraction: 0.8 for 80%)"
     ]
     assert not (tmp_path / "data").exists()  # refused before the store is opened or created
+
+
+def test_a_defect_can_be_corrected_to_any_class_of_the_stores_label_set(station, tmp_path, tiny_data):
+    """The adapter knows Normal and Scratch; the store's defect set also holds Dent, Burr and a
+    class an operator created, "Crack, edge": a correction offers all of them, and naming one
+    (in words, as the chat's form sends a written class) labels the sample (issue: the
+    operator's shift, 2)."""
+    station.store.create_label_set("defect", ["Normal", "Scratch", "Dent", "Burr"], exist_ok=True)
+    station.add_class("ana", "defect", "Crack, edge", "a hairline crack at an edge")
+    station.activate("eve", tiny_adapter(station, "a", 1, metrics={"accuracy": 0.95, "n": 100}))
+    rgb, tac, bg = sim_pair(tiny_data, 2)
+    ins = station.start("ana", rgb, tac, background_path=bg)
+    _, turn = station.ask("ana", ins, QUICK_QUESTIONS["defect"])
+    classes = ins.turns[-1]["classes"]
+    assert classes[:2] == ["Normal", "Scratch"]  # the model's own first
+    assert {"Dent", "Burr", "Crack, edge"} <= set(classes)
+    station.correct("ana", turn, "Crack, edge", new_label="Crack, edge")
+    assert station.store.get_sample(ins.sample_id).labels["defect"] == "Crack, edge"
+    with pytest.raises(VitaTouchError, match="not a class of defect"):
+        station.correct("ana", turn, "Gouge", new_label="Gouge")

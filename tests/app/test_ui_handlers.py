@@ -85,9 +85,12 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     warned = []
     monkeypatch.setattr(gr, "Warning", warned.append)
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
-    state, chat, note, verdict, depth, view, _ = handler(demo, "on_new_images")(ins)
+    state, chat, note, verdict, depth, view, label, text, reason, status = handler(demo, "on_new_images")(ins)
     assert state is None and chat == [] and verdict == "" and depth is None and view == ""
     assert "Inspect" in note and str(ins.sample_id) in note
+    # The correction form goes with the part: the old part's words, reason and "Correction 1
+    # saved" must not be saved against the next part's answer (issue: the operator's shift, 1).
+    assert label["choices"] == [] and label["value"] is None and text == reason == status == ""
     out = list(
         handler(demo, "on_ask")(
             "Is it hard or soft?", [], state, SimpleNamespace(username="ana", session_hash="s")
@@ -295,7 +298,7 @@ def test_an_adaptation_refusal_stays_on_the_status_line(demo_station, monkeypatc
     demo, _ = demo_station
     eve = SimpleNamespace(username="eve", session_hash="e")
     run, status, *_ = handler(demo, "on_adapt")("defect", ["Normal", "Scratch"], 50, eve)
-    assert run == gr.update() and status == "**Not queued:** no label set 'defect' (known: none yet)"
+    assert run == gr.update() and status == "<b>Not queued:</b> no label set 'defect' (known: none yet)"
 
 
 def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds():
@@ -342,3 +345,41 @@ def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():
     assert "RGB features 50" in words and "touch (ImageNet features) 100" in words
     assert "RGB features x" not in words  # a component with no weight is not said to answer
     assert fusion_words({"fusion": {"llm": 1.0}}) == "answers with LLM with LoRA x1.00"
+
+
+def test_the_loss_curve_is_numeric_and_the_bar_fills_only_with_training():
+    """The loss plot once drew each loss as a category tick (5.60 at the bottom, 3.34 at the
+    top), and the bar was full at "preparing 24/24" while the run had just begun."""
+    from app.ui.adapt_tab import _loss_frame, _progress_html
+
+    frame = _loss_frame([{"step": 1, "loss": 5.5964}, {"step": 2, "loss": 3.3436}])
+    assert all(str(t).startswith("float") for t in frame.dtypes)
+    assert all(str(t).startswith("float") for t in _loss_frame([]).dtypes)  # empty too
+    preparing = _progress_html(3, "running", {"phase": "preparing", "step": 24, "total": 24})
+    assert "value=" not in preparing and "loss" not in preparing  # under way, not full
+    training = _progress_html(
+        3, "running", {"phase": "training", "step": 6, "total": 24, "loss": 2.5, "eta_s": 12.0}
+    )
+    assert "value='0.250'" in training and "loss 2.5" in training and "about 12 s left" in training
+    queued = _progress_html(3, "queued", {"phase": "preparing", "step": 24, "total": 24})
+    assert "value='0.0'" in queued and "preparing" not in queued
+    assert "<b>**" not in _progress_html(3, "failed", {})
+
+
+def test_the_chats_defect_answer_and_the_verdict_show_the_same_two_figures():
+    """ "P(defect) 68%, most likely Scratch" beside the chat's "Scratch, confidence 36%" read as
+    a disagreement: both now name the class's share and the chance of any defect."""
+    from app.services import defect_probability
+    from app.ui.common import _answer_text, _verdict_html
+    from vitatouch.inference import Answer
+
+    scores = {"Normal": 0.32, "Scratch": 0.36, "Dent": 0.32}
+    assert defect_probability(scores) == pytest.approx(0.68)
+    ans = Answer("Scratch", "defect", "Scratch", 0.36, 10.0, {"checkpoint": "c", "adapter": "a"}, scores)
+    text = _answer_text(ans)
+    assert "confidence 36%" in text and "any defect 68%" in text
+    v = {"verdict": "defect", "p_defect": 0.68, "label": "Scratch", "scores": scores, "sort": "reject bin"}
+    html = _verdict_html(v)
+    assert "P(defect) 68%" in html and "most likely Scratch (36%)" in html
+    hard = Answer("Hard", "hardness", "Hard", 0.9, 10.0, {"checkpoint": "c", "adapter": None}, {"Hard": 0.9})
+    assert "any defect" not in _answer_text(hard)

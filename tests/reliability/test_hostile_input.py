@@ -197,9 +197,9 @@ def test_malformed_manifests_are_reported_and_never_leave_the_folder(tmp_path_fa
     from storage.repository import Store
 
     root = tmp_path_factory.mktemp("manifest")
-    (root / "img.png").write_bytes(_encode(np.zeros((8, 8, 3), np.uint8), "PNG"))
+    (root / "img.png").write_bytes(_encode(np.zeros((32, 32, 3), np.uint8), "PNG"))
     secret = root.parent / "outside.png"
-    secret.write_bytes(_encode(np.full((8, 8, 3), 7, np.uint8), "PNG"))
+    secret.write_bytes(_encode(np.full((32, 32, 3), 7, np.uint8), "PNG"))
     with open(root / "manifest.csv", "w", newline="", encoding="utf-8", errors="replace") as f:
         w = csv.writer(f)
         w.writerow(header)

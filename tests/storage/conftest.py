@@ -26,7 +26,7 @@ from PIL import Image
 from storage.repository import Store
 
 
-def png_bytes(seed: int, size: tuple[int, int] = (32, 24)) -> bytes:
+def png_bytes(seed: int, size: tuple[int, int] = (40, 32)) -> bytes:
     a = (np.random.default_rng(seed).random((size[1], size[0], 3)) * 255).astype(np.uint8)
     buf = io.BytesIO()
     Image.fromarray(a).save(buf, "PNG")

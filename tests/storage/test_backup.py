@@ -34,7 +34,7 @@ class Writer(threading.Thread):
         try:
             while not self.stop.is_set():
                 self.store.add_sample(
-                    rgb=png_bytes(10_000 + self.count, (8, 8)), part=f"W{self.count % 5}", source="capture"
+                    rgb=png_bytes(10_000 + self.count, (32, 32)), part=f"W{self.count % 5}", source="capture"
                 )
                 self.count += 1
         except BaseException as exc:  # reported by the test

@@ -21,7 +21,7 @@ from storage.repository import Store
 from tests.storage.conftest import png_bytes
 
 
-def jpeg_bytes(seed: int, size: tuple[int, int] = (24, 16)) -> bytes:
+def jpeg_bytes(seed: int, size: tuple[int, int] = (40, 32)) -> bytes:
     a = (np.random.default_rng(seed).random((size[1], size[0], 3)) * 255).astype(np.uint8)
     buf = io.BytesIO()
     Image.fromarray(a).save(buf, "JPEG", quality=90)

@@ -260,6 +260,10 @@ def test_audit_history_lists_every_change_newest_first(store) -> None:
     assert by_action["new class"].operator == "eng" and by_action["new class"].detail == "Crack"
     assert by_action["correction"].detail == "Normal -> Scratch [Scratch]"
     assert by_action["correction"].reason == "look closer"
+    # Each label and correction names the sample and its part, not a bare turn number.
+    part = store.get_sample(sid).part
+    assert by_action["correction"].target == f"turn {turn} of sample {sid} (part {part})"
+    assert by_action["label"].target == f"sample {sid} (part {part}) / defect"
     assert by_action["adaptation"].target == f"run {run}"
     assert by_action["activation"].detail == "defect-a" and by_action["activation"].reason == "better"
     assert [e.when for e in events] == sorted((e.when for e in events), reverse=True)
