@@ -97,7 +97,14 @@ def read_meta(path: str | Path) -> dict:
         raise VitaTouchError(f"cannot read {path / META}: {exc}") from None
     if not isinstance(meta, dict):
         raise VitaTouchError(f"{path / META} is not a JSON object")
-    for key, kind in (("tasks", dict), ("temperatures", dict), ("fusion", dict), ("descriptions", list)):
+    for key, kind in (
+        ("tasks", dict),
+        ("temperatures", dict),
+        ("fusion", dict),
+        ("descriptions", list),
+        ("familiarity", dict),
+        ("calibration", dict),
+    ):
         if key in meta and not isinstance(meta[key], kind):
             raise VitaTouchError(f"{path / META}: {key!r} must be a JSON {kind.__name__}")
     return meta

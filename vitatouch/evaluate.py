@@ -296,6 +296,51 @@ def fit_checkpoint_familiarity(
     return {**known.save(out), "fitted_on": {"train_pairs": len(train), "val_pairs": len(val)}}
 
 
+@torch.no_grad()
+def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool = False) -> dict:
+    """Per closed-set task, the temperature of the fused logits that minimises the log-loss on
+    ``pairs``: parts that neither training nor checkpoint selection saw. The fusion's weights
+    were fitted on the validation split, whose parts the model did better on than on new ones
+    (the validation split chose the checkpoint too), so its confidence runs high on new parts;
+    a temperature moves the confidence and never the label. Returns ``{task: {"temperature",
+    "n", "nll_before", "nll_after"}}`` for meta.json's ``calibration``."""
+    from tqdm import tqdm
+
+    logits: dict[str, list[tuple[torch.Tensor, int]]] = {t: [] for t in engine.tasks}
+    saved = engine.meta.pop("calibration", None)  # fit on the fusion's own logits
+    try:
+        for pair in tqdm(pairs, desc="calibrating", disable=not progress, file=sys.stderr, leave=False):
+            rgb, tac, bg = _images(pair, ("vision", "tactile"))
+            if rgb is None and tac is None:
+                continue
+            ctx = engine.encode(rgb, tac, background=bg)
+            for task, classes in engine.tasks.items():
+                q = pair.questions.get(task)
+                if q is None or q.answer not in classes or task == engine.adapter_task:
+                    continue
+                probs, _ = engine.class_scores(ctx, task, q.instruction, classes)
+                logits[task].append((torch.log(probs.clamp_min(1e-12)), classes.index(q.answer)))
+    finally:
+        if saved is not None:
+            engine.meta["calibration"] = saved
+    out = {}
+    for task, rows in logits.items():
+        if len(rows) < 20:
+            continue
+        z = torch.stack([r[0] for r in rows])
+        y = torch.tensor([r[1] for r in rows])
+        grid = [float(t) for t in torch.exp(torch.linspace(math.log(0.25), math.log(8.0), 121))]
+        nll = {t: float(torch.nn.functional.cross_entropy(z / t, y)) for t in grid}
+        best = min(nll, key=nll.get)
+        out[task] = {
+            "temperature": round(best, 4),
+            "n": len(rows),
+            "nll_before": round(float(torch.nn.functional.cross_entropy(z, y)), 4),
+            "nll_after": round(nll[best], 4),
+        }
+    return out
+
+
 def calibrate(
     model, pairs: list[Pair], tasks: dict[str, list[str]], descriptions: Sequence[str] = ()
 ) -> tuple[dict, dict]:
@@ -483,8 +528,9 @@ def expected_calibration_error(
 
 
 def plot_reliability(metrics: dict, path: Path, title: str) -> None:
-    """Each closed-set task's reliability diagram (accuracy against confidence per bin, the
-    bar's width its share of answers) with its expected calibration error."""
+    """Each closed-set task's reliability diagram (the share right per confidence bin, with its
+    number of answers; the dots at each bin's mean confidence) with its expected calibration
+    error."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -498,13 +544,10 @@ def plot_reliability(metrics: dict, path: Path, title: str) -> None:
         bins = metrics[f"{task}_reliability"]
         total = sum(b["n"] for b in bins) or 1
         ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1)
-        ax.bar(
-            [(b["lo"] + b["hi"]) / 2 for b in bins],
-            [b["accuracy"] for b in bins],
-            width=[0.1 * max(0.15, b["n"] / total * len(bins)) for b in bins],
-            color="tab:blue",
-            alpha=0.7,
-        )
+        centres = [(b["lo"] + b["hi"]) / 2 for b in bins]
+        ax.bar(centres, [b["accuracy"] for b in bins], width=0.09, color="tab:blue", alpha=0.6)
+        for x, b in zip(centres, bins, strict=True):  # how many answers each bar is
+            ax.text(x, min(0.97, b["accuracy"] + 0.02), str(b["n"]), ha="center", fontsize=7)
         ax.plot([b["confidence"] for b in bins], [b["accuracy"] for b in bins], "o-", color="tab:orange")
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)

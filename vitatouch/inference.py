@@ -12,6 +12,7 @@ other questions are answered by greedy generation.
 from __future__ import annotations
 
 import copy
+import math
 import re
 import threading
 import time
@@ -682,8 +683,18 @@ class Engine:
         if fusion and ctx.embedding is not None:
             logits = fusion["llm"] * raw + self.fused_alignment(ctx, classes, fusion)
             if float(logits.max() - logits.min()) > 0:  # weights of 0 for all it has: no score
-                return torch.softmax(logits, dim=0), raw
+                # The confidence recalibrated on parts no training or selection saw, where the
+                # checkpoint has it (meta.json "calibration"): the label stays, the share moves.
+                return torch.softmax(logits / self._calibration(task), dim=0), raw
         return self.confidence(task, raw), raw
+
+    def _calibration(self, task: str) -> float:
+        """The fused confidence's temperature of ``task`` (meta.json ``calibration``; 1 where the
+        checkpoint has none or it is not a positive number)."""
+        entry = self.meta.get("calibration", {}).get(task)
+        t = entry.get("temperature") if isinstance(entry, dict) else None
+        ok = isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t) and t > 0
+        return float(t) if ok else 1.0
 
     @torch.no_grad()
     def _complete_features(self, ctx: PairContext, needed: set[str]) -> None:

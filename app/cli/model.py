@@ -254,6 +254,27 @@ def cmd_familiarity(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_recalibrate(args: argparse.Namespace) -> int:
+    """Fit the confidence temperature of each closed-set task on parts the checkpoint never saw
+    (every pair of ``--data``: generate it with another seed than the training data's)."""
+    from vitatouch.checkpoint import default_checkpoint, update_meta
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import fit_confidence_temperatures
+    from vitatouch.inference import Engine
+
+    folder = Path(args.checkpoint or default_checkpoint())
+    pairs = load_pairs(args.data)
+    engine = Engine.load(folder, default_adapter=False)
+    fitted = fit_confidence_temperatures(engine, pairs, progress=not args.quiet)
+    if not fitted:
+        raise VitaTouchError(f"{args.data}: too few pairs with a closed-set answer to calibrate on")
+    for info in fitted.values():
+        info["data"] = args.describe or str(args.data)
+    update_meta(folder, calibration={**engine.meta.get("calibration", {}), **fitted})
+    print(json.dumps({"checkpoint": str(folder), "calibration": fitted}, indent=2))
+    return 0
+
+
 def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     from vitatouch.config import LLM_DTYPES
@@ -319,6 +340,16 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
     p.add_argument("--describe", help="how meta.json names the data (default: the folder given)")
     p.set_defaults(func=cmd_familiarity)
+
+    p = sub.add_parser(
+        "recalibrate",
+        help="fit each closed-set task's confidence temperature on parts the checkpoint never saw",
+    )
+    p.add_argument("--data", required=True, help="a VitaSim folder of new parts (another seed)")
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
+    p.add_argument("--describe", help="how meta.json names the data (default: the folder given)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_recalibrate)
 
     p = sub.add_parser("ask", help="ask the model about a pair; prints JSON")
     p.add_argument("--rgb", help="RGB image")

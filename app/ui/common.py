@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import html
 import os
+import re
 import urllib.parse
 import uuid
 from pathlib import Path
@@ -161,6 +162,18 @@ def _measured_line(v: dict) -> str:
     return line.format(html.escape(str(name)), html.escape(measured_words(m) + without))
 
 
+def _note_html(note: str | None) -> str:
+    """A depth view's warning (an uncalibrated sensor, implausible depths) where it is read:
+    above the view, as a warning, with its command in code type rather than backticks."""
+    if not note:
+        return ""
+    text = re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(note))
+    return (
+        "<div style='padding:6px 10px;margin-bottom:6px;border-left:4px solid #e67e22;"
+        f"background:#fff4e5;color:#5a3a00'>Depth view: {text}</div>"
+    )
+
+
 def _viewer():
     try:
         from app.heightmap import HeightmapViewer
@@ -205,8 +218,8 @@ def _touch_views(viewer, ins: Inspection, views_dir: Path):
             return img, f"<i>3D view not saved: {html.escape(exc.strerror or str(exc))}</i>"
         url = "gradio_api/file=" + urllib.parse.quote(str(saved))
         frame = (
+            f"{_note_html(result.note)}"
             f"<iframe src='{html.escape(url)}' style='width:100%;height:420px;border:0'></iframe>"
-            f"<div><sub>{html.escape(result.note or '')}</sub></div>"
         )
         return img, frame
     except USER_ERRORS as exc:

@@ -59,7 +59,12 @@ def build_data_tab(station: Station) -> None:
             station.access.require(_user(request), "export")
             out = station.data_dir / "exports" / dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S-%f")
             out.mkdir(parents=True)
-            target = out / ("samples.parquet" if fmt == "parquet" else "export")
+            # Parquet writes samples.parquet and its companion tables beside it: the browser gets
+            # one zip of every file the export wrote, in either format.
+            target = out / "export"
+            if fmt == "parquet":
+                target.mkdir()
+                target = target / "samples.parquet"
             export(
                 station.store,
                 fmt,
@@ -72,11 +77,9 @@ def build_data_tab(station: Station) -> None:
             _fail(exc)
         except OSError as exc:  # a full disk: say so; a half-written export is not offered
             _fail(VitaTouchError(f"export failed: {exc.strerror or exc}"))
-        if target.is_dir():
-            import shutil
+        import shutil
 
-            return shutil.make_archive(str(out / "vitatouch-export"), "zip", target)
-        return str(target)
+        return shutil.make_archive(str(out / "vitatouch-export"), "zip", out / "export")
 
     e_btn.click(on_export, [e_fmt], e_file, api_name=False)
 

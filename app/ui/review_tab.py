@@ -129,12 +129,18 @@ def build_review_tab(station: Station) -> None:
             items = station.review_queue(_user(request), limit=50)
             if not items or pos < 0:
                 _fail(VitaTouchError("step to a queue item first (Next)"))
-            turn = items[min(pos, len(items) - 1)]
+            at = min(pos, len(items) - 1)
+            turn = items[at]
+            following = items[at + 1].id if at + 1 < len(items) else None
             station.feedback(_user(request), turn.id, liked)
+            # The rated answer moves (disliked: forward; liked: out of the queue): go on to the
+            # answer that followed it, never back to one already seen.
+            ids = [t.id for t in station.review_queue(_user(request), limit=50)]
         except USER_ERRORS as exc:
             _fail(exc)
         gr.Info(f"Turn {turn.id}: {'liked' if liked else 'disliked'}.")
-        return on_queue(pos, 0, request)  # a liked answer leaves the queue: show what is next
+        pos = ids.index(following) if following in ids else max(0, min(at, len(ids) - 1))
+        return on_queue(pos, 0, request)
 
     def on_review_tab(p, request: gr.Request):
         # Opening the tab shows the queue where the operator left it (its first item at first).

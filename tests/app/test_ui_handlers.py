@@ -43,6 +43,22 @@ def test_review_queue_steps_likes_and_dislikes(demo_station, tmp_path):
         handler(demo, "on_like_item")(0, SimpleNamespace(username=None, session_hash="s"))
 
 
+def test_a_dislike_moves_the_review_cursor_on_not_back(demo_station, tmp_path):
+    """Disliking the second item moves it to the front; the cursor goes on to the item that
+    followed it, not back to the first one, already seen (issue: the operator's shift, 8)."""
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    for q in ("Is it hard or soft?", "Is it smooth or rough?", "Is it hard?"):
+        station.ask("ana", ins, q)
+    req = SimpleNamespace(username="ana", session_hash="s")
+    pos, _, table = handler(demo, "on_review_tab")(-1, req)
+    order = [int(t) for t in table["turn"]]
+    pos, _, _ = handler(demo, "on_next")(pos, req)  # the second item
+    pos, item, table = handler(demo, "on_dislike_item")(pos, req)
+    assert f"turn {order[2]}" in item  # the third, next in line
+    assert int(table.iloc[0]["turn"]) == order[1]  # the disliked one went first
+
+
 def test_audit_table_shows_changes_and_filters(demo_station, tmp_path, monkeypatch):
     demo, station = demo_station
     station.add_class("eve", "defect", "Burr", "raised metal at an edge")
@@ -383,3 +399,31 @@ def test_the_chats_defect_answer_and_the_verdict_show_the_same_two_figures():
     assert "P(defect) 68%" in html and "most likely Scratch (36%)" in html
     hard = Answer("Hard", "hardness", "Hard", 0.9, 10.0, {"checkpoint": "c", "adapter": None}, {"Hard": 0.9})
     assert "any defect" not in _answer_text(hard)
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "jsonl"])
+def test_an_export_hands_the_browser_every_file_it_wrote_in_one_zip(demo_station, tmp_path, fmt):
+    """A parquet export writes three tables; the browser got only samples.parquet (issue: the
+    operator's shift, 8). Either format now comes as one zip of everything written."""
+    import zipfile
+
+    demo, station = demo_station
+    station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    zipped = handler(demo, "on_export")(fmt, SimpleNamespace(username="eve", session_hash="e"))
+    names = set(zipfile.ZipFile(zipped).namelist())
+    if fmt == "parquet":
+        assert {"samples.parquet", "samples.labels.parquet", "samples.corrections.parquet"} <= names
+    else:
+        assert any(n.endswith(".jsonl") for n in names)
+
+
+def test_a_depth_views_warning_is_shown_as_one_with_its_command_in_code():
+    """The uncalibrated-sensor note sat in small text under the 3D view with its backticks."""
+    from app.ui.common import _note_html
+
+    html = _note_html(
+        "this sensor is not one the shipped calibration knows; calibrate it with `vitatouch calibrate`"
+    )
+    assert "<code>vitatouch calibrate</code>" in html and "`" not in html and "<sub>" not in html
+    assert html.startswith("<div") and "Depth view:" in html
+    assert _note_html("") == _note_html(None) == ""

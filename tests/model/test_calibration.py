@@ -1,0 +1,49 @@
+"""Calibration that holds up (issue: an honest station): the confidence temperature fitted on
+parts the checkpoint never saw, and eval's reliability diagram and expected calibration error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from vitatouch.evaluate import expected_calibration_error, reliability_bins
+
+
+def test_reliability_bins_and_the_expected_calibration_error():
+    conf = [0.95, 0.95, 0.95, 0.95, 0.55, 0.55]
+    right = [True, True, True, False, True, False]
+    bins = reliability_bins(conf, right)
+    assert [(b["lo"], b["n"], b["accuracy"]) for b in bins] == [(0.5, 2, 0.5), (0.9, 4, 0.75)]
+    # 4/6 of the answers 0.20 over, 2/6 0.05 over.
+    assert expected_calibration_error(conf, right) == pytest.approx(4 / 6 * 0.2 + 2 / 6 * 0.05)
+
+
+def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_checkpoint, tiny_data, tmp_path):
+    from vitatouch.checkpoint import update_meta
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import _images, fit_confidence_temperatures
+    from vitatouch.inference import Engine
+
+    folder = tmp_path / "ckpt"
+    shutil.copytree(test_checkpoint, folder)
+    engine = Engine.load(folder, default_adapter=False)
+    pairs = load_pairs(tiny_data)
+    fitted = fit_confidence_temperatures(engine, pairs)
+    assert set(fitted) == {"hardness", "roughness"}
+    for info in fitted.values():
+        assert info["n"] == len(pairs) and info["nll_after"] <= info["nll_before"] + 1e-6
+    update_meta(folder, calibration={t: {**v, "temperature": 4.0} for t, v in fitted.items()})
+    assert json.loads((folder / "meta.json").read_text())["id"] == engine.meta["id"]  # same weights
+    hot = Engine.load(folder, default_adapter=False)
+    rgb, tac, bg = _images(pairs[0], ("vision", "tactile"))
+    classes = engine.tasks["hardness"]
+    q = "Is this object hard or soft?"
+    before, _ = engine.class_scores(engine.encode(rgb, tac, background=bg), "hardness", q, classes)
+    after, _ = hot.class_scores(hot.encode(rgb, tac, background=bg), "hardness", q, classes)
+    assert int(before.argmax()) == int(after.argmax())
+    assert float(after.max()) < float(before.max()) or torch.allclose(before, after)  # T > 1: softer
+    # Its own fit ignores a calibration already there (it fits the fusion's own logits).
+    assert fit_confidence_temperatures(hot, pairs) == fitted
