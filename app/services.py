@@ -538,11 +538,14 @@ class Station:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
         if "defect" not in self.engine.tasks:
+            known = self.engine.familiarity(ins.ctx)
             return {
                 "verdict": None,
                 "sort": HOLD,
                 "adapter_measured": None,
                 "why": "no defect adapter is active; adapt one or activate the starter",
+                "familiar": None if known is None else known["familiar"],
+                "familiarity": known,
             }
         ans = self.engine.ask(ins.ctx, QUICK_QUESTIONS["defect"], (), task="defect")
         p_defect = defect_probability(ans.scores)

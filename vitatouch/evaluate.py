@@ -16,6 +16,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vitatouch.data import Pair, read_background
@@ -299,11 +300,12 @@ def fit_checkpoint_familiarity(
 @torch.no_grad()
 def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool = False) -> dict:
     """Per closed-set task, the temperature of the fused logits that minimises the log-loss on
-    ``pairs``: parts that neither training nor checkpoint selection saw. The fusion's weights
+    ``pairs`` (parts that neither training nor checkpoint selection saw), then the map from the
+    confidence to the share right at it (isotonic). The fusion's weights
     were fitted on the validation split, whose parts the model did better on than on new ones
     (the validation split chose the checkpoint too), so its confidence runs high on new parts;
-    a temperature moves the confidence and never the label. Returns ``{task: {"temperature",
-    "n", "nll_before", "nll_after"}}`` for meta.json's ``calibration``."""
+    neither moves the label. Returns ``{task: {"temperature", "confidence_map", "n",
+    "nll_before", "nll_after", "ece_with_temperature", "brier", ...}}`` for meta.json's ``calibration``."""
     from tqdm import tqdm
 
     logits: dict[str, list[tuple[torch.Tensor, int]]] = {t: [] for t in engine.tasks}
@@ -332,12 +334,40 @@ def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool
         grid = [float(t) for t in torch.exp(torch.linspace(math.log(0.25), math.log(8.0), 121))]
         nll = {t: float(torch.nn.functional.cross_entropy(z / t, y)) for t in grid}
         best = min(nll, key=nll.get)
+        # What one temperature cannot do (overconfident in the middle, underconfident at the
+        # top): the share right at each confidence, by isotonic regression on the same parts.
+        from sklearn.isotonic import IsotonicRegression
+
+        p = torch.softmax(z / best, dim=1)
+        conf = p.max(1).values.numpy()
+        right = (p.argmax(1) == y).numpy().astype(float)
+
+        def iso_fit(idx, conf=conf, right=right, floor=1.0 / z.shape[1]):
+            return IsotonicRegression(y_min=floor, y_max=1.0, out_of_bounds="clip").fit(conf[idx], right[idx])
+
+        # Kept only where it helps out of fold (the Brier score of the shown confidence over 5
+        # folds of these parts): a step function fitted on a few hundred parts can also hurt.
+        order = np.random.default_rng(0).permutation(len(conf))
+        oof = conf.copy()
+        for k in range(5):
+            held = order[k::5]
+            oof[held] = iso_fit(np.setdiff1d(order, held)).predict(conf[held])
+        brier, brier_mapped = float(((conf - right) ** 2).mean()), float(((oof - right) ** 2).mean())
         out[task] = {
             "temperature": round(best, 4),
             "n": len(rows),
             "nll_before": round(float(torch.nn.functional.cross_entropy(z, y)), 4),
             "nll_after": round(nll[best], 4),
+            "ece_with_temperature": round(expected_calibration_error(conf.tolist(), right.tolist()), 4),
+            "brier": round(brier, 4),
+            "brier_mapped_out_of_fold": round(brier_mapped, 4),
         }
+        if brier_mapped < brier:
+            iso = iso_fit(order)
+            out[task]["confidence_map"] = {
+                "x": [round(float(v), 4) for v in iso.X_thresholds_],
+                "y": [round(float(v), 4) for v in iso.y_thresholds_],
+            }
     return out
 
 

@@ -43,6 +43,39 @@ SCORED_AS = {"defect": TRAIN_INSTRUCTIONS["defect"][0]}
 DESCRIPTION_SHORTLIST = 6  # descriptions the LLM scores, of those the shared space ranks best
 
 
+def remap_confidence(probs: torch.Tensor, calibration) -> torch.Tensor:
+    """The top class's probability through the checkpoint's confidence map (``confidence_map``
+    of a task's ``calibration``: the share right at each confidence, fitted on new parts), the
+    other classes scaled to fill the rest; the label never changes (the top stays on top).
+    Without a usable map the probabilities are returned as they are."""
+    cmap = calibration.get("confidence_map") if isinstance(calibration, dict) else None
+    try:
+        xs, ys = np.asarray(cmap["x"], dtype=float), np.asarray(cmap["y"], dtype=float)
+    except (TypeError, KeyError, ValueError):
+        return probs
+    ok = (
+        xs.ndim == ys.ndim == 1
+        and len(xs) == len(ys) >= 2
+        and np.isfinite(xs).all()
+        and np.isfinite(ys).all()
+    )
+    if not ok or probs.numel() < 2:
+        return probs
+    top_i = int(torch.argmax(probs))
+    top = float(probs[top_i])
+    second = float(torch.topk(probs, 2).values[1])
+    new = float(np.interp(top, xs, ys))
+    # Never under chance, and never below what keeps the top class on top once the rest is scaled.
+    floor = max(1.0 / probs.numel(), second / max(1e-9, 1.0 - top + second) + 1e-6)
+    new = min(1.0, max(new, floor))
+    rest = probs.clone()
+    rest[top_i] = 0.0
+    scale = (1.0 - new) / max(1e-9, float(rest.sum()))
+    out = rest * scale
+    out[top_i] = new
+    return out
+
+
 @dataclass
 class PairContext:
     """A pair encoded once: its prefix, and the LLM's cache over head + prefix."""
@@ -685,7 +718,8 @@ class Engine:
             if float(logits.max() - logits.min()) > 0:  # weights of 0 for all it has: no score
                 # The confidence recalibrated on parts no training or selection saw, where the
                 # checkpoint has it (meta.json "calibration"): the label stays, the share moves.
-                return torch.softmax(logits / self._calibration(task), dim=0), raw
+                probs = torch.softmax(logits / self._calibration(task), dim=0)
+                return remap_confidence(probs, self.meta.get("calibration", {}).get(task)), raw
         return self.confidence(task, raw), raw
 
     def _calibration(self, task: str) -> float:

@@ -59,8 +59,10 @@ def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
         api_name="/inspect",
     )
     assert real["answers"]["hardness"]["familiar"] is False and real["familiar"] is False
-    assert real["sort"] == HOLD and "unlike anything" in real["why"]
-    assert real["familiarity"]["images"]["tactile"]["score"] > 1
+    assert real["sort"] == HOLD and real["familiarity"]["images"]["tactile"]["score"] > 1
+    # (This station has no defect adapter, which the verdict names first; with one, the
+    # unfamiliar pair is the reason: tests/app/test_honest_station.py.)
+    assert real["why"].startswith("no defect adapter")
     # Then any question about that sample, as `vitatouch ask` answers it.
     ans = client.predict(out["sample_id"], "Is the surface smooth, textured or rough?", api_name="/ask")
     assert ans["task"] == "roughness" and ans["label"] in ("Smooth", "Textured", "Rough")

@@ -42,7 +42,16 @@ def test_ask_single_prints_the_contract_fields(capsys, test_checkpoint, images):
     )
     assert code == 0, err
     result = json.loads(out)
-    assert set(result) == {"answer", "task", "label", "confidence", "latency_ms", "model"}
+    assert set(result) == {
+        "answer",
+        "task",
+        "label",
+        "confidence",
+        "latency_ms",
+        "model",
+        "familiar",
+        "familiarity",
+    }
     assert result["task"] == "roughness" and result["label"] in ("Smooth", "Textured", "Rough")
     assert result["model"]["checkpoint"].startswith("vitatouch-test-") and result["model"]["adapter"] is None
 

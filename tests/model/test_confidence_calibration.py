@@ -35,7 +35,9 @@ def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_che
     assert set(fitted) == {"hardness", "roughness"}
     for info in fitted.values():
         assert info["n"] == len(pairs) and info["nll_after"] <= info["nll_before"] + 1e-6
-    update_meta(folder, calibration={t: {**v, "temperature": 4.0} for t, v in fitted.items()})
+    for info in fitted.values():  # a map from confidence to the share right, where it helps
+        assert ("confidence_map" in info) == (info["brier_mapped_out_of_fold"] < info["brier"])
+    update_meta(folder, calibration={t: {"temperature": 4.0} for t in fitted})
     assert json.loads((folder / "meta.json").read_text())["id"] == engine.meta["id"]  # same weights
     hot = Engine.load(folder, default_adapter=False)
     rgb, tac, bg = _images(pairs[0], ("vision", "tactile"))
@@ -47,3 +49,19 @@ def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_che
     assert float(after.max()) < float(before.max()) or torch.allclose(before, after)  # T > 1: softer
     # Its own fit ignores a calibration already there (it fits the fusion's own logits).
     assert fit_confidence_temperatures(hot, pairs) == fitted
+
+
+def test_the_confidence_map_moves_the_top_share_and_never_the_label():
+    from vitatouch.inference import remap_confidence
+
+    cal = {"confidence_map": {"x": [0.5, 0.8, 1.0], "y": [0.5, 0.6, 0.97]}}
+    p = torch.tensor([0.1, 0.8, 0.1])
+    q = remap_confidence(p, cal)
+    assert int(q.argmax()) == 1 and float(q[1]) == pytest.approx(0.6) and float(q.sum()) == pytest.approx(1.0)
+    assert float(q[0]) == pytest.approx(float(q[2]))  # the rest keeps its proportions
+    # A map that would put the top under the second is held where the label stays.
+    close = torch.tensor([0.46, 0.44, 0.10])
+    low = remap_confidence(close, {"confidence_map": {"x": [0.0, 1.0], "y": [0.34, 0.34]}})
+    assert int(low.argmax()) == 0 and float(low[0]) >= float(low[1]) - 1e-6
+    for bad in (None, {}, {"confidence_map": {"x": [0.5], "y": [0.5]}}, {"confidence_map": "x"}):
+        assert torch.equal(remap_confidence(p, bad), p)
