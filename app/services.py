@@ -586,8 +586,8 @@ class Station:
             names = " and ".join({"vision": "RGB", "tactile": "touch"}.get(m, m) for m in odd)
             out["sort"] = HOLD
             out["why"] = (
-                f"the {names} image is unlike anything the model or the adapter learnt; label a few "
-                "examples of this sensor or product and adapt"
+                f"the {names} image{'s are' if len(odd) > 1 else ' is'} unlike anything the model or "
+                "the adapter learnt; label a few examples of this sensor or product and adapt"
             )
             return out
         why = self.hold_reason(out["adapter_measured"], ans.model.get("adapter"))
