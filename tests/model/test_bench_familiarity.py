@@ -1,0 +1,40 @@
+"""``vitatouch bench familiarity`` on the test preset: every real set the data dir has, and the
+after-adapting rows, on the tests' own copies (a stand-in billets folder made of VitaSim pairs)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+from benchmarks import familiarity
+from tests.realdata import REAL
+
+
+def test_familiarity_bench_reports_each_real_set_and_the_adapted_rows(
+    test_checkpoint, tiny_data, tmp_path, monkeypatch
+):
+    real = tmp_path / "real"
+    shutil.copytree(REAL / "taxim_ball_presses", real / "taxim_ball_presses")
+    shutil.copytree(REAL / "digit_background", real / "digit_background")
+    # A billets folder in the manifest format, three "billets" of VitaSim pairs, two classes.
+    billets = real / "billets_gsmini_dev"
+    billets.mkdir()
+    rows = [json.loads(line) for line in (tiny_data / "pairs.jsonl").read_text().splitlines() if line.strip()]
+    with open(billets / "manifest.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["rgb", "tactile", "tactile_background", "part_id", "billet", "roughness"])
+        for i, r in enumerate(rows[:16]):
+            w.writerow([f"../../{tiny_data.name}/{r['rgb']}", f"../../{tiny_data.name}/{r['tactile']}", "",
+                        f"p{i}", str(1 + i % 3), "Rough" if i % 2 else "Smooth"])  # fmt: skip
+    shutil.copytree(tiny_data, tmp_path / tiny_data.name)
+    monkeypatch.setenv("VITATOUCH_REAL_DATA", str(real))
+    monkeypatch.setenv("VITATOUCH_BENCH_VITASIM", str(tiny_data))
+    r = familiarity.run(quick=True, checkpoint=str(test_checkpoint), k=2)
+    assert set(r["sets"]) == {"taxim_gelsight", "digit", "billets_gsmini"}
+    for s in r["sets"].values():
+        assert 0 <= s["auroc"] <= 1 and 0 <= s["flagged"] <= 1 and s["n"] > 0
+    assert r["sets"]["billets_gsmini"]["vision"]["auroc"] is not None
+    done = [a for a in r["after_adapting_on_billets"] if "skipped" not in a]
+    assert done and all(0 <= a["held_out_familiar"] <= 1 for a in done)
+    assert r["judge_ms_p50"] > 0 and "| real set |" in r["markdown"]
