@@ -101,7 +101,9 @@ def _images_of(features: dict) -> tuple[str, ...]:
 
 
 def _pair_scores(judged: list[dict | None]) -> list[float]:
-    return [max(v["score"] for v in j["images"].values()) for j in judged if j]
+    from vitatouch.familiarity import worst_score
+
+    return [worst_score(j) for j in judged if j]
 
 
 def _image_scores(judged: list[dict | None], image: str) -> list[float]:

@@ -266,12 +266,12 @@ def finish_adapter(
 
     temperature = fit_temperature(raw, truth)
     heads = fit_fusion(train, val, classes, raw, seed=seed) if fuse and val else None
-    fusion = {"fusion": heads.save(folder)} if heads is not None else {}
+    saved = {"fusion": heads.save(folder)} if heads is not None else {}
     # What the adapter was fitted on, so its sensor and product become familiar (thresholds
     # out of fold: every labelled example is part of the fit).
     known = fit_familiarity([e.features for e in [*train, *val]], source="adapter")
     if known is not None:
-        fusion["familiarity"] = known.save(folder)
-    write_task_info(folder, task=task, classes=classes, temperature=temperature, **extra, **fusion)
+        saved["familiarity"] = known.save(folder)
+    write_task_info(folder, task=task, classes=classes, temperature=temperature, **extra, **saved)
     engine.set_adapter(folder, adapter_id=adapter_id)
     return temperature, heads

@@ -297,6 +297,14 @@ def fit_checkpoint_familiarity(
     return {**known.save(out), "fitted_on": {"train_pairs": len(train), "val_pairs": len(val)}}
 
 
+def best_temperature(scores: torch.Tensor, target: torch.Tensor, grid: torch.Tensor) -> tuple[float, float]:
+    """The temperature of ``grid`` (the first, on a tie) minimising the log-loss of
+    ``softmax(scores / T)`` against ``target``, and that log-loss."""
+    nll = torch.tensor([float(torch.nn.functional.cross_entropy(scores / t, target)) for t in grid])
+    i = int(nll.argmin())
+    return float(grid[i]), float(nll[i])
+
+
 @torch.no_grad()
 def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool = False) -> dict:
     """Per closed-set task, the temperature of the fused logits that minimises the log-loss on
@@ -331,9 +339,7 @@ def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool
             continue
         z = torch.stack([r[0] for r in rows])
         y = torch.tensor([r[1] for r in rows])
-        grid = [float(t) for t in torch.exp(torch.linspace(math.log(0.25), math.log(8.0), 121))]
-        nll = {t: float(torch.nn.functional.cross_entropy(z / t, y)) for t in grid}
-        best = min(nll, key=nll.get)
+        best, best_nll = best_temperature(z, y, torch.exp(torch.linspace(math.log(0.25), math.log(8.0), 121)))
         # What one temperature cannot do (overconfident in the middle, underconfident at the
         # top): the share right at each confidence, by isotonic regression on the same parts.
         from sklearn.isotonic import IsotonicRegression
@@ -357,7 +363,7 @@ def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool
             "temperature": round(best, 4),
             "n": len(rows),
             "nll_before": round(float(torch.nn.functional.cross_entropy(z, y)), 4),
-            "nll_after": round(nll[best], 4),
+            "nll_after": round(best_nll, 4),
             "ece_with_temperature": round(expected_calibration_error(conf.tolist(), right.tolist()), 4),
             "brier": round(brier, 4),
             "brier_mapped_out_of_fold": round(brier_mapped, 4),
@@ -445,8 +451,7 @@ def calibrate(
         llm = torch.stack([a for a, _, _ in items])
         align = torch.stack([b for _, b, _ in items])
         target = torch.tensor([y for _, _, y in items])
-        nll = [float(torch.nn.functional.cross_entropy(llm / t, target)) for t in grid]
-        best_t = float(grid[int(torch.tensor(nll).argmin())])
+        best_t, _ = best_temperature(llm, target, grid)
         if task != "material":  # a description has no confidence to calibrate, only a choice
             temperatures[task] = round(best_t, 4)
         fusion[task] = _fit_fusion(llm, align, target, best_t)
@@ -539,8 +544,8 @@ def reliability_bins(confidences: Sequence[float], correct: Sequence[bool], bins
                     "lo": lo,
                     "hi": hi,
                     "n": len(idx),
-                    "confidence": round(sum(confidences[i] for i in idx) / len(idx), 4),
-                    "accuracy": round(sum(correct[i] for i in idx) / len(idx), 4),
+                    "confidence": sum(confidences[i] for i in idx) / len(idx),
+                    "accuracy": sum(correct[i] for i in idx) / len(idx),
                 }
             )
     return out

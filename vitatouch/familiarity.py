@@ -236,14 +236,18 @@ def judge(
     return {"familiar": all(v["familiar"] for v in images.values()), "images": images}
 
 
+def worst_score(familiarity: dict) -> float:
+    """A judged pair's score: its least familiar image's (what makes the pair unfamiliar)."""
+    return max(v["score"] for v in familiarity["images"].values())
+
+
 def temper(probs: torch.Tensor, familiarity: dict | None) -> torch.Tensor:
     """Probabilities as an unfamiliar pair may show them: drawn towards chance by its highest
     score (the calibration never covered such inputs, so its confidence is not the model's to
     give). Familiar or unjudged pairs keep theirs."""
     if not familiarity or familiarity["familiar"]:
         return probs
-    worst = max(v["score"] for v in familiarity["images"].values())
-    keep = SHRINK / max(worst, 1.0)
+    keep = SHRINK / max(worst_score(familiarity), 1.0)
     return keep * probs + (1 - keep) / probs.shape[-1]
 
 
@@ -254,7 +258,7 @@ def words(familiarity: dict | None) -> str | None:
     names = {"vision": "RGB image", "tactile": "touch image"}
     odd = [m for m, v in familiarity["images"].items() if not v["familiar"]]
     what = " and the ".join(names.get(m, m) for m in odd)
-    far = max(familiarity["images"][m]["score"] for m in odd)
+    far = worst_score(familiarity)  # an unfamiliar image's score is above every familiar one
     verb = "are" if len(odd) > 1 else "is"
     return (
         f"The {what} {verb} unlike anything this model learnt ({far:.1f}x the edge of its training "

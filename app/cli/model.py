@@ -332,22 +332,24 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 
+    def meta_fit_args(p: argparse.ArgumentParser, data_help: str) -> None:
+        """A command that fits something of a checkpoint's meta.json on a dataset."""
+        p.add_argument("--data", required=True, help=data_help)
+        p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
+        p.add_argument("--describe", help="how meta.json names the data (default: the folder given)")
+
     p = sub.add_parser(
         "familiarity",
         help="fit a checkpoint's familiarity references on its training data (pretrain does it too)",
     )
-    p.add_argument("--data", required=True, help="the dataset the checkpoint was trained on")
-    p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
-    p.add_argument("--describe", help="how meta.json names the data (default: the folder given)")
+    meta_fit_args(p, "the dataset the checkpoint was trained on")
     p.set_defaults(func=cmd_familiarity)
 
     p = sub.add_parser(
         "recalibrate",
         help="fit each closed-set task's confidence temperature on parts the checkpoint never saw",
     )
-    p.add_argument("--data", required=True, help="a VitaSim folder of new parts (another seed)")
-    p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
-    p.add_argument("--describe", help="how meta.json names the data (default: the folder given)")
+    meta_fit_args(p, "a VitaSim folder of new parts (another seed)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_recalibrate)
 

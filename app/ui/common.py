@@ -16,6 +16,7 @@ from app.services import AccessDenied, Inspection, Station, defect_probability, 
 from storage.blobs import inspect_image
 from storage.errors import StorageError
 from vitatouch.errors import VitaTouchError, one_line
+from vitatouch.familiarity import worst_score
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
 #: 3D view pages kept on disk (each ~1.2 MB: viser's client and one mesh); older ones are removed.
@@ -43,8 +44,7 @@ def _badge(
     # An input unlike what the model learnt is marked on the badge itself, in red.
     odd = ""
     if familiarity is not None and not familiarity["familiar"]:
-        worst = max(v["score"] for v in familiarity["images"].values())
-        odd = f" · <span style='color:red'><b>unfamiliar input</b> ({worst:.1f}x)</span>"
+        odd = f" · <span style='color:red'><b>unfamiliar input</b> ({worst_score(familiarity):.1f}x)</span>"
     label = html.escape(label) if label is not None else None
     if label is None:
         return f"<sub>free text{odd} · {version}</sub>"

@@ -6,22 +6,10 @@ from __future__ import annotations
 
 import pytest
 
-from app.services import HOLD, QUICK_QUESTIONS, Station, wilson_lower
+from app.services import HOLD, QUICK_QUESTIONS, wilson_lower
 from app.ui.common import _answer_text
-from tests.app.helpers import png, sim_pair, tiny_adapter, write_users
+from tests.app.helpers import png, sim_pair, tiny_adapter
 from tests.realdata import TAXIM
-
-
-@pytest.fixture
-def station(tmp_path, test_checkpoint):
-    s = Station(
-        tmp_path / "data",
-        checkpoint=test_checkpoint,
-        auth_file=write_users(tmp_path / "users.json"),
-        spawn_workers=False,
-    )
-    yield s
-    s.close()
 
 
 def test_an_unfamiliar_pair_is_said_held_and_reviewed_first(station, tiny_data, tmp_path):

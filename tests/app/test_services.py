@@ -9,20 +9,8 @@ import pytest
 
 from app.services import QUICK_QUESTIONS, Access, AccessDenied, Station
 from tests.app.helpers import png as _png
-from tests.app.helpers import run_adapter, sim_pair, tiny_adapter, write_users
+from tests.app.helpers import run_adapter, sim_pair, tiny_adapter
 from vitatouch.errors import VitaTouchError
-
-
-@pytest.fixture
-def auth_file(tmp_path):
-    return write_users(tmp_path / "users.json")
-
-
-@pytest.fixture
-def station(tmp_path, test_checkpoint, auth_file):
-    s = Station(tmp_path / "data", checkpoint=test_checkpoint, auth_file=auth_file, spawn_workers=False)
-    yield s
-    s.close()
 
 
 def test_inspect_ask_correct_and_feedback(station, tmp_path):

@@ -6,21 +6,14 @@ from types import SimpleNamespace
 
 import pytest
 
-from app.services import Station
 from app.ui import build
-from tests.app.helpers import handler, png, run_adapter, tiny_adapter, write_users
+from tests.app.helpers import handler, png, run_adapter, tiny_adapter
 
 
 @pytest.fixture
-def demo_station(tmp_path, test_checkpoint):
-    station = Station(
-        tmp_path / "data",
-        checkpoint=test_checkpoint,
-        auth_file=write_users(tmp_path / "users.json"),
-        spawn_workers=False,
-    )
-    yield build(station), station
-    station.close()
+def demo_station(station):
+    """The page built on the app tests' station (tests/app/conftest.py)."""
+    return build(station), station
 
 
 def test_review_queue_steps_likes_and_dislikes(demo_station, tmp_path):
