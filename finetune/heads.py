@@ -222,7 +222,6 @@ def fit_adapter(
     ``engine``. Returns (the LoRA run's result, the temperature, the :class:`HeadSet`)."""
     import shutil
 
-    from finetune.evaluation import evaluate_examples
     from finetune.lora import LoraSettings, train_lora
 
     model = engine.model
@@ -234,12 +233,22 @@ def fit_adapter(
     finally:
         model.llm = served
     engine.set_adapter(folder, adapter_id=str(folder))
-    _, raw, truth = evaluate_examples(engine, val, task, classes)
+    raw, truth = validation_scores(result, val, classes)
     temperature, heads = finish_adapter(
         engine, folder, train, val, raw, truth, task, classes, seed=getattr(settings, "seed", 0),
         adapter_id=str(folder), **(extra or {}),
     )  # fmt: skip
     return result, temperature, heads
+
+
+def validation_scores(result, val: Sequence[Example], classes: Sequence[str]):
+    """The adapted LLM's raw class scores of the validation examples, as training scored them
+    (:attr:`finetune.lora.TrainResult.val_scores`, the engine's scores without a second pass),
+    and their true class indices: what :func:`finish_adapter` fits the temperature and the
+    fusion on."""
+    if len(result.val_scores) != len(val):
+        raise ValueError("the training run scored other validation examples")
+    return list(result.val_scores), [list(classes).index(e.label) for e in val]
 
 
 def finish_adapter(

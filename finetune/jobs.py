@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from finetune.heads import finish_adapter
+from finetune.heads import finish_adapter, validation_scores
 from finetune.lora import (
     Cancelled,
     LoraSettings,
@@ -492,11 +492,11 @@ class Runner:
                 )
             finally:
                 model.llm = original_llm
-            # Calibrate on validation, then judge on test, the adapter as chat will load it.
+            # Calibrate on validation (scored as the run ended), then judge on test, the adapter
+            # as chat will load it.
             self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
-            progress({"phase": "evaluating", "step": 0, "total": len(val) + len(test)}, force=True)
-            both = len(val) + len(test)
-            _, raw, truth = evaluate_examples(self.engine, val, task, classes, evaluating(0, both))
+            progress({"phase": "evaluating", "step": 0, "total": len(test)}, force=True)
+            raw, truth = validation_scores(result, val, classes)
             # The heads on the frozen features, and the fusion of them with the adapted LLM,
             # fitted on validation; then the adapter is judged on test as chat will load it.
             # (A run queued before runs had a test split is judged on validation: no fusion is
@@ -507,7 +507,7 @@ class Runner:
                 label_set=run.label_set, run_id=run_id,
                 **({"product": hp["product"]} if hp.get("product") else {}),
             )  # fmt: skip
-            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(val), both))
+            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(0, len(test)))
             if cancelled():
                 raise Cancelled()
             after = {

@@ -30,6 +30,7 @@ from vitatouch import prompts
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.heads import pair_features
+from vitatouch.inference import end_of_turn_id, scored_tokens
 from vitatouch.model import Encoded, VitaTouch, tokenize_chat
 
 MODALITIES = ("vision", "tactile")
@@ -213,6 +214,13 @@ class _Sequence:
     embeds: torch.Tensor  # (T, d) input embeddings (only for the bottom pass)
     targets: torch.Tensor  # (T,) next-token ids, -100 where nothing is predicted
     hidden: torch.Tensor | None = None  # (T, d) after the frozen bottom layers
+    question: str = ""
+    # Validation only (see _prepare_scoring): the positions up to the one that predicts the
+    # answer's first token, the candidates' scored tokens, and after the frozen bottom each
+    # candidate's tokens but its last (k, L, d; None when only first tokens are scored).
+    context: int = 0
+    scored: list[list[int]] | None = None
+    tails: torch.Tensor | None = None
 
 
 def _run_layers(decoder, layers, hidden: torch.Tensor, cache=None) -> torch.Tensor:
@@ -272,6 +280,71 @@ def _run_bottom(decoder, layers, seqs: Sequence[_Sequence], head_len: int) -> li
     return [torch.cat([head_out, r[: s.embeds.shape[0] - head_len]]) for s, r in zip(seqs, rest, strict=True)]
 
 
+def _prepare_scoring(
+    decoder, layers, seqs: Sequence[_Sequence], head_len: int, scored: list[list[int]], emb
+) -> None:
+    """Validation sequences through the frozen bottom one at a time, each followed by every
+    candidate answer's tokens over a copy of its key/value cache, so that the adapted top can
+    score the candidates at the end as :meth:`vitatouch.inference.Engine.score` does, without a
+    second pass through the whole LLM (on a CPU that pass was a sixth of a 5-class K=5 run).
+    Sets each sequence's ``hidden`` (as :func:`_run_bottom` would), ``context``, ``scored`` and
+    ``tails``."""
+    from transformers import DynamicCache
+
+    feeds = [c[:-1] for c in scored]  # c[j] is scored given c[:j]
+    longest = max(len(f) for f in feeds)
+    tail_embeds = [emb(torch.tensor(f)) for f in feeds] if longest else []
+    shared = None
+    if head_len and layers:
+        shared = DynamicCache(config=decoder.config)
+        head_out = _run_layers(decoder, layers, seqs[0].embeds[:head_len][None], shared)[0]
+    for s in seqs:
+        s.context = int((s.targets != -100).nonzero()[0]) + 1
+        s.scored = scored
+        if not layers:  # nothing frozen: the top runs from the embeddings
+            s.hidden = s.embeds
+            s.tails = _pad(tail_embeds) if longest else None
+            continue
+        cache = copy.deepcopy(shared) if shared is not None else DynamicCache(config=decoder.config)
+        start = head_len if shared is not None else 0
+        ctx = _run_layers(decoder, layers, s.embeds[start : s.context][None], cache)[0]
+        rows = [s.embeds[s.context :], *tail_embeds]
+        cache.batch_repeat_interleave(len(rows))
+        out = _run_layers(decoder, layers, _pad(rows), cache)
+        answer = out[0, : s.embeds.shape[0] - s.context]
+        s.hidden = torch.cat([head_out, ctx, answer] if shared is not None else [ctx, answer])
+        s.tails = out[1:].clone() if longest else None
+
+
+def _score_candidates(
+    decoder, layers, norm, head, seqs: Sequence[_Sequence], head_len: int
+) -> list[torch.Tensor]:
+    """Each prepared validation sequence's candidate log-probabilities through ``layers`` (the
+    adapted top): the engine's raw class scores, from the bottom's output kept since the start."""
+    from transformers import DynamicCache
+
+    shared = None
+    if head_len:
+        shared = DynamicCache(config=decoder.config)
+        _run_layers(decoder, layers, seqs[0].hidden[:head_len][None], shared)
+    out = []
+    for s in seqs:
+        cache = copy.deepcopy(shared) if shared is not None else DynamicCache(config=decoder.config)
+        h = _run_layers(
+            decoder, layers, s.hidden[head_len if shared is not None else 0 : s.context][None], cache
+        )
+        first = torch.log_softmax(head(norm(h[0, -1])).float(), dim=-1)
+        scores = torch.tensor([float(first[c[0]]) for c in s.scored])
+        if s.tails is not None:
+            cache.batch_repeat_interleave(s.tails.shape[0])
+            logp = torch.log_softmax(head(norm(_run_layers(decoder, layers, s.tails, cache))).float(), dim=-1)
+            for i, c in enumerate(s.scored):
+                for j, t in enumerate(c[1:]):
+                    scores[i] += logp[i, j, t]
+        out.append(scores)
+    return out
+
+
 def _shared_head(seqs: Sequence[_Sequence], head_len: int) -> int:
     """``head_len`` if every sequence starts with the same embeddings there, else 0."""
     first = seqs[0].embeds[:head_len]
@@ -320,7 +393,7 @@ def build_sequences(
             for j, (tid, t) in enumerate(zip(ids, is_target, strict=True)):
                 if t:
                     targets[start + j - 1] = tid  # position p predicts token p + 1
-            seqs.append(_Sequence(embeds, targets))
+            seqs.append(_Sequence(embeds, targets, question=q))
     return seqs
 
 
@@ -340,6 +413,10 @@ class TrainResult:
     # The LoRA weights of the best epoch, as saved (PEFT's state-dict names; the no-op start's
     # when no epoch beat it): what the folder must hold.
     state: dict = field(default_factory=dict, repr=False)
+    # The best epoch's raw class scores of each validation example (in ``classes`` order), as
+    # the engine scores them (Engine.score) with the adapter on, and the question each was asked.
+    val_scores: list[torch.Tensor] = field(default_factory=list, repr=False)
+    val_questions: list[str] = field(default_factory=list, repr=False)
 
 
 class Cancelled(Exception):
@@ -387,14 +464,23 @@ def train_lora(
     val_seqs = build_sequences(model, val, task, classes, held_out=True, seed=settings.seed)
     all_seqs = train_seqs + val_seqs
     head_len = _shared_head(all_seqs, chat_head_length(model)) if split else 0
+    scored = scored_tokens(model.tokenizer, classes, end_of_turn_id(model.tokenizer))
     with torch.no_grad():
-        for start in range(0, len(all_seqs), settings.batch_size):
-            chunk = all_seqs[start : start + settings.batch_size]
+        for start in range(0, len(train_seqs), settings.batch_size):
+            chunk = train_seqs[start : start + settings.batch_size]
             hidden = _run_bottom(decoder, decoder.layers[:split], chunk, head_len) if split else None
             for i, s in enumerate(chunk):
                 s.hidden = hidden[i].clone() if hidden is not None else s.embeds
                 s.embeds = None  # not needed any more
             report(phase="preparing", step=start + len(chunk), total=len(all_seqs))
+        # Validation, with what scoring its candidates at the end needs.
+        emb = model.llm.get_input_embeddings()
+        for start in range(0, len(val_seqs), settings.batch_size):
+            chunk = val_seqs[start : start + settings.batch_size]
+            _prepare_scoring(decoder, decoder.layers[:split], chunk, head_len, scored, emb)
+            for s in chunk:
+                s.embeds = None
+            report(phase="preparing", step=len(train_seqs) + start + len(chunk), total=len(all_seqs))
 
     # LoRA goes into the LLM in place and comes out again at the end (peft's unload puts the
     # original modules back, nothing merged), so adapting holds no second copy of the LLM (14 GB
@@ -526,6 +612,10 @@ def train_lora(
             set_peft_model_state_dict(peft_model, best_state)
         result.state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
         peft_model.eval()
+        if val_seqs:  # the adapted LLM's scores of the validation examples, as chat would have them
+            with torch.no_grad():
+                result.val_scores = _score_candidates(top_decoder, top_layers, norm, head, val_seqs, head_len)
+            result.val_questions = [s.question for s in val_seqs]
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         peft_model.save_pretrained(str(out_dir), safe_serialization=True)

@@ -161,6 +161,26 @@ def _bounded(question: str) -> str:
     return question[:MAX_QUESTION_CHARS]
 
 
+def end_of_turn_id(tokenizer) -> int:
+    """The token that ends an answer: ChatML's ``<|im_end|>`` where the vocabulary has it."""
+    if "<|im_end|>" in tokenizer.get_vocab():
+        return tokenizer.convert_tokens_to_ids("<|im_end|>")
+    return tokenizer.eos_token_id
+
+
+def scored_tokens(
+    tokenizer, candidates: Sequence[str], eos_id: int, *, exact: bool = False
+) -> list[list[int]]:
+    """The tokens of each candidate answer that :meth:`Engine.score` scores: all of them and the
+    end of turn, or (unless ``exact``) only the first where the candidates all start differently,
+    since that token already decides between them. Adaptation scores its validation examples
+    the same way (finetune.lora), so the two agree."""
+    cands = [[*tokenizer(c, add_special_tokens=False).input_ids, eos_id] for c in candidates]
+    if not exact and len({c[0] for c in cands}) == len(cands):
+        return [c[:1] for c in cands]
+    return cands
+
+
 class Engine:
     """A loaded model, ready to answer.
 
@@ -193,8 +213,7 @@ class Engine:
         self.descriptions: list[str] = [str(d) for d in meta.get("descriptions", [])]
         self._lock = threading.RLock()
         tok = model.tokenizer
-        end = tok.convert_tokens_to_ids("<|im_end|>") if "<|im_end|>" in tok.get_vocab() else None
-        self.eos_id = end if end is not None else tok.eos_token_id
+        self.eos_id = end_of_turn_id(tok)
 
     @classmethod
     def load(
@@ -490,12 +509,10 @@ class Engine:
         with self._lock:
             logits, cache, length = self._run(ctx, self._continuation(ctx, history, _bounded(question)), task)
             first = torch.log_softmax(logits.float(), dim=-1)
-            cands = [[*tok(c, add_special_tokens=False).input_ids, self.eos_id] for c in candidates]
+            cands = scored_tokens(tok, candidates, self.eos_id, exact=exact)
             scores = torch.tensor([float(first[c[0]]) for c in cands])
             rest = [c[1:] for c in cands]
             longest = max(len(r) for r in rest)
-            if not exact and len({c[0] for c in cands}) == len(cands):
-                longest = 0
             if longest:
                 # Feed c[0..n-1] to score c[1..n], all candidates in one batch over copies of
                 # the cache; right padding comes after every real token, so it changes nothing.

@@ -622,3 +622,38 @@ def test_the_same_run_asked_twice_is_queued_once(store):
     # Once cancelled (or finished), it may be asked for again.
     cancel(store, first)
     assert submit(store, "defect", 2, base_model="m", settings=FAST) > other_model
+
+
+@pytest.mark.parametrize(
+    "relabel",
+    [
+        None,  # first tokens differ: the first token decides, as the engine scores it
+        {"Normal": "Normal", "Scratch": "Scratch, centre", "Dent": "Scratch, edge"},  # shared start
+    ],
+)
+def test_validation_scores_are_the_engines_with_the_adapter_on(store, test_checkpoint, tmp_path, relabel):
+    """Training scores its validation examples from the frozen bottom it kept (no second pass
+    through the LLM): the scores must be those the engine gives the same question with the
+    saved adapter on, whole answers included where the candidates start alike."""
+    import dataclasses
+
+    from finetune.jobs import _load_items
+    from finetune.lora import encode_examples, train_lora
+
+    engine = Engine.load(test_checkpoint, default_adapter=False)
+    plan = plan_run(store, "defect", 2)
+    train = encode_examples(engine.model, _load_items(store, plan.train))
+    val = encode_examples(engine.model, _load_items(store, plan.val))
+    classes = list(CLASSES)
+    if relabel:
+        train = [dataclasses.replace(e, label=relabel[e.label]) for e in train]
+        val = [dataclasses.replace(e, label=relabel[e.label]) for e in val]
+        classes = [relabel[c] for c in CLASSES]
+    settings = LoraSettings(top_layers=1, max_epochs=2, min_epochs=2, batch_size=2, lr=5e-3)
+    result = train_lora(engine.model, train, val, "defect", classes, tmp_path / "a", settings)
+    assert len(result.val_scores) == len(val) == len(result.val_questions)
+    engine.set_adapter(tmp_path / "a", adapter_id="a")
+    for ex, q, got in zip(val, result.val_questions, result.val_scores, strict=True):
+        ctx = engine.context(ex.prefix, ex.modalities, ex.embedding, task="defect")
+        want = engine.score(ctx, q, classes, task="defect")
+        assert got.shape == want.shape and torch.allclose(got, want, atol=1e-4), (got, want)
