@@ -87,7 +87,9 @@ def measured_words(measured: dict) -> str:
     """What an adapter measured, in words: "right on 57.1% of 21 validation pairs"."""
     n = f" of {measured['n']}" if measured.get("n") else ""
     pairs = f"{measured['held_out']} pairs" if measured.get("held_out") else "held-out pairs"
-    return f"right on {100 * measured['accuracy']:.1f}%{n} {pairs}"
+    same = measured.get("same_parts")
+    also = f" ({', '.join(same)}: on parts training had)" if same else ""
+    return f"right on {100 * measured['accuracy']:.1f}%{n} {pairs}{also}"
 
 
 def check_min_sort_accuracy(value: float) -> None:
@@ -669,12 +671,14 @@ class Station:
         user = self.access.require(username, "correct")
         turn = self.store.get_turn(turn_id)
         label_set = None
+        same = m.get("same_parts") if isinstance(m.get("same_parts"), list) else []
         if new_label is not None:
             classes = self._classes(turn.task)
             if classes is None or new_label not in classes:
                 raise VitaTouchError(f"{new_label!r} is not a class of {turn.task}")
             label_set = self._label_set_of(turn.task)
         return self.store.correct_turn(
+            "same_parts": [str(c) for c in same],
             turn_id, new_answer, operator=user.name, reason=reason, new_label=new_label, label_set=label_set
         )
 
@@ -687,6 +691,13 @@ class Station:
             if active is not None and active.run_id is not None:
                 return self.store.get_run(active.run_id).label_set
             info_file = self.data_dir / (active.path if active else "") / "vitatouch_task.json"
+        if measured.get("same_parts"):
+            classes = ", ".join(measured["same_parts"])
+            return (
+                f"the defect adapter {name} was measured on the parts it was trained on for {classes} "
+                "(on too few parts to hold one out); label them on more parts and adapt again to "
+                "let the station sort on its own"
+            )
             if active is not None and info_file.is_file():
                 name = json.loads(info_file.read_text()).get("label_set")
                 if name:
@@ -839,6 +850,18 @@ class Station:
         return load_rgb(path) if path.is_file() else None
 
     def thumbnail(self, sha: str | None, size: int = 96) -> np.ndarray | None:
+    def class_parts(self, username: str | None, label_set: str) -> dict[str, tuple[int, int]]:
+        """Each labelled class: (examples, parts), what adaptation splits by."""
+        self.access.require(username, "review")
+        return jobs.class_parts(self.store, label_set)
+
+    def plan_words(
+        self, username: str | None, label_set: str, k: int, classes: list[str] | None = None
+    ) -> str:
+        """What adapting at K would train and measure, or what to label first, in a sentence."""
+        self.access.require(username, "review")
+        return jobs.plan_words(self.store, label_set, int(k), classes=classes)
+
         if not sha:
             return None
         import cv2

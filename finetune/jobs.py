@@ -67,6 +67,10 @@ class Plan:
     val: tuple[tuple[int, str], ...]
     test: tuple[tuple[int, str], ...] = ()
     counts: dict[str, int] = field(default_factory=dict)  # labelled examples per class
+    # Classes on too few parts to hold any out: their validation and test examples come from
+    # parts that training has too, so their figures say how the adapter repeats what it saw,
+    # not how it finds them on new parts (the sorter holds such an adapter's verdicts).
+    same_parts: tuple[str, ...] = ()
 
     def snapshot(self) -> list[tuple[int, str]]:
         return (
@@ -90,14 +94,18 @@ def plan_run(
     classes: Sequence[str] | None = None,
     seed: int = 0,
     max_val_per_class: int | None = None,
+    same_parts: bool = True,
 ) -> Plan:
     """A balanced few-shot set, split by part (a part gives examples to one split only;
     samples without a part count as parts of their own): K training examples per class, then
     validation examples (early stopping, calibration) and test examples (the before/after
     figures the run reports, seen by nothing that shaped the adapter), at least one of each per
     class. ``classes`` adapts to some of the set's classes; by default every class of the set,
-    and each needs its examples. Raises :class:`AdaptError` with what to do when it cannot be
-    done."""
+    and each needs its examples. Classes on too few parts to hold parts out: with
+    ``same_parts`` (the default) their examples are split within their parts instead (the
+    classes on fewest parts first, as few classes as will do), and the plan names them
+    (:attr:`Plan.same_parts`). Raises :class:`AdaptError` with what to do (what to label, or
+    which K) when it cannot be done."""
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise AdaptError(f"K must be a whole number of at least 1, got {k!r}")
     try:
@@ -121,18 +129,24 @@ def plan_run(
     counts = {c: 0 for c in wanted}
     for _, _, value in rows:
         counts[value] += 1
-    need_n = k + 2
-    short = [f"{c} ({counts[c]})" for c in wanted if counts[c] < need_n]
-    if short:
-        unlabelled = classes is None and any(counts[c] == 0 for c in wanted)
-        raise AdaptError(
-            f"K={k} needs at least {need_n} examples per class ({k} to train, 1 to validate, "
-            f"1 to test); too few: {', '.join(short)}"
-            + ("; or leave out the classes nobody has labelled (choose the classes)" if unlabelled else "")
-        )
     by_part: dict[str, list[tuple[int, str]]] = defaultdict(list)
     for sid, part, value in rows:
         by_part[part if part else f"sample:{sid}"].append((sid, value))
+    parts = {c: len({p for p, v in by_part.items() if any(x == c for _, x in v)}) for c in wanted}
+    need_n = k + 2
+    short = [c for c in wanted if counts[c] < need_n]
+    if short:
+        unlabelled = classes is None and any(counts[c] == 0 for c in wanted)
+        most = min(counts[c] for c in wanted) - 2
+        raise AdaptError(
+            f"K={k} needs at least {need_n} examples per class ({k} to train, 1 to validate, "
+            f"1 to test); too few: "
+            + ", ".join(
+                f"{c} ({_on_parts(counts[c], parts[c])}: label {need_n - counts[c]} more)" for c in short
+            )
+            + (f"; or lower K to {most}" if most >= 1 else "")
+            + ("; or leave out the classes nobody has labelled (choose the classes)" if unlabelled else "")
+        )
     cap = max_val_per_class if max_val_per_class is not None else val_per_class(k)
     rng = random.Random(seed)
     shuffled = sorted(by_part)
@@ -145,21 +159,107 @@ def plan_run(
         again = sorted(by_part)
         random.Random(seed * 1000 + extra).shuffle(again)
         orders.append((again, extra % 2 == 0))
+    try:
+        train, val, test = _first_split(by_part, orders, wanted, counts, k, cap)
+        same: tuple[str, ...] = ()
+    except AdaptError as exc:
+        # Too few parts to hold one out for validation and another for test: rather than refuse,
+        # split the examples of the classes with the fewest parts within their parts, one more
+        # class at a time until a split is found (those classes are recorded, and said).
+        if not same_parts:
+            raise AdaptError(f"{exc}{_collect_hint(_fewest(wanted, parts), counts, parts)}") from None
+        order = sorted(wanted, key=lambda c: (parts[c], counts[c]))
+        for n in range(1, len(order) + 1):
+            few = tuple(c for c in wanted if c in order[:n])
+            split_up: dict[str, list[tuple[int, str]]] = defaultdict(list)
+            for p, items in by_part.items():
+                for sid, v in items:
+                    split_up[f"{p}#{sid}" if v in few else p].append((sid, v))
+            again_order = sorted(split_up)
+            rng.shuffle(again_order)
+            try:
+                train, val, test = _first_split(
+                    split_up, [(again_order, False), (again_order, True)], wanted, counts, k, cap
+                )
+                same = few
+                break
+            except AdaptError:
+                continue
+        else:  # not even every class split within its parts: K is too large for the examples
+            raise AdaptError(f"{exc}{_collect_hint(_fewest(wanted, parts), counts, parts)}") from None
+    return Plan(
+        label_set, task_for(label_set), tuple(wanted), k, tuple(train), tuple(val), tuple(test), counts,
+        same,
+    )  # fmt: skip
+
+
+def class_parts(store: Store, label_set: str) -> dict[str, tuple[int, int]]:
+    """Each labelled class of the set: (examples, parts they are on; a sample without a part
+    counts as a part of its own), what :func:`plan_run` splits by."""
+    seen: dict[str, list] = defaultdict(lambda: [0, set()])
+    for sid, part, value in store.labelled_samples(label_set, None):
+        seen[value][0] += 1
+        seen[value][1].add(part if part else f"sample:{sid}")
+    return {c: (n, len(ps)) for c, (n, ps) in seen.items()}
+
+
+def plan_words(
+    store: Store, label_set: str, k: int, *, classes: Sequence[str] | None = None, seed: int = 0
+) -> str:
+    """What a run at this K would train, hold out and measure, in a sentence, or why it cannot
+    run and what to label (the Adapt tab shows it before *Adapt* is pressed)."""
+    try:
+        plan = plan_run(store, label_set, k, classes=classes, seed=seed)
+    except AdaptError as exc:
+        return f"K={k} cannot run: {one_line(exc)}"
+    words = (
+        f"K={k}: {len(plan.train)} examples to train, {len(plan.val)} to validate and "
+        f"{len(plan.test)} to test, held out by part"
+    )
+    if plan.same_parts:
+        words += (
+            f"; {', '.join(plan.same_parts)} {'is' if len(plan.same_parts) == 1 else 'are'} on too "
+            "few parts to hold one out, so "
+            f"{'its' if len(plan.same_parts) == 1 else 'their'} held-out examples come from parts "
+            "training has: the figure will not say how new parts fare, and the sorter will hold "
+            "this adapter's verdicts (label them on a third part to measure them)"
+        )
+    return words + "."
+
+
+def _on_parts(n: int, parts: int) -> str:
+    return f"{n} example{'s' if n != 1 else ''} on {parts} part{'s' if parts != 1 else ''}"
+
+
+def _fewest(wanted: Sequence[str], parts: dict[str, int]) -> tuple[str, ...]:
+    """The classes on fewer than 3 parts (a split by part needs one each for training,
+    validation and test), or else those on the fewest."""
+    few = tuple(c for c in wanted if parts[c] < 3)
+    return few or tuple(c for c in wanted if parts[c] == min(parts[x] for x in wanted))
+
+
+def _collect_hint(few: Sequence[str], counts: dict[str, int], parts: dict[str, int]) -> str:
+    if not few:
+        return ""
+    return (
+        "; to measure "
+        + ", ".join(f"{c} ({_on_parts(counts[c], parts[c])})" for c in few)
+        + (" on parts training never saw, label examples on at least 3 parts")
+    )
+
+
+def _first_split(by_part, orders, wanted, counts, k, cap):
+    """The first of ``orders`` that :func:`_allocate` can split (its first refusal otherwise)."""
     first_error: AdaptError | None = None
     for order, richest_first in orders:
         try:
-            train, val, test = _allocate(
+            return _allocate(
                 {p: list(v) for p, v in by_part.items()}, order, wanted, counts, k, cap, richest_first
             )
-            break
         except AdaptError as exc:
             first_error = first_error or exc
-    else:
-        assert first_error is not None
-        raise first_error
-    return Plan(
-        label_set, task_for(label_set), tuple(wanted), k, tuple(train), tuple(val), tuple(test), counts
-    )
+    assert first_error is not None
+    raise first_error
 
 
 def _allocate(
@@ -266,6 +366,7 @@ def submit(
         "lora": (settings or LoraSettings()).to_dict(),
         "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None,
         "station": station,
+        "same_parts": list(plan.same_parts),
     }
     if product and product.strip():
         hp["product"] = " ".join(product.split())[:120]
@@ -513,6 +614,7 @@ class Runner:
             after = {
                 **after,
                 "held_out": held_out,
+                "same_parts": list(hp.get("same_parts") or []),
                 "val_n": len(val),
                 "temperature": temperature,
                 "product": hp.get("product"),

@@ -48,6 +48,13 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                 f"{len(plan.test)} test",
                 file=sys.stderr,
             )
+            if plan.same_parts:
+                print(
+                    f"note: {', '.join(plan.same_parts)}: on fewer parts than a split by part needs, so "
+                    "validated and tested on examples of the parts it trains on (the figure is not "
+                    "one of new parts; a station holds this adapter's verdicts for a person)",
+                    file=sys.stderr,
+                )
         last = [""]
 
         def show(run_id: int, info: dict) -> None:
@@ -110,6 +117,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                     "confusion",
                     "n",
                     "held_out",
+                    "same_parts",
                     "product",
                     "val_n",
                     "temperature",

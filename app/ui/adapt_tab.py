@@ -13,6 +13,7 @@ from app.services import AccessDenied, Station
 from app.ui.common import USER_ERRORS, _fail, _pct, _user
 from vitatouch.errors import VitaTouchError, one_line
 
+COUNT_COLUMNS = ["class", "examples", "parts", "K up to"]
 RUN_COLUMNS = ["run", "label set", "status", "before", "after", "adapter id", "adapter", "active", "error"]
 
 
@@ -27,6 +28,7 @@ class AdaptTab:
     adapt_btn: gr.Button
     cancel_btn: gr.Button
     counts: gr.Dataframe
+    plan: gr.Markdown
     run: gr.State
     points: gr.State
     progress: gr.HTML
@@ -68,8 +70,10 @@ def _layout() -> AdaptTab:
             a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
             a_cancel = gr.Button("Cancel run")
         a_counts = gr.Dataframe(
-            pd.DataFrame(columns=["class", "examples"]), label="Examples per class", interactive=False
+            pd.DataFrame(columns=COUNT_COLUMNS), label="Examples per class", interactive=False
         )
+        # What the chosen K trains and measures, or what to label first, before Adapt is pressed.
+        a_plan = gr.Markdown(elem_id="adapt-plan")
         a_run = gr.State(None)
         a_points = gr.State([])  # the loss curve's points so far
         a_progress = gr.HTML()
@@ -93,6 +97,7 @@ def _layout() -> AdaptTab:
         adapt_btn=a_btn,
         cancel_btn=a_cancel,
         counts=a_counts,
+        plan=a_plan,
         run=a_run,
         points=a_points,
         progress=a_progress,
@@ -116,22 +121,47 @@ def _wire_plan(station: Station, t: AdaptTab, label_sets) -> None:
     a_set.focus(label_sets, None, a_set, api_name=False)
 
     def on_counts(name, request: gr.Request):
-        empty = pd.DataFrame(columns=["class", "examples"])
+        empty = pd.DataFrame(columns=COUNT_COLUMNS)
         if not name:
             return empty, gr.update(choices=[], value=[])
         try:
             user = _user(request)
             classes = station.classes(user, name)
-            counts = station.class_counts(user, name)
+            counts = station.class_parts(user, name)
         except USER_ERRORS:
             return empty, gr.update(choices=[], value=[])
         # Every class of the set, those nobody labelled yet at 0 (a free-text set has no
-        # classes: its values as they were labelled).
+        # classes: its values as they were labelled), with the parts their examples are on
+        # (adaptation holds out whole parts) and the largest K they allow.
         shown = classes or list(counts)
-        df = pd.DataFrame([{"class": c, "examples": counts.get(c, 0)} for c in shown])
+        df = pd.DataFrame(
+            [
+                {
+                    "class": c,
+                    "examples": counts.get(c, (0, 0))[0],
+                    "parts": counts.get(c, (0, 0))[1],
+                    "K up to": max(0, counts.get(c, (0, 0))[0] - 2),
+                }
+                for c in shown
+            ],
+            columns=COUNT_COLUMNS,
+        )
         return df, gr.update(choices=classes, value=classes)
 
     a_set.change(on_counts, a_set, [a_counts, a_classes], api_name=False)
+
+    def on_plan(name, classes, k, request: gr.Request):
+        if not name:
+            return ""
+        try:
+            words = station.plan_words(_user(request), name, int(k), classes=list(classes or []))
+        except USER_ERRORS as exc:
+            words = one_line(exc)
+        return html.escape(words, quote=False)
+
+    # The classes follow the set (on_counts), so their change covers a new set as well.
+    for trigger in (a_classes.change, t.k.release):
+        trigger(on_plan, [a_set, a_classes, t.k], t.plan, api_name=False)
 
     def on_adapt_tab(request: gr.Request):
         try:

@@ -76,3 +76,22 @@ def test_the_sorter_gate_holds_a_part_a_point_estimate_would_pass(station, tiny_
         assert "why" not in w and w["sort"] != HOLD
     measured = station.adapter_measured("few")
     assert station.hold_reason({**measured, "n": None}, "few") is not None  # no n: no bound
+
+
+def test_an_adapter_measured_on_its_training_parts_does_not_sort(station, tiny_data):
+    """A class labelled on two parts is measured on examples of the parts it was trained on
+    (finetune.jobs.plan_run's fallback): however well it did there, the sorter holds."""
+    rgb, tac, bg = sim_pair(tiny_data, 1)
+    ins = station.start("ana", rgb, tac, background_path=bg)
+    adapter = tiny_adapter(
+        station,
+        "same",
+        1,
+        metrics={"accuracy": 1.0, "n": 500, "held_out": "test", "same_parts": ["Crack, edge"]},
+        temperature=1e-4,
+    )
+    station.activate("eve", adapter)
+    measured = station.adapter_measured("same")
+    assert measured["same_parts"] == ["Crack, edge"]
+    v = station.verdict("ana", ins)
+    assert v["sort"] == HOLD and "trained on for Crack, edge" in v["why"], v

@@ -16,7 +16,17 @@ import pytest
 import torch
 from PIL import Image
 
-from finetune.jobs import AdaptError, Runner, cancel, plan_run, recover, submit, worker_running
+from finetune.jobs import (
+    AdaptError,
+    Runner,
+    cancel,
+    class_parts,
+    plan_run,
+    plan_words,
+    recover,
+    submit,
+    worker_running,
+)
 from finetune.lora import LoraSettings
 from storage.repository import Store
 from vitatouch.errors import VitaTouchError
@@ -88,7 +98,7 @@ def test_plan_is_balanced_and_split_by_part(store):
 
 def test_plan_refuses_a_class_nobody_labelled_unless_the_classes_are_chosen(store):
     store.add_class("defect", "Crack")  # a new class: no example yet
-    with pytest.raises(AdaptError, match=r"too few: Crack \(0\)"):
+    with pytest.raises(AdaptError, match=r"too few: Crack \(0 examples on 0 parts: label 4 more\)"):
         plan_run(store, "defect", 2)
     plan = plan_run(store, "defect", 2, classes=["Normal", "Dent"])
     assert plan.classes == ("Normal", "Dent")
@@ -98,14 +108,26 @@ def test_plan_refuses_a_class_nobody_labelled_unless_the_classes_are_chosen(stor
 
 
 def test_plan_names_the_one_class_that_is_short(store):
-    with pytest.raises(AdaptError, match=r"too few: Normal \(6\), Scratch \(6\), Dent \(6\)$"):
+    with pytest.raises(
+        AdaptError,
+        match=(
+            r"too few: Normal \(6 examples on 3 parts: label 1 more\), Scratch \(6 examples"
+            r" on 3 parts: label 1 more\), Dent \(6 examples on 3 parts: label 1 more\); or lower K to 4$"
+        ),
+    ):
         plan_run(store, "defect", 5)
     for j in range(2):
         for c in ("Normal", "Scratch"):
             store.add_labelled_sample(
                 rgb=_png(7000 + j + 10 * len(c), 0), part=f"{c}-extra{j}", labels={"defect": c}
             )
-    with pytest.raises(AdaptError, match=r"needs at least 7 examples per class .*too few: Dent \(6\)$"):
+    with pytest.raises(
+        AdaptError,
+        match=(
+            r"needs at least 7 examples per class .*too few: Dent \(6 examples on 3 parts:"
+            r" label 1 more\); or lower K to 4$"
+        ),
+    ):
         plan_run(store, "defect", 5)
 
 
@@ -122,7 +144,11 @@ def test_plan_refuses_a_k_that_is_not_a_positive_whole_number(store, k):
         ("defect", 5, "needs at least 7 examples per class"),
         ("defect", 0, "K must be"),
         ("empty", 2, "no labelled examples"),
-        ("one", 1, r"too few: A \(1\), B \(0\)"),
+        (
+            "one",
+            1,
+            r"too few: A \(1 example on 1 part: label 2 more\), B \(0 examples on 0 parts: label 3 more\)",
+        ),
     ],
 )
 def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
@@ -137,11 +163,53 @@ def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
     assert store.runs() == []  # nothing was queued
 
 
-def test_plan_needs_a_part_for_validation(tmp_path):
+def test_a_class_on_too_few_parts_is_split_within_them_and_the_plan_says_so(tmp_path):
+    """Six examples of a new class on two parts (as an operator collects them): no part is left
+    to hold out, so the class's examples are split within its parts, and the plan, its words
+    and the run record name the class whose figure is not one of new parts."""
+    s = Store(tmp_path / "d")
+    _populate(s, per_class=8, parts_per_class=8)
+    s.add_class("defect", "Crack, edge")
+    for j in range(6):
+        s.add_labelled_sample(
+            rgb=_png(9000 + j, 1), part=f"crack-part{j % 2}", labels={"defect": "Crack, edge"}
+        )
+    plan = plan_run(s, "defect", 4)
+    assert plan.same_parts == ("Crack, edge",)
+    splits = {name: dict(getattr(plan, name)) for name in ("train", "val", "test")}
+    assert not set(splits["train"]) & set(splits["val"]) and not set(splits["train"]) & set(splits["test"])
+    for name in ("val", "test"):
+        assert "Crack, edge" in splits[name].values()
+    # The other classes still hold whole parts out.
+    part_of = {sid: s.get_sample(sid).part for split in splits.values() for sid in split}
+    for c in CLASSES:
+        held = {part_of[sid] for name in ("val", "test") for sid, v in splits[name].items() if v == c}
+        assert held.isdisjoint({part_of[sid] for sid, v in splits["train"].items() if v == c})
+    words = plan_words(s, "defect", 4)
+    assert "Crack, edge is on too few parts to hold one out" in words and "sorter will hold" in words
+    run_id = submit(s, "defect", 4, base_model="any")
+    assert s.get_run(run_id).hyperparameters["same_parts"] == ["Crack, edge"]
+    # Without the fallback, the refusal says what to collect; at K=5 there are too few examples.
+    with pytest.raises(
+        AdaptError,
+        match=(
+            r"Crack, edge \(6 examples on 2 parts\) on parts training never saw, label"
+            r" examples on at least 3 parts$"
+        ),
+    ):
+        plan_run(s, "defect", 4, same_parts=False)
+    assert "cannot run" in plan_words(s, "defect", 5) and "label 1 more" in plan_words(s, "defect", 5)
+    assert class_parts(s, "defect")["Crack, edge"] == (6, 2)
+    s.close()
+
+
+def test_each_class_on_a_single_part_still_plans(tmp_path):
     s = Store(tmp_path / "d")
     _populate(s, per_class=4, parts_per_class=1)  # each class on a single part
+    plan = plan_run(s, "defect", 2)
+    assert set(plan.same_parts) == set(CLASSES)
     with pytest.raises(AdaptError, match="other parts or lower K"):
-        plan_run(s, "defect", 2)
+        plan_run(s, "defect", 2, same_parts=False)
     s.close()
 
 
