@@ -420,3 +420,37 @@ def test_a_depth_views_warning_is_shown_as_one_with_its_command_in_code():
     assert "<code>vitatouch calibrate</code>" in html and "`" not in html and "<sub>" not in html
     assert html.startswith("<div") and "Depth view:" in html
     assert _note_html("") == _note_html(None) == ""
+
+
+def test_the_adapt_tab_shows_parts_and_what_the_chosen_k_measures(demo_station, tmp_path):
+    """Before Adapt is pressed: each class's examples, the parts they are on and the largest K;
+    then, for the K chosen, what the run would train and hold out, or what to label first
+    (issue: the operator's shift, 3)."""
+    demo, station = demo_station
+    station.add_class("eve", "defect", "Crack, edge", "a crack reaching the edge")
+    if "Normal" not in station.classes("ana", "defect"):
+        station.add_class("eve", "defect", "Normal", "no defect")
+    for j in range(6):
+        ins = station.start("ana", png(tmp_path / f"c{j}.png", 10 + j), None, part=f"crack-{j % 2}")
+        station.set_label("ana", ins.sample_id, "defect", "Crack, edge")
+    for j in range(8):
+        ins = station.start("ana", png(tmp_path / f"n{j}.png", 30 + j), None, part=f"normal-{j}")
+        station.set_label("ana", ins.sample_id, "defect", "Normal")
+    req = SimpleNamespace(username="ana", session_hash="s")
+    table, _ = handler(demo, "on_counts")("defect", req)
+    rows = {r["class"]: r for r in table.to_dict("records")}
+    assert list(table.columns) == ["class", "examples", "parts", "K up to"]
+    assert (
+        rows["Crack, edge"]["examples"],
+        rows["Crack, edge"]["parts"],
+        rows["Crack, edge"]["K up to"],
+    ) == (6, 2, 4)
+    assert (rows["Normal"]["examples"], rows["Normal"]["parts"]) == (8, 8)
+    on_plan = handler(demo, "on_plan")
+    words = on_plan("defect", ["Normal", "Crack, edge"], 4, req)
+    assert words.startswith("K=4: 8 examples to train") and "Crack, edge is on too few parts" in words
+    refused = on_plan("defect", ["Normal", "Crack, edge"], 5, req)
+    assert (
+        refused.startswith("K=5 cannot run:")
+        and "Crack, edge (6 examples on 2 parts: label 1 more)" in refused
+    )
