@@ -30,6 +30,7 @@ from vitatouch.familiarity import Familiarity, judge, temper
 from vitatouch.heads import HeadSet, pair_features, pool_tokens
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
+from vitatouch.routing import Router, Routing
 
 # no_repeat_ngram_size with inputs_embeds applies to the new tokens only: exactly what is wanted.
 warnings.filterwarnings("ignore", message="Passing `no_repeat_ngram_size` with `inputs_embeds`")
@@ -112,6 +113,8 @@ class Answer:
     # How like what the answering model learnt the pair is (vitatouch.familiarity.judge); None:
     # not judged (a checkpoint without references).
     familiarity: dict | None = None
+    # How the question was read (vitatouch.routing.Routing.to_dict); None: the task was given.
+    routing: dict | None = None
 
     @property
     def familiar(self) -> bool | None:
@@ -127,6 +130,7 @@ class Answer:
             "model": self.model,
             "familiar": self.familiar,
             "familiarity": self.familiarity,
+            "routing": self.routing,
         }
 
 
@@ -202,6 +206,7 @@ class Engine:
         self.adapter_label_set: str | None = None  # the store's label set it was trained on
         self._live: str | None = None  # which adapter the wrapper runs now (None: the base)
         self._class_text: dict[tuple[str, ...], torch.Tensor] = {}
+        self._router: Router | None = None  # made on the first question (vitatouch.routing)
         self._head_caches: dict = {}  # (LLM state, head ids) -> its cache (see _head_cache)
         self.heads: HeadSet | None = None  # the active adapter's few-shot heads and fusion
         # What the checkpoint and the active adapter were fitted on (vitatouch.familiarity).
@@ -852,18 +857,32 @@ class Engine:
 
     def route(self, question: str) -> str:
         """The task a question asks about, as this engine answers it."""
-        task = route_task(question, [*self.tasks, "material"])
+        return self.routing(question).task
+
+    def routing(self, question: str) -> Routing:
+        """How this engine reads a question: by meaning (:mod:`vitatouch.routing`) where the
+        model's text encoder is MiniLM, by keywords otherwise (a random test encoder)."""
+        tasks = [*self.tasks, "material"]
+        if self.model.cfg.text.kind == "minilm":
+            if self._router is None:
+                self._router = Router(self.model.text_tokenizer, self.model.text_encoder)
+            routing = self._router.route(_bounded(question), tasks)
+        else:
+            routing = Routing(route_task(question, tasks), 1.0, 1.0, True)
         custom = self._adapter_task
-        if task == "other" and custom is not None and custom not in TASKS:
-            # An adapter for a label set chat has no keywords for answers questions naming it.
+        if routing.task == "other" and custom is not None and custom not in TASKS:
+            # An adapter for a label set chat has no phrasings for answers questions naming it.
             if custom.replace("_", " ").lower() in question.lower():
-                return custom
-        return task
+                return Routing(custom, 1.0, 1.0, True)
+        return routing
 
     def _ask(self, ctx, question, history, task, max_new_tokens) -> Answer:
         t0 = time.perf_counter()
         question = _bounded(question)
-        task = task or self.route(question)
+        routing = None
+        if not task:
+            routing = self.routing(question)
+            task = routing.task
         label = confidence = None
         scores: dict[str, float] = {}
         # A closed-set label and a chosen description are properties of the pair, scored on the
@@ -887,7 +906,17 @@ class Engine:
                 ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task
             )
         ms = (time.perf_counter() - t0) * 1000
-        return Answer(answer, task, label, confidence, ms, self.version_for(task), scores, known)
+        return Answer(
+            answer,
+            task,
+            label,
+            confidence,
+            ms,
+            self.version_for(task),
+            scores,
+            known,
+            routing.to_dict() if routing is not None else None,
+        )
 
     def version_for(self, task: str) -> dict:
         """The version that answers a task: a task adapter is named only on its own task."""
