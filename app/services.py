@@ -8,6 +8,7 @@ server, for every action, whatever the page shows.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import hmac
 import json
@@ -90,6 +91,20 @@ def measured_words(measured: dict) -> str:
     same = measured.get("same_parts")
     also = f" ({', '.join(same)}: on parts training had)" if same else ""
     return f"right on {100 * measured['accuracy']:.1f}%{n} {pairs}{also}"
+
+
+def sort_words(v: dict) -> str:
+    """The sorter's decision on a verdict (:meth:`Station.verdict`), in a sentence."""
+    sort = str(v.get("sort") or HOLD)
+    if v.get("why") or sort == HOLD:
+        why = v.get("why") or "the model is unsure whether the part has a defect"
+        return f"{sort[0].upper()}{sort[1:]}: {why}."
+    p = v.get("p_defect")
+    odds = f" (any defect {100 * p:.0f}%)" if isinstance(p, int | float) else ""
+    what = str(v.get("verdict"))
+    if what == "defect" and v.get("label"):
+        what = f"most likely {v['label']}"
+    return f"{sort[0].upper()}{sort[1:]}: {what}{odds}."
 
 
 def check_min_sort_accuracy(value: float) -> None:
@@ -456,8 +471,15 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
-        ans = self.engine.ask(ins.ctx, question, ins.history, task=task)
+        ans = self._sorted(username, ins, self.engine.ask(ins.ctx, question, ins.history, task=task))
         return ans, self._record(ins, question, ans)
+
+    def _sorted(self, username: str | None, ins: Inspection, ans: Answer) -> Answer:
+        """A sorting question ("pass or fail?") is answered with the sorter's decision, the
+        verdict box's, in words; any other answer as it is."""
+        if (ans.routing or {}).get("intent") != "sort" or ans.task != "defect":
+            return ans
+        return dataclasses.replace(ans, answer=sort_words(self.verdict(username, ins)))
 
     def ask_sample(self, username: str | None, sample_id: int, question: str) -> tuple[Answer, int]:
         """A robot cell's question about a stored sample, without a browser session: the pair
@@ -476,7 +498,7 @@ class Station:
                 while len(self._robot) > ROBOT_PAIRS:
                     self._robot.popitem(last=False)
         self._follow_store()
-        ans = self.engine.ask(ins.ctx, question, (), task=None)
+        ans = self._sorted(username, ins, self.engine.ask(ins.ctx, question, (), task=None))
         turn = self._record(ins, question, ans)
         ins.history.clear()  # single questions: nothing carries over to the next one
         ins.turns.clear()
@@ -626,12 +648,14 @@ class Station:
         n = m.get("n") if isinstance(m.get("n"), int) and not isinstance(m.get("n"), bool) else None
         held_out = m.get("held_out") if m.get("held_out") in ("test", "validation") else None
         product = m.get("product") if isinstance(m.get("product"), str) and m.get("product") else None
+        same = m.get("same_parts") if isinstance(m.get("same_parts"), list) else []
         return {
             "accuracy": accuracy,
             "n": n,
             "accuracy_before": before,
             "held_out": held_out,
             "product": product,
+            "same_parts": [str(c) for c in same],
         }
 
     def hold_reason(self, measured: dict | None, name: str | None) -> str | None:
@@ -643,6 +667,13 @@ class Station:
             return (
                 f"the defect adapter {name} has no held-out measurement; this station sorts on its "
                 f"own only with one measured at {100 * need:g}% or better"
+            )
+        if measured.get("same_parts"):
+            classes = ", ".join(measured["same_parts"])
+            return (
+                f"the defect adapter {name} was measured on the parts it was trained on for {classes} "
+                "(on too few parts to hold one out); label them on more parts and adapt again to "
+                "let the station sort on its own"
             )
         if measured["accuracy"] < need:
             return (
@@ -671,14 +702,12 @@ class Station:
         user = self.access.require(username, "correct")
         turn = self.store.get_turn(turn_id)
         label_set = None
-        same = m.get("same_parts") if isinstance(m.get("same_parts"), list) else []
         if new_label is not None:
             classes = self._classes(turn.task)
             if classes is None or new_label not in classes:
                 raise VitaTouchError(f"{new_label!r} is not a class of {turn.task}")
             label_set = self._label_set_of(turn.task)
         return self.store.correct_turn(
-            "same_parts": [str(c) for c in same],
             turn_id, new_answer, operator=user.name, reason=reason, new_label=new_label, label_set=label_set
         )
 
@@ -691,13 +720,6 @@ class Station:
             if active is not None and active.run_id is not None:
                 return self.store.get_run(active.run_id).label_set
             info_file = self.data_dir / (active.path if active else "") / "vitatouch_task.json"
-        if measured.get("same_parts"):
-            classes = ", ".join(measured["same_parts"])
-            return (
-                f"the defect adapter {name} was measured on the parts it was trained on for {classes} "
-                "(on too few parts to hold one out); label them on more parts and adapt again to "
-                "let the station sort on its own"
-            )
             if active is not None and info_file.is_file():
                 name = json.loads(info_file.read_text()).get("label_set")
                 if name:
@@ -805,6 +827,18 @@ class Station:
         self.access.require(username, "review")
         return self.store.class_counts(label_set)
 
+    def class_parts(self, username: str | None, label_set: str) -> dict[str, tuple[int, int]]:
+        """Each labelled class: (examples, parts), what adaptation splits by."""
+        self.access.require(username, "review")
+        return jobs.class_parts(self.store, label_set)
+
+    def plan_words(
+        self, username: str | None, label_set: str, k: int, classes: list[str] | None = None
+    ) -> str:
+        """What adapting at K would train and measure, or what to label first, in a sentence."""
+        self.access.require(username, "review")
+        return jobs.plan_words(self.store, label_set, int(k), classes=classes)
+
     def label_history(self, username: str | None, sample_id: int, label_set: str):
         self.access.require(username, "review")
         return self.store.label_history(sample_id, label_set)
@@ -850,18 +884,6 @@ class Station:
         return load_rgb(path) if path.is_file() else None
 
     def thumbnail(self, sha: str | None, size: int = 96) -> np.ndarray | None:
-    def class_parts(self, username: str | None, label_set: str) -> dict[str, tuple[int, int]]:
-        """Each labelled class: (examples, parts), what adaptation splits by."""
-        self.access.require(username, "review")
-        return jobs.class_parts(self.store, label_set)
-
-    def plan_words(
-        self, username: str | None, label_set: str, k: int, classes: list[str] | None = None
-    ) -> str:
-        """What adapting at K would train and measure, or what to label first, in a sentence."""
-        self.access.require(username, "review")
-        return jobs.plan_words(self.store, label_set, int(k), classes=classes)
-
         if not sha:
             return None
         import cv2

@@ -62,9 +62,13 @@ def _answer_text(ans) -> str:
     """A chat answer as the page shows it: the answer, what an unfamiliar input means (in plain
     words, with the remedy), and the badge."""
     from vitatouch.familiarity import words
+    from vitatouch.routing import reading_words
 
     warning = words(ans.familiarity)
     body = f"{ans.answer}\n\n*{warning}*" if warning else ans.answer
+    reading = reading_words(getattr(ans, "routing", None))
+    if reading:  # the router was unsure: say how the question was taken
+        body = f"*{reading}:* {body}"
     p_defect = defect_probability(ans.scores) if ans.task == "defect" else None
     return f"{body}\n\n{_badge(ans.label, ans.confidence, ans.model, ans.familiarity, p_defect)}"
 

@@ -95,3 +95,27 @@ def test_an_adapter_measured_on_its_training_parts_does_not_sort(station, tiny_d
     assert measured["same_parts"] == ["Crack, edge"]
     v = station.verdict("ana", ins)
     assert v["sort"] == HOLD and "trained on for Crack, edge" in v["why"], v
+
+
+def test_a_sorting_question_gets_the_sorters_decision_in_words(station, tiny_data, monkeypatch):
+    """"Pass or fail?" read as a sorting question (vitatouch.routing, intent "sort") is answered
+    with the verdict box's decision, the same one, in a sentence (issue: routing by meaning)."""
+    from app.services import sort_words
+    from vitatouch.routing import Routing
+
+    rgb, tac, bg = sim_pair(tiny_data, 1)
+    ins = station.start("ana", rgb, tac, background_path=bg)
+    adapter = tiny_adapter(
+        station, "sorter", 1, metrics={"accuracy": 0.99, "n": 900, "held_out": "test"}, temperature=1e-4
+    )
+    station.activate("eve", adapter)
+    monkeypatch.setattr(station.engine, "routing", lambda q: Routing("defect", 0.9, 0.5, True, "sort"))
+    ans, turn = station.ask("ana", ins, "Pass or fail?")
+    v = station.verdict("ana", ins)
+    assert ans.answer == sort_words(v) and ans.answer.lower().startswith(v["sort"])
+    assert station.store.get_turn(turn).answer == ans.answer
+    assert sort_words({"sort": "reject bin", "verdict": "defect", "label": "Scratch", "p_defect": 0.68}) == (
+        "Reject bin: most likely Scratch (any defect 68%)."
+    )
+    held = sort_words({"sort": HOLD, "why": "the images are unlike anything the model learnt"})
+    assert held == "Hold for manual inspection: the images are unlike anything the model learnt."

@@ -454,3 +454,15 @@ def test_the_adapt_tab_shows_parts_and_what_the_chosen_k_measures(demo_station, 
         refused.startswith("K=5 cannot run:")
         and "Crack, edge (6 examples on 2 parts: label 1 more)" in refused
     )
+
+
+def test_an_unsure_reading_of_the_question_is_said_in_the_chat():
+    from app.ui.common import _answer_text
+    from vitatouch.inference import Answer
+    from vitatouch.routing import Routing
+
+    unsure = Routing("hardness", 0.5, 0.02, False, runner_up="roughness").to_dict()
+    ans = Answer("Hard", "hardness", "Hard", 0.91, 5.0, {"checkpoint": "c"}, {"Hard": 0.91}, None, unsure)
+    assert _answer_text(ans).startswith("*Reading this as a hardness question:* Hard")
+    sure = Answer("Hard", "hardness", "Hard", 0.91, 5.0, {"checkpoint": "c"}, {"Hard": 0.91}, None, None)
+    assert _answer_text(sure).startswith("Hard")
