@@ -71,6 +71,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         "description_warm": [],
         "encode": [],
         "familiarity": [],
+        "routing": [],
     }
     every: list[float] = []
     try:
@@ -86,6 +87,10 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
             rng.shuffle(questions)
             ctx = None
             for i, q in enumerate(questions):
+                # What reading the question costs (by meaning, not from the router's memory).
+                t1 = time.perf_counter()
+                engine.routing(q.instruction, cached=False)
+                kinds["routing"].append((time.perf_counter() - t1) * 1000)
                 start = time.perf_counter()
                 if ctx is None:
                     ctx = engine.encode(rgb, tac, background=bg)

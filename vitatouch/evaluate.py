@@ -530,6 +530,16 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
     return {"llm": round(float(e[0]), 5), "vision": round(float(e[1]), 5), "tactile": round(float(e[2]), 5)}
 
 
+def routing_accuracy(engine, pairs: Sequence[Pair]) -> dict[str, dict]:
+    """How often each task's questions of ``pairs`` (their held-out paraphrases on a test split)
+    reach that task through the engine's router, per task: {"n", "accuracy"}."""
+    hits: dict[str, list[bool]] = {}
+    for pair in pairs:
+        for q in pair.questions.values():
+            hits.setdefault(q.task, []).append(engine.route(q.instruction) == q.task)
+    return {t: {"n": len(v), "accuracy": round(sum(v) / len(v), 4)} for t, v in sorted(hits.items())}
+
+
 def reliability_bins(confidences: Sequence[float], correct: Sequence[bool], bins: int = 10) -> list[dict]:
     """The reliability diagram's bins: for each confidence interval ``(lo, hi]`` with answers in
     it, how many, their mean confidence and the share right (a calibrated model's lie on the

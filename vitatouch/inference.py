@@ -859,14 +859,14 @@ class Engine:
         """The task a question asks about, as this engine answers it."""
         return self.routing(question).task
 
-    def routing(self, question: str) -> Routing:
+    def routing(self, question: str, *, cached: bool = True) -> Routing:
         """How this engine reads a question: by meaning (:mod:`vitatouch.routing`) where the
         model's text encoder is MiniLM, by keywords otherwise (a random test encoder)."""
         tasks = [*self.tasks, "material"]
         if self.model.cfg.text.kind == "minilm":
             if self._router is None:
                 self._router = Router(self.model.text_tokenizer, self.model.text_encoder)
-            routing = self._router.route(_bounded(question), tasks)
+            routing = self._router.route(_bounded(question), tasks, cached=cached)
         else:
             routing = Routing(route_task(question, tasks), 1.0, 1.0, True)
         custom = self._adapter_task

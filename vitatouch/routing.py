@@ -267,10 +267,11 @@ class Router:
         pooled = (states * mask).sum(1) / mask.sum(1).clamp(min=1e-9)
         return F.normalize(pooled.float(), dim=-1)
 
-    def route(self, question: str, tasks: Sequence[str] = TASKS) -> Routing:
-        """The task of ``tasks`` the question asks about ("other": none of them)."""
+    def route(self, question: str, tasks: Sequence[str] = TASKS, *, cached: bool = True) -> Routing:
+        """The task of ``tasks`` the question asks about ("other": none of them); ``cached``:
+        a question routed before is answered from memory."""
         key = (question, tuple(tasks))
-        if key in self._cache:
+        if cached and key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
         sims = self.anchors @ self.embed([question])[0]

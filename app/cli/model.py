@@ -124,6 +124,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     report["wall_s"] = round(time.time() - t0, 1)
     report["metrics"] = report["variants"][name]["metrics"]
+    from vitatouch.evaluate import routing_accuracy
+
+    report["routing"] = routing_accuracy(engine, pairs)  # questions reaching their task
     from vitatouch.evaluate import simple_baselines
 
     try:
@@ -139,6 +142,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         + "\n"
         for task, base in report["baselines"].items()
     )
+    routed = ", ".join(f"{t} {v['accuracy']:.3f} of {v['n']}" for t, v in report["routing"].items())
     out.with_suffix(".md").write_text(
         f"# VitaTouch evaluation: {args.data} ({args.split} split, {len(pairs)} pairs)\n\n{table}\n"
         f"Simple baselines on the same split:\n\n{floor}"

@@ -155,6 +155,10 @@ def test_eval_writes_json_markdown_and_confusions(capsys, test_checkpoint, tiny_
     assert code == 0, err
     report = json.loads(out.read_text())
     assert set(report["variants"]) == {"full", "vision only", "touch only", "without stage 1"}
+    # How often the split's held-out paraphrases reach their task, per task.
+    assert set(report["routing"]) >= {"hardness", "roughness"}
+    assert all(0 <= r["accuracy"] <= 1 and r["n"] > 0 for r in report["routing"].values())
+    assert "Questions routed to their task: " in out.with_suffix(".md").read_text()
     code, _, err = _run(
         capsys, "eval", "--data", tiny_data, "--json", out, "--without-stage1", test_checkpoint
     )
