@@ -145,7 +145,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     routed = ", ".join(f"{t} {v['accuracy']:.3f} of {v['n']}" for t, v in report["routing"].items())
     out.with_suffix(".md").write_text(
         f"# VitaTouch evaluation: {args.data} ({args.split} split, {len(pairs)} pairs)\n\n{table}\n"
-        f"Simple baselines on the same split:\n\n{floor}"
+        f"Simple baselines on the same split:\n\n{floor}\n"
+        f"Questions routed to their task: {routed}\n"
     )
     summary = {k: v for k, v in report["metrics"].items() if isinstance(v, float)}
     print(json.dumps({"metrics": summary, "variants": list(variants), "json": str(out)}))
