@@ -5,13 +5,22 @@ from __future__ import annotations
 import gradio as gr
 import pandas as pd
 
-from app.services import Station
+from app.services import AccessDenied, Station
 from app.ui.common import USER_ERRORS, _date, _fail, _user
 from storage.repository import AUDIT_ACTIONS
-from vitatouch.errors import VitaTouchError
+from vitatouch.errors import VitaTouchError, one_line
 
 #: Changes the audit history shows at a time (newest first).
 AUDIT_SHOWN = 200
+AUDIT_COLUMNS = ["when", "who", "action", "what", "change", "reason"]
+HISTORY_COLUMNS = ["value", "source", "operator", "reason", "when"]
+
+
+def _refused(exc: Exception) -> str:
+    """A refusal on the tab's status line, and as a toast: the next action clears it (an error
+    raised to the page would leave an "Error" badge on the line until then)."""
+    gr.Warning(one_line(exc))
+    return f"Not saved: {one_line(exc)}"
 
 
 def build_labels_tab(station: Station, label_sets) -> None:
@@ -32,7 +41,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
             c_btn = gr.Button("Create class", elem_id="class-btn")
         label_status = gr.Markdown(elem_id="label-status")
         history = gr.Dataframe(
-            pd.DataFrame(columns=["value", "source", "operator", "reason", "when"]),
+            pd.DataFrame(columns=HISTORY_COLUMNS),
             label="History of this sample's label",
             interactive=False,
         )
@@ -48,7 +57,9 @@ def build_labels_tab(station: Station, label_sets) -> None:
             )
             au_btn = gr.Button("Show history", elem_id="audit-btn")
         audit_note = gr.Markdown(elem_id="audit-note")
-        audit_table = gr.Dataframe(elem_id="audit-table", interactive=False, wrap=True)
+        audit_table = gr.Dataframe(
+            pd.DataFrame(columns=AUDIT_COLUMNS), elem_id="audit-table", interactive=False, wrap=True
+        )
 
     def on_set_choice(name, request: gr.Request):
         try:
@@ -72,7 +83,8 @@ def build_labels_tab(station: Station, label_sets) -> None:
                     "when": e.created_at.strftime("%Y-%m-%d %H:%M:%S"),
                 }
                 for e in rows
-            ]
+            ],
+            columns=HISTORY_COLUMNS,  # an empty history keeps its headers
         )
 
     def on_pick_sample(sample_id, name, request: gr.Request):
@@ -89,12 +101,14 @@ def build_labels_tab(station: Station, label_sets) -> None:
 
     def on_label(sample_id, name, value, reason, request: gr.Request):
         if sample_id is None or not name or not value:
-            _fail(VitaTouchError("give a sample id, a label set and a class"))
+            return _refused(VitaTouchError("give a sample id, a label set and a class")), gr.update()
         try:
             station.set_label(_user(request), int(sample_id), name, value, reason or None)
             return f"Sample {int(sample_id)}: {name} = {value}.", _history(sample_id, name, _user(request))
-        except USER_ERRORS as exc:
+        except AccessDenied as exc:  # a role refusal is the call's failure
             _fail(exc)
+        except USER_ERRORS as exc:  # said on the status line (and a toast), not left as an error badge
+            return _refused(exc), gr.update()
 
     l_btn.click(
         on_label,
@@ -107,8 +121,10 @@ def build_labels_tab(station: Station, label_sets) -> None:
     def on_class(name, cls, desc, request: gr.Request):
         try:
             station.add_class(_user(request), (name or "").strip(), (cls or "").strip(), desc or None)
-        except USER_ERRORS as exc:
+        except AccessDenied as exc:
             _fail(exc)
+        except USER_ERRORS as exc:
+            return _refused(exc), gr.update()
         return f"Class {cls!r} added to {name!r}.", label_sets(request)
 
     c_btn.click(
@@ -148,7 +164,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
                 }
                 for e in events
             ],
-            columns=["when", "who", "action", "what", "change", "reason"],
+            columns=AUDIT_COLUMNS,
         )
 
     au_btn.click(

@@ -466,3 +466,27 @@ def test_an_unsure_reading_of_the_question_is_said_in_the_chat():
     assert _answer_text(ans).startswith("*Reading this as a hardness question:* Hard")
     sure = Answer("Hard", "hardness", "Hard", 0.91, 5.0, {"checkpoint": "c"}, {"Hard": 0.91}, None, None)
     assert _answer_text(sure).startswith("Hard")
+
+
+def test_a_labels_refusal_is_a_status_line_and_every_table_has_its_headers(demo_station, tmp_path):
+    """A refused label or class is said on the status line (and a toast), not raised: a raised
+    error leaves an "Error" badge on the tab until the next action. An empty table shows its
+    column names, not "1 2 3" (issue: the operator's shift, 8)."""
+    demo, station = demo_station
+    req = SimpleNamespace(username="ana", session_hash="s")
+    status, _ = handler(demo, "on_label")(None, "defect", "Scratch", "", req)
+    assert status == "Not saved: give a sample id, a label set and a class"
+    ins = station.start("ana", png(tmp_path / "r.png", 1), None)
+    station.add_class("eve", "defect", "Scratch", "a groove")
+    status, history = handler(demo, "on_label")(ins.sample_id, "defect", "No such class", "", req)
+    assert status.startswith("Not saved: ") and "No such class" in status
+    history = handler(demo, "on_pick_sample")(ins.sample_id, "defect", req)
+    assert list(history.columns) == ["value", "source", "operator", "reason", "when"] and history.empty
+    eve = SimpleNamespace(username="eve", session_hash="e")
+    status, _ = handler(demo, "on_class")("defect", "", "", eve)
+    assert status.startswith("Not saved: ")
+    with pytest.raises(Exception, match="log in"):  # no user: still the call's failure
+        handler(demo, "on_class")("defect", "Crack", "", SimpleNamespace(username=None, session_hash="s"))
+    for comp in demo.blocks.values():
+        if type(comp).__name__ == "Dataframe":
+            assert comp.value["headers"] and comp.value["headers"] != ["1", "2", "3"], comp.elem_id
