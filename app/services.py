@@ -45,6 +45,7 @@ QUICK_QUESTIONS = {
 MAX_UPLOAD_BYTES = 25 * 1024 * 1024
 NORMAL_WORDS = ("normal", "ok", "good", "pass")
 HOLD = "hold for manual inspection"
+MATERIAL_LABEL_SET = "material_name"  # where a material answer's correction to a name goes
 #: Within this of 50% defect probability the part is held for a person to look at.
 VERDICT_MARGIN = 0.15
 #: The held-out accuracy a defect adapter must have measured for the sorter to act on its
@@ -454,7 +455,7 @@ class Station:
         the model's, then every other class of the store's label set the correction goes to,
         so a class the operator created ("Crack, edge") or one the adapter was not trained on
         can be the right answer."""
-        model = self.engine.tasks.get(task)
+        model = self.engine.classes_of(task)  # for "material", the names of the materials it knows
         if model is None:
             return None
         try:
@@ -726,9 +727,12 @@ class Station:
                     if create:
                         self.store.create_label_set(name, self.engine.tasks[task], exist_ok=True)
                     return name
+        # A material answer names one of the materials the model knows: the store's
+        # "material_name" set (VitaSim's manifests fill it; "material" holds the descriptors).
+        name = MATERIAL_LABEL_SET if task == "material" else task
         if create:
-            self.store.create_label_set(task, self.engine.tasks.get(task, ()), exist_ok=True)
-        return task
+            self.store.create_label_set(name, self.engine.classes_of(task) or (), exist_ok=True)
+        return name
 
     def feedback(self, username: str | None, turn_id: int, liked: bool | None) -> None:
         self.access.require(username, "review")

@@ -165,6 +165,19 @@ def _bounded(question: str) -> str:
     return question[:MAX_QUESTION_CHARS]
 
 
+def material_names(descriptions: Sequence[str], recorded: dict | None = None) -> dict[str, str]:
+    """Each description's material name: as the checkpoint recorded them, else VitaSim's
+    catalogue's where it has every description (a model trained on VitaSim), else none."""
+    if isinstance(recorded, dict) and recorded:
+        return {str(d): str(n) for d, n in recorded.items()}
+    from vitatouch.sim.materials import CATALOGUE
+
+    catalogue = {", ".join(m.descriptors): m.name for m in CATALOGUE}
+    if descriptions and all(d in catalogue for d in descriptions):
+        return {d: catalogue[d] for d in descriptions}
+    return {}
+
+
 def end_of_turn_id(tokenizer) -> int:
     """The token that ends an answer: ChatML's ``<|im_end|>`` where the vocabulary has it."""
     if "<|im_end|>" in tokenizer.get_vocab():
@@ -216,6 +229,10 @@ class Engine:
         # The material descriptions the model was trained on: a description is chosen among them
         # by the model's own scores (see describe); without them it is generated freely.
         self.descriptions: list[str] = [str(d) for d in meta.get("descriptions", [])]
+        # The material each description is of ("brushed aluminium"), so a material question is
+        # answered with a name from a closed set (meta.json "material_names", else VitaSim's
+        # catalogue where every description is one of its materials').
+        self.material_names: dict[str, str] = material_names(self.descriptions, meta.get("material_names"))
         self._lock = threading.RLock()
         tok = model.tokenizer
         self.eos_id = end_of_turn_id(tok)
@@ -778,6 +795,15 @@ class Engine:
         self._complete_features(ctx, self.heads.needs())
         return self.heads.covers(ctx.modalities, ctx.features)
 
+    def classes_of(self, task: str) -> list[str] | None:
+        """The closed set a ``task`` answer is one of (None: free text): a closed-set task's
+        classes; for "material", the names of the materials the model knows."""
+        if task in self.tasks:
+            return list(self.tasks[task])
+        if task == "material" and self.material_names:
+            return sorted(set(self.material_names.values()))
+        return None
+
     def describes(self, task: str) -> bool:
         """Whether a question of ``task`` gets a whole scored answer (a closed-set label or a
         chosen description) rather than streamed generation."""
@@ -901,6 +927,13 @@ class Engine:
             answer = label
         elif task == "material" and self.descriptions:
             answer, scores = self.describe(ctx, question)
+            name = self.material_names.get(answer)
+            if name is not None:  # named, from the closed set of the materials it knows
+                names = [self.material_names.get(d, d) for d in scores]
+                probs = temper(torch.tensor(list(scores.values())), known)  # as closed sets are
+                scores = {n: float(p) for n, p in zip(names, probs, strict=True)}
+                label, confidence = name, scores[name]
+                answer = f"{name[:1].upper()}{name[1:]}: {answer}"
         else:
             answer = self.generate(
                 ctx, question, history, max_new_tokens, no_repeat=task == "material", task=task

@@ -639,6 +639,16 @@ def plot_curves(history: History, path: Path) -> None:
     plt.close(fig)
 
 
+def _material_names(pairs, descriptions) -> dict[str, str]:
+    """{description: material name} from pairs that carry both labels (one name each)."""
+    seen: dict[str, set[str]] = {}
+    for p in pairs:
+        d, n = p.labels.get("material"), p.labels.get("material_name")
+        if d in descriptions and n:
+            seen.setdefault(d, set()).add(n)
+    return {d: next(iter(ns)) for d, ns in seen.items() if len(ns) == 1}
+
+
 def pretrain(
     data_dir: Path,
     out: Path,
@@ -731,6 +741,9 @@ def pretrain(
         "fusion": fusion,
         **({"familiarity": familiarity} if familiarity else {}),
         "descriptions": descriptions,
+        # The material each description is of, where the data names it (a material answer
+        # names the material: vitatouch.inference.material_names).
+        **({"material_names": names} if (names := _material_names(train, descriptions)) else {}),
         "vocabulary": list(VOCABULARY),
         "trained": {
             "data": str(data_dir),

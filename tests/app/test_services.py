@@ -367,3 +367,22 @@ def test_a_defect_can_be_corrected_to_any_class_of_the_stores_label_set(station,
     assert station.store.get_sample(ins.sample_id).labels["defect"] == "Crack, edge"
     with pytest.raises(VitaTouchError, match="not a class of defect"):
         station.correct("ana", turn, "Gouge", new_label="Gouge")
+
+
+def test_a_material_question_names_the_material_and_is_correctable_like_a_label(station, tiny_data):
+    """"What is this made of?" names one of the materials the model knows (with its
+    description), and a correction may name another, stored as the sample's material_name
+    (issue: the operator's shift, 5)."""
+    names = station.engine.classes_of("material")
+    assert len(names) >= 5 and "cast iron" in names  # VitaSim's catalogue, the model's descriptions
+    rgb, tac, bg = sim_pair(tiny_data, 0)
+    ins = station.start("ana", rgb, tac, background_path=bg)
+    ans, turn = station.ask("ana", ins, "What is this made of?", task="material")
+    assert ans.label in names and ans.answer.lower().startswith(ans.label.lower() + ": ")
+    assert 0 < ans.confidence <= 1
+    assert ins.turns[-1]["classes"][: len(names)] == names
+    other = next(n for n in names if n != ans.label)
+    station.correct("ana", turn, other, new_label=other)
+    assert station.store.current_labels(ins.sample_id).get("material_name") == other
+    with pytest.raises(VitaTouchError, match="is not a class of material"):
+        station.correct("ana", turn, "unobtainium", new_label="unobtainium")

@@ -213,7 +213,9 @@ def test_engine_multi_turn_stream_and_bounded_questions(test_checkpoint):
     img = np.full((40, 40, 3), 128, np.uint8)
     ctx = engine.encode(img, img)
     first = engine.ask(ctx, "Describe the material.", max_new_tokens=4)
-    assert first.task == "material" and first.label is None and isinstance(first.answer, str)
+    # A material answer names the material (the description after it), from a closed set.
+    assert first.task == "material" and first.label in engine.classes_of("material")
+    assert first.answer.lower().startswith(f"{first.label.lower()}: ")
     follow = engine.ask(ctx, "Is it rough?", history=[("Describe the material.", first.answer)])
     assert follow.label in engine.tasks["roughness"]
     # A closed-set label is the pair's, not the conversation's: the same first or after others.
@@ -374,7 +376,8 @@ def test_a_description_is_chosen_among_the_trained_ones(test_checkpoint, tiny_da
     assert text in engine.descriptions and text == max(probs, key=probs.get)
     assert 1 < len(probs) <= 6 and sum(probs.values()) == pytest.approx(1.0)
     ans = engine.ask(ctx, "Which descriptors fit this material?")
-    assert ans.task == "material" and ans.answer in engine.descriptions and ans.label is None
+    assert ans.task == "material" and ans.label in engine.classes_of("material")
+    assert ans.answer.split(": ", 1)[1] in engine.descriptions
     assert engine.describes("material") and engine.describes("hardness") and not engine.describes("other")
     # Every candidate's score is its own: the shortlist's LLM scores follow the candidates.
     cands = list(probs)
