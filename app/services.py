@@ -30,6 +30,7 @@ from vitatouch.checkpoint import default_checkpoint
 from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
 from vitatouch.inference import SCORED_AS, Answer, Engine, PairContext
+from vitatouch.prompts import TASKS
 
 #: What each role may do (engineers may do everything operators may).
 PERMISSIONS = {
@@ -699,9 +700,19 @@ class Station:
         *,
         new_label: str | None = None,
         reason: str | None = None,
+        meant_task: str | None = None,
     ) -> int:
+        """Correct a turn's answer (and with ``new_label`` the sample's label). ``meant_task``:
+        the question asked about another task than the one it was read as (a wrong reading is
+        a correction too, said in the correction's reason and so in the audit)."""
         user = self.access.require(username, "correct")
         turn = self.store.get_turn(turn_id)
+        if meant_task and meant_task != turn.task:
+            if meant_task not in (*TASKS, "other"):
+                known = ", ".join((*TASKS, "other"))
+                raise VitaTouchError(f"{meant_task!r} is not a task (known: {known})")
+            misread = f"read as a {turn.task} question; it asked about {meant_task}"
+            reason = f"{misread}; {reason}" if reason else misread
         label_set = None
         if new_label is not None:
             classes = self._classes(turn.task)

@@ -386,3 +386,17 @@ def test_a_material_question_names_the_material_and_is_correctable_like_a_label(
     assert station.store.current_labels(ins.sample_id).get("material_name") == other
     with pytest.raises(VitaTouchError, match="is not a class of material"):
         station.correct("ana", turn, "unobtainium", new_label="unobtainium")
+
+
+def test_a_misread_question_is_corrected_and_shown_in_the_audit(station, tmp_path):
+    """A question read as the wrong task is a correction too (issue: routing by meaning): the
+    correction says which task the question asked about, and the audit shows it."""
+    ins = station.start("ana", _png(tmp_path / "r.png", 1), _png(tmp_path / "t.png", 2))
+    ans, turn = station.ask("ana", ins, "Is it hard?", task="hardness")
+    station.correct("ana", turn, "It is smooth", meant_task="roughness", reason="I meant the finish")
+    (corr,) = station.store.corrections(turn)
+    assert corr.reason == "read as a hardness question; it asked about roughness; I meant the finish"
+    events = station.audit("ana", actions=["correction"])
+    assert any("it asked about roughness" in (e.reason or "") for e in events)
+    with pytest.raises(VitaTouchError, match="is not a task"):
+        station.correct("ana", turn, "x", meant_task="colour")
