@@ -6,14 +6,33 @@ station next to a robot cell should answer nobody it does not know, so this ASGI
 in front of the whole app: a request without a valid session cookie gets only what the login page
 itself needs (the page shell, its scripts and styles, the login form's POST), and ``401`` for
 everything else; a websocket is closed with code 1008. The tokens are Gradio's own (``app.tokens``,
-filled by its ``/login``), so there is one login, not two.
+filled by its ``/login``), so there is one login, not two. Behind the wall, a stranger's page
+shell carries no description of the API, and an engineer's export is served to engineers only.
+
+In front of everything (Gradio's own CORS middleware included), :class:`StationGuard` refuses
+requests from other sites' pages (a browser's ``Origin`` that is not the station's) and request
+bodies over the upload limit. :func:`login_gate` is the login Gradio calls: a back-off per user
+name and per client address (:class:`LoginThrottle`, recorded in the store's audit), the same
+hash for unknown names as for known ones, and the hash off the event loop.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
+import posixpath
+import re
+import time
+import urllib.parse
+from collections import OrderedDict
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from contextvars import ContextVar
 
 from starlette.requests import HTTPConnection
+
+from app.services import MAX_UPLOAD_BYTES, Access, AccessDenied
 
 #: Paths a browser needs before it has logged in: the page shell and the login form.
 PUBLIC_PATHS = frozenset(
@@ -48,50 +67,312 @@ def is_public(path: str, client_host: str | None = None) -> bool:
     return path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES)
 
 
+#: The engineer's export archive (the Data tab's), by the name Gradio serves it under, and the
+#: permission downloading it needs: its ``/gradio_api/file=`` address is unguessable, but an
+#: address is not a role.
+EXPORT_ARCHIVE = "vitatouch-export"
+ENGINEER_FILES = {f"{EXPORT_ARCHIVE}.zip": "export"}
+FILE_ROUTES = ("/gradio_api/file=", "/gradio_api/file/")
+#: The page shell embeds the API's description; a stranger's shell gets none (the page fetches
+#: it from ``/gradio_api/info``, behind the wall, once logged in).
+_API_INFO = re.compile(rb"window\.gradio_api_info = .*?;</script>", re.DOTALL)
+
+
 class LoginWall:
     """ASGI middleware: only logged-in requests pass, except :func:`is_public` paths.
 
     Args:
         app: the ASGI app behind the wall (Gradio's, whose ``App`` keeps the login tokens and
             arrives as ``scope["app"]``).
+        access: the station's users and roles, for the files only engineers may download.
     """
 
-    def __init__(self, app) -> None:
+    def __init__(self, app, access: Access | None = None) -> None:
         self.app = app
+        self.access = access
 
     async def __call__(self, scope, receive, send) -> None:
         client = scope.get("client") or (None, None)
-        if scope["type"] not in ("http", "websocket") or is_public(scope.get("path", ""), client[0]):
+        path = scope.get("path", "")
+        if scope["type"] not in ("http", "websocket"):
             await self.app(scope, receive, send)
             return
         gradio_app = scope.get("app")
-        if gradio_app is not None and await _logged_in(gradio_app, HTTPConnection(scope)):
-            await self.app(scope, receive, send)
+        known, user = (False, None) if gradio_app is None else _login_of(gradio_app, HTTPConnection(scope))
+        if is_public(path, client[0]):
+            if path == "/" and not known:
+                await self.app(scope, receive, _without_api_info(send))
+            else:
+                await self.app(scope, receive, send)
             return
-        if scope["type"] == "websocket":
-            await send({"type": "websocket.close", "code": 1008})
+        if not known:
+            if scope["type"] == "websocket":
+                await send({"type": "websocket.close", "code": 1008})
+                return
+            await _refuse(send, 401, "Not authenticated: log in first")
             return
-        body = json.dumps({"detail": "Not authenticated: log in first"}).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 401,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                ],
-            }
-        )
-        await send({"type": "http.response.body", "body": body})
+        if path.startswith(FILE_ROUTES) and self.access is not None:
+            # The name as the file route will resolve it ("x.zip/." is x.zip).
+            named = posixpath.normpath(path.split("=", 1)[-1] if "=" in path else path[len(FILE_ROUTES[1]) :])
+            needs = ENGINEER_FILES.get(posixpath.basename(named))
+            if needs is not None:
+                try:
+                    self.access.require(user, needs)
+                except AccessDenied as exc:
+                    await _refuse(send, 403, str(exc))
+                    return
+        await self.app(scope, receive, send)
 
 
-async def _logged_in(gradio_app, conn: HTTPConnection) -> bool:
+def _login_of(gradio_app, conn: HTTPConnection) -> tuple[bool, str | None]:
+    """(whether the request may pass the wall, the logged-in user's name or None)."""
     if getattr(gradio_app, "auth", None) is None and getattr(gradio_app, "auth_dependency", None) is None:
-        return True  # no login configured on this app
+        return True, None  # no login configured on this app
     tokens = getattr(gradio_app, "tokens", {})
     cookie_id = getattr(gradio_app, "cookie_id", "")
     for name in (f"access-token-{cookie_id}", f"access-token-unsecure-{cookie_id}"):
         token = conn.cookies.get(name)
         if token and tokens.get(token) is not None:
+            return True, tokens[token]
+    return False, None
+
+
+def _without_api_info(send):
+    """A ``send`` that takes the API's description out of the page shell it carries."""
+    start: dict = {}
+    chunks: list[bytes] = []
+
+    async def send_shell(message) -> None:
+        if message["type"] == "http.response.start":
+            start.update(message)
+            return
+        if message["type"] != "http.response.body" or not start:
+            await send(message)
+            return
+        chunks.append(message.get("body", b""))
+        if message.get("more_body"):
+            return
+        body = _API_INFO.sub(b"window.gradio_api_info = null;</script>", b"".join(chunks))
+        headers = [(k, v) for k, v in start.get("headers", []) if k.lower() != b"content-length"]
+        await send({**start, "headers": [*headers, (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+    return send_shell
+
+
+async def _refuse(send, status: int, detail: str, headers: tuple = ()) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                *headers,
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+# -- in front of everything: other sites' pages, oversized bodies --------------------------------
+
+#: The client address of the request being served (for the login back-off).
+CLIENT_ADDRESS: ContextVar[str | None] = ContextVar("vitatouch_client_address", default=None)
+#: A request's body may carry one upload at the limit, plus its form's few fields.
+MAX_BODY_BYTES = MAX_UPLOAD_BYTES + 1024 * 1024
+_BODY_METHODS = ("POST", "PUT", "PATCH", "DELETE")
+
+
+def same_origin(origin: str, host: str | None) -> bool:
+    """Whether a browser's ``Origin`` names the host (and port) the request was sent to."""
+    try:
+        o = urllib.parse.urlsplit(origin)
+        h = urllib.parse.urlsplit(f"//{host}")
+        if o.scheme not in ("http", "https") or not o.hostname or not h.hostname:
+            return False
+        default = 443 if o.scheme == "https" else 80
+        return o.hostname == h.hostname and (o.port or default) == (h.port or default)
+    except ValueError:  # a malformed port or address
+        return False
+
+
+class StationGuard:
+    """ASGI middleware in front of the whole app (:func:`guard_lifespan` puts it there, outside
+    Gradio's CORS middleware, which lets any ``localhost`` page call a station on 127.0.0.1 with
+    the operator's cookie, and any page at all call one reached by its network address).
+
+    A request whose ``Origin`` is not the station's own is refused (403; a websocket is closed):
+    only the station's pages may call it, and the robot cell's client, which sends no browser
+    origin. A body over ``max_body_bytes`` is refused (413) before it is read, as is one of
+    unknown length (411): Gradio's limit is per file, so one request could store many.
+    """
+
+    def __init__(self, app, *, max_body_bytes: int = MAX_BODY_BYTES) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        origin = headers.get(b"origin")
+        if origin is not None and not same_origin(
+            origin.decode("latin-1"), headers.get(b"host", b"").decode("latin-1")
+        ):
+            if scope["type"] == "websocket":
+                await send({"type": "websocket.close", "code": 1008})
+                return
+            await _refuse(send, 403, "cross-site request refused: only the station's own pages may call it")
+            return
+        if scope["type"] == "http" and scope.get("method") in _BODY_METHODS:
+            length = headers.get(b"content-length")
+            if length is None and b"transfer-encoding" in headers:
+                await _refuse(send, 411, "give the request's length (Content-Length)")
+                return
+            try:
+                too_big = length is not None and int(length) > self.max_body_bytes
+            except ValueError:
+                await _refuse(send, 400, "Content-Length is not a number")
+                return
+            if too_big:
+                limit = f"{MAX_UPLOAD_BYTES // 2**20} MB"
+                await _refuse(send, 413, f"the request is over the station's {limit} limit")
+                return
+        client = scope.get("client") or (None, None)
+        token = CLIENT_ADDRESS.set(client[0])
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            CLIENT_ADDRESS.reset(token)
+
+
+def guard_lifespan(**guard_kwargs):
+    """A ``lifespan`` for Gradio's ``app_kwargs`` that puts :class:`StationGuard` in front of
+    the app's whole middleware stack as the server starts, before it serves a request. (Gradio
+    adds its CORS middleware after the app's own, so a middleware given in ``app_kwargs`` runs
+    after it; the built stack is Starlette's ``middleware_stack``.)"""
+
+    @asynccontextmanager
+    async def lifespan(app):
+        inner = app.middleware_stack or app.build_middleware_stack()
+        if not isinstance(inner, StationGuard):
+            app.middleware_stack = StationGuard(inner, **guard_kwargs)
+        yield
+
+    return lifespan
+
+
+# -- the login: back-off, the same work for every name, the hash off the event loop ---------------
+
+
+class LoginThrottle:
+    """Back-off after failed logins, per user name and per client address.
+
+    A name may fail ``user_free`` times and an address ``address_free`` times (an address tries
+    many names) before each further failure makes the next try wait, twice as long each time
+    from ``first_s`` up to ``max_s``; failures older than ``forget_s`` are forgotten. A right
+    password clears its name's count, not its address's (one good account must not buy a
+    stranger more guesses). Names unknown to the auth file are counted alike, so a refusal
+    tells nothing of which names exist.
+    """
+
+    def __init__(
+        self,
+        *,
+        user_free: int = 5,
+        address_free: int = 20,
+        first_s: float = 1.0,
+        max_s: float = 300.0,
+        forget_s: float = 900.0,
+        keep: int = 10_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.free = {"user": user_free, "address": address_free}
+        self.first_s, self.max_s, self.forget_s, self.keep = first_s, max_s, forget_s, keep
+        self.clock = clock
+        # (kind, key) -> [failures, time of the last failure, waiting until]
+        self._state: OrderedDict[tuple[str, str], list[float]] = OrderedDict()
+
+    def _keys(self, user: str, address: str | None) -> list[tuple[str, str]]:
+        return [("user", user[:200]), ("address", address or "unknown")]
+
+    def wait_s(self, user: str, address: str | None) -> float:
+        """Seconds until this name may try again from this address (0: now)."""
+        now = self.clock()
+        waits = [self._state[k][2] - now for k in self._keys(user, address) if k in self._state]
+        return max([0.0, *waits])
+
+    def failed(self, user: str, address: str | None) -> list[tuple[str, int, float]]:
+        """Count a failed login; returns the back-offs it began: (``"user"`` or ``"address"``,
+        failures, seconds to wait)."""
+        now = self.clock()
+        began = []
+        for key in self._keys(user, address):
+            state = self._state.pop(key, None)
+            if state is None or now - state[1] > self.forget_s:
+                state = [0, now, now]
+            state[0] += 1
+            state[1] = now
+            over = int(state[0]) - self.free[key[0]]
+            if over > 0:
+                wait = min(self.max_s, self.first_s * 2 ** (over - 1))
+                state[2] = now + wait
+                began.append((key[0], int(state[0]), wait))
+            self._state[key] = state
+        while len(self._state) > self.keep:  # a flood of made-up names stays bounded
+            self._state.popitem(last=False)
+        return began
+
+    def succeeded(self, user: str) -> None:
+        self._state.pop(("user", user[:200]), None)
+
+
+#: Hashes run at most this many at a time, in threads (each is ~0.1 s of one core).
+HASH_THREADS = 2
+
+
+def login_gate(
+    access: Access,
+    throttle: LoginThrottle | None = None,
+    record: Callable[[str, str, str, int, float], None] | None = None,
+):
+    """The login Gradio calls (``launch(auth=...)``): an async function of (name, password).
+
+    A name or an address backing off gets 429 with the seconds to wait, before any hash; else
+    the password is hashed in a worker thread (the event loop keeps serving), for an unknown
+    name as for a known one (:meth:`Access.login`). A back-off that begins is passed to
+    ``record`` (name, address, ``"user"``/``"address"``, failures, seconds): the store's audit.
+    """
+    import anyio
+    from fastapi import HTTPException
+
+    throttle = throttle or LoginThrottle()
+    limiter: list = []
+
+    async def login(username: str, password: str) -> bool:
+        address = CLIENT_ADDRESS.get() or "unknown"
+        wait = throttle.wait_s(username, address)
+        if wait > 0:
+            raise HTTPException(
+                status_code=429,
+                detail=f"too many failed logins for this name or from this address: try again in "
+                f"{math.ceil(wait)} s",
+            )
+        if not limiter:
+            limiter.append(anyio.CapacityLimiter(HASH_THREADS))
+        ok = await anyio.to_thread.run_sync(access.login, username, password, limiter=limiter[0])
+        if ok:
+            throttle.succeeded(username)
             return True
-    return False
+        for kind, failures, seconds in throttle.failed(username, address):
+            if record is not None:
+                try:
+                    await anyio.to_thread.run_sync(record, username, address, kind, failures, seconds)
+                except Exception:  # a locked or full store must not open the door or crash
+                    logging.getLogger("vitatouch.app").exception("login back-off not recorded")
+        return False
+
+    return login

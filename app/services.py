@@ -116,6 +116,17 @@ def check_min_sort_accuracy(value: float) -> None:
         raise VitaTouchError(f"the minimum sorting accuracy must be between 0 and 1, not {value:g}{hint}")
 
 
+#: The addresses a station without an auth file may listen on.
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def check_host(host: str, *, open_access: bool) -> None:
+    """Refuse to serve beyond this machine without an auth file (``vitatouch serve`` checks it
+    before anything is opened or created)."""
+    if open_access and host not in LOOPBACK_HOSTS:
+        raise VitaTouchError(f"--host {host}: without --auth-file the station listens on 127.0.0.1 only")
+
+
 class AccessDenied(VitaTouchError):
     """The user's role does not allow the action."""
 
@@ -153,6 +164,7 @@ class Access:
     def __init__(self, auth_file: str | Path | None = None) -> None:
         self.users: dict[str, tuple[str, str]] = {}
         self.open = auth_file is None
+        self._decoy_hash: str | None = None
         if auth_file is None:
             return
         try:
@@ -171,10 +183,26 @@ class Access:
             raise VitaTouchError(f"--auth-file {auth_file}: unreadable ({exc})") from None
         if not self.users:
             raise VitaTouchError(f"--auth-file {auth_file}: no users")
+        self._decoy()  # made now: a first unknown name must not cost a hash more than the next
 
     def login(self, username: str, password: str) -> bool:
+        """Whether the password is the user's. An unknown name costs the same hash as a known
+        one (against a decoy of the same strength), so the time of a refusal does not tell
+        which names exist."""
         entry = self.users.get(username)
-        return entry is not None and _check_password(entry[1], password)
+        matches = _check_password(entry[1] if entry is not None else self._decoy(), password)
+        return entry is not None and matches
+
+    def _decoy(self) -> str:
+        """A hash of a random password at the auth file's first user's strength, made once."""
+        if self._decoy_hash is None:
+            stored = next(iter(self.users.values()))[1]
+            try:
+                iterations = int(stored.split("$")[1])
+            except (IndexError, ValueError):
+                iterations = 200_000
+            self._decoy_hash = hash_password(os.urandom(16).hex(), iterations=iterations)
+        return self._decoy_hash
 
     def user(self, username: str | None) -> User:
         if self.open:
@@ -204,6 +232,7 @@ class Inspection:
     turns: list[dict] = field(default_factory=list)  # {id, task, label, classes}
     turn_at: dict[int, int] = field(default_factory=dict)  # chat message index -> index in turns
     session_key: str = ""
+    operator: str = ""  # who started it: only they may go on with it
 
 
 def read_upload(path: str | Path | None, what: str) -> tuple[bytes, np.ndarray] | None:
@@ -432,20 +461,33 @@ class Station:
             tac[1] if tac else None,
             bg[1] if bg else None,
             session_key=session_key,
+            operator=user.name,
         )
+
+    def check_owner(self, username: str | None, ins: Inspection) -> User:
+        """The user, if the inspection is theirs. A page's state is kept by its session hash; a
+        second user sending the first one's hash must not reach their pair, chat or turns."""
+        user = self.access.user(username)
+        if ins.operator and ins.operator != user.name:
+            raise AccessDenied(f"{user.name}: this inspection is another user's; press Inspect for your own")
+        return user
 
     def may_open_sensor(self, username: str | None, source: str) -> None:
         """Refuse a sensor source the user may not open: devices are every operator's, but a
         recording is a file on the station, so playing one is an engineer's import (else any
-        operator could page through the station's disk)."""
+        operator could page through the station's disk). The role is checked on what the source
+        names, before the path is looked at: an operator's refusal must not tell which files
+        exist."""
         self.access.require(username, "inspect")
         text = (source or "").strip()
-        if text and not text.startswith("/dev/") and Path(text).expanduser().exists():
+        device = text.startswith("/dev/") or (text.isascii() and text.isdigit())
+        if text and not device:
             self.access.require(username, "import")
 
     def new_conversation(self, username: str | None, ins: Inspection) -> None:
         """A cleared chat: the same pair, a new conversation with no history."""
         user = self.access.require(username, "inspect")
+        self.check_owner(username, ins)
         ins.conversation_id = self.store.start_conversation(ins.sample_id, user.name)
         ins.history.clear()
         ins.turns.clear()
@@ -470,6 +512,7 @@ class Station:
     ) -> tuple[Answer, int]:
         """Answer a question about the session's pair and record the turn."""
         self.access.require(username, "inspect")
+        self.check_owner(username, ins)
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
@@ -534,6 +577,7 @@ class Station:
     def stream(self, username: str | None, ins: Inspection, question: str):
         """Yield the growing answer text; the last item is the finished (Answer, turn id)."""
         self.access.require(username, "inspect")
+        self.check_owner(username, ins)
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
@@ -560,6 +604,7 @@ class Station:
     def verdict(self, username: str | None, ins: Inspection) -> dict:
         """The line's decision: defect or normal, with confidence, and what the sorter does."""
         self.access.require(username, "inspect")
+        self.check_owner(username, ins)
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()

@@ -109,6 +109,8 @@ def folder_rows(src: Path) -> tuple[Path, Iterator[Row]]:
     manifest = src / "manifest.csv" if src.is_dir() else src
     if not manifest.is_file():
         raise StorageError(f"{src} has no manifest.csv")
+    if src.is_dir():
+        _inside(src, "manifest.csv", "manifest")  # a link out of the folder is not its manifest
     return manifest.parent, _read_manifest(manifest)
 
 
@@ -118,6 +120,7 @@ def vitaset_rows(src: Path) -> tuple[Path, Iterator[Row]]:
     meta: dict[str, dict] = {}
     pairs = root / "pairs.jsonl"
     if pairs.is_file():
+        pairs = _inside(root, "pairs.jsonl", "pairs.jsonl")
         for line in pairs.read_text().splitlines():
             try:
                 p = json.loads(line)
@@ -154,6 +157,7 @@ def tvl_rows(src: Path) -> tuple[Path, Iterator[Row]]:
     def gen() -> Iterator[Row]:
         for path in csvs:
             try:
+                _inside(src, path.relative_to(src).as_posix(), "CSV")  # no link out of src
                 yield from _tvl_csv(src, path)
             except (OSError, UnicodeDecodeError, csv.Error) as exc:
                 raise StorageError(f"cannot read {path.relative_to(src)} ({exc})") from None
@@ -185,7 +189,12 @@ def _tvl_csv(src: Path, path: Path) -> Iterator[Row]:
                 vis, tac = tac, vis
             caption = (row.get(cap) or "").strip() if cap else ""
             if not caption:
-                caption = _ssvtp_caption(base, vis)
+                try:
+                    caption = _ssvtp_caption(src, base, vis)
+                except StorageError as exc:
+                    yield Row(reader.line_num, f"{base.name}/{path.name}", None, None, None, None,
+                              {}, {"error": str(exc)})
+                    continue
             # hct frames live in per-episode folders (EPISODE/vision/FRAME.jpg): one
             # episode is one part. ssvtp's images_rgb/ is a folder of many parts.
             parts = Path(vis).parts
@@ -206,14 +215,17 @@ def _under(prefix: str, rel: str) -> str | None:
     return f"{prefix}/{rel}"
 
 
-def _ssvtp_caption(base: Path, vision: str) -> str:
-    # ssvtp keeps captions in text/labels_{id}.txt beside images_rgb/image_{id}_rgb.jpg.
+def _ssvtp_caption(src: Path, base: Path, vision: str) -> str:
+    """ssvtp keeps captions in text/labels_{id}.txt beside images_rgb/image_{id}_rgb.jpg. The
+    file must lie in the dataset's folder ``src``, as every image must: a caption linked to a
+    file outside would become a label any operator reads."""
     name = Path(vision).name
     if name.startswith("image_") and "_rgb" in name:
         ident = name[len("image_"):name.index("_rgb")]
         p = base / "text" / f"labels_{ident}.txt"
         if p.is_file():
-            return p.read_text(errors="replace").strip()
+            rel = p.relative_to(src).as_posix()
+            return _inside(src, rel, "caption").read_text(errors="replace").strip()
     return ""
 
 

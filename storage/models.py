@@ -348,3 +348,19 @@ class Activation(Base):
     operator_id: Mapped[int | None] = mapped_column(ForeignKey("operators.id"))
     reason: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class LoginBackoff(Base):
+    """A login back-off that began: too many failed logins for a user name, or from a client
+    address, so the next try waits ``seconds`` (append-only; the audit history shows them).
+    The name is the one tried, known to the auth file or not."""
+
+    __tablename__ = "login_backoffs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    username: Mapped[str] = mapped_column(String(200))
+    address: Mapped[str] = mapped_column(String(64))
+    backed_off: Mapped[str] = mapped_column(String(16))  # "user" or "address"
+    failures: Mapped[int] = mapped_column(Integer)
+    seconds: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)

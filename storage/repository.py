@@ -34,6 +34,7 @@ from storage.models import (
     LabelClass,
     LabelSet,
     LabelSource,
+    LoginBackoff,
     Operator,
     Part,
     Role,
@@ -104,7 +105,7 @@ class AuditEvent:
 
     when: dt.datetime
     operator: str | None
-    action: str  # label | correction | new class | adaptation | activation
+    action: str  # label | correction | new class | adaptation | activation | login back-off
     target: str  # what it changed: "sample 12 / defect", "turn 40", "adapter 3" ...
     detail: str
     reason: str | None
@@ -216,7 +217,8 @@ def content_key(rgb: str | None, tactile: str | None, background: str | None,
 
 
 #: What the audit history lists, by kind of change (:meth:`Store.audit`).
-AUDIT_ACTIONS = ("label", "correction", "new class", "adaptation", "activation")
+AUDIT_ACTIONS = ("label", "correction", "new class", "adaptation", "activation",
+                 "login back-off")
 
 
 class Store:
@@ -985,6 +987,15 @@ class Store:
 
     # ---------------------------------------------------------------- audit
 
+    def record_login_backoff(self, username: str, address: str, backed_off: str, failures: int,
+                             seconds: float) -> None:
+        """Record that failed logins made a user name (``backed_off="user"``) or a client
+        address (``"address"``) wait ``seconds`` before its next try."""
+        with self.session() as s:
+            s.add(LoginBackoff(username=_one_line(username)[:200], address=str(address)[:64],
+                               backed_off=backed_off, failures=int(failures),
+                               seconds=float(seconds)))
+
     def audit(self, *, limit: int = 200, operator: str | None = None,
               since: dt.datetime | None = None,
               actions: Collection[str] | None = None) -> list[AuditEvent]:
@@ -1055,6 +1066,20 @@ class Store:
                     Activation.operator_id):
                 events.append(AuditEvent(act.created_at, name, "activation", act.base_model,
                                          adapter or "no adapter", act.reason))
+            if "login back-off" in wanted:
+                # No operator did this: the name is the one tried (filtering by an operator shows
+                # the tries on that name).
+                q = select(LoginBackoff)
+                if operator:
+                    q = q.where(LoginBackoff.username == operator)
+                if since is not None:
+                    q = q.where(LoginBackoff.created_at >= since)
+                for b in s.scalars(q.order_by(LoginBackoff.id.desc()).limit(limit)):
+                    events.append(AuditEvent(
+                        b.created_at, None, "login back-off",
+                        f"{b.backed_off} {b.username!r} from {b.address}"
+                        if b.backed_off == "user" else f"address {b.address} (user {b.username!r})",
+                        f"{b.failures} failed logins: next try in {b.seconds:.0f} s", None))
         events.sort(key=lambda e: e.when, reverse=True)
         return events[:limit]
 

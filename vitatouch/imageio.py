@@ -56,32 +56,9 @@ def load_rgb(
             grey where colour is required.
     """
     name, data = _read_bytes(source, what)
+    img = open_image(data, what=what, name=name, max_pixels=max_pixels, min_side=min_side)
     with warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
-        try:
-            img = Image.open(io.BytesIO(data))
-        except (Image.DecompressionBombError, Image.DecompressionBombWarning):
-            # Pillow refuses headers of ~90+ megapixels before anything is decoded.
-            raise ImageError(
-                f"{what} {name} is larger than the {max_pixels / 1e6:.0f}-megapixel limit"
-            ) from None
-        except UnidentifiedImageError:
-            raise ImageError(f"{what} {name} is not an image this station can read") from None
-        except (OSError, ValueError, SyntaxError, AttributeError, EOFError) as exc:
-            # A file that starts like an image and breaks in its header (Pillow's chunk readers
-            # raise all of these on garbage).
-            raise ImageError(f"{what} {name} is truncated or corrupt ({one_line(exc)})") from None
-        width, height = img.size
-        if width < 1 or height < 1:
-            raise ImageError(f"{what} {name} has no pixels")
-        if min(width, height) < min_side:
-            raise ImageError(
-                f"{what} {name} is {width}x{height} pixels; the model needs at least {min_side} on each side"
-            )
-        if width * height > max_pixels:
-            raise ImageError(
-                f"{what} {name} is {width}x{height} pixels; the limit is {max_pixels / 1e6:.0f} megapixels"
-            )
         mode = img.mode
         if mode in _GREY_MODES and not allow_grey:
             raise ImageError(
@@ -117,6 +94,51 @@ def load_rgb(
         ) as exc:
             raise ImageError(f"{what} {name} is truncated or corrupt ({one_line(exc)})") from None
     return np.ascontiguousarray(arr)
+
+
+def open_image(
+    data: bytes,
+    *,
+    what: str = "image",
+    name: str = "(uploaded file)",
+    max_pixels: int = MAX_PIXELS,
+    min_side: int = MIN_SIDE,
+) -> Image.Image:
+    """Open an image file's header, no pixel decoded, and refuse it if it is not an image, or too
+    large or too small: the check every path an image enters the station by runs first (a
+    140 KB PNG can claim 144 megapixels, 2 GB of memory once decoded).
+
+    Raises:
+        ImageError: not an image, a corrupt header, more than ``max_pixels`` pixels, or fewer
+            than ``min_side`` on a side.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        try:
+            img = Image.open(io.BytesIO(data))
+        except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+            # Pillow refuses headers of ~90+ megapixels before anything is decoded.
+            raise ImageError(
+                f"{what} {name} is larger than the {max_pixels / 1e6:.0f}-megapixel limit"
+            ) from None
+        except UnidentifiedImageError:
+            raise ImageError(f"{what} {name} is not an image this station can read") from None
+        except (OSError, ValueError, SyntaxError, AttributeError, EOFError) as exc:
+            # A file that starts like an image and breaks in its header (Pillow's chunk readers
+            # raise all of these on garbage).
+            raise ImageError(f"{what} {name} is truncated or corrupt ({one_line(exc)})") from None
+    width, height = img.size
+    if width < 1 or height < 1:
+        raise ImageError(f"{what} {name} has no pixels")
+    if min(width, height) < min_side:
+        raise ImageError(
+            f"{what} {name} is {width}x{height} pixels; the model needs at least {min_side} on each side"
+        )
+    if width * height > max_pixels:
+        raise ImageError(
+            f"{what} {name} is {width}x{height} pixels; the limit is {max_pixels / 1e6:.0f} megapixels"
+        )
+    return img
 
 
 def _read_bytes(source: str | os.PathLike | bytes, what: str) -> tuple[str, bytes]:

@@ -166,10 +166,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
             raise VitaTouchError("the passwords are empty or differ")
         print(hash_password(pw))
         return 0
-    from app.services import Station, check_min_sort_accuracy
+    from app.services import Station, check_host, check_min_sort_accuracy
     from app.ui import launch
 
-    if args.min_sort_accuracy is not None:  # before anything is opened or created
+    check_host(args.host, open_access=args.auth_file is None)  # before anything is opened or created
+    if args.min_sort_accuracy is not None:
         check_min_sort_accuracy(args.min_sort_accuracy)
     store = open_store(args)  # one-line errors for a bad --db / --data-dir
     data_dir, url = store.data_dir, args.db

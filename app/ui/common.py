@@ -3,6 +3,8 @@ the depth/3D viewer helpers."""
 
 from __future__ import annotations
 
+import base64
+import binascii
 import html
 import os
 import re
@@ -12,11 +14,19 @@ from pathlib import Path
 
 import gradio as gr
 
-from app.services import AccessDenied, Inspection, Station, defect_probability, measured_words
+from app.services import (
+    MAX_UPLOAD_BYTES,
+    AccessDenied,
+    Inspection,
+    Station,
+    defect_probability,
+    measured_words,
+)
 from storage.blobs import inspect_image
 from storage.errors import StorageError
 from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.familiarity import worst_score
+from vitatouch.imageio import open_image
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
 #: 3D view pages kept on disk (each ~1.2 MB: viser's client and one mesh); older ones are removed.
@@ -124,6 +134,47 @@ def _checked_upload(what: str):
         return gr.update()
 
     return check
+
+
+def image_path(payload, what: str) -> str | None:
+    """An image input's file, checked from its header (pixels, size, is it an image) before
+    anything decodes it; for events wired with ``preprocess=False``. ``gr.Image``'s own
+    preprocessing decodes and re-saves an upload that is not RGB or arrives as a ``data:`` URL
+    before a handler sees it (a 140 KB PNG of 144 megapixels cost 4.6 s and 0.7 GB).
+
+    Returns:
+        The file's path (a ``data:`` URL is written to the upload folder first), or None when
+        nothing was given.
+
+    Raises:
+        gr.Error: the file is refused, with its one-line reason.
+    """
+    if payload is None:
+        return None
+    url = (payload.get("url") if isinstance(payload, dict) else None) or ""
+    path = payload.get("path") if isinstance(payload, dict) else None
+    try:
+        if url.startswith("data:"):
+            if len(url) > MAX_UPLOAD_BYTES * 4 // 3 + 1024:  # base64 of the upload limit
+                raise VitaTouchError(f"the {what} is over the {MAX_UPLOAD_BYTES // 2**20} MB limit")
+            try:
+                data = base64.b64decode(url.partition(",")[2])
+            except (binascii.Error, ValueError):
+                raise VitaTouchError(f"the {what} is not a readable data URL") from None
+            open_image(data, what=what)
+            folder = Path(gr.utils.get_upload_folder()) / uuid.uuid4().hex
+            folder.mkdir(parents=True, exist_ok=True)
+            saved = folder / "image"
+            saved.write_bytes(data)
+            return str(saved)
+        if not path:
+            raise VitaTouchError(f"the {what} has no file; upload it again")
+        if Path(path).stat().st_size > MAX_UPLOAD_BYTES:
+            raise VitaTouchError(f"the {what} is over the {MAX_UPLOAD_BYTES // 2**20} MB limit")
+        open_image(Path(path).read_bytes(), what=what)
+    except (VitaTouchError, OSError) as exc:
+        _fail(exc)
+    return str(path)
 
 
 def _verdict_html(v: dict) -> str:

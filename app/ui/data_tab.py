@@ -7,6 +7,7 @@ import json
 
 import gradio as gr
 
+from app.security import EXPORT_ARCHIVE
 from app.services import Station
 from app.ui.common import USER_ERRORS, _fail, _user
 from vitatouch.errors import VitaTouchError
@@ -79,7 +80,8 @@ def build_data_tab(station: Station) -> None:
             _fail(VitaTouchError(f"export failed: {exc.strerror or exc}"))
         import shutil
 
-        return shutil.make_archive(str(out / "vitatouch-export"), "zip", out / "export")
+        # Served to engineers only, by this name (app.security.ENGINEER_FILES).
+        return shutil.make_archive(str(out / EXPORT_ARCHIVE), "zip", out / "export")
 
     e_btn.click(on_export, [e_fmt], e_file, api_name=False)
 

@@ -20,6 +20,7 @@ from app.ui.common import (
     _user,
     _verdict_html,
     _views_dir,
+    image_path,
 )
 from vitatouch.errors import VitaTouchError, one_line
 
@@ -188,7 +189,9 @@ def _sensor_panel() -> SensorPanel:
 
 
 def _key(request: gr.Request | None) -> str:
-    return getattr(request, "session_hash", None) or "default"
+    """The page's sensor connection: its session hash, bound to the logged-in user (another
+    user sending the same hash gets a connection of their own)."""
+    return f"{_user(request) or ''}:{getattr(request, 'session_hash', None) or 'default'}"
 
 
 def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab: InspectTab) -> None:
@@ -281,14 +284,16 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
     ]
     cleared_form = (gr.update(choices=[], value=None), "", "", "")
 
-    def on_inspect(rgb_path, tac_path, bg_path, part_name, request: gr.Request):
+    def on_inspect(rgb, tac, bg, part_name, request: gr.Request):
+        # The images arrive as Gradio sent them (preprocess=False): checked from their headers
+        # here, before anything decodes them, then read by the station itself.
         try:
             ins = station.start(
                 _user(request),
-                rgb_path,
-                tac_path,
+                image_path(rgb, "RGB image"),
+                image_path(tac, "tactile image"),
                 part=part_name,
-                background_path=bg_path,
+                background_path=image_path(bg, "tactile background"),
                 session_key=getattr(request, "session_hash", None) or uuid.uuid4().hex,
             )
             v = station.verdict(_user(request), ins)
@@ -303,6 +308,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         [rgb, tactile, background, tab.part],
         panels,
         api_name=False,
+        preprocess=False,  # image_path checks each image's header first
         show_progress_on=tab.status,  # a refusal is said there and in a toast; the panels stay
         # One after the other with the new-images reset below: an image changed while Inspect
         # runs retires that inspection when it lands, instead of being overtaken by it.
@@ -406,6 +412,10 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
     def on_correct(label, text, reason, messages, ins: Inspection | None, request: gr.Request):
         if ins is None or not ins.turns:
             _fail(VitaTouchError("nothing to correct yet: ask a question first"))
+        try:
+            station.check_owner(_user(request), ins)
+        except USER_ERRORS as exc:
+            _fail(exc)
         turn = ins.turns[-1]
         text = (text or "").strip()
         answer = text or (label or "")
@@ -442,6 +452,10 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
     def on_edit(messages, ins: Inspection | None, data: gr.EditData, request: gr.Request):
         if ins is None or not isinstance(data.index, int):
             return gr.update()
+        try:
+            station.check_owner(_user(request), ins)
+        except USER_ERRORS as exc:
+            _fail(exc)
         n = ins.turn_at.get(data.index)
         if n is None:
             gr.Warning("Only the model's answers can be corrected; ask the question again instead.")
@@ -475,6 +489,7 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
         if n is not None:
             liked = data.liked if isinstance(data.liked, bool) else None
             try:
+                station.check_owner(_user(request), ins)
                 station.feedback(_user(request), ins.turns[n]["id"], liked)
             except USER_ERRORS as exc:
                 _fail(exc)

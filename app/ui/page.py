@@ -6,9 +6,11 @@ import html
 import os
 
 import gradio as gr
+from gradio.exceptions import InvalidPathError
 
 from app.capture import SensorRegistry
-from app.services import Station
+from app.security import LoginThrottle, LoginWall, guard_lifespan, login_gate
+from app.services import Station, check_host
 from app.ui.adapt_tab import build_adapt_tab
 from app.ui.common import _label_sets, _viewer, _views_dir
 from app.ui.data_tab import build_data_tab
@@ -16,7 +18,24 @@ from app.ui.inspect_tab import build_inspect_tab
 from app.ui.labels_tab import build_labels_tab
 from app.ui.review_tab import SHORTCUTS_JS, build_review_tab
 from app.ui.robot_api import build_robot_api
-from vitatouch.errors import VitaTouchError
+
+
+class StationBlocks(gr.Blocks):
+    """Gradio's Blocks, saying why a call naming a file that was never uploaded is refused.
+
+    Gradio refuses such a file before any handler runs, with an error it does not show (the
+    robot got ``{"error": null}``); this gives the reason in one line instead.
+    """
+
+    async def preprocess_data(self, block_fn, inputs, state, explicit_call: bool = False):
+        try:
+            return await super().preprocess_data(block_fn, inputs, state, explicit_call)
+        except InvalidPathError:
+            raise gr.Error(
+                "a file this call names was not uploaded to the station: upload it first "
+                "(gradio_client's handle_file does)",
+                print_exception=False,
+            ) from None
 
 
 def build(station: Station, *, sensor_registry: SensorRegistry | None = None) -> gr.Blocks:
@@ -25,7 +44,7 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
     sensors = sensor_registry or SensorRegistry()
 
     # Uploads are stored as blobs when used; the copies Gradio keeps in data/cache go after a day.
-    with gr.Blocks(title="VitaTouch Workstation", delete_cache=(3600, 86400)) as demo:
+    with StationBlocks(title="VitaTouch Workstation", delete_cache=(3600, 86400)) as demo:
         state = gr.State(None)
         gr.Markdown("# VitaTouch Workstation")
         if station.access.open:
@@ -47,23 +66,31 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
     return demo
 
 
-def launch(station: Station, *, host: str = "127.0.0.1", port: int = 7860, block: bool = True):
+def launch(
+    station: Station,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 7860,
+    block: bool = True,
+    login_throttle: LoginThrottle | None = None,
+):
     """Start the app and return its Blocks (with ``block=False``, once it serves). Without an auth
-    file it listens on 127.0.0.1 only."""
-    if station.access.open and host not in ("127.0.0.1", "localhost", "::1"):
-        raise VitaTouchError(f"--host {host}: without --auth-file the station listens on 127.0.0.1 only")
+    file it listens on 127.0.0.1 only; with one, failed logins back off by ``login_throttle``
+    (default: :class:`LoginThrottle`'s)."""
+    check_host(host, open_access=station.access.open)
     # Gradio keeps uploads and the files it serves in GRADIO_TEMP_DIR: inside the data dir, so
     # the app serves nothing from outside it (and a station's uploads stay with its data).
     os.environ["GRADIO_TEMP_DIR"] = str((station.data_dir / "cache").resolve())
     demo = build(station)
-    auth = None if station.access.open else station.access.login
-    app_kwargs = {}
-    if auth is not None:  # every route behind the login, not only those Gradio checks itself
+    # Other sites' pages and oversized bodies are refused in front of everything, open or not.
+    app_kwargs: dict = {"lifespan": guard_lifespan()}
+    auth = None
+    if not station.access.open:  # every route behind the login, not only those Gradio checks itself
         from starlette.middleware import Middleware
 
-        from app.security import LoginWall
-
-        app_kwargs["middleware"] = [Middleware(LoginWall)]
+        throttle = login_throttle or LoginThrottle()
+        auth = login_gate(station.access, throttle, station.store.record_login_backoff)
+        app_kwargs["middleware"] = [Middleware(LoginWall, access=station.access)]
     demo.queue(default_concurrency_limit=4)
     demo.launch(
         server_name=host,

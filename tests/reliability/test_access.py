@@ -2,24 +2,35 @@
 
 Every route of the launched app (Gradio's own included) is called without a login; each must
 refuse. Logged in, uploads are size-limited, only 3D view pages are served from the data dir,
-and an operator's crafted call to an engineer's handler is refused by the server.
+and an operator's crafted call to an engineer's handler is refused by the server. Then what an
+attacker on the line's network tries (issue 25): image bombs through the page's image inputs,
+login floods, probing the disk through the sensor panel, other sites' pages calling the station,
+the API's description in the login page, many files in one upload, an engineer's export by its
+address, a session hash reused by another user, a file never uploaded, and an open station on
+the network.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import re
+import struct
+import zlib
 from contextlib import contextmanager
 
 import httpx
 import pytest
 
-from app.security import LOOPBACK_PATHS, is_public
+from app.security import LOOPBACK_PATHS, LoginThrottle, is_public
 from app.services import Station
 from app.ui import launch
 from tests.app.helpers import free_port, png, write_users
 
 pytestmark = pytest.mark.slow
+#: The served station's login back-off: small numbers, and long waits (nothing here waits them out).
+THROTTLE = LoginThrottle(user_free=3, address_free=5, first_s=60)
+FILE_DATA = {"_type": "gradio.FileData"}
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +43,7 @@ def served(tmp_path_factory, test_checkpoint):
         spawn_workers=False,
     )
     port = free_port()
-    demo = launch(station, host="127.0.0.1", port=port, block=False)
+    demo = launch(station, host="127.0.0.1", port=port, block=False, login_throttle=THROTTLE)
     yield f"http://127.0.0.1:{port}/", demo, station, tmp
     import gradio as gr
 
@@ -155,7 +166,8 @@ def _fn_index(demo, name: str) -> int:
 
 def _call(c: httpx.Client, fn_index: int, data: list, session: str) -> dict:
     """Call a handler by index through the queue, as a crafted client could (handlers without
-    an API name are hidden, not unreachable)."""
+    an API name are hidden, not unreachable). The completed message, with every message before
+    it (warnings among them) under ``"log"``."""
     r = c.post(
         "gradio_api/queue/join",
         json={
@@ -168,13 +180,15 @@ def _call(c: httpx.Client, fn_index: int, data: list, session: str) -> dict:
     )
     if r.status_code != 200:
         return {"refused": r.status_code, "text": r.text}
+    log = []
     with c.stream("GET", f"gradio_api/queue/data?session_hash={session}") as stream:
         for line in stream.iter_lines():
             if line.startswith("data:"):
                 msg = json.loads(line[5:])
+                log.append(msg)
                 if msg.get("msg") == "process_completed":
-                    return msg
-    return {}
+                    return {**msg, "log": log}
+    return {"log": log}
 
 
 @pytest.mark.parametrize(
@@ -202,3 +216,234 @@ def test_the_same_crafted_call_works_for_an_engineer(served):
     with _login(url, "eve", "eng-pass") as c:
         out = _call(c, _fn_index(demo, "on_export"), ["jsonl"], "crafted-eve")
     assert out.get("success") is True, json.dumps(out)[:300]
+
+
+# -- issue 25: what an attacker on the line's network finds ------------------------------------
+
+
+def _png_header(width: int, height: int, colour_type: int) -> bytes:
+    """A small PNG whose header claims ``width`` x ``height`` (grey: colour type 0, RGB: 2)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, colour_type, 0, 0, 0)
+    idat = zlib.compress(b"\0" * 4096)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def _upload(c: httpx.Client, name: str, data: bytes) -> dict:
+    r = c.post("gradio_api/upload", files={"files": (name, data, "image/png")})
+    assert r.status_code == 200, r.text[:200]
+    return {"path": r.json()[0], "orig_name": name, "meta": FILE_DATA}
+
+
+def _cache_files(station) -> set:
+    return {p for p in (station.data_dir / "cache").rglob("*") if p.is_file()}
+
+
+def _error(out: dict) -> str | None:
+    return (out.get("output") or {}).get("error")
+
+
+@pytest.mark.parametrize("how", ["grey upload", "rgb data url"])
+def test_an_image_bomb_is_refused_from_its_header_before_anything_decodes_it(served, monkeypatch, how):
+    """Finding 1: Gradio's image input decoded a grey upload or a data: URL in full (144 and
+    169 megapixels, 2 GB) before the station's 40-megapixel check."""
+    from PIL import ImageFile
+
+    from vitatouch.imageio import MAX_PIXELS
+
+    url, demo, _, _ = served
+    decoded = []
+    load = ImageFile.ImageFile.load
+    monkeypatch.setattr(ImageFile.ImageFile, "load", lambda im: decoded.append(im.size) or load(im))
+    with _login(url, "ana", "op-pass") as c:
+        if how == "grey upload":
+            image = _upload(c, "bomb.png", _png_header(12_000, 12_000, 0))
+        else:
+            data = base64.b64encode(_png_header(13_000, 13_000, 2)).decode()
+            image = {"url": f"data:image/png;base64,{data}", "meta": FILE_DATA}
+        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, ""], f"bomb-{how}")
+    assert out.get("success") is False and "megapixel" in (_error(out) or ""), json.dumps(out)[:300]
+    assert "\n" not in _error(out)
+    assert not [size for size in decoded if size[0] * size[1] > MAX_PIXELS], decoded
+
+
+def _login_from(url: str, address: str, user: str, password: str) -> httpx.Response:
+    """A login as from ``address`` (the server trusts X-Forwarded-For from 127.0.0.1, as behind a
+    reverse proxy on the station): failures here never back off the tests' own 127.0.0.1."""
+    return httpx.post(
+        f"{url}login",
+        data={"username": user, "password": password},
+        headers={"X-Forwarded-For": address},
+        timeout=30,
+    )
+
+
+def test_failed_logins_back_off_per_name_and_per_address_and_are_audited(served):
+    """Finding 2: 50 wrong passwords were all answered and the right one accepted right after."""
+    url, _, station, _ = served
+    a, b = "10.25.0.7", "10.25.0.8"
+    # An unknown name is counted like a known one: three free tries, then it waits.
+    assert [_login_from(url, a, "mallory", f"guess{i}").status_code for i in range(4)] == [400] * 4
+    assert _login_from(url, a, "mallory", "guess").status_code == 429
+    assert _login_from(url, b, "mallory", "guess").status_code == 429  # the name, from anywhere
+    # The address has now failed 4 times; two more (on another name) make it wait too.
+    assert _login_from(url, a, "eve", "wrong").status_code == 400
+    assert _login_from(url, a, "eve", "wrong").status_code == 400
+    locked = _login_from(url, a, "eve", "eng-pass")  # the right password, from the flooding address
+    assert locked.status_code == 429 and "try again in" in locked.text
+    assert _login_from(url, b, "eve", "eng-pass").status_code == 200  # eve herself, elsewhere
+    events = station.store.audit(actions=["login back-off"])
+    targets = [e.target for e in events]
+    assert any("'mallory'" in t and a in t for t in targets), targets
+    assert any(t.startswith(f"address {a}") for t in targets), targets
+
+
+def test_an_unknown_name_costs_the_same_hash_off_the_event_loop(served, monkeypatch):
+    """Finding 2: a real user's refusal took 139 ms and an unknown name's 4 ms (which names
+    exist, by the clock), and the hash ran on the event loop (a login flood stalled every page)."""
+    import asyncio
+    import hashlib
+
+    url, _, station, _ = served
+    hashed, on_loop = [], []
+    pbkdf2 = hashlib.pbkdf2_hmac
+    monkeypatch.setattr(hashlib, "pbkdf2_hmac", lambda *a, **k: hashed.append(a[3]) or pbkdf2(*a, **k))
+    login = station.access.login
+
+    def spy(username, password):
+        try:
+            asyncio.get_running_loop()
+            on_loop.append(True)
+        except RuntimeError:
+            on_loop.append(False)
+        return login(username, password)
+
+    monkeypatch.setattr(station.access, "login", spy)
+    assert _login_from(url, "10.25.1.1", "eve", "wrong").status_code == 400
+    known, hashed[:] = list(hashed), []
+    assert _login_from(url, "10.25.1.2", "nobody-here", "wrong").status_code == 400
+    assert known == hashed == [1000]  # one hash each, of the auth file's strength
+    assert on_loop == [False, False]  # in a worker thread, not on the server's event loop
+
+
+def test_the_login_throttle_doubles_forgets_and_clears_only_the_name():
+    now = [0.0]
+    t = LoginThrottle(user_free=2, address_free=3, first_s=1, max_s=4, forget_s=100, clock=lambda: now[0])
+    assert t.failed("ana", "x") == [] and t.failed("ana", "x") == []
+    assert t.failed("ana", "x") == [("user", 3, 1)] and t.wait_s("ana", "y") == 1
+    now[0] = 2
+    assert t.failed("ana", "x") == [("user", 4, 2), ("address", 4, 1)]
+    assert t.wait_s("bob", "x") == 1  # the address waits for every name
+    now[0] = 10
+    assert [w for _, _, w in t.failed("ana", "x")] == [4, 2]
+    t.succeeded("ana")  # a right password clears the name, not the address
+    assert t.wait_s("ana", "y") == 0 and t.wait_s("ana", "x") > 0
+    now[0] = 500  # long after: forgotten
+    assert t.failed("ana", "x") == [] and t.wait_s("ana", "x") == 0
+
+
+def test_the_sensor_panel_tells_an_operator_nothing_of_the_disk(served):
+    """Finding 4: Connect with a recording path gave the role refusal for a file that exists and
+    "does not exist" for one that does not: a probe of the station's disk."""
+    url, demo, _, tmp = served
+    (tmp / "recording.mp4").write_bytes(b"\0" * 64)
+    with _login(url, "ana", "op-pass") as c:
+        there, missing = (
+            _call(c, _fn_index(demo, "on_connect"), [str(path), "gelsight_mini"], f"probe-{n}")
+            for n, path in enumerate((tmp / "recording.mp4", tmp / "no-such-recording.mp4"))
+        )
+    assert there.get("success") is False and "may not import" in (_error(there) or "")
+    assert _error(there) == _error(missing)
+
+
+def test_other_sites_pages_cannot_call_the_station_with_its_cookie(served):
+    """Finding 5: a page at http://localhost:3000 read /config with the operator's cookie
+    (access-control-allow-origin with credentials) and uploaded a file."""
+    url, _, station, tmp = served
+    evil = {"Origin": "http://localhost:3000"}
+    with _login(url, "ana", "op-pass") as c:
+        r = c.get("config", headers=evil)
+        assert r.status_code == 403 and "access-control-allow-origin" not in r.headers
+        preflight = c.options("config", headers={**evil, "Access-Control-Request-Method": "GET"})
+        assert "access-control-allow-origin" not in preflight.headers
+        before = _cache_files(station)
+        with open(png(tmp / "cross.png", 9), "rb") as f:
+            up = c.post("gradio_api/upload", files={"files": ("cross.png", f, "image/png")}, headers=evil)
+        assert up.status_code == 403 and _cache_files(station) == before
+        # The station's own pages, and the robot's client (no browser origin), are served.
+        assert c.get("config", headers={"Origin": url.rstrip("/")}).status_code == 200
+        assert c.get("config").status_code == 200
+
+
+def test_the_login_page_does_not_describe_the_api(served):
+    """Finding 6: the unauthenticated page shell embedded window.gradio_api_info."""
+    url, _, _, _ = served
+    with httpx.Client(base_url=url, timeout=30) as c:
+        shell = c.get("")
+    assert shell.status_code == 200 and "window.gradio_api_info = null;" in shell.text
+    assert "/inspect" not in shell.text and "named_endpoints" not in shell.text
+    with _login(url, "ana", "op-pass") as c:  # logged in, the page has it as before
+        assert "named_endpoints" in c.get("").text
+
+
+def test_one_request_cannot_store_more_than_one_upload_limit(served):
+    """Finding 6: the 25 MB limit was per file: one request stored two 20 MB files."""
+    url, _, station, _ = served
+    blob = b"\0" * (20 * 2**20)
+    with _login(url, "ana", "op-pass") as c:
+        before = _cache_files(station)
+        r = c.post("gradio_api/upload", files=[("files", ("a.bin", blob)), ("files", ("b.bin", blob))])
+        assert r.status_code == 413, (r.status_code, r.text[:200])
+        assert _cache_files(station) == before
+
+
+def test_an_engineers_export_is_not_served_to_an_operator_by_its_address(served):
+    """Finding 6: an operator downloaded an engineer's export through its /gradio_api/file=."""
+    url, demo, _, _ = served
+    with _login(url, "eve", "eng-pass") as c:
+        out = _call(c, _fn_index(demo, "on_export"), ["jsonl"], "export-eve")
+        path = out["output"]["data"][0]["path"]
+        assert c.get(f"gradio_api/file={path}").status_code == 200
+    with _login(url, "ana", "op-pass") as c:
+        r = c.get(f"gradio_api/file={path}")
+    assert r.status_code == 403 and "may not export" in r.text
+
+
+def test_a_session_hash_reused_by_another_user_does_not_reach_the_first_ones_inspection(served):
+    """Finding 6: another user sending the first one's session hash reached their inspection."""
+    url, demo, _, tmp = served
+    with _login(url, "ana", "op-pass") as c:
+        image = _upload(c, "own.png", open(png(tmp / "own.png", 5), "rb").read())
+        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, "ana's part"], "shared-hash")
+        assert out.get("success") is True, json.dumps(out)[:300]
+    with _login(url, "eve", "eng-pass") as c:
+        out = _call(c, _fn_index(demo, "on_ask"), ["Is it hard or soft?", [], None], "shared-hash")
+    text = json.dumps(out)
+    assert "another user's" in text, text[:400]
+    assert "Hard" not in text and "Soft" not in text  # no answer about ana's part
+
+
+def test_inspect_of_a_file_never_uploaded_says_why(served):
+    """Finding 6: /inspect given a path that was never uploaded answered {"error": null}."""
+    url, demo, _, tmp = served
+    never = png(tmp / "never-uploaded.png", 3)
+    with _login(url, "ana", "op-pass") as c:
+        out = _call(
+            c, _fn_index(demo, "api_inspect"), [{"path": never, "meta": FILE_DATA}, None, "", None], "n"
+        )
+    error = _error(out)
+    assert out.get("success") is False and error and "not uploaded" in error and "\n" not in error
+
+
+def test_an_open_station_refuses_the_network_before_creating_anything(tmp_path, capsys):
+    """Finding 6: serve --host 0.0.0.0 without an auth file refused only after creating the data
+    dir and its database."""
+    from app import cli
+
+    code = cli.main(["serve", "--host", "0.0.0.0", "--data-dir", str(tmp_path / "data")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--auth-file" in err[0], err
+    assert not (tmp_path / "data").exists()

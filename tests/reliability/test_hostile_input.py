@@ -288,3 +288,42 @@ def test_calibrate_on_a_folder_with_any_image_is_one_line_or_a_calibration(tmp_p
         capsys,
     )  # fmt: skip
     assert code != 0 and err.startswith("vitatouch calibrate: error:"), err
+
+
+@pytest.mark.parametrize("linked", ["caption", "csv"])
+def test_a_tvl_import_reads_no_file_linked_out_of_its_folder(tmp_path, linked):
+    """Issue 25, finding 3: a ``text/labels_1.txt`` linking to a file outside the dataset became
+    a label any operator reads in the audit; a linked CSV is refused alike."""
+    import csv
+
+    from storage.repository import Store
+
+    secret = tmp_path / "secret.txt"
+    secret.write_text("root:x:0:0:the station's own file\n")
+    ss = tmp_path / "tvl" / "ssvtp"
+    for folder, suffix in (("images_rgb", "rgb"), ("images_tac", "tac")):
+        (ss / folder).mkdir(parents=True)
+        (ss / folder / f"image_1_{suffix}.png").write_bytes(_encode(np.zeros((40, 48, 3), np.uint8), "PNG"))
+    (ss / "text").mkdir()
+    (ss / "text" / "labels_1.txt").symlink_to(secret)
+    rows = [["url", "tactile", "caption"], ["images_rgb/image_1_rgb.png", "images_tac/image_1_tac.png", ""]]
+    csv_path = ss / "train.csv"
+    if linked == "csv":
+        (ss / "text" / "labels_1.txt").unlink()
+        secret_csv = tmp_path / "outside.csv"
+        with open(secret_csv, "w", newline="") as f:
+            csv.writer(f).writerows([rows[0], [*rows[1][:2], "root:x:0:0"]])
+        csv_path.symlink_to(secret_csv)
+    else:
+        with open(csv_path, "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+    with Store(tmp_path / "data") as store:
+        try:
+            report = import_dataset(store, "tvl", tmp_path / "tvl")
+        except USER_ERRORS as exc:
+            _one_line(exc)
+            assert "leaves" in str(exc)
+        else:
+            assert report.added == 0 and any("leaves" in e for e in report.errors), report.errors
+        audit = " ".join(f"{e.target} {e.detail}" for e in store.audit())
+        assert "root:x" not in audit and store.page_samples().total == 0
