@@ -122,7 +122,8 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path, tiny_data):
     }
     assert v["sort"] == expected[v["verdict"]] and "why" not in v
     assert v["adapter_measured"] == {
-        "accuracy": 0.95, "n": 100, "accuracy_before": None, "held_out": None, "product": None
+        "accuracy": 0.95, "n": 100, "accuracy_before": None, "held_out": None, "product": None,
+        "same_parts": [],
     }  # fmt: skip
     # The chat's defect answer, after other questions, is the verdict's: the same scores.
     for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
@@ -154,7 +155,7 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(
     station.activate("eve", weak)
     v = station.verdict("ana", ins)
     assert v["verdict"] in ("defect", "normal") and v["sort"] == "hold for manual inspection"
-    assert v["adapter_measured"] == measured
+    assert v["adapter_measured"] == {**measured, "same_parts": []}
     assert v["why"] == (
         "the defect adapter weak was right on 57.1% of 21 test pairs, under the 80% this "
         "station needs to sort on its own"
@@ -179,7 +180,8 @@ def test_the_sorter_acts_only_on_an_adapter_measured_good_enough(
     station.activate("eve", good)
     g = station.verdict("ana", ins)
     assert g["adapter_measured"] == {
-        "accuracy": 0.95, "n": 120, "accuracy_before": 0.4, "held_out": None, "product": None
+        "accuracy": 0.95, "n": 120, "accuracy_before": 0.4, "held_out": None, "product": None,
+        "same_parts": [],
     }  # fmt: skip
     assert g["verdict"] == v["verdict"] and "why" not in g
     assert g["sort"] == {"defect": "reject bin", "normal": "pass to the next station"}[g["verdict"]]
@@ -370,7 +372,7 @@ def test_a_defect_can_be_corrected_to_any_class_of_the_stores_label_set(station,
 
 
 def test_a_material_question_names_the_material_and_is_correctable_like_a_label(station, tiny_data):
-    """"What is this made of?" names one of the materials the model knows (with its
+    """ "What is this made of?" names one of the materials the model knows (with its
     description), and a correction may name another, stored as the sample's material_name
     (issue: the operator's shift, 5)."""
     names = station.engine.classes_of("material")
@@ -392,7 +394,7 @@ def test_a_misread_question_is_corrected_and_shown_in_the_audit(station, tmp_pat
     """A question read as the wrong task is a correction too (issue: routing by meaning): the
     correction says which task the question asked about, and the audit shows it."""
     ins = station.start("ana", _png(tmp_path / "r.png", 1), _png(tmp_path / "t.png", 2))
-    ans, turn = station.ask("ana", ins, "Is it hard?", task="hardness")
+    _, turn = station.ask("ana", ins, "Is it hard?", task="hardness")
     station.correct("ana", turn, "It is smooth", meant_task="roughness", reason="I meant the finish")
     (corr,) = station.store.corrections(turn)
     assert corr.reason == "read as a hardness question; it asked about roughness; I meant the finish"
