@@ -59,6 +59,7 @@ class InspectTab:
     correct_label: gr.Dropdown
     correct_text: gr.Textbox
     correct_reason: gr.Textbox
+    correct_task: gr.Dropdown
     correct_btn: gr.Button
     correct_status: gr.Markdown
     depth_img: gr.Image
@@ -128,6 +129,13 @@ def _layout() -> InspectTab:
                 correct_label = gr.Dropdown(label="Right label", choices=[], allow_custom_value=False)
                 correct_text = gr.Textbox(label="Or the right answer, in words")
                 correct_reason = gr.Textbox(label="Reason (optional)")
+                # A question read as the wrong task: a correction too, said in the audit.
+                correct_task = gr.Dropdown(
+                    label="The question was about (if it was misread)",
+                    choices=list(MEANT_TASKS),
+                    value=None,
+                    elem_id="correct-task",
+                )
                 correct_btn = gr.Button("Save correction", elem_id="correct-btn")
                 correct_status = gr.Markdown(elem_id="correct-status")
     with gr.Row():
@@ -148,6 +156,7 @@ def _layout() -> InspectTab:
         correct_label=correct_label,
         correct_text=correct_text,
         correct_reason=correct_reason,
+        correct_task=correct_task,
         correct_btn=correct_btn,
         correct_status=correct_status,
         depth_img=depth_img,
@@ -280,9 +289,10 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         tab.correct_label,
         tab.correct_text,
         tab.correct_reason,
+        tab.correct_task,
         tab.correct_status,
     ]
-    cleared_form = (gr.update(choices=[], value=None), "", "", "")
+    cleared_form = (gr.update(choices=[], value=None), "", "", None, "")
 
     def on_inspect(rgb, tac, bg, part_name, request: gr.Request):
         # The images arrive as Gradio sent them (preprocess=False): checked from their headers
@@ -409,7 +419,7 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
     chat, correct_status = tab.chat, tab.correct_status
     correct_label, correct_text, correct_reason = tab.correct_label, tab.correct_text, tab.correct_reason
 
-    def on_correct(label, text, reason, messages, ins: Inspection | None, request: gr.Request):
+    def on_correct(label, text, reason, messages, ins: Inspection | None, request: gr.Request, meant=None):
         if ins is None or not ins.turns:
             _fail(VitaTouchError("nothing to correct yet: ask a question first"))
         try:
@@ -431,6 +441,7 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
                 answer,
                 new_label=label if label and turn["classes"] else None,
                 reason=(reason or "").strip() or None,
+                meant_task=meant or None,
             )
         except USER_ERRORS as exc:
             _fail(exc)
@@ -443,7 +454,7 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
 
     tab.correct_btn.click(
         on_correct,
-        [correct_label, correct_text, correct_reason, chat, state],
+        [correct_label, correct_text, correct_reason, chat, state, tab.correct_task],
         [correct_status, chat],
         api_name=False,
         show_progress_on=correct_status,
@@ -512,6 +523,8 @@ def _device_choices() -> list[tuple[str, str]]:
 
 
 #: How a corrected answer is marked on the page (after the model's answer and its badge).
+#: What a misread question may have asked about (the correction form's last box).
+MEANT_TASKS = ("hardness", "roughness", "material", "defect", "other")
 CORRECTED_MARK = "\n\n<sub>corrected to "
 
 

@@ -94,12 +94,15 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     warned = []
     monkeypatch.setattr(gr, "Warning", warned.append)
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
-    state, chat, note, verdict, depth, view, label, text, reason, status = handler(demo, "on_new_images")(ins)
+    state, chat, note, verdict, depth, view, label, text, reason, meant, status = handler(
+        demo, "on_new_images"
+    )(ins)
     assert state is None and chat == [] and verdict == "" and depth is None and view == ""
     assert "Inspect" in note and str(ins.sample_id) in note
     # The correction form goes with the part: the old part's words, reason and "Correction 1
     # saved" must not be saved against the next part's answer (issue: the operator's shift, 1).
     assert label["choices"] == [] and label["value"] is None and text == reason == status == ""
+    assert meant is None
     out = list(
         handler(demo, "on_ask")(
             "Is it hard or soft?", [], state, SimpleNamespace(username="ana", session_hash="s")
@@ -490,3 +493,17 @@ def test_a_labels_refusal_is_a_status_line_and_every_table_has_its_headers(demo_
     for comp in demo.blocks.values():
         if type(comp).__name__ == "Dataframe":
             assert comp.value["headers"] and comp.value["headers"] != ["1", "2", "3"], comp.elem_id
+
+
+def test_the_correction_form_can_say_the_question_was_misread(demo_station, tmp_path):
+    """The form's "The question was about" box: the correction names the task the question
+    asked about (issue: routing by meaning), and new images clear the box with the form."""
+    demo, station = demo_station
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    req = SimpleNamespace(username="ana", session_hash="s")
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    handler(demo, "on_correct")("", "It is smooth", "", last[0], ins, req, "roughness")
+    c = station.store.corrections(ins.turns[-1]["id"])[-1]
+    assert c.reason == f"read as a {ins.turns[-1]['task']} question; it asked about roughness"
+    cleared = handler(demo, "on_new_images")(ins)
+    assert cleared[-2] is None and cleared[-1] == ""  # the task box and the status line
