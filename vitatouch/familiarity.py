@@ -215,19 +215,22 @@ def judge(
     model: Familiarity | None,
     adapter: Familiarity | None = None,
 ) -> dict | None:
-    """A pair's familiarity: each present image's score, the lower of the model's and the
-    adapter's (with which of them knows it), and ``familiar`` (every present image within 1).
-    None where neither has a reference of any present image (a checkpoint fitted before
-    familiarity existed): not judged, rather than judged familiar."""
+    """A pair's familiarity: each present image's score, and ``familiar`` (every present image
+    within 1). ``adapter``: the references of the adapter that answers; where it has one of an
+    image, that image is judged by it alone (what the model learnt does not make an adapter's
+    answer about another product or sensor trustworthy), else by the model's. None where
+    neither has a reference of any present image (a checkpoint fitted before familiarity
+    existed): not judged, rather than judged familiar."""
     images = {}
     model_scores = model.scores(features) if model else {}
     adapter_scores = adapter.scores(features) if adapter else {}
     for m in modalities:
-        got = [(s, "model") for s in [model_scores.get(m)] if s is not None]
-        got += [(s, "adapter") for s in [adapter_scores.get(m)] if s is not None]
-        if not got:
+        if adapter_scores.get(m) is not None:
+            score, by = adapter_scores[m], "adapter"
+        elif model_scores.get(m) is not None:
+            score, by = model_scores[m], "model"
+        else:
             continue
-        score, by = min(got)
         if not math.isfinite(score):
             score = float("inf")
         images[m] = {"score": round(score, 3), "familiar": score <= 1.0, "by": by if score <= 1.0 else None}

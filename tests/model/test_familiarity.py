@@ -59,7 +59,7 @@ def test_a_few_examples_get_an_out_of_fold_threshold():
         fit_reference(x[:2])
 
 
-def test_judge_takes_the_lower_score_and_says_who_knows_the_image():
+def test_judge_lets_the_adapter_judge_the_images_it_knows_and_says_who_knows_them():
     fit = [{"vision": v, "tactile": t} for v, t in zip(_cloud(60, 10), _cloud(60, 11, d=32), strict=True)]
     model = fit_familiarity(fit)
     shifted = [{"tactile": t} for t in _cloud(40, 12, shift=1.0, d=32)]
@@ -71,6 +71,13 @@ def test_judge_takes_the_lower_score_and_says_who_knows_the_image():
     assert not alone["images"]["tactile"]["familiar"] and alone["images"]["tactile"]["score"] > 1
     both = judge(pair, ("vision", "tactile"), model, adapter)  # adapted to this sensor: familiar
     assert both["familiar"] and both["images"]["tactile"]["by"] == "adapter"
+    assert both["images"]["vision"]["by"] == "model"  # the adapter has no RGB reference
+    # An image the model knows but the adapter (which has a reference of it) does not: the
+    # adapter's answer is about something it never saw, however familiar to the model.
+    known_to_model = {"vision": _cloud(1, 13)[0], "tactile": _cloud(1, 15, d=32)[0]}
+    assert judge(known_to_model, ("vision", "tactile"), model)["familiar"]
+    by_adapter = judge(known_to_model, ("vision", "tactile"), model, adapter)
+    assert not by_adapter["familiar"] and by_adapter["images"]["tactile"]["by"] is None
     assert judge(pair, ("vision",), model)["images"].keys() == {"vision"}  # the images it has
     assert judge(pair, ("vision", "tactile"), None) is None  # no references: not judged
 
