@@ -32,7 +32,7 @@ from contextvars import ContextVar
 
 from starlette.requests import HTTPConnection
 
-from app.services import MAX_UPLOAD_BYTES, Access, AccessDenied
+from app.services import HOLD, MAX_UPLOAD_BYTES, Access, AccessDenied
 
 #: Paths a browser needs before it has logged in: the page shell and the login form.
 PUBLIC_PATHS = frozenset(
@@ -160,8 +160,8 @@ def _without_api_info(send):
     return send_shell
 
 
-async def _refuse(send, status: int, detail: str, headers: tuple = ()) -> None:
-    body = json.dumps({"detail": detail}).encode()
+async def _refuse(send, status: int, detail: str, headers: tuple = (), extra: dict | None = None) -> None:
+    body = json.dumps({"detail": detail, **(extra or {})}).encode()
     await send(
         {
             "type": "http.response.start",
@@ -183,6 +183,8 @@ CLIENT_ADDRESS: ContextVar[str | None] = ContextVar("vitatouch_client_address", 
 #: A request's body may carry one upload at the limit, plus its form's few fields.
 MAX_BODY_BYTES = MAX_UPLOAD_BYTES + 1024 * 1024
 _BODY_METHODS = ("POST", "PUT", "PATCH", "DELETE")
+#: Where Gradio writes uploads (the page's and gradio_client's).
+UPLOAD_ROUTES = ("/gradio_api/upload", "/upload")
 
 
 def same_origin(origin: str, host: str | None) -> bool:
@@ -206,12 +208,21 @@ class StationGuard:
     A request whose ``Origin`` is not the station's own is refused (403; a websocket is closed):
     only the station's pages may call it, and the robot cell's client, which sends no browser
     origin. A body over ``max_body_bytes`` is refused (413) before it is read, as is one of
-    unknown length (411): Gradio's limit is per file, so one request could store many.
+    unknown length (411): Gradio's limit is per file, so one request could store many. While
+    ``disk_problem`` gives a reason (the data dir's disk under its floor), an upload is refused
+    (507) before Gradio writes any of it, as JSON a robot reads like a refused ``/inspect``.
     """
 
-    def __init__(self, app, *, max_body_bytes: int = MAX_BODY_BYTES) -> None:
+    def __init__(
+        self,
+        app,
+        *,
+        max_body_bytes: int = MAX_BODY_BYTES,
+        disk_problem: Callable[[], str | None] | None = None,
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.disk_problem = disk_problem
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] not in ("http", "websocket"):
@@ -241,6 +252,11 @@ class StationGuard:
                 limit = f"{MAX_UPLOAD_BYTES // 2**20} MB"
                 await _refuse(send, 413, f"the request is over the station's {limit} limit")
                 return
+            if self.disk_problem is not None and scope.get("path", "").rstrip("/").endswith(UPLOAD_ROUTES):
+                problem = self.disk_problem()
+                if problem is not None:
+                    await _refuse(send, 507, problem, extra={"error": problem, "sort": HOLD})
+                    return
         client = scope.get("client") or (None, None)
         token = CLIENT_ADDRESS.set(client[0])
         try:

@@ -9,6 +9,7 @@ server, for every action, whatever the page shows.
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 import hashlib
 import hmac
 import json
@@ -58,6 +59,62 @@ MIN_SORT_ACCURACY = 0.8
 ROLL_BACK = "roll back"
 #: Stored samples whose encoded pair the robot API keeps, most recent first.
 ROBOT_PAIRS = 32
+#: Without a client key, the same images of the same part sent to ``/inspect`` again within this
+#: many seconds are taken for a retry: answered with the first reply, not stored again.
+ROBOT_REPEAT_S = 120.0
+#: Under this much free space in the data dir the station takes no new work (uploads are refused
+#: before Gradio writes them): an upload at the limit is written twice (Gradio's copy, then the
+#: blob), and the database's journal needs room to commit.
+MIN_FREE_BYTES = 64 * 1024 * 1024
+
+
+def _size_words(n: int) -> str:
+    return f"{n / 2**20:.0f} MB" if n >= 2**20 else f"{n / 1024:.0f} KB"
+
+
+def free_space_problem(path: str | Path, min_free_bytes: int) -> str | None:
+    """Why the disk under ``path`` cannot take new work (free space under ``min_free_bytes``),
+    in one line, or None when it can."""
+    try:
+        free = shutil.disk_usage(path).free
+    except OSError as exc:
+        return f"the station cannot tell its free disk space ({exc.strerror or exc})"
+    if free >= min_free_bytes:
+        return None
+    return (
+        f"the station's disk is nearly full ({_size_words(free)} free, under its "
+        f"{_size_words(min_free_bytes)} floor): it takes no new work until space is freed"
+    )
+
+
+def sweep_upload_cache(cache: Path, *, min_age_s: float = 60.0) -> int:
+    """Remove what uploads of an earlier run left in Gradio's cache (``data/cache``): the empty
+    ``tmp*`` file Gradio's form parser leaves per upload, files a full disk left part-written,
+    and every other upload copy (each is stored as a blob when used; a restarted station's pages
+    upload again). Only files older than ``min_age_s``, so a live station's are kept. Returns
+    how many files went."""
+    if not cache.is_dir():
+        return 0
+    now = time.time()
+    removed = 0
+    for path in sorted(cache.rglob("*"), reverse=True):  # files before their folders
+        try:
+            if path.is_symlink() or path.is_file():
+                if now - path.lstat().st_mtime >= min_age_s:
+                    path.unlink()
+                    removed += 1
+            elif path.is_dir() and not any(path.iterdir()):
+                path.rmdir()
+        except OSError:  # gone meanwhile, or not ours to remove: the next start tries again
+            continue
+    return removed
+
+
+def _plain(value):
+    """``json.dumps``' fallback for numpy scalars and arrays in a reply."""
+    if isinstance(value, np.generic | np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON")
 
 
 def _fraction(x) -> float | None:
@@ -268,8 +325,10 @@ class Station:
         worker_idle_exit_s: float = 600,
         orphan_grace_s: float = 60.0,
         min_sort_accuracy: float = MIN_SORT_ACCURACY,
+        min_free_bytes: int = MIN_FREE_BYTES,
     ) -> None:
         check_min_sort_accuracy(min_sort_accuracy)
+        self.min_free_bytes = min_free_bytes
         self.min_sort_accuracy = min_sort_accuracy
         self.data_dir = Path(data_dir)
         self.db_url = db_url
@@ -290,6 +349,7 @@ class Station:
             self.recovered = jobs.recover(self.store) if got else None
             # Files a crash left without a row (older than the grace, so no live writer's).
             self.swept = self.store.sweep(min_age_s=orphan_grace_s)
+            self.swept["upload_files"] = sweep_upload_cache(self.data_dir / "cache", min_age_s=orphan_grace_s)
             self._install_shipped_adapter()
         self.adapter_problem: str | None = None
         self._synced_at = 0.0
@@ -434,6 +494,25 @@ class Station:
     ) -> Inspection:
         """Store the pair as a sample and encode it: the start of an inspection."""
         user = self.access.require(username, "inspect")
+        self.check_disk()
+        return self._store_pair(
+            user,
+            *self._read_pair(rgb_path, tactile_path, background_path),
+            part=part,
+            session_key=session_key,
+        )
+
+    def disk_problem(self) -> str | None:
+        """Why the station takes no new work now (its disk nearly full), or None."""
+        return free_space_problem(self.data_dir, self.min_free_bytes)
+
+    def check_disk(self) -> None:
+        """Refuse new work, in one line, while the data dir's disk is under its floor."""
+        if (problem := self.disk_problem()) is not None:
+            raise VitaTouchError(problem)
+
+    @staticmethod
+    def _read_pair(rgb_path, tactile_path, background_path) -> tuple:
         rgb = read_upload(rgb_path, "RGB image")
         tac = read_upload(tactile_path, "tactile image")
         bg = read_upload(background_path, "tactile background")
@@ -441,6 +520,11 @@ class Station:
             raise VitaTouchError("upload an RGB image, a tactile image, or both")
         if bg is not None and tac is None:
             raise VitaTouchError("a tactile background needs its tactile image")
+        return rgb, tac, bg
+
+    def _store_pair(
+        self, user: User, rgb, tac, bg, *, part: str | None, session_key: str = "", **robot
+    ) -> Inspection:
         sid, _, _ = self.store.add_labelled_sample(
             rgb=rgb[0] if rgb else None,
             tactile=tac[0] if tac else None,
@@ -448,6 +532,7 @@ class Station:
             part=(part or "").strip() or None,
             operator=user.name,
             source="upload",
+            **robot,
         )
         ctx = self.engine.encode(
             rgb[1] if rgb else None, tac[1] if tac else None, background=bg[1] if bg else None
@@ -463,6 +548,77 @@ class Station:
             session_key=session_key,
             operator=user.name,
         )
+
+    def robot_inspect(
+        self,
+        username: str | None,
+        rgb_path: str | None,
+        tactile_path: str | None,
+        *,
+        part: str | None = None,
+        background_path: str | None = None,
+        client_key: str | None = None,
+    ) -> dict:
+        """A robot cell's ``/inspect``: store the pair, answer the closed-set questions, return
+        the verdict. One part, one sample: under a ``client_key`` (the robot's part and attempt
+        id) a repeat gets the first reply and stores nothing, also after the station died between
+        the sample and the reply (the reply is then made from the stored sample); without one,
+        the same images of the same part within :data:`ROBOT_REPEAT_S` are a repeat too."""
+        user = self.access.require(username, "inspect")
+        key = (client_key or "").strip() or None
+        if key is not None:
+            if len(key) > 200 or "\n" in key:
+                raise VitaTouchError("the client key must be one line of at most 200 characters")
+            if (found := self.store.robot_request(user.name, key)) is not None:
+                return self._repeat(user, *found, f"client key {key!r} was inspected already")
+        self.check_disk()
+        rgb, tac, bg = self._read_pair(rgb_path, tactile_path, background_path)
+        part = (part or "").strip() or None
+        if key is None:
+            sha = [hashlib.sha256(x[0]).hexdigest() if x else None for x in (rgb, tac, bg)]
+            since = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=ROBOT_REPEAT_S)
+            found = self.store.recent_robot_request(
+                user.name, rgb=sha[0], tactile=sha[1], background=sha[2], part=part, since=since
+            )
+            if found is not None:
+                why = f"the same images of {f'part {part}' if part else 'the same part'} were inspected"
+                return self._repeat(user, *found, f"{why} {ROBOT_REPEAT_S:.0f} s ago or less")
+        try:
+            ins = self._store_pair(user, rgb, tac, bg, part=part, robot_request=True, client_key=key)
+        except StorageError:
+            if key is None or (found := self.store.robot_request(user.name, key)) is None:
+                raise
+            return self._repeat(user, *found, f"client key {key!r} was inspected already")
+        return self._robot_reply(user, ins)
+
+    def _repeat(self, user: User, sample_id: int, reply: dict | None, why: str) -> dict:
+        """The first reply to a repeated request (made from its sample if the station died
+        before it replied), saying it is a repeat."""
+        if reply is None:
+            with self._lock:
+                ins = self._robot.get(sample_id)
+            reply = self._robot_reply(user, ins or self._inspection_of(user.name, sample_id))
+        return {**reply, "repeat": f"{why}: sample {sample_id}, not stored again"}
+
+    def _robot_reply(self, user: User, ins: Inspection) -> dict:
+        answers = {}
+        for task in ("hardness", "roughness"):
+            if task in self.engine.tasks:
+                ans, turn = self.ask(user.name, ins, QUICK_QUESTIONS[task], task)
+                answers[task] = {
+                    "label": ans.label,
+                    "confidence": ans.confidence,
+                    "familiar": ans.familiar,
+                    "turn": turn,
+                }
+        v = self.verdict(user.name, ins)
+        reply = json.loads(json.dumps({"sample_id": ins.sample_id, "answers": answers, **v}, default=_plain))
+        self.store.save_robot_reply(ins.sample_id, reply)
+        with self._lock:  # its /ask questions find the pair encoded
+            self._robot[ins.sample_id] = ins
+            while len(self._robot) > ROBOT_PAIRS:
+                self._robot.popitem(last=False)
+        return reply
 
     def check_owner(self, username: str | None, ins: Inspection) -> User:
         """The user, if the inspection is theirs. A page's state is kept by its session hash; a

@@ -329,8 +329,8 @@ def _check_labels(labels: dict[str, str], label_sets: dict) -> None:
         if not ls.open_vocabulary and value not in ls.classes:
             problem = name_problem(value, f"the {name} value")
             raise StorageError(problem or (
-                f"unknown class {value!r} in label set {name!r} (known: "
-                f"{', '.join(ls.classes) or 'none'}; import with --add-classes to add it)"))
+                f"unknown class {value!r} in label set {name!r} (not one of its "
+                f"{len(ls.classes)} classes; import with --add-classes to add it)"))
 
 
 def _prepare_label_sets(store: Store, rows: list[Row], *, add_classes: bool,

@@ -364,3 +364,21 @@ class LoginBackoff(Base):
     failures: Mapped[int] = mapped_column(Integer)
     seconds: Mapped[float] = mapped_column(Float)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+
+
+class RobotRequest(Base):
+    """A robot cell's ``/inspect``: the sample it stored and the reply it was given. Under the
+    client's key (its part and attempt id, unique per user) a retry gets the first reply and
+    stores nothing new; without one (``client_key`` NULL) the row lets a repeat of the same
+    images be answered alike. Written with the sample, in its transaction; ``reply`` once
+    answered (NULL: the station died in between, and the reply is made again from the sample)."""
+
+    __tablename__ = "robot_requests"
+    __table_args__ = (UniqueConstraint("operator", "client_key", name="uq_robot_requests_key"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    operator: Mapped[str] = mapped_column(String(80))
+    client_key: Mapped[str | None] = mapped_column(String(200))
+    sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id"), index=True)
+    reply: Mapped[dict | None] = mapped_column(JSON)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

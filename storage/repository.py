@@ -37,6 +37,7 @@ from storage.models import (
     LoginBackoff,
     Operator,
     Part,
+    RobotRequest,
     Role,
     RunSample,
     RunStatus,
@@ -370,7 +371,8 @@ class Store:
                             sensor: str | None = None, origin: str | None = None,
                             notes: str | None = None, meta: dict | None = None,
                             dedupe: bool | None = None, labels: dict[str, str] | None = None,
-                            label_source: str | None = None, label_reason: str | None = None
+                            label_source: str | None = None, label_reason: str | None = None,
+                            robot_request: bool = False, client_key: str | None = None
                             ) -> tuple[int, bool, int]:
         """Store a pair (either image may be missing, not both) with its labels.
 
@@ -378,7 +380,9 @@ class Store:
         sample with the same images and part is found rather than added again. ``labels`` are
         written in the same transaction: the sample and its labels are stored together or not
         at all. A label an earlier import already recorded is not written again, so a re-import
-        never undoes an operator's correction.
+        never undoes an operator's correction. With ``robot_request``, a robot cell's request
+        row (:meth:`robot_request`, under ``client_key`` if given) is written in the same
+        transaction: a sample the robot's retry could not find is never committed.
         """
         if rgb is None and tactile is None:
             raise StorageError("a sample needs an RGB image, a tactile image, or both")
@@ -390,6 +394,11 @@ class Store:
         if operator is not None:
             operator = _clean_name(operator, "operator name", max_len=80)
         dedupe = (source_ is Source.import_) if dedupe is None else dedupe
+        if robot_request:
+            if operator is None:
+                raise StorageError("a robot request needs its operator")
+            if client_key is not None:
+                client_key = _clean_name(client_key, "client key", max_len=200)
         images = (("rgb", rgb, "RGB image"), ("tactile", tactile, "tactile image"),
                   ("background", background, "tactile background"))
         infos: dict[str, BlobInfo | None] = {
@@ -431,7 +440,47 @@ class Store:
                                           operator=operator, reason=label_reason,
                                           turn_id=None, skip_if_recorded=not created)
                           for name, value in (labels or {}).items())
+            if robot_request and not _insert_ignore(
+                    s, RobotRequest, {"operator": operator, "client_key": client_key,
+                                      "sample_id": sample_id, "created_at": utcnow()},
+                    conflict=[RobotRequest.operator, RobotRequest.client_key]):
+                # The same key from a concurrent retry, committed first: this sample goes back
+                # (its files are swept as orphans) and the caller answers with that one's.
+                raise StorageError(f"client key {client_key!r} is being inspected already")
             return sample_id, created, written
+
+    def robot_request(self, operator: str, client_key: str) -> tuple[int, dict | None] | None:
+        """(sample id, reply or None) of the robot request ``operator`` sent under
+        ``client_key``, or None if there is none."""
+        with self.session(write=False) as s:
+            row = s.scalar(select(RobotRequest).where(RobotRequest.operator == operator,
+                                                      RobotRequest.client_key == client_key))
+            return None if row is None else (row.sample_id, row.reply)
+
+    def recent_robot_request(self, operator: str, *, rgb: str | None, tactile: str | None,
+                             background: str | None, part: str | None,
+                             since: dt.datetime) -> tuple[int, dict | None] | None:
+        """(sample id, reply or None) of ``operator``'s newest robot request since ``since``
+        whose sample has these images (by sha256) of this part, or None."""
+        def same(column, value):
+            return column.is_(None) if value is None else column == value
+
+        with self.session(write=False) as s:
+            q = (select(RobotRequest).join(Sample, Sample.id == RobotRequest.sample_id)
+                 .outerjoin(Part, Part.id == Sample.part_id)
+                 .where(RobotRequest.operator == operator, RobotRequest.created_at >= since,
+                        same(Sample.rgb_sha, rgb), same(Sample.tactile_sha, tactile),
+                        same(Sample.background_sha, background), same(Part.name, part))
+                 .order_by(RobotRequest.id.desc()).limit(1))
+            row = s.scalar(q)
+            return None if row is None else (row.sample_id, row.reply)
+
+    def save_robot_reply(self, sample_id: int, reply: dict) -> None:
+        """Keep the reply a robot request's sample was given (for its retries)."""
+        with self.session() as s:
+            s.execute(update(RobotRequest).where(RobotRequest.sample_id == sample_id,
+                                                 RobotRequest.reply.is_(None))
+                      .values(reply=reply))
 
     def image(self, sha256: str, *, verify: bool = True) -> bytes:
         """A stored image's bytes (hash-checked by default)."""

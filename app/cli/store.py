@@ -20,8 +20,17 @@ def cmd_import(args: argparse.Namespace) -> int:
         )
     for err in report.errors:
         print(f"vitatouch import: skipped {one_line(err)}", file=sys.stderr)
-    print(json.dumps(report.as_dict()))
-    return 0 if not report.errors or report.added + report.existing else 2
+    print(json.dumps(report.as_dict()), flush=True)
+    if not report.errors:
+        return 0
+    # A run where rows failed is not a success, even with others stored: scripts must notice.
+    stored = report.added + report.existing
+    print(
+        f"vitatouch import: {len(report.errors)} of {report.rows} rows failed ({stored} stored); "
+        "fix them and import again (stored rows are not added twice)",
+        file=sys.stderr,
+    )
+    return 1 if stored else 2
 
 
 def cmd_export(args: argparse.Namespace) -> int:

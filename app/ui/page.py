@@ -55,6 +55,10 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
                 elem_id="adapter-problem",
             )
 
+        # Said on every page load: a station whose disk filled up while it ran takes no new work.
+        disk = gr.Markdown(visible=False, elem_id="disk-problem")
+        demo.load(_disk_notice(station), None, disk, api_visibility="private", queue=False)
+
         build_inspect_tab(demo, station, state, viewer, sensors)
         build_review_tab(station)
         label_sets = _label_sets(station)  # the Labels and Adapt tabs' label-set dropdowns
@@ -64,6 +68,16 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         build_robot_api(station)
 
     return demo
+
+
+def _disk_notice(station: Station):
+    def notice():
+        problem = station.disk_problem()
+        if problem is None:
+            return gr.update(value="", visible=False)
+        return gr.update(value=f"**New work is refused:** {html.escape(problem)}.", visible=True)
+
+    return notice
 
 
 def launch(
@@ -83,7 +97,8 @@ def launch(
     os.environ["GRADIO_TEMP_DIR"] = str((station.data_dir / "cache").resolve())
     demo = build(station)
     # Other sites' pages and oversized bodies are refused in front of everything, open or not.
-    app_kwargs: dict = {"lifespan": guard_lifespan()}
+    # So is an upload while the disk is under its floor, before Gradio writes a byte of it.
+    app_kwargs: dict = {"lifespan": guard_lifespan(disk_problem=station.disk_problem)}
     auth = None
     if not station.access.open:  # every route behind the login, not only those Gradio checks itself
         from starlette.middleware import Middleware

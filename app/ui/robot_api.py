@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import gradio as gr
 
-from app.services import HOLD, QUICK_QUESTIONS, Station
+from app.services import HOLD, Station
 from app.ui.common import USER_ERRORS, _user
 from vitatouch.errors import one_line
 
@@ -18,25 +18,22 @@ def build_robot_api(station: Station) -> None:
         tactile_file: str | None,
         part_name: str = "",
         background_file: str | None = None,
+        client_key: str | None = None,
         request: gr.Request = None,
     ) -> dict:
         """Inspect a pair: store it, answer the closed-set questions, return the verdict.
-        ``background_file``: the tactile sensor's frame with nothing pressed (optional)."""
+        ``background_file``: the tactile sensor's frame with nothing pressed (optional).
+        ``client_key``: the robot's part and attempt id (optional): a retry under the same key
+        gets the first reply and stores nothing new."""
         try:
-            ins = station.start(
-                _user(request), rgb_file, tactile_file, part=part_name, background_path=background_file
+            return station.robot_inspect(
+                _user(request),
+                rgb_file,
+                tactile_file,
+                part=part_name,
+                background_path=background_file,
+                client_key=client_key,
             )
-            answers = {}
-            for task in ("hardness", "roughness"):
-                if task in station.engine.tasks:
-                    ans, turn = station.ask(_user(request), ins, QUICK_QUESTIONS[task], task)
-                    answers[task] = {
-                        "label": ans.label,
-                        "confidence": ans.confidence,
-                        "familiar": ans.familiar,
-                        "turn": turn,
-                    }
-            v = station.verdict(_user(request), ins)
         except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
             return {"verdict": None, "sort": HOLD, "adapter_measured": None, "error": one_line(exc)}
         except Exception as exc:  # the robot gets JSON whatever happens; the log keeps the trace
@@ -49,7 +46,6 @@ def build_robot_api(station: Station) -> None:
                 "adapter_measured": None,
                 "error": f"internal error: {type(exc).__name__}",
             }
-        return {"sample_id": ins.sample_id, "answers": answers, **v}
 
     def api_ask(sample_id: float, question: str, request: gr.Request = None) -> dict:
         """Ask one question about a sample that /inspect stored; JSON like ``vitatouch ask``."""
@@ -78,6 +74,7 @@ def build_robot_api(station: Station) -> None:
         api_tac = gr.File(label="tactile")
         api_part = gr.Textbox(label="part")
         api_bg = gr.File(label="background")
+        api_key = gr.Textbox(label="client_key")
         api_out = gr.JSON()
         api_btn = gr.Button("inspect")
-    api_btn.click(api_inspect, [api_rgb, api_tac, api_part, api_bg], api_out, api_name="inspect")
+    api_btn.click(api_inspect, [api_rgb, api_tac, api_part, api_bg, api_key], api_out, api_name="inspect")

@@ -76,6 +76,23 @@ def test_robot_endpoint_inspects_a_pair_and_returns_a_json_verdict(app_url):
 
 
 @pytest.mark.slow
+def test_a_robot_retry_under_the_same_client_key_gets_the_first_reply(app_url):
+    """Issue 27: the same pair sent twice to /inspect gave sample 310, then 311."""
+    from gradio_client import Client, handle_file
+
+    url, station, tmp = app_url
+    client = Client(url, auth=("ana", "op-pass"), verbose=False)
+    pair = (handle_file(_png(tmp / "kr.png", 11)), handle_file(_png(tmp / "kt.png", 12)))
+    first = client.predict(*pair, "P-31", None, "P-31/attempt-1", api_name="/inspect")
+    total = station.store.page_samples().total
+    again = client.predict(*pair, "P-31", None, "P-31/attempt-1", api_name="/inspect")
+    assert {k: v for k, v in again.items() if k != "repeat"} == first and "not stored again" in again[
+        "repeat"
+    ]
+    assert station.store.page_samples().total == total
+
+
+@pytest.mark.slow
 def test_every_route_needs_a_login(app_url):
     """Without a login only the login page's shell is served: no config, no API, no files."""
     url, _, _ = app_url

@@ -432,10 +432,36 @@ def test_inspect_of_a_file_never_uploaded_says_why(served):
     never = png(tmp / "never-uploaded.png", 3)
     with _login(url, "ana", "op-pass") as c:
         out = _call(
-            c, _fn_index(demo, "api_inspect"), [{"path": never, "meta": FILE_DATA}, None, "", None], "n"
+            c, _fn_index(demo, "api_inspect"), [{"path": never, "meta": FILE_DATA}, None, "", None, ""], "n"
         )
     error = _error(out)
     assert out.get("success") is False and error and "not uploaded" in error and "\n" not in error
+
+
+def test_a_full_disk_refuses_uploads_as_json_before_gradio_writes_them(served):
+    """Issue 27: with ~300 KB free the upload failed inside Gradio (HTTP 500, no JSON, no sort)."""
+    from app.services import HOLD
+    from app.ui.page import _disk_notice
+
+    url, _, station, tmp = served
+    station.min_free_bytes = 2**62  # the free-space check says the disk is under its floor
+    try:
+        with _login(url, "ana", "op-pass") as c:
+            before = _cache_files(station)
+            r = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp / "full.png", 4), "rb"))})
+            assert r.status_code == 507, (r.status_code, r.text[:200])
+            body = r.json()
+            assert "disk is nearly full" in body["error"] and body["sort"] == HOLD
+            assert "\n" not in body["error"]
+            assert _cache_files(station) == before  # nothing written, not even Gradio's tmp file
+        notice = _disk_notice(station)()  # and the page says so
+        assert notice["visible"] is True and "New work is refused" in notice["value"]
+    finally:
+        station.min_free_bytes = 0
+    with _login(url, "ana", "op-pass") as c:
+        ok = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp / "full.png", 4), "rb"))})
+        assert ok.status_code == 200
+    assert _disk_notice(station)()["visible"] is False
 
 
 def test_an_open_station_refuses_the_network_before_creating_anything(tmp_path, capsys):

@@ -246,3 +246,119 @@ def test_a_locked_database_is_a_clear_message_and_then_works(station, tmp_path):
     assert station.store.corrections(turn) == []  # nothing half-written
     station.correct("ana", turn, "Soft", new_label="Soft")  # and it works once the lock is gone
     assert station.store.corrections(turn)[0].new_answer == "Soft"
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 27: the robot cell under faults. One part, one sample; a full disk refused up front;
+# what failed uploads left is swept at start-up.
+
+
+def test_a_robot_retry_with_the_same_key_gets_the_first_reply_and_stores_nothing(station, tmp_path):
+    rgb, tac = png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2)
+    first = station.robot_inspect("ana", rgb, tac, part="P-7", client_key="P-7/attempt-1")
+    assert "repeat" not in first and first["sample_id"] >= 1
+    samples, turns = station.store.page_samples().total, _turns(station)
+    again = station.robot_inspect("ana", rgb, tac, part="P-7", client_key="P-7/attempt-1")
+    assert {k: v for k, v in again.items() if k != "repeat"} == first
+    assert "not stored again" in again["repeat"] and "\n" not in again["repeat"]
+    assert (station.store.page_samples().total, _turns(station)) == (samples, turns)
+    # A new attempt (a new key) is a new inspection, of the same images too.
+    other = station.robot_inspect("ana", rgb, tac, part="P-7", client_key="P-7/attempt-2")
+    assert other["sample_id"] != first["sample_id"] and "repeat" not in other
+
+
+def test_a_robot_retry_after_the_station_died_before_replying_gets_one_sample(tmp_path, test_checkpoint):
+    data = tmp_path / "data"
+    rgb, tac = png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2)
+    station = Station(data, checkpoint=test_checkpoint, spawn_workers=False)
+
+    def died(*args, **kwargs):  # the sample is committed; the station dies before it replies
+        raise KeyboardInterrupt
+
+    station.verdict = died
+    with pytest.raises(KeyboardInterrupt):
+        station.robot_inspect("ana", rgb, tac, part="P-8", client_key="P-8/1")
+    station.close()
+    station = _restart(data, test_checkpoint)
+    try:
+        assert station.store.page_samples().total == 1
+        reply = station.robot_inspect("ana", rgb, tac, part="P-8", client_key="P-8/1")
+        assert station.store.page_samples().total == 1 and "not stored again" in reply["repeat"]
+        sid = reply["sample_id"]
+        assert reply["answers"]["hardness"]["label"] in ("Hard", "Soft") and "sort" in reply
+        assert station.store.get_turn(reply["answers"]["hardness"]["turn"]).question  # now recorded
+        # The reply made after the restart is the one every later retry gets.
+        turns = _turns(station)
+        again = station.robot_inspect("ana", rgb, tac, part="P-8", client_key="P-8/1")
+        assert again == reply and again["sample_id"] == sid and _turns(station) == turns
+    finally:
+        station.close()
+
+
+def test_the_same_pair_without_a_key_is_recognised_by_its_hashes(station, tmp_path):
+    rgb, tac = png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2)
+    first = station.robot_inspect("ana", rgb, tac, part="P-9")
+    again = station.robot_inspect("ana", png(tmp_path / "r2.png", 1), png(tmp_path / "t2.png", 2), part="P-9")
+    assert again["sample_id"] == first["sample_id"] and "same images of part P-9" in again["repeat"]
+    assert station.store.page_samples().total == 1
+    # Another part, or other images, are new samples.
+    assert "repeat" not in station.robot_inspect("ana", rgb, tac, part="P-10")
+    assert "repeat" not in station.robot_inspect("ana", rgb, png(tmp_path / "t3.png", 3), part="P-9")
+    assert station.store.page_samples().total == 3
+
+
+def _turns(station) -> int:
+    from storage.models import Turn
+
+    with station.store.session(write=False) as s:
+        return s.query(Turn).count()
+
+
+def test_under_the_free_space_floor_new_work_is_refused_in_one_line(station, tmp_path):
+    station.min_free_bytes = 2**62  # more than any disk has: the disk is "full"
+    rgb, tac = png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2)
+    with pytest.raises(VitaTouchError, match="disk is nearly full") as info:
+        station.start("ana", rgb, tac)
+    assert "\n" not in str(info.value)
+    with pytest.raises(VitaTouchError, match="disk is nearly full"):
+        station.robot_inspect("ana", rgb, tac, client_key="P-1/1")
+    assert station.store.page_samples().total == 0
+    station.min_free_bytes = 0
+    assert station.robot_inspect("ana", rgb, tac, client_key="P-1/1")["sample_id"] >= 1
+
+
+def test_the_free_space_check_compares_free_bytes_with_the_floor(tmp_path, monkeypatch):
+    import shutil
+
+    from app.services import free_space_problem
+
+    free = shutil.disk_usage(tmp_path).free  # the real check, on the real disk
+    assert free_space_problem(tmp_path, 0) is None
+    assert "nearly full" in free_space_problem(tmp_path, free + 2**40)
+    usage = shutil._ntuple_diskusage(30 * 2**20, 30 * 2**20 - 300 * 1024, 300 * 1024)
+    monkeypatch.setattr("app.services.shutil.disk_usage", lambda path: usage)
+    assert free_space_problem(tmp_path, 300 * 1024) is None  # at the floor: still works
+    problem = free_space_problem(tmp_path, 300 * 1024 + 1)
+    assert problem.startswith("the station's disk is nearly full (300 KB free, under its")
+    assert "\n" not in problem
+
+
+def test_the_restart_sweeps_what_failed_uploads_left_in_the_cache(tmp_path, test_checkpoint):
+    cache = tmp_path / "data" / "cache"
+    (cache / "3f9a").mkdir(parents=True)
+    (cache / "3f9a" / "rgb.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 1000)  # part-written
+    for i in range(3):
+        (cache / f"tmp{i}abc").write_bytes(b"")  # Gradio's form parser leaves one per upload
+    station = _restart(tmp_path / "data", test_checkpoint)
+    try:
+        assert station.swept["upload_files"] == 4
+        assert [p for p in cache.rglob("*")] == []
+    finally:
+        station.close()
+    # A live station's files (younger than the grace) are left alone.
+    (cache / "tmp-live").write_bytes(b"")
+    station = Station(tmp_path / "data", checkpoint=test_checkpoint, spawn_workers=False, orphan_grace_s=60)
+    try:
+        assert station.swept["upload_files"] == 0 and (cache / "tmp-live").exists()
+    finally:
+        station.close()

@@ -112,11 +112,14 @@ def test_import_with_bad_rows_skips_them(tmp_path) -> None:
     done = vitatouch(
         "import", "--data-dir", str(tmp_path / "data"), "--format", "folder", str(src), cwd=tmp_path
     )
-    assert done.returncode == 0, done.stderr
+    # Rows failed: not a success (issue 27: it exited 0 with "failed": 70), and the last line
+    # says how many.
+    assert done.returncode == 1, done.stderr
     report = _one_json_line(done)
     assert (report["rows"], report["added"], report["failed"]) == (5, 3, 2)
     lines = done.stderr.splitlines()
-    assert len(lines) == 2, done.stderr
+    assert len(lines) == 3, done.stderr
+    assert lines[-1].startswith("vitatouch import: 2 of 5 rows failed (3 stored)"), lines[-1]
     assert lines[0].startswith("vitatouch import: skipped manifest.csv line 5: ")
     assert "does not exist" in lines[0]
     assert lines[1].startswith("vitatouch import: skipped manifest.csv line 6: ")

@@ -179,6 +179,8 @@ def test_unknown_class_of_a_closed_set_is_refused_per_row(store, tmp_path) -> No
     assert len(report.errors) == 1
     assert report.errors[0].startswith("manifest.csv line 2: ")
     assert "unknown class 'Bubble' in label set 'defect'" in report.errors[0]
+    # It names the value and the flag, not every known class (issue 27: 69 lines each listed them).
+    assert "--add-classes" in report.errors[0] and "Scratch" not in report.errors[0]
     assert store.label_set("defect").classes == ("Normal", "Scratch")  # no class invented
     # The refused row left nothing: no sample, no labels (not even its valid hardness).
     assert [v.rgb_sha for v in _samples(store)] == [sha(h)]
