@@ -51,7 +51,9 @@ def test_ask_single_prints_the_contract_fields(capsys, test_checkpoint, images):
         "model",
         "familiar",
         "familiarity",
+        "routing",  # how the question was read (vitatouch.routing)
     }
+    assert result["routing"]["task"] == result["task"]
     assert result["task"] == "roughness" and result["label"] in ("Smooth", "Textured", "Rough")
     assert result["model"]["checkpoint"].startswith("vitatouch-test-") and result["model"]["adapter"] is None
 
