@@ -126,13 +126,12 @@ def plan_run(
     rows = store.labelled_samples(label_set, wanted)
     if not rows:
         raise AdaptError(f"label set {label_set!r} has no labelled examples yet; label some first")
-    counts = {c: 0 for c in wanted}
-    for _, _, value in rows:
-        counts[value] += 1
+    tally = _tally(rows)
+    counts = {c: tally.get(c, (0, 0))[0] for c in wanted}
+    parts = {c: tally.get(c, (0, 0))[1] for c in wanted}
     by_part: dict[str, list[tuple[int, str]]] = defaultdict(list)
     for sid, part, value in rows:
-        by_part[part if part else f"sample:{sid}"].append((sid, value))
-    parts = {c: len({p for p, v in by_part.items() if any(x == c for _, x in v)}) for c in wanted}
+        by_part[_part_key(sid, part)].append((sid, value))
     need_n = k + 2
     short = [c for c in wanted if counts[c] < need_n]
     if short:
@@ -194,12 +193,22 @@ def plan_run(
 
 
 def class_parts(store: Store, label_set: str) -> dict[str, tuple[int, int]]:
-    """Each labelled class of the set: (examples, parts they are on; a sample without a part
-    counts as a part of its own), what :func:`plan_run` splits by."""
+    """Each labelled class of the set: (examples, parts they are on), what :func:`plan_run`
+    splits by."""
+    return _tally(store.labelled_samples(label_set, None))
+
+
+def _part_key(sample_id: int, part: str | None) -> str:
+    """The part a sample is split with: its part, or itself when it has none."""
+    return part if part else f"sample:{sample_id}"
+
+
+def _tally(rows) -> dict[str, tuple[int, int]]:
+    """{class: (examples, parts)} of (sample id, part, class) rows."""
     seen: dict[str, list] = defaultdict(lambda: [0, set()])
-    for sid, part, value in store.labelled_samples(label_set, None):
+    for sid, part, value in rows:
         seen[value][0] += 1
-        seen[value][1].add(part if part else f"sample:{sid}")
+        seen[value][1].add(_part_key(sid, part))
     return {c: (n, len(ps)) for c, (n, ps) in seen.items()}
 
 
@@ -561,16 +570,16 @@ class Runner:
                 raise Cancelled()
             self._activate_current()
 
-            def evaluating(offset: int, total: int):
+            def evaluating(total: int):
                 def report(done: int, _n: int) -> None:
                     if done % 8 == 0 and cancelled():
                         raise Cancelled()
-                    progress({"phase": "evaluating", "step": offset + done, "total": total})
+                    progress({"phase": "evaluating", "step": done, "total": total})
 
                 return report
 
             progress({"phase": "evaluating", "step": 0, "total": len(test)}, force=True)
-            before, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(0, len(test)))
+            before, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(test)))
             before["held_out"] = held_out
             store.update_run(run_id, metrics_before=before)
             if cancelled():
@@ -608,7 +617,7 @@ class Runner:
                 label_set=run.label_set, run_id=run_id,
                 **({"product": hp["product"]} if hp.get("product") else {}),
             )  # fmt: skip
-            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(0, len(test)))
+            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(test)))
             if cancelled():
                 raise Cancelled()
             after = {

@@ -216,10 +216,9 @@ class _Sequence:
     hidden: torch.Tensor | None = None  # (T, d) after the frozen bottom layers
     question: str = ""
     # Validation only (see _prepare_scoring): the positions up to the one that predicts the
-    # answer's first token, the candidates' scored tokens, and after the frozen bottom each
-    # candidate's tokens but its last (k, L, d; None when only first tokens are scored).
+    # answer's first token, and after the frozen bottom each candidate's tokens but its last
+    # (k, L, d; None when only first tokens are scored).
     context: int = 0
-    scored: list[list[int]] | None = None
     tails: torch.Tensor | None = None
 
 
@@ -281,14 +280,20 @@ def _run_bottom(decoder, layers, seqs: Sequence[_Sequence], head_len: int) -> li
 
 
 def _prepare_scoring(
-    decoder, layers, seqs: Sequence[_Sequence], head_len: int, scored: list[list[int]], emb
+    decoder,
+    layers,
+    seqs: Sequence[_Sequence],
+    head_len: int,
+    scored: list[list[int]],
+    emb,
+    done: Callable[[int], None] = lambda n: None,
 ) -> None:
     """Validation sequences through the frozen bottom one at a time, each followed by every
-    candidate answer's tokens over a copy of its key/value cache, so that the adapted top can
-    score the candidates at the end as :meth:`vitatouch.inference.Engine.score` does, without a
-    second pass through the whole LLM (on a CPU that pass was a sixth of a 5-class K=5 run).
-    Sets each sequence's ``hidden`` (as :func:`_run_bottom` would), ``context``, ``scored`` and
-    ``tails``."""
+    candidate answer's ``scored`` tokens over a copy of its key/value cache, so that the adapted
+    top can score the candidates at the end as :meth:`vitatouch.inference.Engine.score` does,
+    without a second pass through the whole LLM (on a CPU that pass was a sixth of a 5-class K=5
+    run). Sets each sequence's ``hidden`` (as :func:`_run_bottom` would), ``context`` and
+    ``tails``, and drops its ``embeds``; ``done(n)`` after each."""
     from transformers import DynamicCache
 
     feeds = [c[:-1] for c in scored]  # c[j] is scored given c[:j]
@@ -298,12 +303,12 @@ def _prepare_scoring(
     if head_len and layers:
         shared = DynamicCache(config=decoder.config)
         head_out = _run_layers(decoder, layers, seqs[0].embeds[:head_len][None], shared)[0]
-    for s in seqs:
+    for n, s in enumerate(seqs, 1):
         s.context = int((s.targets != -100).nonzero()[0]) + 1
-        s.scored = scored
         if not layers:  # nothing frozen: the top runs from the embeddings
-            s.hidden = s.embeds
+            s.hidden, s.embeds = s.embeds, None
             s.tails = _pad(tail_embeds) if longest else None
+            done(n)
             continue
         cache = copy.deepcopy(shared) if shared is not None else DynamicCache(config=decoder.config)
         start = head_len if shared is not None else 0
@@ -314,13 +319,16 @@ def _prepare_scoring(
         answer = out[0, : s.embeds.shape[0] - s.context]
         s.hidden = torch.cat([head_out, ctx, answer] if shared is not None else [ctx, answer])
         s.tails = out[1:].clone() if longest else None
+        s.embeds = None  # not needed any more
+        done(n)
 
 
 def _score_candidates(
-    decoder, layers, norm, head, seqs: Sequence[_Sequence], head_len: int
+    decoder, layers, norm, head, seqs: Sequence[_Sequence], head_len: int, scored: list[list[int]]
 ) -> list[torch.Tensor]:
-    """Each prepared validation sequence's candidate log-probabilities through ``layers`` (the
-    adapted top): the engine's raw class scores, from the bottom's output kept since the start."""
+    """Each prepared validation sequence's log-probabilities of the candidates' ``scored``
+    tokens through ``layers`` (the adapted top): the engine's raw class scores, from the
+    bottom's output kept since the start."""
     from transformers import DynamicCache
 
     shared = None
@@ -334,11 +342,11 @@ def _score_candidates(
             decoder, layers, s.hidden[head_len if shared is not None else 0 : s.context][None], cache
         )
         first = torch.log_softmax(head(norm(h[0, -1])).float(), dim=-1)
-        scores = torch.tensor([float(first[c[0]]) for c in s.scored])
+        scores = torch.tensor([float(first[c[0]]) for c in scored])
         if s.tails is not None:
             cache.batch_repeat_interleave(s.tails.shape[0])
             logp = torch.log_softmax(head(norm(_run_layers(decoder, layers, s.tails, cache))).float(), dim=-1)
-            for i, c in enumerate(s.scored):
+            for i, c in enumerate(scored):
                 for j, t in enumerate(c[1:]):
                     scores[i] += logp[i, j, t]
         out.append(scores)
@@ -474,13 +482,16 @@ def train_lora(
                 s.embeds = None  # not needed any more
             report(phase="preparing", step=start + len(chunk), total=len(all_seqs))
         # Validation, with what scoring its candidates at the end needs.
-        emb = model.llm.get_input_embeddings()
-        for start in range(0, len(val_seqs), settings.batch_size):
-            chunk = val_seqs[start : start + settings.batch_size]
-            _prepare_scoring(decoder, decoder.layers[:split], chunk, head_len, scored, emb)
-            for s in chunk:
-                s.embeds = None
-            report(phase="preparing", step=len(train_seqs) + start + len(chunk), total=len(all_seqs))
+        if val_seqs:
+            _prepare_scoring(
+                decoder,
+                decoder.layers[:split],
+                val_seqs,
+                head_len,
+                scored,
+                model.llm.get_input_embeddings(),
+                lambda n: report(phase="preparing", step=len(train_seqs) + n, total=len(all_seqs)),
+            )
 
     # LoRA goes into the LLM in place and comes out again at the end (peft's unload puts the
     # original modules back, nothing merged), so adapting holds no second copy of the LLM (14 GB
@@ -614,7 +625,9 @@ def train_lora(
         peft_model.eval()
         if val_seqs:  # the adapted LLM's scores of the validation examples, as chat would have them
             with torch.no_grad():
-                result.val_scores = _score_candidates(top_decoder, top_layers, norm, head, val_seqs, head_len)
+                result.val_scores = _score_candidates(
+                    top_decoder, top_layers, norm, head, val_seqs, head_len, scored
+                )
             result.val_questions = [s.question for s in val_seqs]
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -69,13 +69,10 @@ class SentenceEncoder:
         self.tokenizer = AutoTokenizer.from_pretrained(folder)
         self.model = AutoModel.from_pretrained(folder).eval()
 
-    @torch.no_grad()
     def __call__(self, texts: Sequence[str]) -> torch.Tensor:
-        enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=128, return_tensors="pt")
-        states = self.model(**enc).last_hidden_state
-        mask = enc.attention_mask[..., None].float()
-        pooled = (states * mask).sum(1) / mask.sum(1).clamp(min=1e-9)
-        return torch.nn.functional.normalize(pooled, dim=-1)
+        from vitatouch.encoders import sentence_embeddings
+
+        return sentence_embeddings(self.tokenizer, self.model, texts)
 
 
 def semantic_similarity(

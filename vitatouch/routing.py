@@ -21,8 +21,8 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import torch
-import torch.nn.functional as F
 
+from vitatouch.encoders import sentence_embeddings
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 
 #: Everyday phrasings of each task (anchors beside the training paraphrases).
@@ -259,13 +259,8 @@ class Router:
         self.anchors = self.embed([q for _, q in anchors])
         self._cache: OrderedDict[tuple, Routing] = OrderedDict()
 
-    @torch.no_grad()
     def embed(self, texts: Sequence[str]) -> torch.Tensor:
-        enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=64, return_tensors="pt")
-        states = self.encoder(input_ids=enc.input_ids, attention_mask=enc.attention_mask).last_hidden_state
-        mask = enc.attention_mask[..., None].to(states.dtype)
-        pooled = (states * mask).sum(1) / mask.sum(1).clamp(min=1e-9)
-        return F.normalize(pooled.float(), dim=-1)
+        return sentence_embeddings(self.tokenizer, self.encoder, texts, max_length=64)
 
     def route(self, question: str, tasks: Sequence[str] = TASKS, *, cached: bool = True) -> Routing:
         """The task of ``tasks`` the question asks about ("other": none of them); ``cached``:
