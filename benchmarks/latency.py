@@ -4,7 +4,8 @@ Pairs come from a dataset folder (``VITATOUCH_BENCH_DATA``, else a small VitaSim
 into a temporary folder, test split objects of seed 1). For each pair the operator's four
 questions are asked in a random order: the first one is *cold* (it includes encoding the pair:
 both encoders, both Q-Formers and the LLM over the prefix), the others are *warm* (the pair's
-prefix cache is reused). Closed-set questions (hardness, roughness) are answered by candidate
+prefix cache is reused); a checkpoint that reads press clips gets each pair's clip, encoded once
+with the pair. Closed-set questions (hardness, roughness) are answered by candidate
 scoring, descriptions by generation. The paper's robot loop reached p50 278 ms and mean 633 ms per
 sample on a GPU.
 """
@@ -57,6 +58,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
     from vitatouch.familiarity import judge
     from vitatouch.imageio import load_rgb
     from vitatouch.inference import Engine
+    from vitatouch.tactile.clip import read_clip
 
     n = 4 if quick else 24
     pairs, tmp = _pairs(n)
@@ -72,7 +74,9 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         "encode": [],
         "familiarity": [],
         "routing": [],
+        "clip_read": [],
     }
+    reads_clips = engine.model.cfg.tactile.frames > 1
     every: list[float] = []
     try:
         # One untimed warm-up pair: the first call pays for lazy initialisation in torch.
@@ -83,6 +87,13 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         for pair in pairs:
             rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
             bg = read_background(pair.tactile_background) if pair.tactile_background else None
+            clip = None
+            if reads_clips and pair.tactile_clip is not None:
+                # A model that reads presses gets the pair's clip (decoding it is timed apart;
+                # encoding its frames is part of the encode).
+                t1 = time.perf_counter()
+                clip = read_clip(pair.tactile_clip)
+                kinds["clip_read"].append((time.perf_counter() - t1) * 1000)
             questions = list(pair.questions.values())
             rng.shuffle(questions)
             ctx = None
@@ -93,7 +104,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
                 kinds["routing"].append((time.perf_counter() - t1) * 1000)
                 start = time.perf_counter()
                 if ctx is None:
-                    ctx = engine.encode(rgb, tac, background=bg)
+                    ctx = engine.encode(rgb, tac, background=bg, clip=clip)
                     kinds["encode"].append(ctx.encode_ms)
                     # What judging the pair's familiarity adds (the engine does it once a pair).
                     t1 = time.perf_counter()
@@ -115,6 +126,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         "questions": len(every),
         "load_s": round(load_s, 2),
         "torch_threads": torch.get_num_threads(),
+        "tactile_frames": engine.model.cfg.tactile.frames,
         "all_questions": _summary(every),
         **{k: _summary(v) for k, v in kinds.items() if v},
         "paper_gpu": PAPER,

@@ -106,6 +106,7 @@ def run(
 ) -> dict:
     import gradio as gr
 
+    from app.cli.store import read_clip_for_store
     from app.services import Station, hash_password
     from app.ui import launch
     from finetune import jobs
@@ -139,7 +140,7 @@ def run(
         )
     )
     station = Station(root / "data", checkpoint=checkpoint, auth_file=auth, worker_idle_exit_s=30)
-    import_dataset(station.store, "vitaset", sim, operator=users[0][0])
+    import_dataset(station.store, "vitaset", sim, operator=users[0][0], clip_reader=read_clip_for_store)
     port = _free_port()
     launch(station, port=port, block=False)
     url = f"http://127.0.0.1:{port}/"

@@ -123,6 +123,11 @@ def _background(item: tuple) -> np.ndarray | None:
     return item[4] if len(item) > 4 else None
 
 
+def _clip(item: tuple):
+    """An item's press clip (:class:`vitatouch.tactile.clip.Clip`), its sixth element if any."""
+    return item[5] if len(item) > 5 else None
+
+
 @torch.no_grad()
 def encode_examples(
     model: VitaTouch,
@@ -132,9 +137,10 @@ def encode_examples(
     batch_size: int = 16,
     progress: Callable[[int, int], None] | None = None,
 ) -> list[Example]:
-    """Encode (key, label, rgb, tactile[, tactile background]) items through the frozen
-    encoders, Q-Formers and LLM projections; touch goes through the model's own
-    :meth:`~vitatouch.model.VitaTouch.tactile_input` (a missing background is estimated).
+    """Encode (key, label, rgb, tactile[, tactile background[, press clip]]) items through the
+    frozen encoders, Q-Formers and LLM projections; touch goes through the model's own
+    :meth:`~vitatouch.model.VitaTouch.encode_touches` (a missing background is estimated; a
+    model that reads clips reads the item's clip where it has one).
     ``modalities`` keeps only some (the unimodal variants); an item left with
     neither image is refused."""
     model.eval()
@@ -155,18 +161,12 @@ def encode_examples(
                 if has_v
                 else None
             )
-            tok_t = (
-                model.tactile_tokens(
-                    to_tensor(
-                        [model.tactile_input(items[i][3], _background(items[i])) for i in chunk],
-                        cfg.tactile.image_size,
-                    )
-                )
+            q_t, tok_t = (
+                model.encode_touches([(items[i][3], _background(items[i]), _clip(items[i])) for i in chunk])
                 if has_t
-                else None
+                else (None, None)
             )
             q_v = model.encode_vision(tokens=tok_v) if has_v else None
-            q_t = model.encode_tactile(tokens=tok_t) if has_t else None
             prefix, mask = model.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
             z = sum(

@@ -29,6 +29,11 @@ MAX_PIXELS = 40_000_000
 #: model's encoders read nothing from it); refused on arrival, like a file that is no image.
 MIN_SIDE = 32
 MAX_BYTES = 200 * 1024 * 1024
+#: Most frames a press clip may hold (vitatouch.tactile.clip.MAX_CLIP_FRAMES, which reads it).
+MAX_CLIP_FRAMES = 300
+#: The index of the station's clip container (vitatouch.tactile.clip.INDEX_NAME).
+CLIP_INDEX = "clip.json"
+_ZIP_MAGIC = b"PK\x03\x04"
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,103 @@ def inspect_image(data: bytes, *, what: str = "image", sha256: str | None = None
             raise StorageError(f"{what} is truncated or corrupt ({exc})") from None
     fmt = (img.format or "bin").lower()
     return BlobInfo(sha256 or hashlib.sha256(data).hexdigest(), len(data), fmt, width, height)
+
+
+def video_kind(data: bytes) -> str | None:
+    """A video container's file extension by its magic bytes (mp4, mov for QuickTime, avi, mkv
+    for Matroska and WebM), or None."""
+    if data[4:8] == b"ftyp":
+        return "mov" if data[8:12] == b"qt  " else "mp4"
+    if data[4:8] in (b"moov", b"mdat", b"wide", b"free"):  # QuickTime without a file type box
+        return "mov"
+    if data[:4] == b"RIFF" and data[8:12] == b"AVI ":
+        return "avi"
+    if data[:4] == b"\x1aE\xdf\xa3":
+        return "mkv"
+    return None
+
+
+def clip_kind(data: bytes) -> str | None:
+    """"frames" (the station's container of frame files), "video", or None: not a clip."""
+    if data[:4] == _ZIP_MAGIC:
+        return "frames"
+    return "video" if video_kind(data) else None
+
+
+def clip_names(data: bytes, *, what: str = "the clip container") -> list[str]:
+    """The frame file names a clip container's index lists, in time order.
+
+    Raises:
+        StorageError: not a whole container, no index, or an index naming no or missing frames.
+    """
+    import json
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            members = set(z.namelist())
+            index = json.loads(z.read(CLIP_INDEX))
+            names = index.get("names") if isinstance(index, dict) else None
+            if not isinstance(names, list) or not names or \
+                    not all(isinstance(n, str) for n in names):
+                raise StorageError(f"{what}'s index names no frames")
+            missing = [n for n in names if n not in members]
+            if missing:
+                raise StorageError(f"{what} lacks its frame {missing[0]!r}")
+            bad = z.testzip()  # every member's checksum: a truncated or damaged container fails
+            if bad is not None:
+                raise StorageError(f"{what}'s {bad!r} is damaged")
+    except KeyError:
+        raise StorageError(f"{what} is a clip container without its {CLIP_INDEX}") from None
+    except (zipfile.BadZipFile, ValueError, EOFError, OSError) as exc:
+        raise StorageError(f"{what} is a damaged clip container ({exc.__class__.__name__})") from None
+    return names
+
+
+def inspect_clip(data: bytes, info: dict | None, *, what: str = "tactile clip",
+                 sha256: str | None = None) -> BlobInfo:
+    """Check a press clip cheaply (the store decodes no video): a video container by its magic
+    bytes, or the station's container whose index names frames it holds; and ``info`` (what
+    the reader that decoded it found: frames >= 1, fps, width, height). Returns its blob's
+    description (format ``clip-video`` or ``clip-frames``, the frames' width and height).
+
+    Raises:
+        StorageError: empty, too large, not a clip, a damaged container, or info that does not
+            describe a press.
+    """
+    if not data:
+        raise StorageError(f"{what} is an empty file")
+    if len(data) > MAX_BYTES:
+        raise StorageError(f"{what} is {len(data) / 2**20:.0f} MiB; the limit is "
+                           f"{MAX_BYTES / 2**20:.0f} MiB")
+    kind = clip_kind(data)
+    if kind is None:
+        raise StorageError(f"{what} is neither a video (mp4, mov, avi, mkv) nor a clip container")
+    if not isinstance(info, dict):
+        raise StorageError(f"{what} comes without its info (frames, fps, width, height)")
+    frames = info.get("frames")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise StorageError(f"{what} needs a frame count of at least 1, got {frames!r}")
+    if frames > MAX_CLIP_FRAMES:
+        raise StorageError(f"{what} has {frames} frames; a press clip may have at most "
+                           f"{MAX_CLIP_FRAMES}")
+    fps = info.get("fps")
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, int | float)
+                            or not 0 < fps < 10_000):
+        raise StorageError(f"{what} has a frame rate of {fps!r}; give a positive rate or none")
+    size = []
+    for side in ("width", "height"):
+        v = info.get(side)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < MIN_SIDE):
+            raise StorageError(f"{what} has a frame {side} of {v!r}; the model needs at least "
+                               f"{MIN_SIDE}")
+        size.append(v)
+    if kind == "frames":
+        names = clip_names(data, what=what)
+        if len(names) != frames:
+            raise StorageError(f"{what} holds {len(names)} frames but its info says {frames}")
+    return BlobInfo(sha256 or hashlib.sha256(data).hexdigest(), len(data), f"clip-{kind}",
+                    size[0], size[1])
 
 
 class BlobStore:

@@ -3,6 +3,10 @@
 ``jsonl``: ``OUT/samples.jsonl`` (one sample per line with its current labels, the full label
 history and every turn with its corrections), ``OUT/images/<sha256>.<ext>``, and
 ``OUT/manifest.csv`` in the folder import format (so an export imports back into a store).
+A sample's press clip is written back as it came: a video as ``OUT/tactile_clip/<sha256>.<ext>``
+(its own bytes), a frame folder as ``OUT/tactile_clip/<sha256>/`` (its frames' own names and
+bytes, and the ``clip.json`` with their order, rate and forces); the manifest names it in its
+``tactile_clip`` column, beside the contact frame in ``tactile``.
 ``parquet``: ``OUT`` (one row per sample, a column per label set: ``pd.read_parquet(OUT)``),
 plus ``OUT``'s siblings ``*.labels.parquet`` (the label history) and ``*.corrections.parquet``.
 """
@@ -10,15 +14,18 @@ plus ``OUT``'s siblings ``*.labels.parquet`` (the label history) and ``*.correct
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import shutil
+import zipfile
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
 from sqlalchemy import select
 
+from storage.blobs import CLIP_INDEX, video_kind
 from storage.errors import IntegrityProblem, StorageError
 from storage.models import (
     Blob,
@@ -59,7 +66,8 @@ def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict], dict[int,
         parts = dict(s.execute(select(Part.id, Part.name)).all())
         samples = [{
             "sample_id": x.id, "rgb_sha256": x.rgb_sha, "tactile_sha256": x.tactile_sha,
-            "background_sha256": x.background_sha, "part": parts.get(x.part_id),
+            "background_sha256": x.background_sha, "tactile_clip_sha256": x.tactile_clip_sha,
+            "clip_frames": x.clip_frames, "clip_fps": x.clip_fps, "part": parts.get(x.part_id),
             "operator": ops.get(x.operator_id), "source": x.source.value, "origin": x.origin,
             "notes": x.notes, "meta": json.dumps(x.meta) if x.meta else None,
             "created_at": x.created_at.isoformat()} for x in s.scalars(select(Sample)
@@ -144,7 +152,7 @@ def export_jsonl(store: Store, out: str | Path,
     history: dict[int, list[dict]] = {}
     for lab in labels:
         history.setdefault(lab["sample_id"], []).append(lab)
-    n_images = 0
+    n_images = n_clips = 0
     tmp = out / "samples.jsonl.tmp"
     with open(tmp, "w") as f:
         for done, row in enumerate(samples):
@@ -168,6 +176,12 @@ def export_jsonl(store: Store, out: str | Path,
                         os.replace(part, dest)
                         n_images += 1
                 row[key] = rel
+            clip_sha = row.pop("tactile_clip_sha256")
+            row["tactile_clip"] = None
+            if clip_sha:
+                row["tactile_clip"], copied = _write_clip(store, out, clip_sha, fmt.get(clip_sha),
+                                                          row["sample_id"])
+                n_clips += copied
             row["labels"] = current.get(row["sample_id"], {})
             row["label_history"] = history.get(row["sample_id"], [])
             row["turns"] = [dict(t, corrections=by_turn.get(t["turn_id"], []))
@@ -179,8 +193,58 @@ def export_jsonl(store: Store, out: str | Path,
     if progress is not None:
         progress(len(samples), len(samples))
     return {"format": "jsonl", "samples": len(samples), "images_copied": n_images,
-            "labels": len(labels), "corrections": len(corrections),
+            "clips_copied": n_clips, "labels": len(labels), "corrections": len(corrections),
             "files": [str(out / "samples.jsonl"), str(out / "manifest.csv"), str(images)]}
+
+
+def _write_clip(store: Store, out: Path, sha: str, fmt: str | None,
+                sample_id: int) -> tuple[str, int]:
+    """Write a stored press clip back as it came; (its path in the export, 1 if written now).
+
+    A video keeps its bytes, under the extension its magic bytes give; a frame container is
+    unpacked into a folder of its frame files and its index. Both go through a temporary name:
+    an interrupted export leaves nothing the next one would take for a whole clip."""
+    src = store.blobs.path(sha)
+    if not src.is_file():
+        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} is missing from "
+                               "the blob store")
+    clips = out / "tactile_clip"
+    _make_dir(clips)
+    if fmt != "clip-frames":
+        with open(src, "rb") as f:
+            ext = video_kind(f.read(16)) or "bin"
+        rel = f"tactile_clip/{sha}.{ext}"
+        dest = out / rel
+        if dest.is_file():
+            return rel, 0
+        part = dest.with_name(dest.name + ".tmp")
+        shutil.copyfile(src, part)
+        os.replace(part, dest)
+        return rel, 1
+    rel = f"tactile_clip/{sha}"
+    dest = out / rel
+    if dest.is_dir():
+        return rel, 0
+    part = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(part, ignore_errors=True)
+    part.mkdir()
+    try:
+        with zipfile.ZipFile(io.BytesIO(store.blobs.read(sha))) as z:
+            for info in z.infolist():
+                name = Path(info.filename).name  # never a path out of the clip's folder
+                if name in ("", ".", "..") or info.is_dir():
+                    continue
+                (part / name).write_bytes(z.read(info))
+    except (zipfile.BadZipFile, KeyError, ValueError, EOFError) as exc:
+        shutil.rmtree(part, ignore_errors=True)
+        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} is a damaged "
+                               f"container ({exc.__class__.__name__})") from None
+    if not (part / CLIP_INDEX).is_file():
+        shutil.rmtree(part, ignore_errors=True)
+        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} has no "
+                               f"{CLIP_INDEX}")
+    os.replace(part, dest)
+    return rel, 1
 
 
 def _write_manifest(out: Path) -> None:
@@ -190,10 +254,11 @@ def _write_manifest(out: Path) -> None:
     tmp = out / "manifest.csv.tmp"
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["rgb", "tactile", "tactile_background", "part_id", *sets])
+        w.writerow(["rgb", "tactile", "tactile_background", "part_id", "tactile_clip", *sets])
         for r in rows:
             w.writerow([r["rgb"] or "", r["tactile"] or "", r["background"] or "",
-                        r["part"] or "", *(r["labels"].get(k, "") for k in sets)])
+                        r["part"] or "", r.get("tactile_clip") or "",
+                        *(r["labels"].get(k, "") for k in sets)])
     os.replace(tmp, out / "manifest.csv")
 
 

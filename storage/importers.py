@@ -7,6 +7,12 @@ and why) and skipped while the rest still imports. Label classes come only from 
 and paths pass. Importing the same files again adds nothing: samples are found by their content,
 and a label already current is not written twice. Paths must stay inside the dataset's folder
 (for TVL, paths in a CSV are relative to that CSV's folder, as in the TVL loaders).
+
+A touch may be a press clip: the folder manifest's ``tactile`` may name a video file (mp4, mov,
+avi, mkv) or a folder of frames, whose contact frame becomes the sample's tactile image, or a
+``tactile_clip`` column names the clip beside a ``tactile`` frame. Clips are decoded by the
+``clip_reader`` the caller gives (the store decodes no video), and checked whole before anything
+of their row is stored.
 """
 
 from __future__ import annotations
@@ -20,7 +26,13 @@ from pathlib import Path
 from storage.errors import StorageError
 from storage.repository import Store, name_problem
 
-BASE_COLUMNS = ("rgb", "tactile", "tactile_background", "part_id")
+BASE_COLUMNS = ("rgb", "tactile", "tactile_background", "part_id", "tactile_clip")
+#: What a ``tactile`` or ``tactile_clip`` cell names when it is a press clip rather than one
+#: image (a folder of frames is one too): videos, and the station's clip container.
+CLIP_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".zip")
+#: Decodes a press clip: path -> (its contact frame as PNG, the clip's bytes to store, its info
+#: {"frames", "fps", "width", "height", "format"}); raises StorageError for a clip it refuses.
+ClipReader = Callable[[Path], tuple[bytes, bytes, dict]]
 #: Label sets whose values are free text (descriptor lists), not closed classes.
 OPEN_VOCABULARY = {"material", "caption"}
 FORMATS = ("folder", "vitaset", "tvl")
@@ -36,6 +48,7 @@ class Row:
     part: str | None
     labels: dict[str, str]
     meta: dict = field(default_factory=dict)
+    clip: str | None = None  # the tactile_clip cell: a press clip beside the tactile frame
 
 
 @dataclass
@@ -70,6 +83,38 @@ def _inside(root: Path, rel: str, what: str) -> Path:
     return full
 
 
+def _is_clip(path: Path) -> bool:
+    return path.is_dir() or path.suffix.lower() in CLIP_SUFFIXES
+
+
+def _inside_clip(root: Path, rel: str, what: str) -> Path:
+    """A press clip's path inside ``root``: a video or container file, or a folder of frames
+    none of whose files is a link out of ``root``."""
+    rel = rel.strip()
+    p = Path(rel)
+    if p.is_absolute() or rel.startswith(("/", "\\")):
+        raise StorageError(f"{what} path {rel!r} is absolute; paths must be relative to the "
+                           "manifest's folder")
+    try:
+        base = root.resolve()
+        full = (root / p).resolve()
+        if not full.is_relative_to(base):
+            raise StorageError(f"{what} path {rel!r} leaves the manifest's folder")
+        if full.is_dir():
+            for f in full.iterdir():
+                if f.is_file() and not f.resolve().is_relative_to(base):
+                    raise StorageError(f"{what} folder {rel!r} holds {f.name!r}, a link out of "
+                                       "the manifest's folder")
+        elif not full.is_file():
+            raise StorageError(f"{what} {rel!r} does not exist")
+        elif full.suffix.lower() not in CLIP_SUFFIXES:
+            raise StorageError(f"{what} {rel!r} is not a press clip (a video: "
+                               f"{', '.join(CLIP_SUFFIXES[:-1])}, or a folder of frames)")
+    except (OSError, ValueError) as exc:
+        raise StorageError(f"{what} path {rel!r} cannot be used ({exc})") from None
+    return full
+
+
 def _read_manifest(path: Path) -> Iterator[Row]:
     try:
         f = open(path, newline="", encoding="utf-8-sig")
@@ -100,7 +145,8 @@ def _read_manifest(path: Path) -> Iterator[Row]:
                           (row.get("tactile") or "").strip() or None,
                           (row.get("tactile_background") or "").strip() or None,
                           (row.get("part_id") or "").strip() or None,
-                          {k: v for k, v in labels.items() if v})
+                          {k: v for k, v in labels.items() if v},
+                          clip=(row.get("tactile_clip") or "").strip() or None)
         except (csv.Error, UnicodeDecodeError) as exc:
             raise StorageError(f"{path.name} is not a readable CSV ({exc})") from None
 
@@ -115,9 +161,11 @@ def folder_rows(src: Path) -> tuple[Path, Iterator[Row]]:
 
 
 def vitaset_rows(src: Path) -> tuple[Path, Iterator[Row]]:
-    """VitaSim output: its manifest, plus split and pair id from pairs.jsonl as metadata."""
+    """VitaSim output: its manifest, plus split and pair id from pairs.jsonl as metadata (and
+    the press clip a pair names there, where its manifest row names none)."""
     root, rows = folder_rows(src)
     meta: dict[str, dict] = {}
+    clips: dict[str, str] = {}
     pairs = root / "pairs.jsonl"
     if pairs.is_file():
         pairs = _inside(root, "pairs.jsonl", "pairs.jsonl")
@@ -126,12 +174,18 @@ def vitaset_rows(src: Path) -> tuple[Path, Iterator[Row]]:
                 p = json.loads(line)
             except json.JSONDecodeError:
                 continue
+            if not isinstance(p, dict):
+                continue
             meta[p.get("rgb", "")] = {"split": p.get("split"), "pair_id": p.get("pair_id"),
                                       "dataset": "vitasim"}
+            if isinstance(p.get("tactile_clip"), str) and p["tactile_clip"].strip():
+                clips[p.get("rgb", "")] = p["tactile_clip"].strip()
 
     def gen() -> Iterator[Row]:
         for r in rows:
             r.meta.update(meta.get(r.rgb or "", {}))
+            if r.clip is None and "error" not in r.meta:
+                r.clip = clips.get(r.rgb or "")
             yield r
 
     return root, gen()
@@ -235,7 +289,8 @@ _READERS: dict[str, Callable[[Path], tuple[Path, Iterator[Row]]]] = {
 
 def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | None = None,
                    add_classes: bool = False,
-                   progress: Callable[[ImportReport], None] | None = None) -> ImportReport:
+                   progress: Callable[[ImportReport], None] | None = None,
+                   clip_reader: ClipReader | None = None) -> ImportReport:
     """Import a dataset; bad rows are reported and skipped, good ones committed one by one.
 
     Args:
@@ -246,6 +301,9 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
         add_classes: let values unknown to an existing closed label set become new classes
             (default: such a row is refused, so a typo does not invent a class).
         progress: called after every row with the report so far.
+        clip_reader: decodes the press clips rows name (see :data:`ClipReader`; the command
+            line gives ``vitatouch.tactile.clip.for_store``); without one a row with a clip is
+            refused.
     """
     if fmt not in _READERS:
         raise StorageError(f"unknown import format {fmt!r}; use one of {', '.join(FORMATS)}")
@@ -262,6 +320,10 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
     for i, row in enumerate(rows):
         try:
             files[i] = _row_files(root, row)
+            if files[i]["clip"] is not None and clip_reader is None:
+                raise StorageError("this import cannot read press clips; import the dataset "
+                                   "with `vitatouch import`, which reads videos and frame "
+                                   "folders")
         except StorageError as exc:
             problems[i] = str(exc)
     _prepare_label_sets(store, [r for i, r in enumerate(rows) if i not in problems],
@@ -275,15 +337,20 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
                 raise StorageError(problems[i])
             # Refuse a row's labels before its sample is stored: a row is all or nothing.
             _check_labels(row.labels, label_sets)
-            data = {key: _read(path, key) for key, path in files[i].items()}
+            data = {key: _read(path, key) for key, path in files[i].items() if key != "clip"}
+            clip = clip_info = None
+            if files[i]["clip"] is not None:
+                contact, clip, clip_info = _read_clip(clip_reader, files[i]["clip"], root)
+                if data["tactile"] is None:
+                    data["tactile"] = contact  # the press's contact frame is the tactile image
             # One transaction for the sample and its labels: the row is stored whole or not.
             _, created, written = store.add_labelled_sample(
                 rgb=data["rgb"], tactile=data["tactile"], background=data["background"],
                 part=row.part, source="import", operator=operator, origin=where,
                 meta=row.meta or None, labels=row.labels, label_source="import",
-                label_reason=f"import {where}")
+                label_reason=f"import {where}", tactile_clip=clip, clip_info=clip_info)
         except StorageError as exc:
-            report.errors.append(f"{where}: {exc}")
+            report.errors.append(f"{where}: {' '.join(str(exc).split())}")
         else:
             report.added += created
             report.existing += not created
@@ -305,9 +372,32 @@ def _row_files(root: Path, row: Row) -> dict[str, Path | None]:
         raise StorageError("neither an rgb nor a tactile image")
     if row.part and (problem := name_problem(row.part, "part_id")):
         raise StorageError(problem)
-    return {key: _inside(root, rel, what) if rel else None
-            for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", row.tactile, "tactile"),
-                                   ("background", row.background, "tactile_background"))}
+    tactile, clip = row.tactile, row.clip
+    if tactile and _is_clip(root / tactile.strip()):
+        if clip:
+            raise StorageError("the row names two press clips (tactile and tactile_clip); give "
+                               "tactile its contact frame or leave tactile_clip empty")
+        tactile, clip = None, tactile  # the contact frame comes from the clip
+    files = {key: _inside(root, rel, what) if rel else None
+             for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", tactile, "tactile"),
+                                    ("background", row.background, "tactile_background"))}
+    what = "tactile clip" if clip == row.tactile else "tactile_clip"
+    files["clip"] = _inside_clip(root, clip, what) if clip else None
+    return files
+
+
+def _read_clip(reader: ClipReader, path: Path, root: Path) -> tuple[bytes, bytes, dict]:
+    """The reader's (contact frame, clip bytes, info); its refusal as one line that names the
+    clip by its path in the dataset."""
+    try:
+        return reader(path)
+    except StorageError as exc:
+        message = " ".join(str(exc).split())
+    except OSError as exc:
+        message = f"cannot read the tactile clip {path.name} ({exc.strerror or exc})"
+    for prefix in (str(root.resolve()), str(root)):
+        message = message.replace(prefix + "/", "")
+    raise StorageError(message) from None
 
 
 def _read(path: Path | None, what: str) -> bytes | None:

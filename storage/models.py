@@ -135,14 +135,14 @@ class Blob(Base):
 
     sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
     size: Mapped[int] = mapped_column(BigInteger)
-    format: Mapped[str] = mapped_column(String(16))  # png, jpeg, ... or "bin"
+    format: Mapped[str] = mapped_column(String(16))  # png, jpeg, ..., clip-video, clip-frames or "bin"
     width: Mapped[int | None] = mapped_column(Integer)
     height: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 class Sample(Base):
-    """One captured pair: RGB and/or tactile image, optional tactile background."""
+    """One captured pair: RGB and/or tactile image, optional tactile background and press clip."""
 
     __tablename__ = "samples"
     __table_args__ = (
@@ -158,6 +158,11 @@ class Sample(Base):
     rgb_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
     tactile_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
     background_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
+    # The press the tactile image is the contact frame of (a video, or the station's container
+    # of frame files), its frame count and frame rate; NULL: one frame, no clip.
+    tactile_clip_sha: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"))
+    clip_frames: Mapped[int | None] = mapped_column(Integer)
+    clip_fps: Mapped[float | None] = mapped_column(Float)
     part_id: Mapped[int | None] = mapped_column(ForeignKey("parts.id"))
     sensor_id: Mapped[int | None] = mapped_column(ForeignKey("sensors.id"))
     operator_id: Mapped[int | None] = mapped_column(ForeignKey("operators.id"))

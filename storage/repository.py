@@ -19,7 +19,7 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.exc import DatabaseError, DataError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, joinedload, selectinload
 
-from storage.blobs import BlobInfo, BlobStore, inspect_image
+from storage.blobs import BlobInfo, BlobStore, inspect_clip, inspect_image
 from storage.db import default_url, make_engine, session_factory, upgrade
 from storage.errors import NotFound, StorageError
 from storage.models import (
@@ -88,6 +88,9 @@ class SampleView:
     created_at: dt.datetime
     labels: dict[str, str] = field(default_factory=dict)
     meta: dict | None = None
+    # The press clip the tactile image is the contact frame of: {"frames", "fps", "format"
+    # ("video" or "frames"), "width", "height", "sha256"}; None: one frame, no clip.
+    clip: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -211,10 +214,24 @@ def _of_station(run, station: str | None) -> bool:
 
 
 def content_key(rgb: str | None, tactile: str | None, background: str | None,
-                part: str | None) -> str:
-    """Identity of a sample's content: the same images of the same part are the same sample."""
-    return hashlib.sha256("|".join(x or "" for x in (rgb, tactile, background, part))
-                          .encode()).hexdigest()
+                part: str | None, clip: str | None = None) -> str:
+    """Identity of a sample's content: the same images (and press clip) of the same part are
+    the same sample. Without a clip the key is what it was before clips, so keys stored then
+    still find their samples."""
+    fields = (rgb, tactile, background, part) + ((clip,) if clip else ())
+    return hashlib.sha256("|".join(x or "" for x in fields).encode()).hexdigest()
+
+
+def _clip_info(sample: Sample, blob: Blob | None) -> dict | None:
+    """What the store tells of a sample's press clip (None: it has none)."""
+    if sample.tactile_clip_sha is None:
+        return None
+    fmt = blob.format if blob is not None else ""
+    return {"frames": sample.clip_frames, "fps": sample.clip_fps,
+            "format": fmt.removeprefix("clip-") or None,
+            "width": blob.width if blob is not None else None,
+            "height": blob.height if blob is not None else None,
+            "sha256": sample.tactile_clip_sha}
 
 
 #: What the audit history lists, by kind of change (:meth:`Store.audit`).
@@ -372,7 +389,8 @@ class Store:
                             notes: str | None = None, meta: dict | None = None,
                             dedupe: bool | None = None, labels: dict[str, str] | None = None,
                             label_source: str | None = None, label_reason: str | None = None,
-                            robot_request: bool = False, client_key: str | None = None
+                            robot_request: bool = False, client_key: str | None = None,
+                            tactile_clip: bytes | None = None, clip_info: dict | None = None
                             ) -> tuple[int, bool, int]:
         """Store a pair (either image may be missing, not both) with its labels.
 
@@ -383,9 +401,19 @@ class Store:
         never undoes an operator's correction. With ``robot_request``, a robot cell's request
         row (:meth:`robot_request`, under ``client_key`` if given) is written in the same
         transaction: a sample the robot's retry could not find is never committed.
+
+        ``tactile_clip``: the press the tactile image is the contact frame of (a video's bytes,
+        or the station's container of frame files), with ``clip_info`` from the reader that
+        decoded it (frames, fps, width, height). The store does not decode clips: it checks the
+        container and the info (:func:`storage.blobs.inspect_clip`). A clip needs its tactile
+        image (pass the reader's contact frame where the press came without one).
         """
         if rgb is None and tactile is None:
             raise StorageError("a sample needs an RGB image, a tactile image, or both")
+        if tactile_clip is not None and tactile is None:
+            raise StorageError("a tactile clip needs its tactile image (the clip's contact frame)")
+        if tactile_clip is None and clip_info is not None:
+            raise StorageError("clip info was given without a tactile clip")
         # Every argument is checked before any file is written: a refusal leaves nothing.
         source_ = _enum_value(Source, source, "source")
         label_source = label_source or ("import" if source_ is Source.import_ else "operator")
@@ -404,6 +432,9 @@ class Store:
         infos: dict[str, BlobInfo | None] = {
             key: self._inspect(data, what) if data is not None else None
             for key, data, what in images}
+        if tactile_clip is not None:
+            images += (("clip", tactile_clip, "tactile clip"),)
+            infos["clip"] = inspect_clip(tactile_clip, clip_info, what="tactile clip")
         with self.session(write=False) as s:
             sensor_id = None
             if sensor:
@@ -416,7 +447,8 @@ class Store:
             if data is not None:
                 self.blobs.put(data, infos[key].sha256)
         sha = {k: (v.sha256 if v else None) for k, v in infos.items()}
-        key = content_key(sha["rgb"], sha["tactile"], sha["background"], part) if dedupe else None
+        key = content_key(sha["rgb"], sha["tactile"], sha["background"], part,
+                          sha.get("clip")) if dedupe else None
         with self.session() as s:
             for info in infos.values():
                 if info is not None:
@@ -424,7 +456,10 @@ class Store:
                                              "format": info.format, "width": info.width,
                                              "height": info.height, "created_at": utcnow()})
             values = {"content_key": key, "rgb_sha": sha["rgb"], "tactile_sha": sha["tactile"],
-                      "background_sha": sha["background"], "part_id": self._part_id(s, part),
+                      "background_sha": sha["background"], "tactile_clip_sha": sha.get("clip"),
+                      "clip_frames": clip_info["frames"] if tactile_clip is not None else None,
+                      "clip_fps": _clip_fps(clip_info) if tactile_clip is not None else None,
+                      "part_id": self._part_id(s, part),
                       "sensor_id": sensor_id, "operator_id": self._operator_id(s, operator),
                       "source": source_, "origin": origin, "notes": notes, "meta": meta,
                       "created_at": utcnow()}
@@ -486,6 +521,23 @@ class Store:
         """A stored image's bytes (hash-checked by default)."""
         return self.blobs.read(sha256, verify=verify)
 
+    def sample_clip(self, sample_id: int) -> tuple[bytes, dict] | None:
+        """A sample's press clip: (its bytes, hash-checked, and {"frames", "fps", "format",
+        "width", "height", "sha256"}), or None when the sample has no clip.
+
+        Raises:
+            NotFound: no such sample.
+            IntegrityProblem: the clip's file is missing or does not match its hash.
+        """
+        with self.session(write=False) as s:
+            sample = s.get(Sample, sample_id)
+            if sample is None:
+                raise NotFound(f"no sample {sample_id}")
+            if sample.tactile_clip_sha is None:
+                return None
+            info = _clip_info(sample, s.get(Blob, sample.tactile_clip_sha))
+        return self.blobs.read(info["sha256"], verify=True), info
+
     def get_sample(self, sample_id: int) -> SampleView:
         with self.session(write=False) as s:
             sample = s.get(Sample, sample_id)
@@ -495,12 +547,17 @@ class Store:
                                      .get(sample_id, {}))
 
     @staticmethod
-    def _sample_view(s: Session, sample: Sample, labels: dict[str, str]) -> SampleView:
+    def _sample_view(s: Session, sample: Sample, labels: dict[str, str],
+                     clip_blobs: dict[str, Blob] | None = None) -> SampleView:
+        clip_sha = sample.tactile_clip_sha
+        blob = None
+        if clip_sha is not None:
+            blob = clip_blobs.get(clip_sha) if clip_blobs is not None else s.get(Blob, clip_sha)
         return SampleView(sample.id, sample.rgb_sha, sample.tactile_sha, sample.background_sha,
                           sample.part.name if sample.part else None,
                           sample.operator.name if sample.operator else None,
                           sample.source.value, sample.origin, sample.notes, sample.created_at,
-                          labels, sample.meta)
+                          labels, sample.meta, _clip_info(sample, blob))
 
     def _filtered(self, s: Session, f: SampleFilter | None, *, for_count: bool = False,
                   by_sample_index: bool = True):
@@ -553,10 +610,13 @@ class Store:
                  .limit(per_page).offset((page - 1) * per_page))
             samples = list(s.scalars(q))
             labels = self._current_labels(s, [x.id for x in samples])
+            clips = {x.tactile_clip_sha for x in samples if x.tactile_clip_sha}
+            clip_blobs = {b.sha256: b for b in s.scalars(
+                select(Blob).where(Blob.sha256.in_(clips)))} if clips else {}
             total = s.scalar(select(func.count()).select_from(Sample).where(
                 *self._filtered(s, f, for_count=True))) if count else -1
-            return Page([self._sample_view(s, x, labels.get(x.id, {})) for x in samples],
-                        int(total), page, per_page)
+            return Page([self._sample_view(s, x, labels.get(x.id, {}), clip_blobs)
+                         for x in samples], int(total), page, per_page)
 
     # ---------------------------------------------------------------- label sets and labels
 
@@ -1171,6 +1231,11 @@ def _add_adapter(s: Session, **fields) -> int:
 
 def _one_line(text: object) -> str:
     return " ".join(str(text).split())
+
+
+def _clip_fps(info: dict | None) -> float | None:
+    fps = (info or {}).get("fps")
+    return None if fps is None else float(fps)
 
 
 def _enum_value(cls, value, what: str):

@@ -42,6 +42,10 @@ class EncoderConfig:
         input: what the encoder is fed: ``image`` (the frame as it is) or ``difference`` (a
             tactile frame against its sensor's flat-gel background,
             :func:`vitatouch.tactile.difference.difference_image`; tactile encoders only).
+        frames: frames of a press clip the encoder reads (tactile encoders only;
+            :func:`vitatouch.tactile.clip.select_frames`), each with a frame-position embedding,
+            into the Q-Former's cross-attention; 1: one frame, no position embedding (the
+            single-frame model, and every checkpoint from before clips).
     """
 
     kind: str = "efficientnet_lite0"
@@ -49,6 +53,7 @@ class EncoderConfig:
     pretrained: bool = True
     image_size: int = 224
     input: str = "image"
+    frames: int = 1
 
     def __post_init__(self) -> None:
         if self.kind not in ENCODER_KINDS:
@@ -59,6 +64,8 @@ class EncoderConfig:
             raise ValueError(f"EncoderConfig.image_size must be at least 16, got {self.image_size}")
         if self.input not in ENCODER_INPUTS:
             raise ValueError(f"EncoderConfig.input must be one of {ENCODER_INPUTS}, got {self.input!r}")
+        if not 1 <= self.frames <= 16:
+            raise ValueError(f"EncoderConfig.frames must be between 1 and 16, got {self.frames}")
 
 
 @dataclass

@@ -45,6 +45,8 @@ class Pair:
     # Every label the dataset gives the pair, by label set (``pairs.jsonl``: VitaSim's
     # "defect", "defect_presence", "defect_site"...), for judging an adapter on its own set.
     labels: dict[str, str] = field(default_factory=dict)
+    # The press clip the tactile frame is the deepest frame of (a video or a frame folder).
+    tactile_clip: Path | None = None
 
 
 def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -> list[Pair]:
@@ -68,6 +70,7 @@ def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -
         if pair is None:
             rgb, tac = row.get("rgb") or None, row.get("tactile") or None
             bg = row.get("tactile_background") or None
+            clip = row.get("tactile_clip") or None
             pair = pairs[pid] = Pair(
                 pid,
                 row.get("object_id", pid),
@@ -75,6 +78,7 @@ def load_pairs(data_dir: str | Path, *, splits: tuple[str, ...] | None = None) -
                 root / rgb if rgb else None,
                 root / tac if tac else None,
                 tactile_background=root / bg if bg and tac else None,
+                tactile_clip=root / clip if clip and tac else None,
             )
         pair.questions[task] = question
     if not pairs:
@@ -171,3 +175,40 @@ def load_uint8(
         ims.append(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA))
         mask.append(True)
     return torch.from_numpy(np.stack(ims)), torch.tensor(mask)
+
+
+def load_clip_uint8(
+    pairs: list[Pair], size: int, frames: int, *, prepare, select, own_background: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The tactile input of a model that reads press clips: (N, F, size, size, 3) uint8 frames,
+    their positions (N, F) in the press (0: the deepest), the frame mask (N, F) and the (N,)
+    presence mask.
+
+    A pair's clip gives the frames ``select(clip, background)`` picks and prepares
+    (:meth:`vitatouch.model.VitaTouch.tactile_clip_input`); a pair with a frame and no clip is a
+    clip of that one frame. Shorter clips are padded at the front, so the last slot is always
+    the deepest frame."""
+    import cv2
+
+    from vitatouch.tactile.clip import read_clip
+
+    out = np.zeros((len(pairs), frames, size, size, 3), np.uint8)
+    positions = torch.zeros(len(pairs), frames, dtype=torch.long)
+    frame_mask = torch.zeros(len(pairs), frames, dtype=torch.bool)
+    present = torch.zeros(len(pairs), dtype=torch.bool)
+    for n, p in enumerate(pairs):
+        if p.tactile is None:
+            continue
+        bg_path = p.tactile_background if own_background else None
+        background = read_background(bg_path) if bg_path is not None else None
+        if p.tactile_clip is not None:
+            ims, pos = select(read_clip(p.tactile_clip), background)
+        else:
+            ims, pos = [prepare(load_rgb(p.tactile, what="tactile"), background)], [0]
+        k = len(ims)
+        for j, im in enumerate(ims):
+            out[n, frames - k + j] = cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
+        positions[n, frames - k :] = torch.tensor(pos)
+        frame_mask[n, frames - k :] = True
+        present[n] = True
+    return torch.from_numpy(out), positions, frame_mask, present

@@ -101,6 +101,15 @@ def _images(pair: Pair, modalities: Sequence[str]):
     return rgb, tac, bg
 
 
+def pair_clip(pair: Pair, modalities: Sequence[str], model):
+    """The pair's press clip where ``model`` reads clips and touch is among ``modalities``."""
+    if pair.tactile_clip is None or "tactile" not in modalities or model.cfg.tactile.frames == 1:
+        return None
+    from vitatouch.tactile.clip import read_clip
+
+    return read_clip(pair.tactile_clip)
+
+
 @torch.no_grad()
 def evaluate_pairs(
     model,
@@ -139,7 +148,7 @@ def evaluate_pairs(
         rgb, tac, bg = _images(pair, modalities)
         if rgb is None and tac is None:
             continue
-        ctx = engine.encode(rgb, tac, background=bg)
+        ctx = engine.encode(rgb, tac, background=bg, clip=pair_clip(pair, modalities, engine.model))
         for task, q in pair.questions.items():
             if task == "material":
                 chosen = engine.describe(ctx, q.instruction)[0] if engine.descriptions else None
@@ -320,7 +329,7 @@ def fit_confidence_temperatures(engine, pairs: Sequence[Pair], *, progress: bool
             rgb, tac, bg = _images(pair, ("vision", "tactile"))
             if rgb is None and tac is None:
                 continue
-            ctx = engine.encode(rgb, tac, background=bg)
+            ctx = engine.encode(rgb, tac, background=bg, clip=pair_clip(pair, ("tactile",), engine.model))
             for task, classes in engine.tasks.items():
                 q = pair.questions.get(task)
                 if q is None or q.answer not in classes or task == engine.adapter_task:
@@ -399,7 +408,8 @@ def calibrate(
         rgb, tac, bg = _images(pair, ("vision", "tactile"))
         if rgb is None and tac is None:
             continue
-        ctx = engine.encode(rgb, tac, background=bg)
+        clip = pair_clip(pair, ("tactile",), model)
+        ctx = engine.encode(rgb, tac, background=bg, clip=clip)
         q = pair.questions.get("material")
         if descriptions and q is not None and q.answer in descriptions:
             align = engine.description_alignment(ctx)
@@ -417,7 +427,10 @@ def calibrate(
                 )
         # The same pair with one image, for the weights a one-modality question uses.
         alone = (
-            {"vision": engine.encode(rgb, None), "tactile": engine.encode(None, tac, background=bg)}
+            {
+                "vision": engine.encode(rgb, None),
+                "tactile": engine.encode(None, tac, background=bg, clip=clip),
+            }
             if rgb is not None and tac is not None
             else {}
         )

@@ -415,13 +415,20 @@ class Engine:
         *,
         background: np.ndarray | None = None,
         task: str | None = None,
+        clip=None,
     ) -> PairContext:
         """Encode a pair (either image may be ``None``, not both); the LLM's cache is built for
         the state ``task`` needs (others are built when a question needs them).
 
         ``background``: the tactile sensor's frame with nothing pressed; a model that reads
         touch as a difference (:meth:`VitaTouch.tactile_input`) estimates it when it is missing.
+        ``clip``: the press (:class:`vitatouch.tactile.clip.Clip`) the tactile frame is the
+        deepest frame of (``tactile`` may then be ``None``): a model trained on clips reads its
+        frames (:meth:`VitaTouch.tactile_clip_input`), a single-frame model its deepest frame.
+        The clip is encoded once, here, for every question about the pair.
         """
+        if clip is not None and tactile is None:
+            tactile = clip.contact
         if rgb is None and tactile is None:
             raise VitaTouchError("give an RGB image, a tactile image, or both")
         if background is not None and tactile is None:
@@ -430,13 +437,10 @@ class Engine:
         m, cfg = self.model, self.model.cfg
         with self._lock:
             tok_v = m.vision_tokens(to_tensor([rgb], cfg.vision.image_size)) if rgb is not None else None
-            tok_t = (
-                m.tactile_tokens(to_tensor([m.tactile_input(tactile, background)], cfg.tactile.image_size))
-                if tactile is not None
-                else None
+            q_t, tok_t = (
+                m.encode_touches([(tactile, background, clip)]) if tactile is not None else (None, None)
             )
             q_v = m.encode_vision(tokens=tok_v) if tok_v is not None else None
-            q_t = m.encode_tactile(tokens=tok_t) if tok_t is not None else None
             prefix, mask = m.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
             prefix, mask = prefix[:, keep], mask[:, keep]  # an absent modality is left out

@@ -19,6 +19,7 @@ from torch import nn
 from vitatouch.config import QFormerConfig, VitaTouchConfig
 from vitatouch.encoders import ImageEncoder, load_text_encoder
 from vitatouch.llm import load_llm, load_tokenizer
+from vitatouch.tactile.clip import MAX_POSITIONS
 from vitatouch.tactile.difference import difference_image
 
 IGNORE_INDEX = -100
@@ -47,10 +48,14 @@ class QFormer(nn.Module):
             )
         )
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        """(B, L, d_enc) perception tokens -> (B, L_q, d_q) query outputs."""
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, L, d_enc) perception tokens (``mask`` (B, L): which are real) -> (B, L_q, d_q)."""
         queries = self.query_tokens.expand(tokens.shape[0], -1, -1)
-        return self.model(query_embeds=queries, encoder_hidden_states=tokens).last_hidden_state
+        return self.model(
+            query_embeds=queries,
+            encoder_hidden_states=tokens,
+            encoder_attention_mask=None if mask is None else mask.long(),
+        ).last_hidden_state
 
     @torch.no_grad()
     def seed_from_bert(self, bert: nn.Module) -> int:
@@ -132,6 +137,12 @@ class VitaTouch(nn.Module):
         # 1. Perception encoders.
         self.vision_encoder = ImageEncoder(cfg.vision)
         self.tactile_encoder = ImageEncoder(cfg.tactile)
+        # A press clip's frames enter the tactile Q-Former together, each frame's tokens with the
+        # embedding of its position in the press (0: the deepest frame); one frame has none.
+        if cfg.tactile.frames > 1:
+            self.tactile_frame_embedding = nn.Parameter(
+                torch.zeros(MAX_POSITIONS, self.tactile_encoder.out_dim)
+            )
         # 2. Text encoder (stage 1) and its tokenizer.
         self.text_encoder, self.text_tokenizer = load_text_encoder(cfg.text)
         d_text = self.text_encoder.config.hidden_size
@@ -189,6 +200,7 @@ class VitaTouch(nn.Module):
             "llm_proj_vision.",
             "llm_proj_tactile.",
             "tactile_encoder.",
+            "tactile_frame_embedding",
         ]
         if self.cfg.vision.kind == "tiny_cnn":
             keep.append("vision_encoder.")
@@ -219,13 +231,64 @@ class VitaTouch(nn.Module):
             return difference_image(frame, background)
         return frame
 
+    def tactile_clip_input(
+        self, clip, background: np.ndarray | None = None
+    ) -> tuple[list[np.ndarray], list[int]]:
+        """A press clip (:class:`vitatouch.tactile.clip.Clip`) as this model reads it: the
+        frames :func:`vitatouch.tactile.clip.select_frames` picks (``cfg.tactile.frames`` of
+        them; one, the deepest, for a single-frame model), each prepared as
+        :meth:`tactile_input` prepares a frame, and their positions (0: the deepest frame)."""
+        from vitatouch.tactile.clip import select_frames
+
+        chosen, positions = select_frames(clip.frames, self.cfg.tactile.frames)
+        return [self.tactile_input(clip.frames[i], background) for i in chosen], positions
+
+    @torch.no_grad()
+    def encode_touches(self, touches: list[tuple]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Touches as the tactile Q-Former reads them, in one batch: ``touches`` are
+        ``(frame, background, clip)`` (background and clip may be None; the frame is the clip's
+        deepest). Returns the query outputs (B, L_q, d_q) and each touch's deepest frame's
+        encoder tokens (B, L, d) (what the few-shot heads and familiarity pool). A model that
+        reads clips gets each clip's selected frames (a touch without a clip: its one frame),
+        padded at the front to ``cfg.tactile.frames``."""
+        from vitatouch.encoders import to_tensor
+
+        size, f = self.cfg.tactile.image_size, self.cfg.tactile.frames
+        if f == 1:
+            tokens = self.tactile_tokens(to_tensor([self.tactile_input(t[0], t[1]) for t in touches], size))
+            return self.encode_tactile(tokens=tokens), tokens
+        frames, slots = [], []
+        positions = torch.zeros(len(touches), f, dtype=torch.long)
+        mask = torch.zeros(len(touches), f, dtype=torch.bool)
+        for n, (frame, background, clip) in enumerate(touches):
+            ims, pos = (
+                self.tactile_clip_input(clip, background)
+                if clip is not None
+                else ([self.tactile_input(frame, background)], [0])
+            )
+            k = len(ims)
+            frames += ims
+            slots += [(n, f - k + j) for j in range(k)]
+            positions[n, f - k :] = torch.tensor(pos)
+            mask[n, f - k :] = True
+        flat = self.tactile_tokens(to_tensor(frames, size))  # only the frames that are there
+        tokens = flat.new_zeros(len(touches), f, *flat.shape[1:])
+        for (n, j), tok in zip(slots, flat, strict=True):
+            tokens[n, j] = tok
+        return self.encode_tactile(tokens=tokens, positions=positions, frame_mask=mask), tokens[:, -1]
+
     def vision_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) -> (B, L_v, d_v) frozen vision-encoder tokens."""
         with torch.no_grad():
             return self.vision_encoder(pixels)
 
     def tactile_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) -> (B, L_t, d_t); gradients flow when the tactile encoder is trained."""
+        """(B, 3, S, S) -> (B, L_t, d_t), or a clip's (B, F, 3, S, S) -> (B, F, L_t, d_t);
+        gradients flow when the tactile encoder is trained."""
+        if pixels.ndim == 5:
+            b, f = pixels.shape[:2]
+            tokens = self.tactile_encoder(pixels.flatten(0, 1))
+            return tokens.view(b, f, *tokens.shape[1:])
         return self.tactile_encoder(pixels)
 
     def encode_vision(
@@ -238,12 +301,39 @@ class VitaTouch(nn.Module):
         return self.qformer_vision(tokens)  # (B, 32, d_q)
 
     def encode_tactile(
-        self, pixels: torch.Tensor | None = None, *, tokens: torch.Tensor | None = None
+        self,
+        pixels: torch.Tensor | None = None,
+        *,
+        tokens: torch.Tensor | None = None,
+        positions: torch.Tensor | None = None,
+        frame_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Touch -> Q-Former query outputs (B, L_q, d_q)."""
+        """Touch -> Q-Former query outputs (B, L_q, d_q).
+
+        One frame: pixels (B, 3, S, S) or tokens (B, L, d). A press clip: pixels (B, F, 3, S, S)
+        or tokens (B, F, L, d), with each frame's ``positions`` (B, F) counted back from the
+        deepest frame and ``frame_mask`` (B, F) of the frames that are there (a shorter clip is
+        padded); the frames' tokens, each plus its position's embedding, are read by the same
+        queries in one cross-attention. One frame of a clip model is a clip of one frame at
+        position 0."""
         if tokens is None:
-            tokens = self.tactile_tokens(pixels)  # (B, 49, 1280)
-        return self.qformer_tactile(tokens)  # (B, 32, d_q)
+            tokens = self.tactile_tokens(pixels)  # (B, 49, 1280) or (B, F, 49, 1280)
+        mask = None
+        if self.cfg.tactile.frames > 1:
+            if tokens.ndim == 3:
+                tokens = tokens[:, None]
+                positions = torch.zeros(tokens.shape[0], 1, dtype=torch.long)
+            if positions is None:
+                raise ValueError("a clip's tokens need their frame positions")
+            emb = self.tactile_frame_embedding[positions.clamp(0, MAX_POSITIONS - 1)]  # (B, F, d)
+            tokens = tokens + emb[:, :, None, :].to(tokens.dtype)
+            b, f, n = tokens.shape[:3]
+            if frame_mask is not None:
+                mask = frame_mask.bool()[:, :, None].expand(b, f, n).reshape(b, f * n)
+            tokens = tokens.reshape(b, f * n, tokens.shape[-1])
+        elif tokens.ndim == 4:
+            raise ValueError("this model reads one tactile frame (its config has tactile.frames = 1)")
+        return self.qformer_tactile(tokens, mask)  # (B, 32, d_q)
 
     def shared_embedding(self, queries: torch.Tensor, modality: str) -> torch.Tensor:
         """Per-query projection into the shared space, l2-normalised (the paper's q-hat), then

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_uint8, task_labels
+from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_clip_uint8, load_uint8, task_labels
 from vitatouch.encoders import normalise
 from vitatouch.errors import VitaTouchError
 from vitatouch.losses import infonce, matching_loss, prefix_grounding, same_matrix, sample_hard_negatives
@@ -47,7 +47,9 @@ class Stage:
             p.requires_grad_(False)
         groups: dict[tuple[float, bool], list[torch.nn.Parameter]] = {}
         for name in self.trainable:
-            part = getattr(model, name)
+            part = getattr(model, name, None)
+            if part is None:  # a part this model does not have (one tactile frame: no frame positions)
+                continue
             for p in [part] if isinstance(part, torch.nn.Parameter) else part.parameters():
                 p.requires_grad_(True)
                 groups.setdefault((self.lr_scale.get(name, 1.0), p.ndim >= 2), []).append(p)
@@ -66,6 +68,7 @@ STAGE1 = Stage(
         "match_head",
         "llm_proj_vision",
         "llm_proj_tactile",
+        "tactile_frame_embedding",
     ),
     losses={"itc": 1.0, "ptm": 1.0, "ground": 1.0},
     uses_llm=False,
@@ -81,6 +84,7 @@ STAGE2 = Stage(
         "llm_proj_vision",
         "llm_proj_tactile",
         "tactile_encoder",
+        "tactile_frame_embedding",
     ),
     # "align" keeps stage 1's perception-text space while the Q-Formers and the tactile encoder
     # learn to feed the LLM: the engine fuses that space's scores with the LLM's for its labels,
@@ -174,17 +178,44 @@ class TrainData:
         # Touch: frozen tokens for stage 1, images for stage 2 (where the encoder is trained);
         # each frame against its sensor's background, and (for background dropout) against one
         # estimated from the frame, as a pair uploaded without its background is read.
+        # A model that reads press clips gets (N, F, S, S, 3) frames, their positions in the
+        # press and which slots hold a frame (a pair without a clip: its one frame, last).
         size = cfg.tactile.image_size
-        self.tactile_images, self.has_tactile = load_uint8(
-            every, "tactile", size, prepare=model.tactile_input
-        )
+        self.tactile_positions = self.tactile_frame_mask = None
         self.tactile_images_estimated = None
-        if cfg.tactile.input == "difference":
-            self.tactile_images_estimated, _ = load_uint8(
-                every, "tactile", size, prepare=model.tactile_input, own_background=False
+        if cfg.tactile.frames > 1:
+            f = cfg.tactile.frames
+            self.tactile_images, self.tactile_positions, self.tactile_frame_mask, self.has_tactile = (
+                load_clip_uint8(every, size, f, prepare=model.tactile_input, select=model.tactile_clip_input)
             )
+            if cfg.tactile.input == "difference":
+                self.tactile_images_estimated = load_clip_uint8(
+                    every,
+                    size,
+                    f,
+                    prepare=model.tactile_input,
+                    select=model.tactile_clip_input,
+                    own_background=False,
+                )[0]
+        else:
+            self.tactile_images, self.has_tactile = load_uint8(
+                every, "tactile", size, prepare=model.tactile_input
+            )
+            if cfg.tactile.input == "difference":
+                self.tactile_images_estimated, _ = load_uint8(
+                    every, "tactile", size, prepare=model.tactile_input, own_background=False
+                )
         self.tactile_tokens = None
-        if frozen_tactile:
+        if frozen_tactile and self.tactile_frame_mask is not None:
+            n, f = self.tactile_frame_mask.shape
+            flat = encode_frozen(
+                model.tactile_tokens,
+                self.tactile_images.flatten(0, 1),
+                self.tactile_frame_mask.flatten(),
+                progress=lambda k: bar.update(k / f),
+            )
+            self.tactile_tokens = flat.view(n, f, *flat.shape[1:])
+        elif frozen_tactile:
             self.tactile_tokens = encode_frozen(
                 model.tactile_tokens, self.tactile_images, self.has_tactile, progress=bar.update
             )
@@ -235,6 +266,13 @@ def _bar(total: int, desc: str, enabled: bool):
 # -- one step of each stage -------------------------------------------------------------------
 
 
+def clip_kwargs(data: TrainData, idx: torch.Tensor) -> dict:
+    """The frame positions and mask of pairs ``idx`` for a model that reads clips, else none."""
+    if data.tactile_positions is None:
+        return {}
+    return {"positions": data.tactile_positions[idx], "frame_mask": data.tactile_frame_mask[idx]}
+
+
 def stage1_losses(
     model: VitaTouch, data: TrainData, batch: list[Pair], task: str, gen: torch.Generator
 ) -> dict[str, torch.Tensor]:
@@ -254,7 +292,8 @@ def stage1_losses(
         keep = present[idx]
         if keep.sum() < 2:
             continue
-        queries = qf(tokens=tokens[idx][keep].float())  # (n, 32, d_q)
+        extra = clip_kwargs(data, idx[keep]) if modality == "tactile" else {}
+        queries = qf(tokens=tokens[idx][keep].float(), **extra)  # (n, 32, d_q)
         z = model.shared_embedding(queries, modality)  # (n, d)
         sub_same = same[keep][:, keep]
         losses["itc"] = losses["itc"] + infonce(z, t_hat[keep], scale, sub_same)
@@ -310,8 +349,20 @@ def stage2_losses(
     images = data.tactile_images[idx]
     if data.tactile_images_estimated is not None and background_dropout > 0:
         est = torch.tensor([rng.random() < background_dropout for _ in batch])
-        images = torch.where(est[:, None, None, None], data.tactile_images_estimated[idx], images)
-    q_t = model.encode_tactile(normalise(images))  # (B, 32, d_q)
+        est = est.view(-1, *([1] * (images.ndim - 1)))
+        images = torch.where(est, data.tactile_images_estimated[idx], images)
+    if images.ndim == 5:
+        # A clip's frames: the encoder learns from the deepest frame (the last slot), the others
+        # go through it without gradients (a third of the cost of training on all five).
+        b, f = images.shape[:2]
+        pixels = normalise(images.flatten(0, 1)).view(b, f, 3, *images.shape[2:4])
+        with torch.no_grad():
+            earlier = model.tactile_tokens(pixels[:, :-1])
+        deepest = model.tactile_tokens(pixels[:, -1])[:, None]
+        tokens = torch.cat([earlier, deepest], dim=1)
+        q_t = model.encode_tactile(tokens=tokens, **clip_kwargs(data, idx))  # (B, 32, d_q)
+    else:
+        q_t = model.encode_tactile(normalise(images))  # (B, 32, d_q)
     has_v, has_t = data.has_vision[idx].clone(), data.has_tactile[idx].clone()
     for b in range(len(batch)):  # modality dropout: learn to answer from what there is
         r = rng.random()
@@ -404,7 +455,8 @@ def validate_stage1(model: VitaTouch, data: TrainData) -> dict[str, float]:
         ("vision", data.vision_tokens, data.has_vision, model.encode_vision),
         ("tactile", data.tactile_tokens, data.has_tactile, model.encode_tactile),
     ):
-        zm = model.shared_embedding(qf(tokens=tokens[idx].float()), modality)
+        extra = clip_kwargs(data, idx) if modality == "tactile" else {}
+        zm = model.shared_embedding(qf(tokens=tokens[idx].float(), **extra), modality)
         z = z + zm * present[idx, None]
     z = torch.nn.functional.normalize(z, dim=-1)
     scores = {}
@@ -661,6 +713,7 @@ def pretrain(
     init: Path | None = None,
     paths: dict[str, str] | None = None,
     llm_dtype: str | None = None,
+    tactile_frames: int | None = None,
 ) -> dict:
     """``vitatouch pretrain``: train the stages on a dataset and save a checkpoint in ``out``.
 
@@ -670,6 +723,8 @@ def pretrain(
         paths: the ``paper`` preset's local model folders (see :func:`vitatouch.config.preset`).
         llm_dtype: hold the frozen LLM in this precision instead of the preset's
             (:attr:`vitatouch.config.LLMConfig.dtype`).
+        tactile_frames: frames of each press clip the model reads instead of the preset's
+            (:attr:`vitatouch.config.EncoderConfig.frames`; 1: one frame).
     """
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
@@ -700,11 +755,18 @@ def pretrain(
                 f"--init {init} holds its LLM in {model.cfg.llm.dtype}; a different --llm-dtype "
                 "starts a new model, not a continued one"
             )
+        if tactile_frames is not None and tactile_frames != model.cfg.tactile.frames:
+            raise VitaTouchError(
+                f"--init {init} reads {model.cfg.tactile.frames} tactile frame(s); a different "
+                "--tactile-frames starts a new model, not a continued one"
+            )
     else:
         try:
             config = preset(preset_name, paths=paths)
             if llm_dtype is not None:
                 config = replace(config, llm=replace(config.llm, dtype=llm_dtype))
+            if tactile_frames is not None:
+                config = replace(config, tactile=replace(config.tactile, frames=tactile_frames))
         except ValueError as exc:
             raise VitaTouchError(str(exc)) from None
         model = VitaTouch(config)

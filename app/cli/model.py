@@ -49,6 +49,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         init=Path(args.init) if args.init else None,
         paths={k: getattr(args, f"{k}_model") for k in ("vision", "tactile", "text", "llm")},
         llm_dtype=args.llm_dtype,
+        tactile_frames=args.tactile_frames,
     )
     print(json.dumps(result))
     return 0
@@ -156,22 +157,33 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def _ask_images(
     rgb: str | None, tactile: str | None, base: Path | None = None, background: str | None = None
 ):
-    """The RGB image, tactile image and tactile background of a question (each may be None)."""
+    """The RGB image, tactile image, tactile background and press clip of a question (each may
+    be None). ``tactile`` may name a press clip (a video, a folder of frames or the station's
+    .zip): its deepest frame is then the tactile image."""
     from vitatouch.imageio import load_rgb
+    from vitatouch.tactile.clip import is_clip_path, read_clip
+
+    def where(path: str) -> Path:
+        p = Path(path)
+        return base / p if base is not None and not p.is_absolute() else p
 
     def load(path: str | None, what: str):
-        if not path:
-            return None
-        p = Path(path)
-        if base is not None and not p.is_absolute():
-            p = base / p
-        return load_rgb(p, what=what)
+        return load_rgb(where(path), what=what) if path else None
 
     if not rgb and not tactile:
         raise VitaTouchError("give --rgb, --tactile or both (a question needs at least one image)")
     if background and not tactile:
         raise VitaTouchError("a tactile background needs its tactile image (--tactile)")
-    return load(rgb, "RGB image"), load(tactile, "tactile image"), load(background, "tactile background")
+    clip = read_clip(where(tactile)) if tactile and is_clip_path(where(tactile)) else None
+    tac = clip.contact if clip is not None else load(tactile, "tactile image")
+    return load(rgb, "RGB image"), tac, load(background, "tactile background"), clip
+
+
+def _with_clip(result: dict, clip) -> dict:
+    """An answer's JSON with the press clip it read, where there was one."""
+    if clip is not None:
+        result["tactile_clip"] = {"frames": len(clip), "fps": clip.fps}
+    return result
 
 
 def cmd_ask(args: argparse.Namespace) -> int:
@@ -207,15 +219,15 @@ def cmd_ask(args: argparse.Namespace) -> int:
                 ]
                 if odd:
                     raise VitaTouchError(f"{', '.join(odd)} must be a string (a path, or the question)")
-                rgb, tac, bg = _ask_images(
+                rgb, tac, bg, clip = _ask_images(
                     row.get("rgb"), row.get("tactile"), batch.parent, row.get("background")
                 )
                 if not str(row.get("question") or "").strip():
                     raise VitaTouchError("no question")
                 t0 = time.perf_counter()
-                ctx = engine.encode(rgb, tac, background=bg)
+                ctx = engine.encode(rgb, tac, background=bg, clip=clip)
                 answer = engine.ask(ctx, row["question"])
-                result = answer.to_dict()
+                result = _with_clip(answer.to_dict(), clip)
                 result["latency_ms"] = round((time.perf_counter() - t0) * 1000, 1)
             except VitaTouchError as exc:
                 failed += 1
@@ -225,12 +237,12 @@ def cmd_ask(args: argparse.Namespace) -> int:
         return 0 if failed == 0 else 2
     if not args.question or not args.question.strip():
         raise VitaTouchError("--question is required (or --batch FILE)")
-    rgb, tac, bg = _ask_images(args.rgb, args.tactile, background=args.background)
+    rgb, tac, bg, clip = _ask_images(args.rgb, args.tactile, background=args.background)
     engine = _load_engine(args)
     t0 = time.perf_counter()
-    ctx = engine.encode(rgb, tac, background=bg)
+    ctx = engine.encode(rgb, tac, background=bg, clip=clip)
     answer = engine.ask(ctx, args.question)
-    result = answer.to_dict()
+    result = _with_clip(answer.to_dict(), clip)
     result["latency_ms"] = round((time.perf_counter() - t0) * 1000, 1)
     print(json.dumps(result))
     return 0
@@ -300,6 +312,12 @@ def register(sub) -> None:
         choices=list(LLM_DTYPES),
         help="precision of the frozen LLM (default: the preset's; float32 for default, bfloat16 for paper)",
     )
+    p.add_argument(
+        "--tactile-frames",
+        type=int,
+        metavar="F",
+        help="frames of each press clip the model reads (default: the preset's; 1: one frame)",
+    )
     p.add_argument("--stage", choices=["1", "2", "all"], default="all")
     p.add_argument("--max-steps", type=int, help="cap the steps of each stage")
     p.add_argument("--stage1-steps", type=int)
@@ -360,7 +378,9 @@ def register(sub) -> None:
 
     p = sub.add_parser("ask", help="ask the model about a pair; prints JSON")
     p.add_argument("--rgb", help="RGB image")
-    p.add_argument("--tactile", help="tactile image")
+    p.add_argument(
+        "--tactile", help="tactile image, or a press clip (a video, a folder of frames, the station's .zip)"
+    )
     p.add_argument(
         "--background",
         help="the tactile sensor's frame with nothing pressed (estimated from the tactile image if left out)",

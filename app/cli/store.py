@@ -3,11 +3,48 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 
 from app.cli.common import open_store, store_args
 from vitatouch.errors import one_line
+
+
+def read_clip_for_store(path):
+    """``vitatouch.tactile.clip.for_store`` as the store's importers call a clip reader: a clip
+    it refuses (corrupt, empty, too long, frames of different sizes) is a ``StorageError``, so
+    that it is its row's one-line error and the other rows still import."""
+    from storage.errors import StorageError
+    from vitatouch.errors import VitaTouchError
+    from vitatouch.tactile.clip import for_store
+
+    try:
+        return for_store(path)
+    except VitaTouchError as exc:
+        raise StorageError(one_line(exc)) from None
+
+
+@contextlib.contextmanager
+def _decoders_quiet():
+    """Native stderr (file descriptor 2) to /dev/null: FFmpeg and OpenCV's own AVI reader write
+    their complaints about a damaged video there, beside the one line that says what is wrong.
+    Process-wide, so for the single-threaded command line only."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _read_clip_quietly(path):
+    with _decoders_quiet():
+        return read_clip_for_store(path)
 
 
 def cmd_import(args: argparse.Namespace) -> int:
@@ -16,7 +53,12 @@ def cmd_import(args: argparse.Namespace) -> int:
 
     with open_store(args) as store:
         report = import_dataset(
-            store, args.format, args.src, operator=args.operator, add_classes=args.add_classes
+            store,
+            args.format,
+            args.src,
+            operator=args.operator,
+            add_classes=args.add_classes,
+            clip_reader=_read_clip_quietly,
         )
     for err in report.errors:
         print(f"vitatouch import: skipped {one_line(err)}", file=sys.stderr)

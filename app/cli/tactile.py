@@ -188,6 +188,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             line=args.line or "",
             heightmaps=args.heightmaps,
             baselines=not args.no_baselines,
+            clips=not args.no_clips,
         )
     except ValueError as exc:  # the config names the field; say it as the flag
         raise VitaTouchError(str(exc).replace("SimConfig.", "--").replace("_", "-")) from None
@@ -221,6 +222,11 @@ def register(sub) -> None:
         "--heightmaps", action="store_true", help="also write ground-truth gel deformation maps (.npy, mm)"
     )
     p.add_argument("--no-baselines", action="store_true", help="skip the datasheet's baselines")
+    p.add_argument(
+        "--no-clips",
+        action="store_true",
+        help="write each touch's single frame only, not its press clip (tactile_clip/<pair>/)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)
 

@@ -31,6 +31,7 @@ def build_data_tab(station: Station) -> None:
         e_file = gr.File(label="Export", interactive=False)
 
     def on_import(fmt, src, add_classes, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
+        from app.cli.store import read_clip_for_store
         from storage.importers import import_dataset
 
         try:
@@ -41,6 +42,7 @@ def build_data_tab(station: Station) -> None:
                 (src or "").strip(),
                 operator=user.name,
                 add_classes=bool(add_classes),
+                clip_reader=read_clip_for_store,
                 progress=lambda r: progress(None, desc=f"{r.rows} rows"),
             )
         except USER_ERRORS as exc:

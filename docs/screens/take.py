@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from playwright.sync_api import expect, sync_playwright
 
+    from app.cli.store import read_clip_for_store
     from app.services import Station
     from app.ui import launch
     from storage.importers import import_dataset
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         check=True,
     )
     station = Station(tmp / "data", checkpoint=args.checkpoint, worker_idle_exit_s=5)
-    import_dataset(station.store, "vitaset", str(sim), operator="ana")
+    import_dataset(station.store, "vitaset", str(sim), operator="ana", clip_reader=read_clip_for_store)
     pair = json.loads((sim / "pairs.jsonl").read_text().splitlines()[0])
     port = free_port()
     launch(station, port=port, block=False)

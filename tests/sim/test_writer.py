@@ -190,12 +190,13 @@ def test_manifest_is_the_folder_import_format(dataset: Path) -> None:
     with open(dataset / "manifest.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 20
-    assert list(rows[0])[:4] == ["rgb", "tactile", "tactile_background", "part_id"]
+    assert list(rows[0])[:5] == ["rgb", "tactile", "tactile_background", "tactile_clip", "part_id"]
     for label_set in ("hardness", "roughness", "material", "defect"):
         assert label_set in rows[0]
     for r in rows:
         for col in ("rgb", "tactile", "tactile_background"):
             assert (dataset / r[col]).is_file()
+        assert (dataset / r["tactile_clip"] / "clip.json").is_file()
 
 
 def test_same_seed_same_files_whatever_the_workers(dataset: Path, tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 from sqlalchemy import func, select
 
+from app.cli.store import read_clip_for_store
 from storage.errors import StorageError
 from storage.exporters import export
 from storage.importers import import_dataset
@@ -264,7 +265,7 @@ def vitaset(tmp_path_factory) -> Path:
 
 def test_vitaset_import(sqlite_store, vitaset) -> None:
     pairs = [json.loads(line) for line in (vitaset / "pairs.jsonl").read_text().splitlines()]
-    report = import_dataset(sqlite_store, "vitaset", vitaset)
+    report = import_dataset(sqlite_store, "vitaset", vitaset, clip_reader=read_clip_for_store)
     assert report.errors == []
     assert (report.rows, report.added) == (4, 4)
     views = {v.rgb_sha: v for v in _samples(sqlite_store)}
@@ -278,12 +279,17 @@ def test_vitaset_import(sqlite_store, vitaset) -> None:
         assert v.labels == p["labels"]
         assert {"hardness", "roughness", "material", "defect"} <= set(v.labels)
         assert meta[v.id] == {"split": p["split"], "pair_id": p["pair_id"], "dataset": "vitasim"}
+        if p.get("tactile_clip"):  # the press, beside its contact frame
+            frames = [f for f in (vitaset / p["tactile_clip"]).iterdir() if f.name != "clip.json"]
+            assert v.clip is not None and v.clip["frames"] == len(frames) and v.clip["format"] == "frames"
+        else:
+            assert v.clip is None
     assert sqlite_store.label_set("material").open_vocabulary
     for name in ("hardness", "roughness", "defect", "defect_presence"):
         ls = sqlite_store.label_set(name)
         assert not ls.open_vocabulary
         assert set(ls.classes) == {p["labels"][name] for p in pairs}
-    again = import_dataset(sqlite_store, "vitaset", vitaset)
+    again = import_dataset(sqlite_store, "vitaset", vitaset, clip_reader=read_clip_for_store)
     assert (again.added, again.existing, again.labels_written) == (0, 4, 0)
 
 

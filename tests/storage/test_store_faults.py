@@ -46,7 +46,7 @@ def test_migrations_up_and_down(store, populated: bool) -> None:
         _populate(store)
     tables = set(inspect(store.engine).get_table_names())
     assert {"samples", "labels", "corrections", "adaptation_runs", "alembic_version"} <= tables
-    assert db.current_revision(store.engine) == "0004"
+    assert db.current_revision(store.engine) == "0005"
     # One step back: the turns lose the familiarity column and keep their rows.
     turns = store.review_queue(limit=1000) if populated else []
     db.downgrade(store.engine, "0001")
@@ -57,7 +57,7 @@ def test_migrations_up_and_down(store, populated: bool) -> None:
     db.downgrade(store.engine, "base")
     assert set(inspect(store.engine).get_table_names()) <= {"alembic_version"}
     db.upgrade(store.engine)
-    assert db.current_revision(store.engine) == "0004"
+    assert db.current_revision(store.engine) == "0005"
     _populate(store, 2)  # usable again after the round trip
     assert store.page_samples().total == 2
 

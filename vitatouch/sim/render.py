@@ -91,6 +91,41 @@ def render_tactile_frame(
     return img, pr
 
 
+#: Approach speed of the station's press (mm/s), drawn per touch in this range: a robot presses
+#: at a steady speed until the force is reached, and the speed differs a little between cells.
+PRESS_SPEED_MM_S = (0.4, 0.6)
+#: Most frames a press clip keeps (the last ones, ending at the deepest contact).
+CLIP_FRAMES = 16
+
+
+def render_press_clip(
+    obj: SimObject, touch: Touch, spec: SensorSpec, unit: optics.Optics, *, max_frames: int = CLIP_FRAMES
+) -> tuple[list[np.ndarray], list[float], contact.Press]:
+    """The touch as a press: the frames from first contact to the touch's force at the sensor's
+    frame rate, the sensor moving in at a steady speed, with the force of each frame.
+
+    The gel and the part compress in series (:mod:`vitatouch.tactile.contact`), so a soft part
+    needs a longer approach to reach the same force: its press lasts more frames, and each frame
+    deepens the imprint by less, where a hard part's imprint grows a full step a frame. At most
+    ``max_frames`` are kept, the last ones. The last frame is the touch's single frame
+    (:func:`render_tactile_frame`, the same pixels): single-frame data is unchanged. Returns
+    (frames, forces in N, the full press)."""
+    last, full = render_tactile_frame(obj, touch, spec, unit)
+    surf = tactile_surface(obj, touch, spec)
+    speed = float(np.random.default_rng(touch.seed + 13).uniform(*PRESS_SPEED_MM_S))
+    step = speed / spec.fps  # mm of approach a frame
+    n = min(max(int(np.ceil(full.approach_mm / step)), 1), max_frames)
+    frames, forces = [], []
+    for k in range(n - 1, 0, -1):  # approaches k steps short of the full one
+        pr = contact.press(surf, spec, depth_mm=full.approach_mm - k * step, stiffness_ratio=obj.stiffness)
+        rng = np.random.default_rng(touch.seed + 7 + 1000 * k)
+        frames.append(optics.render_tactile(pr.deformation_mm, spec, unit, rng=rng))
+        forces.append(round(pr.force_n, 3))
+    frames.append(last)
+    forces.append(round(full.force_n, 3))
+    return frames, forces, full
+
+
 def defect_footprint(
     obj: SimObject, touch: Touch, spec: SensorSpec, unit: optics.Optics, frame: np.ndarray
 ) -> int:

@@ -5,6 +5,7 @@ Layout::
     DIR/rgb/<pair>.jpg                 camera views
     DIR/tactile/<pair>.jpg             tactile frames
     DIR/tactile/background_unitK.png   each sensor unit's frame with nothing pressed
+    DIR/tactile_clip/<pair>/           each touch as a press clip: NN.jpg frames, clip.json
     DIR/heightmaps/<pair>.npy          ground-truth gel deformation, mm (with --heightmaps)
     DIR/pairs.jsonl                    one line per pair: labels and physical ground truth
     DIR/annotations.jsonl              one line per (pair, task): instruction, answer, split
@@ -38,7 +39,7 @@ from vitatouch.errors import VitaTouchError
 from vitatouch.imageio import save_rgb
 from vitatouch.sim.defects import DEFECT_TYPES
 from vitatouch.sim.objects import sample_object, sample_touch
-from vitatouch.sim.render import defect_footprint, render_tactile_frame, render_view
+from vitatouch.sim.render import defect_footprint, render_press_clip, render_tactile_frame, render_view
 from vitatouch.tactile import optics
 from vitatouch.tactile.specs import SensorSpec, get_sensor
 
@@ -73,6 +74,9 @@ class SimConfig:
         workers: processes (0: one per CPU).
         heightmaps: also write ground-truth deformation maps.
         baselines: fit the datasheet's baselines.
+        clips: also write each touch as a press clip (``tactile_clip/<pair>/``, the frames from
+            first contact to the touch's force, :func:`vitatouch.sim.render.render_press_clip`);
+            the single frame is written as without it.
     """
 
     objects: int = 186
@@ -88,6 +92,7 @@ class SimConfig:
     workers: int = 0
     heightmaps: bool = False
     baselines: bool = True
+    clips: bool = True
 
     def __post_init__(self) -> None:
         if self.objects < 1:
@@ -170,7 +175,15 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
     for k in range(cfg.pairs_per_object):
         touch = sample_touch(obj, k, rng, sensor_units=cfg.sensor_units)
         view = render_view(obj, touch)
-        tac, pr = render_tactile_frame(obj, touch, spec, units[touch.sensor_unit])
+        clip_rel, clip_info = None, {}
+        if cfg.clips:
+            frames, forces, pr = render_press_clip(obj, touch, spec, units[touch.sensor_unit])
+            tac = frames[-1]
+            clip_rel = f"tactile_clip/{touch.pair_id}"
+            clip_info = {"clip_frames": len(frames), "clip_forces_n": forces}
+            _write_clip(out / clip_rel, frames, forces, spec.fps, cfg.image_format)
+        else:
+            tac, pr = render_tactile_frame(obj, touch, spec, units[touch.sensor_unit])
         rgb_rel = f"rgb/{touch.pair_id}.{cfg.image_format}"
         tac_rel = f"tactile/{touch.pair_id}.{cfg.image_format}"
         save_rgb(out / rgb_rel, view, quality=92)
@@ -187,6 +200,7 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
                 "rgb": rgb_rel,
                 "tactile": tac_rel,
                 "tactile_background": f"tactile/background_unit{touch.sensor_unit}.png",
+                **({"tactile_clip": clip_rel} if clip_rel else {}),
                 "labels": {
                     "hardness": mat.hardness,
                     "roughness": mat.roughness,
@@ -217,6 +231,7 @@ def _generate_object(job: tuple[int, SimConfig, str]) -> list[dict]:
                     "sensor_unit": touch.sensor_unit,
                     "occluder": touch.occluder,
                     "glare": round(touch.glare * mat.gloss, 3),
+                    **clip_info,
                 },
             }
         )
@@ -261,6 +276,8 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     shutil.rmtree(out, ignore_errors=True)  # debris of an earlier interrupted run
     (out / "rgb").mkdir(parents=True)
     (out / "tactile").mkdir()
+    if cfg.clips:
+        (out / "tactile_clip").mkdir()
     if cfg.heightmaps:
         (out / "heightmaps").mkdir()
 
@@ -315,6 +332,16 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     }
 
 
+def _write_clip(folder: Path, frames: list[np.ndarray], forces: list[float], fps: float, fmt: str) -> None:
+    """A press clip as a frame folder (the station's clip format): ``NN.<fmt>`` in time order
+    and ``clip.json`` with the frame rate and each frame's force."""
+    folder.mkdir()
+    names = [f"{i:02d}.{fmt}" for i in range(len(frames))]
+    for name, frame in zip(names, frames, strict=True):
+        save_rgb(folder / name, frame, quality=95)
+    (folder / "clip.json").write_text(json.dumps({"names": names, "fps": fps, "forces": forces}))
+
+
 def _swap_into_place(partial: Path, final: Path) -> None:
     old = final.parent / f".{final.name}.vitasim-old"
     shutil.rmtree(old, ignore_errors=True)
@@ -359,6 +386,7 @@ def _annotations(rows: list[dict], seed: int) -> str:
                         "rgb": r["rgb"],
                         "tactile": r["tactile"],
                         "tactile_background": r["tactile_background"],
+                        **({"tactile_clip": r["tactile_clip"]} if r.get("tactile_clip") else {}),
                         "instruction": options[int(rng.integers(len(options)))],
                         "answer": r["labels"][label_set],
                     }
@@ -371,13 +399,17 @@ def _annotations(rows: list[dict], seed: int) -> str:
 def _manifest(rows: list[dict]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["rgb", "tactile", "tactile_background", "part_id", *LABEL_SETS])
+    clips = any(r.get("tactile_clip") for r in rows)
+    w.writerow(
+        ["rgb", "tactile", "tactile_background", *(["tactile_clip"] if clips else []), "part_id", *LABEL_SETS]
+    )
     for r in rows:
         w.writerow(
             [
                 r["rgb"],
                 r["tactile"],
                 r["tactile_background"],
+                *([r.get("tactile_clip") or ""] if clips else []),
                 r["object_id"],
                 *(r["labels"][k] for k in LABEL_SETS),
             ]

@@ -1,0 +1,195 @@
+"""Touch as a press: reading clips, picking their frames, and the model that reads several."""
+
+from __future__ import annotations
+
+import dataclasses
+import zipfile
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from vitatouch.config import preset
+from vitatouch.errors import ImageError
+from vitatouch.model import VitaTouch
+from vitatouch.tactile import clip as C
+from vitatouch.tactile import contact, optics
+from vitatouch.tactile.specs import get_sensor
+
+
+def _press_frames(n_before: int = 3, n_growing: int = 6, seed: int = 0) -> np.ndarray:
+    """Rendered GelSight frames: ``n_before`` of the flat gel (noise only), then a ball pressed
+    deeper each frame."""
+    spec = get_sensor("gelsight_mini")
+    unit = optics.Optics()
+    rng = np.random.default_rng(seed)
+    frames = []
+    zero = np.zeros(spec.shape, np.float32)
+    for _ in range(n_before):
+        frames.append(optics.render_tactile(zero, spec, unit, rng=rng))
+    for k in range(1, n_growing + 1):
+        dent = contact.ball_imprint(spec.shape, (160, 120), 3.0, 0.08 * k, spec.mm_per_px)
+        frames.append(optics.render_tactile(dent, spec, unit, rng=rng))
+    return np.stack(frames)
+
+
+def test_frame_selection_picks_the_frames_of_growing_contact():
+    frames = _press_frames()
+    chosen, positions = C.select_frames(frames, 5)
+    assert chosen[-1] == len(frames) - 1  # the deepest frame, always
+    assert all(i >= 3 for i in chosen), chosen  # none of the flat-gel frames before contact
+    assert chosen == sorted(chosen)
+    assert positions == [len(frames) - 1 - i for i in chosen]
+    one, pos = C.select_frames(frames[-1:], 5)
+    assert (one, pos) == ([0], [0])
+    assert C.select_frames(frames, 1) == ([len(frames) - 1], [0])
+
+
+def _avi(path, frames, fps=25.0):
+    h, w = frames.shape[1:3]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+def test_a_video_a_folder_and_the_container_read_as_the_same_press(tmp_path):
+    frames = _press_frames(1, 4)
+    _avi(tmp_path / "press.avi", frames)
+    video = C.read_clip(tmp_path / "press.avi")
+    assert len(video) == 5 and video.fps == 25.0
+    assert np.abs(video.frames.astype(int) - frames).mean() < 4  # MJPG is lossy, a little
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"f{i}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    (folder / "clip.json").write_text('{"fps": 30, "forces": [0, 1, 2, 3, 4]}')
+    clip = C.read_clip(folder)
+    assert (clip.frames == frames).all() and clip.fps == 30.0 and clip.forces == [0, 1, 2, 3, 4]
+    contact_png, data, info = C.for_store(folder)
+    assert info == {"frames": 5, "fps": 30.0, "width": 320, "height": 240, "format": "frames"}
+    back = C.read_clip(data)
+    assert (back.frames == frames).all() and back.names == [f"f{i}.png" for i in range(5)]
+    assert (C.read_clip(C.pack(clip)).frames == frames).all()
+    out = tmp_path / "exported"
+    C.unpack_to(data, out)
+    for i in range(5):
+        assert (out / f"f{i}.png").read_bytes() == (folder / f"f{i}.png").read_bytes()
+    assert cv2.imdecode(np.frombuffer(contact_png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].tolist() == (
+        frames[-1].tolist()
+    )
+
+
+def test_bad_clips_are_one_line_refusals(tmp_path):
+    def refused(source) -> str:
+        with pytest.raises(ImageError) as exc:
+            C.read_clip(source)
+        assert "\n" not in str(exc.value)
+        return str(exc.value)
+
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    assert "empty" in refused(tmp_path / "empty.mp4")
+    (tmp_path / "junk.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(5000))
+    assert "read" in refused(tmp_path / "junk.mp4") or "corrupt" in refused(tmp_path / "junk.mp4")
+    (tmp_path / "none").mkdir()
+    assert "no image frames" in refused(tmp_path / "none")
+    many = tmp_path / "many"
+    many.mkdir()
+    tiny = cv2.imencode(".png", np.zeros((40, 40, 3), np.uint8))[1].tobytes()
+    for i in range(1000):
+        (many / f"{i:04d}.png").write_bytes(tiny)
+    assert "1000 frames" in refused(many)
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    cv2.imwrite(str(mixed / "0.png"), np.zeros((40, 40, 3), np.uint8))
+    cv2.imwrite(str(mixed / "1.png"), np.zeros((48, 40, 3), np.uint8))
+    assert "different sizes" in refused(mixed)
+    assert "damaged" in refused(b"PK\x03\x04 not really a zip")
+    buf = tmp_path / "bad.zip"
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("clip.json", '{"names": ["missing.png"]}')
+    assert "damaged" in refused(buf)
+    (tmp_path / "photo.txt").write_text("hello")
+    assert "not a clip" in refused(tmp_path / "photo.txt")
+
+
+@pytest.fixture(scope="module")
+def clip_model():
+    cfg = preset("test")
+    cfg = dataclasses.replace(cfg, tactile=dataclasses.replace(cfg.tactile, frames=3))
+    torch.manual_seed(0)
+    model = VitaTouch(cfg).eval()
+    with torch.no_grad():  # a trained model's positions differ; zeros would hide a wrong index
+        model.tactile_frame_embedding.normal_(0, 0.5)
+    return model
+
+
+def test_one_frame_of_a_clip_model_is_a_clip_of_one_frame(clip_model):
+    from vitatouch.inference import Engine
+
+    engine = Engine(clip_model, {"tasks": {"hardness": ["Hard", "Soft"]}})
+    frames = _press_frames(1, 4)
+    single = engine.encode(None, frames[-1])
+    one = engine.encode(None, None, clip=C.Clip(frames[-1:]))
+    press = engine.encode(None, None, clip=C.Clip(frames))
+    assert torch.allclose(single.prefix, one.prefix, atol=1e-6)
+    assert (single.prefix - press.prefix).abs().max() > 1e-4  # the press is read
+
+
+def test_a_single_frame_model_reads_the_deepest_frame_of_a_clip(test_model):
+    from vitatouch.inference import Engine
+
+    engine = Engine(test_model, {"tasks": {"hardness": ["Hard", "Soft"]}})
+    frames = _press_frames(1, 4)
+    assert not hasattr(test_model, "tactile_frame_embedding")
+    a = engine.encode(None, frames[-1])
+    b = engine.encode(None, None, clip=C.Clip(frames))
+    assert torch.equal(a.prefix, b.prefix)
+
+
+def test_padded_frames_are_masked_out_of_the_cross_attention(clip_model):
+    torch.manual_seed(1)
+    tokens = torch.randn(1, 2, 16, clip_model.tactile_encoder.out_dim)
+    positions = torch.tensor([[2, 0]])
+    short = clip_model.encode_tactile(tokens=tokens, positions=positions, frame_mask=torch.ones(1, 2))
+    padded = torch.cat([torch.randn(1, 1, 16, tokens.shape[-1]) * 50, tokens], dim=1)
+    long = clip_model.encode_tactile(
+        tokens=padded, positions=torch.tensor([[0, 2, 0]]), frame_mask=torch.tensor([[0, 1, 1]])
+    )
+    assert torch.allclose(short, long, atol=1e-5)
+    moved = clip_model.encode_tactile(
+        tokens=tokens, positions=torch.tensor([[5, 0]]), frame_mask=torch.ones(1, 2)
+    )
+    assert not torch.allclose(short, moved, atol=1e-4)  # a frame's place in the press matters
+
+
+def test_a_clip_model_trains_saves_and_answers_from_a_clip(tiny_data, tmp_path):
+    from vitatouch.checkpoint import load_checkpoint
+    from vitatouch.data import load_pairs
+    from vitatouch.inference import Engine
+    from vitatouch.train import TrainConfig, TrainData, pretrain
+
+    pairs = load_pairs(tiny_data)
+    assert all(p.tactile_clip is not None and p.tactile_clip.is_dir() for p in pairs)
+    out = tmp_path / "clipck"
+    pretrain(
+        tiny_data,
+        out,
+        preset_name="test",
+        progress=False,
+        tactile_frames=3,
+        cfg=TrainConfig(stage1_steps=2, stage2_steps=2, stage1_batch=6, stage2_batch=2, stage2_align_batch=3),
+    )
+    model, meta = load_checkpoint(out)
+    assert model.cfg.tactile.frames == 3
+    data = TrainData(model, pairs[:4], pairs[4:6], progress=False)
+    assert data.tactile_images.shape[:2] == (6, 3) and data.tactile_tokens.shape[:2] == (6, 3)
+    assert data.tactile_positions[:, -1].eq(0).all() and data.tactile_frame_mask[:, -1].all()
+    engine = Engine(model, meta)
+    clip = C.read_clip(pairs[0].tactile_clip)
+    a = engine.ask(engine.encode(None, None, clip=clip), "Is it hard or soft?")
+    b = Engine(*load_checkpoint(out)).ask(
+        Engine(*load_checkpoint(out)).encode(None, None, clip=clip), "Is it hard or soft?"
+    )
+    assert a.label == b.label and a.confidence == pytest.approx(b.confidence, abs=1e-5)
