@@ -17,11 +17,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from vitatouch.errors import SensorError, VitaTouchError, one_line
-from vitatouch.tactile.capture import TactileSource, average_frames, list_video_devices, open_source
+from vitatouch.tactile.capture import (
+    PressRecorder,
+    TactileSource,
+    average_frames,
+    list_video_devices,
+    open_source,
+    record_press,
+)
+from vitatouch.tactile.clip import MAX_CLIP_FRAMES, Clip
 from vitatouch.tactile.specs import SENSORS, SensorSpec, get_sensor
 
 #: Frames averaged for a background (the untouched gel): enough to cancel most sensor noise.
 BACKGROUND_FRAMES = 10
+#: Longest a captured press may last, from first contact to its deepest frame (the clip's cap).
+PRESS_MAX_S = 4.0
+#: Longest *Capture press* waits for the part to touch the gel.
+PRESS_WAIT_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +80,7 @@ class SensorSession:
         self.background: np.ndarray | None = None
         self.frames = 0
         self.reconnects = 0
+        self.pressing = False  # a press is being recorded (the live view then reads no frames)
         self._closed = False
         self._open()  # the first open fails loudly: a wrong pick is the operator's to fix
 
@@ -118,6 +131,39 @@ class SensorSession:
         background (the reference every depth and every captured sample uses)."""
         self.background = average_frames(self.read, n_frames)
         return self.background
+
+    def press_limits(self) -> tuple[int, int]:
+        """(the most frames a press keeps, the frames waited for contact) at the sensor's rate."""
+        fps = self.spec.fps or 25.0
+        return max(1, min(MAX_CLIP_FRAMES, round(fps * PRESS_MAX_S))), max(1, round(fps * PRESS_WAIT_S))
+
+    def record_press(self, on_frame: Callable[[np.ndarray, PressRecorder], None] | None = None) -> Clip:
+        """Record a press as a clip: from the first frame that leaves this session's background
+        (without one, the first frame read stands for the untouched gel) to the deepest, at
+        most :data:`PRESS_MAX_S` long, waiting at most :data:`PRESS_WAIT_S` for contact.
+        ``on_frame`` sees each frame as it is read (the live view of the growing press); while a
+        press records, :attr:`pressing` is True.
+
+        Raises:
+            SensorError: no contact in time, the sensor was lost, or a press is being recorded
+                already (one line each).
+        """
+        max_frames, wait_frames = self.press_limits()
+        with self._lock:
+            if self.pressing:
+                raise SensorError("a press is being recorded already; wait for it to end")
+            self.pressing = True
+        try:
+            return record_press(
+                self.read,
+                self.background,
+                fps=self.spec.fps,
+                max_frames=max_frames,
+                wait_frames=wait_frames,
+                on_frame=on_frame,
+            )
+        finally:
+            self.pressing = False
 
     def _drop(self) -> None:
         src, self._src = self._src, None

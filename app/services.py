@@ -32,6 +32,7 @@ from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
 from vitatouch.inference import SCORED_AS, Answer, Engine, PairContext
 from vitatouch.prompts import TASKS
+from vitatouch.tactile.clip import Clip, for_store, read_clip
 
 #: What each role may do (engineers may do everything operators may).
 PERMISSIONS = {
@@ -285,6 +286,8 @@ class Inspection:
     rgb: np.ndarray | None = None
     tactile: np.ndarray | None = None
     background: np.ndarray | None = None
+    clip: Clip | None = None  # the press clip the touch came with (its contact frame: tactile)
+    clip_info: dict | None = None  # as stored: frames, fps, format, width, height
     history: list[tuple[str, str]] = field(default_factory=list)
     turns: list[dict] = field(default_factory=list)  # {id, task, label, classes}
     turn_at: dict[int, int] = field(default_factory=dict)  # chat message index -> index in turns
@@ -308,6 +311,47 @@ def read_upload(path: str | Path | None, what: str) -> tuple[bytes, np.ndarray] 
         )
     data = p.read_bytes()
     return data, load_rgb(data, what=what)
+
+
+@dataclass
+class ClipUpload:
+    """An uploaded press clip, read and checked whole: what the store keeps of it (its contact
+    frame as PNG, its bytes, its info) and the clip itself, for the engine and the views."""
+
+    contact_png: bytes
+    data: bytes
+    info: dict
+    clip: Clip
+
+
+def read_clip_upload(path: str | Path | None, what: str = "tactile clip") -> ClipUpload | None:
+    """An uploaded press clip (a video, mp4/mov/avi/mkv, or the station's .zip of frames), or
+    None when nothing was uploaded. The bytes decide what it is, not the name; anything else
+    (empty, not a clip, corrupt, more frames than a press has, frames of different sizes) is a
+    one-line :class:`ImageError`, before anything is stored."""
+    if path is None or path == "":
+        return None
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except OSError:
+        raise VitaTouchError(f"the {what} upload is gone; upload it again") from None
+    if size > MAX_UPLOAD_BYTES:
+        raise VitaTouchError(
+            f"the {what} is {size / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES // 2**20} MB"
+        )
+    contact, data, info = for_store(p.read_bytes(), what=what)
+    return ClipUpload(contact, data, info, read_clip(data, what=what))
+
+
+def clip_words(info: dict | None) -> str:
+    """A stored clip's info in words: "press clip, 12 frames at 25 fps" ("" without a clip)."""
+    if not info:
+        return ""
+    fps = info.get("fps")
+    rate = f" at {fps:g} fps" if isinstance(fps, int | float) and fps > 0 else ""
+    n = info.get("frames")
+    return f"press clip, {n} frame{'' if n == 1 else 's'}{rate}"
 
 
 class Station:
@@ -491,13 +535,16 @@ class Station:
         part: str | None = None,
         background_path: str | None = None,
         session_key: str = "",
+        clip_path: str | None = None,
     ) -> Inspection:
-        """Store the pair as a sample and encode it: the start of an inspection."""
+        """Store the pair as a sample and encode it: the start of an inspection. ``clip_path``:
+        the press as a clip (a video or the station's .zip), beside the tactile image or instead
+        of it (then its deepest frame is the tactile image)."""
         user = self.access.require(username, "inspect")
         self.check_disk()
         return self._store_pair(
             user,
-            *self._read_pair(rgb_path, tactile_path, background_path),
+            *self._read_pair(rgb_path, tactile_path, background_path, clip_path),
             part=part,
             session_key=session_key,
         )
@@ -512,30 +559,47 @@ class Station:
             raise VitaTouchError(problem)
 
     @staticmethod
-    def _read_pair(rgb_path, tactile_path, background_path) -> tuple:
+    def _read_pair(rgb_path, tactile_path, background_path, clip_path=None) -> tuple:
         rgb = read_upload(rgb_path, "RGB image")
         tac = read_upload(tactile_path, "tactile image")
         bg = read_upload(background_path, "tactile background")
-        if rgb is None and tac is None:
-            raise VitaTouchError("upload an RGB image, a tactile image, or both")
-        if bg is not None and tac is None:
+        clip = read_clip_upload(clip_path)
+        if rgb is None and tac is None and clip is None:
+            raise VitaTouchError("upload an RGB image, a tactile image (or a press clip), or both")
+        if bg is not None and tac is None and clip is None:
             raise VitaTouchError("a tactile background needs its tactile image")
-        return rgb, tac, bg
+        return rgb, tac, bg, clip
 
     def _store_pair(
-        self, user: User, rgb, tac, bg, *, part: str | None, session_key: str = "", **robot
+        self,
+        user: User,
+        rgb,
+        tac,
+        bg,
+        clip: ClipUpload | None = None,
+        *,
+        part: str | None,
+        session_key: str = "",
+        **robot,
     ) -> Inspection:
+        # A clip is stored beside its tactile image: the one given, else its contact frame.
+        with_clip = {} if clip is None else {"tactile_clip": clip.data, "clip_info": clip.info}
+        tactile = tac[0] if tac else clip.contact_png if clip else None
         sid, _, _ = self.store.add_labelled_sample(
             rgb=rgb[0] if rgb else None,
-            tactile=tac[0] if tac else None,
+            tactile=tactile,
             background=bg[0] if bg else None,
             part=(part or "").strip() or None,
             operator=user.name,
             source="upload",
+            **with_clip,
             **robot,
         )
         ctx = self.engine.encode(
-            rgb[1] if rgb else None, tac[1] if tac else None, background=bg[1] if bg else None
+            rgb[1] if rgb else None,
+            tac[1] if tac else None,
+            background=bg[1] if bg else None,
+            **({} if clip is None else {"clip": clip.clip}),
         )
         conv = self.store.start_conversation(sid, user.name)
         return Inspection(
@@ -543,8 +607,10 @@ class Station:
             conv,
             ctx,
             rgb[1] if rgb else None,
-            tac[1] if tac else None,
+            tac[1] if tac else clip.clip.contact if clip else None,  # the depth view's frame
             bg[1] if bg else None,
+            clip=clip.clip if clip else None,
+            clip_info=clip.info if clip else None,
             session_key=session_key,
             operator=user.name,
         )
@@ -558,12 +624,14 @@ class Station:
         part: str | None = None,
         background_path: str | None = None,
         client_key: str | None = None,
+        clip_path: str | None = None,
     ) -> dict:
         """A robot cell's ``/inspect``: store the pair, answer the closed-set questions, return
         the verdict. One part, one sample: under a ``client_key`` (the robot's part and attempt
         id) a repeat gets the first reply and stores nothing, also after the station died between
         the sample and the reply (the reply is then made from the stored sample); without one,
-        the same images of the same part within :data:`ROBOT_REPEAT_S` are a repeat too."""
+        the same images of the same part within :data:`ROBOT_REPEAT_S` are a repeat too.
+        ``clip_path``: the press as a clip, beside the tactile image or instead of it."""
         user = self.access.require(username, "inspect")
         key = (client_key or "").strip() or None
         if key is not None:
@@ -572,10 +640,13 @@ class Station:
             if (found := self.store.robot_request(user.name, key)) is not None:
                 return self._repeat(user, *found, f"client key {key!r} was inspected already")
         self.check_disk()
-        rgb, tac, bg = self._read_pair(rgb_path, tactile_path, background_path)
+        rgb, tac, bg, clip = self._read_pair(rgb_path, tactile_path, background_path, clip_path)
         part = (part or "").strip() or None
         if key is None:
-            sha = [hashlib.sha256(x[0]).hexdigest() if x else None for x in (rgb, tac, bg)]
+            # A clip alone is stored with its contact frame as the tactile image: that is its image.
+            touch = tac[0] if tac else clip.contact_png if clip else None
+            files = (rgb[0] if rgb else None, touch, bg[0] if bg else None)
+            sha = [hashlib.sha256(x).hexdigest() if x else None for x in files]
             since = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=ROBOT_REPEAT_S)
             found = self.store.recent_robot_request(
                 user.name, rgb=sha[0], tactile=sha[1], background=sha[2], part=part, since=since
@@ -584,7 +655,7 @@ class Station:
                 why = f"the same images of {f'part {part}' if part else 'the same part'} were inspected"
                 return self._repeat(user, *found, f"{why} {ROBOT_REPEAT_S:.0f} s ago or less")
         try:
-            ins = self._store_pair(user, rgb, tac, bg, part=part, robot_request=True, client_key=key)
+            ins = self._store_pair(user, rgb, tac, bg, clip, part=part, robot_request=True, client_key=key)
         except StorageError:
             if key is None or (found := self.store.robot_request(user.name, key)) is None:
                 raise
@@ -707,9 +778,18 @@ class Station:
 
     def _inspection_of(self, operator: str, sample_id: int) -> Inspection:
         rgb, tac, bg = jobs.sample_images(self.store, sample_id)
-        ctx = self.engine.encode(rgb, tac, background=bg)
+        clip, info = self._stored_clip(sample_id)
+        ctx = self.engine.encode(rgb, tac, background=bg, **({} if clip is None else {"clip": clip}))
         conv = self.store.start_conversation(sample_id, operator)
-        return Inspection(sample_id, conv, ctx, rgb, tac, bg)
+        return Inspection(sample_id, conv, ctx, rgb, tac, bg, clip=clip, clip_info=info)
+
+    def _stored_clip(self, sample_id: int) -> tuple[Clip | None, dict | None]:
+        """A stored sample's press clip and its info, or (None, None) for a single frame."""
+        found = self.store.sample_clip(sample_id)
+        if found is None:
+            return None, None
+        data, info = found
+        return read_clip(data, what=f"sample {sample_id}'s tactile clip"), info
 
     def _record(self, ins: Inspection, question: str, ans: Answer) -> int:
         turn = self.store.record_turn(

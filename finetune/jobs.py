@@ -480,8 +480,22 @@ def sample_images(
     return rgb, tac, bg
 
 
-def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]]):
-    return [(sid, label, *sample_images(store, sid)) for sid, label in ids_labels]
+def sample_clip(store: Store, sample_id: int):
+    """A stored sample's press clip (:class:`vitatouch.tactile.clip.Clip`), or None where it has
+    none. A clip that cannot be read raises :class:`VitaTouchError` naming the sample."""
+    from vitatouch.tactile.clip import read_clip
+
+    found = store.sample_clip(sample_id)
+    return None if found is None else read_clip(found[0], what=f"sample {sample_id} tactile clip")
+
+
+def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]], *, clips: bool = False):
+    """Adaptation items (id, label, rgb, tactile, background[, clip]); ``clips``: with each
+    sample's press clip, for a model that reads clips."""
+    return [
+        (sid, label, *sample_images(store, sid), *((sample_clip(store, sid),) if clips else ()))
+        for sid, label in ids_labels
+    ]
 
 
 class Runner:
@@ -561,7 +575,9 @@ class Runner:
                     raise Cancelled()
                 progress({"phase": "encoding", "step": done, "total": total})
 
-            items = _load_items(store, ids["train"] + ids["val"] + ids["test"])
+            items = _load_items(
+                store, ids["train"] + ids["val"] + ids["test"], clips=model.cfg.tactile.frames > 1
+            )
             examples = encode_examples(model, items, progress=encoding)
             n_train, n_val = len(ids["train"]), len(ids["val"])
             train, val = examples[:n_train], examples[n_train : n_train + n_val]

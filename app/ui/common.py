@@ -19,6 +19,7 @@ from app.services import (
     AccessDenied,
     Inspection,
     Station,
+    clip_words,
     defect_probability,
     measured_words,
 )
@@ -27,10 +28,16 @@ from storage.errors import StorageError
 from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.familiarity import worst_score
 from vitatouch.imageio import open_image
+from vitatouch.tactile.clip import Clip, is_clip_bytes, pack
 
 USER_ERRORS = (VitaTouchError, StorageError, AccessDenied)
 #: 3D view pages kept on disk (each ~1.2 MB: viser's client and one mesh); older ones are removed.
 VIEWS_KEPT = 64
+#: What the press clip upload takes: videos OpenCV reads, and the station's own .zip of frames.
+CLIP_TYPES = [".mp4", ".mov", ".avi", ".mkv", ".zip"]
+#: A press clip is played slowed down to last at least this long (a press at 25 fps is over in
+#: half a second, too fast to see the contact grow).
+CLIP_PLAY_S = 2.0
 
 
 def _user(request: gr.Request | None) -> str | None:
@@ -134,6 +141,115 @@ def _checked_upload(what: str):
         return gr.update()
 
     return check
+
+
+def _clip_problem(path: str | Path, what: str) -> None:
+    """Refuse a file that is over the upload limit or, by its first bytes, not a clip (a video
+    or the station's zip container); its frames are checked when the station reads it."""
+    p = Path(path)
+    if p.stat().st_size > MAX_UPLOAD_BYTES:
+        raise VitaTouchError(f"the {what} is over the {MAX_UPLOAD_BYTES // 2**20} MB limit")
+    with open(p, "rb") as f:
+        head = f.read(64)
+    if not head:
+        raise VitaTouchError(f"the {what} is an empty file")
+    if not is_clip_bytes(head):
+        kinds = ", ".join(CLIP_TYPES)
+        raise VitaTouchError(f"the {what} is not a video or a clip of frames ({kinds})")
+
+
+def _checked_clip_upload(what: str = "press clip"):
+    """The clip upload's ``upload`` handler (raw payload): a clip passes, anything else is
+    refused with its one-line reason and the slot cleared."""
+
+    def check(payload):
+        path = payload.get("path") if isinstance(payload, dict) else None
+        if not path:
+            return gr.update()
+        try:
+            upload_root = Path(gr.utils.get_upload_folder()).resolve()
+            if not Path(path).resolve().is_relative_to(upload_root):
+                raise VitaTouchError(f"the {what} is not an uploaded file")
+            _clip_problem(path, what)
+        except (VitaTouchError, OSError) as exc:
+            gr.Warning(one_line(exc))
+            return None
+        return gr.update()
+
+    return check
+
+
+def clip_path(payload, what: str = "press clip") -> str | None:
+    """A clip input's file (``preprocess=False``), checked from its first bytes (size, a video
+    or the station's container) before anything decodes it; None when nothing was given.
+
+    Raises:
+        gr.Error: the file is refused, with its one-line reason.
+    """
+    if payload is None:
+        return None
+    path = payload.get("path") if isinstance(payload, dict) else payload if isinstance(payload, str) else None
+    try:
+        if not path:
+            raise VitaTouchError(f"the {what} has no file; upload it again")
+        _clip_problem(path, what)
+    except (VitaTouchError, OSError) as exc:
+        _fail(exc)
+    return str(path)
+
+
+def save_press(clip: Clip) -> str:
+    """A captured press as the station's container (lossless frames, its rate), written into the
+    upload folder, where the clip input takes it from (returns the file's path)."""
+    folder = Path(gr.utils.get_upload_folder()) / uuid.uuid4().hex
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "press.zip"
+    path.write_bytes(pack(clip))
+    return str(path)
+
+
+def clip_video(clip: Clip, folder: Path) -> tuple[Path, float]:
+    """The clip as a WebM (VP8) the browser's player plays, written into ``folder``; slowed down
+    to last at least :data:`CLIP_PLAY_S`. Returns (the file, the rate it plays at)."""
+    import cv2
+
+    fps = clip.fps or 25.0
+    play = max(1.0, min(fps, len(clip) / CLIP_PLAY_S))
+    h, w = clip.frames.shape[1:3]
+    size = (w + w % 2, h + h % 2)  # the encoder wants even sides
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{uuid.uuid4().hex}.webm"
+    # WebM/VP8 plays in every Chromium (an mp4 needs H.264, which OpenCV's wheels do not write).
+    # OpenCV prints one harmless line that the tag is mapped to the codec's own.
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), play, size)
+    if not out.isOpened():
+        raise VitaTouchError("this station cannot write a video to play the clip")
+    try:
+        # One frame alone does not play: a clip of one frame is held for the whole second.
+        frames = list(clip.frames) if len(clip) > 1 else [clip.frames[0]] * max(2, round(play))
+        for frame in frames:
+            if (frame.shape[1], frame.shape[0]) != size:
+                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+            out.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    finally:
+        out.release()
+    return path, play
+
+
+def _clip_view(ins: Inspection):
+    """The player's update for the inspected part: its press clip, labelled with its frames and
+    rate, or hidden when the touch was one frame."""
+    if ins.clip is None:
+        return gr.update(value=None, visible=False)
+    try:
+        path, play = clip_video(ins.clip, Path(gr.utils.get_upload_folder()) / "clips")
+    except (VitaTouchError, OSError) as exc:
+        gr.Warning(f"the press clip cannot be shown: {one_line(exc)}")
+        return gr.update(value=None, visible=False)
+    words = clip_words(ins.clip_info or ins.clip.info()) or f"press clip, {len(ins.clip)} frames"
+    fps = ins.clip.fps
+    slowed = f", played at {play / fps:.2g}x" if fps and play < fps - 1e-6 else ""
+    return gr.update(value=str(path), visible=True, label=f"{words[0].upper()}{words[1:]}{slowed}")
 
 
 def image_path(payload, what: str) -> str | None:

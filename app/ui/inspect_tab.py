@@ -4,23 +4,29 @@ the verdict and the depth/3D views."""
 from __future__ import annotations
 
 import html
+import threading
 import uuid
 from dataclasses import dataclass
 
 import gradio as gr
 
 from app.capture import BACKGROUND_FRAMES, SensorRegistry, device_choices, sensor_names
-from app.services import QUICK_QUESTIONS, Inspection, Station
+from app.services import QUICK_QUESTIONS, Inspection, Station, clip_words
 from app.ui.common import (
+    CLIP_TYPES,
     USER_ERRORS,
     _answer_text,
+    _checked_clip_upload,
     _checked_upload,
+    _clip_view,
     _fail,
     _touch_views,
     _user,
     _verdict_html,
     _views_dir,
+    clip_path,
     image_path,
+    save_press,
 )
 from vitatouch.errors import VitaTouchError, one_line
 
@@ -47,6 +53,7 @@ class InspectTab:
 
     rgb: gr.Image
     tactile: gr.Image
+    clip: gr.File
     background: gr.Image
     sensor: SensorPanel
     part: gr.Textbox
@@ -63,7 +70,13 @@ class InspectTab:
     correct_btn: gr.Button
     correct_status: gr.Markdown
     depth_img: gr.Image
+    clip_player: gr.Video
     viewer_html: gr.HTML
+
+
+#: How often the live view shows the press while *Capture press* records it.
+PRESS_PREVIEW_S = 0.4
+DEPTH_LABEL = "Depth (mm)"
 
 
 def build_inspect_tab(
@@ -96,6 +109,13 @@ def _layout() -> InspectTab:
                 type="filepath",
                 format="png",  # captured frames are stored losslessly (not webp)
                 sources=["upload", "clipboard"],
+            )
+            clip = gr.File(
+                elem_id="clip-input",
+                label="Press clip (optional: a video or the station's .zip)",
+                file_types=CLIP_TYPES,
+                type="filepath",
+                height=90,
             )
             background = gr.Image(
                 elem_id="background-input",
@@ -139,11 +159,21 @@ def _layout() -> InspectTab:
                 correct_btn = gr.Button("Save correction", elem_id="correct-btn")
                 correct_status = gr.Markdown(elem_id="correct-status")
     with gr.Row():
-        depth_img = gr.Image(label="Depth (mm)", interactive=False)
+        depth_img = gr.Image(label=DEPTH_LABEL, interactive=False, elem_id="depth-view")
+        # The press the touch came with, beside the depth of its deepest frame (shown with a clip).
+        clip_player = gr.Video(
+            label="Press clip",
+            interactive=False,
+            autoplay=True,
+            loop=True,
+            visible=False,
+            elem_id="clip-player",
+        )
         viewer_html = gr.HTML(label="3D touch", elem_id="viewer")
     return InspectTab(
         rgb=rgb,
         tactile=tactile,
+        clip=clip,
         background=background,
         sensor=sensor,
         part=part,
@@ -160,6 +190,7 @@ def _layout() -> InspectTab:
         correct_btn=correct_btn,
         correct_status=correct_status,
         depth_img=depth_img,
+        clip_player=clip_player,
         viewer_html=viewer_html,
     )
 
@@ -205,7 +236,7 @@ def _key(request: gr.Request | None) -> str:
 
 def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab: InspectTab) -> None:
     """The sensor panel's events: connect, capture the background and a press, live depth."""
-    p, background, tactile = tab.sensor, tab.background, tab.tactile
+    p, background, tactile, clip = tab.sensor, tab.background, tab.tactile, tab.clip
 
     def on_refresh():
         return gr.update(choices=_device_choices())
@@ -230,14 +261,60 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
         return bg, f"Background captured ({BACKGROUND_FRAMES} frames averaged)."
 
     def on_press(request: gr.Request):
+        # The press is recorded on a thread at the sensor's rate; the live view shows it growing
+        # meanwhile. The clip goes to the clip input, its deepest frame to the tactile image.
         try:
             sess = _sensor(request)
-            frame = sess.read()
         except USER_ERRORS as exc:
             _fail(exc)
+        seen: dict = {}
+        result: dict = {}
+        done = threading.Event()
+
+        def watch(frame, rec):
+            seen["frame"], seen["rec"] = frame, rec
+
+        def record():
+            try:
+                result["clip"] = sess.record_press(watch)
+            except Exception as exc:  # said below, by the handler
+                result["error"] = exc
+            finally:
+                done.set()
+
+        threading.Thread(target=record, name="vitatouch-press", daemon=True).start()
+        shown = None
+        while not done.wait(PRESS_PREVIEW_S):
+            frame, rec = seen.get("frame"), seen.get("rec")
+            if frame is None or frame is shown:
+                continue
+            shown = frame
+            if rec.started:
+                status = f"Recording the press: {len(rec.frames)} frames since first contact."
+            else:
+                status = "Waiting for the press: put the part on the gel."
+            yield gr.update(), gr.update(), gr.update(), _live_depth(frame, sess.background), status
+        if "error" in result:
+            exc = result["error"]
+            if isinstance(exc, USER_ERRORS):
+                _fail(exc)
+            raise exc
+        press = result["clip"]
+        try:
+            saved = save_press(press)
+        except OSError as exc:
+            _fail(VitaTouchError(f"the press could not be saved: {exc.strerror or exc}"))
         bg = sess.background if sess.background is not None else gr.update()
         note = "" if sess.background is not None else " No background yet: depth is estimated."
-        return frame, bg, f"Press captured from {html.escape(sess.describe)}.{note}"
+        words = clip_words(press.info())
+        yield (
+            press.contact,
+            bg,
+            saved,
+            _live_depth(press.contact, sess.background),
+            f"Press captured from {html.escape(sess.describe)} ({words}, first contact to the "
+            f"deepest; the deepest is the tactile image).{note}",
+        )
 
     def on_live(on):
         return gr.Timer(active=bool(on))
@@ -245,10 +322,10 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
     def on_sensor_tick(request: gr.Request):
         try:
             sess = _sensor(request)
+            if sess.pressing:  # Capture press shows the press; the timer takes none of its frames
+                return gr.update(), gr.update()
             frame = sess.read()
-            from app.heightmap import depth_figure_png, depth_map
-
-            img = depth_figure_png(depth_map(frame, sess.background))
+            img = _live_depth(frame, sess.background)
         except USER_ERRORS as exc:
             # Said on the panel, not as a pop-up every half second; the timer keeps running,
             # so the preview comes back by itself when the sensor does.
@@ -264,7 +341,13 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
     p.refresh.click(on_refresh, None, p.device, api_name=False)
     p.connect.click(on_connect, [p.device, p.kind], p.status, api_name=False)
     p.background.click(on_background, None, [background, p.status], api_name=False, show_progress_on=p.status)
-    p.press.click(on_press, None, [tactile, background, p.status], api_name=False, show_progress_on=p.status)
+    p.press.click(
+        on_press,
+        None,
+        [tactile, background, clip, p.preview, p.status],
+        api_name=False,
+        show_progress_on=p.status,
+    )
     p.live.change(on_live, p.live, p.timer, api_name=False)
     p.timer.tick(on_sensor_tick, None, [p.preview, p.status], api_name=False)
 
@@ -276,7 +359,7 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
 
 def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab) -> None:
     """Inspect this pair, and new images retiring the inspected part."""
-    rgb, tactile, background = tab.rgb, tab.tactile, tab.background
+    rgb, tactile, background, clip = tab.rgb, tab.tactile, tab.background, tab.clip
     # Everything about the inspected part, the correction form whole among it: a correction
     # typed for one part must never be saved against the next one's answer.
     panels = [
@@ -294,7 +377,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
     ]
     cleared_form = (gr.update(choices=[], value=None), "", "", None, "")
 
-    def on_inspect(rgb, tac, bg, part_name, request: gr.Request):
+    def on_inspect(rgb, tac, bg, press, part_name, request: gr.Request):
         # The images arrive as Gradio sent them (preprocess=False): checked from their headers
         # here, before anything decodes them, then read by the station itself.
         try:
@@ -305,18 +388,23 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
                 part=part_name,
                 background_path=image_path(bg, "tactile background"),
                 session_key=getattr(request, "session_hash", None) or uuid.uuid4().hex,
+                clip_path=clip_path(press, "press clip"),
             )
             v = station.verdict(_user(request), ins)
         except USER_ERRORS as exc:
             _fail(exc)
         depth, html3d = _touch_views(viewer, ins, _views_dir(station))
-        msg = f"Sample {ins.sample_id} stored; encoded in {ins.ctx.encode_ms:.0f} ms."
-        return ins, [], msg, _verdict_html(v), depth, html3d, *cleared_form
+        # With a clip, the depth is its deepest frame's (the tactile image given, else its last).
+        label = f"{DEPTH_LABEL}: the press's deepest frame" if ins.clip is not None else DEPTH_LABEL
+        with_clip = f" with its {clip_words(ins.clip_info)}" if ins.clip_info else ""
+        msg = f"Sample {ins.sample_id} stored{with_clip}; encoded in {ins.ctx.encode_ms:.0f} ms."
+        depth = gr.update(value=depth, label=label)
+        return ins, [], msg, _verdict_html(v), depth, html3d, *cleared_form, _clip_view(ins)
 
     tab.inspect_btn.click(
         on_inspect,
-        [rgb, tactile, background, tab.part],
-        panels,
+        [rgb, tactile, background, clip, tab.part],
+        [*panels, tab.clip_player],
         api_name=False,
         preprocess=False,  # image_path checks each image's header first
         show_progress_on=tab.status,  # a refusal is said there and in a toast; the panels stay
@@ -330,6 +418,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
     # otherwise fail on it later, at Inspect, with a bare "Error" on every panel.
     for component, what in ((rgb, "RGB image"), (tactile, "tactile image"), (background, "background")):
         component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
+    clip.upload(_checked_clip_upload("press clip"), clip, clip, preprocess=False, api_name=False)
 
     def on_new_images(ins: Inspection | None):
         # New images (uploaded, captured or cleared) are not the inspected part: the chat,
@@ -339,7 +428,11 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
         return None, [], note, "", None, "", *cleared_form
 
-    for component in (rgb, tactile, background):
+    def on_new_clip():
+        # The inspected part's press goes with it (a new clip, image or capture is another part).
+        return gr.update(value=None, visible=False)
+
+    for component in (rgb, tactile, background, clip):
         component.change(
             on_new_images,
             state,
@@ -347,6 +440,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
             api_name=False,
             concurrency_id="inspection",
         )
+        component.change(on_new_clip, None, tab.clip_player, api_name=False, concurrency_id="inspection")
 
 
 def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
@@ -516,6 +610,13 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
         return ins
 
     chat.clear(on_clear, [state], [state], api_name=False)
+
+
+def _live_depth(frame, background):
+    """The live view's depth plot of one sensor frame."""
+    from app.heightmap import depth_figure_png, depth_map
+
+    return depth_figure_png(depth_map(frame, background))
 
 
 def _device_choices() -> list[tuple[str, str]]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import gradio as gr
 import pandas as pd
 
-from app.services import Station
+from app.services import Station, clip_words
 from app.ui.common import USER_ERRORS, _date, _fail, _pct, _user
 from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError
@@ -40,7 +40,7 @@ def build_review_tab(station: Station) -> None:
             browse_btn = gr.Button("Show samples")
         gallery = gr.Gallery(label="Samples (RGB | touch)", columns=8, height=260)
         samples_table = gr.Dataframe(
-            pd.DataFrame(columns=["id", "part", "operator", "created", "labels"]),
+            pd.DataFrame(columns=["id", "part", "operator", "created", "labels", "touch"]),
             label="Samples",
             interactive=False,
         )
@@ -79,6 +79,8 @@ def build_review_tab(station: Station) -> None:
                     "operator": s.operator,
                     "created": s.created_at.strftime("%Y-%m-%d %H:%M"),
                     "labels": ", ".join(f"{k}={v}" for k, v in s.labels.items()),
+                    # A press: its clip (the thumbnail is its contact frame); else one frame.
+                    "touch": clip_words(s.clip) or ("one frame" if s.tactile_sha else "-"),
                 }
             )
         return pics, pd.DataFrame(rows)

@@ -19,12 +19,15 @@ def build_robot_api(station: Station) -> None:
         part_name: str = "",
         background_file: str | None = None,
         client_key: str | None = None,
+        tactile_clip_file: str | None = None,
         request: gr.Request = None,
     ) -> dict:
         """Inspect a pair: store it, answer the closed-set questions, return the verdict.
         ``background_file``: the tactile sensor's frame with nothing pressed (optional).
         ``client_key``: the robot's part and attempt id (optional): a retry under the same key
-        gets the first reply and stores nothing new."""
+        gets the first reply and stores nothing new. ``tactile_clip_file``: the press as a clip
+        (optional; a video, mp4/mov/avi/mkv, or the station's .zip of frames), beside the
+        tactile image or instead of it (then its deepest frame is the tactile image)."""
         try:
             return station.robot_inspect(
                 _user(request),
@@ -33,6 +36,7 @@ def build_robot_api(station: Station) -> None:
                 part=part_name,
                 background_path=background_file,
                 client_key=client_key,
+                clip_path=tactile_clip_file,
             )
         except USER_ERRORS as exc:  # the same shape as a verdict: a robot reads "sort"
             return {"verdict": None, "sort": HOLD, "adapter_measured": None, "error": one_line(exc)}
@@ -75,6 +79,9 @@ def build_robot_api(station: Station) -> None:
         api_part = gr.Textbox(label="part")
         api_bg = gr.File(label="background")
         api_key = gr.Textbox(label="client_key")
+        api_clip = gr.File(label="tactile_clip")
         api_out = gr.JSON()
         api_btn = gr.Button("inspect")
-    api_btn.click(api_inspect, [api_rgb, api_tac, api_part, api_bg, api_key], api_out, api_name="inspect")
+    api_btn.click(
+        api_inspect, [api_rgb, api_tac, api_part, api_bg, api_key, api_clip], api_out, api_name="inspect"
+    )

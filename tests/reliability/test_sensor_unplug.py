@@ -49,8 +49,10 @@ def test_the_panel_handlers_capture_and_survive_an_unplug(tmp_path, test_checkpo
         assert "Connected" in handler(demo, "on_connect")("/dev/video7", "gelsight_mini", req)
         bg, msg = handler(demo, "on_background")(req)
         assert bg.shape == (240, 320, 3) and "Background captured" in msg
-        frame, bg2, msg = handler(demo, "on_press")(req)
+        # Capture press streams the press as it grows; its last update is the captured clip.
+        frame, bg2, clip_file, _, msg = list(handler(demo, "on_press")(req))[-1]
         assert frame.shape == (240, 320, 3) and bg2 is bg and "Press captured" in msg
+        assert str(clip_file).endswith(".zip") and "press clip" in msg
         tick = handler(demo, "on_sensor_tick")
         img, msg = tick(req)
         assert isinstance(img, np.ndarray) and msg.startswith("Live:")

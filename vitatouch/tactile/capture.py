@@ -3,6 +3,7 @@
 The sensors are UVC webcams; as in the makers' SDKs they are found by V4L2 name, read through
 OpenCV and cropped, resized and transposed to the sensor's working frame. A video file or a folder
 of images plays through the same :class:`TactileSource`, so callers cannot tell them from a sensor.
+:func:`record_press` records one press from any of them as a clip (first contact to deepest).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from vitatouch.errors import SensorError
 from vitatouch.imageio import IMAGE_SUFFIXES, load_rgb
+from vitatouch.tactile.clip import Clip
 from vitatouch.tactile.specs import SensorSpec
 
 #: Where Linux lists V4L2 devices: one ``videoN`` folder each, holding a ``name`` file.
@@ -338,3 +340,158 @@ def open_source(
             raise SensorError(f"source {text} does not exist") from None
         raise
     return _open_device(device.index, spec, flush_frames, timeout_s, device.name, preprocess)
+
+
+# -- a press as a clip ----------------------------------------------------------------------------
+
+#: Most frames a captured press keeps (4 s at the GelSight Mini's 25 fps); a clip may hold more
+#: (:data:`vitatouch.tactile.clip.MAX_CLIP_FRAMES`), a press by hand takes well under this.
+MAX_PRESS_FRAMES = 100
+#: A frame has left the background when the mean difference of its most changed cells (the top
+#: :data:`PEAK_FRACTION` of a :data:`PRESS_GRID` x :data:`PRESS_GRID` grid) is over this, in grey
+#: levels. Averaging a cell's pixels takes sensor noise down: an untouched gel at 3 to 8 grey
+#: levels of pixel noise scores 1 to 2; a 2 mm ball 0.1 mm into the gel scores about 6.
+PRESS_START = 4.0
+#: Side of the grid frames are reduced to before they are compared with the background.
+PRESS_GRID = 32
+#: The share of the grid's cells whose difference says that contact began (a small contact
+#: changes a few cells a lot, which the mean of the whole frame would hide).
+PEAK_FRACTION = 0.02
+#: Frames in a row without a deeper contact after which the press has reached its deepest.
+PRESS_SETTLE = 4
+
+
+def contact_scores(
+    frame: np.ndarray, background_small: np.ndarray, grid: int = PRESS_GRID
+) -> tuple[float, float]:
+    """How far ``frame`` is from the background (reduced by :func:`reduce_frame`), as
+    (peak, mean): the mean difference of its most changed cells (contact began) and of all its
+    cells (how deep and wide the contact is), in grey levels."""
+    diff = np.abs(reduce_frame(frame, grid) - background_small).mean(axis=-1).ravel()
+    k = max(1, round(diff.size * PEAK_FRACTION))
+    return float(np.partition(diff, diff.size - k)[-k:].mean()), float(diff.mean())
+
+
+def reduce_frame(frame: np.ndarray, grid: int = PRESS_GRID) -> np.ndarray:
+    """A frame averaged down to ``grid`` x ``grid`` cells (float32): what a press is judged on."""
+    _check_frame(frame)
+    return cv2.resize(frame, (grid, grid), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+class PressRecorder:
+    """Frames of a press, fed one at a time (:meth:`feed`), kept from the first that leaves the
+    background to the deepest one.
+
+    Contact begins at the first frame whose peak difference (:func:`contact_scores`) is over
+    ``start_threshold``; the contact's depth is its mean difference, and the press has reached
+    its deepest when ``settle_frames`` frames in a row have not gone deeper than the deepest yet
+    (by more than ``min_growth`` grey levels, or ``rel_growth`` of it), or when ``max_frames``
+    frames have been recorded. The clip (:meth:`clip`) ends at the deepest frame.
+
+    Args:
+        background: the untouched gel (``None``: the first frame fed is taken for it).
+        fps: the source's frame rate, recorded with the clip.
+        max_frames: the cap on frames recorded from first contact.
+        wait_frames: frames to wait for contact before giving up (``None``: no limit).
+    """
+
+    def __init__(
+        self,
+        background: np.ndarray | None,
+        *,
+        fps: float | None = None,
+        max_frames: int = MAX_PRESS_FRAMES,
+        wait_frames: int | None = None,
+        start_threshold: float = PRESS_START,
+        settle_frames: int = PRESS_SETTLE,
+        min_growth: float = 0.05,
+        rel_growth: float = 0.01,
+        grid: int = PRESS_GRID,
+    ) -> None:
+        if max_frames < 1 or settle_frames < 1 or (wait_frames is not None and wait_frames < 1):
+            raise ValueError("max_frames, settle_frames and wait_frames must be at least 1")
+        self.fps, self.max_frames, self.wait_frames = fps, max_frames, wait_frames
+        self.start_threshold, self.settle_frames = start_threshold, settle_frames
+        self.min_growth, self.rel_growth, self.grid = min_growth, rel_growth, grid
+        self._bg = None if background is None else reduce_frame(background, grid)
+        self.frames: list[np.ndarray] = []  # from first contact on
+        self.depths: list[float] = []  # each recorded frame's mean difference
+        self.deepest = -1  # index in frames of the deepest frame so far
+        self.seen = 0  # frames fed, before contact too
+        self.done = False
+        self.latest: np.ndarray | None = None  # the last frame fed (for a live view)
+
+    @property
+    def started(self) -> bool:
+        return bool(self.frames)
+
+    def feed(self, frame: np.ndarray) -> bool:
+        """Take the next frame; returns whether the press is over (then :meth:`clip`).
+
+        Raises:
+            SensorError: no frame left the background within ``wait_frames`` frames.
+        """
+        if self.done:
+            return True
+        self.seen += 1
+        self.latest = frame
+        if self._bg is None:
+            self._bg = reduce_frame(frame, self.grid)
+            return False
+        peak, depth = contact_scores(frame, self._bg, self.grid)
+        if not self.frames:
+            if peak <= self.start_threshold:
+                if self.wait_frames is not None and self.seen >= self.wait_frames:
+                    raise SensorError(
+                        f"no press: nothing on the gel left the background within {self.seen} frames "
+                        "(capture the background with nothing pressed, then press the part)"
+                    )
+                return False
+        self.frames.append(frame)
+        self.depths.append(depth)
+        best = self.depths[self.deepest] if self.deepest >= 0 else -np.inf
+        if depth > best + max(self.min_growth, self.rel_growth * best):
+            self.deepest = len(self.frames) - 1
+        if len(self.frames) >= self.max_frames or len(self.frames) - 1 - self.deepest >= self.settle_frames:
+            self.done = True
+        return self.done
+
+    def clip(self) -> Clip:
+        """The press from first contact to its deepest frame (the clip's last).
+
+        Raises:
+            SensorError: no frame has left the background yet.
+        """
+        if not self.frames:
+            raise SensorError("no press recorded yet: nothing on the gel left the background")
+        return Clip(np.stack(self.frames[: self.deepest + 1]), fps=self.fps)
+
+
+def record_press(
+    read: Callable[[], np.ndarray],
+    background: np.ndarray | None,
+    *,
+    fps: float | None = None,
+    max_frames: int = MAX_PRESS_FRAMES,
+    wait_frames: int | None = 250,
+    on_frame: Callable[[np.ndarray, PressRecorder], None] | None = None,
+    **kwargs,
+) -> Clip:
+    """Record one press from ``read`` (a frame source: :meth:`TactileSource.read`,
+    :meth:`app.capture.SensorSession.read`) as a :class:`Clip`: from the first frame that leaves
+    ``background`` to the deepest one, at most ``max_frames`` frames, at ``fps``. ``on_frame``
+    is called with each frame read and the recorder (a live view). ``kwargs``: the thresholds of
+    :class:`PressRecorder`.
+
+    Raises:
+        SensorError: no contact within ``wait_frames`` frames (10 s at 25 fps), or the source
+            failed.
+    """
+    rec = PressRecorder(background, fps=fps, max_frames=max_frames, wait_frames=wait_frames, **kwargs)
+    while True:
+        frame = read()
+        done = rec.feed(frame)
+        if on_frame is not None:
+            on_frame(frame, rec)
+        if done:
+            return rec.clip()
