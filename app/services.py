@@ -32,7 +32,7 @@ from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
 from vitatouch.inference import SCORED_AS, Answer, Engine, PairContext
 from vitatouch.prompts import TASKS
-from vitatouch.tactile.clip import Clip, for_store, read_clip
+from vitatouch.tactile.clip import Clip, read_clip, read_for_store
 
 #: What each role may do (engineers may do everything operators may).
 PERMISSIONS = {
@@ -340,8 +340,7 @@ def read_clip_upload(path: str | Path | None, what: str = "tactile clip") -> Cli
         raise VitaTouchError(
             f"the {what} is {size / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES // 2**20} MB"
         )
-    contact, data, info = for_store(p.read_bytes(), what=what)
-    return ClipUpload(contact, data, info, read_clip(data, what=what))
+    return ClipUpload(*read_for_store(p.read_bytes(), what=what))
 
 
 def clip_words(info: dict | None) -> str:

@@ -130,7 +130,10 @@ class TrainConfig:
     # (the first 48 pairs are 7 of VitaSim's 28): the whole split (196 pairs) took 6.5 minutes here.
     calibration_pairs: int = 0
     threads: int = 0  # 0: leave torch's default
-    bf16: bool = True  # autocast the LLM's forward and backward in stage 2
+    # Autocast the LLM's forward and backward in stage 2 to bfloat16; None: where the CPU has
+    # native bfloat16 (AMX or AVX-512 BF16: 1.7x faster), not elsewhere (an AVX2 CPU emulates
+    # it, about fifty times slower than float32).
+    bf16: bool | None = None
 
     def __post_init__(self) -> None:
         for name in ("stage1_steps", "stage2_steps", "stage1_batch", "stage2_batch", "stage2_align_batch"):
@@ -144,6 +147,11 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.background_dropout must be in [0, 1], got {self.background_dropout}"
             )
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX or AVX-512 BF16)."""
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
 
 
 def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
@@ -580,7 +588,7 @@ def fit(
                 batch,
                 rng,
                 cfg.modality_dropout,
-                cfg.bf16,
+                native_bf16() if cfg.bf16 is None else cfg.bf16,
                 cfg.background_dropout,
                 llm_batch=cfg.stage2_batch,
             )
@@ -733,6 +741,8 @@ def pretrain(
     from vitatouch.sim.materials import VOCABULARY
 
     cfg = cfg or TrainConfig()
+    if cfg.bf16 is None:
+        cfg.bf16 = native_bf16()
     if max_steps is not None:
         cfg.stage1_steps = min(cfg.stage1_steps, max_steps)
         cfg.stage2_steps = min(cfg.stage2_steps, max_steps)

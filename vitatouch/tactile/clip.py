@@ -383,6 +383,13 @@ def for_store(source: str | os.PathLike | bytes, *, what: str = "tactile clip") 
     The clip is read and checked whole first (:func:`read_clip`), so nothing of a bad clip is
     stored. A video keeps its own bytes; a frame folder becomes the container of its frames'
     own bytes. ``info``: frames, fps, width, height, and ``format`` ("video" or "frames")."""
+    return read_for_store(source, what=what)[:3]
+
+
+def read_for_store(
+    source: str | os.PathLike | bytes, *, what: str = "tactile clip"
+) -> tuple[bytes, bytes, dict, Clip]:
+    """:func:`for_store` and the clip it read, for a caller that also encodes it (one decode)."""
     if isinstance(source, bytes | bytearray | memoryview):
         data = bytes(source)
         clip = read_clip(data, what=what)
@@ -396,4 +403,4 @@ def for_store(source: str | os.PathLike | bytes, *, what: str = "tactile clip") 
         else:
             data = path.read_bytes()
     info = {**clip.info(), "format": "frames" if data[:4] == _ZIP_MAGIC else "video"}
-    return encode_png(clip.contact), data, info
+    return encode_png(clip.contact), data, info, clip
