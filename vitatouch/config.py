@@ -255,7 +255,8 @@ def preset(name: str, *, paths: dict[str, str] | None = None) -> VitaTouchConfig
             ``llm`` (EVA-CLIP-G, AnyTouch ViT-L, a BERT text encoder, Vicuna-7B).
     """
     if name == "default":
-        return VitaTouchConfig(tactile=EncoderConfig(input="difference"), preset="default")
+        # Touch as a press: five frames of each clip (Octopi's five salient frames).
+        return VitaTouchConfig(tactile=EncoderConfig(input="difference", frames=5), preset="default")
     if name == "test":
         tiny = QFormerConfig(
             num_queries=4,
