@@ -264,7 +264,7 @@ def test_an_image_bomb_is_refused_from_its_header_before_anything_decodes_it(ser
         else:
             data = base64.b64encode(_png_header(13_000, 13_000, 2)).decode()
             image = {"url": f"data:image/png;base64,{data}", "meta": FILE_DATA}
-        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, ""], f"bomb-{how}")
+        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, None, ""], f"bomb-{how}")
     assert out.get("success") is False and "megapixel" in (_error(out) or ""), json.dumps(out)[:300]
     assert "\n" not in _error(out)
     assert not [size for size in decoded if size[0] * size[1] > MAX_PIXELS], decoded
@@ -417,7 +417,7 @@ def test_a_session_hash_reused_by_another_user_does_not_reach_the_first_ones_ins
     url, demo, _, tmp = served
     with _login(url, "ana", "op-pass") as c:
         image = _upload(c, "own.png", open(png(tmp / "own.png", 5), "rb").read())
-        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, "ana's part"], "shared-hash")
+        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, None, "ana's part"], "shared-hash")
         assert out.get("success") is True, json.dumps(out)[:300]
     with _login(url, "eve", "eng-pass") as c:
         out = _call(c, _fn_index(demo, "on_ask"), ["Is it hard or soft?", [], None], "shared-hash")
@@ -432,7 +432,7 @@ def test_inspect_of_a_file_never_uploaded_says_why(served):
     never = png(tmp / "never-uploaded.png", 3)
     with _login(url, "ana", "op-pass") as c:
         out = _call(
-            c, _fn_index(demo, "api_inspect"), [{"path": never, "meta": FILE_DATA}, None, "", None, ""], "n"
+            c, _fn_index(demo, "api_inspect"), [{"path": never, "meta": FILE_DATA}, None, "", None, "", None], "n"
         )
     error = _error(out)
     assert out.get("success") is False and error and "not uploaded" in error and "\n" not in error
