@@ -329,7 +329,11 @@ class VitaTouch(nn.Module):
             tokens = tokens + emb[:, :, None, :].to(tokens.dtype)
             b, f, n = tokens.shape[:3]
             if frame_mask is not None:
-                mask = frame_mask.bool()[:, :, None].expand(b, f, n).reshape(b, f * n)
+                # A row with no frame at all (a pair without touch, in a batch) keeps its last
+                # slot, zeros: its queries stay finite, and the caller masks them out.
+                frame_mask = frame_mask.bool().clone()
+                frame_mask[~frame_mask.any(dim=1), -1] = True
+                mask = frame_mask[:, :, None].expand(b, f, n).reshape(b, f * n)
             tokens = tokens.reshape(b, f * n, tokens.shape[-1])
         elif tokens.ndim == 4:
             raise ValueError("this model reads one tactile frame (its config has tactile.frames = 1)")

@@ -158,6 +158,12 @@ def test_padded_frames_are_masked_out_of_the_cross_attention(clip_model):
         tokens=padded, positions=torch.tensor([[0, 2, 0]]), frame_mask=torch.tensor([[0, 1, 1]])
     )
     assert torch.allclose(short, long, atol=1e-5)
+    none = clip_model.encode_tactile(
+        tokens=torch.zeros_like(padded),
+        positions=torch.zeros(1, 3, dtype=torch.long),
+        frame_mask=torch.zeros(1, 3),
+    )
+    assert torch.isfinite(none).all()  # a pair without touch in a batch: finite, masked by the caller
     moved = clip_model.encode_tactile(
         tokens=tokens, positions=torch.tensor([[5, 0]]), frame_mask=torch.ones(1, 2)
     )
