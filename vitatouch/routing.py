@@ -213,6 +213,11 @@ SORT_KEYWORDS = (
     "send",
 )
 
+#: MiniLM layers the router reads a question with. Chosen on the tuning set (dev.jsonl: 45 of 47
+#: right with the first layer, 44 with two, 44 with all six); on the held-out paraphrases (all
+#: right) and the colloquial set (44 of 46) the first layer reads as all six do, in about a
+#: sixth of the time (docs/routing.md).
+READER_LAYERS = 1
 KEYWORD_PRIOR = 0.15  # added to a task's score when one of its keyword stems is in the question
 FLOOR = 0.30  # below this best similarity the question is read as about something else
 MARGIN = 0.06  # below this gap between the two best tasks the answer says how it was read
@@ -245,12 +250,30 @@ def keyword_hits(question: str, tasks: Sequence[str] = TASKS) -> set[str]:
     return {t for t, words in lexicon.items() if any(re.search(rf"\b{re.escape(k)}", text) for k in words)}
 
 
+def first_layers(encoder, layers: int):
+    """A BERT-style ``encoder`` that runs only its embeddings and first ``layers`` layers, sharing
+    their weights (no copy): the model keeps its own full encoder."""
+    import copy
+
+    stack = list(encoder.encoder.layer)
+    if layers >= len(stack):
+        return encoder
+    short = copy.copy(encoder)
+    short._modules = dict(encoder._modules)
+    inner = copy.copy(encoder.encoder)
+    inner._modules = dict(encoder.encoder._modules)
+    inner._modules["layer"] = torch.nn.ModuleList(stack[:layers])
+    short._modules["encoder"] = inner
+    return short
+
+
 class Router:
     """Routes questions by meaning with a MiniLM ``encoder`` (a BERT model) and its
-    ``tokenizer``; the anchors are embedded once."""
+    ``tokenizer``, read with its first ``layers`` layers (:data:`READER_LAYERS`); the anchors
+    are embedded once, the same way."""
 
-    def __init__(self, tokenizer, encoder) -> None:
-        self.tokenizer, self.encoder = tokenizer, encoder
+    def __init__(self, tokenizer, encoder, *, layers: int = READER_LAYERS) -> None:
+        self.tokenizer, self.encoder = tokenizer, first_layers(encoder, layers)
         anchors: list[tuple[str, str]] = []
         for task in TASKS:
             anchors += [(task, q) for q in (*TRAIN_INSTRUCTIONS[task], *ROUTING_EXAMPLES[task])]

@@ -94,3 +94,24 @@ def test_the_shipped_engine_routes_by_meaning_and_says_how(tmp_path):
     assert ans.task == "roughness" and ans.label in engine.tasks["roughness"]
     assert ans.to_dict()["routing"]["task"] == "roughness"
     assert engine.ask(ctx, "Is the surface bumpy?", task="roughness").routing is None
+
+
+def test_the_router_reads_with_the_first_layers_and_leaves_the_model_whole(router):
+    from vitatouch.routing import READER_LAYERS
+
+    assert len(router.encoder.encoder.layer) == READER_LAYERS
+    # A second router on the full six layers reads the measured phrasings the same way.
+    from transformers import AutoModel, AutoTokenizer
+
+    from vitatouch.encoders import minilm_folder
+
+    folder = minilm_folder()
+    model = AutoModel.from_pretrained(folder).eval()
+    six = Router(AutoTokenizer.from_pretrained(folder), model, layers=6)
+    assert len(model.encoder.layer) == 6 and six.encoder is model
+    two = Router(six.tokenizer, model)
+    assert len(model.encoder.layer) == 6  # the model's own encoder keeps its six layers
+    assert two.encoder.embeddings is model.embeddings  # shared weights, not a copy
+    rows = _rows("colloquial.jsonl")
+    agree = sum(two.route(r["q"]).task == six.route(r["q"]).task for r in rows)
+    assert agree >= len(rows) - 2
