@@ -81,7 +81,7 @@ def test_a_video_a_folder_and_the_container_read_as_the_same_press(tmp_path):
     )
 
 
-def test_bad_clips_are_one_line_refusals(tmp_path):
+def test_bad_clips_are_one_line_refusals(tmp_path, monkeypatch):
     def refused(source) -> str:
         with pytest.raises(ImageError) as exc:
             C.read_clip(source)
@@ -110,6 +110,11 @@ def test_bad_clips_are_one_line_refusals(tmp_path):
     with zipfile.ZipFile(buf, "w") as z:
         z.writestr("clip.json", '{"names": ["missing.png"]}')
     assert "damaged" in refused(buf)
+    bomb = tmp_path / "bomb.zip"
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("0.png", bytes(3 * 2**20))  # 3 MiB of zeros in a few kilobytes
+    monkeypatch.setattr(C, "MAX_FILE_BYTES", 2**20)
+    assert "unpacks to 3 MiB" in refused(bomb)
     (tmp_path / "photo.txt").write_text("hello")
     assert "not a clip" in refused(tmp_path / "photo.txt")
 

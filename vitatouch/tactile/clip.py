@@ -242,11 +242,17 @@ def _read_container(data: bytes, name: str, what: str) -> Clip:
                 raise ImageError(f"{what} {name} holds no frames")
             if len(names) > MAX_CLIP_FRAMES:
                 _frame_budget(name, what, 1, 1, len(names))
+            # What the frames unpack to, from the zip's directory, before any is read (a small
+            # zip of deflated frames can unpack to gigabytes).
+            unpacked = sum(z.getinfo(str(n)).file_size for n in names)
+            if unpacked > MAX_FILE_BYTES:
+                raise ImageError(
+                    f"{what} {name} unpacks to {unpacked / 2**20:.0f} MiB; the limit is "
+                    f"{MAX_FILE_BYTES / 2**20:.0f} MiB"
+                )
             frames = []
             for i, n in enumerate(names):
                 info = z.getinfo(str(n))
-                if info.file_size > MAX_FILE_BYTES:
-                    raise ImageError(f"{what} {name}: frame {n} is too large")
                 frame = load_rgb(
                     z.read(info), what=f"frame {n} of {what}", max_pixels=MAX_FRAME_PIXELS, allow_grey=False
                 )
