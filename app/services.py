@@ -295,9 +295,9 @@ class Inspection:
     operator: str = ""  # who started it: only they may go on with it
 
 
-def read_upload(path: str | Path | None, what: str) -> tuple[bytes, np.ndarray] | None:
-    """An uploaded image's bytes and its decoded RGB array, or None when nothing was uploaded;
-    anything else (empty, huge, not an image, truncated) is a one-line :class:`ImageError`."""
+def _upload_bytes(path: str | Path | None, what: str) -> bytes | None:
+    """An uploaded file's bytes (None when nothing was uploaded), refused in one line when it is
+    gone or over the upload limit."""
     if path is None or path == "":
         return None
     p = Path(path)
@@ -309,8 +309,14 @@ def read_upload(path: str | Path | None, what: str) -> tuple[bytes, np.ndarray] 
         raise VitaTouchError(
             f"the {what} is {size / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES // 2**20} MB"
         )
-    data = p.read_bytes()
-    return data, load_rgb(data, what=what)
+    return p.read_bytes()
+
+
+def read_upload(path: str | Path | None, what: str) -> tuple[bytes, np.ndarray] | None:
+    """An uploaded image's bytes and its decoded RGB array, or None when nothing was uploaded;
+    anything else (empty, huge, not an image, truncated) is a one-line :class:`ImageError`."""
+    data = _upload_bytes(path, what)
+    return None if data is None else (data, load_rgb(data, what=what))
 
 
 @dataclass
@@ -329,18 +335,8 @@ def read_clip_upload(path: str | Path | None, what: str = "tactile clip") -> Cli
     None when nothing was uploaded. The bytes decide what it is, not the name; anything else
     (empty, not a clip, corrupt, more frames than a press has, frames of different sizes) is a
     one-line :class:`ImageError`, before anything is stored."""
-    if path is None or path == "":
-        return None
-    p = Path(path)
-    try:
-        size = p.stat().st_size
-    except OSError:
-        raise VitaTouchError(f"the {what} upload is gone; upload it again") from None
-    if size > MAX_UPLOAD_BYTES:
-        raise VitaTouchError(
-            f"the {what} is {size / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES // 2**20} MB"
-        )
-    return ClipUpload(*read_for_store(p.read_bytes(), what=what))
+    data = _upload_bytes(path, what)
+    return None if data is None else ClipUpload(*read_for_store(data, what=what))
 
 
 def clip_words(info: dict | None) -> str:

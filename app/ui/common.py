@@ -120,9 +120,10 @@ def _label_sets(station: Station):
     return label_sets
 
 
-def _checked_upload(what: str):
-    """An ``upload`` handler (raw payload) that lets an image through and refuses anything else
-    with its one-line reason, clearing the slot."""
+def _upload_check(name: str, problem):
+    """An ``upload`` handler (raw payload): a file Gradio itself received passes when
+    ``problem(path)`` raises nothing; anything else is refused with its one-line reason and the
+    slot cleared. ``name`` says the file in that reason."""
 
     def check(payload):
         path = payload.get("path") if isinstance(payload, dict) else None
@@ -132,15 +133,24 @@ def _checked_upload(what: str):
             # Only a file Gradio itself received (the payload comes from the browser).
             upload_root = Path(gr.utils.get_upload_folder()).resolve()
             if not Path(path).resolve().is_relative_to(upload_root):
-                raise StorageError(f"{what} is not an uploaded file")
-            with open(path, "rb") as f:
-                inspect_image(f.read(), what=what)
-        except (StorageError, OSError) as exc:
+                raise VitaTouchError(f"{name} is not an uploaded file")
+            problem(path)
+        except (StorageError, VitaTouchError, OSError) as exc:
             gr.Warning(one_line(exc))
             return None
         return gr.update()
 
     return check
+
+
+def _checked_upload(what: str):
+    """The image uploads' ``upload`` handler: an image passes (checked from its header)."""
+
+    def problem(path):
+        with open(path, "rb") as f:
+            inspect_image(f.read(), what=what)
+
+    return _upload_check(what, problem)
 
 
 def _clip_problem(path: str | Path, what: str) -> None:
@@ -159,24 +169,9 @@ def _clip_problem(path: str | Path, what: str) -> None:
 
 
 def _checked_clip_upload(what: str = "press clip"):
-    """The clip upload's ``upload`` handler (raw payload): a clip passes, anything else is
-    refused with its one-line reason and the slot cleared."""
-
-    def check(payload):
-        path = payload.get("path") if isinstance(payload, dict) else None
-        if not path:
-            return gr.update()
-        try:
-            upload_root = Path(gr.utils.get_upload_folder()).resolve()
-            if not Path(path).resolve().is_relative_to(upload_root):
-                raise VitaTouchError(f"the {what} is not an uploaded file")
-            _clip_problem(path, what)
-        except (VitaTouchError, OSError) as exc:
-            gr.Warning(one_line(exc))
-            return None
-        return gr.update()
-
-    return check
+    """The clip upload's ``upload`` handler: a clip passes (a video or the station's zip, by
+    its first bytes; its frames are checked when the station reads it)."""
+    return _upload_check(f"the {what}", lambda path: _clip_problem(path, what))
 
 
 def clip_path(payload, what: str = "press clip") -> str | None:
