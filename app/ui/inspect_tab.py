@@ -293,7 +293,7 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
                 status = f"Recording the press: {len(rec.frames)} frames since first contact."
             else:
                 status = "Waiting for the press: put the part on the gel."
-            yield gr.update(), gr.update(), gr.update(), _live_depth(frame, sess.background), status
+            yield gr.update(), gr.update(), gr.update(), _preview(frame, sess.background), status
         if "error" in result:
             exc = result["error"]
             if isinstance(exc, USER_ERRORS):
@@ -311,7 +311,7 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
             press.contact,
             bg,
             saved,
-            _live_depth(press.contact, sess.background),
+            _preview(press.contact, sess.background),
             f"Press captured from {html.escape(sess.describe)} ({words}, first contact to the "
             f"deepest; the deepest is the tactile image).{note}",
         )
@@ -617,6 +617,15 @@ def _live_depth(frame, background):
     from app.heightmap import depth_figure_png, depth_map
 
     return depth_figure_png(depth_map(frame, background))
+
+
+def _preview(frame, background):
+    """The press's live depth plot, or no change where a frame cannot be drawn (a grey or dark
+    frame from a failing sensor): the capture goes on, and ends with its frames as recorded."""
+    try:
+        return _live_depth(frame, background)
+    except USER_ERRORS:
+        return gr.update()
 
 
 def _device_choices() -> list[tuple[str, str]]:

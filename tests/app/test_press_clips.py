@@ -163,6 +163,36 @@ def test_capture_press_fills_the_tactile_image_and_the_clip(station, monkeypatch
         reg.close_all()
 
 
+def test_a_frame_the_live_view_cannot_draw_does_not_stop_the_capture(station, monkeypatch):
+    """A grey or dark frame from a failing sensor has no depth plot; the press is still kept."""
+    import gradio as gr
+
+    import app.ui.inspect_tab as inspect_tab
+    from app.ui import build
+    from vitatouch.errors import ImageError
+
+    def refuse(frame, background):
+        raise ImageError("the tactile image is greyscale; the heightmap needs the sensor's colour image")
+
+    monkeypatch.setattr(inspect_tab, "_live_depth", refuse)
+    monkeypatch.setenv("GRADIO_TEMP_DIR", str(station.data_dir / "cache"))
+    sensor = PressSensor()
+    reg = SensorRegistry(opener=sensor.open, retry_s=0)
+    demo = build(station, sensor_registry=reg)
+    req = SimpleNamespace(username="ana", session_hash="s2")
+    try:
+        handler(demo, "on_connect")("/dev/video3", "gelsight_mini", req)
+        handler(demo, "on_background")(req)
+        out = list(handler(demo, "on_press")(req))
+        tactile, _, saved, preview, status = out[-1]
+        assert "Press captured" in status and preview == gr.update()
+        assert (
+            np.array_equal(tactile, sensor.press[4]) and read_clip(Path(saved)).contact.shape == tactile.shape
+        )
+    finally:
+        reg.close_all()
+
+
 # -- inspecting with a clip ----------------------------------------------------------------------
 
 
