@@ -432,7 +432,10 @@ def test_inspect_of_a_file_never_uploaded_says_why(served):
     never = png(tmp / "never-uploaded.png", 3)
     with _login(url, "ana", "op-pass") as c:
         out = _call(
-            c, _fn_index(demo, "api_inspect"), [{"path": never, "meta": FILE_DATA}, None, "", None, "", None], "n"
+            c,
+            _fn_index(demo, "api_inspect"),
+            [{"path": never, "meta": FILE_DATA}, None, "", None, "", None],
+            "n",
         )
     error = _error(out)
     assert out.get("success") is False and error and "not uploaded" in error and "\n" not in error
