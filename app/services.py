@@ -32,7 +32,7 @@ from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.imageio import load_rgb
 from vitatouch.inference import SCORED_AS, Answer, Engine, PairContext
 from vitatouch.prompts import TASKS
-from vitatouch.tactile.clip import Clip, read_clip, read_for_store
+from vitatouch.tactile.clip import Clip, read_for_store
 
 #: What each role may do (engineers may do everything operators may).
 PERMISSIONS = {
@@ -773,18 +773,10 @@ class Station:
 
     def _inspection_of(self, operator: str, sample_id: int) -> Inspection:
         rgb, tac, bg = jobs.sample_images(self.store, sample_id)
-        clip, info = self._stored_clip(sample_id)
+        clip, info = jobs.sample_clip(self.store, sample_id)
         ctx = self.engine.encode(rgb, tac, background=bg, **({} if clip is None else {"clip": clip}))
         conv = self.store.start_conversation(sample_id, operator)
         return Inspection(sample_id, conv, ctx, rgb, tac, bg, clip=clip, clip_info=info)
-
-    def _stored_clip(self, sample_id: int) -> tuple[Clip | None, dict | None]:
-        """A stored sample's press clip and its info, or (None, None) for a single frame."""
-        found = self.store.sample_clip(sample_id)
-        if found is None:
-            return None, None
-        data, info = found
-        return read_clip(data, what=f"sample {sample_id}'s tactile clip"), info
 
     def _record(self, ins: Inspection, question: str, ans: Answer) -> int:
         turn = self.store.record_turn(

@@ -480,20 +480,24 @@ def sample_images(
     return rgb, tac, bg
 
 
-def sample_clip(store: Store, sample_id: int):
-    """A stored sample's press clip (:class:`vitatouch.tactile.clip.Clip`), or None where it has
-    none. A clip that cannot be read raises :class:`VitaTouchError` naming the sample."""
+def sample_clip(store: Store, sample_id: int) -> tuple[object | None, dict | None]:
+    """A stored sample's press clip (:class:`vitatouch.tactile.clip.Clip`) and what the store
+    records of it, or (None, None) where it has none. A clip that cannot be read raises
+    :class:`VitaTouchError` naming the sample."""
     from vitatouch.tactile.clip import read_clip
 
     found = store.sample_clip(sample_id)
-    return None if found is None else read_clip(found[0], what=f"sample {sample_id} tactile clip")
+    if found is None:
+        return None, None
+    data, info = found
+    return read_clip(data, what=f"sample {sample_id}'s tactile clip"), info
 
 
 def _load_items(store: Store, ids_labels: Sequence[tuple[int, str]], *, clips: bool = False):
     """Adaptation items (id, label, rgb, tactile, background[, clip]); ``clips``: with each
     sample's press clip, for a model that reads clips."""
     return [
-        (sid, label, *sample_images(store, sid), *((sample_clip(store, sid),) if clips else ()))
+        (sid, label, *sample_images(store, sid), *((sample_clip(store, sid)[0],) if clips else ()))
         for sid, label in ids_labels
     ]
 

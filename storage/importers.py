@@ -65,31 +65,9 @@ class ImportReport:
                 "errors": self.errors[:50]}
 
 
-def _inside(root: Path, rel: str, what: str) -> Path:
-    """``root / rel``, refusing absolute paths and paths that climb out of ``root``."""
-    rel = rel.strip()
-    p = Path(rel)
-    if p.is_absolute() or rel.startswith(("/", "\\")):
-        raise StorageError(f"{what} path {rel!r} is absolute; paths must be relative to the "
-                           "manifest's folder")
-    try:
-        full = (root / p).resolve()
-        if not full.is_relative_to(root.resolve()):
-            raise StorageError(f"{what} path {rel!r} leaves the manifest's folder")
-        if not full.is_file():
-            raise StorageError(f"{what} file {rel!r} does not exist")
-    except (OSError, ValueError) as exc:  # a NUL byte, a loop of links, a name too long
-        raise StorageError(f"{what} path {rel!r} cannot be used ({exc})") from None
-    return full
-
-
-def _is_clip(path: Path) -> bool:
-    return path.is_dir() or path.suffix.lower() in CLIP_SUFFIXES
-
-
-def _inside_clip(root: Path, rel: str, what: str) -> Path:
-    """A press clip's path inside ``root``: a video or container file, or a folder of frames
-    none of whose files is a link out of ``root``."""
+def _inside(root: Path, rel: str, what: str, check=None) -> Path:
+    """``root / rel``, refusing absolute paths and paths that climb out of ``root``; then
+    ``check(full, base, rel, what)`` (default: it is a file) refuses what else it must."""
     rel = rel.strip()
     p = Path(rel)
     if p.is_absolute() or rel.startswith(("/", "\\")):
@@ -100,19 +78,34 @@ def _inside_clip(root: Path, rel: str, what: str) -> Path:
         full = (root / p).resolve()
         if not full.is_relative_to(base):
             raise StorageError(f"{what} path {rel!r} leaves the manifest's folder")
-        if full.is_dir():
-            for f in full.iterdir():
-                if f.is_file() and not f.resolve().is_relative_to(base):
-                    raise StorageError(f"{what} folder {rel!r} holds {f.name!r}, a link out of "
-                                       "the manifest's folder")
-        elif not full.is_file():
-            raise StorageError(f"{what} {rel!r} does not exist")
-        elif full.suffix.lower() not in CLIP_SUFFIXES:
-            raise StorageError(f"{what} {rel!r} is not a press clip (a video: "
-                               f"{', '.join(CLIP_SUFFIXES[:-1])}, or a folder of frames)")
-    except (OSError, ValueError) as exc:
+        (check or _a_file)(full, base, rel, what)
+    except (OSError, ValueError) as exc:  # a NUL byte, a loop of links, a name too long
         raise StorageError(f"{what} path {rel!r} cannot be used ({exc})") from None
     return full
+
+
+def _a_file(full: Path, base: Path, rel: str, what: str) -> None:
+    if not full.is_file():
+        raise StorageError(f"{what} file {rel!r} does not exist")
+
+
+def _is_clip(path: Path) -> bool:
+    return path.is_dir() or path.suffix.lower() in CLIP_SUFFIXES
+
+
+def _a_clip(full: Path, base: Path, rel: str, what: str) -> None:
+    """A video or container file, or a folder of frames none of whose files is a link out of
+    the manifest's folder."""
+    if full.is_dir():
+        for f in full.iterdir():
+            if f.is_file() and not f.resolve().is_relative_to(base):
+                raise StorageError(f"{what} folder {rel!r} holds {f.name!r}, a link out of "
+                                   "the manifest's folder")
+    elif not full.is_file():
+        raise StorageError(f"{what} {rel!r} does not exist")
+    elif full.suffix.lower() not in CLIP_SUFFIXES:
+        raise StorageError(f"{what} {rel!r} is not a press clip (a video: "
+                           f"{', '.join(CLIP_SUFFIXES[:-1])}, or a folder of frames)")
 
 
 def _read_manifest(path: Path) -> Iterator[Row]:
@@ -382,7 +375,7 @@ def _row_files(root: Path, row: Row) -> dict[str, Path | None]:
              for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", tactile, "tactile"),
                                     ("background", row.background, "tactile_background"))}
     what = "tactile clip" if clip == row.tactile else "tactile_clip"
-    files["clip"] = _inside_clip(root, clip, what) if clip else None
+    files["clip"] = _inside(root, clip, what, _a_clip) if clip else None
     return files
 
 
