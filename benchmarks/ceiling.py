@@ -7,7 +7,11 @@ cannot reach it:
 - **properties**: two EfficientNet-Lite0 encoders (the RGB image, and the touch difference the
   model reads), both fine-tuned end to end from ImageNet (the paper freezes vision), with heads for
   hardness, roughness and the material, on the default VitaSim set's training split; accuracy on
-  its validation and test splits (held-out objects) after each epoch.
+  its validation and test splits (held-out objects) after each epoch. Where the set has press
+  clips, the same reference is trained twice on the same split and seed: on one frame (the
+  deepest), and on the press (the frames the model reads, ``select_frames``: each through the
+  touch encoder, with a learnt embedding of its position in the press, pooled beside the deepest
+  frame's own feature).
   Data: ``VITATOUCH_BENCH_PROPERTY_DATA``, else ``vitatouch sim``'s default set (seed 0) generated
   into a temporary folder.
 - **defects**: EfficientNet-Lite0 on the touch difference at the frame's full size, fine-tuned end
@@ -59,6 +63,28 @@ def _touch(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
+def _press(data: Path, row: dict, size: tuple[int, int], frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The touch differences of the frames the model reads of a pair's press clip, padded at the
+    front to ``frames`` by repeating the first (F, H, W, 3), and their positions counted back
+    from the deepest frame (F,); a pair without a clip gives its one frame at position 0."""
+    import cv2
+
+    from benchmarks.adapt import _background
+    from vitatouch.tactile.clip import read_clip, select_frames
+    from vitatouch.tactile.difference import difference_image
+
+    if not row.get("tactile_clip"):
+        return np.repeat(_touch(data, row, size)[None], frames, 0), np.zeros(frames, np.int64)
+    clip, background = read_clip(data / row["tactile_clip"]), _background(data, row)
+    chosen, positions = select_frames(clip.frames, frames)
+    ims = [
+        cv2.resize(difference_image(clip.frames[i], background), size, interpolation=cv2.INTER_AREA)
+        for i in chosen
+    ]
+    pad = frames - len(ims)
+    return np.stack([ims[0]] * pad + ims), np.array([positions[0]] * pad + positions, np.int64)
+
+
 def _rgb(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
     import cv2
 
@@ -83,12 +109,16 @@ def _batch(images: np.ndarray, idx: np.ndarray, rng: random.Random | None, vflip
     return normalise(torch.from_numpy(np.ascontiguousarray(b)))
 
 
-def properties(data: Path, *, quick: bool = False, epochs: int = 6, size: int = 224, seed: int = 0) -> dict:
-    """Hardness, roughness and material with both encoders trained (see the module's text)."""
+def properties(
+    data: Path, *, quick: bool = False, epochs: int = 6, size: int = 224, seed: int = 0, frames: int = 1
+) -> dict:
+    """Hardness, roughness and material with both encoders trained (see the module's text);
+    ``frames`` > 1 reads that many frames of each pair's press clip."""
     import torch
 
     from benchmarks.adapt import pair_rows
     from vitatouch.encoders import efficientnet_lite0
+    from vitatouch.tactile.clip import MAX_POSITIONS
 
     torch.manual_seed(seed)
     rng, nprng = random.Random(seed), np.random.default_rng(seed)
@@ -103,13 +133,15 @@ def properties(data: Path, *, quick: bool = False, epochs: int = 6, size: int = 
         "material": sorted({r["labels"]["material_name"] for r in rows}),
     }
     wh = (size, size)
-    images = {
-        s: {
-            "vision": np.stack([_rgb(data, r, wh) for r in v]),
-            "tactile": np.stack([_touch(data, r, wh) for r in v]),
-        }
-        for s, v in splits.items()
-    }
+    images, positions = {}, {}
+    for s, v in splits.items():
+        images[s] = {"vision": np.stack([_rgb(data, r, wh) for r in v])}
+        if frames == 1:
+            images[s]["tactile"] = np.stack([_touch(data, r, wh) for r in v])
+        else:
+            press = [_press(data, r, wh, frames) for r in v]
+            images[s]["tactile"] = np.stack([p[0] for p in press])  # (N, F, H, W, 3)
+            positions[s] = np.stack([p[1] for p in press])
     truth = {
         s: {t: np.array([c.index(r["labels"][_key(t)]) for r in v]) for t, c in tasks.items()}
         for s, v in splits.items()
@@ -120,23 +152,42 @@ def properties(data: Path, *, quick: bool = False, epochs: int = 6, size: int = 
             super().__init__()
             self.enc = torch.nn.ModuleDict({m: efficientnet_lite0() for m in ("vision", "tactile")})
             self.drop = torch.nn.Dropout(0.3)
-            self.heads = torch.nn.ModuleDict({t: torch.nn.Linear(2 * 1280, len(c)) for t, c in tasks.items()})
+            width = 2 * 1280 if frames == 1 else 3 * 1280  # a press: its deepest frame and the press pooled
+            self.position = torch.nn.Embedding(MAX_POSITIONS, 1280) if frames > 1 else None
+            if self.position is not None:
+                torch.nn.init.zeros_(self.position.weight)
+            self.heads = torch.nn.ModuleDict({t: torch.nn.Linear(width, len(c)) for t, c in tasks.items()})
 
         def forward(self, xs: dict) -> dict:
-            f = torch.cat(
-                [self.enc[m].extract_features(xs[m]).mean((2, 3)) for m in ("vision", "tactile")], 1
-            )
-            f = self.drop(f)
-            return {t: h(f) for t, h in self.heads.items()}
+            parts = [self.enc["vision"].extract_features(xs["vision"]).mean((2, 3))]
+            if self.position is None:
+                parts.append(self.enc["tactile"].extract_features(xs["tactile"]).mean((2, 3)))
+            else:
+                b = xs["positions"].shape[0]
+                f = self.enc["tactile"].extract_features(xs["tactile"]).mean((2, 3)).view(b, frames, -1)
+                parts += [f[:, -1], (f + self.position(xs["positions"])).mean(1)]
+            return {t: h(self.drop(torch.cat(parts, 1))) for t, h in self.heads.items()}
 
     net = Net()
     opt = torch.optim.AdamW(net.parameters(), lr=2e-4, weight_decay=0.01)
 
     def inputs(split: str, idx: np.ndarray, train: bool) -> dict:
-        return {
-            m: _batch(images[split][m], idx, rng if train else None, vflip=m == "tactile")
-            for m in ("vision", "tactile")
-        }
+        xs = {"vision": _batch(images[split]["vision"], idx, rng if train else None, vflip=False)}
+        if frames == 1:
+            xs["tactile"] = _batch(images[split]["tactile"], idx, rng if train else None, vflip=True)
+        else:  # the frames of one press flipped alike
+            press = images[split]["tactile"][idx]
+            if train:
+                press = press.copy()
+                for i in range(len(press)):
+                    if rng.random() < 0.5:
+                        press[i] = press[i][:, :, ::-1]
+                    if rng.random() < 0.5:
+                        press[i] = press[i][:, ::-1]
+            flat = press.reshape(-1, *press.shape[2:])
+            xs["tactile"] = _batch(flat, np.arange(len(flat)), None, vflip=True)
+            xs["positions"] = torch.from_numpy(positions[split][idx])
+        return xs
 
     def accuracy(split: str) -> dict:
         net.eval()
@@ -174,6 +225,8 @@ def properties(data: Path, *, quick: bool = False, epochs: int = 6, size: int = 
     best_val = {t: max(history, key=lambda h, t=t: h["val"][t]) for t in tasks}
     return {
         "pairs": {s: len(v) for s, v in splits.items()},
+        "frames": frames,
+        "size": size,
         "epochs": history,
         # test accuracy at the epoch that validation picks (what a run could report), and
         # the best epoch on test itself (optimistic: chosen on the figures it reports)
@@ -295,14 +348,27 @@ def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int 
 
 
 def run(*, quick: bool = False) -> dict:
-    """Both measurements on one property set (generated once when not given)."""
+    """Both measurements on one property set (generated once when not given); the properties
+    also on the press where the set has clips (``properties_press``, the default model's five
+    frames). ``$VITATOUCH_BENCH_CEILING_EPOCHS`` and ``$VITATOUCH_BENCH_CEILING_SIZE`` shorten
+    the properties half (6 epochs at 224 px by default)."""
+    from benchmarks.adapt import pair_rows
+    from vitatouch.tactile.clip import DEFAULT_FRAMES
+
     data, tmp = _property_data(quick)
+    shape = {
+        "epochs": int(os.environ.get("VITATOUCH_BENCH_CEILING_EPOCHS", 6)),
+        "size": int(os.environ.get("VITATOUCH_BENCH_CEILING_SIZE", 224)),
+    }
     try:
-        return {
+        out = {
             "property_data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
-            "properties": properties(data, quick=quick),
-            "defects": defects(data, quick=quick),
+            "properties": properties(data, quick=quick, **shape),
         }
+        if any(r.get("tactile_clip") for r in pair_rows(data)):
+            out["properties_press"] = properties(data, quick=quick, frames=DEFAULT_FRAMES, **shape)
+        out["defects"] = defects(data, quick=quick)
+        return out
     finally:
         if tmp is not None:
             tmp.cleanup()

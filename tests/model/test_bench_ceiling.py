@@ -19,6 +19,10 @@ def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_
         assert set(epoch[split]) == {"hardness", "roughness", "material"}
         assert all(0.0 <= a <= 1.0 for a in epoch[split].values())
     assert p["test_at_best_val"] == p["test_max_over_epochs"] == epoch["test"] and p["pairs"]["train"] == 12
+    # the set has press clips: the same reference on the press, the same pairs
+    press = result["properties_press"]
+    assert press["frames"] == 5 and p["frames"] == 1 and press["pairs"] == p["pairs"]
+    assert set(press["epochs"][0]["test"]) == {"hardness", "roughness", "material"}
     (d_epoch,) = d["epochs"]
     assert 0.0 <= d_epoch["balanced_accuracy"] == d["balanced_accuracy_last"] <= 1.0
     assert d["train_pairs"] == 16 and d["frame"] == [80, 60]
@@ -35,3 +39,30 @@ def test_the_defect_ceiling_never_trains_on_a_test_object(tmp_path, monkeypatch)
     tested, trained = set(result["test_objects"]), set(result["train_objects"])
     assert tested and not tested & trained
     assert len(trained) == 12 - len(tested)  # every other object trains
+
+
+def test_the_press_reads_the_frames_the_model_reads(tmp_path):
+    """A pair's press gives the model's selected frames (the deepest last, at position 0), and a
+    pair without a clip its one frame repeated."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from benchmarks.adapt import pair_rows
+    from vitatouch.tactile.clip import read_clip
+
+    data = _sim(tmp_path / "p", 6)
+    row = pair_rows(data)[0]
+    press, positions = ceiling._press(data, row, (64, 48), 5)
+    assert (
+        press.shape == (5, 48, 64, 3)
+        and positions[-1] == 0
+        and list(positions) == sorted(positions, reverse=True)
+    )
+    deepest = {
+        **row,
+        "tactile": str(Path(row["tactile_clip"]) / read_clip(data / row["tactile_clip"]).names[-1]),
+    }
+    assert np.array_equal(press[-1], ceiling._touch(data, deepest, (64, 48)))
+    one, at = ceiling._press(data, {**row, "tactile_clip": None}, (64, 48), 5)
+    assert (one == one[-1]).all() and not at.any()
