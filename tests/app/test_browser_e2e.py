@@ -132,6 +132,71 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
         station.close()
 
 
+def _drop(page, selector: str, path: Path) -> None:
+    """Drop a file on the element ``selector`` as a browser does (drag enter, over, drop)."""
+    mime = {".png": "image/png", ".txt": "text/plain"}[path.suffix]
+    page.evaluate(
+        """([selector, data, name, mime]) => {
+            const files = new DataTransfer();
+            files.items.add(new File([new Uint8Array(data)], name, {type: mime}));
+            const el = document.querySelector(selector);
+            for (const type of ['dragenter', 'dragover', 'drop'])
+                el.dispatchEvent(new DragEvent(type, {dataTransfer: files, bubbles: true, cancelable: true}));
+        }""",
+        [selector, list(path.read_bytes()), path.name, mime],
+    )
+
+
+def test_a_file_that_is_not_an_image_is_refused_in_one_toast(tmp_path, test_checkpoint):
+    """A text file in the RGB or tactile slot: one toast with its one-line reason (the page's own
+    check of the type, or the station's of the bytes for a text file renamed .png), the slot
+    cleared and the panels as they were."""
+    from playwright.sync_api import expect, sync_playwright
+
+    lines = "pressure readings: 1, 2, 3\n" * 20
+    for name in ("notes.txt", "touch.txt", "notes.png", "touch.png", "drop.txt"):  # .png: renamed
+        (tmp_path / name).write_text(lines)
+    cases = [  # chosen in the file dialogue, or dropped on the slot
+        ("#rgb-input", "notes.txt", "Invalid file type: notes.txt", False),
+        ("#tactile-input", "touch.txt", "Invalid file type: touch.txt", False),
+        ("#rgb-input", "notes.png", "RGB image is not an image", False),
+        ("#tactile-input", "touch.png", "tactile image is not an image", False),
+        ("#rgb-input", "drop.txt", "Invalid file type: drop.txt", True),
+        ("#tactile-input", "notes.png", "tactile image is not an image", True),
+    ]
+    station = Station(tmp_path / "data", checkpoint=test_checkpoint, spawn_workers=False)
+    port = free_port()
+    launch(station, port=port, block=False)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1400})
+            page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
+            expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
+            toasts = page.locator("[data-testid='toast-text']")  # one per message, also when grouped
+            for slot, name, message, dropped in cases:
+                said = toasts.filter(has_text=message)
+                expect(said).to_have_count(0, timeout=60_000)  # an earlier one has gone
+                box = page.locator(slot).bounding_box()
+                if dropped:
+                    _drop(page, f"{slot} .wrap", tmp_path / name)
+                else:
+                    page.locator(f"{slot} input[type=file]").set_input_files(str(tmp_path / name))
+                expect(said).to_have_count(1, timeout=60_000)
+                for _ in range(3):  # and no second one after it
+                    page.wait_for_timeout(1000)
+                    expect(said).to_have_count(1)
+                expect(page.locator(f"{slot} img")).to_have_count(0, timeout=60_000)  # the slot is empty
+                assert page.locator(slot).bounding_box() == box, slot
+            browser.close()
+        assert station.store.page_samples(per_page=1).total == 0
+    finally:
+        import gradio as gr
+
+        gr.close_all()
+        station.close()
+
+
 def test_the_readme_screenshots_are_taken_by_a_script_that_runs(tmp_path, test_checkpoint):
     """docs/screens/take.py walks the current page: it fails here when a tab it visits changes."""
     out = tmp_path / "screens"

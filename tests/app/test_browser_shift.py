@@ -1,0 +1,275 @@
+"""One whole operator shift in headless Chromium (Debian's, through playwright), the store
+checked after every step: two parts inspected in a row and each answer corrected, a new defect
+class labelled on both parts, an adaptation on the ``test`` preset, its adapter activated and
+rolled back, and the store exported as parquet."""
+
+from __future__ import annotations
+
+import io
+import re
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from app.services import Station
+from app.ui import launch
+from storage.repository import SampleFilter
+from tests.app.helpers import free_port, tiny_adapter
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed"),
+]
+#: Long waits: the machine may be busy with other work while the page and the worker run.
+WAIT = 120_000
+
+
+def _png(path: Path, seed: int, tint: int) -> str:
+    a = np.random.default_rng(seed).integers(0, 120, (60, 80, 3)).astype(np.uint8)
+    a[..., tint % 3] += 120
+    Image.fromarray(a).save(path)
+    return str(path)
+
+
+def _count(station: Station) -> int:
+    return station.store.page_samples(SampleFilter(), per_page=1).total
+
+
+def _pick(page, box, option: str) -> None:
+    """Choose ``option`` in a dropdown (its input ``box``)."""
+    box.click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def _before_the_shift(station: Station, tmp_path: Path) -> tuple[int, int]:
+    """Normal and Scratch examples on three parts each, a sample of part A from an earlier
+    shift, and the station's defect adapter active (as the shipped starter is on a real
+    station: roll back returns to it). Returns (the earlier sample of A, the adapter's id)."""
+    station.store.create_label_set("defect", ["Normal", "Scratch"])
+    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
+        station.store.add_labelled_sample(
+            rgb=Path(_png(tmp_path / f"r{i}.png", i, i // 3)).read_bytes(),
+            tactile=Path(_png(tmp_path / f"t{i}.png", 10 + i, i // 3)).read_bytes(),
+            part=f"{cls}-{i % 3}",
+            labels={"defect": cls},
+            operator="ana",
+        )
+    earlier_a, _, _ = station.store.add_labelled_sample(
+        rgb=Path(_png(tmp_path / "a0.png", 40, 2)).read_bytes(), part="A", operator="ana"
+    )
+    starter = tiny_adapter(station, "starter", metrics={"accuracy": 0.9, "n": 50})
+    station.activate(None, starter, reason="the station's adapter before the shift")
+    return earlier_a, starter
+
+
+class InspectPage:
+    """The Inspect tab of one page: upload, inspect, ask and correct, each checked in the store."""
+
+    def __init__(self, page, station: Station) -> None:
+        self.page, self.station = page, station
+        self.status = page.locator("#inspect-status")
+        self.correct_status = page.locator("#correct-status")
+        self.right_label = page.get_by_label("Right label")
+        self.in_words = page.get_by_label("Or the right answer, in words")
+        self.reason = page.get_by_label("Reason (optional)")
+
+    def upload(self, rgb: str, tactile: str) -> None:
+        from playwright.sync_api import expect
+
+        self.page.locator("#rgb-input input[type=file]").set_input_files(rgb)
+        self.page.locator("#tactile-input input[type=file]").set_input_files(tactile)
+        expect(self.page.locator("#rgb-input img")).to_be_visible(timeout=WAIT)
+        expect(self.page.locator("#tactile-input img")).to_be_visible(timeout=WAIT)
+
+    def inspect(self, part: str) -> int:
+        """Inspect the pair as ``part``; the stored sample's id."""
+        from playwright.sync_api import expect
+
+        self.page.get_by_placeholder("part number or name (optional)").fill(part)
+        self.page.click("#inspect-btn")
+        expect(self.status).to_contain_text("stored", timeout=WAIT)
+        sid = int(re.search(r"Sample (\d+) stored", self.status.inner_text()).group(1))
+        s = self.station.store.get_sample(sid)
+        assert (s.part, s.rgb_sha is not None, s.tactile_sha is not None) == (part, True, True)
+        return sid
+
+    def ask(self, task: str, answers: int) -> None:
+        from playwright.sync_api import expect
+
+        self.page.click(f"#quick-{task}")
+        expect(self.page.locator("#chat .bot")).to_have_count(answers, timeout=WAIT)
+        expect(self.right_label).not_to_have_value("", timeout=WAIT)  # the form has the answer
+
+    def save(self) -> tuple[int, int]:
+        """Save the correction; (its id, the turn it corrected), as the page says them."""
+        from playwright.sync_api import expect
+
+        self.page.click("#correct-btn")
+        expect(self.correct_status).to_contain_text("saved", timeout=WAIT)
+        found = re.search(r"Correction (\d+) saved for turn (\d+)", self.correct_status.inner_text())
+        return int(found.group(1)), int(found.group(2))
+
+
+def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
+    from playwright.sync_api import expect, sync_playwright
+
+    station = Station(tmp_path / "data", checkpoint=test_checkpoint, worker_idle_exit_s=2)
+    base = station.base_model
+    earlier_a, starter = _before_the_shift(station, tmp_path)
+    before = _count(station)
+    port = free_port()
+    launch(station, port=port, block=False)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1400})
+            page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
+            expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
+            page.get_by_text("Correct the last answer").click()  # open for the whole shift
+            tab = InspectPage(page, station)
+
+            # Part A: inspect, ask its hardness, correct the label the model gave.
+            tab.upload(_png(tmp_path / "rgb-a.png", 50, 2), _png(tmp_path / "tac-a.png", 51, 2))
+            sample_a = tab.inspect("A")
+            assert _count(station) == before + 1
+            tab.ask("hardness", 1)
+            said = tab.right_label.input_value()
+            assert said in ("Hard", "Soft")
+            right = "Soft" if said == "Hard" else "Hard"
+            _pick(page, tab.right_label, right)
+            tab.reason.fill("checked with the durometer")
+            corr_a, turn_a = tab.save()
+            turn = station.store.get_turn(turn_a)
+            assert (turn.sample_id, turn.task, turn.label) == (sample_a, "hardness", right)
+            [c] = station.store.corrections(turn_a)
+            assert (c.id, c.old_answer, c.new_answer, c.new_label) == (
+                corr_a,
+                turn.model_answer,
+                right,
+                right,
+            )
+            assert c.reason == "checked with the durometer"
+            assert station.store.get_sample(sample_a).labels["hardness"] == right
+
+            # Part B: its images retire part A on the page, the correction form with it.
+            tab.upload(_png(tmp_path / "rgb-b.png", 60, 1), _png(tmp_path / "tac-b.png", 61, 1))
+            expect(tab.status).to_contain_text(f"sample {sample_a} was the last one", timeout=WAIT)
+            expect(tab.correct_status).to_have_text("", timeout=WAIT)
+            for box in (tab.right_label, tab.reason, tab.in_words):
+                expect(box).to_have_value("")
+            expect(page.locator("#chat .bot")).to_have_count(0)
+            assert _count(station) == before + 1  # nothing stored until Inspect
+            sample_b = tab.inspect("B")
+            assert _count(station) == before + 2 and sample_b != sample_a
+            tab.ask("roughness", 1)
+            tab.in_words.fill("Textured: a fine knurl under the lamp")
+            corr_b, turn_b = tab.save()
+            turn = station.store.get_turn(turn_b)
+            assert (turn.sample_id, turn.task, turn_b != turn_a) == (sample_b, "roughness", True)
+            [c] = station.store.corrections(turn_b)
+            assert (c.id, c.new_answer, c.new_label) == (
+                corr_b,
+                "Textured: a fine knurl under the lamp",
+                None,
+            )
+            assert [c.id for c in station.store.corrections(turn_a)] == [corr_a]  # A's as it was
+            assert "roughness" not in station.store.get_sample(sample_b).labels  # words: no label
+            named = {e.target for e in station.store.audit(actions=["correction"])}
+            assert named == {
+                f"turn {turn_a} of sample {sample_a} (part A)",
+                f"turn {turn_b} of sample {sample_b} (part B)",
+            }
+
+            # Labels: the history names each correction's sample and part; a new defect class,
+            # labelled on both parts (the earlier sample of A too: K=1 needs three examples).
+            page.get_by_role("tab", name="Labels").click()
+            page.click("#audit-btn")
+            for target in named:
+                expect(page.locator("#audit-table")).to_contain_text(target, timeout=WAIT)
+            page.get_by_label("Class name").fill("Dent")
+            page.get_by_label("Description").fill("a dent in the face, seen under the lamp")
+            page.click("#class-btn")
+            expect(page.locator("#label-status")).to_contain_text("Class 'Dent' added", timeout=WAIT)
+            assert station.store.label_set("defect").classes == ("Normal", "Scratch", "Dent")
+            page.locator("#label-set input").fill("defect")
+            page.locator("#label-set input").press("Enter")
+            page.wait_for_timeout(800)
+            _pick(page, page.locator("#label-value input"), "Dent")
+            for sid in (earlier_a, sample_a, sample_b):
+                page.locator("#label-sample input").fill(str(sid))
+                page.click("#label-btn")
+                done = f"Sample {sid}: defect = Dent"
+                expect(page.locator("#label-status")).to_contain_text(done, timeout=WAIT)
+                assert station.store.get_sample(sid).labels["defect"] == "Dent"
+            # The correction's label is still there beside the new one.
+            assert station.store.get_sample(sample_a).labels == {"hardness": right, "defect": "Dent"}
+
+            # Adapt at K=1: Dent is on two parts, too few to hold one out, so its held-out
+            # examples come from the parts training has (said before Adapt is pressed).
+            page.get_by_role("tab", name="Adapt").click()
+            page.locator("#adapt-k input[type=number]").fill("1")
+            page.locator("#adapt-k input[type=number]").press("Enter")
+            page.locator("#adapt-set input").fill("defect")
+            page.locator("#adapt-set input").press("Enter")
+            plan = page.locator("#adapt-plan")
+            expect(plan).to_contain_text(
+                "K=1: 3 examples to train, 3 to validate and 3 to test", timeout=WAIT
+            )
+            expect(plan).to_contain_text("Dent is on too few parts to hold one out")
+            page.click("#adapt-btn")
+            expect(page.locator("#adapt-result")).to_contain_text("succeeded", timeout=240_000)
+            [run] = station.store.runs()
+            assert run.status == "succeeded" and run.adapter_id is not None
+            assert run.hyperparameters["k"] == 1 and run.hyperparameters["same_parts"] == ["Dent"]
+            assert set(run.hyperparameters["classes"]) == {"Normal", "Scratch", "Dent"}
+            used = {sid: label for sid, _, label in station.store.get_run(run.id, with_samples=True).samples}
+            assert used[earlier_a] == used[sample_a] == used[sample_b] == "Dent"
+            adapter = station.store.get_adapter(run.adapter_id)
+            assert adapter.run_id == run.id and station.store.active_adapter(base).id == starter
+
+            # Activate it, then roll back to the station's adapter before it.
+            page.get_by_label("Adapter id (from the table)").fill(str(adapter.id))
+            page.get_by_role("button", name="Activate", exact=True).click()
+            expect(page.get_by_text(f"Active adapter: {adapter.name}")).to_be_visible(timeout=WAIT)
+            assert station.store.active_adapter(base).id == adapter.id
+            assert station.engine.adapter_id == adapter.name
+            page.get_by_role("button", name="Roll back", exact=True).click()
+            expect(page.get_by_text("Active adapter: starter")).to_be_visible(timeout=WAIT)
+            assert station.store.active_adapter(base).id == starter and station.engine.adapter_id == "starter"
+            assert [a for a, _ in station.store.activations(base)][-3:] == [starter, adapter.id, starter]
+
+            # Export as parquet: one zip of its three tables, served to the page.
+            page.get_by_role("tab", name="Data").click()
+            _pick(page, page.get_by_label("Export format"), "parquet")
+            page.get_by_role("button", name="Export", exact=True).click()
+            link = page.locator("a[href$='/vitatouch-export.zip']")
+            expect(link).to_be_visible(timeout=WAIT)
+            with page.expect_download(timeout=WAIT) as got:
+                link.click()
+            served = Path(got.value.path()).read_bytes()
+            browser.close()
+        [written] = (station.data_dir / "exports").glob("*/vitatouch-export.zip")
+        assert written.read_bytes() == served
+        with zipfile.ZipFile(io.BytesIO(served)) as z:
+            tables = {name: pd.read_parquet(io.BytesIO(z.read(name))) for name in z.namelist()}
+        assert sorted(tables) == ["samples.corrections.parquet", "samples.labels.parquet", "samples.parquet"]
+        samples = tables["samples.parquet"].set_index("sample_id")
+        assert len(samples) == _count(station) == before + 2
+        assert set(samples.index[samples["label_defect"] == "Dent"]) == {earlier_a, sample_a, sample_b}
+        assert samples.loc[sample_a, "label_hardness"] == right
+        corrections = tables["samples.corrections.parquet"]
+        assert sorted(zip(corrections["turn_id"], corrections["sample_id"], strict=True)) == [
+            (turn_a, sample_a),
+            (turn_b, sample_b),
+        ]
+    finally:
+        import gradio as gr
+
+        gr.close_all()
+        station.close()
