@@ -627,6 +627,16 @@ def fit(
     return {**(best or {}), "wall_s": round(time.time() - t0, 1)}
 
 
+def _best_from_history(rows: list[dict], stage: str) -> dict:
+    """A finished stage's best validation (as :func:`fit` returns it, less its wall time, which
+    a resumed run no longer knows) from the history rows of a snapshot."""
+    vals = [r for r in rows if r.get("stage") == stage and "val" in r]
+    if not vals:
+        return {"resumed": True}
+    best = max(vals, key=lambda r: r["val"].get("mean_task_score", float("-inf")))
+    return {**best["val"], "step": best["step"], "resumed": True}
+
+
 def _tuple_state(state):
     return tuple(_tuple_state(s) if isinstance(s, list) else s for s in state)
 
@@ -791,7 +801,10 @@ def pretrain(
             and stage is STAGE1
             and resume.get("stage") == "stage2"
         ):
-            continue  # stage 1 finished before the interruption
+            # Stage 1 finished before the interruption: its best validation, from the history
+            # the snapshot kept, so meta.json still says what both stages reached.
+            done[stage.name] = _best_from_history(resume.get("history", []), stage.name)
+            continue
         if resume and resume.get("stage") == stage.name:
             model.load_state_dict(resume["model"], strict=False)
             history.rows = list(resume["history"])

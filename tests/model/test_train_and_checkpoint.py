@@ -455,3 +455,34 @@ def test_a_resumed_stage_takes_the_steps_the_killed_one_would_have(tiny_data, tm
     assert losses(history) == losses(whole_history) and len(losses(history)) == 2
     resumed = model.saved_state()
     assert all(torch.equal(resumed[k], whole[k]) for k in whole)
+
+
+def test_a_run_resumed_in_stage_2_still_records_what_stage_1_reached(tiny_data, tmp_path, monkeypatch):
+    """Killed after stage 2's first snapshot and started again with the same ``--out``: the
+    checkpoint's meta.json names both stages, stage 1's best validation taken from the kept
+    history (a resumed run once recorded stage 2 alone)."""
+    import json
+
+    from vitatouch import train
+
+    cfg = _few_steps()
+    cfg.stage2_steps = 4
+    real = train._save_resume
+
+    def save_then_die(out, stage, step, *args, **kw):
+        real(out, stage, step, *args, **kw)
+        if stage.name == "stage2" and step == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    out = tmp_path / "ck"
+    with pytest.raises(KeyboardInterrupt):
+        train.pretrain(tiny_data, out, preset_name="test", cfg=cfg, progress=False)
+    stage1_vals = [r for r in train.load_resume(out)["history"] if r["stage"] == "stage1" and "val" in r]
+    monkeypatch.setattr(train, "_save_resume", real)
+    train.pretrain(tiny_data, out, preset_name="test", cfg=cfg, progress=False)
+    trained = json.loads((out / "meta.json").read_text())["trained"]
+    assert trained["stages"] == ["stage1", "stage2"]
+    best = max(stage1_vals, key=lambda r: r["val"]["mean_task_score"])
+    assert trained["best"]["stage1"]["step"] == best["step"] and trained["best"]["stage1"]["resumed"]
+    assert trained["best"]["stage2"]["step"] in (2, 4)
