@@ -347,6 +347,23 @@ def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int 
             tmp_d.cleanup()
 
 
+def _env_count(name: str, default: int, least: int) -> int:
+    """A whole number of at least ``least`` from the environment, else ``default``; anything
+    else is refused in one line before any data is generated."""
+    raw = os.environ.get(name)
+    if raw is None or raw.strip() == "":
+        return default
+    try:
+        value = int(raw)
+    except ValueError:
+        value = least - 1
+    if value < least:
+        from vitatouch.errors import VitaTouchError
+
+        raise VitaTouchError(f"{name} must be a whole number of at least {least}, not {raw!r}")
+    return value
+
+
 def run(*, quick: bool = False) -> dict:
     """Both measurements on one property set (generated once when not given); the properties
     also on the press where the set has clips (``properties_press``, the default model's five
@@ -355,11 +372,11 @@ def run(*, quick: bool = False) -> dict:
     from benchmarks.adapt import pair_rows
     from vitatouch.tactile.clip import DEFAULT_FRAMES
 
-    data, tmp = _property_data(quick)
     shape = {
-        "epochs": int(os.environ.get("VITATOUCH_BENCH_CEILING_EPOCHS", 6)),
-        "size": int(os.environ.get("VITATOUCH_BENCH_CEILING_SIZE", 224)),
+        "epochs": _env_count("VITATOUCH_BENCH_CEILING_EPOCHS", 6, 1),
+        "size": _env_count("VITATOUCH_BENCH_CEILING_SIZE", 224, 32),
     }
+    data, tmp = _property_data(quick)
     try:
         out = {
             "property_data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",

@@ -1,4 +1,7 @@
+import pytest
+
 from benchmarks import ceiling
+from vitatouch.errors import VitaTouchError
 from vitatouch.sim.writer import SimConfig, write_dataset
 
 
@@ -66,3 +69,13 @@ def test_the_press_reads_the_frames_the_model_reads(tmp_path):
     assert np.array_equal(press[-1], ceiling._touch(data, deepest, (64, 48)))
     one, at = ceiling._press(data, {**row, "tactile_clip": None}, (64, 48), 5)
     assert (one == one[-1]).all() and not at.any()
+
+
+@pytest.mark.parametrize("value", ["0", "six", "-3"])
+def test_a_bad_shortening_is_refused_before_anything_is_generated(monkeypatch, tmp_path, value):
+    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_EPOCHS", value)
+    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(tmp_path / "never-read"))
+    with pytest.raises(
+        VitaTouchError, match="VITATOUCH_BENCH_CEILING_EPOCHS must be a whole number of at least 1"
+    ):
+        ceiling.run(quick=True)
