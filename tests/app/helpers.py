@@ -154,3 +154,16 @@ def play_recording_as_sensor(page, recording: str) -> None:
     expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
     page.get_by_label("Live depth preview").check()
     expect(page.locator("#sensor-status")).to_contain_text("Live:", timeout=60_000)
+
+
+def open_station_page(p, port: int, chromium: str):
+    """Debian's Chromium (playwright ``p``) on the station at ``port``, its page drawn:
+    (browser, page). The page is drawn before the first click, and the sensor panel open before
+    it is filled: on a loaded machine the panel once stayed shut for the whole 30 s."""
+    from playwright.sync_api import expect
+
+    browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+    page = browser.new_page(viewport={"width": 1400, "height": 1400})
+    page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
+    expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
+    return browser, page

@@ -17,7 +17,7 @@ from PIL import Image
 
 from app.services import Station
 from app.ui import launch
-from tests.app.helpers import free_port, play_recording_as_sensor
+from tests.app.helpers import free_port, open_station_page, play_recording_as_sensor
 from tests.realdata import TAXIM
 
 REAL = TAXIM
@@ -55,12 +55,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
     launch(station, port=port, block=False)
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            page = browser.new_page(viewport={"width": 1400, "height": 1400})
-            page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
-            # The page is drawn before the first click, and the sensor panel open before it is
-            # filled: on a loaded machine the panel once stayed shut for the whole 30 s.
-            expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
+            browser, page = open_station_page(p, port, CHROMIUM)
             # Inspect: a pair, the four questions.
             page.locator("#rgb-input input[type=file]").set_input_files(_png(tmp_path / "rgb.png", 99, 0))
             # The tactile image comes from the sensor panel: a recording of real presses plays
@@ -169,10 +164,7 @@ def test_a_file_that_is_not_an_image_is_refused_in_one_toast(tmp_path, test_chec
     launch(station, port=port, block=False)
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            page = browser.new_page(viewport={"width": 1400, "height": 1400})
-            page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
-            expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
+            browser, page = open_station_page(p, port, CHROMIUM)
             toasts = page.locator("[data-testid='toast-text']")  # one per message, also when grouped
             for slot, name, message, dropped in cases:
                 said = toasts.filter(has_text=message)

@@ -19,7 +19,7 @@ from PIL import Image
 from app.services import Station
 from app.ui import launch
 from storage.repository import SampleFilter
-from tests.app.helpers import free_port, tiny_adapter
+from tests.app.helpers import free_port, open_station_page, tiny_adapter
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = [
@@ -127,10 +127,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
     launch(station, port=port, block=False)
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            page = browser.new_page(viewport={"width": 1400, "height": 1400})
-            page.goto(f"http://127.0.0.1:{port}/", timeout=60_000)
-            expect(page.locator("#inspect-btn")).to_be_visible(timeout=60_000)
+            browser, page = open_station_page(p, port, CHROMIUM)
             page.get_by_text("Correct the last answer").click()  # open for the whole shift
             tab = InspectPage(page, station)
 
