@@ -23,6 +23,30 @@ def png(path: Path, seed: int, size: tuple[int, int] = (48, 40)) -> str:
     return str(path)
 
 
+def tinted_png(path: Path, seed: int, tint: int) -> str:
+    """A random 80x60 RGB PNG with channel ``tint % 3`` lifted (so classes can look apart),
+    written to ``path``; returns the path as a string."""
+    a = np.random.default_rng(seed).integers(0, 120, (60, 80, 3)).astype(np.uint8)
+    a[..., tint % 3] += 120
+    Image.fromarray(a).save(path)
+    return str(path)
+
+
+def add_defect_examples(station, folder: Path) -> None:
+    """What a station holds before a shift: Normal and Scratch examples of the ``defect`` label
+    set, on three parts each (``Normal-0`` ... ``Scratch-2``), labelled by ana; the images are
+    written into ``folder``."""
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
+        station.store.add_labelled_sample(
+            rgb=Path(tinted_png(folder / f"r{i}.png", i, i // 3)).read_bytes(),
+            tactile=Path(tinted_png(folder / f"t{i}.png", 10 + i, i // 3)).read_bytes(),
+            part=f"{cls}-{i % 3}",
+            labels={"defect": cls},
+            operator="ana",
+        )
+
+
 def sim_pair(data: Path, index: int = 0, split: str = "train") -> tuple[str, str, str]:
     """A VitaSim folder's pair (RGB, tactile and background paths): an input the checkpoint
     trained on that folder finds familiar, where :func:`png`'s noise is not."""

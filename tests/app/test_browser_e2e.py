@@ -11,13 +11,17 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
-from PIL import Image
 
 from app.services import Station
 from app.ui import launch
-from tests.app.helpers import free_port, open_station_page, play_recording_as_sensor
+from tests.app.helpers import (
+    add_defect_examples,
+    free_port,
+    open_station_page,
+    play_recording_as_sensor,
+    tinted_png,
+)
 from tests.realdata import TAXIM
 
 REAL = TAXIM
@@ -28,36 +32,22 @@ pytestmark = [
 ]
 
 
-def _png(path: Path, seed: int, tint: int) -> str:
-    a = np.random.default_rng(seed).integers(0, 120, (60, 80, 3)).astype(np.uint8)
-    a[..., tint % 3] += 120
-    Image.fromarray(a).save(path)
-    return str(path)
-
-
 def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
     from playwright.sync_api import expect, sync_playwright
 
     shots = Path(os.environ.get("VITATOUCH_ARTIFACTS", tmp_path / "screens"))
     shots.mkdir(parents=True, exist_ok=True)
     station = Station(tmp_path / "data", checkpoint=test_checkpoint, worker_idle_exit_s=2)
-    # Examples already on the station: Normal and Scratch on three parts each.
-    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
-        station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
-        station.store.add_labelled_sample(
-            rgb=Path(_png(tmp_path / f"r{i}.png", i, i // 2)).read_bytes(),
-            tactile=Path(_png(tmp_path / f"t{i}.png", 10 + i, i // 2)).read_bytes(),
-            part=f"{cls}-{i % 3}",
-            labels={"defect": cls},
-            operator="ana",
-        )
+    add_defect_examples(station, tmp_path)  # Normal and Scratch on three parts each
     port = free_port()
     launch(station, port=port, block=False)
     try:
         with sync_playwright() as p:
             browser, page = open_station_page(p, port, CHROMIUM)
             # Inspect: a pair, the four questions.
-            page.locator("#rgb-input input[type=file]").set_input_files(_png(tmp_path / "rgb.png", 99, 0))
+            page.locator("#rgb-input input[type=file]").set_input_files(
+                tinted_png(tmp_path / "rgb.png", 99, 0)
+            )
             # The tactile image comes from the sensor panel: a recording of real presses plays
             # as the sensor; background first, then a press.
             play_recording_as_sensor(page, str(REAL))
@@ -87,7 +77,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             assert "Dent" in station.store.label_set("defect").classes
             for i in range(3):  # K=1 needs 3 per class (train, validate, test) on different parts
                 sid, _, _ = station.store.add_labelled_sample(
-                    rgb=Path(_png(tmp_path / f"d{i}.png", 50 + i, 2)).read_bytes(),
+                    rgb=Path(tinted_png(tmp_path / f"d{i}.png", 50 + i, 2)).read_bytes(),
                     part=f"dent-{i}",
                 )
                 page.locator("#label-sample input").fill(str(sid))

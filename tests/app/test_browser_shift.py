@@ -11,15 +11,13 @@ import shutil
 import zipfile
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
-from PIL import Image
 
 from app.services import Station
 from app.ui import launch
 from storage.repository import SampleFilter
-from tests.app.helpers import free_port, open_station_page, tiny_adapter
+from tests.app.helpers import add_defect_examples, free_port, open_station_page, tinted_png, tiny_adapter
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = [
@@ -28,13 +26,6 @@ pytestmark = [
 ]
 #: Long waits: the machine may be busy with other work while the page and the worker run.
 WAIT = 120_000
-
-
-def _png(path: Path, seed: int, tint: int) -> str:
-    a = np.random.default_rng(seed).integers(0, 120, (60, 80, 3)).astype(np.uint8)
-    a[..., tint % 3] += 120
-    Image.fromarray(a).save(path)
-    return str(path)
 
 
 def _count(station: Station) -> int:
@@ -51,17 +42,9 @@ def _before_the_shift(station: Station, tmp_path: Path) -> tuple[int, int]:
     """Normal and Scratch examples on three parts each, a sample of part A from an earlier
     shift, and the station's defect adapter active (as the shipped starter is on a real
     station: roll back returns to it). Returns (the earlier sample of A, the adapter's id)."""
-    station.store.create_label_set("defect", ["Normal", "Scratch"])
-    for i, cls in enumerate(["Normal"] * 3 + ["Scratch"] * 3):
-        station.store.add_labelled_sample(
-            rgb=Path(_png(tmp_path / f"r{i}.png", i, i // 3)).read_bytes(),
-            tactile=Path(_png(tmp_path / f"t{i}.png", 10 + i, i // 3)).read_bytes(),
-            part=f"{cls}-{i % 3}",
-            labels={"defect": cls},
-            operator="ana",
-        )
+    add_defect_examples(station, tmp_path)
     earlier_a, _, _ = station.store.add_labelled_sample(
-        rgb=Path(_png(tmp_path / "a0.png", 40, 2)).read_bytes(), part="A", operator="ana"
+        rgb=Path(tinted_png(tmp_path / "a0.png", 40, 2)).read_bytes(), part="A", operator="ana"
     )
     starter = tiny_adapter(station, "starter", metrics={"accuracy": 0.9, "n": 50})
     station.activate(None, starter, reason="the station's adapter before the shift")
@@ -132,7 +115,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             tab = InspectPage(page, station)
 
             # Part A: inspect, ask its hardness, correct the label the model gave.
-            tab.upload(_png(tmp_path / "rgb-a.png", 50, 2), _png(tmp_path / "tac-a.png", 51, 2))
+            tab.upload(tinted_png(tmp_path / "rgb-a.png", 50, 2), tinted_png(tmp_path / "tac-a.png", 51, 2))
             sample_a = tab.inspect("A")
             assert _count(station) == before + 1
             tab.ask("hardness", 1)
@@ -155,7 +138,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             assert station.store.get_sample(sample_a).labels["hardness"] == right
 
             # Part B: its images retire part A on the page, the correction form with it.
-            tab.upload(_png(tmp_path / "rgb-b.png", 60, 1), _png(tmp_path / "tac-b.png", 61, 1))
+            tab.upload(tinted_png(tmp_path / "rgb-b.png", 60, 1), tinted_png(tmp_path / "tac-b.png", 61, 1))
             expect(tab.status).to_contain_text(f"sample {sample_a} was the last one", timeout=WAIT)
             expect(tab.correct_status).to_have_text("", timeout=WAIT)
             for box in (tab.right_label, tab.reason, tab.in_words):

@@ -136,21 +136,33 @@ def test_the_sensor_session_records_a_press_at_the_sensors_rate():
     s.close()
 
 
-def test_capture_press_fills_the_tactile_image_and_the_clip(station, monkeypatch):
-    import gradio as gr
-
+def _capture_press(station, monkeypatch, session: str):
+    """The page built on a :class:`PressSensor`, connected, its background captured and one
+    press recorded by ``on_press``: (page, registry, sensor, request, background, the press's
+    last output). The caller closes the registry."""
     from app.ui import build
 
     monkeypatch.setenv("GRADIO_TEMP_DIR", str(station.data_dir / "cache"))
     sensor = PressSensor()
     reg = SensorRegistry(opener=sensor.open, retry_s=0)
     demo = build(station, sensor_registry=reg)
-    req = SimpleNamespace(username="ana", session_hash="s1")
+    req = SimpleNamespace(username="ana", session_hash=session)
     try:
         handler(demo, "on_connect")("/dev/video3", "gelsight_mini", req)
         bg, _ = handler(demo, "on_background")(req)
         out = list(handler(demo, "on_press")(req))
-        tactile, bg2, saved, preview, status = out[-1]
+    except BaseException:
+        reg.close_all()
+        raise
+    return demo, reg, sensor, req, bg, out[-1]
+
+
+def test_capture_press_fills_the_tactile_image_and_the_clip(station, monkeypatch):
+    import gradio as gr
+
+    demo, reg, sensor, req, bg, last = _capture_press(station, monkeypatch, "s1")
+    try:
+        tactile, bg2, saved, preview, status = last
         assert bg2 is bg and isinstance(preview, np.ndarray) and "Press captured" in status
         assert "press clip, 5 frames at 25 fps" in status
         clip = read_clip(Path(saved))  # the station's container, lossless
@@ -168,23 +180,15 @@ def test_a_frame_the_live_view_cannot_draw_does_not_stop_the_capture(station, mo
     import gradio as gr
 
     import app.ui.inspect_tab as inspect_tab
-    from app.ui import build
     from vitatouch.errors import ImageError
 
     def refuse(frame, background):
         raise ImageError("the tactile image is greyscale; the heightmap needs the sensor's colour image")
 
     monkeypatch.setattr(inspect_tab, "_live_depth", refuse)
-    monkeypatch.setenv("GRADIO_TEMP_DIR", str(station.data_dir / "cache"))
-    sensor = PressSensor()
-    reg = SensorRegistry(opener=sensor.open, retry_s=0)
-    demo = build(station, sensor_registry=reg)
-    req = SimpleNamespace(username="ana", session_hash="s2")
+    _, reg, sensor, _, _, last = _capture_press(station, monkeypatch, "s2")
     try:
-        handler(demo, "on_connect")("/dev/video3", "gelsight_mini", req)
-        handler(demo, "on_background")(req)
-        out = list(handler(demo, "on_press")(req))
-        tactile, _, saved, preview, status = out[-1]
+        tactile, _, saved, preview, status = last
         assert "Press captured" in status and preview == gr.update()
         assert (
             np.array_equal(tactile, sensor.press[4]) and read_clip(Path(saved)).contact.shape == tactile.shape
