@@ -5,10 +5,11 @@ else generated into a temporary folder: 120 objects x 7 pairs, seed 7, 80% defec
 and dents). Three label spaces: 2 categories (``defect_presence``: Normal / Defective), 3
 (``defect``: Normal / Scratch / Dent) and 5 (``defect_site``: Normal and each type at centre or
 edge). Few-shot sets take K = 5, 15, 50 examples per class from the sim's train and validation
-objects (validation examples from other objects, as :func:`finetune.jobs.plan_run` does); the
-test split's objects are held out, balanced per class (14 pairs each). Variants: the full model, vision only,
-touch only (the same LoRA code on the unimodal prefix), and a prototypical network on the same
-frozen pooled embeddings.
+objects, from as many parts as a class has, one touch of each in turn (K=5 is five parts; a part
+gives examples to one split only, validation from other parts, as :func:`finetune.jobs.plan_run`
+splits); the test split's objects are held out, balanced per class (14 pairs each). Variants:
+the full model, vision only, touch only (the same LoRA code on the unimodal prefix), and a
+prototypical network on the same frozen pooled embeddings.
 
 Wall time of a cell: what an operator's run costs, measured the same way: encoding its training
 and validation pairs (at the encode rate measured here), the frozen-bottom pass, training with
@@ -82,8 +83,25 @@ def _order(classes: set[str]) -> list[str]:
     return sorted(classes, key=lambda c: (c != "Normal", c))
 
 
-def _split(rows: list[dict], label_set: str, k: int, seed: int) -> tuple[list[dict], list[dict]]:
-    """K per class for training and up to val_per_class(K) from other objects for validation."""
+def _round_robin(parts: list[list[dict]], n: int) -> list[dict]:
+    """``n`` touches from ``parts``: the first touch of each part, then the second of each, ..."""
+    out: list[dict] = []
+    for i in range(max((len(p) for p in parts), default=0)):
+        out += [p[i] for p in parts if i < len(p)]
+    return out[:n]
+
+
+def _split(
+    rows: list[dict], label_set: str, k: int, seed: int, *, spread: bool = True
+) -> tuple[list[dict], list[dict]]:
+    """K per class for training and up to val_per_class(K) from other parts for validation.
+
+    ``spread`` (the table's protocol): the K examples of a class come from as many of its parts as
+    there are, one touch of each part in turn, as an operator labels K parts of a line; a part gives
+    examples to one split only, and validation takes a quarter of the class's parts (at least one,
+    at most val_per_class(K)). Without it each part gives all its touches before the next part is
+    taken, the protocol before 2026-12-22: with 7 touches a part, K=5 is one part a class, and a
+    Defective class at K=5 holds one defect type (docs/benchmarks.md#adaptation)."""
     from finetune.jobs import val_per_class
 
     rng = random.Random(seed)
@@ -93,17 +111,27 @@ def _split(rows: list[dict], label_set: str, k: int, seed: int) -> tuple[list[di
     objs = sorted(by_obj)
     rng.shuffle(objs)
     train, val = [], []
+    n_val = val_per_class(k)
     for c in _order({r["labels"][label_set] for r in rows}):
-        got, vcount = 0, 0
-        for o in (o for o in objs if by_obj[o][0]["labels"][label_set] == c):
-            if got < k:
-                take = by_obj[o][: k - got]
-                train += take
-                got += len(take)
-            elif vcount < val_per_class(k):
-                take = by_obj[o][: val_per_class(k) - vcount]
-                val += take
-                vcount += len(take)
+        mine = [o for o in objs if by_obj[o][0]["labels"][label_set] == c]
+        if spread:
+            held = min(n_val, max(1, len(mine) // 4))
+            got = _round_robin([by_obj[o] for o in mine[: len(mine) - held]], k) if len(mine) > 1 else []
+            val_c = _round_robin([by_obj[o] for o in mine[len(mine) - held :]], n_val) if got else []
+            train += got
+            val += val_c
+            got, vcount = len(got), len(val_c)
+        else:
+            got, vcount = 0, 0
+            for o in mine:
+                if got < k:
+                    take = by_obj[o][: k - got]
+                    train += take
+                    got += len(take)
+                elif vcount < n_val:
+                    take = by_obj[o][: n_val - vcount]
+                    val += take
+                    vcount += len(take)
         if got < k or vcount == 0:
             raise RuntimeError(f"the bench data has too few examples of {c!r} for K={k}")
     return train, val
@@ -146,6 +174,7 @@ def _table(
     settings,
     work: Path,
     partial=None,
+    spread: bool = True,
 ) -> tuple[list[dict], float]:
     """One defect set's cells (``tag`` names it: a line, or ``mixed``), and its encode rate."""
     import torch
@@ -168,7 +197,7 @@ def _table(
     for c in categories:
         ls = LABEL_SETS[c]
         for k in ks:
-            tr, va = _split(pool, ls, k, seed=k)
+            tr, va = _split(pool, ls, k, seed=k, spread=spread)
             splits[(c, k)] = (tr, va)
             for r in tr + va:
                 needed[r["pair_id"]] = r
@@ -321,11 +350,14 @@ def run(
     lines: tuple[str, ...] | None = None,
     mixed: bool = True,
     partial_json: str | Path | None = None,
+    spread: bool = True,
 ) -> dict:
     """The table on each product line (``lines``, default :data:`DEFAULT_LINES`; ``--quick``:
     none), averaged over the lines, with the mixed-material set (``mixed``) as the hard row.
     ``partial_json`` (or ``$VITATOUCH_BENCH_PARTIAL``): rewritten after every cell, so a long
-    run that is stopped keeps what it measured; progress goes to stderr."""
+    run that is stopped keeps what it measured; progress goes to stderr. ``spread``: the K
+    examples of a class come from as many parts as there are (:func:`_split`); False is the
+    protocol before 2026-12-22, each part's touches first."""
     from finetune.lora import LoraSettings
     from vitatouch.inference import Engine
 
@@ -354,7 +386,7 @@ def run(
         try:
             per_set[name], rates[name] = _table(
                 data, engine, clean_llm, tag=name, quick=quick, categories=categories, ks=ks,
-                variants=variants, settings=settings, work=work, partial=keep,
+                variants=variants, settings=settings, work=work, partial=keep, spread=spread,
             )  # fmt: skip
         finally:
             if tmp is not None:
@@ -374,6 +406,7 @@ def run(
         w["met"] = w["wall_s"] <= w["target_s"]
     return {
         "data": "generated (120 objects x 7 per set, seed 7, 80% defective)",
+        "examples": "K parts a class, one touch each in turn" if spread else "each part's touches first",
         "checkpoint": engine.meta.get("id"),
         "settings": settings.to_dict(),
         "encode_s_per_pair": {k: round(v, 3) for k, v in rates.items()},

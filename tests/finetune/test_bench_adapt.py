@@ -1,6 +1,7 @@
 import json
 
 from benchmarks import adapt
+from finetune.jobs import val_per_class
 from vitatouch.sim.writer import SimConfig, write_dataset
 
 
@@ -58,3 +59,23 @@ def test_the_lines_table_is_the_mean_of_the_lines_cells():
     assert avg["full"]["accuracy"] == 0.9 and avg["vision"]["accuracy"] == 0.7
     assert avg["lines"] == ["a", "b"] and avg["full_ahead"] and avg["meets_paper"]
     assert "| lines | 2 | 5 | 90.0% | 50.0% | 70.0% |" in adapt.markdown([avg])
+
+
+def test_the_few_shot_examples_of_a_class_come_from_as_many_parts_as_there_are():
+    # 12 parts a class, 7 touches each: K=5 is five parts, not one part's five touches.
+    rows = [
+        {"pair_id": f"{c}{o}-{t}", "object_id": f"{c}{o}", "labels": {"defect": c}}
+        for c in ("Normal", "Dent")
+        for o in range(12)
+        for t in range(7)
+    ]
+    for k, parts in ((5, 5), (15, 9), (50, 9)):
+        train, val = adapt._split(rows, "defect", k, seed=k)
+        for c in ("Normal", "Dent"):
+            mine = [r for r in train if r["labels"]["defect"] == c]
+            assert len(mine) == k and len({r["object_id"] for r in mine}) == parts
+            held = [r for r in val if r["labels"]["defect"] == c]  # a quarter of the parts
+            assert len(held) == val_per_class(k) and len({r["object_id"] for r in held}) == 3
+        assert not {r["object_id"] for r in train} & {r["object_id"] for r in val}  # by part
+    train, _ = adapt._split(rows, "defect", 5, seed=5, spread=False)  # the earlier protocol
+    assert len({r["object_id"] for r in train if r["labels"]["defect"] == "Dent"}) == 1
