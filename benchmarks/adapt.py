@@ -61,7 +61,9 @@ def _dataset(line: str | None = None) -> tuple[Path, object]:
         tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-adapt-")
         out = Path(tmp.name) / (line or "defects")
     kinds = {"line": line} if line else {"defect_types": ("scratch", "dent")}
-    cfg = SimConfig(objects=120, pairs_per_object=7, seed=7, defect_rate=0.8, baselines=False, **kinds)
+    cfg = SimConfig(
+        objects=120, pairs_per_object=7, seed=7, defect_rate=0.8, baselines=False, clips=False, **kinds
+    )
     write_dataset(out, cfg, progress=False)
     return out, tmp
 

@@ -75,3 +75,23 @@ def test_an_unknown_line_is_refused_in_one_line_before_anything_is_written(tmp_p
         "vitatouch sim: error: --line: unknown product line 'teapots'; known: " + ", ".join(LINES)
     ]
     assert not (tmp_path / "x").exists()
+
+
+def test_a_line_is_split_by_material_and_defect_class_alike(tmp_path):
+    # Split by material alone, this line's (seed 7) test split held 5 of the 11 glazed Normal
+    # parts and 3 of the 17 terracotta ones; each (material, class) now spreads in the fractions.
+    out = tmp_path / "tiles"
+    write_dataset(
+        out,
+        SimConfig(objects=120, pairs_per_object=1, seed=7, line="ceramic_tile", defect_rate=0.8,
+                  workers=1, baselines=False, clips=False),
+        progress=False,
+    )  # fmt: skip
+    rows = [json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()]
+    strata: dict[tuple[str, str], list[str]] = {}
+    for r in rows:
+        strata.setdefault((r["labels"]["material_name"], r["labels"]["defect_site"]), []).append(r["split"])
+    assert len(strata) == 10  # two materials x Normal and two defects at two sites
+    for key, splits in strata.items():
+        for split, share in zip(("train", "val", "test"), (0.7, 0.15, 0.15), strict=True):
+            assert abs(splits.count(split) - share * len(splits)) < 2, (key, splits)

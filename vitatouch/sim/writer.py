@@ -14,7 +14,8 @@ Layout::
     DIR/datasheet.{json,md}            counts per class and split, baselines
     DIR/contact_sheet.png              one pair per material, labelled
 
-Objects are split into train / val / test (no object in two splits), stratified by material.
+Objects are split into train / val / test (no object in two splits), stratified by material (on
+a product line by material and defect class).
 Everything is a function of the seed: object ``i`` draws from ``default_rng([seed, i])``, so the
 same seed gives the same files whatever the number of worker processes. The dataset is built in a
 hidden sibling folder and moved into place when complete.
@@ -133,13 +134,14 @@ def sensor_units(cfg: SimConfig) -> list[optics.Optics]:
     return [optics.Optics.random(rng, markers=spec.markers) for _ in range(cfg.sensor_units)]
 
 
-def assign_splits(materials: list[str], fractions: tuple[float, float, float], seed: int) -> list[str]:
-    """Split objects by material so each material's objects spread over the splits."""
+def assign_splits(strata: list[str], fractions: tuple[float, float, float], seed: int) -> list[str]:
+    """Split objects so each stratum's objects (a material's; on a product line a material's
+    parts of one defect class) spread over the splits in the fractions."""
     rng = np.random.default_rng([seed, 2_000_003])
     by_material: dict[str, list[int]] = defaultdict(list)
-    for i, m in enumerate(materials):
+    for i, m in enumerate(strata):
         by_material[m].append(i)
-    out = [""] * len(materials)
+    out = [""] * len(strata)
     # Carry the rounding over materials so the totals match the fractions.
     carry = np.zeros(3)
     for m in sorted(by_material):
@@ -309,8 +311,14 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
             bar.update()
     bar.close()
 
-    object_materials = [r["labels"]["material_name"] for r in rows[:: cfg.pairs_per_object]]
-    splits = assign_splits(object_materials, cfg.split, cfg.seed)
+    # On a product line the classes are what is asked, so a material's Normal parts and each of
+    # its defects spread over the splits alike; stratified by material alone, a line of 24 Normal
+    # parts could test on one material's and train on the other's (docs/vitasim.md#product-lines).
+    strata = [
+        r["labels"]["material_name"] + (f" | {r['labels']['defect_site']}" if cfg.line else "")
+        for r in rows[:: cfg.pairs_per_object]
+    ]
+    splits = assign_splits(strata, cfg.split, cfg.seed)
     split_of = {r["object_id"]: s for r, s in zip(rows[:: cfg.pairs_per_object], splits, strict=True)}
     for r in rows:
         r["split"] = split_of[r["object_id"]]
