@@ -20,9 +20,40 @@ def _ks(text: str) -> tuple[int, ...]:
     return ks
 
 
+def _adapt_lines(text: str | None) -> tuple[str, ...] | None:
+    """``--lines``: product-line names, comma-separated (``none``: the mixed set alone)."""
+    from vitatouch.sim.lines import get_line
+
+    if text is None:
+        return None
+    if text.strip().lower() == "none":
+        return ()
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    if not names:
+        raise VitaTouchError("--lines takes product-line names separated by commas, or none")
+    for name in names:
+        try:
+            get_line(name)
+        except ValueError as exc:
+            raise VitaTouchError(f"--lines: {exc}") from None
+    return names
+
+
+def _adapt_variants(text: str | None) -> tuple[str, ...]:
+    """``--variants``: which stage-3 variants to train (full, vision, tactile)."""
+    known = ("full", "vision", "tactile")
+    if text is None:
+        return known
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise VitaTouchError(f"--variants takes {', '.join(known)} separated by commas, got {text!r}")
+    return names
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Run a benchmark and write its figures as JSON (and, for ``real`` and ``familiarity``, a
-    Markdown table beside it)."""
+    """Run a benchmark and write its figures as JSON (and, for ``real``, ``familiarity`` and
+    ``adapt`` in pieces, a Markdown table beside it)."""
     out = Path(args.json)
     check_writable(out, "--json")
     if args.which == "real":
@@ -49,6 +80,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         figures = run(quick=args.quick, checkpoint=args.checkpoint, k=max(_ks(args.k)))
         result = {"machine": machine(), "familiarity": figures}
+        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
+    elif args.which == "adapt" and (args.lines or args.variants or args.no_mixed or args.partial):
+        from benchmarks import machine
+        from benchmarks.adapt import run
+
+        lines, variants = _adapt_lines(args.lines), _adapt_variants(args.variants)
+        if args.partial:
+            check_writable(Path(args.partial), "--partial")
+        if not lines and args.no_mixed:
+            raise VitaTouchError("bench adapt: --lines none with --no-mixed leaves no set to measure")
+        figures = run(
+            quick=args.quick,
+            checkpoint=args.checkpoint,
+            lines=lines,
+            variants=variants,
+            mixed=not args.no_mixed,
+            partial_json=args.partial,
+        )
+        result = {"machine": machine(), "adapt": figures}
         out.with_suffix(".md").write_text(figures["markdown"] + "\n")
     else:
         from benchmarks import run_benchmark
@@ -78,6 +128,15 @@ def register(sub) -> None:
     )
     p.add_argument("--json", required=True, help="where to write the figures")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    adapt = p.add_argument_group("bench adapt: the defect table, in pieces (default: all of it)")
+    adapt.add_argument(
+        "--lines",
+        help="product lines, comma-separated (default the four of benchmarks.adapt.DEFAULT_LINES; "
+        "none: the mixed set alone)",
+    )
+    adapt.add_argument("--variants", help="full, vision, tactile, comma-separated (default all three)")
+    adapt.add_argument("--no-mixed", action="store_true", help="leave out the mixed-material hard row")
+    adapt.add_argument("--partial", help="rewrite the cells measured so far to this JSON after each cell")
     real = p.add_argument_group("bench real: adaptation on a labelled real folder")
     real.add_argument("--data", help="a folder in the folder import format (manifest.csv)")
     real.add_argument("--label-set", help="the manifest's label column to adapt to (e.g. roughness)")
@@ -88,6 +147,6 @@ def register(sub) -> None:
     )
     real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
     real.add_argument(
-        "--checkpoint", help="base checkpoint, for real and familiarity (default: the shipped one)"
+        "--checkpoint", help="base checkpoint, for real, familiarity and adapt (default: the shipped one)"
     )
     p.set_defaults(func=cmd_bench)

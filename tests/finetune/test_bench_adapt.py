@@ -1,8 +1,14 @@
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 from benchmarks import adapt
 from finetune.jobs import val_per_class
 from vitatouch.sim.writer import SimConfig, write_dataset
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypatch):
@@ -79,3 +85,42 @@ def test_the_few_shot_examples_of_a_class_come_from_as_many_parts_as_there_are()
         assert not {r["object_id"] for r in train} & {r["object_id"] for r in val}  # by part
     train, _ = adapt._split(rows, "defect", 5, seed=5, spread=False)  # the earlier protocol
     assert len({r["object_id"] for r in train if r["labels"]["defect"] == "Dent"}) == 1
+
+
+def test_bench_adapt_runs_in_pieces_from_the_command_line(test_checkpoint, tmp_path):
+    data = tmp_path / "defects"
+    write_dataset(
+        data,
+        SimConfig(objects=16, pairs_per_object=3, seed=7, defect_rate=0.6, defect_types=("scratch", "dent"),
+                  workers=1, baselines=False, clips=False),
+        progress=False,
+    )  # fmt: skip
+    out, partial = tmp_path / "adapt.json", tmp_path / "cells.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "bench", "adapt", "--quick", "--lines", "none",
+         "--variants", "full", "--partial", str(partial), "--checkpoint", str(test_checkpoint),
+         "--json", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=600, check=False,
+        env={**os.environ, "VITATOUCH_BENCH_DEFECT_DATA": str(data)},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    (cell,) = json.loads(out.read_text())["adapt"]["cells"]
+    assert cell["set"] == "mixed" and "full" in cell and "vision" not in cell and "tactile" not in cell
+    assert json.loads(partial.read_text())["cells"][0]["full"] == cell["full"]
+    assert "| mixed | 2 | 2 |" in out.with_suffix(".md").read_text()
+
+
+def test_bench_adapt_refuses_an_unknown_line_or_variant_in_one_line(tmp_path):
+    out = tmp_path / "adapt.json"
+    for args, words in (
+        (["--lines", "machined_aluminium,teapots"], "unknown product line 'teapots'"),
+        (["--variants", "full,audio"], "--variants takes full, vision, tactile"),
+        (["--lines", "none", "--no-mixed"], "leaves no set to measure"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "app.cli", "bench", "adapt", "--json", str(out), *args],
+            cwd=REPO, capture_output=True, text=True, timeout=300, check=False,
+        )  # fmt: skip
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1 and words in proc.stderr, proc.stderr
+    assert not out.exists()
