@@ -68,7 +68,7 @@ def _layout() -> AdaptTab:
             )
             a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
             a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
-            a_cancel = gr.Button("Cancel run")
+            a_cancel = gr.Button("Cancel run", elem_id="adapt-cancel")
         a_counts = gr.Dataframe(
             pd.DataFrame(columns=COUNT_COLUMNS), label="Examples per class", interactive=False
         )
@@ -81,13 +81,15 @@ def _layout() -> AdaptTab:
         a_result = gr.Markdown(elem_id="adapt-result")
         a_confusion = gr.Image(label="Confusion (held-out test)", interactive=False)
         gr.Markdown("### Runs and adapters")
-        runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False)
+        runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False, elem_id="adapt-runs")
         with gr.Row():
-            act_id = gr.Number(label="Adapter id (from the table)", precision=0, value=None)
-            act_btn = gr.Button("Activate")
-            none_btn = gr.Button("Run without adapter")
-            back_btn = gr.Button("Roll back")
-        act_status = gr.Markdown()
+            act_id = gr.Number(
+                label="Adapter id (from the table)", precision=0, value=None, elem_id="adapter-id"
+            )
+            act_btn = gr.Button("Activate", elem_id="adapter-activate")
+            none_btn = gr.Button("Run without adapter", elem_id="adapter-none")
+            back_btn = gr.Button("Roll back", elem_id="adapter-rollback")
+        act_status = gr.Markdown(elem_id="adapter-status")
         timer = gr.Timer(1.0, active=False)
     return AdaptTab(
         tab=adapt_tab,

@@ -17,18 +17,25 @@ def build_data_tab(station: Station) -> None:
     """The Data tab and its events."""
     with gr.Tab("Data"):
         with gr.Row():
-            d_fmt = gr.Dropdown(["folder", "vitaset", "tvl"], value="vitaset", label="Import format")
-            d_src = gr.Textbox(label="Path on the station (manifest.csv or dataset folder)")
-            d_add = gr.Checkbox(
-                label="Add new classes (label values the store does not know; off: such a row is refused)"
+            d_fmt = gr.Dropdown(
+                ["folder", "vitaset", "tvl"], value="vitaset", label="Import format", elem_id="import-format"
             )
-            d_btn = gr.Button("Import")
+            d_src = gr.Textbox(
+                label="Path on the station (manifest.csv or dataset folder)", elem_id="import-path"
+            )
+            d_add = gr.Checkbox(
+                label="Add new classes (label values the store does not know; off: such a row is refused)",
+                elem_id="import-add-classes",
+            )
+            d_btn = gr.Button("Import", elem_id="import-btn")
         d_status = gr.Markdown(elem_id="import-status")
         with gr.Row():
-            e_fmt = gr.Dropdown(["jsonl", "parquet"], value="jsonl", label="Export format")
-            e_btn = gr.Button("Export")
-            b_btn = gr.Button("Backup")
-        e_file = gr.File(label="Export", interactive=False)
+            e_fmt = gr.Dropdown(
+                ["jsonl", "parquet"], value="jsonl", label="Export format", elem_id="export-format"
+            )
+            e_btn = gr.Button("Export", elem_id="export-btn")
+            b_btn = gr.Button("Backup", elem_id="backup-btn")
+        e_file = gr.File(label="Export", interactive=False, elem_id="export-file")
 
     def on_import(fmt, src, add_classes, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
         from app.cli.store import read_clip_for_store

@@ -214,20 +214,22 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             assert adapter.run_id == run.id and station.store.active_adapter(base).id == starter
 
             # Activate it, then roll back to the station's adapter before it.
-            page.get_by_label("Adapter id (from the table)").fill(str(adapter.id))
-            page.get_by_role("button", name="Activate", exact=True).click()
-            expect(page.get_by_text(f"Active adapter: {adapter.name}")).to_be_visible(timeout=WAIT)
+            page.locator("#adapter-id input").fill(str(adapter.id))
+            page.click("#adapter-activate")
+            expect(page.locator("#adapter-status")).to_contain_text(
+                f"Active adapter: {adapter.name}", timeout=WAIT
+            )
             assert station.store.active_adapter(base).id == adapter.id
             assert station.engine.adapter_id == adapter.name
-            page.get_by_role("button", name="Roll back", exact=True).click()
-            expect(page.get_by_text("Active adapter: starter")).to_be_visible(timeout=WAIT)
+            page.click("#adapter-rollback")
+            expect(page.locator("#adapter-status")).to_contain_text("Active adapter: starter", timeout=WAIT)
             assert station.store.active_adapter(base).id == starter and station.engine.adapter_id == "starter"
             assert [a for a, _ in station.store.activations(base)][-3:] == [starter, adapter.id, starter]
 
             # Export as parquet: one zip of its three tables, served to the page.
             page.get_by_role("tab", name="Data").click()
             _pick(page, page.get_by_label("Export format"), "parquet")
-            page.get_by_role("button", name="Export", exact=True).click()
+            page.click("#export-btn")
             link = page.locator("a[href$='/vitatouch-export.zip']")
             expect(link).to_be_visible(timeout=WAIT)
             with page.expect_download(timeout=WAIT) as got:
