@@ -118,11 +118,11 @@ def _split(
         mine = [o for o in objs if by_obj[o][0]["labels"][label_set] == c]
         if spread:
             held = min(n_val, max(1, len(mine) // 4))
-            got = _round_robin([by_obj[o] for o in mine[: len(mine) - held]], k) if len(mine) > 1 else []
-            val_c = _round_robin([by_obj[o] for o in mine[len(mine) - held :]], n_val) if got else []
-            train += got
-            val += val_c
-            got, vcount = len(got), len(val_c)
+            fit = _round_robin([by_obj[o] for o in mine[: len(mine) - held]], k) if len(mine) > 1 else []
+            check = _round_robin([by_obj[o] for o in mine[len(mine) - held :]], n_val) if fit else []
+            train += fit
+            val += check
+            got, vcount = len(fit), len(check)
         else:
             got, vcount = 0, 0
             for o in mine:

@@ -44,7 +44,7 @@ def run(relief_mm: float = 0.002, seed: int = 0) -> dict:
     rows = []
     for face, radius in FACES_MM.items():
         surf = relief - (y**2 / (2 * radius) if np.isfinite(radius) else 0.0)
-        frames = {}
+        frames, face_rows = {}, []
         for force in FORCES_N:
             for name, ratio in STIFFNESS.items():
                 pr = press(surf, spec, force_n=force, stiffness_ratio=ratio)
@@ -52,7 +52,7 @@ def run(relief_mm: float = 0.002, seed: int = 0) -> dict:
                     pr.deformation_mm, spec, unit, rng=np.random.default_rng(seed + 7)
                 )
                 frames[(name, force)] = img.astype(np.float32)
-                rows.append(
+                face_rows.append(
                     {
                         "face": face,
                         "part": name,
@@ -65,17 +65,14 @@ def run(relief_mm: float = 0.002, seed: int = 0) -> dict:
                         "press_frames": round(pr.approach_mm / step, 1),
                     }
                 )
-        for r in rows:
-            if r["face"] != face:
-                continue
+        forces_apart = float(np.abs(frames[("hard", FORCES_N[0])] - frames[("hard", FORCES_N[1])]).mean())
+        for r in face_rows:
             hard = frames[("hard", r["force_n"])]
             r["frame_vs_hard_same_force"] = round(
                 float(np.abs(frames[(r["part"], r["force_n"])] - hard).mean()), 2
             )
-        forces_apart = float(np.abs(frames[("hard", FORCES_N[0])] - frames[("hard", FORCES_N[1])]).mean())
-        for r in rows:
-            if r["face"] == face:
-                r["hard_frames_between_forces"] = round(forces_apart, 2)
+            r["hard_frames_between_forces"] = round(forces_apart, 2)
+        rows += face_rows
     return {"sensor": "gelsight_mini", "speed_mm_s": SPEED_MM_S, "rows": rows, "markdown": markdown(rows)}
 
 

@@ -20,6 +20,14 @@ def _ks(text: str) -> tuple[int, ...]:
     return ks
 
 
+def _names(text: str, flag: str, what: str) -> tuple[str, ...]:
+    """A comma-separated flag's names, in order, once each; none at all is one line."""
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    if not names:
+        raise VitaTouchError(f"{flag} takes {what} separated by commas, got {text!r}")
+    return names
+
+
 def _adapt_lines(text: str | None) -> tuple[str, ...] | None:
     """``--lines``: product-line names, comma-separated (``none``: the mixed set alone)."""
     from vitatouch.sim.lines import get_line
@@ -28,9 +36,7 @@ def _adapt_lines(text: str | None) -> tuple[str, ...] | None:
         return None
     if text.strip().lower() == "none":
         return ()
-    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
-    if not names:
-        raise VitaTouchError("--lines takes product-line names separated by commas, or none")
+    names = _names(text, "--lines", "product-line names (or none)")
     for name in names:
         try:
             get_line(name)
@@ -44,16 +50,15 @@ def _adapt_variants(text: str | None) -> tuple[str, ...]:
     known = ("full", "vision", "tactile")
     if text is None:
         return known
-    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
-    unknown = [n for n in names if n not in known]
-    if unknown or not names:
+    names = _names(text, "--variants", ", ".join(known))
+    if any(n not in known for n in names):
         raise VitaTouchError(f"--variants takes {', '.join(known)} separated by commas, got {text!r}")
     return names
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run a benchmark and write its figures as JSON (and, for ``real``, ``familiarity`` and
-    ``adapt`` in pieces, a Markdown table beside it)."""
+    ``adapt``, a Markdown table beside it)."""
     out = Path(args.json)
     check_writable(out, "--json")
     if args.which == "real":
@@ -81,7 +86,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         figures = run(quick=args.quick, checkpoint=args.checkpoint, k=max(_ks(args.k)))
         result = {"machine": machine(), "familiarity": figures}
         out.with_suffix(".md").write_text(figures["markdown"] + "\n")
-    elif args.which == "adapt" and (args.lines or args.variants or args.no_mixed or args.partial):
+    elif args.which == "adapt":
         from benchmarks import machine
         from benchmarks.adapt import run
 

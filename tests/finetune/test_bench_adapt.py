@@ -1,14 +1,10 @@
 import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 from benchmarks import adapt
 from finetune.jobs import val_per_class
+from tests.cli import assert_refused_in_one_line, run_cli
 from vitatouch.sim.writer import SimConfig, write_dataset
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypatch):
@@ -96,12 +92,10 @@ def test_bench_adapt_runs_in_pieces_from_the_command_line(test_checkpoint, tmp_p
         progress=False,
     )  # fmt: skip
     out, partial = tmp_path / "adapt.json", tmp_path / "cells.json"
-    proc = subprocess.run(
-        [sys.executable, "-m", "app.cli", "bench", "adapt", "--quick", "--lines", "none",
-         "--variants", "full", "--partial", str(partial), "--checkpoint", str(test_checkpoint),
-         "--json", str(out)],
-        cwd=REPO, capture_output=True, text=True, timeout=600, check=False,
-        env={**os.environ, "VITATOUCH_BENCH_DEFECT_DATA": str(data)},
+    proc = run_cli(
+        "bench", "adapt", "--quick", "--lines", "none", "--variants", "full", "--partial", str(partial),
+        "--checkpoint", str(test_checkpoint), "--json", str(out),
+        env={**os.environ, "VITATOUCH_BENCH_DEFECT_DATA": str(data)}, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     (cell,) = json.loads(out.read_text())["adapt"]["cells"]
@@ -117,10 +111,5 @@ def test_bench_adapt_refuses_an_unknown_line_or_variant_in_one_line(tmp_path):
         (["--variants", "full,audio"], "--variants takes full, vision, tactile"),
         (["--lines", "none", "--no-mixed"], "leaves no set to measure"),
     ):
-        proc = subprocess.run(
-            [sys.executable, "-m", "app.cli", "bench", "adapt", "--json", str(out), *args],
-            cwd=REPO, capture_output=True, text=True, timeout=300, check=False,
-        )  # fmt: skip
-        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-        assert len(proc.stderr.strip().splitlines()) == 1 and words in proc.stderr, proc.stderr
+        assert_refused_in_one_line(run_cli("bench", "adapt", "--json", str(out), *args), words)
     assert not out.exists()

@@ -4,15 +4,13 @@ billets are read by the benchmark by path, never by a test)."""
 from __future__ import annotations
 
 import csv
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.cli import assert_refused_in_one_line, run_cli
 
 
 def _folder(root: Path) -> Path:
@@ -70,10 +68,5 @@ def test_bench_real_refuses_a_folder_it_cannot_split_in_one_line(tmp_path):
             "whole numbers",
         ),
     ):
-        proc = subprocess.run(
-            [sys.executable, "-m", "app.cli", "bench", "real", "--json", str(out), *args],
-            cwd=REPO, capture_output=True, text=True, timeout=300, check=False,
-        )  # fmt: skip
-        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-        assert len(proc.stderr.strip().splitlines()) == 1 and words in proc.stderr, proc.stderr
+        assert_refused_in_one_line(run_cli("bench", "real", "--json", str(out), *args), words)
     assert not out.exists()  # nothing written for a refused run
