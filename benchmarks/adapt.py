@@ -226,18 +226,28 @@ def _table(
         out = []
         for r in rs:
             v, t = per_mod["vision"][r["pair_id"]], per_mod["tactile"][r["pair_id"]]
-            label = r["labels"][label_set]
+            label, part = r["labels"][label_set], r["object_id"]
             if variant == "vision":
-                out.append(Example(r["pair_id"], label, v.prefix, v.embedding, ("vision",), v.features))
+                out.append(
+                    Example(r["pair_id"], label, v.prefix, v.embedding, ("vision",), v.features, group=part)
+                )
             elif variant == "tactile":
-                out.append(Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",), t.features))
+                out.append(
+                    Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",), t.features, group=part)
+                )
             else:
                 z = torch.nn.functional.normalize(v.embedding + t.embedding, dim=-1)
                 # The pair's own shared feature is its joint embedding, not either modality's.
                 feats = {**v.features, **t.features, "shared": z}
                 out.append(
                     Example(
-                        r["pair_id"], label, torch.cat([v.prefix, t.prefix]), z, ("vision", "tactile"), feats
+                        r["pair_id"],
+                        label,
+                        torch.cat([v.prefix, t.prefix]),
+                        z,
+                        ("vision", "tactile"),
+                        feats,
+                        group=part,
                     )
                 )
         return out

@@ -127,6 +127,8 @@ def run(
         for i, r in enumerate(rows)
     ]  # fmt: skip
     examples = encode_examples(model, items)
+    for e in examples:  # the fusion's folds keep a part's examples together
+        e.group = rows[e.key].get("part_id") or None
     encode_s = (time.perf_counter() - t0) / len(rows)
     by_id = {e.key: e for e in examples}
     for i, r in enumerate(rows):

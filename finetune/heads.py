@@ -5,8 +5,10 @@ logistic regression on its standardised features, its strength chosen by the out
 log-loss over every labelled example of the run. The fusion then adds components one at a time,
 as long as the log-loss of ``softmax(sum_c w_c log p_c)`` falls by a margin, with non-negative
 weights refitted at each step; what never helped keeps a weight of 0. Every component's own
-accuracy and log-loss are recorded with the weights chosen. (The folds are over examples, not
-parts: two captures of one part may fall on both sides, which flatters every head alike.)
+accuracy and log-loss are recorded with the weights chosen. The folds are over parts
+(:attr:`finetune.lora.Example.group`): a part's touches never fall on both sides of a fold, where
+a head that knows the part by sight (its photo is the same in every touch) would read its label
+back instead of the class. Where a class has fewer than three parts they are over examples.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from vitatouch.heads import FEATURES, HeadSet, LinearHead
 STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
 MIN_GAIN = 0.01  # nats per validation example a component must take off the log-loss to be added
 MAX_WEIGHT = 8.0
+MIN_PARTS = 3  # parts every class needs for the out-of-fold fits to be folded by part
 
 
 def _matrix(examples: Sequence[Example], name: str) -> np.ndarray | None:
@@ -93,14 +96,32 @@ def fit_weights(parts: Mapping[str, torch.Tensor], y: torch.Tensor) -> dict[str,
     return {n: round(float(w), 5) for n, w in zip(names, weights().detach(), strict=True)}
 
 
-def _folds(y: np.ndarray, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Stratified folds over the examples (at most 5; as many as the rarest class allows)."""
-    from sklearn.model_selection import StratifiedKFold
+def _folds(y: np.ndarray, groups: Sequence, seed: int) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+    """Out-of-fold splits of the examples (class indices ``y``, the part of each in ``groups``)
+    and what they are over: grouped by part and stratified by class, as many folds (at most 5)
+    as the class on fewest parts allows; where a class has fewer than :data:`MIN_PARTS` parts,
+    stratified over examples instead (as many as its fewest examples allow). No folds where
+    neither gives two."""
+    from sklearn.model_selection import StratifiedGroupKFold, StratifiedKFold
 
-    n = int(min(5, np.bincount(y).min())) if len(y) else 0
+    if not len(y):
+        return [], "none"
+    codes = {g: i for i, g in enumerate(dict.fromkeys(groups))}
+    g = np.array([codes[x] for x in groups])
+    classes = np.unique(y)
+    n = min(5, min(len(np.unique(g[y == c])) for c in classes))
+    # Two parts a class would leave each fold's heads one part to learn from, half the
+    # examples: too few to judge a head by (a real billet set's heads all looked useless so),
+    # and every example a part of its own is folding over examples anyway.
+    if n >= MIN_PARTS and len(codes) < len(y):
+        cv = StratifiedGroupKFold(n_splits=n, shuffle=True, random_state=seed)
+        return list(cv.split(np.zeros(len(y)), y, g)), "part"
+    n = min(5, min(int((y == c).sum()) for c in classes))
     if n < 2:
-        return []
-    return list(StratifiedKFold(n_splits=n, shuffle=True, random_state=seed).split(np.zeros(len(y)), y))
+        return [], "none"
+    return list(
+        StratifiedKFold(n_splits=n, shuffle=True, random_state=seed).split(np.zeros(len(y)), y)
+    ), "example"
 
 
 def _forward(parts: Mapping[str, torch.Tensor], y: torch.Tensor, start: dict, bar: float, names):
@@ -144,7 +165,8 @@ def fit_fusion(
     pool = [*train, *val]
     y_pool = np.array([index[e.label] for e in pool])
     is_val = np.arange(len(pool)) >= len(train)
-    folds = _folds(y_pool, seed)
+    groups = [e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)]
+    folds, folds_by = _folds(y_pool, groups, seed)
     heads: dict[str, LinearHead] = {}
     oof: dict[str, torch.Tensor] = {}
     report: dict[str, dict] = {}
@@ -169,6 +191,7 @@ def fit_fusion(
             "val_accuracy": round(_accuracy(logp[is_val], torch.from_numpy(y_pool[is_val])), 4),
             "cv_accuracy": round(_accuracy(logp, torch.from_numpy(y_pool)), 4),
             "cv_nll": round(nll, 4),
+            "cv_by": folds_by,  # what the out-of-fold figures were split over: part or example
             "C": c,
         }
     y_all = torch.from_numpy(y_pool)

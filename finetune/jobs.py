@@ -583,6 +583,9 @@ class Runner:
                 store, ids["train"] + ids["val"] + ids["test"], clips=model.cfg.tactile.frames > 1
             )
             examples = encode_examples(model, items, progress=encoding)
+            parts = {sid: _part_key(sid, part) for sid, part, _ in store.labelled_samples(run.label_set)}
+            for e in examples:  # the fusion's folds keep a part's examples together
+                e.group = parts.get(e.key, _part_key(e.key, None))
             n_train, n_val = len(ids["train"]), len(ids["val"])
             train, val = examples[:n_train], examples[n_train : n_train + n_val]
             test = examples[n_train + n_val :] or val

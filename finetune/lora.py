@@ -91,6 +91,9 @@ class Example:
     embedding: torch.Tensor  # (d,)
     modalities: tuple[str, ...]
     features: dict = field(default_factory=dict)
+    # The part it was captured from (None: a part of its own). The fusion's out-of-fold fits
+    # keep a part's examples on one side, so a head that knows a part by sight is not flattered.
+    group: object = None
 
 
 def task_for(label_set: str) -> str:
@@ -169,12 +172,14 @@ def encode_examples(
             q_v = model.encode_vision(tokens=tok_v) if has_v else None
             prefix, mask = model.prefix(Encoded(q_v, q_t))
             keep = mask[0].bool()
-            z = sum(
-                model.shared_embedding(q, n) for q, n in ((q_v, "vision"), (q_t, "tactile")) if q is not None
-            )
-            z = F.normalize(z, dim=-1)
+            own = {
+                n: model.shared_embedding(q, n)
+                for q, n in ((q_v, "vision"), (q_t, "tactile"))
+                if q is not None
+            }
+            z = F.normalize(sum(own.values()), dim=-1)
             raw_t = to_tensor([items[i][3] for i in chunk], cfg.vision.image_size) if has_t else None
-            feats = pair_features(model, tok_v, tok_t, raw_t, z)
+            feats = pair_features(model, tok_v, tok_t, raw_t, z, own_shared=own)
             mods = tuple(n for n, h in (("vision", has_v), ("tactile", has_t)) if h)
             for j, i in enumerate(chunk):
                 key, label = items[i][0], items[i][1]

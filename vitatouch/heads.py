@@ -17,6 +17,9 @@ The components (what :func:`pair_features` computes for a pair):
 - ``tactile_raw``: the frozen (ImageNet) vision encoder's tokens of the raw tactile frame, mean
   and max pooled: features no VitaSim training shaped, which carry over to real sensors;
 - ``shared``: the pooled shared-space embedding of the pair (the prototype baseline's feature);
+- ``shared_vision``, ``shared_tactile``: each image's own shared-space embedding (its Q-Former's
+  queries projected and pooled). The pair's ``shared`` is their normalised sum, where a photo
+  that says nothing of a defect dilutes a touch that shows it; each alone keeps what it knows;
 - ``llm``: not a feature, the LLM's (adapted) scores of the class names.
 
 This module is pure: arrays in, arrays out; fitting lives in :mod:`finetune.heads`.
@@ -34,7 +37,7 @@ import torch
 
 from vitatouch.errors import VitaTouchError
 
-FEATURES = ("vision", "tactile", "tactile_raw", "shared")
+FEATURES = ("vision", "tactile", "tactile_raw", "shared", "shared_vision", "shared_tactile")
 COMPONENTS = (*FEATURES, "llm")
 HEADS_FILE = "heads.safetensors"
 
@@ -204,11 +207,15 @@ def pair_features(
     raw_tactile_pixels: torch.Tensor | None,
     shared: torch.Tensor | None,
     wanted: Sequence[str] = FEATURES,
+    *,
+    own_shared: Mapping[str, torch.Tensor] | None = None,
 ) -> list[dict[str, torch.Tensor]]:
     """Each pair's features of a batch, from what the encoders already computed.
 
     ``raw_tactile_pixels`` (B, 3, S, S): the raw tactile frames at the vision encoder's size;
     only encoded when ``tactile_raw`` is wanted (one more pass of the frozen encoder).
+    ``shared`` (B, d): the pair's shared-space embedding; ``own_shared``: each present
+    modality's own (``{"vision": (B, d), "tactile": (B, d)}``).
     """
     cols: dict[str, torch.Tensor] = {}
     if vision_tokens is not None and "vision" in wanted:
@@ -219,5 +226,8 @@ def pair_features(
         cols["tactile_raw"] = pool_tokens(model.vision_tokens(raw_tactile_pixels))
     if shared is not None and "shared" in wanted:
         cols["shared"] = shared
+    for modality, z in (own_shared or {}).items():
+        if z is not None and f"shared_{modality}" in wanted:
+            cols[f"shared_{modality}"] = z
     n = next(iter(cols.values())).shape[0] if cols else 0
     return [{k: v[i].detach().float().clone() for k, v in cols.items()} for i in range(n)]

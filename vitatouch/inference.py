@@ -456,7 +456,9 @@ class Engine:
             # The heads' features: pooling what was encoded costs nothing; the raw tactile frame
             # through the frozen encoder is computed when a head first reads it (whichever
             # adapter is active by then), from the frame kept here.
-            ctx.features = pair_features(m, tok_v, tok_t, None, z[None])[0]
+            ctx.features = pair_features(
+                m, tok_v, tok_t, None, z[None], own_shared={n: e[None] for n, e in parts.items()}
+            )[0]
             ctx.raw_tactile = tactile
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx

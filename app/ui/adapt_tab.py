@@ -379,6 +379,8 @@ COMPONENT_NAMES = {
     "tactile": "touch encoder",
     "tactile_raw": "touch (ImageNet features)",
     "shared": "shared space",
+    "shared_vision": "RGB in the shared space",
+    "shared_tactile": "touch in the shared space",
     "llm": "LLM with LoRA",
 }
 

@@ -128,3 +128,58 @@ def test_heads_that_do_not_fit_their_classes_or_hold_non_finite_values_are_refus
     save_file(t, str(tmp_path / HEADS_FILE))
     with pytest.raises(VitaTouchError, match="not finite"):
         HeadSet.load(tmp_path, info)
+
+
+def _parts(n_parts: int, touches: int, seed: int) -> list[Example]:
+    """Parts of the three classes, several touches each: the photo (``vision``) is the same
+    part's every time and says nothing of the class; the touch (``tactile_raw``) says a little."""
+    rng = np.random.default_rng(seed)
+    centres = np.random.default_rng(99).normal(0, 1, (len(CLASSES), 64))
+    out = []
+    for p in range(n_parts):
+        ci = p % len(CLASSES)
+        look = rng.normal(0, 1, 64)  # this part's photo, whatever its class
+        for t in range(touches):
+            feats = {
+                "vision": torch.from_numpy(look + 0.01 * rng.normal(0, 1, 64)).float(),
+                "tactile_raw": torch.from_numpy(0.5 * centres[ci] + rng.normal(0, 1, 64)).float(),
+            }
+            part = (seed, p)
+            out.append(
+                Example(
+                    (part, t),
+                    CLASSES[ci],
+                    torch.zeros(2, 4),
+                    torch.zeros(4),
+                    ("vision", "tactile"),
+                    feats,
+                    group=part,
+                )
+            )
+    return out
+
+
+def test_the_folds_keep_a_parts_touches_together_so_knowing_a_part_by_sight_earns_nothing():
+    train, val = _parts(15, 3, 0), _parts(6, 3, 1)
+    heads = fit_fusion(train, val, CLASSES, None)
+    assert heads.report["vision"]["cv_by"] == "part"
+    # Out of part, the photo is chance: it gets no weight; the touch does.
+    assert heads.report["vision"]["cv_accuracy"] < 0.6 and heads.weights["vision"] == 0
+    assert heads.weights["tactile_raw"] > 0
+    # The same examples with no part known are folded over examples: the photo then reads each
+    # part's label back from its other touches, and looks like the best head there is.
+    for e in [*train, *val]:
+        e.group = None
+    flattered = fit_fusion(train, val, CLASSES, None)
+    assert flattered.report["vision"]["cv_by"] == "example"
+    assert flattered.report["vision"]["cv_accuracy"] > 0.8 and flattered.weights["vision"] > 0
+
+
+def test_a_class_on_fewer_than_three_parts_is_folded_over_examples():
+    train = [e for e in _parts(12, 3, 0) if e.label != "Dent" or e.group in {(0, 2), (0, 5)}]
+    val = _parts(3, 3, 1)
+    # Dent on three parts (two in training, one in validation): folded by part.
+    assert fit_fusion(train, val, CLASSES, None).report["tactile_raw"]["cv_by"] == "part"
+    # On two: each fold's heads would learn Dent from one part; folded over examples instead.
+    val = [e for e in val if e.label != "Dent"]
+    assert fit_fusion(train, val, CLASSES, None).report["tactile_raw"]["cv_by"] == "example"
