@@ -216,6 +216,17 @@ def test_each_class_on_a_single_part_still_plans(tmp_path):
 # -- a run -------------------------------------------------------------------------------------
 
 
+def test_a_runs_heads_are_folded_by_the_parts_the_store_knows(tmp_path, runner_factory):
+    s = Store(tmp_path / "d")
+    _populate(s, per_class=8, parts_per_class=4)  # three parts a class beside the test's
+    runner = runner_factory(s)
+    run_id = submit(s, "defect", 2, base_model=runner.base_model, operator="ana", settings=FAST)
+    runner.execute(run_id)
+    components = s.get_run(run_id).metrics_after["components"]
+    assert {m["cv_by"] for c, m in components.items() if "cv_by" in m} == {"part"}
+    s.close()
+
+
 def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory, test_checkpoint):
     runner = runner_factory(store)
     run_id = submit(store, "defect", 2, base_model=runner.base_model, operator="ana", settings=FAST)
@@ -241,10 +252,13 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     assert info["task"] == "defect" and info["classes"] == list(CLASSES)
     # The run says what each component measured on validation and the weight it was given.
     after = run.metrics_after
-    assert {"vision", "tactile", "tactile_raw", "shared", "llm"} <= set(after["components"])
+    heads = {"vision", "tactile", "tactile_raw", "shared", "shared_vision", "shared_tactile"}
+    assert {*heads, "llm"} <= set(after["components"])
     for name, measured in after["components"].items():
         if name != "fused":
             assert 0 <= measured["val_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
+    # Each class has two parts beside the test's: too few to fold by, so over examples.
+    assert {after["components"][h]["cv_by"] for h in heads} == {"example"}
     assert info["fusion"]["weights"] == after["fusion"]
     assert any(w > 0 for c, w in after["fusion"].items() if c != "llm"), after["components"]
     # What the run's examples look like is kept, so their sensor and product become familiar;
