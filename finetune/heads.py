@@ -26,6 +26,7 @@ from vitatouch.heads import FEATURES, HeadSet, LinearHead
 STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
 MIN_GAIN = 0.01  # nats per validation example a component must take off the log-loss to be added
 MAX_WEIGHT = 8.0
+MIN_WEIGHT = 1e-3  # a weight under this after the refit is taken as none
 MIN_PARTS = 3  # parts every class needs for the out-of-fold fits to be folded by part
 
 
@@ -213,6 +214,9 @@ def fit_fusion(
         with_llm, _ = _forward(parts_val, y_va, chosen, bar, ["llm"] if "llm" in parts_val else [])
         if "llm" in with_llm:
             chosen = with_llm
+    # A refit can leave a component added earlier with a weight of next to nothing: it changes
+    # no score, but a pair would need its feature and the run would name it. It gets none.
+    chosen = {n: w for n, w in chosen.items() if w >= MIN_WEIGHT}
     weights = {n: float(chosen.get(n, 0.0)) for n in (*oof, *(["llm"] if "llm" in report else []))}
     for name in report:
         report[name]["weight"] = weights.get(name, 0.0)

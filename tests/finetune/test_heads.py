@@ -183,3 +183,15 @@ def test_a_class_on_fewer_than_three_parts_is_folded_over_examples():
     # On two: each fold's heads would learn Dent from one part; folded over examples instead.
     val = [e for e in val if e.label != "Dent"]
     assert fit_fusion(train, val, CLASSES, None).report["tactile_raw"]["cv_by"] == "example"
+
+
+def test_a_component_the_refit_leaves_with_next_to_no_weight_gets_none(monkeypatch):
+    import finetune.heads as fitting
+
+    def select(parts, y, start, bar, names):  # as a refit can leave it: one head at 1e-5
+        return {**start, **{n: (1e-5 if n == "vision" else 2.0) for n in names}}, bar
+
+    monkeypatch.setattr(fitting, "_forward", select)
+    heads = fit_fusion(_examples(5, 0), _examples(3, 1), CLASSES, None)
+    assert heads.weights["vision"] == 0 and "vision" not in heads.heads and "vision" not in heads.needs()
+    assert heads.report["vision"]["weight"] == 0 and heads.weights["tactile_raw"] == 2.0
