@@ -93,8 +93,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         lines, variants = _adapt_lines(args.lines), _adapt_variants(args.variants)
         if args.partial:
             check_writable(Path(args.partial), "--partial")
-        if not lines and args.no_mixed:
-            raise VitaTouchError("bench adapt: --lines none with --no-mixed leaves no set to measure")
+        if args.no_mixed and (lines == () or (lines is None and args.quick)):
+            # --quick measures no product line unless --lines names some.
+            raise VitaTouchError("bench adapt: no product line with --no-mixed leaves no set to measure")
         figures = run(
             quick=args.quick,
             checkpoint=args.checkpoint,

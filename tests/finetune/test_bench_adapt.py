@@ -110,6 +110,16 @@ def test_bench_adapt_refuses_an_unknown_line_or_variant_in_one_line(tmp_path):
         (["--lines", "machined_aluminium,teapots"], "unknown product line 'teapots'"),
         (["--variants", "full,audio"], "--variants takes full, vision, tactile"),
         (["--lines", "none", "--no-mixed"], "leaves no set to measure"),
+        (["--quick", "--no-mixed"], "leaves no set to measure"),
     ):
         assert_refused_in_one_line(run_cli("bench", "adapt", "--json", str(out), *args), words)
     assert not out.exists()
+
+
+def test_bench_adapt_no_mixed_alone_measures_the_default_lines(tmp_path):
+    # --no-mixed with the default lines is the four-line table: it gets past the set check and
+    # stops only at the missing checkpoint.
+    out = tmp_path / "adapt.json"
+    proc = run_cli("bench", "adapt", "--no-mixed", "--checkpoint", str(tmp_path / "none"), "--json", str(out))
+    assert_refused_in_one_line(proc, "checkpoint")
+    assert "no set to measure" not in proc.stderr
