@@ -18,7 +18,13 @@ cannot reach it:
   to end for defect presence on every labelled pair there is (the ``bench adapt`` defect set's
   train and validation pairs plus the whole property set), tested on the defect set's held-out
   pairs: balanced accuracy and AUROC after each epoch. Data: ``VITATOUCH_BENCH_DEFECT_DATA``, else
-  generated as ``bench adapt`` does.
+  generated as ``bench adapt`` does. And the same on each product line alone
+  (``defects_lines``): trained on the line's training and validation parts, tested on the
+  held-out parts ``bench adapt`` tests on (``$VITATOUCH_BENCH_CEILING_LINES``: which lines,
+  default ``bench adapt``'s four; ``$VITATOUCH_BENCH_LINES_DIR`` keeps their sets). On the same
+  lines, the mixed-data reference's encoder, frozen, is probed few-shot on ``bench adapt``'s own
+  K examples beside the ImageNet encoder (``line_probes``): does an encoder trained to see
+  defects elsewhere let a few examples find a line's?
 
 Few-shot adaptation reads frozen features from 5-50 examples a class, so it cannot pass what
 full supervision of the encoder reaches on the same pairs.
@@ -244,16 +250,181 @@ def _key(task: str) -> str:
     return "material_name" if task == "material" else task
 
 
-def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
-    """Defect presence from touch alone, on every labelled pair (see the module's text)."""
+def _presence(
+    train: list[tuple[Path, dict]],
+    test: list[tuple[Path, dict]],
+    *,
+    quick: bool,
+    epochs: int,
+    seed: int,
+    label: str,
+):
+    """EfficientNet-Lite0 fine-tuned end to end on the touch difference at the frame's full size
+    for defect presence on ``train`` (dataset folder, row) pairs, scored on ``test`` after each
+    epoch: balanced accuracy and AUROC. Returns (the figures, the trained network)."""
     import torch
     from sklearn.metrics import balanced_accuracy_score, roc_auc_score
 
-    from benchmarks.adapt import _dataset, pair_rows
     from vitatouch.encoders import efficientnet_lite0
 
     torch.manual_seed(seed)
     rng, nprng = random.Random(seed), np.random.default_rng(seed)
+    wh = (320, 240)  # the GelSight Mini frame's size (width, height)
+    objects = {"train": _objects(train), "test": _objects(test)}  # all of them, before quick's cut
+    if quick:  # a few pairs of each set, small frames, one epoch
+        train, test, epochs, wh = train[:8] + train[-8:], test[:8], 1, (80, 60)
+    x_train = np.stack([_touch(d, r, wh) for d, r in train])
+    x_test = np.stack([_touch(d, r, wh) for d, r in test])
+    y_train = np.array([r["labels"]["defect"] != "Normal" for _, r in train], dtype=np.float32)
+    y_test = np.array([r["labels"]["defect"] != "Normal" for _, r in test], dtype=np.float32)
+
+    class Net(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.enc = efficientnet_lite0()
+            self.head = torch.nn.Linear(2 * 1280, 1)
+
+        def forward(self, x):
+            f = self.enc.extract_features(x)  # mean and max: a small defect is a local peak
+            return self.head(torch.cat([f.mean((2, 3)), f.amax((2, 3))], 1)).squeeze(1)
+
+    net = Net()
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-4, weight_decay=0.01)
+    share = float(y_train.mean()) if len(y_train) else 0.5
+    pos_weight = torch.tensor((1 - share) / share if 0 < share < 1 else 1.0)
+
+    def scores() -> np.ndarray:
+        net.eval()
+        with torch.no_grad():
+            out = [
+                torch.sigmoid(net(_batch(x_test, np.arange(i, min(i + 32, len(x_test))), None, True)))
+                for i in range(0, len(x_test), 32)
+            ]
+        return torch.cat(out).numpy()
+
+    history, t0 = [], time.perf_counter()
+    for epoch in range(1, epochs + 1):
+        net.train()
+        order = nprng.permutation(len(x_train))
+        for i in range(0, len(order), 16):
+            idx = order[i : i + 16]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                net(_batch(x_train, idx, rng, True)),
+                torch.from_numpy(y_train[idx]),
+                pos_weight=pos_weight,
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        p = scores()
+        two = len(set(y_test.tolist())) == 2
+        history.append(
+            {
+                "epoch": epoch,
+                "balanced_accuracy": round(float(balanced_accuracy_score(y_test, p > 0.5)), 3),
+                "auroc": round(float(roc_auc_score(y_test, p)), 3) if two else None,
+                "wall_s": round(time.perf_counter() - t0),
+            }
+        )
+        print(f"bench ceiling: {label}, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
+    return {
+        "train_pairs": len(train),
+        "train_defective": int(y_train.sum()),
+        "train_objects": objects["train"],
+        "test_pairs": len(test),
+        "test_defective": int(y_test.sum()),
+        "test_objects": objects["test"],
+        "frame": list(wh),
+        "epochs": history,
+        # no validation split here: the last epoch, and the best one on test (optimistic)
+        "balanced_accuracy_last": history[-1]["balanced_accuracy"],
+        "balanced_accuracy_max_over_epochs": max(h["balanced_accuracy"] for h in history),
+        "paper_two_categories_k5": 0.9,
+    }, net
+
+
+def _pooled(encoder, images: np.ndarray) -> np.ndarray:
+    """Mean- and max-pooled features (N, 2560) of an EfficientNet-Lite0 over touch differences."""
+    import torch
+
+    encoder.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(images), 32):
+            f = encoder.extract_features(_batch(images, np.arange(i, min(i + 32, len(images))), None, True))
+            out.append(torch.cat([f.mean((2, 3)), f.amax((2, 3))], 1).numpy())
+    return np.concatenate(out)
+
+
+def _line_probes(encoders: dict, lines: tuple[str, ...], ks: tuple[int, ...], wh: tuple[int, int]) -> dict:
+    """Few-shot defect presence on each product line read from each encoder's frozen features:
+    a logistic probe (standardised, C=0.1, classes balanced) on ``bench adapt``'s own K examples
+    a class (its training and validation examples of the cell), scored on its balanced test pairs
+    (balanced accuracy). Says whether a touch encoder trained to see defects elsewhere lets a few
+    examples find a line's defects, where the ImageNet one does not."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import balanced_accuracy_score
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from benchmarks.adapt import _balanced, _dataset, _split, pair_rows
+
+    out: dict = {}
+    for line in lines:
+        data, tmp = _dataset(line)
+        try:
+            rows = pair_rows(data)
+            pool = [r for r in rows if r["split"] != "test"]
+            test = _balanced([r for r in rows if r["split"] == "test"], "defect_presence", seed=0)
+            fits = {}
+            for k in ks:
+                fit, check = _split(pool, "defect_presence", k, seed=k)
+                fits[k] = fit + check
+            needed = {r["pair_id"]: r for rs in (*fits.values(), test) for r in rs}
+            ids = sorted(needed)
+            at = {pid: n for n, pid in enumerate(ids)}
+            images = np.stack([_touch(data, needed[pid], wh) for pid in ids])
+
+            def y(rs: list[dict]) -> np.ndarray:
+                return np.array([r["labels"]["defect_presence"] != "Normal" for r in rs])
+
+            out[line] = {"test_pairs": len(test)}
+            for name, encoder in encoders.items():
+                feats = _pooled(encoder, images)
+                scores = {}
+                for k, fit in fits.items():
+                    if len(set(y(fit).tolist())) < 2:
+                        scores[f"k{k}"] = None  # a class without examples: nothing to fit
+                        continue
+                    probe = make_pipeline(
+                        StandardScaler(), LogisticRegression(C=0.1, max_iter=2000, class_weight="balanced")
+                    )
+                    probe.fit(feats[[at[r["pair_id"]] for r in fit]], y(fit))
+                    guess = probe.predict(feats[[at[r["pair_id"]] for r in test]])
+                    scores[f"k{k}"] = round(float(balanced_accuracy_score(y(test), guess)), 3)
+                out[line][name] = scores
+                print(
+                    f"bench ceiling: few-shot probes on {line}, {name}: {scores}", file=sys.stderr, flush=True
+                )
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
+    return out
+
+
+def defects(
+    prop_data: Path,
+    *,
+    quick: bool = False,
+    epochs: int = 8,
+    seed: int = 0,
+    probe_lines: tuple[str, ...] = (),
+) -> dict:
+    """Defect presence from touch alone, on every labelled pair (see the module's text); with
+    ``probe_lines``, also few-shot probes on each of those lines from the trained encoder's frozen
+    features beside the ImageNet encoder's (``line_probes``, :func:`_line_probes`)."""
+    from benchmarks.adapt import _dataset, pair_rows
+
     defect_data, tmp_d = _dataset()
     try:
         d_rows = pair_rows(defect_data)
@@ -270,81 +441,63 @@ def defects(prop_data: Path, *, quick: bool = False, epochs: int = 8, seed: int 
             for r in rows
             if (d.resolve(), r["object_id"]) not in held
         ]
-        wh = (320, 240)  # the GelSight Mini frame's size (width, height)
-        objects = {"train": _objects(train), "test": _objects(test)}  # all of them, before quick's cut
-        if quick:  # a few pairs of each set, small frames, one epoch
-            train, test, epochs, wh = train[:8] + train[-8:], test[:8], 1, (80, 60)
-        x_train = np.stack([_touch(d, r, wh) for d, r in train])
-        x_test = np.stack([_touch(d, r, wh) for d, r in test])
-        y_train = np.array([r["labels"]["defect"] != "Normal" for _, r in train], dtype=np.float32)
-        y_test = np.array([r["labels"]["defect"] != "Normal" for _, r in test], dtype=np.float32)
+        result, net = _presence(train, test, quick=quick, epochs=epochs, seed=seed, label="defects")
+        if probe_lines:
+            from vitatouch.encoders import efficientnet_lite0
 
-        class Net(torch.nn.Module):
-            def __init__(self) -> None:
-                super().__init__()
-                self.enc = efficientnet_lite0()
-                self.head = torch.nn.Linear(2 * 1280, 1)
-
-            def forward(self, x):
-                f = self.enc.extract_features(x)  # mean and max: a small defect is a local peak
-                return self.head(torch.cat([f.mean((2, 3)), f.amax((2, 3))], 1)).squeeze(1)
-
-        net = Net()
-        opt = torch.optim.AdamW(net.parameters(), lr=3e-4, weight_decay=0.01)
-        share = float(y_train.mean()) if len(y_train) else 0.5
-        pos_weight = torch.tensor((1 - share) / share if 0 < share < 1 else 1.0)
-
-        def scores() -> np.ndarray:
-            net.eval()
-            with torch.no_grad():
-                out = [
-                    torch.sigmoid(net(_batch(x_test, np.arange(i, min(i + 32, len(x_test))), None, True)))
-                    for i in range(0, len(x_test), 32)
-                ]
-            return torch.cat(out).numpy()
-
-        history, t0 = [], time.perf_counter()
-        for epoch in range(1, epochs + 1):
-            net.train()
-            order = nprng.permutation(len(x_train))
-            for i in range(0, len(order), 16):
-                idx = order[i : i + 16]
-                loss = torch.nn.functional.binary_cross_entropy_with_logits(
-                    net(_batch(x_train, idx, rng, True)),
-                    torch.from_numpy(y_train[idx]),
-                    pos_weight=pos_weight,
-                )
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            p = scores()
-            two = len(set(y_test.tolist())) == 2
-            history.append(
-                {
-                    "epoch": epoch,
-                    "balanced_accuracy": round(float(balanced_accuracy_score(y_test, p > 0.5)), 3),
-                    "auroc": round(float(roc_auc_score(y_test, p)), 3) if two else None,
-                    "wall_s": round(time.perf_counter() - t0),
-                }
+            result["line_probes"] = _line_probes(
+                {"imagenet": efficientnet_lite0(), "trained_on_defects": net.enc},
+                probe_lines,
+                (2,) if quick else (5, 15, 50),
+                tuple(result["frame"]),
             )
-            print(f"bench ceiling: defects, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
-        return {
-            "train_pairs": len(train),
-            "train_defective": int(y_train.sum()),
-            "train_objects": objects["train"],
-            "test_pairs": len(test),
-            "test_defective": int(y_test.sum()),
-            "test_objects": objects["test"],
-            "frame": list(wh),
-            "epochs": history,
-            # no validation split here: the last epoch, and the best one on test (optimistic)
-            "balanced_accuracy_last": history[-1]["balanced_accuracy"],
-            "balanced_accuracy_max_over_epochs": max(h["balanced_accuracy"] for h in history),
-            "paper_two_categories_k5": 0.9,
-        }
+        return result
     finally:
         if tmp_d is not None:
             tmp_d.cleanup()
+
+
+def line_defects(line: str, *, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
+    """Defect presence from touch alone on one product line: trained on every pair of the line's
+    training and validation parts (the pool ``bench adapt`` draws its K examples from, 20 to 70
+    times a few-shot run's), tested on its held-out parts, the pairs ``bench adapt`` tests on.
+    Whether a touch encoder trained on the line's own surface can see its defects at all."""
+    from benchmarks.adapt import _dataset, pair_rows
+
+    data, tmp = _dataset(line)
+    try:
+        rows = pair_rows(data)
+        train = [(data, r) for r in rows if r["split"] != "test"]
+        test = [(data, r) for r in rows if r["split"] == "test"]
+        return {
+            "line": line,
+            **_presence(train, test, quick=quick, epochs=epochs, seed=seed, label=f"defects on {line}")[0],
+        }
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _env_lines(quick: bool) -> tuple[str, ...]:
+    """``$VITATOUCH_BENCH_CEILING_LINES``: the product lines to train the per-line reference on,
+    comma-separated, or ``none``; by default ``bench adapt``'s four (none for ``quick``). An
+    unknown line is refused in one line before any data is generated."""
+    from benchmarks.adapt import DEFAULT_LINES
+    from vitatouch.errors import VitaTouchError
+    from vitatouch.sim.lines import get_line
+
+    raw = os.environ.get("VITATOUCH_BENCH_CEILING_LINES")
+    if raw is None or raw.strip() == "":
+        return () if quick else DEFAULT_LINES
+    if raw.strip().lower() == "none":
+        return ()
+    names = tuple(n.strip() for n in raw.split(",") if n.strip())
+    for name in names:
+        try:
+            get_line(name)
+        except ValueError as exc:
+            raise VitaTouchError(f"VITATOUCH_BENCH_CEILING_LINES: {exc}") from None
+    return names
 
 
 def _env_count(name: str, default: int, least: int) -> int:
@@ -368,7 +521,8 @@ def run(*, quick: bool = False) -> dict:
     """Both measurements on one property set (generated once when not given); the properties
     also on the press where the set has clips (``properties_press``, the default model's five
     frames). ``$VITATOUCH_BENCH_CEILING_EPOCHS`` and ``$VITATOUCH_BENCH_CEILING_SIZE`` shorten
-    the properties half (6 epochs at 224 px by default)."""
+    the properties half (6 epochs at 224 px by default); ``$VITATOUCH_BENCH_CEILING_LINES`` names
+    the product lines of the per-line defect reference (``defects_lines``, :func:`line_defects`)."""
     from benchmarks.adapt import pair_rows
     from vitatouch.tactile.clip import DEFAULT_FRAMES
 
@@ -376,6 +530,7 @@ def run(*, quick: bool = False) -> dict:
         "epochs": _env_count("VITATOUCH_BENCH_CEILING_EPOCHS", 6, 1),
         "size": _env_count("VITATOUCH_BENCH_CEILING_SIZE", 224, 32),
     }
+    lines = _env_lines(quick)
     data, tmp = _property_data(quick)
     try:
         out = {
@@ -384,7 +539,9 @@ def run(*, quick: bool = False) -> dict:
         }
         if any(r.get("tactile_clip") for r in pair_rows(data)):
             out["properties_press"] = properties(data, quick=quick, frames=DEFAULT_FRAMES, **shape)
-        out["defects"] = defects(data, quick=quick)
+        out["defects"] = defects(data, quick=quick, probe_lines=lines)
+        if lines:
+            out["defects_lines"] = {line: line_defects(line, quick=quick) for line in lines}
         return out
     finally:
         if tmp is not None:

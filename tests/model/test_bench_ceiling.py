@@ -5,8 +5,10 @@ from vitatouch.errors import VitaTouchError
 from vitatouch.sim.writer import SimConfig, write_dataset
 
 
-def _sim(path, seed):
-    cfg = SimConfig(objects=12, pairs_per_object=3, seed=seed, defect_rate=0.6, workers=1, baselines=False)
+def _sim(path, seed, **kinds):
+    cfg = SimConfig(
+        objects=12, pairs_per_object=3, seed=seed, defect_rate=0.6, workers=1, baselines=False, **kinds
+    )
     write_dataset(path, cfg, progress=False)
     return path
 
@@ -31,6 +33,44 @@ def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_
     assert d["train_pairs"] == 16 and d["frame"] == [80, 60]
     assert {o.split("/")[0] for o in d["test_objects"]} == {"defects"}
     assert {o.split("/")[0] for o in d["train_objects"]} == {"defects", "props"}  # both sets train
+    assert "defects_lines" not in result  # --quick trains no line's reference unless named
+
+
+def test_the_line_reference_trains_on_the_lines_pool_and_tests_on_its_held_out_parts(tmp_path, monkeypatch):
+    from benchmarks.adapt import pair_rows
+
+    line = _sim(tmp_path / "lines" / "cast_iron_housing", 8, line="cast_iron_housing", clips=False)
+    props = _sim(tmp_path / "props", 3)
+    monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
+    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(props))
+    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(_sim(tmp_path / "defects", 4)))
+    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_LINES", "cast_iron_housing")
+    result = ceiling.run(quick=True)
+    ref = result["defects_lines"]["cast_iron_housing"]
+    assert ref["line"] == "cast_iron_housing" and len(ref["epochs"]) == 1
+    rows = pair_rows(line)
+    held = {f"cast_iron_housing/{r['object_id']}" for r in rows if r["split"] == "test"}
+    pool = {f"cast_iron_housing/{r['object_id']}" for r in rows if r["split"] != "test"}
+    # the line's own parts only: its held-out parts test, every other one trains
+    assert set(ref["test_objects"]) == held and set(ref["train_objects"]) == pool and held and pool
+    assert 0.0 <= ref["balanced_accuracy_last"] <= 1.0
+    # the mixed-data reference's encoder, frozen, probed few-shot on the line beside ImageNet's
+    probes = result["defects"]["line_probes"]["cast_iron_housing"]
+    assert set(probes) == {"test_pairs", "imagenet", "trained_on_defects"} and probes["test_pairs"] > 0
+    for name in ("imagenet", "trained_on_defects"):
+        (score,) = probes[name].values()
+        assert list(probes[name]) == ["k2"] and (score is None or 0.0 <= score <= 1.0)
+
+
+def test_an_unknown_line_for_the_line_reference_is_refused_before_anything_is_generated(
+    monkeypatch, tmp_path
+):
+    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_LINES", "cast_iron_housing,teapots")
+    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(tmp_path / "never-read"))
+    refusal = r"VITATOUCH_BENCH_CEILING_LINES: unknown product line .teapots."
+    with pytest.raises(VitaTouchError, match=refusal):
+        ceiling.run(quick=True)
+    assert not (tmp_path / "never-read").exists()
 
 
 def test_the_defect_ceiling_never_trains_on_a_test_object(tmp_path, monkeypatch):
