@@ -356,59 +356,52 @@ def _pooled(encoder, images: np.ndarray) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _line_probes(encoders: dict, lines: tuple[str, ...], ks: tuple[int, ...], wh: tuple[int, int]) -> dict:
+def _line_probes(encoders: dict, lines: dict[str, Path], ks: tuple[int, ...], wh: tuple[int, int]) -> dict:
     """Few-shot defect presence on each product line read from each encoder's frozen features:
     a logistic probe (standardised, C=0.1, classes balanced) on ``bench adapt``'s own K examples
     a class (its training and validation examples of the cell), scored on its balanced test pairs
     (balanced accuracy). Says whether a touch encoder trained to see defects elsewhere lets a few
-    examples find a line's defects, where the ImageNet one does not."""
+    examples find a line's defects, where the ImageNet one does not. ``lines``: each line's set."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import balanced_accuracy_score
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    from benchmarks.adapt import _balanced, _dataset, _split, pair_rows
+    from benchmarks.adapt import _balanced, _split, pair_rows
 
     out: dict = {}
-    for line in lines:
-        data, tmp = _dataset(line)
-        try:
-            rows = pair_rows(data)
-            pool = [r for r in rows if r["split"] != "test"]
-            test = _balanced([r for r in rows if r["split"] == "test"], "defect_presence", seed=0)
-            fits = {}
-            for k in ks:
-                fit, check = _split(pool, "defect_presence", k, seed=k)
-                fits[k] = fit + check
-            needed = {r["pair_id"]: r for rs in (*fits.values(), test) for r in rs}
-            ids = sorted(needed)
-            at = {pid: n for n, pid in enumerate(ids)}
-            images = np.stack([_touch(data, needed[pid], wh) for pid in ids])
+    for line, data in lines.items():
+        rows = pair_rows(data)
+        pool = [r for r in rows if r["split"] != "test"]
+        test = _balanced([r for r in rows if r["split"] == "test"], "defect_presence", seed=0)
+        fits = {}
+        for k in ks:
+            fit, check = _split(pool, "defect_presence", k, seed=k)
+            fits[k] = fit + check
+        needed = {r["pair_id"]: r for rs in (*fits.values(), test) for r in rs}
+        ids = sorted(needed)
+        at = {pid: n for n, pid in enumerate(ids)}
+        images = np.stack([_touch(data, needed[pid], wh) for pid in ids])
 
-            def y(rs: list[dict]) -> np.ndarray:
-                return np.array([r["labels"]["defect_presence"] != "Normal" for r in rs])
+        def y(rs: list[dict]) -> np.ndarray:
+            return np.array([r["labels"]["defect_presence"] != "Normal" for r in rs])
 
-            out[line] = {"test_pairs": len(test)}
-            for name, encoder in encoders.items():
-                feats = _pooled(encoder, images)
-                scores = {}
-                for k, fit in fits.items():
-                    if len(set(y(fit).tolist())) < 2:
-                        scores[f"k{k}"] = None  # a class without examples: nothing to fit
-                        continue
-                    probe = make_pipeline(
-                        StandardScaler(), LogisticRegression(C=0.1, max_iter=2000, class_weight="balanced")
-                    )
-                    probe.fit(feats[[at[r["pair_id"]] for r in fit]], y(fit))
-                    guess = probe.predict(feats[[at[r["pair_id"]] for r in test]])
-                    scores[f"k{k}"] = round(float(balanced_accuracy_score(y(test), guess)), 3)
-                out[line][name] = scores
-                print(
-                    f"bench ceiling: few-shot probes on {line}, {name}: {scores}", file=sys.stderr, flush=True
+        out[line] = {"test_pairs": len(test)}
+        for name, encoder in encoders.items():
+            feats = _pooled(encoder, images)
+            scores = {}
+            for k, fit in fits.items():
+                if len(set(y(fit).tolist())) < 2:
+                    scores[f"k{k}"] = None  # a class without examples: nothing to fit
+                    continue
+                probe = make_pipeline(
+                    StandardScaler(), LogisticRegression(C=0.1, max_iter=2000, class_weight="balanced")
                 )
-        finally:
-            if tmp is not None:
-                tmp.cleanup()
+                probe.fit(feats[[at[r["pair_id"]] for r in fit]], y(fit))
+                guess = probe.predict(feats[[at[r["pair_id"]] for r in test]])
+                scores[f"k{k}"] = round(float(balanced_accuracy_score(y(test), guess)), 3)
+            out[line][name] = scores
+            print(f"bench ceiling: few-shot probes on {line}, {name}: {scores}", file=sys.stderr, flush=True)
     return out
 
 
@@ -418,11 +411,12 @@ def defects(
     quick: bool = False,
     epochs: int = 8,
     seed: int = 0,
-    probe_lines: tuple[str, ...] = (),
+    probe_lines: dict[str, Path] | None = None,
 ) -> dict:
     """Defect presence from touch alone, on every labelled pair (see the module's text); with
-    ``probe_lines``, also few-shot probes on each of those lines from the trained encoder's frozen
-    features beside the ImageNet encoder's (``line_probes``, :func:`_line_probes`)."""
+    ``probe_lines`` (line name: its set), also few-shot probes on each of those lines from the
+    trained encoder's frozen features beside the ImageNet encoder's (``line_probes``,
+    :func:`_line_probes`)."""
     from benchmarks.adapt import _dataset, pair_rows
 
     defect_data, tmp_d = _dataset()
@@ -457,25 +451,21 @@ def defects(
             tmp_d.cleanup()
 
 
-def line_defects(line: str, *, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
+def line_defects(line: str, data: Path, *, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
     """Defect presence from touch alone on one product line: trained on every pair of the line's
     training and validation parts (the pool ``bench adapt`` draws its K examples from, 20 to 70
     times a few-shot run's), tested on its held-out parts, the pairs ``bench adapt`` tests on.
-    Whether a touch encoder trained on the line's own surface can see its defects at all."""
-    from benchmarks.adapt import _dataset, pair_rows
+    Whether a touch encoder trained on the line's own surface can see its defects at all.
+    ``data``: the line's set (``benchmarks.adapt._dataset``)."""
+    from benchmarks.adapt import pair_rows
 
-    data, tmp = _dataset(line)
-    try:
-        rows = pair_rows(data)
-        train = [(data, r) for r in rows if r["split"] != "test"]
-        test = [(data, r) for r in rows if r["split"] == "test"]
-        return {
-            "line": line,
-            **_presence(train, test, quick=quick, epochs=epochs, seed=seed, label=f"defects on {line}")[0],
-        }
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+    rows = pair_rows(data)
+    train = [(data, r) for r in rows if r["split"] != "test"]
+    test = [(data, r) for r in rows if r["split"] == "test"]
+    return {
+        "line": line,
+        **_presence(train, test, quick=quick, epochs=epochs, seed=seed, label=f"defects on {line}")[0],
+    }
 
 
 def _env_lines(quick: bool) -> tuple[str, ...]:
@@ -483,21 +473,12 @@ def _env_lines(quick: bool) -> tuple[str, ...]:
     comma-separated, or ``none``; by default ``bench adapt``'s four (none for ``quick``). An
     unknown line is refused in one line before any data is generated."""
     from benchmarks.adapt import DEFAULT_LINES
-    from vitatouch.errors import VitaTouchError
-    from vitatouch.sim.lines import get_line
+    from vitatouch.sim.lines import parse_lines
 
     raw = os.environ.get("VITATOUCH_BENCH_CEILING_LINES")
     if raw is None or raw.strip() == "":
         return () if quick else DEFAULT_LINES
-    if raw.strip().lower() == "none":
-        return ()
-    names = tuple(n.strip() for n in raw.split(",") if n.strip())
-    for name in names:
-        try:
-            get_line(name)
-        except ValueError as exc:
-            raise VitaTouchError(f"VITATOUCH_BENCH_CEILING_LINES: {exc}") from None
-    return names
+    return parse_lines(raw, "VITATOUCH_BENCH_CEILING_LINES")
 
 
 def _env_count(name: str, default: int, least: int) -> int:
@@ -523,7 +504,7 @@ def run(*, quick: bool = False) -> dict:
     frames). ``$VITATOUCH_BENCH_CEILING_EPOCHS`` and ``$VITATOUCH_BENCH_CEILING_SIZE`` shorten
     the properties half (6 epochs at 224 px by default); ``$VITATOUCH_BENCH_CEILING_LINES`` names
     the product lines of the per-line defect reference (``defects_lines``, :func:`line_defects`)."""
-    from benchmarks.adapt import pair_rows
+    from benchmarks.adapt import _dataset, pair_rows
     from vitatouch.tactile.clip import DEFAULT_FRAMES
 
     shape = {
@@ -532,17 +513,25 @@ def run(*, quick: bool = False) -> dict:
     }
     lines = _env_lines(quick)
     data, tmp = _property_data(quick)
+    line_sets: dict[str, tuple[Path, object]] = {}
     try:
+        # Each line's set once, for the probes and the per-line reference alike.
+        for line in lines:
+            line_sets[line] = _dataset(line)
+        sets = {line: folder for line, (folder, _) in line_sets.items()}
         out = {
             "property_data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
             "properties": properties(data, quick=quick, **shape),
         }
         if any(r.get("tactile_clip") for r in pair_rows(data)):
             out["properties_press"] = properties(data, quick=quick, frames=DEFAULT_FRAMES, **shape)
-        out["defects"] = defects(data, quick=quick, probe_lines=lines)
-        if lines:
-            out["defects_lines"] = {line: line_defects(line, quick=quick) for line in lines}
+        out["defects"] = defects(data, quick=quick, probe_lines=sets)
+        if sets:
+            out["defects_lines"] = {
+                line: line_defects(line, folder, quick=quick) for line, folder in sets.items()
+            }
         return out
     finally:
-        if tmp is not None:
-            tmp.cleanup()
+        for t in (tmp, *(t for _, t in line_sets.values())):
+            if t is not None:
+                t.cleanup()

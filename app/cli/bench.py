@@ -30,19 +30,9 @@ def _names(text: str, flag: str, what: str) -> tuple[str, ...]:
 
 def _adapt_lines(text: str | None) -> tuple[str, ...] | None:
     """``--lines``: product-line names, comma-separated (``none``: the mixed set alone)."""
-    from vitatouch.sim.lines import get_line
+    from vitatouch.sim.lines import parse_lines
 
-    if text is None:
-        return None
-    if text.strip().lower() == "none":
-        return ()
-    names = _names(text, "--lines", "product-line names (or none)")
-    for name in names:
-        try:
-            get_line(name)
-        except ValueError as exc:
-            raise VitaTouchError(f"--lines: {exc}") from None
-    return names
+    return None if text is None else parse_lines(text, "--lines")
 
 
 def _adapt_variants(text: str | None) -> tuple[str, ...]:

@@ -171,3 +171,25 @@ def get_line(name: str) -> ProductLine:
         return LINES[name]
     except KeyError:
         raise ValueError(f"unknown product line {name!r}; known: {', '.join(LINES)}") from None
+
+
+def parse_lines(text: str, source: str) -> tuple[str, ...]:
+    """Product-line names, comma-separated, in order and once each (``none``: no line), as a
+    flag or an environment variable (``source``) gives them. Every name must be a known line.
+
+    Raises:
+        VitaTouchError: no name at all, or an unknown one (one line, naming ``source``).
+    """
+    from vitatouch.errors import VitaTouchError
+
+    if text.strip().lower() == "none":
+        return ()
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    if not names:
+        raise VitaTouchError(f"{source} takes product-line names (or none) separated by commas, got {text!r}")
+    for name in names:
+        try:
+            get_line(name)
+        except ValueError as exc:
+            raise VitaTouchError(f"{source}: {exc}") from None
+    return names
