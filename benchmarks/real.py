@@ -14,7 +14,9 @@ group is the test. Rows:
 - ``probe_rgb``, ``probe_touch``: L2 logistic regression on the frozen EfficientNet-Lite0
   (ImageNet) features, mean and max pooled, of the RGB image and of the raw tactile frame, on the
   same labelled examples the adaptation had (its training and validation ones, as the heads
-  learn from both): the reference the issue holds adaptation against.
+  learn from both): the reference the issue holds adaptation against; ``probe_touch_frame``:
+  the same on the touch's difference from its background at the frame's own shape (the
+  ``tactile_frame`` feature). ``adapted_minus_probe`` is measured against the best of them.
 
 Scores are balanced accuracy (the mean of the per-class recalls) over the held-out group, then
 averaged over the groups.
@@ -182,11 +184,15 @@ def run(
                 "probe_rgb": balanced_accuracy(truth, _probe(train + val, test, "vision", classes), classes)
                 if all("vision" in e.features for e in train + val + test)
                 else None,
-                "probe_touch": balanced_accuracy(
-                    truth, _probe(train + val, test, "tactile_raw", classes), classes
-                )
-                if all("tactile_raw" in e.features for e in train + val + test)
-                else None,
+                **{
+                    row: balanced_accuracy(truth, _probe(train + val, test, feature, classes), classes)
+                    if all(feature in e.features for e in train + val + test)
+                    else None
+                    for row, feature in (
+                        ("probe_touch", "tactile_raw"),
+                        ("probe_touch_frame", "tactile_frame"),
+                    )
+                },
                 "zero_shot": zero.get(g),
                 "fusion": heads.weights if heads is not None else {"llm": 1.0},
                 "components": heads.report if heads is not None else {},
@@ -197,7 +203,8 @@ def run(
             print(
                 f"bench real: {split_by}={g} held out, K={k}: adapted {fold['adapted']:.3f}, "
                 f"LoRA only {fold['lora_only']:.3f}, probe RGB {fold['probe_rgb']}, "
-                f"probe touch {fold['probe_touch']}, zero-shot {fold['zero_shot']}",
+                f"probe touch {fold['probe_touch']} (difference, full frame {fold['probe_touch_frame']}), "
+                f"zero-shot {fold['zero_shot']}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -228,7 +235,8 @@ def _mean_recall(metrics: dict) -> float:
     return sum(recalls) / len(recalls) if recalls else float("nan")
 
 
-ROWS = ("zero_shot", "lora_only", "adapted", "probe_rgb", "probe_touch")
+ROWS = ("zero_shot", "lora_only", "adapted", "probe_rgb", "probe_touch", "probe_touch_frame")
+PROBES = ("probe_rgb", "probe_touch", "probe_touch_frame")
 
 
 def _summary(folds: list[dict], ks: tuple[int, ...]) -> dict:
@@ -239,7 +247,7 @@ def _summary(folds: list[dict], ks: tuple[int, ...]) -> dict:
             vals = [f[row] for f in done if f.get(row) is not None]
             out[f"k{k}"][row] = round(sum(vals) / len(vals), 4) if vals else None
         out[f"k{k}"]["folds"] = len(done)
-        adapted, probe = out[f"k{k}"]["adapted"], [out[f"k{k}"][p] for p in ("probe_rgb", "probe_touch")]
+        adapted, probe = out[f"k{k}"]["adapted"], [out[f"k{k}"][p] for p in PROBES]
         best = max((p for p in probe if p is not None), default=None)
         out[f"k{k}"]["adapted_minus_probe"] = (
             round(adapted - best, 4) if adapted is not None and best is not None else None
@@ -251,8 +259,9 @@ def markdown(summary: dict, label_set: str, split_by: str) -> str:
     """The table: one row per K, balanced accuracy averaged over the held-out groups."""
     head = (
         f"{label_set}, balanced accuracy, each {split_by} held out in turn\n\n"
-        "| K | zero-shot | LoRA only (paper) | adapted (fused) | probe RGB | probe touch | folds |\n"
-        "|---|---|---|---|---|---|---|"
+        "| K | zero-shot | LoRA only (paper) | adapted (fused) | probe RGB | probe touch "
+        "| probe touch difference, full frame | folds |\n"
+        "|---|---|---|---|---|---|---|---|"
     )
 
     def f(v):
@@ -262,6 +271,6 @@ def markdown(summary: dict, label_set: str, split_by: str) -> str:
     for key, s in summary.items():
         lines.append(
             f"| {key[1:]} | {f(s['zero_shot'])} | {f(s['lora_only'])} | {f(s['adapted'])} | "
-            f"{f(s['probe_rgb'])} | {f(s['probe_touch'])} | {s['folds']} |"
+            f"{f(s['probe_rgb'])} | {f(s['probe_touch'])} | {f(s.get('probe_touch_frame'))} | {s['folds']} |"
         )
     return "\n".join(lines)

@@ -179,7 +179,8 @@ def encode_examples(
             }
             z = F.normalize(sum(own.values()), dim=-1)
             raw_t = to_tensor([items[i][3] for i in chunk], cfg.vision.image_size) if has_t else None
-            feats = pair_features(model, tok_v, tok_t, raw_t, z, own_shared=own)
+            touches = [(items[i][3], _background(items[i])) for i in chunk] if has_t else None
+            feats = pair_features(model, tok_v, tok_t, raw_t, z, own_shared=own, touches=touches)
             mods = tuple(n for n, h in (("vision", has_v), ("tactile", has_t)) if h)
             for j, i in enumerate(chunk):
                 key, label = items[i][0], items[i][1]

@@ -33,8 +33,36 @@ def to_tensor(images: list[np.ndarray], size: int = 224) -> torch.Tensor:
     return normalise(torch.from_numpy(batch))
 
 
+#: The long side of a frame read at its own shape (:func:`frame_size`), per pixel of a square
+#: encoder input: 320 px for the 224 px EfficientNet, a GelSight Mini's or DIGIT's frame as it is.
+FRAME_LONG_SIDE = 320 / 224
+
+
+def frame_size(height: int, width: int, image_size: int = 224) -> tuple[int, int]:
+    """(width, height) to read an image at its own aspect: the long side at
+    ``image_size * FRAME_LONG_SIDE``, the short side in proportion, each a multiple of 8 (at
+    least 16), where :func:`to_tensor` squeezes every image into a square."""
+    long_side = image_size * FRAME_LONG_SIDE
+    scale = long_side / max(height, width, 1)
+
+    def side(n: int) -> int:
+        return max(16, round(n * scale / 8) * 8)
+
+    return side(width), side(height)
+
+
+def to_frame_tensor(image: np.ndarray, image_size: int = 224) -> torch.Tensor:
+    """One RGB uint8 image -> normalised (1, 3, H, W) at its own aspect (:func:`frame_size`)."""
+    import cv2
+
+    size = frame_size(image.shape[0], image.shape[1], image_size)
+    if (image.shape[1], image.shape[0]) != size:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return normalise(torch.from_numpy(np.ascontiguousarray(image[None])))
+
+
 def normalise(batch: torch.Tensor) -> torch.Tensor:
-    """(B, S, S, 3) uint8 -> (B, 3, S, S) ImageNet-normalised float."""
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) ImageNet-normalised float."""
     x = batch.float().div(255.0)
     x = (x - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
     return x.permute(0, 3, 1, 2).contiguous()
@@ -70,6 +98,9 @@ class ImageEncoder(torch.nn.Module):
     def __init__(self, cfg) -> None:
         super().__init__()
         self.kind = cfg.kind
+        # Whether it reads an image of any shape (a convolutional net pools whatever grid it
+        # gets); a ViT's position embeddings hold only its square size.
+        self.any_shape = cfg.kind in ("efficientnet_lite0", "tiny_cnn")
         self.image_size = cfg.image_size
         if cfg.kind == "efficientnet_lite0":
             self.backbone = efficientnet_lite0(pretrained=cfg.pretrained)

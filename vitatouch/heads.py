@@ -16,6 +16,10 @@ The components (what :func:`pair_features` computes for a pair):
   from the background, for the default), mean and max pooled;
 - ``tactile_raw``: the frozen (ImageNet) vision encoder's tokens of the raw tactile frame, mean
   and max pooled: features no VitaSim training shaped, which carry over to real sensors;
+- ``tactile_frame``: the frozen (ImageNet) vision encoder's tokens of the touch's difference from
+  its background at the sensor's own frame shape (240x320 for a GelSight Mini, where the other
+  two read a 224x224 square), mean and max pooled: a defect a few pixels wide in grit stays the
+  size it was, and the features are again ones no VitaSim training shaped;
 - ``shared``: the pooled shared-space embedding of the pair (the prototype baseline's feature);
 - ``shared_vision``, ``shared_tactile``: each image's own shared-space embedding (its Q-Former's
   queries projected and pooled). The pair's ``shared`` is their normalised sum, where a photo
@@ -33,11 +37,20 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vitatouch.errors import VitaTouchError
 
-FEATURES = ("vision", "tactile", "tactile_raw", "shared", "shared_vision", "shared_tactile")
+FEATURES = (
+    "vision",
+    "tactile",
+    "tactile_raw",
+    "tactile_frame",
+    "shared",
+    "shared_vision",
+    "shared_tactile",
+)
 COMPONENTS = (*FEATURES, "llm")
 HEADS_FILE = "heads.safetensors"
 
@@ -200,6 +213,29 @@ def read_fusion(folder: str | Path) -> HeadSet | None:
     return HeadSet.load(folder, info["fusion"]) if isinstance(info, dict) and info.get("fusion") else None
 
 
+@torch.no_grad()
+def touch_frame_features(model, touches: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> torch.Tensor:
+    """The ``tactile_frame`` feature (B, 2d) of ``(frame, background)`` touches (a background
+    may be None: estimated): each difference (:meth:`~vitatouch.model.VitaTouch.touch_difference`)
+    through the frozen vision encoder at its own aspect (:func:`vitatouch.encoders.frame_size`),
+    batched by shape; an encoder that reads only squares (a ViT) gets its square."""
+    from vitatouch.encoders import to_frame_tensor, to_tensor
+
+    size = model.cfg.vision.image_size
+    any_shape = getattr(model.vision_encoder, "any_shape", False)
+    by_shape: dict[tuple[int, ...], list[tuple[int, torch.Tensor]]] = {}
+    for i, (frame, background) in enumerate(touches):
+        diff = model.touch_difference(frame, background)
+        x = to_frame_tensor(diff, size) if any_shape else to_tensor([diff], size)
+        by_shape.setdefault(tuple(x.shape), []).append((i, x))
+    out: list[torch.Tensor | None] = [None] * len(touches)
+    for group in by_shape.values():
+        pooled = pool_tokens(model.vision_tokens(torch.cat([x for _, x in group])))
+        for (i, _), f in zip(group, pooled, strict=True):
+            out[i] = f
+    return torch.stack(out)
+
+
 def pair_features(
     model,
     vision_tokens: torch.Tensor | None,
@@ -209,11 +245,14 @@ def pair_features(
     wanted: Sequence[str] = FEATURES,
     *,
     own_shared: Mapping[str, torch.Tensor] | None = None,
+    touches: Sequence[tuple[np.ndarray, np.ndarray | None]] | None = None,
 ) -> list[dict[str, torch.Tensor]]:
     """Each pair's features of a batch, from what the encoders already computed.
 
     ``raw_tactile_pixels`` (B, 3, S, S): the raw tactile frames at the vision encoder's size;
     only encoded when ``tactile_raw`` is wanted (one more pass of the frozen encoder).
+    ``touches``: each pair's ``(frame, background)``, for ``tactile_frame`` (one more pass, at
+    the frame's own shape: :func:`touch_frame_features`).
     ``shared`` (B, d): the pair's shared-space embedding; ``own_shared``: each present
     modality's own (``{"vision": (B, d), "tactile": (B, d)}``).
     """
@@ -224,6 +263,8 @@ def pair_features(
         cols["tactile"] = pool_tokens(tactile_tokens)
     if raw_tactile_pixels is not None and "tactile_raw" in wanted:
         cols["tactile_raw"] = pool_tokens(model.vision_tokens(raw_tactile_pixels))
+    if touches is not None and "tactile_frame" in wanted:
+        cols["tactile_frame"] = touch_frame_features(model, touches)
     if shared is not None and "shared" in wanted:
         cols["shared"] = shared
     for modality, z in (own_shared or {}).items():

@@ -27,7 +27,7 @@ import torch
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.familiarity import Familiarity, judge, temper
-from vitatouch.heads import HeadSet, pair_features, pool_tokens
+from vitatouch.heads import HeadSet, pair_features, pool_tokens, touch_frame_features
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 from vitatouch.routing import Router, Routing
@@ -94,9 +94,11 @@ class PairContext:
     # adapter answers its own task, the base model the others, each from its own cache.
     caches: dict = field(default_factory=dict)
     # The frozen features an adapter's few-shot heads read (vitatouch.heads.FEATURES), and the
-    # raw tactile frame (H, W, 3) that ``tactile_raw`` is computed from when first needed.
+    # raw tactile frame (H, W, 3) and its background that ``tactile_raw`` and ``tactile_frame``
+    # are computed from when first needed.
     features: dict = field(default_factory=dict)
     raw_tactile: np.ndarray | None = None
+    tactile_background: np.ndarray | None = None
     # Its familiarity (vitatouch.familiarity.judge) under each set of references, computed once.
     familiarity: dict = field(default_factory=dict)
 
@@ -459,7 +461,7 @@ class Engine:
             ctx.features = pair_features(
                 m, tok_v, tok_t, None, z[None], own_shared={n: e[None] for n, e in parts.items()}
             )[0]
-            ctx.raw_tactile = tactile
+            ctx.raw_tactile, ctx.tactile_background = tactile, background
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -778,11 +780,18 @@ class Engine:
     @torch.no_grad()
     def _complete_features(self, ctx: PairContext, needed: set[str]) -> None:
         """Compute a feature the heads read that the pair's encoding left out (the raw tactile
-        frame through the frozen encoder), once per pair."""
-        if "tactile_raw" in needed and "tactile_raw" not in ctx.features and ctx.raw_tactile is not None:
+        frame, or its difference at the frame's own shape, through the frozen encoder), once
+        per pair."""
+        if ctx.raw_tactile is None:
+            return
+        if "tactile_raw" in needed and "tactile_raw" not in ctx.features:
             pixels = to_tensor([ctx.raw_tactile], self.model.cfg.vision.image_size)
             with self._lock:
                 ctx.features["tactile_raw"] = pool_tokens(self.model.vision_tokens(pixels))[0]
+        if "tactile_frame" in needed and "tactile_frame" not in ctx.features:
+            with self._lock:
+                touch = (ctx.raw_tactile, ctx.tactile_background)
+                ctx.features["tactile_frame"] = touch_frame_features(self.model, [touch])[0]
 
     def familiarity(self, ctx: PairContext, task: str | None = None) -> dict | None:
         """How like what answers ``task`` learnt the pair is: the checkpoint's references, and

@@ -226,10 +226,16 @@ class VitaTouch(nn.Module):
         36-megapixel export) is first reduced to :data:`MAX_TACTILE_SIDE` on its long side, with
         its background: the encoder reads 224 px anyway, and the difference at full size took
         seconds and gigabytes on the station's CPU."""
-        frame, background = _bounded_tactile(frame, background)
         if self.cfg.tactile.input == "difference":
-            return difference_image(frame, background)
-        return frame
+            return self.touch_difference(frame, background)
+        return _bounded_tactile(frame, background)[0]
+
+    def touch_difference(self, frame: np.ndarray, background: np.ndarray | None = None) -> np.ndarray:
+        """A tactile frame's difference from its ``background`` (estimated when ``None``), at
+        the frame's own size bounded as :meth:`tactile_input` bounds it, whatever this model's
+        encoder reads (the few-shot heads' ``tactile_frame`` reads it through the frozen one)."""
+        frame, background = _bounded_tactile(frame, background)
+        return difference_image(frame, background)
 
     def tactile_clip_input(
         self, clip, background: np.ndarray | None = None

@@ -378,6 +378,7 @@ COMPONENT_NAMES = {
     "vision": "RGB features",
     "tactile": "touch encoder",
     "tactile_raw": "touch (ImageNet features)",
+    "tactile_frame": "touch difference (ImageNet, full frame)",
     "shared": "shared space",
     "shared_vision": "RGB in the shared space",
     "shared_tactile": "touch in the shared space",

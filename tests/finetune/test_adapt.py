@@ -252,7 +252,7 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     assert info["task"] == "defect" and info["classes"] == list(CLASSES)
     # The run says what each component measured on validation and the weight it was given.
     after = run.metrics_after
-    heads = {"vision", "tactile", "tactile_raw", "shared", "shared_vision", "shared_tactile"}
+    heads = {"vision", "tactile", "tactile_raw", "tactile_frame", "shared", "shared_vision", "shared_tactile"}
     assert {*heads, "llm"} <= set(after["components"])
     for name, measured in after["components"].items():
         if name != "fused":
