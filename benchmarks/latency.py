@@ -5,9 +5,11 @@ into a temporary folder, test split objects of seed 1). For each pair the operat
 questions are asked in a random order: the first one is *cold* (it includes encoding the pair:
 both encoders, both Q-Formers and the LLM over the prefix), the others are *warm* (the pair's
 prefix cache is reused); a checkpoint that reads press clips gets each pair's clip, encoded once
-with the pair. Closed-set questions (hardness, roughness) are answered by candidate
-scoring, descriptions by generation. The paper's robot loop reached p50 278 ms and mean 633 ms per
-sample on a GPU.
+with the pair. Timed apart, once a pair: judging its familiarity, and the ``tactile_frame``
+feature (the touch difference through the frozen encoder at the frame's shape) that an adapter
+weighing that head computes when it first scores the pair. Closed-set questions (hardness,
+roughness) are answered by candidate scoring, descriptions by generation. The paper's robot loop
+reached p50 278 ms and mean 633 ms per sample on a GPU.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
 
     from vitatouch.data import read_background
     from vitatouch.familiarity import judge
+    from vitatouch.heads import touch_frame_features
     from vitatouch.imageio import load_rgb
     from vitatouch.inference import Engine
     from vitatouch.tactile.clip import read_clip
@@ -75,6 +78,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
         "familiarity": [],
         "routing": [],
         "clip_read": [],
+        "tactile_frame": [],
     }
     reads_clips = engine.model.cfg.tactile.frames > 1
     every: list[float] = []
@@ -110,6 +114,11 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
                     t1 = time.perf_counter()
                     judge(ctx.features, ctx.modalities, engine.model_familiarity, engine.adapter_familiarity)
                     kinds["familiarity"].append((time.perf_counter() - t1) * 1000)
+                    # What an adapter that weighs the full-frame touch head adds to a pair (once,
+                    # when it first scores it; timed apart, as the starter may not weigh it).
+                    t1 = time.perf_counter()
+                    touch_frame_features(engine.model, [(tac, bg)])
+                    kinds["tactile_frame"].append((time.perf_counter() - t1) * 1000)
                 answer = engine.ask(ctx, q.instruction, task=q.task if q.task != "defect" else None)
                 ms = (time.perf_counter() - start) * 1000
                 kind = ("closed" if answer.label is not None else "description") + (
