@@ -35,6 +35,7 @@ PAPER = {  # Table: LoRA-based defect adaptation, VitaTouch rows (accuracy, %)
 }
 LABEL_SETS = {2: "defect_presence", 3: "defect", 5: "defect_site"}
 WALL_TARGETS_S = {(5, 5): 60.0, (5, 50): 300.0}
+EPS = 1e-9  # accuracies closer than this are equal (float sums of the same fractions)
 
 
 DEFAULT_LINES = ("machined_aluminium", "sheet_steel_panel", "ceramic_tile", "cast_iron_housing")
@@ -305,9 +306,9 @@ def _table(
                     "per_class_recall": proto["per_class_recall"],
                 }
                 others = [cell[v]["accuracy"] for v in ("vision", "tactile") if v in cell]
-                cell["full_ahead"] = all(cell["full"]["accuracy"] > o for o in others)
+                cell["full_ahead"] = all(cell["full"]["accuracy"] > o + EPS for o in others)
                 if cell["paper"] is not None:
-                    cell["meets_paper"] = 100 * cell["full"]["accuracy"] >= cell["paper"]
+                    cell["meets_paper"] = 100 * cell["full"]["accuracy"] >= cell["paper"] - EPS
             cells.append(cell)
             print(
                 f"bench adapt: {tag}, {c} categories, K={k}: "
@@ -344,9 +345,11 @@ def average(cells: list[dict]) -> list[dict]:
         if walls:
             avg["full"]["wall_s"] = max(walls)
             others = [avg[v]["accuracy"] for v in ("vision", "tactile") if v in avg]
-            avg["full_ahead"] = all(avg["full"]["accuracy"] > o for o in others)
+            # Means of the same fractions summed in another order differ in the last bits: a
+            # tie is a tie, not a lead (EPS).
+            avg["full_ahead"] = all(avg["full"]["accuracy"] > o + EPS for o in others)
             if avg["paper"] is not None:
-                avg["meets_paper"] = 100 * avg["full"]["accuracy"] >= avg["paper"]
+                avg["meets_paper"] = 100 * avg["full"]["accuracy"] >= avg["paper"] - EPS
         out.append(avg)
     return out
 

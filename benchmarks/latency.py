@@ -110,15 +110,6 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
                 if ctx is None:
                     ctx = engine.encode(rgb, tac, background=bg, clip=clip)
                     kinds["encode"].append(ctx.encode_ms)
-                    # What judging the pair's familiarity adds (the engine does it once a pair).
-                    t1 = time.perf_counter()
-                    judge(ctx.features, ctx.modalities, engine.model_familiarity, engine.adapter_familiarity)
-                    kinds["familiarity"].append((time.perf_counter() - t1) * 1000)
-                    # What an adapter that weighs the full-frame touch head adds to a pair (once,
-                    # when it first scores it; timed apart, as the starter may not weigh it).
-                    t1 = time.perf_counter()
-                    touch_frame_features(engine.model, [(tac, bg)])
-                    kinds["tactile_frame"].append((time.perf_counter() - t1) * 1000)
                 answer = engine.ask(ctx, q.instruction, task=q.task if q.task != "defect" else None)
                 ms = (time.perf_counter() - start) * 1000
                 kind = ("closed" if answer.label is not None else "description") + (
@@ -126,6 +117,16 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
                 )
                 kinds[kind].append(ms)
                 every.append(ms)
+                if i == 0:  # timed apart, once a pair, outside the question's time:
+                    # judging the pair's familiarity (the engine does it once a pair) ...
+                    t1 = time.perf_counter()
+                    judge(ctx.features, ctx.modalities, engine.model_familiarity, engine.adapter_familiarity)
+                    kinds["familiarity"].append((time.perf_counter() - t1) * 1000)
+                    # ... and the full-frame touch feature, which an adapter that weighs that
+                    # head adds when it first scores the pair (the starter may not weigh it).
+                    t1 = time.perf_counter()
+                    touch_frame_features(engine.model, [(tac, bg)])
+                    kinds["tactile_frame"].append((time.perf_counter() - t1) * 1000)
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -17,9 +17,10 @@ The components (what :func:`pair_features` computes for a pair):
 - ``tactile_raw``: the frozen (ImageNet) vision encoder's tokens of the raw tactile frame, mean
   and max pooled: features no VitaSim training shaped, which carry over to real sensors;
 - ``tactile_frame``: the frozen (ImageNet) vision encoder's tokens of the touch's difference from
-  its background at the sensor's own frame shape (240x320 for a GelSight Mini, where the other
-  two read a 224x224 square), mean and max pooled: a defect a few pixels wide in grit stays the
-  size it was, and the features are again ones no VitaSim training shaped;
+  its background at the sensor's own frame shape (320 px on the long side: a GelSight Mini's
+  320x240 frame as it is, where the other two read a 224x224 square), mean and max pooled: a
+  defect a few pixels wide in grit keeps its size, and the features are again ones no VitaSim
+  training shaped. An encoder that reads only squares (a ViT) reads its square;
 - ``shared``: the pooled shared-space embedding of the pair (the prototype baseline's feature);
 - ``shared_vision``, ``shared_tactile``: each image's own shared-space embedding (its Q-Former's
   queries projected and pooled). The pair's ``shared`` is their normalised sum, where a photo
@@ -213,27 +214,39 @@ def read_fusion(folder: str | Path) -> HeadSet | None:
     return HeadSet.load(folder, info["fusion"]) if isinstance(info, dict) and info.get("fusion") else None
 
 
-@torch.no_grad()
-def touch_frame_features(model, touches: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> torch.Tensor:
-    """The ``tactile_frame`` feature (B, 2d) of ``(frame, background)`` touches (a background
-    may be None: estimated): each difference (:meth:`~vitatouch.model.VitaTouch.touch_difference`)
-    through the frozen vision encoder at its own aspect (:func:`vitatouch.encoders.frame_size`),
-    batched by shape; an encoder that reads only squares (a ViT) gets its square."""
+def touch_frame_pixels(model, frame: np.ndarray, background: np.ndarray | None = None) -> torch.Tensor:
+    """A touch as the ``tactile_frame`` head's encoder reads it: its difference from the
+    ``background`` (estimated when None; :meth:`~vitatouch.model.VitaTouch.touch_difference`)
+    at its own aspect, (1, 3, H, W) (:func:`vitatouch.encoders.frame_size`); an encoder that
+    reads only squares (a ViT) gets its square. Image work only, no encoder."""
     from vitatouch.encoders import to_frame_tensor, to_tensor
 
     size = model.cfg.vision.image_size
-    any_shape = getattr(model.vision_encoder, "any_shape", False)
-    by_shape: dict[tuple[int, ...], list[tuple[int, torch.Tensor]]] = {}
-    for i, (frame, background) in enumerate(touches):
-        diff = model.touch_difference(frame, background)
-        x = to_frame_tensor(diff, size) if any_shape else to_tensor([diff], size)
-        by_shape.setdefault(tuple(x.shape), []).append((i, x))
-    out: list[torch.Tensor | None] = [None] * len(touches)
-    for group in by_shape.values():
-        pooled = pool_tokens(model.vision_tokens(torch.cat([x for _, x in group])))
-        for (i, _), f in zip(group, pooled, strict=True):
+    diff = model.touch_difference(frame, background)
+    if getattr(model.vision_encoder, "any_shape", False):
+        return to_frame_tensor(diff, size)
+    return to_tensor([diff], size)
+
+
+@torch.no_grad()
+def encode_frame_pixels(model, pixels: Sequence[torch.Tensor]) -> torch.Tensor:
+    """The ``tactile_frame`` feature (B, 2d) of :func:`touch_frame_pixels`' tensors: the frozen
+    vision encoder's tokens, mean and max pooled, batched by shape."""
+    by_shape: dict[tuple[int, ...], list[int]] = {}
+    for i, x in enumerate(pixels):
+        by_shape.setdefault(tuple(x.shape), []).append(i)
+    out: list[torch.Tensor | None] = [None] * len(pixels)
+    for idx in by_shape.values():
+        pooled = pool_tokens(model.vision_tokens(torch.cat([pixels[i] for i in idx])))
+        for i, f in zip(idx, pooled, strict=True):
             out[i] = f
     return torch.stack(out)
+
+
+def touch_frame_features(model, touches: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> torch.Tensor:
+    """The ``tactile_frame`` feature (B, 2d) of ``(frame, background)`` touches (a background
+    may be None: estimated): :func:`touch_frame_pixels` then :func:`encode_frame_pixels`."""
+    return encode_frame_pixels(model, [touch_frame_pixels(model, f, b) for f, b in touches])
 
 
 def pair_features(

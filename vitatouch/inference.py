@@ -27,7 +27,7 @@ import torch
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.familiarity import Familiarity, judge, temper
-from vitatouch.heads import HeadSet, pair_features, pool_tokens, touch_frame_features
+from vitatouch.heads import HeadSet, encode_frame_pixels, pair_features, pool_tokens, touch_frame_pixels
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 from vitatouch.routing import Router, Routing
@@ -456,8 +456,9 @@ class Engine:
             ctx = self.context(prefix[0], mods, z, task=task)
             ctx.modality_embeddings = parts
             # The heads' features: pooling what was encoded costs nothing; the raw tactile frame
-            # through the frozen encoder is computed when a head first reads it (whichever
-            # adapter is active by then), from the frame kept here.
+            # and its difference at the frame's shape through the frozen encoder are computed
+            # when a head first reads them (whichever adapter is active by then), from the
+            # frame and background kept here.
             ctx.features = pair_features(
                 m, tok_v, tok_t, None, z[None], own_shared={n: e[None] for n, e in parts.items()}
             )[0]
@@ -789,9 +790,9 @@ class Engine:
             with self._lock:
                 ctx.features["tactile_raw"] = pool_tokens(self.model.vision_tokens(pixels))[0]
         if "tactile_frame" in needed and "tactile_frame" not in ctx.features:
-            with self._lock:
-                touch = (ctx.raw_tactile, ctx.tactile_background)
-                ctx.features["tactile_frame"] = touch_frame_features(self.model, [touch])[0]
+            pixels = touch_frame_pixels(self.model, ctx.raw_tactile, ctx.tactile_background)
+            with self._lock:  # the image work above is outside it; the encoder pass is not
+                ctx.features["tactile_frame"] = encode_frame_pixels(self.model, [pixels])[0]
 
     def familiarity(self, ctx: PairContext, task: str | None = None) -> dict | None:
         """How like what answers ``task`` learnt the pair is: the checkpoint's references, and
@@ -805,10 +806,11 @@ class Engine:
     def fusion_covers(self, ctx: PairContext) -> bool:
         """Whether the active adapter's fused score (if it has one) covers this pair; an adapter
         without heads covers every pair its LLM does."""
-        if self.heads is None or not self.heads.used:
+        heads = self.heads  # once: an adapter swapped meanwhile does not change it halfway
+        if heads is None or not heads.used:
             return True
-        self._complete_features(ctx, self.heads.needs())
-        return self.heads.covers(ctx.modalities, ctx.features)
+        self._complete_features(ctx, heads.needs())
+        return heads.covers(ctx.modalities, ctx.features)
 
     def classes_of(self, task: str) -> list[str] | None:
         """The closed set a ``task`` answer is one of (None: free text): a closed-set task's

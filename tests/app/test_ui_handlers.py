@@ -357,6 +357,13 @@ def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():
     assert "RGB features 50" in words and "touch (ImageNet features) 100" in words
     assert "RGB features x" not in words  # a component with no weight is not said to answer
     assert fusion_words({"fusion": {"llm": 1.0}}) == "answers with LLM with LoRA x1.00"
+    # Every component an adapter can weigh has its words, so none is left out of the sentence.
+    from app.ui.adapt_tab import COMPONENT_NAMES
+    from vitatouch.heads import COMPONENTS
+
+    assert list(COMPONENT_NAMES) == list(COMPONENTS)
+    frame = fusion_words({"fusion": {"tactile_frame": 1.5}})
+    assert frame == "answers with touch difference (ImageNet, full frame) x1.50"
 
 
 def test_the_loss_curve_is_numeric_and_the_bar_fills_only_with_training():

@@ -62,6 +62,19 @@ def test_the_lines_table_is_the_mean_of_the_lines_cells():
     assert avg["lines"] == ["a", "b"] and avg["full_ahead"] and avg["meets_paper"]
     assert "| lines | 2 | 5 | 90.0% | 50.0% | 70.0% |" in adapt.markdown([avg])
 
+    # Equal means that float sums leave a last bit apart are a tie, not a lead: the same three
+    # accuracies summed in two orders give 0.20000000000000004 and 0.19999999999999998.
+    def tied(line, full, touch):
+        return {"set": line, "categories": 5, "k": 15, "paper": 85.3,
+                "full": {"accuracy": full, "wall_s": 10.0}, "tactile": {"accuracy": touch}}  # fmt: skip
+
+    fulls = [0.1, 0.2, 0.3]
+    (avg,) = adapt.average(
+        [tied(str(i), f, t) for i, (f, t) in enumerate(zip(fulls, fulls[::-1], strict=True))]
+    )
+    assert avg["full"]["accuracy"] > avg["tactile"]["accuracy"]  # in the last bit
+    assert not avg["full_ahead"]
+
 
 def test_the_few_shot_examples_of_a_class_come_from_as_many_parts_as_there_are():
     # 12 parts a class, 7 touches each: K=5 is five parts, not one part's five touches.

@@ -51,6 +51,7 @@ def test_bench_real_holds_each_group_out_and_reports_every_row(tmp_path, test_ch
         for row in ROWS:
             assert fold[row] is None or 0.0 <= fold[row] <= 1.0
         assert set(fold["fusion"]) >= {"llm"} and "tactile_raw" in fold["components"]
+        assert fold["probe_touch_frame"] is not None  # every pair has touch: the probe is fitted
     # The speckle is plain in the frozen features: the probes separate the lots' parts.
     assert out["summary"]["k2"]["probe_rgb"] >= 0.75
     assert out["summary"]["k2"]["folds"] == 3

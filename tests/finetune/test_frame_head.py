@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from finetune.lora import encode_examples
-from vitatouch.encoders import frame_size, to_frame_tensor
-from vitatouch.heads import HeadSet, LinearHead, touch_frame_features
+from vitatouch.config import EncoderConfig
+from vitatouch.encoders import ImageEncoder, frame_size, to_frame_tensor
+from vitatouch.heads import HeadSet, LinearHead, touch_frame_features, touch_frame_pixels
 from vitatouch.inference import Engine
 
 
@@ -53,6 +54,22 @@ def test_touches_of_any_shape_batch_as_each_alone(test_model):
     assert not torch.allclose(batch[0], batch[2], atol=1e-2)
 
 
+def test_the_encoder_reads_the_frame_at_its_shape_and_a_square_only_encoder_its_square(test_model):
+    frame, background = _touch((240, 320), True)
+    # The test preset's 32 px encoder: the frame at 48x32, not squeezed into 32x32.
+    assert touch_frame_pixels(test_model, frame, background).shape == (1, 3, 32, 48)
+    # The convolutional encoders take any shape; a ViT (the paper preset's) only its square.
+    assert ImageEncoder(EncoderConfig(kind="efficientnet_lite0", pretrained=False)).any_shape
+    encoder = test_model.vision_encoder
+    assert encoder.any_shape
+    encoder.any_shape = False
+    try:
+        assert touch_frame_pixels(test_model, frame, background).shape == (1, 3, 32, 32)
+        assert touch_frame_features(test_model, [(frame, background)]).shape == (1, 2 * encoder.out_dim)
+    finally:
+        encoder.any_shape = True
+
+
 def test_inspection_reads_the_feature_the_adaptation_fitted_on(test_checkpoint):
     """An adapter whose fusion weighs ``tactile_frame``: the engine computes it for an inspected
     pair only when the adapter needs it, and it is what ``encode_examples`` gave the heads."""
@@ -77,5 +94,10 @@ def test_inspection_reads_the_feature_the_adaptation_fitted_on(test_checkpoint):
     engine.heads = HeadSet(["Normal", "Scratch"], {"tactile_frame": head}, {"tactile_frame": 1.0})
     try:
         assert not engine.fusion_covers(engine.encode(rgb, None))
+        # No background given: both sides estimate it from the frame, the same way.
+        estimated = encode_examples(engine.model, [("p2", "Scratch", rgb, frame)])[0]
+        bare = engine.encode(rgb, frame)
+        assert engine.fusion_covers(bare)
+        assert torch.allclose(bare.features["tactile_frame"], estimated.features["tactile_frame"], atol=1e-5)
     finally:
         engine.heads = None
