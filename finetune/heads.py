@@ -2,9 +2,10 @@
 
 Each feature component (:data:`vitatouch.heads.FEATURES`) gets an L2-regularised multinomial
 logistic regression on its standardised features, its strength chosen by the out-of-fold
-log-loss over every labelled example of the run. The fusion then adds components one at a time,
-as long as the log-loss of ``softmax(sum_c w_c log p_c)`` falls by a margin, with non-negative
-weights refitted at each step; what never helped keeps a weight of 0. Every component's own
+log-loss over every labelled example of the run. The fusion weighs all the heads at once:
+non-negative weights minimising the out-of-fold log-loss of ``softmax(sum_c w_c log p_c)`` plus
+an L1 price on every weight (:data:`PENALTY`), so a head that does not take more off the
+log-loss than it costs gets a weight of exactly 0. Every component's own
 accuracy and log-loss are recorded with the weights chosen. The folds are over parts
 (:attr:`finetune.lora.Example.group`): a part's touches never fall on both sides of a fold, where
 a head that knows the part by sight (its photo is the same in every touch) would read its label
@@ -24,7 +25,11 @@ from vitatouch.familiarity import fit_familiarity
 from vitatouch.heads import FEATURES, HeadSet, LinearHead
 
 STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
-MIN_GAIN = 0.01  # nats per validation example a component must take off the log-loss to be added
+# The price of a unit of weight, in nats of log-loss per example: a head earns its weight only
+# where it lowers the fused log-loss by more. Chosen on the product lines' out-of-fold fits
+# against greedy forward selection (docs/adaptation.md#the-fusion).
+PENALTY = 0.03
+MIN_GAIN = 0.01  # nats per validation example the LLM must take off the log-loss to join
 MAX_WEIGHT = 8.0
 MIN_WEIGHT = 1e-3  # a weight under this after the refit is taken as none
 MIN_PARTS = 3  # parts every class needs for the out-of-fold fits to be folded by part
@@ -75,26 +80,28 @@ def _accuracy(logp: torch.Tensor, y: torch.Tensor) -> float:
     return float((logp.argmax(dim=1) == y).float().mean())
 
 
-def fit_weights(parts: Mapping[str, torch.Tensor], y: torch.Tensor) -> dict[str, float]:
+def fit_weights(
+    parts: Mapping[str, torch.Tensor], y: torch.Tensor, penalty: float = PENALTY
+) -> dict[str, float]:
     """Non-negative weights of the given log-probabilities (N, C) minimising the log-loss of
-    their weighted sum, bounded so a separable validation split cannot run them away."""
+    their weighted sum plus ``penalty`` times the weights' sum, each at most
+    :data:`MAX_WEIGHT` so a separable split cannot run them away. The problem is convex; it is
+    solved within its bounds (L-BFGS-B), so a component that does not pay its price comes out
+    at exactly 0."""
+    from scipy.optimize import minimize
+
     names = list(parts)
-    stack = torch.stack([parts[n] for n in names])  # (M, N, C)
-    raw = torch.zeros(len(names), requires_grad=True)
-    opt = torch.optim.LBFGS([raw], lr=0.5, max_iter=100)
+    stack = torch.stack([parts[n].double() for n in names])  # (M, N, C)
 
-    def weights() -> torch.Tensor:
-        return MAX_WEIGHT * torch.sigmoid(raw)
-
-    def closure():
-        opt.zero_grad()
-        logits = (weights()[:, None, None] * stack).sum(0)
-        loss = torch.nn.functional.cross_entropy(logits, y) + 1e-3 * (weights() ** 2).sum()
+    def loss_and_grad(w: np.ndarray):
+        wt = torch.tensor(w, dtype=torch.float64, requires_grad=True)
+        loss = torch.nn.functional.cross_entropy((wt[:, None, None] * stack).sum(0), y) + penalty * wt.sum()
         loss.backward()
-        return loss
+        return float(loss.detach()), wt.grad.numpy().copy()
 
-    opt.step(closure)
-    return {n: round(float(w), 5) for n, w in zip(names, weights().detach(), strict=True)}
+    start = np.full(len(names), 1.0 / max(1, len(names)))
+    fit = minimize(loss_and_grad, start, jac=True, method="L-BFGS-B", bounds=[(0.0, MAX_WEIGHT)] * len(names))
+    return {n: round(float(w), 5) for n, w in zip(names, fit.x, strict=True)}
 
 
 def _folds(y: np.ndarray, groups: Sequence, seed: int) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
@@ -125,8 +132,17 @@ def _folds(y: np.ndarray, groups: Sequence, seed: int) -> tuple[list[tuple[np.nd
     ), "example"
 
 
+def _stack(parts: Mapping[str, torch.Tensor], y: torch.Tensor) -> dict[str, float]:
+    """The heads' weights, all fitted at once (:func:`fit_weights`); those under
+    :data:`MIN_WEIGHT` are left out."""
+    if not parts:
+        return {}
+    return {n: w for n, w in fit_weights(parts, y).items() if w >= MIN_WEIGHT}
+
+
 def _forward(parts: Mapping[str, torch.Tensor], y: torch.Tensor, start: dict, bar: float, names):
-    """Add components of ``names`` to ``start`` while the log-loss falls by :data:`MIN_GAIN`."""
+    """Add components of ``names`` to ``start`` while the log-loss falls by :data:`MIN_GAIN`,
+    every weight refitted with each addition."""
     chosen, current = dict(start), bar
     while True:
         best_gain, best = 0.0, None
@@ -156,8 +172,8 @@ def fit_fusion(
 
     The heads learn from every labelled example the run has (``train`` and ``val``): each
     component's strength and its worth are judged on out-of-fold predictions over them, the
-    heads are chosen by forward selection on those, and the final heads are fitted on all of
-    them. The LLM was trained on ``train``, so its honest scores are ``val``'s alone
+    heads' weights are fitted on those all at once (:func:`_stack`), and the final heads are
+    fitted on all of them. The LLM was trained on ``train``, so its honest scores are ``val``'s alone
     (``llm_val_scores``, or None to fuse the heads alone): it joins the heads, with every weight
     refitted, only where that lowers the log-loss on ``val``.
     """
@@ -196,8 +212,8 @@ def fit_fusion(
             "C": c,
         }
     y_all = torch.from_numpy(y_pool)
-    # The heads, on every example's out-of-fold prediction; the chance log-loss is the bar.
-    chosen, _ = _forward(oof, y_all, {}, math.log(len(classes)), list(oof))
+    # The heads, weighed together on every example's out-of-fold prediction.
+    chosen = _stack(oof, y_all)
     y_va = y_all[is_val]
     parts_val = {n: v[is_val] for n, v in oof.items()}
     if llm_val_scores is not None and len(llm_val_scores) == len(val) and len(val):

@@ -188,10 +188,35 @@ def test_a_class_on_fewer_than_three_parts_is_folded_over_examples():
 def test_a_component_the_refit_leaves_with_next_to_no_weight_gets_none(monkeypatch):
     import finetune.heads as fitting
 
-    def select(parts, y, start, bar, names):  # as a refit can leave it: one head at 1e-5
-        return {**start, **{n: (1e-5 if n == "vision" else 2.0) for n in names}}, bar
+    def weigh(parts, y, penalty=fitting.PENALTY):  # as a fit can leave it: one head at 1e-5
+        return {n: (1e-5 if n == "vision" else 2.0) for n in parts}
 
-    monkeypatch.setattr(fitting, "_forward", select)
+    monkeypatch.setattr(fitting, "fit_weights", weigh)
     heads = fit_fusion(_examples(5, 0), _examples(3, 1), CLASSES, None)
     assert heads.weights["vision"] == 0 and "vision" not in heads.heads and "vision" not in heads.needs()
     assert heads.report["vision"]["weight"] == 0 and heads.weights["tactile_raw"] == 2.0
+
+
+def _log_probs(y: torch.Tensor, right: float, seed: int) -> torch.Tensor:
+    """A component's log-probabilities (N, 3) that put ``right`` on the true class of a random
+    share ``right`` of the examples and spread the rest: about ``right`` accurate."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.full((len(y), 3), 1e-3)
+    hit = torch.rand(len(y), generator=g) < right
+    guess = torch.where(hit, y, (y + 1 + torch.randint(0, 2, (len(y),), generator=g)) % 3)
+    p[torch.arange(len(y)), guess] = 0.8
+    return torch.log(p / p.sum(1, keepdim=True))
+
+
+def test_the_heads_are_weighed_together_and_a_useless_one_gets_exactly_nothing():
+    from finetune.heads import MAX_WEIGHT, fit_weights
+
+    y = torch.arange(60) % 3
+    good, fair = _log_probs(y, 0.95, 1), _log_probs(y, 0.8, 2)
+    flat = torch.full((60, 3), -np.log(3.0))  # a head that learnt nothing: chance everywhere
+    w = fit_weights({"good": good, "fair": fair, "flat": flat}, y)
+    assert w["flat"] == 0.0  # its price is never paid back: exactly 0, not a small number
+    assert w["good"] > w["fair"] >= 0.0 and w["good"] <= MAX_WEIGHT
+    # The price holds a separable split's weight back: the same fit without it goes further.
+    sure = _log_probs(y, 1.0, 3)
+    assert fit_weights({"good": sure}, y)["good"] < fit_weights({"good": sure}, y, penalty=0.0)["good"]
