@@ -31,11 +31,11 @@ def real_data_dir() -> Path | None:
 
 def run_benchmark(which: str, *, quick: bool = False) -> dict:
     """Run one benchmark (or ``all``) and return its figures."""
-    from benchmarks import adapt, ceiling, familiarity, latency, load, reconstruct, storage
+    from benchmarks import adapt, ceiling, familiarity, fusion, latency, load, reconstruct, storage
 
-    suites = {"latency": latency.run, "adapt": adapt.run, "reconstruct": reconstruct.run,
-              "storage": storage.run, "load": load.run, "ceiling": ceiling.run,
-              "familiarity": familiarity.run}
+    suites = {"latency": latency.run, "adapt": adapt.run, "fusion": fusion.run,
+              "reconstruct": reconstruct.run, "storage": storage.run, "load": load.run,
+              "ceiling": ceiling.run, "familiarity": familiarity.run}
     if which == "all":
         return {"machine": machine(), **{name: fn(quick=quick) for name, fn in suites.items()}}
     return {"machine": machine(), which: suites[which](quick=quick)}

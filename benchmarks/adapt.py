@@ -164,6 +164,59 @@ def _felt_by_touch(rows: list[dict]) -> float | None:
     return round(sum(r["truth"]["defect_footprint_px"] > 0 for r in defective) / len(defective), 3)
 
 
+def encode_pairs(model, data: Path, needed: dict[str, dict]) -> tuple[dict[str, dict], float]:
+    """Every pair of ``needed`` (pair id -> its ``pairs.jsonl`` row) encoded once per modality
+    (:func:`finetune.lora.encode_examples`), and the seconds it took a pair."""
+    from finetune.lora import encode_examples
+    from vitatouch.imageio import load_rgb
+
+    ids = sorted(needed)
+    t0 = time.perf_counter()
+    per_mod = {}
+    for mod, key in (("vision", "rgb"), ("tactile", "tactile")):
+        items = [
+            (
+                pid,
+                "",
+                load_rgb(data / needed[pid][key]) if mod == "vision" else None,
+                load_rgb(data / needed[pid][key]) if mod == "tactile" else None,
+                _background(data, needed[pid]) if mod == "tactile" else None,
+            )
+            for pid in ids
+        ]
+        per_mod[mod] = {e.key: e for e in encode_examples(model, items, modalities=(mod,))}
+    return per_mod, (time.perf_counter() - t0) / max(1, len(ids))
+
+
+def make_examples(per_mod: dict[str, dict], rows: list[dict], label_set: str, variant: str) -> list:
+    """The :class:`finetune.lora.Example` of each row for a variant: ``vision`` or ``tactile``
+    (one image's prefix and features), else the pair (the prefix is the two side by side,
+    vision then touch, as the model builds it, and the embedding their normalised sum)."""
+    import torch
+
+    from finetune.lora import Example
+
+    out = []
+    for r in rows:
+        v, t = per_mod["vision"][r["pair_id"]], per_mod["tactile"][r["pair_id"]]
+        label, part = r["labels"][label_set], r["object_id"]
+        if variant == "vision":
+            out.append(
+                Example(r["pair_id"], label, v.prefix, v.embedding, ("vision",), v.features, group=part)
+            )
+        elif variant == "tactile":
+            out.append(
+                Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",), t.features, group=part)
+            )
+        else:
+            z = torch.nn.functional.normalize(v.embedding + t.embedding, dim=-1)
+            # The pair's own shared feature is its joint embedding, not either modality's.
+            feats = {**v.features, **t.features, "shared": z}
+            pair_prefix = torch.cat([v.prefix, t.prefix])
+            out.append(Example(r["pair_id"], label, pair_prefix, z, ("vision", "tactile"), feats, group=part))
+    return out
+
+
 def _table(
     data: Path,
     engine,
@@ -180,12 +233,10 @@ def _table(
     spread: bool = True,
 ) -> tuple[list[dict], float]:
     """One defect set's cells (``tag`` names it: a line, or ``mixed``), and its encode rate."""
-    import torch
 
     from finetune.evaluation import evaluate_examples, llm_only_metrics, prototype_metrics
     from finetune.heads import fit_adapter
-    from finetune.lora import Example, encode_examples
-    from vitatouch.imageio import load_rgb
+    from finetune.lora import Example
 
     model = engine.model
     rows = pair_rows(data)
@@ -206,52 +257,10 @@ def _table(
                 needed[r["pair_id"]] = r
         for r in _balanced(test_rows, ls, seed=0) if not quick else test_rows:
             needed[r["pair_id"]] = r
-    ids = sorted(needed)
-    t0 = time.perf_counter()
-    per_mod = {}
-    for mod, key in (("vision", "rgb"), ("tactile", "tactile")):
-        items = [
-            (
-                pid,
-                "",
-                load_rgb(data / needed[pid][key]) if mod == "vision" else None,
-                load_rgb(data / needed[pid][key]) if mod == "tactile" else None,
-                _background(data, needed[pid]) if mod == "tactile" else None,
-            )
-            for pid in ids
-        ]
-        per_mod[mod] = {e.key: e for e in encode_examples(model, items, modalities=(mod,))}
-    encode_s_per_pair = (time.perf_counter() - t0) / max(1, len(ids))
+    per_mod, encode_s_per_pair = encode_pairs(model, data, needed)
 
     def examples(rs: list[dict], label_set: str, variant: str) -> list[Example]:
-        out = []
-        for r in rs:
-            v, t = per_mod["vision"][r["pair_id"]], per_mod["tactile"][r["pair_id"]]
-            label, part = r["labels"][label_set], r["object_id"]
-            if variant == "vision":
-                out.append(
-                    Example(r["pair_id"], label, v.prefix, v.embedding, ("vision",), v.features, group=part)
-                )
-            elif variant == "tactile":
-                out.append(
-                    Example(r["pair_id"], label, t.prefix, t.embedding, ("tactile",), t.features, group=part)
-                )
-            else:
-                z = torch.nn.functional.normalize(v.embedding + t.embedding, dim=-1)
-                # The pair's own shared feature is its joint embedding, not either modality's.
-                feats = {**v.features, **t.features, "shared": z}
-                out.append(
-                    Example(
-                        r["pair_id"],
-                        label,
-                        torch.cat([v.prefix, t.prefix]),
-                        z,
-                        ("vision", "tactile"),
-                        feats,
-                        group=part,
-                    )
-                )
-        return out
+        return make_examples(per_mod, rs, label_set, variant)
 
     cells = []
     for c in categories:

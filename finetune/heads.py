@@ -25,9 +25,9 @@ from vitatouch.familiarity import fit_familiarity
 from vitatouch.heads import FEATURES, HeadSet, LinearHead
 
 STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
-# The price of a unit of weight, in nats of log-loss per example: a head earns its weight only
-# where it lowers the fused log-loss by more. Chosen on the product lines' out-of-fold fits
-# against greedy forward selection (docs/adaptation.md#the-fusion).
+# The price of a unit of weight, in nats of log-loss per example: a component earns its weight
+# only where it lowers the fused log-loss by more (the heads out of fold, and the LLM's refit
+# on validation alike). How it was chosen: docs/adaptation.md#the-fusion.
 PENALTY = 0.03
 MIN_GAIN = 0.01  # nats per validation example the LLM must take off the log-loss to join
 MAX_WEIGHT = 8.0
@@ -91,7 +91,10 @@ def fit_weights(
     from scipy.optimize import minimize
 
     names = list(parts)
-    stack = torch.stack([parts[n].double() for n in names])  # (M, N, C)
+    if not names:
+        return {}
+    # A log-probability of -inf times a weight of exactly 0 would be NaN: floor them.
+    stack = torch.stack([parts[n].double().clamp(min=-1e4) for n in names])  # (M, N, C)
 
     def loss_and_grad(w: np.ndarray):
         wt = torch.tensor(w, dtype=torch.float64, requires_grad=True)
@@ -99,7 +102,7 @@ def fit_weights(
         loss.backward()
         return float(loss.detach()), wt.grad.numpy().copy()
 
-    start = np.full(len(names), 1.0 / max(1, len(names)))
+    start = np.full(len(names), 1.0 / len(names))
     fit = minimize(loss_and_grad, start, jac=True, method="L-BFGS-B", bounds=[(0.0, MAX_WEIGHT)] * len(names))
     return {n: round(float(w), 5) for n, w in zip(names, fit.x, strict=True)}
 
@@ -140,9 +143,37 @@ def _stack(parts: Mapping[str, torch.Tensor], y: torch.Tensor) -> dict[str, floa
     return {n: w for n, w in fit_weights(parts, y).items() if w >= MIN_WEIGHT}
 
 
-def _forward(parts: Mapping[str, torch.Tensor], y: torch.Tensor, start: dict, bar: float, names):
+RULES = ("stack", "forward", "equal")
+
+
+def weigh(oof: Mapping[str, torch.Tensor], y: torch.Tensor, rule: str = "stack") -> dict[str, float]:
+    """The heads' fusion weights from their out-of-fold log-probabilities, by ``rule``:
+    ``stack``, what adaptation uses (all at once with a price, :func:`_stack`); ``forward``, the
+    rule before 2026-12-22 (added one at a time while the log-loss falls by :data:`MIN_GAIN`);
+    ``equal``, every head alike (no fit: the reference a rule has to beat). For
+    ``vitatouch bench fusion``, which holds them against each other."""
+    if rule == "stack":
+        return _stack(oof, y)
+    if rule == "forward":
+        if not oof:
+            return {}
+        chance = math.log(next(iter(oof.values())).shape[1])  # the bar: the log-loss of chance
+        return _forward(oof, y, {}, chance, list(oof), penalty=0.0)[0]  # as it was: no price
+    if rule == "equal":
+        return {n: 1.0 for n in oof}
+    raise ValueError(f"unknown fusion rule {rule!r}: {', '.join(RULES)}")
+
+
+def _forward(
+    parts: Mapping[str, torch.Tensor],
+    y: torch.Tensor,
+    start: dict,
+    bar: float,
+    names,
+    penalty: float = PENALTY,
+):
     """Add components of ``names`` to ``start`` while the log-loss falls by :data:`MIN_GAIN`,
-    every weight refitted with each addition."""
+    every weight refitted (at ``penalty``, :func:`fit_weights`) at each addition."""
     chosen, current = dict(start), bar
     while True:
         best_gain, best = 0.0, None
@@ -150,7 +181,7 @@ def _forward(parts: Mapping[str, torch.Tensor], y: torch.Tensor, start: dict, ba
             if name in chosen:
                 continue
             trial = [*chosen, name]
-            w = fit_weights({n: parts[n] for n in trial}, y)
+            w = fit_weights({n: parts[n] for n in trial}, y, penalty)
             gain = current - _nll(sum(w[n] * parts[n] for n in trial), y)
             if gain > best_gain + 1e-9:
                 best_gain, best = gain, (w, current - gain)
@@ -159,29 +190,23 @@ def _forward(parts: Mapping[str, torch.Tensor], y: torch.Tensor, start: dict, ba
         chosen, current = best
 
 
-def fit_fusion(
-    train: Sequence[Example],
-    val: Sequence[Example],
+def fit_heads(
+    pool: Sequence[Example],
     classes: Sequence[str],
-    llm_val_scores: Sequence[torch.Tensor] | None,
     *,
     components: Sequence[str] = FEATURES,
     seed: int = 0,
-) -> HeadSet:
-    """Fit a head per feature component and the fusion's weights.
-
-    The heads learn from every labelled example the run has (``train`` and ``val``): each
-    component's strength and its worth are judged on out-of-fold predictions over them, the
-    heads' weights are fitted on those all at once (:func:`_stack`), and the final heads are
-    fitted on all of them. The LLM was trained on ``train``, so its honest scores are ``val``'s alone
-    (``llm_val_scores``, or None to fuse the heads alone): it joins the heads, with every weight
-    refitted, only where that lowers the log-loss on ``val``.
-    """
+    n_val: int = 0,
+) -> tuple[dict[str, LinearHead], dict[str, torch.Tensor], dict[str, dict], torch.Tensor]:
+    """A head per feature component on every example of ``pool`` (its last ``n_val`` are the
+    run's validation examples, reported apart), its strength chosen by the out-of-fold log-loss.
+    Returns the heads, each one's out-of-fold log-probabilities (N, C), the report of each
+    (accuracies, log-loss, strength, what the folds were over) and the class index of every
+    example."""
     classes = list(classes)
     index = {c: i for i, c in enumerate(classes)}
-    pool = [*train, *val]
     y_pool = np.array([index[e.label] for e in pool])
-    is_val = np.arange(len(pool)) >= len(train)
+    is_val = np.arange(len(pool)) >= len(pool) - n_val
     groups = [e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)]
     folds, folds_by = _folds(y_pool, groups, seed)
     heads: dict[str, LinearHead] = {}
@@ -211,7 +236,31 @@ def fit_fusion(
             "cv_by": folds_by,  # what the out-of-fold figures were split over: part or example
             "C": c,
         }
-    y_all = torch.from_numpy(y_pool)
+    return heads, oof, report, torch.from_numpy(y_pool)
+
+
+def fit_fusion(
+    train: Sequence[Example],
+    val: Sequence[Example],
+    classes: Sequence[str],
+    llm_val_scores: Sequence[torch.Tensor] | None,
+    *,
+    components: Sequence[str] = FEATURES,
+    seed: int = 0,
+) -> HeadSet:
+    """Fit a head per feature component and the fusion's weights.
+
+    The heads learn from every labelled example the run has (``train`` and ``val``): each
+    component's strength and its worth are judged on out-of-fold predictions over them, the
+    heads' weights are fitted on those all at once (:func:`_stack`), and the final heads are
+    fitted on all of them. The LLM was trained on ``train``, so its honest scores are ``val``'s alone
+    (``llm_val_scores``, or None to fuse the heads alone): it joins the heads, with every weight
+    refitted, only where that lowers the log-loss on ``val``.
+    """
+    classes = list(classes)
+    pool = [*train, *val]
+    is_val = np.arange(len(pool)) >= len(train)
+    heads, oof, report, y_all = fit_heads(pool, classes, components=components, seed=seed, n_val=len(val))
     # The heads, weighed together on every example's out-of-fold prediction.
     chosen = _stack(oof, y_all)
     y_va = y_all[is_val]
@@ -228,7 +277,9 @@ def fit_fusion(
         # weights are refitted there with it.
         bar = _nll(sum(chosen[n] * parts_val[n] for n in chosen), y_va) if chosen else math.log(len(classes))
         with_llm, _ = _forward(parts_val, y_va, chosen, bar, ["llm"] if "llm" in parts_val else [])
-        if "llm" in with_llm:
+        # A refit on validation alone may gain by moving the heads' weights with the LLM's
+        # left at 0: that is no reason to trade the out-of-fold weights for those.
+        if with_llm.get("llm", 0.0) >= MIN_WEIGHT:
             chosen = with_llm
     # A refit can leave a component added earlier with a weight of next to nothing: it changes
     # no score, but a pair would need its feature and the run would name it. It gets none.

@@ -47,8 +47,8 @@ def _adapt_variants(text: str | None) -> tuple[str, ...]:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Run a benchmark and write its figures as JSON (and, for ``real``, ``familiarity`` and
-    ``adapt``, a Markdown table beside it)."""
+    """Run a benchmark and write its figures as JSON (and, for ``real``, ``familiarity``,
+    ``adapt`` and ``fusion``, a Markdown table beside it)."""
     out = Path(args.json)
     check_writable(out, "--json")
     if args.which == "real":
@@ -96,6 +96,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
         result = {"machine": machine(), "adapt": figures}
         out.with_suffix(".md").write_text(figures["markdown"] + "\n")
+    elif args.which == "fusion":
+        from benchmarks import machine
+        from benchmarks.fusion import run
+
+        figures = run(
+            quick=args.quick, checkpoint=args.checkpoint, lines=_adapt_lines(args.lines), draws=args.draws
+        )
+        result = {"machine": machine(), "fusion": figures}
+        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
     else:
         from benchmarks import run_benchmark
 
@@ -113,6 +122,7 @@ def register(sub) -> None:
         choices=[
             "latency",
             "adapt",
+            "fusion",
             "reconstruct",
             "storage",
             "load",
@@ -133,6 +143,10 @@ def register(sub) -> None:
     adapt.add_argument("--variants", help="full, vision, tactile, comma-separated (default all three)")
     adapt.add_argument("--no-mixed", action="store_true", help="leave out the mixed-material hard row")
     adapt.add_argument("--partial", help="rewrite the cells measured so far to this JSON after each cell")
+    fusion = p.add_argument_group("bench fusion: the rules that weigh stage 3's heads (also takes --lines)")
+    fusion.add_argument(
+        "--draws", type=int, default=3, help="draws of the few-shot examples per cell (default 3)"
+    )
     real = p.add_argument_group("bench real: adaptation on a labelled real folder")
     real.add_argument("--data", help="a folder in the folder import format (manifest.csv)")
     real.add_argument("--label-set", help="the manifest's label column to adapt to (e.g. roughness)")
@@ -143,6 +157,7 @@ def register(sub) -> None:
     )
     real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
     real.add_argument(
-        "--checkpoint", help="base checkpoint, for real, familiarity and adapt (default: the shipped one)"
+        "--checkpoint",
+        help="base checkpoint, for real, familiarity, adapt and fusion (default: the shipped one)",
     )
     p.set_defaults(func=cmd_bench)

@@ -216,7 +216,35 @@ def test_the_heads_are_weighed_together_and_a_useless_one_gets_exactly_nothing()
     flat = torch.full((60, 3), -np.log(3.0))  # a head that learnt nothing: chance everywhere
     w = fit_weights({"good": good, "fair": fair, "flat": flat}, y)
     assert w["flat"] == 0.0  # its price is never paid back: exactly 0, not a small number
-    assert w["good"] > w["fair"] >= 0.0 and w["good"] <= MAX_WEIGHT
+    assert w["good"] > w["fair"] > 0.0 and w["good"] <= MAX_WEIGHT
+    assert fit_weights({}, y) == {}
+
+
+def test_a_head_of_noise_beside_a_good_one_gets_exactly_nothing():
+    from finetune.heads import fit_weights
+
+    y = torch.arange(600) % 3
+    g = torch.Generator().manual_seed(5)
+    noise = torch.log_softmax(torch.randn(600, 3, generator=g), dim=1)
+    w = fit_weights({"good": _log_probs(y, 0.9, 4), "noise": noise}, y)
+    assert w["noise"] == 0.0 and w["good"] > 0.0
+
+
+def test_the_fusion_survives_log_probabilities_of_minus_infinity():
+    from finetune.heads import fit_weights
+
+    y = torch.arange(30) % 3
+    sure = _log_probs(y, 1.0, 6)
+    broken = torch.full((30, 3), float("-inf"))
+    broken[:, 0] = 0.0  # always class 0, with certainty
+    w = fit_weights({"sure": sure, "broken": broken}, y)
+    assert all(np.isfinite(v) for v in w.values()) and w["broken"] == 0.0 and w["sure"] > 0
+
+
+def test_the_price_holds_a_separable_splits_weight_back():
+    from finetune.heads import fit_weights
+
+    y = torch.arange(60) % 3
     # The price holds a separable split's weight back: the same fit without it goes further.
     sure = _log_probs(y, 1.0, 3)
     assert fit_weights({"good": sure}, y)["good"] < fit_weights({"good": sure}, y, penalty=0.0)["good"]
