@@ -337,13 +337,18 @@ def _table(
 ROW_KEYS = ("full", "lora_only", "vision", "tactile", "prototype")
 
 
-def average(cells: list[dict]) -> list[dict]:
-    """The lines' cells averaged per (categories, K): the table the paper's is held against."""
+def by_cell(cells: list[dict]) -> list[tuple[tuple[int, int], list[dict]]]:
+    """The lines' cells grouped per (categories, K), in that order."""
     groups: dict[tuple[int, int], list[dict]] = defaultdict(list)
     for cell in cells:
         groups[(cell["categories"], cell["k"])].append(cell)
+    return sorted(groups.items())
+
+
+def average(cells: list[dict]) -> list[dict]:
+    """The lines' cells averaged per (categories, K): the table the paper's is held against."""
     out = []
-    for (c, k), group in sorted(groups.items()):
+    for (c, k), group in by_cell(cells):
         avg = {"set": "lines", "categories": c, "k": k, "lines": [g["set"] for g in group],
                "paper": PAPER.get(c, {}).get(k)}  # fmt: skip
         for key in ROW_KEYS:

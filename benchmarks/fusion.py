@@ -27,6 +27,7 @@ from benchmarks.adapt import (
     _dataset,
     _order,
     _split,
+    by_cell,
     encode_pairs,
     make_examples,
     pair_rows,
@@ -110,11 +111,8 @@ def average(cells: list[dict]) -> list[dict]:
     """The lines' cells averaged per (categories, K)."""
     from finetune.heads import RULES
 
-    groups: dict[tuple[int, int], list[dict]] = defaultdict(list)
-    for cell in cells:
-        groups[(cell["categories"], cell["k"])].append(cell)
     out = []
-    for (c, k), cs in sorted(groups.items()):
+    for (c, k), cs in by_cell(cells):
         out.append(
             {
                 "set": "lines",
