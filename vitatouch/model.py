@@ -185,6 +185,31 @@ class VitaTouch(nn.Module):
             for p in module.parameters():
                 p.requires_grad_(False)
 
+    def read_clips(self, frames: int) -> None:
+        """Make this one-frame model one that reads ``frames`` frames of each press clip (a
+        warm start: ``vitatouch pretrain --init ONE_FRAME --tactile-frames F``). Every weight is
+        kept; the frame-position embedding is new and starts at zero, so a single frame (a clip of
+        one frame at position 0) is answered exactly as before, and what the press adds is learnt
+        on top of what one frame already gives.
+
+        Raises:
+            ValueError: the model already reads clips, or ``frames`` is under 2.
+        """
+        from dataclasses import replace
+
+        if self.cfg.tactile.frames != 1:
+            raise ValueError(
+                f"the model already reads {self.cfg.tactile.frames} frames of a press; only a "
+                "one-frame model grows into one that reads clips"
+            )
+        if frames < 2:
+            raise ValueError(f"a clip model reads 2 frames or more, not {frames}")
+        self.cfg = replace(self.cfg, tactile=replace(self.cfg.tactile, frames=frames))
+        weight = next(self.tactile_encoder.parameters())
+        self.tactile_frame_embedding = nn.Parameter(
+            torch.zeros(MAX_POSITIONS, self.tactile_encoder.out_dim, dtype=weight.dtype)
+        )
+
     # -- what a checkpoint holds -------------------------------------------------------------
 
     def saved_prefixes(self) -> tuple[str, ...]:

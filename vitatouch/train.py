@@ -776,10 +776,17 @@ def pretrain(
                 "starts a new model, not a continued one"
             )
         if tactile_frames is not None and tactile_frames != model.cfg.tactile.frames:
-            raise VitaTouchError(
-                f"--init {init} reads {model.cfg.tactile.frames} tactile frame(s); a different "
-                "--tactile-frames starts a new model, not a continued one"
-            )
+            if model.cfg.tactile.frames != 1 or tactile_frames < 2:
+                raise VitaTouchError(
+                    f"--init {init} reads {model.cfg.tactile.frames} tactile frames of a press; a "
+                    f"model of {tactile_frames} would drop what it learnt of the press (only a "
+                    "one-frame checkpoint grows into one that reads clips)"
+                )
+            # A one-frame checkpoint grows into a clip model: the press is learnt on top of it.
+            try:
+                model.read_clips(tactile_frames)
+            except ValueError as exc:  # more frames than a clip model reads
+                raise VitaTouchError(f"--tactile-frames {tactile_frames}: {exc}") from None
     else:
         try:
             config = preset(preset_name, paths=paths)

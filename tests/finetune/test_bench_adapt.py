@@ -4,24 +4,10 @@ import os
 from benchmarks import adapt
 from finetune.jobs import val_per_class
 from tests.cli import assert_refused_in_one_line, run_cli
-from vitatouch.sim.writer import SimConfig, write_dataset
 
 
-def test_adapt_bench_reports_the_table_shape(test_checkpoint, tmp_path, monkeypatch):
-    data = tmp_path / "defects"
-    write_dataset(
-        data,
-        SimConfig(
-            objects=16,
-            pairs_per_object=3,
-            seed=7,
-            defect_rate=0.6,
-            defect_types=("scratch", "dent"),
-            workers=1,
-            baselines=False,
-        ),
-        progress=False,
-    )
+def test_adapt_bench_reports_the_table_shape(test_checkpoint, tiny_defects, tmp_path, monkeypatch):
+    data = tiny_defects
     monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(data))
     result = adapt.run(quick=True, checkpoint=str(test_checkpoint), out_dir=tmp_path / "adapters")
     (cell,) = result["cells"]
@@ -96,14 +82,8 @@ def test_the_few_shot_examples_of_a_class_come_from_as_many_parts_as_there_are()
     assert len({r["object_id"] for r in train if r["labels"]["defect"] == "Dent"}) == 1
 
 
-def test_bench_adapt_runs_in_pieces_from_the_command_line(test_checkpoint, tmp_path):
-    data = tmp_path / "defects"
-    write_dataset(
-        data,
-        SimConfig(objects=16, pairs_per_object=3, seed=7, defect_rate=0.6, defect_types=("scratch", "dent"),
-                  workers=1, baselines=False, clips=False),
-        progress=False,
-    )  # fmt: skip
+def test_bench_adapt_runs_in_pieces_from_the_command_line(test_checkpoint, tiny_defects, tmp_path):
+    data = tiny_defects
     out, partial = tmp_path / "adapt.json", tmp_path / "cells.json"
     proc = run_cli(
         "bench", "adapt", "--quick", "--lines", "none", "--variants", "full", "--partial", str(partial),

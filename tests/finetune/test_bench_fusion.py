@@ -10,7 +10,6 @@ import torch
 from benchmarks import fusion
 from finetune.heads import RULES, weigh
 from tests.cli import assert_refused_in_one_line, run_cli
-from vitatouch.sim.writer import SimConfig, write_dataset
 
 
 def _log_probs(y: torch.Tensor, right: float, seed: int) -> torch.Tensor:
@@ -47,14 +46,8 @@ def test_the_lines_table_is_the_mean_of_the_lines_cells_per_rule():
     assert "| lines | 2 | 5 | 90.0% | 60.0% (2 none) | 50.0% | 90.0% |" in table
 
 
-def test_bench_fusion_runs_from_the_command_line(test_checkpoint, tmp_path):
-    data = tmp_path / "defects"
-    write_dataset(
-        data,
-        SimConfig(objects=16, pairs_per_object=3, seed=7, defect_rate=0.6, defect_types=("scratch", "dent"),
-                  workers=1, baselines=False, clips=False),
-        progress=False,
-    )  # fmt: skip
+def test_bench_fusion_runs_from_the_command_line(test_checkpoint, tiny_defects, tmp_path):
+    data = tiny_defects
     out = tmp_path / "fusion.json"
     proc = run_cli(
         "bench", "fusion", "--quick", "--lines", "none", "--checkpoint", str(test_checkpoint),

@@ -204,3 +204,68 @@ def test_a_clip_model_trains_saves_and_answers_from_a_clip(tiny_data, tmp_path):
         Engine(*load_checkpoint(out)).encode(None, None, clip=clip), "Is it hard or soft?"
     )
     assert a.label == b.label and a.confidence == pytest.approx(b.confidence, abs=1e-5)
+
+
+def test_a_one_frame_checkpoint_grows_into_a_clip_model_that_answers_one_frame_as_before(
+    test_checkpoint, tiny_data, tmp_path
+):
+    """``pretrain --init ONE_FRAME --tactile-frames F``: the press is learnt on top of what one
+    frame gives. Before any step the grown model answers a single frame exactly as the one-frame
+    checkpoint does; after stage 2 it is saved as a clip model that reads a clip."""
+    from vitatouch.checkpoint import load_checkpoint
+    from vitatouch.data import load_pairs
+    from vitatouch.imageio import load_rgb
+    from vitatouch.inference import Engine
+    from vitatouch.train import TrainConfig, pretrain
+
+    pair = load_pairs(tiny_data)[0]
+    rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
+    one = Engine(*load_checkpoint(test_checkpoint))
+    before = one.ask(one.encode(rgb, tac), "Is it hard or soft?")
+    grown, meta = load_checkpoint(test_checkpoint)
+    grown.read_clips(3)
+    assert grown.cfg.tactile.frames == 3 and not grown.tactile_frame_embedding.any()
+    engine = Engine(grown, meta)
+    after = engine.ask(engine.encode(rgb, tac), "Is it hard or soft?")
+    assert after.label == before.label and after.confidence == pytest.approx(before.confidence, abs=1e-5)
+    with pytest.raises(ValueError, match="already reads 3"):
+        grown.read_clips(5)
+
+    out = tmp_path / "grown"
+    pretrain(
+        tiny_data,
+        out,
+        init=test_checkpoint,
+        stages="2",
+        progress=False,
+        tactile_frames=3,
+        cfg=TrainConfig(stage2_steps=2, stage2_batch=2, stage2_align_batch=3),
+    )
+    clip_model, clip_meta = load_checkpoint(out)
+    assert clip_model.cfg.tactile.frames == 3
+    assert clip_model.tactile_frame_embedding.any()  # stage 2 trained the press's positions
+    clip_engine = Engine(clip_model, clip_meta)
+    clip = C.read_clip(pair.tactile_clip)
+    answer = clip_engine.ask(clip_engine.encode(None, None, clip=clip), "Hard or soft?")
+    assert answer.label in ("Hard", "Soft")
+
+
+def test_a_clip_checkpoint_does_not_shrink_or_change_its_frames(capsys, tiny_data, tmp_path):
+    from app.cli import main
+
+    def run(*argv):
+        code = main([str(a) for a in argv])
+        return code, capsys.readouterr().err
+
+    ck = tmp_path / "clips"
+    args = ("--data", tiny_data, "--preset", "test", "--max-steps", 1, "--quiet")
+    code, err = run("pretrain", *args, "--out", ck, "--tactile-frames", 2)
+    assert code == 0, err
+    for frames in (1, 3):  # dropping the press, or reading it with another number of frames
+        code, err = run(
+            "pretrain", *args, "--out", tmp_path / f"to{frames}", "--init", ck,
+            "--tactile-frames", frames, "--stage", "2",
+        )  # fmt: skip
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert "only a one-frame checkpoint grows" in err
+        assert not (tmp_path / f"to{frames}" / "model.safetensors").exists()
