@@ -776,7 +776,7 @@ def pretrain(
                 "starts a new model, not a continued one"
             )
         if tactile_frames is not None and tactile_frames != model.cfg.tactile.frames:
-            if model.cfg.tactile.frames != 1 or tactile_frames < 2:
+            if model.cfg.tactile.frames != 1:
                 raise VitaTouchError(
                     f"--init {init} reads {model.cfg.tactile.frames} tactile frames of a press; a "
                     f"model of {tactile_frames} would drop what it learnt of the press (only a "
@@ -785,7 +785,7 @@ def pretrain(
             # A one-frame checkpoint grows into a clip model: the press is learnt on top of it.
             try:
                 model.read_clips(tactile_frames)
-            except ValueError as exc:  # more frames than a clip model reads
+            except ValueError as exc:  # fewer than 2 frames, or more than a clip model reads
                 raise VitaTouchError(f"--tactile-frames {tactile_frames}: {exc}") from None
     else:
         try:

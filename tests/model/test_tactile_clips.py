@@ -230,6 +230,11 @@ def test_a_one_frame_checkpoint_grows_into_a_clip_model_that_answers_one_frame_a
     assert after.label == before.label and after.confidence == pytest.approx(before.confidence, abs=1e-5)
     with pytest.raises(ValueError, match="already reads 3"):
         grown.read_clips(5)
+    unchanged, _ = load_checkpoint(test_checkpoint)
+    for frames, words in ((1, "2 frames or more"), (17, "between 1 and 16")):
+        with pytest.raises(ValueError, match=words):
+            unchanged.read_clips(frames)
+    assert unchanged.cfg.tactile.frames == 1 and not hasattr(unchanged, "tactile_frame_embedding")
 
     out = tmp_path / "grown"
     pretrain(
