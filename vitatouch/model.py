@@ -9,7 +9,7 @@ through :func:`build_inputs`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -140,9 +140,7 @@ class VitaTouch(nn.Module):
         # A press clip's frames enter the tactile Q-Former together, each frame's tokens with the
         # embedding of its position in the press (0: the deepest frame); one frame has none.
         if cfg.tactile.frames > 1:
-            self.tactile_frame_embedding = nn.Parameter(
-                torch.zeros(MAX_POSITIONS, self.tactile_encoder.out_dim)
-            )
+            self.tactile_frame_embedding = self._new_frame_embedding()
         # 2. Text encoder (stage 1) and its tokenizer.
         self.text_encoder, self.text_tokenizer = load_text_encoder(cfg.text)
         d_text = self.text_encoder.config.hidden_size
@@ -195,8 +193,6 @@ class VitaTouch(nn.Module):
         Raises:
             ValueError: the model already reads clips, or ``frames`` is under 2.
         """
-        from dataclasses import replace
-
         if self.cfg.tactile.frames != 1:
             raise ValueError(
                 f"the model already reads {self.cfg.tactile.frames} frames of a press; only a "
@@ -205,10 +201,13 @@ class VitaTouch(nn.Module):
         if frames < 2:
             raise ValueError(f"a clip model reads 2 frames or more, not {frames}")
         self.cfg = replace(self.cfg, tactile=replace(self.cfg.tactile, frames=frames))
-        weight = next(self.tactile_encoder.parameters())
-        self.tactile_frame_embedding = nn.Parameter(
-            torch.zeros(MAX_POSITIONS, self.tactile_encoder.out_dim, dtype=weight.dtype)
-        )
+        self.tactile_frame_embedding = self._new_frame_embedding()
+
+    def _new_frame_embedding(self) -> nn.Parameter:
+        """The embedding of a frame's position in the press, at zero (position 0, the deepest
+        frame, adds nothing), in the tactile encoder's precision."""
+        dtype = next(self.tactile_encoder.parameters()).dtype
+        return nn.Parameter(torch.zeros(MAX_POSITIONS, self.tactile_encoder.out_dim, dtype=dtype))
 
     # -- what a checkpoint holds -------------------------------------------------------------
 
