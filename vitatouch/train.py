@@ -522,8 +522,15 @@ def fit(
     history: History,
     progress: bool = True,
     resume: dict | None = None,
+    baseline: bool = False,
 ) -> dict:
-    """Train one stage; keep the best validation state in the model. Returns the best scores."""
+    """Train one stage; keep the best validation state in the model. Returns the best scores.
+
+    Args:
+        baseline: validate the starting weights before the first step, as step 0, and keep
+            them unless a step beats them (a warm start from a trained checkpoint, which the
+            stage's first steps at a fresh learning rate can only match or undo).
+    """
     steps = cfg.stage1_steps if stage.name == "stage1" else cfg.stage2_steps
     batch_size = cfg.stage1_batch if stage.name == "stage1" else max(cfg.stage2_batch, cfg.stage2_align_batch)
     eval_every = cfg.eval_every or max(1, steps // 6)
@@ -557,6 +564,22 @@ def fit(
         # The rest of the epoch the killed run was in, so the resumed run sees the same batches.
         by_id = {p.pair_id: p for p in data.train}
         order = [by_id[i] for i in resume["order"] if i in by_id]
+    validate = (
+        (lambda: validate_stage1(model, data))
+        if stage.name == "stage1"
+        else (lambda: validate_stage2(model, data, data.tasks, cfg.val_pairs))
+    )
+    if baseline and start == 0:
+        scores = validate()
+        history.add(stage=stage.name, step=0, val=scores)
+        best = {**scores, "step": 0}
+        best_state = {k: v.detach().clone() for k, v in model.saved_state().items()}
+        if progress:
+            print(
+                f"{stage.name} step 0 (the starting weights): "
+                + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()),
+                file=sys.stderr,
+            )
     bar = _bar(steps, stage.name, progress)
     bar.update(start)
     t0 = time.time()
@@ -607,11 +630,7 @@ def fit(
         bar.set_postfix(loss=f"{loss.item():.3f}")
         bar.update(1)
         if (step + 1) % eval_every == 0 or step + 1 == steps:
-            scores = (
-                validate_stage1(model, data)
-                if stage.name == "stage1"
-                else validate_stage2(model, data, data.tasks, cfg.val_pairs)
-            )
+            scores = validate()
             history.add(stage=stage.name, step=step + 1, val=scores)
             if best is None or scores["mean_task_score"] > best["mean_task_score"]:
                 best = {**scores, "step": step + 1}
@@ -816,7 +835,17 @@ def pretrain(
             model.load_state_dict(resume["model"], strict=False)
             history.rows = list(resume["history"])
         done[stage.name] = fit(
-            model, stage, data, cfg, out, history=history, progress=progress, resume=resume
+            model,
+            stage,
+            data,
+            cfg,
+            out,
+            history=history,
+            progress=progress,
+            resume=resume,
+            # A warm start is a candidate of its own: the first stage after --init keeps the
+            # checkpoint it started from unless a step validates better.
+            baseline=init is not None and stage is STAGES[stages][0],
         )
         resume = None
     descriptions = data.candidates.get("material", [])

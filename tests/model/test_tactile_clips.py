@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import zipfile
 
 import cv2
@@ -246,9 +247,16 @@ def test_a_one_frame_checkpoint_grows_into_a_clip_model_that_answers_one_frame_a
         tactile_frames=3,
         cfg=TrainConfig(stage2_steps=2, stage2_batch=2, stage2_align_batch=3),
     )
+    # The warm start is a candidate: its own weights are validated first, as step 0.
+    history = json.loads((out / "history.json").read_text())
+    starts = [r for r in history if r["stage"] == "stage2" and "val" in r and r["step"] == 0]
+    assert len(starts) == 1 and 0 <= starts[0]["val"]["hardness_accuracy"] <= 1
     clip_model, clip_meta = load_checkpoint(out)
+    chosen = clip_meta["trained"]["best"]["stage2"]["step"]
+    assert chosen in (0, 1, 2)
     assert clip_model.cfg.tactile.frames == 3
-    assert clip_model.tactile_frame_embedding.any()  # stage 2 trained the press's positions
+    # A step stage 2 took trained the press's positions; the start kept has them at zero.
+    assert bool(clip_model.tactile_frame_embedding.any()) == (chosen > 0)
     clip_engine = Engine(clip_model, clip_meta)
     clip = C.read_clip(pair.tactile_clip)
     answer = clip_engine.ask(clip_engine.encode(None, None, clip=clip), "Hard or soft?")
