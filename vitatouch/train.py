@@ -98,6 +98,15 @@ STAGE2 = Stage(
     # steps; the pretrained Q-Formers and tactile encoder keep the paper's 1e-4.
     lr_scale={"llm_proj_vision": 10.0, "llm_proj_tactile": 10.0},
 )
+
+
+def warm_start(stage: Stage) -> Stage:
+    """``stage`` for a model grown from a trained checkpoint (:meth:`VitaTouch.read_clips`):
+    only the frame positions are new, and they learn at ten times the peak, as the recipe's
+    fresh projectors do; every trained part, the projectors too, at the peak."""
+    return replace(stage, lr_scale={"tactile_frame_embedding": 10.0})
+
+
 STAGES = {"1": (STAGE1,), "2": (STAGE2,), "all": (STAGE1, STAGE2)}
 
 
@@ -141,6 +150,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}")
         if not 0 <= self.modality_dropout < 0.5:
             raise ValueError(f"TrainConfig.modality_dropout must be in [0, 0.5), got {self.modality_dropout}")
+        if not (math.isfinite(self.peak_lr) and self.peak_lr > 0):
+            raise ValueError(f"TrainConfig.peak_lr must be a positive number, got {self.peak_lr}")
         if self.calibration_pairs < 0:
             raise ValueError(f"TrainConfig.calibration_pairs must be 0 or more, got {self.calibration_pairs}")
         if not 0 <= self.background_dropout <= 1:
@@ -787,6 +798,7 @@ def pretrain(
             f"{data_dir} needs both a train and a val split (has {len(train)} train and {len(val)} val pairs)"
         )
     t0 = time.time()
+    grown = False
     if init is not None:
         model, _ = load_checkpoint(init)
         if llm_dtype is not None and llm_dtype != model.cfg.llm.dtype:
@@ -806,6 +818,7 @@ def pretrain(
                 model.read_clips(tactile_frames)
             except ValueError as exc:  # fewer than 2 frames, or more than a clip model reads
                 raise VitaTouchError(f"--tactile-frames {tactile_frames}: {exc}") from None
+            grown = True
     else:
         try:
             config = preset(preset_name, paths=paths)
@@ -834,6 +847,9 @@ def pretrain(
         if resume and resume.get("stage") == stage.name:
             model.load_state_dict(resume["model"], strict=False)
             history.rows = list(resume["history"])
+        first = stage is STAGES[stages][0]
+        if grown:
+            stage = warm_start(stage)
         done[stage.name] = fit(
             model,
             stage,
@@ -845,7 +861,7 @@ def pretrain(
             resume=resume,
             # A warm start is a candidate of its own: the first stage after --init keeps the
             # checkpoint it started from unless a step validates better.
-            baseline=init is not None and stage is STAGES[stages][0],
+            baseline=init is not None and first,
         )
         resume = None
     descriptions = data.candidates.get("material", [])

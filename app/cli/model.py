@@ -23,6 +23,8 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise VitaTouchError(f"--out {out} exists and is not a folder")
     cfg = TrainConfig(seed=args.seed)
+    if args.lr is not None:
+        cfg.peak_lr = args.lr
     for name in (
         "stage1_steps",
         "stage2_steps",
@@ -328,6 +330,11 @@ def register(sub) -> None:
         "--stage2-align-batch",
         type=int,
         help="pairs per stage-2 step for the shared-space terms and the tactile encoder",
+    )
+    p.add_argument(
+        "--lr",
+        type=float,
+        help="peak learning rate (default: the paper's 1e-4; lower for a warm start from --init)",
     )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     p.add_argument("--init", help="start from this checkpoint (for --stage 2 after a stage-1 run)")

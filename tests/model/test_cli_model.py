@@ -201,6 +201,13 @@ def test_pretrain_refuses_a_folder_without_annotations(capsys, tmp_path):
     assert code == 2 and "annotations.jsonl" in err
 
 
+@pytest.mark.parametrize("lr", ["0", "-0.001", "nan"])
+def test_pretrain_refuses_a_learning_rate_that_is_not_positive(capsys, tmp_path, lr):
+    code, _, err = _run(capsys, "pretrain", "--data", tmp_path, "--out", tmp_path / "ck", "--lr", lr)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "peak_lr" in err
+    assert not (tmp_path / "ck").exists()
+
+
 def test_pretrain_holds_the_llm_in_the_precision_asked_and_ask_reads_it(capsys, tiny_data, images, tmp_path):
     rgb, tac = images
     ck = tmp_path / "ck"

@@ -217,7 +217,7 @@ def test_a_one_frame_checkpoint_grows_into_a_clip_model_that_answers_one_frame_a
     from vitatouch.data import load_pairs
     from vitatouch.imageio import load_rgb
     from vitatouch.inference import Engine
-    from vitatouch.train import TrainConfig, pretrain
+    from vitatouch.train import STAGE2, TrainConfig, pretrain, warm_start
 
     pair = load_pairs(tiny_data)[0]
     rgb, tac = load_rgb(pair.rgb), load_rgb(pair.tactile)
@@ -236,6 +236,13 @@ def test_a_one_frame_checkpoint_grows_into_a_clip_model_that_answers_one_frame_a
         with pytest.raises(ValueError, match=words):
             unchanged.read_clips(frames)
     assert unchanged.cfg.tactile.frames == 1 and not hasattr(unchanged, "tactile_frame_embedding")
+
+    # Stage 2 of a grown model: the new frame positions at ten times the peak, the rest at it.
+    groups = warm_start(STAGE2).param_groups(grown)
+    for g in groups:
+        has_positions = any(p is grown.tactile_frame_embedding for p in g["params"])
+        assert g["lr_scale"] == (10.0 if has_positions else 1.0)
+    assert any(p is grown.tactile_frame_embedding for g in groups for p in g["params"])
 
     out = tmp_path / "grown"
     pretrain(

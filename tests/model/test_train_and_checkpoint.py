@@ -95,6 +95,9 @@ def test_stage2_trains_the_tactile_encoder_on_more_pairs_than_go_through_the_llm
         TrainConfig(stage2_align_batch=0)
     with pytest.raises(ValueError, match="calibration_pairs"):
         TrainConfig(calibration_pairs=-1)
+    for lr in (0.0, -1e-4, float("nan")):
+        with pytest.raises(ValueError, match="peak_lr"):
+            TrainConfig(peak_lr=lr)
 
 
 def test_pretrain_writes_a_self_describing_checkpoint(test_checkpoint):
