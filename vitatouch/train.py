@@ -539,8 +539,8 @@ def fit(
 
     Args:
         baseline: validate the starting weights before the first step, as step 0, and keep
-            them unless a step beats them (a warm start from a trained checkpoint, which the
-            stage's first steps at a fresh learning rate can only match or undo).
+            them unless a step beats them (a start from a trained checkpoint, which a fresh
+            learning rate can undo).
     """
     steps = cfg.stage1_steps if stage.name == "stage1" else cfg.stage2_steps
     batch_size = cfg.stage1_batch if stage.name == "stage1" else max(cfg.stage2_batch, cfg.stage2_align_batch)

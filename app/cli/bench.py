@@ -96,6 +96,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
         result = {"machine": machine(), "adapt": figures}
         out.with_suffix(".md").write_text(figures["markdown"] + "\n")
+    elif args.which == "latency":
+        from benchmarks import machine
+        from benchmarks.latency import run
+
+        result = {"machine": machine(), "latency": run(quick=args.quick, checkpoint=args.checkpoint)}
     elif args.which == "fusion":
         from benchmarks import machine
         from benchmarks.fusion import run
@@ -158,6 +163,6 @@ def register(sub) -> None:
     real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
     real.add_argument(
         "--checkpoint",
-        help="base checkpoint, for real, familiarity, adapt and fusion (default: the shipped one)",
+        help="base checkpoint, for real, familiarity, adapt, fusion and latency (default: the shipped one)",
     )
     p.set_defaults(func=cmd_bench)

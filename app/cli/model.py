@@ -337,7 +337,11 @@ def register(sub) -> None:
         help="peak learning rate (default: the paper's 1e-4; lower for a warm start from --init)",
     )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
-    p.add_argument("--init", help="start from this checkpoint (for --stage 2 after a stage-1 run)")
+    p.add_argument(
+        "--init",
+        help="start from this checkpoint (--stage 2 after a stage-1 run, or a one-frame checkpoint "
+        "grown by --tactile-frames); it is validated first and kept unless a step beats it",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)

@@ -1,9 +1,15 @@
-from benchmarks import latency
+import json
+
+from app.cli import main
 
 
-def test_latency_bench_reports_cold_and_warm(test_checkpoint, tiny_data, monkeypatch):
+def test_latency_bench_reports_cold_and_warm(test_checkpoint, tiny_data, monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("VITATOUCH_BENCH_DATA", str(tiny_data))
-    result = latency.run(quick=True, checkpoint=str(test_checkpoint))
+    out = tmp_path / "latency.json"
+    code = main(["bench", "latency", "--quick", "--checkpoint", str(test_checkpoint), "--json", str(out)])
+    assert code == 0, capsys.readouterr().err
+    result = json.loads(out.read_text())["latency"]
+    assert result["checkpoint"]["checkpoint"] == json.loads((test_checkpoint / "meta.json").read_text())["id"]
     assert result["pairs"] == 4 and result["questions"] == 16
     timed = ("all_questions", "closed_cold", "closed_warm", "encode", "familiarity", "routing")
     for kind in timed:
