@@ -575,22 +575,26 @@ def fit(
         # The rest of the epoch the killed run was in, so the resumed run sees the same batches.
         by_id = {p.pair_id: p for p in data.train}
         order = [by_id[i] for i in resume["order"] if i in by_id]
-    validate = (
-        (lambda: validate_stage1(model, data))
-        if stage.name == "stage1"
-        else (lambda: validate_stage2(model, data, data.tasks, cfg.val_pairs))
-    )
+
+    def validate_at(done: int, note: str = "") -> str:
+        """Validate the weights after ``done`` steps, record them, keep them if best; the line
+        that says so."""
+        nonlocal best, best_state
+        scores = (
+            validate_stage1(model, data)
+            if stage.name == "stage1"
+            else validate_stage2(model, data, data.tasks, cfg.val_pairs)
+        )
+        history.add(stage=stage.name, step=done, val=scores)
+        if best is None or scores["mean_task_score"] > best["mean_task_score"]:
+            best = {**scores, "step": done}
+            best_state = {k: v.detach().clone() for k, v in model.saved_state().items()}
+        return f"{stage.name} step {done}{note}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
+
     if baseline and start == 0:
-        scores = validate()
-        history.add(stage=stage.name, step=0, val=scores)
-        best = {**scores, "step": 0}
-        best_state = {k: v.detach().clone() for k, v in model.saved_state().items()}
+        line = validate_at(0, " (the starting weights)")
         if progress:
-            print(
-                f"{stage.name} step 0 (the starting weights): "
-                + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()),
-                file=sys.stderr,
-            )
+            print(line, file=sys.stderr)
     bar = _bar(steps, stage.name, progress)
     bar.update(start)
     t0 = time.time()
@@ -641,14 +645,7 @@ def fit(
         bar.set_postfix(loss=f"{loss.item():.3f}")
         bar.update(1)
         if (step + 1) % eval_every == 0 or step + 1 == steps:
-            scores = validate()
-            history.add(stage=stage.name, step=step + 1, val=scores)
-            if best is None or scores["mean_task_score"] > best["mean_task_score"]:
-                best = {**scores, "step": step + 1}
-                best_state = {k: v.detach().clone() for k, v in model.saved_state().items()}
-            bar.write(
-                f"{stage.name} step {step + 1}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
-            )
+            bar.write(validate_at(step + 1))
             _save_resume(out, stage, step + 1, opt, rng, gen, best, best_state, history, model, order)
             plot_curves(history, out / "curves.png")
     bar.close()
