@@ -294,6 +294,71 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_starter(args: argparse.Namespace) -> int:
+    """Install an adapter that ``vitatouch adapt`` trained on a checkpoint as that checkpoint's
+    starter (``meta.json``'s ``default_adapter``): copied into ``adapters/NAME`` beside the weights,
+    hashed, with the run's held-out figures, after it has been put on the checkpoint once."""
+    import os
+    import shutil
+
+    from vitatouch.checkpoint import default_checkpoint, folder_sha256, read_meta, update_meta
+    from vitatouch.inference import Engine
+
+    folder = Path(args.checkpoint or default_checkpoint())
+    src = Path(args.adapter)
+    for needed in ("adapter_model.safetensors", "vitatouch_task.json"):
+        if not (src / needed).is_file():
+            raise VitaTouchError(f"{src} is not an adapter folder of `vitatouch adapt` (no {needed})")
+    try:
+        run = json.loads(Path(args.run).read_text())
+        after, before = run["after"], run["before"]
+        float(after["accuracy"]), int(after["n"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise VitaTouchError(f"{args.run}: not the --json report of an adapt run ({e})") from None
+    if run.get("adapter") and run["adapter"] != src.name:
+        raise VitaTouchError(f"{args.run} reports adapter {run['adapter']}, not {src.name}")
+    name = args.name or src.name
+    if "/" in name or name.startswith("."):
+        raise VitaTouchError(f"--name {name!r}: a plain folder name is needed")
+    Engine.load(folder, adapter=src)  # refuses an adapter this checkpoint cannot carry
+    task = json.loads((src / "vitatouch_task.json").read_text())
+    dest = folder / "adapters" / name
+    tmp = dest.with_name(f".partial-{name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    sha = folder_sha256(tmp)
+    if sha != folder_sha256(src):
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise VitaTouchError(f"copying {src} changed it (was it being written?); nothing installed")
+    previous = read_meta(folder).get("default_adapter") or {}
+    shutil.rmtree(dest, ignore_errors=True)
+    os.replace(tmp, dest)
+    if previous.get("path") and previous["path"] != f"adapters/{name}":
+        shutil.rmtree(folder / previous["path"], ignore_errors=True)
+    refs = (task.get("familiarity") or {}).get("references") or {}
+    fitted = max((int(r.get("n", 0)) for r in refs.values()), default=0)
+    info = {
+        "path": f"adapters/{name}",
+        "id": name,
+        "sha256": sha,
+        "trained": args.trained,
+        "metrics": {
+            "accuracy": after["accuracy"],
+            "accuracy_before": before.get("accuracy"),
+            "n": after["n"],
+            "held_out": after.get("held_out"),
+            "per_class_recall": after.get("per_class_recall"),
+            "product": after.get("product") or task.get("product"),
+            "fusion": after.get("fusion"),
+        },
+    }
+    if fitted:
+        info["familiarity"] = f"fitted on its run's {fitted} training and validation examples (out of fold)"
+    update_meta(folder, default_adapter=info)
+    print(json.dumps({"checkpoint": str(folder), "default_adapter": info}, indent=2))
+    return 0
+
+
 def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     from vitatouch.config import LLM_DTYPES
@@ -386,6 +451,17 @@ def register(sub) -> None:
     meta_fit_args(p, "a VitaSim folder of new parts (another seed)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_recalibrate)
+
+    p = sub.add_parser(
+        "starter",
+        help="install an adapter trained on a checkpoint as its starter (meta.json's default_adapter)",
+    )
+    p.add_argument("adapter", help="the adapter folder `vitatouch adapt` wrote (DATA_DIR/adapters/NAME)")
+    p.add_argument("--run", required=True, help="that run's `vitatouch adapt --json` report")
+    p.add_argument("--trained", required=True, help="how the adapter was trained, as meta.json records it")
+    p.add_argument("--name", help="the folder and id it ships under (default: the adapter's folder name)")
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the shipped checkpoints/default)")
+    p.set_defaults(func=cmd_starter)
 
     p = sub.add_parser("ask", help="ask the model about a pair; prints JSON")
     p.add_argument("--rgb", help="RGB image")

@@ -87,6 +87,53 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
         active = s.active_adapter(run.base_model)
         assert active is not None and active.id == summary["adapter_id"]
 
+    # The run's adapter installed as a copy of the checkpoint's starter: refused in one line
+    # when the report is another adapter's, then copied, hashed and put on by Engine.load.
+    import shutil
+
+    from vitatouch.checkpoint import folder_sha256, read_meta
+    from vitatouch.inference import Engine
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(test_checkpoint, ckpt)
+    adapter = data_dir / "adapters" / summary["adapter"]
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text(json.dumps({**summary, "adapter": "run9-other"}))
+    for report, message in (
+        (wrong, "reports adapter run9-other"),
+        (tmp_path / "none.json", "not the --json report"),
+    ):
+        r = vitatouch(
+            "starter",
+            str(adapter),
+            "--run",
+            str(report),
+            "--trained",
+            "t",
+            "--checkpoint",
+            str(ckpt),
+            cwd=tmp_path,
+        )
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+        assert "default_adapter" not in read_meta(ckpt) and not (ckpt / "adapters").exists()
+    r = vitatouch(
+        "starter", str(adapter), "--run", str(out), "--trained", "adapt --k 2 on the test store",
+        "--name", "starter-test", "--checkpoint", str(ckpt), cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    info = read_meta(ckpt)["default_adapter"]
+    assert info["path"] == "adapters/starter-test" and info["sha256"] == folder_sha256(adapter)
+    assert (
+        info["metrics"]["accuracy"] == summary["after"]["accuracy"]
+        and info["metrics"]["n"] == summary["after"]["n"]
+    )
+    engine = Engine.load(ckpt)
+    assert engine.adapter_id == "starter-test" and set(engine.tasks["defect"]) == {
+        "Normal",
+        "Scratch",
+        "Dent",
+    }
+
 
 def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_path, test_checkpoint):
     """With the data dir's worker busy (its lock held), the run joins the queue instead of
