@@ -304,7 +304,7 @@ def test_the_progress_poll_starts_one_worker_while_it_is_starting(station, monke
 @pytest.mark.slow  # the shipped checkpoint
 def test_the_shipped_starter_knows_its_product_line_and_sorts_its_parts(tmp_path):
     """Out of the box the station runs the shipped starter, adapted to one product line and
-    measured at 98% on its 50 test pairs: the verdict names the line, and the sorter acts on it."""
+    measured at 96% on its 50 test pairs: the verdict names the line, and the sorter acts on it."""
     from app.ui.common import _verdict_html
     from vitatouch.sim.writer import SimConfig, write_dataset
 
