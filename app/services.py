@@ -424,7 +424,7 @@ class Station:
         info = self.engine.meta.get("default_adapter")
         if not info or self.store.activation_history(self.base_model):
             return
-        from vitatouch.checkpoint import folder_sha256
+        from vitatouch.checkpoint import folder_sha256, install_folder
 
         src = Path(self.checkpoint or default_checkpoint()) / info["path"]
         if not src.is_dir():
@@ -432,15 +432,10 @@ class Station:
         name = str(info.get("id") or src.name)
         dest = jobs.adapters_dir(self.data_dir) / name
         if not dest.exists() or folder_sha256(dest) != info.get("sha256"):
-            # Copied aside, checked, then moved in: a crash mid-copy leaves only a hidden folder.
-            tmp = dest.with_name(f"{jobs.PARTIAL_PREFIX}{name}")
-            shutil.rmtree(tmp, ignore_errors=True)
-            shutil.copytree(src, tmp)
-            if info.get("sha256") and folder_sha256(tmp) != info["sha256"]:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise VitaTouchError(f"the shipped adapter {src} does not match its recorded hash")
-            shutil.rmtree(dest, ignore_errors=True)
-            os.replace(tmp, dest)
+            install_folder(
+                src, dest, expect_sha256=info.get("sha256"),
+                mismatch=f"the shipped adapter {src} does not match its recorded hash",
+            )  # fmt: skip
         sha = folder_sha256(dest)
         existing = {a.name: a for a in self.store.adapters(self.base_model)}
         adapter_id = (

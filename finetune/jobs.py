@@ -43,10 +43,10 @@ from finetune.lora import (
 from storage.blobs import fsync_dir
 from storage.errors import NotFound, StorageError
 from storage.repository import Store
+from vitatouch.checkpoint import PARTIAL_PREFIX
 from vitatouch.errors import VitaTouchError, one_line
 
 ADAPTERS = "adapters"
-PARTIAL_PREFIX = ".partial-"
 LOCK_NAME = ".worker.lock"
 STATION_ID = "station-id"
 

@@ -47,6 +47,28 @@ def folder_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+PARTIAL_PREFIX = ".partial-"  # a folder being copied in; removed, never read, if it is left over
+
+
+def install_folder(src: Path, dest: Path, *, expect_sha256: str | None, mismatch: str) -> str:
+    """Copy the folder ``src`` to ``dest``: aside under a hidden ``.partial-`` name, hashed, then
+    moved in over what was there, so a crash mid-copy leaves only the hidden folder. Where the
+    copy's hash is not ``expect_sha256`` nothing is installed and ``mismatch`` is raised. Returns
+    the installed folder's hash."""
+    import shutil
+
+    tmp = dest.with_name(f"{PARTIAL_PREFIX}{dest.name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    sha = folder_sha256(tmp)
+    if expect_sha256 and sha != expect_sha256:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise VitaTouchError(mismatch)
+    shutil.rmtree(dest, ignore_errors=True)
+    os.replace(tmp, dest)
+    return sha
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:

@@ -298,10 +298,9 @@ def cmd_starter(args: argparse.Namespace) -> int:
     """Install an adapter that ``vitatouch adapt`` trained on a checkpoint as that checkpoint's
     starter (``meta.json``'s ``default_adapter``): copied into ``adapters/NAME`` beside the weights,
     hashed, with the run's held-out figures, after it has been put on the checkpoint once."""
-    import os
     import shutil
 
-    from vitatouch.checkpoint import default_checkpoint, folder_sha256, read_meta, update_meta
+    from vitatouch.checkpoint import default_checkpoint, folder_sha256, install_folder, read_meta, update_meta
     from vitatouch.inference import Engine
 
     folder = Path(args.checkpoint or default_checkpoint())
@@ -323,16 +322,11 @@ def cmd_starter(args: argparse.Namespace) -> int:
     Engine.load(folder, adapter=src)  # refuses an adapter this checkpoint cannot carry
     task = json.loads((src / "vitatouch_task.json").read_text())
     dest = folder / "adapters" / name
-    tmp = dest.with_name(f".partial-{name}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp)
-    sha = folder_sha256(tmp)
-    if sha != folder_sha256(src):
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise VitaTouchError(f"copying {src} changed it (was it being written?); nothing installed")
     previous = read_meta(folder).get("default_adapter") or {}
-    shutil.rmtree(dest, ignore_errors=True)
-    os.replace(tmp, dest)
+    sha = install_folder(
+        src, dest, expect_sha256=folder_sha256(src),
+        mismatch=f"copying {src} changed it (was it being written?); nothing installed",
+    )  # fmt: skip
     if previous.get("path") and previous["path"] != f"adapters/{name}":
         shutil.rmtree(folder / previous["path"], ignore_errors=True)
     refs = (task.get("familiarity") or {}).get("references") or {}
