@@ -212,6 +212,7 @@ def score_rows(
             confidences = [r["confidence"] for r in sub]
             correct = [r["prediction"] == r["truth"] for r in sub]
             metrics[f"{task}_ece"] = expected_calibration_error(confidences, correct)
+            metrics[f"{task}_ece_noise"] = calibration_noise(confidences, metrics[f"{task}_ece"])
             metrics[f"{task}_reliability"] = reliability_bins(confidences, correct)
         conf = [[0] * len(classes) for _ in classes]
         for r in sub:
@@ -582,6 +583,35 @@ def expected_calibration_error(
     )
 
 
+def calibration_noise(
+    confidences: Sequence[float], observed: float, bins: int = 10, draws: int = 2000, seed: int = 0
+) -> dict:
+    """What the expected calibration error of these answers would be by chance alone: the ECE
+    of a perfectly calibrated model with the same confidences (each answer right with the
+    probability it states), over ``draws`` simulated test sets. On a couple of hundred answers
+    that is about 0.04, so an ECE near it says nothing about miscalibration. Returns its
+    median, its 95th percentile and ``p``, the share of draws at or above ``observed``."""
+    import numpy as np
+
+    conf = np.asarray(confidences, dtype=float)
+    if conf.size == 0:
+        return {"median": 0.0, "q95": 0.0, "p": 1.0, "draws": 0}
+    edges = np.arange(1, bins + 1) / bins  # reliability_bins' (lo, hi], the same floats
+    which = np.minimum(np.searchsorted(edges, conf, side="left"), bins - 1)
+    counts = np.bincount(which, minlength=bins)
+    mean_conf = np.bincount(which, weights=conf, minlength=bins) / np.maximum(counts, 1)
+    right = np.random.default_rng(seed).random((draws, conf.size)) < conf  # (draws, n)
+    hits = np.stack([np.bincount(which, weights=r, minlength=bins) for r in right])
+    gaps = np.abs(hits / np.maximum(counts, 1) - mean_conf) * counts / conf.size
+    sims = gaps.sum(axis=1)
+    return {
+        "median": round(float(np.median(sims)), 4),
+        "q95": round(float(np.quantile(sims, 0.95)), 4),
+        "p": round(float((sims >= observed - 1e-12).mean()), 4),
+        "draws": draws,
+    }
+
+
 def plot_reliability(metrics: dict, path: Path, title: str) -> None:
     """Each closed-set task's reliability diagram (the share right per confidence bin, with its
     number of answers; the dots at each bin's mean confidence) with its expected calibration
@@ -608,7 +638,9 @@ def plot_reliability(metrics: dict, path: Path, title: str) -> None:
         ax.set_ylim(0, 1)
         ax.set_xlabel("confidence")
         ax.set_ylabel("accuracy")
-        ax.set_title(f"{task}: ECE {metrics.get(f'{task}_ece', float('nan')):.3f} (n={total})")
+        noise = metrics.get(f"{task}_ece_noise", {}).get("median")
+        by_chance = f", by chance {noise:.3f}" if noise is not None else ""
+        ax.set_title(f"{task}: ECE {metrics.get(f'{task}_ece', float('nan')):.3f}{by_chance} (n={total})")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

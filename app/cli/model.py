@@ -146,9 +146,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for task, base in report["baselines"].items()
     )
     routed = ", ".join(f"{t} {v['accuracy']:.3f} of {v['n']}" for t, v in report["routing"].items())
+    noise = "".join(
+        f"- {task}: ECE {m[f'{task}_ece']:.3f}; by chance {n['median']:.3f} (95% {n['q95']:.3f}), "
+        f"p = {n['p']:.2f}\n"
+        for task in ("hardness", "roughness", "defect")
+        if (n := (m := report["metrics"]).get(f"{task}_ece_noise"))
+    )
+    if noise:
+        noise = (
+            f"Calibration error against chance ({name}; what a perfectly calibrated model with the "
+            f"same confidences shows on this many answers):\n\n{noise}\n"
+        )
     out.with_suffix(".md").write_text(
         f"# VitaTouch evaluation: {args.data} ({args.split} split, {len(pairs)} pairs)\n\n{table}\n"
-        f"Simple baselines on the same split:\n\n{floor}\n"
+        f"{noise}Simple baselines on the same split:\n\n{floor}\n"
         f"Questions routed to their task: {routed}\n"
     )
     summary = {k: v for k, v in report["metrics"].items() if isinstance(v, float)}

@@ -177,6 +177,9 @@ def test_eval_writes_json_markdown_and_confusions(capsys, test_checkpoint, tiny_
     assert m["hardness_n"] == report["pairs"]
     table = out.with_suffix(".md").read_text()
     assert "| full |" in table and "| touch only |" in table and "| without stage 1 |" in table
+    # Each ECE beside what chance alone gives on this many answers.
+    assert 0 <= m["hardness_ece_noise"]["median"] <= m["hardness_ece_noise"]["q95"] <= 1
+    assert "Calibration error against chance (full;" in table and "- hardness: ECE " in table
     assert (out.parent / "report-full-confusion.png").stat().st_size > 1000
 
 

@@ -9,7 +9,7 @@ import shutil
 import pytest
 import torch
 
-from vitatouch.evaluate import expected_calibration_error, reliability_bins
+from vitatouch.evaluate import calibration_noise, expected_calibration_error, reliability_bins
 
 
 def test_reliability_bins_and_the_expected_calibration_error():
@@ -19,6 +19,25 @@ def test_reliability_bins_and_the_expected_calibration_error():
     assert [(b["lo"], b["n"], b["accuracy"]) for b in bins] == [(0.5, 2, 0.5), (0.9, 4, 0.75)]
     # 4/6 of the answers 0.20 over, 2/6 0.05 over.
     assert expected_calibration_error(conf, right) == pytest.approx(4 / 6 * 0.2 + 2 / 6 * 0.05)
+
+
+def test_the_calibration_error_is_read_against_what_chance_alone_gives():
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    conf = rng.uniform(0.5, 1.0, 196)
+    honest = rng.random(196) < conf  # right as often as it says
+    overconfident = rng.random(196) < conf - 0.25  # 25 points less often than it says
+    floor = calibration_noise(conf.tolist(), 0.0)
+    # 196 perfectly calibrated answers still show an ECE of a few hundredths by chance alone.
+    assert 0.02 < floor["median"] < floor["q95"] < 0.1 and floor["p"] == 1.0
+    ece = expected_calibration_error(conf.tolist(), honest.tolist())
+    assert calibration_noise(conf.tolist(), ece)["p"] > 0.05
+    ece = expected_calibration_error(conf.tolist(), overconfident.tolist())
+    assert ece > 0.2 and calibration_noise(conf.tolist(), ece)["p"] == 0.0
+    # The same draws give the same figures (a report can be compared run to run).
+    assert calibration_noise(conf.tolist(), ece) == calibration_noise(conf.tolist(), ece)
+    assert calibration_noise([], 0.0)["draws"] == 0
 
 
 def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_checkpoint, tiny_data, tmp_path):
