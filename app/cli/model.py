@@ -81,7 +81,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise VitaTouchError(f"--modalities takes vision, tactile or both, got {args.modalities!r}")
     if args.without_stage1 and not args.ablations:
         raise VitaTouchError("--without-stage1 is a row of the ablation table: give --ablations too")
-    pairs = load_pairs(args.data, splits=(args.split,))
+    pairs = load_pairs(args.data, splits=None if args.split == "all" else (args.split,))
     if args.limit:
         pairs = pairs[: args.limit]
     engine = _load_engine(args)
@@ -136,7 +136,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         train_pairs = load_pairs(args.data, splits=("train",))
     except VitaTouchError:
         train_pairs = []
-    report["baselines"] = simple_baselines(Path(args.data), pairs, train_pairs)
+    # The baselines learn from the train split and were measured on the test split: they have
+    # nothing to say of every split at once.
+    report["baselines"] = {} if args.split == "all" else simple_baselines(Path(args.data), pairs, train_pairs)
     out.write_text(json.dumps(report, indent=2) + "\n")
     table = markdown_table({k: v["metrics"] for k, v in report["variants"].items()})
     floor = "".join(
@@ -159,8 +161,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     out.with_suffix(".md").write_text(
         f"# VitaTouch evaluation: {args.data} ({args.split} split, {len(pairs)} pairs)\n\n{table}\n"
-        f"{noise}Simple baselines on the same split:\n\n{floor}\n"
-        f"Questions routed to their task: {routed}\n"
+        f"{noise}"
+        + (f"Simple baselines on the same split:\n\n{floor}\n" if floor else "")
+        + f"Questions routed to their task: {routed}\n"
     )
     summary = {k: v for k, v in report["metrics"].items() if isinstance(v, float)}
     print(json.dumps({"metrics": summary, "variants": list(variants), "json": str(out)}))
@@ -429,7 +432,12 @@ def register(sub) -> None:
     model_args(p)
     p.add_argument("--modalities", default="vision,tactile", help="vision, tactile or both")
     p.add_argument("--json", required=True, help="report to write (a .md table and plots go beside it)")
-    p.add_argument("--split", default="test")
+    p.add_argument(
+        "--split",
+        default="test",
+        help="the split to read (default test; all: every pair, for a folder of objects the "
+        "checkpoint never saw)",
+    )
     p.add_argument("--limit", type=int, help="only the first N pairs")
     p.add_argument("--ablations", action="store_true", help="also vision only and touch only")
     p.add_argument("--without-stage1", help="with --ablations: the checkpoint trained without stage 1")

@@ -199,6 +199,21 @@ def test_eval_refuses_bad_modalities(capsys, test_checkpoint, tiny_data, tmp_pat
     assert code == 2 and "--modalities" in err
 
 
+def test_eval_reads_every_split_of_a_folder_of_new_objects(capsys, test_checkpoint, tiny_data, tmp_path):
+    from vitatouch.data import load_pairs
+
+    out = tmp_path / "all.json"
+    args = ("eval", "--data", tiny_data, "--checkpoint", test_checkpoint, "--json", out, "--quiet")
+    code, _, err = _run(capsys, *args, "--split", "all")
+    assert code == 0, err
+    report = json.loads(out.read_text())
+    assert report["pairs"] == len(load_pairs(tiny_data)) > len(load_pairs(tiny_data, splits=("test",)))
+    # The baselines were measured on the test split: they are not put beside every split.
+    assert report["baselines"] == {} and "Simple baselines" not in out.with_suffix(".md").read_text()
+    code, _, err = _run(capsys, *args, "--split", "nosuch")
+    assert code == 2 and "no annotations in split(s) nosuch" in err and len(err.strip().splitlines()) == 1
+
+
 def test_pretrain_refuses_a_folder_without_annotations(capsys, tmp_path):
     code, _, err = _run(capsys, "pretrain", "--data", tmp_path, "--out", tmp_path / "ck", "--preset", "test")
     assert code == 2 and "annotations.jsonl" in err
