@@ -335,18 +335,32 @@ def cmd_starter(args: argparse.Namespace) -> int:
         raise VitaTouchError(f"--name {name!r}: a plain folder name is needed")
     Engine.load(folder, adapter=src)  # refuses an adapter this checkpoint cannot carry
     task = json.loads((src / "vitatouch_task.json").read_text())
-    dest = folder / "adapters" / name
     previous = read_meta(folder).get("default_adapter") or {}
-    sha = install_folder(
-        src, dest, expect_sha256=folder_sha256(src),
-        mismatch=f"copying {src} changed it (was it being written?); nothing installed",
-    )  # fmt: skip
-    if previous.get("path") and previous["path"] != f"adapters/{name}":
-        shutil.rmtree(folder / previous["path"], ignore_errors=True)
+    expect = folder_sha256(src)
+
+    # A folder meta.json names is never replaced in place (a crash between the copy and
+    # meta.json would leave the two disagreeing): the new copy goes beside it, meta.json is
+    # rewritten to point at it, and only then is the old one removed.
+    def holds_it(rel: str) -> bool:
+        return (folder / rel).is_dir() and folder_sha256(folder / rel) == expect
+
+    rel = f"adapters/{name}"
+    if previous.get("path") and holds_it(previous["path"]):
+        rel = previous["path"]  # this very adapter is the starter already
+    elif (folder / rel).exists() and not holds_it(rel):
+        rel = f"adapters/{name}-{expect[:12]}"
+    dest = folder / rel
+    if holds_it(rel):
+        sha = expect  # already installed there: nothing to copy
+    else:
+        sha = install_folder(
+            src, dest, expect_sha256=expect,
+            mismatch=f"copying {src} changed it (was it being written?); nothing installed",
+        )  # fmt: skip
     refs = (task.get("familiarity") or {}).get("references") or {}
     fitted = max((int(r.get("n", 0)) for r in refs.values()), default=0)
     info = {
-        "path": f"adapters/{name}",
+        "path": rel,
         "id": name,
         "sha256": sha,
         "trained": args.trained,
@@ -363,6 +377,8 @@ def cmd_starter(args: argparse.Namespace) -> int:
     if fitted:
         info["familiarity"] = f"fitted on its run's {fitted} training and validation examples (out of fold)"
     update_meta(folder, default_adapter=info)
+    if previous.get("path") and previous["path"] != rel:
+        shutil.rmtree(folder / previous["path"], ignore_errors=True)
     print(json.dumps({"checkpoint": str(folder), "default_adapter": info}, indent=2))
     return 0
 

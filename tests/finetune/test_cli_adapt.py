@@ -134,6 +134,39 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
         "Dent",
     }
 
+    # Another adapter under the same name: meta.json's folder is never replaced in place. A
+    # crash before meta.json is rewritten leaves the old starter loading as it was; the run
+    # again installs the new one beside it, points meta.json at it, then removes the old one.
+    import argparse
+
+    import app.cli.model as cli_model
+
+    other = tmp_path / "other" / adapter.name  # the run reports its adapter by name
+    shutil.copytree(adapter, other)
+    task_file = other / "vitatouch_task.json"
+    task_file.write_text(task_file.read_text() + "\n")  # the same adapter, another hash
+    args = argparse.Namespace(
+        adapter=str(other), run=str(out), trained="t2", name="starter-test", checkpoint=str(ckpt)
+    )
+    with pytest.MonkeyPatch.context() as mp:
+
+        def killed(*a, **k):
+            raise KeyboardInterrupt("killed")
+
+        mp.setattr("vitatouch.checkpoint.update_meta", killed)
+        with pytest.raises(KeyboardInterrupt):
+            cli_model.cmd_starter(args)
+    assert read_meta(ckpt)["default_adapter"]["sha256"] == folder_sha256(adapter)
+    assert Engine.load(ckpt).adapter_id == "starter-test"  # the old starter, its hash holding
+    assert cli_model.cmd_starter(args) == 0
+    info = read_meta(ckpt)["default_adapter"]
+    assert info["path"] == f"adapters/starter-test-{folder_sha256(other)[:12]}"
+    assert info["sha256"] == folder_sha256(other) and info["trained"] == "t2"
+    assert sorted(p.name for p in (ckpt / "adapters").iterdir()) == [Path(info["path"]).name]
+    assert Engine.load(ckpt).adapter_id == "starter-test"
+    assert cli_model.cmd_starter(args) == 0  # the same again: already there, nothing copied
+    assert read_meta(ckpt)["default_adapter"]["path"] == info["path"]
+
 
 def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_path, test_checkpoint):
     """With the data dir's worker busy (its lock held), the run joins the queue instead of
