@@ -431,12 +431,12 @@ class Station:
             return
         name = str(info.get("id") or src.name)
         dest = jobs.adapters_dir(self.data_dir) / name
-        if not dest.exists() or folder_sha256(dest) != info.get("sha256"):
-            install_folder(
+        sha = folder_sha256(dest) if dest.exists() else None
+        if sha is None or sha != info.get("sha256"):
+            sha = install_folder(
                 src, dest, expect_sha256=info.get("sha256"),
                 mismatch=f"the shipped adapter {src} does not match its recorded hash",
             )  # fmt: skip
-        sha = folder_sha256(dest)
         existing = {a.name: a for a in self.store.adapters(self.base_model)}
         adapter_id = (
             existing[name].id

@@ -148,11 +148,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for task, base in report["baselines"].items()
     )
     routed = ", ".join(f"{t} {v['accuracy']:.3f} of {v['n']}" for t, v in report["routing"].items())
+    m = report["metrics"]
     noise = "".join(
         f"- {task}: ECE {m[f'{task}_ece']:.3f}; by chance {n['median']:.3f} (95% {n['q95']:.3f}), "
         f"p = {n['p']:.2f}\n"
         for task in ("hardness", "roughness", "defect")
-        if (n := (m := report["metrics"]).get(f"{task}_ece_noise"))
+        if (n := m.get(f"{task}_ece_noise"))
     )
     if noise:
         noise = (
@@ -344,19 +345,18 @@ def cmd_starter(args: argparse.Namespace) -> int:
     def holds_it(rel: str) -> bool:
         return (folder / rel).is_dir() and folder_sha256(folder / rel) == expect
 
-    rel = f"adapters/{name}"
     if previous.get("path") and holds_it(previous["path"]):
-        rel = previous["path"]  # this very adapter is the starter already
-    elif (folder / rel).exists() and not holds_it(rel):
-        rel = f"adapters/{name}-{expect[:12]}"
-    dest = folder / rel
-    if holds_it(rel):
-        sha = expect  # already installed there: nothing to copy
+        rel, there = previous["path"], True  # this very adapter is the starter already
     else:
-        sha = install_folder(
-            src, dest, expect_sha256=expect,
-            mismatch=f"copying {src} changed it (was it being written?); nothing installed",
-        )  # fmt: skip
+        rel = f"adapters/{name}"
+        there = holds_it(rel)
+        if not there and (folder / rel).exists():
+            rel = f"adapters/{name}-{expect[:12]}"
+            there = holds_it(rel)
+    sha = expect if there else install_folder(  # already there: nothing to copy
+        src, folder / rel, expect_sha256=expect,
+        mismatch=f"copying {src} changed it (was it being written?); nothing installed",
+    )  # fmt: skip
     refs = (task.get("familiarity") or {}).get("references") or {}
     fitted = max((int(r.get("n", 0)) for r in refs.values()), default=0)
     info = {
