@@ -8,6 +8,7 @@ answers), a progress bar, a resumable checkpoint, and the curves as a plot.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import random
@@ -544,6 +545,7 @@ def fit(
     progress: bool = True,
     resume: dict | None = None,
     baseline: bool = False,
+    settings: dict | None = None,
 ) -> dict:
     """Train one stage; keep the best validation state in the model. Returns the best scores.
 
@@ -551,6 +553,8 @@ def fit(
         baseline: validate the starting weights before the first step, as step 0, and keep
             them unless a step beats them (a start from a trained checkpoint, which a fresh
             learning rate can undo).
+        settings: what the run was started with (:func:`run_settings`), kept in each snapshot
+            so that a run started again with other settings does not resume it.
     """
     steps = cfg.stage1_steps if stage.name == "stage1" else cfg.stage2_steps
     batch_size = cfg.stage1_batch if stage.name == "stage1" else max(cfg.stage2_batch, cfg.stage2_align_batch)
@@ -656,7 +660,20 @@ def fit(
         bar.update(1)
         if (step + 1) % eval_every == 0 or step + 1 == steps:
             bar.write(validate_at(step + 1))
-            _save_resume(out, stage, step + 1, opt, rng, gen, best, best_state, history, model, order)
+            _save_resume(
+                out,
+                stage,
+                step + 1,
+                opt,
+                rng,
+                gen,
+                best,
+                best_state,
+                history,
+                model,
+                order,
+                settings=settings,
+            )
             plot_curves(history, out / "curves.png")
     bar.close()
     if best_state is not None:
@@ -679,11 +696,23 @@ def _tuple_state(state):
 
 
 def _save_resume(
-    out: Path, stage: Stage, step: int, opt, rng, gen, best, best_state, history, model, order=()
+    out: Path,
+    stage: Stage,
+    step: int,
+    opt,
+    rng,
+    gen,
+    best,
+    best_state,
+    history,
+    model,
+    order=(),
+    *,
+    settings: dict | None = None,
 ) -> None:
     """A resumable snapshot (``resume.pt``, tensors and plain values only: loads weights_only):
     weights, optimiser, every random state and the batches left in the epoch, so a resumed run
-    takes the steps the killed one would have."""
+    takes the steps the killed one would have, and the run's ``settings`` (:func:`run_settings`)."""
     out.mkdir(parents=True, exist_ok=True)
     blob = {
         "stage": stage.name,
@@ -697,6 +726,7 @@ def _save_resume(
         "best": best,
         "best_state": best_state,
         "history": history.rows,
+        "settings": settings,
     }
     tmp = out / ".resume.pt.tmp"
     torch.save(blob, tmp)
@@ -705,6 +735,50 @@ def _save_resume(
 
 def _list_state(state):
     return [_list_state(s) if isinstance(s, tuple) else s for s in state]
+
+
+#: Settings that do not change what a run trains: a snapshot resumes whatever they are.
+_NOT_SETTINGS = ("threads", "press_steps", "press_lr")
+
+
+def run_settings(cfg: TrainConfig, model: VitaTouch, *, preset_name: str, stages: str, init, pairs) -> dict:
+    """What makes a run the run it is, as plain values: the training settings (not the thread
+    count; not the press settings, which the press step's own steps and peak carry), the preset,
+    stages, starting checkpoint, frames read, LLM precision and the train and val pairs (a hash
+    of their ids). A snapshot keeps them; :func:`check_resume` compares."""
+    ids = "\n".join(sorted(p.pair_id for p in pairs))
+    settings = {
+        "train_config": {k: v for k, v in asdict(cfg).items() if k not in _NOT_SETTINGS},
+        "preset": preset_name,
+        "stages": stages,
+        "init": str(init) if init is not None else None,
+        "tactile_frames": model.cfg.tactile.frames,
+        "llm_dtype": model.cfg.llm.dtype,
+        "pairs": hashlib.sha256(ids.encode()).hexdigest()[:16],
+    }
+    return json.loads(json.dumps(settings))  # tuples as lists, as a snapshot gives them back
+
+
+def check_resume(resume: dict | None, settings: dict, path: Path) -> None:
+    """Refuse, in one line, to resume a snapshot of a run started with other settings (a
+    snapshot older than the settings it keeps is resumed as before).
+
+    Raises:
+        VitaTouchError: naming the first settings that differ, there and here.
+    """
+    kept = (resume or {}).get("settings")
+    if not kept or kept == settings:
+        return
+    flat_kept = {**kept.get("train_config", {}), **{k: v for k, v in kept.items() if k != "train_config"}}
+    flat_now = {**settings["train_config"], **{k: v for k, v in settings.items() if k != "train_config"}}
+    diff = [k for k in sorted(set(flat_kept) | set(flat_now)) if flat_kept.get(k) != flat_now.get(k)]
+    what = ", ".join(f"{k} {flat_kept.get(k)!r} there, {flat_now.get(k)!r} here" for k in diff[:3])
+    if len(diff) > 3:
+        what += f" and {len(diff) - 3} more"
+    raise VitaTouchError(
+        f"{path} is a snapshot of a run with other settings ({what}); run with the same settings "
+        "to resume it, or delete it to start over"
+    )
 
 
 def load_resume(out: Path) -> dict | None:
@@ -858,9 +932,12 @@ def pretrain(
         except ValueError as exc:
             raise VitaTouchError(str(exc)) from None
         model = VitaTouch(config)
+    # A snapshot of a run with other settings is refused before the features are read.
+    resume = load_resume(out)
+    settings = run_settings(cfg, model, preset_name=preset_name, stages=stages, init=init, pairs=train + val)
+    check_resume(resume, settings, out / "resume.pt")
     data = TrainData(model, train, val, progress=progress, frozen_tactile=STAGE1 in STAGES[stages])
     history = History()
-    resume = load_resume(out)
     done: dict[str, dict] = {}
     for stage in STAGES[stages]:
         if (
@@ -891,6 +968,7 @@ def pretrain(
             # A warm start is a candidate of its own: the first stage after --init keeps the
             # checkpoint it started from unless a step validates better.
             baseline=init is not None and first,
+            settings=settings,
         )
         resume = None
     descriptions = data.candidates.get("material", [])

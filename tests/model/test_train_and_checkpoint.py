@@ -489,3 +489,42 @@ def test_a_run_resumed_in_stage_2_still_records_what_stage_1_reached(tiny_data, 
     best = max(stage1_vals, key=lambda r: r["val"]["mean_task_score"])
     assert trained["best"]["stage1"]["step"] == best["step"] and trained["best"]["stage1"]["resumed"]
     assert trained["best"]["stage2"]["step"] in (2, 4)
+
+
+def test_a_snapshot_resumes_only_the_run_that_left_it(tiny_data, tmp_path, monkeypatch):
+    """Killed in stage 1, then started again with other settings (another stage-2 length, a cap
+    of steps): refused in one line naming the setting, the snapshot kept; with the same
+    settings and another thread count it resumes. (A snapshot once resumed whatever the flags.)"""
+    from dataclasses import replace
+
+    from vitatouch import train
+
+    cfg = _few_steps()
+    real = train._save_resume
+
+    def save_then_die(out, stage, step, *args, **kw):
+        real(out, stage, step, *args, **kw)
+        if stage.name == "stage1" and step == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    out = tmp_path / "ck"
+    with pytest.raises(KeyboardInterrupt):
+        train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg), progress=False)
+    monkeypatch.setattr(train, "_save_resume", real)
+    snapshot = (out / "resume.pt").read_bytes()
+    with pytest.raises(VitaTouchError) as err:
+        train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg, stage2_steps=3), progress=False)
+    msg = str(err.value)
+    assert "\n" not in msg and "stage2_steps 2 there, 3 here" in msg and "delete it to start over" in msg
+    with pytest.raises(VitaTouchError, match="stage1_steps 4 there, 3 here"):
+        train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg), max_steps=3, progress=False)
+    with pytest.raises(VitaTouchError, match="llm_dtype"):
+        train.pretrain(
+            tiny_data, out, preset_name="test", cfg=replace(cfg), llm_dtype="bfloat16", progress=False
+        )
+    assert (out / "resume.pt").read_bytes() == snapshot and not (out / "meta.json").exists()
+    resumed = train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg, threads=1), progress=False)
+    assert resumed["stages"] == ["stage1", "stage2"] and not (out / "resume.pt").exists()
+    rows = json.loads((out / "history.json").read_text())
+    assert [r["step"] for r in rows if r["stage"] == "stage1" and "loss" in r] == [1, 2, 3, 4]
