@@ -411,6 +411,22 @@ def test_a_half_precision_save_loads_back_within_float16(test_model, tmp_path):
             assert torch.equal(got[k], v), k
 
 
+def _killed_after_snapshot(monkeypatch, stage_name: str, at_step: int):
+    """Make training die just after ``stage_name``'s snapshot at ``at_step`` (the plug pulled),
+    as a KeyboardInterrupt; returns the real snapshot writer, to put back."""
+    from vitatouch import train
+
+    real = train._save_resume
+
+    def save_then_die(out, stage, step, *args, **kw):
+        real(out, stage, step, *args, **kw)
+        if stage.name == stage_name and step == at_step:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    return real
+
+
 def test_a_resumed_stage_takes_the_steps_the_killed_one_would_have(tiny_data, tmp_path, monkeypatch):
     """Killed after its step-2 snapshot, then resumed in a fresh model: the same batches, random
     draws and optimiser state, so the same losses at steps 3 and 4 and the same weights as a run
@@ -432,14 +448,7 @@ def test_a_resumed_stage_takes_the_steps_the_killed_one_would_have(tiny_data, tm
     train.fit(model, STAGE1, data, cfg, tmp_path / "whole", history=whole_history, progress=False)
     whole = {k: v.clone() for k, v in model.saved_state().items()}
 
-    real = train._save_resume
-
-    def save_then_die(out, stage, step, *args, **kw):
-        real(out, stage, step, *args, **kw)
-        if step == 2:
-            raise KeyboardInterrupt  # the plug is pulled just after the snapshot
-
-    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    real = _killed_after_snapshot(monkeypatch, "stage1", 2)
     model, data = fresh()
     with pytest.raises(KeyboardInterrupt):
         train.fit(model, STAGE1, data, cfg, tmp_path / "killed", history=train.History(), progress=False)
@@ -470,14 +479,7 @@ def test_a_run_resumed_in_stage_2_still_records_what_stage_1_reached(tiny_data, 
 
     cfg = _few_steps()
     cfg.stage2_steps = 4
-    real = train._save_resume
-
-    def save_then_die(out, stage, step, *args, **kw):
-        real(out, stage, step, *args, **kw)
-        if stage.name == "stage2" and step == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    real = _killed_after_snapshot(monkeypatch, "stage2", 2)
     out = tmp_path / "ck"
     with pytest.raises(KeyboardInterrupt):
         train.pretrain(tiny_data, out, preset_name="test", cfg=cfg, progress=False)
@@ -500,14 +502,7 @@ def test_a_snapshot_resumes_only_the_run_that_left_it(tiny_data, tmp_path, monke
     from vitatouch import train
 
     cfg = _few_steps()
-    real = train._save_resume
-
-    def save_then_die(out, stage, step, *args, **kw):
-        real(out, stage, step, *args, **kw)
-        if stage.name == "stage1" and step == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train, "_save_resume", save_then_die)
+    real = _killed_after_snapshot(monkeypatch, "stage1", 2)
     out = tmp_path / "ck"
     with pytest.raises(KeyboardInterrupt):
         train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg), progress=False)
