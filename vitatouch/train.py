@@ -843,6 +843,7 @@ def pretrain(
     paths: dict[str, str] | None = None,
     llm_dtype: str | None = None,
     tactile_frames: int | None = None,
+    fit_references: bool = True,
 ) -> dict:
     """``vitatouch pretrain``: train the stages on a dataset and save a checkpoint in ``out``.
 
@@ -860,6 +861,9 @@ def pretrain(
             (:attr:`vitatouch.config.LLMConfig.dtype`).
         tactile_frames: frames of each press clip the model reads instead of the preset's
             (:attr:`vitatouch.config.EncoderConfig.frames`; 1: one frame).
+        fit_references: fit the confidence temperatures, fusion and familiarity references at
+            the end (minutes on a CPU); the two-step recipe leaves them off for its one-frame
+            model, which only the press step reads, and which fits its own.
     """
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
@@ -974,11 +978,11 @@ def pretrain(
     descriptions = data.candidates.get("material", [])
     temperatures, fusion = (
         calibrate(model, data.val[: cfg.calibration_pairs or None], data.tasks, descriptions)
-        if STAGE2 in STAGES[stages]
+        if STAGE2 in STAGES[stages] and fit_references
         else ({}, {})
     )
     # What the model learnt from, so the station can say when an input is unlike it.
-    familiarity = fit_checkpoint_familiarity(model, train, val, out)
+    familiarity = fit_checkpoint_familiarity(model, train, val, out) if fit_references else None
     meta = {
         "tasks": data.tasks,
         "temperatures": temperatures,
@@ -1090,6 +1094,7 @@ def _pretrain_one_frame_then_press(
             paths=paths,
             llm_dtype=llm_dtype,
             tactile_frames=1,
+            fit_references=False,  # a step of the recipe, read only by the press step
         )
     press = replace(cfg, stage2_steps=cfg.press_steps, peak_lr=cfg.press_lr)
     result = pretrain(

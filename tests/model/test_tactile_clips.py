@@ -324,12 +324,27 @@ def test_a_clip_preset_trains_one_frame_then_the_press_as_the_two_commands_do(
             val_pairs=2, press_steps=2, press_lr=3e-5,
         )  # fmt: skip
 
+    # The references (temperatures, fusion, familiarity) are fitted once, on the press model:
+    # the one-frame model is read by the press step only.
+    import vitatouch.evaluate as E
+
+    fitted: list[str] = []
+
+    def counted(name):
+        real = getattr(E, name)
+        return lambda *a, **kw: fitted.append(name) or real(*a, **kw)
+
+    for name in ("calibrate", "fit_checkpoint_familiarity"):
+        monkeypatch.setattr(E, name, counted(name))
+
     out = tmp_path / "recipe"
     out.mkdir()
     (out / "resume.pt").write_bytes(b"a press snapshot of another one-frame model")  # dropped
     result = T.pretrain(tiny_data, out, preset_name="test", progress=False, cfg=settings())
     assert stages == ["stage1", "stage2", "stage2"] and not (out / "resume.pt").exists()
+    assert fitted == ["calibrate", "fit_checkpoint_familiarity"]
     model, meta = load_checkpoint(out)
+    assert meta["temperatures"] and "familiarity" in meta
     assert model.cfg.tactile.frames == 3 and not (out / T.ONE_FRAME_DIR).exists()
     trained = meta["trained"]
     assert trained["stages"] == ["stage2"] and trained["train_config"]["peak_lr"] == 3e-5
