@@ -14,6 +14,7 @@ import math
 import random
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -737,21 +738,53 @@ def _list_state(state):
     return [_list_state(s) if isinstance(s, tuple) else s for s in state]
 
 
-#: Settings that do not change what a run trains: a snapshot resumes whatever they are.
-_NOT_SETTINGS = ("threads", "press_steps", "press_lr")
+#: Settings that do not change what a run trains, so a snapshot resumes whatever they are: the
+#: thread count; the press's own two (the press step's steps and peak carry them); bfloat16
+#: arithmetic, which is the CPU's, not a flag (a run moved to a CPU of another kind goes on);
+#: the number of validation pairs the confidence is fitted on after training.
+_NOT_SETTINGS = ("threads", "press_steps", "press_lr", "bf16", "calibration_pairs")
+
+#: How a refusal names a setting: the command line's flag where there is one.
+FLAG_NAMES = {
+    "seed": "--seed",
+    "stage1_steps": "--stage1-steps",
+    "stage2_steps": "--stage2-steps",
+    "stage1_batch": "--stage1-batch",
+    "stage2_batch": "--stage2-batch",
+    "stage2_align_batch": "--stage2-align-batch",
+    "peak_lr": "--lr",
+    "preset": "--preset",
+    "stages": "--stage",
+    "init": "--init",
+    "paths": "the paper preset's model folders",
+    "tactile_frames": "--tactile-frames",
+    "llm_dtype": "--llm-dtype",
+    "pairs": "the train and val pairs of --data",
+}
 
 
-def run_settings(cfg: TrainConfig, model: VitaTouch, *, preset_name: str, stages: str, init, pairs) -> dict:
-    """What makes a run the run it is, as plain values: the training settings (not the thread
-    count; not the press settings, which the press step's own steps and peak carry), the preset,
-    stages, starting checkpoint, frames read, LLM precision and the train and val pairs (a hash
-    of their ids). A snapshot keeps them; :func:`check_resume` compares."""
-    ids = "\n".join(sorted(p.pair_id for p in pairs))
+def run_settings(
+    cfg: TrainConfig,
+    model: VitaTouch,
+    *,
+    preset_name: str,
+    stages: str,
+    init_id: str | None,
+    pairs,
+    paths: Mapping[str, str] | None = None,
+) -> dict:
+    """What makes a run the run it is, as plain values: the training settings (less
+    :data:`_NOT_SETTINGS`), the preset and its model folders, stages, the starting checkpoint
+    (its id, not its path: the same checkpoint named another way is the same start), frames
+    read, LLM precision and the train and val pairs (a hash of each pair's split and id). A
+    snapshot keeps them; :func:`check_resume` compares."""
+    ids = "\n".join(sorted(f"{p.split}/{p.pair_id}" for p in pairs))
     settings = {
         "train_config": {k: v for k, v in asdict(cfg).items() if k not in _NOT_SETTINGS},
         "preset": preset_name,
+        "paths": dict(paths) if paths else None,
         "stages": stages,
-        "init": str(init) if init is not None else None,
+        "init": init_id,
         "tactile_frames": model.cfg.tactile.frames,
         "llm_dtype": model.cfg.llm.dtype,
         "pairs": hashlib.sha256(ids.encode()).hexdigest()[:16],
@@ -759,9 +792,13 @@ def run_settings(cfg: TrainConfig, model: VitaTouch, *, preset_name: str, stages
     return json.loads(json.dumps(settings))  # tuples as lists, as a snapshot gives them back
 
 
-def check_resume(resume: dict | None, settings: dict, path: Path) -> None:
+def check_resume(
+    resume: dict | None, settings: dict, path: Path, names: Mapping[str, str] | None = None
+) -> None:
     """Refuse, in one line, to resume a snapshot of a run started with other settings (a
-    snapshot older than the settings it keeps is resumed as before).
+    snapshot older than the settings it keeps is resumed as before). ``names`` overrides
+    :data:`FLAG_NAMES` (the recipe's press step: its steps and peak are ``--press-steps`` and
+    ``--press-lr``).
 
     Raises:
         VitaTouchError: naming the first settings that differ, there and here.
@@ -772,7 +809,10 @@ def check_resume(resume: dict | None, settings: dict, path: Path) -> None:
     flat_kept = {**kept.get("train_config", {}), **{k: v for k, v in kept.items() if k != "train_config"}}
     flat_now = {**settings["train_config"], **{k: v for k, v in settings.items() if k != "train_config"}}
     diff = [k for k in sorted(set(flat_kept) | set(flat_now)) if flat_kept.get(k) != flat_now.get(k)]
-    what = ", ".join(f"{k} {flat_kept.get(k)!r} there, {flat_now.get(k)!r} here" for k in diff[:3])
+    label = {**FLAG_NAMES, **(names or {})}
+    what = ", ".join(
+        f"{label.get(k, k)} {flat_kept.get(k)!r} there, {flat_now.get(k)!r} here" for k in diff[:3]
+    )
     if len(diff) > 3:
         what += f" and {len(diff) - 3} more"
     raise VitaTouchError(
@@ -844,6 +884,7 @@ def pretrain(
     llm_dtype: str | None = None,
     tactile_frames: int | None = None,
     fit_references: bool = True,
+    flag_names: Mapping[str, str] | None = None,
 ) -> dict:
     """``vitatouch pretrain``: train the stages on a dataset and save a checkpoint in ``out``.
 
@@ -864,6 +905,7 @@ def pretrain(
         fit_references: fit the confidence temperatures, fusion and familiarity references at
             the end (minutes on a CPU); the two-step recipe leaves them off for its one-frame
             model, which only the press step reads, and which fits its own.
+        flag_names: how a refusal to resume names the settings, over :data:`FLAG_NAMES`.
     """
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
@@ -906,8 +948,9 @@ def pretrain(
         )
     t0 = time.time()
     grown = False
+    init_meta: dict = {}
     if init is not None:
-        model, _ = load_checkpoint(init)
+        model, init_meta = load_checkpoint(init)
         if llm_dtype is not None and llm_dtype != model.cfg.llm.dtype:
             raise VitaTouchError(
                 f"--init {init} holds its LLM in {model.cfg.llm.dtype}; a different --llm-dtype "
@@ -938,8 +981,16 @@ def pretrain(
         model = VitaTouch(config)
     # A snapshot of a run with other settings is refused before the features are read.
     resume = load_resume(out)
-    settings = run_settings(cfg, model, preset_name=preset_name, stages=stages, init=init, pairs=train + val)
-    check_resume(resume, settings, out / "resume.pt")
+    settings = run_settings(
+        cfg,
+        model,
+        preset_name=preset_name,
+        stages=stages,
+        init_id=(init_meta.get("id") or str(init)) if init is not None else None,
+        pairs=train + val,
+        paths=paths,
+    )
+    check_resume(resume, settings, out / "resume.pt", names=flag_names)
     data = TrainData(model, train, val, progress=progress, frozen_tactile=STAGE1 in STAGES[stages])
     history = History()
     done: dict[str, dict] = {}
@@ -1062,9 +1113,10 @@ def _pretrain_one_frame_then_press(
     one = out / ONE_FRAME_DIR
     first = replace(cfg)  # what the one-frame run records (the press settings ride along)
 
-    # What makes the one-frame model what it is: not the thread count, not the press settings.
+    # What makes the one-frame model what it is: not the thread count, the press settings, the
+    # CPU's bfloat16 or the calibration's pairs (_NOT_SETTINGS).
     def recipe(train_config: dict) -> dict:
-        return {k: v for k, v in train_config.items() if k not in ("threads", "press_steps", "press_lr")}
+        return {k: v for k, v in train_config.items() if k not in _NOT_SETTINGS}
 
     dtype = llm_dtype or preset(preset_name, paths=paths).llm.dtype
     done = None
@@ -1107,6 +1159,7 @@ def _pretrain_one_frame_then_press(
         progress=progress,
         init=one,
         tactile_frames=frames,
+        flag_names={"stage2_steps": "--press-steps", "peak_lr": "--press-lr"},
     )
     one_frame = {
         "id": done.get("checkpoint"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pathlib
 import shutil
 import zipfile
 
@@ -293,6 +294,65 @@ def test_a_clip_checkpoint_does_not_shrink_or_change_its_frames(capsys, tiny_dat
 
 
 @pytest.mark.slow
+def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settings(
+    tiny_data, tmp_path, monkeypatch
+):
+    """The recipe killed in the press step, just after a snapshot: started again with another
+    --press-steps it refuses in one line that names the flag, and keeps the snapshot; with the
+    same settings, its folder named by another path, it resumes the press there (the one-frame
+    model is not trained again: a start is named by its checkpoint's id, not its path)."""
+    import vitatouch.config as config
+    import vitatouch.train as T
+    from vitatouch.checkpoint import read_meta
+    from vitatouch.errors import VitaTouchError
+
+    real = config.preset
+    monkeypatch.setattr(
+        config,
+        "preset",
+        lambda name, **kw: dataclasses.replace(
+            real(name, **kw), tactile=dataclasses.replace(real(name, **kw).tactile, frames=3)
+        ),
+    )
+
+    def settings(press_steps=6):
+        return T.TrainConfig(
+            stage1_steps=2, stage2_steps=2, stage1_batch=6, stage2_batch=2, stage2_align_batch=3,
+            val_pairs=2, eval_every=2, press_steps=press_steps, press_lr=3e-5,
+        )  # fmt: skip
+
+    save = T._save_resume
+
+    def save_then_die(out, stage, step, *args, **kw):
+        save(out, stage, step, *args, **kw)
+        if stage.name == "stage2" and step == 4:  # only the press has a 4th step
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(T, "_save_resume", save_then_die)
+    out = tmp_path / "recipe"
+    with pytest.raises(KeyboardInterrupt):
+        T.pretrain(tiny_data, out, preset_name="test", progress=False, cfg=settings())
+    monkeypatch.setattr(T, "_save_resume", save)
+    snapshot = (out / "resume.pt").read_bytes()
+    assert (out / T.ONE_FRAME_DIR / "meta.json").is_file()
+    with pytest.raises(VitaTouchError) as err:
+        T.pretrain(tiny_data, out, preset_name="test", progress=False, cfg=settings(press_steps=8))
+    assert "\n" not in str(err.value) and "--press-steps 6 there, 8 here" in str(err.value)
+    assert (out / "resume.pt").read_bytes() == snapshot
+
+    stages: list[str] = []
+    fit = T.fit
+    monkeypatch.setattr(
+        T, "fit", lambda model, stage, *a, **kw: stages.append(stage.name) or fit(model, stage, *a, **kw)
+    )
+    monkeypatch.chdir(tmp_path)
+    T.pretrain(tiny_data, pathlib.Path("recipe"), preset_name="test", progress=False, cfg=settings())
+    assert stages == ["stage2"] and not (out / "resume.pt").exists()
+    rows = json.loads((out / "history.json").read_text())
+    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4, 5, 6]  # the press's six, once each
+    assert read_meta(out)["trained"]["one_frame"]["stages"] == ["stage1", "stage2"]
+
+
 def test_a_clip_preset_trains_one_frame_then_the_press_as_the_two_commands_do(
     tiny_data, tmp_path, monkeypatch
 ):

@@ -511,15 +511,17 @@ def test_a_snapshot_resumes_only_the_run_that_left_it(tiny_data, tmp_path, monke
     with pytest.raises(VitaTouchError) as err:
         train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg, stage2_steps=3), progress=False)
     msg = str(err.value)
-    assert "\n" not in msg and "stage2_steps 2 there, 3 here" in msg and "delete it to start over" in msg
-    with pytest.raises(VitaTouchError, match="stage1_steps 4 there, 3 here"):
+    assert "\n" not in msg and "--stage2-steps 2 there, 3 here" in msg and "delete it to start over" in msg
+    with pytest.raises(VitaTouchError, match="--stage1-steps 4 there, 3 here"):
         train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg), max_steps=3, progress=False)
-    with pytest.raises(VitaTouchError, match="llm_dtype"):
+    with pytest.raises(VitaTouchError, match="--llm-dtype"):
         train.pretrain(
             tiny_data, out, preset_name="test", cfg=replace(cfg), llm_dtype="bfloat16", progress=False
         )
     assert (out / "resume.pt").read_bytes() == snapshot and not (out / "meta.json").exists()
-    resumed = train.pretrain(tiny_data, out, preset_name="test", cfg=replace(cfg, threads=1), progress=False)
+    resumed = train.pretrain(
+        tiny_data, out, preset_name="test", cfg=replace(cfg, threads=torch.get_num_threads()), progress=False
+    )
     assert resumed["stages"] == ["stage1", "stage2"] and not (out / "resume.pt").exists()
     rows = json.loads((out / "history.json").read_text())
     assert [r["step"] for r in rows if r["stage"] == "stage1" and "loss" in r] == [1, 2, 3, 4]
