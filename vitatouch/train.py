@@ -20,7 +20,15 @@ from pathlib import Path
 
 import torch
 
-from vitatouch.data import PROPERTY_TASKS, Pair, encode_frozen, load_clip_uint8, load_uint8, task_labels
+from vitatouch.data import (
+    PROPERTY_TASKS,
+    Pair,
+    encode_frozen,
+    load_clip_uint8,
+    load_pairs,
+    load_uint8,
+    task_labels,
+)
 from vitatouch.encoders import normalise
 from vitatouch.errors import VitaTouchError
 from vitatouch.losses import infonce, matching_loss, prefix_grounding, same_matrix, sample_hard_negatives
@@ -778,7 +786,6 @@ def run_settings(
     (its id, not its path: the same checkpoint named another way is the same start), frames
     read, LLM precision and the train and val pairs (a hash of each pair's split and id). A
     snapshot keeps them; :func:`check_resume` compares."""
-    ids = "\n".join(sorted(f"{p.split}/{p.pair_id}" for p in pairs))
     settings = {
         "train_config": {k: v for k, v in asdict(cfg).items() if k not in _NOT_SETTINGS},
         "preset": preset_name,
@@ -787,9 +794,15 @@ def run_settings(
         "init": init_id,
         "tactile_frames": model.cfg.tactile.frames,
         "llm_dtype": model.cfg.llm.dtype,
-        "pairs": hashlib.sha256(ids.encode()).hexdigest()[:16],
+        "pairs": pairs_hash(pairs),
     }
     return json.loads(json.dumps(settings))  # tuples as lists, as a snapshot gives them back
+
+
+def pairs_hash(pairs) -> str:
+    """A short hash of the pairs' splits and ids: the same data however its folder is named."""
+    ids = "\n".join(sorted(f"{p.split}/{p.pair_id}" for p in pairs))
+    return hashlib.sha256(ids.encode()).hexdigest()[:16]
 
 
 def check_resume(
@@ -909,7 +922,6 @@ def pretrain(
     """
     from vitatouch.checkpoint import load_checkpoint, save_checkpoint
     from vitatouch.config import preset
-    from vitatouch.data import load_pairs
     from vitatouch.evaluate import calibrate, fit_checkpoint_familiarity
     from vitatouch.sim.materials import VOCABULARY
 
@@ -1050,6 +1062,7 @@ def pretrain(
             "best": done,
             "train_config": asdict(cfg),
             "train_pairs": len(train),
+            "pairs_sha": settings["pairs"],  # the train and val pairs, however --data was spelled
             "val_pairs": len(val),
             "wall_s": round(time.time() - t0, 1),
             "torch_threads": torch.get_num_threads(),
@@ -1118,6 +1131,13 @@ def _pretrain_one_frame_then_press(
     def recipe(train_config: dict) -> dict:
         return {k: v for k, v in train_config.items() if k not in _NOT_SETTINGS}
 
+    def same_data(trained: dict) -> bool:
+        # The same train and val pairs (a model written before the hash: the same folder name).
+        if "pairs_sha" not in trained:
+            return trained.get("data") == str(data_dir)
+        pairs = [p for p in load_pairs(data_dir) if p.split in ("train", "val")]
+        return trained["pairs_sha"] == pairs_hash(pairs)
+
     dtype = llm_dtype or preset(preset_name, paths=paths).llm.dtype
     done = None
     if (one / "meta.json").is_file() and not (one / "resume.pt").exists():
@@ -1129,7 +1149,7 @@ def _pretrain_one_frame_then_press(
         trained = meta.get("trained", {})
         if (
             recipe(trained.get("train_config") or {}) == recipe(asdict(first))
-            and trained.get("data") == str(data_dir)
+            and same_data(trained)
             and kept_dtype == dtype
         ):
             done = {"checkpoint": meta.get("id"), **trained}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
 import zipfile
@@ -299,8 +300,9 @@ def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settin
 ):
     """The recipe killed in the press step, just after a snapshot: started again with another
     --press-steps it refuses in one line that names the flag, and keeps the snapshot; with the
-    same settings, its folder named by another path, it resumes the press there (the one-frame
-    model is not trained again: a start is named by its checkpoint's id, not its path)."""
+    same settings, its folder and data named by other paths, it resumes the press there (the
+    one-frame model is not trained again: a start is named by its checkpoint's id and data by
+    its pairs, not by their paths)."""
     import vitatouch.config as config
     import vitatouch.train as T
     from vitatouch.checkpoint import read_meta
@@ -346,7 +348,8 @@ def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settin
         T, "fit", lambda model, stage, *a, **kw: stages.append(stage.name) or fit(model, stage, *a, **kw)
     )
     monkeypatch.chdir(tmp_path)
-    T.pretrain(tiny_data, pathlib.Path("recipe"), preset_name="test", progress=False, cfg=settings())
+    data = pathlib.Path(os.path.relpath(tiny_data))  # the same set, spelled another way
+    T.pretrain(data, pathlib.Path("recipe"), preset_name="test", progress=False, cfg=settings())
     assert stages == ["stage2"] and not (out / "resume.pt").exists()
     rows = json.loads((out / "history.json").read_text())
     assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4, 5, 6]  # the press's six, once each
