@@ -37,7 +37,7 @@ from vitatouch.imageio import IMAGE_SUFFIXES, MAX_FILE_BYTES, MIN_SIDE, load_rgb
 
 #: Video containers read as clips (by suffix; the bytes decide when there is no name).
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm")
-#: Most frames a clip may hold: a press lasts a few seconds (10 s at the GelSight Mini's 25 fps).
+#: Most frames a clip may hold: a press lasts a few seconds (300 frames: 12 s at the GelSight Mini's 25 fps).
 MAX_CLIP_FRAMES = 300
 #: Most pixels one frame of a clip may have (tactile sensors give well under a megapixel).
 MAX_FRAME_PIXELS = 1920 * 1080
