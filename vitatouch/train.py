@@ -789,7 +789,7 @@ def run_settings(
     settings = {
         "train_config": {k: v for k, v in asdict(cfg).items() if k not in _NOT_SETTINGS},
         "preset": preset_name,
-        "paths": dict(paths) if paths else None,
+        "paths": {k: str(v) for k, v in (paths or {}).items() if v} or None,  # the folders given
         "stages": stages,
         "init": init_id,
         "tactile_frames": model.cfg.tactile.frames,

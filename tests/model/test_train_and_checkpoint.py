@@ -525,3 +525,31 @@ def test_a_snapshot_resumes_only_the_run_that_left_it(tiny_data, tmp_path, monke
     assert resumed["stages"] == ["stage1", "stage2"] and not (out / "resume.pt").exists()
     rows = json.loads((out / "history.json").read_text())
     assert [r["step"] for r in rows if r["stage"] == "stage1" and "loss" in r] == [1, 2, 3, 4]
+
+
+def test_run_settings_read_unset_model_folders_as_none_and_keep_given_ones():
+    """The command line passes the paper preset's folders as a dict of Nones when none is given:
+    the same run as the Python call without them (a rerun from the CLI once refused the
+    snapshot of the same run for it); folders that are given count."""
+    from types import SimpleNamespace
+
+    from vitatouch.data import Pair
+    from vitatouch.train import run_settings
+
+    model = SimpleNamespace(
+        cfg=SimpleNamespace(tactile=SimpleNamespace(frames=1), llm=SimpleNamespace(dtype="float32"))
+    )
+    pairs = [Pair("a", "o", "train", None, None), Pair("b", "o", "val", None, None)]
+
+    def settings(paths):
+        return run_settings(
+            TrainConfig(), model, preset_name="default", stages="all", init_id=None, pairs=pairs, paths=paths
+        )
+
+    unset = {"vision": None, "tactile": None, "text": None, "llm": None}
+    assert settings(unset) == settings(None)
+    assert settings({**unset, "llm": "/models/vicuna"}) != settings(None)
+    moved = [Pair("a", "o", "val", None, None), Pair("b", "o", "train", None, None)]
+    assert run_settings(
+        TrainConfig(), model, preset_name="default", stages="all", init_id=None, pairs=moved
+    ) != settings(None)
