@@ -295,18 +295,9 @@ def test_a_clip_checkpoint_does_not_shrink_or_change_its_frames(capsys, tiny_dat
 
 
 @pytest.mark.slow
-def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settings(
-    tiny_data, tmp_path, monkeypatch
-):
-    """The recipe killed in the press step, just after a snapshot: started again with another
-    --press-steps it refuses in one line that names the flag, and keeps the snapshot; with the
-    same settings, its folder and data named by other paths, it resumes the press there (the
-    one-frame model is not trained again: a start is named by its checkpoint's id and data by
-    its pairs, not by their paths)."""
+def _presets_read_three_frames(monkeypatch) -> None:
+    """Every preset reads three frames of a press, so the test preset has the recipe."""
     import vitatouch.config as config
-    import vitatouch.train as T
-    from vitatouch.checkpoint import read_meta
-    from vitatouch.errors import VitaTouchError
 
     real = config.preset
     monkeypatch.setattr(
@@ -316,6 +307,21 @@ def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settin
             real(name, **kw), tactile=dataclasses.replace(real(name, **kw).tactile, frames=3)
         ),
     )
+
+
+def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settings(
+    tiny_data, tmp_path, monkeypatch
+):
+    """The recipe killed in the press step, just after a snapshot: started again with another
+    --press-steps it refuses in one line that names the flag, and keeps the snapshot; with the
+    same settings, its folder and data named by other paths, it resumes the press there (the
+    one-frame model is not trained again: a start is named by its checkpoint's id and data by
+    its pairs, not by their paths)."""
+    import vitatouch.train as T
+    from vitatouch.checkpoint import read_meta
+    from vitatouch.errors import VitaTouchError
+
+    _presets_read_three_frames(monkeypatch)
 
     def settings(press_steps=6):
         return T.TrainConfig(
@@ -363,18 +369,10 @@ def test_a_clip_preset_trains_one_frame_then_the_press_as_the_two_commands_do(
     one-frame model, then the press learnt on top of it. The weights equal those of the two
     commands run by hand with the same seed, and a run stopped after the first step goes on
     from there instead of training the one-frame model again."""
-    import vitatouch.config as config
     import vitatouch.train as T
     from vitatouch.checkpoint import load_checkpoint, read_meta
 
-    real = config.preset
-    monkeypatch.setattr(
-        config,
-        "preset",
-        lambda name, **kw: dataclasses.replace(
-            real(name, **kw), tactile=dataclasses.replace(real(name, **kw).tactile, frames=3)
-        ),
-    )
+    _presets_read_three_frames(monkeypatch)
     stages: list[str] = []
     fit = T.fit
     monkeypatch.setattr(
