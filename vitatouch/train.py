@@ -752,6 +752,13 @@ def _list_state(state):
 #: the number of validation pairs the confidence is fitted on after training.
 _NOT_SETTINGS = ("threads", "press_steps", "press_lr", "bf16", "calibration_pairs")
 
+
+def _training_settings(train_config: dict) -> dict:
+    """A ``TrainConfig`` as a dict, less :data:`_NOT_SETTINGS`: what a snapshot's run and a
+    finished one-frame model are compared on."""
+    return {k: v for k, v in train_config.items() if k not in _NOT_SETTINGS}
+
+
 #: How a refusal names a setting: the command line's flag where there is one.
 FLAG_NAMES = {
     "seed": "--seed",
@@ -787,7 +794,7 @@ def run_settings(
     read, LLM precision and the train and val pairs (a hash of each pair's split and id). A
     snapshot keeps them; :func:`check_resume` compares."""
     settings = {
-        "train_config": {k: v for k, v in asdict(cfg).items() if k not in _NOT_SETTINGS},
+        "train_config": _training_settings(asdict(cfg)),
         "preset": preset_name,
         "paths": {k: str(v) for k, v in (paths or {}).items() if v} or None,  # the folders given
         "stages": stages,
@@ -819,8 +826,11 @@ def check_resume(
     kept = (resume or {}).get("settings")
     if not kept or kept == settings:
         return
-    flat_kept = {**kept.get("train_config", {}), **{k: v for k, v in kept.items() if k != "train_config"}}
-    flat_now = {**settings["train_config"], **{k: v for k, v in settings.items() if k != "train_config"}}
+
+    def flat(s: dict) -> dict:
+        return {**s.get("train_config", {}), **{k: v for k, v in s.items() if k != "train_config"}}
+
+    flat_kept, flat_now = flat(kept), flat(settings)
     diff = [k for k in sorted(set(flat_kept) | set(flat_now)) if flat_kept.get(k) != flat_now.get(k)]
     label = {**FLAG_NAMES, **(names or {})}
     what = ", ".join(
@@ -1126,11 +1136,6 @@ def _pretrain_one_frame_then_press(
     one = out / ONE_FRAME_DIR
     first = replace(cfg)  # what the one-frame run records (the press settings ride along)
 
-    # What makes the one-frame model what it is: not the thread count, the press settings, the
-    # CPU's bfloat16 or the calibration's pairs (_NOT_SETTINGS).
-    def recipe(train_config: dict) -> dict:
-        return {k: v for k, v in train_config.items() if k not in _NOT_SETTINGS}
-
     def same_data(trained: dict) -> bool:
         # The same train and val pairs (a model written before the hash: the same folder name).
         if "pairs_sha" not in trained:
@@ -1148,7 +1153,8 @@ def _pretrain_one_frame_then_press(
             meta, kept_dtype = {}, None
         trained = meta.get("trained", {})
         if (
-            recipe(trained.get("train_config") or {}) == recipe(asdict(first))
+            # What makes the one-frame model what it is, as a snapshot is compared.
+            _training_settings(trained.get("train_config") or {}) == _training_settings(asdict(first))
             and same_data(trained)
             and kept_dtype == dtype
         ):
