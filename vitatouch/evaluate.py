@@ -575,11 +575,14 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
 
 def routing_accuracy(engine, pairs: Sequence[Pair]) -> dict[str, dict]:
     """How often each task's questions of ``pairs`` (their held-out paraphrases on a test split)
-    reach that task through the engine's router, per task: {"n", "accuracy"}."""
+    reach that task through the engine's router, per task: {"n", "accuracy"}. A task the engine
+    does not answer (defect questions with no defect adapter on) is left out, not counted 0."""
+    answered = {*engine.tasks, "material"}
     hits: dict[str, list[bool]] = {}
     for pair in pairs:
         for q in pair.questions.values():
-            hits.setdefault(q.task, []).append(engine.route(q.instruction) == q.task)
+            if q.task in answered:
+                hits.setdefault(q.task, []).append(engine.route(q.instruction) == q.task)
     return {t: {"n": len(v), "accuracy": round(sum(v) / len(v), 4)} for t, v in sorted(hits.items())}
 
 
@@ -672,7 +675,8 @@ def plot_reliability(metrics: dict, path: Path, title: str) -> None:
         ax.set_ylabel("accuracy")
         noise = metrics.get(f"{task}_ece_noise", {}).get("median")
         by_chance = f", by chance {noise:.3f}" if noise is not None else ""
-        ax.set_title(f"{task}: ECE {metrics.get(f'{task}_ece', float('nan')):.3f}{by_chance} (n={total})")
+        ece = metrics.get(f"{task}_ece", float("nan"))
+        ax.set_title(f"{task} (n={total})\nECE {ece:.3f}{by_chance}", fontsize=10)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

@@ -157,7 +157,7 @@ class TrainConfig:
     # one-frame model first (stages 1 and 2 with the settings above), then grown to read clips
     # and stage 2 again on top of it for ``press_steps`` at a peak of ``press_lr`` (a warm start:
     # at 1e-4 it undid what one frame had learnt). 0: train the clip model from scratch.
-    press_steps: int = 200
+    press_steps: int = 400
     press_lr: float = 2e-5
 
     def __post_init__(self) -> None:

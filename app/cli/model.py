@@ -443,7 +443,7 @@ def register(sub) -> None:
         type=int,
         help="a preset that reads press clips (the default) is trained in two steps, the one-frame "
         "model first, then stage 2 on top of it grown to read clips, for this many steps "
-        "(default 200; 0: the clip model from scratch in one go)",
+        "(default 400; 0: the clip model from scratch in one go)",
     )
     p.add_argument("--press-lr", type=float, help="peak learning rate of the press step (default 2e-5)")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")

@@ -201,7 +201,12 @@ def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     p = sub.add_parser("sim", help="generate a VitaSim paired RGB + tactile dataset")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--objects", type=int, default=186, help="number of objects (default 186)")
+    p.add_argument(
+        "--objects",
+        type=int,
+        default=400,
+        help="number of objects (default 400; the paper's VitaSet has 186)",
+    )
     p.add_argument("--pairs-per-object", type=int, default=7, help="pairs per object (default 7)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sensor", default="gelsight_mini", help="gelsight_mini, digit or a .json spec")

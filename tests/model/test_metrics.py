@@ -178,3 +178,23 @@ def test_the_fusion_fit_stays_bounded_on_a_set_it_separates():
     noisy = torch.tensor([[2.0, 0.0], [0.0, 2.0], [1.5, 0.0], [1.0, 0.0]])
     w = _fit_fusion(noisy, torch.zeros(4, 2, 2), torch.tensor([0, 1, 0, 1]), temperature=1.0)
     assert 0.0 < w["llm"] < 20.0, w
+
+
+def test_routing_accuracy_leaves_out_a_task_the_engine_does_not_answer(test_checkpoint):
+    """Without a defect adapter the engine has no defect task: its questions are not counted as
+    misrouted (the report said "defect 0.000 of 420" for the shipped default with --adapter none)."""
+    from vitatouch.data import Pair, Question
+    from vitatouch.evaluate import routing_accuracy
+    from vitatouch.inference import Engine
+
+    engine = Engine.load(test_checkpoint, adapter="none")
+    assert "defect" not in engine.tasks
+    questions = {
+        "hardness": Question("hardness", "hardness", "Is this part hard or soft?", "Hard"),
+        "defect": Question("defect", "defect", "Is there a scratch or a dent on it?", "Normal"),
+    }
+    pairs = [Pair("p0", "o0", "test", None, None, questions)]
+    report = routing_accuracy(engine, pairs)
+    assert set(report) == {"hardness"} and report["hardness"] == {"n": 1, "accuracy": 1.0}
+    engine.tasks["defect"] = ["Normal", "Scratch"]  # as an adapter with a defect task adds it
+    assert set(routing_accuracy(engine, pairs)) == {"defect", "hardness"}

@@ -61,7 +61,8 @@ class SimConfig:
     """What to generate.
 
     Attributes:
-        objects: number of objects (VitaSet has 186).
+        objects: number of objects (the paper's VitaSet has 186; the default set has 400, so that
+            its test split of 60 objects decides a few points of accuracy).
         pairs_per_object: captures per object.
         seed: everything follows from it.
         sensor: sensor name or a .json spec.
@@ -80,7 +81,7 @@ class SimConfig:
             the single frame is written as without it.
     """
 
-    objects: int = 186
+    objects: int = 400
     pairs_per_object: int = 7
     seed: int = 0
     sensor: str = "gelsight_mini"
