@@ -577,7 +577,7 @@ def routing_accuracy(engine, pairs: Sequence[Pair]) -> dict[str, dict]:
     """How often each task's questions of ``pairs`` (their held-out paraphrases on a test split)
     reach that task through the engine's router, per task: {"n", "accuracy"}. A task the engine
     does not answer (defect questions with no defect adapter on) is left out, not counted 0."""
-    answered = {*engine.tasks, "material"}
+    answered = set(engine.routed_tasks)
     hits: dict[str, list[bool]] = {}
     for pair in pairs:
         for q in pair.questions.values():

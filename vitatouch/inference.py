@@ -898,6 +898,12 @@ class Engine:
         with self._lock:  # one consistent model state (adapter, tasks, version) per answer
             return self._ask(ctx, question, history, task, max_new_tokens)
 
+    @property
+    def routed_tasks(self) -> list[str]:
+        """The tasks a question can be routed to: the closed-set ones (an adapter's included)
+        and the description."""
+        return [*self.tasks, "material"]
+
     def route(self, question: str) -> str:
         """The task a question asks about, as this engine answers it."""
         return self.routing(question).task
@@ -905,7 +911,7 @@ class Engine:
     def routing(self, question: str, *, cached: bool = True) -> Routing:
         """How this engine reads a question: by meaning (:mod:`vitatouch.routing`) where the
         model's text encoder is MiniLM, by keywords otherwise (a random test encoder)."""
-        tasks = [*self.tasks, "material"]
+        tasks = self.routed_tasks
         if self.model.cfg.text.kind == "minilm":
             if self._router is None:
                 self._router = Router(self.model.text_tokenizer, self.model.text_encoder)

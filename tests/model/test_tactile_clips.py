@@ -294,7 +294,6 @@ def test_a_clip_checkpoint_does_not_shrink_or_change_its_frames(capsys, tiny_dat
         assert not (tmp_path / f"to{frames}" / "model.safetensors").exists()
 
 
-@pytest.mark.slow
 def _presets_read_three_frames(monkeypatch) -> None:
     """Every preset reads three frames of a press, so the test preset has the recipe."""
     import vitatouch.config as config
@@ -309,6 +308,7 @@ def _presets_read_three_frames(monkeypatch) -> None:
     )
 
 
+@pytest.mark.slow
 def test_a_recipe_killed_in_its_press_resumes_there_and_only_with_its_own_settings(
     tiny_data, tmp_path, monkeypatch
 ):
