@@ -417,7 +417,12 @@ def fit_confidence_calibration(logits: dict[str, dict]) -> dict:
 
 
 def calibrate(
-    model, pairs: list[Pair], tasks: dict[str, list[str]], descriptions: Sequence[str] = ()
+    model,
+    pairs: list[Pair],
+    tasks: dict[str, list[str]],
+    descriptions: Sequence[str] = (),
+    *,
+    progress: bool = False,
 ) -> tuple[dict, dict]:
     """Confidence calibration per closed-set task on validation pairs.
 
@@ -428,8 +433,11 @@ def calibrate(
     and confidence. With
     ``descriptions``, the same fusion for choosing a material description
     (:meth:`vitatouch.inference.Engine.describe`), fitted on the pairs whose true description is
-    on their shortlist (the choice the fusion makes).
+    on their shortlist (the choice the fusion makes), its LLM weight kept only where the LLM
+    turns significantly more choices right (:func:`_llm_only_if_it_helps`).
     """
+    from tqdm import tqdm
+
     from vitatouch.inference import DESCRIPTION_SHORTLIST, Engine
 
     engine = Engine(model, {"tasks": tasks, "descriptions": list(descriptions)})
@@ -437,7 +445,7 @@ def calibrate(
     if descriptions:
         per_task["material"] = []
     single: dict[str, dict[str, list]] = {"vision": {}, "tactile": {}}
-    for pair in pairs:
+    for pair in tqdm(pairs, desc="fusion", disable=not progress, file=sys.stderr):
         rgb, tac, bg = _images(pair, ("vision", "tactile"))
         if rgb is None and tac is None:
             continue
@@ -516,19 +524,37 @@ def calibrate(
     return temperatures, fusion
 
 
+#: Significance a description's LLM must show on validation to be kept: the one-sided sign test
+#: of the choices it turns right against those it turns wrong (McNemar's exact test).
+LLM_KEEP_P = 0.05
+
+
+def _sign_test_p(wins: int, losses: int) -> float:
+    """One-sided exact sign test: the chance of ``wins`` or more of ``wins + losses`` changed
+    choices going the LLM's way if it helped no more than it hurt."""
+    n = wins + losses
+    return sum(math.comb(n, i) for i in range(wins, n + 1)) / 2**n if n else 1.0
+
+
 def _llm_only_if_it_helps(
     weights: dict, llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor
 ) -> dict:
-    """The fitted description weights, with the LLM's set to 0 unless it makes more of the
-    validation choices right than the shared space alone: scoring six descriptions with the LLM
-    costs about 0.3 s a question here, and a fit can give it weight without changing a choice."""
+    """The fitted description weights, with the LLM's set to 0 unless it makes significantly
+    more validation choices right than the shared space alone (:data:`LLM_KEEP_P`, of the choices
+    it changes): scoring six descriptions with the LLM costs about 0.35 s a question here, and a
+    fit can give it weight for a gain of one choice in hundreds, which is noise, not accuracy.
+    The counts are recorded in the weights (``llm_test``) so the choice can be read back."""
     if weights["llm"] <= 0:
         return weights
     shared = weights["vision"] * align[:, 0] + weights["tactile"] * align[:, 1]
-    right_with = int(((shared + weights["llm"] * llm).argmax(1) == target).sum())
-    if right_with > int((shared.argmax(1) == target).sum()):
-        return weights
-    return {**weights, "llm": 0.0}
+    right_with = (shared + weights["llm"] * llm).argmax(1) == target
+    right_without = shared.argmax(1) == target
+    wins = int((right_with & ~right_without).sum())
+    losses = int((right_without & ~right_with).sum())
+    p = _sign_test_p(wins, losses)
+    test = {"n": int(target.numel()), "turned_right": wins, "turned_wrong": losses, "p": round(p, 4)}
+    kept = wins > losses and p < LLM_KEEP_P
+    return {**weights, "llm": weights["llm"] if kept else 0.0, "llm_test": test}
 
 
 MODALITIES = ("vision", "tactile")

@@ -842,8 +842,8 @@ class Engine:
         log-probability of its tokens, in one batch over the pair's cache); the two scores are
         fused as the closed-set tasks fuse them (weights fitted on validation pairs). Returns
         the description and the fused probabilities of the shortlist. Where the fitted LLM weight
-        is negligible (calibration sets it to 0 where the LLM changes no validation choice for the
-        better, as for the shipped default) the LLM is not run at all.
+        is negligible (calibration sets it to 0 unless the LLM turns significantly more validation
+        choices right than wrong, which it does not for the shipped default) the LLM is not run.
         """
         with self._lock:
             fitted = self.fusion.get("material")

@@ -300,6 +300,39 @@ def cmd_familiarity(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fusion(args: argparse.Namespace) -> int:
+    """Refit a checkpoint's fusion weights (and the temperatures they start from) on the
+    validation split of the dataset it was trained on, as pretrain does at its end: for a
+    checkpoint trained before a change to the fitting rules, without training it again."""
+    from vitatouch.checkpoint import default_checkpoint, load_checkpoint, update_meta
+    from vitatouch.data import load_pairs
+    from vitatouch.evaluate import calibrate
+
+    folder = Path(args.checkpoint or default_checkpoint())
+    pairs = load_pairs(args.data, splits=("val",))
+    model, meta = load_checkpoint(folder)
+    temperatures, fusion = calibrate(
+        model, pairs, meta.get("tasks", {}), meta.get("descriptions", []), progress=not args.quiet
+    )
+    if not fusion:
+        raise VitaTouchError(f"{args.data}: too few validation pairs with an answer to fit a fusion on")
+    before = meta.get("fusion", {})
+    changed = sorted(t for t in fusion if fusion[t] != before.get(t))
+    # The confidence calibration was fitted on the fused logits: a closed-set task whose
+    # weights moved needs it refitted on its new parts.
+    stale = [t for t in changed if t in meta.get("calibration", {})]
+    update_meta(folder, temperatures=temperatures, fusion=fusion)
+    report = {"checkpoint": str(folder), "data": args.describe or str(args.data), "fusion": fusion}
+    print(json.dumps({**report, "changed": changed}, indent=2))
+    if stale:
+        print(
+            f"vitatouch fusion: the weights of {', '.join(stale)} changed: refit their confidence with "
+            f"`vitatouch recalibrate --checkpoint {folder} --data NEW_PARTS`",
+            file=sys.stderr,
+        )
+    return 0
+
+
 def cmd_recalibrate(args: argparse.Namespace) -> int:
     """Fit the confidence temperature of each closed-set task on parts the checkpoint never saw
     (every pair of ``--data``: generate it with another seed than the training data's)."""
@@ -493,6 +526,14 @@ def register(sub) -> None:
     )
     meta_fit_args(p, "the dataset the checkpoint was trained on")
     p.set_defaults(func=cmd_familiarity)
+
+    p = sub.add_parser(
+        "fusion",
+        help="refit a checkpoint's fusion weights on its training set's val split (pretrain does it too)",
+    )
+    meta_fit_args(p, "the dataset the checkpoint was trained on (its val split is read)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_fusion)
 
     p = sub.add_parser(
         "recalibrate",

@@ -84,3 +84,37 @@ def test_the_confidence_map_moves_the_top_share_and_never_the_label():
     assert int(low.argmax()) == 0 and float(low[0]) >= float(low[1]) - 1e-6
     for bad in (None, {}, {"confidence_map": {"x": [0.5], "y": [0.5]}}, {"confidence_map": "x"}):
         assert torch.equal(remap_confidence(p, bad), p)
+
+
+def test_the_fusion_command_refits_the_weights_pretrain_fitted(test_checkpoint, tiny_data, tmp_path, capsys):
+    from app.cli import main
+    from vitatouch.checkpoint import read_meta, update_meta
+
+    folder = tmp_path / "ckpt"
+    shutil.copytree(test_checkpoint, folder)
+    fitted = read_meta(folder)["fusion"]
+    assert fitted, "pretrain fits a fusion on its validation split"
+    # A checkpoint whose weights came from other rules (and whose hardness was recalibrated).
+    update_meta(
+        folder,
+        fusion={t: {"llm": 9.0, "vision": 0.0, "tactile": 0.0} for t in fitted},
+        calibration={"hardness": {"temperature": 2.0}},
+    )
+    assert main(["fusion", "--data", str(tiny_data), "--checkpoint", str(folder), "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    report = json.loads(out)
+    assert report["changed"] == sorted(fitted)
+    meta = read_meta(folder)
+    assert set(meta["fusion"]) == set(fitted) and meta["id"] == read_meta(test_checkpoint)["id"]
+    for task, weights in fitted.items():  # the same validation pairs, the same rules
+        for name in ("llm", "vision", "tactile"):
+            refit = meta["fusion"][task][name]
+            assert refit == pytest.approx(weights[name], rel=0.05, abs=1e-3), (task, name)
+    # The calibration fitted on the old fused logits is said to be stale, and left for recalibrate.
+    assert "hardness" in err and "recalibrate" in err
+    assert meta["calibration"] == {"hardness": {"temperature": 2.0}}
+    # No dataset there: one line saying so, meta.json as it was.
+    assert main(["fusion", "--data", str(tmp_path / "nowhere"), "--checkpoint", str(folder), "--quiet"]) != 0
+    err = capsys.readouterr().err
+    assert "no annotations.jsonl" in err and len(err.strip().splitlines()) == 1
+    assert read_meta(folder) == meta

@@ -70,23 +70,39 @@ def test_expected_calibration_error():
     assert expected_calibration_error([0.9, 0.9], [False, False]) == pytest.approx(0.9)
 
 
-def test_the_llm_scores_descriptions_only_where_it_makes_more_choices_right():
+def test_the_llm_scores_descriptions_only_where_it_makes_significantly_more_choices_right():
     import torch
 
     from vitatouch.evaluate import _llm_only_if_it_helps
 
-    # Three validation pairs, two candidates each; the truth is candidate 0 every time.
-    target = torch.tensor([0, 0, 0])
-    align = torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[0.0, 1.0], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])
+    # Twelve validation pairs, two candidates each, the truth candidate 0 every time; the
+    # shared space gets the first six wrong and the last six right.
+    n = 12
+    target = torch.zeros(n, dtype=torch.long)
+    wrong, right = torch.tensor([[0.0, 1.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    align = torch.stack([wrong] * 6 + [right] * 6)
     weights = {"llm": 0.5, "vision": 1.0, "tactile": 1.0}
-    # The LLM turns the second pair's wrong choice right: it is kept.
-    helps = torch.tensor([[0.0, 0.0], [9.0, 0.0], [0.0, 0.0]])
-    assert _llm_only_if_it_helps(weights, helps, align, target) == weights
-    # The LLM changes no choice: its weight is dropped, so inference does not run it.
-    idle = torch.tensor([[0.1, 0.0], [0.1, 0.0], [0.1, 0.0]])
-    assert _llm_only_if_it_helps(weights, idle, align, target) == {**weights, "llm": 0.0}
+
+    def llm_turning(good: int, bad: int) -> torch.Tensor:
+        """LLM scores that turn ``good`` of the wrong choices right and ``bad`` right ones wrong."""
+        scores = torch.zeros(n, 2)
+        scores[:good, 0] = 9.0
+        scores[6 : 6 + bad, 1] = 9.0
+        return scores
+
+    # Six choices turned right, none wrong (sign test p = 1/64): kept, the test recorded.
+    kept = _llm_only_if_it_helps(weights, llm_turning(6, 0), align, target)
+    assert kept["llm"] == 0.5
+    assert kept["llm_test"] == {"n": 12, "turned_right": 6, "turned_wrong": 0, "p": round(1 / 64, 4)}
+    # One more choice right in twelve, or five right against four wrong: noise, not worth the
+    # LLM's time: its weight is dropped, so inference does not run it.
+    for good, bad in ((1, 0), (5, 4), (0, 0), (0, 3)):
+        dropped = _llm_only_if_it_helps(weights, llm_turning(good, bad), align, target)
+        assert dropped["llm"] == 0.0, (good, bad)
+        assert (dropped["llm_test"]["turned_right"], dropped["llm_test"]["turned_wrong"]) == (good, bad)
+        assert {k: dropped[k] for k in ("vision", "tactile")} == {"vision": 1.0, "tactile": 1.0}
     # A weight already 0 stays as it is.
-    assert _llm_only_if_it_helps({**weights, "llm": 0.0}, helps, align, target)["llm"] == 0.0
+    assert _llm_only_if_it_helps({**weights, "llm": 0.0}, llm_turning(6, 0), align, target)["llm"] == 0.0
 
 
 def test_an_adapter_is_judged_on_its_own_label_set(test_checkpoint, tiny_data, tmp_path):
