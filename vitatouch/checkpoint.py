@@ -109,6 +109,17 @@ def save_checkpoint(model, out: str | Path, meta: dict, *, half: bool = False) -
     return ckpt_id
 
 
+@torch.no_grad()
+def round_to_half(model) -> None:
+    """Round the weights a half-precision checkpoint stores (:func:`save_checkpoint` with
+    ``half``) to float16 in place: the model then computes what a load of that checkpoint
+    computes, so what pretrain fits on it before saving (the fusion, the temperatures, the
+    familiarity references) holds for the weights that ship."""
+    for value in model.saved_state().values():
+        if value.is_floating_point():
+            value.copy_(value.half().to(value.dtype))
+
+
 def read_meta(path: str | Path) -> dict:
     path = Path(path)
     try:

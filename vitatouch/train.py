@@ -930,7 +930,7 @@ def pretrain(
             model, which only the press step reads, and which fits its own.
         flag_names: how a refusal to resume names the settings, over :data:`FLAG_NAMES`.
     """
-    from vitatouch.checkpoint import load_checkpoint, save_checkpoint
+    from vitatouch.checkpoint import load_checkpoint, round_to_half, save_checkpoint
     from vitatouch.config import preset
     from vitatouch.evaluate import calibrate, fit_checkpoint_familiarity
     from vitatouch.sim.materials import VOCABULARY
@@ -1048,6 +1048,11 @@ def pretrain(
             settings=settings,
         )
         resume = None
+    # Half precision for the default preset (also when grown from a default checkpoint by --init),
+    # and what is fitted below is fitted on the weights as they are saved.
+    half = model.cfg.preset == "default"
+    if half:
+        round_to_half(model)
     descriptions = data.candidates.get("material", [])
     temperatures, fusion = (
         calibrate(model, data.val[: cfg.calibration_pairs or None], data.tasks, descriptions)
@@ -1079,8 +1084,7 @@ def pretrain(
             "init": str(init) if init else None,
         },
     }
-    # Half precision for the default preset (also when grown from a default checkpoint by --init).
-    ckpt_id = save_checkpoint(model, out, meta, half=model.cfg.preset == "default")
+    ckpt_id = save_checkpoint(model, out, meta, half=half)
     plot_curves(history, out / "curves.png")
     (out / "history.json").write_text(json.dumps(history.rows) + "\n")
     (out / "resume.pt").unlink(missing_ok=True)

@@ -411,6 +411,30 @@ def test_a_half_precision_save_loads_back_within_float16(test_model, tmp_path):
             assert torch.equal(got[k], v), k
 
 
+def test_a_model_rounded_to_half_computes_what_its_half_checkpoint_loads_as(tmp_path):
+    """pretrain fits the fusion, temperatures and familiarity of a half-precision checkpoint on
+    the model rounded as it will be saved, so they hold for the weights that ship."""
+    from vitatouch.checkpoint import load_checkpoint, round_to_half, save_checkpoint
+    from vitatouch.config import preset
+    from vitatouch.model import VitaTouch
+
+    torch.manual_seed(1)
+    model = VitaTouch(preset("test")).eval()
+    before = {k: v.clone() for k, v in model.saved_state().items()}
+    round_to_half(model)
+    after = model.saved_state()
+    assert any(not torch.equal(before[k], after[k]) for k in before if before[k].is_floating_point())
+    save_checkpoint(model, tmp_path / "half", {"tasks": {"hardness": ["Hard", "Soft"]}}, half=True)
+    loaded, _ = load_checkpoint(tmp_path / "half")
+    for k, v in loaded.saved_state().items():
+        assert torch.equal(v, after[k]), k  # the same numbers, to the bit
+    size = model.cfg.tactile.image_size
+    frame = torch.rand(1, 3, size, size)
+    assert torch.equal(model.tactile_tokens(frame), loaded.tactile_tokens(frame))
+    round_to_half(model)  # rounding twice changes nothing
+    assert all(torch.equal(v, after[k]) for k, v in model.saved_state().items())
+
+
 def _killed_after_snapshot(monkeypatch, stage_name: str, at_step: int):
     """Make training die just after ``stage_name``'s snapshot at ``at_step`` (the plug pulled),
     as a KeyboardInterrupt; returns the real snapshot writer, to put back."""
