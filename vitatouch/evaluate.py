@@ -329,8 +329,13 @@ def calibration_logits(engine, pairs: Sequence[Pair], *, progress: bool = False)
     classes: ``logits``, the fused log-probabilities before any recalibration ((N, C));
     ``answers``, the right class's index ((N,)); ``pairs``, their ids; and ``familiarity``, the
     engine's judgement of each (what the station tempers an unfamiliar pair's confidence by).
-    What :func:`fit_confidence_calibration` fits, and what a calibration is read on."""
+    What :func:`fit_confidence_calibration` fits, and what a calibration is read on. A task
+    whose pairs the press reader reads (their clips recorded forces) also comes under
+    ``<task>+press`` with the reader in, the pairs under ``<task>`` then scored without it.
+    """
     from tqdm import tqdm
+
+    from vitatouch.press import PRESS_KEY
 
     rows: dict[str, list[tuple]] = {t: [] for t in engine.tasks}
     saved = engine.meta.pop("calibration", None)  # fit on the fusion's own logits
@@ -344,14 +349,21 @@ def calibration_logits(engine, pairs: Sequence[Pair], *, progress: bool = False)
                 q = pair.questions.get(task)
                 if q is None or q.answer not in classes or task == engine.adapter_task:
                     continue
-                probs, _ = engine.class_scores(ctx, task, q.instruction, classes)
-                rows[task].append(
-                    (
-                        torch.log(probs.clamp_min(1e-12)),
-                        classes.index(q.answer),
-                        pair.pair_id,
-                        engine.familiarity(ctx, task),
+                seen = engine.familiarity(ctx, task)
+                if engine.press_scores(ctx, task, classes) is not None:
+                    # With its force the pair's confidence has its own map; without it (the same
+                    # pair, its forces left out) the task's map is the one every other pair gets.
+                    probs, _ = engine.class_scores(ctx, task, q.instruction, classes)
+                    rows.setdefault(f"{task}{PRESS_KEY}", []).append(
+                        (torch.log(probs.clamp_min(1e-12)), classes.index(q.answer), pair.pair_id, seen)
                     )
+                    press, ctx.press = ctx.press, None
+                    probs, _ = engine.class_scores(ctx, task, q.instruction, classes)
+                    ctx.press = press
+                else:
+                    probs, _ = engine.class_scores(ctx, task, q.instruction, classes)
+                rows[task].append(
+                    (torch.log(probs.clamp_min(1e-12)), classes.index(q.answer), pair.pair_id, seen)
                 )
     finally:
         if saved is not None:
@@ -423,6 +435,7 @@ def calibrate(
     descriptions: Sequence[str] = (),
     *,
     progress: bool = False,
+    press_readers: dict | None = None,
 ) -> tuple[dict, dict]:
     """Confidence calibration per closed-set task on validation pairs.
 
@@ -434,7 +447,11 @@ def calibrate(
     ``descriptions``, the same fusion for choosing a material description
     (:meth:`vitatouch.inference.Engine.describe`), fitted on the pairs whose true description is
     on their shortlist (the choice the fusion makes), its LLM weight kept only where the LLM
-    turns significantly more choices right (:func:`_llm_only_if_it_helps`).
+    turns significantly more choices right (:func:`_llm_only_if_it_helps`). With
+    ``press_readers`` (:func:`fit_press_readers`, by task), the task's weights a second time
+    with the reader's log-probabilities beside the other scores, on the pairs whose press
+    recorded its force (``fusion.<task>.press``: the reader, those weights, and what each
+    reached on validation), which the engine uses for a pair with forces.
     """
     from tqdm import tqdm
 
@@ -445,6 +462,8 @@ def calibrate(
     if descriptions:
         per_task["material"] = []
     single: dict[str, dict[str, list]] = {"vision": {}, "tactile": {}}
+    readers = dict(press_readers or {})
+    pressed: dict[str, dict[str, list]] = {"pair": {}, "tactile": {}}  # with the press reader's scores
     for pair in tqdm(pairs, desc="fusion", disable=not progress, file=sys.stderr):
         rgb, tac, bg = _images(pair, ("vision", "tactile"))
         if rgb is None and tac is None:
@@ -487,13 +506,19 @@ def calibrate(
                         classes.index(q.answer),
                     )
                 )
-            per_task[task].append(
-                (
-                    engine.score(ctx, q.instruction, classes),
-                    _stack_modalities(engine.alignment_by_modality(ctx, classes)),
-                    classes.index(q.answer),
-                )
+            row = (
+                engine.score(ctx, q.instruction, classes),
+                _stack_modalities(engine.alignment_by_modality(ctx, classes)),
+                classes.index(q.answer),
             )
+            per_task[task].append(row)
+            reader = readers.get(task)
+            if reader is not None and ctx.press is not None and "tactile" in ctx.modality_embeddings:
+                lp = reader.log_probs(ctx.modality_embeddings["tactile"], ctx.press)
+                pressed["pair"].setdefault(task, []).append((*row, lp))
+                if "tactile" in alone:
+                    one = single["tactile"][task][-1]
+                    pressed["tactile"].setdefault(task, []).append((*one, lp))
     temperatures, fusion = {}, {}
     grid = torch.logspace(-1.5, 1.5, 61)
     for task, items in per_task.items():
@@ -521,7 +546,95 @@ def calibrate(
                     best_t,
                 )
                 fusion[task].setdefault("alone", {})[name] = {"llm": fitted["llm"], "align": fitted["vision"]}
+        if task in readers and len(pressed["pair"].get(task, [])) >= 8:
+            fusion[task]["press"] = _fit_press_fusion(readers[task], pressed, task, fusion[task], best_t)
     return temperatures, fusion
+
+
+def _fit_press_fusion(reader, pressed: dict, task: str, weights: dict, temperature: float) -> dict:
+    """The task's fusion weights refitted with the press reader's scores beside the others, for
+    the pair and for touch alone, and what the reader, the fusion without it and the fusion with
+    it get right on the validation pairs whose press has forces."""
+    rows = pressed["pair"][task]
+    llm, align, lp = (torch.stack([r[i] for r in rows]) for i in (0, 1, 3))
+    target = torch.tensor([r[2] for r in rows])
+    fitted = _fit_fusion(llm, align, target, temperature, press=lp)
+    without = weights["llm"] * llm + weights["vision"] * align[:, 0] + weights["tactile"] * align[:, 1]
+    with_press = (
+        fitted["llm"] * llm
+        + fitted["vision"] * align[:, 0]
+        + fitted["tactile"] * align[:, 1]
+        + fitted["press"] * lp
+    )
+
+    def share(logits: torch.Tensor) -> float:
+        return round(float((logits.argmax(1) == target).float().mean()), 4)
+
+    val = {
+        "n": len(rows),
+        "reader": share(lp),
+        "fusion_without": share(without),
+        "fusion_with": share(with_press),
+    }
+    out = {**reader.to_dict(), **fitted, "val": val}
+    touch = pressed["tactile"].get(task, [])
+    if len(touch) >= 8:
+        t_llm, t_align, t_lp = (torch.stack([r[i] for r in touch]) for i in (0, 1, 3))
+        one = _fit_fusion(t_llm, t_align, torch.tensor([r[2] for r in touch]), temperature, press=t_lp)
+        out["alone"] = {"tactile": {"llm": one["llm"], "align": one["vision"], "press": one["press"]}}
+    return out
+
+
+@torch.no_grad()
+def fit_press_readers(
+    model, pairs: Sequence[Pair], tasks: dict[str, list[str]], *, progress: bool = False
+) -> dict:
+    """A press reader (:class:`vitatouch.press.PressReader`) per task of
+    :data:`vitatouch.press.PRESS_TASKS` the checkpoint answers, fitted on ``pairs`` (the training
+    split) whose clip recorded its force: each pair's tactile shared-space embedding, as the
+    engine encodes it, and its press's mechanics. Empty where the model reads one frame or too
+    few pairs have a press with forces."""
+    from tqdm import tqdm
+
+    from vitatouch.press import PRESS_TASKS, fit_press_reader, press_features
+
+    wanted = {t: c for t, c in tasks.items() if t in PRESS_TASKS}
+    if not wanted or model.cfg.tactile.frames == 1:
+        return {}
+    rows: dict[str, list] = {t: [] for t in wanted}
+    was_training = model.training
+    model.eval()
+    try:
+        for pair in tqdm(pairs, desc="press reader", disable=not progress, file=sys.stderr):
+            answers = {t: pair.questions[t].answer for t in wanted if t in pair.questions}
+            answers = {t: a for t, a in answers.items() if a in wanted[t]}
+            if not answers or pair.tactile_clip is None:
+                continue
+            clip = pair_clip(pair, ("tactile",), model)
+            features = press_features(clip)
+            if features is None:
+                continue
+            _, tac, bg = _images(pair, ("tactile",))
+            queries, _ = model.encode_touches([(tac if tac is not None else clip.contact, bg, clip)])
+            embedding = model.shared_embedding(queries, "tactile")[0].float().numpy()
+            for task, answer in answers.items():
+                rows[task].append((embedding, features, wanted[task].index(answer)))
+    finally:
+        model.train(was_training)
+    readers = {}
+    for task, got in rows.items():
+        if not got:
+            continue
+        reader = fit_press_reader(
+            task,
+            list(wanted[task]),
+            np.stack([r[0] for r in got]),
+            np.stack([r[1] for r in got]),
+            np.array([r[2] for r in got]),
+        )
+        if reader is not None:
+            readers[task] = reader
+    return readers
 
 
 #: Significance a description's LLM must show on validation to be kept: the one-sided sign test
@@ -573,20 +686,29 @@ def _stack_modalities(parts: dict[str, torch.Tensor], index: list[int] | None = 
 _LOG_WEIGHT_BOUNDS = (-10.0, 5.0)
 
 
-def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, temperature: float) -> dict:
+def _fit_fusion(
+    llm: torch.Tensor,
+    align: torch.Tensor,
+    target: torch.Tensor,
+    temperature: float,
+    press: torch.Tensor | None = None,
+) -> dict:
     """Non-negative weights of the LLM's scores (N, C) and of each modality's alignment scores
     (N, 2, C) minimising the NLL (L-BFGS on their logs): a modality that validation finds weak
     gets a small weight instead of diluting the other. ``align`` (N, 1, C): one alignment score
-    (a one-image question), whose weight comes back as ``vision``."""
+    (a one-image question), whose weight comes back as ``vision``. ``press`` (N, C): the press
+    reader's log-probabilities (:mod:`vitatouch.press`), weighed with the others as ``press``."""
     if align.shape[1] == 1:
         align = torch.cat([align, torch.zeros_like(align)], dim=1)
-    w = torch.tensor([math.log(1.0 / temperature), math.log(0.1), math.log(0.1)], requires_grad=True)
+    parts = [llm, align[:, 0], align[:, 1], *([press] if press is not None else [])]
+    start = [math.log(1.0 / temperature), math.log(0.1), math.log(0.1), math.log(0.1)][: len(parts)]
+    w = torch.tensor(start, requires_grad=True)
     opt = torch.optim.LBFGS([w], max_iter=200, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
         e = w.clamp(*_LOG_WEIGHT_BOUNDS).exp()
-        logits = e[0] * llm + e[1] * align[:, 0] + e[2] * align[:, 1]
+        logits = sum(e[i] * part for i, part in enumerate(parts))
         loss = torch.nn.functional.cross_entropy(logits, target)
         loss.backward()
         return loss
@@ -594,9 +716,10 @@ def _fit_fusion(llm: torch.Tensor, align: torch.Tensor, target: torch.Tensor, te
     with torch.enable_grad():
         opt.step(closure)
     e = w.detach().clamp(*_LOG_WEIGHT_BOUNDS).exp()
+    names = ("llm", "vision", "tactile", "press")[: len(parts)]
     if not torch.isfinite(e).all():  # a degenerate set: the LLM's scores alone, as without fusion
-        return {"llm": round(1.0 / temperature, 5), "vision": 0.0, "tactile": 0.0}
-    return {"llm": round(float(e[0]), 5), "vision": round(float(e[1]), 5), "tactile": round(float(e[2]), 5)}
+        return {n: round(1.0 / temperature, 5) if n == "llm" else 0.0 for n in names}
+    return {n: round(float(v), 5) for n, v in zip(names, e, strict=True)}
 
 
 def routing_accuracy(engine, pairs: Sequence[Pair]) -> dict[str, dict]:

@@ -29,6 +29,7 @@ from vitatouch.errors import VitaTouchError
 from vitatouch.familiarity import Familiarity, judge, temper
 from vitatouch.heads import HeadSet, encode_frame_pixels, pair_features, pool_tokens, touch_frame_pixels
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
+from vitatouch.press import PRESS_KEY, PressReader, press_features
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
 from vitatouch.routing import Router, Routing
 
@@ -110,6 +111,8 @@ class PairContext:
     tactile_background: np.ndarray | None = None
     # Its familiarity (vitatouch.familiarity.judge) under each set of references, computed once.
     familiarity: dict = field(default_factory=dict)
+    # The press's mechanics (vitatouch.press.press_features) where its clip recorded forces.
+    press: np.ndarray | None = None
 
 
 @dataclass
@@ -237,6 +240,7 @@ class Engine:
         self.model_familiarity: Familiarity | None = None
         self.adapter_familiarity: Familiarity | None = None
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
+        self._press_readers: dict[str, tuple] = {}  # task: (its meta entry, PressReader or None)
         # The material descriptions the model was trained on: a description is chosen among them
         # by the model's own scores (see describe); without them it is generated freely.
         self.descriptions: list[str] = [str(d) for d in meta.get("descriptions", [])]
@@ -472,6 +476,7 @@ class Engine:
                 m, tok_v, tok_t, None, z[None], own_shared={n: e[None] for n, e in parts.items()}
             )[0]
             ctx.raw_tactile, ctx.tactile_background = tactile, background
+            ctx.press = press_features(clip) if q_t is not None else None
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
         return ctx
 
@@ -767,16 +772,39 @@ class Engine:
             if logits is not None:
                 return torch.softmax(logits, dim=0), raw
         fusion = self.fusion.get(task)
+        press, key = self.press_scores(ctx, task, classes), task
+        if press is not None:
+            # The pair's press recorded its force: the weights fitted with the press reader.
+            fusion, key = fusion["press"], f"{task}{PRESS_KEY}"
         if fusion and len(ctx.modality_embeddings) == 1:
             # One image: the weights fitted for one image, where calibration fitted them.
             fusion = fusion.get("alone", {}).get(next(iter(ctx.modality_embeddings)), fusion)
         if fusion and ctx.embedding is not None:
             logits = fusion["llm"] * raw + self.fused_alignment(ctx, classes, fusion)
+            if press is not None:
+                logits = logits + fusion.get("press", 0.0) * press
             if float(logits.max() - logits.min()) > 0:  # weights of 0 for all it has: no score
                 # The confidence recalibrated on parts no training or selection saw, where the
                 # checkpoint has it (meta.json "calibration"): the label stays, the share moves.
-                return recalibrated(logits, self.meta.get("calibration", {}).get(task)), raw
+                calibration = self.meta.get("calibration", {})
+                return recalibrated(logits, calibration.get(key, calibration.get(task))), raw
         return self.confidence(task, raw), raw
+
+    def press_scores(self, ctx: PairContext, task: str, classes: Sequence[str]) -> torch.Tensor | None:
+        """The press reader's log-probabilities of ``classes`` for this pair
+        (:mod:`vitatouch.press`), or None where the fusion has no reader for the task or the
+        pair none to read (no touch, or a clip without forces)."""
+        info = (self.fusion.get(task) or {}).get("press")
+        if not info or ctx.press is None or "tactile" not in ctx.modality_embeddings:
+            return None
+        cached = self._press_readers.get(task)
+        if cached is None or cached[0] is not info:
+            cached = (info, PressReader.from_dict(task, info))
+            self._press_readers[task] = cached
+        reader = cached[1]
+        if reader is None or reader.classes != list(classes):
+            return None
+        return reader.log_probs(ctx.modality_embeddings["tactile"], ctx.press)
 
     @torch.no_grad()
     def _complete_features(self, ctx: PairContext, needed: set[str]) -> None:
@@ -939,9 +967,12 @@ class Engine:
         # same label first or fifth in a chat, and agrees with the station's verdict. Free
         # text follows the conversation.
         known = self.familiarity(ctx, task)
+        version = self.version_for(task)
         if task in self.tasks:
             classes = self.tasks[task]
             probs, _ = self.class_scores(ctx, task, SCORED_AS.get(task, question), classes)
+            if self.press_scores(ctx, task, classes) is not None:
+                version["press"] = True  # read with the force the rig recorded as it pressed
             # An input the calibration never covered does not get its confidence.
             probs = temper(probs, known)
             best = int(torch.argmax(probs))
@@ -968,7 +999,7 @@ class Engine:
             label,
             confidence,
             ms,
-            self.version_for(task),
+            version,
             scores,
             known,
             routing.to_dict() if routing is not None else None,

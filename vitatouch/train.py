@@ -932,7 +932,7 @@ def pretrain(
     """
     from vitatouch.checkpoint import load_checkpoint, round_to_half, save_checkpoint
     from vitatouch.config import preset
-    from vitatouch.evaluate import calibrate, fit_checkpoint_familiarity
+    from vitatouch.evaluate import calibrate, fit_checkpoint_familiarity, fit_press_readers
     from vitatouch.sim.materials import VOCABULARY
 
     cfg = cfg or TrainConfig()
@@ -1054,9 +1054,15 @@ def pretrain(
     if half:
         round_to_half(model)
     descriptions = data.candidates.get("material", [])
+    # The press reader (hardness from the force a clip recorded) is fitted on the training pairs,
+    # its weight in the fusion on validation with the rest.
+    fit_fusion = STAGE2 in STAGES[stages] and fit_references
+    readers = fit_press_readers(model, train, data.tasks, progress=progress) if fit_fusion else {}
     temperatures, fusion = (
-        calibrate(model, data.val[: cfg.calibration_pairs or None], data.tasks, descriptions)
-        if STAGE2 in STAGES[stages] and fit_references
+        calibrate(
+            model, data.val[: cfg.calibration_pairs or None], data.tasks, descriptions, press_readers=readers
+        )
+        if fit_fusion
         else ({}, {})
     )
     # What the model learnt from, so the station can say when an input is unlike it.

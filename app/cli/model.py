@@ -306,13 +306,24 @@ def cmd_fusion(args: argparse.Namespace) -> int:
     checkpoint trained before a change to the fitting rules, without training it again."""
     from vitatouch.checkpoint import default_checkpoint, load_checkpoint, update_meta
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import calibrate
+    from vitatouch.evaluate import calibrate, fit_press_readers
 
     folder = Path(args.checkpoint or default_checkpoint())
-    pairs = load_pairs(args.data, splits=("val",))
+    pairs = load_pairs(args.data, splits=("train", "val"))
     model, meta = load_checkpoint(folder)
+    tasks = meta.get("tasks", {})
+    # The press reader on the training split (where the clips recorded forces), its weight and
+    # the others' on validation.
+    readers = fit_press_readers(
+        model, [p for p in pairs if p.split == "train"], tasks, progress=not args.quiet
+    )
     temperatures, fusion = calibrate(
-        model, pairs, meta.get("tasks", {}), meta.get("descriptions", []), progress=not args.quiet
+        model,
+        [p for p in pairs if p.split == "val"],
+        tasks,
+        meta.get("descriptions", []),
+        progress=not args.quiet,
+        press_readers=readers,
     )
     if not fusion:
         raise VitaTouchError(f"{args.data}: too few validation pairs with an answer to fit a fusion on")

@@ -1,0 +1,153 @@
+"""How a checkpoint's press reader reads hardness, and how much load-cell noise it stands
+(``python -m benchmarks.press_reader --data D [--checkpoint C] [--split test] [--json OUT]``).
+
+The reader (:mod:`vitatouch.press`) reads a pair's tactile embedding and the force its rig
+recorded each frame of the press. VitaSim's forces are the contact model's, to the millinewton; a
+station's load cell or robot wrist sensor reads them with noise. This encodes each pair of the
+split once (the tactile path only, no LLM) and scores the checkpoint's reader on the forces as
+recorded and with Gaussian noise of each ``--noise`` standard deviation (N) added to every
+frame's force, the same draws for every reader; and, for the reader's share of the answer, the
+same embedding with the forces left out is what the fusion without the reader answers
+(``vitatouch eval`` reports that). Pairs whose noisy press no longer reads as one (a force that
+never rises) are counted, not scored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+NOISE_N = (0.0, 0.01, 0.03, 0.1, 0.3)
+
+
+@torch.no_grad()
+def run(
+    data: Path, checkpoint: Path | None = None, split: str = "test", noise=NOISE_N, seed: int = 0
+) -> dict:
+    """The reader's accuracy (and balanced accuracy) on ``split`` at each noise level."""
+    from vitatouch.checkpoint import default_checkpoint, load_checkpoint
+    from vitatouch.data import load_pairs
+    from vitatouch.errors import VitaTouchError
+    from vitatouch.evaluate import _images, pair_clip
+    from vitatouch.press import PressReader, press_features
+    from vitatouch.tactile.clip import Clip
+
+    folder = Path(checkpoint or default_checkpoint())
+    model, meta = load_checkpoint(folder)
+    info = meta.get("fusion", {}).get("hardness", {}).get("press")
+    reader = PressReader.from_dict("hardness", info) if info else None
+    if reader is None:
+        raise VitaTouchError(f"{folder} has no press reader (fit one with: vitatouch fusion --data D)")
+    pairs = [p for p in load_pairs(data, splits=(split,)) if p.tactile_clip is not None]
+    pairs = [
+        p for p in pairs if p.questions.get("hardness") and p.questions["hardness"].answer in reader.classes
+    ]
+    if not pairs:
+        raise VitaTouchError(f"{data}: no {split} pair with a press clip and a hardness answer")
+    t0 = time.perf_counter()
+    rows = []
+    model.eval()
+    for pair in pairs:
+        clip = pair_clip(pair, ("tactile",), model)
+        _, tac, bg = _images(pair, ("tactile",))
+        queries, _ = model.encode_touches([(tac if tac is not None else clip.contact, bg, clip)])
+        rows.append(
+            (
+                model.shared_embedding(queries, "tactile")[0],
+                clip,
+                reader.classes.index(pair.questions["hardness"].answer),
+            )
+        )
+    encode_s = time.perf_counter() - t0
+    rng = np.random.default_rng(seed)
+    draws = [rng.standard_normal(len(c.forces)) if c.forces else None for _, c, _ in rows]
+    levels = []
+    for sigma in noise:
+        got, truth, unread = [], [], 0
+        for (emb, clip, y), z in zip(rows, draws, strict=True):
+            forces = None if clip.forces is None else list(np.asarray(clip.forces) + sigma * z)
+            feats = press_features(Clip(clip.frames, clip.fps, forces))
+            if feats is None:
+                unread += 1
+                continue
+            got.append(int(reader.log_probs(emb, feats).argmax()))
+            truth.append(y)
+        got, truth = np.array(got), np.array(truth)
+        recalls = [
+            float((got[truth == c] == c).mean()) for c in range(len(reader.classes)) if (truth == c).any()
+        ]
+        levels.append(
+            {
+                "noise_n": sigma,
+                "pairs": len(got),
+                "unread": unread,
+                "accuracy": round(float((got == truth).mean()), 4) if len(got) else None,
+                "balanced_accuracy": round(float(np.mean(recalls)), 4) if recalls else None,
+            }
+        )
+    return {
+        "checkpoint": meta.get("id"),
+        "data": str(data),
+        "split": split,
+        "pairs": len(rows),
+        "reader_val": reader.val,
+        "fusion_val": info.get("val"),
+        "levels": levels,
+        "encode_s": round(encode_s, 1),
+    }
+
+
+def markdown(result: dict) -> str:
+    lines = [
+        f"Press reader of {result['checkpoint']} on {result['pairs']} {result['split']} pairs",
+        "",
+        "| load-cell noise (N, per frame) | pairs read | accuracy | balanced accuracy |",
+        "|---|---|---|---|",
+    ]
+    for r in result["levels"]:
+        acc = "n/a" if r["accuracy"] is None else f"{100 * r['accuracy']:.2f}%"
+        bal = "n/a" if r["balanced_accuracy"] is None else f"{100 * r['balanced_accuracy']:.2f}%"
+        lines.append(f"| {r['noise_n']:g} | {r['pairs']} ({r['unread']} not a press) | {acc} | {bal} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vitatouch.errors import VitaTouchError
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.press_reader", description=__doc__.split("\n")[0])
+    ap.add_argument(
+        "--data", type=Path, required=True, help="a dataset whose clips recorded forces (vitatouch sim)"
+    )
+    ap.add_argument("--checkpoint", type=Path, help="checkpoint folder (default: the shipped default)")
+    ap.add_argument("--split", default="test")
+    ap.add_argument(
+        "--noise", default=",".join(f"{n:g}" for n in NOISE_N), help="noise levels (N), comma-separated"
+    )
+    ap.add_argument("--json", type=Path, help="write the result here")
+    args = ap.parse_args(argv)
+    try:
+        noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
+        if not noise or any(not np.isfinite(v) or v < 0 for v in noise):
+            raise ValueError
+    except ValueError:
+        print(f"--noise takes non-negative numbers separated by commas, got {args.noise!r}", file=sys.stderr)
+        return 2
+    try:
+        result = run(args.data, args.checkpoint, args.split, noise)
+    except VitaTouchError as exc:
+        print(f"benchmarks.press_reader: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

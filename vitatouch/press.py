@@ -1,0 +1,182 @@
+"""Reading how a part gives under the press: the force the rig measured, beside what touch shows.
+
+Hardness is how a part gives under a growing force. A station's press moves the sensor in at a
+steady speed and, where the rig has a load cell, records the contact force of every frame
+(:attr:`vitatouch.tactile.clip.Clip.forces`). The gel and the part compress in series, so at the
+same approach speed a soft part's force rises more slowly than a hard one's of the same contact:
+the force's rate at the deepest frame is the pair's stiffness times the speed. How much contact
+carries that force (a flat face, a curved one, an edge) is what the frames show, and the model's
+tactile embedding holds it. The frames alone cannot tell a part's give from the gel's: the
+imprint of a part a few times stiffer than the gel grows almost as fast as a rigid one's, within
+the spread of approach speeds between cells (VitaSim's cork, neoprene and silicone sheet, 1.7 to
+2.4 times the gel's stiffness, were read Hard on every touch by the shipped default).
+
+:class:`PressReader` is a logistic model of a closed-set task (hardness) on the pair's tactile
+shared-space embedding and :func:`press_features` of its clip, fitted on the training split
+(:func:`fit_press_reader`); the checkpoint's fusion gives its log-probabilities a weight fitted
+on validation (:func:`vitatouch.evaluate.calibrate`, meta.json ``fusion.<task>.press``). A clip
+without forces (a hand-held capture, a sensor without a load cell), a single frame, or a press
+whose force never rises leaves the fusion as it was.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+#: Closed-set tasks the press reader answers: how a part gives is its hardness.
+PRESS_TASKS = ("hardness",)
+#: What :func:`press_features` returns, in order.
+PRESS_FEATURES = (
+    "log_force_n",
+    "log_force_rate_n_per_s",
+    "log_rate_first_over_last",
+    "force_midway_share",
+    "duration_s",
+)
+#: Suffix of a task's key in meta.json's ``calibration`` for its confidence map with the press
+#: reader in (``hardness+press``); the task's own key stays the map of pairs without forces.
+PRESS_KEY = "+press"
+#: Frames at each end of the press a force's rate is fitted over (a least-squares slope).
+RATE_FRAMES = 4
+#: Smallest force (N) and rate (N/s) taken as a press: a rig reading noise reads no press.
+MIN_FORCE_N = 0.05
+MIN_RATE_N_S = 0.05
+
+
+def _rate(forces: np.ndarray, fps: float) -> float:
+    t = np.arange(len(forces), dtype=np.float64) / fps
+    return float(np.polyfit(t, forces, 1)[0]) if len(forces) > 1 else 0.0
+
+
+def press_features(clip) -> np.ndarray | None:
+    """The press's mechanics from a clip's forces (:data:`PRESS_FEATURES`): the log of the
+    deepest frame's force (N); the log of the force's rate there (N/s, the least-squares slope
+    of the last :data:`RATE_FRAMES` frames), the stiffness of gel and part in series times the
+    approach speed; the log of the rate over the first frames against the last (how the contact
+    grows: a flat face presses at one stiffness, a curved one stiffens as its contact widens); the
+    share of the final force reached midway through the clip; and the clip's duration (s).
+
+    None when there is nothing to read: no clip, no forces or no frame rate recorded, fewer than
+    two frames, or a force that never rises (non-finite values included)."""
+    forces = getattr(clip, "forces", None)
+    fps = getattr(clip, "fps", None)
+    if clip is None or not forces or not fps or len(forces) < 2:
+        return None
+    f = np.asarray(forces, dtype=np.float64)
+    if not np.isfinite(f).all() or not math.isfinite(float(fps)) or fps <= 0:
+        return None
+    fps = float(fps)
+    n = len(f)
+    last = _rate(f[-min(n, RATE_FRAMES) :], fps)
+    first = _rate(f[: max(2, min(n - 1, RATE_FRAMES))], fps)
+    if f[-1] < MIN_FORCE_N or last < MIN_RATE_N_S:
+        return None
+    return np.array(
+        [
+            math.log(f[-1]),
+            math.log(last),
+            math.log(max(first, 0.01 * last) / last),
+            float(f[n // 2] / f[-1]),
+            (n - 1) / fps,
+        ],
+        dtype=np.float64,
+    )
+
+
+@dataclass
+class PressReader:
+    """A logistic model of ``task``'s ``classes`` on [tactile embedding, press features],
+    standardised by ``mean`` and ``scale``; ``coef`` (C, D) and ``intercept`` (C,) (a two-class
+    fit is stored as its two rows, the second the first's negation). ``val`` records what it
+    measured where it was fitted."""
+
+    task: str
+    classes: list[str]
+    mean: list[float]
+    scale: list[float]
+    coef: list[list[float]]
+    intercept: list[float]
+    val: dict | None = None
+
+    @property
+    def dim(self) -> int:
+        return len(self.mean)
+
+    def log_probs(self, embedding: torch.Tensor, features: np.ndarray) -> torch.Tensor:
+        """(C,) log-probabilities of the classes for one pair."""
+        x = np.concatenate([embedding.detach().float().cpu().numpy().ravel(), np.asarray(features, float)])
+        if x.shape[0] != self.dim:
+            raise ValueError(f"press reader of {self.task} reads {self.dim} values, got {x.shape[0]}")
+        z = (x - np.asarray(self.mean)) / np.asarray(self.scale)
+        logits = np.asarray(self.coef) @ z + np.asarray(self.intercept)
+        return torch.log_softmax(torch.tensor(logits, dtype=torch.float32), dim=0)
+
+    def to_dict(self) -> dict:
+        out = {
+            "classes": list(self.classes),
+            "features": ["tactile embedding", *PRESS_FEATURES],
+            "mean": [round(float(v), 6) for v in self.mean],
+            "scale": [round(float(v), 6) for v in self.scale],
+            "coef": [[round(float(v), 6) for v in row] for row in self.coef],
+            "intercept": [round(float(v), 6) for v in self.intercept],
+        }
+        if self.val is not None:
+            out["val"] = self.val
+        return out
+
+    @classmethod
+    def from_dict(cls, task: str, info: dict) -> PressReader | None:
+        """The reader meta.json describes, or None where the entry is unusable (the fusion then
+        answers without it, as for a clip without forces)."""
+        try:
+            reader = cls(
+                task,
+                [str(c) for c in info["classes"]],
+                [float(v) for v in info["mean"]],
+                [float(v) for v in info["scale"]],
+                [[float(v) for v in row] for row in info["coef"]],
+                [float(v) for v in info["intercept"]],
+                info.get("val"),
+            )
+        except (KeyError, TypeError, ValueError):
+            return None
+        d, c = reader.dim, len(reader.classes)
+        if (
+            c < 2
+            or len(reader.scale) != d
+            or len(reader.coef) != c
+            or any(len(r) != d for r in reader.coef)
+            or len(reader.intercept) != c
+        ):
+            return None
+        return reader
+
+
+#: The reader's L2 strength (sklearn's C): the embedding has hundreds of dimensions and a
+#: training split some thousands of pairs.
+READER_C = 0.1
+
+
+def fit_press_reader(
+    task: str, classes: list[str], embeddings: np.ndarray, features: np.ndarray, answers: np.ndarray
+) -> PressReader | None:
+    """Fit the reader on training pairs: ``embeddings`` (N, d) their tactile shared-space
+    embeddings, ``features`` (N, 2) :func:`press_features`, ``answers`` (N,) class indices.
+    None where the pairs cannot fit one (fewer than 8, or a class missing)."""
+    from sklearn.linear_model import LogisticRegression
+
+    answers = np.asarray(answers)
+    if len(answers) < 8 or len(set(answers.tolist())) < len(classes):
+        return None
+    x = np.concatenate([np.asarray(embeddings, float), np.asarray(features, float)], axis=1)
+    mean, scale = x.mean(0), x.std(0) + 1e-6
+    fit = LogisticRegression(C=READER_C, max_iter=5000).fit((x - mean) / scale, answers)
+    coef, intercept = fit.coef_, fit.intercept_
+    if len(classes) == 2:  # sklearn keeps one row for two classes: the second class's logit
+        coef = np.stack([-coef[0] / 2, coef[0] / 2])
+        intercept = np.array([-intercept[0] / 2, intercept[0] / 2])
+    return PressReader(task, list(classes), mean.tolist(), scale.tolist(), coef.tolist(), intercept.tolist())
