@@ -302,8 +302,9 @@ def cmd_familiarity(args: argparse.Namespace) -> int:
 
 def cmd_fusion(args: argparse.Namespace) -> int:
     """Refit a checkpoint's fusion weights (and the temperatures they start from) on the
-    validation split of the dataset it was trained on, as pretrain does at its end: for a
-    checkpoint trained before a change to the fitting rules, without training it again."""
+    validation split of the dataset it was trained on, and a clip model's press reader on its
+    training split (:func:`vitatouch.evaluate.fit_press_readers`), as pretrain does at its end:
+    for a checkpoint trained before a change to the fitting rules, without training it again."""
     from vitatouch.checkpoint import default_checkpoint, load_checkpoint, update_meta
     from vitatouch.data import load_pairs
     from vitatouch.evaluate import calibrate, fit_press_readers
@@ -540,9 +541,10 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "fusion",
-        help="refit a checkpoint's fusion weights on its training set's val split (pretrain does it too)",
+        help="refit a checkpoint's fusion weights on its training set's val split, and a clip model's "
+        "press reader on its train split (pretrain does it too)",
     )
-    meta_fit_args(p, "the dataset the checkpoint was trained on (its val split is read)")
+    meta_fit_args(p, "the dataset the checkpoint was trained on (its train and val splits are read)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_fusion)
 

@@ -58,6 +58,8 @@ def _badge(
     version = html.escape(str(model.get("checkpoint") or "?"))
     if model.get("adapter"):
         version += f" + {html.escape(str(model['adapter']))}"
+    if model.get("press"):  # the answer read the force the rig recorded as it pressed
+        version = f"read with the press's force · {version}"
     # An input unlike what the model learnt is marked on the badge itself, in red.
     odd = ""
     if familiarity is not None and not familiarity["familiar"]:

@@ -401,7 +401,10 @@ def test_the_chats_defect_answer_and_the_verdict_show_the_same_two_figures():
     html = _verdict_html(v)
     assert "P(defect) 68%" in html and "most likely Scratch (36%)" in html
     hard = Answer("Hard", "hardness", "Hard", 0.9, 10.0, {"checkpoint": "c", "adapter": None}, {"Hard": 0.9})
-    assert "any defect" not in _answer_text(hard)
+    assert "any defect" not in _answer_text(hard) and "press's force" not in _answer_text(hard)
+    # A hardness answer read with the force its press recorded says so on its badge.
+    pressed = Answer("Soft", "hardness", "Soft", 0.9, 10.0, {"checkpoint": "c", "press": True}, {"Soft": 0.9})
+    assert "read with the press's force" in _answer_text(pressed)
 
 
 @pytest.mark.parametrize("fmt", ["parquet", "jsonl"])
