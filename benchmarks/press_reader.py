@@ -4,12 +4,11 @@
 The reader (:mod:`vitatouch.press`) reads a pair's tactile embedding and the force its rig
 recorded each frame of the press. VitaSim's forces are the contact model's, to the millinewton; a
 station's load cell or robot wrist sensor reads them with noise. This encodes each pair of the
-split once (the tactile path only, no LLM) and scores the checkpoint's reader on the forces as
-recorded and with Gaussian noise of each ``--noise`` standard deviation (N) added to every
-frame's force, the same draws for every reader; and, for the reader's share of the answer, the
-same embedding with the forces left out is what the fusion without the reader answers
-(``vitatouch eval`` reports that). Pairs whose noisy press no longer reads as one (a force that
-never rises) are counted, not scored.
+split once (the tactile path only, no LLM) and scores the checkpoint's reader alone on the forces
+as recorded and with Gaussian noise of each ``--noise`` standard deviation (N) added to every
+frame's force (one draw of noise a frame, scaled to each level). What the whole fusion answers with
+and without the forces is ``vitatouch eval``'s to report. Pairs whose noisy press no longer reads
+as one (a force that never rises) are counted, not scored.
 """
 
 from __future__ import annotations
@@ -34,7 +33,7 @@ def run(
     from vitatouch.checkpoint import default_checkpoint, load_checkpoint
     from vitatouch.data import load_pairs
     from vitatouch.errors import VitaTouchError
-    from vitatouch.evaluate import _images, pair_clip
+    from vitatouch.evaluate import pair_clip, pair_tactile_embedding
     from vitatouch.press import PressReader, press_features
     from vitatouch.tactile.clip import Clip
 
@@ -55,15 +54,8 @@ def run(
     model.eval()
     for pair in pairs:
         clip = pair_clip(pair, ("tactile",), model)
-        _, tac, bg = _images(pair, ("tactile",))
-        queries, _ = model.encode_touches([(tac if tac is not None else clip.contact, bg, clip)])
-        rows.append(
-            (
-                model.shared_embedding(queries, "tactile")[0],
-                clip,
-                reader.classes.index(pair.questions["hardness"].answer),
-            )
-        )
+        answer = reader.classes.index(pair.questions["hardness"].answer)
+        rows.append((pair_tactile_embedding(model, pair, clip), clip, answer))
     encode_s = time.perf_counter() - t0
     rng = np.random.default_rng(seed)
     draws = [rng.standard_normal(len(c.forces)) if c.forces else None for _, c, _ in rows]
@@ -96,7 +88,6 @@ def run(
         "data": str(data),
         "split": split,
         "pairs": len(rows),
-        "reader_val": reader.val,
         "fusion_val": info.get("val"),
         "levels": levels,
         "encode_s": round(encode_s, 1),

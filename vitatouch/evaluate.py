@@ -586,6 +586,15 @@ def _fit_press_fusion(reader, pressed: dict, task: str, weights: dict, temperatu
 
 
 @torch.no_grad()
+def pair_tactile_embedding(model, pair: Pair, clip) -> torch.Tensor:
+    """The pair's tactile shared-space embedding (d,), as :meth:`Engine.encode` computes it
+    for the pair's touch and press ``clip``, through the tactile path alone (no LLM)."""
+    _, tac, bg = _images(pair, ("tactile",))
+    queries, _ = model.encode_touches([(tac if tac is not None else clip.contact, bg, clip)])
+    return model.shared_embedding(queries, "tactile")[0]
+
+
+@torch.no_grad()
 def fit_press_readers(
     model, pairs: Sequence[Pair], tasks: dict[str, list[str]], *, progress: bool = False
 ) -> dict:
@@ -614,9 +623,7 @@ def fit_press_readers(
             features = press_features(clip)
             if features is None:
                 continue
-            _, tac, bg = _images(pair, ("tactile",))
-            queries, _ = model.encode_touches([(tac if tac is not None else clip.contact, bg, clip)])
-            embedding = model.shared_embedding(queries, "tactile")[0].float().numpy()
+            embedding = pair_tactile_embedding(model, pair, clip).float().numpy()
             for task, answer in answers.items():
                 rows[task].append((embedding, features, wanted[task].index(answer)))
     finally:

@@ -165,7 +165,7 @@ def fit_press_reader(
     task: str, classes: list[str], embeddings: np.ndarray, features: np.ndarray, answers: np.ndarray
 ) -> PressReader | None:
     """Fit the reader on training pairs: ``embeddings`` (N, d) their tactile shared-space
-    embeddings, ``features`` (N, 2) :func:`press_features`, ``answers`` (N,) class indices.
+    embeddings, ``features`` (N, 5) :func:`press_features`, ``answers`` (N,) class indices.
     None where the pairs cannot fit one (fewer than 8, or a class missing)."""
     from sklearn.linear_model import LogisticRegression
 
