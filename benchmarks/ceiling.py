@@ -21,7 +21,9 @@ cannot reach it:
   generated as ``bench adapt`` does. And the same on each product line alone
   (``defects_lines``): trained on the line's training and validation parts, tested on the
   held-out parts ``bench adapt`` tests on (``$VITATOUCH_BENCH_CEILING_LINES``: which lines,
-  default ``bench adapt``'s four; ``$VITATOUCH_BENCH_LINES_DIR`` keeps their sets). On the same
+  default ``bench adapt``'s four; ``$VITATOUCH_BENCH_LINES_DIR`` keeps their sets); with
+  ``$VITATOUCH_BENCH_CEILING_DEFORMATION=1`` again on VitaSim's ground-truth gel deformation of
+  the same touches (``defects_lines_deformation``), where the sensor's optics lose nothing. On the same
   lines, the mixed-data reference's encoder, frozen, is probed few-shot on ``bench adapt``'s own
   K examples beside the ImageNet encoder (``line_probes``): does an encoder trained to see
   defects elsewhere let a few examples find a line's?
@@ -37,6 +39,7 @@ import random
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +92,40 @@ def _press(data: Path, row: dict, size: tuple[int, int], frames: int) -> tuple[n
     ]
     pad = frames - len(ims)
     return np.stack([ims[0]] * pad + ims), np.array([positions[0]] * pad + positions, np.int64)
+
+
+#: What the per-line defect reference reads (:func:`line_defects`): the touch difference the
+#: model reads, or VitaSim's ground-truth gel deformation (no optics, no noise, no markers).
+SOURCES = ("difference", "deformation")
+
+
+def deformation_image(height_mm: np.ndarray) -> np.ndarray:
+    """A gel deformation map (mm) as an RGB uint8 image an ImageNet encoder can read: its detail
+    (the map less its 8-pixel Gaussian blur, 1/1500 mm a level about 128), its depth (1/600 mm
+    a level) and its Laplacian (1/4000 a level about 128). Each channel clips: a pit or crack
+    deeper than the grit saturates, as a defect should."""
+    import cv2
+
+    h = np.nan_to_num(height_mm.astype(np.float32))
+    detail = h - cv2.GaussianBlur(h, (0, 0), 8)
+    curv = cv2.Laplacian(h, cv2.CV_32F)
+    img = np.stack([128 + detail * 1500, h * 600, 128 + curv * 4000], -1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _deformation(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
+    """A pair's ground-truth gel deformation (``heightmaps/<pair>.npy``, written by ``vitatouch
+    sim --heightmaps``) as :func:`deformation_image` draws it, resized to ``size``."""
+    import cv2
+
+    path = data / "heightmaps" / f"{row['pair_id']}.npy"
+    if not path.is_file():
+        from vitatouch.errors import VitaTouchError
+
+        raise VitaTouchError(
+            f"{path} is missing: the deformation reference needs a set written with --heightmaps"
+        )
+    return cv2.resize(deformation_image(np.load(path)), size, interpolation=cv2.INTER_AREA)
 
 
 def _rgb(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
@@ -258,8 +295,10 @@ def _presence(
     epochs: int,
     seed: int,
     label: str,
+    source: str = "difference",
 ):
     """EfficientNet-Lite0 fine-tuned end to end on the touch difference at the frame's full size
+    (or, ``source="deformation"``, on the ground-truth gel deformation: :func:`_deformation`)
     for defect presence on ``train`` (dataset folder, row) pairs, scored on ``test`` after each
     epoch: balanced accuracy and AUROC. Returns (the figures, the trained network)."""
     import torch
@@ -273,8 +312,9 @@ def _presence(
     objects = {"train": _objects(train), "test": _objects(test)}  # all of them, before quick's cut
     if quick:  # a few pairs of each set, small frames, one epoch
         train, test, epochs, wh = train[:8] + train[-8:], test[:8], 1, (80, 60)
-    x_train = np.stack([_touch(d, r, wh) for d, r in train])
-    x_test = np.stack([_touch(d, r, wh) for d, r in test])
+    read = {"difference": _touch, "deformation": _deformation}[source]
+    x_train = np.stack([read(d, r, wh) for d, r in train])
+    x_test = np.stack([read(d, r, wh) for d, r in test])
     y_train = np.array([r["labels"]["defect"] != "Normal" for _, r in train], dtype=np.float32)
     y_test = np.array([r["labels"]["defect"] != "Normal" for _, r in test], dtype=np.float32)
 
@@ -328,6 +368,7 @@ def _presence(
         )
         print(f"bench ceiling: {label}, epoch {epoch}: {history[-1]}", file=sys.stderr, flush=True)
     return {
+        "source": source,
         "train_pairs": len(train),
         "train_defective": int(y_train.sum()),
         "train_objects": objects["train"],
@@ -451,21 +492,82 @@ def defects(
             tmp_d.cleanup()
 
 
-def line_defects(line: str, data: Path, *, quick: bool = False, epochs: int = 8, seed: int = 0) -> dict:
+def line_defects(
+    line: str,
+    data: Path,
+    *,
+    quick: bool = False,
+    epochs: int = 8,
+    seed: int = 0,
+    source: str = "difference",
+) -> dict:
     """Defect presence from touch alone on one product line: trained on every pair of the line's
     training and validation parts (the pool ``bench adapt`` draws its K examples from, 20 to 70
     times a few-shot run's), tested on its held-out parts, the pairs ``bench adapt`` tests on.
     Whether a touch encoder trained on the line's own surface can see its defects at all.
-    ``data``: the line's set (``benchmarks.adapt._dataset``)."""
+    ``data``: the line's set (``benchmarks.adapt._dataset``). ``source="deformation"`` reads
+    VitaSim's ground-truth gel deformation instead of the frame (the set written with
+    heightmaps, :func:`_deformation_set`): what a reader would reach if the sensor's optics
+    lost nothing, which tells the frame's limit from the geometry's."""
     from benchmarks.adapt import pair_rows
 
+    if source not in SOURCES:
+        raise ValueError(f"unknown source {source!r}: {', '.join(SOURCES)}")
     rows = pair_rows(data)
     train = [(data, r) for r in rows if r["split"] != "test"]
     test = [(data, r) for r in rows if r["split"] == "test"]
+    label = f"defects on {line}" + ("" if source == "difference" else f" ({source})")
     return {
         "line": line,
-        **_presence(train, test, quick=quick, epochs=epochs, seed=seed, label=f"defects on {line}")[0],
+        **_presence(train, test, quick=quick, epochs=epochs, seed=seed, label=label, source=source)[0],
     }
+
+
+def _deformation_set(line: str, data: Path) -> tuple[Path, object]:
+    """The line's set with its ground-truth deformation maps: ``data`` itself where it has every
+    pair's map, else the same set written again with them into a temporary folder (about 260 MB
+    for ``bench adapt``'s 840 pairs): its datasheet's seed, size and sensor units give the same
+    parts, touches, labels and splits (checked), since the maps draw nothing at random.
+
+    Raises:
+        VitaTouchError: the set's datasheet is unreadable, or the set written again differs.
+    """
+    import json
+
+    from benchmarks.adapt import pair_rows
+    from vitatouch.errors import VitaTouchError
+    from vitatouch.sim.writer import SimConfig, write_dataset
+
+    rows = pair_rows(data)
+    if all((data / "heightmaps" / f"{r['pair_id']}.npy").is_file() for r in rows):
+        return data, None
+    try:
+        sheet = json.loads((data / "datasheet.json").read_text())
+        cfg = SimConfig(
+            objects=int(sheet["objects"]), pairs_per_object=int(sheet["pairs_per_object"]),
+            seed=int(sheet["seed"]), sensor=str(sheet["sensor"]), sensor_units=int(sheet["sensor_units"]),
+            defect_rate=float(sheet["defect_rate"]), baselines=False, clips=False, heightmaps=True,
+            line=line,
+        )  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise VitaTouchError(
+            f"{data}: cannot tell how the set was made ({exc}); write it with --heightmaps"
+        ) from None
+    tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-ceiling-")
+    out = Path(tmp.name) / line
+    write_dataset(out, cfg, progress=False)
+
+    def key(rs: list[dict]) -> list:
+        return [(r["pair_id"], r["split"], r["labels"]["defect_site"]) for r in rs]
+
+    first = rows[0]["tactile"] if rows else None
+    same_frame = first is None or (out / first).read_bytes() == (data / first).read_bytes()
+    if key(pair_rows(out)) != key(rows) or not same_frame:
+        tmp.cleanup()
+        raise VitaTouchError(
+            f"{data}: written again with heightmaps, the set differs; write it with --heightmaps"
+        )
+    return out, tmp
 
 
 def _env_lines(quick: bool) -> tuple[str, ...]:
@@ -498,12 +600,25 @@ def _env_count(name: str, default: int, least: int) -> int:
     return value
 
 
+def _env_flag(name: str) -> bool:
+    """``1``/``yes``/``true`` or ``0``/``no``/``false`` (or unset: False) from the environment;
+    anything else is refused in one line before any data is generated."""
+    raw = (os.environ.get(name) or "0").strip().lower()
+    if raw not in ("0", "1", "no", "yes", "false", "true"):
+        from vitatouch.errors import VitaTouchError
+
+        raise VitaTouchError(f"{name} takes 1 or 0, not {raw!r}")
+    return raw in ("1", "yes", "true")
+
+
 def run(*, quick: bool = False) -> dict:
     """Both measurements on one property set (generated once when not given); the properties
     also on the press where the set has clips (``properties_press``, the default model's five
     frames). ``$VITATOUCH_BENCH_CEILING_EPOCHS`` and ``$VITATOUCH_BENCH_CEILING_SIZE`` shorten
     the properties half (6 epochs at 224 px by default); ``$VITATOUCH_BENCH_CEILING_LINES`` names
-    the product lines of the per-line defect reference (``defects_lines``, :func:`line_defects`)."""
+    the product lines of the per-line defect reference (``defects_lines``, :func:`line_defects`);
+    ``$VITATOUCH_BENCH_CEILING_DEFORMATION=1`` also trains it on each line's ground-truth gel
+    deformation (``defects_lines_deformation``)."""
     from benchmarks.adapt import _dataset, pair_rows
     from vitatouch.tactile.clip import DEFAULT_FRAMES
 
@@ -512,6 +627,7 @@ def run(*, quick: bool = False) -> dict:
         "size": _env_count("VITATOUCH_BENCH_CEILING_SIZE", 224, 32),
     }
     lines = _env_lines(quick)
+    deformation = _env_flag("VITATOUCH_BENCH_CEILING_DEFORMATION")
     data, tmp = _property_data(quick)
     line_sets: dict[str, tuple[Path, object]] = {}
     try:
@@ -530,8 +646,108 @@ def run(*, quick: bool = False) -> dict:
             out["defects_lines"] = {
                 line: line_defects(line, folder, quick=quick) for line, folder in sets.items()
             }
+        if sets and deformation:
+            out["defects_lines_deformation"] = {}
+            for line, folder in sets.items():
+                folder, t = _deformation_set(line, folder)
+                try:
+                    out["defects_lines_deformation"][line] = line_defects(
+                        line, folder, quick=quick, source="deformation"
+                    )
+                finally:
+                    if t is not None:
+                        t.cleanup()
         return out
     finally:
         for t in (tmp, *(t for _, t in line_sets.values())):
             if t is not None:
                 t.cleanup()
+
+
+def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8, quick: bool = False) -> dict:
+    """The per-line defect reference alone (no property or mixed-set half): for each line
+    (``bench adapt``'s set, kept in ``$VITATOUCH_BENCH_LINES_DIR`` when set) and each source
+    (:data:`SOURCES`), :func:`line_defects`. ``{line: {source: result}}``."""
+    from benchmarks.adapt import _dataset
+
+    out: dict = {}
+    for line in lines:
+        folder, tmp = _dataset(line)
+        try:
+            for source in sources:
+                data, t = _deformation_set(line, folder) if source == "deformation" else (folder, None)
+                try:
+                    out.setdefault(line, {})[source] = line_defects(
+                        line, data, quick=quick, epochs=epochs, source=source
+                    )
+                finally:
+                    if t is not None:
+                        t.cleanup()
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
+    return out
+
+
+def lines_markdown(result: dict) -> str:
+    """:func:`lines_only`'s result as a table: balanced accuracy and AUROC after each epoch."""
+    out = ["| line | reads | " + " | ".join(f"epoch {h['epoch']}" for h in _first_history(result)) + " |"]
+    out.append("|---|---|" + "---|" * len(_first_history(result)))
+    for line, by_source in result.items():
+        for source, r in by_source.items():
+            cells = [
+                f"{h['balanced_accuracy']:.3f} ({h['auroc'] if h['auroc'] is not None else '-'})"
+                for h in r["epochs"]
+            ]
+            out.append(f"| {line} | {source} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n\n(balanced accuracy on the held-out parts, AUROC in brackets)"
+
+
+def _first_history(result: dict) -> list:
+    for by_source in result.values():
+        for r in by_source.values():
+            return r["epochs"]
+    return []
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m benchmarks.ceiling``: the per-line defect reference alone, on the frame the
+    model reads and on VitaSim's ground-truth deformation (``vitatouch bench ceiling`` runs the
+    whole benchmark)."""
+    import argparse
+    import json
+
+    from vitatouch.errors import VitaTouchError
+
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.ceiling",
+        description="The per-line supervised defect reference (touch difference, true deformation).",
+    )
+    ap.add_argument("--lines", default="cast_iron_housing", help="product lines, comma-separated")
+    ap.add_argument(
+        "--source", default=",".join(SOURCES), help=f"what it reads, comma-separated: {', '.join(SOURCES)}"
+    )
+    ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument("--json", type=Path, help="write the result here")
+    args = ap.parse_args(argv)
+    sources = tuple(dict.fromkeys(s.strip() for s in args.source.split(",") if s.strip()))
+    if not sources or set(sources) - set(SOURCES) or args.epochs < 1:
+        print(
+            f"--source takes {', '.join(SOURCES)} and --epochs a whole number of at least 1", file=sys.stderr
+        )
+        return 2
+    try:
+        from vitatouch.sim.lines import parse_lines
+
+        result = lines_only(parse_lines(args.lines, "--lines"), sources, epochs=args.epochs)
+    except VitaTouchError as exc:
+        print(f"benchmarks.ceiling: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(lines_markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

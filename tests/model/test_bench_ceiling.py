@@ -119,3 +119,87 @@ def test_a_bad_shortening_is_refused_before_anything_is_generated(monkeypatch, t
         VitaTouchError, match="VITATOUCH_BENCH_CEILING_EPOCHS must be a whole number of at least 1"
     ):
         ceiling.run(quick=True)
+
+
+def test_a_deformation_image_saturates_a_pit_deeper_than_the_grit():
+    import numpy as np
+
+    h = np.full((48, 64), 0.1, np.float32)
+    h[20:24, 30:34] = 0.0  # a pit the gel cannot follow: no deformation there
+    img = ceiling.deformation_image(h)
+    assert img.shape == (48, 64, 3) and img.dtype == np.uint8
+    assert img[22, 32, 0] < 40 and abs(int(img[5, 5, 0]) - 128) <= 1  # detail: the pit, flat elsewhere
+    assert img[5, 5, 1] == 60 and img[22, 32, 1] == 0  # depth, 1/600 mm a level
+
+
+def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_path, monkeypatch):
+    """``VITATOUCH_BENCH_CEILING_DEFORMATION=1``: the per-line reference again on VitaSim's
+    ground-truth deformation, on the same parts and touches; a kept set without maps is
+    written again with them (the same pairs), and a missing map is one line."""
+    import json
+
+    from benchmarks.adapt import pair_rows
+
+    line = _sim(tmp_path / "lines" / "ceramic_tile", 8, line="ceramic_tile", clips=False)
+    monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
+    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(_sim(tmp_path / "props", 3)))
+    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(_sim(tmp_path / "defects", 4)))
+    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_LINES", "ceramic_tile")
+    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_DEFORMATION", "1")
+    result = ceiling.run(quick=True)
+    frame, truth = (
+        result["defects_lines"]["ceramic_tile"],
+        result["defects_lines_deformation"]["ceramic_tile"],
+    )
+    assert frame["source"] == "difference" and truth["source"] == "deformation" and len(truth["epochs"]) == 1
+    for k in ("train_objects", "test_objects", "train_pairs", "test_pairs"):
+        assert truth[k] == frame[k]
+    assert 0.0 <= truth["balanced_accuracy_last"] <= 1.0
+    assert not (line / "heightmaps").exists()  # the kept set is left as it was
+
+    # a set written with its maps is read as it is
+    with_maps = _sim(tmp_path / "maps", 8, line="ceramic_tile", clips=False, heightmaps=True)
+    assert ceiling._deformation_set("ceramic_tile", with_maps) == (with_maps, None)
+    row = pair_rows(with_maps)[0]
+    assert ceiling._deformation(with_maps, row, (64, 48)).shape == (48, 64, 3)
+    (with_maps / "heightmaps" / f"{row['pair_id']}.npy").unlink()
+    with pytest.raises(
+        VitaTouchError, match=r"is missing: the deformation reference needs a set written with --heightmaps"
+    ):
+        ceiling._deformation(with_maps, row, (64, 48))
+    # a set that does not say how it was made is refused in one line, not guessed
+    (line / "datasheet.json").write_text(json.dumps({"seed": 8}))
+    with pytest.raises(VitaTouchError, match="cannot tell how the set was made"):
+        ceiling._deformation_set("ceramic_tile", line)
+
+
+def test_a_bad_deformation_flag_is_refused_before_anything_is_generated(monkeypatch, tmp_path):
+    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_DEFORMATION", "maybe")
+    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(tmp_path / "never-read"))
+    with pytest.raises(VitaTouchError, match="VITATOUCH_BENCH_CEILING_DEFORMATION takes 1 or 0"):
+        ceiling.run(quick=True)
+    assert not (tmp_path / "never-read").exists()
+
+
+def test_the_line_reference_runs_alone_from_the_command_line(tmp_path, monkeypatch, capsys):
+    import json
+
+    _sim(tmp_path / "lines" / "cast_iron_housing", 9, line="cast_iron_housing", clips=False, heightmaps=True)
+    monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
+    monkeypatch.setattr(ceiling, "line_defects", _quick(ceiling.line_defects))
+    out = tmp_path / "lines.json"
+    assert ceiling.main(["--lines", "cast_iron_housing", "--epochs", "1", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert set(result["cast_iron_housing"]) == {"difference", "deformation"}
+    table = capsys.readouterr().out
+    assert "| cast_iron_housing | deformation |" in table and "| cast_iron_housing | difference |" in table
+    assert ceiling.main(["--source", "xray"]) == 2
+    assert ceiling.main(["--lines", "teapots"]) == 1
+    assert "unknown product line 'teapots'" in capsys.readouterr().err
+
+
+def _quick(fn):
+    def run(*args, **kwargs):
+        return fn(*args, **{**kwargs, "quick": True})
+
+    return run
