@@ -397,12 +397,15 @@ def _pooled(encoder, images: np.ndarray) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _line_probes(encoders: dict, lines: dict[str, Path], ks: tuple[int, ...], wh: tuple[int, int]) -> dict:
+def _line_probes(
+    encoders: dict, lines: dict[str, Path], ks: tuple[int, ...], wh: tuple[int, int], read=None
+) -> dict:
     """Few-shot defect presence on each product line read from each encoder's frozen features:
     a logistic probe (standardised, C=0.1, classes balanced) on ``bench adapt``'s own K examples
     a class (its training and validation examples of the cell), scored on its balanced test pairs
     (balanced accuracy). Says whether a touch encoder trained to see defects elsewhere lets a few
-    examples find a line's defects, where the ImageNet one does not. ``lines``: each line's set."""
+    examples find a line's defects, where the ImageNet one does not. ``lines``: each line's set;
+    ``read``: how a pair's touch is read (default :func:`_touch`, the touch difference)."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import balanced_accuracy_score
     from sklearn.pipeline import make_pipeline
@@ -422,7 +425,7 @@ def _line_probes(encoders: dict, lines: dict[str, Path], ks: tuple[int, ...], wh
         needed = {r["pair_id"]: r for rs in (*fits.values(), test) for r in rs}
         ids = sorted(needed)
         at = {pid: n for n, pid in enumerate(ids)}
-        images = np.stack([_touch(data, needed[pid], wh) for pid in ids])
+        images = np.stack([(read or _touch)(data, needed[pid], wh) for pid in ids])
 
         def y(rs: list[dict]) -> np.ndarray:
             return np.array([r["labels"]["defect_presence"] != "Normal" for r in rs])
@@ -667,8 +670,15 @@ def run(*, quick: bool = False) -> dict:
 def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8, quick: bool = False) -> dict:
     """The per-line defect reference alone (no property or mixed-set half): for each line
     (``bench adapt``'s set, kept in ``$VITATOUCH_BENCH_LINES_DIR`` when set) and each source
-    (:data:`SOURCES`), :func:`line_defects`. ``{line: {source: result}}``."""
+    (:data:`SOURCES`), :func:`line_defects` (``epochs=0``: none) and, under ``probes``, the
+    few-shot logistic probe on the frozen ImageNet features of the same reading
+    (:func:`_line_probes`, 2 categories, ``bench adapt``'s own examples at K = 5, 15, 50).
+    ``{line: {source: result}}``."""
     from benchmarks.adapt import _dataset
+    from vitatouch.encoders import efficientnet_lite0
+
+    imagenet = {"imagenet": efficientnet_lite0()}
+    readers = {"difference": _touch, "deformation": _deformation}
 
     out: dict = {}
     for line in lines:
@@ -677,9 +687,13 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
             for source in sources:
                 data, t = _deformation_set(line, folder) if source == "deformation" else (folder, None)
                 try:
-                    out.setdefault(line, {})[source] = line_defects(
-                        line, data, quick=quick, epochs=epochs, source=source
+                    result = (
+                        line_defects(line, data, quick=quick, epochs=epochs, source=source) if epochs else {}
                     )
+                    wh = (80, 60) if quick else (320, 240)
+                    ks = (2,) if quick else (5, 15, 50)
+                    probes = _line_probes(imagenet, {line: data}, ks, wh, read=readers[source])[line]
+                    out.setdefault(line, {})[source] = {**result, "probes": probes}
                 finally:
                     if t is not None:
                         t.cleanup()
@@ -690,23 +704,30 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
 
 
 def lines_markdown(result: dict) -> str:
-    """:func:`lines_only`'s result as a table: balanced accuracy and AUROC after each epoch."""
-    out = ["| line | reads | " + " | ".join(f"epoch {h['epoch']}" for h in _first_history(result)) + " |"]
-    out.append("|---|---|" + "---|" * len(_first_history(result)))
+    """:func:`lines_only`'s result as a table: balanced accuracy (AUROC) after each epoch, and
+    the few-shot probe's balanced accuracy at each K."""
+    history = _first_history(result)
+    ks = next((list(r["probes"]["imagenet"]) for b in result.values() for r in b.values()), [])
+    head = [f"epoch {h['epoch']}" for h in history] + [f"probe {k}" for k in ks]
+    out = ["| line | reads | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
     for line, by_source in result.items():
         for source, r in by_source.items():
             cells = [
                 f"{h['balanced_accuracy']:.3f} ({h['auroc'] if h['auroc'] is not None else '-'})"
-                for h in r["epochs"]
+                for h in r.get("epochs", [])
             ]
+            cells += ["-" if v is None else f"{v:.3f}" for v in r["probes"]["imagenet"].values()]
             out.append(f"| {line} | {source} | " + " | ".join(cells) + " |")
-    return "\n".join(out) + "\n\n(balanced accuracy on the held-out parts, AUROC in brackets)"
+    return "\n".join(out) + (
+        "\n\n(balanced accuracy on the held-out parts, AUROC in brackets; the probe: few-shot, "
+        "2 categories, on the balanced test pairs of bench adapt)"
+    )
 
 
 def _first_history(result: dict) -> list:
     for by_source in result.values():
         for r in by_source.values():
-            return r["epochs"]
+            return r.get("epochs", [])
     return []
 
 
@@ -727,13 +748,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--source", default=",".join(SOURCES), help=f"what it reads, comma-separated: {', '.join(SOURCES)}"
     )
-    ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument(
+        "--epochs", type=int, default=8, help="epochs of the trained reference (0: the probes alone)"
+    )
     ap.add_argument("--json", type=Path, help="write the result here")
     args = ap.parse_args(argv)
     sources = tuple(dict.fromkeys(s.strip() for s in args.source.split(",") if s.strip()))
-    if not sources or set(sources) - set(SOURCES) or args.epochs < 1:
+    if not sources or set(sources) - set(SOURCES) or args.epochs < 0:
         print(
-            f"--source takes {', '.join(SOURCES)} and --epochs a whole number of at least 1", file=sys.stderr
+            f"--source takes {', '.join(SOURCES)} and --epochs a whole number (0: no training)",
+            file=sys.stderr,
         )
         return 2
     try:

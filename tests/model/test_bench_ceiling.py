@@ -187,12 +187,25 @@ def test_the_line_reference_runs_alone_from_the_command_line(tmp_path, monkeypat
     _sim(tmp_path / "lines" / "cast_iron_housing", 9, line="cast_iron_housing", clips=False, heightmaps=True)
     monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
     monkeypatch.setattr(ceiling, "line_defects", _quick(ceiling.line_defects))
+    monkeypatch.setattr(ceiling, "_line_probes", _quick_probes(ceiling._line_probes))
     out = tmp_path / "lines.json"
     assert ceiling.main(["--lines", "cast_iron_housing", "--epochs", "1", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert set(result["cast_iron_housing"]) == {"difference", "deformation"}
+    for r in result["cast_iron_housing"].values():  # the trained reference and the few-shot probe
+        assert len(r["epochs"]) == 1 and list(r["probes"]["imagenet"]) == ["k2"]
     table = capsys.readouterr().out
     assert "| cast_iron_housing | deformation |" in table and "| cast_iron_housing | difference |" in table
+    assert "probe k2" in table
+    # --epochs 0: the probes alone
+    assert (
+        ceiling.main(
+            ["--lines", "cast_iron_housing", "--source", "deformation", "--epochs", "0", "--json", str(out)]
+        )
+        == 0
+    )
+    (alone,) = json.loads(out.read_text())["cast_iron_housing"].values()
+    assert set(alone) == {"probes"}
     assert ceiling.main(["--source", "xray"]) == 2
     assert ceiling.main(["--lines", "teapots"]) == 1
     assert "unknown product line 'teapots'" in capsys.readouterr().err
@@ -201,5 +214,12 @@ def test_the_line_reference_runs_alone_from_the_command_line(tmp_path, monkeypat
 def _quick(fn):
     def run(*args, **kwargs):
         return fn(*args, **{**kwargs, "quick": True})
+
+    return run
+
+
+def _quick_probes(fn):
+    def run(encoders, lines, ks, wh, read=None):
+        return fn(encoders, lines, (2,), (80, 60), read=read)
 
     return run
