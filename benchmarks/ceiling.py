@@ -128,6 +128,12 @@ def _deformation(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(deformation_image(np.load(path)), size, interpolation=cv2.INTER_AREA)
 
 
+def _reader(source: str):
+    """How a pair's touch is read for ``source`` (:data:`SOURCES`): ``(data, row, size)`` to an
+    RGB uint8 image."""
+    return {"difference": _touch, "deformation": _deformation}[source]
+
+
 def _rgb(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
     import cv2
 
@@ -312,7 +318,7 @@ def _presence(
     objects = {"train": _objects(train), "test": _objects(test)}  # all of them, before quick's cut
     if quick:  # a few pairs of each set, small frames, one epoch
         train, test, epochs, wh = train[:8] + train[-8:], test[:8], 1, (80, 60)
-    read = {"difference": _touch, "deformation": _deformation}[source]
+    read = _reader(source)
     x_train = np.stack([read(d, r, wh) for d, r in train])
     x_test = np.stack([read(d, r, wh) for d, r in test])
     y_train = np.array([r["labels"]["defect"] != "Normal" for _, r in train], dtype=np.float32)
@@ -678,7 +684,6 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
     from vitatouch.encoders import efficientnet_lite0
 
     imagenet = {"imagenet": efficientnet_lite0()}
-    readers = {"difference": _touch, "deformation": _deformation}
 
     out: dict = {}
     for line in lines:
@@ -692,7 +697,7 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
                     )
                     wh = (80, 60) if quick else (320, 240)
                     ks = (2,) if quick else (5, 15, 50)
-                    probes = _line_probes(imagenet, {line: data}, ks, wh, read=readers[source])[line]
+                    probes = _line_probes(imagenet, {line: data}, ks, wh, read=_reader(source))[line]
                     out.setdefault(line, {})[source] = {**result, "probes": probes}
                 finally:
                     if t is not None:
