@@ -39,3 +39,23 @@ def run_benchmark(which: str, *, quick: bool = False) -> dict:
     if which == "all":
         return {"machine": machine(), **{name: fn(quick=quick) for name, fn in suites.items()}}
     return {"machine": machine(), which: suites[which](quick=quick)}
+
+
+def report(prog: str, compute, json_path: Path | None, markdown) -> int:
+    """The end of a ``python -m benchmarks.NAME`` run: ``compute()``'s figures written as JSON
+    to ``json_path`` (when given) and printed as ``markdown(figures)``; exit status 0. A
+    :class:`~vitatouch.errors.VitaTouchError` is one line on stderr, named by ``prog``, status 1."""
+    import json
+    import sys
+
+    from vitatouch.errors import VitaTouchError
+
+    try:
+        result = compute()
+    except VitaTouchError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2) + "\n")
+    print(markdown(result))
+    return 0

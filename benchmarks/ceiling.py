@@ -579,6 +579,18 @@ def _deformation_set(line: str, data: Path) -> tuple[Path, object]:
     return out, tmp
 
 
+def _line_reading(line: str, folder: Path, source: str, fn):
+    """``fn(data)`` on the line's set as ``source`` needs it: ``folder`` itself for the frame,
+    the set with its deformation maps (:func:`_deformation_set`, removed after) for the true
+    deformation."""
+    data, tmp = _deformation_set(line, folder) if source == "deformation" else (folder, None)
+    try:
+        return fn(data)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
 def _env_lines(quick: bool) -> tuple[str, ...]:
     """``$VITATOUCH_BENCH_CEILING_LINES``: the product lines to train the per-line reference on,
     comma-separated, or ``none``; by default ``bench adapt``'s four (none for ``quick``). An
@@ -656,16 +668,15 @@ def run(*, quick: bool = False) -> dict:
                 line: line_defects(line, folder, quick=quick) for line, folder in sets.items()
             }
         if sets and deformation:
-            out["defects_lines_deformation"] = {}
-            for line, folder in sets.items():
-                folder, t = _deformation_set(line, folder)
-                try:
-                    out["defects_lines_deformation"][line] = line_defects(
-                        line, folder, quick=quick, source="deformation"
-                    )
-                finally:
-                    if t is not None:
-                        t.cleanup()
+            out["defects_lines_deformation"] = {
+                line: _line_reading(
+                    line,
+                    folder,
+                    "deformation",
+                    lambda d, line=line: line_defects(line, d, quick=quick, source="deformation"),
+                )
+                for line, folder in sets.items()
+            }
         return out
     finally:
         for t in (tmp, *(t for _, t in line_sets.values())):
@@ -684,24 +695,21 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
     from vitatouch.encoders import efficientnet_lite0
 
     imagenet = {"imagenet": efficientnet_lite0()}
-
+    wh, ks = ((80, 60), (2,)) if quick else ((320, 240), (5, 15, 50))
     out: dict = {}
     for line in lines:
         folder, tmp = _dataset(line)
         try:
             for source in sources:
-                data, t = _deformation_set(line, folder) if source == "deformation" else (folder, None)
-                try:
+
+                def measure(data: Path, line: str = line, source: str = source) -> dict:
                     result = (
                         line_defects(line, data, quick=quick, epochs=epochs, source=source) if epochs else {}
                     )
-                    wh = (80, 60) if quick else (320, 240)
-                    ks = (2,) if quick else (5, 15, 50)
                     probes = _line_probes(imagenet, {line: data}, ks, wh, read=_reader(source))[line]
-                    out.setdefault(line, {})[source] = {**result, "probes": probes}
-                finally:
-                    if t is not None:
-                        t.cleanup()
+                    return {**result, "probes": probes}
+
+                out.setdefault(line, {})[source] = _line_reading(line, folder, source, measure)
         finally:
             if tmp is not None:
                 tmp.cleanup()
@@ -711,7 +719,7 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
 def lines_markdown(result: dict) -> str:
     """:func:`lines_only`'s result as a table: balanced accuracy (AUROC) after each epoch, and
     the few-shot probe's balanced accuracy at each K."""
-    history = _first_history(result)
+    history = next((r.get("epochs", []) for b in result.values() for r in b.values()), [])
     ks = next((list(r["probes"]["imagenet"]) for b in result.values() for r in b.values()), [])
     head = [f"epoch {h['epoch']}" for h in history] + [f"probe {k}" for k in ks]
     out = ["| line | reads | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
@@ -729,21 +737,11 @@ def lines_markdown(result: dict) -> str:
     )
 
 
-def _first_history(result: dict) -> list:
-    for by_source in result.values():
-        for r in by_source.values():
-            return r.get("epochs", [])
-    return []
-
-
 def main(argv: list[str] | None = None) -> int:
     """``python -m benchmarks.ceiling``: the per-line defect reference alone, on the frame the
     model reads and on VitaSim's ground-truth deformation (``vitatouch bench ceiling`` runs the
     whole benchmark)."""
     import argparse
-    import json
-
-    from vitatouch.errors import VitaTouchError
 
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.ceiling",
@@ -765,17 +763,15 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    try:
-        from vitatouch.sim.lines import parse_lines
+    from benchmarks import report
+    from vitatouch.sim.lines import parse_lines
 
-        result = lines_only(parse_lines(args.lines, "--lines"), sources, epochs=args.epochs)
-    except VitaTouchError as exc:
-        print(f"benchmarks.ceiling: {exc}", file=sys.stderr)
-        return 1
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-    print(lines_markdown(result))
-    return 0
+    return report(
+        "benchmarks.ceiling",
+        lambda: lines_only(parse_lines(args.lines, "--lines"), sources, epochs=args.epochs),
+        args.json,
+        lines_markdown,
+    )
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ as one (a force that never rises) are counted, not scored.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -109,8 +108,6 @@ def markdown(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from vitatouch.errors import VitaTouchError
-
     ap = argparse.ArgumentParser(prog="python -m benchmarks.press_reader", description=__doc__.split("\n")[0])
     ap.add_argument(
         "--data", type=Path, required=True, help="a dataset whose clips recorded forces (vitatouch sim)"
@@ -129,15 +126,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"--noise takes non-negative numbers separated by commas, got {args.noise!r}", file=sys.stderr)
         return 2
-    try:
-        result = run(args.data, args.checkpoint, args.split, noise)
-    except VitaTouchError as exc:
-        print(f"benchmarks.press_reader: {exc}", file=sys.stderr)
-        return 1
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-    print(markdown(result))
-    return 0
+    from benchmarks import report
+
+    return report(
+        "benchmarks.press_reader",
+        lambda: run(args.data, args.checkpoint, args.split, noise),
+        args.json,
+        markdown,
+    )
 
 
 if __name__ == "__main__":
