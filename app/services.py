@@ -111,6 +111,14 @@ def sweep_upload_cache(cache: Path, *, min_age_s: float = 60.0) -> int:
     return removed
 
 
+#: What a robot request's content is compared by (with its part id) when its key comes again.
+_CONTENT = ("RGB image", "tactile image", "tactile background", "press clip")
+
+
+def _and(words: list[str]) -> str:
+    return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} and {words[-1]}"
+
+
 def _plain(value):
     """``json.dumps``' fallback for numpy scalars and arrays in a reply."""
     if isinstance(value, np.generic | np.ndarray):
@@ -618,28 +626,39 @@ class Station:
     ) -> dict:
         """A robot cell's ``/inspect``: store the pair, answer the closed-set questions, return
         the verdict. One part, one sample: under a ``client_key`` (the robot's part and attempt
-        id) a repeat gets the first reply and stores nothing, also after the station died between
-        the sample and the reply (the reply is then made from the stored sample); without one,
+        id) a repeat of the same images and part gets the first reply and stores nothing, also
+        after the station died between the sample and the reply (the reply is then made from the
+        stored sample); other content under a used key is a conflict (:meth:`_keyed_repeat`,
+        the part held, nothing stored); without one,
         the same images of the same part within :data:`ROBOT_REPEAT_S` are a repeat too.
         ``clip_path``: the press as a clip, beside the tactile image or instead of it."""
         user = self.access.require(username, "inspect")
         key = (client_key or "").strip() or None
+        found = None
         if key is not None:
             if len(key) > 200 or "\n" in key:
                 raise VitaTouchError("the client key must be one line of at most 200 characters")
-            if (found := self.store.robot_request(user.name, key)) is not None:
-                return self._repeat(user, *found, f"client key {key!r} was inspected already")
-        self.check_disk()
+            found = self.store.robot_request(user.name, key)
+        if found is None:  # a repeat stores nothing, so a full disk does not refuse it
+            self.check_disk()
         rgb, tac, bg, clip = self._read_pair(rgb_path, tactile_path, background_path, clip_path)
         part = (part or "").strip() or None
+        # What the sample would store, by sha256: a clip alone is stored with its contact frame
+        # as the tactile image, a frame folder as the container of its files.
+        touch = tac[0] if tac else clip.contact_png if clip else None
+        files = (rgb[0] if rgb else None, touch, bg[0] if bg else None, clip.data if clip else None)
+        sha = dict(zip(_CONTENT, (hashlib.sha256(x).hexdigest() if x else None for x in files), strict=True))
+        if found is not None:
+            return self._keyed_repeat(user, key, found, sha, part)
         if key is None:
-            # A clip alone is stored with its contact frame as the tactile image: that is its image.
-            touch = tac[0] if tac else clip.contact_png if clip else None
-            files = (rgb[0] if rgb else None, touch, bg[0] if bg else None)
-            sha = [hashlib.sha256(x).hexdigest() if x else None for x in files]
             since = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=ROBOT_REPEAT_S)
             found = self.store.recent_robot_request(
-                user.name, rgb=sha[0], tactile=sha[1], background=sha[2], part=part, since=since
+                user.name,
+                rgb=sha["RGB image"],
+                tactile=sha["tactile image"],
+                background=sha["tactile background"],
+                part=part,
+                since=since,
             )
             if found is not None:
                 why = f"the same images of {f'part {part}' if part else 'the same part'} were inspected"
@@ -649,8 +668,51 @@ class Station:
         except StorageError:
             if key is None or (found := self.store.robot_request(user.name, key)) is None:
                 raise
-            return self._repeat(user, *found, f"client key {key!r} was inspected already")
+            return self._keyed_repeat(user, key, found, sha, part)
         return self._robot_reply(user, ins)
+
+    def _keyed_repeat(
+        self, user: User, key: str, found: tuple[int, dict | None], sha: dict, part: str | None
+    ) -> dict:
+        """The answer to a request under a client key that was inspected already: the first
+        reply where this request is the same part's same images (a retry), else a conflict.
+
+        A key is the robot's word that this is the same attempt; the content decides. A robot
+        whose attempt counter reset after a power cycle sends a new part under an old key: given
+        the first part's reply, a defect would pass on a normal part's verdict. A conflict is not
+        inspected or stored, and the part is held, with what differs, so the robot (or whoever
+        reads its log) sends it again under a new key."""
+        sample_id = found[0]
+        first = self.store.get_sample(sample_id)
+        stored = {
+            "RGB image": first.rgb_sha,
+            "tactile image": first.tactile_sha,
+            "tactile background": first.background_sha,
+            "press clip": (first.clip or {}).get("sha256"),
+        }
+        differs = [what for what in _CONTENT if stored[what] != sha[what]]
+        if (first.part or None) != part:
+            differs.append("part id")
+        if not differs:
+            return self._repeat(user, *found, f"client key {key!r} was inspected already")
+        import logging
+
+        logging.getLogger("vitatouch.app").warning(
+            "robot key conflict: %s sent key %r (sample %d) with another %s; held, not stored",
+            user.name, key, sample_id, ", ".join(differs),
+        )
+        return {
+            "verdict": None,
+            "sort": HOLD,
+            "adapter_measured": None,
+            "sample_id": None,
+            "conflict": {"client_key": key, "sample_id": sample_id, "differs": differs},
+            "error": (
+                f"client key {key!r} was used for sample {sample_id} with another "
+                f"{_and(differs)}: this request was not inspected or stored; hold the part and "
+                "send it under a new key"
+            ),
+        }
 
     def _repeat(self, user: User, sample_id: int, reply: dict | None, why: str) -> dict:
         """The first reply to a repeated request (made from its sample if the station died
@@ -675,11 +737,21 @@ class Station:
         v = self.verdict(user.name, ins)
         reply = json.loads(json.dumps({"sample_id": ins.sample_id, "answers": answers, **v}, default=_plain))
         self.store.save_robot_reply(ins.sample_id, reply)
-        with self._lock:  # its /ask questions find the pair encoded
-            self._robot[ins.sample_id] = ins
+        self._keep_for_robot(ins)
+        return reply
+
+    def _keep_for_robot(self, ins: Inspection) -> Inspection:
+        """Keep a stored sample's encoded pair for the robot's ``/ask`` (the most recent
+        :data:`ROBOT_PAIRS`). What is kept is what a question reads, the encoded pair: not the
+        decoded images or the press's frames, which only a page shows (a clip at its budget
+        is 300 MB decoded; 32 of them would be gigabytes held for nothing)."""
+        slim = dataclasses.replace(ins, rgb=None, tactile=None, background=None, clip=None)
+        with self._lock:
+            self._robot[ins.sample_id] = slim
+            self._robot.move_to_end(ins.sample_id)
             while len(self._robot) > ROBOT_PAIRS:
                 self._robot.popitem(last=False)
-        return reply
+        return slim
 
     def check_owner(self, username: str | None, ins: Inspection) -> User:
         """The user, if the inspection is theirs. A page's state is kept by its session hash; a
@@ -754,11 +826,7 @@ class Station:
             if ins is not None:
                 self._robot.move_to_end(key)
         if ins is None:
-            ins = self._inspection_of(user.name, key)
-            with self._lock:
-                self._robot[key] = ins
-                while len(self._robot) > ROBOT_PAIRS:
-                    self._robot.popitem(last=False)
+            ins = self._keep_for_robot(self._inspection_of(user.name, key))
         self._follow_store()
         ans = self._sorted(username, ins, self.engine.ask(ins.ctx, question, (), task=None))
         turn = self._record(ins, question, ans)

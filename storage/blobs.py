@@ -124,6 +124,17 @@ def clip_names(data: bytes, *, what: str = "the clip container") -> list[str]:
             missing = [n for n in names if n not in members]
             if missing:
                 raise StorageError(f"{what} lacks its frame {missing[0]!r}")
+            # Its named frames and its index, uncompressed, and nothing else: a member no index
+            # names (or a deflated one) could unpack to gigabytes that export would write out.
+            known = {*names, CLIP_INDEX}
+            for info in z.infolist():
+                if info.is_dir():
+                    continue
+                if info.filename not in known:
+                    raise StorageError(f"{what} holds {info.filename!r}, which its index does not name")
+                if info.compress_type != zipfile.ZIP_STORED:
+                    raise StorageError(f"{what} has a compressed member ({info.filename!r}); a clip "
+                                       "container is stored uncompressed")
             bad = z.testzip()  # every member's checksum: a truncated or damaged container fails
             if bad is not None:
                 raise StorageError(f"{what}'s {bad!r} is damaged")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from sqlalchemy import select
 
-from storage.blobs import CLIP_INDEX, video_kind
+from storage.blobs import CLIP_INDEX, clip_names, video_kind
 from storage.errors import IntegrityProblem, StorageError
 from storage.models import (
     Blob,
@@ -229,12 +229,19 @@ def _write_clip(store: Store, out: Path, sha: str, fmt: str | None,
     shutil.rmtree(part, ignore_errors=True)
     part.mkdir()
     try:
-        with zipfile.ZipFile(io.BytesIO(store.blobs.read(sha))) as z:
-            for info in z.infolist():
-                name = Path(info.filename).name  # never a path out of the clip's folder
-                if name in ("", ".", "..") or info.is_dir():
+        data = store.blobs.read(sha)
+        # Only the frames the index names and the index itself, once each, checked as the
+        # store checks a clip it takes: a member nothing names is never written out.
+        names = clip_names(data, what=f"sample {sample_id}'s tactile clip {sha[:12]}")
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            for member in dict.fromkeys([*names, CLIP_INDEX]):
+                name = Path(member).name  # never a path out of the clip's folder
+                if name in ("", ".", ".."):
                     continue
-                (part / name).write_bytes(z.read(info))
+                (part / name).write_bytes(z.read(member))
+    except StorageError as exc:
+        shutil.rmtree(part, ignore_errors=True)
+        raise IntegrityProblem(str(exc)) from None
     except (zipfile.BadZipFile, KeyError, ValueError, EOFError) as exc:
         shutil.rmtree(part, ignore_errors=True)
         raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} is a damaged "

@@ -37,6 +37,7 @@ def load_rgb(
     max_pixels: int = MAX_PIXELS,
     allow_grey: bool = True,
     min_side: int = MIN_SIDE,
+    name: str | None = None,
 ) -> np.ndarray:
     """Read an image file (any format Pillow reads) as 8-bit RGB.
 
@@ -45,6 +46,8 @@ def load_rgb(
         what: how to name the image in error messages ("tactile image", "background").
         max_pixels: refuse images with more pixels than this, before decoding them.
         min_side: refuse images with fewer pixels than this on either side.
+        name: how to name the file in error messages when ``source`` is bytes (default
+            "(uploaded file)").
         allow_grey: when False, a single-channel image is refused (a tactile image needs the three
             colour channels that photometric stereo reads); when True it is replicated to RGB.
 
@@ -55,7 +58,8 @@ def load_rgb(
         ImageError: the file is missing, empty, not an image, truncated, too large, too small, or
             grey where colour is required.
     """
-    name, data = _read_bytes(source, what)
+    read_as, data = _read_bytes(source, what)
+    name = name or read_as
     img = open_image(data, what=what, name=name, max_pixels=max_pixels, min_side=min_side)
     with warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)

@@ -38,6 +38,8 @@ CLIP_TYPES = [".mp4", ".mov", ".avi", ".mkv", ".zip"]
 #: A press clip is played slowed down to last at least this long (a press at 25 fps is over in
 #: half a second, too fast to see the contact grow).
 CLIP_PLAY_S = 2.0
+#: Longest side, in pixels, of the press clip the page plays (a GelSight Mini's frame is 320).
+CLIP_PLAY_SIDE = 640
 
 
 def _user(request: gr.Request | None) -> str | None:
@@ -213,6 +215,10 @@ def clip_video(clip: Clip, folder: Path) -> tuple[Path, float]:
     fps = clip.fps or 25.0
     play = max(1.0, min(fps, len(clip) / CLIP_PLAY_S))
     h, w = clip.frames.shape[1:3]
+    # The player shows the press, not the sensor's full frame: a larger clip is played at
+    # CLIP_PLAY_SIDE on its longer side (encoding 1080p frames in VP8 took seconds a clip).
+    scale = min(1.0, CLIP_PLAY_SIDE / max(h, w))
+    w, h = max(2, round(w * scale)), max(2, round(h * scale))
     size = (w + w % 2, h + h % 2)  # the encoder wants even sides
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{uuid.uuid4().hex}.webm"

@@ -113,12 +113,16 @@ def test_bad_clips_are_one_line_refusals(tmp_path, monkeypatch):
     buf = tmp_path / "bad.zip"
     with zipfile.ZipFile(buf, "w") as z:
         z.writestr("clip.json", '{"names": ["missing.png"]}')
-    assert "damaged" in refused(buf)
+    assert "does not hold" in refused(buf)
     bomb = tmp_path / "bomb.zip"
     with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
         z.writestr("0.png", bytes(3 * 2**20))  # 3 MiB of zeros in a few kilobytes
+    assert "compressed members" in refused(bomb)  # refused before anything is unpacked
+    stored = tmp_path / "stored.zip"
+    with zipfile.ZipFile(stored, "w") as z:
+        z.writestr("0.png", bytes(3 * 2**20))
     monkeypatch.setattr(C, "MAX_FILE_BYTES", 2**20)
-    assert "unpacks to 3 MiB" in refused(bomb)
+    assert "3 MiB" in refused(stored)
     (tmp_path / "photo.txt").write_text("hello")
     assert "not a clip" in refused(tmp_path / "photo.txt")
 

@@ -267,6 +267,55 @@ def test_a_robot_retry_with_the_same_key_gets_the_first_reply_and_stores_nothing
     assert other["sample_id"] != first["sample_id"] and "repeat" not in other
 
 
+def test_a_reused_key_with_another_part_is_a_conflict_and_the_part_is_held(station, tmp_path):
+    # Issue 49, item 3: a robot whose attempt counter reset after a power cycle sends a new part
+    # under an old key. Given the first part's reply, a defect would pass on a normal's verdict.
+    rgb, tac = png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2)
+    first = station.robot_inspect("ana", rgb, tac, part="cell1-77", client_key="cell1-attempt-77")
+    samples, turns = station.store.page_samples().total, _turns(station)
+    other_images = station.robot_inspect(
+        "ana", png(tmp_path / "r2.png", 3), png(tmp_path / "t2.png", 4), part="cell1-77",
+        client_key="cell1-attempt-77",
+    )
+    assert other_images["sort"] == "hold for manual inspection" and other_images["verdict"] is None
+    assert other_images["conflict"] == {
+        "client_key": "cell1-attempt-77",
+        "sample_id": first["sample_id"],
+        "differs": ["RGB image", "tactile image"],
+    }
+    assert "not inspected or stored" in other_images["error"] and "\n" not in other_images["error"]
+    assert "answers" not in other_images and "repeat" not in other_images
+    # The same images under the key, but named as another part: a conflict too.
+    other_part = station.robot_inspect("ana", rgb, tac, part="cell1-78", client_key="cell1-attempt-77")
+    assert other_part["conflict"]["differs"] == ["part id"] and other_part["sort"].startswith("hold")
+    # A press clip given where the first request had none differs as well.
+    from tests.app.test_press_clips import _press_video
+
+    video = _press_video(tmp_path / "press.mp4")
+    with_clip = station.robot_inspect(
+        "ana", rgb, tac, part="cell1-77", client_key="cell1-attempt-77", clip_path=str(video)
+    )
+    assert with_clip["conflict"]["differs"] == ["press clip"]
+    assert (station.store.page_samples().total, _turns(station)) == (samples, turns)  # nothing stored
+    # The true retry still gets the first reply.
+    again = station.robot_inspect("ana", rgb, tac, part="cell1-77", client_key="cell1-attempt-77")
+    assert {k: v for k, v in again.items() if k != "repeat"} == first
+
+
+def test_the_robot_keeps_encoded_pairs_not_decoded_clips(station, tmp_path):
+    # Issue 49, item 1: two /inspect calls with large clips took the server from 1.9 to 5.9 GB;
+    # the 32 pairs kept for /ask held every decoded frame.
+    from tests.app.test_press_clips import _press_video
+
+    video = _press_video(tmp_path / "press.mp4")
+    reply = station.robot_inspect("ana", png(tmp_path / "r.png", 1), None, clip_path=str(video))
+    kept = station._robot[reply["sample_id"]]
+    assert kept.clip is None and kept.rgb is None and kept.tactile is None and kept.ctx is not None
+    assert kept.clip_info["frames"] >= 2  # what the clip was is still told
+    ans, _ = station.ask_sample("ana", reply["sample_id"], "Is this object hard or soft?")
+    assert ans.label in ("Hard", "Soft")
+
+
 def test_a_robot_retry_after_the_station_died_before_replying_gets_one_sample(tmp_path, test_checkpoint):
     data = tmp_path / "data"
     rgb, tac = png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2)

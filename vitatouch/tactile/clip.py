@@ -24,6 +24,7 @@ import io
 import json
 import os
 import re
+import stat
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -33,7 +34,7 @@ import cv2
 import numpy as np
 
 from vitatouch.errors import ImageError
-from vitatouch.imageio import IMAGE_SUFFIXES, MAX_FILE_BYTES, MIN_SIDE, load_rgb
+from vitatouch.imageio import IMAGE_SUFFIXES, MAX_FILE_BYTES, MIN_SIDE, load_rgb, open_image
 
 #: Video containers read as clips (by suffix; the bytes decide when there is no name).
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm")
@@ -47,6 +48,8 @@ MAX_CLIP_PIXELS = 100_000_000
 DEFAULT_FRAMES = 5
 #: Positions the frame-position embedding knows (counted back from the deepest frame).
 MAX_POSITIONS = 16
+#: Largest ``clip.json`` read (names and forces of 300 frames take a few KB).
+MAX_INDEX_BYTES = 1024 * 1024
 #: Name of the container's index inside the zip.
 INDEX_NAME = "clip.json"
 
@@ -64,6 +67,9 @@ class Clip:
     fps: float | None = None
     forces: list[float] | None = None
     names: list[str] = field(default_factory=list)
+    #: The frame files' own bytes where the clip was read from a folder: what the store keeps,
+    #: from the same read the frames were decoded from (the folder is not read a second time).
+    files: list[bytes] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         f = self.frames
@@ -127,7 +133,76 @@ def _check_frames(frames: list[np.ndarray], name: str, what: str) -> np.ndarray:
         raise ImageError(
             f"{what} {name} is {w}x{h} pixels a frame; the model needs at least {MIN_SIDE} on each side"
         )
-    return np.stack(frames)
+    return _stack(frames)
+
+
+class _PixelBudget:
+    """The clip's budget counted frame by frame, before each frame is decoded where its header
+    tells its size (a container's or a folder's frame files) and as each is decoded otherwise
+    (a video, whose header's frame count and size are the file's own word and can be forged).
+    Every frame must have the first one's size: a press is one sensor's frames, and a 64x64
+    first frame must not set the budget for 1920x1080 ones after it."""
+
+    def __init__(self, name: str, what: str, count: int | None = None) -> None:
+        self.name, self.what, self.count = name, what, count
+        self.size: tuple[int, int] | None = None
+        self.frames = 0
+
+    def take(self, width: int, height: int) -> None:
+        """Count one more frame of ``width`` x ``height``; refuse it before it is kept."""
+        if self.size is None:
+            self.size = (width, height)
+            _frame_budget(self.name, self.what, width, height, self.count or 1)
+        elif (width, height) != self.size:
+            w0, h0 = self.size
+            raise ImageError(
+                f"{self.what} {self.name} has frames of different sizes ({w0}x{h0}, {width}x{height}); "
+                "a press is one sensor's frames"
+            )
+        self.frames += 1
+        _frame_budget(self.name, self.what, width, height, self.frames)
+
+
+def _stack(frames: list[np.ndarray]) -> np.ndarray:
+    """``np.stack`` of equal frames that frees each frame as it is copied, so a clip at the
+    budget costs its size once in memory, not twice."""
+    out = np.empty((len(frames), *frames[0].shape), frames[0].dtype)
+    for i in range(len(frames)):
+        out[i] = frames[i]
+        frames[i] = None
+    return out
+
+
+def _size_words(n: int) -> str:
+    return f"{n / 2**20:.0f} MiB" if n >= 2**20 else f"{n / 1024:.0f} KiB"
+
+
+def _frame_size(data: bytes, what: str, name: str = "(uploaded file)") -> tuple[int, int]:
+    """A frame file's (width, height) from its header alone (refused in one line as an image
+    is when it is not one, too large or too small)."""
+    return open_image(data, what=what, name=name, max_pixels=MAX_FRAME_PIXELS).size
+
+
+def _frame_file(path: Path, what: str, limit: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of one frame file of a folder, opened without following a link and checked to
+    be a regular file of at most ``limit`` bytes on the descriptor that reads it: a
+    link planted in the folder after it was listed (or checked) is refused, not followed."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        if os.path.islink(path):
+            raise ImageError(f"{what} {path} is a link; a clip's frames must be files in its folder") from None
+        raise ImageError(f"{what} {path} cannot be read ({exc.strerror or exc})") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise ImageError(f"{what} {path} is not a regular file")
+        if st.st_size > limit:
+            raise ImageError(f"{what} {path} is {_size_words(st.st_size)}; the limit is {_size_words(limit)}")
+        data = f.read(limit + 1)
+    if not data:
+        raise ImageError(f"{what} {path} is an empty file")
+    return data
 
 
 def _frame_budget(name: str, what: str, width: int, height: int, count: int) -> None:
@@ -194,16 +269,21 @@ def _read_folder(folder: Path, what: str) -> Clip:
         raise ImageError(f"{what} {name} holds no image frames")
     if len(files) > MAX_CLIP_FRAMES:
         _frame_budget(name, what, 1, 1, len(files))
-    frames = []
+    budget = _PixelBudget(name, what, len(files))
+    frames, raw = [], []
     for i, p in enumerate(files):
-        frame = load_rgb(p, what=f"frame {i + 1} of {what}", max_pixels=MAX_FRAME_PIXELS, allow_grey=False)
-        frames.append(frame)
-        if i == 0:
-            _frame_budget(name, what, frame.shape[1], frame.shape[0], len(files))
+        label = f"frame {i + 1} of {what}"
+        data = _frame_file(p, label)
+        raw.append(data)
+        budget.take(*_frame_size(data, label, str(p)))  # from its header, before it is decoded
+        frames.append(load_rgb(data, what=label, name=str(p), max_pixels=MAX_FRAME_PIXELS, allow_grey=False))
     index = folder / INDEX_NAME
-    fields = _load_index(index.read_bytes(), name, what) if index.is_file() else {}
+    if index.is_file() or index.is_symlink():
+        fields = _load_index(_frame_file(index, f"the index of {what}", MAX_INDEX_BYTES), name, what)
+    else:
+        fields = {}
     fps, forces = _index_fields(fields, len(files))
-    return Clip(_check_frames(frames, name, what), fps, forces, [p.name for p in files])
+    return Clip(_check_frames(frames, name, what), fps, forces, [p.name for p in files], raw)
 
 
 def _load_index(data: bytes, name: str, what: str) -> dict:
@@ -232,14 +312,19 @@ def _read_container(data: bytes, name: str, what: str) -> Clip:
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             try:
-                index = _load_index(z.read(INDEX_NAME), name, what)
+                entry = z.getinfo(INDEX_NAME)
             except KeyError:
                 index = {}
+            else:
+                if entry.file_size > MAX_INDEX_BYTES:
+                    raise ImageError(f"{what} {name} has a {INDEX_NAME} of {_size_words(entry.file_size)}")
+                index = _load_index(z.read(entry), name, what)
             names = index.get("names") or sorted(
                 (n for n in z.namelist() if Path(n).suffix.lower() in IMAGE_SUFFIXES), key=_natural
             )
-            if not isinstance(names, list) or not names:
+            if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
                 raise ImageError(f"{what} {name} holds no frames")
+            _check_members(z, names, name, what)
             if len(names) > MAX_CLIP_FRAMES:
                 _frame_budget(name, what, 1, 1, len(names))
             # What the frames unpack to, from the zip's directory, before any is read (a small
@@ -250,19 +335,42 @@ def _read_container(data: bytes, name: str, what: str) -> Clip:
                     f"{what} {name} unpacks to {unpacked / 2**20:.0f} MiB; the limit is "
                     f"{MAX_FILE_BYTES / 2**20:.0f} MiB"
                 )
+            budget = _PixelBudget(name, what, len(names))
             frames = []
-            for i, n in enumerate(names):
-                info = z.getinfo(str(n))
-                frame = load_rgb(
-                    z.read(info), what=f"frame {n} of {what}", max_pixels=MAX_FRAME_PIXELS, allow_grey=False
-                )
-                frames.append(frame)
-                if i == 0:
-                    _frame_budget(name, what, frame.shape[1], frame.shape[0], len(names))
+            for n in names:
+                data = z.read(z.getinfo(str(n)))
+                label = f"frame {n} of {what}"
+                budget.take(*_frame_size(data, label, name))  # from its header, before it is decoded
+                frames.append(load_rgb(data, what=label, name=name, max_pixels=MAX_FRAME_PIXELS, allow_grey=False))
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError, EOFError) as exc:
         raise ImageError(f"{what} {name} is a damaged clip container ({exc.__class__.__name__})") from None
     fps, forces = _index_fields(index, len(frames))
     return Clip(_check_frames(frames, name, what), fps, forces, [str(n) for n in names])
+
+
+def _check_members(z: zipfile.ZipFile, names: list[str], name: str, what: str) -> None:
+    """A container holds its named frames and its index, stored uncompressed, and nothing else:
+    what the store keeps and export writes out is exactly what the model read (a member the
+    index does not name could be a gigabyte that no check looked at)."""
+    named = set(names)
+    if len(named) != len(names):
+        raise ImageError(f"{what} {name} names a frame twice")
+    for info in z.infolist():
+        if info.is_dir():
+            continue
+        if info.filename != INDEX_NAME and info.filename not in named:
+            raise ImageError(
+                f"{what} {name} holds {info.filename!r}, which is not one of its frames; a clip "
+                "container holds its frames and clip.json only"
+            )
+        if info.compress_type != zipfile.ZIP_STORED:
+            raise ImageError(
+                f"{what} {name} has compressed members ({info.filename!r}); a clip container is "
+                "an uncompressed zip (zip -0), or upload the frame folder itself"
+            )
+    missing = [n for n in names if n not in z.NameToInfo]
+    if missing:
+        raise ImageError(f"{what} {name} names frame {missing[0]!r}, which it does not hold")
 
 
 def _read_video_bytes(data: bytes, name: str, what: str, suffix: str) -> Clip:
@@ -287,14 +395,17 @@ def _read_video_file(path: Path, name: str, what: str) -> Clip:
         # The container's header first: a thousand-frame or 4K video is refused before decoding.
         _frame_budget(name, what, width, height, max(claimed, 0))
         fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+        # The header's count and size are the file's word: each decoded frame is counted with
+        # its own size against the budget, and the read stops at the first frame past it.
+        budget = _PixelBudget(name, what)
         frames = []
         while True:
             ok, bgr = cap.read()
             if not ok:
                 break
-            if len(frames) >= MAX_CLIP_FRAMES:  # the header under-counted
-                _frame_budget(name, what, width, height, MAX_CLIP_FRAMES + 1)
+            budget.take(bgr.shape[1], bgr.shape[0])
             frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            del bgr
     finally:
         cap.release()
     if not frames:
@@ -404,7 +515,7 @@ def read_for_store(
         clip = read_clip(path, what=what)
         if path.is_dir():
             data = pack_files(
-                [(n, (path / n).read_bytes()) for n in clip.names], fps=clip.fps, forces=clip.forces
+                list(zip(clip.names, clip.files, strict=True)), fps=clip.fps, forces=clip.forces
             )
         else:
             data = path.read_bytes()
