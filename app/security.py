@@ -18,6 +18,7 @@ hash for unknown names as for known ones, and the hash off the event loop.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import math
@@ -26,7 +27,7 @@ import re
 import time
 import urllib.parse
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from contextlib import asynccontextmanager
 from contextvars import ContextVar
 
@@ -78,6 +79,14 @@ FILE_ROUTES = ("/gradio_api/file=", "/gradio_api/file/")
 _API_INFO = re.compile(rb"window\.gradio_api_info = .*?;</script>", re.DOTALL)
 
 
+#: A login ends after this long unused (seconds): a bench left logged in over a break is not
+#: left open for the next shift.
+SESSION_IDLE_S = 60 * 60
+#: ... and after this long in all, used or not (one shift and its overtime): a robot's client
+#: logs in again (a new ``gradio_client.Client``) when a call is refused as not logged in.
+SESSION_LIFETIME_S = 12 * 60 * 60
+
+
 class LoginWall:
     """ASGI middleware: only logged-in requests pass, except :func:`is_public` paths.
 
@@ -87,9 +96,20 @@ class LoginWall:
         access: the station's users and roles, for the files only engineers may download.
     """
 
-    def __init__(self, app, access: Access | None = None) -> None:
+    def __init__(
+        self,
+        app,
+        access: Access | None = None,
+        *,
+        idle_s: float = SESSION_IDLE_S,
+        lifetime_s: float = SESSION_LIFETIME_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.app = app
         self.access = access
+        self.idle_s, self.lifetime_s, self.clock = idle_s, lifetime_s, clock
+        #: token -> (first seen, last used), for the idle and absolute lifetimes.
+        self._seen: dict[str, tuple[float, float]] = {}
 
     async def __call__(self, scope, receive, send) -> None:
         client = scope.get("client") or (None, None)
@@ -98,7 +118,7 @@ class LoginWall:
             await self.app(scope, receive, send)
             return
         gradio_app = scope.get("app")
-        known, user = (False, None) if gradio_app is None else _login_of(gradio_app, HTTPConnection(scope))
+        known, user = (False, None) if gradio_app is None else self._login(gradio_app, HTTPConnection(scope))
         if is_public(path, client[0]):
             if path == "/" and not known:
                 await self.app(scope, receive, _without_api_info(send))
@@ -124,17 +144,30 @@ class LoginWall:
         await self.app(scope, receive, send)
 
 
-def _login_of(gradio_app, conn: HTTPConnection) -> tuple[bool, str | None]:
-    """(whether the request may pass the wall, the logged-in user's name or None)."""
-    if getattr(gradio_app, "auth", None) is None and getattr(gradio_app, "auth_dependency", None) is None:
-        return True, None  # no login configured on this app
-    tokens = getattr(gradio_app, "tokens", {})
-    cookie_id = getattr(gradio_app, "cookie_id", "")
-    for name in (f"access-token-{cookie_id}", f"access-token-unsecure-{cookie_id}"):
-        token = conn.cookies.get(name)
-        if token and tokens.get(token) is not None:
+    def _login(self, gradio_app, conn: HTTPConnection) -> tuple[bool, str | None]:
+        """(whether the request may pass the wall, the logged-in user's name or None). A login
+        ends after :data:`SESSION_IDLE_S` unused or :data:`SESSION_LIFETIME_S` in all: its token
+        is revoked (Gradio's tokens never expire), so a cookie copied off a bench stops working
+        and the user logs in again."""
+        if getattr(gradio_app, "auth", None) is None and getattr(gradio_app, "auth_dependency", None) is None:
+            return True, None  # no login configured on this app
+        tokens = getattr(gradio_app, "tokens", {})
+        cookie_id = getattr(gradio_app, "cookie_id", "")
+        now = self.clock()
+        for name in (f"access-token-{cookie_id}", f"access-token-unsecure-{cookie_id}"):
+            token = conn.cookies.get(name)
+            if not token or tokens.get(token) is None:
+                continue
+            first, last = self._seen.get(token, (now, now))
+            if now - last > self.idle_s or now - first > self.lifetime_s:
+                tokens.pop(token, None)
+                self._seen.pop(token, None)
+                continue
+            self._seen[token] = (first, now)
+            if len(self._seen) > 4 * len(tokens) + 64:  # forget tokens a logout revoked
+                self._seen = {t: v for t, v in self._seen.items() if t in tokens}
             return True, tokens[token]
-    return False, None
+        return False, None
 
 
 def _without_api_info(send):
@@ -200,6 +233,41 @@ def same_origin(origin: str, host: str | None) -> bool:
         return False
 
 
+#: Host names a station always answers to (its loopback names); IP literals are always served.
+LOOPBACK_NAMES = ("localhost",)
+
+
+def served_hosts(extra: Iterable[str] = ()) -> frozenset[str]:
+    """The host names the station answers to: ``localhost``, the machine's own name, and the
+    names given with ``vitatouch serve --allowed-host`` (a reverse proxy's, the line's DNS
+    name). Lower case, without port."""
+    import socket
+
+    names = {*LOOPBACK_NAMES, socket.gethostname(), socket.getfqdn()}
+    names.update(x.strip() for x in extra if x and x.strip())
+    return frozenset(n.lower().rstrip(".") for n in names if n)
+
+
+def host_served(host: str | None, allowed: frozenset[str]) -> bool:
+    """Whether a request's ``Host`` is one the station serves: an IP address (a browser that
+    sent it was given the station's address itself), or one of ``allowed``. A name outside them
+    is DNS rebinding: an attacker's page at ``evil.example``, its name pointed at the station
+    after it loaded, calls the station as its own origin."""
+    if not host:
+        return True  # HTTP/1.0 without Host: no browser sends that
+    try:
+        name = urllib.parse.urlsplit(f"//{host}").hostname
+    except ValueError:
+        return False
+    if not name:
+        return False
+    try:
+        ipaddress.ip_address(name)
+        return True
+    except ValueError:
+        return name.lower().rstrip(".") in allowed
+
+
 class StationGuard:
     """ASGI middleware in front of the whole app (:func:`guard_lifespan` puts it there, outside
     Gradio's CORS middleware, which lets any ``localhost`` page call a station on 127.0.0.1 with
@@ -211,6 +279,9 @@ class StationGuard:
     unknown length (411): Gradio's limit is per file, so one request could store many. While
     ``disk_problem`` gives a reason (the data dir's disk under its floor), an upload is refused
     (507) before Gradio writes any of it, as JSON a robot reads like a refused ``/inspect``.
+    With ``allowed_hosts``, a request whose ``Host`` is a name outside them is refused (403)
+    before the origin check, which only compares the origin with that host
+    (:func:`host_served`: DNS rebinding).
     """
 
     def __init__(
@@ -219,8 +290,10 @@ class StationGuard:
         *,
         max_body_bytes: int = MAX_BODY_BYTES,
         disk_problem: Callable[[], str | None] | None = None,
+        allowed_hosts: frozenset[str] | None = None,
     ) -> None:
         self.app = app
+        self.allowed_hosts = allowed_hosts
         self.max_body_bytes = max_body_bytes
         self.disk_problem = disk_problem
 
@@ -229,6 +302,18 @@ class StationGuard:
             await self.app(scope, receive, send)
             return
         headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        host = headers.get(b"host", b"").decode("latin-1")
+        if self.allowed_hosts is not None and not host_served(host, self.allowed_hosts):
+            if scope["type"] == "websocket":
+                await send({"type": "websocket.close", "code": 1008})
+                return
+            await _refuse(
+                send,
+                403,
+                f"host {host[:100]!r} is not a name this station serves; if it is the station's, "
+                "start it with --allowed-host NAME",
+            )
+            return
         origin = headers.get(b"origin")
         if origin is not None and not same_origin(
             origin.decode("latin-1"), headers.get(b"host", b"").decode("latin-1")
@@ -260,9 +345,39 @@ class StationGuard:
         client = scope.get("client") or (None, None)
         token = CLIENT_ADDRESS.set(client[0])
         try:
-            await self.app(scope, receive, send)
+            await self.app(scope, receive, _hardened(send) if scope["type"] == "http" else send)
         finally:
             CLIENT_ADDRESS.reset(token)
+
+
+#: Headers every answer carries: no other site may frame the station's pages (clickjacking its
+#: buttons), no answer is sniffed into another type, no address leaks to another site.
+HARDENING = (
+    (b"x-frame-options", b"SAMEORIGIN"),
+    (b"content-security-policy", b"frame-ancestors 'self'"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"same-origin"),
+)
+
+
+def _hardened(send):
+    """A ``send`` that adds :data:`HARDENING` to the answer and makes Gradio's login cookies
+    ``SameSite=Lax`` (it sets its secure one ``SameSite=None``: sent with other sites' requests
+    wherever the browser takes the station for secure, localhost included)."""
+
+    async def hardened(message):
+        if message["type"] == "http.response.start":
+            headers = []
+            for k, v in message.get("headers", []):
+                if k.lower() == b"set-cookie" and v.startswith(b"access-token"):
+                    v = re.sub(rb"(?i)samesite=none", b"SameSite=Lax", v)
+                headers.append((k, v))
+            have = {k.lower() for k, _ in headers}
+            headers.extend((k, v) for k, v in HARDENING if k not in have)
+            message = {**message, "headers": headers}
+        await send(message)
+
+    return hardened
 
 
 def guard_lifespan(**guard_kwargs):

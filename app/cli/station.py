@@ -178,7 +178,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     extra = {} if args.min_sort_accuracy is None else {"min_sort_accuracy": args.min_sort_accuracy}
     station = Station(data_dir, url, checkpoint=args.checkpoint, auth_file=args.auth_file, **extra)
     print(f"vitatouch serve: http://{args.host}:{args.port} (data in {data_dir})", file=sys.stderr)
-    launch(station, host=args.host, port=args.port)
+    launch(station, host=args.host, port=args.port, allowed_hosts=args.allowed_host or ())
     return 0
 
 
@@ -208,6 +208,13 @@ def register(sub) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=7860)
     p.add_argument("--auth-file", help="JSON users with roles; without it the app is open on 127.0.0.1 only")
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        metavar="NAME",
+        help="a host name the station is reached by (repeatable; localhost, the machine's name and "
+        "IP addresses always are): requests under any other name are refused (DNS rebinding)",
+    )
     p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
     p.add_argument("--hash-password", action="store_true", help="print a password hash for the auth file")
     p.add_argument(

@@ -10,7 +10,7 @@ import gradio as gr
 import pandas as pd
 
 from app.services import AccessDenied, Station
-from app.ui.common import USER_ERRORS, _fail, _pct, _user
+from app.ui.common import USER_ERRORS, _fail, _pct, _user, toast
 from vitatouch.errors import VitaTouchError, one_line
 
 COUNT_COLUMNS = ["class", "examples", "parts", "K up to"]
@@ -185,7 +185,7 @@ def _wire_runs(station: Station, t: AdaptTab) -> None:
         except AccessDenied as exc:  # a role refusal is the call's failure
             _fail(exc)
         except USER_ERRORS as exc:  # a plan refused: said where the run's progress goes, and kept there
-            gr.Warning(one_line(exc))
+            gr.Warning(toast(one_line(exc)))
             keep = gr.update()
             # The progress box is HTML: markdown's asterisks would show as they are.
             return keep, f"<b>Not queued:</b> {html.escape(one_line(exc), quote=False)}", keep, keep, keep
@@ -221,7 +221,7 @@ def _wire_runs(station: Station, t: AdaptTab) -> None:
             import logging
 
             logging.getLogger("vitatouch.app").exception("adaptation progress")
-            gr.Warning(f"progress unavailable: {one_line(exc)}")
+            gr.Warning(toast(f"progress unavailable: {one_line(exc)}"))
             return idle
 
     timer.tick(

@@ -46,8 +46,26 @@ def _user(request: gr.Request | None) -> str | None:
     return getattr(request, "username", None) if request is not None else None
 
 
+#: The characters Markdown gives a meaning to (CommonMark lets a backslash escape any of them).
+_MARKDOWN = re.compile(r"([\\`*_{}\[\]()#+\-.!|~])")
+
+
+def md_text(value) -> str:
+    """What a user or a robot typed (a question, an answer, a label name), as text inside the
+    page's Markdown: HTML is escaped, Markdown is escaped, lines are joined. A stored question
+    is shown to other operators, so it must never become a form, a style or an image."""
+    words = " ".join(str(value).split())
+    return _MARKDOWN.sub(r"\\\1", html.escape(words, quote=False))
+
+
+def toast(message: str) -> str:
+    """A message for gradio's toasts (``gr.Error``, ``gr.Warning``, ``gr.Info``), which render
+    HTML: the message as text (a label name in an error must not become markup)."""
+    return html.escape(message, quote=False)
+
+
 def _fail(exc: Exception) -> None:
-    raise gr.Error(one_line(exc), print_exception=False)
+    raise gr.Error(toast(one_line(exc)), print_exception=False)
 
 
 def _badge(
@@ -140,7 +158,7 @@ def _upload_check(name: str, problem):
                 raise VitaTouchError(f"{name} is not an uploaded file")
             problem(path)
         except (StorageError, VitaTouchError, OSError) as exc:
-            gr.Warning(one_line(exc))
+            gr.Warning(toast(one_line(exc)))
             return None
         return gr.update()
 
@@ -247,7 +265,7 @@ def _clip_view(ins: Inspection):
     try:
         path, play = clip_video(ins.clip, Path(gr.utils.get_upload_folder()) / "clips")
     except (VitaTouchError, OSError) as exc:
-        gr.Warning(f"the press clip cannot be shown: {one_line(exc)}")
+        gr.Warning(toast(f"the press clip cannot be shown: {one_line(exc)}"))
         return gr.update(value=None, visible=False)
     words = clip_words(ins.clip_info or ins.clip.info()) or f"press clip, {len(ins.clip)} frames"
     fps = ins.clip.fps

@@ -26,7 +26,9 @@ from app.ui.common import (
     _views_dir,
     clip_path,
     image_path,
+    md_text,
     save_press,
+    toast,
 )
 from vitatouch.errors import VitaTouchError, one_line
 
@@ -420,11 +422,15 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
     clip.upload(_checked_clip_upload("press clip"), clip, clip, preprocess=False, api_name=False)
 
-    def on_new_images(ins: Inspection | None):
+    def on_new_images(ins: Inspection | None, request: gr.Request):
         # New images (uploaded, captured or cleared) are not the inspected part: the chat,
         # verdict and views about the old one go, and questions wait for Inspect.
         if ins is None:
             return (gr.update(),) * len(panels)
+        try:  # another user's session hash must not clear their inspection or learn its sample
+            station.check_owner(_user(request), ins)
+        except USER_ERRORS as exc:
+            _fail(exc)
         note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
         return None, [], note, "", None, "", *cleared_form
 
@@ -465,7 +471,7 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
             return
         messages = [
             *(messages or []),
-            {"role": "user", "content": q},
+            {"role": "user", "content": md_text(q)},
             {"role": "assistant", "content": ""},
         ]
         try:
@@ -488,7 +494,7 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
                     )
         except USER_ERRORS as exc:
             # Take the unanswered question back out, so the chat and the turns stay in step.
-            gr.Warning(one_line(exc))
+            gr.Warning(toast(one_line(exc)))
             yield messages[:-2], ins, gr.update(value=q, interactive=True), gr.update(), *ready
         except Exception as exc:  # a bug: said, logged, and the chat stays usable
             import logging

@@ -6,7 +6,7 @@ import gradio as gr
 import pandas as pd
 
 from app.services import AccessDenied, Station
-from app.ui.common import USER_ERRORS, _date, _fail, _user
+from app.ui.common import USER_ERRORS, _date, _fail, _user, md_text, toast
 from storage.repository import AUDIT_ACTIONS
 from vitatouch.errors import VitaTouchError, one_line
 
@@ -19,8 +19,8 @@ HISTORY_COLUMNS = ["value", "source", "operator", "reason", "when"]
 def _refused(exc: Exception) -> str:
     """A refusal on the tab's status line, and as a toast: the next action clears it (an error
     raised to the page would leave an "Error" badge on the line until then)."""
-    gr.Warning(one_line(exc))
-    return f"Not saved: {one_line(exc)}"
+    gr.Warning(toast(one_line(exc)))
+    return f"Not saved: {md_text(one_line(exc))}"
 
 
 def build_labels_tab(station: Station, label_sets) -> None:
@@ -104,7 +104,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
             return _refused(VitaTouchError("give a sample id, a label set and a class")), gr.update()
         try:
             station.set_label(_user(request), int(sample_id), name, value, reason or None)
-            return f"Sample {int(sample_id)}: {name} = {value}.", _history(sample_id, name, _user(request))
+            return f"Sample {int(sample_id)}: {md_text(name)} = {md_text(value)}.", _history(sample_id, name, _user(request))
         except AccessDenied as exc:  # a role refusal is the call's failure
             _fail(exc)
         except USER_ERRORS as exc:  # said on the status line (and a toast), not left as an error badge
@@ -125,7 +125,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
             _fail(exc)
         except USER_ERRORS as exc:
             return _refused(exc), gr.update()
-        return f"Class {cls!r} added to {name!r}.", label_sets(request)
+        return f"Class {md_text(repr(cls))} added to {md_text(repr(name))}.", label_sets(request)
 
     c_btn.click(
         on_class,

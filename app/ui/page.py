@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import html
 import os
+from collections.abc import Iterable
 
 import gradio as gr
 from gradio.exceptions import InvalidPathError
 
 from app.capture import SensorRegistry
-from app.security import LoginThrottle, LoginWall, guard_lifespan, login_gate
+from app.security import LoginThrottle, LoginWall, guard_lifespan, login_gate, served_hosts
 from app.services import Station, check_host
 from app.ui.adapt_tab import build_adapt_tab
 from app.ui.common import _label_sets, _viewer, _views_dir
@@ -87,10 +88,12 @@ def launch(
     port: int = 7860,
     block: bool = True,
     login_throttle: LoginThrottle | None = None,
+    allowed_hosts: Iterable[str] = (),
 ):
     """Start the app and return its Blocks (with ``block=False``, once it serves). Without an auth
     file it listens on 127.0.0.1 only; with one, failed logins back off by ``login_throttle``
-    (default: :class:`LoginThrottle`'s)."""
+    (default: :class:`LoginThrottle`'s). Requests are served under ``localhost``, the machine's
+    name, an IP address and the names in ``allowed_hosts`` only (:func:`served_hosts`)."""
     check_host(host, open_access=station.access.open)
     # Gradio keeps uploads and the files it serves in GRADIO_TEMP_DIR: inside the data dir, so
     # the app serves nothing from outside it (and a station's uploads stay with its data).
@@ -98,7 +101,10 @@ def launch(
     demo = build(station)
     # Other sites' pages and oversized bodies are refused in front of everything, open or not.
     # So is an upload while the disk is under its floor, before Gradio writes a byte of it.
-    app_kwargs: dict = {"lifespan": guard_lifespan(disk_problem=station.disk_problem)}
+    # So is a request under a host name the station does not serve (DNS rebinding).
+    app_kwargs: dict = {
+        "lifespan": guard_lifespan(disk_problem=station.disk_problem, allowed_hosts=served_hosts(allowed_hosts))
+    }
     auth = None
     if not station.access.open:  # every route behind the login, not only those Gradio checks itself
         from starlette.middleware import Middleware

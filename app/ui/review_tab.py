@@ -7,7 +7,7 @@ import gradio as gr
 import pandas as pd
 
 from app.services import Station, clip_words
-from app.ui.common import USER_ERRORS, _date, _fail, _pct, _user
+from app.ui.common import USER_ERRORS, _date, _fail, _pct, _user, md_text
 from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError
 
@@ -99,8 +99,8 @@ def build_review_tab(station: Station) -> None:
         pos = max(0, min(len(items) - 1, pos + step))
         t = items[pos]
         md = (
-            f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{t.question}* → "
-            f"**{t.answer}** (confidence {_pct(t.confidence) or '-'}, "
+            f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{md_text(t.question)}* → "
+            f"**{md_text(t.answer)}** (confidence {_pct(t.confidence) or '-'}, "
             f"{'**unfamiliar input**, ' if t.familiar is False else ''}"
             f"feedback {_FEEDBACK.get(t.feedback, '-')})"
         )

@@ -476,3 +476,147 @@ def test_an_open_station_refuses_the_network_before_creating_anything(tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--auth-file" in err[0], err
     assert not (tmp_path / "data").exists()
+
+
+# -- issue 49: what one user typed, another user's page shows -----------------------------------
+
+#: A question as the issue's probe sent it through the robot's /ask: a full-screen form that
+#: posts a password elsewhere, and an image beacon.
+OVERLAY = (
+    '<div style="position:fixed;inset:0;background:#fff"><form action="http://evil.example/p">'
+    'Session expired <input name="password" type="password"></form></div>'
+    '<img src="http://evil.example/beacon.gif">'
+)
+
+
+def test_a_stored_question_is_text_on_another_operators_review_tab(served):
+    """Issue 49, item 4: a robot's /ask question drew a form over another operator's Review tab."""
+    url, demo, station, tmp = served
+    reply = station.robot_inspect("eve", png(tmp / "overlay-rgb.png", 11), None, part="overlay part")
+    station.ask_sample("eve", reply["sample_id"], OVERLAY)
+    with _login(url, "ana", "op-pass") as c:
+        out = _call(c, _fn_index(demo, "on_review_tab"), [0], "review-overlay")
+    assert out.get("success") is True, json.dumps(out)[:300]
+    shown = next(d for d in out["output"]["data"] if isinstance(d, str) and "sample" in d)
+    for tag in ("<div", "<form", "<input", "<img"):
+        assert tag not in shown, shown
+    assert "&lt;form action=" in shown  # the question is there, as text
+
+
+def test_a_label_set_name_in_an_error_toast_is_text(served):
+    """Issue 49, item 4: label-set names rendered as HTML in error toasts (which render HTML)."""
+    url, demo, _, _ = served
+    name = '<img src="http://evil.example/toast.gif">'
+    with _login(url, "eve", "eng-pass") as c:
+        for _ in range(2):  # the second is refused: "label set '<img ...>' already has class 'Crack'"
+            out = _call(c, _fn_index(demo, "on_class"), [name, "Crack", None], "toast-overlay")
+    text = json.dumps(out)
+    assert "<img" not in text, text[:600]
+    assert any("&lt;img" in str(m.get("log") or "") for m in out["log"]), text[:600]
+
+
+def test_another_users_session_hash_cannot_clear_the_first_ones_inspection(served):
+    """Issue 49, item 10: new images under another user's session hash cleared the first user's
+    inspection and showed its sample id."""
+    url, demo, _, tmp = served
+    with _login(url, "ana", "op-pass") as c:
+        image = _upload(c, "mine.png", open(png(tmp / "mine.png", 6), "rb").read())
+        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, None, "ana's part"], "hash-10")
+        assert out.get("success") is True, json.dumps(out)[:300]
+    with _login(url, "eve", "eng-pass") as c:
+        out = _call(c, _fn_index(demo, "on_new_images"), [None], "hash-10")
+    text = json.dumps(out)
+    assert out.get("success") is False and "another user's" in text, text[:400]
+    assert "was the last one" not in text and "sample" not in text  # nothing of ana's sample
+    with _login(url, "ana", "op-pass") as c:  # ana's inspection is still there: she can ask about it
+        out = _call(c, _fn_index(demo, "on_ask"), ["Is it hard or soft?", [], None], "hash-10")
+    assert "another user's" not in json.dumps(out) and out.get("success") is True, json.dumps(out)[:300]
+
+
+def test_an_open_station_refuses_a_rebound_host_name(tmp_path, test_checkpoint):
+    """Issue 49, item 6: without --auth-file, requests with ``Host: evil.example:PORT`` and a
+    matching ``Origin`` (DNS rebinding: the attacker's name pointed at 127.0.0.1) read the config
+    and ran an export: the origin check compares the origin with whatever Host is sent."""
+    import gradio as gr
+
+    station = Station(tmp_path / "data", checkpoint=test_checkpoint, spawn_workers=False)
+    port = free_port()
+    launch(station, host="127.0.0.1", port=port, block=False, allowed_hosts=["station.line.example"])
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}/", timeout=30) as c:
+            evil = {"Host": f"evil.example:{port}", "Origin": f"http://evil.example:{port}"}
+            r = c.get("config", headers=evil)
+            assert r.status_code == 403 and "--allowed-host" in r.text, (r.status_code, r.text[:200])
+            assert "components" not in r.text
+            # The names it serves: an IP address, localhost, and the one given.
+            for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"station.line.example:{port}"):
+                ok = c.get("config", headers={"Host": host, "Origin": f"http://{host}"})
+                assert ok.status_code == 200, (host, ok.status_code)
+    finally:
+        gr.close_all()
+        station.close()
+
+
+def test_logged_in_pages_cannot_be_framed_or_sniffed_and_the_cookie_is_lax(served):
+    """Issue 49, item 9: no X-Frame-Options, CSP frame-ancestors or nosniff on logged-in pages;
+    the session cookie was SameSite=None (sent with other sites' requests on localhost)."""
+    url, _, _, _ = served
+    with httpx.Client(base_url=url, timeout=30) as c:
+        r = c.post("login", data={"username": "ana", "password": "op-pass"})
+        assert r.status_code == 200
+        cookies = r.headers.get_list("set-cookie")
+        assert cookies and all("samesite=none" not in v.lower() for v in cookies), cookies
+        assert all("samesite=lax" in v.lower() for v in cookies if v.startswith("access-token")), cookies
+        page = c.get("")
+    assert page.status_code == 200
+    assert page.headers["x-frame-options"] == "SAMEORIGIN"
+    assert "frame-ancestors 'self'" in page.headers["content-security-policy"]
+    assert page.headers["x-content-type-options"] == "nosniff"
+
+
+def test_a_login_ends_when_idle_and_after_its_lifetime():
+    """Issue 49, item 9: tokens never expired (only a logout revoked them)."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from app.security import LoginWall
+
+    async def inner(scope, receive, send):
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"ok"})
+
+    now = [0.0]
+    wall = LoginWall(inner, idle_s=60, lifetime_s=300, clock=lambda: now[0])
+    gradio_app = SimpleNamespace(auth=object(), tokens={"t-ana": "ana", "t-bob": "bob"}, cookie_id="c")
+
+    def status(token: str) -> int:
+        scope = {
+            "type": "http",
+            "method": "GET",
+            "path": "/gradio_api/queue/data",  # behind the wall
+            "headers": [(b"cookie", f"access-token-c={token}".encode())],
+            "client": ("10.0.0.5", 5000),
+            "app": gradio_app,
+        }
+        sent = []
+
+        async def send(message):
+            sent.append(message)
+
+        async def receive():
+            return {"type": "http.request", "body": b""}
+
+        asyncio.run(wall(scope, receive, send))
+        return sent[0]["status"]
+
+    assert status("t-ana") == 200 and status("t-bob") == 200
+    for t in (50, 100):
+        now[0] = t
+        assert status("t-ana") == 200  # used: its idle clock starts again
+    now[0] = 115  # bob unused for 115 s: over the 60 s idle limit
+    assert status("t-bob") == 401 and "t-bob" not in gradio_app.tokens
+    for t in range(140, 301, 40):  # ana keeps working ...
+        now[0] = t
+        assert status("t-ana") == 200
+    now[0] = 301  # ... and her login ends at its lifetime all the same
+    assert status("t-ana") == 401 and "t-ana" not in gradio_app.tokens
