@@ -96,7 +96,7 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     state, chat, note, verdict, depth, view, label, text, reason, meant, status = handler(
         demo, "on_new_images"
-    )(ins)
+    )(ins, SimpleNamespace(username="ana", session_hash="s"))
     assert state is None and chat == [] and verdict == "" and depth is None and view == ""
     assert "Inspect" in note and str(ins.sample_id) in note
     # The correction form goes with the part: the old part's words, reason and "Correction 1
@@ -113,7 +113,7 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
         len(out) == 1 and out[0][0] == [] and out[0][2]["value"] == "Is it hard or soft?"
     )  # kept to ask again
     # Nothing inspected yet: nothing changes.
-    assert all(isinstance(v, dict) for v in handler(demo, "on_new_images")(None))
+    assert all(isinstance(v, dict) for v in handler(demo, "on_new_images")(None, None))
 
 
 def test_an_empty_question_keeps_the_chat(demo_station, tmp_path, monkeypatch):
@@ -515,5 +515,5 @@ def test_the_correction_form_can_say_the_question_was_misread(demo_station, tmp_
     handler(demo, "on_correct")("", "It is smooth", "", last[0], ins, req, "roughness")
     c = station.store.corrections(ins.turns[-1]["id"])[-1]
     assert c.reason == f"read as a {ins.turns[-1]['task']} question; it asked about roughness"
-    cleared = handler(demo, "on_new_images")(ins)
+    cleared = handler(demo, "on_new_images")(ins, req)
     assert cleared[-2] is None and cleared[-1] == ""  # the task box and the status line

@@ -537,11 +537,9 @@ def test_an_open_station_refuses_a_rebound_host_name(tmp_path, test_checkpoint):
     """Issue 49, item 6: without --auth-file, requests with ``Host: evil.example:PORT`` and a
     matching ``Origin`` (DNS rebinding: the attacker's name pointed at 127.0.0.1) read the config
     and ran an export: the origin check compares the origin with whatever Host is sent."""
-    import gradio as gr
-
     station = Station(tmp_path / "data", checkpoint=test_checkpoint, spawn_workers=False)
     port = free_port()
-    launch(station, host="127.0.0.1", port=port, block=False, allowed_hosts=["station.line.example"])
+    demo = launch(station, host="127.0.0.1", port=port, block=False, allowed_hosts=["station.line.example"])
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}/", timeout=30) as c:
             evil = {"Host": f"evil.example:{port}", "Origin": f"http://evil.example:{port}"}
@@ -553,7 +551,7 @@ def test_an_open_station_refuses_a_rebound_host_name(tmp_path, test_checkpoint):
                 ok = c.get("config", headers={"Host": host, "Origin": f"http://{host}"})
                 assert ok.status_code == 200, (host, ok.status_code)
     finally:
-        gr.close_all()
+        demo.close()  # this one only: the module's served station stays up
         station.close()
 
 
