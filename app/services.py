@@ -13,6 +13,7 @@ import datetime as dt
 import hashlib
 import hmac
 import json
+import logging
 import math
 import os
 import shutil
@@ -117,6 +118,18 @@ _CONTENT = ("RGB image", "tactile image", "tactile background", "press clip")
 
 def _and(words: list[str]) -> str:
     return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} and {words[-1]}"
+
+
+def adapter_no_gain(store, adapter) -> dict | None:
+    """What the adapter's own run said of it where it changes nothing (``no_gain``), or None."""
+    if adapter.run_id is None:
+        return None
+    try:
+        after = store.get_run(adapter.run_id).metrics_after or {}
+    except StorageError:
+        return None
+    found = after.get("no_gain")
+    return found if isinstance(found, dict) else None
 
 
 def _plain(value):
@@ -480,6 +493,7 @@ class Station:
         if not force and now - self._synced_at < 1.0:
             return
         self._synced_at = now
+        self._follow_onboarding()
         try:
             self.sync_adapter()
             self.adapter_problem = None
@@ -488,9 +502,39 @@ class Station:
             with self._lock:
                 self.engine.set_adapter(None)
 
-    def activate(self, username: str | None, adapter_id: int | None, reason: str | None = None) -> str:
+    def _follow_onboarding(self) -> None:
+        """Use the sensor onboarding ``vitatouch onboard`` wrote for this base model (re-read
+        when the file changes; a damaged one is not used, and said like a bad adapter)."""
+        from vitatouch.onboarding import Onboarding, onboarding_path
+
+        path = onboarding_path(self.data_dir, self.base_model)
+        try:
+            stamp = path.stat().st_mtime_ns
+        except OSError:
+            stamp = None
+        if stamp == getattr(self, "_onboarding_stamp", None):
+            return
+        self._onboarding_stamp = stamp
+        try:
+            found = Onboarding.load(path) if stamp is not None else None
+        except VitaTouchError as exc:
+            logging.getLogger("vitatouch.app").warning("sensor onboarding not used: %s", one_line(exc))
+            found = None
+        with self._lock:
+            self.engine.onboarding = found
+
+    def activate(
+        self,
+        username: str | None,
+        adapter_id: int | None,
+        reason: str | None = None,
+        *,
+        override: bool = False,
+    ) -> str:
         """Make an adapter (or none) the active one: the engine loads it first (hash-checked), and
-        only then is the activation recorded, so the store never names an adapter that failed."""
+        only then is the activation recorded, so the store never names an adapter that failed.
+        An adapter whose run found it changes nothing (:func:`finetune.evaluation.no_gain`) is
+        refused, saying why and what would help, unless ``override``."""
         user = self.access.require(username, "activate")
         with self._lock:
             if adapter_id is None:
@@ -501,6 +545,13 @@ class Station:
                     raise VitaTouchError(
                         f"adapter {a.name} was trained on {a.base_model}, not {self.base_model}"
                     )
+                if (nothing := adapter_no_gain(self.store, a)) is not None and not override:
+                    raise VitaTouchError(
+                        f"adapter {a.name} changes nothing: {nothing['why']}; what would help: "
+                        f"{'; '.join(nothing['advice'])}. Activate it anyway only with the override"
+                    )
+                if nothing is not None:
+                    reason = f"{reason or 'activated'} (override: its run found it changes nothing)"
                 self.engine.set_adapter(self._adapter_path(a), adapter_id=a.name, sha256=a.sha256)
             try:
                 self.store.activate_adapter(self.base_model, adapter_id, operator=user.name, reason=reason)
@@ -695,8 +746,6 @@ class Station:
             differs.append("part id")
         if not differs:
             return self._repeat(user, *found, f"client key {key!r} was inspected already")
-        import logging
-
         logging.getLogger("vitatouch.app").warning(
             "robot key conflict: %s sent key %r (sample %d) with another %s; held, not stored",
             user.name, key, sample_id, ", ".join(differs),

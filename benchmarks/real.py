@@ -101,15 +101,20 @@ def run(
     checkpoint: str | None = None,
     quick: bool = False,
     seed: int = 0,
+    touch: str = "frame",
 ) -> dict:
-    """The figures as a dict (``markdown`` holds the table)."""
+    """The figures as a dict (``markdown`` holds the table). ``touch``: ``frame`` reads each
+    row's ``tactile`` image (and its background), ``clip`` its press clip (``tactile_clip``, or
+    a ``tactile`` that is one) with the same background."""
     import torch
 
     from finetune.evaluation import evaluate_examples, llm_only_metrics
     from finetune.heads import fit_adapter
     from finetune.lora import LoraSettings, encode_examples, instructions_for, task_for
+    from vitatouch.errors import VitaTouchError
     from vitatouch.imageio import load_rgb
     from vitatouch.inference import Engine
+    from vitatouch.tactile.clip import is_clip_path, read_clip
 
     data = Path(data)
     rows = _rows(data, label_set, split_by)
@@ -123,11 +128,20 @@ def run(
     def image(rel: str, what: str):
         return load_rgb(data / rel, what=what) if rel else None
 
-    items = [
-        (i, r[label_set], image(r["rgb"], "RGB image"), image(r["tactile"], "tactile image"),
-         image(r.get("tactile_background", ""), "tactile background"))
-        for i, r in enumerate(rows)
-    ]  # fmt: skip
+    if touch not in ("frame", "clip"):
+        raise VitaTouchError(f"--touch {touch!r}: frame or clip")
+
+    def item(i: int, r: dict) -> tuple:
+        rgb, bg = image(r["rgb"], "RGB image"), image(r.get("tactile_background", ""), "tactile background")
+        if touch == "frame":
+            return (i, r[label_set], rgb, image(r["tactile"], "tactile image"), bg)
+        rel = (r.get("tactile_clip") or "").strip() or r["tactile"]
+        if not is_clip_path(data / rel):
+            raise VitaTouchError(f"--touch clip: row {i + 2} of the manifest names no press clip")
+        clip = read_clip(data / rel)
+        return (i, r[label_set], rgb, clip.contact, bg, clip)
+
+    items = [item(i, r) for i, r in enumerate(rows)]
     examples = encode_examples(model, items)
     for e in examples:  # the fusion's folds keep a part's examples together
         e.group = rows[e.key].get("part_id") or None
@@ -139,18 +153,37 @@ def run(
 
     # Zero-shot: the shipped model's closed set for the task, where it has one.
     zero_classes = engine.tasks.get(task)
-    zero = {}
+    zero, onboarded, onboarding = {}, {}, None
     if zero_classes:
-        pred = []
-        for e in examples:
-            ctx = engine.context(e.prefix, e.modalities, e.embedding, task=task)
-            probs, _ = engine.class_scores(
-                ctx, task, instructions_for(task, zero_classes, held_out=True)[0], zero_classes
-            )
-            pred.append(zero_classes[int(torch.argmax(probs))])
+        contexts = [engine.context(e.prefix, e.modalities, e.embedding, task=task) for e in examples]
+        question = instructions_for(task, zero_classes, held_out=True)[0]
+
+        def zero_shot() -> list[str]:
+            return [
+                zero_classes[int(torch.argmax(engine.class_scores(ctx, task, question, zero_classes)[0]))]
+                for ctx in contexts
+            ]
+
+        pred = zero_shot()
+        # The sensor onboarded on the set's captures, their labels unread (a station onboards
+        # on the captures it holds): zero-shot again with its offsets.
+        from vitatouch.onboarding import fit_onboarding
+
+        try:
+            engine.onboarding = fit_onboarding(engine, contexts)
+            onboarding = engine.onboarding.to_dict()
+            pred_on = zero_shot()
+        except VitaTouchError as exc:
+            print(f"bench real: no onboarding: {exc}", file=sys.stderr)
+            pred_on = None
+        finally:
+            engine.onboarding = None  # the adaptation's rows are measured as before
         for g in sorted({r[split_by] for r in rows}):
             idx = [r["_i"] for r in rows if r[split_by] == g]
-            zero[g] = balanced_accuracy([examples[i].label for i in idx], [pred[i] for i in idx], classes)
+            truth = [examples[i].label for i in idx]
+            zero[g] = balanced_accuracy(truth, [pred[i] for i in idx], classes)
+            if pred_on is not None:
+                onboarded[g] = balanced_accuracy(truth, [pred_on[i] for i in idx], classes)
 
     groups = sorted({r[split_by] for r in rows})
     folds = []
@@ -194,6 +227,7 @@ def run(
                     )
                 },
                 "zero_shot": zero.get(g),
+                "zero_shot_onboarded": onboarded.get(g),
                 "fusion": heads.weights if heads is not None else {"llm": 1.0},
                 "components": heads.report if heads is not None else {},
                 "best_epoch": result.best_epoch,
@@ -214,6 +248,7 @@ def run(
     summary = _summary(folds, ks)
     return {
         "data": data.name,
+        "touch": touch,
         "label_set": label_set,
         "classes": classes,
         "split_by": split_by,
@@ -221,6 +256,7 @@ def run(
         "pairs": len(rows),
         "checkpoint": engine.meta.get("id"),
         "zero_shot_classes": zero_classes,
+        "onboarding": onboarding,
         "settings": settings.to_dict(),
         "folds": folds,
         "summary": summary,
@@ -235,7 +271,15 @@ def _mean_recall(metrics: dict) -> float:
     return sum(recalls) / len(recalls) if recalls else float("nan")
 
 
-ROWS = ("zero_shot", "lora_only", "adapted", "probe_rgb", "probe_touch", "probe_touch_frame")
+ROWS = (
+    "zero_shot",
+    "zero_shot_onboarded",
+    "lora_only",
+    "adapted",
+    "probe_rgb",
+    "probe_touch",
+    "probe_touch_frame",
+)
 PROBES = ("probe_rgb", "probe_touch", "probe_touch_frame")
 
 
@@ -259,9 +303,9 @@ def markdown(summary: dict, label_set: str, split_by: str) -> str:
     """The table: one row per K, balanced accuracy averaged over the held-out groups."""
     head = (
         f"{label_set}, balanced accuracy, each {split_by} held out in turn\n\n"
-        "| K | zero-shot | LoRA only (paper) | adapted (fused) | probe RGB | probe touch "
-        "| probe touch difference, full frame | folds |\n"
-        "|---|---|---|---|---|---|---|---|"
+        "| K | zero-shot | zero-shot, sensor onboarded | LoRA only (paper) | adapted (fused) | probe RGB "
+        "| probe touch | probe touch difference, full frame | folds |\n"
+        "|---|---|---|---|---|---|---|---|---|"
     )
 
     def f(v):
@@ -270,7 +314,8 @@ def markdown(summary: dict, label_set: str, split_by: str) -> str:
     lines = [head]
     for key, s in summary.items():
         lines.append(
-            f"| {key[1:]} | {f(s['zero_shot'])} | {f(s['lora_only'])} | {f(s['adapted'])} | "
+            f"| {key[1:]} | {f(s['zero_shot'])} | {f(s.get('zero_shot_onboarded'))} | "
+            f"{f(s['lora_only'])} | {f(s['adapted'])} | "
             f"{f(s['probe_rgb'])} | {f(s['probe_touch'])} | {f(s.get('probe_touch_frame'))} | {s['folds']} |"
         )
     return "\n".join(lines)

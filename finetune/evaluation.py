@@ -89,3 +89,57 @@ def plot_confusion(metrics: dict, path: str | Path, title: str) -> None:
     from vitatouch.evaluate import plot_confusions
 
     plot_confusions({"run_confusion": metrics["confusion"]}, Path(path), title)
+
+
+def balanced(metrics: dict | None) -> float | None:
+    """Balanced accuracy (the mean per-class recall of the classes present) of
+    :func:`classification_metrics`' figures, or None."""
+    recalls = [r for r in ((metrics or {}).get("per_class_recall") or {}).values() if r is not None]
+    return sum(recalls) / len(recalls) if recalls else None
+
+
+def beats_chance(score: float | None, n: int, n_classes: int) -> bool:
+    """Whether a balanced accuracy over ``n`` held-out examples is above chance (``1/C``) by more
+    than its noise: one-sided, about 5% (1.64 standard errors of a coin of chance's odds)."""
+    if score is None or n < 1 or n_classes < 2:
+        return False
+    p = 1.0 / n_classes
+    return score > p + 1.64 * (p * (1 - p) / n) ** 0.5
+
+
+def no_gain(before: dict, after: dict, heads_report: dict | None, n_classes: int) -> dict | None:
+    """Why an adaptation changes nothing a station should act on, or None where it does: no
+    component reads the classes better than chance on parts it did not see (the heads' nested
+    cross-validation over parts, the adapted LLM on validation), or the adapter is no better
+    than the model without it on the run's held-out test. Returns ``{"why": words, "advice":
+    [what would help]}``, for ``adapt``, ``--json`` and the Adapt tab; such an adapter is not
+    activated without an override."""
+    report = heads_report or {}
+    nested = (report.get("selection") or {}).get("nested") or {}
+    rule = (report.get("selection") or {}).get("rule")
+    n_pool = int(report.get("selection", {}).get("n") or 0)
+    cv = nested.get(rule, {}).get("cv_balanced") if rule else None
+    llm = (report.get("llm") or {}).get("val_accuracy")
+    n_val = int(after.get("val_n") or 0)
+    skill = beats_chance(cv, n_pool, n_classes) or beats_chance(llm, n_val, n_classes)
+    b, a = balanced(before), balanced(after)
+    why = []
+    if not skill:
+        seen = ", ".join(
+            f"{name} {value:.2f}" for name, value in (("heads (nested, by part)", cv), ("LLM (validation)", llm))
+            if value is not None
+        )  # fmt: skip
+        why.append(
+            "no component reads the classes better than chance on parts it did not see"
+            + (f" (balanced accuracy {seen}; chance {1 / n_classes:.2f})" if seen else "")
+        )
+    if a is not None and b is not None and a <= b:
+        why.append(f"after ({a:.2f} balanced) does not beat before ({b:.2f}) on the held-out test")
+    if not why:
+        return None
+    advice = [
+        "label more parts of each class (cross-validation holds whole parts out: 5 or more a class)",
+        "press with a force record (a rig with a load cell: the press reader reads how the force rises)",
+        "add another view (a press clip instead of one frame, an RGB photo beside the touch)",
+    ]
+    return {"why": "; ".join(why), "advice": advice}

@@ -239,6 +239,79 @@ def fit_heads(
     return heads, oof, report, torch.from_numpy(y_pool)
 
 
+def _balanced(logp: torch.Tensor, y: torch.Tensor) -> float:
+    """Balanced accuracy (the mean of the per-class recalls of the classes present)."""
+    pred = logp.argmax(dim=1)
+    recalls = [float((pred[y == c] == c).float().mean()) for c in torch.unique(y)]
+    return sum(recalls) / len(recalls) if recalls else float("nan")
+
+
+#: How the heads' weights may be chosen: all at once with a price (:func:`_stack`), or the one
+#: component whose out-of-fold score is best, alone. Which rule a run uses is chosen by nested
+#: cross-validation over parts (:func:`nested_selection`).
+SELECTION_RULES = ("stack", "best")
+
+
+def _rule_weights(rule: str, oof: Mapping[str, torch.Tensor], y: torch.Tensor) -> dict[str, float]:
+    """The heads' weights by ``rule`` from their out-of-fold log-probabilities: ``stack``, all
+    at once with the L1 price; ``best``, the component with the best out-of-fold balanced
+    accuracy (then log-loss) alone, its weight fitted without a price (its temperature)."""
+    if not oof:
+        return {}
+    if rule == "stack":
+        return _stack(oof, y)
+    name = min(oof, key=lambda n: (-_balanced(oof[n], y), _nll(oof[n], y)))
+    w = fit_weights({name: oof[name]}, y, penalty=0.0)[name]
+    return {name: w} if w >= MIN_WEIGHT else {}
+
+
+def _fused(heads: Mapping[str, LinearHead], weights: Mapping[str, float], x: Mapping[str, np.ndarray], n: int, c: int):
+    if not weights:
+        return torch.zeros(n, c)  # no component: chance
+    return sum(w * heads[name].log_probs(torch.from_numpy(x[name])) for name, w in weights.items())
+
+
+def nested_selection(
+    pool: Sequence[Example], classes: Sequence[str], *, components: Sequence[str] = FEATURES, seed: int = 0
+) -> dict:
+    """Which weighing rule (:data:`SELECTION_RULES`) the heads get, judged by nested
+    cross-validation over parts: each outer fold's heads, their strengths and each rule's
+    weights are fitted on the other folds alone (their own inner folds choosing), then score the
+    fold's examples. So every example is scored by heads and weights that never saw its part,
+    and the figure of the rule chosen is what the heads' fusion does on parts it did not see.
+
+    Returns ``{"rule", "by": "part"|"example"|"none", "figures": {rule: {"cv_accuracy",
+    "cv_balanced", "cv_nll"}}, "oof": {rule: (N, C) log-probabilities}}`` (rule ``stack`` with no
+    figures where there are too few examples to fold)."""
+    classes = list(classes)
+    index = {c: i for i, c in enumerate(classes)}
+    y = np.array([index[e.label] for e in pool])
+    groups = [e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)]
+    outer, by = _folds(y, groups, seed)
+    if not outer:
+        return {"rule": "stack", "by": "none", "figures": {}, "oof": {}}
+    xs = {n: m for n in components if (m := _matrix(pool, n)) is not None}
+    oof = {rule: torch.zeros(len(pool), len(classes)) for rule in SELECTION_RULES}
+    for tr, te in outer:
+        inner = [pool[i] for i in tr]
+        heads, inner_oof, _, y_in = fit_heads(inner, classes, components=list(xs), seed=seed)
+        test_x = {n: m[te] for n, m in xs.items()}
+        for rule in SELECTION_RULES:
+            w = _rule_weights(rule, inner_oof, y_in)
+            oof[rule][te] = _fused(heads, w, test_x, len(te), len(classes))
+    yt = torch.from_numpy(y)
+    figures = {
+        rule: {
+            "cv_accuracy": round(_accuracy(lp, yt), 4),
+            "cv_balanced": round(_balanced(lp, yt), 4),
+            "cv_nll": round(_nll(torch.log_softmax(lp, dim=1), yt), 4),
+        }
+        for rule, lp in oof.items()
+    }
+    rule = min(SELECTION_RULES, key=lambda r: (-figures[r]["cv_balanced"], figures[r]["cv_nll"]))
+    return {"rule": rule, "by": by, "figures": figures, "oof": oof}
+
+
 def fit_fusion(
     train: Sequence[Example],
     val: Sequence[Example],
@@ -261,8 +334,11 @@ def fit_fusion(
     pool = [*train, *val]
     is_val = np.arange(len(pool)) >= len(train)
     heads, oof, report, y_all = fit_heads(pool, classes, components=components, seed=seed, n_val=len(val))
-    # The heads, weighed together on every example's out-of-fold prediction.
-    chosen = _stack(oof, y_all)
+    # The heads, weighed on every example's out-of-fold prediction, by the rule that nested
+    # cross-validation over parts found best (all at once, or the best component alone).
+    nested = nested_selection(pool, classes, components=list(oof), seed=seed)
+    chosen = _rule_weights(nested["rule"], oof, y_all)
+    report["selection"] = {"rule": nested["rule"], "by": nested["by"], "n": len(pool), "nested": nested["figures"]}
     y_va = y_all[is_val]
     parts_val = {n: v[is_val] for n, v in oof.items()}
     if llm_val_scores is not None and len(llm_val_scores) == len(val) and len(val):
@@ -286,7 +362,8 @@ def fit_fusion(
     chosen = {n: w for n, w in chosen.items() if w >= MIN_WEIGHT}
     weights = {n: float(chosen.get(n, 0.0)) for n in (*oof, *(["llm"] if "llm" in report else []))}
     for name in report:
-        report[name]["weight"] = weights.get(name, 0.0)
+        if name != "selection":
+            report[name]["weight"] = weights.get(name, 0.0)
     if chosen and len(val):
         fused = sum(chosen[n] * parts_val[n] for n in chosen)
         report["fused"] = {

@@ -515,6 +515,13 @@ class Runner:
             raise VitaTouchError("the runner needs an engine that never had an adapter on")
         self.clean_llm = copy.deepcopy(self.engine.model.llm)
         self.base_model = str(self.engine.meta.get("id"))
+        # The station's sensor onboarding: the run's "before" is the model as the station runs it.
+        from vitatouch.onboarding import Onboarding, onboarding_path
+
+        path = onboarding_path(store.data_dir, self.base_model)
+        if path.is_file():
+            with contextlib.suppress(VitaTouchError):
+                self.engine.onboarding = Onboarding.load(path)
 
     def _activate_current(self) -> None:
         """The engine as the station answers now: the active adapter, if any."""
@@ -529,7 +536,7 @@ class Runner:
     def execute(self, run_id: int, *, on_progress: Callable[[dict], None] | None = None) -> dict:
         """Run one queued run to its end; returns the run's final metrics (raises on failure,
         after marking the run failed)."""
-        from finetune.evaluation import evaluate_examples, plot_confusion
+        from finetune.evaluation import evaluate_examples, no_gain, plot_confusion
 
         store = self.store
         run = store.get_run(run_id, with_samples=True)
@@ -659,6 +666,9 @@ class Runner:
                 "history": result.history,
                 "wall_s": round(time.perf_counter() - t0, 1),
             }
+            # An adapter that reads nothing, or is no better than the model without it, says so
+            # and is not offered for activation without an override.
+            after["no_gain"] = no_gain(before, after, heads.report if heads is not None else None, len(classes))
             plot_confusion(after, partial / "confusion.png", f"{run.label_set}: run {run_id}, {held_out}")
             self._activate_current()  # back to what the station runs: activation is explicit
             from vitatouch.checkpoint import folder_sha256

@@ -123,7 +123,16 @@ def instructions_for(task: str, classes: Sequence[str], *, held_out: bool) -> tu
 
 
 def _background(item: tuple) -> np.ndarray | None:
-    return item[4] if len(item) > 4 else None
+    """An item's tactile background: its fifth element, else its clip's frame at rest (a press
+    that starts before contact), else None (the model estimates one)."""
+    if len(item) > 4 and item[4] is not None:
+        return item[4]
+    clip = _clip(item)
+    if clip is None:
+        return None
+    from vitatouch.tactile.clip import rest_frame
+
+    return rest_frame(clip)
 
 
 def _clip(item: tuple):
@@ -180,7 +189,8 @@ def encode_examples(
             z = F.normalize(sum(own.values()), dim=-1)
             raw_t = to_tensor([items[i][3] for i in chunk], cfg.vision.image_size) if has_t else None
             touches = [(items[i][3], _background(items[i])) for i in chunk] if has_t else None
-            feats = pair_features(model, tok_v, tok_t, raw_t, z, own_shared=own, touches=touches)
+            clips = [_clip(items[i]) for i in chunk] if has_t else None
+            feats = pair_features(model, tok_v, tok_t, raw_t, z, own_shared=own, touches=touches, clips=clips)
             mods = tuple(n for n, h in (("vision", has_v), ("tactile", has_t)) if h)
             for j, i in enumerate(chunk):
                 key, label = items[i][0], items[i][1]

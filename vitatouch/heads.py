@@ -25,6 +25,13 @@ The components (what :func:`pair_features` computes for a pair):
 - ``shared_vision``, ``shared_tactile``: each image's own shared-space embedding (its Q-Former's
   queries projected and pooled). The pair's ``shared`` is their normalised sum, where a photo
   that says nothing of a defect dilutes a touch that shows it; each alone keeps what it knows;
+- ``imprint``: the touch's imprint measured on its difference from the sensor's frame at rest
+  (:func:`vitatouch.press.contact_features`: how deep, how sharp, how wide; estimated where no
+  background is given), a handful of numbers no encoder shaped: how a real part gives shows
+  there, on any sensor;
+- ``imprint_growth``: how that imprint grows over a press clip
+  (:func:`vitatouch.press.imprint_growth_features`), for hardness from a hand-held press with
+  no force recorded (a single frame has none);
 - ``llm``: not a feature, the LLM's (adapted) scores of the class names.
 
 This module is pure: arrays in, arrays out; fitting lives in :mod:`finetune.heads`.
@@ -51,6 +58,8 @@ FEATURES = (
     "shared",
     "shared_vision",
     "shared_tactile",
+    "imprint",
+    "imprint_growth",
 )
 COMPONENTS = (*FEATURES, "llm")
 HEADS_FILE = "heads.safetensors"
@@ -259,6 +268,7 @@ def pair_features(
     *,
     own_shared: Mapping[str, torch.Tensor] | None = None,
     touches: Sequence[tuple[np.ndarray, np.ndarray | None]] | None = None,
+    clips: Sequence | None = None,
 ) -> list[dict[str, torch.Tensor]]:
     """Each pair's features of a batch, from what the encoders already computed.
 
@@ -268,6 +278,8 @@ def pair_features(
     the frame's own shape: :func:`touch_frame_features`).
     ``shared`` (B, d): the pair's shared-space embedding; ``own_shared``: each present
     modality's own (``{"vision": (B, d), "tactile": (B, d)}``).
+    ``touches`` also give ``imprint``, and ``clips`` (each pair's press clip or None)
+    ``imprint_growth``: a pair without a clip lacks that feature.
     """
     cols: dict[str, torch.Tensor] = {}
     if vision_tokens is not None and "vision" in wanted:
@@ -284,4 +296,21 @@ def pair_features(
         if z is not None and f"shared_{modality}" in wanted:
             cols[f"shared_{modality}"] = z
     n = next(iter(cols.values())).shape[0] if cols else 0
-    return [{k: v[i].detach().float().clone() for k, v in cols.items()} for i in range(n)]
+    out = [{k: v[i].detach().float().clone() for k, v in cols.items()} for i in range(n)]
+    if touches is not None:
+        for i, touch in enumerate(touches):
+            clip = clips[i] if clips is not None else None
+            out[i].update(imprint_features(touch[0], touch[1], clip, wanted))
+    return out
+
+
+def imprint_features(frame, background, clip=None, wanted: Sequence[str] = FEATURES) -> dict[str, torch.Tensor]:
+    """A touch's ``imprint`` (with a background) and ``imprint_growth`` (with a press clip)."""
+    from vitatouch.press import contact_features, imprint_growth_features
+
+    out = {}
+    if "imprint" in wanted and (x := contact_features(frame, background)) is not None:
+        out["imprint"] = torch.from_numpy(x)
+    if "imprint_growth" in wanted and (x := imprint_growth_features(clip, background)) is not None:
+        out["imprint_growth"] = torch.from_numpy(x)
+    return out

@@ -27,7 +27,14 @@ import torch
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.familiarity import Familiarity, judge, temper
-from vitatouch.heads import HeadSet, encode_frame_pixels, pair_features, pool_tokens, touch_frame_pixels
+from vitatouch.heads import (
+    HeadSet,
+    encode_frame_pixels,
+    imprint_features,
+    pair_features,
+    pool_tokens,
+    touch_frame_pixels,
+)
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.press import PRESS_KEY, PressReader, press_features
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
@@ -240,6 +247,9 @@ class Engine:
         self.model_familiarity: Familiarity | None = None
         self.adapter_familiarity: Familiarity | None = None
         self.fusion: dict[str, dict[str, float]] = dict(meta.get("fusion", {}))
+        #: The station's sensor onboarding (:mod:`vitatouch.onboarding`): offsets of the base
+        #: model's closed-set scores measured on its own sensor's captures, or None.
+        self.onboarding = None
         self._press_readers: dict[str, tuple] = {}  # task: (its meta entry, PressReader or None)
         # The material descriptions the model was trained on: a description is chosen among them
         # by the model's own scores (see describe); without them it is generated freely.
@@ -444,6 +454,10 @@ class Engine:
         """
         if clip is not None and tactile is None:
             tactile = clip.contact
+        if clip is not None and background is None:  # a press that starts at rest is its own
+            from vitatouch.tactile.clip import rest_frame
+
+            background = rest_frame(clip)
         if rgb is None and tactile is None:
             raise VitaTouchError("give an RGB image, a tactile image, or both")
         if background is not None and tactile is None:
@@ -475,6 +489,8 @@ class Engine:
             ctx.features = pair_features(
                 m, tok_v, tok_t, None, z[None], own_shared={n: e[None] for n, e in parts.items()}
             )[0]
+            if tactile is not None:  # the imprint, measured on the frame (cheap: no encoder)
+                ctx.features.update(imprint_features(tactile, background, clip))
             ctx.raw_tactile, ctx.tactile_background = tactile, background
             ctx.press = press_features(clip) if q_t is not None else None
         ctx.encode_ms = (time.perf_counter() - t0) * 1000
@@ -787,8 +803,17 @@ class Engine:
                 # The confidence recalibrated on parts no training or selection saw, where the
                 # checkpoint has it (meta.json "calibration"): the label stays, the share moves.
                 calibration = self.meta.get("calibration", {})
-                return recalibrated(logits, calibration.get(key, calibration.get(task))), raw
-        return self.confidence(task, raw), raw
+                probs = recalibrated(logits, calibration.get(key, calibration.get(task)))
+                return self._onboarded(task, classes, probs), raw
+        return self._onboarded(task, classes, self.confidence(task, raw)), raw
+
+    def _onboarded(self, task: str, classes: Sequence[str], probs: torch.Tensor) -> torch.Tensor:
+        """The base model's probabilities with the sensor's onboarding offsets, where the
+        station has onboarded its sensor for this model (:mod:`vitatouch.onboarding`)."""
+        ob = self.onboarding
+        if ob is None or ob.checkpoint != str(self.meta.get("id")):
+            return probs
+        return ob.adjust(task, classes, probs)
 
     def press_scores(self, ctx: PairContext, task: str, classes: Sequence[str]) -> torch.Tensor | None:
         """The press reader's log-probabilities of ``classes`` for this pair

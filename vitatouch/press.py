@@ -180,3 +180,108 @@ def fit_press_reader(
         coef = np.stack([-coef[0] / 2, coef[0] / 2])
         intercept = np.array([-intercept[0] / 2, intercept[0] / 2])
     return PressReader(task, list(classes), mean.tolist(), scale.tolist(), coef.tolist(), intercept.tolist())
+
+
+# -- the imprint without a force: how much of the gel a press changes, and how that grows ------
+
+#: Grey levels of change (from the background) above which a pixel is in contact: the imprint's
+#: area at each of them is a feature (a hard part's imprint is sharp and deep, a soft part's
+#: spreads faint: it gives where the gel would).
+CONTACT_LEVELS = (3.0, 6.0, 12.0, 24.0)
+#: What :func:`contact_features` returns, in order.
+CONTACT_FEATURES = (
+    "log_mean_change",
+    "log_std_change",
+    "log_p90_change",
+    "log_p99_change",
+    *(f"area_over_{int(v)}" for v in CONTACT_LEVELS),
+)
+#: What :func:`imprint_growth_features` returns, in order.
+GROWTH_FEATURES = (
+    "log_frames_to_deepest",
+    "change_at_quarter",
+    "change_at_half",
+    "change_at_three_quarters",
+    "area_at_half_over_deepest",
+    "log_peak_change",
+)
+#: Side (px) the change is measured at: cheap, and the imprint's scale is kept.
+_SIDE = 96
+
+
+def _change(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+    import cv2
+
+    h, w = frame.shape[:2]
+    size = (_SIDE, max(1, round(_SIDE * h / w))) if w >= h else (max(1, round(_SIDE * w / h)), _SIDE)
+    a = cv2.resize(frame, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    b = cv2.resize(background, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    return np.abs(a - b).mean(axis=2)
+
+
+def contact_features(frame: np.ndarray | None, background: np.ndarray | None) -> np.ndarray | None:
+    """The imprint of a touch from its frame and the sensor's frame at rest
+    (:data:`CONTACT_FEATURES`): the logs of the change's mean, spread, 90th and 99th percentiles
+    (grey levels), and the share of the frame changed by more than each of
+    :data:`CONTACT_LEVELS`. How hard the part is shows in how deep and sharp its imprint is under a
+    press (GelSight's classic hardness cue): a real hand-held press of a sponge changes a few grey
+    levels over the whole window, of a ruler's edge tens in a line. Without a background one is
+    estimated from the frame (:func:`vitatouch.tactile.difference.estimate_background`, as the
+    model does), which takes part of a broad, soft imprint for the gel: give the sensor's frame
+    at rest where there is one. None without a frame."""
+    if frame is None:
+        return None
+    if background is None:
+        from vitatouch.tactile.difference import estimate_background
+
+        background = estimate_background(frame)
+    d = _change(frame, background)
+    p = np.percentile(d, (90, 99))
+    return np.array(
+        [
+            math.log1p(float(d.mean())),
+            math.log1p(float(d.std())),
+            math.log1p(float(p[0])),
+            math.log1p(float(p[1])),
+            *(float((d > v).mean()) for v in CONTACT_LEVELS),
+        ],
+        dtype=np.float32,
+    )
+
+
+def imprint_growth_features(clip, background: np.ndarray | None = None) -> np.ndarray | None:
+    """How the imprint grows over a press (:data:`GROWTH_FEATURES`), from its frames alone (no
+    force: a hand-held press, a sensor without a load cell): the frames from first contact to
+    the deepest (log), the change at a quarter, half and three quarters of that time as shares of
+    the deepest's (a soft part's imprint fills in late, a hard one's early), the contact area
+    midway over the deepest's, and the log of the deepest change. The approach speed is unknown,
+    so time enters only as shares of the press. ``background``: the frame at rest, else the
+    clip's first. None for a clip of fewer than three frames."""
+    from vitatouch.tactile.clip import press_span
+
+    if clip is None or len(clip) < 3:
+        return None
+    frames = clip.frames
+    rest = background if background is not None else frames[0]
+    start, deepest = press_span(frames)
+    span = list(range(start, deepest + 1))
+    changes = [_change(frames[i], rest) for i in span]
+    level = np.array([float(c.mean()) for c in changes])
+    peak = max(float(level[-1]), 1e-3)
+
+    def at(share: float) -> float:
+        return float(np.interp(share * (len(level) - 1), np.arange(len(level)), level)) / peak
+
+    area = [(c > CONTACT_LEVELS[1]).mean() for c in changes]
+    mid = float(area[len(area) // 2])
+    return np.array(
+        [
+            math.log(len(span)),
+            at(0.25),
+            at(0.5),
+            at(0.75),
+            mid / max(float(area[-1]), 1e-3),
+            math.log1p(peak),
+        ],
+        dtype=np.float32,
+    )

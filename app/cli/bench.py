@@ -85,6 +85,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             split_by=args.split_by,
             checkpoint=args.checkpoint,
             quick=args.quick,
+            touch=args.touch,
         )
         result = {"machine": machine(), "real": figures}
         out.with_suffix(".md").write_text(figures["markdown"] + "\n")
@@ -199,6 +200,12 @@ def register(sub) -> None:
         help="training examples per class, comma-separated (default 5,10; familiarity: the largest)",
     )
     real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
+    real.add_argument(
+        "--touch",
+        choices=("frame", "clip"),
+        default="frame",
+        help="read each row's tactile frame (default) or its press clip (tactile_clip)",
+    )
     real.add_argument(
         "--checkpoint",
         help="base checkpoint, for real, familiarity, calibration, adapt, fusion and latency "

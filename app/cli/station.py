@@ -92,19 +92,23 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             out = follow_run(store, run_id, db_url=args.db, on_progress=lambda info: show(run_id, info))
         elif store.next_queued_run(station=station_of(store.data_dir)) is not None:  # the app's, meanwhile
             spawn_worker(store.data_dir, db_url=args.db)
-        if args.activate:
+        b, a = out["before"], out["after"]
+        nothing = a.get("no_gain")
+        activated = bool(args.activate) and (nothing is None or args.override)
+        if activated:
             store.activate_adapter(
                 base_model,
                 out["adapter_id"],
                 operator=args.operator,
-                reason=f"vitatouch adapt --activate (run {run_id})",
+                reason=f"vitatouch adapt --activate (run {run_id})"
+                + (" (override: its run found it changes nothing)" if nothing else ""),
             )
-        b, a = out["before"], out["after"]
         summary = {
             "run_id": run_id,
             "adapter": out["adapter"],
             "adapter_id": out["adapter_id"],
-            "activated": bool(args.activate),
+            "activated": activated,
+            "no_gain": nothing,
             "label_set": args.label_set,
             "k": args.k,
             "classes": list(plan.classes),
@@ -135,9 +139,26 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             f"run {run_id}: adapter {out['adapter']}: {a.get('held_out', 'validation')} accuracy "
             f"{b['accuracy']:.1%} before, {a['accuracy']:.1%} after ({a['n']} examples), "
             f"{a['wall_s']:.0f} s"
-            + ("; activated" if args.activate else "; activate it with the app or --activate")
+            + (
+                "; activated"
+                if activated
+                else "; not activated"
+                if nothing
+                else "; activate it with the app or --activate"
+            )
         )
-        if args.activate and task_for(args.label_set) == "defect":  # what a station sorts on
+        if nothing:
+            print(
+                f"run {run_id} changes nothing: {nothing['why']}. What would help: "
+                + "; ".join(nothing["advice"])
+                + (
+                    ". Activated anyway (--override)."
+                    if activated
+                    else ". It is not activated without --override."
+                ),
+                file=sys.stderr,
+            )
+        if activated and task_for(args.label_set) == "defect":  # what a station sorts on
             from app.services import MIN_SORT_ACCURACY
 
             if not a["accuracy"] >= MIN_SORT_ACCURACY:
@@ -182,6 +203,48 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_onboard(args: argparse.Namespace) -> int:
+    """Onboard the station's tactile sensor from the captures it holds, unlabelled
+    (:mod:`vitatouch.onboarding`): the base model's closed-set scores re-centred on them."""
+    from finetune.jobs import sample_clip, sample_images
+    from storage.repository import SampleFilter
+    from vitatouch.inference import Engine
+    from vitatouch.onboarding import fit_onboarding, onboarding_path
+
+    store = open_store(args, must_exist=True)
+    try:
+        engine = Engine.load(args.checkpoint, default_adapter=False)
+        contexts, skipped = [], 0
+        page = store.page_samples(SampleFilter(), per_page=min(args.captures, 1000), count=False)
+        for view in page.items:
+            if not getattr(view, "tactile_sha", None):
+                continue
+            try:
+                _, tac, bg = sample_images(store, view.id)
+                clip, _ = sample_clip(store, view.id)
+                contexts.append(engine.encode(None, tac, background=bg, **({} if clip is None else {"clip": clip})))
+            except VitaTouchError:
+                skipped += 1  # a sample whose images cannot be read is left out, and counted
+        ob = fit_onboarding(engine, contexts)
+        path = ob.save(onboarding_path(store.data_dir, str(engine.meta.get("id"))))
+        summary = {**ob.to_dict(), "path": str(path), "skipped": skipped}
+        if args.json:
+            check_writable(Path(args.json), "--json")
+            Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        shifts = "; ".join(
+            f"{task}: answered {', '.join(f'{c} {v:.0%}' for c, v in ob.shares[task].items())} before"
+            for task in ob.offsets
+        )
+        print(
+            f"vitatouch onboard: the sensor onboarded on {ob.captures} captures ({shifts}); "
+            f"written to {path}; a running station uses it within a second"
+            + (f"; {skipped} samples could not be read" if skipped else "")
+        )
+        return 0
+    finally:
+        store.close()
+
+
 def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
     p = sub.add_parser("adapt", help="few-shot LoRA adaptation on a label set of the store")
@@ -194,6 +257,11 @@ def register(sub) -> None:
     p.add_argument("--operator", help="recorded as who asked for the run")
     p.add_argument("--activate", action="store_true", help="activate the adapter when it succeeds")
     p.add_argument(
+        "--override",
+        action="store_true",
+        help="with --activate: activate it even where its run found it changes nothing",
+    )
+    p.add_argument(
         "--product", help="the product line the examples come from, in words (named by the verdict)"
     )
     p.add_argument("--seed", type=int, default=0)
@@ -202,6 +270,16 @@ def register(sub) -> None:
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_adapt)
+
+    p = sub.add_parser(
+        "onboard",
+        help="onboard a new tactile sensor from the captures the station holds (no labels needed)",
+    )
+    store_args(p)
+    p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    p.add_argument("--captures", type=int, default=500, help="the newest N samples with a touch (default 500)")
+    p.add_argument("--json", help="write the offsets and what they were fitted on here")
+    p.set_defaults(func=cmd_onboard)
 
     p = sub.add_parser("serve", help="the operator app (Gradio) at http://127.0.0.1:7860")
     store_args(p)

@@ -38,6 +38,7 @@ class AdaptTab:
     runs_table: gr.Dataframe
     act_id: gr.Number
     act_btn: gr.Button
+    act_override: gr.Checkbox
     none_btn: gr.Button
     back_btn: gr.Button
     act_status: gr.Markdown
@@ -87,6 +88,12 @@ def _layout() -> AdaptTab:
                 label="Adapter id (from the table)", precision=0, value=None, elem_id="adapter-id"
             )
             act_btn = gr.Button("Activate", elem_id="adapter-activate")
+            act_override = gr.Checkbox(
+                label="even one that changes nothing",
+                value=False,
+                elem_id="adapter-override",
+                info="an adapter whose run found no gain is refused without this",
+            )
             none_btn = gr.Button("Run without adapter", elem_id="adapter-none")
             back_btn = gr.Button("Roll back", elem_id="adapter-rollback")
         act_status = gr.Markdown(elem_id="adapter-status")
@@ -109,6 +116,7 @@ def _layout() -> AdaptTab:
         runs_table=runs_table,
         act_id=act_id,
         act_btn=act_btn,
+        act_override=act_override,
         none_btn=none_btn,
         back_btn=back_btn,
         act_status=act_status,
@@ -236,14 +244,18 @@ def _wire_adapters(station: Station, t: AdaptTab) -> None:
     """Activate an adapter from the table, run without one, or roll back."""
     act_id, act_status, runs_table = t.act_id, t.act_status, t.runs_table
 
-    def on_activate(adapter_id, request: gr.Request, none: bool = False, back: bool = False):
+    def on_activate(
+        adapter_id, override, request: gr.Request, none: bool = False, back: bool = False
+    ):
         try:
             if back:
                 name = station.roll_back(_user(request))
             else:
                 if not none and not adapter_id:  # empty (shown as 0): ids start at 1
                     raise ValueError("no adapter id")
-                name = station.activate(_user(request), None if none else int(adapter_id))
+                name = station.activate(
+                    _user(request), None if none else int(adapter_id), override=bool(override) and not none
+                )
         except (TypeError, ValueError):
             _fail(VitaTouchError("give the adapter id from the table"))
         except USER_ERRORS as exc:
@@ -259,13 +271,17 @@ def _wire_adapters(station: Station, t: AdaptTab) -> None:
         return ". ".join(said) + ("." if len(said) > 1 else ""), _runs_df(station, _user(request))
 
     def on_none(adapter_id, request: gr.Request):
-        return on_activate(adapter_id, request, none=True)
+        return on_activate(adapter_id, False, request, none=True)
 
     def on_back(adapter_id, request: gr.Request):
-        return on_activate(adapter_id, request, back=True)
+        return on_activate(adapter_id, False, request, back=True)
 
     t.act_btn.click(
-        on_activate, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status
+        on_activate,
+        [act_id, t.act_override],
+        [act_status, runs_table],
+        api_name=False,
+        show_progress_on=act_status,
     )
     t.none_btn.click(on_none, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status)
     t.back_btn.click(on_back, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status)
@@ -365,6 +381,12 @@ def _tick(station: Station, run_id: int, points: list, user):
                 else ""
             )
             + (f" · {fusion_words(a)}" if a.get("components") else "")
+            + (
+                f" · **Changes nothing:** {a['no_gain']['why']}. What would help: "
+                f"{'; '.join(a['no_gain']['advice'])}. Not activated without the override."
+                if isinstance(a.get("no_gain"), dict)
+                else ""
+            )
         )
         if r.adapter_id is not None:
             confusion = station.confusion_image(user, r.adapter_id)
@@ -382,6 +404,8 @@ COMPONENT_NAMES = {
     "shared": "shared space",
     "shared_vision": "RGB in the shared space",
     "shared_tactile": "touch in the shared space",
+    "imprint": "imprint (depth, sharpness, area)",
+    "imprint_growth": "imprint growth over the press",
     "llm": "LLM with LoRA",
 }
 

@@ -8,6 +8,7 @@ import pytest
 
 from app.ui import build
 from tests.app.helpers import handler, png, run_adapter, tiny_adapter
+from vitatouch.errors import VitaTouchError
 
 
 @pytest.fixture
@@ -211,28 +212,28 @@ def test_activating_an_adapter_too_weak_to_sort_says_the_sorter_will_hold(demo_s
     few = tiny_adapter(station, "few", metrics={"accuracy": 0.9, "n": 15})
     good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 100})
     eve = SimpleNamespace(username="eve", session_hash="s")
-    msg, _ = handler(demo, "on_activate")(weak, eve)
+    msg, _ = handler(demo, "on_activate")(weak, False, eve)
     assert msg == (
         "Active adapter: weak. The sorter holds every part with it: the defect adapter weak was right "
         "on 60.0% of 15 held-out pairs, under the 80% this station needs to sort on its own."
     )
     # 90% of 15 pairs is known to be at least 66% only: too few pairs to sort on.
-    msg, _ = handler(demo, "on_activate")(few, eve)
+    msg, _ = handler(demo, "on_activate")(few, False, eve)
     assert msg == (
         "Active adapter: few. The sorter holds every part with it: the defect adapter few was right "
         "on 90.0% of 15 held-out pairs: on so few pairs that is at least 66% (95% confidence), under "
         "the 80% this station needs to sort on its own; measure it on more held-out pairs."
     )
-    msg, _ = handler(demo, "on_activate")(good, eve)
+    msg, _ = handler(demo, "on_activate")(good, False, eve)
     assert msg == "Active adapter: good"
     # An adapter of another task is not what the sorter uses: nothing said about sorting.
     hard = tiny_adapter(station, "hard", metrics={"accuracy": 0.6}, task="hardness", classes=("Hard", "Soft"))
-    msg, _ = handler(demo, "on_activate")(hard, eve)
+    msg, _ = handler(demo, "on_activate")(hard, False, eve)
     assert msg == "Active adapter: hard"
     # Measured worse than without it and too weak to sort: both said, in one sentence each.
     after = {"accuracy": 0.6, "n": 10, "held_out": "test"}
     worse = run_adapter(station, "worse", weak, before={"accuracy": 0.7}, after=after)
-    msg, _ = handler(demo, "on_activate")(worse, eve)
+    msg, _ = handler(demo, "on_activate")(worse, False, eve)
     assert msg == (
         "Active adapter: worse. Careful: on its held-out test it scored 60.0%, below the 70.0% without "
         "it; *Roll back* returns to the previous one. The sorter holds every part with it: the defect "
@@ -517,3 +518,27 @@ def test_the_correction_form_can_say_the_question_was_misread(demo_station, tmp_
     assert c.reason == f"read as a {ins.turns[-1]['task']} question; it asked about roughness"
     cleared = handler(demo, "on_new_images")(ins, req)
     assert cleared[-2] is None and cleared[-1] == ""  # the task box and the status line
+
+
+def test_an_adapter_that_changes_nothing_is_not_activated_without_the_override(demo_station):
+    """Issue 48: a run whose every component scored chance on real presses reported success and
+    its adapter was offered like any other; activated, it changed nothing and nobody was told."""
+    import gradio as gr
+
+    demo, station = demo_station
+    like = tiny_adapter(station, "like-noop", metrics={"accuracy": 0.5, "n": 20})
+    nothing = {"why": "no component reads the classes better than chance on parts it did not see",
+               "advice": ["label more parts of each class", "press with a force record"]}  # fmt: skip
+    after = {"accuracy": 0.5, "n": 20, "held_out": "test", "no_gain": nothing}
+    noop = run_adapter(station, "noop", like, before={"accuracy": 0.5}, after=after)
+    eve = SimpleNamespace(username="eve", session_hash="s")
+    active = station.engine.adapter_id
+    with pytest.raises(VitaTouchError, match="changes nothing: no component reads"):
+        station.activate("eve", noop)
+    with pytest.raises(gr.Error, match="label more parts"):  # the Adapt tab says why, and what helps
+        handler(demo, "on_activate")(noop, False, eve)
+    assert station.engine.adapter_id == active  # nothing changed
+    msg, _ = handler(demo, "on_activate")(noop, True, eve)  # the override
+    assert msg.startswith("Active adapter: noop")
+    reason = station.store.activations(station.base_model)[-1][1]
+    assert "override" in reason

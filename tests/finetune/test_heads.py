@@ -172,7 +172,7 @@ def test_the_folds_keep_a_parts_touches_together_so_knowing_a_part_by_sight_earn
         e.group = None
     flattered = fit_fusion(train, val, CLASSES, None)
     assert flattered.report["vision"]["cv_by"] == "example"
-    assert flattered.report["vision"]["cv_accuracy"] > 0.8 and flattered.weights["vision"] > 0
+    assert flattered.report["vision"]["cv_accuracy"] > 0.8
 
 
 def test_a_class_on_fewer_than_three_parts_is_folded_over_examples():
@@ -248,3 +248,51 @@ def test_the_price_holds_a_separable_splits_weight_back():
     # The price holds a separable split's weight back: the same fit without it goes further.
     sure = _log_probs(y, 1.0, 3)
     assert fit_weights({"good": sure}, y)["good"] < fit_weights({"good": sure}, y, penalty=0.0)["good"]
+
+
+# -- issue 48: nested selection over parts, and a run that changes nothing says so -------------
+
+
+def test_nested_selection_scores_every_example_out_of_its_part_and_the_best_component_carries_it(monkeypatch):
+    """On real presses the fusion's price left every head at 0 (the LLM alone, at chance) while
+    the touch head's cross-validation by part said 0.83. Each rule is judged by nested
+    cross-validation over parts; where the price leaves nothing, the best component alone wins
+    and carries the weight."""
+    import finetune.heads as fitting
+
+    train, val = _parts(15, 3, 0), _parts(6, 3, 1)
+    monkeypatch.setattr(fitting, "_stack", lambda parts, y: {})  # a price no head paid: nothing
+    heads = fit_fusion(train, val, CLASSES, None)
+    sel = heads.report["selection"]
+    assert sel["by"] == "part" and sel["rule"] == "best" and sel["n"] == len(train) + len(val)
+    assert sel["nested"]["stack"]["cv_balanced"] == pytest.approx(1 / 3, abs=0.01)  # no weight: chance
+    assert sel["nested"]["best"]["cv_balanced"] > 0.6
+    assert heads.used == ["tactile_raw"]  # the touch, not the photo that knows each part by sight
+
+
+def test_the_nested_figures_come_from_heads_that_never_saw_the_scored_part():
+    from finetune.heads import nested_selection
+
+    pool = _parts(18, 3, 0)
+    for e in pool:  # the label can only be read back from the part itself
+        e.features = {"vision": e.features["vision"]}
+    nested = nested_selection(pool, CLASSES, components=["vision"])
+    assert nested["by"] == "part"
+    assert nested["figures"]["best"]["cv_balanced"] < 0.6  # knowing a part earns nothing out of it
+
+
+def test_a_run_that_reads_nothing_or_does_no_better_than_before_says_so():
+    from finetune.evaluation import beats_chance, no_gain
+
+    half = {"per_class_recall": {"Hard": 0.5, "Soft": 0.5}}
+    good = {"per_class_recall": {"Hard": 0.9, "Soft": 0.8}, "val_n": 10}
+    report = {"selection": {"rule": "best", "n": 30, "nested": {"best": {"cv_balanced": 0.55}}},
+              "llm": {"val_accuracy": 0.6}}  # fmt: skip
+    found = no_gain(half, {**half, "val_n": 10}, report, 2)
+    assert "better than chance on parts it did not see" in found["why"]
+    assert "does not beat before" in found["why"]
+    assert any("more parts" in a for a in found["advice"]) and any("force" in a for a in found["advice"])
+    skilled = {**report, "selection": {**report["selection"], "nested": {"best": {"cv_balanced": 0.85}}}}
+    assert no_gain(half, good, skilled, 2) is None
+    assert "does not beat before" in no_gain(good, {**half, "val_n": 10}, skilled, 2)["why"]
+    assert not beats_chance(0.6, 20, 2) and beats_chance(0.75, 30, 2) and not beats_chance(None, 30, 2)

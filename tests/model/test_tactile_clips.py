@@ -156,9 +156,11 @@ def test_a_single_frame_model_reads_the_deepest_frame_of_a_clip(test_model):
     engine = Engine(test_model, {"tasks": {"hardness": ["Hard", "Soft"]}})
     frames = _press_frames(1, 4)
     assert not hasattr(test_model, "tactile_frame_embedding")
-    a = engine.encode(None, frames[-1])
+    # The clip's first frame is the gel at rest: it is the press's background.
+    a = engine.encode(None, frames[-1], background=frames[0])
     b = engine.encode(None, None, clip=C.Clip(frames))
     assert torch.equal(a.prefix, b.prefix)
+    assert not torch.equal(engine.encode(None, frames[-1]).prefix, b.prefix)  # not an estimate
 
 
 def test_padded_frames_are_masked_out_of_the_cross_attention(clip_model):
@@ -438,3 +440,45 @@ def test_a_clip_preset_trains_one_frame_then_the_press_as_the_two_commands_do(
     scratch = dataclasses.replace(settings(), press_steps=0)
     T.pretrain(tiny_data, tmp_path / "scratch", preset_name="test", progress=False, cfg=scratch)
     assert stages == ["stage1", "stage2"] and load_checkpoint(tmp_path / "scratch")[0].cfg.tactile.frames == 3
+
+
+# -- issue 48: a real press is a press and a release ---------------------------------------------
+
+
+def test_a_press_and_its_release_is_read_as_the_press_up_to_its_deepest_frame(tmp_path):
+    """A hand-held GelSight Mini video (PhysiCLeAR's) presses and lets go: read whole, its last
+    frame, the one every reader takes for the deepest contact, was the gel back at rest, and
+    hard parts read as soft. The clip is cut at its deepest frame; its first frame, at rest, is
+    its background."""
+    press = _press_frames(n_before=3, n_growing=6)
+    release = press[::-1][1:]  # the same imprint going away, back to the flat gel
+    whole = np.concatenate([press, release])
+    _avi(tmp_path / "press-release.avi", whole)
+    clip = C.read_clip(tmp_path / "press-release.avi")
+    assert len(clip) == len(press)  # cut where it was deepest
+    start, deepest = C.press_span(whole)
+    assert deepest == len(press) - 1 and 3 <= start < deepest  # in the growing frames
+    deep = np.abs(clip.contact.astype(float) - whole[0]).mean()
+    assert deep > 0.8 * np.abs(press[-1].astype(float) - whole[0]).mean()
+    assert np.array_equal(C.rest_frame(clip), clip.frames[0])
+    # A press that ends at its deepest frame (VitaSim's, the station's) is kept whole; one that
+    # does not grow from its first frame has no frame at rest.
+    kept = C.as_press(C.Clip(press))
+    assert len(kept) == len(press)
+    assert C.rest_frame(C.Clip(np.stack([press[-1]] * 4))) is None
+
+
+def test_the_imprint_features_read_how_deep_and_wide_a_press_is():
+    from vitatouch.heads import imprint_features
+    from vitatouch.press import CONTACT_FEATURES, GROWTH_FEATURES, contact_features
+
+    frames = _press_frames(n_before=3, n_growing=6)
+    rest = frames[0]
+    shallow, deep = contact_features(frames[4], rest), contact_features(frames[-1], rest)
+    assert shallow.shape == deep.shape == (len(CONTACT_FEATURES),)
+    assert deep[0] > shallow[0] and deep[3] > shallow[3]  # mean and 99th percentile of change
+    none = contact_features(frames[1], rest)
+    assert none[-1] == 0.0 and none[0] < shallow[0]  # the flat gel: nothing over 24 grey levels
+    got = imprint_features(frames[-1], rest, C.Clip(frames))
+    assert set(got) == {"imprint", "imprint_growth"} and got["imprint_growth"].shape == (len(GROWTH_FEATURES),)
+    assert set(imprint_features(frames[-1], None)) == {"imprint"}  # a frame alone: no growth

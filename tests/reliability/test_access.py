@@ -195,7 +195,7 @@ def _call(c: httpx.Client, fn_index: int, data: list, session: str) -> dict:
     ("handler", "data", "refusal"),
     [
         ("on_adapt", ["defect", ["Normal", "Scratch"], 5], "may not adapt"),
-        ("on_activate", [1], "may not activate"),
+        ("on_activate", [1, False], "may not activate"),
         ("on_import", ["folder", "/etc", False], "may not import"),
         ("on_export", ["jsonl"], "may not export"),
     ],

@@ -20,6 +20,7 @@ deepest frame (0 is the deepest), so a clip of one frame is today's single-frame
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -222,14 +223,92 @@ def _frame_budget(name: str, what: str, width: int, height: int, count: int) -> 
         )
 
 
+#: A press is taken to have been released after its deepest frame where the last frame's change
+#: from the first is under this share of the deepest's: the clip is cut at the deepest frame.
+RELEASED_SHARE = 0.7
+#: A clip's first frame is the sensor at rest (its background) where its change from the first
+#: frames is under this share of the deepest frame's change.
+REST_SHARE = 0.25
+
+
+def contact_changes(frames: np.ndarray, size: int = 64) -> np.ndarray:
+    """Each frame's mean absolute difference from the first (N,), on frames reduced to ``size``
+    px and smoothed over three frames: how far the gel has been pressed in at each frame."""
+    small = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames]).astype(
+        np.float32
+    )
+    change = np.abs(small - small[0]).mean(axis=(1, 2, 3))
+    if len(change) >= 3:
+        change = np.convolve(np.pad(change, 1, mode="edge"), np.ones(3) / 3, mode="valid")
+    return change
+
+
+def press_span(frames: np.ndarray) -> tuple[int, int]:
+    """(the first frame of contact, the deepest frame) of a press. A real capture is a press
+    and a release (a hand-held GelSight Mini video of PhysiCLeAR ends back at rest), where
+    VitaSim's and the station's press end at the deepest frame; the deepest is where the gel is
+    most changed from the first frame, and contact begins where the change first passes
+    :data:`REST_SHARE` of the way to it."""
+    if len(frames) < 2:
+        return 0, len(frames) - 1
+    change = contact_changes(frames)
+    deepest = int(np.argmax(change))
+    base = float(np.median(change[: max(1, min(5, deepest))])) if deepest else 0.0
+    rise = float(change[deepest]) - base
+    above = np.nonzero(change[: deepest + 1] >= base + REST_SHARE * rise)[0]
+    return (int(above[0]) if len(above) else deepest), deepest
+
+
+def as_press(clip: Clip) -> Clip:
+    """The clip as a press: frames from the first to the deepest (:func:`press_span`), so the
+    last is the deepest contact, as every reader of a clip takes it. A clip that ends at its
+    deepest frame (VitaSim's, the station's own) is returned as it is; one that goes on into a
+    release (its last frame under :data:`RELEASED_SHARE` of the deepest's change) is cut there,
+    its forces and file names with it."""
+    if len(clip) < 3:
+        return clip
+    change = contact_changes(clip.frames)
+    deepest = int(np.argmax(change))
+    if deepest == len(clip) - 1 or change[-1] >= RELEASED_SHARE * change[deepest]:
+        return clip
+    keep = deepest + 1
+    return dataclasses.replace(
+        clip,
+        frames=clip.frames[:keep],
+        forces=clip.forces[:keep] if clip.forces is not None else None,
+        names=clip.names[:keep],
+        files=clip.files,  # the store keeps what was given, whole
+    )
+
+
+def rest_frame(clip: Clip) -> np.ndarray | None:
+    """The clip's first frame where the press grows from it (contact begins later, where the
+    change from it first passes :data:`REST_SHARE` of the deepest's): taken for the sensor at
+    rest, the press's own background, better than one estimated from the contact frame. None
+    for a clip that does not grow from its first frame, or of fewer than three frames. (A clip
+    that starts in light contact gives that frame: its imprint is then taken for the gel's.)"""
+    if len(clip) < 3:
+        return None
+    start, deepest = press_span(clip.frames)
+    change = contact_changes(clip.frames)
+    if start == 0 or change[deepest] <= 0:
+        return None
+    return clip.frames[0]
+
+
 def read_clip(source: str | os.PathLike | bytes, *, what: str = "tactile clip") -> Clip:
     """Read a clip: a video file, a folder of frames, the station's zip container, or the bytes
-    of a video or container.
+    of a video or container, as a press (:func:`as_press`: a press and its release is cut at
+    its deepest frame).
 
     Raises:
         ImageError: missing, empty, not a clip, corrupt, more than :data:`MAX_CLIP_FRAMES` frames,
             frames too large or of different sizes.
     """
+    return as_press(_read_any(source, what))
+
+
+def _read_any(source: str | os.PathLike | bytes, what: str) -> Clip:
     if isinstance(source, bytes | bytearray | memoryview):
         data = bytes(source)
         if not data:
