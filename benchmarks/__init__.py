@@ -17,7 +17,25 @@ def machine() -> dict:
 
     return {"platform": platform.platform(), "python": platform.python_version(),
             "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "numpy": np.__version__}
+            "cpu_count": os.cpu_count(), "numpy": np.__version__, **_provenance()}
+
+
+def _provenance() -> dict:
+    """The commit the figures were measured at (with ``+dirty`` where the tree had changes) and
+    the date, so a figure on a page can be traced to its run."""
+    import datetime as dt
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        commit += "+dirty" if dirty else ""
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"commit": commit, "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds")}
 
 
 def real_data_dir() -> Path | None:

@@ -265,51 +265,49 @@ def _rule_weights(rule: str, oof: Mapping[str, torch.Tensor], y: torch.Tensor) -
     return {name: w} if w >= MIN_WEIGHT else {}
 
 
-def _fused(heads: Mapping[str, LinearHead], weights: Mapping[str, float], x: Mapping[str, np.ndarray], n: int, c: int):
-    if not weights:
-        return torch.zeros(n, c)  # no component: chance
-    return sum(w * heads[name].log_probs(torch.from_numpy(x[name])) for name, w in weights.items())
-
-
 def nested_selection(
-    pool: Sequence[Example], classes: Sequence[str], *, components: Sequence[str] = FEATURES, seed: int = 0
+    pool: Sequence[Example],
+    classes: Sequence[str],
+    oof: Mapping[str, torch.Tensor],
+    *,
+    seed: int = 0,
 ) -> dict:
-    """Which weighing rule (:data:`SELECTION_RULES`) the heads get, judged by nested
-    cross-validation over parts: each outer fold's heads, their strengths and each rule's
-    weights are fitted on the other folds alone (their own inner folds choosing), then score the
-    fold's examples. So every example is scored by heads and weights that never saw its part,
-    and the figure of the rule chosen is what the heads' fusion does on parts it did not see.
+    """Which weighing rule (:data:`SELECTION_RULES`) the heads get, judged out of fold over
+    parts at both levels: each head's log-probabilities of an example come from the head fitted
+    without that example's part (``oof``, :func:`fit_heads`), and each rule's weights for the
+    examples of a fold are fitted on the other folds' alone, by the same folds. So every example
+    is scored by heads and weights that never saw its part, and the figure of the rule chosen is
+    what the heads' fusion does on parts it did not see. (The heads' strengths are chosen on all
+    folds: two values, a small freedom beside the weights'.)
 
     Returns ``{"rule", "by": "part"|"example"|"none", "figures": {rule: {"cv_accuracy",
-    "cv_balanced", "cv_nll"}}, "oof": {rule: (N, C) log-probabilities}}`` (rule ``stack`` with no
-    figures where there are too few examples to fold)."""
+    "cv_balanced", "cv_nll"}}}`` (rule ``stack`` with no figures where there are too few
+    examples to fold)."""
     classes = list(classes)
     index = {c: i for i, c in enumerate(classes)}
     y = np.array([index[e.label] for e in pool])
     groups = [e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)]
-    outer, by = _folds(y, groups, seed)
-    if not outer:
-        return {"rule": "stack", "by": "none", "figures": {}, "oof": {}}
-    xs = {n: m for n in components if (m := _matrix(pool, n)) is not None}
-    oof = {rule: torch.zeros(len(pool), len(classes)) for rule in SELECTION_RULES}
-    for tr, te in outer:
-        inner = [pool[i] for i in tr]
-        heads, inner_oof, _, y_in = fit_heads(inner, classes, components=list(xs), seed=seed)
-        test_x = {n: m[te] for n, m in xs.items()}
-        for rule in SELECTION_RULES:
-            w = _rule_weights(rule, inner_oof, y_in)
-            oof[rule][te] = _fused(heads, w, test_x, len(te), len(classes))
+    folds, by = _folds(y, groups, seed)
+    if not folds or not oof:
+        return {"rule": "stack", "by": by if folds else "none", "figures": {}}
     yt = torch.from_numpy(y)
+    fused = {rule: torch.zeros(len(pool), len(classes)) for rule in SELECTION_RULES}
+    for tr, te in folds:
+        rest = {n: v[tr] for n, v in oof.items()}
+        for rule in SELECTION_RULES:
+            w = _rule_weights(rule, rest, yt[tr])
+            if w:
+                fused[rule][te] = sum(weight * oof[n][te] for n, weight in w.items())
     figures = {
         rule: {
             "cv_accuracy": round(_accuracy(lp, yt), 4),
             "cv_balanced": round(_balanced(lp, yt), 4),
             "cv_nll": round(_nll(torch.log_softmax(lp, dim=1), yt), 4),
         }
-        for rule, lp in oof.items()
+        for rule, lp in fused.items()
     }
     rule = min(SELECTION_RULES, key=lambda r: (-figures[r]["cv_balanced"], figures[r]["cv_nll"]))
-    return {"rule": rule, "by": by, "figures": figures, "oof": oof}
+    return {"rule": rule, "by": by, "figures": figures}
 
 
 def fit_fusion(
@@ -336,7 +334,7 @@ def fit_fusion(
     heads, oof, report, y_all = fit_heads(pool, classes, components=components, seed=seed, n_val=len(val))
     # The heads, weighed on every example's out-of-fold prediction, by the rule that nested
     # cross-validation over parts found best (all at once, or the best component alone).
-    nested = nested_selection(pool, classes, components=list(oof), seed=seed)
+    nested = nested_selection(pool, classes, oof, seed=seed)
     chosen = _rule_weights(nested["rule"], oof, y_all)
     report["selection"] = {"rule": nested["rule"], "by": nested["by"], "n": len(pool), "nested": nested["figures"]}
     y_va = y_all[is_val]

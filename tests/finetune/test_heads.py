@@ -276,7 +276,10 @@ def test_the_nested_figures_come_from_heads_that_never_saw_the_scored_part():
     pool = _parts(18, 3, 0)
     for e in pool:  # the label can only be read back from the part itself
         e.features = {"vision": e.features["vision"]}
-    nested = nested_selection(pool, CLASSES, components=["vision"])
+    from finetune.heads import fit_heads
+
+    _, oof, _, _ = fit_heads(pool, CLASSES, components=["vision"])
+    nested = nested_selection(pool, CLASSES, oof)
     assert nested["by"] == "part"
     assert nested["figures"]["best"]["cv_balanced"] < 0.6  # knowing a part earns nothing out of it
 
