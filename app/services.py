@@ -748,7 +748,10 @@ class Station:
             return self._repeat(user, *found, f"client key {key!r} was inspected already")
         logging.getLogger("vitatouch.app").warning(
             "robot key conflict: %s sent key %r (sample %d) with another %s; held, not stored",
-            user.name, key, sample_id, ", ".join(differs),
+            user.name,
+            key,
+            sample_id,
+            ", ".join(differs),
         )
         return {
             "verdict": None,

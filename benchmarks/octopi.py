@@ -52,7 +52,8 @@ def _git(repo: Path, *args: str) -> bytes:
 
 
 def build(repo: str | Path, out: str | Path, *, folds: int = 6, seed: int = 0) -> dict:
-    """Write the set (``manifest.csv``, ``clips/``, ``frames/``, ``backgrounds/``) to ``out``."""
+    """Write the set (``manifest.csv``, ``presses.csv``, ``clips/``, ``frames/``,
+    ``backgrounds/``) to ``out``."""
     import cv2
     import numpy as np
 
@@ -107,17 +108,36 @@ def build(repo: str | Path, out: str | Path, *, folds: int = 6, seed: int = 0) -
                 "fold": fold_of[obj],
                 "hardness": HARDNESS[hardness[obj]],
                 "roughness": ROUGHNESS.get(roughness.get(obj), ""),
+                "video": name,
                 "frames": len(clip),
                 "fps": clip.fps,
                 "press_start": start,
                 "deepest": deepest,
-                "contact_change": round(float(np.abs(clip.contact.astype(np.float32) - clip.frames[0]).mean()), 3),
+                "contact_change": round(
+                    float(np.abs(clip.contact.astype(np.float32) - clip.frames[0]).mean()), 3
+                ),
             }
         )
+    # The import's columns in manifest.csv (each other column would be a label set); what was
+    # read of each press beside it in presses.csv.
+    columns = [
+        "rgb",
+        "tactile",
+        "tactile_background",
+        "tactile_clip",
+        "part_id",
+        "fold",
+        "hardness",
+        "roughness",
+    ]
     with open(out / "manifest.csv", "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
+    with open(out / "presses.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=["tactile_clip", *[k for k in rows[0] if k not in columns]])
+        w.writeheader()
+        w.writerows({k: r[k] for k in w.fieldnames} for r in rows)
     counts = {cls: sum(r["hardness"] == cls for r in rows) for cls in HARDNESS.values()}
     parts = {cls: len({r["part_id"] for r in rows if r["hardness"] == cls}) for cls in HARDNESS.values()}
     return {"presses": len(rows), "by_class": counts, "objects_by_class": parts, "folds": folds}

@@ -125,10 +125,8 @@ def no_gain(before: dict, after: dict, heads_report: dict | None, n_classes: int
     b, a = balanced(before), balanced(after)
     why = []
     if not skill:
-        seen = ", ".join(
-            f"{name} {value:.2f}" for name, value in (("heads (nested, by part)", cv), ("LLM (validation)", llm))
-            if value is not None
-        )  # fmt: skip
+        measured = (("heads (nested, by part)", cv), ("LLM (validation)", llm))
+        seen = ", ".join(f"{name} {value:.2f}" for name, value in measured if value is not None)
         why.append(
             "no component reads the classes better than chance on parts it did not see"
             + (f" (balanced accuracy {seen}; chance {1 / n_classes:.2f})" if seen else "")

@@ -248,7 +248,7 @@ def _balanced(logp: torch.Tensor, y: torch.Tensor) -> float:
 
 #: How the heads' weights may be chosen: all at once with a price (:func:`_stack`), or the one
 #: component whose out-of-fold score is best, alone. Which rule a run uses is chosen by nested
-#: cross-validation over parts (:func:`nested_selection`).
+#: cross-validation over parts (:func:`nested_selection`): the best alone where it is better.
 SELECTION_RULES = ("stack", "best")
 
 
@@ -306,7 +306,10 @@ def nested_selection(
         }
         for rule, lp in fused.items()
     }
-    rule = min(SELECTION_RULES, key=lambda r: (-figures[r]["cv_balanced"], figures[r]["cv_nll"]))
+    # The best component alone only where it reads more parts right: on a tie the weights stay
+    # spread (a lone head that separates the training parts perfectly gets the largest weight
+    # there is, and on real billets missed frames the spread weights read).
+    rule = "best" if figures["best"]["cv_balanced"] > figures["stack"]["cv_balanced"] + 1e-9 else "stack"
     return {"rule": rule, "by": by, "figures": figures}
 
 
@@ -336,7 +339,12 @@ def fit_fusion(
     # cross-validation over parts found best (all at once, or the best component alone).
     nested = nested_selection(pool, classes, oof, seed=seed)
     chosen = _rule_weights(nested["rule"], oof, y_all)
-    report["selection"] = {"rule": nested["rule"], "by": nested["by"], "n": len(pool), "nested": nested["figures"]}
+    report["selection"] = {
+        "rule": nested["rule"],
+        "by": nested["by"],
+        "n": len(pool),
+        "nested": nested["figures"],
+    }
     y_va = y_all[is_val]
     parts_val = {n: v[is_val] for n, v in oof.items()}
     if llm_val_scores is not None and len(llm_val_scores) == len(val) and len(val):

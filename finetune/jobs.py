@@ -668,7 +668,9 @@ class Runner:
             }
             # An adapter that reads nothing, or is no better than the model without it, says so
             # and is not offered for activation without an override.
-            after["no_gain"] = no_gain(before, after, heads.report if heads is not None else None, len(classes))
+            after["no_gain"] = no_gain(
+                before, after, heads.report if heads is not None else None, len(classes)
+            )
             plot_confusion(after, partial / "confusion.png", f"{run.label_set}: run {run_id}, {held_out}")
             self._activate_current()  # back to what the station runs: activation is explicit
             from vitatouch.checkpoint import folder_sha256

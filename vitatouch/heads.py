@@ -304,7 +304,9 @@ def pair_features(
     return out
 
 
-def imprint_features(frame, background, clip=None, wanted: Sequence[str] = FEATURES) -> dict[str, torch.Tensor]:
+def imprint_features(
+    frame, background, clip=None, wanted: Sequence[str] = FEATURES
+) -> dict[str, torch.Tensor]:
     """A touch's ``imprint`` (with a background) and ``imprint_growth`` (with a press clip)."""
     from vitatouch.press import contact_features, imprint_growth_features
 

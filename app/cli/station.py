@@ -211,18 +211,22 @@ def cmd_onboard(args: argparse.Namespace) -> int:
     from vitatouch.inference import Engine
     from vitatouch.onboarding import fit_onboarding, onboarding_path
 
+    if not 1 <= args.captures <= 1000:
+        raise VitaTouchError(f"--captures {args.captures}: give 1 to 1000 (the newest samples read)")
     store = open_store(args, must_exist=True)
     try:
         engine = Engine.load(args.checkpoint, default_adapter=False)
         contexts, skipped = [], 0
-        page = store.page_samples(SampleFilter(), per_page=min(args.captures, 1000), count=False)
+        page = store.page_samples(SampleFilter(), per_page=args.captures, count=False)
         for view in page.items:
             if not getattr(view, "tactile_sha", None):
                 continue
             try:
                 _, tac, bg = sample_images(store, view.id)
                 clip, _ = sample_clip(store, view.id)
-                contexts.append(engine.encode(None, tac, background=bg, **({} if clip is None else {"clip": clip})))
+                contexts.append(
+                    engine.encode(None, tac, background=bg, **({} if clip is None else {"clip": clip}))
+                )
             except VitaTouchError:
                 skipped += 1  # a sample whose images cannot be read is left out, and counted
         ob = fit_onboarding(engine, contexts)
@@ -277,7 +281,9 @@ def register(sub) -> None:
     )
     store_args(p)
     p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
-    p.add_argument("--captures", type=int, default=500, help="the newest N samples with a touch (default 500)")
+    p.add_argument(
+        "--captures", type=int, default=500, help="the newest N samples with a touch (default 500)"
+    )
     p.add_argument("--json", help="write the offsets and what they were fitted on here")
     p.set_defaults(func=cmd_onboard)
 

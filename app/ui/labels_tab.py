@@ -104,7 +104,9 @@ def build_labels_tab(station: Station, label_sets) -> None:
             return _refused(VitaTouchError("give a sample id, a label set and a class")), gr.update()
         try:
             station.set_label(_user(request), int(sample_id), name, value, reason or None)
-            return f"Sample {int(sample_id)}: {md_text(name)} = {md_text(value)}.", _history(sample_id, name, _user(request))
+            return f"Sample {int(sample_id)}: {md_text(name)} = {md_text(value)}.", _history(
+                sample_id, name, _user(request)
+            )
         except AccessDenied as exc:  # a role refusal is the call's failure
             _fail(exc)
         except USER_ERRORS as exc:  # said on the status line (and a toast), not left as an error badge

@@ -103,7 +103,9 @@ def launch(
     # So is an upload while the disk is under its floor, before Gradio writes a byte of it.
     # So is a request under a host name the station does not serve (DNS rebinding).
     app_kwargs: dict = {
-        "lifespan": guard_lifespan(disk_problem=station.disk_problem, allowed_hosts=served_hosts(allowed_hosts))
+        "lifespan": guard_lifespan(
+            disk_problem=station.disk_problem, allowed_hosts=served_hosts(allowed_hosts)
+        )
     }
     auth = None
     if not station.access.open:  # every route behind the login, not only those Gradio checks itself

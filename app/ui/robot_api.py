@@ -27,9 +27,10 @@ def build_robot_api(station: Station) -> None:
         ``client_key``: the robot's part and attempt id (optional): a retry under the same key,
         with the same images and part id, gets the first reply and stores nothing new; other
         images or another part under a key already used is a conflict: ``sort`` holds the part,
-        ``conflict`` says which sample had the key and what differs, nothing is stored. ``tactile_clip_file``: the press as a clip
-        (optional; a video, mp4/mov/avi/mkv, or the station's .zip of frames), beside the
-        tactile image or instead of it (then its deepest frame is the tactile image)."""
+        ``conflict`` says which sample had the key and what differs, nothing is stored.
+        ``tactile_clip_file``: the press as a clip (optional; a video, mp4/mov/avi/mkv, or the
+        station's .zip of frames), beside the tactile image or instead of it (then its deepest
+        frame is the tactile image)."""
         try:
             return station.robot_inspect(
                 _user(request),

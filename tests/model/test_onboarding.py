@@ -17,10 +17,9 @@ class _Biased:
     """An engine whose hardness scores rank the captures right (harder ones score harder) and
     read all of them soft: a new sensor's shift, as the shipped model read PhysiCLeAR's presses."""
 
-    tasks = {"hardness": ["Hard", "Soft"]}
-    meta = {"id": "ckpt-1"}
-
     def __init__(self) -> None:
+        self.tasks = {"hardness": ["Hard", "Soft"]}
+        self.meta = {"id": "ckpt-1"}
         self.adapter_id = None
         self.onboarding = None
 
@@ -42,8 +41,14 @@ def _captures(n_hard: int, n_soft: int, seed: int = 0):
 
 
 def _balanced(engine, caps) -> float:
-    pred = [["Hard", "Soft"][int(engine.class_scores(c, "hardness", "q", ["Hard", "Soft"])[0].argmax())] for c in caps]
-    recalls = [np.mean([p == c.label for p, c in zip(pred, caps, strict=True) if c.label == k]) for k in ("Hard", "Soft")]
+    pred = [
+        ["Hard", "Soft"][int(engine.class_scores(c, "hardness", "q", ["Hard", "Soft"])[0].argmax())]
+        for c in caps
+    ]
+    recalls = [
+        np.mean([p == c.label for p, c in zip(pred, caps, strict=True) if c.label == k])
+        for k in ("Hard", "Soft")
+    ]
     return float(np.mean(recalls))
 
 

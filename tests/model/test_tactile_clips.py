@@ -480,5 +480,7 @@ def test_the_imprint_features_read_how_deep_and_wide_a_press_is():
     none = contact_features(frames[1], rest)
     assert none[-1] == 0.0 and none[0] < shallow[0]  # the flat gel: nothing over 24 grey levels
     got = imprint_features(frames[-1], rest, C.Clip(frames))
-    assert set(got) == {"imprint", "imprint_growth"} and got["imprint_growth"].shape == (len(GROWTH_FEATURES),)
+    assert set(got) == {"imprint", "imprint_growth"} and got["imprint_growth"].shape == (
+        len(GROWTH_FEATURES),
+    )
     assert set(imprint_features(frames[-1], None)) == {"imprint"}  # a frame alone: no growth

@@ -131,7 +131,7 @@ def test_a_member_the_index_does_not_name_is_refused_and_never_exported(tmp_path
         z.writestr("000.png", frame)
         z.writestr(C.INDEX_NAME, json.dumps({"names": ["000.png"]}))
         z.writestr("payload.bin", bytes(2**20), compress_type=zipfile.ZIP_DEFLATED)
-    with pytest.raises(C.ImageError, match="'payload.bin', which is not one of its frames"):
+    with pytest.raises(C.ImageError, match=r"'payload\.bin', which is not one of its frames"):
         C.read_clip(hidden)
     deflated = tmp_path / "deflated.zip"
     with zipfile.ZipFile(deflated, "w", compression=zipfile.ZIP_DEFLATED) as z:

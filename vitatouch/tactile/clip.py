@@ -192,7 +192,9 @@ def _frame_file(path: Path, what: str, limit: int = MAX_FILE_BYTES) -> bytes:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
         if os.path.islink(path):
-            raise ImageError(f"{what} {path} is a link; a clip's frames must be files in its folder") from None
+            raise ImageError(
+                f"{what} {path} is a link; a clip's frames must be files in its folder"
+            ) from None
         raise ImageError(f"{what} {path} cannot be read ({exc.strerror or exc})") from None
     with os.fdopen(fd, "rb") as f:
         st = os.fstat(f.fileno())
@@ -420,7 +422,9 @@ def _read_container(data: bytes, name: str, what: str) -> Clip:
                 data = z.read(z.getinfo(str(n)))
                 label = f"frame {n} of {what}"
                 budget.take(*_frame_size(data, label, name))  # from its header, before it is decoded
-                frames.append(load_rgb(data, what=label, name=name, max_pixels=MAX_FRAME_PIXELS, allow_grey=False))
+                frames.append(
+                    load_rgb(data, what=label, name=name, max_pixels=MAX_FRAME_PIXELS, allow_grey=False)
+                )
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError, EOFError) as exc:
         raise ImageError(f"{what} {name} is a damaged clip container ({exc.__class__.__name__})") from None
     fps, forces = _index_fields(index, len(frames))
