@@ -24,6 +24,7 @@ import logging
 import math
 import posixpath
 import re
+import threading
 import time
 import urllib.parse
 from collections import OrderedDict
@@ -104,9 +105,12 @@ class LoginWall:
         idle_s: float = SESSION_IDLE_S,
         lifetime_s: float = SESSION_LIFETIME_S,
         clock: Callable[[], float] = time.monotonic,
+        disk_problem: Callable[..., str | None] | None = None,
     ) -> None:
         self.app = app
         self.access = access
+        #: Behind the login the disk's state is told to logged-in users only (issue 49).
+        self.disk_problem = disk_problem
         self.idle_s, self.lifetime_s, self.clock = idle_s, lifetime_s, clock
         #: token -> (first seen, last used), for the idle and absolute lifetimes.
         self._seen: dict[str, tuple[float, float]] = {}
@@ -141,7 +145,10 @@ class LoginWall:
                 except AccessDenied as exc:
                     await _refuse(send, 403, str(exc))
                     return
-        await self.app(scope, receive, send)
+        if scope["type"] == "http":  # an upload reserves its bytes; the disk said after the login
+            await _call_with_space(self.app, scope, receive, send, self.disk_problem)
+        else:
+            await self.app(scope, receive, send)
 
 
     def _login(self, gradio_app, conn: HTTPConnection) -> tuple[bool, str | None]:
@@ -289,7 +296,7 @@ class StationGuard:
         app,
         *,
         max_body_bytes: int = MAX_BODY_BYTES,
-        disk_problem: Callable[[], str | None] | None = None,
+        disk_problem: Callable[..., str | None] | None = None,
         allowed_hosts: frozenset[str] | None = None,
     ) -> None:
         self.app = app
@@ -337,17 +344,74 @@ class StationGuard:
                 limit = f"{MAX_UPLOAD_BYTES // 2**20} MB"
                 await _refuse(send, 413, f"the request is over the station's {limit} limit")
                 return
-            if self.disk_problem is not None and scope.get("path", "").rstrip("/").endswith(UPLOAD_ROUTES):
-                problem = self.disk_problem()
-                if problem is not None:
-                    await _refuse(send, 507, problem, extra={"error": problem, "sort": HOLD})
-                    return
+
         client = scope.get("client") or (None, None)
         token = CLIENT_ADDRESS.set(client[0])
         try:
-            await self.app(scope, receive, _hardened(send) if scope["type"] == "http" else send)
+            if scope["type"] == "http":
+                await _call_with_space(self.app, scope, receive, _hardened(send), self.disk_problem)
+            else:
+                await self.app(scope, receive, send)
         finally:
             CLIENT_ADDRESS.reset(token)
+
+
+class UploadSpace:
+    """The bytes of the uploads in flight, reserved against the disk's floor: each upload is
+    checked with its own length and every other upload's still being written, so three 24 MB
+    uploads with 70 MB free do not all pass the check and then fill the disk (issue 49)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.in_flight = 0
+
+    def reserve(self, disk_problem: Callable[..., str | None], n: int) -> str | None:
+        """Reserve ``n`` bytes, or say why not (the disk under its floor with them)."""
+        with self._lock:
+            problem = disk_problem(self.in_flight + n)
+            if problem is None:
+                self.in_flight += n
+            return problem
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.in_flight = max(0, self.in_flight - n)
+
+
+UPLOADS = UploadSpace()
+
+
+def _upload_length(scope) -> int | None:
+    """An upload's declared length, or None for a request that is not an upload."""
+    if scope.get("method") not in _BODY_METHODS:
+        return None
+    if not scope.get("path", "").rstrip("/").endswith(UPLOAD_ROUTES):
+        return None
+    for k, v in scope.get("headers", []):
+        if k.lower() == b"content-length":
+            try:
+                return max(0, int(v))
+            except ValueError:
+                return 0
+    return 0
+
+
+async def _call_with_space(app, scope, receive, send, disk_problem) -> None:
+    """Call ``app``, an upload only with its bytes reserved (:class:`UploadSpace`); refused
+    (507, JSON a robot reads like a refused ``/inspect``) while the disk would go under its
+    floor with it."""
+    n = _upload_length(scope) if disk_problem is not None else None
+    if n is None:
+        await app(scope, receive, send)
+        return
+    problem = UPLOADS.reserve(disk_problem, n)
+    if problem is not None:
+        await _refuse(send, 507, problem, extra={"error": problem, "sort": HOLD})
+        return
+    try:
+        await app(scope, receive, send)
+    finally:
+        UPLOADS.release(n)
 
 
 #: Headers every answer carries: no other site may frame the station's pages (clickjacking its

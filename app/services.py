@@ -598,9 +598,10 @@ class Station:
             session_key=session_key,
         )
 
-    def disk_problem(self) -> str | None:
-        """Why the station takes no new work now (its disk nearly full), or None."""
-        return free_space_problem(self.data_dir, self.min_free_bytes)
+    def disk_problem(self, need_bytes: int = 0) -> str | None:
+        """Why the station takes no new work now (its disk nearly full, or under its floor once
+        ``need_bytes`` more are written: the uploads in flight), or None."""
+        return free_space_problem(self.data_dir, self.min_free_bytes + max(0, need_bytes))
 
     def check_disk(self) -> None:
         """Refuse new work, in one line, while the data dir's disk is under its floor."""
@@ -1161,6 +1162,7 @@ class Station:
         """Queue a run (on the label set's classes, or the ``classes`` chosen) and make sure a
         worker process takes it."""
         user = self.access.require(username, "adapt")
+        self.check_disk()  # a run writes an adapter: not onto a disk under its floor
         run_id = jobs.submit(
             self.store,
             label_set,

@@ -43,6 +43,7 @@ def build_data_tab(station: Station) -> None:
 
         try:
             user = station.access.require(_user(request), "import")
+            station.check_disk()  # an import writes blobs: not onto a disk under its floor
             report = import_dataset(
                 station.store,
                 fmt,

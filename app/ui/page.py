@@ -102,10 +102,10 @@ def launch(
     # Other sites' pages and oversized bodies are refused in front of everything, open or not.
     # So is an upload while the disk is under its floor, before Gradio writes a byte of it.
     # So is a request under a host name the station does not serve (DNS rebinding).
+    # Behind the login the disk's state is told after it, to logged-in users only.
+    open_disk = station.disk_problem if station.access.open else None
     app_kwargs: dict = {
-        "lifespan": guard_lifespan(
-            disk_problem=station.disk_problem, allowed_hosts=served_hosts(allowed_hosts)
-        )
+        "lifespan": guard_lifespan(disk_problem=open_disk, allowed_hosts=served_hosts(allowed_hosts))
     }
     auth = None
     if not station.access.open:  # every route behind the login, not only those Gradio checks itself
@@ -113,7 +113,9 @@ def launch(
 
         throttle = login_throttle or LoginThrottle()
         auth = login_gate(station.access, throttle, station.store.record_login_backoff)
-        app_kwargs["middleware"] = [Middleware(LoginWall, access=station.access)]
+        app_kwargs["middleware"] = [
+            Middleware(LoginWall, access=station.access, disk_problem=station.disk_problem)
+        ]
     demo.queue(default_concurrency_limit=4)
     demo.launch(
         server_name=host,

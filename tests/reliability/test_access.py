@@ -449,6 +449,10 @@ def test_a_full_disk_refuses_uploads_as_json_before_gradio_writes_them(served):
     url, _, station, tmp = served
     station.min_free_bytes = 2**62  # the free-space check says the disk is under its floor
     try:
+        # A stranger learns nothing of the disk (issue 49, item 8): the login comes first.
+        with httpx.Client(base_url=url, timeout=30) as c:
+            r = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp / "full.png", 4), "rb"))})
+            assert r.status_code == 401 and "disk" not in r.text, (r.status_code, r.text[:200])
         with _login(url, "ana", "op-pass") as c:
             before = _cache_files(station)
             r = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp / "full.png", 4), "rb"))})
@@ -618,3 +622,22 @@ def test_a_login_ends_when_idle_and_after_its_lifetime():
         assert status("t-ana") == 200
     now[0] = 301  # ... and her login ends at its lifetime all the same
     assert status("t-ana") == 401 and "t-ana" not in gradio_app.tokens
+
+
+def test_concurrent_uploads_reserve_their_bytes_against_the_floor():
+    """Issue 49, item 8: three 24 MB uploads with 70 MB free each passed the free-space check
+    (each alone fits) and the third filled the disk mid-write: a 500 and a partial file."""
+    from app.security import UploadSpace
+
+    free, mb = 70 * 2**20, 2**20
+
+    def disk_problem(need: int = 0) -> str | None:
+        return None if need <= free else f"the station's disk is nearly full (needs {need // mb} MB)"
+
+    space = UploadSpace()
+    assert space.reserve(disk_problem, 24 * mb) is None
+    assert space.reserve(disk_problem, 24 * mb) is None
+    refused = space.reserve(disk_problem, 24 * mb)  # 72 MB with the two in flight
+    assert refused and "nearly full" in refused and space.in_flight == 48 * mb
+    space.release(24 * mb)  # one finished
+    assert space.reserve(disk_problem, 24 * mb) is None and space.in_flight == 48 * mb

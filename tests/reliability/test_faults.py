@@ -372,6 +372,11 @@ def test_under_the_free_space_floor_new_work_is_refused_in_one_line(station, tmp
     with pytest.raises(VitaTouchError, match="disk is nearly full"):
         station.robot_inspect("ana", rgb, tac, client_key="P-1/1")
     assert station.store.page_samples().total == 0
+    # An adaptation writes an adapter (issue 49, item 8): refused too, before a run is queued.
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    with pytest.raises(VitaTouchError, match="disk is nearly full"):
+        station.adapt("eve", "defect", 1)
+    assert station.store.runs() == []
     station.min_free_bytes = 0
     assert station.robot_inspect("ana", rgb, tac, client_key="P-1/1")["sample_id"] >= 1
 
