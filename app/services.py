@@ -550,7 +550,7 @@ class Station:
                         f"adapter {a.name} changes nothing: {nothing['why']}; what would help: "
                         f"{'; '.join(nothing['advice'])}. Activate it anyway only with the override"
                     )
-                if nothing is not None:
+                if nothing is not None and reason != ROLL_BACK:
                     reason = f"{reason or 'activated'} (override: its run found it changes nothing)"
                 self.engine.set_adapter(self._adapter_path(a), adapter_id=a.name, sha256=a.sha256)
             try:
@@ -571,7 +571,9 @@ class Station:
                 stack.append(adapter_id)
         if len(stack) < 2:
             raise VitaTouchError("nothing to roll back to: no earlier activation")
-        return self.activate(username, stack[-2], reason=ROLL_BACK)
+        # Back to what was active: an adapter activated once with the override is taken back
+        # without asking again.
+        return self.activate(username, stack[-2], reason=ROLL_BACK, override=True)
 
     # -- inspection ----------------------------------------------------------------------------
 

@@ -117,7 +117,11 @@ def no_gain(before: dict, after: dict, heads_report: dict | None, n_classes: int
     report = heads_report or {}
     nested = (report.get("selection") or {}).get("nested") or {}
     rule = (report.get("selection") or {}).get("rule")
-    n_pool = int(report.get("selection", {}).get("n") or 0)
+    # Folded by part, a part's touches are alike: the noise is that of the parts. (Folded over
+    # examples, where a class has too few parts, the examples count; the held-out test's after
+    # against before is the check there.)
+    sel = report.get("selection") or {}
+    n_pool = int((sel.get("parts") if sel.get("by") == "part" else None) or sel.get("n") or 0)
     cv = nested.get(rule, {}).get("cv_balanced") if rule else None
     llm = (report.get("llm") or {}).get("val_accuracy")
     n_val = int(after.get("val_n") or 0)

@@ -343,6 +343,7 @@ def fit_fusion(
         "rule": nested["rule"],
         "by": nested["by"],
         "n": len(pool),
+        "parts": len({e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)}),
         "nested": nested["figures"],
     }
     y_va = y_all[is_val]

@@ -81,12 +81,13 @@ class Onboarding:
             offsets = {
                 str(t): {str(c): float(v) for c, v in per.items()} for t, per in info["offsets"].items()
             }
+            captures = int(info.get("captures") or 0)
+            shares = dict(info.get("shares") or {})
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise VitaTouchError(f"{path}: not a sensor onboarding file ({exc})") from None
         if not all(math.isfinite(v) for per in offsets.values() for v in per.values()):
             raise VitaTouchError(f"{path}: the onboarding offsets are not finite")
-        return cls(str(info.get("checkpoint")), offsets, int(info.get("captures", 0)),
-                   str(info.get("fitted_at", "")), dict(info.get("shares", {})))  # fmt: skip
+        return cls(str(info.get("checkpoint")), offsets, captures, str(info.get("fitted_at", "")), shares)
 
 
 def onboarding_path(data_dir: str | os.PathLike, checkpoint_id: str) -> Path:

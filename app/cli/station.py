@@ -222,10 +222,10 @@ def cmd_onboard(args: argparse.Namespace) -> int:
             if not getattr(view, "tactile_sha", None):
                 continue
             try:
-                _, tac, bg = sample_images(store, view.id)
+                rgb, tac, bg = sample_images(store, view.id)  # the pair as chat reads it
                 clip, _ = sample_clip(store, view.id)
                 contexts.append(
-                    engine.encode(None, tac, background=bg, **({} if clip is None else {"clip": clip}))
+                    engine.encode(rgb, tac, background=bg, **({} if clip is None else {"clip": clip}))
                 )
             except VitaTouchError:
                 skipped += 1  # a sample whose images cannot be read is left out, and counted

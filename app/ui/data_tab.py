@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import html
 import json
 
 import gradio as gr
 
 from app.security import EXPORT_ARCHIVE
 from app.services import Station
-from app.ui.common import USER_ERRORS, _fail, _user
+from app.ui.common import USER_ERRORS, _fail, _user, md_text
 from vitatouch.errors import VitaTouchError
 
 
@@ -113,6 +112,10 @@ def build_data_tab(station: Station) -> None:
     b_btn.click(on_backup, None, d_status, api_name=False)
 
 
+#: The command line's advice in an import error, and the page's words for it.
+_ADD_CLI, _ADD_PAGE = "import with --add-classes", "tick *Add new classes*"
+
+
 def _import_summary(d: dict, shown: int = 8) -> str:
     """An import's counts and, when rows failed, why (the first few, in the page's words)."""
     counts = {k: d[k] for k in ("rows", "added", "existing", "failed")}
@@ -120,8 +123,7 @@ def _import_summary(d: dict, shown: int = 8) -> str:
     errors = d.get("errors") or []
     if errors:
         lines = [
-            "- " + html.escape(e.replace("import with --add-classes", "tick *Add new classes*"), quote=False)
-            for e in errors[:shown]
+            "- " + md_text(e.replace(_ADD_CLI, "\0")).replace("\0", _ADD_PAGE) for e in errors[:shown]
         ]
         more = d["failed"] - len(lines)
         if more > 0:

@@ -650,7 +650,7 @@ def _show_correction(messages: list, i: int, turn: dict, answer: str, cid: int, 
     body = str(turn.get("shown") or fallback).split(CORRECTED_MARK)[0].rstrip()
     messages[i] = {
         **messages[i],
-        "content": f"{body}{CORRECTED_MARK}**{html.escape(answer)}** (correction {cid})</sub>",
+        "content": f"{body}{CORRECTED_MARK}**{md_text(answer)}** (correction {cid})</sub>",
     }
     turn["shown"] = messages[i]["content"]
 

@@ -484,3 +484,27 @@ def test_the_imprint_features_read_how_deep_and_wide_a_press_is():
         len(GROWTH_FEATURES),
     )
     assert set(imprint_features(frames[-1], None)) == {"imprint"}  # a frame alone: no growth
+
+
+def test_a_press_with_its_release_is_stored_whole_and_read_back_as_the_press(tmp_path):
+    """The store keeps what was given (a folder's every frame, a video's bytes) with the info of
+    what it holds; the contact frame it keeps, and the clip read back, are the press."""
+    from storage.blobs import inspect_clip
+
+    press = _press_frames(n_before=3, n_growing=6)
+    whole = np.concatenate([press, press[::-1][1:]])
+    folder = tmp_path / "press-release"
+    folder.mkdir()
+    for i, f in enumerate(whole):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    _avi(tmp_path / "press-release.avi", whole)
+    for source in (folder, tmp_path / "press-release.avi"):
+        contact_png, data, info, clip = C.read_for_store(source)
+        assert info["frames"] == len(whole) and len(clip) == len(press)
+        inspect_clip(data, info)  # the store's own check of what it keeps: it holds every frame
+        back = C.read_clip(data)
+        assert len(back) == len(press)
+        contact = cv2.cvtColor(
+            cv2.imdecode(np.frombuffer(contact_png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+        )
+        assert np.abs(contact.astype(int) - back.contact.astype(int)).mean() < 3  # the deepest frame

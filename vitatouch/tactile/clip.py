@@ -203,6 +203,8 @@ def _frame_file(path: Path, what: str, limit: int = MAX_FILE_BYTES) -> bytes:
         if st.st_size > limit:
             raise ImageError(f"{what} {path} is {_size_words(st.st_size)}; the limit is {_size_words(limit)}")
         data = f.read(limit + 1)
+    if len(data) > limit:  # grown since it was looked at
+        raise ImageError(f"{what} {path} is over {_size_words(limit)}, the limit")
     if not data:
         raise ImageError(f"{what} {path} is an empty file")
     return data
@@ -589,18 +591,23 @@ def for_store(source: str | os.PathLike | bytes, *, what: str = "tactile clip") 
 def read_for_store(
     source: str | os.PathLike | bytes, *, what: str = "tactile clip"
 ) -> tuple[bytes, bytes, dict, Clip]:
-    """:func:`for_store` and the clip it read, for a caller that also encodes it (one decode)."""
+    """:func:`for_store` and the clip it read, for a caller that also encodes it (one decode).
+
+    The store keeps the clip as it was given, whole (a press and its release too), with the
+    info of what it holds; the contact frame and the clip returned are the press as it is read
+    (:func:`as_press`: cut at its deepest frame), which is also how it is read back."""
     if isinstance(source, bytes | bytearray | memoryview):
         data = bytes(source)
-        clip = read_clip(data, what=what)
+        whole = _read_any(data, what)
     else:
         path = Path(source)
-        clip = read_clip(path, what=what)
+        whole = _read_any(path, what)
         if path.is_dir():
             data = pack_files(
-                list(zip(clip.names, clip.files, strict=True)), fps=clip.fps, forces=clip.forces
+                list(zip(whole.names, whole.files, strict=True)), fps=whole.fps, forces=whole.forces
             )
         else:
             data = path.read_bytes()
-    info = {**clip.info(), "format": "frames" if data[:4] == _ZIP_MAGIC else "video"}
+    clip = as_press(whole)
+    info = {**whole.info(), "format": "frames" if data[:4] == _ZIP_MAGIC else "video"}
     return encode_png(clip.contact), data, info, clip
