@@ -254,8 +254,9 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     after = run.metrics_after
     heads = {"vision", "tactile", "tactile_raw", "tactile_frame", "shared", "shared_vision", "shared_tactile"}
     assert {*heads, "llm"} <= set(after["components"])
+    assert after["components"]["selection"]["rule"] in ("stack", "best")  # how they were weighed
     for name, measured in after["components"].items():
-        if name != "fused":
+        if name not in ("fused", "selection"):
             assert 0 <= measured["val_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
     # Each class has two parts beside the test's: too few to fold by, so over examples.
     assert {after["components"][h]["cv_by"] for h in heads} == {"example"}
