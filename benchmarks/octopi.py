@@ -15,8 +15,8 @@ as the one-frame touch and its first frame (before contact) as the background. `
 the objects in ``--folds`` groups, each with soft and hard objects, for ``--split-by fold``: a
 held-out fold is objects the adaptation never saw.
 
-    python -m benchmarks.octopi --repo MIRROR --out /tmp/octopi-train
-    vitatouch bench real --data /tmp/octopi-train --label-set hardness --split-by fold
+    python -m benchmarks.octopi --repo MIRROR --out DIR
+    vitatouch bench real --data DIR --label-set hardness --split-by fold
 """
 
 from __future__ import annotations

@@ -183,7 +183,9 @@ def test_an_import_says_why_rows_failed_and_can_add_new_classes(demo_station, tm
     out = handler(demo, "on_import")("folder", str(src / "manifest.csv"), False, eve)
     assert '"added": 1' in out and '"failed": 3' in out
     assert "Rows not imported:" in out and "unknown class 'Crack'" in out and "tick *Add new classes*" in out
-    assert "missing.png" in out and "--add-classes" not in out
+    # The rows' words are escaped as Markdown (a name from a CSV is text): as the page shows them.
+    shown = out.replace("\\", "")
+    assert "missing.png" in shown and "--add-classes" not in shown
     out = handler(demo, "on_import")("folder", str(src / "manifest.csv"), True, eve)
     assert '"added": 2' in out and '"failed": 1' in out
     assert "Crack" in station.store.label_set("defect").classes
