@@ -20,6 +20,7 @@ distinction). Twenty captures or more; a new sensor or gel is onboarded again.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -58,13 +59,7 @@ class Onboarding:
         return torch.softmax(torch.log(probs.clamp_min(1e-12)) + shift, dim=-1)
 
     def to_dict(self) -> dict:
-        return {
-            "checkpoint": self.checkpoint,
-            "offsets": self.offsets,
-            "captures": self.captures,
-            "fitted_at": self.fitted_at,
-            "shares": self.shares,
-        }
+        return dataclasses.asdict(self)
 
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)

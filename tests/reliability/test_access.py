@@ -412,13 +412,19 @@ def test_an_engineers_export_is_not_served_to_an_operator_by_its_address(served)
     assert r.status_code == 403 and "may not export" in r.text
 
 
-def test_a_session_hash_reused_by_another_user_does_not_reach_the_first_ones_inspection(served):
-    """Finding 6: another user sending the first one's session hash reached their inspection."""
+def _inspect_as_ana(served, name: str, seed: int, session: str) -> None:
+    """ana uploads an image and inspects it on the page under ``session`` (a session hash)."""
     url, demo, _, tmp = served
     with _login(url, "ana", "op-pass") as c:
-        image = _upload(c, "own.png", open(png(tmp / "own.png", 5), "rb").read())
-        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, None, "ana's part"], "shared-hash")
+        image = _upload(c, name, open(png(tmp / name, seed), "rb").read())
+        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, None, "ana's part"], session)
         assert out.get("success") is True, json.dumps(out)[:300]
+
+
+def test_a_session_hash_reused_by_another_user_does_not_reach_the_first_ones_inspection(served):
+    """Finding 6: another user sending the first one's session hash reached their inspection."""
+    url, demo, _, _ = served
+    _inspect_as_ana(served, "own.png", 5, "shared-hash")
     with _login(url, "eve", "eng-pass") as c:
         out = _call(c, _fn_index(demo, "on_ask"), ["Is it hard or soft?", [], None], "shared-hash")
     text = json.dumps(out)
@@ -522,11 +528,8 @@ def test_a_label_set_name_in_an_error_toast_is_text(served):
 def test_another_users_session_hash_cannot_clear_the_first_ones_inspection(served):
     """Issue 49, item 10: new images under another user's session hash cleared the first user's
     inspection and showed its sample id."""
-    url, demo, _, tmp = served
-    with _login(url, "ana", "op-pass") as c:
-        image = _upload(c, "mine.png", open(png(tmp / "mine.png", 6), "rb").read())
-        out = _call(c, _fn_index(demo, "on_inspect"), [image, None, None, None, "ana's part"], "hash-10")
-        assert out.get("success") is True, json.dumps(out)[:300]
+    url, demo, _, _ = served
+    _inspect_as_ana(served, "mine.png", 6, "hash-10")
     with _login(url, "eve", "eng-pass") as c:
         out = _call(c, _fn_index(demo, "on_new_images"), [None], "hash-10")
     text = json.dumps(out)

@@ -293,11 +293,8 @@ def rest_frame(clip: Clip) -> np.ndarray | None:
     that starts in light contact gives that frame: its imprint is then taken for the gel's.)"""
     if len(clip) < 3:
         return None
-    start, deepest = press_span(clip.frames)
-    change = contact_changes(clip.frames)
-    if start == 0 or change[deepest] <= 0:
-        return None
-    return clip.frames[0]
+    start, _ = press_span(clip.frames)  # a clip that never changes starts at 0 too
+    return clip.frames[0] if start > 0 else None
 
 
 def read_clip(source: str | os.PathLike | bytes, *, what: str = "tactile clip") -> Clip:
