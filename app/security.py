@@ -18,12 +18,15 @@ hash for unknown names as for known ones, and the hash off the event loop.
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import json
 import logging
 import math
+import os
 import posixpath
 import re
+import sys
 import threading
 import time
 import urllib.parse
@@ -35,6 +38,8 @@ from contextvars import ContextVar
 from starlette.requests import HTTPConnection
 
 from app.services import HOLD, MAX_UPLOAD_BYTES, Access, AccessDenied
+
+log = logging.getLogger("vitatouch.app")
 
 #: Paths a browser needs before it has logged in: the page shell and the login form.
 PUBLIC_PATHS = frozenset(
@@ -308,6 +313,8 @@ class StationGuard:
         if scope["type"] not in ("http", "websocket"):
             await self.app(scope, receive, send)
             return
+        if scope["type"] == "http":
+            send = _hardened(send)  # the guard's own refusals carry the headers too
         headers = {k.lower(): v for k, v in scope.get("headers", [])}
         host = headers.get(b"host", b"").decode("latin-1")
         if self.allowed_hosts is not None and not host_served(host, self.allowed_hosts):
@@ -349,7 +356,7 @@ class StationGuard:
         token = CLIENT_ADDRESS.set(client[0])
         try:
             if scope["type"] == "http":
-                await _call_with_space(self.app, scope, receive, _hardened(send), self.disk_problem)
+                await _call_with_space(self.app, scope, receive, send, self.disk_problem)
             else:
                 await self.app(scope, receive, send)
         finally:
@@ -396,10 +403,56 @@ def _upload_length(scope) -> int | None:
     return 0
 
 
+#: The files an upload request has created (a list while one is served; see :func:`_note_created`).
+_UPLOAD_FILES: ContextVar[list[str] | None] = ContextVar("vitatouch_upload_files", default=None)
+
+
+def _note_created(event: str, args: tuple) -> None:
+    """An audit hook (PEP 578): while an upload is served, note every file it creates, so one
+    that fails mid-write can remove them at once. Gradio's form parser creates its temporary
+    files in the request's own task, where :data:`_UPLOAD_FILES` is set; nothing else is noted."""
+    if event != "open":
+        return
+    created = _UPLOAD_FILES.get()
+    if created is None:
+        return
+    path, _mode, flags = args
+    if isinstance(path, (str, bytes)) and isinstance(flags, int) and flags & os.O_CREAT:
+        created.append(os.fsdecode(path))
+
+
+sys.addaudithook(_note_created)  # once per process, at import; a no-op outside an upload
+
+
+def _remove_created(paths: list[str]) -> int:
+    removed = 0
+    for path in dict.fromkeys(paths):
+        try:
+            os.truncate(path, 0)  # Gradio still holds it open: its space comes back only so
+            os.unlink(path)
+            removed += 1
+        except OSError:  # renamed into the cache (written whole) or gone already
+            continue
+    return removed
+
+
+def _upload_failure(exc: BaseException | None) -> tuple[int, str]:
+    """The one-line answer to an upload that failed inside Gradio: 507 where the disk filled."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return 507, (
+            "the station's disk filled during the upload "
+            f"({exc.strerror or 'no space left'}); nothing of it was kept: free space and send it again"
+        )
+    reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}" if exc and str(exc) else "an error"
+    return 500, f"the upload failed ({reason}); nothing of it was kept: send it again"
+
+
 async def _call_with_space(app, scope, receive, send, disk_problem) -> None:
     """Call ``app``, an upload only with its bytes reserved (:class:`UploadSpace`); refused
     (507, JSON a robot reads like a refused ``/inspect``) while the disk would go under its
-    floor with it."""
+    floor with it. An upload that fails inside Gradio (the disk filled by something else while
+    it was written) has what it wrote removed at once and is answered as JSON, 507 for a full
+    disk, rather than Gradio's plain-text 500 with the partial left until the next start."""
     n = _upload_length(scope) if disk_problem is not None else None
     if n is None:
         await app(scope, receive, send)
@@ -408,10 +461,36 @@ async def _call_with_space(app, scope, receive, send, disk_problem) -> None:
     if problem is not None:
         await _refuse(send, 507, problem, extra={"error": problem, "sort": HOLD})
         return
+    created: list[str] = []
+    failed = started = False
+
+    async def send_unless_failed(message):
+        nonlocal failed, started
+        if message["type"] == "http.response.start":
+            if message.get("status", 200) >= 500:
+                failed = True  # Starlette's plain "Internal Server Error": answered below instead
+            else:
+                started = True
+        if not failed:
+            await send(message)
+
+    token = _UPLOAD_FILES.set(created)
+    error: BaseException | None = None
     try:
-        await app(scope, receive, send)
+        await app(scope, receive, send_unless_failed)
+    except Exception as exc:  # noqa: BLE001 - answered as JSON below, logged with its reason
+        if started:  # its answer is on its way: nothing to answer instead
+            raise
+        failed, error = True, exc
     finally:
+        _UPLOAD_FILES.reset(token)
         UPLOADS.release(n)
+    if not failed:
+        return
+    removed = _remove_created(created)
+    status, message = _upload_failure(error)
+    log.warning("upload of %d bytes failed (%s); removed %d partial file(s)", n, error, removed)
+    await _refuse(send, status, message, extra={"error": message, "sort": HOLD})
 
 
 #: Headers every answer carries: no other site may frame the station's pages (clickjacking its
@@ -567,7 +646,7 @@ def login_gate(
                 try:
                     await anyio.to_thread.run_sync(record, username, address, kind, failures, seconds)
                 except Exception:  # a locked or full store must not open the door or crash
-                    logging.getLogger("vitatouch.app").exception("login back-off not recorded")
+                    log.exception("login back-off not recorded")
         return False
 
     return login

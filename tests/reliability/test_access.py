@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import re
 import struct
+import subprocess
 import zlib
 from contextlib import contextmanager
 
@@ -143,6 +145,7 @@ def test_uploads_over_the_limit_are_refused(served):
         with open(big, "rb") as f:
             r = c.post("gradio_api/upload", files={"files": ("big.png", f, "image/png")})
         assert r.status_code == 413, (r.status_code, r.text[:200])
+        assert r.headers["x-frame-options"] == "SAMEORIGIN"  # the guard's own refusals too
         ok = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp / "s.png", 2), "rb"))})
         assert ok.status_code == 200
 
@@ -644,3 +647,42 @@ def test_concurrent_uploads_reserve_their_bytes_against_the_floor():
     assert refused and "nearly full" in refused and space.in_flight == 48 * mb
     space.release(24 * mb)  # one finished
     assert space.reserve(disk_problem, 24 * mb) is None and space.in_flight == 48 * mb
+
+
+def test_an_upload_the_disk_cannot_hold_is_removed_at_once_and_answered_as_json(tmp_path, test_checkpoint):
+    """Issue 49, item 8: an upload whose write failed midway (the disk filled by something else
+    after its space was checked) got Gradio's plain-text 500, and its partial file stayed until
+    the next start. Here Gradio's cache is a real 1 MB disk and the upload 3 MB."""
+    from app.security import UPLOADS
+    from app.services import HOLD
+
+    cache = tmp_path / "data" / "cache"
+    cache.mkdir(parents=True)
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(cache)], capture_output=True, text=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"a small disk cannot be mounted here (mount needs root): {mounted.stderr.strip()}")
+    station = demo = None
+    try:
+        station = Station(tmp_path / "data", checkpoint=test_checkpoint, spawn_workers=False)
+        station.min_free_bytes = 0  # the data dir's own disk has room: the cache's fills midway
+        port = free_port()
+        demo = launch(station, host="127.0.0.1", port=port, block=False)
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}/", timeout=60) as c:
+            big = b"\x89PNG\r\n\x1a\n" + os.urandom(3 * 2**20)
+            r = c.post("gradio_api/upload", files={"files": ("big.png", big, "image/png")})
+            assert r.status_code == 507, (r.status_code, r.text[:200])
+            body = r.json()
+            assert "disk filled during the upload" in body["error"] and body["sort"] == HOLD
+            assert "\n" not in body["error"]
+            assert [p for p in cache.rglob("*") if p.is_file()] == []  # the partial went at once
+            assert UPLOADS.in_flight == 0
+            ok = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp_path / "s.png", 2), "rb"))})
+            assert ok.status_code == 200, ok.text[:200]  # and the station still takes work
+    finally:
+        if demo is not None:
+            demo.close()
+        if station is not None:
+            station.close()
+        subprocess.run(["umount", "-l", str(cache)], capture_output=True)
