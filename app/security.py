@@ -155,7 +155,6 @@ class LoginWall:
         else:
             await self.app(scope, receive, send)
 
-
     def _login(self, gradio_app, conn: HTTPConnection) -> tuple[bool, str | None]:
         """(whether the request may pass the wall, the logged-in user's name or None). A login
         ends after :data:`SESSION_IDLE_S` unused or :data:`SESSION_LIFETIME_S` in all: its token
@@ -443,7 +442,7 @@ def _upload_failure(exc: BaseException | None) -> tuple[int, str]:
             "the station's disk filled during the upload "
             f"({exc.strerror or 'no space left'}); nothing of it was kept: free space and send it again"
         )
-    reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}" if exc and str(exc) else "an error"
+    reason = (f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") if exc and str(exc) else "an error"
     return 500, f"the upload failed ({reason}); nothing of it was kept: send it again"
 
 
@@ -478,7 +477,7 @@ async def _call_with_space(app, scope, receive, send, disk_problem) -> None:
     error: BaseException | None = None
     try:
         await app(scope, receive, send_unless_failed)
-    except Exception as exc:  # noqa: BLE001 - answered as JSON below, logged with its reason
+    except Exception as exc:  # answered as JSON below, logged with its reason
         if started:  # its answer is on its way: nothing to answer instead
             raise
         failed, error = True, exc

@@ -1034,7 +1034,9 @@ class Station:
             run_before = self.store.get_run(a.run_id).metrics_before
             before = _fraction(run_before.get("accuracy")) if isinstance(run_before, dict) else None
         n = m.get("n") if isinstance(m.get("n"), int) and not isinstance(m.get("n"), bool) else None
-        held_out = m.get("held_out") if m.get("held_out") in ("test", "validation") else None
+        held_out = (
+            m.get("held_out") if m.get("held_out") in ("cross-validated", "test", "validation") else None
+        )
         product = m.get("product") if isinstance(m.get("product"), str) and m.get("product") else None
         same = m.get("same_parts") if isinstance(m.get("same_parts"), list) else []
         return {

@@ -9,10 +9,10 @@ GelSight Mini + phone-RGB billets (both images, no background).
 
 For each set: the AUROC of the pair's score (its highest image score) between VitaSim and the
 set, the share flagged unfamiliar, and the same per image. Then, as ``adapt --k K`` would fit
-them (:func:`vitatouch.familiarity.fit_familiarity` on the run's training and validation
-examples), the adapter's references on the billets of all but one billet in turn (K per class,
-as :func:`benchmarks.real._draw` draws them), and the share of the held-out billet's pairs now
-familiar, with the VitaSim share flagged and the Taxim share still unfamiliar beside it. Last,
+them (:func:`vitatouch.familiarity.fit_familiarity` on the run's examples, all K a class, as
+:func:`benchmarks.real._draw_k` draws them), the adapter's references on the billets of all but
+one billet in turn, and the share of the held-out billet's pairs now familiar, with the VitaSim
+share flagged and the Taxim share still unfamiliar beside it. Last,
 the milliseconds a pair's judgement takes (median).
 """
 
@@ -116,7 +116,7 @@ def _flagged(scores: list[float]) -> float | None:
 
 def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed: int = 0) -> dict:
     """The figures as a dict (``markdown`` holds the tables)."""
-    from benchmarks.real import _draw
+    from benchmarks.real import _draw_k
     from vitatouch.errors import VitaTouchError
     from vitatouch.evaluate import image_features, pair_image_features
     from vitatouch.familiarity import fit_familiarity, judge
@@ -165,11 +165,11 @@ def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed
         rows = [{"_i": i, "billet": r[3], "roughness": r[4]} for i, r in enumerate(real["billets_gsmini"])]
         classes = sorted({r["roughness"] for r in rows})
         for g in sorted({r["billet"] for r in rows}):
-            drawn = _draw([r for r in rows if r["billet"] != g], "roughness", classes, k, seed)
+            drawn = _draw_k([r for r in rows if r["billet"] != g], "roughness", classes, k, seed)
             if drawn is None:
-                adapted.append({"held_out": g, "skipped": f"fewer than {k + 1} of a class elsewhere"})
+                adapted.append({"held_out": g, "skipped": f"fewer than {k} of a class elsewhere"})
                 continue
-            fitted = [feats["billets_gsmini"][r["_i"]] for r in drawn[0] + drawn[1]]
+            fitted = [feats["billets_gsmini"][r["_i"]] for r in drawn]
             adapter = fit_familiarity(fitted, source="adapter")
 
             def share(fs: list[dict], adapter=adapter) -> float:

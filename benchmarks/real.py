@@ -3,20 +3,23 @@ logistic probe on the frozen ImageNet features, each group of ``--split-by`` hel
 
 The folder is the station's ``folder`` import format (``manifest.csv``: ``rgb``, ``tactile``,
 ``tactile_background``, ``part_id``, a column per label set, and the grouping column). For each
-held-out group and each K: K examples per class for training and up to
-:func:`finetune.jobs.val_per_class` (K) for validation, drawn from the other groups; the held-out
-group is the test. Rows:
+held-out group and each K: K examples per class drawn from the other groups, spread over their
+parts as the station's plan spreads them; all K train, as on the station (issue 48, "K means
+K"); the held-out group is the test. Rows:
 
 - ``zero_shot``: the checkpoint as shipped (no adapter), on the task's closed set where the
   checkpoint has one (a label outside the label set's classes counts as wrong);
-- ``adapted``: stage 3 as the station runs it (LoRA on the LLM, the heads on the frozen
-  features, fused on validation), and ``lora_only``: the paper's LoRA-only stage 3 of the same run;
+- ``adapted``: stage 3 as the station runs it (:func:`finetune.crossval.adapt`: LoRA on the
+  LLM, the heads on the frozen features, fused on out-of-fold scores), and ``lora_only``: the
+  paper's LoRA-only stage 3 of the same run; ``adapted_cv``: what the run's own
+  cross-validation over its K examples' parts said it would score (the figure a station shows
+  for it), beside the held-out group's ``adapted``, to tell whether that figure is honest;
 - ``probe_rgb``, ``probe_touch``: L2 logistic regression on the frozen EfficientNet-Lite0
   (ImageNet) features, mean and max pooled, of the RGB image and of the raw tactile frame, on the
-  same labelled examples the adaptation had (its training and validation ones, as the heads
-  learn from both): the reference the issue holds adaptation against; ``probe_touch_frame``:
-  the same on the touch's difference from its background at the frame's own shape (the
-  ``tactile_frame`` feature). ``adapted_minus_probe`` is measured against the best of them.
+  same K examples the adaptation had: the reference the issue holds adaptation against;
+  ``probe_touch_frame``: the same on the touch's difference from its background at the frame's
+  own shape (the ``tactile_frame`` feature). ``adapted_minus_probe`` is measured against the
+  best of them.
 
 Scores are balanced accuracy (the mean of the per-class recalls) over the held-out group, then
 averaged over the groups.
@@ -63,19 +66,20 @@ def balanced_accuracy(truth: list[str], pred: list[str], classes: list[str]) -> 
     return sum(recalls) / len(recalls) if recalls else float("nan")
 
 
-def _draw(rows: list[dict], label_set: str, classes: list[str], k: int, seed: int):
-    from finetune.jobs import val_per_class
+def _draw_k(rows: list[dict], label_set: str, classes: list[str], k: int, seed: int) -> list[dict] | None:
+    """K rows of each class, spread over their parts as the station's plan spreads them
+    (:func:`finetune.jobs.spread_over_parts`), or None where a class has fewer than K."""
+    from finetune.jobs import spread_over_parts
 
     rng = random.Random(seed)
-    train, val = [], []
+    drawn = []
     for c in classes:
         pool = [r for r in rows if r[label_set] == c]
-        rng.shuffle(pool)
-        if len(pool) < k + 1:
+        if len(pool) < k:
             return None
-        train += pool[:k]
-        val += pool[k : k + val_per_class(k)]
-    return train, val
+        chosen, _ = spread_over_parts([(r["_i"], r.get("part_id") or f"row{r['_i']}") for r in pool], k, rng)
+        drawn += [r for r in pool if r["_i"] in set(chosen)]
+    return drawn
 
 
 def _probe(train, test, feature: str, classes: list[str]) -> list[str]:
@@ -108,8 +112,8 @@ def run(
     a ``tactile`` that is one) with the same background."""
     import torch
 
+    from finetune.crossval import adapt
     from finetune.evaluation import evaluate_examples, llm_only_metrics
-    from finetune.heads import fit_adapter
     from finetune.lora import LoraSettings, encode_examples, instructions_for, task_for
     from vitatouch.errors import VitaTouchError
     from vitatouch.imageio import load_rgb
@@ -193,16 +197,19 @@ def run(
         test = [by_id[r["_i"]] for r in rows if r[split_by] == g]
         truth = [e.label for e in test]
         for k in ks:
-            drawn = _draw(rest, label_set, classes, k, seed)
+            drawn = _draw_k(rest, label_set, classes, k, seed)
             if drawn is None:
-                folds.append({"held_out": g, "k": k, "skipped": f"fewer than {k + 1} of a class elsewhere"})
+                folds.append({"held_out": g, "k": k, "skipped": f"fewer than {k} of a class elsewhere"})
                 continue
-            train = [by_id[r["_i"]] for r in drawn[0]]
-            val = [by_id[r["_i"]] for r in drawn[1]]
+            train = [by_id[r["_i"]] for r in drawn]
             t1 = time.perf_counter()
             folder = work / f"{g}-k{k}"
-            result, _, heads = fit_adapter(engine, clean_llm, train, val, task, classes, folder, settings)
-            wall = time.perf_counter() - t1 + encode_s * (len(train) + len(val))
+            # As the station adapts (issue 48, "K means K"): all K a class train the adapter, and
+            # its own figure is the cross-validation over their parts; the held-out group then
+            # says whether that figure told the truth.
+            done = adapt(engine, clean_llm, train, task, classes, folder, settings, adapter_id=f"{g}-k{k}")
+            heads = done.heads
+            wall = time.perf_counter() - t1 + encode_s * len(train)
             adapted, raws, _ = evaluate_examples(engine, test, task, classes)
             lora_only = llm_only_metrics(raws, test, classes)
             engine.set_adapter(None)
@@ -210,16 +217,18 @@ def run(
                 "held_out": g,
                 "k": k,
                 "train_n": len(train),
-                "val_n": len(val),
                 "test_n": len(test),
                 "adapted": _mean_recall(adapted),
+                "adapted_cv": balanced_accuracy([e.label for e in train], done.predictions(classes), classes),
+                "cv_folds": done.folds,
+                "cv_by": done.by,
                 "lora_only": _mean_recall(lora_only),
-                "probe_rgb": balanced_accuracy(truth, _probe(train + val, test, "vision", classes), classes)
-                if all("vision" in e.features for e in train + val + test)
+                "probe_rgb": balanced_accuracy(truth, _probe(train, test, "vision", classes), classes)
+                if all("vision" in e.features for e in train + test)
                 else None,
                 **{
-                    row: balanced_accuracy(truth, _probe(train + val, test, feature, classes), classes)
-                    if all(feature in e.features for e in train + val + test)
+                    row: balanced_accuracy(truth, _probe(train, test, feature, classes), classes)
+                    if all(feature in e.features for e in train + test)
                     else None
                     for row, feature in (
                         ("probe_touch", "tactile_raw"),
@@ -228,14 +237,14 @@ def run(
                 },
                 "zero_shot": zero.get(g),
                 "zero_shot_onboarded": onboarded.get(g),
-                "fusion": heads.weights if heads is not None else {"llm": 1.0},
-                "components": heads.report if heads is not None else {},
-                "best_epoch": result.best_epoch,
+                "fusion": heads.weights,
+                "components": heads.report,
                 "wall_s": round(wall, 1),
             }
             folds.append(fold)
             print(
-                f"bench real: {split_by}={g} held out, K={k}: adapted {fold['adapted']:.3f}, "
+                f"bench real: {split_by}={g} held out, K={k}: adapted {fold['adapted']:.3f} "
+                f"(its cross-validation said {fold['adapted_cv']:.3f}), "
                 f"LoRA only {fold['lora_only']:.3f}, probe RGB {fold['probe_rgb']}, "
                 f"probe touch {fold['probe_touch']} (difference, full frame {fold['probe_touch_frame']}), "
                 f"zero-shot {fold['zero_shot']}",
@@ -276,6 +285,7 @@ ROWS = (
     "zero_shot_onboarded",
     "lora_only",
     "adapted",
+    "adapted_cv",
     "probe_rgb",
     "probe_touch",
     "probe_touch_frame",
@@ -303,9 +313,10 @@ def markdown(summary: dict, label_set: str, split_by: str) -> str:
     """The table: one row per K, balanced accuracy averaged over the held-out groups."""
     head = (
         f"{label_set}, balanced accuracy, each {split_by} held out in turn\n\n"
-        "| K | zero-shot | zero-shot, sensor onboarded | LoRA only (paper) | adapted (fused) | probe RGB "
+        "| K | zero-shot | zero-shot, sensor onboarded | LoRA only (paper) | adapted (fused) "
+        "| adapted, its own cross-validation | probe RGB "
         "| probe touch | probe touch difference, full frame | folds |\n"
-        "|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
 
     def f(v):
@@ -315,7 +326,7 @@ def markdown(summary: dict, label_set: str, split_by: str) -> str:
     for key, s in summary.items():
         lines.append(
             f"| {key[1:]} | {f(s['zero_shot'])} | {f(s.get('zero_shot_onboarded'))} | "
-            f"{f(s['lora_only'])} | {f(s['adapted'])} | "
+            f"{f(s['lora_only'])} | {f(s['adapted'])} | {f(s.get('adapted_cv'))} | "
             f"{f(s['probe_rgb'])} | {f(s['probe_touch'])} | {f(s.get('probe_touch_frame'))} | {s['folds']} |"
         )
     return "\n".join(lines)

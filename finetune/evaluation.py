@@ -110,33 +110,41 @@ def beats_chance(score: float | None, n: int, n_classes: int) -> bool:
 def no_gain(before: dict, after: dict, heads_report: dict | None, n_classes: int) -> dict | None:
     """Why an adaptation changes nothing a station should act on, or None where it does: no
     component reads the classes better than chance on parts it did not see (the heads' nested
-    cross-validation over parts, the adapted LLM on validation), or the adapter is no better
-    than the model without it on the run's held-out test. Returns ``{"why": words, "advice":
-    [what would help]}``, for ``adapt``, ``--json`` and the Adapt tab; such an adapter is not
-    activated without an override."""
+    cross-validation over parts, the adapted LLM's out-of-fold scores; for a run of the older
+    kind, its validation), or the adapter is no better than the model without it (after, out of
+    fold, against before on the same examples). Returns ``{"why": words, "advice": [what would
+    help]}``, for ``adapt``, ``--json`` and the Adapt tab; such an adapter is not activated
+    without an override."""
     report = heads_report or {}
-    nested = (report.get("selection") or {}).get("nested") or {}
-    rule = (report.get("selection") or {}).get("rule")
-    # Folded by part, a part's touches are alike: the noise is that of the parts. (Folded over
-    # examples, where a class has too few parts, the examples count; the held-out test's after
-    # against before is the check there.)
     sel = report.get("selection") or {}
+    nested = sel.get("nested") or {}
+    rule = sel.get("rule")
+    # Folded by part, a part's touches are alike: the noise is that of the parts. (Folded over
+    # examples, where a class has too few parts, the examples count.)
     n_pool = int((sel.get("parts") if sel.get("by") == "part" else None) or sel.get("n") or 0)
     cv = nested.get(rule, {}).get("cv_balanced") if rule else None
-    llm = (report.get("llm") or {}).get("val_accuracy")
-    n_val = int(after.get("val_n") or 0)
-    skill = beats_chance(cv, n_pool, n_classes) or beats_chance(llm, n_val, n_classes)
+    llm_report = report.get("llm") or {}
+    if "cv_balanced" in llm_report:  # out of fold over the same examples as the heads
+        llm, n_llm, llm_name = llm_report["cv_balanced"], n_pool, "LLM (out of fold)"
+    else:
+        llm, n_llm, llm_name = (
+            llm_report.get("val_accuracy"),
+            int(after.get("val_n") or 0),
+            "LLM (validation)",
+        )
+    skill = beats_chance(cv, n_pool, n_classes) or beats_chance(llm, n_llm, n_classes)
     b, a = balanced(before), balanced(after)
     why = []
     if not skill:
-        measured = (("heads (nested, by part)", cv), ("LLM (validation)", llm))
+        measured = (("heads (nested, by part)", cv), (llm_name, llm))
         seen = ", ".join(f"{name} {value:.2f}" for name, value in measured if value is not None)
         why.append(
             "no component reads the classes better than chance on parts it did not see"
             + (f" (balanced accuracy {seen}; chance {1 / n_classes:.2f})" if seen else "")
         )
     if a is not None and b is not None and a <= b:
-        why.append(f"after ({a:.2f} balanced) does not beat before ({b:.2f}) on the held-out test")
+        where = "out of fold" if after.get("held_out") == "cross-validated" else "on the held-out test"
+        why.append(f"after ({a:.2f} balanced, {where}) does not beat before ({b:.2f})")
     if not why:
         return None
     advice = [

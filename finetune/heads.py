@@ -107,12 +107,14 @@ def fit_weights(
     return {n: round(float(w), 5) for n, w in zip(names, fit.x, strict=True)}
 
 
-def _folds(y: np.ndarray, groups: Sequence, seed: int) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+def folds(
+    y: np.ndarray, groups: Sequence, seed: int, max_folds: int = 5
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
     """Out-of-fold splits of the examples (class indices ``y``, the part of each in ``groups``)
-    and what they are over: grouped by part and stratified by class, as many folds (at most 5)
-    as the class on fewest parts allows; where a class has fewer than :data:`MIN_PARTS` parts,
-    stratified over examples instead (as many as its fewest examples allow). No folds where
-    neither gives two."""
+    and what they are over: grouped by part and stratified by class, as many folds (at most
+    ``max_folds``) as the class on fewest parts allows; where a class has fewer than
+    :data:`MIN_PARTS` parts, stratified over examples instead (as many as its fewest examples
+    allow). No folds where neither gives two."""
     from sklearn.model_selection import StratifiedGroupKFold, StratifiedKFold
 
     if not len(y):
@@ -120,14 +122,14 @@ def _folds(y: np.ndarray, groups: Sequence, seed: int) -> tuple[list[tuple[np.nd
     codes = {g: i for i, g in enumerate(dict.fromkeys(groups))}
     g = np.array([codes[x] for x in groups])
     classes = np.unique(y)
-    n = min(5, min(len(np.unique(g[y == c])) for c in classes))
+    n = min(max_folds, min(len(np.unique(g[y == c])) for c in classes))
     # Two parts a class would leave each fold's heads one part to learn from, half the
     # examples: too few to judge a head by (a real billet set's heads all looked useless so),
     # and every example a part of its own is folding over examples anyway.
     if n >= MIN_PARTS and len(codes) < len(y):
         cv = StratifiedGroupKFold(n_splits=n, shuffle=True, random_state=seed)
         return list(cv.split(np.zeros(len(y)), y, g)), "part"
-    n = min(5, min(int((y == c).sum()) for c in classes))
+    n = min(max_folds, min(int((y == c).sum()) for c in classes))
     if n < 2:
         return [], "none"
     return list(
@@ -208,18 +210,18 @@ def fit_heads(
     y_pool = np.array([index[e.label] for e in pool])
     is_val = np.arange(len(pool)) >= len(pool) - n_val
     groups = [e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)]
-    folds, folds_by = _folds(y_pool, groups, seed)
+    folds_, folds_by = folds(y_pool, groups, seed)
     heads: dict[str, LinearHead] = {}
     oof: dict[str, torch.Tensor] = {}
     report: dict[str, dict] = {}
     for name in components:
         x = _matrix(pool, name)
-        if x is None or not folds:
+        if x is None or not folds_:
             continue
         best = None
         for c in STRENGTHS:
             logp = torch.zeros(len(pool), len(classes))
-            for tr, te in folds:
+            for tr, te in folds_:
                 logp[te] = fit_head(x[tr], y_pool[tr], len(classes), c, seed).log_probs(
                     torch.from_numpy(x[te])
                 )
@@ -230,8 +232,13 @@ def fit_heads(
         heads[name] = fit_head(x, y_pool, len(classes), c, seed)
         oof[name] = logp
         report[name] = {
-            "val_accuracy": round(_accuracy(logp[is_val], torch.from_numpy(y_pool[is_val])), 4),
+            **(
+                {"val_accuracy": round(_accuracy(logp[is_val], torch.from_numpy(y_pool[is_val])), 4)}
+                if n_val
+                else {}
+            ),
             "cv_accuracy": round(_accuracy(logp, torch.from_numpy(y_pool)), 4),
+            "cv_balanced": round(_balanced(logp, torch.from_numpy(y_pool)), 4),
             "cv_nll": round(nll, 4),
             "cv_by": folds_by,  # what the out-of-fold figures were split over: part or example
             "C": c,
@@ -287,12 +294,12 @@ def nested_selection(
     index = {c: i for i, c in enumerate(classes)}
     y = np.array([index[e.label] for e in pool])
     groups = [e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)]
-    folds, by = _folds(y, groups, seed)
-    if not folds or not oof:
-        return {"rule": "stack", "by": by if folds else "none", "figures": {}}
+    folds_, by = folds(y, groups, seed)
+    if not folds_ or not oof:
+        return {"rule": "stack", "by": by if folds_ else "none", "figures": {}}
     yt = torch.from_numpy(y)
     fused = {rule: torch.zeros(len(pool), len(classes)) for rule in SELECTION_RULES}
-    for tr, te in folds:
+    for tr, te in folds_:
         rest = {n: v[tr] for n, v in oof.items()}
         for rule in SELECTION_RULES:
             w = _rule_weights(rule, rest, yt[tr])
@@ -383,6 +390,89 @@ def fit_fusion(
     return HeadSet(classes, kept, weights, report, modalities)
 
 
+def _llm_joins(
+    heads_w: dict[str, float], parts: Mapping[str, torch.Tensor], y: torch.Tensor, n_classes: int
+) -> dict[str, float]:
+    """The heads' weights ``heads_w`` with the LLM's (``parts["llm"]``) added, every weight
+    refitted, where that lowers the log-loss of ``parts`` by :data:`MIN_GAIN` an example;
+    weights under :data:`MIN_WEIGHT` left out."""
+    chosen = dict(heads_w)
+    if "llm" in parts and len(y):
+        bar = _nll(sum(chosen[n] * parts[n] for n in chosen), y) if chosen else math.log(n_classes)
+        with_llm, _ = _forward(parts, y, chosen, bar, ["llm"])
+        # A refit may gain by moving the heads' weights with the LLM's left at 0: that is no
+        # reason to trade the out-of-fold weights for those.
+        if with_llm.get("llm", 0.0) >= MIN_WEIGHT:
+            chosen = with_llm
+    return {n: w for n, w in chosen.items() if w >= MIN_WEIGHT}
+
+
+def fit_fusion_cv(
+    pool: Sequence[Example],
+    classes: Sequence[str],
+    llm_scores: Sequence[torch.Tensor],
+    outer: Sequence[tuple[np.ndarray, np.ndarray]],
+    *,
+    components: Sequence[str] = FEATURES,
+    seed: int = 0,
+) -> tuple[HeadSet, torch.Tensor]:
+    """The fusion of an adaptation whose every example trains it (issue 48, "K means K"): the
+    heads on the frozen features out of fold over parts (:func:`fit_heads`), the adapted LLM's
+    scores out of fold too (``llm_scores``: each example's raw class scores from a LoRA trained
+    without its part, on the folds ``outer``), the heads' rule chosen by
+    :func:`nested_selection`, and the LLM joining where it lowers the out-of-fold log-loss.
+    Every weight is thus fitted on scores of models that never saw the part they score.
+
+    Returns the :class:`HeadSet` (its heads fitted on every example) and the fused
+    log-probabilities of each example with the weights nested: an example of outer fold ``f``
+    is fused with weights fitted on the other folds' scores alone (the LLM's alone where no
+    component has weight), so the run's "after" is that of parts no part of the fit saw."""
+    classes = list(classes)
+    heads, oof, report, y = fit_heads(pool, classes, components=components, seed=seed)
+    nested = nested_selection(pool, classes, oof, seed=seed)
+    rule = nested["rule"]
+    groups = {e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)}
+    report["selection"] = {
+        "rule": rule,
+        "by": nested["by"],
+        "n": len(pool),
+        "parts": len(groups),
+        "nested": nested["figures"],
+    }
+    parts = dict(oof)
+    llm = torch.log_softmax(torch.stack([torch.as_tensor(s).float() for s in llm_scores]), dim=1)
+    parts["llm"] = llm
+    report["llm"] = {
+        "cv_accuracy": round(_accuracy(llm, y), 4),
+        "cv_balanced": round(_balanced(llm, y), 4),
+        "cv_nll": round(_nll(llm, y), 4),
+        "cv_folds": len(outer),
+    }
+
+    def weights_on(idx: np.ndarray) -> dict[str, float]:
+        sub = {n: v[idx] for n, v in parts.items()}
+        heads_w = _rule_weights(rule, {n: v for n, v in sub.items() if n != "llm"}, y[idx])
+        return _llm_joins(heads_w, sub, y[idx], len(classes))
+
+    chosen = weights_on(np.arange(len(pool)))
+    fused = torch.zeros(len(pool), len(classes))
+    for tr, te in outer:
+        w = weights_on(np.asarray(tr))
+        fused[te] = sum(w[n] * parts[n][te] for n in w) if w else llm[te]
+    weights = {n: float(chosen.get(n, 0.0)) for n in parts}
+    for name in report:
+        if name != "selection":
+            report[name]["weight"] = weights.get(name, 0.0)
+    report["fused"] = {
+        "cv_accuracy": round(_accuracy(fused, y), 4),
+        "cv_balanced": round(_balanced(fused, y), 4),
+        "cv_nll": round(_nll(torch.log_softmax(fused, dim=1), y), 4),
+    }
+    modalities = tuple(m for m in ("vision", "tactile") if all(m in e.modalities for e in pool))
+    kept = {n: h for n, h in heads.items() if weights.get(n, 0) > 0}
+    return HeadSet(classes, kept, weights, report, modalities), fused
+
+
 def fit_adapter(
     engine,
     clean_llm,
@@ -449,16 +539,38 @@ def finish_adapter(
     the familiarity references of the examples' images, ``vitatouch_task.json`` written with
     ``extra``, and the finished adapter put on ``engine``
     as chat will load it. Returns (the temperature, the :class:`HeadSet` or None)."""
-    from finetune.lora import fit_temperature, write_task_info
+    from finetune.lora import fit_temperature
 
     temperature = fit_temperature(raw, truth)
     heads = fit_fusion(train, val, classes, raw, seed=seed) if fuse and val else None
+    write_adapter(
+        engine, folder, [*train, *val], task, classes, temperature, heads, adapter_id=adapter_id, **extra
+    )
+    return temperature, heads
+
+
+def write_adapter(
+    engine,
+    folder,
+    examples: Sequence[Example],
+    task: str,
+    classes: Sequence[str],
+    temperature: float,
+    heads: HeadSet | None,
+    *,
+    adapter_id: str,
+    **extra,
+) -> None:
+    """Write what goes beside the LoRA weights in ``folder``: the fusion (``heads``), the
+    familiarity references of ``examples``' images, ``vitatouch_task.json`` with the temperature
+    and ``extra``; then put the finished adapter on ``engine`` as chat will load it."""
+    from finetune.lora import write_task_info
+
     saved = {"fusion": heads.save(folder)} if heads is not None else {}
     # What the adapter was fitted on, so its sensor and product become familiar (thresholds
     # out of fold: every labelled example is part of the fit).
-    known = fit_familiarity([e.features for e in [*train, *val]], source="adapter")
+    known = fit_familiarity([e.features for e in examples], source="adapter")
     if known is not None:
         saved["familiarity"] = known.save(folder)
     write_task_info(folder, task=task, classes=classes, temperature=temperature, **extra, **saved)
     engine.set_adapter(folder, adapter_id=adapter_id)
-    return temperature, heads

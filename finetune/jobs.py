@@ -1,8 +1,8 @@
 """Adaptation runs from the store: plan, queue, execute, cancel, recover.
 
-A run is planned from a label set's current labels (K examples per class for training; from
-other parts, validation examples for early stopping and test examples for the before/after
-figures), queued as a row with its immutable snapshot of sample ids, the checkpoint it adapts
+A run is planned from a label set's current labels (K examples per class, every one of them to
+train the adapter; the run measures itself by cross-validation over their parts,
+:mod:`finetune.crossval`), queued as a row with its immutable snapshot of sample ids, the checkpoint it adapts
 and the station that queued it, and executed by a worker process (``python -m finetune.worker``),
 one run at a time per data dir, whatever base model each run adapts. Progress (phase, step,
 loss, ETA) is written to the run's row, where the app reads it. Cancelling is a status change
@@ -32,14 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from finetune.heads import finish_adapter, validation_scores
-from finetune.lora import (
-    Cancelled,
-    LoraSettings,
-    encode_examples,
-    task_for,
-    train_lora,
-)
+from finetune.lora import Cancelled, LoraSettings, encode_examples, task_for
 from storage.blobs import fsync_dir
 from storage.errors import NotFound, StorageError
 from storage.repository import Store
@@ -47,6 +40,8 @@ from vitatouch.checkpoint import PARTIAL_PREFIX
 from vitatouch.errors import VitaTouchError, one_line
 
 ADAPTERS = "adapters"
+#: What a run's before and after figures are measured on (``held_out`` in its metrics).
+HELD_OUT = "cross-validated"
 LOCK_NAME = ".worker.lock"
 STATION_ID = "station-id"
 
@@ -57,32 +52,33 @@ class AdaptError(VitaTouchError):
 
 @dataclass(frozen=True)
 class Plan:
-    """What a run will train on, stop early on (validation) and report on (test)."""
+    """What a run will train on: K examples a class, every one of them (issue 48, "K means
+    K"); the run measures itself by cross-validation over their parts
+    (:mod:`finetune.crossval`)."""
 
     label_set: str
     task: str
     classes: tuple[str, ...]
     k: int
     train: tuple[tuple[int, str], ...]  # (sample id, label)
-    val: tuple[tuple[int, str], ...]
-    test: tuple[tuple[int, str], ...] = ()
     counts: dict[str, int] = field(default_factory=dict)  # labelled examples per class
-    # Classes on too few parts to hold any out: their validation and test examples come from
-    # parts that training has too, so their figures say how the adapter repeats what it saw,
-    # not how it finds them on new parts (the sorter holds such an adapter's verdicts).
+    parts: dict[str, int] = field(default_factory=dict)  # parts the chosen examples are on
+    # Classes whose K examples are on fewer than three parts: the cross-validation holds out
+    # their examples, not their parts, so their figures say how the adapter repeats what it saw
+    # on those parts, not how it finds them on new ones (the sorter holds such an adapter).
     same_parts: tuple[str, ...] = ()
 
     def snapshot(self) -> list[tuple[int, str]]:
-        return (
-            [(sid, "train") for sid, _ in self.train]
-            + [(sid, "val") for sid, _ in self.val]
-            + [(sid, "test") for sid, _ in self.test]
-        )
+        return [(sid, "train") for sid, _ in self.train]
+
+
+#: The smallest K: cross-validation holds one example of each class out, and trains on another.
+MIN_K = 2
 
 
 def val_per_class(k: int) -> int:
-    """Validation (and as many test) examples per class: enough to stop early and to compare
-    before/after, few enough that a K=5 run stays quick."""
+    """Validation examples per class of the benchmarks' fixed splits (``bench adapt``), beside
+    their K: the station's own runs validate by cross-validation instead."""
     return min(max(3, k // 2), 15)
 
 
@@ -93,21 +89,21 @@ def plan_run(
     *,
     classes: Sequence[str] | None = None,
     seed: int = 0,
-    max_val_per_class: int | None = None,
-    same_parts: bool = True,
 ) -> Plan:
-    """A balanced few-shot set, split by part (a part gives examples to one split only;
-    samples without a part count as parts of their own): K training examples per class, then
-    validation examples (early stopping, calibration) and test examples (the before/after
-    figures the run reports, seen by nothing that shaped the adapter), at least one of each per
-    class. ``classes`` adapts to some of the set's classes; by default every class of the set,
-    and each needs its examples. Classes on too few parts to hold parts out: with
-    ``same_parts`` (the default) their examples are split within their parts instead (the
-    classes on fewest parts first, as few classes as will do), and the plan names them
-    (:attr:`Plan.same_parts`). Raises :class:`AdaptError` with what to do (what to label, or
-    which K) when it cannot be done."""
+    """K examples of each class, all of them to train the adapter, spread over as many of the
+    class's parts as there are (a part at a time, in an order the seed shuffles; samples
+    without a part count as parts of their own), so the run's cross-validation over parts has
+    parts to hold out. ``classes`` adapts to some of the set's classes; by default every class
+    of the set, and each needs its K examples. Classes whose K examples are on fewer than three
+    parts are named (:attr:`Plan.same_parts`). Raises :class:`AdaptError` with what to do (what
+    to label, or which K) when it cannot be done."""
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise AdaptError(f"K must be a whole number of at least 1, got {k!r}")
+    if k < MIN_K:
+        raise AdaptError(
+            f"K={k} leaves nothing to measure the adapter by: cross-validation holds an example of "
+            f"each class out and trains on the rest, so K must be at least {MIN_K}"
+        )
     try:
         ls = store.label_set(label_set)
     except NotFound:
@@ -129,67 +125,50 @@ def plan_run(
     tally = _tally(rows)
     counts = {c: tally.get(c, (0, 0))[0] for c in wanted}
     parts = {c: tally.get(c, (0, 0))[1] for c in wanted}
-    by_part: dict[str, list[tuple[int, str]]] = defaultdict(list)
-    for sid, part, value in rows:
-        by_part[_part_key(sid, part)].append((sid, value))
-    need_n = k + 2
-    short = [c for c in wanted if counts[c] < need_n]
+    short = [c for c in wanted if counts[c] < k]
     if short:
         unlabelled = classes is None and any(counts[c] == 0 for c in wanted)
-        most = min(counts[c] for c in wanted) - 2
+        most = min(counts[c] for c in wanted)
         raise AdaptError(
-            f"K={k} needs at least {need_n} examples per class ({k} to train, 1 to validate, "
-            f"1 to test); too few: "
-            + ", ".join(
-                f"{c} ({_on_parts(counts[c], parts[c])}: label {need_n - counts[c]} more)" for c in short
-            )
-            + (f"; or lower K to {most}" if most >= 1 else "")
+            f"K={k} needs {k} examples per class (every one trains the adapter); too few: "
+            + ", ".join(f"{c} ({_on_parts(counts[c], parts[c])}: label {k - counts[c]} more)" for c in short)
+            + (f"; or lower K to {most}" if most >= MIN_K else "")
             + ("; or leave out the classes nobody has labelled (choose the classes)" if unlabelled else "")
         )
-    cap = max_val_per_class if max_val_per_class is not None else val_per_class(k)
     rng = random.Random(seed)
-    shuffled = sorted(by_part)
-    rng.shuffle(shuffled)
-    # The seed's shuffle first; when parts are few and uneven that can spend them badly (three
-    # small parts on training where one big one would do), so then training takes the parts
-    # richest in its class first, and then other shuffles, before saying it cannot be done.
-    orders = [(shuffled, False), (shuffled, True)]
-    for extra in range(1, 9):
-        again = sorted(by_part)
-        random.Random(seed * 1000 + extra).shuffle(again)
-        orders.append((again, extra % 2 == 0))
-    try:
-        train, val, test = _first_split(by_part, orders, wanted, counts, k, cap)
-        same: tuple[str, ...] = ()
-    except AdaptError as exc:
-        # Too few parts to hold one out for validation and another for test: rather than refuse,
-        # split the examples of the classes with the fewest parts within their parts, one more
-        # class at a time until a split is found (those classes are recorded, and said).
-        if not same_parts:
-            raise AdaptError(f"{exc}{_collect_hint(_fewest(wanted, parts), counts, parts)}") from None
-        order = sorted(wanted, key=lambda c: (parts[c], counts[c]))
-        for n in range(1, len(order) + 1):
-            few = tuple(c for c in wanted if c in order[:n])
-            split_up: dict[str, list[tuple[int, str]]] = defaultdict(list)
-            for p, items in by_part.items():
-                for sid, v in items:
-                    split_up[f"{p}#{sid}" if v in few else p].append((sid, v))
-            again_order = sorted(split_up)
-            rng.shuffle(again_order)
-            try:
-                train, val, test = _first_split(
-                    split_up, [(again_order, False), (again_order, True)], wanted, counts, k, cap
-                )
-                same = few
-                break
-            except AdaptError:
-                continue
-        else:  # not even every class split within its parts: K is too large for the examples
-            raise AdaptError(f"{exc}{_collect_hint(_fewest(wanted, parts), counts, parts)}") from None
-    return Plan(
-        label_set, task_for(label_set), tuple(wanted), k, tuple(train), tuple(val), tuple(test), counts,
-        same,
-    )  # fmt: skip
+    train: list[tuple[int, str]] = []
+    on_parts: dict[str, int] = {}
+    for c in wanted:
+        chosen, on_parts[c] = spread_over_parts(
+            [(sid, _part_key(sid, part)) for sid, part, value in rows if value == c], k, rng
+        )
+        train += [(sid, c) for sid in sorted(chosen)]
+    from finetune.heads import MIN_PARTS
+
+    same = tuple(c for c in wanted if on_parts[c] < MIN_PARTS)
+    return Plan(label_set, task_for(label_set), tuple(wanted), k, tuple(train), counts, on_parts, same)
+
+
+def spread_over_parts(items: Sequence[tuple], k: int, rng: random.Random) -> tuple[list, int]:
+    """``k`` of ``items`` ((key, part) pairs of one class), a part at a time, one example from
+    each in turn, parts and examples in an order ``rng`` shuffles: K spread over as many parts
+    as the class has, so a cross-validation over parts has parts to hold out. Returns (the
+    chosen keys, the number of parts they are on). ``items`` must hold at least ``k``."""
+    by_part: dict = defaultdict(list)
+    for key, part in items:
+        by_part[part].append(key)
+    order = sorted(by_part, key=str)
+    rng.shuffle(order)
+    for p in order:
+        rng.shuffle(by_part[p])
+    chosen: list = []
+    used: set = set()
+    while len(chosen) < k:
+        for p in order:
+            if by_part[p] and len(chosen) < k:
+                chosen.append(by_part[p].pop())
+                used.add(p)
+    return chosen, len(used)
 
 
 def class_parts(store: Store, label_set: str) -> dict[str, tuple[int, int]]:
@@ -215,122 +194,31 @@ def _tally(rows) -> dict[str, tuple[int, int]]:
 def plan_words(
     store: Store, label_set: str, k: int, *, classes: Sequence[str] | None = None, seed: int = 0
 ) -> str:
-    """What a run at this K would train, hold out and measure, in a sentence, or why it cannot
+    """What a run at this K would train and how it is measured, in a sentence, or why it cannot
     run and what to label (the Adapt tab shows it before *Adapt* is pressed)."""
     try:
         plan = plan_run(store, label_set, k, classes=classes, seed=seed)
     except AdaptError as exc:
         return f"K={k} cannot run: {one_line(exc)}"
+    fewest = min(plan.parts.values())
     words = (
-        f"K={k}: {len(plan.train)} examples to train, {len(plan.val)} to validate and "
-        f"{len(plan.test)} to test, held out by part"
+        f"K={k}: all {len(plan.train)} examples train the adapter; its figures come from "
+        f"cross-validation, each example scored by a model trained without its part "
+        f"({fewest} part{'s' if fewest != 1 else ''} for the class on fewest)"
     )
     if plan.same_parts:
+        one = len(plan.same_parts) == 1
         words += (
-            f"; {', '.join(plan.same_parts)} {'is' if len(plan.same_parts) == 1 else 'are'} on too "
-            "few parts to hold one out, so "
-            f"{'its' if len(plan.same_parts) == 1 else 'their'} held-out examples come from parts "
-            "training has: the figure will not say how new parts fare, and the sorter will hold "
-            "this adapter's verdicts (label them on a third part to measure them)"
+            f"; {', '.join(plan.same_parts)} {'is' if one else 'are'} on fewer than 3 parts, so "
+            f"{'its' if one else 'their'} examples are held out one by one, not by part: the "
+            "figure will not say how new parts fare, and the sorter will hold this adapter's "
+            "verdicts (label them on a third part to measure them)"
         )
     return words + "."
 
 
 def _on_parts(n: int, parts: int) -> str:
     return f"{n} example{'s' if n != 1 else ''} on {parts} part{'s' if parts != 1 else ''}"
-
-
-def _fewest(wanted: Sequence[str], parts: dict[str, int]) -> tuple[str, ...]:
-    """The classes on fewer than 3 parts (a split by part needs one each for training,
-    validation and test), or else those on the fewest."""
-    few = tuple(c for c in wanted if parts[c] < 3)
-    return few or tuple(c for c in wanted if parts[c] == min(parts[x] for x in wanted))
-
-
-def _collect_hint(few: Sequence[str], counts: dict[str, int], parts: dict[str, int]) -> str:
-    if not few:
-        return ""
-    return (
-        "; to measure "
-        + ", ".join(f"{c} ({_on_parts(counts[c], parts[c])})" for c in few)
-        + (" on parts training never saw, label examples on at least 3 parts")
-    )
-
-
-def _first_split(by_part, orders, wanted, counts, k, cap):
-    """The first of ``orders`` that :func:`_allocate` can split (its first refusal otherwise)."""
-    first_error: AdaptError | None = None
-    for order, richest_first in orders:
-        try:
-            return _allocate(
-                {p: list(v) for p, v in by_part.items()}, order, wanted, counts, k, cap, richest_first
-            )
-        except AdaptError as exc:
-            first_error = first_error or exc
-    assert first_error is not None
-    raise first_error
-
-
-def _allocate(
-    by_part: dict[str, list[tuple[int, str]]],
-    parts: list[str],
-    wanted: list[str],
-    counts: dict[str, int],
-    k: int,
-    cap: int,
-    richest_first: bool,
-) -> tuple[list[tuple[int, str]], list[tuple[int, str]], list[tuple[int, str]]]:
-    """One attempt at :func:`plan_run`'s split, parts taken in ``parts`` order (training takes
-    the parts with most examples of its class first when ``richest_first``); consumes
-    ``by_part``. Raises :class:`AdaptError` when a split is left without a class."""
-    rarest_first = sorted(wanted, key=lambda c: counts[c])
-
-    def parts_with(c: str) -> list[str]:
-        return [p for p in parts if p in by_part and any(v == c for _, v in by_part[p])]
-
-    # Training first, for every class (rarest first, so a rare class's few parts go where they
-    # are needed).
-    need = dict.fromkeys(wanted, k)
-    train: list[tuple[int, str]] = []
-    for c in rarest_first:
-        candidates = parts_with(c)
-        if richest_first:
-            candidates.sort(key=lambda p: -sum(v == c for _, v in by_part[p]))  # stable: order breaks ties
-        for p in candidates:
-            if need[c] <= 0:
-                break
-            for sid, v in by_part.pop(p):
-                if need[v] > 0:
-                    train.append((sid, v))
-                    need[v] -= 1
-    short_train = [f"{c} ({k - need[c]})" for c in wanted if need[c] > 0]
-    if short_train:
-        raise AdaptError(
-            f"not enough training examples on parts kept out of validation: {', '.join(short_train)}"
-        )
-    # Then the parts left go to validation and test in turn, per class, up to the cap; a part
-    # whose classes are all at their cap is skipped so it stays free for classes still short.
-    held: dict[str, list[tuple[int, str]]] = {"val": [], "test": []}
-    n = {split: dict.fromkeys(wanted, 0) for split in held}
-    for c in rarest_first:
-        for p in parts_with(c):
-            split = "val" if n["val"][c] <= n["test"][c] else "test"
-            if n[split][c] >= cap:
-                split = "test" if split == "val" else "val"
-            if n[split][c] >= cap:
-                break
-            for sid, v in by_part.pop(p):
-                if n[split][v] < cap:
-                    held[split].append((sid, v))
-                    n[split][v] += 1
-    for split, what in (("val", "validation"), ("test", "the before/after test")):
-        missing = [c for c in wanted if n[split][c] == 0]
-        if missing:
-            raise AdaptError(
-                f"class {', '.join(missing)}: no part is left for {what} once training has the "
-                f"parts it needs for K={k}; label examples on other parts or lower K"
-            )
-    return train, held["val"], held["test"]
 
 
 def submit(
@@ -536,7 +424,7 @@ class Runner:
     def execute(self, run_id: int, *, on_progress: Callable[[dict], None] | None = None) -> dict:
         """Run one queued run to its end; returns the run's final metrics (raises on failure,
         after marking the run failed)."""
-        from finetune.evaluation import evaluate_examples, no_gain, plot_confusion
+        from finetune.evaluation import classification_metrics, evaluate_examples, no_gain, plot_confusion
 
         store = self.store
         run = store.get_run(run_id, with_samples=True)
@@ -571,14 +459,10 @@ class Runner:
             hp = run.hyperparameters
             settings = LoraSettings.from_dict(hp.get("lora", {}))
             task, classes = hp["task"], list(hp["classes"])
-            ids = {
-                split: [(sid, label) for sid, sp, label in run.samples if sp == split]
-                for split in ("train", "val", "test")
-            }
-            # Before and after are judged on the test examples; a run queued before runs had
-            # them reports on its validation examples, and says so.
-            held_out = "test" if ids["test"] else "validation"
-            progress({"phase": "encoding", "step": 0, "total": len(run.samples)}, force=True)
+            # Every example of the snapshot trains the adapter (a run queued before runs were
+            # cross-validated had validation and test splits: they train it too).
+            ids = [(sid, label) for sid, _, label in run.samples]
+            progress({"phase": "encoding", "step": 0, "total": len(ids)}, force=True)
             model = self.engine.model
 
             def encoding(done: int, total: int) -> None:
@@ -586,16 +470,15 @@ class Runner:
                     raise Cancelled()
                 progress({"phase": "encoding", "step": done, "total": total})
 
-            items = _load_items(
-                store, ids["train"] + ids["val"] + ids["test"], clips=model.cfg.tactile.frames > 1
-            )
+            items = _load_items(store, ids, clips=model.cfg.tactile.frames > 1)
             examples = encode_examples(model, items, progress=encoding)
+            # The folds keep a part's examples together; a class on too few parts to hold one
+            # out has its examples held out one by one (the plan named it).
+            few = set(hp.get("same_parts") or ())
             parts = {sid: _part_key(sid, part) for sid, part, _ in store.labelled_samples(run.label_set)}
-            for e in examples:  # the fusion's folds keep a part's examples together
-                e.group = parts.get(e.key, _part_key(e.key, None))
-            n_train, n_val = len(ids["train"]), len(ids["val"])
-            train, val = examples[:n_train], examples[n_train : n_train + n_val]
-            test = examples[n_train + n_val :] or val
+            for e in examples:
+                part = parts.get(e.key, _part_key(e.key, None))
+                e.group = f"{part}#{e.key}" if e.label in few else part
             if cancelled():
                 raise Cancelled()
             self._activate_current()
@@ -608,70 +491,69 @@ class Runner:
 
                 return report
 
-            progress({"phase": "evaluating", "step": 0, "total": len(test)}, force=True)
-            before, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(test)))
-            before["held_out"] = held_out
+            # Before: the model as the station answers now, on every example (it saw none).
+            progress({"phase": "evaluating", "step": 0, "total": len(examples)}, force=True)
+            before, _, _ = evaluate_examples(self.engine, examples, task, classes, evaluating(len(examples)))
+            before["held_out"] = HELD_OUT
             store.update_run(run_id, metrics_before=before)
             if cancelled():
                 raise Cancelled()
             if partial.exists():
                 shutil.rmtree(partial)
-            original_llm = model.llm
-            model.llm = self.clean_llm  # train from the base LLM, whatever adapter is active
-            try:
-                result = train_lora(
-                    model,
-                    train,
-                    val,
-                    task,
-                    classes,
-                    partial,
-                    settings,
-                    on_step=progress,
-                    should_stop=cancelled,
-                )
-            finally:
-                model.llm = original_llm
-            # Calibrate on validation (scored as the run ended), then judge on test, the adapter
-            # as chat will load it.
-            self.engine.set_adapter(partial, adapter_id=f"run{run_id}")
-            progress({"phase": "evaluating", "step": 0, "total": len(test)}, force=True)
-            raw, truth = validation_scores(result, val, classes)
-            # The heads on the frozen features, and the fusion of them with the adapted LLM,
-            # fitted on validation; then the adapter is judged on test as chat will load it.
-            # (A run queued before runs had a test split is judged on validation: no fusion is
-            # fitted there, so that figure stays one no part of the adapter was fitted on.)
-            temperature, heads = finish_adapter(
-                self.engine, partial, train, val, raw, truth, task, classes,
-                seed=settings.seed, fuse=bool(ids["test"]), adapter_id=f"run{run_id}",
-                label_set=run.label_set, run_id=run_id,
-                **({"product": hp["product"]} if hp.get("product") else {}),
+
+            span = {"offset": 0, "fold": None, "last": 0}
+
+            def training(info: dict) -> None:
+                # The LoRAs' steps run on across folds, so the bar and the loss curve go one
+                # way; the total counts the runs still to come as long as the current one.
+                if info.get("fold") and info.get("phase") in ("training", "validating") and info.get("total"):
+                    if info["fold"] != span["fold"]:
+                        span["offset"] += span["last"]
+                        span["fold"] = info["fold"]
+                    span["last"] = info["total"]
+                    step = span["offset"] + info["step"]
+                    total = span["offset"] + info["total"] * (info["folds"] - info["fold"] + 1)
+                    left = info["total"] - info["step"]  # this LoRA's: its ETA gives the pace
+                    if info.get("eta_s") is not None and left > 0:
+                        info = {**info, "eta_s": round(info["eta_s"] / left * (total - step), 1)}
+                    info = {**info, "step": step, "total": total}
+                progress(info)
+
+            from finetune.crossval import adapt
+
+            done = adapt(
+                self.engine, self.clean_llm, examples, task, classes, partial, settings,
+                adapter_id=f"run{run_id}", on_step=training, should_stop=cancelled,
+                extra={"label_set": run.label_set, "run_id": run_id,
+                       **({"product": hp["product"]} if hp.get("product") else {})},
             )  # fmt: skip
-            after, _, _ = evaluate_examples(self.engine, test, task, classes, evaluating(len(test)))
+            result, heads = done.result, done.heads
             if cancelled():
                 raise Cancelled()
+            # After: the fusion out of fold, weights nested: each example scored by heads, a
+            # LoRA and weights that never saw its part (or, for a class on too few parts, it).
+            after = classification_metrics([e.label for e in examples], done.predictions(classes), classes)
             after = {
                 **after,
-                "held_out": held_out,
+                "held_out": HELD_OUT,
+                "cv_folds": done.folds,
+                "cv_by": done.by,
                 "same_parts": list(hp.get("same_parts") or []),
-                "val_n": len(val),
-                "temperature": temperature,
+                "temperature": done.temperature,
                 "product": hp.get("product"),
-                "fusion": heads.weights if heads is not None else {"llm": 1.0},
-                "components": heads.report if heads is not None else {},
-                "train_n": len(train),
-                "best_epoch": result.best_epoch,
+                "fusion": heads.weights,
+                "components": heads.report,
+                "train_n": len(examples),
                 "epochs": len(result.history) - 1,
+                "fold_history": done.fold_history,
                 "stopped": result.stopped,
                 "history": result.history,
                 "wall_s": round(time.perf_counter() - t0, 1),
             }
             # An adapter that reads nothing, or is no better than the model without it, says so
             # and is not offered for activation without an override.
-            after["no_gain"] = no_gain(
-                before, after, heads.report if heads is not None else None, len(classes)
-            )
-            plot_confusion(after, partial / "confusion.png", f"{run.label_set}: run {run_id}, {held_out}")
+            after["no_gain"] = no_gain(before, after, heads.report, len(classes))
+            plot_confusion(after, partial / "confusion.png", f"{run.label_set}: run {run_id}, {HELD_OUT}")
             self._activate_current()  # back to what the station runs: activation is explicit
             from vitatouch.checkpoint import folder_sha256
 
@@ -928,6 +810,9 @@ def format_progress(info: dict) -> str:
     """One line of progress for a terminal."""
     phase = info.get("phase", "")
     parts = [f"{phase:10s}"]
+    if info.get("fold") and info.get("folds"):  # cross-validation's LoRAs, then the final one
+        last = info["fold"] == info["folds"]
+        parts.append("final run" if last else f"fold {info['fold']}/{info['folds'] - 1}")
     if "step" in info and "total" in info:
         parts.append(f"{info['step']}/{info['total']}")
     if info.get("epoch"):

@@ -458,9 +458,13 @@ def train_lora(
     *,
     on_step: Callable[[dict], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    early_stop: bool = True,
 ) -> TrainResult:
     """Train a LoRA adapter on ``train`` (early stopping on ``val``'s loss) and write it to
     ``out_dir`` in PEFT's format. ``model.llm`` itself is not changed (a copy is adapted).
+    With ``early_stop`` False the whole schedule runs and its last epoch is kept whatever
+    ``val`` says (``val`` is then only scored: a cross-validation fold's held-out part, which
+    must not choose the weights it judges).
 
     ``on_step`` gets {"phase", "step", "total", "epoch", "loss", "val_loss", "eta_s"};
     ``should_stop`` is polled between steps, and a True ends the run with :class:`Cancelled`.
@@ -618,7 +622,7 @@ def train_lora(
                 loss=round(losses[-1], 4),
                 val_loss=vl,
             )
-            better = math.isnan(vl) or vl < result.best_val_loss - 1e-4
+            better = not early_stop or math.isnan(vl) or vl < result.best_val_loss - 1e-4
             if better:
                 result.best_val_loss = vl if not math.isnan(vl) else result.best_val_loss
                 result.best_epoch = epoch
@@ -626,7 +630,7 @@ def train_lora(
                 bad_epochs = 0
             else:
                 bad_epochs += 1
-            if epoch >= settings.min_epochs and bad_epochs >= settings.patience:
+            if early_stop and epoch >= settings.min_epochs and bad_epochs >= settings.patience:
                 result.stopped = "converged"
                 break
             if step >= total:

@@ -44,15 +44,15 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             counts = ", ".join(f"{c} {plan.counts[c]}" for c in plan.classes)
             print(
                 f"vitatouch adapt: {args.label_set}: {len(plan.classes)} classes ({counts}); "
-                f"K={args.k}: {len(plan.train)} train, {len(plan.val)} validation, "
-                f"{len(plan.test)} test",
+                f"K={args.k}: all {len(plan.train)} train the adapter, measured by cross-validation "
+                "over their parts",
                 file=sys.stderr,
             )
             if plan.same_parts:
                 print(
-                    f"note: {', '.join(plan.same_parts)}: on fewer parts than a split by part needs, so "
-                    "validated and tested on examples of the parts it trains on (the figure is not "
-                    "one of new parts; a station holds this adapter's verdicts for a person)",
+                    f"note: {', '.join(plan.same_parts)}: on fewer than 3 parts, so its examples are "
+                    "held out one by one, not by part (the figure is not one of new parts; a station "
+                    "holds this adapter's verdicts for a person)",
                     file=sys.stderr,
                 )
         last = [""]
@@ -123,11 +123,11 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                     "held_out",
                     "same_parts",
                     "product",
-                    "val_n",
+                    "cv_folds",
+                    "cv_by",
                     "temperature",
                     "fusion",
                     "components",
-                    "best_epoch",
                     "epochs",
                     "wall_s",
                 )

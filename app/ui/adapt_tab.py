@@ -11,6 +11,7 @@ import pandas as pd
 
 from app.services import AccessDenied, Station
 from app.ui.common import USER_ERRORS, _fail, _pct, _user, toast
+from finetune.jobs import MIN_K
 from vitatouch.errors import VitaTouchError, one_line
 
 COUNT_COLUMNS = ["class", "examples", "parts", "K up to"]
@@ -142,7 +143,8 @@ def _wire_plan(station: Station, t: AdaptTab, label_sets) -> None:
             return empty, gr.update(choices=[], value=[])
         # Every class of the set, those nobody labelled yet at 0 (a free-text set has no
         # classes: its values as they were labelled), with the parts their examples are on
-        # (adaptation holds out whole parts) and the largest K they allow.
+        # (cross-validation holds out whole parts) and the largest K they allow: every example
+        # can train (issue 48), and K=1 leaves nothing to hold out.
         shown = classes or list(counts)
         df = pd.DataFrame(
             [
@@ -150,7 +152,7 @@ def _wire_plan(station: Station, t: AdaptTab, label_sets) -> None:
                     "class": c,
                     "examples": counts.get(c, (0, 0))[0],
                     "parts": counts.get(c, (0, 0))[1],
-                    "K up to": max(0, counts.get(c, (0, 0))[0] - 2),
+                    "K up to": _k_up_to(counts.get(c, (0, 0))[0]),
                 }
                 for c in shown
             ],
@@ -244,9 +246,7 @@ def _wire_adapters(station: Station, t: AdaptTab) -> None:
     """Activate an adapter from the table, run without one, or roll back."""
     act_id, act_status, runs_table = t.act_id, t.act_status, t.runs_table
 
-    def on_activate(
-        adapter_id, override, request: gr.Request, none: bool = False, back: bool = False
-    ):
+    def on_activate(adapter_id, override, request: gr.Request, none: bool = False, back: bool = False):
         try:
             if back:
                 name = station.roll_back(_user(request))
@@ -374,12 +374,7 @@ def _tick(station: Station, run_id: int, points: list, user):
         result = (
             f"**{r.status}**"
             + (f": {r.error}" if r.error else "")
-            + (
-                f" · {a.get('held_out', 'validation')} accuracy {_pct(b.get('accuracy'))} before"
-                f" → {_pct(a.get('accuracy'))} after ({a.get('n')} examples)"
-                if a
-                else ""
-            )
+            + (f" · {_before_after(b, a)}" if a else "")
             + (f" · {fusion_words(a)}" if a.get("components") else "")
             + (
                 f" · **Changes nothing:** {a['no_gain']['why']}. What would help: "
@@ -410,17 +405,40 @@ COMPONENT_NAMES = {
 }
 
 
+def _k_up_to(n: int) -> int:
+    """The largest K ``n`` labelled examples of a class allow (0 where none does)."""
+    return n if n >= MIN_K else 0
+
+
+def _before_after(before: dict, after: dict) -> str:
+    """A run's before and after, and on what: out of fold for a cross-validated run (issue 48:
+    every example trained the adapter, each scored by models that never saw its part)."""
+    figures = f"accuracy {_pct(before.get('accuracy'))} before → {_pct(after.get('accuracy'))} after"
+    if after.get("held_out") == "cross-validated":
+        over = "its examples" if after.get("cv_by") == "example" else "their parts"
+        return (
+            f"{figures}, out of fold ({after.get('n')} examples, all of which train the adapter; "
+            f"{after.get('cv_folds')}-fold cross-validation over {over})"
+        )
+    return f"{after.get('held_out', 'validation')} {figures} ({after.get('n')} examples)"
+
+
 def fusion_words(after: dict) -> str:
     """What an adaptation chose and why, in words: the components it weighs (with their
-    weights) and each one's accuracy on the run's validation split."""
+    weights) and each one's accuracy where it was measured: out of fold for a cross-validated
+    run, on the validation split for a run of the older kind."""
     comps = after.get("components") or {}
     weights = after.get("fusion") or {}
     used = [c for c in COMPONENT_NAMES if weights.get(c, 0) > 0]
     chose = ", ".join(f"{COMPONENT_NAMES[c]} x{weights[c]:.2f}" for c in used) or "the LLM alone"
+    folded = after.get("held_out") == "cross-validated"
+    key, where = ("cv_accuracy", "out of fold") if folded else ("val_accuracy", "on validation")
     measured = ", ".join(
-        f"{COMPONENT_NAMES[c]} {_pct(comps[c].get('val_accuracy'))}" for c in COMPONENT_NAMES if c in comps
+        f"{COMPONENT_NAMES[c]} {_pct(comps[c].get(key))}"
+        for c in COMPONENT_NAMES
+        if c in comps and comps[c].get(key) is not None
     )
-    return f"answers with {chose}; on validation: {measured}" if measured else f"answers with {chose}"
+    return f"answers with {chose}; {where}: {measured}" if measured else f"answers with {chose}"
 
 
 def _worse_note(station: Station, adapter_id: int) -> str:

@@ -122,9 +122,7 @@ def _import_summary(d: dict, shown: int = 8) -> str:
     text = f"Imported: {json.dumps(counts)}"
     errors = d.get("errors") or []
     if errors:
-        lines = [
-            "- " + md_text(e.replace(_ADD_CLI, "\0")).replace("\0", _ADD_PAGE) for e in errors[:shown]
-        ]
+        lines = ["- " + md_text(e.replace(_ADD_CLI, "\0")).replace("\0", _ADD_PAGE) for e in errors[:shown]]
         more = d["failed"] - len(lines)
         if more > 0:
             lines.append(f"- ... and {more} more")

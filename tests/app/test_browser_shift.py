@@ -167,7 +167,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             }
 
             # Labels: the history names each correction's sample and part; a new defect class,
-            # labelled on both parts (the earlier sample of A too: K=1 needs three examples).
+            # labelled on both parts (the earlier sample of A too: K=3 needs three examples).
             page.get_by_role("tab", name="Labels").click()
             page.click("#audit-btn")
             for target in named:
@@ -190,23 +190,22 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             # The correction's label is still there beside the new one.
             assert station.store.get_sample(sample_a).labels == {"hardness": right, "defect": "Dent"}
 
-            # Adapt at K=1: Dent is on two parts, too few to hold one out, so its held-out
-            # examples come from the parts training has (said before Adapt is pressed).
+            # Adapt at K=3: every example trains the adapter; Dent is on two parts, too few to
+            # hold one out, so its examples are held out one by one (said before Adapt is pressed).
             page.get_by_role("tab", name="Adapt").click()
-            page.locator("#adapt-k input[type=number]").fill("1")
+            page.locator("#adapt-k input[type=number]").fill("3")
             page.locator("#adapt-k input[type=number]").press("Enter")
             page.locator("#adapt-set input").fill("defect")
             page.locator("#adapt-set input").press("Enter")
             plan = page.locator("#adapt-plan")
-            expect(plan).to_contain_text(
-                "K=1: 3 examples to train, 3 to validate and 3 to test", timeout=WAIT
-            )
-            expect(plan).to_contain_text("Dent is on too few parts to hold one out")
+            expect(plan).to_contain_text("K=3: all 9 examples train the adapter", timeout=WAIT)
+            expect(plan).to_contain_text("Dent is on fewer than 3 parts")
             page.click("#adapt-btn")
             expect(page.locator("#adapt-result")).to_contain_text("succeeded", timeout=240_000)
+            expect(page.locator("#adapt-result")).to_contain_text("out of fold")
             [run] = station.store.runs()
             assert run.status == "succeeded" and run.adapter_id is not None
-            assert run.hyperparameters["k"] == 1 and run.hyperparameters["same_parts"] == ["Dent"]
+            assert run.hyperparameters["k"] == 3 and run.hyperparameters["same_parts"] == ["Dent"]
             assert set(run.hyperparameters["classes"]) == {"Normal", "Scratch", "Dent"}
             used = {sid: label for sid, _, label in station.store.get_run(run.id, with_samples=True).samples}
             assert used[earlier_a] == used[sample_a] == used[sample_b] == "Dent"

@@ -367,6 +367,22 @@ def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():
     assert list(COMPONENT_NAMES) == list(COMPONENTS)
     frame = fusion_words({"fusion": {"tactile_frame": 1.5}})
     assert frame == "answers with touch difference (ImageNet, full frame) x1.50"
+    # A cross-validated run (issue 48) says its figures are out of fold, and over what.
+    from app.ui.adapt_tab import _before_after
+
+    folded = {
+        "fusion": {"tactile_raw": 1.0, "llm": 0.5},
+        "components": {"tactile_raw": {"cv_accuracy": 0.75}, "llm": {"cv_accuracy": 0.5}},
+        "held_out": "cross-validated",
+    }
+    assert fusion_words(folded).endswith(
+        "; out of fold: touch (ImageNet features) 75.0%, LLM with LoRA 50.0%"
+    )
+    said = _before_after(
+        {"accuracy": 0.5}, {**folded, "accuracy": 0.75, "n": 12, "cv_folds": 3, "cv_by": "part"}
+    )
+    assert "before → 75.0% after, out of fold (12 examples, all of which train the adapter" in said
+    assert "3-fold cross-validation over their parts" in said
 
 
 def test_the_loss_curve_is_numeric_and_the_bar_fills_only_with_training():
@@ -460,14 +476,15 @@ def test_the_adapt_tab_shows_parts_and_what_the_chosen_k_measures(demo_station, 
         rows["Crack, edge"]["examples"],
         rows["Crack, edge"]["parts"],
         rows["Crack, edge"]["K up to"],
-    ) == (6, 2, 4)
+    ) == (6, 2, 6)  # every example can train (issue 48)
     assert (rows["Normal"]["examples"], rows["Normal"]["parts"]) == (8, 8)
     on_plan = handler(demo, "on_plan")
     words = on_plan("defect", ["Normal", "Crack, edge"], 4, req)
-    assert words.startswith("K=4: 8 examples to train") and "Crack, edge is on too few parts" in words
-    refused = on_plan("defect", ["Normal", "Crack, edge"], 5, req)
+    assert words.startswith("K=4: all 8 examples train the adapter")
+    assert "Crack, edge is on fewer than 3 parts" in words
+    refused = on_plan("defect", ["Normal", "Crack, edge"], 7, req)
     assert (
-        refused.startswith("K=5 cannot run:")
+        refused.startswith("K=7 cannot run:")
         and "Crack, edge (6 examples on 2 parts: label 1 more)" in refused
     )
 

@@ -66,6 +66,13 @@ def store(tmp_path):
     s.close()
 
 
+def _two_halves(store: Store) -> tuple[list[tuple[int, str]], list[tuple[int, str]]]:
+    """Two examples a class to train a LoRA on, two others to score it on."""
+    chosen = plan_run(store, "defect", 4).train
+    by = {c: [t for t in chosen if t[1] == c] for c in CLASSES}
+    return [t for c in CLASSES for t in by[c][:2]], [t for c in CLASSES for t in by[c][2:]]
+
+
 @pytest.fixture
 def runner_factory(test_checkpoint):
     def make(store: Store) -> Runner:
@@ -77,32 +84,29 @@ def runner_factory(test_checkpoint):
 # -- planning --------------------------------------------------------------------------------
 
 
-def test_plan_is_balanced_and_split_by_part(store):
-    plan = plan_run(store, "defect", 2, seed=1)
+def test_plan_trains_on_all_k_of_each_class_spread_over_their_parts(store):
+    """Issue 48, "K means K": every one of the K examples a class trains the adapter (no
+    validation or test carve-out), drawn a part at a time so the run's cross-validation has
+    parts to hold out."""
+    plan = plan_run(store, "defect", 3, seed=1)
     assert plan.task == "defect" and plan.classes == CLASSES
-    train_labels = [lab for _, lab in plan.train]
-    assert sorted(train_labels) == sorted([c for c in CLASSES for _ in range(2)])
-    part_of = {sid: store.get_sample(sid).part for sid, _ in plan.train + plan.val + plan.test}
-    parts = {
-        name: {part_of[sid] for sid, _ in split}
-        for name, split in (("train", plan.train), ("val", plan.val), ("test", plan.test))
-    }
-    assert parts["train"].isdisjoint(parts["val"]) and parts["train"].isdisjoint(parts["test"])
-    assert parts["val"].isdisjoint(parts["test"])
-    assert {lab for _, lab in plan.val} == {lab for _, lab in plan.test} == set(CLASSES)
-    assert plan_run(store, "defect", 2, seed=1) == plan  # the same seed, the same plan
-    assert sorted(split for _, split in plan.snapshot()) == sorted(
-        ["train"] * len(plan.train) + ["val"] * len(plan.val) + ["test"] * len(plan.test)
-    )
+    assert sorted(lab for _, lab in plan.train) == sorted(c for c in CLASSES for _ in range(3))
+    part_of = {sid: store.get_sample(sid).part for sid, _ in plan.train}
+    for c in CLASSES:  # three examples of each, on its three parts
+        assert len({part_of[sid] for sid, lab in plan.train if lab == c}) == 3
+    assert plan.parts == dict.fromkeys(CLASSES, 3) and plan.same_parts == ()
+    assert plan_run(store, "defect", 3, seed=1) == plan  # the same seed, the same plan
+    assert [split for _, split in plan.snapshot()] == ["train"] * 9
+    assert len(plan_run(store, "defect", 6).train) == 18  # all six a class: K=6 needs only 6
 
 
 def test_plan_refuses_a_class_nobody_labelled_unless_the_classes_are_chosen(store):
     store.add_class("defect", "Crack")  # a new class: no example yet
-    with pytest.raises(AdaptError, match=r"too few: Crack \(0 examples on 0 parts: label 4 more\)"):
+    with pytest.raises(AdaptError, match=r"too few: Crack \(0 examples on 0 parts: label 2 more\)"):
         plan_run(store, "defect", 2)
     plan = plan_run(store, "defect", 2, classes=["Normal", "Dent"])
     assert plan.classes == ("Normal", "Dent")
-    assert {lab for _, lab in plan.train + plan.val + plan.test} == {"Normal", "Dent"}
+    assert {lab for _, lab in plan.train} == {"Normal", "Dent"}
     with pytest.raises(AdaptError, match="at least two classes"):
         plan_run(store, "defect", 2, classes=["Normal"])
 
@@ -112,23 +116,20 @@ def test_plan_names_the_one_class_that_is_short(store):
         AdaptError,
         match=(
             r"too few: Normal \(6 examples on 3 parts: label 1 more\), Scratch \(6 examples"
-            r" on 3 parts: label 1 more\), Dent \(6 examples on 3 parts: label 1 more\); or lower K to 4$"
+            r" on 3 parts: label 1 more\), Dent \(6 examples on 3 parts: label 1 more\); or lower K to 6$"
         ),
     ):
-        plan_run(store, "defect", 5)
-    for j in range(2):
-        for c in ("Normal", "Scratch"):
-            store.add_labelled_sample(
-                rgb=_png(7000 + j + 10 * len(c), 0), part=f"{c}-extra{j}", labels={"defect": c}
-            )
+        plan_run(store, "defect", 7)
+    for c in ("Normal", "Scratch"):
+        store.add_labelled_sample(rgb=_png(7000 + 10 * len(c), 0), part=f"{c}-extra", labels={"defect": c})
     with pytest.raises(
         AdaptError,
         match=(
-            r"needs at least 7 examples per class .*too few: Dent \(6 examples on 3 parts:"
-            r" label 1 more\); or lower K to 4$"
+            r"needs 7 examples per class .*too few: Dent \(6 examples on 3 parts:"
+            r" label 1 more\); or lower K to 6$"
         ),
     ):
-        plan_run(store, "defect", 5)
+        plan_run(store, "defect", 7)
 
 
 @pytest.mark.parametrize("k", [-3, 0, True, 2.5])
@@ -141,13 +142,14 @@ def test_plan_refuses_a_k_that_is_not_a_positive_whole_number(store, k):
     ("label_set", "k", "message"),
     [
         ("nope", 2, "no label set 'nope'"),
-        ("defect", 5, "needs at least 7 examples per class"),
+        ("defect", 7, "needs 7 examples per class"),
         ("defect", 0, "K must be"),
+        ("defect", 1, "K must be at least 2"),
         ("empty", 2, "no labelled examples"),
         (
             "one",
-            1,
-            r"too few: A \(1 example on 1 part: label 2 more\), B \(0 examples on 0 parts: label 3 more\)",
+            2,
+            r"too few: A \(1 example on 1 part: label 1 more\), B \(0 examples on 0 parts: label 2 more\)",
         ),
     ],
 )
@@ -163,10 +165,10 @@ def test_plan_refuses_with_a_clear_message(store, label_set, k, message):
     assert store.runs() == []  # nothing was queued
 
 
-def test_a_class_on_too_few_parts_is_split_within_them_and_the_plan_says_so(tmp_path):
-    """Six examples of a new class on two parts (as an operator collects them): no part is left
-    to hold out, so the class's examples are split within its parts, and the plan, its words
-    and the run record name the class whose figure is not one of new parts."""
+def test_a_class_on_too_few_parts_is_held_out_by_example_and_the_plan_says_so(tmp_path):
+    """Six examples of a new class on two parts (as an operator collects them): no part can be
+    held out and still leave it one to learn from, so its examples are held out one by one, and
+    the plan, its words and the run record name the class whose figure is not one of new parts."""
     s = Store(tmp_path / "d")
     _populate(s, per_class=8, parts_per_class=8)
     s.add_class("defect", "Crack, edge")
@@ -175,30 +177,14 @@ def test_a_class_on_too_few_parts_is_split_within_them_and_the_plan_says_so(tmp_
             rgb=_png(9000 + j, 1), part=f"crack-part{j % 2}", labels={"defect": "Crack, edge"}
         )
     plan = plan_run(s, "defect", 4)
-    assert plan.same_parts == ("Crack, edge",)
-    splits = {name: dict(getattr(plan, name)) for name in ("train", "val", "test")}
-    assert not set(splits["train"]) & set(splits["val"]) and not set(splits["train"]) & set(splits["test"])
-    for name in ("val", "test"):
-        assert "Crack, edge" in splits[name].values()
-    # The other classes still hold whole parts out.
-    part_of = {sid: s.get_sample(sid).part for split in splits.values() for sid in split}
-    for c in CLASSES:
-        held = {part_of[sid] for name in ("val", "test") for sid, v in splits[name].items() if v == c}
-        assert held.isdisjoint({part_of[sid] for sid, v in splits["train"].items() if v == c})
+    assert plan.same_parts == ("Crack, edge",) and plan.parts["Crack, edge"] == 2
+    assert sum(lab == "Crack, edge" for _, lab in plan.train) == 4  # all four train it
     words = plan_words(s, "defect", 4)
-    assert "Crack, edge is on too few parts to hold one out" in words and "sorter will hold" in words
+    assert "all 16 examples train the adapter" in words
+    assert "Crack, edge is on fewer than 3 parts" in words and "sorter will hold" in words
     run_id = submit(s, "defect", 4, base_model="any")
     assert s.get_run(run_id).hyperparameters["same_parts"] == ["Crack, edge"]
-    # Without the fallback, the refusal says what to collect; at K=5 there are too few examples.
-    with pytest.raises(
-        AdaptError,
-        match=(
-            r"Crack, edge \(6 examples on 2 parts\) on parts training never saw, label"
-            r" examples on at least 3 parts$"
-        ),
-    ):
-        plan_run(s, "defect", 4, same_parts=False)
-    assert "cannot run" in plan_words(s, "defect", 5) and "label 1 more" in plan_words(s, "defect", 5)
+    assert "cannot run" in plan_words(s, "defect", 7) and "label 1 more" in plan_words(s, "defect", 7)
     assert class_parts(s, "defect")["Crack, edge"] == (6, 2)
     s.close()
 
@@ -208,8 +194,6 @@ def test_each_class_on_a_single_part_still_plans(tmp_path):
     _populate(s, per_class=4, parts_per_class=1)  # each class on a single part
     plan = plan_run(s, "defect", 2)
     assert set(plan.same_parts) == set(CLASSES)
-    with pytest.raises(AdaptError, match="other parts or lower K"):
-        plan_run(s, "defect", 2, same_parts=False)
     s.close()
 
 
@@ -218,9 +202,10 @@ def test_each_class_on_a_single_part_still_plans(tmp_path):
 
 def test_a_runs_heads_are_folded_by_the_parts_the_store_knows(tmp_path, runner_factory):
     s = Store(tmp_path / "d")
-    _populate(s, per_class=8, parts_per_class=4)  # three parts a class beside the test's
+    _populate(s, per_class=8, parts_per_class=4)
     runner = runner_factory(s)
-    run_id = submit(s, "defect", 2, base_model=runner.base_model, operator="ana", settings=FAST)
+    # K=5 on 4 parts: a part gives two examples, so folding by part differs from by example
+    run_id = submit(s, "defect", 5, base_model=runner.base_model, operator="ana", settings=FAST)
     runner.execute(run_id)
     components = s.get_run(run_id).metrics_after["components"]
     assert {m["cv_by"] for c, m in components.items() if "cv_by" in m} == {"part"}
@@ -250,23 +235,25 @@ def test_run_end_to_end_then_reload_gives_the_same_logits(store, runner_factory,
     assert not (folder / "README.md").exists()
     info = json.loads((folder / "vitatouch_task.json").read_text())
     assert info["task"] == "defect" and info["classes"] == list(CLASSES)
-    # The run says what each component measured on validation and the weight it was given.
+    # The run says what each component measured out of fold and the weight it was given.
     after = run.metrics_after
+    assert after["held_out"] == "cross-validated" and after["train_n"] == after["n"] == 6
     heads = {"vision", "tactile", "tactile_raw", "tactile_frame", "shared", "shared_vision", "shared_tactile"}
     assert {*heads, "llm"} <= set(after["components"])
     assert after["components"]["selection"]["rule"] in ("stack", "best")  # how they were weighed
     for name, measured in after["components"].items():
         if name not in ("fused", "selection"):
-            assert 0 <= measured["val_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
-    # Each class has two parts beside the test's: too few to fold by, so over examples.
+            assert 0 <= measured["cv_accuracy"] <= 1 and measured["weight"] == after["fusion"][name]
+    # K=2 puts each class's examples on two parts: too few to fold by, so over examples.
     assert {after["components"][h]["cv_by"] for h in heads} == {"example"}
+    assert after["cv_folds"] == 2 and len(after["fold_history"]) == 2
     assert info["fusion"]["weights"] == after["fusion"]
     assert any(w > 0 for c, w in after["fusion"].items() if c != "llm"), after["components"]
     # What the run's examples look like is kept, so their sensor and product become familiar;
-    # the run says how many of its held-out pairs are.
+    # the run says how many of them the model found familiar before.
     assert (folder / "familiarity.safetensors").is_file()
     assert set(info["familiarity"]["references"]) == {"vision", "tactile"}
-    assert 0 <= after["familiar"] <= 1
+    assert run.metrics_before["familiar"] is None or 0 <= run.metrics_before["familiar"] <= 1
     # Nothing is active until someone activates it.
     assert store.active_adapter(runner.base_model) is None
     # The adapter as chat loads it (hash-checked, swapped in) gives the same class scores as a
@@ -510,7 +497,7 @@ def test_the_background_worker_takes_queued_runs_and_exits_when_idle(store, test
     from finetune.jobs import spawn_worker
 
     base = Engine.load(test_checkpoint).meta["id"]
-    ids = [submit(store, "defect", k, base_model=base, settings=FAST) for k in (2, 1)]
+    ids = [submit(store, "defect", k, base_model=base, settings=FAST) for k in (2, 3)]
     env_path = str(Path(__file__).resolve().parents[2])
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = env_path
@@ -536,7 +523,7 @@ def test_stations_sharing_a_database_keep_to_their_own_runs(store):
     from finetune.jobs import station_of
 
     mine = submit(store, "defect", 2, base_model="m")
-    theirs = submit(store, "defect", 1, base_model="m")
+    theirs = submit(store, "defect", 3, base_model="m")
     with store.session() as s:  # as the other station queued it
         from storage.models import AdaptationRun
 
@@ -587,9 +574,9 @@ def test_the_saved_adapter_holds_the_best_epochs_weights(store, test_checkpoint,
     from finetune.lora import encode_examples, train_lora
 
     engine = Engine.load(test_checkpoint, default_adapter=False)
-    plan = plan_run(store, "defect", 2)
-    train = encode_examples(engine.model, _load_items(store, plan.train))
-    val = encode_examples(engine.model, _load_items(store, plan.val))
+    train_ids, val_ids = _two_halves(store)
+    train = encode_examples(engine.model, _load_items(store, train_ids))
+    val = encode_examples(engine.model, _load_items(store, val_ids))
     slow = LoraSettings(top_layers=1, max_epochs=4, min_epochs=4, batch_size=2, lr=5e-3)
     llm = engine.model.llm
     modules = [type(m) for m in llm.modules()]
@@ -643,9 +630,10 @@ def test_a_cancelled_training_leaves_the_llm_as_it_was(store, test_checkpoint, t
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_plan_finds_a_split_when_parts_are_few_and_uneven(tmp_path, seed):
-    """Each class on three parts of 3, 1 and 1 examples, K=2: the big part must train, the small
-    ones validate and test; whatever the seed's shuffle, a plan that exists is found."""
+def test_plan_spreads_k_over_every_part_when_parts_are_few_and_uneven(tmp_path, seed):
+    """Each class on three parts of 3, 1 and 1 examples, K=3: whatever the seed's shuffle, the
+    three come one from each part (not all three from the big one), so the cross-validation can
+    hold parts out."""
     s = Store(tmp_path / "d")
     s.create_label_set("defect", ["Normal", "Dent"])
     n_images = 0
@@ -654,8 +642,8 @@ def test_plan_finds_a_split_when_parts_are_few_and_uneven(tmp_path, seed):
             for _ in range(n):
                 n_images += 1
                 s.add_labelled_sample(rgb=_png(9000 + n_images, 0), part=f"{c}-{part}", labels={"defect": c})
-    plan = plan_run(s, "defect", 2, seed=seed)
-    assert len(plan.train) == 4 and {lab for _, lab in plan.test} == {"Normal", "Dent"}
+    plan = plan_run(s, "defect", 3, seed=seed)
+    assert len(plan.train) == 6 and plan.parts == {"Normal": 3, "Dent": 3} and plan.same_parts == ()
     s.close()
 
 
@@ -698,7 +686,7 @@ def test_the_same_run_asked_twice_is_queued_once(store):
     ):
         submit(store, "defect", 2, base_model="m", operator="bob", settings=FAST)
     # Another K, other classes or another base model is another run.
-    other_k = submit(store, "defect", 1, base_model="m", settings=FAST)
+    other_k = submit(store, "defect", 3, base_model="m", settings=FAST)
     fewer = submit(store, "defect", 2, base_model="m", settings=FAST, classes=["Normal", "Dent"])
     other_model = submit(store, "defect", 2, base_model="n", settings=FAST)
     assert len({first, other_k, fewer, other_model}) == 4
@@ -724,9 +712,9 @@ def test_validation_scores_are_the_engines_with_the_adapter_on(store, test_check
     from finetune.lora import encode_examples, train_lora
 
     engine = Engine.load(test_checkpoint, default_adapter=False)
-    plan = plan_run(store, "defect", 2)
-    train = encode_examples(engine.model, _load_items(store, plan.train))
-    val = encode_examples(engine.model, _load_items(store, plan.val))
+    train_ids, val_ids = _two_halves(store)
+    train = encode_examples(engine.model, _load_items(store, train_ids))
+    val = encode_examples(engine.model, _load_items(store, val_ids))
     classes = list(CLASSES)
     if relabel:
         train = [dataclasses.replace(e, label=relabel[e.label]) for e in train]

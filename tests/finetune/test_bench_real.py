@@ -47,7 +47,8 @@ def test_bench_real_holds_each_group_out_and_reports_every_row(tmp_path, test_ch
     assert out["groups"] == ["A", "B", "C"] and out["classes"] == ["Rough", "Smooth"]
     assert [f["held_out"] for f in out["folds"]] == ["A", "B", "C"]
     for fold in out["folds"]:
-        assert fold["train_n"] == 4 and fold["test_n"] == 8
+        assert fold["train_n"] == 4 and fold["test_n"] == 8  # all K a class train (issue 48)
+        assert fold["cv_folds"] == 2 and 0.0 <= fold["adapted_cv"] <= 1.0  # and say what CV said
         for row in ROWS:
             assert fold[row] is None or 0.0 <= fold[row] <= 1.0
         assert set(fold["fusion"]) >= {"llm"} and "tactile_raw" in fold["components"]

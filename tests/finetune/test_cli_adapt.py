@@ -29,7 +29,7 @@ def data_dir(tmp_path):
     ("args", "message"),
     [
         (["--label-set", "nope"], "no label set 'nope'"),
-        (["--label-set", "defect", "--k", "9"], "needs at least 11 examples per class"),
+        (["--label-set", "defect", "--k", "9"], "K=9 needs 9 examples per class"),
         (["--label-set", "defect", "--classes", "Normal"], "at least two classes"),
         (["--label-set", "fresh"], "has no labelled examples yet"),
     ],
@@ -69,7 +69,7 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
     assert r.returncode == 0, r.stderr
     assert "training" in r.stderr and "run 1: adapter run1-defect" in r.stdout
     summary = json.loads(out.read_text())
-    assert summary["k"] == 2
+    assert summary["k"] == 2 and "all 6 train the adapter, measured by cross-validation" in r.stderr
     # A run that changes nothing says so and --activate leaves it inactive without --override
     # (issue 48); this one reads its classes, and is activated.
     nothing = summary["no_gain"]
@@ -213,7 +213,9 @@ def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_
     assert "is queued there" in err and "run 1: adapter run1-defect" in out
     assert "holds every part" not in err  # not activated: nothing changes on the line
     summary = json.loads((tmp_path / "run.json").read_text())
-    assert summary["after"]["held_out"] == "test" and set(summary["after"]["per_class_recall"]) == {
+    assert summary["after"]["held_out"] == "cross-validated" and set(
+        summary["after"]["per_class_recall"]
+    ) == {
         "Normal",
         "Dent",
     }

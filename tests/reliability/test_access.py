@@ -678,7 +678,9 @@ def test_an_upload_the_disk_cannot_hold_is_removed_at_once_and_answered_as_json(
             assert "\n" not in body["error"]
             assert [p for p in cache.rglob("*") if p.is_file()] == []  # the partial went at once
             assert UPLOADS.in_flight == 0
-            ok = c.post("gradio_api/upload", files={"files": ("r.png", open(png(tmp_path / "s.png", 2), "rb"))})
+            ok = c.post(
+                "gradio_api/upload", files={"files": ("r.png", open(png(tmp_path / "s.png", 2), "rb"))}
+            )
             assert ok.status_code == 200, ok.text[:200]  # and the station still takes work
     finally:
         if demo is not None:
