@@ -314,6 +314,7 @@ class Inspection:
     turn_at: dict[int, int] = field(default_factory=dict)  # chat message index -> index in turns
     session_key: str = ""
     operator: str = ""  # who started it: only they may go on with it
+    part: str | None = None  # the part it was stored as
 
 
 def _upload_bytes(path: str | Path | None, what: str) -> bytes | None:
@@ -665,6 +666,7 @@ class Station:
             clip_info=clip.info if clip else None,
             session_key=session_key,
             operator=user.name,
+            part=(part or "").strip() or None,
         )
 
     def robot_inspect(
@@ -922,9 +924,13 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
-        task = self.engine.route(question)
+        routing = self.engine.routing(question)
+        task = routing.task
         if self.engine.describes(task):  # a scored answer (a label, a description): nothing to stream
-            yield self.ask(username, ins, question, task)
+            # The one path the robot API takes too (issue 54, 1): the engine reads the question
+            # itself (cached), so the answer carries its routing: a sorting question gets the
+            # sorter's decision, an unsure reading is said.
+            yield self.ask(username, ins, question)
             return
         t0 = time.perf_counter()
         text = ""
@@ -939,6 +945,7 @@ class Station:
             (time.perf_counter() - t0) * 1000,
             self.engine.version_for(task),
             familiarity=self.engine.familiarity(ins.ctx, task),
+            routing=routing.to_dict(),
         )
         yield ans, self._record(ins, question, ans)
 
@@ -1101,6 +1108,7 @@ class Station:
                 raise VitaTouchError(f"{meant_task!r} is not a task (known: {known})")
             misread = f"read as a {turn.task} question; it asked about {meant_task}"
             reason = f"{misread}; {reason}" if reason else misread
+        self._check_answer_task(turn.task, new_answer, meant_task)
         label_set = None
         if new_label is not None:
             classes = self._classes(turn.task)
@@ -1110,6 +1118,26 @@ class Station:
         return self.store.correct_turn(
             turn_id, new_answer, operator=user.name, reason=reason, new_label=new_label, label_set=label_set
         )
+
+    def _check_answer_task(self, task: str, answer: str, meant_task: str | None) -> None:
+        """Refuse a corrected answer that names a class of another task's label set and none of
+        this one's ("Dent, edge" typed on a roughness answer, issue 54, 2): it would be stored
+        as the roughness the part has. A question marked as meant for that task may name it."""
+        classes = self._classes(task)
+        text = (answer or "").strip().casefold()
+        if classes is None or not text or text in {c.casefold() for c in classes}:
+            return
+        for other in self.engine.tasks:
+            if other in (task, meant_task):
+                continue
+            theirs = self._classes(other) or []
+            named = next((c for c in theirs if c.casefold() == text), None)
+            if named is not None:
+                raise VitaTouchError(
+                    f"{named!r} is a {other} class and this answer is about {task}: pick one of "
+                    f"{', '.join(classes)}, say in words what is wrong, or mark the question as "
+                    f"one about {other}"
+                )
 
     def _label_set_of(self, task: str, *, create: bool = True) -> str:
         """The store's label set a task's corrections go to: the active adapter's for its task,

@@ -38,7 +38,7 @@ from vitatouch.heads import (
 from vitatouch.model import ChatTokens, Encoded, VitaTouch, tokenize_chat
 from vitatouch.press import PRESS_KEY, PressReader, press_features
 from vitatouch.prompts import TASK_KEYWORDS, TASKS, TRAIN_INSTRUCTIONS
-from vitatouch.routing import Router, Routing
+from vitatouch.routing import Router, Routing, keyword_hits
 
 # no_repeat_ngram_size with inputs_embeds applies to the new tokens only: exactly what is wanted.
 warnings.filterwarnings("ignore", message="Passing `no_repeat_ngram_size` with `inputs_embeds`")
@@ -47,8 +47,10 @@ MAX_QUESTION_CHARS = 2000  # longer questions are cut: the prefix and the answer
 #: Closed-set tasks whose label is scored on one fixed question, however it was asked: a part's
 #: defect is what the station's verdict says (it asks this question), so a chat question routed to
 #: the defect task ("any flaws?", "is there a dent?") gets the verdict's scores, not a reading of
-#: its wording. The first training phrasing, which an adapter was trained on.
-SCORED_AS = {"defect": TRAIN_INSTRUCTIONS["defect"][0]}
+#: its wording; and a part's hardness or roughness is its own, so "is this object hard or soft?"
+#: and "is this thing soft?" get the same label at the same confidence (issue 54, 5: 88% and
+#: 60%). The first training phrasing, which an adapter was trained on.
+SCORED_AS = {task: TRAIN_INSTRUCTIONS[task][0] for task in ("hardness", "roughness", "defect")}
 DESCRIPTION_SHORTLIST = 6  # descriptions the LLM scores, of those the shared space ranks best
 
 
@@ -970,7 +972,13 @@ class Engine:
                 self._router = Router(self.model.text_tokenizer, self.model.text_encoder)
             routing = self._router.route(_bounded(question), tasks, cached=cached)
         else:
-            routing = Routing(route_task(question, tasks), 1.0, 1.0, True)
+            # By keywords, the sorter's words too: "pass or fail?" asks for its decision.
+            sort = "defect" in tasks and "sort" in keyword_hits(question, tasks)
+            routing = (
+                Routing("defect", 1.0, 1.0, True, "sort")
+                if sort
+                else Routing(route_task(question, tasks), 1.0, 1.0, True)
+            )
         custom = self._adapter_task
         if routing.task == "other" and custom is not None and custom not in TASKS:
             # An adapter for a label set chat has no phrasings for answers questions naming it.

@@ -135,10 +135,17 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         }
         if args.json:
             Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        folded = a.get("held_out") == "cross-validated"
         print(
-            f"run {run_id}: adapter {out['adapter']}: {a.get('held_out', 'validation')} accuracy "
-            f"{b['accuracy']:.1%} before, {a['accuracy']:.1%} after ({a['n']} examples), "
-            f"{a['wall_s']:.0f} s"
+            f"run {run_id}: adapter {out['adapter']}: "
+            + (
+                f"accuracy {b['accuracy']:.1%} before, {a['accuracy']:.1%} after, out of fold "
+                f"({a['n']} examples, {a.get('cv_folds')} folds by {a.get('cv_by')}), "
+                if folded
+                else f"{a.get('held_out', 'validation')} accuracy {b['accuracy']:.1%} before, "
+                f"{a['accuracy']:.1%} after ({a['n']} examples), "
+            )
+            + f"{a['wall_s']:.0f} s"
             + (
                 "; activated"
                 if activated
@@ -254,7 +261,12 @@ def register(sub) -> None:
     p = sub.add_parser("adapt", help="few-shot LoRA adaptation on a label set of the store")
     store_args(p)
     p.add_argument("--label-set", required=True, help="the label set to adapt to (e.g. defect)")
-    p.add_argument("--k", type=int, default=5, help="training examples per class (default 5)")
+    p.add_argument(
+        "--k",
+        type=int,
+        default=5,
+        help="examples per class, all of which train the adapter (default 5; at least 2)",
+    )
     p.add_argument("--classes", help="adapt to these classes of the set only (comma-separated)")
     p.add_argument("--json", help="write the run's metrics here")
     p.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")

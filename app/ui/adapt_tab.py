@@ -340,6 +340,12 @@ def _progress_html(run_id: int, status: str, p: dict) -> str:
     words = [f"run {run_id}: <b>{html.escape(status)}</b>"]
     if phase:
         words.append(f"{html.escape(str(phase))} {p.get('step', '')}/{p.get('total', '')}")
+    if phase and isinstance(p.get("fold"), int) and isinstance(p.get("folds"), int):
+        # The cross-validation's LoRAs, then the one the station loads (issue 48).
+        last = p["fold"] >= p["folds"]
+        words.append(
+            "the adapter itself" if last else f"cross-validation fold {p['fold']} of {p['folds'] - 1}"
+        )
     if p.get("loss") is not None and phase in ("training", "validating"):
         words.append(f"loss {p['loss']}")
     if p.get("eta_s") is not None and phase == "training":

@@ -343,13 +343,18 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
     p.refresh.click(on_refresh, None, p.device, api_name=False)
     p.connect.click(on_connect, [p.device, p.kind], p.status, api_name=False)
     p.background.click(on_background, None, [background, p.status], api_name=False, show_progress_on=p.status)
+    # Inspect waits for the capture (issue 54, 4: pressed at once it stored the pair before
+    # the press arrived, and the press's new images then retired it): off while a press is
+    # recorded, on again when it has arrived or failed.
     p.press.click(
+        lambda: gr.update(interactive=False), None, tab.inspect_btn, api_name=False, queue=False
+    ).then(
         on_press,
         None,
         [tactile, background, clip, p.preview, p.status],
         api_name=False,
         show_progress_on=p.status,
-    )
+    ).then(lambda: gr.update(interactive=True), None, tab.inspect_btn, api_name=False, queue=False)
     p.live.change(on_live, p.live, p.timer, api_name=False)
     p.timer.tick(on_sensor_tick, None, [p.preview, p.status], api_name=False)
 
@@ -422,17 +427,23 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
     clip.upload(_checked_clip_upload("press clip"), clip, clip, preprocess=False, api_name=False)
 
-    def on_new_images(ins: Inspection | None, request: gr.Request):
+    def on_new_images(ins: Inspection | None, part_name, request: gr.Request):
         # New images (uploaded, captured or cleared) are not the inspected part: the chat,
         # verdict and views about the old one go, and questions wait for Inspect.
         if ins is None:
-            return (gr.update(),) * len(panels)
+            return (gr.update(),) * (len(panels) + 1)
         try:  # another user's session hash must not clear their inspection or learn its sample
             station.check_owner(_user(request), ins)
         except USER_ERRORS as exc:
             _fail(exc)
+        # The Part field still naming the inspected part is cleared: new images are another
+        # part, and a sample stored under the last one's name would put it on both sides of an
+        # adaptation's folds (issue 54, 3). A name typed since, for the new images, stays.
+        stale = ins.part is not None and (part_name or "").strip() == ins.part
         note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
-        return None, [], note, "", None, "", *cleared_form
+        if stale:
+            note += f" The Part field held {ins.part}'s name: type this part's."
+        return None, [], note, "", None, "", *cleared_form, ("" if stale else gr.update())
 
     def on_new_clip():
         # The inspected part's press goes with it (a new clip, image or capture is another part).
@@ -441,8 +452,8 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
     for component in (rgb, tactile, background, clip):
         component.change(
             on_new_images,
-            state,
-            panels,
+            [state, tab.part],
+            [*panels, tab.part],
             api_name=False,
             concurrency_id="inspection",
         )
@@ -456,8 +467,13 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
     # While an answer streams, the question box and the quick buttons are off: a second
     # question sent meanwhile would carry the chat as it was, half-streamed, and its answer
     # would overwrite the rest of the first one on the page.
-    busy = (gr.update(interactive=False),) * len(quick)
-    ready = (gr.update(interactive=True),) * len(quick)
+    # The correction form's written answer, reason, meant task and status: kept as they are
+    # until a new answer arrives, which clears them (issue 54, 2: a typed answer and its reason
+    # were saved against the next answer).
+    keep = (gr.update(),) * 4
+    busy = (*keep, *(gr.update(interactive=False),) * len(quick))
+    ready = (*keep, *(gr.update(interactive=True),) * len(quick))
+    fresh = ("", "", None, "", *(gr.update(interactive=True),) * len(quick))
 
     def on_ask(q, messages, ins: Inspection | None, request: gr.Request):
         q = (q or "").strip()
@@ -490,7 +506,7 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
                         ins,
                         gr.update(value="", interactive=True),
                         gr.update(choices=classes, value=ans.label),
-                        *ready,
+                        *fresh,
                     )
         except USER_ERRORS as exc:
             # Take the unanswered question back out, so the chat and the turns stay in step.
@@ -503,7 +519,8 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
             gr.Warning(f"internal error: {type(exc).__name__}; the question was not answered")
             yield messages[:-2], ins, gr.update(value=q, interactive=True), gr.update(), *ready
 
-    ask_outputs = [chat, state, question, correct_label, *quick.values()]
+    form = [tab.correct_text, tab.correct_reason, tab.correct_task, tab.correct_status]
+    ask_outputs = [chat, state, question, correct_label, *form, *quick.values()]
     question.submit(on_ask, [question, chat, state], ask_outputs, api_name=False)
     for task, btn in quick.items():
         btn.click(

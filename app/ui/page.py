@@ -19,6 +19,7 @@ from app.ui.inspect_tab import build_inspect_tab
 from app.ui.labels_tab import build_labels_tab
 from app.ui.review_tab import SHORTCUTS_JS, build_review_tab
 from app.ui.robot_api import build_robot_api
+from vitatouch.errors import VitaTouchError
 
 
 class StationBlocks(gr.Blocks):
@@ -50,6 +51,9 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         gr.Markdown("# VitaTouch Workstation")
         if station.access.open:
             gr.Markdown("*Open access: no `--auth-file`, listening on 127.0.0.1 only.*")
+        else:  # who is logged in, in what role, and the way out (issue 54, 6)
+            who = gr.HTML(elem_id="who")
+            demo.load(_who(station), None, who, api_visibility="private")
         if station.adapter_problem:
             gr.Markdown(
                 f"**Running without the active adapter:** {html.escape(station.adapter_problem)}",
@@ -69,6 +73,21 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         build_robot_api(station)
 
     return demo
+
+
+def _who(station: Station):
+    def who(request: gr.Request):
+        name = getattr(request, "username", None)
+        try:
+            user = station.access.user(name)
+        except VitaTouchError:
+            return '<a href="/login">Log in</a>'
+        return (
+            f"Logged in as <b>{html.escape(user.name)}</b> ({html.escape(user.role)}) · "
+            '<a href="/logout" id="logout">Log out</a>'
+        )
+
+    return who
 
 
 def _disk_notice(station: Station):

@@ -140,6 +140,8 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             # Part B: its images retire part A on the page, the correction form with it.
             tab.upload(tinted_png(tmp_path / "rgb-b.png", 60, 1), tinted_png(tmp_path / "tac-b.png", 61, 1))
             expect(tab.status).to_contain_text(f"sample {sample_a} was the last one", timeout=WAIT)
+            # New images clear the Part field that still named A (issue 54, 3).
+            expect(page.get_by_placeholder("part number or name (optional)")).to_have_value("")
             expect(tab.correct_status).to_have_text("", timeout=WAIT)
             for box in (tab.right_label, tab.reason, tab.in_words):
                 expect(box).to_have_value("")
@@ -149,6 +151,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             assert _count(station) == before + 2 and sample_b != sample_a
             tab.ask("roughness", 1)
             tab.in_words.fill("Textured: a fine knurl under the lamp")
+            tab.reason.fill("seen under the lamp")
             corr_b, turn_b = tab.save()
             turn = station.store.get_turn(turn_b)
             assert (turn.sample_id, turn.task, turn_b != turn_a) == (sample_b, "roughness", True)
@@ -160,10 +163,35 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             )
             assert [c.id for c in station.store.corrections(turn_a)] == [corr_a]  # A's as it was
             assert "roughness" not in station.store.get_sample(sample_b).labels  # words: no label
+            # The next answer clears the typed words and the reason (issue 54, 2): a label
+            # picked for it is stored with its own text alone.
+            tab.ask("hardness", 2)
+            expect(tab.in_words).to_have_value("", timeout=WAIT)
+            expect(tab.reason).to_have_value("")
+            expect(tab.correct_status).to_have_text("")
+            said_b = tab.right_label.input_value()
+            _pick(page, tab.right_label, "Soft" if said_b == "Hard" else "Hard")
+            corr_c, turn_c = tab.save()
+            [c] = station.store.corrections(turn_c)
+            assert (c.id, c.new_answer, c.reason) == (corr_c, c.new_label, None) and turn_c != turn_b
+            # A sorting question typed in the chat gets the sorter's decision, as the robot API
+            # and the verdict box give it (issue 54, 1).
+            page.locator("#question textarea").fill("Pass or fail?")
+            page.locator("#question textarea").press("Enter")
+            expect(page.locator("#chat .bot")).to_have_count(3, timeout=WAIT)
+            sorted_turn = station.store.get_turn(turn_c + 1)
+            assert sorted_turn.question == "Pass or fail?" and sorted_turn.task == "defect"
+            decision = sorted_turn.answer
+            assert decision.split(":")[0] in (
+                "Hold for manual inspection",
+                "Reject bin",
+            ) or decision.startswith("Pass to the next station"), decision
+            expect(page.locator("#chat .bot").last).to_contain_text(decision.split(":")[0])
             named = {e.target for e in station.store.audit(actions=["correction"])}
             assert named == {
                 f"turn {turn_a} of sample {sample_a} (part A)",
                 f"turn {turn_b} of sample {sample_b} (part B)",
+                f"turn {turn_c} of sample {sample_b} (part B)",
             }
 
             # Labels: the history names each correction's sample and part; a new defect class,

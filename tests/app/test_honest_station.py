@@ -114,6 +114,13 @@ def test_a_sorting_question_gets_the_sorters_decision_in_words(station, tiny_dat
     v = station.verdict("ana", ins)
     assert ans.answer == sort_words(v) and ans.answer.lower().startswith(v["sort"])
     assert station.store.get_turn(turn).answer == ans.answer
+    # The chat's path (issue 54, 1: it routed, then asked with the task, and the routing and
+    # the sorter's words were lost) and the robot API's answer it the same way.
+    *_, (chat, chat_turn) = station.stream("ana", ins, "Pass or fail?")
+    assert chat.answer == ans.answer and chat.routing["intent"] == "sort"
+    assert station.store.get_turn(chat_turn).answer == ans.answer
+    robot, _ = station.ask_sample("ana", ins.sample_id, "Pass or fail?")
+    assert robot.answer == ans.answer
     assert sort_words({"sort": "reject bin", "verdict": "defect", "label": "Scratch", "p_defect": 0.68}) == (
         "Reject bin: most likely Scratch (any defect 68%)."
     )

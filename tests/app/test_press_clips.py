@@ -439,16 +439,21 @@ def test_a_clip_uploaded_in_inspect_plays_beside_the_depth_view(tmp_path, test_c
             expect(page.locator("#sensor-status")).to_contain_text("Connected", timeout=60_000)
             page.click("#sensor-bg")
             expect(page.locator("#sensor-status")).to_contain_text("Background captured", timeout=60_000)
+            samples_before = station.store.page_samples().total
             page.click("#sensor-press")
+            # Inspect pressed at once waits for the capture (issue 54, 4: it stored the pair
+            # before the press arrived, and the press's new images retired it at once).
+            expect(page.locator("#inspect-btn")).to_be_disabled(timeout=10_000)
+            page.click("#inspect-btn", timeout=60_000)  # playwright waits for it to be enabled
             expect(page.locator("#sensor-status")).to_contain_text("Press captured", timeout=60_000)
             expect(page.locator("#sensor-status")).to_contain_text("press clip, 8 frames at 25 fps")
             expect(page.locator("#clip-input")).to_contain_text(re.compile(r"press\s*\.zip"), timeout=60_000)
-            expect(page.locator("#clip-player video")).to_have_count(0, timeout=60_000)  # a new part
-            page.wait_for_timeout(2000)  # the new images' change events land before Inspect
-            page.click("#inspect-btn")
             expect(page.locator("#inspect-status")).to_contain_text(
                 "with its press clip, 8 frames", timeout=120_000
             )
+            page.wait_for_timeout(1500)  # nothing retires the inspection afterwards
+            expect(page.locator("#inspect-status")).to_contain_text("with its press clip, 8 frames")
+            assert station.store.page_samples().total == samples_before + 1  # stored once
             try:
                 expect(page.locator("#clip-player video")).to_be_visible(timeout=60_000)
             finally:

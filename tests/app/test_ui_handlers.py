@@ -95,9 +95,10 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     warned = []
     monkeypatch.setattr(gr, "Warning", warned.append)
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
-    state, chat, note, verdict, depth, view, label, text, reason, meant, status = handler(
+    state, chat, note, verdict, depth, view, label, text, reason, meant, status, part = handler(
         demo, "on_new_images"
-    )(ins, SimpleNamespace(username="ana", session_hash="s"))
+    )(ins, "", SimpleNamespace(username="ana", session_hash="s"))
+    assert isinstance(part, dict)  # no part was named: the field is left as it is
     assert state is None and chat == [] and verdict == "" and depth is None and view == ""
     assert "Inspect" in note and str(ins.sample_id) in note
     # The correction form goes with the part: the old part's words, reason and "Correction 1
@@ -114,7 +115,44 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
         len(out) == 1 and out[0][0] == [] and out[0][2]["value"] == "Is it hard or soft?"
     )  # kept to ask again
     # Nothing inspected yet: nothing changes.
-    assert all(isinstance(v, dict) for v in handler(demo, "on_new_images")(None, None))
+    assert all(isinstance(v, dict) for v in handler(demo, "on_new_images")(None, "", None))
+
+
+def test_new_images_clear_the_part_field_still_naming_the_inspected_part(demo_station, tmp_path):
+    """Issue 54, 3: obj0011's image was stored as part obj0006, the Part field kept from the part
+    before; adaptation folds by part, so that puts one part's name on two parts."""
+    demo, station = demo_station
+    req = SimpleNamespace(username="ana", session_hash="s")
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2), part=" obj0006 ")
+    assert ins.part == "obj0006" and station.store.get_sample(ins.sample_id).part == "obj0006"
+    out = handler(demo, "on_new_images")(ins, "obj0006", req)
+    assert out[-1] == "" and "held obj0006's name" in out[2]  # the field, the status line
+    # A name typed since, for the new images, stays.
+    out = handler(demo, "on_new_images")(ins, "obj0011", req)
+    assert isinstance(out[-1], dict) and "held" not in out[2]
+
+
+def test_a_new_answer_clears_the_correction_forms_words_and_reason(demo_station, tmp_path):
+    """Issue 54, 2: a defect answer corrected by typing, then a roughness answer picked and
+    saved, stored the typed words and the old reason on the roughness turn."""
+    demo, station = demo_station
+    req = SimpleNamespace(username="ana", session_hash="s")
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    handler(demo, "on_correct")("", "It is soft, like rubber", "checked by hand", last[0], ins, req)
+    steps = list(handler(demo, "on_ask")("How rough is the surface?", last[0], ins, req))
+    *streaming, done = steps
+    text, reason, meant, status = done[4:8]
+    assert (text, reason, meant, status) == ("", "", None, "")
+    assert all(isinstance(v, dict) for step in streaming for v in step[4:8])  # kept while it streams
+    # A typed answer naming another task's class is refused, not stored as this one's.
+    rough = ins.turns[-1]
+    hardness = station.engine.tasks["hardness"][0]
+    with pytest.raises(VitaTouchError, match=rf"'{hardness}' is a hardness class and this answer is about"):
+        station.correct("ana", rough["id"], hardness)
+    assert station.store.corrections(rough["id"]) == []
+    # Unless the question is marked as one about that task.
+    assert station.correct("ana", rough["id"], hardness, meant_task="hardness")
 
 
 def test_an_empty_question_keeps_the_chat(demo_station, tmp_path, monkeypatch):
@@ -399,6 +437,10 @@ def test_the_loss_curve_is_numeric_and_the_bar_fills_only_with_training():
         3, "running", {"phase": "training", "step": 6, "total": 24, "loss": 2.5, "eta_s": 12.0}
     )
     assert "value='0.250'" in training and "loss 2.5" in training and "about 12 s left" in training
+    # A run's cross-validation LoRAs, then the adapter itself (issue 48), run on one bar.
+    fold = {"phase": "training", "step": 6, "total": 24, "fold": 2, "folds": 4}
+    assert "cross-validation fold 2 of 3" in _progress_html(3, "running", fold)
+    assert "the adapter itself" in _progress_html(3, "running", {**fold, "fold": 4})
     queued = _progress_html(3, "queued", {"phase": "preparing", "step": 24, "total": 24})
     assert "value='0.0'" in queued and "preparing" not in queued
     assert "<b>**" not in _progress_html(3, "failed", {})
@@ -535,8 +577,8 @@ def test_the_correction_form_can_say_the_question_was_misread(demo_station, tmp_
     handler(demo, "on_correct")("", "It is smooth", "", last[0], ins, req, "roughness")
     c = station.store.corrections(ins.turns[-1]["id"])[-1]
     assert c.reason == f"read as a {ins.turns[-1]['task']} question; it asked about roughness"
-    cleared = handler(demo, "on_new_images")(ins, req)
-    assert cleared[-2] is None and cleared[-1] == ""  # the task box and the status line
+    cleared = handler(demo, "on_new_images")(ins, "", req)
+    assert cleared[-3] is None and cleared[-2] == ""  # the task box and the status line
 
 
 def test_an_adapter_that_changes_nothing_is_not_activated_without_the_override(demo_station):

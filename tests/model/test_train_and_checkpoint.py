@@ -224,6 +224,11 @@ def test_engine_multi_turn_stream_and_bounded_questions(test_checkpoint):
     # A closed-set label is the pair's, not the conversation's: the same first or after others.
     alone = engine.ask(ctx, "Is it rough?")
     assert (follow.label, follow.scores) == (alone.label, alone.scores)
+    # The same question in other words: the same label at the same confidence (issue 54, 5).
+    for task, asked in (("hardness", ("Is this object hard or soft?", "is this thing soft?")),
+                        ("roughness", ("Is it rough?", "How smooth does the surface feel?"))):  # fmt: skip
+        one, other = (engine.ask(ctx, q) for q in asked)
+        assert one.task == other.task == task and (one.label, one.scores) == (other.label, other.scores)
     # Free text follows the conversation.
     assert (
         engine.score(ctx, "Why?", ["Yes", "No"], [("Is it rough?", "Rough")]).tolist()

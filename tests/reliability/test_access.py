@@ -534,7 +534,7 @@ def test_another_users_session_hash_cannot_clear_the_first_ones_inspection(serve
     url, demo, _, _ = served
     _inspect_as_ana(served, "mine.png", 6, "hash-10")
     with _login(url, "eve", "eng-pass") as c:
-        out = _call(c, _fn_index(demo, "on_new_images"), [None], "hash-10")
+        out = _call(c, _fn_index(demo, "on_new_images"), [None, ""], "hash-10")
     text = json.dumps(out)
     assert out.get("success") is False and "another user's" in text, text[:400]
     assert "was the last one" not in text and "sample" not in text  # nothing of ana's sample
@@ -688,3 +688,16 @@ def test_an_upload_the_disk_cannot_hold_is_removed_at_once_and_answered_as_json(
         if station is not None:
             station.close()
         subprocess.run(["umount", "-l", str(cache)], capture_output=True)
+
+
+def test_the_page_says_who_is_logged_in_and_logging_out_ends_the_login(served):
+    """Issue 54, 6: no "logged in as" and no way to log out."""
+    url, demo, _, _ = served
+    with _login(url, "ana", "op-pass") as c:
+        out = _call(c, _fn_index(demo, "who"), [], "hash-who")
+        shown = json.dumps(out)
+        assert "Logged in as <b>ana</b> (operator)" in shown and 'href=\\"/logout\\"' in shown, shown[:400]
+        r = c.get("logout", follow_redirects=False)
+        assert r.status_code in (302, 303, 307), r.text[:200]
+        again = _call(c, _fn_index(demo, "who"), [], "hash-who-2")
+        assert again.get("refused") in (401, 403) or again.get("success") is False, json.dumps(again)[:300]
