@@ -989,9 +989,11 @@ class Station:
         out = {
             "verdict": verdict,
             "label": ans.label,
-            "confidence": round(float(conf), 3),
-            "p_defect": round(float(p_defect), 3),
-            "scores": {c: round(float(p), 3) for c, p in ans.scores.items()},
+            # Unrounded: the page rounds once, as the chat does (issue 54, 8: 82% in the verdict
+            # beside 81% in the chat, rounded twice).
+            "confidence": float(conf),
+            "p_defect": float(p_defect),
+            "scores": {c: float(p) for c, p in ans.scores.items()},
             "sort": sort,
             "model": ans.model,
             "adapter_measured": self.adapter_measured(ans.model.get("adapter")),

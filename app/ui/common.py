@@ -325,6 +325,18 @@ def _verdict_html(v: dict) -> str:
     sorter = html.escape(v["sort"])
     if v.get("why"):  # the sorter holds whatever the verdict: say so, and why
         sorter = f"<b style='color:inherit'>{sorter}</b> ({html.escape(v['why'])})"
+    if v.get("familiar") is False:
+        # Unlike anything the model learnt: the verdict is a guess (issue 54, 7: "DEFECT ·
+        # P(defect) 83%" in large type read as a finding). It leads with the hold; the guess
+        # is said small, as a guess.
+        return (
+            f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
+            "<b style='font-size:1.3em;color:inherit'>UNFAMILIAR: HELD</b>"
+            f"<br>Sorter: {sorter}"
+            f"<br><small style='color:inherit'>The model's guess, not a finding: "
+            f"{html.escape(v['verdict'])}, most likely {html.escape(str(v.get('label')))}</small>"
+            f"{_measured_line(v)}</div>"
+        )
     return (
         f"<div style='padding:10px;border-radius:6px;background:{colour};color:white'>"
         f"<b style='font-size:1.3em;color:inherit'>{html.escape(v['verdict'].upper())}</b>"

@@ -179,8 +179,16 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             page.locator("#question textarea").fill("Pass or fail?")
             page.locator("#question textarea").press("Enter")
             expect(page.locator("#chat .bot")).to_have_count(3, timeout=WAIT)
-            sorted_turn = station.store.get_turn(turn_c + 1)
-            assert sorted_turn.question == "Pass or fail?" and sorted_turn.task == "defect"
+            expect(page.locator("#question textarea")).to_be_enabled(timeout=WAIT)  # answered
+            from sqlalchemy import select
+
+            from storage.models import Turn
+
+            with station.store.session() as s:
+                asked = s.scalars(select(Turn.id).where(Turn.question == "Pass or fail?")).all()
+            assert len(asked) == 1, page.locator("#chat .bot").last.inner_text()
+            sorted_turn = station.store.get_turn(asked[0])
+            assert sorted_turn.task == "defect"
             decision = sorted_turn.answer
             assert decision.split(":")[0] in (
                 "Hold for manual inspection",
@@ -276,6 +284,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
         assert sorted(zip(corrections["turn_id"], corrections["sample_id"], strict=True)) == [
             (turn_a, sample_a),
             (turn_b, sample_b),
+            (turn_c, sample_b),
         ]
     finally:
         import gradio as gr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -129,7 +130,12 @@ def test_activate_roll_back_and_the_verdict(station, tmp_path, tiny_data):
     for q in ("Is this object hard or soft?", "Is the surface smooth or rough?"):
         station.ask("ana", ins, q)
     ans, _ = station.ask("ana", ins, QUICK_QUESTIONS["defect"])  # the Defect button's question
-    assert ans.task == "defect" and round(1.0 - ans.scores["Normal"], 3) == v["p_defect"]
+    assert ans.task == "defect" and 1.0 - ans.scores["Normal"] == pytest.approx(v["p_defect"], abs=1e-9)
+    # One figure, rounded once: the chat's "any defect" and the verdict's P(defect) agree.
+    from app.ui.common import _answer_text, _verdict_html
+
+    shown = re.search(r"any defect (\d+)%", _answer_text(ans)).group(1)
+    assert f"P(defect) {shown}%" in _verdict_html(v)
     # ... and so is a defect question typed in other words: one answer about one part.
     typed, turn = station.ask("ana", ins, "Are there any defects on it?")
     assert typed.task == "defect" and typed.scores == ans.scores
@@ -247,7 +253,7 @@ def test_cancel_without_a_run_id_takes_the_stations_running_run_else_its_newest_
     with pytest.raises(VitaTouchError, match="no queued or running run to cancel"):
         station.cancel("eve", None)
     older, running, newest = (
-        jobs.submit(station.store, "defect", k, base_model=station.base_model) for k in (1, 2, 3)
+        jobs.submit(station.store, "defect", k, base_model=station.base_model) for k in (2, 3, 4)
     )
     assert station.store.claim_run(running, worker_pid=os.getpid())
     assert station.cancel("eve", None) == running

@@ -380,6 +380,12 @@ def test_the_verdict_box_says_what_its_adapter_measured_and_why_the_sorter_holds
     # An adapter adapted to one product line says which: its verdicts hold there.
     knows = _verdict_html({**v, "adapter_measured": {**v["adapter_measured"], "product": "machined blocks"}})
     assert "Adapter defect-starter (knows machined blocks): right on 57.1%" in knows
+    # An unfamiliar pair leads with the hold, and shows no large probability (issue 54, 7).
+    odd = _verdict_html(
+        {**v, "familiar": False, "why": "the touch image is unlike anything the model learnt"}
+    )
+    assert "UNFAMILIAR: HELD" in odd and "P(defect)" not in odd and "DEFECT<" not in odd
+    assert "The model's guess, not a finding: defect, most likely Dent" in odd and "unlike anything" in odd
 
 
 def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():
