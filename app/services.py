@@ -315,6 +315,9 @@ class Inspection:
     session_key: str = ""
     operator: str = ""  # who started it: only they may go on with it
     part: str | None = None  # the part it was stored as
+    # The page's files it was made from (their upload paths: RGB, touch, background, clip), so a
+    # change event for those same files, landing after Inspect, does not retire it.
+    sources: tuple = ()
 
 
 def _upload_bytes(path: str | Path | None, what: str) -> bytes | None:

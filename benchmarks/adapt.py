@@ -6,14 +6,17 @@ and dents). Three label spaces: 2 categories (``defect_presence``: Normal / Defe
 (``defect``: Normal / Scratch / Dent) and 5 (``defect_site``: Normal and each type at centre or
 edge). Few-shot sets take K = 5, 15, 50 examples per class from the sim's train and validation
 objects, from as many parts as a class has, one touch of each in turn (K=5 is five parts; a part
-gives examples to one split only, validation from other parts, as :func:`finetune.jobs.plan_run`
-splits); the test split's objects are held out, balanced per class (14 pairs each). Variants:
+gives examples to one split only, validation from other parts: the fixed split the station's
+runs had until 2026-12-25, which now train on all K and cross-validate, :mod:`finetune.crossval`;
+not re-measured so); the test split's objects are held out, balanced per class (14 pairs each). Variants:
 the full model, vision only, touch only (the same LoRA code on the unimodal prefix), and a
 prototypical network on the same frozen pooled embeddings.
 
-Wall time of a cell: what an operator's run costs, measured the same way: encoding its training
-and validation pairs (at the encode rate measured here), the frozen-bottom pass, training with
-early stopping, and the validation pass that calibrates the confidence.
+Wall time of a cell: what an operator's run cost under that fixed split, measured the same way:
+encoding its training and validation pairs (at the encode rate measured here), the frozen-bottom
+pass, training with early stopping, and the validation pass that calibrates the confidence. A
+station run now trains four LoRAs (three folds and the final one): ``bench real`` measures it at
+about three times the fixed split's wall time.
 """
 
 from __future__ import annotations

@@ -13,7 +13,10 @@ did is done out of fold:
 - the confidence temperature and the fusion's weights are fitted on those scores and on the
   heads' own out-of-fold scores (:func:`finetune.heads.fit_fusion_cv`), and the "after" figure
   is the fused scores with the weights nested (an example's fold's weights fitted on the other
-  folds alone);
+  folds' scores alone; those scores came from heads and LoRAs that did see its part, and the
+  weighing rule and the heads' strengths are chosen on every example: second-order biases the
+  held-out group of ``bench real`` measures: on real presses the runs said 0.767 from a frame,
+  the objects held out read 0.772);
 - the adapter the station loads is one more LoRA on every example, the same schedule, with the
   heads refitted on every example.
 """
@@ -100,19 +103,21 @@ def adapt(
                 if on_step:
                     on_step({**info, "fold": f + 1, "folds": n_runs})
 
-            run = train_lora(
-                model,
-                [examples[i] for i in tr],
-                [examples[i] for i in te],
-                task,
-                classes,
-                scratch,
-                settings,
-                on_step=fold_step,
-                should_stop=should_stop,
-                early_stop=False,
-            )
-            shutil.rmtree(scratch, ignore_errors=True)
+            try:
+                run = train_lora(
+                    model,
+                    [examples[i] for i in tr],
+                    [examples[i] for i in te],
+                    task,
+                    classes,
+                    scratch,
+                    settings,
+                    on_step=fold_step,
+                    should_stop=should_stop,
+                    early_stop=False,
+                )
+            finally:  # a fold's LoRA only scores; cancelled or done, nothing of it is kept
+                shutil.rmtree(scratch, ignore_errors=True)
             for i, s in zip(te, run.val_scores, strict=True):
                 scores[i] = s
             history.append(run.history)

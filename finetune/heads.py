@@ -431,12 +431,17 @@ def fit_fusion_cv(
     heads, oof, report, y = fit_heads(pool, classes, components=components, seed=seed)
     nested = nested_selection(pool, classes, oof, seed=seed)
     rule = nested["rule"]
-    groups = {e.group if e.group is not None else ("example", i) for i, e in enumerate(pool)}
+    # The physical parts (a class folded over its examples has a group an example, not a part):
+    # the count no_gain judges the figures' noise by.
+    parts_of = {
+        e.part if e.part is not None else e.group if e.group is not None else ("example", i)
+        for i, e in enumerate(pool)
+    }
     report["selection"] = {
         "rule": rule,
         "by": nested["by"],
         "n": len(pool),
-        "parts": len(groups),
+        "parts": len(parts_of),
         "nested": nested["figures"],
     }
     parts = dict(oof)

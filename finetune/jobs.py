@@ -477,8 +477,8 @@ class Runner:
             few = set(hp.get("same_parts") or ())
             parts = {sid: _part_key(sid, part) for sid, part, _ in store.labelled_samples(run.label_set)}
             for e in examples:
-                part = parts.get(e.key, _part_key(e.key, None))
-                e.group = f"{part}#{e.key}" if e.label in few else part
+                e.part = parts.get(e.key, _part_key(e.key, None))
+                e.group = f"{e.part}#{e.key}" if e.label in few else e.part
             if cancelled():
                 raise Cancelled()
             self._activate_current()

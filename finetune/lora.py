@@ -94,6 +94,14 @@ class Example:
     # The part it was captured from (None: a part of its own). The fusion's out-of-fold fits
     # keep a part's examples on one side, so a head that knows a part by sight is not flattered.
     group: object = None
+    # The physical part, where ``group`` is finer (a class on too few parts is folded over its
+    # examples): what counts as a part when the figures' noise is judged. None: ``group``.
+    part: object = None
+
+
+def _finite(x: float) -> float | None:
+    """``x``, or None where it is not a finite number (no validation examples)."""
+    return x if math.isfinite(x) else None
 
 
 def task_for(label_set: str) -> str:
@@ -580,7 +588,9 @@ def train_lora(
         # saved, never weights that validate worse than no adapter.
         best_state = {k: v.detach().clone() for k, v in get_peft_model_state_dict(peft_model).items()}
         initial = val_loss()
-        result.history.append({"epoch": 0, "loss": None, "val_loss": initial})
+        # A run with nothing held out has no validation loss: None, not NaN (PostgreSQL's JSON
+        # refuses NaN, and the history goes into the run's row).
+        result.history.append({"epoch": 0, "loss": None, "val_loss": _finite(initial)})
         result.best_val_loss = initial if not math.isnan(initial) else math.inf
         step = 0
         bad_epochs = 0
@@ -613,14 +623,16 @@ def train_lora(
                     eta_s=round(per_step * (total - step), 1),
                 )
             vl = val_loss()
-            result.history.append({"epoch": epoch, "loss": sum(losses) / len(losses), "val_loss": vl})
+            result.history.append(
+                {"epoch": epoch, "loss": sum(losses) / len(losses), "val_loss": _finite(vl)}
+            )
             report(
                 phase="validating",
                 step=step,
                 total=total,
                 epoch=epoch,
                 loss=round(losses[-1], 4),
-                val_loss=vl,
+                val_loss=_finite(vl),
             )
             better = not early_stop or math.isnan(vl) or vl < result.best_val_loss - 1e-4
             if better:

@@ -422,6 +422,9 @@ def _before_after(before: dict, after: dict) -> str:
     figures = f"accuracy {_pct(before.get('accuracy'))} before → {_pct(after.get('accuracy'))} after"
     if after.get("held_out") == "cross-validated":
         over = "its examples" if after.get("cv_by") == "example" else "their parts"
+        few = [str(c) for c in after.get("same_parts") or []]
+        if few and over == "their parts":  # those classes were folded over their examples
+            over += f"; {', '.join(few)} over {'its' if len(few) == 1 else 'their'} examples"
         return (
             f"{figures}, out of fold ({after.get('n')} examples, all of which train the adapter; "
             f"{after.get('cv_folds')}-fold cross-validation over {over})"

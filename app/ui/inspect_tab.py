@@ -364,6 +364,12 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
     demo.unload(on_unload)
 
 
+def _sources(*values) -> tuple:
+    """The upload paths of the page's image and clip slots as Gradio sends them unprocessed
+    (a file's dict, a path, or None), to tell the same files from new ones."""
+    return tuple(v.get("path") if isinstance(v, dict) else v for v in values)
+
+
 def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab) -> None:
     """Inspect this pair, and new images retiring the inspected part."""
     rgb, tactile, background, clip = tab.rgb, tab.tactile, tab.background, tab.clip
@@ -406,6 +412,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         with_clip = f" with its {clip_words(ins.clip_info)}" if ins.clip_info else ""
         msg = f"Sample {ins.sample_id} stored{with_clip}; encoded in {ins.ctx.encode_ms:.0f} ms."
         depth = gr.update(value=depth, label=label)
+        ins.sources = _sources(rgb, tac, bg, press)
         return ins, [], msg, _verdict_html(v), depth, html3d, *cleared_form, _clip_view(ins)
 
     tab.inspect_btn.click(
@@ -427,37 +434,41 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
     clip.upload(_checked_clip_upload("press clip"), clip, clip, preprocess=False, api_name=False)
 
-    def on_new_images(ins: Inspection | None, part_name, request: gr.Request):
+    def on_new_images(ins: Inspection | None, part_name, rgb, tac, bg, press, request: gr.Request):
         # New images (uploaded, captured or cleared) are not the inspected part: the chat,
-        # verdict and views about the old one go, and questions wait for Inspect.
+        # verdict and views about the old one go, and questions wait for Inspect. The
+        # inspected part's press goes with it (a new clip, image or capture is another part).
+        no_player = gr.update(value=None, visible=False)
         if ins is None:
-            return (gr.update(),) * (len(panels) + 1)
+            return (*(gr.update(),) * (len(panels) + 1), no_player)
+        if ins.sources and _sources(rgb, tac, bg, press) == ins.sources:
+            # The change of the very files it was made from, landing after Inspect (a captured
+            # press's images, Inspect pressed as they arrived: issue 54, 4): nothing is new.
+            return (gr.update(),) * (len(panels) + 2)
         try:  # another user's session hash must not clear their inspection or learn its sample
             station.check_owner(_user(request), ins)
         except USER_ERRORS as exc:
             _fail(exc)
-        # The Part field still naming the inspected part is cleared: new images are another
-        # part, and a sample stored under the last one's name would put it on both sides of an
-        # adaptation's folds (issue 54, 3). A name typed since, for the new images, stays.
+        # The Part field still naming the inspected part is cleared (issue 54, 3): new images
+        # are most often another part, and stored under the last one's name two parts become
+        # one in the store, its part history and export, and in the folds adaptation keeps a
+        # part's examples in. A name typed since, for the new images, stays; another touch of
+        # the same part takes its name again (the status line says so).
         stale = ins.part is not None and (part_name or "").strip() == ins.part
         note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
         if stale:
-            note += f" The Part field held {ins.part}'s name: type this part's."
-        return None, [], note, "", None, "", *cleared_form, ("" if stale else gr.update())
-
-    def on_new_clip():
-        # The inspected part's press goes with it (a new clip, image or capture is another part).
-        return gr.update(value=None, visible=False)
+            note += f" The Part field held {ins.part}'s name: type this part's (again, for {ins.part})."
+        return None, [], note, "", None, "", *cleared_form, ("" if stale else gr.update()), no_player
 
     for component in (rgb, tactile, background, clip):
         component.change(
             on_new_images,
-            [state, tab.part],
-            [*panels, tab.part],
+            [state, tab.part, rgb, tactile, background, clip],
+            [*panels, tab.part, tab.clip_player],
             api_name=False,
+            preprocess=False,  # the files as the page holds them, to compare with Inspect's
             concurrency_id="inspection",
         )
-        component.change(on_new_clip, None, tab.clip_player, api_name=False, concurrency_id="inspection")
 
 
 def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:

@@ -75,7 +75,7 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             page.click("#class-btn")
             expect(page.locator("#label-status")).to_contain_text("added", timeout=60_000)
             assert "Dent" in station.store.label_set("defect").classes
-            for i in range(3):  # K=1 needs 3 per class (train, validate, test) on different parts
+            for i in range(3):  # K=3 (every example trains) on three parts: measured by part
                 sid, _, _ = station.store.add_labelled_sample(
                     rgb=Path(tinted_png(tmp_path / f"d{i}.png", 50 + i, 2)).read_bytes(),
                     part=f"dent-{i}",
@@ -92,12 +92,12 @@ def test_operator_flow_in_the_browser(tmp_path, test_checkpoint):
             expect(page.locator("#audit-table")).to_contain_text("new class", timeout=60_000)
             expect(page.locator("#audit-table")).to_contain_text("correction")
             page.screenshot(path=str(shots / "labels.png"), full_page=True)
-            # Adapt: K=1 on the test preset, to completion.
+            # Adapt: K=3 on the test preset, to completion.
             page.get_by_role("tab", name="Adapt").click()
             page.locator("#adapt-set input").fill("defect")
             page.locator("#adapt-set input").press("Enter")
             page.wait_for_timeout(800)
-            page.locator("#adapt-k input[type=number]").fill("1")
+            page.locator("#adapt-k input[type=number]").fill("3")
             page.locator("#adapt-k input[type=number]").press("Enter")
             page.click("#adapt-btn")
             expect(page.locator("#adapt-result")).to_contain_text("succeeded", timeout=240_000)

@@ -98,7 +98,7 @@ def test_an_adapter_measured_on_its_training_parts_does_not_sort(station, tiny_d
 
 
 def test_a_sorting_question_gets_the_sorters_decision_in_words(station, tiny_data, monkeypatch):
-    """"Pass or fail?" read as a sorting question (vitatouch.routing, intent "sort") is answered
+    """ "Pass or fail?" read as a sorting question (vitatouch.routing, intent "sort") is answered
     with the verdict box's decision, the same one, in a sentence (issue: routing by meaning)."""
     from app.services import sort_words
     from vitatouch.routing import Routing

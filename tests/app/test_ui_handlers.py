@@ -95,9 +95,10 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     warned = []
     monkeypatch.setattr(gr, "Warning", warned.append)
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
-    state, chat, note, verdict, depth, view, label, text, reason, meant, status, part = handler(
+    state, chat, note, verdict, depth, view, label, text, reason, meant, status, part, player = handler(
         demo, "on_new_images"
-    )(ins, "", SimpleNamespace(username="ana", session_hash="s"))
+    )(ins, "", None, None, None, None, SimpleNamespace(username="ana", session_hash="s"))
+    assert player["visible"] is False  # the old part's press clip goes too
     assert isinstance(part, dict)  # no part was named: the field is left as it is
     assert state is None and chat == [] and verdict == "" and depth is None and view == ""
     assert "Inspect" in note and str(ins.sample_id) in note
@@ -115,7 +116,10 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
         len(out) == 1 and out[0][0] == [] and out[0][2]["value"] == "Is it hard or soft?"
     )  # kept to ask again
     # Nothing inspected yet: nothing changes.
-    assert all(isinstance(v, dict) for v in handler(demo, "on_new_images")(None, "", None))
+    assert all(
+        isinstance(v, dict)
+        for v in handler(demo, "on_new_images")(None, "", None, None, None, None, None)[:-1]
+    )
 
 
 def test_new_images_clear_the_part_field_still_naming_the_inspected_part(demo_station, tmp_path):
@@ -125,11 +129,28 @@ def test_new_images_clear_the_part_field_still_naming_the_inspected_part(demo_st
     req = SimpleNamespace(username="ana", session_hash="s")
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2), part=" obj0006 ")
     assert ins.part == "obj0006" and station.store.get_sample(ins.sample_id).part == "obj0006"
-    out = handler(demo, "on_new_images")(ins, "obj0006", req)
-    assert out[-1] == "" and "held obj0006's name" in out[2]  # the field, the status line
+    out = handler(demo, "on_new_images")(ins, "obj0006", None, None, None, None, req)
+    assert out[-2] == "" and "held obj0006's name" in out[2]  # the field, the status line
     # A name typed since, for the new images, stays.
-    out = handler(demo, "on_new_images")(ins, "obj0011", req)
-    assert isinstance(out[-1], dict) and "held" not in out[2]
+    out = handler(demo, "on_new_images")(ins, "obj0011", None, None, None, None, req)
+    assert isinstance(out[-2], dict) and "held" not in out[2]
+
+
+def test_the_change_of_the_files_an_inspection_was_made_from_does_not_retire_it(demo_station, tmp_path):
+    """Issue 54, 4: Inspect pressed as a captured press's images arrived stored the pair, then
+    those images' change events, landing after it, retired the inspection at once."""
+    demo, station = demo_station
+    req = SimpleNamespace(username="ana", session_hash="s")
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    ins.sources = ("/cache/r.png", "/cache/t.png", None, "/cache/press.zip")
+    same = handler(demo, "on_new_images")(
+        ins, "", {"path": "/cache/r.png"}, {"path": "/cache/t.png"}, None, {"path": "/cache/press.zip"}, req
+    )
+    assert all(v == {"__type__": "update"} for v in same)  # nothing changes: not even the clip player
+    new = handler(demo, "on_new_images")(
+        ins, "", {"path": "/cache/other.png"}, {"path": "/cache/t.png"}, None, None, req
+    )
+    assert new[0] is None and "New images" in new[2]
 
 
 def test_a_new_answer_clears_the_correction_forms_words_and_reason(demo_station, tmp_path):
@@ -427,6 +448,8 @@ def test_the_adapt_tab_says_what_an_adaptation_chose_and_why():
     )
     assert "before → 75.0% after, out of fold (12 examples, all of which train the adapter" in said
     assert "3-fold cross-validation over their parts" in said
+    few = _before_after({}, {**folded, "n": 12, "cv_folds": 3, "cv_by": "part", "same_parts": ["Dent"]})
+    assert "over their parts; Dent over its examples" in few
 
 
 def test_the_loss_curve_is_numeric_and_the_bar_fills_only_with_training():
@@ -583,8 +606,8 @@ def test_the_correction_form_can_say_the_question_was_misread(demo_station, tmp_
     handler(demo, "on_correct")("", "It is smooth", "", last[0], ins, req, "roughness")
     c = station.store.corrections(ins.turns[-1]["id"])[-1]
     assert c.reason == f"read as a {ins.turns[-1]['task']} question; it asked about roughness"
-    cleared = handler(demo, "on_new_images")(ins, "", req)
-    assert cleared[-3] is None and cleared[-2] == ""  # the task box and the status line
+    cleared = handler(demo, "on_new_images")(ins, "", None, None, None, None, req)
+    assert cleared[-4] is None and cleared[-3] == ""  # the task box and the status line
 
 
 def test_an_adapter_that_changes_nothing_is_not_activated_without_the_override(demo_station):

@@ -4,6 +4,7 @@ every figure comes from models that never saw the part they score."""
 from __future__ import annotations
 
 import copy
+import json
 
 import pytest
 
@@ -62,6 +63,28 @@ def test_each_fold_trains_without_the_parts_it_scores_and_the_final_on_all(examp
     report = done.heads.report
     assert report["llm"]["cv_folds"] == 3 and "cv_accuracy" in report["fused"]
     assert len(done.predictions(CLASSES)) == len(found)
+    # Nothing was held out of the final run: its history has no validation loss, said as None
+    # (a NaN would be refused by PostgreSQL's JSON when the run's metrics are stored).
+    assert all(h["val_loss"] is None for h in done.result.history)
+    json.dumps(done.result.history, allow_nan=False)
+
+
+def test_a_class_folded_over_its_examples_counts_its_parts_not_its_examples(examples):
+    """The fusion's report counts physical parts (no_gain judges noise by it): a class on too
+    few parts is folded over its examples, each a group, but those are not parts."""
+    import numpy as np
+    import torch
+
+    from finetune.heads import fit_fusion_cv, folds
+
+    _, found = examples
+    for e in found:  # as Runner.execute sets them for a class on too few parts
+        e.part, e.group = e.group, f"{e.group}#{e.key}"
+    y = np.array([CLASSES.index(e.label) for e in found])
+    outer, _ = folds(y, [e.group for e in found], 0, max_folds=3)
+    scores = [torch.zeros(len(CLASSES)) for _ in found]
+    heads, _ = fit_fusion_cv(found, CLASSES, scores, outer)
+    assert heads.report["selection"]["parts"] == len({e.part for e in found}) == 9
 
 
 def test_too_few_examples_to_hold_one_out_is_refused(examples, tmp_path):
