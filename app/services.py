@@ -16,6 +16,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import threading
 import time
@@ -204,6 +205,14 @@ def check_host(host: str, *, open_access: bool) -> None:
     before anything is opened or created)."""
     if open_access and host not in LOOPBACK_HOSTS:
         raise VitaTouchError(f"--host {host}: without --auth-file the station listens on 127.0.0.1 only")
+
+
+#: A question about the last answer's certainty, not about the part.
+HOW_SURE = re.compile(
+    r"\b(how (sure|certain|confident) (are you|is (it|that|this))|are you (sure|certain|confident)"
+    r"|how much (do|can|should) (you|i) trust)\b",
+    re.IGNORECASE,
+)
 
 
 class AccessDenied(VitaTouchError):
@@ -865,7 +874,9 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
-        ans = self._sorted(username, ins, self.engine.ask(ins.ctx, question, ins.history, task=task))
+        ans = None if task else self._how_sure(ins, question)
+        if ans is None:
+            ans = self._sorted(username, ins, self.engine.ask(ins.ctx, question, ins.history, task=task))
         return ans, self._record(ins, question, ans)
 
     def _sorted(self, username: str | None, ins: Inspection, ans: Answer) -> Answer:
@@ -916,9 +927,63 @@ class Station:
         )
         ins.history.append((question, ans.answer))
         ins.turns.append(
-            {"id": turn, "task": ans.task, "label": ans.label, "classes": self._classes(ans.task)}
+            {
+                "id": turn,
+                "task": ans.task,
+                "label": ans.label,
+                "classes": self._classes(ans.task),
+                "confidence": ans.confidence,
+                "scores": dict(ans.scores),
+                "familiar": ans.familiar,
+                "model": dict(ans.model),
+            }
         )
         return turn
+
+    def _how_sure(self, ins: Inspection, question: str) -> Answer | None:
+        """A question about the last answer's certainty ("how sure are you?", issue 54, 5):
+        answered with that answer's confidence and what it rests on, not read as a new question
+        about the part (it was answered as free text). None for any other question."""
+        if not HOW_SURE.search(question):
+            return None
+        last = next(
+            (
+                t
+                for t in reversed(ins.turns)
+                if t.get("label") is not None and t.get("confidence") is not None
+            ),
+            None,
+        )
+        if last is None:
+            words = "There is no answer with a confidence yet: ask about the part first."
+        else:
+            others = sorted(
+                ((c, p) for c, p in (last.get("scores") or {}).items() if c != last["label"]),
+                key=lambda cp: -cp[1],
+            )[:3]
+            rest = ", ".join(f"{c} {100 * p:.0f}%" for c, p in others)
+            have = " and ".join(
+                {"vision": "the RGB image", "tactile": "the touch"}.get(m, m) for m in ins.ctx.modalities
+            )
+            words = (
+                f"{last['label']} ({last['task']}), at {100 * last['confidence']:.0f}% confidence"
+                + (f"; next {rest}" if rest else "")
+                + f". Read from {have or 'no image'}"
+                + (
+                    "; the pair is unlike anything the model learnt, so take it as a guess"
+                    if last.get("familiar") is False
+                    else ""
+                )
+                + "."
+            )
+        return Answer(
+            words,
+            "other",
+            None,
+            None,
+            0.0,
+            dict((last or {}).get("model") or self.engine.version_for("other")),
+        )
 
     def stream(self, username: str | None, ins: Inspection, question: str):
         """Yield the growing answer text; the last item is the finished (Answer, turn id)."""
@@ -927,6 +992,10 @@ class Station:
         if ins.ctx is None:
             raise VitaTouchError("start an inspection first: upload a pair")
         self._follow_store()
+        sure = self._how_sure(ins, question)
+        if sure is not None:
+            yield sure, self._record(ins, question, sure)
+            return
         routing = self.engine.routing(question)
         task = routing.task
         if self.engine.describes(task):  # a scored answer (a label, a description): nothing to stream

@@ -38,6 +38,11 @@ ROUTING_EXAMPLES: dict[str, tuple[str, ...]] = {
         "Is it a soft material?",
         "Would it give under load?",
         "Is it rubbery?",
+        # Scratch resistance is hardness (issue 54, 5: "would it scratch easily?" went to the
+        # defect classifier on the word "scratch"); a scratch on the part is a defect.
+        "Would it scratch easily?",
+        "Is the material scratch resistant?",
+        "Would a fingernail leave a mark in it?",
     ),
     "roughness": (
         "Is the surface smooth?",
@@ -110,6 +115,11 @@ OTHER_EXAMPLES: tuple[str, ...] = (
 ROUTING_KEYWORDS: dict[str, tuple[str, ...]] = {
     "hardness": (
         *TASK_KEYWORDS["hardness"],
+        # How easily it scratches is hardness (the word "scratch" is the defect's too).
+        "easily",
+        "resist",
+        "coin",
+        "fingernail",
         "squish",
         "squash",
         "squeez",

@@ -126,3 +126,19 @@ def test_a_sorting_question_gets_the_sorters_decision_in_words(station, tiny_dat
     )
     held = sort_words({"sort": HOLD, "why": "the images are unlike anything the model learnt"})
     assert held == "Hold for manual inspection: the images are unlike anything the model learnt."
+
+
+def test_how_sure_are_you_is_answered_with_the_last_answers_confidence(station, tiny_data):
+    """Issue 54, 5: "How sure are you?" was answered as free text about the part ("metallic,
+    knurled, grippy, grippy, grippy"); it is a question about the last answer."""
+    rgb, tac, bg = sim_pair(tiny_data, 1)
+    ins = station.start("ana", rgb, tac, background_path=bg)
+    *_, (first, _) = station.stream("ana", ins, "How sure are you?")
+    assert first.answer.startswith("There is no answer with a confidence yet")
+    hard, _ = station.ask("ana", ins, "Is this object hard or soft?")
+    *_, (sure, turn) = station.stream("ana", ins, "How sure are you?")
+    assert sure.answer.startswith(f"{hard.label} (hardness), at {100 * hard.confidence:.0f}% confidence")
+    assert "Read from the RGB image and the touch" in sure.answer and sure.label is None
+    assert station.store.get_turn(turn).answer == sure.answer  # recorded as a turn of the chat
+    again, _ = station.ask("ana", ins, "Are you sure?")  # the same through ask
+    assert again.answer == sure.answer

@@ -55,6 +55,14 @@ def test_colloquial_phrasings_route_to_their_task(router):
             assert router.route(r["q"]).task == "other", r["q"]  # free text, not a closed set
 
 
+def test_how_easily_it_scratches_is_hardness_and_a_scratch_on_it_a_defect(router):
+    """Issue 54, 5: "Would it scratch easily?" was read as a defect question."""
+    for q in ("Can a coin scratch it?", "Does it get scratched easily?", "How easily does it scratch?"):
+        assert router.route(q).task == "hardness", (q, router.route(q))
+    for q in ("Is there a scratch on it?", "Is the part scratched?", "Any scratches or dents?"):
+        assert router.route(q).task == "defect", (q, router.route(q))
+
+
 def test_a_sorting_question_is_a_defect_question_for_the_sorter(router):
     for q in ("Pass or fail?", "Should it be rejected?", "Is it good to ship?"):
         r = router.route(q)
