@@ -78,7 +78,17 @@ def is_public(path: str, client_host: str | None = None) -> bool:
 #: permission downloading it needs: its ``/gradio_api/file=`` address is unguessable, but an
 #: address is not a role.
 EXPORT_ARCHIVE = "vitatouch-export"
-ENGINEER_FILES = {f"{EXPORT_ARCHIVE}.zip": "export"}
+#: The files only a role may fetch, by name: an export's zip, named by its format and time
+#: ("vitatouch-export-parquet-20261225-091500.zip": two exports are told apart in a Downloads
+#: folder, issue 54, 8), and the action it needs.
+ENGINEER_FILES = ((re.compile(rf"^{EXPORT_ARCHIVE}(-[a-z]+-\d{{8}}-\d{{6}})?\.zip$"), "export"),)
+
+
+def engineer_file(name: str) -> str | None:
+    """The action a user needs to fetch the file ``name``, or None for anyone logged in."""
+    return next((needs for pattern, needs in ENGINEER_FILES if pattern.match(name)), None)
+
+
 FILE_ROUTES = ("/gradio_api/file=", "/gradio_api/file/")
 #: The page shell embeds the API's description; a stranger's shell gets none (the page fetches
 #: it from ``/gradio_api/info``, behind the wall, once logged in).
@@ -143,7 +153,7 @@ class LoginWall:
         if path.startswith(FILE_ROUTES) and self.access is not None:
             # The name as the file route will resolve it ("x.zip/." is x.zip).
             named = posixpath.normpath(path.split("=", 1)[-1] if "=" in path else path[len(FILE_ROUTES[1]) :])
-            needs = ENGINEER_FILES.get(posixpath.basename(named))
+            needs = engineer_file(posixpath.basename(named))
             if needs is not None:
                 try:
                     self.access.require(user, needs)

@@ -1253,12 +1253,33 @@ class Station:
         self.store.set_label(sample_id, label_set, value, operator=user.name, reason=reason)
 
     def add_class(
-        self, username: str | None, label_set: str, name: str, description: str | None = None
+        self,
+        username: str | None,
+        label_set: str,
+        name: str,
+        description: str | None = None,
+        *,
+        new_set: bool = False,
     ) -> None:
+        """Add a class to a label set; a set that does not exist is created only with
+        ``new_set`` or where it is a task's own (``defect``, ``hardness``...; issue 54, 8:
+        "defects" typed for "defect" made a new set silently), and never beside one of the same
+        name in other letters."""
         user = self.access.require(username, "label")
         try:
             self.store.label_set(label_set)
         except NotFound:
+            names = [ls.name for ls in self.store.label_sets()]
+            alike = next((n for n in names if n.casefold() == label_set.strip().casefold()), None)
+            if alike is not None:
+                raise VitaTouchError(
+                    f"there is no label set {label_set!r}; did you mean {alike!r}?"
+                ) from None
+            if not new_set and label_set not in TASKS:  # a task's own set is no typo
+                raise VitaTouchError(
+                    f"there is no label set {label_set!r} (there are: {', '.join(names) or 'none'}); "
+                    "tick *New label set* to create it"
+                ) from None
             self.store.create_label_set(label_set, [], operator=user.name)
         self.store.add_class(label_set, name, description=description, operator=user.name)
 

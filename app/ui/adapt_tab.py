@@ -68,7 +68,14 @@ def _layout() -> AdaptTab:
                 multiselect=True,
                 allow_custom_value=True,
             )
-            a_k = gr.Slider(1, 50, value=5, step=1, label="K (examples per class)", elem_id="adapt-k")
+            a_k = gr.Slider(
+                MIN_K,
+                50,
+                value=5,
+                step=1,
+                label="K (examples per class, all of which train)",
+                elem_id="adapt-k",
+            )
             a_btn = gr.Button("Adapt", variant="primary", elem_id="adapt-btn")
             a_cancel = gr.Button("Cancel run", elem_id="adapt-cancel")
         a_counts = gr.Dataframe(
@@ -172,7 +179,9 @@ def _wire_plan(station: Station, t: AdaptTab, label_sets) -> None:
         return html.escape(words, quote=False)
 
     # The classes follow the set (on_counts), so their change covers a new set as well.
-    for trigger in (a_classes.change, t.k.release):
+    # The plan follows K however it is set: dragged, or typed in the slider's box (issue 54, 8:
+    # a typed K left the plan of the K before).
+    for trigger in (a_classes.change, t.k.change):
         trigger(on_plan, [a_set, a_classes, t.k], t.plan, api_name=False)
 
     def on_adapt_tab(request: gr.Request):

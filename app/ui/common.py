@@ -269,7 +269,9 @@ def _clip_view(ins: Inspection):
         return gr.update(value=None, visible=False)
     words = clip_words(ins.clip_info or ins.clip.info()) or f"press clip, {len(ins.clip)} frames"
     fps = ins.clip.fps
-    slowed = f", played at {play / fps:.2g}x" if fps and play < fps - 1e-6 else ""
+    # A press of one frame (already at full depth) is a still: no speed to say (issue 54, 8:
+    # "played at 0.04x").
+    slowed = f", played at {play / fps:.2g}x" if fps and play < fps - 1e-6 and len(ins.clip) > 1 else ""
     return gr.update(value=str(path), visible=True, label=f"{words[0].upper()}{words[1:]}{slowed}")
 
 

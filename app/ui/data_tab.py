@@ -89,8 +89,10 @@ def build_data_tab(station: Station) -> None:
             _fail(VitaTouchError(f"export failed: {exc.strerror or exc}"))
         import shutil
 
-        # Served to engineers only, by this name (app.security.ENGINEER_FILES).
-        return shutil.make_archive(str(out / EXPORT_ARCHIVE), "zip", out / "export")
+        # Served to engineers only, by this name (app.security.ENGINEER_FILES): its format and
+        # time in it, so two exports are told apart where the browser saves them.
+        name = f"{EXPORT_ARCHIVE}-{fmt}-{out.name[:15]}"
+        return shutil.make_archive(str(out / name), "zip", out / "export")
 
     e_btn.click(on_export, [e_fmt], e_file, api_name=False)
 

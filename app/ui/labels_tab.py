@@ -38,6 +38,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
             c_set = gr.Textbox(label="Label set", value="defect")
             c_name = gr.Textbox(label="Class name", placeholder="e.g. Crack, edge")
             c_desc = gr.Textbox(label="Description")
+            c_new = gr.Checkbox(label="New label set (create it if it does not exist)", value=False)
             c_btn = gr.Button("Create class", elem_id="class-btn")
         label_status = gr.Markdown(elem_id="label-status")
         history = gr.Dataframe(
@@ -120,9 +121,11 @@ def build_labels_tab(station: Station, label_sets) -> None:
         show_progress_on=label_status,
     )
 
-    def on_class(name, cls, desc, request: gr.Request):
+    def on_class(name, cls, desc, new_set, request: gr.Request):
         try:
-            station.add_class(_user(request), (name or "").strip(), (cls or "").strip(), desc or None)
+            station.add_class(
+                _user(request), (name or "").strip(), (cls or "").strip(), desc or None, new_set=bool(new_set)
+            )
         except AccessDenied as exc:
             _fail(exc)
         except USER_ERRORS as exc:
@@ -131,7 +134,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
 
     c_btn.click(
         on_class,
-        [c_set, c_name, c_desc],
+        [c_set, c_name, c_desc, c_new],
         [label_status, l_set],
         api_name=False,
         show_progress_on=label_status,

@@ -179,7 +179,8 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             page.locator("#question textarea").fill("Pass or fail?")
             page.locator("#question textarea").press("Enter")
             expect(page.locator("#chat .bot")).to_have_count(3, timeout=WAIT)
-            expect(page.locator("#question textarea")).to_be_enabled(timeout=WAIT)  # answered
+            sorter_words = re.compile("Hold for manual inspection|Reject bin|Pass to the next station")
+            expect(page.locator("#chat .bot").last).to_contain_text(sorter_words, timeout=WAIT)  # answered
             from sqlalchemy import select
 
             from storage.models import Turn
@@ -265,13 +266,13 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             page.get_by_role("tab", name="Data").click()
             _pick(page, page.get_by_label("Export format"), "parquet")
             page.click("#export-btn")
-            link = page.locator("a[href$='/vitatouch-export.zip']")
+            link = page.locator("a[href*='/vitatouch-export-parquet-']")
             expect(link).to_be_visible(timeout=WAIT)
             with page.expect_download(timeout=WAIT) as got:
                 link.click()
             served = Path(got.value.path()).read_bytes()
             browser.close()
-        [written] = (station.data_dir / "exports").glob("*/vitatouch-export.zip")
+        [written] = (station.data_dir / "exports").glob("*/vitatouch-export-parquet-*.zip")
         assert written.read_bytes() == served
         with zipfile.ZipFile(io.BytesIO(served)) as z:
             tables = {name: pd.read_parquet(io.BytesIO(z.read(name))) for name in z.namelist()}

@@ -408,3 +408,21 @@ def test_a_misread_question_is_corrected_and_shown_in_the_audit(station, tmp_pat
     assert any("it asked about roughness" in (e.reason or "") for e in events)
     with pytest.raises(VitaTouchError, match="is not a task"):
         station.correct("ana", turn, "x", meant_task="colour")
+
+
+def test_a_new_label_set_or_a_class_in_other_letters_is_asked_for_not_made(station):
+    """Issue 54, 8: "defects" typed for "defect" silently made a new label set, and "chatter MARK"
+    a second class beside "Chatter mark"."""
+    station.add_class("eve", "defect", "Chatter mark", "rippled tool marks")  # a task's own set
+    with pytest.raises(VitaTouchError, match=r"no label set 'defects' .*tick \*New label set\*"):
+        station.add_class("eve", "defects", "Burr")
+    with pytest.raises(VitaTouchError, match="no label set 'Defect'; did you mean 'defect'"):
+        station.add_class("eve", "Defect", "Burr", new_set=True)
+    from storage.errors import StorageError
+
+    with pytest.raises(StorageError, match=r"already has class 'Chatter mark' \(the same name in other"):
+        station.add_class("eve", "defect", "chatter MARK")
+    assert [ls.name for ls in station.store.label_sets()] == ["defect"]
+    assert station.store.label_set("defect").classes == ("Chatter mark",)
+    station.add_class("eve", "surface_v2", "Pitted", new_set=True)  # asked for: made
+    assert "surface_v2" in [ls.name for ls in station.store.label_sets()]

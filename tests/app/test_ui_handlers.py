@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -506,6 +508,11 @@ def test_an_export_hands_the_browser_every_file_it_wrote_in_one_zip(demo_station
     demo, station = demo_station
     station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     zipped = handler(demo, "on_export")(fmt, SimpleNamespace(username="eve", session_hash="e"))
+    # Named by format and time: two exports are told apart in a Downloads folder (issue 54, 8).
+    from app.security import engineer_file
+
+    assert re.fullmatch(rf"vitatouch-export-{fmt}-\d{{8}}-\d{{6}}\.zip", Path(zipped).name), zipped
+    assert engineer_file(Path(zipped).name) == "export" and engineer_file("samples.jsonl") is None
     names = set(zipfile.ZipFile(zipped).namelist())
     if fmt == "parquet":
         assert {"samples.parquet", "samples.labels.parquet", "samples.corrections.parquet"} <= names
@@ -587,10 +594,12 @@ def test_a_labels_refusal_is_a_status_line_and_every_table_has_its_headers(demo_
     history = handler(demo, "on_pick_sample")(ins.sample_id, "defect", req)
     assert list(history.columns) == ["value", "source", "operator", "reason", "when"] and history.empty
     eve = SimpleNamespace(username="eve", session_hash="e")
-    status, _ = handler(demo, "on_class")("defect", "", "", eve)
+    status, _ = handler(demo, "on_class")("defect", "", "", False, eve)
     assert status.startswith("Not saved: ")
     with pytest.raises(Exception, match="log in"):  # no user: still the call's failure
-        handler(demo, "on_class")("defect", "Crack", "", SimpleNamespace(username=None, session_hash="s"))
+        handler(demo, "on_class")(
+            "defect", "Crack", "", False, SimpleNamespace(username=None, session_hash="s")
+        )
     for comp in demo.blocks.values():
         if type(comp).__name__ == "Dataframe":
             assert comp.value["headers"] and comp.value["headers"] != ["1", "2", "3"], comp.elem_id
@@ -632,3 +641,19 @@ def test_an_adapter_that_changes_nothing_is_not_activated_without_the_override(d
     assert msg.startswith("Active adapter: noop")
     reason = station.store.activations(station.base_model)[-1][1]
     assert "override" in reason
+
+
+def test_a_press_of_one_frame_is_not_said_to_play_slowed(tmp_path, monkeypatch):
+    """Issue 54, 8: a one-frame press was labelled "played at 0.04x"."""
+    import numpy as np
+
+    from app.services import Inspection
+    from app.ui.common import _clip_view
+    from vitatouch.tactile.clip import Clip
+
+    monkeypatch.setenv("GRADIO_TEMP_DIR", str(tmp_path))
+    frames = np.random.default_rng(0).integers(0, 255, (1, 48, 64, 3), dtype=np.uint8)
+    still = _clip_view(Inspection(clip=Clip(frames, fps=25.0)))
+    assert still["visible"] is True and "played at" not in still["label"]
+    press = _clip_view(Inspection(clip=Clip(np.repeat(frames, 8, axis=0), fps=25.0)))
+    assert "played at 0.16x" in press["label"]

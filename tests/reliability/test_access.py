@@ -522,7 +522,7 @@ def test_a_label_set_name_in_an_error_toast_is_text(served):
     name = '<img src="http://evil.example/toast.gif">'
     with _login(url, "eve", "eng-pass") as c:
         for _ in range(2):  # the second is refused: "label set '<img ...>' already has class 'Crack'"
-            out = _call(c, _fn_index(demo, "on_class"), [name, "Crack", None], "toast-overlay")
+            out = _call(c, _fn_index(demo, "on_class"), [name, "Crack", None, True], "toast-overlay")
     text = json.dumps(out)
     assert "<img" not in text, text[:600]
     assert any("&lt;img" in str(m.get("log") or "") for m in out["log"]), text[:600]
