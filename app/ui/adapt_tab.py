@@ -88,7 +88,9 @@ def _layout() -> AdaptTab:
         a_progress = gr.HTML()
         a_curve = gr.LinePlot(x="step", y="loss", title="Training loss", height=220)
         a_result = gr.Markdown(elem_id="adapt-result")
-        a_confusion = gr.Image(label="Confusion (held-out test)", interactive=False)
+        a_confusion = gr.Image(
+            label="Confusion (out of fold: each example by models that never saw its part)", interactive=False
+        )
         gr.Markdown("### Runs and adapters")
         runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False, elem_id="adapt-runs")
         with gr.Row():
