@@ -12,9 +12,9 @@ from app.ui.common import USER_ERRORS, _fail, _user, md_text
 from vitatouch.errors import VitaTouchError
 
 
-def build_data_tab(station: Station) -> None:
-    """The Data tab and its events."""
-    with gr.Tab("Data"):
+def build_data_tab(station: Station) -> gr.Tab:
+    """The Data tab and its events; returns the tab (the page shows it to engineers only)."""
+    with gr.Tab("Data") as tab:
         with gr.Row():
             d_fmt = gr.Dropdown(
                 ["folder", "vitaset", "tvl"], value="vitaset", label="Import format", elem_id="import-format"
@@ -112,6 +112,7 @@ def build_data_tab(station: Station) -> None:
         return f"Backup in {dest}: {json.dumps(info, default=str)[:300]}"
 
     b_btn.click(on_backup, None, d_status, api_name=False)
+    return tab
 
 
 #: The command line's advice in an import error, and the page's words for it.

@@ -11,7 +11,7 @@ from gradio.exceptions import InvalidPathError
 
 from app.capture import SensorRegistry
 from app.security import LoginThrottle, LoginWall, guard_lifespan, login_gate, served_hosts
-from app.services import Station, check_host
+from app.services import PERMISSIONS, Station, check_host
 from app.ui.adapt_tab import build_adapt_tab
 from app.ui.common import _label_sets, _viewer, _views_dir
 from app.ui.data_tab import build_data_tab
@@ -68,11 +68,26 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
         build_review_tab(station)
         label_sets = _label_sets(station)  # the Labels and Adapt tabs' label-set dropdowns
         build_labels_tab(station, label_sets)
-        build_adapt_tab(station, label_sets)
-        build_data_tab(station)
+        adapt = build_adapt_tab(station, label_sets)
+        data = build_data_tab(station)
         build_robot_api(station)
+        # An operator is not shown the engineer's tabs (issue 54, 6: they saw the controls and
+        # learnt they may not use them from a red toast). Every handler still checks the role.
+        demo.load(_engineer_tabs(station), None, [adapt.tab, data], api_visibility="private")
 
     return demo
+
+
+def _engineer_tabs(station: Station):
+    def engineer_tabs(request: gr.Request):
+        try:
+            user = station.access.user(getattr(request, "username", None))
+        except VitaTouchError:
+            return gr.update(visible=False), gr.update(visible=False)
+        can = PERMISSIONS.get(user.role, set())
+        return gr.update(visible="adapt" in can), gr.update(visible=bool({"import", "export"} & can))
+
+    return engineer_tabs
 
 
 def _who(station: Station):

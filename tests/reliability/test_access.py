@@ -701,3 +701,14 @@ def test_the_page_says_who_is_logged_in_and_logging_out_ends_the_login(served):
         assert r.status_code in (302, 303, 307), r.text[:200]
         again = _call(c, _fn_index(demo, "who"), [], "hash-who-2")
         assert again.get("refused") in (401, 403) or again.get("success") is False, json.dumps(again)[:300]
+
+
+def test_an_operator_is_not_shown_the_engineers_tabs(served):
+    """Issue 54, 6: operators saw the Adapt and Data tabs' controls live and learnt they may not
+    use them from a red toast. Hidden by role (the handlers still refuse them: tests above)."""
+    url, demo, _, _ = served
+    for user, password, shown in (("ana", "op-pass", False), ("eve", "eng-pass", True)):
+        with _login(url, user, password) as c:
+            out = _call(c, _fn_index(demo, "engineer_tabs"), [], f"tabs-{user}")
+        adapt, data = out["output"]["data"]
+        assert adapt["visible"] is shown and data["visible"] is shown, (user, json.dumps(out)[:300])
