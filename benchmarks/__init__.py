@@ -15,14 +15,9 @@ def machine() -> dict:
     """What the figures were measured on."""
     import numpy as np
 
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "numpy": np.__version__,
-        **_provenance(),
-    }
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "numpy": np.__version__, **_provenance()}
 
 
 def _provenance() -> dict:
@@ -33,20 +28,10 @@ def _provenance() -> dict:
 
     root = Path(__file__).resolve().parent.parent
     try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
         commit += "+dirty" if dirty else ""
     except (OSError, subprocess.SubprocessError):
         commit = None
@@ -66,16 +51,9 @@ def run_benchmark(which: str, *, quick: bool = False) -> dict:
     """Run one benchmark (or ``all``) and return its figures."""
     from benchmarks import adapt, ceiling, familiarity, fusion, latency, load, reconstruct, storage
 
-    suites = {
-        "latency": latency.run,
-        "adapt": adapt.run,
-        "fusion": fusion.run,
-        "reconstruct": reconstruct.run,
-        "storage": storage.run,
-        "load": load.run,
-        "ceiling": ceiling.run,
-        "familiarity": familiarity.run,
-    }
+    suites = {"latency": latency.run, "adapt": adapt.run, "fusion": fusion.run,
+              "reconstruct": reconstruct.run, "storage": storage.run, "load": load.run,
+              "ceiling": ceiling.run, "familiarity": familiarity.run}
     if which == "all":
         return {"machine": machine(), **{name: fn(quick=quick) for name, fn in suites.items()}}
     return {"machine": machine(), which: suites[which](quick=quick)}

@@ -80,15 +80,10 @@ def _backup(store: Store, dest: Path) -> dict:
         _copy_file(store.blobs.path(sha), target_blobs.path(sha))
         copied += 1
     n_adapters, missing = _copy_adapters(store.data_dir, dest, adapters)
-    return {
-        "database": database,
-        "blobs": copied,
-        "adapters": n_adapters,
-        "missing_adapters": missing,
-        "integrity_check": ok,
-        "started_at": started.isoformat(),
-        "seconds": round((dt.datetime.now(dt.UTC) - started).total_seconds(), 2),
-    }
+    return {"database": database, "blobs": copied, "adapters": n_adapters,
+            "missing_adapters": missing,
+            "integrity_check": ok, "started_at": started.isoformat(),
+            "seconds": round((dt.datetime.now(dt.UTC) - started).total_seconds(), 2)}
 
 
 def _sqlite_snapshot(store: Store, db_file: Path) -> tuple[set[str], list[str], str]:
@@ -122,17 +117,9 @@ def _pg_dump(store: Store, dump: Path) -> Path:
         # Through the environment, not the command line that every user can read in ps.
         env["PGPASSWORD"] = str(url.password)
         url = url.set(password=None)
-    done = subprocess.run(
-        [
-            "pg_dump",
-            "--format=custom",
-            f"--file={dump}",
-            f"--dbname={url.render_as_string(hide_password=False)}",
-        ],
-        capture_output=True,
-        text=True,
-        env=env,
-    )
+    done = subprocess.run(["pg_dump", "--format=custom", f"--file={dump}",
+                           f"--dbname={url.render_as_string(hide_password=False)}"],
+                          capture_output=True, text=True, env=env)
     if done.returncode != 0:
         lines = [line.strip() for line in done.stderr.splitlines() if line.strip()]
         why = lines[-1] if lines else f"exit status {done.returncode}"
@@ -142,10 +129,8 @@ def _pg_dump(store: Store, dump: Path) -> Path:
 
 def _copy_file(src: Path, dst: Path) -> None:
     if not src.is_file():
-        raise IntegrityProblem(
-            f"blob {src.parent.name}{src.name[:10]} is missing from the store; "
-            "run a store check before backing up"
-        )
+        raise IntegrityProblem(f"blob {src.parent.name}{src.name[:10]} is missing from the store; "
+                               "run a store check before backing up")
     dst.parent.mkdir(parents=True, exist_ok=True)
     try:
         os.link(src, dst)  # same file system: no copy, blobs never change

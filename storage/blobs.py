@@ -58,23 +58,23 @@ def inspect_image(data: bytes, *, what: str = "image", sha256: str | None = None
     if not data:
         raise StorageError(f"{what} is an empty file")
     if len(data) > MAX_BYTES:
-        raise StorageError(f"{what} is {len(data) / 2**20:.0f} MiB; the limit is {MAX_BYTES / 2**20:.0f} MiB")
+        raise StorageError(f"{what} is {len(data) / 2**20:.0f} MiB; the limit is "
+                           f"{MAX_BYTES / 2**20:.0f} MiB")
     with warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         try:
             img = Image.open(io.BytesIO(data))
             width, height = img.size
             if width * height > MAX_PIXELS:
-                raise StorageError(
-                    f"{what} is {width}x{height} pixels; the limit is {MAX_PIXELS / 1e6:.0f} megapixels"
-                )
+                raise StorageError(f"{what} is {width}x{height} pixels; the limit is "
+                                   f"{MAX_PIXELS / 1e6:.0f} megapixels")
             if min(width, height) < MIN_SIDE:
-                raise StorageError(
-                    f"{what} is {width}x{height} pixels; the model needs at least {MIN_SIDE} on each side"
-                )
+                raise StorageError(f"{what} is {width}x{height} pixels; the model needs at least "
+                                   f"{MIN_SIDE} on each side")
             img.load()  # decodes fully: a truncated file fails here, not later in the model
         except (Image.DecompressionBombError, Image.DecompressionBombWarning):
-            raise StorageError(f"{what} is larger than the {MAX_PIXELS / 1e6:.0f}-megapixel limit") from None
+            raise StorageError(f"{what} is larger than the {MAX_PIXELS / 1e6:.0f}-megapixel "
+                               "limit") from None
         except UnidentifiedImageError:
             raise StorageError(f"{what} is not an image") from None
         except (OSError, ValueError, SyntaxError) as exc:
@@ -98,7 +98,7 @@ def video_kind(data: bytes) -> str | None:
 
 
 def clip_kind(data: bytes) -> str | None:
-    """ "frames" (the station's container of frame files), "video", or None: not a clip."""
+    """"frames" (the station's container of frame files), "video", or None: not a clip."""
     if data[:4] == _ZIP_MAGIC:
         return "frames"
     return "video" if video_kind(data) else None
@@ -118,7 +118,8 @@ def clip_names(data: bytes, *, what: str = "the clip container") -> list[str]:
             members = set(z.namelist())
             index = json.loads(z.read(CLIP_INDEX))
             names = index.get("names") if isinstance(index, dict) else None
-            if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            if not isinstance(names, list) or not names or \
+                    not all(isinstance(n, str) for n in names):
                 raise StorageError(f"{what}'s index names no frames")
             missing = [n for n in names if n not in members]
             if missing:
@@ -132,10 +133,8 @@ def clip_names(data: bytes, *, what: str = "the clip container") -> list[str]:
                 if info.filename not in known:
                     raise StorageError(f"{what} holds {info.filename!r}, which its index does not name")
                 if info.compress_type != zipfile.ZIP_STORED:
-                    raise StorageError(
-                        f"{what} has a compressed member ({info.filename!r}); a clip "
-                        "container is stored uncompressed"
-                    )
+                    raise StorageError(f"{what} has a compressed member ({info.filename!r}); a clip "
+                                       "container is stored uncompressed")
             bad = z.testzip()  # every member's checksum: a truncated or damaged container fails
             if bad is not None:
                 raise StorageError(f"{what}'s {bad!r} is damaged")
@@ -146,9 +145,8 @@ def clip_names(data: bytes, *, what: str = "the clip container") -> list[str]:
     return names
 
 
-def inspect_clip(
-    data: bytes, info: dict | None, *, what: str = "tactile clip", sha256: str | None = None
-) -> BlobInfo:
+def inspect_clip(data: bytes, info: dict | None, *, what: str = "tactile clip",
+                 sha256: str | None = None) -> BlobInfo:
     """Check a press clip cheaply (the store decodes no video): a video container by its magic
     bytes, or the station's container whose index names frames it holds; and ``info`` (what
     the reader that decoded it found: frames >= 1, fps, width, height). Returns its blob's
@@ -161,7 +159,8 @@ def inspect_clip(
     if not data:
         raise StorageError(f"{what} is an empty file")
     if len(data) > MAX_BYTES:
-        raise StorageError(f"{what} is {len(data) / 2**20:.0f} MiB; the limit is {MAX_BYTES / 2**20:.0f} MiB")
+        raise StorageError(f"{what} is {len(data) / 2**20:.0f} MiB; the limit is "
+                           f"{MAX_BYTES / 2**20:.0f} MiB")
     kind = clip_kind(data)
     if kind is None:
         raise StorageError(f"{what} is neither a video (mp4, mov, avi, mkv) nor a clip container")
@@ -171,23 +170,25 @@ def inspect_clip(
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise StorageError(f"{what} needs a frame count of at least 1, got {frames!r}")
     if frames > MAX_CLIP_FRAMES:
-        raise StorageError(f"{what} has {frames} frames; a press clip may have at most {MAX_CLIP_FRAMES}")
+        raise StorageError(f"{what} has {frames} frames; a press clip may have at most "
+                           f"{MAX_CLIP_FRAMES}")
     fps = info.get("fps")
-    if fps is not None and (
-        isinstance(fps, bool) or not isinstance(fps, int | float) or not 0 < fps < 10_000
-    ):
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, int | float)
+                            or not 0 < fps < 10_000):
         raise StorageError(f"{what} has a frame rate of {fps!r}; give a positive rate or none")
     size = []
     for side in ("width", "height"):
         v = info.get(side)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < MIN_SIDE):
-            raise StorageError(f"{what} has a frame {side} of {v!r}; the model needs at least {MIN_SIDE}")
+            raise StorageError(f"{what} has a frame {side} of {v!r}; the model needs at least "
+                               f"{MIN_SIDE}")
         size.append(v)
     if kind == "frames":
         names = clip_names(data, what=what)
         if len(names) != frames:
             raise StorageError(f"{what} holds {len(names)} frames but its info says {frames}")
-    return BlobInfo(sha256 or hashlib.sha256(data).hexdigest(), len(data), f"clip-{kind}", size[0], size[1])
+    return BlobInfo(sha256 or hashlib.sha256(data).hexdigest(), len(data), f"clip-{kind}",
+                    size[0], size[1])
 
 
 class BlobStore:

@@ -43,7 +43,8 @@ from storage.repository import Store
 
 FORMATS = ("jsonl", "parquet")
 # Pillow names many camera JPEGs "mpo" (a JPEG with a second, embedded frame).
-_EXT = {"jpeg": "jpg", "mpo": "jpg", "png": "png", "bmp": "bmp", "webp": "webp", "tiff": "tif", "gif": "gif"}
+_EXT = {"jpeg": "jpg", "mpo": "jpg", "png": "png", "bmp": "bmp", "webp": "webp", "tiff": "tif",
+        "gif": "gif"}
 
 
 def _make_dir(path: Path) -> None:
@@ -63,72 +64,40 @@ def _tables(store: Store) -> tuple[list[dict], list[dict], list[dict], dict[int,
         ops = dict(s.execute(select(Operator.id, Operator.name)).all())
         sets = dict(s.execute(select(LabelSet.id, LabelSet.name)).all())
         parts = dict(s.execute(select(Part.id, Part.name)).all())
-        samples = [
-            {
-                "sample_id": x.id,
-                "rgb_sha256": x.rgb_sha,
-                "tactile_sha256": x.tactile_sha,
-                "background_sha256": x.background_sha,
-                "tactile_clip_sha256": x.tactile_clip_sha,
-                "clip_frames": x.clip_frames,
-                "clip_fps": x.clip_fps,
-                "part": parts.get(x.part_id),
-                "operator": ops.get(x.operator_id),
-                "source": x.source.value,
-                "origin": x.origin,
-                "notes": x.notes,
-                "meta": json.dumps(x.meta) if x.meta else None,
-                "created_at": x.created_at.isoformat(),
-            }
-            for x in s.scalars(select(Sample).order_by(Sample.id))
-        ]
-        labels = [
-            {
-                "label_id": lab.id,
-                "sample_id": lab.sample_id,
-                "label_set": sets[lab.label_set_id],
-                "value": lab.value,
-                "source": lab.source.value,
-                "operator": ops.get(lab.operator_id),
-                "turn_id": lab.turn_id,
-                "reason": lab.reason,
-                "created_at": lab.created_at.isoformat(),
-            }
-            for lab in s.scalars(select(Label).order_by(Label.id))
-        ]
-        corrections = [
-            {
-                "correction_id": c.id,
-                "turn_id": c.turn_id,
-                "sample_id": sid,
-                "question": q,
-                "model_answer": a,
-                "task": task,
-                "old_answer": c.old_answer,
-                "new_answer": c.new_answer,
-                "new_label": c.new_label,
-                "reason": c.reason,
-                "operator": ops.get(c.operator_id),
-                "created_at": c.created_at.isoformat(),
-            }
+        samples = [{
+            "sample_id": x.id, "rgb_sha256": x.rgb_sha, "tactile_sha256": x.tactile_sha,
+            "background_sha256": x.background_sha, "tactile_clip_sha256": x.tactile_clip_sha,
+            "clip_frames": x.clip_frames, "clip_fps": x.clip_fps, "part": parts.get(x.part_id),
+            "operator": ops.get(x.operator_id), "source": x.source.value, "origin": x.origin,
+            "notes": x.notes, "meta": json.dumps(x.meta) if x.meta else None,
+            "created_at": x.created_at.isoformat()} for x in s.scalars(select(Sample)
+                                                                       .order_by(Sample.id))]
+        labels = [{
+            "label_id": lab.id, "sample_id": lab.sample_id, "label_set": sets[lab.label_set_id],
+            "value": lab.value, "source": lab.source.value, "operator": ops.get(lab.operator_id),
+            "turn_id": lab.turn_id, "reason": lab.reason, "created_at": lab.created_at.isoformat()}
+            for lab in s.scalars(select(Label).order_by(Label.id))]
+        corrections = [{
+            "correction_id": c.id, "turn_id": c.turn_id, "sample_id": sid,
+            "question": q, "model_answer": a, "task": task, "old_answer": c.old_answer,
+            "new_answer": c.new_answer, "new_label": c.new_label, "reason": c.reason,
+            "operator": ops.get(c.operator_id), "created_at": c.created_at.isoformat()}
             for c, sid, q, a, task in s.execute(
                 select(Correction, Conversation.sample_id, Turn.question, Turn.answer, Turn.task)
                 .join(Turn, Turn.id == Correction.turn_id)
                 .join(Conversation, Conversation.id == Turn.conversation_id)
-                .order_by(Correction.id)
-            )
-        ]
+                .order_by(Correction.id))]
         current: dict[int, dict[str, str]] = {}
         for sid, name, value in s.execute(
-            select(CurrentLabel.sample_id, LabelSet.name, CurrentLabel.value)
-            .join(LabelSet, LabelSet.id == CurrentLabel.label_set_id)
-            .where(CurrentLabel.value.is_not(None))
-        ):
+                select(CurrentLabel.sample_id, LabelSet.name, CurrentLabel.value)
+                .join(LabelSet, LabelSet.id == CurrentLabel.label_set_id)
+                .where(CurrentLabel.value.is_not(None))):
             current.setdefault(sid, {})[name] = value
     return samples, labels, corrections, current
 
 
-def export_parquet(store: Store, out: str | Path, progress: Callable[[int, int], None] | None = None) -> dict:
+def export_parquet(store: Store, out: str | Path,
+                   progress: Callable[[int, int], None] | None = None) -> dict:
     import pandas as pd
 
     out = Path(out)
@@ -145,27 +114,21 @@ def export_parquet(store: Store, out: str | Path, progress: Callable[[int, int],
     written = []
     if progress is not None:
         progress(0, len(samples))
-    for frame, path in (
-        (pd.DataFrame(samples), out),
-        (pd.DataFrame(labels), out.with_suffix(".labels.parquet")),
-        (pd.DataFrame(corrections), out.with_suffix(".corrections.parquet")),
-    ):
+    for frame, path in ((pd.DataFrame(samples), out),
+                        (pd.DataFrame(labels), out.with_suffix(".labels.parquet")),
+                        (pd.DataFrame(corrections), out.with_suffix(".corrections.parquet"))):
         tmp = path.with_name(path.name + ".tmp")
         frame.to_parquet(tmp, index=False)
         os.replace(tmp, path)
         written.append(str(path))
     if progress is not None:
         progress(len(samples), len(samples))
-    return {
-        "format": "parquet",
-        "samples": len(samples),
-        "labels": len(labels),
-        "corrections": len(corrections),
-        "files": written,
-    }
+    return {"format": "parquet", "samples": len(samples), "labels": len(labels),
+            "corrections": len(corrections), "files": written}
 
 
-def export_jsonl(store: Store, out: str | Path, progress: Callable[[int, int], None] | None = None) -> dict:
+def export_jsonl(store: Store, out: str | Path,
+                 progress: Callable[[int, int], None] | None = None) -> dict:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise StorageError(f"{out} is a file; jsonl export writes a folder")
@@ -175,25 +138,14 @@ def export_jsonl(store: Store, out: str | Path, progress: Callable[[int, int], N
     with store.session(write=False) as s:
         fmt = dict(s.execute(select(Blob.sha256, Blob.format)).all())
         turns: dict[int, list[dict]] = {}
-        for t, sid in s.execute(
-            select(Turn, Conversation.sample_id)
-            .join(Conversation, Conversation.id == Turn.conversation_id)
-            .order_by(Turn.id)
-        ):
-            turns.setdefault(sid, []).append(
-                {
-                    "turn_id": t.id,
-                    "question": t.question,
-                    "answer": t.answer,
-                    "task": t.task,
-                    "label": t.label,
-                    "confidence": t.confidence,
-                    "model": t.model_id,
-                    "adapter": t.adapter_id,
-                    "feedback": t.feedback,
-                    "created_at": t.created_at.isoformat(),
-                }
-            )
+        for t, sid in s.execute(select(Turn, Conversation.sample_id)
+                                .join(Conversation, Conversation.id == Turn.conversation_id)
+                                .order_by(Turn.id)):
+            turns.setdefault(sid, []).append({
+                "turn_id": t.id, "question": t.question, "answer": t.answer, "task": t.task,
+                "label": t.label, "confidence": t.confidence, "model": t.model_id,
+                "adapter": t.adapter_id, "feedback": t.feedback,
+                "created_at": t.created_at.isoformat()})
     by_turn: dict[int, list[dict]] = {}
     for c in corrections:
         by_turn.setdefault(c["turn_id"], []).append(c)
@@ -218,10 +170,8 @@ def export_jsonl(store: Store, out: str | Path, progress: Callable[[int, int], N
                         part = dest.with_name(dest.name + ".tmp")
                         src = store.blobs.path(sha)
                         if not src.is_file():
-                            raise IntegrityProblem(
-                                f"sample {row['sample_id']}: its {key} image "
-                                f"{sha[:12]} is missing from the blob store"
-                            )
+                            raise IntegrityProblem(f"sample {row['sample_id']}: its {key} image "
+                                                   f"{sha[:12]} is missing from the blob store")
                         shutil.copyfile(src, part)
                         os.replace(part, dest)
                         n_images += 1
@@ -229,33 +179,26 @@ def export_jsonl(store: Store, out: str | Path, progress: Callable[[int, int], N
             clip_sha = row.pop("tactile_clip_sha256")
             row["tactile_clip"] = None
             if clip_sha:
-                row["tactile_clip"], copied = _write_clip(
-                    store, out, clip_sha, fmt.get(clip_sha), row["sample_id"]
-                )
+                row["tactile_clip"], copied = _write_clip(store, out, clip_sha, fmt.get(clip_sha),
+                                                          row["sample_id"])
                 n_clips += copied
             row["labels"] = current.get(row["sample_id"], {})
             row["label_history"] = history.get(row["sample_id"], [])
-            row["turns"] = [
-                dict(t, corrections=by_turn.get(t["turn_id"], [])) for t in turns.get(row["sample_id"], [])
-            ]
+            row["turns"] = [dict(t, corrections=by_turn.get(t["turn_id"], []))
+                            for t in turns.get(row["sample_id"], [])]
             row["meta"] = json.loads(row["meta"]) if row["meta"] else None
             f.write(json.dumps(row) + "\n")
     os.replace(tmp, out / "samples.jsonl")
     _write_manifest(out)
     if progress is not None:
         progress(len(samples), len(samples))
-    return {
-        "format": "jsonl",
-        "samples": len(samples),
-        "images_copied": n_images,
-        "clips_copied": n_clips,
-        "labels": len(labels),
-        "corrections": len(corrections),
-        "files": [str(out / "samples.jsonl"), str(out / "manifest.csv"), str(images)],
-    }
+    return {"format": "jsonl", "samples": len(samples), "images_copied": n_images,
+            "clips_copied": n_clips, "labels": len(labels), "corrections": len(corrections),
+            "files": [str(out / "samples.jsonl"), str(out / "manifest.csv"), str(images)]}
 
 
-def _write_clip(store: Store, out: Path, sha: str, fmt: str | None, sample_id: int) -> tuple[str, int]:
+def _write_clip(store: Store, out: Path, sha: str, fmt: str | None,
+                sample_id: int) -> tuple[str, int]:
     """Write a stored press clip back as it came; (its path in the export, 1 if written now).
 
     A video keeps its bytes, under the extension its magic bytes give; a frame container is
@@ -263,9 +206,8 @@ def _write_clip(store: Store, out: Path, sha: str, fmt: str | None, sample_id: i
     an interrupted export leaves nothing the next one would take for a whole clip."""
     src = store.blobs.path(sha)
     if not src.is_file():
-        raise IntegrityProblem(
-            f"sample {sample_id}: its tactile clip {sha[:12]} is missing from the blob store"
-        )
+        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} is missing from "
+                               "the blob store")
     clips = out / "tactile_clip"
     _make_dir(clips)
     if fmt != "clip-frames":
@@ -302,13 +244,12 @@ def _write_clip(store: Store, out: Path, sha: str, fmt: str | None, sample_id: i
         raise IntegrityProblem(str(exc)) from None
     except (zipfile.BadZipFile, KeyError, ValueError, EOFError) as exc:
         shutil.rmtree(part, ignore_errors=True)
-        raise IntegrityProblem(
-            f"sample {sample_id}: its tactile clip {sha[:12]} is a damaged "
-            f"container ({exc.__class__.__name__})"
-        ) from None
+        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} is a damaged "
+                               f"container ({exc.__class__.__name__})") from None
     if not (part / CLIP_INDEX).is_file():
         shutil.rmtree(part, ignore_errors=True)
-        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} has no {CLIP_INDEX}")
+        raise IntegrityProblem(f"sample {sample_id}: its tactile clip {sha[:12]} has no "
+                               f"{CLIP_INDEX}")
     os.replace(part, dest)
     return rel, 1
 
@@ -322,22 +263,14 @@ def _write_manifest(out: Path) -> None:
         w = csv.writer(f)
         w.writerow(["rgb", "tactile", "tactile_background", "part_id", "tactile_clip", *sets])
         for r in rows:
-            w.writerow(
-                [
-                    r["rgb"] or "",
-                    r["tactile"] or "",
-                    r["background"] or "",
-                    r["part"] or "",
-                    r.get("tactile_clip") or "",
-                    *(r["labels"].get(k, "") for k in sets),
-                ]
-            )
+            w.writerow([r["rgb"] or "", r["tactile"] or "", r["background"] or "",
+                        r["part"] or "", r.get("tactile_clip") or "",
+                        *(r["labels"].get(k, "") for k in sets)])
     os.replace(tmp, out / "manifest.csv")
 
 
-def export(
-    store: Store, fmt: str, out: str | Path, progress: Callable[[int, int], None] | None = None
-) -> dict:
+def export(store: Store, fmt: str, out: str | Path,
+           progress: Callable[[int, int], None] | None = None) -> dict:
     """Export the store; ``progress(done, total)`` is called as samples are written."""
     if fmt == "jsonl":
         return export_jsonl(store, out, progress)

@@ -60,14 +60,9 @@ class ImportReport:
     errors: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict:
-        return {
-            "rows": self.rows,
-            "added": self.added,
-            "existing": self.existing,
-            "labels_written": self.labels_written,
-            "failed": len(self.errors),
-            "errors": self.errors[:50],
-        }
+        return {"rows": self.rows, "added": self.added, "existing": self.existing,
+                "labels_written": self.labels_written, "failed": len(self.errors),
+                "errors": self.errors[:50]}
 
 
 def _inside(root: Path, rel: str, what: str, check=None) -> Path:
@@ -76,9 +71,8 @@ def _inside(root: Path, rel: str, what: str, check=None) -> Path:
     rel = rel.strip()
     p = Path(rel)
     if p.is_absolute() or rel.startswith(("/", "\\")):
-        raise StorageError(
-            f"{what} path {rel!r} is absolute; paths must be relative to the manifest's folder"
-        )
+        raise StorageError(f"{what} path {rel!r} is absolute; paths must be relative to the "
+                           "manifest's folder")
     try:
         base = root.resolve()
         full = (root / p).resolve()
@@ -105,16 +99,13 @@ def _a_clip(full: Path, base: Path, rel: str, what: str) -> None:
     if full.is_dir():
         for f in full.iterdir():
             if f.is_file() and not f.resolve().is_relative_to(base):
-                raise StorageError(
-                    f"{what} folder {rel!r} holds {f.name!r}, a link out of the manifest's folder"
-                )
+                raise StorageError(f"{what} folder {rel!r} holds {f.name!r}, a link out of "
+                                   "the manifest's folder")
     elif not full.is_file():
         raise StorageError(f"{what} {rel!r} does not exist")
     elif full.suffix.lower() not in CLIP_SUFFIXES:
-        raise StorageError(
-            f"{what} {rel!r} is not a press clip (a video: "
-            f"{', '.join(CLIP_SUFFIXES[:-1])}, or a folder of frames)"
-        )
+        raise StorageError(f"{what} {rel!r} is not a press clip (a video: "
+                           f"{', '.join(CLIP_SUFFIXES[:-1])}, or a folder of frames)")
 
 
 def _read_manifest(path: Path) -> Iterator[Row]:
@@ -131,31 +122,24 @@ def _read_manifest(path: Path) -> Iterator[Row]:
             raise StorageError(f"{path.name} is not a readable CSV ({exc})") from None
         missing = [c for c in ("rgb", "tactile") if c not in header]
         if missing:
-            raise StorageError(
-                f"{path.name} lacks the column(s) {', '.join(missing)} (the "
-                "folder format has rgb and tactile, optionally "
-                "tactile_background and part_id, and a column per label set)"
-            )
+            raise StorageError(f"{path.name} lacks the column(s) {', '.join(missing)} (the "
+                               "folder format has rgb and tactile, optionally "
+                               "tactile_background and part_id, and a column per label set)")
         label_cols = [c for c in header if c and c not in BASE_COLUMNS]
         try:
             for row in reader:
                 line = reader.line_num
                 if None in row:  # more cells than the header has columns
-                    yield Row(
-                        line, path.name, None, None, None, None, {}, {"error": "more cells than columns"}
-                    )
+                    yield Row(line, path.name, None, None, None, None, {},
+                              {"error": "more cells than columns"})
                     continue
                 labels = {c: (row.get(c) or "").strip() for c in label_cols}
-                yield Row(
-                    line,
-                    path.name,
-                    (row.get("rgb") or "").strip() or None,
-                    (row.get("tactile") or "").strip() or None,
-                    (row.get("tactile_background") or "").strip() or None,
-                    (row.get("part_id") or "").strip() or None,
-                    {k: v for k, v in labels.items() if v},
-                    clip=(row.get("tactile_clip") or "").strip() or None,
-                )
+                yield Row(line, path.name, (row.get("rgb") or "").strip() or None,
+                          (row.get("tactile") or "").strip() or None,
+                          (row.get("tactile_background") or "").strip() or None,
+                          (row.get("part_id") or "").strip() or None,
+                          {k: v for k, v in labels.items() if v},
+                          clip=(row.get("tactile_clip") or "").strip() or None)
         except (csv.Error, UnicodeDecodeError) as exc:
             raise StorageError(f"{path.name} is not a readable CSV ({exc})") from None
 
@@ -185,11 +169,8 @@ def vitaset_rows(src: Path) -> tuple[Path, Iterator[Row]]:
                 continue
             if not isinstance(p, dict):
                 continue
-            meta[p.get("rgb", "")] = {
-                "split": p.get("split"),
-                "pair_id": p.get("pair_id"),
-                "dataset": "vitasim",
-            }
+            meta[p.get("rgb", "")] = {"split": p.get("split"), "pair_id": p.get("pair_id"),
+                                      "dataset": "vitasim"}
             if isinstance(p.get("tactile_clip"), str) and p["tactile_clip"].strip():
                 clips[p.get("rgb", "")] = p["tactile_clip"].strip()
 
@@ -217,7 +198,8 @@ def tvl_rows(src: Path) -> tuple[Path, Iterator[Row]]:
     if not csvs and (src.name == "ssvtp" or src.name.startswith("data")):
         csvs = sorted(src.glob("*.csv"))
     if not csvs:
-        raise StorageError(f"{src} does not look like the TVL dataset (no ssvtp/*.csv or hct/data*/*.csv)")
+        raise StorageError(f"{src} does not look like the TVL dataset (no ssvtp/*.csv or "
+                           "hct/data*/*.csv)")
 
     def gen() -> Iterator[Row]:
         for path in csvs:
@@ -243,16 +225,8 @@ def _tvl_csv(src: Path, path: Path) -> Iterator[Row]:
         cap = next((cols[c] for c in _CAPTION_COLS if c in cols), None)
         bg = cols.get("background")
         if v is None or t is None:
-            yield Row(
-                1,
-                f"{base.name}/{path.name}",
-                None,
-                None,
-                None,
-                None,
-                {},
-                {"error": "no vision/tactile columns"},
-            )
+            yield Row(1, f"{base.name}/{path.name}", None, None, None, None, {},
+                      {"error": "no vision/tactile columns"})
             return
         for row in reader:
             vis, tac = (row.get(v) or "").strip(), (row.get(t) or "").strip()
@@ -265,31 +239,18 @@ def _tvl_csv(src: Path, path: Path) -> Iterator[Row]:
                 try:
                     caption = _ssvtp_caption(src, base, vis)
                 except StorageError as exc:
-                    yield Row(
-                        reader.line_num,
-                        f"{base.name}/{path.name}",
-                        None,
-                        None,
-                        None,
-                        None,
-                        {},
-                        {"error": str(exc)},
-                    )
+                    yield Row(reader.line_num, f"{base.name}/{path.name}", None, None, None, None,
+                              {}, {"error": str(exc)})
                     continue
             # hct frames live in per-episode folders (EPISODE/vision/FRAME.jpg): one
             # episode is one part. ssvtp's images_rgb/ is a folder of many parts.
             parts = Path(vis).parts
             episode = parts[0] if len(parts) >= 3 and parts[1] == "vision" else None
-            yield Row(
-                reader.line_num,
-                f"{base.name}/{path.name}",
-                _under(prefix, vis),
-                _under(prefix, tac),
-                _under(prefix, back),
-                f"tvl-{base.name}-{episode}" if episode else None,
-                {"material": caption} if caption else {},
-                {"split": split, "dataset": f"tvl/{base.name}"},
-            )
+            yield Row(reader.line_num, f"{base.name}/{path.name}", _under(prefix, vis),
+                      _under(prefix, tac), _under(prefix, back),
+                      f"tvl-{base.name}-{episode}" if episode else None,
+                      {"material": caption} if caption else {},
+                      {"split": split, "dataset": f"tvl/{base.name}"})
 
 
 def _under(prefix: str, rel: str) -> str | None:
@@ -307,7 +268,7 @@ def _ssvtp_caption(src: Path, base: Path, vision: str) -> str:
     file outside would become a label any operator reads."""
     name = Path(vision).name
     if name.startswith("image_") and "_rgb" in name:
-        ident = name[len("image_") : name.index("_rgb")]
+        ident = name[len("image_"):name.index("_rgb")]
         p = base / "text" / f"labels_{ident}.txt"
         if p.is_file():
             rel = p.relative_to(src).as_posix()
@@ -316,22 +277,13 @@ def _ssvtp_caption(src: Path, base: Path, vision: str) -> str:
 
 
 _READERS: dict[str, Callable[[Path], tuple[Path, Iterator[Row]]]] = {
-    "folder": folder_rows,
-    "vitaset": vitaset_rows,
-    "tvl": tvl_rows,
-}
+    "folder": folder_rows, "vitaset": vitaset_rows, "tvl": tvl_rows}
 
 
-def import_dataset(
-    store: Store,
-    fmt: str,
-    src: str | Path,
-    *,
-    operator: str | None = None,
-    add_classes: bool = False,
-    progress: Callable[[ImportReport], None] | None = None,
-    clip_reader: ClipReader | None = None,
-) -> ImportReport:
+def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | None = None,
+                   add_classes: bool = False,
+                   progress: Callable[[ImportReport], None] | None = None,
+                   clip_reader: ClipReader | None = None) -> ImportReport:
     """Import a dataset; bad rows are reported and skipped, good ones committed one by one.
 
     Args:
@@ -362,19 +314,13 @@ def import_dataset(
         try:
             files[i] = _row_files(root, row)
             if files[i]["clip"] is not None and clip_reader is None:
-                raise StorageError(
-                    "this import cannot read press clips; import the dataset "
-                    "with `vitatouch import`, which reads videos and frame "
-                    "folders"
-                )
+                raise StorageError("this import cannot read press clips; import the dataset "
+                                   "with `vitatouch import`, which reads videos and frame "
+                                   "folders")
         except StorageError as exc:
             problems[i] = str(exc)
-    _prepare_label_sets(
-        store,
-        [r for i, r in enumerate(rows) if i not in problems],
-        add_classes=add_classes,
-        operator=operator,
-    )
+    _prepare_label_sets(store, [r for i, r in enumerate(rows) if i not in problems],
+                        add_classes=add_classes, operator=operator)
     label_sets = {ls.name: ls for ls in store.label_sets()}
     for i, row in enumerate(rows):
         report.rows += 1
@@ -392,20 +338,10 @@ def import_dataset(
                     data["tactile"] = contact  # the press's contact frame is the tactile image
             # One transaction for the sample and its labels: the row is stored whole or not.
             _, created, written = store.add_labelled_sample(
-                rgb=data["rgb"],
-                tactile=data["tactile"],
-                background=data["background"],
-                part=row.part,
-                source="import",
-                operator=operator,
-                origin=where,
-                meta=row.meta or None,
-                labels=row.labels,
-                label_source="import",
-                label_reason=f"import {where}",
-                tactile_clip=clip,
-                clip_info=clip_info,
-            )
+                rgb=data["rgb"], tactile=data["tactile"], background=data["background"],
+                part=row.part, source="import", operator=operator, origin=where,
+                meta=row.meta or None, labels=row.labels, label_source="import",
+                label_reason=f"import {where}", tactile_clip=clip, clip_info=clip_info)
         except StorageError as exc:
             report.errors.append(f"{where}: {' '.join(str(exc).split())}")
         else:
@@ -432,19 +368,12 @@ def _row_files(root: Path, row: Row) -> dict[str, Path | None]:
     tactile, clip = row.tactile, row.clip
     if tactile and _is_clip(root / tactile.strip()):
         if clip:
-            raise StorageError(
-                "the row names two press clips (tactile and tactile_clip); give "
-                "tactile its contact frame or leave tactile_clip empty"
-            )
+            raise StorageError("the row names two press clips (tactile and tactile_clip); give "
+                               "tactile its contact frame or leave tactile_clip empty")
         tactile, clip = None, tactile  # the contact frame comes from the clip
-    files = {
-        key: _inside(root, rel, what) if rel else None
-        for key, rel, what in (
-            ("rgb", row.rgb, "rgb"),
-            ("tactile", tactile, "tactile"),
-            ("background", row.background, "tactile_background"),
-        )
-    }
+    files = {key: _inside(root, rel, what) if rel else None
+             for key, rel, what in (("rgb", row.rgb, "rgb"), ("tactile", tactile, "tactile"),
+                                    ("background", row.background, "tactile_background"))}
     what = "tactile clip" if clip == row.tactile else "tactile_clip"
     files["clip"] = _inside(root, clip, what, _a_clip) if clip else None
     return files
@@ -482,36 +411,28 @@ def _check_labels(labels: dict[str, str], label_sets: dict) -> None:
             raise StorageError(f"the {name} label is longer than {_MAX_VALUE} characters")
         if not ls.open_vocabulary and value not in ls.classes:
             problem = name_problem(value, f"the {name} value")
-            raise StorageError(
-                problem
-                or (
-                    f"unknown class {value!r} in label set {name!r} (not one of its "
-                    f"{len(ls.classes)} classes; import with --add-classes to add it)"
-                )
-            )
+            raise StorageError(problem or (
+                f"unknown class {value!r} in label set {name!r} (not one of its "
+                f"{len(ls.classes)} classes; import with --add-classes to add it)"))
 
 
-def _prepare_label_sets(store: Store, rows: list[Row], *, add_classes: bool, operator: str | None) -> None:
+def _prepare_label_sets(store: Store, rows: list[Row], *, add_classes: bool,
+                        operator: str | None) -> None:
     values: dict[str, set[str]] = {}
     for r in rows:
         for k, v in r.labels.items():
             values.setdefault(k, set()).add(v)
     existing = {ls.name: ls for ls in store.label_sets()}
     for name, vals in values.items():
-        if name not in existing and (
-            problem := name_problem(name, f"label set name {name!r}", _MAX_SET_NAME)
-        ):
+        if name not in existing and (problem := name_problem(name, f"label set name {name!r}",
+                                                              _MAX_SET_NAME)):
             raise StorageError(f"column {problem}")
         # Values that cannot be class names are left out; their rows are refused one by one.
         vals = {v for v in vals if name_problem(v, "class") is None}
         if name not in existing:
             # A label set new to the store: its classes are what the dataset uses.
-            store.create_label_set(
-                name,
-                [] if name in OPEN_VOCABULARY else sorted(vals),
-                open_vocabulary=name in OPEN_VOCABULARY,
-                operator=operator,
-                description="created by import",
-            )
+            store.create_label_set(name, [] if name in OPEN_VOCABULARY else sorted(vals),
+                                   open_vocabulary=name in OPEN_VOCABULARY, operator=operator,
+                                   description="created by import")
         elif add_classes and not existing[name].open_vocabulary:
             store.create_label_set(name, sorted(vals), exist_ok=True, operator=operator)

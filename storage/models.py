@@ -86,15 +86,8 @@ def _enum(cls: type[enum.Enum], name: str) -> Enum:
     # Store the values (what humans and other tools read), as a VARCHAR with a CHECK constraint
     # (so raw SQL cannot write a value the ORM cannot read back); adding a member later is a
     # plain batch migration on SQLite and PostgreSQL alike.
-    return Enum(
-        cls,
-        name=name,
-        native_enum=False,
-        values_callable=lambda e: [m.value for m in e],
-        validate_strings=True,
-        length=16,
-        create_constraint=True,
-    )
+    return Enum(cls, name=name, native_enum=False, values_callable=lambda e: [m.value for m in e],
+                validate_strings=True, length=16, create_constraint=True)
 
 
 class Operator(Base):
@@ -191,7 +184,8 @@ class Conversation(Base):
     operator_id: Mapped[int | None] = mapped_column(ForeignKey("operators.id"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
-    turns: Mapped[list[Turn]] = relationship(back_populates="conversation", order_by="Turn.id")
+    turns: Mapped[list[Turn]] = relationship(back_populates="conversation",
+                                             order_by="Turn.id")
 
 
 class Turn(Base):
@@ -253,7 +247,8 @@ class LabelSet(Base):
     open_vocabulary: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
-    classes: Mapped[list[LabelClass]] = relationship(order_by="LabelClass.id", back_populates="label_set")
+    classes: Mapped[list[LabelClass]] = relationship(order_by="LabelClass.id",
+                                                     back_populates="label_set")
 
 
 class LabelClass(Base):
@@ -306,9 +301,8 @@ class AdaptationRun(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     label_set_id: Mapped[int] = mapped_column(ForeignKey("label_sets.id"))
-    status: Mapped[RunStatus] = mapped_column(
-        _enum(RunStatus, "run_status"), default=RunStatus.queued, index=True
-    )
+    status: Mapped[RunStatus] = mapped_column(_enum(RunStatus, "run_status"),
+                                              default=RunStatus.queued, index=True)
     base_model: Mapped[str] = mapped_column(String(120))
     hyperparameters: Mapped[dict] = mapped_column(JSON, default=dict)
     progress: Mapped[dict] = mapped_column(JSON, default=dict)  # step, total, loss, eta_s

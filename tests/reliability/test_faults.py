@@ -274,10 +274,7 @@ def test_a_reused_key_with_another_part_is_a_conflict_and_the_part_is_held(stati
     first = station.robot_inspect("ana", rgb, tac, part="cell1-77", client_key="cell1-attempt-77")
     samples, turns = station.store.page_samples().total, _turns(station)
     other_images = station.robot_inspect(
-        "ana",
-        png(tmp_path / "r2.png", 3),
-        png(tmp_path / "t2.png", 4),
-        part="cell1-77",
+        "ana", png(tmp_path / "r2.png", 3), png(tmp_path / "t2.png", 4), part="cell1-77",
         client_key="cell1-attempt-77",
     )
     assert other_images["sort"] == "hold for manual inspection" and other_images["verdict"] is None

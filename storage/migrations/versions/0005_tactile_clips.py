@@ -18,11 +18,9 @@ def upgrade() -> None:
     # NULL: the sample has one tactile frame and no clip (every sample stored before clips).
     # The reference is written inline (ADD COLUMN ... REFERENCES): SQLite can add a constraint
     # no other way short of copying "samples", which the foreign keys on it refuse (see 0002).
-    op.add_column(
-        "samples",
-        sa.Column("tactile_clip_sha", sa.String(length=64), sa.ForeignKey("blobs.sha256"), nullable=True),
-        inline_references=True,
-    )
+    op.add_column("samples", sa.Column("tactile_clip_sha", sa.String(length=64),
+                                       sa.ForeignKey("blobs.sha256"), nullable=True),
+                  inline_references=True)
     op.add_column("samples", sa.Column("clip_frames", sa.Integer(), nullable=True))
     op.add_column("samples", sa.Column("clip_fps", sa.Float(), nullable=True))
 
