@@ -62,6 +62,9 @@ FEATURES = (
     "imprint_growth",
 )
 COMPONENTS = (*FEATURES, "llm")
+#: Features whose list only grows (:data:`vitatouch.press.CONTACT_FEATURES`): a head fitted on an
+#: earlier, shorter list reads the first of a pair's features, which keep their meaning.
+PREFIX_FEATURES = frozenset({"imprint"})
 HEADS_FILE = "heads.safetensors"
 
 
@@ -121,7 +124,11 @@ class HeadSet:
         image's embedding is not a pair's)."""
         needs = self.needs()
         same_images = set(modalities) == set(self.modalities)
-        return needs <= set(features) and ("shared" not in needs or same_images)
+        return (
+            needs <= set(features)
+            and ("shared" not in needs or same_images)
+            and all(_reads(self.heads[c], features[c], c) for c in needs if c in self.heads)
+        )
 
     def logits(
         self,
@@ -142,7 +149,11 @@ class HeadSet:
             if c == "llm":
                 parts.append(w * torch.log_softmax(llm_scores.float(), dim=-1))
             else:
-                parts.append(w * self.heads[c].log_probs(features[c]))
+                head = self.heads[c]
+                x = features[c]
+                if c in PREFIX_FEATURES:  # an adapter fitted before the list grew
+                    x = x[..., : head.mean.shape[-1]]
+                parts.append(w * head.log_probs(x))
         return sum(parts)
 
     # -- files ------------------------------------------------------------------------------
@@ -209,6 +220,13 @@ class HeadSet:
                     raise VitaTouchError(f"{folder}: head {name!r} holds values that are not finite")
                 heads[name] = head
         return cls(classes, heads, weights, dict(info.get("report", {})), modalities)
+
+
+def _reads(head: LinearHead, x: torch.Tensor, name: str) -> bool:
+    """Whether ``head`` can read a pair's feature ``x``: as wide as it was fitted on, or wider
+    where the list only grows (:data:`PREFIX_FEATURES`)."""
+    d, w = int(head.mean.shape[-1]), int(x.shape[-1])
+    return w >= d if name in PREFIX_FEATURES else w == d
 
 
 def read_fusion(folder: str | Path) -> HeadSet | None:

@@ -188,14 +188,35 @@ def fit_press_reader(
 #: area at each of them is a feature (a hard part's imprint is sharp and deep, a soft part's
 #: spreads faint: it gives where the gel would).
 CONTACT_LEVELS = (3.0, 6.0, 12.0, 24.0)
-#: What :func:`contact_features` returns, in order.
+#: What :func:`contact_features` returns, in order. Append only: an adapter fitted on an earlier,
+#: shorter list reads the first of them (:data:`vitatouch.heads.PREFIX_FEATURES`), which keep
+#: their meaning.
 CONTACT_FEATURES = (
     "log_mean_change",
     "log_std_change",
     "log_p90_change",
     "log_p99_change",
     *(f"area_over_{int(v)}" for v in CONTACT_LEVELS),
+    # How sharp the imprint is where the gel is in contact (issue 48): a rigid part's edges and
+    # asperities print as steep walls of change, a soft part's as gentle slopes; the gradient and
+    # the curvature of the change, as logs and as logs of their ratio to its level (the press's
+    # depth, unknown without a force, cancels there).
+    "log_edge",
+    "log_edge_over_change",
+    "log_curvature",
+    "log_curvature_over_change",
+    "log_edge_whole_frame",
+    # Which way the change goes, by colour: a GelSight gel lit from its sides by red, green and
+    # blue lights changes each colour by how its surface tilts towards that light, so the signed
+    # mean and spread of each colour's change in contact tell a steep, pointed imprint from a
+    # broad, flat one (grey levels / 10).
+    *(f"{stat}_shift_{c}" for stat in ("mean", "spread") for c in "rgb"),
 )
+#: Side (px) the imprint's shape is measured at: a GelSight Mini's 320x240 frame at half size, so
+#: an edge a few pixels wide keeps its slope.
+_SHAPE_SIDE = 160
+#: Grey levels of change that count as contact for the shape features (the second of the levels).
+_SHAPE_LEVEL = CONTACT_LEVELS[1]
 #: What :func:`imprint_growth_features` returns, in order.
 GROWTH_FEATURES = (
     "log_frames_to_deepest",
@@ -209,21 +230,53 @@ GROWTH_FEATURES = (
 _SIDE = 96
 
 
-def _change(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+def _signed_change(frame: np.ndarray, background: np.ndarray, side: int = _SIDE) -> np.ndarray:
+    """The frame less the background (H, W, 3, grey levels) at ``side`` px on the long side."""
     import cv2
 
     h, w = frame.shape[:2]
-    size = (_SIDE, max(1, round(_SIDE * h / w))) if w >= h else (max(1, round(_SIDE * w / h)), _SIDE)
+    size = (side, max(1, round(side * h / w))) if w >= h else (max(1, round(side * w / h)), side)
     a = cv2.resize(frame, size, interpolation=cv2.INTER_AREA).astype(np.float32)
     b = cv2.resize(background, size, interpolation=cv2.INTER_AREA).astype(np.float32)
-    return np.abs(a - b).mean(axis=2)
+    return a - b
+
+
+def _change(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+    return np.abs(_signed_change(frame, background)).mean(axis=2)
+
+
+def _shape_features(frame: np.ndarray, background: np.ndarray) -> list[float]:
+    """The imprint's sharpness and its colours' shift (the shape part of
+    :data:`CONTACT_FEATURES`), measured at :data:`_SHAPE_SIDE` px."""
+    import cv2
+
+    signed = _signed_change(frame, background, _SHAPE_SIDE)
+    d = np.abs(signed).mean(axis=2)
+    edge = np.hypot(cv2.Sobel(d, cv2.CV_32F, 1, 0), cv2.Sobel(d, cv2.CV_32F, 0, 1))
+    curvature = np.abs(cv2.Laplacian(cv2.GaussianBlur(d, (3, 3), 0), cv2.CV_32F))
+    contact = d > _SHAPE_LEVEL
+    if contact.sum() < 5:  # a faint touch: its most changed twentieth stands for the contact
+        contact = d >= np.percentile(d, 95)
+    level = float(d[contact].mean()) + 1e-3
+    e, k = float(edge[contact].mean()), float(curvature[contact].mean())
+    shift = signed[contact]  # (n, 3)
+    return [
+        math.log1p(e),
+        math.log((e + 1e-3) / level),
+        math.log1p(k),
+        math.log((k + 1e-3) / level),
+        math.log1p(float(edge.mean())),
+        *(shift.mean(axis=0) / 10).tolist(),
+        *(shift.std(axis=0) / 10).tolist(),
+    ]
 
 
 def contact_features(frame: np.ndarray | None, background: np.ndarray | None) -> np.ndarray | None:
     """The imprint of a touch from its frame and the sensor's frame at rest
     (:data:`CONTACT_FEATURES`): the logs of the change's mean, spread, 90th and 99th percentiles
-    (grey levels), and the share of the frame changed by more than each of
-    :data:`CONTACT_LEVELS`. How hard the part is shows in how deep and sharp its imprint is under a
+    (grey levels), the share of the frame changed by more than each of
+    :data:`CONTACT_LEVELS`, and the shape of the imprint where it is in contact (its sharpness
+    and its colours' shift, :func:`_shape_features`). How hard the part is shows in how deep and sharp its imprint is under a
     press (GelSight's classic hardness cue): a real hand-held press of a sponge changes a few grey
     levels over the whole window, of a ruler's edge tens in a line. Without a background one is
     estimated from the frame (:func:`vitatouch.tactile.difference.estimate_background`, as the
@@ -244,6 +297,7 @@ def contact_features(frame: np.ndarray | None, background: np.ndarray | None) ->
             math.log1p(float(p[0])),
             math.log1p(float(p[1])),
             *(float((d > v).mean()) for v in CONTACT_LEVELS),
+            *_shape_features(frame, background),
         ],
         dtype=np.float32,
     )

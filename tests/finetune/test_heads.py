@@ -299,3 +299,27 @@ def test_a_run_that_reads_nothing_or_does_no_better_than_before_says_so():
     assert no_gain(half, good, skilled, 2) is None
     assert "does not beat before" in no_gain(good, {**half, "val_n": 10}, skilled, 2)["why"]
     assert not beats_chance(0.6, 20, 2) and beats_chance(0.75, 30, 2) and not beats_chance(None, 30, 2)
+
+
+def test_an_adapter_fitted_before_the_imprint_grew_reads_its_first_features_and_others_stay_exact():
+    """The imprint's list only grows (issue 48 added its shape): an adapter a station registered
+    before reads the first features, which keep their meaning; another feature of a width its
+    head was not fitted on is not covered (the LLM answers) rather than crashing."""
+    from vitatouch.press import CONTACT_FEATURES
+
+    old = _examples(6, 0, informative="imprint")
+    for e in old:
+        e.features["imprint"] = e.features["imprint"][:8]  # the list as it was
+    heads = fit_fusion(old[:12], old[12:], CLASSES, None)
+    assert heads.needs() == {"imprint"} and heads.heads["imprint"].mean.shape == (8,)
+    pair = _examples(1, 7, informative="imprint")[0]
+    grown = torch.cat([pair.features["imprint"][:8], torch.randn(len(CONTACT_FEATURES) - 8)])
+    was = heads.logits(None, {"imprint": pair.features["imprint"][:8]}, ("vision", "tactile"))
+    now = heads.logits(None, {"imprint": grown}, ("vision", "tactile"))
+    assert now is not None and torch.allclose(was, now)
+    # A head that is not of a growing list and a feature of another width: not covered.
+    raw = fit_fusion(_examples(5, 0), _examples(3, 1), CLASSES, None)
+    wide = {**pair.features, "tactile_raw": torch.randn(65)}
+    assert (
+        not raw.covers(("vision", "tactile"), wide) and raw.logits(None, wide, ("vision", "tactile")) is None
+    )

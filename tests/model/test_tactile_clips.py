@@ -478,12 +478,37 @@ def test_the_imprint_features_read_how_deep_and_wide_a_press_is():
     assert shallow.shape == deep.shape == (len(CONTACT_FEATURES),)
     assert deep[0] > shallow[0] and deep[3] > shallow[3]  # mean and 99th percentile of change
     none = contact_features(frames[1], rest)
-    assert none[-1] == 0.0 and none[0] < shallow[0]  # the flat gel: nothing over 24 grey levels
+    over_24 = CONTACT_FEATURES.index("area_over_24")
+    assert none[over_24] == 0.0 and none[0] < shallow[0]  # the flat gel: nothing over 24 grey levels
+    assert np.isfinite(none).all() and np.isfinite(deep).all()
     got = imprint_features(frames[-1], rest, C.Clip(frames))
     assert set(got) == {"imprint", "imprint_growth"} and got["imprint_growth"].shape == (
         len(GROWTH_FEATURES),
     )
     assert set(imprint_features(frames[-1], None)) == {"imprint"}  # a frame alone: no growth
+
+
+def test_the_imprint_features_tell_a_sharp_imprint_from_a_gentle_one_of_the_same_change():
+    """A rigid part prints steep walls of change, a soft one gentle slopes (issue 48): at the
+    same mean change the sharp imprint's edge over its level is the larger, whatever the depth."""
+    from vitatouch.press import CONTACT_FEATURES, contact_features
+
+    rest = np.full((240, 320, 3), 110, np.uint8)
+    bumps = np.zeros((240, 320), np.float32)
+    bumps[40:200:20, 40:280:20] = 1.0  # a grid of small nubs
+    sharp = cv2.dilate(bumps, np.ones((5, 5), np.uint8)) * 40.0
+    gentle = cv2.GaussianBlur(sharp, (0, 0), 9)
+    gentle *= sharp.mean() / gentle.mean()  # the same mean change
+
+    def touch(height: np.ndarray) -> np.ndarray:
+        return np.clip(rest + height[..., None] * np.array([1.0, 0.6, 0.3]), 0, 255).astype(np.uint8)
+
+    ratio = CONTACT_FEATURES.index("log_edge_over_change")
+    a, b = contact_features(touch(sharp), rest), contact_features(touch(gentle), rest)
+    assert abs(a[0] - b[0]) < 0.25  # about the same level of change (the frames are 8-bit)
+    assert a[ratio] > b[ratio] + 0.5
+    red = CONTACT_FEATURES.index("mean_shift_r")
+    assert a[red] > 0 and a[red] > a[red + 2]  # the colours shift as the light's colours weigh
 
 
 def test_a_press_with_its_release_is_stored_whole_and_read_back_as_the_press(tmp_path):
