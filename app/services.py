@@ -327,6 +327,26 @@ class Inspection:
     # The page's files it was made from (their upload paths: RGB, touch, background, clip), so a
     # change event for those same files, landing after Inspect, does not retire it.
     sources: tuple = ()
+    # What the operator should check about the images themselves (a background that is not
+    # this sensor's frame at rest): said with the verdict, to the page and the robot.
+    warnings: list[str] = field(default_factory=list)
+
+
+def background_warning(tactile: np.ndarray | None, background: np.ndarray | None) -> str | None:
+    """Why a touch's background looks like another sensor's or set-up's frame at rest (a
+    background slot kept from an earlier part: issue 54, 8), or None."""
+    from vitatouch.tactile.difference import REST_MISMATCH, rest_mismatch
+
+    if tactile is None or background is None:
+        return None
+    off = rest_mismatch(tactile, background)
+    if off <= REST_MISMATCH:
+        return None
+    return (
+        f"the tactile background differs from the touch by {off:.0f} grey levels over the whole gel "
+        "(this sensor's frame at rest differs by a few): it looks like another sensor's or an "
+        "earlier set-up's; capture the background again, or clear it"
+    )
 
 
 def _upload_bytes(path: str | Path | None, what: str) -> bytes | None:
@@ -679,6 +699,11 @@ class Station:
             session_key=session_key,
             operator=user.name,
             part=(part or "").strip() or None,
+            warnings=[
+                w
+                for w in [background_warning(tac[1] if tac else clip.clip.contact if clip else None, bg[1] if bg else None)]
+                if w
+            ],
         )
 
     def robot_inspect(
@@ -1022,7 +1047,11 @@ class Station:
         yield ans, self._record(ins, question, ans)
 
     def verdict(self, username: str | None, ins: Inspection) -> dict:
-        """The line's decision: defect or normal, with confidence, and what the sorter does."""
+        """The line's decision: defect or normal, with confidence, and what the sorter does, and
+        ``warnings``: what to check about the images themselves."""
+        return {**self._verdict(username, ins), "warnings": list(ins.warnings)}
+
+    def _verdict(self, username: str | None, ins: Inspection) -> dict:
         self.access.require(username, "inspect")
         self.check_owner(username, ins)
         if ins.ctx is None:

@@ -12,8 +12,10 @@ set, the share flagged unfamiliar, and the same per image. Then, as ``adapt --k 
 them (:func:`vitatouch.familiarity.fit_familiarity` on the run's examples, all K a class, as
 :func:`benchmarks.real._draw_k` draws them), the adapter's references on the billets of all but
 one billet in turn, and the share of the held-out billet's pairs now familiar, with the VitaSim
-share flagged and the Taxim share still unfamiliar beside it. Last,
-the milliseconds a pair's judgement takes (median).
+share flagged and the Taxim share still unfamiliar beside it. Then the station's sorter on the
+new VitaSim objects, the shipped defect adapter on: the defective parts it passed, and whether a
+flag warned of them (:func:`tally_sorting`). Last, the milliseconds a pair's judgement takes
+(median).
 """
 
 from __future__ import annotations
@@ -114,6 +116,78 @@ def _flagged(scores: list[float]) -> float | None:
     return round(sum(s > 1 for s in scores) / len(scores), 4) if scores else None
 
 
+PASS = "pass to the next station"
+
+
+def tally_sorting(outcomes: list[dict]) -> dict:
+    """The sorter's outcomes on pairs whose truth is known (``outcomes``: each ``{"defective":
+    bool, "sort": str, "familiar": bool | None, "material": str | None}``): the defective parts
+    it passed (a miss no flag warned of: issue 54, 7, a dented polypropylene part read "NORMAL,
+    pass"), the normal parts it rejected, those held, and the misses by material."""
+    defective = [o for o in outcomes if o["defective"]]
+    normal = [o for o in outcomes if not o["defective"]]
+    missed = [o for o in defective if o["sort"] == PASS]
+    by_material: dict[str, list[int]] = {}
+    for o in defective:
+        counts = by_material.setdefault(str(o.get("material") or "-"), [0, 0])
+        counts[0] += o["sort"] == PASS
+        counts[1] += 1
+
+    def share(part: list, of: list) -> float | None:
+        return round(len(part) / len(of), 4) if of else None
+
+    return {
+        "pairs": len(outcomes),
+        "defective": len(defective),
+        "defective_passed": len(missed),
+        "defective_passed_share": share(missed, defective),
+        "defective_passed_unflagged": sum(o["familiar"] is not False for o in missed),
+        "normal_rejected": sum(o["sort"] == "reject bin" for o in normal),
+        "held": sum(o["sort"] not in (PASS, "reject bin") for o in outcomes),
+        "held_unfamiliar": sum(o["familiar"] is False for o in outcomes),
+        "misses_by_material": {
+            m: {"passed": c[0], "of": c[1]} for m, c in sorted(by_material.items()) if c[0]
+        },
+    }
+
+
+def _sorting_misses(checkpoint: str | None, pairs) -> dict:
+    """The station's own verdict (:meth:`app.services.Station.verdict`, the shipped default
+    adapter on) on each pair of ``pairs`` that has a ``defect_presence`` label, tallied by
+    :func:`tally_sorting`; ``{"skipped": why}`` where the checkpoint has no defect adapter."""
+    from app.services import Station
+
+    labelled = [p for p in pairs if p.labels.get("defect_presence") in ("Normal", "Defective")]
+    if not labelled:
+        return {"skipped": "no pair has a defect_presence label"}
+    with tempfile.TemporaryDirectory(prefix="vitatouch-bench-sorting-") as tmp:
+        station = Station(Path(tmp) / "data", checkpoint=checkpoint, spawn_workers=False)
+        try:
+            if "defect" not in station.engine.tasks:
+                return {"skipped": "the checkpoint has no defect adapter: the sorter holds every part"}
+            outcomes = []
+            for p in labelled:
+                ins = station.start(
+                    None,
+                    str(p.rgb) if p.rgb else None,
+                    str(p.tactile) if p.tactile else None,
+                    background_path=str(p.tactile_background) if p.tactile_background else None,
+                    part=p.object_id,
+                )
+                v = station.verdict(None, ins)
+                outcomes.append(
+                    {
+                        "defective": p.labels["defect_presence"] == "Defective",
+                        "sort": v["sort"],
+                        "familiar": v.get("familiar"),
+                        "material": p.labels.get("material_name"),
+                    }
+                )
+            return {"adapter": station.engine.adapter_id, **tally_sorting(outcomes)}
+        finally:
+            station.close()
+
+
 def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed: int = 0) -> dict:
     """The figures as a dict (``markdown`` holds the tables)."""
     from benchmarks.real import _draw_k
@@ -132,6 +206,8 @@ def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed
     sim_pairs, tmp, sim_what = _vitasim(quick)
     try:
         sim_feats = pair_image_features(model, sim_pairs)
+        # The parts the station passed that were defective, on the same new objects (issue 54, 7b).
+        sorting = _sorting_misses(checkpoint, sim_pairs)
     finally:
         if tmp is not None:
             tmp.cleanup()
@@ -200,6 +276,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed
         "vitasim": {"what": sim_what, "n": len(sim_scores), "flagged": _flagged(sim_scores)},
         "sets": sets,
         "after_adapting_on_billets": adapted,
+        "sorting_new_objects": sorting,
         "judge_ms_p50": round(statistics.median(times), 3),
         "targets": {"auroc": 0.95, "vitasim_flagged_at_most": 0.05, "held_out_billets_familiar": 0.9},
     }
@@ -240,5 +317,19 @@ def markdown(r: dict) -> str:
                 f"| {a['held_out']} | {a['k']} | {a['fitted_on']} | {pct(a['held_out_familiar'])} | "
                 f"{pct(a['vitasim_flagged'])} | {pct(a['taxim_still_unfamiliar'])} |"
             )
+    srt = r.get("sorting_new_objects") or {}
+    if "skipped" in srt:
+        lines += ["", f"Sorting the new objects: skipped ({srt['skipped']})."]
+    elif srt:
+        by = ", ".join(f"{m} {c['passed']} of {c['of']}" for m, c in srt["misses_by_material"].items())
+        lines += [
+            "",
+            f"Sorting the new objects (adapter {srt['adapter']}): {srt['defective_passed']} of "
+            f"{srt['defective']} defective pairs passed ({pct(srt['defective_passed_share'])}; "
+            f"{srt['defective_passed_unflagged']} of them not flagged unfamiliar)"
+            + (f" [{by}]" if by else "")
+            + f"; {srt['normal_rejected']} normal pairs rejected; {srt['held']} of {srt['pairs']} held "
+            f"({srt['held_unfamiliar']} as unfamiliar).",
+        ]
     lines += ["", f"Judging a pair: {r['judge_ms_p50']} ms (median)."]
     return "\n".join(lines)

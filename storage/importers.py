@@ -58,6 +58,7 @@ class ImportReport:
     existing: int = 0
     labels_written: int = 0
     errors: list[str] = field(default_factory=list)
+    total: int = 0  # the rows the dataset has (rows: those done so far)
 
     def as_dict(self) -> dict:
         return {"rows": self.rows, "added": self.added, "existing": self.existing,
@@ -305,7 +306,7 @@ def import_dataset(store: Store, fmt: str, src: str | Path, *, operator: str | N
         raise StorageError(f"{src} does not exist")
     root, rows = _READERS[fmt](src)
     rows = list(rows)
-    report = ImportReport()
+    report = ImportReport(total=len(rows))
     # The cheap checks first (cells, paths, names), so that a row refused for them invents no
     # label classes; the images are checked when the row is stored.
     problems: dict[int, str] = {}

@@ -37,7 +37,7 @@ class AdaptTab:
     result: gr.Markdown
     confusion: gr.Image
     runs_table: gr.Dataframe
-    act_id: gr.Number
+    act_id: gr.Textbox
     act_btn: gr.Button
     act_override: gr.Checkbox
     none_btn: gr.Button
@@ -94,8 +94,12 @@ def _layout() -> AdaptTab:
         gr.Markdown("### Runs and adapters")
         runs_table = gr.Dataframe(pd.DataFrame(columns=RUN_COLUMNS), interactive=False, elem_id="adapt-runs")
         with gr.Row():
-            act_id = gr.Number(
-                label="Adapter id (from the table)", precision=0, value=None, elem_id="adapter-id"
+            # A text box, not a number box: that showed 0, an id no adapter has (issue 54, 8).
+            # Clicking a row of the table fills it in.
+            act_id = gr.Textbox(
+                label="Adapter id (click its row in the table)",
+                placeholder="e.g. 3",
+                elem_id="adapter-id",
             )
             act_btn = gr.Button("Activate", elem_id="adapter-activate")
             act_override = gr.Checkbox(
@@ -262,10 +266,12 @@ def _wire_adapters(station: Station, t: AdaptTab) -> None:
             if back:
                 name = station.roll_back(_user(request))
             else:
-                if not none and not adapter_id:  # empty (shown as 0): ids start at 1
-                    raise ValueError("no adapter id")
+                if not none:
+                    adapter_id = int(str(adapter_id or "").strip().lstrip("#"))
+                    if adapter_id < 1:  # ids start at 1
+                        raise ValueError("no adapter id")
                 name = station.activate(
-                    _user(request), None if none else int(adapter_id), override=bool(override) and not none
+                    _user(request), None if none else adapter_id, override=bool(override) and not none
                 )
         except (TypeError, ValueError):
             _fail(VitaTouchError("give the adapter id from the table"))
@@ -295,6 +301,17 @@ def _wire_adapters(station: Station, t: AdaptTab) -> None:
         show_progress_on=act_status,
     )
     t.none_btn.click(on_none, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status)
+
+    def on_pick_row(evt: gr.SelectData):
+        row = getattr(evt, "row_value", None) or []
+        at = RUN_COLUMNS.index("adapter id")
+        value = row[at] if len(row) > at else None
+        try:
+            return str(int(float(value)))
+        except (TypeError, ValueError):  # a run that made no adapter
+            return gr.update()
+
+    runs_table.select(on_pick_row, None, act_id, api_name=False, queue=False)
     t.back_btn.click(on_back, [act_id], [act_status, runs_table], api_name=False, show_progress_on=act_status)
 
 

@@ -317,6 +317,14 @@ def image_path(payload, what: str) -> str | None:
 
 
 def _verdict_html(v: dict) -> str:
+    return _verdict_box(v) + "".join(
+        "<div class='verdict-warning' style='padding:6px 10px;margin-top:6px;border-left:4px solid "
+        f"#e67e22;background:#fff4e5;color:#5a3a00'>Check the images: {html.escape(w)}.</div>"
+        for w in v.get("warnings") or ()
+    )
+
+
+def _verdict_box(v: dict) -> str:
     if v.get("verdict") is None:
         why = html.escape(str(v.get("why") or v.get("error") or ""))
         return f"<div style='padding:8px;border:1px solid #999'>No verdict: {why}</div>"

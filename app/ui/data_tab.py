@@ -50,7 +50,9 @@ def build_data_tab(station: Station) -> gr.Tab:
                 operator=user.name,
                 add_classes=bool(add_classes),
                 clip_reader=read_clip_for_store,
-                progress=lambda r: progress(None, desc=f"{r.rows} rows"),
+                progress=lambda r: progress(
+                    (r.rows, r.total), desc=f"{r.rows} of {r.total} rows", unit="rows"
+                ),
             )
         except USER_ERRORS as exc:
             _fail(exc)
@@ -120,9 +122,13 @@ _ADD_CLI, _ADD_PAGE = "import with --add-classes", "tick *Add new classes*"
 
 
 def _import_summary(d: dict, shown: int = 8) -> str:
-    """An import's counts and, when rows failed, why (the first few, in the page's words)."""
-    counts = {k: d[k] for k in ("rows", "added", "existing", "failed")}
-    text = f"Imported: {json.dumps(counts)}"
+    """An import's counts in words and, when rows failed, why (the first few, in the page's
+    words). It was raw JSON (issue 54, 8)."""
+    text = (
+        f"Imported {d['rows']} row{'' if d['rows'] == 1 else 's'}: {d['added']} new "
+        f"sample{'' if d['added'] == 1 else 's'}, {d['existing']} already in the store, "
+        f"{d['failed']} not imported."
+    )
     errors = d.get("errors") or []
     if errors:
         lines = ["- " + md_text(e.replace(_ADD_CLI, "\0")).replace("\0", _ADD_PAGE) for e in errors[:shown]]

@@ -76,6 +76,16 @@ class InspectTab:
     viewer_html: gr.HTML
 
 
+#: The Inspect status after a refusal (its reason is in the toast): nothing was stored.
+NOT_INSPECTED = (
+    "Not inspected, nothing stored: fix what the message said and press *Inspect this pair* again."
+)
+#: What an empty Inspect tab tells a new operator to do first (issue 54, 9).
+FIRST_STEPS = (
+    "**First steps:** 1. give the part's *RGB image* and its *Tactile image* (upload, paste, or "
+    "open *Tactile sensor* below to capture a press); 2. type the part's number in *Part*; "
+    "3. press *Inspect this pair*, then ask about it in the chat or with the quick buttons."
+)
 #: How often the live view shows the press while *Capture press* records it.
 PRESS_PREVIEW_S = 0.4
 DEPTH_LABEL = "Depth (mm)"
@@ -130,7 +140,7 @@ def _layout() -> InspectTab:
             sensor = _sensor_panel()
             part = gr.Textbox(label="Part", placeholder="part number or name (optional)")
             inspect_btn = gr.Button("Inspect this pair", elem_id="inspect-btn", variant="primary")
-            status = gr.Markdown(elem_id="inspect-status")
+            status = gr.Markdown(FIRST_STEPS, elem_id="inspect-status")
             verdict = gr.HTML(label="Verdict", elem_id="verdict")
         with gr.Column(scale=2):
             chat = gr.Chatbot(
@@ -148,7 +158,10 @@ def _layout() -> InspectTab:
                 elem_id="question", label="Ask about the part", placeholder="Is it hard or soft?"
             )
             with gr.Accordion("Correct the last answer", open=False):
-                correct_label = gr.Dropdown(label="Right label", choices=[], allow_custom_value=False)
+                # The page keeps a dropdown's old value when its choices are emptied, and Gradio
+                # then refused the next Save with "Value: Scratch is not in the list of choices:
+                # []" (issue 54, 8): the value is checked against the answer's classes here.
+                correct_label = gr.Dropdown(label="Right label", choices=[], allow_custom_value=True)
                 correct_text = gr.Textbox(label="Or the right answer, in words")
                 correct_reason = gr.Textbox(label="Reason (optional)")
                 # A question read as the wrong task: a correction too, said in the audit.
@@ -197,13 +210,26 @@ def _layout() -> InspectTab:
     )
 
 
+#: What the sensor panel says when the station sees no video device (issue 54, 8: an empty list
+#: with no hint).
+NO_SENSOR = (
+    "No sensor found on this station: plug the GelSight Mini or DIGIT in and press *Refresh list*, "
+    "or type the path of a recording on the station (a video, or a folder of frames) and *Connect*."
+)
+
+
+def _sensor_hint(choices: list) -> str:
+    return "" if choices else NO_SENSOR
+
+
 def _sensor_panel() -> SensorPanel:
+    choices = _device_choices()
     with gr.Accordion("Tactile sensor", open=False, elem_id="sensor-panel"):
         with gr.Row():
             s_device = gr.Dropdown(
                 elem_id="sensor-device",
                 label="Sensor, or a recording to play (video file or image folder)",
-                choices=_device_choices(),
+                choices=choices,
                 allow_custom_value=True,
             )
             s_kind = gr.Dropdown(sensor_names(), value="gelsight_mini", label="Model", scale=0)
@@ -213,7 +239,7 @@ def _sensor_panel() -> SensorPanel:
             s_bg = gr.Button("Capture background", size="sm", elem_id="sensor-bg")
             s_press = gr.Button("Capture press", size="sm", elem_id="sensor-press")
         s_live = gr.Checkbox(label="Live depth preview", elem_id="sensor-live")
-        s_status = gr.Markdown(elem_id="sensor-status")
+        s_status = gr.Markdown(_sensor_hint(choices), elem_id="sensor-status")
         s_preview = gr.Image(label="Live depth", interactive=False, height=220, elem_id="sensor-preview")
         s_timer = gr.Timer(0.5, active=False)
     return SensorPanel(
@@ -241,7 +267,9 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
     p, background, tactile, clip = tab.sensor, tab.background, tab.tactile, tab.clip
 
     def on_refresh():
-        return gr.update(choices=_device_choices())
+        choices = _device_choices()
+        found = f"{len(choices)} sensor{'' if len(choices) == 1 else 's'} found." if choices else NO_SENSOR
+        return gr.update(choices=choices), found
 
     def on_connect(source, kind, request: gr.Request):
         try:
@@ -340,7 +368,7 @@ def _wire_sensor(demo: gr.Blocks, station: Station, sensors: SensorRegistry, tab
         back = " (reconnected)" if sess.reconnects else ""
         return img, f"Live: {html.escape(sess.describe)}, frame {sess.frames}{back}."
 
-    p.refresh.click(on_refresh, None, p.device, api_name=False)
+    p.refresh.click(on_refresh, None, [p.device, p.status], api_name=False)
     p.connect.click(on_connect, [p.device, p.kind], p.status, api_name=False)
     p.background.click(on_background, None, [background, p.status], api_name=False, show_progress_on=p.status)
     # Inspect waits for the capture (issue 54, 4: pressed at once it stored the pair before
@@ -389,6 +417,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         tab.correct_status,
     ]
     cleared_form = (gr.update(choices=[], value=None), "", "", None, "")
+    status_at = next(i for i, c in enumerate(panels) if c is tab.status)
 
     def on_inspect(rgb, tac, bg, press, part_name, request: gr.Request):
         # The images arrive as Gradio sent them (preprocess=False): checked from their headers
@@ -426,6 +455,13 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         # runs retires that inspection when it lands, instead of being overtaken by it.
         concurrency_id="inspection",
         concurrency_limit=1,
+    ).failure(  # the refusal was said in a toast; the status says where that leaves the operator
+        # (a red "Error" stayed over it until the next upload: issue 54, 8)
+        lambda: NOT_INSPECTED,
+        None,
+        tab.status,
+        api_name=False,
+        queue=False,
     )
 
     # A file that is not an image is refused as it arrives, with its reason; Gradio would
@@ -439,8 +475,10 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         # verdict and views about the old one go, and questions wait for Inspect. The
         # inspected part's press goes with it (a new clip, image or capture is another part).
         no_player = gr.update(value=None, visible=False)
-        if ins is None:
-            return (*(gr.update(),) * (len(panels) + 1), no_player)
+        if ins is None:  # nothing inspected yet: the status says what the images allow
+            out = [gr.update()] * (len(panels) + 1)
+            out[status_at] = _ready_words(rgb, tac)
+            return (*out, no_player)
         if ins.sources and _sources(rgb, tac, bg, press) == ins.sources:
             # The change of the very files it was made from, landing after Inspect (a captured
             # press's images, Inspect pressed as they arrived: issue 54, 4): nothing is new.
@@ -469,6 +507,18 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
             preprocess=False,  # the files as the page holds them, to compare with Inspect's
             concurrency_id="inspection",
         )
+
+
+def _ready_words(rgb, tactile) -> str:
+    """The Inspect status before anything is inspected: the first steps, or what Inspect will
+    read from the images given."""
+    if rgb and tactile:
+        return "Ready: press *Inspect this pair*."
+    if rgb:
+        return "Ready to inspect by sight alone: a *Tactile image* adds touch (hardness reads it)."
+    if tactile:
+        return "Ready to inspect by touch alone: an *RGB image* adds sight (material reads it)."
+    return FIRST_STEPS
 
 
 def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
@@ -512,11 +562,14 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
                     ins.turn_at[len(messages) - 1] = len(ins.turns) - 1
                     ins.turns[-1]["shown"] = messages[-1]["content"]  # for a correction made by editing
                     classes = station._classes(ans.task) or []
+                    # An answer outside a closed set (the sorter's, a description) has no right
+                    # label to pick: Gradio said "Value: Normal is not in the list of choices:
+                    # []" when the dropdown was given one anyway (issue 54, 8).
                     yield (
                         messages,
                         ins,
                         gr.update(value="", interactive=True),
-                        gr.update(choices=classes, value=ans.label),
+                        gr.update(choices=classes, value=ans.label if ans.label in classes else None),
                         *fresh,
                     )
         except USER_ERRORS as exc:
@@ -556,6 +609,16 @@ def _wire_corrections(station: Station, state: gr.State, tab: InspectTab) -> Non
             _fail(exc)
         turn = ins.turns[-1]
         text = (text or "").strip()
+        if label and label not in (turn["classes"] or ()):
+            # A value the page kept from an earlier answer, or typed: not this answer's class.
+            # Beside written words, or for an answer with no classes, it is no label at all.
+            if turn["classes"] and not text:
+                _fail(
+                    VitaTouchError(
+                        f"{label!r} is not a class of this {turn['task']} answer: pick one from the list"
+                    )
+                )
+            label = None
         answer = text or (label or "")
         # The dropdown starts at the model's own answer: with a written answer it labels the
         # sample only when the operator changed it (or wrote a class), so a text-only

@@ -78,6 +78,36 @@ def build(station: Station, *, sensor_registry: SensorRegistry | None = None) ->
     return demo
 
 
+#: A login that ended while the page was open (logged out in another tab, idle or past its
+#: lifetime, revoked) answered every click with a toast of ``HTTP 401: {"detail": ...}`` and a
+#: bare "Error" (issue 54, 6): the page's calls go through ``window.fetch``, so the first one the
+#: station refuses as not logged in takes the page to the login instead.
+SESSION_JS = """
+() => {
+  if (window.__vitatouchSession) return;
+  window.__vitatouchSession = true;
+  const plain = window.fetch.bind(window);
+  window.fetch = async (...args) => {
+    const res = await plain(...args);
+    if (res.status === 401) {
+      const target = args[0] && args[0].url ? args[0].url : String(args[0]);
+      const url = new URL(target, window.location.href);
+      if (url.origin === window.location.origin && url.pathname !== '/login') {
+        window.location.replace('/?login=ended');
+      }
+    }
+    return res;
+  };
+}
+"""
+
+
+def page_js() -> str:
+    """The page's one script (Gradio takes one function): the Review tab's keyboard shortcuts,
+    and the way back to the login when it has ended."""
+    return f"() => {{ ({SHORTCUTS_JS.strip()})(); ({SESSION_JS.strip()})(); }}"
+
+
 def _engineer_tabs(station: Station):
     def engineer_tabs(request: gr.Request):
         try:
@@ -96,7 +126,7 @@ def _who(station: Station):
         try:
             user = station.access.user(name)
         except VitaTouchError:
-            return '<a href="/login">Log in</a>'
+            return '<a href="/">Log in</a>'
         return (
             f"Logged in as <b>{html.escape(user.name)}</b> ({html.escape(user.role)}) · "
             '<a href="/logout" id="logout">Log out</a>'
@@ -160,7 +190,7 @@ def launch(
         # Pages are served inline only from here (3D views); everything else a user might name
         # is refused or sent as a download by Gradio's file route, behind the same login.
         allowed_paths=[str(_views_dir(station))],
-        js=SHORTCUTS_JS,
+        js=page_js(),
         footer_links=["api"],
         ssr_mode=False,
         auth_message="VitaTouch Workstation: log in with your station account.",

@@ -12,7 +12,12 @@ from storage.repository import SampleFilter
 from vitatouch.errors import VitaTouchError
 
 _FEEDBACK = {1: "like", -1: "dislike"}
-QUEUE_COLUMNS = ["turn", "sample", "task", "answer", "confidence", "input", "feedback"]
+#: The queue's columns: the short ones first, the answer (cut to :data:`ANSWER_CHARS`) last, so
+#: confidence, input and feedback are on screen however long the answers (issue 54, 8); the
+#: first column marks the item shown above the table.
+QUEUE_COLUMNS = ["", "turn", "sample", "task", "confidence", "input", "feedback", "answer"]
+ANSWER_CHARS = 60
+CURRENT = "▶"
 #: How the queue names a turn's pair: unlike what the model learnt, like it, or not judged.
 _INPUT = {False: "unfamiliar", True: "familiar", None: "-"}
 
@@ -27,6 +32,12 @@ SHORTCUTS_JS = """
   });
 }
 """
+
+
+def _cut(text: str, n: int = ANSWER_CHARS) -> str:
+    """An answer as the queue's table shows it: one line, at most ``n`` characters."""
+    words = " ".join(str(text).split())
+    return words if len(words) <= n else words[: n - 1].rstrip() + "…"
 
 
 def build_review_tab(station: Station) -> None:
@@ -54,8 +65,20 @@ def build_review_tab(station: Station) -> None:
             like_btn = gr.Button("Like (l)", elem_id="review-like", size="sm")
             dislike_btn = gr.Button("Dislike (d)", elem_id="review-dislike", size="sm")
         queue_pos = gr.State(-1)  # the first "Next" shows the first item
-        queue_item = gr.Markdown()
-        queue_table = gr.Dataframe(pd.DataFrame(columns=QUEUE_COLUMNS), label="Queue", interactive=False)
+        with gr.Row():
+            queue_item = gr.Markdown(elem_id="review-item")
+            # The pair the answer is about, beside it: an answer is judged with its images.
+            queue_pics = gr.Gallery(
+                label="The item's pair (RGB | touch)", columns=2, height=140, scale=0, min_width=240,
+                elem_id="review-pics",
+            )  # fmt: skip
+        queue_table = gr.Dataframe(
+            pd.DataFrame(columns=QUEUE_COLUMNS),
+            label="Queue",
+            interactive=False,
+            wrap=True,
+            elem_id="review-queue",
+        )
 
     def on_browse(part_name, set_name, operator, since, request: gr.Request):
         when = _date(since)
@@ -95,9 +118,18 @@ def build_review_tab(station: Station) -> None:
         except USER_ERRORS as exc:
             _fail(exc)
         if not items:
-            return 0, "The queue is empty.", pd.DataFrame(columns=QUEUE_COLUMNS)
+            return 0, "The queue is empty.", [], pd.DataFrame(columns=QUEUE_COLUMNS)
         pos = max(0, min(len(items) - 1, pos + step))
         t = items[pos]
+        try:
+            sample = station.store.get_sample(t.sample_id)
+            pics = [
+                (img, f"#{t.sample_id} {what}")
+                for sha, what in ((sample.rgb_sha, "RGB"), (sample.tactile_sha, "touch"))
+                if (img := station.thumbnail(sha, size=160)) is not None
+            ]
+        except USER_ERRORS:  # a sample gone since: the answer is still shown
+            pics = []
         md = (
             f"**{pos + 1}/{len(items)}** · sample {t.sample_id} · turn {t.id} · *{md_text(t.question)}* → "
             f"**{md_text(t.answer)}** (confidence {_pct(t.confidence) or '-'}, "
@@ -107,18 +139,20 @@ def build_review_tab(station: Station) -> None:
         df = pd.DataFrame(
             [
                 {
+                    "": CURRENT if i == pos else "",
                     "turn": x.id,
                     "sample": x.sample_id,
                     "task": x.task,
-                    "answer": x.answer,
-                    "confidence": None if x.confidence is None else round(x.confidence, 3),
+                    "confidence": _pct(x.confidence) or "-",
                     "input": _INPUT[x.familiar],
-                    "feedback": _FEEDBACK.get(x.feedback),
+                    "feedback": _FEEDBACK.get(x.feedback, "-"),
+                    "answer": _cut(x.answer),
                 }
-                for x in items
-            ]
+                for i, x in enumerate(items)
+            ],
+            columns=QUEUE_COLUMNS,
         )
-        return pos, md, df
+        return pos, md, pics, df
 
     def on_next(p, request: gr.Request):
         return on_queue(p, 1, request)
@@ -154,8 +188,9 @@ def build_review_tab(station: Station) -> None:
     def on_dislike_item(p, request: gr.Request):
         return _rate(p, False, request)
 
-    review_tab.select(on_review_tab, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
-    like_btn.click(on_like_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
-    dislike_btn.click(on_dislike_item, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
-    next_btn.click(on_next, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
-    prev_btn.click(on_prev, [queue_pos], [queue_pos, queue_item, queue_table], api_name=False)
+    queue_outputs = [queue_pos, queue_item, queue_pics, queue_table]
+    review_tab.select(on_review_tab, [queue_pos], queue_outputs, api_name=False)
+    like_btn.click(on_like_item, [queue_pos], queue_outputs, api_name=False)
+    dislike_btn.click(on_dislike_item, [queue_pos], queue_outputs, api_name=False)
+    next_btn.click(on_next, [queue_pos], queue_outputs, api_name=False)
+    prev_btn.click(on_prev, [queue_pos], queue_outputs, api_name=False)

@@ -426,3 +426,24 @@ def test_a_new_label_set_or_a_class_in_other_letters_is_asked_for_not_made(stati
     assert station.store.label_set("defect").classes == ("Chatter mark",)
     station.add_class("eve", "surface_v2", "Pitted", new_set=True)  # asked for: made
     assert "surface_v2" in [ls.name for ls in station.store.label_sets()]
+
+
+def test_a_background_of_another_sensor_is_said_with_the_verdict_and_its_own_is_not(station):
+    """Issue 54, 8: the Inspect tab kept the background slot for the next part, and a real billet
+    was read against a VitaSim background. The verdict (page and robot) now says to check it; the
+    sensor's own frame at rest says nothing. Nothing is refused: the operator may know better."""
+    from tests.realdata import REAL
+
+    taxim, digit = REAL / "taxim_ball_presses", REAL / "digit_background"
+    own = station.start(
+        "ana", None, str(taxim / "press_00.png"), background_path=str(taxim / "background_f0.png")
+    )
+    assert own.warnings == [] and station.verdict("ana", own)["warnings"] == []
+    other = station.start(
+        "ana", None, str(taxim / "press_00.png"), background_path=str(digit / "bg_digit_240_320.jpg")
+    )
+    (said,) = station.verdict("ana", other)["warnings"]
+    assert "another sensor's" in said and "capture the background again" in said and "\n" not in said
+    from app.ui.common import _verdict_html
+
+    assert "Check the images: the tactile background differs" in _verdict_html(station.verdict("ana", other))

@@ -24,15 +24,21 @@ def test_review_queue_steps_likes_and_dislikes(demo_station, tmp_path):
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     turns = [station.ask("ana", ins, q)[1] for q in ("Is it hard or soft?", "Is it smooth or rough?")]
     req = SimpleNamespace(username="ana", session_hash="s")
-    pos, item, table = handler(demo, "on_review_tab")(-1, req)  # opening the tab shows the first
+    pos, item, pics, table = handler(demo, "on_review_tab")(-1, req)  # opening the tab shows the first
     assert pos == 0 and item.startswith("**1/2**") and len(table) == 2
+    # Issue 54, 8: the item's pair beside it, the item marked in the table, and the short
+    # columns before the answer (they were off-screen behind long answers).
+    assert [caption for _, caption in pics] == [f"#{ins.sample_id} RGB", f"#{ins.sample_id} touch"]
+    assert list(table[""]) == ["▶", ""] and list(table.columns)[-1] == "answer"
+    assert all(len(a) <= 60 for a in table["answer"]) and table["confidence"].iloc[0].endswith("%")
     assert handler(demo, "on_review_tab")(pos, req)[0] == pos  # and does not step on
-    pos, _, table = handler(demo, "on_next")(-1, req)
+    pos, _, _, table = handler(demo, "on_next")(-1, req)
     assert pos == 0 and len(table) == 2
     first = int(table.iloc[0]["turn"])
-    pos, _, table = handler(demo, "on_like_item")(pos, req)
+    assert list(handler(demo, "on_next")(pos, req)[3][""]) == ["", "▶"]  # the mark follows
+    pos, _, _, table = handler(demo, "on_like_item")(pos, req)
     assert first not in set(table["turn"])  # a liked answer leaves the queue
-    pos, _, table = handler(demo, "on_dislike_item")(pos, req)
+    pos, _, _, table = handler(demo, "on_dislike_item")(pos, req)
     other = next(t for t in turns if t != first)
     assert station.store.get_turn(other).feedback == -1
     with pytest.raises(Exception, match="please log in"):
@@ -47,10 +53,10 @@ def test_a_dislike_moves_the_review_cursor_on_not_back(demo_station, tmp_path):
     for q in ("Is it hard or soft?", "Is it smooth or rough?", "Is it hard?"):
         station.ask("ana", ins, q)
     req = SimpleNamespace(username="ana", session_hash="s")
-    pos, _, table = handler(demo, "on_review_tab")(-1, req)
+    pos, _, _, table = handler(demo, "on_review_tab")(-1, req)
     order = [int(t) for t in table["turn"]]
-    pos, _, _ = handler(demo, "on_next")(pos, req)  # the second item
-    pos, item, table = handler(demo, "on_dislike_item")(pos, req)
+    pos, _, _, _ = handler(demo, "on_next")(pos, req)  # the second item
+    pos, item, _, table = handler(demo, "on_dislike_item")(pos, req)
     assert f"turn {order[2]}" in item  # the third, next in line
     assert int(table.iloc[0]["turn"]) == order[1]  # the disliked one went first
 
@@ -117,11 +123,16 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     assert (
         len(out) == 1 and out[0][0] == [] and out[0][2]["value"] == "Is it hard or soft?"
     )  # kept to ask again
-    # Nothing inspected yet: nothing changes.
-    assert all(
-        isinstance(v, dict)
-        for v in handler(demo, "on_new_images")(None, "", None, None, None, None, None)[:-1]
-    )
+    # Nothing inspected yet: nothing changes but the status, which says what to do next
+    # (issue 54, 9: a first-step hint on an empty Inspect tab).
+    from app.ui.inspect_tab import FIRST_STEPS
+
+    empty = handler(demo, "on_new_images")(None, "", None, None, None, None, None)
+    assert empty[2] == FIRST_STEPS and all(isinstance(v, dict) for i, v in enumerate(empty[:-1]) if i != 2)
+    one = handler(demo, "on_new_images")(None, "", "rgb.png", None, None, None, None)
+    assert one[2].startswith("Ready to inspect by sight alone")
+    both = handler(demo, "on_new_images")(None, "", "rgb.png", "touch.png", None, None, None)
+    assert both[2] == "Ready: press *Inspect this pair*."
 
 
 def test_new_images_clear_the_part_field_still_naming_the_inspected_part(demo_station, tmp_path):
@@ -242,13 +253,14 @@ def test_an_import_says_why_rows_failed_and_can_add_new_classes(demo_station, tm
     (src / "manifest.csv").write_text("\n".join(rows) + "\n")
     eve = SimpleNamespace(username="eve", session_hash="e")
     out = handler(demo, "on_import")("folder", str(src / "manifest.csv"), False, eve)
-    assert '"added": 1' in out and '"failed": 3' in out
+    # In words, not raw JSON (issue 54, 8).
+    assert out.startswith("Imported 4 rows: 1 new sample, 0 already in the store, 3 not imported.")
     assert "Rows not imported:" in out and "unknown class 'Crack'" in out and "tick *Add new classes*" in out
     # The rows' words are escaped as Markdown (a name from a CSV is text): as the page shows them.
     shown = out.replace("\\", "")
     assert "missing.png" in shown and "--add-classes" not in shown
     out = handler(demo, "on_import")("folder", str(src / "manifest.csv"), True, eve)
-    assert '"added": 2' in out and '"failed": 1' in out
+    assert "2 new samples, 1 already in the store, 1 not imported." in out
     assert "Crack" in station.store.label_set("defect").classes
 
 
@@ -354,6 +366,27 @@ def test_a_written_correction_does_not_confirm_the_label_it_corrects(demo_statio
     assert station.store.corrections(ins.turns[-1]["id"])[-1].new_label == other
     correct(other, "it gives", "", last[0], ins, req)  # the box changed: its class
     assert station.store.corrections(ins.turns[-1]["id"])[-1].new_label == other
+
+
+def test_a_label_the_page_kept_from_another_answer_is_no_label_and_no_raw_gradio_error(
+    demo_station, tmp_path
+):
+    """Issue 54, 8: the page kept the Right-label box's value when its choices were emptied, and
+    Gradio refused the next Save with "Value: Scratch is not in the list of choices: []". The
+    box takes any value now, and the handler judges it against the answer's own classes."""
+    demo, station = demo_station
+    page_box = next(b for b in demo.blocks.values() if getattr(b, "label", None) == "Right label")
+    assert page_box.allow_custom_value  # Gradio no longer refuses a value before the handler
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    req = SimpleNamespace(username="ana", session_hash="s")
+    *_, last = handler(demo, "on_ask")("Is it hard or soft?", [], ins, req)
+    correct = handler(demo, "on_correct")
+    with pytest.raises(Exception, match="'Scratch' is not a class of this hardness answer: pick one"):
+        correct("Scratch", "", "", last[0], ins, req)
+    assert not station.store.corrections(ins.turns[-1]["id"])
+    correct("Scratch", "squashes under a finger", "", last[0], ins, req)  # words: the box is ignored
+    c = station.store.corrections(ins.turns[-1]["id"])[-1]
+    assert c.new_answer == "squashes under a finger" and c.new_label is None
 
 
 def test_an_edited_question_is_put_back(demo_station, tmp_path):
@@ -657,3 +690,42 @@ def test_a_press_of_one_frame_is_not_said_to_play_slowed(tmp_path, monkeypatch):
     assert still["visible"] is True and "played at" not in still["label"]
     press = _clip_view(Inspection(clip=Clip(np.repeat(frames, 8, axis=0), fps=25.0)))
     assert "played at 0.16x" in press["label"]
+
+
+def test_the_adapter_id_is_typed_or_picked_from_the_table_and_never_shows_zero(demo_station):
+    """Issue 54, 8: the id box was a number box showing 0 (no adapter has id 0). It takes the
+    id as typed ("3", "#3"), refuses an empty or zero one in one line, and a click on a row of
+    the runs table fills it in."""
+    demo, station = demo_station
+    good = tiny_adapter(station, "good", metrics={"accuracy": 0.9, "n": 100})
+    eve = SimpleNamespace(username="eve", session_hash="s")
+    for typed in (f" {good} ", f"#{good}"):
+        msg, _ = handler(demo, "on_activate")(typed, False, eve)
+        assert msg == "Active adapter: good"
+    for empty in ("", None, "0", "three"):
+        with pytest.raises(Exception, match="give the adapter id from the table"):
+            handler(demo, "on_activate")(empty, False, eve)
+    from app.ui.adapt_tab import RUN_COLUMNS
+
+    row = [None] * len(RUN_COLUMNS)
+    row[RUN_COLUMNS.index("adapter id")] = float(good)  # as the table sends a number back
+    assert handler(demo, "on_pick_row")(SimpleNamespace(row_value=row)) == str(good)
+    row[RUN_COLUMNS.index("adapter id")] = None  # a run that made no adapter: the box stays
+    assert handler(demo, "on_pick_row")(SimpleNamespace(row_value=row)) != str(good)
+
+
+def test_the_labels_tab_picks_a_sample_from_the_newest_of_a_part(demo_station, tmp_path):
+    """Issue 54, 9: Labels took a typed sample id only. The newest samples (of a part where one
+    is given) are shown with their part and labels; a click gives the id to label."""
+    demo, station = demo_station
+    a1 = station.start("ana", png(tmp_path / "a1.png", 1), None, part="A-1").sample_id
+    b1 = station.start("ana", png(tmp_path / "b1.png", 2), None, part="B-7").sample_id
+    a2 = station.start("ana", None, png(tmp_path / "a2.png", 3), part="A-1").sample_id
+    ana = SimpleNamespace(username="ana", session_hash="s")
+    pics, ids = handler(demo, "on_recent")("", ana)
+    assert ids[:3] == [a2, b1, a1] and pics[0][1].startswith(f"#{a2} A-1")  # newest first
+    pics, ids = handler(demo, "on_recent")(" A-1 ", ana)
+    assert ids == [a2, a1] and all("A-1" in caption for _, caption in pics)
+    assert pics[0][0] is not None  # a touch alone still has a picture
+    assert handler(demo, "on_pick")(ids, SimpleNamespace(index=1)) == a1
+    assert handler(demo, "on_recent")("no such part", ana) == ([], [])

@@ -38,3 +38,23 @@ def test_familiarity_bench_reports_each_real_set_and_the_adapted_rows(
     done = [a for a in r["after_adapting_on_billets"] if "skipped" not in a]
     assert done and all(0 <= a["held_out_familiar"] <= 1 for a in done)
     assert r["judge_ms_p50"] > 0 and "| real set |" in r["markdown"]
+    srt = r["sorting_new_objects"]  # the test preset ships no defect adapter: said, not counted
+    assert srt.get("skipped") or srt["defective"] > 0, srt
+    assert "Sorting the new objects" in r["markdown"]
+
+
+def test_the_sorting_tally_counts_the_defective_parts_passed_and_whether_a_flag_warned():
+    """Issue 54, 7b: a dented polypropylene part read "NORMAL 4%, pass" and was not flagged."""
+    outcomes = [
+        {"defective": True, "sort": familiarity.PASS, "familiar": True, "material": "polypropylene"},
+        {"defective": True, "sort": "reject bin", "familiar": True, "material": "polypropylene"},
+        {"defective": True, "sort": "hold for manual inspection", "familiar": False, "material": "oak"},
+        {"defective": False, "sort": "reject bin", "familiar": True, "material": "oak"},
+        {"defective": False, "sort": familiarity.PASS, "familiar": True, "material": "oak"},
+    ]
+    t = familiarity.tally_sorting(outcomes)
+    assert (t["defective"], t["defective_passed"], t["defective_passed_unflagged"]) == (3, 1, 1)
+    assert t["defective_passed_share"] == round(1 / 3, 4) and t["normal_rejected"] == 1
+    assert (t["held"], t["held_unfamiliar"]) == (1, 1)
+    assert t["misses_by_material"] == {"polypropylene": {"passed": 1, "of": 2}}
+    assert familiarity.tally_sorting([])["defective_passed_share"] is None

@@ -28,6 +28,25 @@ from vitatouch.tactile.calibration import colour_difference, remove_markers
 GAIN = 3.0
 
 
+#: Median grey levels by which a touch may differ from its background over the whole gel before
+#: the background is taken for another sensor's or another set-up's. A frame at rest of the same
+#: sensor differs by a few where nothing presses, most of the gel under any press: on 194 real
+#: GelSight Mini presses (PhysiCLeAR) at most 5 from their own frames at rest and 18 from another
+#: session's; a simulated GelSight Mini's frame at rest is 50 to 76 from real frames (measured
+#: 2026-12-25, docs/tactile.md#the-background).
+REST_MISMATCH = 25.0
+
+
+def rest_mismatch(image: np.ndarray, background: np.ndarray) -> float:
+    """The median over the frame of how far ``image`` is from ``background`` (grey levels, the
+    mean over colours; the background resized to the image): a few for a frame at rest of the
+    same sensor, tens for another sensor's (:data:`REST_MISMATCH`)."""
+    if background.shape[:2] != image.shape[:2]:
+        background = cv2.resize(background, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_AREA)
+    change = np.abs(image.astype(np.float32) - background.astype(np.float32)).mean(axis=2)
+    return float(np.median(change))
+
+
 def estimate_background(image: np.ndarray) -> np.ndarray:
     """An estimate of the flat-gel frame (uint8 RGB, no marker dots) from a frame with a press.
 
