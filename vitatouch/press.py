@@ -276,12 +276,13 @@ def contact_features(frame: np.ndarray | None, background: np.ndarray | None) ->
     (:data:`CONTACT_FEATURES`): the logs of the change's mean, spread, 90th and 99th percentiles
     (grey levels), the share of the frame changed by more than each of
     :data:`CONTACT_LEVELS`, and the shape of the imprint where it is in contact (its sharpness
-    and its colours' shift, :func:`_shape_features`). How hard the part is shows in how deep and sharp its imprint is under a
-    press (GelSight's classic hardness cue): a real hand-held press of a sponge changes a few grey
-    levels over the whole window, of a ruler's edge tens in a line. Without a background one is
-    estimated from the frame (:func:`vitatouch.tactile.difference.estimate_background`, as the
-    model does), which takes part of a broad, soft imprint for the gel: give the sensor's frame
-    at rest where there is one. None without a frame."""
+    and its colours' shift, :func:`_shape_features`). How hard the part is shows in how deep and
+    sharp its imprint is under a press (GelSight's classic hardness cue): a real hand-held press
+    of a sponge changes a few grey levels over the whole window, of a ruler's edge tens in a
+    line. Without a background one is estimated from the frame
+    (:func:`vitatouch.tactile.difference.estimate_background`, as the model does), which takes
+    part of a broad, soft imprint for the gel: give the sensor's frame at rest where there is
+    one. None without a frame."""
     if frame is None:
         return None
     if background is None:

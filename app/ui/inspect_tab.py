@@ -416,7 +416,13 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         tab.correct_task,
         tab.correct_status,
     ]
-    cleared_form = (gr.update(choices=[], value=None), "", "", None, "")
+
+    def cleared_form() -> tuple:
+        # Made fresh for every reply: Gradio takes "value" out of an update dict as it sends it,
+        # so a dict shared between replies clears the label once and never again (the stale
+        # "Value: Normal is not in the list of choices" of issue 54, 8).
+        return (gr.update(choices=[], value=""), "", "", None, "")
+
     status_at = next(i for i, c in enumerate(panels) if c is tab.status)
 
     def on_inspect(rgb, tac, bg, press, part_name, request: gr.Request):
@@ -442,7 +448,7 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         msg = f"Sample {ins.sample_id} stored{with_clip}; encoded in {ins.ctx.encode_ms:.0f} ms."
         depth = gr.update(value=depth, label=label)
         ins.sources = _sources(rgb, tac, bg, press)
-        return ins, [], msg, _verdict_html(v), depth, html3d, *cleared_form, _clip_view(ins)
+        return ins, [], msg, _verdict_html(v), depth, html3d, *cleared_form(), _clip_view(ins)
 
     tab.inspect_btn.click(
         on_inspect,
@@ -470,14 +476,15 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         component.upload(_checked_upload(what), component, component, preprocess=False, api_name=False)
     clip.upload(_checked_clip_upload("press clip"), clip, clip, preprocess=False, api_name=False)
 
-    def on_new_images(ins: Inspection | None, part_name, rgb, tac, bg, press, request: gr.Request):
+    def on_new_images(ins: Inspection | None, part_name, rgb, tac, bg, press, shown, request: gr.Request):
         # New images (uploaded, captured or cleared) are not the inspected part: the chat,
         # verdict and views about the old one go, and questions wait for Inspect. The
         # inspected part's press goes with it (a new clip, image or capture is another part).
         no_player = gr.update(value=None, visible=False)
         if ins is None:  # nothing inspected yet: the status says what the images allow
             out = [gr.update()] * (len(panels) + 1)
-            out[status_at] = _ready_words(rgb, tac)
+            if _is_ready_words(shown):  # what an earlier retirement said stays
+                out[status_at] = _ready_words(rgb, tac)
             return (*out, no_player)
         if ins.sources and _sources(rgb, tac, bg, press) == ins.sources:
             # The change of the very files it was made from, landing after Inspect (a captured
@@ -496,12 +503,12 @@ def _wire_inspection(station: Station, viewer, state: gr.State, tab: InspectTab)
         note = f"New images: press *Inspect this pair* (sample {ins.sample_id} was the last one)."
         if stale:
             note += f" The Part field held {ins.part}'s name: type this part's (again, for {ins.part})."
-        return None, [], note, "", None, "", *cleared_form, ("" if stale else gr.update()), no_player
+        return None, [], note, "", None, "", *cleared_form(), ("" if stale else gr.update()), no_player
 
     for component in (rgb, tactile, background, clip):
         component.change(
             on_new_images,
-            [state, tab.part, rgb, tactile, background, clip],
+            [state, tab.part, rgb, tactile, background, clip, tab.status],
             [*panels, tab.part, tab.clip_player],
             api_name=False,
             preprocess=False,  # the files as the page holds them, to compare with Inspect's
@@ -519,6 +526,13 @@ def _ready_words(rgb, tactile) -> str:
     if tactile:
         return "Ready to inspect by touch alone: an *RGB image* adds sight (material reads it)."
     return FIRST_STEPS
+
+
+def _is_ready_words(shown) -> bool:
+    """Whether the status shows :func:`_ready_words`' own line (a note about the last part, a
+    refusal or a stored sample is left to be read)."""
+    text = str(shown or "").strip()
+    return not text or text == FIRST_STEPS or text.startswith("Ready")
 
 
 def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
@@ -569,7 +583,7 @@ def _wire_questions(station: Station, state: gr.State, tab: InspectTab) -> None:
                         messages,
                         ins,
                         gr.update(value="", interactive=True),
-                        gr.update(choices=classes, value=ans.label if ans.label in classes else None),
+                        gr.update(choices=classes, value=ans.label if ans.label in classes else ""),
                         *fresh,
                     )
         except USER_ERRORS as exc:

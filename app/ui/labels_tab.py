@@ -29,19 +29,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
     """The Labels tab and its events; ``label_sets`` fills a label-set dropdown (the page's one
     handler, shared with the Adapt tab)."""
     with gr.Tab("Labels") as labels_tab:
-        # Samples are picked from the newest (of a part, where one is given) instead of typed by
-        # id (issue 54, 9); the id box stays for an id known from elsewhere.
-        with gr.Row():
-            p_part = gr.Textbox(label="Part (optional)", elem_id="label-pick-part", scale=2)
-            p_btn = gr.Button("Show the newest samples", elem_id="label-pick-btn", scale=1)
-        p_gallery = gr.Gallery(
-            label="Click a sample to label it",
-            columns=8,
-            height=200,
-            allow_preview=False,
-            elem_id="label-pick",
-        )
-        p_ids = gr.State([])
+        picker = _picker_ui()
         with gr.Row():
             l_sample = gr.Number(elem_id="label-sample", label="Sample id", precision=0)
             l_set = gr.Dropdown(elem_id="label-set", label="Label set", choices=[], allow_custom_value=True)
@@ -77,38 +65,7 @@ def build_labels_tab(station: Station, label_sets) -> None:
             pd.DataFrame(columns=AUDIT_COLUMNS), elem_id="audit-table", interactive=False, wrap=True
         )
 
-    def on_recent(part_name, request: gr.Request):
-        part_name = (part_name or "").strip()
-        try:
-            page = station.samples(_user(request), SampleFilter(part=part_name or None), per_page=PICK_SHOWN)
-        except USER_ERRORS as exc:
-            _fail(exc)
-        pics, ids = [], []
-        for smp in page.items:
-            img = station.thumbnail(smp.rgb_sha) if smp.rgb_sha else None
-            if img is None:
-                img = station.thumbnail(smp.tactile_sha)
-            if img is None:
-                continue
-            labels = ", ".join(f"{k}={v}" for k, v in smp.labels.items())
-            pics.append((img, f"#{smp.id} {smp.part or '(no part)'}" + (f" · {labels}" if labels else "")))
-            ids.append(smp.id)
-        if not ids:
-            gr.Info(
-                f"No samples of part {part_name} yet."
-                if part_name
-                else "No samples yet: inspect a part first."
-            )
-        return pics, ids
-
-    def on_pick(ids, evt: gr.SelectData):
-        i = evt.index if isinstance(evt.index, int) else (evt.index or [None])[0]
-        return ids[i] if isinstance(i, int) and 0 <= i < len(ids) else gr.update()
-
-    p_btn.click(on_recent, [p_part], [p_gallery, p_ids], api_name=False)
-    p_part.submit(on_recent, [p_part], [p_gallery, p_ids], api_name=False)
-    labels_tab.select(on_recent, [p_part], [p_gallery, p_ids], api_name=False)
-    p_gallery.select(on_pick, [p_ids], l_sample, api_name=False, queue=False)
+    _wire_picker(station, picker, labels_tab, l_sample)
 
     def on_set_choice(name, request: gr.Request):
         try:
@@ -227,3 +184,59 @@ def build_labels_tab(station: Station, label_sets) -> None:
         api_name=False,
         show_progress_on=audit_note,
     )
+
+
+def _picker_ui() -> tuple:
+    """The sample picker's components: (part box, button, gallery, the ids it shows)."""
+    # Samples are picked from the newest (of a part, where one is given) instead of typed by
+    # id (issue 54, 9); the id box stays for an id known from elsewhere.
+    with gr.Row():
+        p_part = gr.Textbox(label="Part (optional)", elem_id="label-pick-part", scale=2)
+        p_btn = gr.Button("Show the newest samples", elem_id="label-pick-btn", scale=1)
+    p_gallery = gr.Gallery(
+        label="Click a sample to label it",
+        columns=8,
+        height=200,
+        allow_preview=False,
+        elem_id="label-pick",
+    )
+    return p_part, p_btn, p_gallery, gr.State([])
+
+
+def _wire_picker(station: Station, picker: tuple, labels_tab, l_sample) -> None:
+    """The picker's events: the newest samples shown when the tab opens or a part is given; a
+    click puts the sample's id in ``l_sample``."""
+    p_part, p_btn, p_gallery, p_ids = picker
+
+    def on_recent(part_name, request: gr.Request):
+        part_name = (part_name or "").strip()
+        try:
+            page = station.samples(_user(request), SampleFilter(part=part_name or None), per_page=PICK_SHOWN)
+        except USER_ERRORS as exc:
+            _fail(exc)
+        pics, ids = [], []
+        for smp in page.items:
+            img = station.thumbnail(smp.rgb_sha) if smp.rgb_sha else None
+            if img is None:
+                img = station.thumbnail(smp.tactile_sha)
+            if img is None:
+                continue
+            labels = ", ".join(f"{k}={v}" for k, v in smp.labels.items())
+            pics.append((img, f"#{smp.id} {smp.part or '(no part)'}" + (f" · {labels}" if labels else "")))
+            ids.append(smp.id)
+        if not ids:
+            gr.Info(
+                f"No samples of part {part_name} yet."
+                if part_name
+                else "No samples yet: inspect a part first."
+            )
+        return pics, ids
+
+    def on_pick(ids, evt: gr.SelectData):
+        i = evt.index if isinstance(evt.index, int) else (evt.index or [None])[0]
+        return ids[i] if isinstance(i, int) and 0 <= i < len(ids) else gr.update()
+
+    p_btn.click(on_recent, [p_part], [p_gallery, p_ids], api_name=False)
+    p_part.submit(on_recent, [p_part], [p_gallery, p_ids], api_name=False)
+    labels_tab.select(on_recent, [p_part], [p_gallery, p_ids], api_name=False)
+    p_gallery.select(on_pick, [p_ids], l_sample, api_name=False, queue=False)

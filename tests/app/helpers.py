@@ -166,7 +166,7 @@ def play_recording_as_sensor(page, recording: str) -> None:
     frames) as the sensor, capture its background and a press, and turn the live depth on."""
     from playwright.sync_api import expect
 
-    page.get_by_text("Tactile sensor").click()
+    page.locator("#sensor-panel").get_by_text("Tactile sensor", exact=True).click()
     expect(page.locator("#sensor-device input")).to_be_visible(timeout=60_000)
     page.locator("#sensor-device input").fill(recording)
     page.locator("#sensor-device input").press("Enter")

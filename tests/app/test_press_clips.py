@@ -432,7 +432,7 @@ def test_a_clip_uploaded_in_inspect_plays_beside_the_depth_view(tmp_path, test_c
             page.wait_for_timeout(1200)
             page.screenshot(path=str(shots / "press-clip-inspect.png"), full_page=True)
             # Capture press: the recording as the sensor; the clip and its deepest frame arrive.
-            page.get_by_text("Tactile sensor").click()
+            page.locator("#sensor-panel").get_by_text("Tactile sensor", exact=True).click()
             page.locator("#sensor-device input").fill(str(recording))
             page.locator("#sensor-device input").press("Enter")
             page.click("#sensor-connect")

@@ -105,15 +105,23 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     state, chat, note, verdict, depth, view, label, text, reason, meant, status, part, player = handler(
         demo, "on_new_images"
-    )(ins, "", None, None, None, None, SimpleNamespace(username="ana", session_hash="s"))
+    )(ins, "", None, None, None, None, "", SimpleNamespace(username="ana", session_hash="s"))
     assert player["visible"] is False  # the old part's press clip goes too
     assert isinstance(part, dict)  # no part was named: the field is left as it is
     assert state is None and chat == [] and verdict == "" and depth is None and view == ""
     assert "Inspect" in note and str(ins.sample_id) in note
     # The correction form goes with the part: the old part's words, reason and "Correction 1
     # saved" must not be saved against the next part's answer (issue: the operator's shift, 1).
-    assert label["choices"] == [] and label["value"] is None and text == reason == status == ""
+    assert label["choices"] == [] and label["value"] == "" and text == reason == status == ""
     assert meant is None
+    # Gradio takes "value" out of an update as it sends it: the next part's clearing must not be
+    # that same dict, emptied (the label of the part before stayed on the page, issue 54, 8).
+    label.pop("value")
+    again = station.start("ana", png(tmp_path / "r2.png", 3), png(tmp_path / "t2.png", 4))
+    cleared = handler(demo, "on_new_images")(
+        again, "", None, None, None, None, "", SimpleNamespace(username="ana", session_hash="s")
+    )
+    assert cleared[6]["value"] == ""
     out = list(
         handler(demo, "on_ask")(
             "Is it hard or soft?", [], state, SimpleNamespace(username="ana", session_hash="s")
@@ -127,12 +135,15 @@ def test_new_images_retire_the_inspected_part_and_questions_wait_for_inspect(
     # (issue 54, 9: a first-step hint on an empty Inspect tab).
     from app.ui.inspect_tab import FIRST_STEPS
 
-    empty = handler(demo, "on_new_images")(None, "", None, None, None, None, None)
+    empty = handler(demo, "on_new_images")(None, "", None, None, None, None, "", None)
     assert empty[2] == FIRST_STEPS and all(isinstance(v, dict) for i, v in enumerate(empty[:-1]) if i != 2)
-    one = handler(demo, "on_new_images")(None, "", "rgb.png", None, None, None, None)
+    one = handler(demo, "on_new_images")(None, "", "rgb.png", None, None, None, FIRST_STEPS, None)
     assert one[2].startswith("Ready to inspect by sight alone")
-    both = handler(demo, "on_new_images")(None, "", "rgb.png", "touch.png", None, None, None)
+    both = handler(demo, "on_new_images")(None, "", "rgb.png", "touch.png", None, None, one[2], None)
     assert both[2] == "Ready: press *Inspect this pair*."
+    # What the retirement of a part said (its Part field's name among it) is not written over.
+    kept = handler(demo, "on_new_images")(None, "", "rgb.png", "touch.png", None, None, note, None)
+    assert isinstance(kept[2], dict)
 
 
 def test_new_images_clear_the_part_field_still_naming_the_inspected_part(demo_station, tmp_path):
@@ -142,10 +153,10 @@ def test_new_images_clear_the_part_field_still_naming_the_inspected_part(demo_st
     req = SimpleNamespace(username="ana", session_hash="s")
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2), part=" obj0006 ")
     assert ins.part == "obj0006" and station.store.get_sample(ins.sample_id).part == "obj0006"
-    out = handler(demo, "on_new_images")(ins, "obj0006", None, None, None, None, req)
+    out = handler(demo, "on_new_images")(ins, "obj0006", None, None, None, None, "", req)
     assert out[-2] == "" and "held obj0006's name" in out[2]  # the field, the status line
     # A name typed since, for the new images, stays.
-    out = handler(demo, "on_new_images")(ins, "obj0011", None, None, None, None, req)
+    out = handler(demo, "on_new_images")(ins, "obj0011", None, None, None, None, "", req)
     assert isinstance(out[-2], dict) and "held" not in out[2]
 
 
@@ -157,11 +168,12 @@ def test_the_change_of_the_files_an_inspection_was_made_from_does_not_retire_it(
     ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
     ins.sources = ("/cache/r.png", "/cache/t.png", None, "/cache/press.zip")
     same = handler(demo, "on_new_images")(
-        ins, "", {"path": "/cache/r.png"}, {"path": "/cache/t.png"}, None, {"path": "/cache/press.zip"}, req
+        ins, "", {"path": "/cache/r.png"}, {"path": "/cache/t.png"}, None, {"path": "/cache/press.zip"}, "",
+        req,
     )
     assert all(v == {"__type__": "update"} for v in same)  # nothing changes: not even the clip player
     new = handler(demo, "on_new_images")(
-        ins, "", {"path": "/cache/other.png"}, {"path": "/cache/t.png"}, None, None, req
+        ins, "", {"path": "/cache/other.png"}, {"path": "/cache/t.png"}, None, None, "", req
     )
     assert new[0] is None and "New images" in new[2]
 
@@ -648,7 +660,7 @@ def test_the_correction_form_can_say_the_question_was_misread(demo_station, tmp_
     handler(demo, "on_correct")("", "It is smooth", "", last[0], ins, req, "roughness")
     c = station.store.corrections(ins.turns[-1]["id"])[-1]
     assert c.reason == f"read as a {ins.turns[-1]['task']} question; it asked about roughness"
-    cleared = handler(demo, "on_new_images")(ins, "", None, None, None, None, req)
+    cleared = handler(demo, "on_new_images")(ins, "", None, None, None, None, "", req)
     assert cleared[-4] is None and cleared[-3] == ""  # the task box and the status line
 
 

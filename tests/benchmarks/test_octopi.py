@@ -64,7 +64,8 @@ def test_the_dev_set_reads_training_objects_only_and_each_press_to_its_deepest_f
                                                             "hairbrush_bristles_side": ""}  # fmt: skip
     # Each press is cut at its deepest frame: its frame is the deepest, its background at rest.
     presses = list(csv.DictReader(open(out / "presses.csv", encoding="utf-8")))
-    assert all(int(p["deepest"]) in (7, 8) and int(p["frames"]) == int(p["deepest"]) + 1 for p in presses), presses
+    cut = [int(p["deepest"]) in (7, 8) and int(p["frames"]) == int(p["deepest"]) + 1 for p in presses]
+    assert all(cut), presses
     frame = cv2.imread(str(out / rows[0]["tactile"])).astype(int)
     rest = cv2.imread(str(out / rows[0]["tactile_background"])).astype(int)
     assert np.abs(frame - rest)[20:40, 30:50].mean() > 40

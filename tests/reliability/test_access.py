@@ -534,7 +534,7 @@ def test_another_users_session_hash_cannot_clear_the_first_ones_inspection(serve
     url, demo, _, _ = served
     _inspect_as_ana(served, "mine.png", 6, "hash-10")
     with _login(url, "eve", "eng-pass") as c:
-        out = _call(c, _fn_index(demo, "on_new_images"), [None, "", None, None, None, None], "hash-10")
+        out = _call(c, _fn_index(demo, "on_new_images"), [None, "", None, None, None, None, ""], "hash-10")
     text = json.dumps(out)
     assert out.get("success") is False and "another user's" in text, text[:400]
     assert "was the last one" not in text and "sample" not in text  # nothing of ana's sample
