@@ -553,6 +553,14 @@ class Station:
         except VitaTouchError as exc:
             logging.getLogger("vitatouch.app").warning("sensor onboarding not used: %s", one_line(exc))
             found = None
+        if found is not None and found.checkpoint != self.engine.revision:
+            logging.getLogger("vitatouch.app").warning(
+                "sensor onboarding not used: it was fitted on %s, this station runs %s "
+                "(run `vitatouch onboard` again)",
+                found.checkpoint,
+                self.engine.revision,
+            )
+            found = None
         with self._lock:
             self.engine.onboarding = found
 
@@ -701,7 +709,11 @@ class Station:
             part=(part or "").strip() or None,
             warnings=[
                 w
-                for w in [background_warning(tac[1] if tac else clip.clip.contact if clip else None, bg[1] if bg else None)]
+                for w in [
+                    background_warning(
+                        tac[1] if tac else clip.clip.contact if clip else None, bg[1] if bg else None
+                    )
+                ]
                 if w
             ],
         )

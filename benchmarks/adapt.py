@@ -439,7 +439,7 @@ def run(
     return {
         "data": "generated (120 objects x 7 per set, seed 7, 80% defective)",
         "examples": "K parts a class, one touch each in turn" if spread else "each part's touches first",
-        "checkpoint": engine.meta.get("id"),
+        "checkpoint": engine.revision,
         "settings": settings.to_dict(),
         "encode_s_per_pair": {k: round(v, 3) for k, v in rates.items()},
         "lines": list(lines),

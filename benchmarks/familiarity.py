@@ -272,7 +272,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed
         judge(f, m, known)
         times.append((time.perf_counter() - t0) * 1000)
     result = {
-        "checkpoint": engine.meta.get("id"),
+        "checkpoint": engine.revision,
         "vitasim": {"what": sim_what, "n": len(sim_scores), "flagged": _flagged(sim_scores)},
         "sets": sets,
         "after_adapting_on_billets": adapted,

@@ -187,7 +187,7 @@ def run(
     table = average(cells) if lines else cells
     return {
         "data": "benchmarks.adapt's sets (120 objects x 7 per set, seed 7, 80% defective)",
-        "checkpoint": engine.meta.get("id"),
+        "checkpoint": engine.revision,
         "draws": draws,
         "draw_seeds": f"K + {DRAW_SEED_STEP} x draw (draw 0 is bench adapt's split)",
         "encode_s": {k: round(v, 1) for k, v in encode_s.items()},

@@ -180,7 +180,8 @@ def run(
     failed = idle["failed"] + busy["failed"]
     busy.update(job_steps_during_phase=job_steps, job_still_training=still_training)
     return {
-        "checkpoint": checkpoint or "shipped default",
+        "checkpoint": station.engine.revision,
+        "checkpoint_folder": str(checkpoint) if checkpoint else "shipped default",
         "sessions": sessions,
         "questions_per_session": questions,
         "idle": idle,

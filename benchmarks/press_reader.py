@@ -29,7 +29,7 @@ def run(
     data: Path, checkpoint: Path | None = None, split: str = "test", noise=NOISE_N, seed: int = 0
 ) -> dict:
     """The reader's accuracy (and balanced accuracy) on ``split`` at each noise level."""
-    from vitatouch.checkpoint import default_checkpoint, load_checkpoint
+    from vitatouch.checkpoint import checkpoint_revision, default_checkpoint, load_checkpoint
     from vitatouch.data import load_pairs
     from vitatouch.errors import VitaTouchError
     from vitatouch.evaluate import pair_clip, pair_tactile_embedding
@@ -83,7 +83,7 @@ def run(
             }
         )
     return {
-        "checkpoint": meta.get("id"),
+        "checkpoint": checkpoint_revision(meta, folder),
         "data": str(data),
         "split": split,
         "pairs": len(rows),

@@ -263,7 +263,7 @@ def run(
         "split_by": split_by,
         "groups": groups,
         "pairs": len(rows),
-        "checkpoint": engine.meta.get("id"),
+        "checkpoint": engine.revision,
         "zero_shot_classes": zero_classes,
         "onboarding": onboarding,
         "settings": settings.to_dict(),

@@ -96,10 +96,11 @@ def test_the_tests_real_captures_live_in_the_clone_with_their_licences():
 
 
 def test_the_shipped_screenshots_show_the_shipped_model():
-    from vitatouch.checkpoint import default_checkpoint, read_meta
+    from vitatouch.checkpoint import default_checkpoint, read_revision
 
+    # The full revision: a refit of meta.json (fusion, calibration) under the same weights too.
     shown = (REPO / "docs" / "screens" / "model.txt").read_text(encoding="utf-8").strip()
-    assert shown == read_meta(default_checkpoint())["id"], (
+    assert shown == read_revision(default_checkpoint()), (
         "docs/screens/ show another model than checkpoints/default: retake them with docs/screens/take.py"
     )
 

@@ -120,6 +120,29 @@ def round_to_half(model) -> None:
             value.copy_(value.half().to(value.dtype))
 
 
+def checkpoint_revision(meta: dict, folder: str | Path | None = None) -> str:
+    """The checkpoint's full revision: its id (the preset and the weights' hash) and a hash of
+    everything else that decides its answers (``meta.json`` as read, and the familiarity
+    references file it names, where ``folder`` is given).
+
+    ``meta["id"]`` names the weights alone, and stays when ``update_meta`` refits the fusion,
+    the calibration or the press reader (what adapters are trained on and keyed by); the
+    revision changes with each such refit, so a stored answer, a benchmark's JSON and the
+    screenshots name the model that behaved as they show (issue 50).
+    """
+    body = {k: v for k, v in meta.items() if k != "id"}
+    digest = hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+    name = (meta.get("familiarity") or {}).get("file") if isinstance(meta.get("familiarity"), dict) else None
+    if folder is not None and name and (Path(folder) / name).is_file():
+        digest.update(file_sha256(Path(folder) / name).encode())
+    return f"{meta.get('id')}.m{digest.hexdigest()[:8]}"
+
+
+def read_revision(path: str | Path) -> str:
+    """:func:`checkpoint_revision` of the checkpoint folder ``path``."""
+    return checkpoint_revision(read_meta(path), path)
+
+
 def read_meta(path: str | Path) -> dict:
     path = Path(path)
     try:

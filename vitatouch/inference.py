@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vitatouch.checkpoint import checkpoint_revision
 from vitatouch.encoders import to_tensor
 from vitatouch.errors import VitaTouchError
 from vitatouch.familiarity import Familiarity, judge, temper
@@ -232,6 +233,9 @@ class Engine:
     def __init__(self, model: VitaTouch, meta: dict) -> None:
         self.model = model.eval()
         self.meta = meta
+        #: The checkpoint's full revision (weights, meta.json, familiarity references:
+        #: :func:`vitatouch.checkpoint.checkpoint_revision`), what every answer names.
+        self.revision = checkpoint_revision(meta)
         self.tasks: dict[str, list[str]] = dict(meta.get("tasks", {}))
         self.temperatures: dict[str, float] = dict(meta.get("temperatures", {}))
         self.adapter_id: str | None = None
@@ -280,6 +284,7 @@ class Engine:
         folder = Path(checkpoint or default_checkpoint())
         model, meta = load_checkpoint(folder)
         engine = cls(model, meta)
+        engine.revision = checkpoint_revision(meta, folder)
         engine.model_familiarity = Familiarity.load(folder, meta.get("familiarity"))
         if adapter and str(adapter) != "none":
             engine.set_adapter(adapter)
@@ -290,7 +295,7 @@ class Engine:
 
     @property
     def version(self) -> dict:
-        return {"checkpoint": self.meta.get("id"), "adapter": self.adapter_id}
+        return {"checkpoint": self.revision, "adapter": self.adapter_id}
 
     # -- adapters ---------------------------------------------------------------------------
 
@@ -813,7 +818,7 @@ class Engine:
         """The base model's probabilities with the sensor's onboarding offsets, where the
         station has onboarded its sensor for this model (:mod:`vitatouch.onboarding`)."""
         ob = self.onboarding
-        if ob is None or ob.checkpoint != str(self.meta.get("id")):
+        if ob is None or ob.checkpoint != self.revision:  # fitted on this revision's answers only
             return probs
         return ob.adjust(task, classes, probs)
 
@@ -1041,4 +1046,4 @@ class Engine:
     def version_for(self, task: str) -> dict:
         """The version that answers a task: a task adapter is named only on its own task."""
         used = self._adapter_name is not None and self._adapter_task in (None, task)
-        return {"checkpoint": self.meta.get("id"), "adapter": self.adapter_id if used else None}
+        return {"checkpoint": self.revision, "adapter": self.adapter_id if used else None}

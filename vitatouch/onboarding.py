@@ -129,7 +129,7 @@ def fit_onboarding(engine, contexts: Sequence, *, min_captures: int = MIN_CAPTUR
     finally:
         engine.onboarding = saved
     return Onboarding(
-        str(engine.meta.get("id")),
+        engine.revision,
         offsets,
         len(touched),
         dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

@@ -1,6 +1,6 @@
 """The ``vitatouch`` command: one entry point, each subcommand a plain function.
 
-The names and flags follow the command-line contract in ARCHITECTURE.md. Bad input ends with one
+The names and flags follow the command-line contract in docs/architecture.md. Bad input ends with one
 line on stderr and exit status 2; a traceback means a bug. The command line sits at the top of the
 import graph, beside the app it serves: its subcommands reach the model (``vitatouch``), the store,
 stage 3 (``finetune``), the app and the benchmarks, each imported inside the command that needs

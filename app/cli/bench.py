@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from app.cli.common import check_writable
@@ -212,3 +213,39 @@ def register(sub) -> None:
         "(default: the shipped one)",
     )
     p.set_defaults(func=cmd_bench)
+
+    st = sub.add_parser(
+        "status",
+        help="the README's status table, made from the result files in docs/results",
+        description="Print the status table every figure of which is read from its result file "
+        "(docs/results/, checkpoints/default/eval.json); --write puts it into the README, "
+        "--check exits 1 where the README's table is not this one.",
+    )
+    st.add_argument("--readme", default=None, help="the README (default: the repository's)")
+    what = st.add_mutually_exclusive_group()
+    what.add_argument("--write", action="store_true", help="rewrite the README's table")
+    what.add_argument("--check", action="store_true", help="exit 1 where the README's table is stale")
+    st.set_defaults(func=cmd_status)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from benchmarks import status
+
+    readme = Path(args.readme) if args.readme else status.ROOT / "README.md"
+    if args.write:
+        changed = status.write(readme)
+        print(f"vitatouch status: {readme} {'rewritten' if changed else 'already up to date'}")
+        return 0
+    if args.check:
+        found = status.in_readme(readme.read_text(encoding="utf-8"))
+        if found != status.block():
+            print(
+                f"vitatouch status: {readme}'s status table is not the one its result files make: "
+                "run `vitatouch status --write`",
+                file=sys.stderr,
+            )
+            return 1
+        print(f"vitatouch status: {readme} agrees with its result files")
+        return 0
+    print(status.table())
+    return 0

@@ -237,6 +237,7 @@ def cmd_onboard(args: argparse.Namespace) -> int:
             except VitaTouchError:
                 skipped += 1  # a sample whose images cannot be read is left out, and counted
         ob = fit_onboarding(engine, contexts)
+        # Kept by the weights' id; the file names the revision it was fitted on.
         path = ob.save(onboarding_path(store.data_dir, str(engine.meta.get("id"))))
         summary = {**ob.to_dict(), "path": str(path), "skipped": skipped}
         if args.json:

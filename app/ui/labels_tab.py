@@ -31,7 +31,13 @@ def build_labels_tab(station: Station, label_sets) -> None:
     with gr.Tab("Labels") as labels_tab:
         picker = _picker_ui()
         with gr.Row():
-            l_sample = gr.Number(elem_id="label-sample", label="Sample id", precision=0)
+            l_sample = gr.Number(
+                elem_id="label-sample",
+                label="Sample id",
+                precision=0,
+                value=None,
+                placeholder="pick one above",
+            )
             l_set = gr.Dropdown(elem_id="label-set", label="Label set", choices=[], allow_custom_value=True)
             l_value = gr.Dropdown(elem_id="label-value", label="Class", choices=[], allow_custom_value=False)
             l_reason = gr.Textbox(label="Reason")

@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                 expect(page.locator("#chat .bot")).to_have_count(n, timeout=180_000)
                 page.wait_for_timeout(1000)
             # Every answer's badge names the checkpoint it came from: the pictures show this one.
-            expect(page.locator("#chat")).to_contain_text(station.base_model, timeout=10_000)
+            expect(page.locator("#chat")).to_contain_text(station.engine.revision, timeout=10_000)
             page.wait_for_timeout(args.draw_wait * 1000)  # software WebGL draws the 3D view slowly
             page.screenshot(path=str(out / "inspect.png"), full_page=True)
 
@@ -141,8 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         station.close()
         shutil.rmtree(tmp, ignore_errors=True)
     # What the pictures show, for the test that finds them stale when the default is retrained.
-    (out / "model.txt").write_text(station.base_model + "\n")
-    print(f"screenshots of {station.base_model} in {out}")
+    (out / "model.txt").write_text(station.engine.revision + "\n")
+    print(f"screenshots of {station.engine.revision} in {out}")
     return 0
 
 

@@ -9,7 +9,9 @@ def test_latency_bench_reports_cold_and_warm(test_checkpoint, tiny_data, monkeyp
     code = main(["bench", "latency", "--quick", "--checkpoint", str(test_checkpoint), "--json", str(out)])
     assert code == 0, capsys.readouterr().err
     result = json.loads(out.read_text())["latency"]
-    assert result["checkpoint"]["checkpoint"] == json.loads((test_checkpoint / "meta.json").read_text())["id"]
+    from vitatouch.checkpoint import read_revision
+
+    assert result["checkpoint"]["checkpoint"] == read_revision(test_checkpoint)
     assert result["pairs"] == 4 and result["questions"] == 16
     timed = ("all_questions", "closed_cold", "closed_warm", "encode", "familiarity", "routing")
     for kind in timed:

@@ -59,6 +59,10 @@ def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_che
     update_meta(folder, calibration={t: {"temperature": 4.0} for t in fitted})
     assert json.loads((folder / "meta.json").read_text())["id"] == engine.meta["id"]  # same weights
     hot = Engine.load(folder, default_adapter=False)
+    # ... but another revision: what the refit model answers names it, not the model before it
+    # (issue 50: a stored answer or a result file names the behaviour it shows).
+    assert hot.revision != engine.revision and hot.revision.startswith(engine.meta["id"] + ".m")
+    assert hot.version_for("hardness")["checkpoint"] == hot.revision
     rgb, tac, bg = _images(pairs[0], ("vision", "tactile"))
     classes = engine.tasks["hardness"]
     q = "Is this object hard or soft?"

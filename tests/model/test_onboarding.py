@@ -20,6 +20,7 @@ class _Biased:
     def __init__(self) -> None:
         self.tasks = {"hardness": ["Hard", "Soft"]}
         self.meta = {"id": "ckpt-1"}
+        self.revision = "ckpt-1.m0"
         self.adapter_id = None
         self.onboarding = None
 
@@ -86,7 +87,12 @@ def test_the_engine_applies_the_onboarding_of_its_own_base_model_only(test_model
     engine = Engine(test_model, {"id": "base-a", "tasks": {"hardness": ["Hard", "Soft"]}})
     ctx = engine.encode(None, np.full((64, 64, 3), 120, np.uint8))
     plain, _ = engine.class_scores(ctx, "hardness", "Is it hard or soft?", ["Hard", "Soft"])
+    # Fitted on the same weights under another meta.json (a refit calibration): its offsets were
+    # measured on other answers, so they are not used.
     engine.onboarding = Onboarding("base-a", {"hardness": {"Hard": 2.0, "Soft": -2.0}}, 40)
+    same, _ = engine.class_scores(ctx, "hardness", "Is it hard or soft?", ["Hard", "Soft"])
+    assert torch.allclose(same, plain)
+    engine.onboarding = Onboarding(engine.revision, {"hardness": {"Hard": 2.0, "Soft": -2.0}}, 40)
     moved, _ = engine.class_scores(ctx, "hardness", "Is it hard or soft?", ["Hard", "Soft"])
     assert float(moved[0]) > float(plain[0])
     engine.onboarding = Onboarding("base-b", {"hardness": {"Hard": 2.0, "Soft": -2.0}}, 40)

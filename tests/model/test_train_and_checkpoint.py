@@ -310,7 +310,8 @@ def test_adapter_round_trip_and_swap_without_reload(test_checkpoint, tmp_path):
     # from the same encoded pair (each LLM state keeps its own cache of the pair).
     assert torch.allclose(engine.score(ctx, q, cands, task="hardness"), before)
     assert torch.allclose(engine.score(ctx, dq, dcands, task="defect"), with_adapter)
-    assert engine.version == {"checkpoint": engine.meta["id"], "adapter": "run-1"}
+    assert engine.version == {"checkpoint": engine.revision, "adapter": "run-1"}
+    assert engine.revision.startswith(engine.meta["id"] + ".m")
     ans = engine.ask(engine.encode(img, img), "Does this part have a defect?")
     assert ans.task == "defect" and ans.label in ("Normal", "Scratch")
     # Roll back to no adapter: the base model's answers exactly, no reload.

@@ -1,0 +1,60 @@
+"""The README's status table is made from the result files, and fails here when it is not."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from app.cli import main
+from benchmarks import status
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_the_readme_status_table_is_the_one_its_result_files_make():
+    found = status.in_readme((REPO / "README.md").read_text(encoding="utf-8"))
+    assert found is not None, "the README has lost its status markers"
+    assert found == status.block(), "README's status is stale: run `vitatouch status --write`"
+
+
+def _billets(root: Path, name: str, date: str, k5: float, k10: float) -> None:
+    (root / "docs" / "results").mkdir(parents=True, exist_ok=True)
+    figures = {
+        "machine": {"date": date, "commit": "abc"},
+        "real": {
+            "data": "billets_gsmini_dev",
+            "label_set": "roughness",
+            "split_by": "billet",
+            "summary": {"k5": {"adapted": k5}, "k10": {"adapted": k10}},
+        },
+    }
+    (root / "docs" / "results" / name).write_text(json.dumps(figures))
+
+
+def test_a_row_reads_the_newest_run_of_its_kind_and_judges_it_against_its_target(tmp_path):
+    billets = next(p for p in status.PIECES if p.read is status._billets)
+    _billets(tmp_path, "2026-01-02-billets.json", "2026-01-02T10:00:00+00:00", 0.97, 0.96)
+    row = status.table(tmp_path, (billets,)).splitlines()[-1]
+    assert "meets its target" in row and "0.970 at K=5, 0.960 at K=10" in row
+    assert "(docs/results/2026-01-02-billets.json)" in row
+    # A later run (by its own date, whatever its name) is the one shown, and it is judged.
+    _billets(tmp_path, "2026-01-01-again.json", "2026-01-03T09:00:00+00:00", 0.97, 0.91)
+    row = status.table(tmp_path, (billets,)).splitlines()[-1]
+    assert "under its target" in row and "0.910 at K=10" in row and "2026-01-01-again.json" in row
+    # Without any, the row says so; it does not keep a figure.
+    shutil.rmtree(tmp_path / "docs")
+    row = status.table(tmp_path, (billets,)).splitlines()[-1]
+    assert "no result file under docs/results yet" in row and "K=10" not in row
+
+
+def test_status_check_fails_on_a_readme_whose_table_was_edited_by_hand(tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{status.block()}\n\nmore\n", encoding="utf-8")
+    assert main(["status", "--check", "--readme", str(readme)]) == 0
+    readme.write_text(readme.read_text().replace("| works |", "| works well |", 1), encoding="utf-8")
+    assert main(["status", "--check", "--readme", str(readme)]) == 1
+    assert "vitatouch status --write" in capsys.readouterr().err
+    assert main(["status", "--write", "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert status.in_readme(text) == status.block() and text.startswith("# x\n") and text.endswith("more\n")
