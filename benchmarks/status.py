@@ -179,11 +179,12 @@ def _latency(root: Path) -> Figure | None:
         return None
     path, data = got
     r = data["latency"]
-    warm, first = r.get("closed_warm", {}).get("p50_ms"), r.get("encode", {}).get("p50_ms")
+    warm, first = r.get("closed_warm", {}).get("p50_ms"), r.get("closed_cold", {}).get("p50_ms")
     if warm is None or first is None:
         return None
     return Figure(
-        f"warm follow-up p50 {warm} ms (target 50 ms), a pair encoded p50 {first} ms (target 300 ms)",
+        f"warm follow-up p50 {warm} ms (target 50 ms), the first question of a pair and its clip "
+        f"p50 {first} ms (target 300 ms)",
         warm <= 50 and first <= 300,
         (path,),
     )
