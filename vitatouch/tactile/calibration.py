@@ -54,20 +54,31 @@ def remove_markers(image: np.ndarray) -> np.ndarray:
     colour change. Pixels much darker than a wide local average are treated as marker and
     re-estimated from the non-marker pixels around them.
     """
-    img = image.astype(np.float32)
+    img = np.ascontiguousarray(image, dtype=np.float32)
     dots = _marker_pixels(img)
     if not dots.any():
         return img
     dots = cv2.dilate(dots.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    # The local average of the non-marker pixels, computed only where it is used. OpenCV's box
+    # filters and per-pixel transforms, not NumPy reductions over the channel axis, which cost
+    # a millisecond each on a 320x240 frame (the live depth view runs this on every frame).
+    marks = dots.astype(np.float32)
     keep = (~dots).astype(np.float32)
-    num = cv2.blur(img * keep[..., None], (7, 7))
-    den = cv2.blur(keep, (7, 7))[..., None]
-    filled = num / np.maximum(den, 1e-3)
-    return np.where(dots[..., None], filled, img)
+    masked = cv2.multiply(img, cv2.merge([keep, keep, keep]))  # the frame with its markers at 0
+    den = np.maximum(cv2.blur(keep, (7, 7)), np.float32(1e-3))
+    filled = cv2.divide(cv2.blur(masked, (7, 7)), cv2.merge([den, den, den]))
+    return cv2.add(masked, cv2.multiply(filled, cv2.merge([marks, marks, marks])))
+
+
+#: A per-pixel transform that sums the three colour channels (cv2.transform).
+_CHANNEL_SUM = np.ones((1, 3), np.float32)
 
 
 def _marker_pixels(img: np.ndarray) -> np.ndarray:
-    grey = img.mean(axis=2)
+    # The channels' mean as NumPy's mean gives it (the sum, then divided by 3), so which pixels
+    # are markers does not move with the speed-up.
+    grey = cv2.transform(np.ascontiguousarray(img, dtype=np.float32), _CHANNEL_SUM)
+    grey /= np.float32(3.0)
     return grey < cv2.blur(grey, (15, 15)) - 18.0
 
 
@@ -107,7 +118,8 @@ def contact_region(diff: np.ndarray, *, threshold: float | None = None) -> np.nd
     Returns:
         bool mask (H, W), holes filled (a ball's flat top changes colour little).
     """
-    dist = cv2.GaussianBlur(np.sqrt((diff * diff).sum(axis=2)), (0, 0), 1.5)
+    diff = np.ascontiguousarray(diff, dtype=np.float32)
+    dist = cv2.GaussianBlur(cv2.sqrt(cv2.transform(diff * diff, _CHANNEL_SUM)), (0, 0), 1.5)
     if threshold is None:
         # Noise level from a sparse sample: the contact is a minority of the frame, so the median
         # and MAD describe the untouched gel; a fraction of the pixels is plenty and much cheaper.
@@ -286,8 +298,8 @@ class Calibration:
         gy = np.zeros((h, w), np.float32)
         if where is None:
             ys, xs = np.mgrid[0:h, 0:w].reshape(2, -1)
-        else:
-            ys, xs = np.nonzero(where)
+        else:  # np.nonzero on a 2-D mask costs ten times the flat one
+            ys, xs = np.divmod(np.flatnonzero(where), w)
         if len(ys):
             g = self.predict(_features(diff, ys, xs))
             gx[ys, xs] = g[:, 0]

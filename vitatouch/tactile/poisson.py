@@ -6,6 +6,7 @@ and one inverse transform solve it exactly: O(N log N), about a millisecond for 
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy import fft
 
@@ -48,7 +49,17 @@ def integrate_gradients(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     key = (h, w)
     if key not in _EIG_CACHE:
         _EIG_CACHE[key] = _eigenvalues(h, w)
-    coeffs = fft.dctn(div, type=2, norm="ortho", workers=1)
+    coeffs = _dct(div)
     coeffs /= _EIG_CACHE[key]
     coeffs[0, 0] = 0.0
-    return fft.idctn(coeffs, type=2, norm="ortho", workers=1)
+    return _dct(coeffs, inverse=True)
+
+
+def _dct(x: np.ndarray, *, inverse: bool = False) -> np.ndarray:
+    """The orthonormal 2-D type-II DCT (or its inverse) of a float64 array: OpenCV's where both
+    sides are even (it takes no odd sizes; 0.5 ms against SciPy's 0.9 ms on a 320x240 frame,
+    the same to 1e-14), SciPy's otherwise."""
+    h, w = x.shape
+    if h % 2 == 0 and w % 2 == 0:
+        return cv2.idct(x) if inverse else cv2.dct(x)
+    return (fft.idctn if inverse else fft.dctn)(x, type=2, norm="ortho", workers=1)

@@ -88,8 +88,10 @@ class Reconstructor:
         gx, gy = self.calibration.gradients(diff, support)  # mm/mm
         p = self.calibration.mm_per_px
         height = integrate_gradients(gx * p, gy * p)  # mm, zero mean
-        outside = ~support
-        height -= np.median(height[outside]) if outside.any() else height.min()
+        # The untouched gel at zero: the median height outside the contact, read on every other
+        # row and column (a quarter of the pixels gives the same level at a quarter of the cost).
+        outside = ~support[::2, ::2]
+        height -= np.median(height[::2, ::2][outside]) if outside.any() else height.min()
         return Reconstruction(height.astype(np.float32), contact, gx, gy, p)
 
 
