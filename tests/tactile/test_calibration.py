@@ -7,6 +7,7 @@ import csv
 import statistics
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -174,6 +175,30 @@ def test_save_load_round_trip(synthetic: Synthetic, tmp_path: Path) -> None:
         reconstruct(image, synthetic.background, cal).height_mm,
         reconstruct(image, synthetic.background, loaded).height_mm,
     )
+
+
+def test_a_press_is_integrated_over_its_own_box_as_over_the_whole_frame(synthetic: Synthetic) -> None:
+    # The live depth view's speed (issue 51, 4): the surface is solved over the contact's box and
+    # a margin of flat gel, not the frame. It reads the same press as the whole-frame solve does,
+    # and the gel outside the box is at rest (exactly zero).
+    from vitatouch.tactile.calibration import contact_region
+    from vitatouch.tactile.poisson import integrate_gradients
+
+    cal = synthetic.calibration
+    rec = Reconstructor(cal, synthetic.background)
+    for image, _, truth in synthetic.test:
+        got = rec(image)
+        diff = colour_difference(image, synthetic.background)
+        support = cv2.dilate(contact_region(diff).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        gx, gy = cal.gradients(diff, support)
+        whole = integrate_gradients(gx * cal.mm_per_px, gy * cal.mm_per_px)
+        whole -= np.median(whole[~support])
+        x, y, w, h = cv2.boundingRect(support.astype(np.uint8))
+        box = np.zeros(support.shape, bool)
+        box[max(0, y - 17) : y + h + 17, max(0, x - 17) : x + w + 17] = True  # 16, and 1 to make it even
+        assert w * h < 0.5 * support.size and (got.height_mm[~box] == 0).all()
+        assert float(np.abs(got.height_mm - whole).max()) < 0.1 * float(truth.max())
+        assert got.max_depth_mm == pytest.approx(float(whole.max()), rel=0.05)
 
 
 def test_gradients_outside_the_support_are_zero(synthetic: Synthetic) -> None:

@@ -84,15 +84,39 @@ class Reconstructor:
             image, self.background, clean_background=self._clean_background, markers=self._markers
         )  # (H, W, 3)
         contact = contact_region(diff, threshold=self.threshold)  # (H, W) bool
-        support = cv2.dilate(contact.astype(np.uint8), self._kernel) > 0
+        support8 = cv2.dilate(contact.astype(np.uint8), self._kernel)
+        support = support8 > 0
         gx, gy = self.calibration.gradients(diff, support)  # mm/mm
         p = self.calibration.mm_per_px
-        height = integrate_gradients(gx * p, gy * p)  # mm, zero mean
-        # The untouched gel at zero: the median height outside the contact, read on every other
-        # row and column (a quarter of the pixels gives the same level at a quarter of the cost).
-        outside = ~support[::2, ::2]
-        height -= np.median(height[::2, ::2][outside]) if outside.any() else height.min()
-        return Reconstruction(height.astype(np.float32), contact, gx, gy, p)
+        height = np.zeros(support.shape, np.float32)
+        x, y, w, h = cv2.boundingRect(support8)
+        if w and h:
+            # The gradients are zero outside the support, so the surface is integrated over the
+            # support's box and a margin of flat gel around it (Neumann at the box's edge), not
+            # the whole frame: a press's box is a fraction of the frame, and so is the cost.
+            rows, cols = _span(y, h, support.shape[0]), _span(x, w, support.shape[1])
+            box = integrate_gradients(gx[rows, cols] * p, gy[rows, cols] * p)  # mm, zero mean
+            # The untouched gel at zero: the median height of the box outside the contact.
+            outside = ~support[rows, cols]
+            box -= np.median(box[outside]) if outside.any() else box.min()
+            height[rows, cols] = box
+        return Reconstruction(height, contact, gx, gy, p)
+
+
+#: Flat gel kept around the support's box when integrating (pixels).
+MARGIN_PX = 16
+
+
+def _span(start: int, length: int, size: int) -> slice:
+    """The support's extent along one axis with :data:`MARGIN_PX` each side, within the frame,
+    and of even length where it can be (OpenCV's fast DCT takes even sizes only)."""
+    lo, hi = max(0, start - MARGIN_PX), min(size, start + length + MARGIN_PX)
+    if (hi - lo) % 2:
+        if hi < size:
+            hi += 1
+        elif lo > 0:
+            lo -= 1
+    return slice(lo, hi)
 
 
 def reconstruct(image: np.ndarray, background: np.ndarray, calibration: Calibration) -> Reconstruction:
