@@ -250,7 +250,7 @@ def test_one_whole_shift_in_the_browser(tmp_path, test_checkpoint):
             assert adapter.run_id == run.id and station.store.active_adapter(base).id == starter
 
             # Activate it, then roll back to the station's adapter before it.
-            page.locator("#adapter-id input").fill(str(adapter.id))
+            page.locator("#adapter-id").locator("input, textarea").first.fill(str(adapter.id))
             page.click("#adapter-activate")
             expect(page.locator("#adapter-status")).to_contain_text(
                 f"Active adapter: {adapter.name}", timeout=WAIT

@@ -21,7 +21,9 @@ def test_inspect_ask_correct_and_feedback(station, tmp_path):
     ans, turn = station.ask("ana", ins, "Is this object hard or soft?")
     assert ans.task == "hardness" and ans.label in ("Hard", "Soft") and 0 <= ans.confidence <= 1
     stored = station.store.get_turn(turn)
-    assert stored.label == ans.label and stored.model_id == station.base_model
+    # The model's full revision (weights and meta.json), under the weights' id.
+    assert stored.label == ans.label and stored.model_id == station.engine.revision
+    assert stored.model_id.startswith(station.base_model + ".m")
     # A follow-up keeps the context (the history goes to the engine).
     pieces = list(station.stream("ana", ins, "Describe the material and surface properties in five words."))
     final_answer, final_turn = pieces[-1]
