@@ -15,6 +15,7 @@ file says so instead of a figure typed by hand.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -307,3 +308,141 @@ def write(readme: Path, root: Path = ROOT) -> bool:
         return False
     readme.write_text(text.replace(old, new), encoding="utf-8")
     return True
+
+
+# -- the docs' figure tables ---------------------------------------------------------------
+# A page holds a generated table between ``<!-- figures:NAME -->`` and ``<!-- /figures:NAME -->``
+# lines; ``vitatouch status --write`` fills each from its result file, as it does the README's
+# status, and the test fails on a table edited by hand or left stale.
+
+
+def _source_line(path: Path, data: dict, root: Path, page: Path, extra: str = "") -> str:
+    machine = data.get("machine") or {}
+    rel = Path(os.path.relpath(path, page.parent)).as_posix()
+    return (
+        f"From [{path.name}]({rel}) (commit {str(machine.get('commit', '?'))[:7]}, "
+        f"{str(machine.get('date', '?'))[:10]}, {machine.get('cpu_count', '?')} CPU cores{extra}):"
+    )
+
+
+def _reconstruct_table(root: Path, page: Path) -> str | None:
+    got = newest(root, "reconstruct")
+    if got is None:
+        return None
+    path, data = got
+    lines = [
+        _source_line(path, data, root, page),
+        "",
+        "| sensor | frame | median | p90 | frames/s (one thread) | sensor frame time |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in data["reconstruct"]["speed"]:
+        lines.append(
+            f"| {s['sensor']} | {s['frame'][0]}x{s['frame'][1]} | {s['median_ms']} ms | {s['p90_ms']} ms "
+            f"| {s['fps_one_core']:.0f} | {s['frame_budget_ms']} ms |"
+        )
+    return "\n".join(lines)
+
+
+LATENCY_ROWS = (
+    ("all questions (hardness, roughness, material, defect)", "all_questions"),
+    ("the first of a pair (encoding included)", "closed_cold"),
+    ("the others", "closed_warm"),
+    ("encoding a pair (both images, the clip's frames)", "encode"),
+    ("reading the clip from disk", "clip_read"),
+    ("routing a question by meaning", "routing"),
+    ("judging familiarity", "familiarity"),
+)
+
+
+def _latency_table(root: Path, page: Path) -> str | None:
+    got = newest(root, "latency")
+    if got is None:
+        return None
+    path, data = got
+    r = data["latency"]
+    model = r.get("checkpoint") or {}
+    on = f"; {model.get('checkpoint')}" + (f" with {model['adapter']}" if model.get("adapter") else "")
+    lines = [
+        _source_line(path, data, root, page, on),
+        "",
+        "| questions | n | p50 | mean | p90 |",
+        "|---|---|---|---|---|",
+    ]
+    for name, key in LATENCY_ROWS:
+        if key in r:
+            s = r[key]
+            lines.append(f"| {name} | {s['n']} | {s['p50_ms']} ms | {s['mean_ms']} ms | {s['p90_ms']} ms |")
+    return "\n".join(lines)
+
+
+def _storage_table(root: Path, page: Path) -> str | None:
+    got = newest(root, "storage")
+    if got is None:
+        return None
+    path, data = got
+    r = data["storage"]
+    lines = [
+        _source_line(path, data, root, page),
+        "",
+        f"| query, over {r['rows']:,} samples | ms |",
+        "|---|---|",
+        *(f"| {name.replace('_', ' ')} | {ms} |" for name, ms in r["queries_ms"].items()),
+        "",
+        f"Inserting pairs: {r['insert']['pairs_per_s']} pairs/s ({r['insert']['pairs']} pairs).",
+    ]
+    return "\n".join(lines)
+
+
+TABLES: dict[str, Callable[[Path, Path], str | None]] = {
+    "reconstruct": _reconstruct_table,
+    "latency": _latency_table,
+    "storage": _storage_table,
+}
+
+
+def _markers(name: str) -> tuple[str, str]:
+    return f"<!-- figures:{name} -->", f"<!-- /figures:{name} -->"
+
+
+def doc_pages(root: Path = ROOT) -> list[Path]:
+    """The pages under ``root/docs`` holding at least one generated table."""
+    return [
+        p for p in sorted((root / "docs").glob("*.md")) if "<!-- figures:" in p.read_text(encoding="utf-8")
+    ]
+
+
+def fill_tables(text: str, root: Path, page: Path) -> str:
+    """``text`` with every generated table made again from its result file."""
+    for name, make in TABLES.items():
+        begin, end = _markers(name)
+        start = text.find(begin)
+        if start < 0:
+            continue
+        stop = text.find(end, start)
+        if stop < 0:
+            raise ValueError(f"{page}: {begin} has no {end}")
+        body = make(root, page) or "No result file under docs/results yet."
+        text = text[: start + len(begin)] + "\n" + body + "\n" + text[stop:]
+    return text
+
+
+def stale_pages(root: Path = ROOT) -> list[Path]:
+    """The doc pages whose generated tables are not the ones their result files make."""
+    return [
+        p
+        for p in doc_pages(root)
+        if fill_tables(p.read_text(encoding="utf-8"), root, p) != p.read_text(encoding="utf-8")
+    ]
+
+
+def write_tables(root: Path = ROOT) -> list[Path]:
+    """Fill every doc page's generated tables; the pages that changed."""
+    changed = []
+    for page in doc_pages(root):
+        text = page.read_text(encoding="utf-8")
+        new = fill_tables(text, root, page)
+        if new != text:
+            page.write_text(new, encoding="utf-8")
+            changed.append(page)
+    return changed

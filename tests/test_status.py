@@ -58,3 +58,39 @@ def test_status_check_fails_on_a_readme_whose_table_was_edited_by_hand(tmp_path,
     assert main(["status", "--write", "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert status.in_readme(text) == status.block() and text.startswith("# x\n") and text.endswith("more\n")
+
+
+def test_the_docs_figure_tables_are_the_ones_their_result_files_make():
+    assert status.doc_pages(), "no page holds a generated figure table"
+    stale = status.stale_pages()
+    assert not stale, f"{stale}: a figure table is stale or edited by hand: run `vitatouch status --write`"
+
+
+def test_a_docs_table_is_made_again_from_the_newest_run_of_its_kind(tmp_path):
+    results = tmp_path / "docs" / "results"
+    results.mkdir(parents=True)
+    run = {
+        "machine": {"date": "2026-01-02T10:00:00+00:00", "commit": "abcdef123", "cpu_count": 2},
+        "reconstruct": {
+            "speed": [
+                {
+                    "sensor": "gelsight_mini",
+                    "frame": [320, 240],
+                    "median_ms": 3.1,
+                    "p90_ms": 4.0,
+                    "fps_one_core": 322.6,
+                    "frame_budget_ms": 40.0,
+                },
+            ]
+        },
+    }
+    (results / "2026-01-02-reconstruct.json").write_text(json.dumps(run))
+    page = tmp_path / "docs" / "bench.md"
+    page.write_text("# x\n\n<!-- figures:reconstruct -->\n<!-- /figures:reconstruct -->\n\nafter\n")
+    assert status.stale_pages(tmp_path) == [page]
+    assert status.write_tables(tmp_path) == [page] and status.stale_pages(tmp_path) == []
+    text = page.read_text()
+    assert "| gelsight_mini | 320x240 | 3.1 ms | 4.0 ms | 323 | 40.0 ms |" in text
+    assert "(results/2026-01-02-reconstruct.json) (commit abcdef1" in text and text.endswith("after\n")
+    page.write_text(text.replace("3.1 ms", "2.0 ms"))  # typed over by hand
+    assert status.stale_pages(tmp_path) == [page]

@@ -218,8 +218,8 @@ def register(sub) -> None:
         "status",
         help="the README's status table, made from the result files in docs/results",
         description="Print the status table every figure of which is read from its result file "
-        "(docs/results/, checkpoints/default/eval.json); --write puts it into the README, "
-        "--check exits 1 where the README's table is not this one.",
+        "(docs/results/, checkpoints/default/eval.json); --write puts it into the README and "
+        "fills the docs' generated figure tables, --check exits 1 where one is stale.",
     )
     st.add_argument("--readme", default=None, help="the README (default: the repository's)")
     what = st.add_mutually_exclusive_group()
@@ -233,19 +233,21 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     readme = Path(args.readme) if args.readme else status.ROOT / "README.md"
     if args.write:
-        changed = status.write(readme)
-        print(f"vitatouch status: {readme} {'rewritten' if changed else 'already up to date'}")
+        changed = [readme] if status.write(readme) else []
+        changed += status.write_tables() if not args.readme else []
+        print(f"vitatouch status: {', '.join(map(str, changed)) or 'every page already up to date'}")
         return 0
     if args.check:
-        found = status.in_readme(readme.read_text(encoding="utf-8"))
-        if found != status.block():
+        stale = [] if status.in_readme(readme.read_text(encoding="utf-8")) == status.block() else [readme]
+        stale += status.stale_pages() if not args.readme else []
+        if stale:
             print(
-                f"vitatouch status: {readme}'s status table is not the one its result files make: "
-                "run `vitatouch status --write`",
+                f"vitatouch status: {', '.join(map(str, stale))}: a table is not the one its result "
+                "files make: run `vitatouch status --write`",
                 file=sys.stderr,
             )
             return 1
-        print(f"vitatouch status: {readme} agrees with its result files")
+        print(f"vitatouch status: {readme} and the docs' tables agree with their result files")
         return 0
     print(status.table())
     return 0
