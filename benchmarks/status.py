@@ -241,6 +241,28 @@ def _load_bench(root: Path) -> Figure | None:
     )
 
 
+#: The lines the paper's table is the target on (issue 52: judged per line, not averaged).
+RESOLVED_LINES = ("machined_aluminium", "sheet_steel")
+
+
+def _defect_table(root: Path) -> Figure | None:
+    got = newest(root, "adapt", lambda r: bool(r.get("sets")))
+    if got is None:
+        return None
+    path, data = got
+    parts, met = [], True
+    for line, cells in data["adapt"]["sets"].items():
+        judged = [c for c in cells if "full" in c and c.get("paper") is not None]
+        at = sum(100 * c["full"]["accuracy"] >= c["paper"] - 1e-9 for c in judged)
+        parts.append(f"{line.replace('_', ' ')} {at} of {len(judged)} cells at or above the paper")
+        met = met and (line not in RESOLVED_LINES or at == len(judged))
+    missing = [x.replace("_", " ") for x in RESOLVED_LINES if x not in data["adapt"]["sets"]]
+    text = "; ".join(parts) + " (bench adapt's fixed split)"
+    if missing:
+        text += f"; not measured: {', '.join(missing)}"
+    return Figure(text, met and not missing, (path,))
+
+
 PIECES: tuple[Piece, ...] = (
     Piece("tactile optics: calibration, reconstruction, capture", "docs/tactile.md", _reconstruct),
     Piece("VitaSim: paired RGB and tactile data with ground truth", "docs/vitasim.md"),
@@ -249,12 +271,7 @@ PIECES: tuple[Piece, ...] = (
         "hardness on a real sensor (hand-held GelSight Mini presses)", "docs/benchmarks.md#k-means-k", _octopi
     ),
     Piece("stage 3: adaptation from the store (real roughness)", "docs/adaptation.md", _billets),
-    Piece(
-        "the defect table on VitaSim's product lines",
-        "docs/benchmarks.md#adaptation",
-        lambda root: None,
-        "under the paper's table",
-    ),
+    Piece("the defect table on VitaSim's product lines", "docs/benchmarks.md#adaptation", _defect_table),
     Piece("familiarity: an input unlike what the model learnt", "docs/familiarity.md", _familiarity),
     Piece("questions in the operator's own words", "docs/routing.md", _routing),
     Piece("answer latency", "docs/benchmarks.md#latency", _latency),
