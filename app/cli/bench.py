@@ -223,8 +223,8 @@ def register(sub) -> None:
     )
     st.add_argument("--readme", default=None, help="the README (default: the repository's)")
     what = st.add_mutually_exclusive_group()
-    what.add_argument("--write", action="store_true", help="rewrite the README's table")
-    what.add_argument("--check", action="store_true", help="exit 1 where the README's table is stale")
+    what.add_argument("--write", action="store_true", help="rewrite the README's table and the docs' tables")
+    what.add_argument("--check", action="store_true", help="exit 1 where one of those tables is stale")
     st.set_defaults(func=cmd_status)
 
 
