@@ -695,6 +695,9 @@ class Station:
             **({} if clip is None else {"clip": clip.clip}),
         )
         conv = self.store.start_conversation(sid, user.name)
+        warning = background_warning(
+            tac[1] if tac else clip.clip.contact if clip else None, bg[1] if bg else None
+        )
         return Inspection(
             sid,
             conv,
@@ -707,15 +710,7 @@ class Station:
             session_key=session_key,
             operator=user.name,
             part=(part or "").strip() or None,
-            warnings=[
-                w
-                for w in [
-                    background_warning(
-                        tac[1] if tac else clip.clip.contact if clip else None, bg[1] if bg else None
-                    )
-                ]
-                if w
-            ],
+            warnings=[warning] if warning else [],
         )
 
     def robot_inspect(

@@ -14,6 +14,7 @@ file says so instead of a figure typed by hand.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Callable
@@ -35,6 +36,7 @@ class Figure:
     text: str
     met: bool | None
     sources: tuple[Path, ...]
+    labels: tuple[str, ...] = ()  # the links' words where there are several files (else their names)
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,27 @@ def newest(root: Path, kind: str, match: Callable[[dict], bool] | None = None) -
         return None
     _, _, path, data = max(found)
     return path, data
+
+
+def _from_newest(kind: str, match: Callable[[dict], bool] | None = None):
+    """Make ``fn(path, data, run, *args)`` a reader ``(root, *args)`` of the newest result file
+    of ``kind`` (:func:`newest`; ``run`` is ``data[kind]``), None where there is none."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def read(root: Path, *args):
+            got = newest(root, kind, match)
+            return None if got is None else fn(got[0], got[1], got[1][kind], *args)
+
+        return read
+
+    return wrap
+
+
+def _shipped_eval(root: Path) -> tuple[Path, dict] | None:
+    """The shipped checkpoint's own evaluation (``vitatouch eval`` when it shipped), or None."""
+    path = root / "checkpoints" / "default" / "eval.json"
+    return (path, _load(path)) if path.is_file() else None
 
 
 def _pct(x: float) -> str:
@@ -123,14 +146,15 @@ def _octopi(root: Path) -> Figure | None:
         f"(targets 0.75 / 0.80), zero-shot onboarded {onboarded:.2f} (> 0.55)",
         met,
         (frame[0], clip[0]),
+        ("frame", "clip"),
     )
 
 
 def _vitasim_model(root: Path) -> Figure | None:
-    path = root / "checkpoints" / "default" / "eval.json"
-    if not path.is_file():
+    got = _shipped_eval(root)
+    if got is None:
         return None
-    data = _load(path)
+    path, data = got
     m = data["metrics"]
     sim = m["semantic_similarity"]
     return Figure(
@@ -145,10 +169,11 @@ def _vitasim_model(root: Path) -> Figure | None:
 
 
 def _routing(root: Path) -> Figure | None:
-    path = root / "checkpoints" / "default" / "eval.json"
-    if not path.is_file():
+    got = _shipped_eval(root)
+    if got is None:
         return None
-    routing = _load(path).get("routing") or {}
+    path, data = got
+    routing = data.get("routing") or {}
     if not routing:
         return None
     worst = min(v["accuracy"] for v in routing.values())
@@ -158,12 +183,9 @@ def _routing(root: Path) -> Figure | None:
     )
 
 
-def _reconstruct(root: Path) -> Figure | None:
-    got = newest(root, "reconstruct")
-    if got is None:
-        return None
-    path, data = got
-    mini = next((s for s in data["reconstruct"]["speed"] if s["sensor"].lower().startswith("gelsight")), None)
+@_from_newest("reconstruct")
+def _reconstruct(path: Path, data: dict, r: dict) -> Figure | None:
+    mini = next((s for s in r["speed"] if s["sensor"].lower().startswith("gelsight")), None)
     if mini is None:
         return None
     return Figure(
@@ -174,12 +196,8 @@ def _reconstruct(root: Path) -> Figure | None:
     )
 
 
-def _latency(root: Path) -> Figure | None:
-    got = newest(root, "latency")
-    if got is None:
-        return None
-    path, data = got
-    r = data["latency"]
+@_from_newest("latency")
+def _latency(path: Path, data: dict, r: dict) -> Figure | None:
     warm, first = r.get("closed_warm", {}).get("p50_ms"), r.get("closed_cold", {}).get("p50_ms")
     if warm is None or first is None:
         return None
@@ -191,12 +209,8 @@ def _latency(root: Path) -> Figure | None:
     )
 
 
-def _storage(root: Path) -> Figure | None:
-    got = newest(root, "storage")
-    if got is None:
-        return None
-    path, data = got
-    r = data["storage"]
+@_from_newest("storage")
+def _storage(path: Path, data: dict, r: dict) -> Figure | None:
     slowest = max(r["queries_ms"].values())
     return Figure(
         f"slowest query over {r['rows']:,} samples {slowest} ms (target {r['target_ms']} ms)",
@@ -205,12 +219,8 @@ def _storage(root: Path) -> Figure | None:
     )
 
 
-def _familiarity(root: Path) -> Figure | None:
-    got = newest(root, "familiarity")
-    if got is None:
-        return None
-    path, data = got
-    r = data["familiarity"]
+@_from_newest("familiarity")
+def _familiarity(path: Path, data: dict, r: dict) -> Figure | None:
     aurocs = {name: s.get("auroc") for name, s in (r.get("sets") or {}).items() if s.get("auroc") is not None}
     flagged = (r.get("vitasim") or {}).get("flagged")
     if not aurocs or flagged is None:
@@ -226,12 +236,8 @@ def _familiarity(root: Path) -> Figure | None:
     )
 
 
-def _load_bench(root: Path) -> Figure | None:
-    got = newest(root, "load")
-    if got is None:
-        return None
-    path, data = got
-    r = data["load"]
+@_from_newest("load")
+def _load_bench(path: Path, data: dict, r: dict) -> Figure | None:
     idle, ratio, failed = r["idle"]["ask"]["p95_ms"], r.get("p95_ratio"), r.get("failed_requests", 0)
     return Figure(
         f"{r['sessions']} sessions: /ask p95 {idle} ms idle (target 1000 ms), {ratio}x that while an "
@@ -245,18 +251,15 @@ def _load_bench(root: Path) -> Figure | None:
 RESOLVED_LINES = ("machined_aluminium", "sheet_steel")
 
 
-def _defect_table(root: Path) -> Figure | None:
-    got = newest(root, "adapt", lambda r: bool(r.get("sets")))
-    if got is None:
-        return None
-    path, data = got
+@_from_newest("adapt", lambda r: bool(r.get("sets")))
+def _defect_table(path: Path, data: dict, r: dict) -> Figure | None:
     parts, met = [], True
-    for line, cells in data["adapt"]["sets"].items():
+    for line, cells in r["sets"].items():
         judged = [c for c in cells if "full" in c and c.get("paper") is not None]
         at = sum(100 * c["full"]["accuracy"] >= c["paper"] - 1e-9 for c in judged)
         parts.append(f"{line.replace('_', ' ')} {at} of {len(judged)} cells at or above the paper")
         met = met and (line not in RESOLVED_LINES or at == len(judged))
-    missing = [x.replace("_", " ") for x in RESOLVED_LINES if x not in data["adapt"]["sets"]]
+    missing = [x.replace("_", " ") for x in RESOLVED_LINES if x not in r["sets"]]
     text = "; ".join(parts) + " (bench adapt's fixed split)"
     if missing:
         text += f"; not measured: {', '.join(missing)}"
@@ -297,7 +300,10 @@ def table(root: Path = ROOT, pieces: tuple[Piece, ...] = PIECES) -> str:
             lines.append(f"| {name} | {piece.state} | {words} |")
             continue
         state = {True: "meets its target", False: "under its target", None: piece.state}[figure.met]
-        files = ", ".join(f"[{p.name}]({p.relative_to(root).as_posix()})" for p in figure.sources)
+        words = figure.labels or tuple(p.name for p in figure.sources)
+        files = ", ".join(
+            f"[{w}]({p.relative_to(root).as_posix()})" for w, p in zip(words, figure.sources, strict=True)
+        )
         lines.append(f"| {name} | {state} | {_cell(figure.text)} ({files}) |")
     return "\n".join(lines)
 
@@ -333,7 +339,7 @@ def write(readme: Path, root: Path = ROOT) -> bool:
 # status, and the test fails on a table edited by hand or left stale.
 
 
-def _source_line(path: Path, data: dict, root: Path, page: Path, extra: str = "") -> str:
+def _source_line(path: Path, data: dict, page: Path, extra: str = "") -> str:
     machine = data.get("machine") or {}
     rel = Path(os.path.relpath(path, page.parent)).as_posix()
     return (
@@ -342,18 +348,15 @@ def _source_line(path: Path, data: dict, root: Path, page: Path, extra: str = ""
     )
 
 
-def _reconstruct_table(root: Path, page: Path) -> str | None:
-    got = newest(root, "reconstruct")
-    if got is None:
-        return None
-    path, data = got
+@_from_newest("reconstruct")
+def _reconstruct_table(path: Path, data: dict, r: dict, page: Path) -> str | None:
     lines = [
-        _source_line(path, data, root, page),
+        _source_line(path, data, page),
         "",
         "| sensor | frame | median | p90 | frames/s (one thread) | sensor frame time |",
         "|---|---|---|---|---|---|",
     ]
-    for s in data["reconstruct"]["speed"]:
+    for s in r["speed"]:
         lines.append(
             f"| {s['sensor']} | {s['frame'][0]}x{s['frame'][1]} | {s['median_ms']} ms | {s['p90_ms']} ms "
             f"| {s['fps_one_core']:.0f} | {s['frame_budget_ms']} ms |"
@@ -372,16 +375,12 @@ LATENCY_ROWS = (
 )
 
 
-def _latency_table(root: Path, page: Path) -> str | None:
-    got = newest(root, "latency")
-    if got is None:
-        return None
-    path, data = got
-    r = data["latency"]
+@_from_newest("latency")
+def _latency_table(path: Path, data: dict, r: dict, page: Path) -> str | None:
     model = r.get("checkpoint") or {}
     on = f"; {model.get('checkpoint')}" + (f" with {model['adapter']}" if model.get("adapter") else "")
     lines = [
-        _source_line(path, data, root, page, on),
+        _source_line(path, data, page, on),
         "",
         "| questions | n | p50 | mean | p90 |",
         "|---|---|---|---|---|",
@@ -393,14 +392,10 @@ def _latency_table(root: Path, page: Path) -> str | None:
     return "\n".join(lines)
 
 
-def _storage_table(root: Path, page: Path) -> str | None:
-    got = newest(root, "storage")
-    if got is None:
-        return None
-    path, data = got
-    r = data["storage"]
+@_from_newest("storage")
+def _storage_table(path: Path, data: dict, r: dict, page: Path) -> str | None:
     lines = [
-        _source_line(path, data, root, page),
+        _source_line(path, data, page),
         "",
         f"| query, over {r['rows']:,} samples | ms |",
         "|---|---|",
@@ -411,6 +406,7 @@ def _storage_table(root: Path, page: Path) -> str | None:
     return "\n".join(lines)
 
 
+#: name: ``make(root, page)``, the table ``page`` shows, from the result files under ``root``.
 TABLES: dict[str, Callable[[Path, Path], str | None]] = {
     "reconstruct": _reconstruct_table,
     "latency": _latency_table,

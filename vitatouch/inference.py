@@ -230,12 +230,12 @@ class Engine:
         meta: the checkpoint's ``meta.json`` (tasks, classes, temperatures, id).
     """
 
-    def __init__(self, model: VitaTouch, meta: dict) -> None:
+    def __init__(self, model: VitaTouch, meta: dict, *, revision: str | None = None) -> None:
         self.model = model.eval()
         self.meta = meta
         #: The checkpoint's full revision (weights, meta.json, familiarity references:
         #: :func:`vitatouch.checkpoint.checkpoint_revision`), what every answer names.
-        self.revision = checkpoint_revision(meta)
+        self.revision = revision or checkpoint_revision(meta)
         self.tasks: dict[str, list[str]] = dict(meta.get("tasks", {}))
         self.temperatures: dict[str, float] = dict(meta.get("temperatures", {}))
         self.adapter_id: str | None = None
@@ -283,8 +283,7 @@ class Engine:
 
         folder = Path(checkpoint or default_checkpoint())
         model, meta = load_checkpoint(folder)
-        engine = cls(model, meta)
-        engine.revision = checkpoint_revision(meta, folder)
+        engine = cls(model, meta, revision=checkpoint_revision(meta, folder))
         engine.model_familiarity = Familiarity.load(folder, meta.get("familiarity"))
         if adapter and str(adapter) != "none":
             engine.set_adapter(adapter)
