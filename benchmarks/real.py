@@ -261,6 +261,7 @@ def run(
         "label_set": label_set,
         "classes": classes,
         "split_by": split_by,
+        "seed": seed,
         "groups": groups,
         "pairs": len(rows),
         "checkpoint": engine.revision,

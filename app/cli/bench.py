@@ -86,6 +86,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             split_by=args.split_by,
             checkpoint=args.checkpoint,
             quick=args.quick,
+            seed=args.seed,
             touch=args.touch,
         )
         result = {"machine": machine(), "real": figures}
@@ -201,6 +202,9 @@ def register(sub) -> None:
         help="training examples per class, comma-separated (default 5,10; familiarity: the largest)",
     )
     real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
+    real.add_argument(
+        "--seed", type=int, default=0, help="which K examples are drawn and the LoRA's seed (default 0)"
+    )
     real.add_argument(
         "--touch",
         choices=("frame", "clip"),
