@@ -71,6 +71,18 @@ ROBOT_REPEAT_S = 120.0
 MIN_FREE_BYTES = 64 * 1024 * 1024
 
 
+def read_clip_for_store(path):
+    """``vitatouch.tactile.clip.for_store`` as the store's importers call a clip reader: a clip
+    it refuses (corrupt, empty, too long, frames of different sizes) is a ``StorageError``, so
+    that it is its row's one-line error and the other rows still import."""
+    from vitatouch.tactile.clip import for_store
+
+    try:
+        return for_store(path)
+    except VitaTouchError as exc:
+        raise StorageError(one_line(exc)) from None
+
+
 def _size_words(n: int) -> str:
     return f"{n / 2**20:.0f} MB" if n >= 2**20 else f"{n / 1024:.0f} KB"
 

@@ -106,8 +106,7 @@ def run(
 ) -> dict:
     import gradio as gr
 
-    from app.cli.store import read_clip_for_store
-    from app.services import Station, hash_password
+    from app.services import Station, hash_password, read_clip_for_store
     from app.ui import launch
     from finetune import jobs
     from finetune.lora import LoraSettings

@@ -10,9 +10,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def run_cli(*args: str, env: dict | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
-    """``python -m app.cli ARGS`` from the repository root, its output captured."""
+    """``python -m cli ARGS`` from the repository root, its output captured."""
     return subprocess.run(
-        [sys.executable, "-m", "app.cli", *args],
+        [sys.executable, "-m", "cli", *args],
         cwd=REPO, capture_output=True, text=True, timeout=timeout, check=False, env=env,
     )  # fmt: skip
 

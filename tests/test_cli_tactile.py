@@ -36,7 +36,7 @@ def vitatouch(*args: str | Path, timeout: float = 120) -> subprocess.CompletedPr
     # The benchmark reads its real presses from the tests' own copy, never from beside the clone.
     env = {**os.environ, "VITATOUCH_REAL_DATA": str(REAL.parent)}
     return subprocess.run(
-        [sys.executable, "-m", "app.cli", *map(str, args)],
+        [sys.executable, "-m", "cli", *map(str, args)],
         cwd=REPO,
         env=env,
         capture_output=True,

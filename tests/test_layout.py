@@ -11,15 +11,16 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("vitatouch", "storage", "finetune", "app", "benchmarks")
-# Which packages each may import (ARCHITECTURE.md: app -> finetune -> (vitatouch, storage);
-# benchmarks beside app at the top; vitatouch and storage never import each other).
+PACKAGES = ("vitatouch", "storage", "finetune", "app", "benchmarks", "cli")
+# Which packages each may import (docs/architecture.md: cli -> benchmarks -> app -> finetune ->
+# (vitatouch, storage); vitatouch and storage never import each other, nothing imports cli).
 ALLOWED = {
     "vitatouch": set(),
     "storage": set(),
     "finetune": {"vitatouch", "storage"},
-    "app": {"vitatouch", "storage", "finetune", "benchmarks"},
+    "app": {"vitatouch", "storage", "finetune"},
     "benchmarks": {"vitatouch", "storage", "finetune", "app"},
+    "cli": {"vitatouch", "storage", "finetune", "app", "benchmarks"},
 }
 
 

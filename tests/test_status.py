@@ -6,8 +6,8 @@ import json
 import shutil
 from pathlib import Path
 
-from app.cli import main
 from benchmarks import status
+from cli import main
 
 REPO = Path(__file__).resolve().parent.parent
 

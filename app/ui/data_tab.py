@@ -37,7 +37,7 @@ def build_data_tab(station: Station) -> gr.Tab:
         e_file = gr.File(label="Export", interactive=False, elem_id="export-file")
 
     def on_import(fmt, src, add_classes, request: gr.Request, progress=gr.Progress()):  # noqa: B008 (gradio's way)
-        from app.cli.store import read_clip_for_store
+        from app.services import read_clip_for_store
         from storage.importers import import_dataset
 
         try:

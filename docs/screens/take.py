@@ -38,8 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from playwright.sync_api import expect, sync_playwright
 
-    from app.cli.store import read_clip_for_store
-    from app.services import Station
+    from app.services import Station, read_clip_for_store
     from app.ui import launch
     from storage.importers import import_dataset
     from tests.app.helpers import free_port, play_recording_as_sensor
@@ -50,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         [
             sys.executable,
             "-m",
-            "app.cli",
+            "cli",
             "sim",
             "--out",
             str(sim),

@@ -346,7 +346,7 @@ def test_the_shipped_starter_knows_its_product_line_and_sorts_its_parts(tmp_path
 
 
 def test_serve_refuses_a_minimum_sorting_accuracy_outside_0_to_1(tmp_path, test_checkpoint, capsys):
-    from app.cli import main
+    from cli import main
 
     argv = ["serve", "--data-dir", tmp_path / "data", "--checkpoint", test_checkpoint]
     argv += ["--min-sort-accuracy", "80"]

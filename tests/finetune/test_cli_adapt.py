@@ -148,7 +148,7 @@ def test_adapt_runs_writes_json_and_activates(data_dir, tmp_path, test_checkpoin
     # again installs the new one beside it, points meta.json at it, then removes the old one.
     import argparse
 
-    import app.cli.model as cli_model
+    import cli.model as cli_model
 
     other = tmp_path / "other" / adapter.name  # the run reports its adapter by name
     shutil.copytree(adapter, other)
@@ -188,7 +188,7 @@ def test_adapt_queues_behind_a_running_worker_and_follows_the_run(data_dir, tmp_
     from finetune.jobs import worker_lock
 
     env = dict(os.environ, PYTHONPATH=str(cli_store.ROOT))
-    argv = [sys.executable, "-m", "app.cli", "adapt", "--data-dir", str(data_dir)]
+    argv = [sys.executable, "-m", "cli", "adapt", "--data-dir", str(data_dir)]
     argv += ["--label-set", "defect", "--k", "2"]
     argv += ["--classes", "Normal,Dent", "--checkpoint", str(test_checkpoint), "--max-epochs", "1"]
     argv += ["--top-layers", "1", "--json", str(tmp_path / "run.json")]

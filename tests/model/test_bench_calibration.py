@@ -8,8 +8,8 @@ import shutil
 
 import pytest
 
-from app.cli import main
 from benchmarks import calibration
+from cli import main
 
 
 @pytest.fixture(scope="module")

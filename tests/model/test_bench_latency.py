@@ -1,6 +1,6 @@
 import json
 
-from app.cli import main
+from cli import main
 
 
 def test_latency_bench_reports_cold_and_warm(test_checkpoint, tiny_data, monkeypatch, tmp_path, capsys):

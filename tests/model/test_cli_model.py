@@ -7,7 +7,7 @@ import pytest
 import torch
 from PIL import Image
 
-from app.cli import main
+from cli import main
 from vitatouch.checkpoint import default_checkpoint
 
 

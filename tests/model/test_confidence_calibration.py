@@ -91,7 +91,7 @@ def test_the_confidence_map_moves_the_top_share_and_never_the_label():
 
 
 def test_the_fusion_command_refits_the_weights_pretrain_fitted(test_checkpoint, tiny_data, tmp_path, capsys):
-    from app.cli import main
+    from cli import main
     from vitatouch.checkpoint import read_meta, update_meta
 
     folder = tmp_path / "ckpt"

@@ -132,7 +132,7 @@ def test_a_clip_style_folder_gives_its_image_tower(tmp_path):
 
 
 def test_pretrain_paper_names_the_folders_it_needs(tmp_path, tiny_data, capsys):
-    from app.cli import main
+    from cli import main
 
     code = main(
         [

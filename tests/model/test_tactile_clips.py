@@ -280,7 +280,7 @@ def test_a_one_frame_checkpoint_grows_into_a_clip_model_that_answers_one_frame_a
 
 
 def test_a_clip_checkpoint_does_not_shrink_or_change_its_frames(capsys, tiny_data, tmp_path):
-    from app.cli import main
+    from cli import main
 
     def run(*argv):
         code = main([str(a) for a in argv])

@@ -67,7 +67,7 @@ def test_a_line_set_has_the_papers_three_tasks_and_names_its_line(tmp_path):
 
 def test_an_unknown_line_is_refused_in_one_line_before_anything_is_written(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "app.cli", "sim", "--out", str(tmp_path / "x"), "--line", "teapots"],
+        [sys.executable, "-m", "cli", "sim", "--out", str(tmp_path / "x"), "--line", "teapots"],
         cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
     )  # fmt: skip
     assert proc.returncode == 2 and "Traceback" not in proc.stderr

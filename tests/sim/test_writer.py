@@ -222,7 +222,7 @@ def test_cli_sim(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "app.cli",
+            "cli",
             "sim",
             "--out",
             str(out),
@@ -243,7 +243,7 @@ def test_cli_sim(tmp_path: Path) -> None:
     summary = json.loads(done.stdout)
     assert summary["pairs"] == 3 and summary["annotations"] == 12
     bad = subprocess.run(
-        [sys.executable, "-m", "app.cli", "sim", "--out", str(out), "--objects", "0"],
+        [sys.executable, "-m", "cli", "sim", "--out", str(out), "--objects", "0"],
         capture_output=True,
         text=True,
         timeout=60,

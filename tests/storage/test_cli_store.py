@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def vitatouch(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run(
-        [sys.executable, "-m", "app.cli", *args],
+        [sys.executable, "-m", "cli", *args],
         capture_output=True,
         text=True,
         cwd=cwd,
@@ -215,7 +215,7 @@ def test_export_of_a_missing_store_creates_nothing(tmp_path) -> None:
         ["backup", "--data-dir", str(nowhere), "--out", str(tmp_path / "bk")],
     ):
         proc = subprocess.run(
-            [sys.executable, "-m", "app.cli", *cmd], capture_output=True, text=True, timeout=120
+            [sys.executable, "-m", "cli", *cmd], capture_output=True, text=True, timeout=120
         )
         assert proc.returncode == 2 and "no store at" in proc.stderr
         assert proc.stderr.count("\n") == 1

@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 from sqlalchemy import func, select
 
-from app.cli.store import read_clip_for_store
+from app.services import read_clip_for_store
 from storage.errors import StorageError
 from storage.exporters import export
 from storage.importers import import_dataset

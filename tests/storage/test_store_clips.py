@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 from sqlalchemy import func, inspect, select, text
 
-from app.cli.store import read_clip_for_store
+from app.services import read_clip_for_store
 from storage import db
 from storage.backup import backup
 from storage.errors import StorageError

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from app.cli.common import check_writable, open_store, store_args
+from cli.common import check_writable, open_store, store_args
 from vitatouch.errors import VitaTouchError, one_line
 
 

@@ -2,15 +2,15 @@
 
 The names and flags follow the command-line contract in docs/architecture.md. Bad input ends with one
 line on stderr and exit status 2; a traceback means a bug. The command line sits at the top of the
-import graph, beside the app it serves: its subcommands reach the model (``vitatouch``), the store,
-stage 3 (``finetune``), the app and the benchmarks, each imported inside the command that needs
-it so ``vitatouch --help`` loads none of them. One module per command group:
+import graph, above the app and the benchmarks, and nothing imports it: its subcommands reach the
+model (``vitatouch``), the store, stage 3 (``finetune``), the app and the benchmarks, each imported
+inside the command that needs it so ``vitatouch --help`` loads none of them. One module per command group:
 
-- :mod:`app.cli.tactile`: ``sim``, ``calibrate``, ``reconstruct``
-- :mod:`app.cli.store`: ``import``, ``export``, ``backup``
-- :mod:`app.cli.station`: ``adapt``, ``serve``
-- :mod:`app.cli.model`: ``pretrain``, ``eval``, ``ask``
-- :mod:`app.cli.bench`: ``bench``
+- :mod:`cli.tactile`: ``sim``, ``calibrate``, ``reconstruct``
+- :mod:`cli.store`: ``import``, ``export``, ``backup``
+- :mod:`cli.station`: ``adapt``, ``serve``
+- :mod:`cli.model`: ``pretrain``, ``eval``, ``ask``
+- :mod:`cli.bench`: ``bench``
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from app.cli import bench, model, station, store, tactile
+from cli import bench, model, station, store, tactile
 from vitatouch.errors import VitaTouchError
 
 GROUPS = (tactile, store, station, model, bench)

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from app.cli.common import check_writable
+from cli.common import check_writable
 from vitatouch.errors import VitaTouchError
 
 

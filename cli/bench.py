@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from app.cli.common import check_writable
+from cli.common import check_writable
 from vitatouch.errors import VitaTouchError
 
 

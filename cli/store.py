@@ -8,22 +8,9 @@ import json
 import os
 import sys
 
-from app.cli.common import open_store, store_args
+from app.services import read_clip_for_store
+from cli.common import open_store, store_args
 from vitatouch.errors import one_line
-
-
-def read_clip_for_store(path):
-    """``vitatouch.tactile.clip.for_store`` as the store's importers call a clip reader: a clip
-    it refuses (corrupt, empty, too long, frames of different sizes) is a ``StorageError``, so
-    that it is its row's one-line error and the other rows still import."""
-    from storage.errors import StorageError
-    from vitatouch.errors import VitaTouchError
-    from vitatouch.tactile.clip import for_store
-
-    try:
-        return for_store(path)
-    except VitaTouchError as exc:
-        raise StorageError(one_line(exc)) from None
 
 
 @contextlib.contextmanager
