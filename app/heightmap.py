@@ -8,27 +8,13 @@ Three pieces, each callable without Gradio:
 - :func:`depth_figure_png` draws it with a millimetre scale bar (:mod:`vitatouch.tactile.viz`).
 - :class:`HeightmapViewer` shows it as a coloured mesh in viser, one scene per browser session.
 
-The shipped default calibration
--------------------------------
-``checkpoints/tactile/gelsight_mini_sim/unit{0..3}.safetensors`` are the calibrations of the four
-simulated GelSight Mini units that ``vitatouch sim`` draws with its default seed (the sample
-data). One calibration cannot serve them all: the simulator turns each unit's LED ring by a random
-angle (here -62 to +51 degrees), which changes which slope a colour means, and a calibration of one
-unit reads another's presses at 10-50 % of their depth. Each file records a thumbnail of its unit's
-flat-gel background, and :func:`default_calibration` picks the unit whose background is nearest.
-They were made with::
-
-    .venv/bin/python -m app.heightmap fit-sim-calibrations checkpoints/tactile/gelsight_mini_sim
-
-(sim seed 0, 12 rendered presses of a 2.5 mm ball per unit, JPEG-compressed as ``vitatouch sim``
-writes its frames, 200 epochs, fit seed = unit index; about 25 s per unit on one core.)
+Without a calibration of the station's own sensor, the depth is read with the shipped
+calibration of the nearest simulated GelSight Mini unit (:mod:`vitatouch.tactile.sim_units`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import io
 import math
 import os
 import threading
@@ -39,28 +25,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vitatouch.errors import CalibrationError, ImageError, VitaTouchError
+from vitatouch.errors import ImageError, VitaTouchError
 from vitatouch.tactile.calibration import Calibration, remove_markers
 from vitatouch.tactile.difference import estimate_background
 from vitatouch.tactile.reconstruct import Reconstructor
-from vitatouch.tactile.specs import SENSORS
-
-#: The shipped calibrations of the simulated GelSight Mini units (see the module docstring).
-DEFAULT_CALIBRATION_DIR = (
-    Path(__file__).resolve().parents[1] / "checkpoints" / "tactile" / "gelsight_mini_sim"
+from vitatouch.tactile.sim_units import (
+    DEFAULT_CALIBRATION_DIR,
+    UNIT_MATCH_DISTANCE,
+    nearest_calibration,
 )
+from vitatouch.tactile.specs import SENSORS
 
 #: Contact threshold (colour distance, 0..1) handed to the reconstruction. Its automatic threshold
 #: takes the frame's median as the untouched gel; the simulated presses of flat parts and of
 #: textures cover most of the frame, where that estimate rejects everything and the map comes out
 #: flat. 0.045 is about four times the smoothed noise of a GelSight Mini frame (noise std <= 5/255).
 CONTACT_THRESHOLD = 0.045
-
-#: Mean absolute difference (0..255) between background thumbnails beyond which a background is
-#: taken to be from a sensor the shipped calibrations do not describe. Within a simulated unit the
-#: distance stays below ~5 (also for backgrounds estimated from a frame), between units above ~11.
-_UNIT_MATCH_DISTANCE = 8.0
-_THUMB_SIZE = (8, 6)  # (width, height) of the background thumbnail stored in a calibration
 
 _MIN_SIDE_PX = 16
 
@@ -121,7 +101,8 @@ def depth_map(
             the frame itself, approximately; the result's ``note`` says so). Resized to the tactile
             frame when the sizes differ.
         calibration: a :class:`Calibration` or the path of one; default: the shipped calibration of
-            the simulated GelSight Mini unit nearest to this background (:func:`default_calibration`).
+            the simulated GelSight Mini unit nearest to this background
+            (:func:`vitatouch.tactile.sim_units.default_calibration`).
         mm_per_px: pixel size of ``tactile`` on the gel; default: the calibration's (for a frame
             of the calibration's size).
         threshold: contact threshold for the reconstruction (see :data:`CONTACT_THRESHOLD`);
@@ -229,21 +210,6 @@ def _as_rgb(arr: np.ndarray | None, what: str) -> np.ndarray:
 # The default calibration
 
 
-def default_calibration(
-    background: np.ndarray | None = None, *, folder: str | os.PathLike = DEFAULT_CALIBRATION_DIR
-) -> Calibration:
-    """The shipped calibration of the simulated GelSight Mini unit nearest to ``background``.
-
-    Args:
-        background: the sensor's flat-gel frame (RGB); ``None`` gives the first unit.
-        folder: a folder of calibrations made by :func:`fit_sim_calibrations`.
-
-    Raises:
-        CalibrationError: the folder holds no readable calibration.
-    """
-    return _nearest_calibration(background, Path(folder))[0]
-
-
 def _resolve_calibration(
     calibration: Calibration | str | os.PathLike | None, background: np.ndarray
 ) -> tuple[Calibration, str, str]:
@@ -252,115 +218,15 @@ def _resolve_calibration(
         return calibration, str(calibration.meta.get("name", "given calibration")), ""
     if calibration is not None:
         return Calibration.load(calibration), Path(calibration).name, ""
-    cal, distance = _nearest_calibration(background, DEFAULT_CALIBRATION_DIR)
+    cal, distance = nearest_calibration(background, DEFAULT_CALIBRATION_DIR)
     name = f"simulated GelSight Mini unit {cal.meta.get('sim_unit', '?')} (shipped default)"
     note = ""
-    if distance > _UNIT_MATCH_DISTANCE:
+    if distance > UNIT_MATCH_DISTANCE:
         note = (
             "this sensor is not one the shipped calibration knows: depths are rough; "
             "calibrate it with `vitatouch calibrate`"
         )
     return cal, name, note
-
-
-def _nearest_calibration(background: np.ndarray | None, folder: Path) -> tuple[Calibration, float]:
-    cals = _load_calibrations(str(folder))
-    if background is None:
-        return cals[0], 0.0
-    thumb = _thumbnail(background)
-    best, best_d = cals[0], math.inf
-    for cal in cals:
-        ref = cal.meta.get("reference_background")
-        if ref is None:
-            continue
-        d = float(np.abs(thumb - np.asarray(ref, np.float32)).mean())
-        if d < best_d:
-            best, best_d = cal, d
-    return best, best_d
-
-
-@functools.lru_cache(maxsize=4)
-def _load_calibrations(folder: str) -> tuple[Calibration, ...]:
-    # Cached per folder: a handful of KB each, read once per process instead of once per frame.
-    paths = sorted(Path(folder).glob("*.safetensors"))
-    if not paths:
-        raise CalibrationError(f"no calibration files in {folder}")
-    return tuple(Calibration.load(p) for p in paths)
-
-
-def _thumbnail(background: np.ndarray) -> np.ndarray:
-    """(6, 8, 3) float32 of the marker-free background: its coarse shading, which tells units apart."""
-    return cv2.resize(remove_markers(background), _THUMB_SIZE, interpolation=cv2.INTER_AREA).astype(
-        np.float32
-    )
-
-
-def fit_sim_calibrations(
-    out_dir: str | os.PathLike,
-    *,
-    sim_seed: int = 0,
-    presses: int = 12,
-    ball_radius_mm: float = 2.5,
-    epochs: int = 200,
-    progress: bool = False,
-) -> list[Path]:
-    """Fit and write one calibration per sensor unit of ``vitatouch sim --seed sim_seed``.
-
-    Each unit's presses are rendered with that unit's optics at random places and depths (as
-    ``benchmarks/reconstruct.py`` does), JPEG-compressed as the simulator saves its frames, and fitted
-    against the unit's background as ``vitatouch sim`` renders it. The thumbnail of that background
-    goes into the calibration's metadata so :func:`default_calibration` can pick the unit.
-    """
-    from PIL import Image
-
-    from vitatouch.sim.writer import SimConfig, sensor_units
-    from vitatouch.tactile import contact, optics
-    from vitatouch.tactile.calibration import Circle, fit_calibration
-    from vitatouch.tactile.specs import get_sensor
-
-    cfg = SimConfig(seed=sim_seed)
-    spec = get_sensor(cfg.sensor)
-    h, w = spec.shape
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-
-    def as_saved(img: np.ndarray) -> np.ndarray:
-        buf = io.BytesIO()
-        Image.fromarray(img).save(buf, format="JPEG", quality=95, subsampling=0)  # as save_rgb
-        return np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
-
-    written = []
-    for k, unit in enumerate(sensor_units(cfg)):
-        # The same generator as vitatouch.sim.writer.write_dataset uses for background_unit{k}.png.
-        bg = optics.render_background(spec, unit, rng=np.random.default_rng([sim_seed, 3_000_017, k]))
-        rng = np.random.default_rng([sim_seed, 5_000_011, k])
-        shots = []
-        for _ in range(presses):
-            c = (rng.uniform(0.2 * w, 0.8 * w), rng.uniform(0.2 * h, 0.8 * h))
-            depth = rng.uniform(0.25, 0.75) * ball_radius_mm * 0.5
-            surf = contact.sphere_surface(spec.shape, c, ball_radius_mm, spec.mm_per_px)
-            height = contact.press(surf, spec, depth_mm=depth).deformation_mm
-            a = np.sqrt(ball_radius_mm**2 - (ball_radius_mm - depth) ** 2) / spec.mm_per_px
-            shots.append((as_saved(optics.render_tactile(height, spec, unit, rng=rng)), Circle(*c, a)))
-        cal = fit_calibration(
-            shots, bg, ball_radius_mm, spec.mm_per_px, epochs=epochs, seed=k, progress=progress
-        )
-        cal.meta.update(
-            {
-                "name": f"simulated GelSight Mini unit {k}",
-                "sensor": spec.name,
-                "sim_seed": sim_seed,
-                "sim_unit": k,
-                "reference_background": np.round(_thumbnail(bg), 1).tolist(),
-            }
-        )
-        path = out / f"unit{k}.safetensors"
-        cal.save(path)
-        written.append(path)
-        if progress:
-            print(f"unit {k}: L1 {cal.meta['train_l1']:.4f} -> {path}", flush=True)
-    _load_calibrations.cache_clear()
-    return written
 
 
 # --------------------------------------------------------------------------------------------
@@ -647,24 +513,3 @@ class HeightmapViewer:
         server.initial_camera.look_at = (0.0, 0.0, 0.0)
         server.initial_camera.position = (0.0, -0.9 * span, 0.9 * span)
         server.initial_camera.up = (0.0, 0.0, 1.0)
-
-
-# --------------------------------------------------------------------------------------------
-
-
-def _main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m app.heightmap", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("fit-sim-calibrations", help="fit the shipped simulated GelSight Mini calibrations")
-    p.add_argument("out", help="folder to write unit{k}.safetensors into")
-    p.add_argument("--sim-seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=200)
-    args = parser.parse_args(argv)
-    fit_sim_calibrations(args.out, sim_seed=args.sim_seed, epochs=args.epochs, progress=True)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main())

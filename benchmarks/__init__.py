@@ -1,4 +1,6 @@
-"""Benchmarks behind ``vitatouch bench``: each returns a JSON-able dict of figures.
+"""Benchmarks behind ``vitatouch bench``: each module's ``run`` takes keyword options and returns
+a JSON-able dict of figures; ``cli.bench.BENCHMARKS`` names them and the options each reads, the
+one way to start one.
 
 Timings are medians over repetitions measured in one run, with the machine's description, so
 figures from different machines are never compared by accident.
@@ -45,35 +47,3 @@ def real_data_dir() -> Path | None:
     candidates.append(Path(__file__).resolve().parents[2] / "shared" / "data" / "real")
     candidates.append(Path.cwd().parent / "shared" / "data" / "real")
     return next((p for p in candidates if p.is_dir()), None)
-
-
-def run_benchmark(which: str, *, quick: bool = False) -> dict:
-    """Run one benchmark (or ``all``) and return its figures."""
-    from benchmarks import adapt, ceiling, familiarity, fusion, latency, load, reconstruct, storage
-
-    suites = {"latency": latency.run, "adapt": adapt.run, "fusion": fusion.run,
-              "reconstruct": reconstruct.run, "storage": storage.run, "load": load.run,
-              "ceiling": ceiling.run, "familiarity": familiarity.run}
-    if which == "all":
-        return {"machine": machine(), **{name: fn(quick=quick) for name, fn in suites.items()}}
-    return {"machine": machine(), which: suites[which](quick=quick)}
-
-
-def report(prog: str, compute, json_path: Path | None, markdown) -> int:
-    """The end of a ``python -m benchmarks.NAME`` run: ``compute()``'s figures written as JSON
-    to ``json_path`` (when given) and printed as ``markdown(figures)``; exit status 0. A
-    :class:`~vitatouch.errors.VitaTouchError` is one line on stderr, named by ``prog``, status 1."""
-    import json
-    import sys
-
-    from vitatouch.errors import VitaTouchError
-
-    try:
-        result = compute()
-    except VitaTouchError as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 1
-    if json_path:
-        json_path.write_text(json.dumps(result, indent=2) + "\n")
-    print(markdown(result))
-    return 0

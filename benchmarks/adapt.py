@@ -1,7 +1,7 @@
 """The paper's defect-adaptation table, measured here (``vitatouch bench adapt``).
 
-Data: a VitaSim defect set of objects not used in pretraining (``VITATOUCH_BENCH_DEFECT_DATA``,
-else generated into a temporary folder: 120 objects x 7 pairs, seed 7, 80% defective, scratches
+Data: a VitaSim defect set of objects not used in pretraining (``--defect-data``, else
+generated into a temporary folder: 120 objects x 7 pairs, seed 7, 80% defective, scratches
 and dents). Three label spaces: 2 categories (``defect_presence``: Normal / Defective), 3
 (``defect``: Normal / Scratch / Dent) and 5 (``defect_site``: Normal and each type at centre or
 edge). Few-shot sets take K = 5, 15, 50 examples per class from the sim's train and validation
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import random
 import sys
 import tempfile
@@ -44,18 +43,20 @@ EPS = 1e-9  # accuracies closer than this are equal (float sums of the same frac
 DEFAULT_LINES = ("machined_aluminium", "sheet_steel_panel", "ceramic_tile", "cast_iron_housing")
 
 
-def _dataset(line: str | None = None) -> tuple[Path, object]:
+def _dataset(
+    line: str | None = None, *, defect_data: str | Path | None = None, lines_dir: str | Path | None = None
+) -> tuple[Path, object]:
     """The bench's defect set: a product line's (``line``) or the mixed-material hard row.
 
-    ``$VITATOUCH_BENCH_DEFECT_DATA`` names a ready mixed set and ``$VITATOUCH_BENCH_LINES_DIR`` a
-    folder of ready line sets (one sub-folder per line, as this writes them); otherwise each is
-    generated into a temporary folder: 120 objects x 7 pairs, seed 7, 80% defective.
+    ``defect_data`` (``--defect-data``) names a ready mixed set and ``lines_dir``
+    (``--lines-dir``) a folder of ready line sets (one sub-folder per line, as this writes them;
+    a line missing there is written there for the next run); otherwise each is generated into a
+    temporary folder: 120 objects x 7 pairs, seed 7, 80% defective.
     """
     from vitatouch.sim.writer import SimConfig, write_dataset
 
-    if line is None and (env := os.environ.get("VITATOUCH_BENCH_DEFECT_DATA")):
-        return Path(env), None
-    lines_dir = os.environ.get("VITATOUCH_BENCH_LINES_DIR")
+    if line is None and defect_data:
+        return Path(defect_data), None
     if line is not None and lines_dir and (Path(lines_dir) / line / "pairs.jsonl").is_file():
         return Path(lines_dir) / line, None
     tmp = None
@@ -383,20 +384,25 @@ def run(
     mixed: bool = True,
     partial_json: str | Path | None = None,
     spread: bool = True,
+    defect_data: str | Path | None = None,
+    lines_dir: str | Path | None = None,
 ) -> dict:
     """The table on each product line (``lines``, default :data:`DEFAULT_LINES`; ``--quick``:
     none), averaged over the lines, with the mixed-material set (``mixed``) as the hard row.
-    ``partial_json`` (or ``$VITATOUCH_BENCH_PARTIAL``): rewritten after every cell, so a long
-    run that is stopped keeps what it measured; progress goes to stderr. ``spread``: the K
-    examples of a class come from as many parts as there are (:func:`_split`); False is the
-    protocol before 2026-12-22, each part's touches first."""
+    ``partial_json``: rewritten after every cell, so a long run that is stopped keeps what it
+    measured; progress goes to stderr. ``spread``: the K examples of a class come from as many
+    parts as there are (:func:`_split`); False is the protocol before 2026-12-22, each part's
+    touches first. ``defect_data``, ``lines_dir``: ready sets (:func:`_dataset`)."""
     from finetune.lora import LoraSettings
+    from vitatouch.errors import VitaTouchError
     from vitatouch.inference import Engine
 
     if quick:
         categories, ks = (2,), (2,)
     if lines is None:
         lines = () if quick else DEFAULT_LINES
+    if not lines and not mixed:
+        raise VitaTouchError("bench adapt: --no-mixed without a product line leaves no set to measure")
     engine = Engine.load(checkpoint, default_adapter=False)
     # Adapters are trained from a copy that is never wrapped (loading one into the engine
     # injects its layers into the engine's LLM in place).
@@ -404,7 +410,7 @@ def run(
     settings = LoraSettings(max_epochs=2, min_epochs=1, top_layers=1) if quick else LoraSettings()
     work = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="vitatouch-adapters-"))
     done: list[dict] = []
-    target = partial_json or os.environ.get("VITATOUCH_BENCH_PARTIAL")
+    target = partial_json
 
     def keep(cell: dict) -> None:
         done.append(cell)
@@ -414,7 +420,7 @@ def run(
     per_set: dict[str, list[dict]] = {}
     rates = {}
     for name in (*lines, *(["mixed"] if mixed else [])):
-        data, tmp = _dataset(None if name == "mixed" else name)
+        data, tmp = _dataset(None if name == "mixed" else name, defect_data=defect_data, lines_dir=lines_dir)
         try:
             per_set[name], rates[name] = _table(
                 data, engine, clean_llm, tag=name, quick=quick, categories=categories, ks=ks,

@@ -81,11 +81,12 @@ def run(
     *,
     checkpoint: str | None = None,
     draws: int = 1000,
-    progress: bool = True,
+    quick: bool = False,
 ) -> dict:
     """``sets``: name -> (VitaSim folder, its splits to read or None for every pair); ``fits``:
     the sets a calibration is also fitted on, each alone or several joined by ``+``. Returns the
-    figures and a Markdown table."""
+    figures and a Markdown table; progress on stderr unless ``quick``."""
+    progress = not quick
     from vitatouch.checkpoint import default_checkpoint
     from vitatouch.data import load_pairs
     from vitatouch.errors import VitaTouchError

@@ -12,17 +12,17 @@ cannot reach it:
   deepest), and on the press (the frames the model reads, ``select_frames``: each through the
   touch encoder, with a learnt embedding of its position in the press, pooled beside the deepest
   frame's own feature).
-  Data: ``VITATOUCH_BENCH_PROPERTY_DATA``, else ``vitatouch sim``'s default set (seed 0) generated
-  into a temporary folder.
+  Data: ``--property-data``, else ``vitatouch sim``'s default set (seed 0) generated into a
+  temporary folder.
 - **defects**: EfficientNet-Lite0 on the touch difference at the frame's full size, fine-tuned end
   to end for defect presence on every labelled pair there is (the ``bench adapt`` defect set's
   train and validation pairs plus the whole property set), tested on the defect set's held-out
-  pairs: balanced accuracy and AUROC after each epoch. Data: ``VITATOUCH_BENCH_DEFECT_DATA``, else
-  generated as ``bench adapt`` does. And the same on each product line alone
+  pairs: balanced accuracy and AUROC after each epoch. Data: ``--defect-data``, else generated as
+  ``bench adapt`` does. And the same on each product line alone
   (``defects_lines``): trained on the line's training and validation parts, tested on the
-  held-out parts ``bench adapt`` tests on (``$VITATOUCH_BENCH_CEILING_LINES``: which lines,
-  default ``bench adapt``'s four; ``$VITATOUCH_BENCH_LINES_DIR`` keeps their sets); with
-  ``$VITATOUCH_BENCH_CEILING_DEFORMATION=1`` again on VitaSim's ground-truth gel deformation of
+  held-out parts ``bench adapt`` tests on (``--lines``: which lines, default ``bench adapt``'s
+  four; ``--lines-dir`` keeps their sets); with ``--source difference,deformation`` again on
+  VitaSim's ground-truth gel deformation of
   the same touches (``defects_lines_deformation``), where the sensor's optics lose nothing. On the same
   lines, the mixed-data reference's encoder, frozen, is probed few-shot on ``bench adapt``'s own
   K examples beside the ImageNet encoder (``line_probes``): does an encoder trained to see
@@ -34,7 +34,6 @@ full supervision of the encoder reaches on the same pairs.
 
 from __future__ import annotations
 
-import os
 import random
 import sys
 import tempfile
@@ -45,12 +44,11 @@ from pathlib import Path
 import numpy as np
 
 
-def _property_data(quick: bool = False) -> tuple[Path, object]:
-    """The property set: ``$VITATOUCH_BENCH_PROPERTY_DATA``, else generated (the default set, or
+def _property_data(quick: bool = False, given: str | Path | None = None) -> tuple[Path, object]:
+    """The property set: ``given`` (``--property-data``), else generated (the default set, or
     a small one for ``quick``); the second value is the temporary folder to clean up, or None."""
-    env = os.environ.get("VITATOUCH_BENCH_PROPERTY_DATA")
-    if env:
-        return Path(env), None
+    if given:
+        return Path(given), None
     from vitatouch.sim.writer import SimConfig, write_dataset
 
     tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-ceiling-")
@@ -462,14 +460,17 @@ def defects(
     epochs: int = 8,
     seed: int = 0,
     probe_lines: dict[str, Path] | None = None,
+    sets: dict | None = None,
 ) -> dict:
     """Defect presence from touch alone, on every labelled pair (see the module's text); with
     ``probe_lines`` (line name: its set), also few-shot probes on each of those lines from the
     trained encoder's frozen features beside the ImageNet encoder's (``line_probes``,
-    :func:`_line_probes`)."""
+    :func:`_line_probes`). ``sets``: ``defect_data`` and ``lines_dir`` as
+    :func:`benchmarks.adapt._dataset` takes them."""
+    sets = sets or {}
     from benchmarks.adapt import _dataset, pair_rows
 
-    defect_data, tmp_d = _dataset()
+    defect_data, tmp_d = _dataset(defect_data=sets.get("defect_data"), lines_dir=sets.get("lines_dir"))
     try:
         d_rows = pair_rows(defect_data)
         test = [(defect_data, r) for r in d_rows if r["split"] == "test"]
@@ -591,70 +592,50 @@ def _line_reading(line: str, folder: Path, source: str, fn):
             tmp.cleanup()
 
 
-def _env_lines(quick: bool) -> tuple[str, ...]:
-    """``$VITATOUCH_BENCH_CEILING_LINES``: the product lines to train the per-line reference on,
-    comma-separated, or ``none``; by default ``bench adapt``'s four (none for ``quick``). An
-    unknown line is refused in one line before any data is generated."""
-    from benchmarks.adapt import DEFAULT_LINES
-    from vitatouch.sim.lines import parse_lines
-
-    raw = os.environ.get("VITATOUCH_BENCH_CEILING_LINES")
-    if raw is None or raw.strip() == "":
-        return () if quick else DEFAULT_LINES
-    return parse_lines(raw, "VITATOUCH_BENCH_CEILING_LINES")
-
-
-def _env_count(name: str, default: int, least: int) -> int:
-    """A whole number of at least ``least`` from the environment, else ``default``; anything
-    else is refused in one line before any data is generated."""
-    raw = os.environ.get(name)
-    if raw is None or raw.strip() == "":
-        return default
-    try:
-        value = int(raw)
-    except ValueError:
-        value = least - 1
-    if value < least:
-        from vitatouch.errors import VitaTouchError
-
-        raise VitaTouchError(f"{name} must be a whole number of at least {least}, not {raw!r}")
-    return value
-
-
-def _env_flag(name: str) -> bool:
-    """``1``/``yes``/``true`` or ``0``/``no``/``false`` (or unset: False) from the environment;
-    anything else is refused in one line before any data is generated."""
-    raw = (os.environ.get(name) or "0").strip().lower()
-    if raw not in ("0", "1", "no", "yes", "false", "true"):
-        from vitatouch.errors import VitaTouchError
-
-        raise VitaTouchError(f"{name} takes 1 or 0, not {raw!r}")
-    return raw in ("1", "yes", "true")
-
-
-def run(*, quick: bool = False) -> dict:
-    """Both measurements on one property set (generated once when not given); the properties
-    also on the press where the set has clips (``properties_press``, the default model's five
-    frames). ``$VITATOUCH_BENCH_CEILING_EPOCHS`` and ``$VITATOUCH_BENCH_CEILING_SIZE`` shorten
-    the properties half (6 epochs at 224 px by default); ``$VITATOUCH_BENCH_CEILING_LINES`` names
-    the product lines of the per-line defect reference (``defects_lines``, :func:`line_defects`);
-    ``$VITATOUCH_BENCH_CEILING_DEFORMATION=1`` also trains it on each line's ground-truth gel
-    deformation (``defects_lines_deformation``)."""
-    from benchmarks.adapt import _dataset, pair_rows
+def run(
+    *,
+    quick: bool = False,
+    lines: tuple[str, ...] | None = None,
+    sources: tuple[str, ...] = ("difference",),
+    epochs: int | None = None,
+    size: int = 224,
+    lines_only: bool = False,
+    property_data: str | Path | None = None,
+    defect_data: str | Path | None = None,
+    lines_dir: str | Path | None = None,
+) -> dict:
+    """Both measurements on one property set (``property_data``, else generated once); the
+    properties also on the press where the set has clips (``properties_press``, the default
+    model's five frames). ``epochs`` and ``size`` shape the properties half (6 epochs at 224 px
+    by default); ``lines`` names the product lines of the per-line defect reference
+    (``defects_lines``, :func:`line_defects`; default ``bench adapt``'s four, none for
+    ``quick``); with ``deformation`` among ``sources`` it is also trained on each line's
+    ground-truth gel deformation (``defects_lines_deformation``). ``lines_only``: the per-line
+    reference and its probes alone, on each of ``sources`` (:func:`_lines_only`, 8 epochs by
+    default). ``defect_data``, ``lines_dir``: ready sets (:func:`benchmarks.adapt._dataset`)."""
+    from benchmarks.adapt import DEFAULT_LINES, _dataset, pair_rows
     from vitatouch.tactile.clip import DEFAULT_FRAMES
 
-    shape = {
-        "epochs": _env_count("VITATOUCH_BENCH_CEILING_EPOCHS", 6, 1),
-        "size": _env_count("VITATOUCH_BENCH_CEILING_SIZE", 224, 32),
-    }
-    lines = _env_lines(quick)
-    deformation = _env_flag("VITATOUCH_BENCH_CEILING_DEFORMATION")
-    data, tmp = _property_data(quick)
+    if lines is None:
+        lines = () if quick and not lines_only else DEFAULT_LINES
+    if epochs == 0 and not lines_only:
+        from vitatouch.errors import VitaTouchError
+
+        raise VitaTouchError(
+            "bench ceiling: --epochs 0 trains nothing; it is for --lines-only (the probes alone)"
+        )
+    ready = {"defect_data": defect_data, "lines_dir": lines_dir}
+    if lines_only:
+        epochs = 8 if epochs is None else epochs
+        result = _lines_only(lines, sources, epochs=epochs, quick=quick, lines_dir=lines_dir)
+        return {"lines": result, "markdown": lines_markdown(result)}
+    shape = {"epochs": 6 if epochs is None else epochs, "size": size}
+    data, tmp = _property_data(quick, property_data)
     line_sets: dict[str, tuple[Path, object]] = {}
     try:
         # Each line's set once, for the probes and the per-line reference alike.
         for line in lines:
-            line_sets[line] = _dataset(line)
+            line_sets[line] = _dataset(line, lines_dir=lines_dir)
         sets = {line: folder for line, (folder, _) in line_sets.items()}
         out = {
             "property_data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
@@ -662,12 +643,12 @@ def run(*, quick: bool = False) -> dict:
         }
         if any(r.get("tactile_clip") for r in pair_rows(data)):
             out["properties_press"] = properties(data, quick=quick, frames=DEFAULT_FRAMES, **shape)
-        out["defects"] = defects(data, quick=quick, probe_lines=sets)
+        out["defects"] = defects(data, quick=quick, probe_lines=sets, sets=ready)
         if sets:
             out["defects_lines"] = {
                 line: line_defects(line, folder, quick=quick) for line, folder in sets.items()
             }
-        if sets and deformation:
+        if sets and "deformation" in sources:
             out["defects_lines_deformation"] = {
                 line: _line_reading(
                     line,
@@ -684,9 +665,16 @@ def run(*, quick: bool = False) -> dict:
                 t.cleanup()
 
 
-def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8, quick: bool = False) -> dict:
+def _lines_only(
+    lines: Sequence[str],
+    sources: Sequence[str],
+    *,
+    epochs: int = 8,
+    quick: bool = False,
+    lines_dir: str | Path | None = None,
+) -> dict:
     """The per-line defect reference alone (no property or mixed-set half): for each line
-    (``bench adapt``'s set, kept in ``$VITATOUCH_BENCH_LINES_DIR`` when set) and each source
+    (``bench adapt``'s set, kept in ``lines_dir`` when given) and each source
     (:data:`SOURCES`), :func:`line_defects` (``epochs=0``: none) and, under ``probes``, the
     few-shot logistic probe on the frozen ImageNet features of the same reading
     (:func:`_line_probes`, 2 categories, ``bench adapt``'s own examples at K = 5, 15, 50).
@@ -698,7 +686,7 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
     wh, ks = ((80, 60), (2,)) if quick else ((320, 240), (5, 15, 50))
     out: dict = {}
     for line in lines:
-        folder, tmp = _dataset(line)
+        folder, tmp = _dataset(line, lines_dir=lines_dir)
         try:
             for source in sources:
 
@@ -717,7 +705,7 @@ def lines_only(lines: Sequence[str], sources: Sequence[str], *, epochs: int = 8,
 
 
 def lines_markdown(result: dict) -> str:
-    """:func:`lines_only`'s result as a table: balanced accuracy (AUROC) after each epoch, and
+    """:func:`_lines_only`'s result as a table: balanced accuracy (AUROC) after each epoch, and
     the few-shot probe's balanced accuracy at each K."""
     history = next((r.get("epochs", []) for b in result.values() for r in b.values()), [])
     ks = next((list(r["probes"]["imagenet"]) for b in result.values() for r in b.values()), [])
@@ -735,44 +723,3 @@ def lines_markdown(result: dict) -> str:
         "\n\n(balanced accuracy on the held-out parts, AUROC in brackets; the probe: few-shot, "
         "2 categories, on the balanced test pairs of bench adapt)"
     )
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m benchmarks.ceiling``: the per-line defect reference alone, on the frame the
-    model reads and on VitaSim's ground-truth deformation (``vitatouch bench ceiling`` runs the
-    whole benchmark)."""
-    import argparse
-
-    ap = argparse.ArgumentParser(
-        prog="python -m benchmarks.ceiling",
-        description="The per-line supervised defect reference (touch difference, true deformation).",
-    )
-    ap.add_argument("--lines", default="cast_iron_housing", help="product lines, comma-separated")
-    ap.add_argument(
-        "--source", default=",".join(SOURCES), help=f"what it reads, comma-separated: {', '.join(SOURCES)}"
-    )
-    ap.add_argument(
-        "--epochs", type=int, default=8, help="epochs of the trained reference (0: the probes alone)"
-    )
-    ap.add_argument("--json", type=Path, help="write the result here")
-    args = ap.parse_args(argv)
-    sources = tuple(dict.fromkeys(s.strip() for s in args.source.split(",") if s.strip()))
-    if not sources or set(sources) - set(SOURCES) or args.epochs < 0:
-        print(
-            f"--source takes {', '.join(SOURCES)} and --epochs a whole number (0: no training)",
-            file=sys.stderr,
-        )
-        return 2
-    from benchmarks import report
-    from vitatouch.sim.lines import parse_lines
-
-    return report(
-        "benchmarks.ceiling",
-        lambda: lines_only(parse_lines(args.lines, "--lines"), sources, epochs=args.epochs),
-        args.json,
-        lines_markdown,
-    )
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

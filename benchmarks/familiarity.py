@@ -1,7 +1,7 @@
 """How well the familiarity score tells VitaSim from real sensors (``vitatouch bench familiarity``).
 
-Negatives: VitaSim pairs of objects the checkpoint never saw (``$VITATOUCH_BENCH_VITASIM``: a
-VitaSim folder, its test split; else generated: 40 new objects x 5 pairs, seed 101, the
+Negatives: VitaSim pairs of objects the checkpoint never saw (``--data``: a VitaSim
+folder, its test split; else generated: 40 new objects x 5 pairs, seed 101, the
 training data's generator). Positives, each real set the project has: the Taxim GelSight ball
 presses (touch, with their background), the real DIGIT background frame (touch, its background
 estimated) and, where ``../shared/data/real`` (or ``$VITATOUCH_REAL_DATA``) has it, the real
@@ -20,7 +20,6 @@ flag warned of them (:func:`tally_sorting`). Last, the milliseconds a pair's jud
 
 from __future__ import annotations
 
-import os
 import statistics
 import tempfile
 import time
@@ -35,12 +34,12 @@ def auroc(negatives: list[float], positives: list[float]) -> float | None:
     return round(above / (len(positives) * len(negatives)), 4)
 
 
-def _vitasim(quick: bool):
+def _vitasim(quick: bool, given: str | Path | None = None):
     from vitatouch.data import load_pairs
     from vitatouch.sim.writer import SimConfig, write_dataset
 
-    if env := os.environ.get("VITATOUCH_BENCH_VITASIM"):
-        return load_pairs(env, splits=("test",)), None, f"{env} (test split)"
+    if given:
+        return load_pairs(given, splits=("test",)), None, f"{Path(given).name} (test split)"
     tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-familiarity-")
     n = 6 if quick else 40
     write_dataset(
@@ -188,8 +187,18 @@ def _sorting_misses(checkpoint: str | None, pairs) -> dict:
             station.close()
 
 
-def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed: int = 0) -> dict:
-    """The figures as a dict (``markdown`` holds the tables)."""
+def run(
+    *,
+    quick: bool = False,
+    checkpoint: str | None = None,
+    ks: tuple[int, ...] = (10,),
+    seed: int = 0,
+    data: str | Path | None = None,
+) -> dict:
+    """The figures as a dict (``markdown`` holds the tables). ``ks``: the largest is the K
+    examples a class the adaptation's familiarity is fitted on; ``data``: a VitaSim folder of
+    unseen objects (its test split), else generated."""
+    k = max(ks)
     from benchmarks.real import _draw_k
     from vitatouch.errors import VitaTouchError
     from vitatouch.evaluate import image_features, pair_image_features
@@ -203,7 +212,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None, k: int = 10, seed
             f"checkpoint {engine.meta.get('id')} has no familiarity references "
             "(fit them: vitatouch familiarity --data DIR)"
         )
-    sim_pairs, tmp, sim_what = _vitasim(quick)
+    sim_pairs, tmp, sim_what = _vitasim(quick, data)
     try:
         sim_feats = pair_image_features(model, sim_pairs)
         # The parts the station passed that were defective, on the same new objects (issue 54, 7b).

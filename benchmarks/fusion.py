@@ -18,6 +18,7 @@ from __future__ import annotations
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 from benchmarks.adapt import (
     DEFAULT_LINES,
@@ -157,10 +158,12 @@ def run(
     checkpoint: str | None = None,
     lines: tuple[str, ...] | None = None,
     draws: int = 3,
+    defect_data: str | Path | None = None,
+    lines_dir: str | Path | None = None,
 ) -> dict:
     """The rules on each product line (``lines``, default :data:`benchmarks.adapt.DEFAULT_LINES`;
     ``--quick``: the mixed set's 2 categories at K=2, two draws, 8 test pairs), averaged over
-    the lines."""
+    the lines; ``defect_data``, ``lines_dir``: ready sets (:func:`benchmarks.adapt._dataset`)."""
     from vitatouch.errors import VitaTouchError
     from vitatouch.inference import Engine
 
@@ -175,7 +178,7 @@ def run(
     per_set: dict[str, list[dict]] = {}
     encode_s = {}
     for name in lines or ("mixed",):
-        data, tmp = _dataset(None if name == "mixed" else name)
+        data, tmp = _dataset(None if name == "mixed" else name, defect_data=defect_data, lines_dir=lines_dir)
         try:
             per_set[name], encode_s[name] = _line_cells(
                 data, engine.model, tag=name, categories=categories, ks=ks, draws=draws, quick=quick

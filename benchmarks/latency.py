@@ -1,6 +1,6 @@
 """Answer latency of the inference engine on this machine's CPU.
 
-Pairs come from a dataset folder (``VITATOUCH_BENCH_DATA``, else a small VitaSim set generated
+Pairs come from a dataset folder (``--data``, else a small VitaSim set generated
 into a temporary folder, test split objects of seed 1). For each pair the operator's four
 questions are asked in a random order: the first one is *cold* (it includes encoding the pair:
 both encoders, both Q-Formers and the LLM over the prefix), the others are *warm* (the pair's
@@ -14,7 +14,6 @@ reached p50 278 ms and mean 633 ms per sample on a GPU.
 
 from __future__ import annotations
 
-import os
 import random
 import statistics
 import tempfile
@@ -24,12 +23,11 @@ from pathlib import Path
 PAPER = {"p50_ms": 278.0, "mean_ms": 633.0}
 
 
-def _pairs(n: int):
+def _pairs(n: int, given: str | Path | None = None):
     from vitatouch.data import load_pairs
 
-    env = os.environ.get("VITATOUCH_BENCH_DATA")
-    if env:
-        return load_pairs(env)[:n], None
+    if given:
+        return load_pairs(given)[:n], None
     from vitatouch.sim.writer import SimConfig, write_dataset
 
     tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-")
@@ -53,7 +51,7 @@ def _summary(ms: list[float]) -> dict:
     }
 
 
-def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
+def run(*, quick: bool = False, checkpoint: str | None = None, data: str | Path | None = None) -> dict:
     import torch
 
     from vitatouch.data import read_background
@@ -64,7 +62,7 @@ def run(*, quick: bool = False, checkpoint: str | None = None) -> dict:
     from vitatouch.tactile.clip import read_clip
 
     n = 4 if quick else 24
-    pairs, tmp = _pairs(n)
+    pairs, tmp = _pairs(n, data)
     t0 = time.perf_counter()
     engine = Engine.load(checkpoint)
     load_s = time.perf_counter() - t0

@@ -12,7 +12,6 @@ chat: p95 with the job under twice the idle p95, and no failed request.
 
 from __future__ import annotations
 
-import os
 import random
 import statistics
 import tempfile
@@ -113,7 +112,6 @@ def run(
     from storage.importers import import_dataset
     from vitatouch.sim.writer import SimConfig, write_dataset
 
-    checkpoint = checkpoint or os.environ.get("VITATOUCH_BENCH_CHECKPOINT")
     sessions = sessions or (2 if quick else 8)
     questions = questions or (4 if quick else 50)
     tmp = tempfile.TemporaryDirectory(prefix="vitatouch-load-")

@@ -1,4 +1,4 @@
-"""What VitaSim's press shows of hardness (``python -m benchmarks.press_physics``).
+"""What VitaSim's press shows of hardness (``vitatouch bench press-physics``).
 
 VitaSim renders a touch from the gel's deformation alone (:mod:`vitatouch.tactile.contact`: the
 gel and the part compress in series; :mod:`vitatouch.tactile.optics`: shading of the gel's
@@ -12,9 +12,6 @@ how far the hard part's own frames at the two forces are from each other.
 """
 
 from __future__ import annotations
-
-import json
-import sys
 
 import numpy as np
 
@@ -90,11 +87,3 @@ def markdown(rows: list[dict]) -> str:
             f"{r['hard_frames_between_forces']:.2f} |"
         )
     return "\n".join(out)
-
-
-if __name__ == "__main__":
-    result = run()
-    if len(sys.argv) > 1:
-        with open(sys.argv[1], "w", encoding="utf-8") as f:
-            json.dump(result, f, indent=2)
-    print(result["markdown"])

@@ -1,5 +1,5 @@
 """How a checkpoint's press reader reads hardness, and how much load-cell noise it stands
-(``python -m benchmarks.press_reader --data D [--checkpoint C] [--split test] [--json OUT]``).
+(``vitatouch bench press-reader --data D [--checkpoint C] [--split test] [--noise N,...] --json OUT``).
 
 The reader (:mod:`vitatouch.press`) reads a pair's tactile embedding and the force its rig
 recorded each frame of the press. VitaSim's forces are the contact model's, to the millinewton; a
@@ -13,8 +13,6 @@ as one (a force that never rises) are counted, not scored.
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -26,7 +24,7 @@ NOISE_N = (0.0, 0.01, 0.03, 0.1, 0.3)
 
 @torch.no_grad()
 def run(
-    data: Path, checkpoint: Path | None = None, split: str = "test", noise=NOISE_N, seed: int = 0
+    *, data: Path, checkpoint: Path | None = None, split: str = "test", noise=NOISE_N, seed: int = 0
 ) -> dict:
     """The reader's accuracy (and balanced accuracy) on ``split`` at each noise level."""
     from vitatouch.checkpoint import checkpoint_revision, default_checkpoint, load_checkpoint
@@ -82,15 +80,16 @@ def run(
                 "balanced_accuracy": round(float(np.mean(recalls)), 4) if recalls else None,
             }
         )
-    return {
+    result = {
         "checkpoint": checkpoint_revision(meta, folder),
-        "data": str(data),
+        "data": Path(data).name,
         "split": split,
         "pairs": len(rows),
         "fusion_val": info.get("val"),
         "levels": levels,
         "encode_s": round(encode_s, 1),
     }
+    return {**result, "markdown": markdown(result)}
 
 
 def markdown(result: dict) -> str:
@@ -105,36 +104,3 @@ def markdown(result: dict) -> str:
         bal = "n/a" if r["balanced_accuracy"] is None else f"{100 * r['balanced_accuracy']:.2f}%"
         lines.append(f"| {r['noise_n']:g} | {r['pairs']} ({r['unread']} not a press) | {acc} | {bal} |")
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.press_reader", description=__doc__.split("\n")[0])
-    ap.add_argument(
-        "--data", type=Path, required=True, help="a dataset whose clips recorded forces (vitatouch sim)"
-    )
-    ap.add_argument("--checkpoint", type=Path, help="checkpoint folder (default: the shipped default)")
-    ap.add_argument("--split", default="test")
-    ap.add_argument(
-        "--noise", default=",".join(f"{n:g}" for n in NOISE_N), help="noise levels (N), comma-separated"
-    )
-    ap.add_argument("--json", type=Path, help="write the result here")
-    args = ap.parse_args(argv)
-    try:
-        noise = tuple(float(v) for v in args.noise.split(",") if v.strip())
-        if not noise or any(not np.isfinite(v) or v < 0 for v in noise):
-            raise ValueError
-    except ValueError:
-        print(f"--noise takes non-negative numbers separated by commas, got {args.noise!r}", file=sys.stderr)
-        return 2
-    from benchmarks import report
-
-    return report(
-        "benchmarks.press_reader",
-        lambda: run(args.data, args.checkpoint, args.split, noise),
-        args.json,
-        markdown,
-    )
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

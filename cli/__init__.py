@@ -6,7 +6,7 @@ import graph, above the app and the benchmarks, and nothing imports it: its subc
 model (``vitatouch``), the store, stage 3 (``finetune``), the app and the benchmarks, each imported
 inside the command that needs it so ``vitatouch --help`` loads none of them. One module per command group:
 
-- :mod:`cli.tactile`: ``sim``, ``calibrate``, ``reconstruct``
+- :mod:`cli.tactile`: ``sim``, ``calibrate``, ``calibrate-sim``, ``reconstruct``
 - :mod:`cli.store`: ``import``, ``export``, ``backup``
 - :mod:`cli.station`: ``adapt``, ``serve``
 - :mod:`cli.model`: ``pretrain``, ``eval``, ``ask``

@@ -1,10 +1,20 @@
-"""``vitatouch bench``: the benchmarks, their figures as JSON."""
+"""``vitatouch bench``: the benchmarks, their figures as JSON, and ``vitatouch status``.
+
+One way to start a benchmark: :data:`BENCHMARKS` names each one's module (whose ``run`` takes
+keyword options and returns its figures) and the options it reads; every option is a flag of
+``vitatouch bench``, and the output records the options the run had (given or default), beside
+the machine, the commit and the date. A flag the benchmark does not read is refused in one line
+rather than ignored.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import inspect
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from cli.common import check_writable
@@ -29,29 +39,50 @@ def _names(text: str, flag: str, what: str) -> tuple[str, ...]:
     return names
 
 
-def _adapt_lines(text: str | None) -> tuple[str, ...] | None:
-    """``--lines``: product-line names, comma-separated (``none``: the mixed set alone)."""
+def _lines(text: str) -> tuple[str, ...]:
+    """``--lines``: product-line names, comma-separated (``none``: no line)."""
     from vitatouch.sim.lines import parse_lines
 
-    return None if text is None else parse_lines(text, "--lines")
+    return parse_lines(text, "--lines")
 
 
-def _adapt_variants(text: str | None) -> tuple[str, ...]:
-    """``--variants``: which stage-3 variants to train (full, vision, tactile)."""
-    known = ("full", "vision", "tactile")
-    if text is None:
-        return known
-    names = _names(text, "--variants", ", ".join(known))
-    if any(n not in known for n in names):
-        raise VitaTouchError(f"--variants takes {', '.join(known)} separated by commas, got {text!r}")
-    return names
+def _choices(flag: str, known: tuple[str, ...]):
+    """A parser of a comma-separated flag whose names are all in ``known``."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        names = _names(text, flag, ", ".join(known))
+        if any(n not in known for n in names):
+            raise VitaTouchError(f"{flag} takes {', '.join(known)} separated by commas, got {text!r}")
+        return names
+
+    return parse
 
 
-def _calibration_sets(text: str | None) -> dict[str, tuple[str, tuple[str, ...] | None]]:
+def _noise(text: str) -> tuple[float, ...]:
+    """``--noise``: load-cell noise levels in newtons, comma-separated."""
+    import math
+
+    try:
+        levels = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        levels = ()
+    if not levels or any(not math.isfinite(v) or v < 0 for v in levels):
+        raise VitaTouchError(f"--noise takes non-negative numbers separated by commas, got {text!r}")
+    return levels
+
+
+def _at_least(flag: str, least: int):
+    def check(n: int) -> int:
+        if n < least:
+            raise VitaTouchError(f"{flag} must be a whole number of at least {least}, not {n}")
+        return n
+
+    return check
+
+
+def _calibration_sets(text: str) -> dict[str, tuple[str, tuple[str, ...] | None]]:
     """``--sets NAME=DIR[:SPLIT],...``: the VitaSim folders bench calibration reads (a split, or
     every pair)."""
-    if not text:
-        raise VitaTouchError("bench calibration needs --sets NAME=DIR[:SPLIT],... (VitaSim folders)")
     sets = {}
     for item in _names(text, "--sets", "NAME=DIR[:SPLIT] items"):
         name, eq, rest = item.partition("=")
@@ -66,85 +97,160 @@ def _calibration_sets(text: str | None) -> dict[str, tuple[str, tuple[str, ...] 
     return sets
 
 
+@dataclass(frozen=True)
+class Benchmark:
+    """One ``vitatouch bench NAME``: ``module.run(**options)`` gives its figures.
+
+    ``options``: the keywords of ``run`` the command line passes, each the flag of the same name
+    (``--label-set`` is ``label_set``); ``needs``: those without which it cannot run;
+    ``in_all``: whether ``bench all`` runs it (those that need no data of the user's)."""
+
+    module: str
+    options: tuple[str, ...] = ("quick",)
+    needs: tuple[str, ...] = ()
+    in_all: bool = False
+
+
+BENCHMARKS = {
+    "latency": Benchmark("benchmarks.latency", ("quick", "checkpoint", "data"), in_all=True),
+    "adapt": Benchmark(
+        "benchmarks.adapt",
+        ("quick", "checkpoint", "lines", "variants", "mixed", "partial_json", "defect_data", "lines_dir"),
+        in_all=True,
+    ),
+    "fusion": Benchmark(
+        "benchmarks.fusion",
+        ("quick", "checkpoint", "lines", "draws", "defect_data", "lines_dir"),
+        in_all=True,
+    ),
+    "reconstruct": Benchmark("benchmarks.reconstruct", in_all=True),
+    "storage": Benchmark("benchmarks.storage", in_all=True),
+    "load": Benchmark("benchmarks.load", ("quick", "checkpoint"), in_all=True),
+    "ceiling": Benchmark(
+        "benchmarks.ceiling",
+        (
+            "quick",
+            "lines",
+            "sources",
+            "epochs",
+            "size",
+            "lines_only",
+            "property_data",
+            "defect_data",
+            "lines_dir",
+        ),
+        in_all=True,
+    ),
+    "familiarity": Benchmark(
+        "benchmarks.familiarity", ("quick", "checkpoint", "ks", "seed", "data"), in_all=True
+    ),
+    "real": Benchmark(
+        "benchmarks.real",
+        ("quick", "checkpoint", "data", "label_set", "ks", "split_by", "seed", "touch"),
+        needs=("data", "label_set"),
+    ),
+    "calibration": Benchmark(
+        "benchmarks.calibration", ("quick", "checkpoint", "sets", "fits"), needs=("sets",)
+    ),
+    "press-reader": Benchmark(
+        "benchmarks.press_reader", ("checkpoint", "data", "split", "noise"), needs=("data",)
+    ),
+    "press-physics": Benchmark("benchmarks.press_physics", ()),
+}
+"""Every benchmark, in the order ``vitatouch bench --help`` lists them."""
+
+#: How a flag's text becomes the option ``run`` takes (the rest are argparse's own types).
+PARSE = {
+    "ks": _ks,
+    "lines": _lines,
+    "variants": _choices("--variants", ("full", "vision", "tactile")),
+    "sources": _choices("--source", ("difference", "deformation")),
+    "sets": _calibration_sets,
+    "fits": lambda text: _names(text, "--fit", "set names"),
+    "noise": _noise,
+    "draws": _at_least("--draws", 1),
+    "epochs": _at_least("--epochs", 0),
+    "size": _at_least("--size", 32),
+}
+
+
+def _flag(option: str) -> str:
+    return {"ks": "--k", "sources": "--source", "fits": "--fit", "partial_json": "--partial",
+            "mixed": "--no-mixed"}.get(option, "--" + option.replace("_", "-"))  # fmt: skip
+
+
+def _given(args: argparse.Namespace) -> dict:
+    """The benchmark options given on the command line (a flag left out is None), parsed."""
+    every = {o for b in BENCHMARKS.values() for o in b.options}
+    given = {o: getattr(args, o) for o in sorted(every) if getattr(args, o, None) is not None}
+    return {o: PARSE[o](v) if o in PARSE else v for o, v in given.items()}
+
+
+def _options(name: str, bench: Benchmark, given: dict) -> dict:
+    """The keywords ``run`` gets (the options given that it reads)."""
+    missing = [_flag(o) for o in bench.needs if o not in given]
+    if missing:
+        raise VitaTouchError(f"bench {name} needs {' and '.join(missing)}")
+    return {o: v for o, v in given.items() if o in bench.options}
+
+
+#: Options that name a file or folder: the output records its name, not where it lay on the
+#: machine that ran it (result files are committed).
+PATHS = {"checkpoint", "data", "defect_data", "property_data", "lines_dir", "partial_json"}
+
+
+def _recorded(run, options: dict) -> dict:
+    """What the output records of the run's options: each keyword ``run`` takes, as given or
+    as its default, a path by its name (:data:`PATHS`)."""
+    out = {}
+    for p in inspect.signature(run).parameters.values():
+        if p.kind is p.KEYWORD_ONLY or p.kind is p.POSITIONAL_OR_KEYWORD:
+            value = options.get(p.name, p.default)
+            if value is inspect.Parameter.empty:
+                continue
+            if p.name in PATHS and value is not None:
+                value = Path(value).name
+            elif p.name == "sets":
+                value = {k: [Path(folder).name, splits] for k, (folder, splits) in value.items()}
+            out[p.name] = list(value) if isinstance(value, tuple) else value
+    return json.loads(json.dumps(out, default=str))
+
+
+def run_one(name: str, options: dict) -> dict:
+    """Run benchmark ``name`` with ``options``: ``{"machine", "options", name: figures}``."""
+    from benchmarks import machine
+
+    run = importlib.import_module(BENCHMARKS[name].module).run
+    figures = run(**options)
+    return {"machine": machine(), "options": _recorded(run, options), name: figures}
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Run a benchmark and write its figures as JSON (and, for ``real``, ``familiarity``,
-    ``adapt`` and ``fusion``, a Markdown table beside it)."""
+    """Run a benchmark (or every one ``bench all`` runs) and write its figures as JSON, with a
+    Markdown table beside it where the benchmark makes one."""
     out = Path(args.json)
     check_writable(out, "--json")
-    if args.which == "real":
-        if not args.data or not args.label_set:
-            raise VitaTouchError("bench real needs --data DIR and --label-set NAME")
-        if not Path(args.data).is_dir():
-            raise VitaTouchError(f"--data {args.data} is not a folder")
-        from benchmarks import machine
-        from benchmarks.real import run
-
-        figures = run(
-            data=args.data,
-            label_set=args.label_set,
-            ks=_ks(args.k),
-            split_by=args.split_by,
-            checkpoint=args.checkpoint,
-            quick=args.quick,
-            seed=args.seed,
-            touch=args.touch,
-        )
-        result = {"machine": machine(), "real": figures}
-        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
-    elif args.which == "familiarity":
-        from benchmarks import machine
-        from benchmarks.familiarity import run
-
-        figures = run(quick=args.quick, checkpoint=args.checkpoint, k=max(_ks(args.k)))
-        result = {"machine": machine(), "familiarity": figures}
-        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
-    elif args.which == "adapt":
-        from benchmarks import machine
-        from benchmarks.adapt import run
-
-        lines, variants = _adapt_lines(args.lines), _adapt_variants(args.variants)
-        if args.partial:
-            check_writable(Path(args.partial), "--partial")
-        if args.no_mixed and (lines == () or (lines is None and args.quick)):
-            # --quick measures no product line unless --lines names some.
-            raise VitaTouchError("bench adapt: no product line with --no-mixed leaves no set to measure")
-        figures = run(
-            quick=args.quick,
-            checkpoint=args.checkpoint,
-            lines=lines,
-            variants=variants,
-            mixed=not args.no_mixed,
-            partial_json=args.partial,
-        )
-        result = {"machine": machine(), "adapt": figures}
-        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
-    elif args.which == "calibration":
-        from benchmarks import machine
-        from benchmarks.calibration import run
-
-        sets = _calibration_sets(args.sets)
-        fits = _names(args.fit, "--fit", "set names") if args.fit else ()
-        figures = run(sets, fits, checkpoint=args.checkpoint, progress=not args.quick)
-        result = {"machine": machine(), "calibration": figures}
-        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
-    elif args.which == "latency":
-        from benchmarks import machine
-        from benchmarks.latency import run
-
-        result = {"machine": machine(), "latency": run(quick=args.quick, checkpoint=args.checkpoint)}
-    elif args.which == "fusion":
-        from benchmarks import machine
-        from benchmarks.fusion import run
-
-        figures = run(
-            quick=args.quick, checkpoint=args.checkpoint, lines=_adapt_lines(args.lines), draws=args.draws
-        )
-        result = {"machine": machine(), "fusion": figures}
-        out.with_suffix(".md").write_text(figures["markdown"] + "\n")
+    given = _given(args)
+    names = [n for n, b in BENCHMARKS.items() if b.in_all] if args.which == "all" else [args.which]
+    read = {o for n in names for o in BENCHMARKS[n].options}
+    unread = sorted(_flag(o) for o in given if o not in read)
+    if unread:
+        raise VitaTouchError(f"bench {args.which} does not read {', '.join(unread)}")
+    if "partial_json" in given:
+        check_writable(Path(given["partial_json"]), "--partial")
+    for flag in ("data", "defect_data", "property_data"):
+        if flag in given and not Path(given[flag]).is_dir():
+            raise VitaTouchError(f"{_flag(flag)} {given[flag]} is not a folder")
+    plans = [(n, _options(n, BENCHMARKS[n], given)) for n in names]
+    if args.which == "all":
+        results = [run_one(n, o) for n, o in plans]
+        result = {"machine": results[0]["machine"], **{n: r[n] for n, r in zip(names, results, strict=True)}}
+        result["options"] = {n: r["options"] for n, r in zip(names, results, strict=True)}
     else:
-        from benchmarks import run_benchmark
-
-        result = run_benchmark(args.which, quick=args.quick)
+        result = run_one(*plans[0])
+        figures = result[args.which]
+        if isinstance(figures, dict) and isinstance(figures.get("markdown"), str):
+            out.with_suffix(".md").write_text(figures["markdown"] + "\n")
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
     return 0
@@ -152,69 +258,102 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     """Add this group's subcommands to the ``vitatouch`` parser."""
-    p = sub.add_parser("bench", help="benchmarks: figures as JSON")
-    p.add_argument(
-        "which",
-        choices=[
-            "latency",
-            "adapt",
-            "fusion",
-            "reconstruct",
-            "storage",
-            "load",
-            "ceiling",
-            "real",
-            "familiarity",
-            "calibration",
-            "all",
-        ],
+    p = sub.add_parser(
+        "bench",
+        help="benchmarks: figures as JSON",
+        description="Run one benchmark and write its figures as JSON (with the options it ran "
+        "with, the machine, the commit and the date). Each option group names the benchmarks "
+        "that read it; a flag the benchmark does not read is refused.",
     )
+    p.add_argument("which", choices=[*BENCHMARKS, "all"])
     p.add_argument("--json", required=True, help="where to write the figures")
-    p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
-    adapt = p.add_argument_group("bench adapt: the defect table, in pieces (default: all of it)")
+    p.add_argument("--quick", action="store_true", default=None, help="fewer repetitions (smoke test)")
+    p.add_argument(
+        "--checkpoint",
+        help="base checkpoint, for latency, adapt, fusion, load, familiarity, real, calibration "
+        "and press-reader (default: the shipped one)",
+    )
+    p.add_argument(
+        "--data",
+        help="the folder it reads: real, a labelled folder in the folder import format "
+        "(manifest.csv); latency, the VitaSim pairs timed (default: generated); familiarity, "
+        "VitaSim pairs of unseen objects (default: generated); press-reader, a VitaSim set "
+        "whose clips recorded forces",
+    )
+    p.add_argument(
+        "--k",
+        dest="ks",
+        help="real: training examples per class, comma-separated (default 5,10); familiarity: "
+        "the largest (default 10)",
+    )
+    p.add_argument("--seed", type=int, help="real, familiarity: which K examples are drawn (default 0)")
+    adapt = p.add_argument_group("adapt, fusion, ceiling: the defect sets")
     adapt.add_argument(
         "--lines",
         help="product lines, comma-separated (default the four of benchmarks.adapt.DEFAULT_LINES; "
         "none: the mixed set alone)",
     )
-    adapt.add_argument("--variants", help="full, vision, tactile, comma-separated (default all three)")
-    adapt.add_argument("--no-mixed", action="store_true", help="leave out the mixed-material hard row")
-    adapt.add_argument("--partial", help="rewrite the cells measured so far to this JSON after each cell")
-    fusion = p.add_argument_group("bench fusion: the rules that weigh stage 3's heads (also takes --lines)")
-    fusion.add_argument(
-        "--draws", type=int, default=3, help="draws of the few-shot examples per cell (default 3)"
+    adapt.add_argument("--defect-data", help="a ready mixed-material defect set (default: generated)")
+    adapt.add_argument(
+        "--lines-dir",
+        help="a folder of ready line sets, one sub-folder a line; missing ones are written there",
     )
-    cal = p.add_argument_group("bench calibration: a recalibration read across sets of parts")
+    adapt.add_argument("--variants", help="adapt: full, vision, tactile, comma-separated (default all three)")
+    adapt.add_argument(
+        "--no-mixed",
+        dest="mixed",
+        action="store_false",
+        default=None,
+        help="adapt: leave out the mixed-material hard row",
+    )
+    adapt.add_argument(
+        "--partial",
+        dest="partial_json",
+        help="adapt: rewrite the cells measured so far to this JSON after each",
+    )
+    adapt.add_argument(
+        "--draws", type=int, help="fusion: draws of the few-shot examples per cell (default 3)"
+    )
+    ceiling = p.add_argument_group("ceiling: the supervised references")
+    ceiling.add_argument("--property-data", help="the property set (default: vitatouch sim's, generated)")
+    ceiling.add_argument(
+        "--source",
+        dest="sources",
+        help="what the per-line reference reads: difference, deformation (VitaSim's true gel "
+        "deformation), comma-separated (default difference)",
+    )
+    ceiling.add_argument(
+        "--epochs", type=int, help="epochs of the trained references (default 6; with --lines-only 8)"
+    )
+    ceiling.add_argument("--size", type=int, help="image side of the properties half, px (default 224)")
+    ceiling.add_argument(
+        "--lines-only",
+        action="store_true",
+        default=None,
+        help="the per-line defect reference and its few-shot probes alone",
+    )
+    cal = p.add_argument_group("calibration: a recalibration read across sets of parts")
     cal.add_argument(
         "--sets", help="NAME=DIR[:SPLIT], comma-separated: VitaSim folders (a split, or every pair)"
     )
     cal.add_argument(
         "--fit",
+        dest="fits",
         help="set names, comma-separated, to fit a calibration on each as recalibrate does "
         "(a+b: on both together)",
     )
-    real = p.add_argument_group("bench real: adaptation on a labelled real folder")
-    real.add_argument("--data", help="a folder in the folder import format (manifest.csv)")
+    real = p.add_argument_group("real: adaptation on a labelled real folder")
     real.add_argument("--label-set", help="the manifest's label column to adapt to (e.g. roughness)")
-    real.add_argument(
-        "--k",
-        default="5,10",
-        help="training examples per class, comma-separated (default 5,10; familiarity: the largest)",
-    )
-    real.add_argument("--split-by", default="part_id", help="the column whose groups are held out in turn")
-    real.add_argument(
-        "--seed", type=int, default=0, help="which K examples are drawn and the LoRA's seed (default 0)"
-    )
+    real.add_argument("--split-by", help="the column whose groups are held out in turn (default part_id)")
     real.add_argument(
         "--touch",
         choices=("frame", "clip"),
-        default="frame",
         help="read each row's tactile frame (default) or its press clip (tactile_clip)",
     )
-    real.add_argument(
-        "--checkpoint",
-        help="base checkpoint, for real, familiarity, calibration, adapt, fusion and latency "
-        "(default: the shipped one)",
+    press = p.add_argument_group("press-reader: the checkpoint's press reader under load-cell noise")
+    press.add_argument("--split", help="the split scored (default test)")
+    press.add_argument(
+        "--noise", help="noise levels in newtons, comma-separated (default 0,0.01,0.03,0.1,0.3)"
     )
     p.set_defaults(func=cmd_bench)
 

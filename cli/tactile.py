@@ -1,4 +1,4 @@
-"""``vitatouch sim``, ``calibrate`` and ``reconstruct``: VitaSim data and the tactile optics."""
+"""``vitatouch sim``, ``calibrate``, ``calibrate-sim``, ``reconstruct``: VitaSim data, tactile optics."""
 
 from __future__ import annotations
 
@@ -111,6 +111,21 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             }
         )
     )
+    return 0
+
+
+def cmd_calibrate_sim(args: argparse.Namespace) -> int:
+    """Fit and write the calibrations of ``vitatouch sim``'s simulated GelSight Mini units (the
+    shipped ``checkpoints/tactile/gelsight_mini_sim`` were made so)."""
+    from vitatouch.tactile.sim_units import fit_sim_calibrations
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise VitaTouchError(f"--out {out} is a file; give a folder")
+    if args.epochs < 1:
+        raise VitaTouchError(f"--epochs must be 1 or more, not {args.epochs}")
+    written = fit_sim_calibrations(out, sim_seed=args.sim_seed, epochs=args.epochs, progress=not args.quiet)
+    print(json.dumps({"calibrations": [str(w) for w in written]}))
     return 0
 
 
@@ -250,6 +265,19 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--verbose", action="store_true")
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser(
+        "calibrate-sim",
+        help="fit the calibrations of vitatouch sim's simulated GelSight Mini units",
+        description="Render ball presses with each simulated unit's optics (as vitatouch sim --seed "
+        "SIM_SEED draws them) and fit one calibration a unit, unit{k}.safetensors, with its "
+        "background's thumbnail so the station picks the nearest unit.",
+    )
+    p.add_argument("--out", required=True, help="folder to write unit{k}.safetensors into")
+    p.add_argument("--sim-seed", type=int, default=0, help="vitatouch sim's seed whose units are fitted")
+    p.add_argument("--epochs", type=int, default=200)
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.set_defaults(func=cmd_calibrate_sim)
 
     p = sub.add_parser("reconstruct", help="tactile image -> heightmap in mm (.npy)")
     p.add_argument("--calib", required=True)

@@ -14,7 +14,6 @@ import pytest
 from app.heightmap import (
     DepthResult,
     HeightmapViewer,
-    default_calibration,
     depth_figure_png,
     depth_map,
     estimate_background,
@@ -24,6 +23,7 @@ from tests.realdata import TAXIM
 from vitatouch.errors import ImageError, VitaTouchError
 from vitatouch.sim.writer import SimConfig, sensor_units
 from vitatouch.tactile import contact, optics
+from vitatouch.tactile.sim_units import default_calibration
 from vitatouch.tactile.specs import GELSIGHT_MINI
 
 REAL = TAXIM

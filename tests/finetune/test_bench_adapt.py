@@ -1,15 +1,14 @@
 import json
-import os
 
 from benchmarks import adapt
 from finetune.jobs import val_per_class
-from tests.cli import assert_refused_in_one_line, run_cli
+from tests.commandline import assert_refused_in_one_line, run_cli
 
 
-def test_adapt_bench_reports_the_table_shape(test_checkpoint, tiny_defects, tmp_path, monkeypatch):
-    data = tiny_defects
-    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(data))
-    result = adapt.run(quick=True, checkpoint=str(test_checkpoint), out_dir=tmp_path / "adapters")
+def test_adapt_bench_reports_the_table_shape(test_checkpoint, tiny_defects, tmp_path):
+    result = adapt.run(
+        quick=True, checkpoint=str(test_checkpoint), out_dir=tmp_path / "adapters", defect_data=tiny_defects
+    )
     (cell,) = result["cells"]
     assert cell["categories"] == 2 and cell["k"] == 2 and cell["paper"] is None
     assert cell["set"] == "mixed" and result["lines"] == []
@@ -20,7 +19,7 @@ def test_adapt_bench_reports_the_table_shape(test_checkpoint, tiny_defects, tmp_
     assert "| 2 | 2 |" in result["markdown"]
     assert (tmp_path / "adapters" / "mixed-defect_presence-k2-full" / "adapter_model.safetensors").is_file()
     # The quick bench tests the test split's first 8 pairs; the writer recorded their footprints.
-    rows = [json.loads(line) for line in (data / "pairs.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (tiny_defects / "pairs.jsonl").read_text().splitlines()]
     tested = [r for r in rows if r["split"] == "test"][:8]
     assert cell["test_defects_felt_by_touch"] == adapt._felt_by_touch(tested)
     assert all("defect_footprint_px" in r["truth"] for r in tested)
@@ -87,8 +86,7 @@ def test_bench_adapt_runs_in_pieces_from_the_command_line(test_checkpoint, tiny_
     out, partial = tmp_path / "adapt.json", tmp_path / "cells.json"
     proc = run_cli(
         "bench", "adapt", "--quick", "--lines", "none", "--variants", "full", "--partial", str(partial),
-        "--checkpoint", str(test_checkpoint), "--json", str(out),
-        env={**os.environ, "VITATOUCH_BENCH_DEFECT_DATA": str(data)}, timeout=600,
+        "--checkpoint", str(test_checkpoint), "--json", str(out), "--defect-data", str(data), timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     (cell,) = json.loads(out.read_text())["adapt"]["cells"]

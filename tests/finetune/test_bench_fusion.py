@@ -1,7 +1,6 @@
 """``vitatouch bench fusion``: the rules that weigh stage 3's heads, held against each other."""
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -9,7 +8,7 @@ import torch
 
 from benchmarks import fusion
 from finetune.heads import RULES, weigh
-from tests.cli import assert_refused_in_one_line, run_cli
+from tests.commandline import assert_refused_in_one_line, run_cli
 
 
 def _log_probs(y: torch.Tensor, right: float, seed: int) -> torch.Tensor:
@@ -51,7 +50,7 @@ def test_bench_fusion_runs_from_the_command_line(test_checkpoint, tiny_defects, 
     out = tmp_path / "fusion.json"
     proc = run_cli(
         "bench", "fusion", "--quick", "--lines", "none", "--checkpoint", str(test_checkpoint),
-        "--json", str(out), env={**os.environ, "VITATOUCH_BENCH_DEFECT_DATA": str(data)}, timeout=600,
+        "--json", str(out), "--defect-data", str(data), timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(out.read_text())["fusion"]

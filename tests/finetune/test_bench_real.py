@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.cli import assert_refused_in_one_line, run_cli
+from tests.commandline import assert_refused_in_one_line, run_cli
 
 
 def _folder(root: Path) -> Path:

@@ -34,7 +34,7 @@ def test_the_checkpoints_calibration_reads_as_vitatouch_eval_shows_it(calibrated
         ("every", "test+every"),
         checkpoint=str(calibrated_checkpoint),
         draws=50,
-        progress=False,
+        quick=True,
     )
     engine = Engine.load(calibrated_checkpoint, default_adapter=False)
     shown = evaluate_pairs(None, {}, load_pairs(tiny_data, splits=("test",)), engine=engine, progress=False)

@@ -1,6 +1,7 @@
 import pytest
 
 from benchmarks import ceiling
+from cli import main
 from vitatouch.errors import VitaTouchError
 from vitatouch.sim.writer import SimConfig, write_dataset
 
@@ -13,11 +14,9 @@ def _sim(path, seed, **kinds):
     return path
 
 
-def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_path, monkeypatch):
+def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_path):
     props, defects = _sim(tmp_path / "props", 3), _sim(tmp_path / "defects", 4)
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(props))
-    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(defects))
-    result = ceiling.run(quick=True)
+    result = ceiling.run(quick=True, property_data=props, defect_data=defects)
     p, d = result["properties"], result["defects"]
     (epoch,) = p["epochs"]
     for split in ("val", "test"):
@@ -36,16 +35,17 @@ def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_
     assert "defects_lines" not in result  # --quick trains no line's reference unless named
 
 
-def test_the_line_reference_trains_on_the_lines_pool_and_tests_on_its_held_out_parts(tmp_path, monkeypatch):
+def test_the_line_reference_trains_on_the_lines_pool_and_tests_on_its_held_out_parts(tmp_path):
     from benchmarks.adapt import pair_rows
 
     line = _sim(tmp_path / "lines" / "cast_iron_housing", 8, line="cast_iron_housing", clips=False)
-    props = _sim(tmp_path / "props", 3)
-    monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(props))
-    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(_sim(tmp_path / "defects", 4)))
-    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_LINES", "cast_iron_housing")
-    result = ceiling.run(quick=True)
+    result = ceiling.run(
+        quick=True,
+        lines=("cast_iron_housing",),
+        lines_dir=tmp_path / "lines",
+        property_data=_sim(tmp_path / "props", 3),
+        defect_data=_sim(tmp_path / "defects", 4),
+    )
     ref = result["defects_lines"]["cast_iron_housing"]
     assert ref["line"] == "cast_iron_housing" and len(ref["epochs"]) == 1
     rows = pair_rows(line)
@@ -62,23 +62,36 @@ def test_the_line_reference_trains_on_the_lines_pool_and_tests_on_its_held_out_p
         assert list(probes[name]) == ["k2"] and (score is None or 0.0 <= score <= 1.0)
 
 
-def test_an_unknown_line_for_the_line_reference_is_refused_before_anything_is_generated(
-    monkeypatch, tmp_path
+@pytest.mark.parametrize(
+    ("flags", "refusal"),
+    [
+        (["--lines", "cast_iron_housing,teapots"], "--lines: unknown product line 'teapots'"),
+        (["--epochs", "-3"], "--epochs must be a whole number of at least 0, not -3"),
+        (
+            ["--epochs", "0"],
+            "bench ceiling: --epochs 0 trains nothing; it is for --lines-only (the probes alone)",
+        ),
+        (["--source", "maybe"], "--source takes difference, deformation separated by commas"),
+        (["--draws", "2"], "bench ceiling does not read --draws"),
+    ],
+)
+def test_a_bad_ceiling_flag_is_refused_in_one_line_before_anything_is_generated(
+    tmp_path, capsys, flags, refusal
 ):
-    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_LINES", "cast_iron_housing,teapots")
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(tmp_path / "never-read"))
-    refusal = r"VITATOUCH_BENCH_CEILING_LINES: unknown product line .teapots."
-    with pytest.raises(VitaTouchError, match=refusal):
-        ceiling.run(quick=True)
-    assert not (tmp_path / "never-read").exists()
+    props = tmp_path / "never-read"
+    props.mkdir()
+    argv = ["bench", "ceiling", "--quick", "--property-data", str(props), "--json", str(tmp_path / "o.json")]
+    assert main([*argv, *flags]) == 2
+    err = capsys.readouterr().err
+    assert refusal in err and len(err.strip().splitlines()) == 1
+    assert not any(props.iterdir()) and not (tmp_path / "o.json").exists()
 
 
-def test_the_defect_ceiling_never_trains_on_a_test_object(tmp_path, monkeypatch):
+def test_the_defect_ceiling_never_trains_on_a_test_object(tmp_path):
     """Given the same folder as both sets, the property set's pairs of the defect set's test
     objects stay out of training."""
     data = _sim(tmp_path / "both", 5)
-    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(data))
-    result = ceiling.defects(data, quick=True)
+    result = ceiling.defects(data, quick=True, sets={"defect_data": data})
     tested, trained = set(result["test_objects"]), set(result["train_objects"])
     assert tested and not tested & trained
     assert len(trained) == 12 - len(tested)  # every other object trains
@@ -111,16 +124,6 @@ def test_the_press_reads_the_frames_the_model_reads(tmp_path):
     assert (one == one[-1]).all() and not at.any()
 
 
-@pytest.mark.parametrize("value", ["0", "six", "-3"])
-def test_a_bad_shortening_is_refused_before_anything_is_generated(monkeypatch, tmp_path, value):
-    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_EPOCHS", value)
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(tmp_path / "never-read"))
-    with pytest.raises(
-        VitaTouchError, match="VITATOUCH_BENCH_CEILING_EPOCHS must be a whole number of at least 1"
-    ):
-        ceiling.run(quick=True)
-
-
 def test_a_deformation_image_saturates_a_pit_deeper_than_the_grit():
     import numpy as np
 
@@ -132,8 +135,8 @@ def test_a_deformation_image_saturates_a_pit_deeper_than_the_grit():
     assert img[5, 5, 1] == 60 and img[22, 32, 1] == 0  # depth, 1/600 mm a level
 
 
-def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_path, monkeypatch):
-    """``VITATOUCH_BENCH_CEILING_DEFORMATION=1``: the per-line reference again on VitaSim's
+def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_path):
+    """``--source difference,deformation``: the per-line reference again on VitaSim's
     ground-truth deformation, on the same parts and touches; a kept set without maps is
     written again with them (the same pairs), and a missing map is one line."""
     import json
@@ -141,12 +144,14 @@ def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_p
     from benchmarks.adapt import pair_rows
 
     line = _sim(tmp_path / "lines" / "ceramic_tile", 8, line="ceramic_tile", clips=False)
-    monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(_sim(tmp_path / "props", 3)))
-    monkeypatch.setenv("VITATOUCH_BENCH_DEFECT_DATA", str(_sim(tmp_path / "defects", 4)))
-    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_LINES", "ceramic_tile")
-    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_DEFORMATION", "1")
-    result = ceiling.run(quick=True)
+    result = ceiling.run(
+        quick=True,
+        lines=("ceramic_tile",),
+        sources=("difference", "deformation"),
+        lines_dir=tmp_path / "lines",
+        property_data=_sim(tmp_path / "props", 3),
+        defect_data=_sim(tmp_path / "defects", 4),
+    )
     frame, truth = (
         result["defects_lines"]["ceramic_tile"],
         result["defects_lines_deformation"]["ceramic_tile"],
@@ -173,42 +178,36 @@ def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_p
         ceiling._deformation_set("ceramic_tile", line)
 
 
-def test_a_bad_deformation_flag_is_refused_before_anything_is_generated(monkeypatch, tmp_path):
-    monkeypatch.setenv("VITATOUCH_BENCH_CEILING_DEFORMATION", "maybe")
-    monkeypatch.setenv("VITATOUCH_BENCH_PROPERTY_DATA", str(tmp_path / "never-read"))
-    with pytest.raises(VitaTouchError, match="VITATOUCH_BENCH_CEILING_DEFORMATION takes 1 or 0"):
-        ceiling.run(quick=True)
-    assert not (tmp_path / "never-read").exists()
-
-
 def test_the_line_reference_runs_alone_from_the_command_line(tmp_path, monkeypatch, capsys):
     import json
 
     _sim(tmp_path / "lines" / "cast_iron_housing", 9, line="cast_iron_housing", clips=False, heightmaps=True)
-    monkeypatch.setenv("VITATOUCH_BENCH_LINES_DIR", str(tmp_path / "lines"))
     monkeypatch.setattr(ceiling, "line_defects", _quick(ceiling.line_defects))
     monkeypatch.setattr(ceiling, "_line_probes", _quick_probes(ceiling._line_probes))
     out = tmp_path / "lines.json"
-    assert ceiling.main(["--lines", "cast_iron_housing", "--epochs", "1", "--json", str(out)]) == 0
+    argv = [
+        "bench",
+        "ceiling",
+        "--lines-only",
+        "--lines",
+        "cast_iron_housing",
+        "--lines-dir",
+        str(tmp_path / "lines"),
+    ]
+    assert main([*argv, "--source", "difference,deformation", "--epochs", "1", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
-    assert set(result["cast_iron_housing"]) == {"difference", "deformation"}
-    for r in result["cast_iron_housing"].values():  # the trained reference and the few-shot probe
+    assert result["options"]["lines_only"] is True and result["options"]["epochs"] == 1  # the run says how
+    by_source = result["ceiling"]["lines"]["cast_iron_housing"]
+    assert set(by_source) == {"difference", "deformation"}
+    for r in by_source.values():  # the trained reference and the few-shot probe
         assert len(r["epochs"]) == 1 and list(r["probes"]["imagenet"]) == ["k2"]
-    table = capsys.readouterr().out
+    table = out.with_suffix(".md").read_text()
     assert "| cast_iron_housing | deformation |" in table and "| cast_iron_housing | difference |" in table
     assert "probe k2" in table
     # --epochs 0: the probes alone
-    assert (
-        ceiling.main(
-            ["--lines", "cast_iron_housing", "--source", "deformation", "--epochs", "0", "--json", str(out)]
-        )
-        == 0
-    )
-    (alone,) = json.loads(out.read_text())["cast_iron_housing"].values()
+    assert main([*argv, "--source", "deformation", "--epochs", "0", "--json", str(out)]) == 0
+    (alone,) = json.loads(out.read_text())["ceiling"]["lines"]["cast_iron_housing"].values()
     assert set(alone) == {"probes"}
-    assert ceiling.main(["--source", "xray"]) == 2
-    assert ceiling.main(["--lines", "teapots"]) == 1
-    assert "unknown product line 'teapots'" in capsys.readouterr().err
 
 
 def _quick(fn):

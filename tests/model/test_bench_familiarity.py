@@ -29,8 +29,7 @@ def test_familiarity_bench_reports_each_real_set_and_the_adapted_rows(
                         f"p{i}", str(1 + i % 3), "Rough" if i % 2 else "Smooth"])  # fmt: skip
     shutil.copytree(tiny_data, tmp_path / tiny_data.name)
     monkeypatch.setenv("VITATOUCH_REAL_DATA", str(real))
-    monkeypatch.setenv("VITATOUCH_BENCH_VITASIM", str(tiny_data))
-    r = familiarity.run(quick=True, checkpoint=str(test_checkpoint), k=2)
+    r = familiarity.run(quick=True, checkpoint=str(test_checkpoint), ks=(2,), data=tiny_data)
     assert set(r["sets"]) == {"taxim_gelsight", "digit", "billets_gsmini"}
     for s in r["sets"].values():
         assert 0 <= s["auroc"] <= 1 and 0 <= s["flagged"] <= 1 and s["n"] > 0

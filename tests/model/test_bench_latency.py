@@ -3,12 +3,15 @@ import json
 from cli import main
 
 
-def test_latency_bench_reports_cold_and_warm(test_checkpoint, tiny_data, monkeypatch, tmp_path, capsys):
-    monkeypatch.setenv("VITATOUCH_BENCH_DATA", str(tiny_data))
+def test_latency_bench_reports_cold_and_warm(test_checkpoint, tiny_data, tmp_path, capsys):
     out = tmp_path / "latency.json"
-    code = main(["bench", "latency", "--quick", "--checkpoint", str(test_checkpoint), "--json", str(out)])
+    argv = ["bench", "latency", "--quick", "--data", str(tiny_data), "--checkpoint", str(test_checkpoint)]
+    code = main([*argv, "--json", str(out)])
     assert code == 0, capsys.readouterr().err
-    result = json.loads(out.read_text())["latency"]
+    written = json.loads(out.read_text())
+    # the run records the options it had, given or default, a folder by its name (not where it lay)
+    assert written["options"] == {"quick": True, "checkpoint": test_checkpoint.name, "data": tiny_data.name}
+    result = written["latency"]
     from vitatouch.checkpoint import read_revision
 
     assert result["checkpoint"]["checkpoint"] == read_revision(test_checkpoint)

@@ -170,14 +170,17 @@ def test_the_press_reader_benchmark_reads_a_checkpoints_reader_under_noise(
     _, fusion = calibrate(clip_model, pairs, tasks, press_readers=readers)
     folder = tmp_path / "ck"
     save_checkpoint(clip_model, folder, {"tasks": tasks, "fusion": fusion})
-    result = press_reader.run(tiny_data, folder, split="test", noise=(0.0, 0.05))
+    result = press_reader.run(data=tiny_data, checkpoint=folder, split="test", noise=(0.0, 0.05))
     assert result["pairs"] == len([p for p in pairs if p.split == "test"])
     clean, noisy = result["levels"]
     assert clean["pairs"] + clean["unread"] == result["pairs"] and 0 <= clean["accuracy"] <= 1
     assert noisy["noise_n"] == 0.05
-    assert "| 0.05 |" in press_reader.markdown(result)
+    assert "| 0.05 |" in result["markdown"]
     # A checkpoint without a reader, or a bad noise level: one line each.
-    assert press_reader.main(["--data", str(tiny_data), "--checkpoint", str(test_checkpoint)]) == 1
-    assert press_reader.main(["--data", str(tiny_data), "--noise", "-1"]) == 2
+    from cli import main
+
+    argv = ["bench", "press-reader", "--data", str(tiny_data), "--json", str(tmp_path / "p.json")]
+    assert main([*argv, "--checkpoint", str(test_checkpoint)]) == 2
+    assert main([*argv, "--noise", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "no press reader" in err[0] and "--noise" in err[1]
