@@ -10,13 +10,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 
 from vitatouch.config import VitaTouchConfig
 from vitatouch.errors import VitaTouchError, one_line
+from vitatouch.files import atomic_write
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -69,20 +69,6 @@ def install_folder(src: Path, dest: Path, *, expect_sha256: str | None, mismatch
     return sha
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(model, out: str | Path, meta: dict, *, half: bool = False) -> str:
     """Write config, weights and meta into ``out``; returns the checkpoint id.
 
@@ -99,11 +85,11 @@ def save_checkpoint(model, out: str | Path, meta: dict, *, half: bool = False) -
             for k, v in model.saved_state().items()
         }
         blob = save(state)
-        _atomic_write_bytes(out / WEIGHTS, blob)
+        atomic_write(out / WEIGHTS, blob, durable=True)
         ckpt_id = f"vitatouch-{model.cfg.preset}-{hashlib.sha256(blob).hexdigest()[:12]}"
         meta = {**meta, "id": ckpt_id, "weights_sha256": hashlib.sha256(blob).hexdigest()}
-        _atomic_write_bytes(out / CONFIG, (json.dumps(model.cfg.to_dict(), indent=2) + "\n").encode())
-        _atomic_write_bytes(out / META, (json.dumps(meta, indent=2) + "\n").encode())
+        atomic_write(out / CONFIG, (json.dumps(model.cfg.to_dict(), indent=2) + "\n").encode(), durable=True)
+        atomic_write(out / META, (json.dumps(meta, indent=2) + "\n").encode(), durable=True)
     except OSError as exc:
         raise VitaTouchError(f"cannot write checkpoint {out}: {exc.strerror or exc}") from None
     return ckpt_id
@@ -227,5 +213,5 @@ def update_meta(path: str | Path, **fields) -> dict:
     """Replace top-level fields of a checkpoint's ``meta.json`` (weights untouched)."""
     path = Path(path)
     meta = {**read_meta(path), **fields}
-    _atomic_write_bytes(path / META, (json.dumps(meta, indent=2) + "\n").encode())
+    atomic_write(path / META, (json.dumps(meta, indent=2) + "\n").encode(), durable=True)
     return meta

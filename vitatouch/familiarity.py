@@ -22,7 +22,6 @@ This module is pure: arrays in, arrays out.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from pathlib import Path
 import torch
 
 from vitatouch.errors import VitaTouchError
+from vitatouch.files import atomic_write
 
 FAMILIARITY_FILE = "familiarity.safetensors"
 #: Share of held-out fitting data inside the threshold: about 1 in 100 familiar inputs is flagged.
@@ -147,13 +147,9 @@ class Familiarity:
                 tensors[f"{m}.{name}"] = getattr(r, name).contiguous().float()
             info["references"][m] = {"resid": r.resid, "threshold": r.threshold, "n": r.n}
         path = Path(folder) / FAMILIARITY_FILE
-        tmp = path.with_suffix(".part")
         try:  # whole or not at all, readable by whoever shares the folder
-            tmp.write_bytes(save(tensors))
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
+            atomic_write(path, save(tensors))
         except OSError as exc:
-            tmp.unlink(missing_ok=True)
             raise VitaTouchError(f"cannot write {path}: {exc.strerror or exc}") from None
         return info
 

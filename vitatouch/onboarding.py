@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 
 from vitatouch.errors import VitaTouchError
+from vitatouch.files import atomic_write
 
 #: Fewest captures with a touch that onboarding fits on.
 MIN_CAPTURES = 20
@@ -64,10 +65,7 @@ class Onboarding:
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        os.replace(tmp, path)
-        return path
+        return atomic_write(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Onboarding:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import base64
 import binascii
 import html
-import os
 import re
 import urllib.parse
 import uuid
@@ -27,6 +26,7 @@ from storage.blobs import inspect_image
 from storage.errors import StorageError
 from vitatouch.errors import VitaTouchError, one_line
 from vitatouch.familiarity import worst_score
+from vitatouch.files import atomic_write
 from vitatouch.imageio import open_image
 from vitatouch.tactile.clip import Clip, is_clip_bytes, pack
 
@@ -405,9 +405,7 @@ def _save_view(folder: Path, page: str, keep: int = VIEWS_KEPT) -> Path:
     """Write one view page under a random name (atomically) and drop the oldest beyond ``keep``."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{uuid.uuid4().hex}.html"
-    tmp = path.with_suffix(".part")
-    tmp.write_text(page, encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write(path, page)
     pages = sorted(folder.glob("*.html"), key=lambda p: p.stat().st_mtime)
     for old in pages[:-keep]:
         old.unlink(missing_ok=True)

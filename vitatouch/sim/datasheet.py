@@ -15,8 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vitatouch.files import atomic_write
 from vitatouch.imageio import load_rgb
-from vitatouch.sim.writer import SPLITS, SimConfig, _atomic_write
+from vitatouch.sim.writer import SPLITS, SimConfig
 from vitatouch.tactile.specs import SensorSpec
 
 
@@ -126,8 +127,8 @@ def write_datasheet(out: Path, rows: list[dict], cfg: SimConfig, spec: SensorSpe
         from vitatouch.sim.baselines import run_baselines
 
         sheet["baselines"] = run_baselines(out, rows)
-    _atomic_write(out / "datasheet.json", json.dumps(sheet, indent=2))
-    _atomic_write(out / "datasheet.md", _markdown(sheet))
+    atomic_write(out / "datasheet.json", json.dumps(sheet, indent=2))
+    atomic_write(out / "datasheet.md", _markdown(sheet))
     return sheet
 
 

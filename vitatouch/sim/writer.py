@@ -37,6 +37,7 @@ import numpy as np
 
 from vitatouch import prompts
 from vitatouch.errors import VitaTouchError
+from vitatouch.files import atomic_write
 from vitatouch.imageio import save_rgb
 from vitatouch.sim.defects import DEFECT_TYPES
 from vitatouch.sim.objects import sample_object, sample_touch
@@ -255,12 +256,6 @@ def _check_out_dir(out: Path) -> None:
         raise VitaTouchError(f"--out {out} is not empty and not a VitaSim dataset; choose a new folder")
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     """Generate the dataset and return a summary (counts and where things are).
 
@@ -288,7 +283,7 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     for k, unit in enumerate(units):
         bg = optics.render_background(spec, unit, rng=np.random.default_rng([cfg.seed, 3_000_017, k]))
         save_rgb(out / "tactile" / f"background_unit{k}.png", bg)
-    _atomic_write(
+    atomic_write(
         out / "sensor.json",
         json.dumps({"sensor": spec.to_dict(), "units": [_optics_dict(u) for u in units]}, indent=2),
     )
@@ -324,9 +319,9 @@ def write_dataset(out: Path, cfg: SimConfig, *, progress: bool = True) -> dict:
     for r in rows:
         r["split"] = split_of[r["object_id"]]
 
-    _atomic_write(out / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    _atomic_write(out / "annotations.jsonl", _annotations(rows, cfg.seed))
-    _atomic_write(out / "manifest.csv", _manifest(rows))
+    atomic_write(out / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+    atomic_write(out / "annotations.jsonl", _annotations(rows, cfg.seed))
+    atomic_write(out / "manifest.csv", _manifest(rows))
     from vitatouch.sim.datasheet import write_datasheet
 
     sheet = write_datasheet(out, rows, cfg, spec)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from vitatouch.errors import CalibrationError, ImageError
+from vitatouch.files import atomic_path
 
 FORMAT_VERSION = 1
 
@@ -318,12 +319,11 @@ class Calibration:
             "mm_per_px": repr(self.mm_per_px),
             "meta": json.dumps(self.meta),
         }
-        tmp = path.with_name(path.name + ".tmp")
         try:
-            save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp), metadata=meta)
-            os.replace(tmp, path)
+            weights = {k: np.ascontiguousarray(v) for k, v in self.weights.items()}
+            with atomic_path(path) as tmp:
+                save_file(weights, str(tmp), metadata=meta)
         except Exception as exc:  # safetensors reports I/O failures with its own error type
-            tmp.unlink(missing_ok=True)
             raise CalibrationError(f"cannot write calibration {path} ({exc})") from None
 
     @classmethod
