@@ -27,11 +27,14 @@ from pathlib import Path
 
 
 def auroc(negatives: list[float], positives: list[float]) -> float | None:
-    """P(a positive scores above a negative), ties counting half (Mann-Whitney)."""
+    """P(a positive scores above a negative), ties counting half (scikit-learn's ROC AUC, the
+    Mann-Whitney statistic); None without both kinds."""
     if not negatives or not positives:
         return None
-    above = sum((p > n) + 0.5 * (p == n) for p in positives for n in negatives)
-    return round(above / (len(positives) * len(negatives)), 4)
+    from sklearn.metrics import roc_auc_score
+
+    scores = [*negatives, *positives]
+    return round(float(roc_auc_score([0] * len(negatives) + [1] * len(positives), scores)), 4)
 
 
 def _vitasim(quick: bool, given: str | Path | None = None):

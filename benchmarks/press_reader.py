@@ -27,6 +27,7 @@ def run(
     *, data: Path, checkpoint: Path | None = None, split: str = "test", noise=NOISE_N, seed: int = 0
 ) -> dict:
     """The reader's accuracy (and balanced accuracy) on ``split`` at each noise level."""
+    from benchmarks.real import balanced_accuracy
     from vitatouch.checkpoint import checkpoint_revision, default_checkpoint, load_checkpoint
     from vitatouch.data import load_pairs
     from vitatouch.errors import VitaTouchError
@@ -68,16 +69,15 @@ def run(
             got.append(int(reader.log_probs(emb, feats).argmax()))
             truth.append(y)
         got, truth = np.array(got), np.array(truth)
-        recalls = [
-            float((got[truth == c] == c).mean()) for c in range(len(reader.classes)) if (truth == c).any()
-        ]
         levels.append(
             {
                 "noise_n": sigma,
                 "pairs": len(got),
                 "unread": unread,
                 "accuracy": round(float((got == truth).mean()), 4) if len(got) else None,
-                "balanced_accuracy": round(float(np.mean(recalls)), 4) if recalls else None,
+                "balanced_accuracy": round(balanced_accuracy(truth.tolist(), got.tolist(), []), 4)
+                if len(got)
+                else None,
             }
         )
     result = {

@@ -57,13 +57,17 @@ def _rows(data: Path, label_set: str, split_by: str) -> list[dict]:
 
 
 def balanced_accuracy(truth: list[str], pred: list[str], classes: list[str]) -> float:
-    """The mean over classes present in ``truth`` of the share predicted right."""
-    recalls = []
-    for c in classes:
-        idx = [i for i, t in enumerate(truth) if t == c]
-        if idx:
-            recalls.append(sum(pred[i] == c for i in idx) / len(idx))
-    return sum(recalls) / len(recalls) if recalls else float("nan")
+    """The mean over classes present in ``truth`` of the share predicted right (scikit-learn's
+    balanced accuracy; ``classes`` no longer matters, kept for callers); NaN for no truth."""
+    if not truth:
+        return float("nan")
+    import warnings
+
+    from sklearn.metrics import balanced_accuracy_score
+
+    with warnings.catch_warnings():  # a predicted class absent from the truth is just wrong
+        warnings.simplefilter("ignore", UserWarning)
+        return float(balanced_accuracy_score(truth, pred))
 
 
 def _draw_k(rows: list[dict], label_set: str, classes: list[str], k: int, seed: int) -> list[dict] | None:

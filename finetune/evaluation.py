@@ -11,11 +11,21 @@ from finetune.lora import Example, instructions_for
 
 
 def classification_metrics(truth: Sequence[str], pred: Sequence[str], classes: Sequence[str]) -> dict:
-    """Accuracy, per-class recall and the confusion matrix (rows: truth, columns: prediction)."""
+    """Accuracy, per-class recall and the confusion matrix (rows: truth, columns: prediction;
+    scikit-learn's, over ``classes`` in their order)."""
+    from sklearn.metrics import confusion_matrix
+
     classes = list(classes)
-    matrix = [[0] * len(classes) for _ in classes]
-    for t, p in zip(truth, pred, strict=True):
-        matrix[classes.index(t)][classes.index(p)] += 1
+    if len(truth) != len(pred):
+        raise ValueError(f"{len(truth)} truths for {len(pred)} predictions")
+    unknown = set(truth) - set(classes) or set(pred) - set(classes)
+    if unknown:
+        raise ValueError(f"{sorted(unknown)} not among the classes {classes}")
+    matrix = (
+        confusion_matrix(truth, pred, labels=classes).tolist()
+        if truth
+        else [[0] * len(classes) for _ in classes]
+    )
     recall = {c: (matrix[i][i] / sum(matrix[i]) if sum(matrix[i]) else None) for i, c in enumerate(classes)}
     n = len(truth)
     return {
