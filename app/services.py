@@ -11,11 +11,9 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import hashlib
-import hmac
 import json
 import logging
 import math
-import os
 import re
 import shutil
 import threading
@@ -26,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.security import HOLD, MAX_UPLOAD_BYTES, Access, AccessDenied, User
 from finetune import jobs
 from storage.errors import NotFound, StorageError
 from storage.repository import SampleFilter, Store
@@ -36,20 +35,13 @@ from vitatouch.inference import SCORED_AS, Answer, Engine, PairContext
 from vitatouch.prompts import TASKS
 from vitatouch.tactile.clip import Clip, read_for_store
 
-#: What each role may do (engineers may do everything operators may).
-PERMISSIONS = {
-    "operator": {"inspect", "correct", "label", "review"},
-    "engineer": {"inspect", "correct", "label", "review", "adapt", "activate", "import", "export"},
-}
 QUICK_QUESTIONS = {
     "hardness": "Is this object hard or soft?",
     "roughness": "Is the surface smooth, textured or rough?",
     "material": "Describe the material and surface properties of this object in five words.",
     "defect": SCORED_AS["defect"],  # the question the engine scores every defect question on
 }
-MAX_UPLOAD_BYTES = 25 * 1024 * 1024
 NORMAL_WORDS = ("normal", "ok", "good", "pass")
-HOLD = "hold for manual inspection"
 MATERIAL_LABEL_SET = "material_name"  # where a material answer's correction to a name goes
 #: Within this of 50% defect probability the part is held for a person to look at.
 VERDICT_MARGIN = 0.15
@@ -225,97 +217,6 @@ HOW_SURE = re.compile(
     r"|how much (do|can|should) (you|i) trust)\b",
     re.IGNORECASE,
 )
-
-
-class AccessDenied(VitaTouchError):
-    """The user's role does not allow the action."""
-
-
-@dataclass
-class User:
-    name: str
-    role: str
-
-
-def hash_password(password: str, *, iterations: int = 200_000, salt: bytes | None = None) -> str:
-    """``pbkdf2_sha256$<iterations>$<salt hex>$<hash hex>``, the form the auth file keeps."""
-    import os
-
-    salt = salt or os.urandom(16)
-    digest = hashlib.pbkdf2_hmac("sha256", password.encode(), salt, iterations)
-    return f"pbkdf2_sha256${iterations}${salt.hex()}${digest.hex()}"
-
-
-def _check_password(stored: str, given: str) -> bool:
-    try:
-        algo, iterations, salt, digest = stored.split("$")
-        if algo != "pbkdf2_sha256":
-            return False
-        got = hashlib.pbkdf2_hmac("sha256", given.encode(), bytes.fromhex(salt), int(iterations))
-        return hmac.compare_digest(got.hex(), digest)
-    except ValueError:
-        return False
-
-
-class Access:
-    """Users and roles from an auth file (JSON: ``{"users": [{"name", "role", "password_hash"}]}``),
-    or open access (everyone an engineer, on 127.0.0.1 only) without one."""
-
-    def __init__(self, auth_file: str | Path | None = None) -> None:
-        self.users: dict[str, tuple[str, str]] = {}
-        self.open = auth_file is None
-        self._decoy_hash: str | None = None
-        if auth_file is None:
-            return
-        try:
-            data = json.loads(Path(auth_file).read_text())
-            for u in data["users"]:
-                name, role, pw = str(u["name"]), str(u["role"]), str(u["password_hash"])
-                if role not in PERMISSIONS:
-                    raise VitaTouchError(f"--auth-file: user {name!r} has unknown role {role!r}")
-                if not pw.startswith("pbkdf2_sha256$"):
-                    raise VitaTouchError(
-                        f"--auth-file: user {name!r}: password_hash must be pbkdf2_sha256 "
-                        "(make one with: vitatouch serve --hash-password)"
-                    )
-                self.users[name] = (role, pw)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise VitaTouchError(f"--auth-file {auth_file}: unreadable ({exc})") from None
-        if not self.users:
-            raise VitaTouchError(f"--auth-file {auth_file}: no users")
-        self._decoy()  # made now: a first unknown name must not cost a hash more than the next
-
-    def login(self, username: str, password: str) -> bool:
-        """Whether the password is the user's. An unknown name costs the same hash as a known
-        one (against a decoy of the same strength), so the time of a refusal does not tell
-        which names exist."""
-        entry = self.users.get(username)
-        matches = _check_password(entry[1] if entry is not None else self._decoy(), password)
-        return entry is not None and matches
-
-    def _decoy(self) -> str:
-        """A hash of a random password at the auth file's first user's strength, made once."""
-        if self._decoy_hash is None:
-            stored = next(iter(self.users.values()))[1]
-            try:
-                iterations = int(stored.split("$")[1])
-            except (IndexError, ValueError):
-                iterations = 200_000
-            self._decoy_hash = hash_password(os.urandom(16).hex(), iterations=iterations)
-        return self._decoy_hash
-
-    def user(self, username: str | None) -> User:
-        if self.open:
-            return User(username or "operator", "engineer")
-        if not username or username not in self.users:
-            raise AccessDenied("please log in")
-        return User(username, self.users[username][0])
-
-    def require(self, username: str | None, action: str) -> User:
-        user = self.user(username)
-        if action not in PERMISSIONS[user.role]:
-            raise AccessDenied(f"{user.name} ({user.role}) may not {action}; ask an engineer")
-        return user
 
 
 @dataclass

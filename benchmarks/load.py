@@ -105,7 +105,8 @@ def run(
 ) -> dict:
     import gradio as gr
 
-    from app.services import Station, hash_password, read_clip_for_store
+    from app.security import hash_password
+    from app.services import Station, read_clip_for_store
     from app.ui import launch
     from finetune import jobs
     from finetune.lora import LoraSettings

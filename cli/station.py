@@ -187,7 +187,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.hash_password:
         import getpass
 
-        from app.services import hash_password
+        from app.security import hash_password
 
         pw = getpass.getpass("password: ")
         if not pw or pw != getpass.getpass("again: "):

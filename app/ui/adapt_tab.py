@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import gradio as gr
 import pandas as pd
 
-from app.services import AccessDenied, Station
+from app.security import AccessDenied
+from app.services import Station
 from app.ui.common import USER_ERRORS, _fail, _pct, _user, toast
 from finetune.jobs import MIN_K
 from vitatouch.errors import VitaTouchError, one_line

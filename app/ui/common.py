@@ -13,9 +13,8 @@ from pathlib import Path
 
 import gradio as gr
 
+from app.security import MAX_UPLOAD_BYTES, AccessDenied
 from app.services import (
-    MAX_UPLOAD_BYTES,
-    AccessDenied,
     Inspection,
     Station,
     clip_words,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import gradio as gr
 import pandas as pd
 
-from app.services import AccessDenied, Station
+from app.security import AccessDenied
+from app.services import Station
 from app.ui.common import USER_ERRORS, _date, _fail, _user, md_text, toast
 from storage.repository import AUDIT_ACTIONS, SampleFilter
 from vitatouch.errors import VitaTouchError, one_line

@@ -10,8 +10,8 @@ import gradio as gr
 from gradio.exceptions import InvalidPathError
 
 from app.capture import SensorRegistry
-from app.security import LoginThrottle, LoginWall, guard_lifespan, login_gate, served_hosts
-from app.services import PERMISSIONS, Station, check_host
+from app.security import PERMISSIONS, LoginThrottle, LoginWall, guard_lifespan, login_gate, served_hosts
+from app.services import Station, check_host
 from app.ui.adapt_tab import build_adapt_tab
 from app.ui.common import _label_sets, _viewer, _views_dir
 from app.ui.data_tab import build_data_tab

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import gradio as gr
 
-from app.services import HOLD, Station
+from app.security import HOLD
+from app.services import Station
 from app.ui.common import USER_ERRORS, _user
 from vitatouch.errors import one_line
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from app.services import hash_password
+from app.security import hash_password
 from vitatouch.errors import SensorError
 from vitatouch.tactile.capture import TactileSource
 

@@ -7,7 +7,8 @@ import urllib.request
 
 import pytest
 
-from app.services import HOLD, Station
+from app.security import HOLD
+from app.services import Station
 from app.ui import launch
 from tests.app.helpers import free_port, write_users
 from tests.app.helpers import png as _png

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from app.services import HOLD, QUICK_QUESTIONS, wilson_lower
+from app.security import HOLD
+from app.services import QUICK_QUESTIONS, wilson_lower
 from app.ui.common import _answer_text
 from tests.app.helpers import png, sim_pair, tiny_adapter
 from tests.realdata import TAXIM

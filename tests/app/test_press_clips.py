@@ -327,7 +327,8 @@ def test_inspect_over_http_takes_a_clip(tmp_path, test_checkpoint):
     import gradio as gr
     from gradio_client import Client, handle_file
 
-    from app.services import HOLD, Station
+    from app.security import HOLD
+    from app.services import Station
     from app.ui import launch
     from tests.app.helpers import free_port, write_users
 

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from app.services import QUICK_QUESTIONS, Access, AccessDenied, Station
+from app.security import Access, AccessDenied
+from app.services import QUICK_QUESTIONS, Station
 from tests.app.helpers import png as _png
 from tests.app.helpers import run_adapter, sim_pair, tiny_adapter
 from vitatouch.errors import VitaTouchError

@@ -452,7 +452,7 @@ def test_inspect_of_a_file_never_uploaded_says_why(served):
 
 def test_a_full_disk_refuses_uploads_as_json_before_gradio_writes_them(served):
     """Issue 27: with ~300 KB free the upload failed inside Gradio (HTTP 500, no JSON, no sort)."""
-    from app.services import HOLD
+    from app.security import HOLD
     from app.ui.page import _disk_notice
 
     url, _, station, tmp = served
@@ -653,8 +653,7 @@ def test_an_upload_the_disk_cannot_hold_is_removed_at_once_and_answered_as_json(
     """Issue 49, item 8: an upload whose write failed midway (the disk filled by something else
     after its space was checked) got Gradio's plain-text 500, and its partial file stayed until
     the next start. Here Gradio's cache is a real 1 MB disk and the upload 3 MB."""
-    from app.security import UPLOADS
-    from app.services import HOLD
+    from app.security import HOLD, UPLOADS
 
     cache = tmp_path / "data" / "cache"
     cache.mkdir(parents=True)
