@@ -23,12 +23,21 @@ from __future__ import annotations
 
 import copy
 import json
-import random
 import sys
 import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
+
+from benchmarks.defect_sets import (
+    DEFAULT_LINES,
+    background,
+    balanced_test,
+    class_order,
+    defect_set,
+    pair_rows,
+    split_k,
+)
 
 PAPER = {  # Table: LoRA-based defect adaptation, VitaTouch rows (accuracy, %)
     2: {5: 90.0, 15: 96.7, 50: 100.0},
@@ -38,125 +47,6 @@ PAPER = {  # Table: LoRA-based defect adaptation, VitaTouch rows (accuracy, %)
 LABEL_SETS = {2: "defect_presence", 3: "defect", 5: "defect_site"}
 WALL_TARGETS_S = {(5, 5): 60.0, (5, 50): 300.0}
 EPS = 1e-9  # accuracies closer than this are equal (float sums of the same fractions)
-
-
-DEFAULT_LINES = ("machined_aluminium", "sheet_steel_panel", "ceramic_tile", "cast_iron_housing")
-
-
-def _dataset(
-    line: str | None = None, *, defect_data: str | Path | None = None, lines_dir: str | Path | None = None
-) -> tuple[Path, object]:
-    """The bench's defect set: a product line's (``line``) or the mixed-material hard row.
-
-    ``defect_data`` (``--defect-data``) names a ready mixed set and ``lines_dir``
-    (``--lines-dir``) a folder of ready line sets (one sub-folder per line, as this writes them;
-    a line missing there is written there for the next run); otherwise each is generated into a
-    temporary folder: 120 objects x 7 pairs, seed 7, 80% defective.
-    """
-    from vitatouch.sim.writer import SimConfig, write_dataset
-
-    if line is None and defect_data:
-        return Path(defect_data), None
-    if line is not None and lines_dir and (Path(lines_dir) / line / "pairs.jsonl").is_file():
-        return Path(lines_dir) / line, None
-    tmp = None
-    if line is not None and lines_dir:
-        out = Path(lines_dir) / line  # kept for the next run
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="vitatouch-bench-adapt-")
-        out = Path(tmp.name) / (line or "defects")
-    kinds = {"line": line} if line else {"defect_types": ("scratch", "dent")}
-    cfg = SimConfig(
-        objects=120, pairs_per_object=7, seed=7, defect_rate=0.8, baselines=False, clips=False, **kinds
-    )
-    write_dataset(out, cfg, progress=False)
-    return out, tmp
-
-
-def pair_rows(data: Path) -> list[dict]:
-    """A VitaSim folder's ``pairs.jsonl`` rows (labels, split, physical truth)."""
-    return [json.loads(line) for line in open(data / "pairs.jsonl", encoding="utf-8") if line.strip()]
-
-
-def _background(data: Path, row: dict):
-    """A pair's tactile background (one per sensor unit, read once), or None."""
-    from vitatouch.data import read_background
-
-    rel = row.get("tactile_background")
-    return read_background(data / rel) if rel else None
-
-
-def _order(classes: set[str]) -> list[str]:
-    return sorted(classes, key=lambda c: (c != "Normal", c))
-
-
-def _round_robin(parts: list[list[dict]], n: int) -> list[dict]:
-    """``n`` touches from ``parts``: the first touch of each part, then the second of each, ..."""
-    out: list[dict] = []
-    for i in range(max((len(p) for p in parts), default=0)):
-        out += [p[i] for p in parts if i < len(p)]
-    return out[:n]
-
-
-def _split(
-    rows: list[dict], label_set: str, k: int, seed: int, *, spread: bool = True
-) -> tuple[list[dict], list[dict]]:
-    """K per class for training and up to val_per_class(K) from other parts for validation.
-
-    ``spread`` (the table's protocol): the K examples of a class come from as many of its parts as
-    there are, one touch of each part in turn, as an operator labels K parts of a line; a part gives
-    examples to one split only, and validation takes a quarter of the class's parts (at least one,
-    at most val_per_class(K)). Without it each part gives all its touches before the next part is
-    taken, the protocol before 2026-12-22: with 7 touches a part, K=5 is one part a class, and a
-    Defective class at K=5 holds one defect type (docs/benchmarks.md#adaptation)."""
-    from finetune.jobs import val_per_class
-
-    rng = random.Random(seed)
-    by_obj: dict[str, list[dict]] = defaultdict(list)
-    for r in rows:
-        by_obj[r["object_id"]].append(r)
-    objs = sorted(by_obj)
-    rng.shuffle(objs)
-    train, val = [], []
-    n_val = val_per_class(k)
-    for c in _order({r["labels"][label_set] for r in rows}):
-        mine = [o for o in objs if by_obj[o][0]["labels"][label_set] == c]
-        if spread:
-            held = min(n_val, max(1, len(mine) // 4))
-            fit = _round_robin([by_obj[o] for o in mine[: len(mine) - held]], k) if len(mine) > 1 else []
-            check = _round_robin([by_obj[o] for o in mine[len(mine) - held :]], n_val) if fit else []
-            train += fit
-            val += check
-            got, vcount = len(fit), len(check)
-        else:
-            got, vcount = 0, 0
-            for o in mine:
-                if got < k:
-                    take = by_obj[o][: k - got]
-                    train += take
-                    got += len(take)
-                elif vcount < n_val:
-                    take = by_obj[o][: n_val - vcount]
-                    val += take
-                    vcount += len(take)
-        if got < k or vcount == 0:
-            raise RuntimeError(f"the bench data has too few examples of {c!r} for K={k}")
-    return train, val
-
-
-TEST_PER_CLASS = 14  # test pairs per class (balanced): all the 5-category set has of its rarest
-
-
-def _balanced(rows: list[dict], label_set: str, seed: int) -> list[dict]:
-    groups: dict[str, list[dict]] = defaultdict(list)
-    for r in rows:
-        groups[r["labels"][label_set]].append(r)
-    n = min(TEST_PER_CLASS, *(len(g) for g in groups.values()))
-    rng = random.Random(seed)
-    out = []
-    for c in _order(set(groups)):
-        out += rng.sample(groups[c], n)
-    return out
 
 
 def _felt_by_touch(rows: list[dict]) -> float | None:
@@ -184,7 +74,7 @@ def encode_pairs(model, data: Path, needed: dict[str, dict]) -> tuple[dict[str, 
                 "",
                 load_rgb(data / needed[pid][key]) if mod == "vision" else None,
                 load_rgb(data / needed[pid][key]) if mod == "tactile" else None,
-                _background(data, needed[pid]) if mod == "tactile" else None,
+                background(data, needed[pid]) if mod == "tactile" else None,
             )
             for pid in ids
         ]
@@ -255,11 +145,11 @@ def _table(
     for c in categories:
         ls = LABEL_SETS[c]
         for k in ks:
-            tr, va = _split(pool, ls, k, seed=k, spread=spread)
+            tr, va = split_k(pool, ls, k, seed=k, spread=spread)
             splits[(c, k)] = (tr, va)
             for r in tr + va:
                 needed[r["pair_id"]] = r
-        for r in _balanced(test_rows, ls, seed=0) if not quick else test_rows:
+        for r in balanced_test(test_rows, ls, seed=0) if not quick else test_rows:
             needed[r["pair_id"]] = r
     per_mod, encode_s_per_pair = encode_pairs(model, data, needed)
 
@@ -269,8 +159,8 @@ def _table(
     cells = []
     for c in categories:
         ls = LABEL_SETS[c]
-        classes = _order({r["labels"][ls] for r in rows})
-        test_sel = _balanced(test_rows, ls, seed=0) if not quick else test_rows
+        classes = class_order({r["labels"][ls] for r in rows})
+        test_sel = balanced_test(test_rows, ls, seed=0) if not quick else test_rows
         for k in ks:
             tr, va = splits[(c, k)]
             cell = {
@@ -391,8 +281,9 @@ def run(
     none), averaged over the lines, with the mixed-material set (``mixed``) as the hard row.
     ``partial_json``: rewritten after every cell, so a long run that is stopped keeps what it
     measured; progress goes to stderr. ``spread``: the K examples of a class come from as many
-    parts as there are (:func:`_split`); False is the protocol before 2026-12-22, each part's
-    touches first. ``defect_data``, ``lines_dir``: ready sets (:func:`_dataset`)."""
+    parts as there are (:func:`benchmarks.defect_sets.split_k`); False is the protocol before
+    2026-12-22, each part's touches first. ``defect_data``, ``lines_dir``: ready sets
+    (:func:`benchmarks.defect_sets.defect_set`)."""
     from finetune.lora import LoraSettings
     from vitatouch.errors import VitaTouchError
     from vitatouch.inference import Engine
@@ -420,7 +311,9 @@ def run(
     per_set: dict[str, list[dict]] = {}
     rates = {}
     for name in (*lines, *(["mixed"] if mixed else [])):
-        data, tmp = _dataset(None if name == "mixed" else name, defect_data=defect_data, lines_dir=lines_dir)
+        data, tmp = defect_set(
+            None if name == "mixed" else name, defect_data=defect_data, lines_dir=lines_dir
+        )
         try:
             per_set[name], rates[name] = _table(
                 data, engine, clean_llm, tag=name, quick=quick, categories=categories, ks=ks,

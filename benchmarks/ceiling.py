@@ -62,11 +62,11 @@ def _touch(data: Path, row: dict, size: tuple[int, int]) -> np.ndarray:
     """The touch difference the model reads, resized to ``size`` (width, height)."""
     import cv2
 
-    from benchmarks.adapt import _background
+    from benchmarks.defect_sets import background
     from vitatouch.imageio import load_rgb
     from vitatouch.tactile.difference import difference_image
 
-    image = difference_image(load_rgb(data / row["tactile"]), _background(data, row))
+    image = difference_image(load_rgb(data / row["tactile"]), background(data, row))
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
@@ -76,16 +76,16 @@ def _press(data: Path, row: dict, size: tuple[int, int], frames: int) -> tuple[n
     from the deepest frame (F,); a pair without a clip gives its one frame at position 0."""
     import cv2
 
-    from benchmarks.adapt import _background
+    from benchmarks.defect_sets import background
     from vitatouch.tactile.clip import read_clip, select_frames
     from vitatouch.tactile.difference import difference_image
 
     if not row.get("tactile_clip"):
         return np.repeat(_touch(data, row, size)[None], frames, 0), np.zeros(frames, np.int64)
-    clip, background = read_clip(data / row["tactile_clip"]), _background(data, row)
+    clip, rest = read_clip(data / row["tactile_clip"]), background(data, row)
     chosen, positions = select_frames(clip.frames, frames)
     ims = [
-        cv2.resize(difference_image(clip.frames[i], background), size, interpolation=cv2.INTER_AREA)
+        cv2.resize(difference_image(clip.frames[i], rest), size, interpolation=cv2.INTER_AREA)
         for i in chosen
     ]
     pad = frames - len(ims)
@@ -163,7 +163,7 @@ def properties(
     ``frames`` > 1 reads that many frames of each pair's press clip."""
     import torch
 
-    from benchmarks.adapt import pair_rows
+    from benchmarks.defect_sets import pair_rows
     from vitatouch.encoders import efficientnet_lite0
     from vitatouch.tactile.clip import MAX_POSITIONS
 
@@ -415,16 +415,16 @@ def _line_probes(
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    from benchmarks.adapt import _balanced, _split, pair_rows
+    from benchmarks.defect_sets import balanced_test, pair_rows, split_k
 
     out: dict = {}
     for line, data in lines.items():
         rows = pair_rows(data)
         pool = [r for r in rows if r["split"] != "test"]
-        test = _balanced([r for r in rows if r["split"] == "test"], "defect_presence", seed=0)
+        test = balanced_test([r for r in rows if r["split"] == "test"], "defect_presence", seed=0)
         fits = {}
         for k in ks:
-            fit, check = _split(pool, "defect_presence", k, seed=k)
+            fit, check = split_k(pool, "defect_presence", k, seed=k)
             fits[k] = fit + check
         needed = {r["pair_id"]: r for rs in (*fits.values(), test) for r in rs}
         ids = sorted(needed)
@@ -466,11 +466,11 @@ def defects(
     ``probe_lines`` (line name: its set), also few-shot probes on each of those lines from the
     trained encoder's frozen features beside the ImageNet encoder's (``line_probes``,
     :func:`_line_probes`). ``sets``: ``defect_data`` and ``lines_dir`` as
-    :func:`benchmarks.adapt._dataset` takes them."""
+    :func:`benchmarks.defect_sets.defect_set` takes them."""
     sets = sets or {}
-    from benchmarks.adapt import _dataset, pair_rows
+    from benchmarks.defect_sets import defect_set, pair_rows
 
-    defect_data, tmp_d = _dataset(defect_data=sets.get("defect_data"), lines_dir=sets.get("lines_dir"))
+    defect_data, tmp_d = defect_set(defect_data=sets.get("defect_data"), lines_dir=sets.get("lines_dir"))
     try:
         d_rows = pair_rows(defect_data)
         test = [(defect_data, r) for r in d_rows if r["split"] == "test"]
@@ -515,11 +515,11 @@ def line_defects(
     training and validation parts (the pool ``bench adapt`` draws its K examples from, 20 to 70
     times a few-shot run's), tested on its held-out parts, the pairs ``bench adapt`` tests on.
     Whether a touch encoder trained on the line's own surface can see its defects at all.
-    ``data``: the line's set (``benchmarks.adapt._dataset``). ``source="deformation"`` reads
+    ``data``: the line's set (``benchmarks.defect_sets.defect_set``). ``source="deformation"`` reads
     VitaSim's ground-truth gel deformation instead of the frame (the set written with
     heightmaps, :func:`_deformation_set`): what a reader would reach if the sensor's optics
     lost nothing, which tells the frame's limit from the geometry's."""
-    from benchmarks.adapt import pair_rows
+    from benchmarks.defect_sets import pair_rows
 
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}: {', '.join(SOURCES)}")
@@ -544,7 +544,7 @@ def _deformation_set(line: str, data: Path) -> tuple[Path, object]:
     """
     import json
 
-    from benchmarks.adapt import pair_rows
+    from benchmarks.defect_sets import pair_rows
     from vitatouch.errors import VitaTouchError
     from vitatouch.sim.writer import SimConfig, write_dataset
 
@@ -612,8 +612,8 @@ def run(
     ``quick``); with ``deformation`` among ``sources`` it is also trained on each line's
     ground-truth gel deformation (``defects_lines_deformation``). ``lines_only``: the per-line
     reference and its probes alone, on each of ``sources`` (:func:`_lines_only`, 8 epochs by
-    default). ``defect_data``, ``lines_dir``: ready sets (:func:`benchmarks.adapt._dataset`)."""
-    from benchmarks.adapt import DEFAULT_LINES, _dataset, pair_rows
+    default). ``defect_data``, ``lines_dir``: ready sets (:func:`benchmarks.defect_sets.defect_set`)."""
+    from benchmarks.defect_sets import DEFAULT_LINES, defect_set, pair_rows
     from vitatouch.tactile.clip import DEFAULT_FRAMES
 
     if lines is None:
@@ -635,7 +635,7 @@ def run(
     try:
         # Each line's set once, for the probes and the per-line reference alike.
         for line in lines:
-            line_sets[line] = _dataset(line, lines_dir=lines_dir)
+            line_sets[line] = defect_set(line, lines_dir=lines_dir)
         sets = {line: folder for line, (folder, _) in line_sets.items()}
         out = {
             "property_data": str(data) if tmp is None else "generated (vitatouch sim, seed 0)",
@@ -679,14 +679,14 @@ def _lines_only(
     few-shot logistic probe on the frozen ImageNet features of the same reading
     (:func:`_line_probes`, 2 categories, ``bench adapt``'s own examples at K = 5, 15, 50).
     ``{line: {source: result}}``."""
-    from benchmarks.adapt import _dataset
+    from benchmarks.defect_sets import defect_set
     from vitatouch.encoders import efficientnet_lite0
 
     imagenet = {"imagenet": efficientnet_lite0()}
     wh, ks = ((80, 60), (2,)) if quick else ((320, 240), (5, 15, 50))
     out: dict = {}
     for line in lines:
-        folder, tmp = _dataset(line, lines_dir=lines_dir)
+        folder, tmp = defect_set(line, lines_dir=lines_dir)
         try:
             for source in sources:
 

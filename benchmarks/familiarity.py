@@ -10,7 +10,7 @@ GelSight Mini + phone-RGB billets (both images, no background).
 For each set: the AUROC of the pair's score (its highest image score) between VitaSim and the
 set, the share flagged unfamiliar, and the same per image. Then, as ``adapt --k K`` would fit
 them (:func:`vitatouch.familiarity.fit_familiarity` on the run's examples, all K a class, as
-:func:`benchmarks.real._draw_k` draws them), the adapter's references on the billets of all but
+:func:`benchmarks.real.draw_k` draws them), the adapter's references on the billets of all but
 one billet in turn, and the share of the held-out billet's pairs now familiar, with the VitaSim
 share flagged and the Taxim share still unfamiliar beside it. Then the station's sorter on the
 new VitaSim objects, the shipped defect adapter on: the defective parts it passed, and whether a
@@ -202,7 +202,7 @@ def run(
     examples a class the adaptation's familiarity is fitted on; ``data``: a VitaSim folder of
     unseen objects (its test split), else generated."""
     k = max(ks)
-    from benchmarks.real import _draw_k
+    from benchmarks.real import draw_k
     from vitatouch.errors import VitaTouchError
     from vitatouch.evaluate import image_features, pair_image_features
     from vitatouch.familiarity import fit_familiarity, judge
@@ -253,7 +253,7 @@ def run(
         rows = [{"_i": i, "billet": r[3], "roughness": r[4]} for i, r in enumerate(real["billets_gsmini"])]
         classes = sorted({r["roughness"] for r in rows})
         for g in sorted({r["billet"] for r in rows}):
-            drawn = _draw_k([r for r in rows if r["billet"] != g], "roughness", classes, k, seed)
+            drawn = draw_k([r for r in rows if r["billet"] != g], "roughness", classes, k, seed)
             if drawn is None:
                 adapted.append({"held_out": g, "skipped": f"fewer than {k} of a class elsewhere"})
                 continue

@@ -20,19 +20,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from benchmarks.adapt import (
-    DEFAULT_LINES,
-    LABEL_SETS,
-    PAPER,
-    _balanced,
-    _dataset,
-    _order,
-    _split,
-    by_cell,
-    encode_pairs,
-    make_examples,
-    pair_rows,
-)
+from benchmarks.adapt import LABEL_SETS, PAPER, by_cell, encode_pairs, make_examples
+from benchmarks.defect_sets import DEFAULT_LINES, balanced_test, class_order, defect_set, pair_rows, split_k
 
 DRAW_SEED_STEP = 100  # a draw's seed is bench adapt's (K) plus this times the draw's index
 
@@ -54,12 +43,12 @@ def _line_cells(
     tests = {}
     for c in categories:
         ls = LABEL_SETS[c]
-        tests[c] = _balanced(test_rows, ls, seed=0) if not quick else test_rows
+        tests[c] = balanced_test(test_rows, ls, seed=0) if not quick else test_rows
         for r in tests[c]:
             needed[r["pair_id"]] = r
         for k in ks:
             for d in range(draws):
-                splits[(c, k, d)] = _split(pool, ls, k, seed=k + DRAW_SEED_STEP * d)
+                splits[(c, k, d)] = split_k(pool, ls, k, seed=k + DRAW_SEED_STEP * d)
                 for r in [*splits[(c, k, d)][0], *splits[(c, k, d)][1]]:
                     needed[r["pair_id"]] = r
     t0 = time.perf_counter()
@@ -68,7 +57,7 @@ def _line_cells(
     cells = []
     for c in categories:
         ls = LABEL_SETS[c]
-        classes = _order({r["labels"][ls] for r in rows})
+        classes = class_order({r["labels"][ls] for r in rows})
         test = make_examples(per_mod, tests[c], ls, "full")
         y_test = torch.tensor([classes.index(e.label) for e in test])
         for k in ks:
@@ -163,7 +152,7 @@ def run(
 ) -> dict:
     """The rules on each product line (``lines``, default :data:`benchmarks.adapt.DEFAULT_LINES`;
     ``--quick``: the mixed set's 2 categories at K=2, two draws, 8 test pairs), averaged over
-    the lines; ``defect_data``, ``lines_dir``: ready sets (:func:`benchmarks.adapt._dataset`)."""
+    the lines; ``defect_data``, ``lines_dir``: ready sets (:func:`benchmarks.defect_sets.defect_set`)."""
     from vitatouch.errors import VitaTouchError
     from vitatouch.inference import Engine
 
@@ -178,7 +167,9 @@ def run(
     per_set: dict[str, list[dict]] = {}
     encode_s = {}
     for name in lines or ("mixed",):
-        data, tmp = _dataset(None if name == "mixed" else name, defect_data=defect_data, lines_dir=lines_dir)
+        data, tmp = defect_set(
+            None if name == "mixed" else name, defect_data=defect_data, lines_dir=lines_dir
+        )
         try:
             per_set[name], encode_s[name] = _line_cells(
                 data, engine.model, tag=name, categories=categories, ks=ks, draws=draws, quick=quick

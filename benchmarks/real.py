@@ -70,7 +70,7 @@ def balanced_accuracy(truth: list[str], pred: list[str], classes: list[str]) -> 
         return float(balanced_accuracy_score(truth, pred))
 
 
-def _draw_k(rows: list[dict], label_set: str, classes: list[str], k: int, seed: int) -> list[dict] | None:
+def draw_k(rows: list[dict], label_set: str, classes: list[str], k: int, seed: int) -> list[dict] | None:
     """K rows of each class, spread over their parts as the station's plan spreads them
     (:func:`finetune.jobs.spread_over_parts`), or None where a class has fewer than K."""
     from finetune.jobs import spread_over_parts
@@ -201,7 +201,7 @@ def run(
         test = [by_id[r["_i"]] for r in rows if r[split_by] == g]
         truth = [e.label for e in test]
         for k in ks:
-            drawn = _draw_k(rest, label_set, classes, k, seed)
+            drawn = draw_k(rest, label_set, classes, k, seed)
             if drawn is None:
                 folds.append({"held_out": g, "k": k, "skipped": f"fewer than {k} of a class elsewhere"})
                 continue

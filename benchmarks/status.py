@@ -115,6 +115,58 @@ def _real(root: Path, data_name: str, label_set: str, touch: str | None = None) 
     )
 
 
+def _seed(run: dict) -> int:
+    """The draw a real run made (its ``seed``; runs before the flag drew with 0)."""
+    return int(run.get("seed", (run.get("settings") or {}).get("seed", 0)))
+
+
+def _protocol(run: dict) -> tuple:
+    """What two draws of one measurement share: the model, the data, the split and the settings
+    (all but the seed)."""
+    settings = {k: v for k, v in (run.get("settings") or {}).items() if k != "seed"}
+    return (
+        run.get("checkpoint"),
+        run.get("data"),
+        run.get("label_set"),
+        run.get("touch"),
+        run.get("split_by"),
+        run.get("pairs"),
+        json.dumps(settings, sort_keys=True),
+    )
+
+
+def real_draws(
+    root: Path, data_name: str, label_set: str, touch: str | None = None
+) -> list[tuple[Path, dict]]:
+    """Every draw of the newest real measurement of ``data_name`` / ``label_set`` (/ ``touch``):
+    the runs with its model, data, split and settings, the newest of each seed, in seed order.
+    One draw of K examples a class is a noisy figure where K is small; their mean is the
+    measurement."""
+    got = _real(root, data_name, label_set, touch)
+    if got is None:
+        return []
+    ref = _protocol(got[1]["real"])
+    by_seed: dict[int, tuple[str, Path, dict]] = {}
+    for path in sorted((root / "docs" / "results").glob("*.json")):
+        try:
+            data = _load(path)
+        except (OSError, ValueError):
+            continue
+        run = data.get("real") if isinstance(data, dict) else None
+        if not isinstance(run, dict) or _protocol(run) != ref:
+            continue
+        seed, when = _seed(run), _when(path, data)
+        if seed not in by_seed or when > by_seed[seed][0]:
+            by_seed[seed] = (when, path, data)
+    return [(p, d) for _, (_, p, d) in sorted(by_seed.items())]
+
+
+def _draws_mean(draws: list[tuple[Path, dict]], k: str, key: str) -> float | None:
+    values = [d["real"]["summary"].get(k, {}).get(key) for _, d in draws]
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else None
+
+
 def _billets(root: Path) -> Figure | None:
     got = _real(root, "billets_gsmini_dev", "roughness")
     if got is None:
@@ -133,20 +185,33 @@ def _billets(root: Path) -> Figure | None:
 
 def _octopi(root: Path) -> Figure | None:
     frame, clip = (
-        _real(root, "octopi-train", "hardness", "frame"),
-        _real(root, "octopi-train", "hardness", "clip"),
+        real_draws(root, "octopi-train", "hardness", "frame"),
+        real_draws(root, "octopi-train", "hardness", "clip"),
     )
-    if frame is None or clip is None:
+    if not frame or not clip:
         return None
-    f, c = frame[1]["real"]["summary"]["k10"], clip[1]["real"]["summary"]["k10"]
-    onboarded = min(f.get("zero_shot_onboarded") or 0, c.get("zero_shot_onboarded") or 0)
-    met = f["adapted"] >= 0.75 and c["adapted"] >= 0.80 and onboarded > 0.55
+    f, c = _draws_mean(frame, "k10", "adapted"), _draws_mean(clip, "k10", "adapted")
+    if f is None or c is None:
+        return None
+    onboarded = min(
+        _draws_mean(frame, "k10", "zero_shot_onboarded") or 0,
+        _draws_mean(clip, "k10", "zero_shot_onboarded") or 0,
+    )
+    met = f >= 0.75 and c >= 0.80 and onboarded > 0.55
+    if len(frame) == len(clip):
+        draws = "" if len(frame) == 1 else f", the mean of {len(frame)} draws"
+    else:
+        draws = f", the mean of {len(frame)} and {len(clip)} draws"
     return Figure(
-        f"unseen objects, K=10: {f['adapted']:.3f} from a frame, {c['adapted']:.3f} from the clip "
+        f"unseen objects, K=10{draws}: {f:.3f} from a frame, {c:.3f} from the clip "
         f"(targets 0.75 / 0.80), zero-shot onboarded {onboarded:.2f} (> 0.55)",
         met,
-        (frame[0], clip[0]),
-        ("frame", "clip"),
+        tuple(p for p, _ in frame + clip),
+        tuple(
+            f"{kind} seed {_seed(d['real'])}"
+            for kind, got in (("frame", frame), ("clip", clip))
+            for _, d in got
+        ),
     )
 
 
@@ -406,11 +471,61 @@ def _storage_table(path: Path, data: dict, r: dict, page: Path) -> str | None:
     return "\n".join(lines)
 
 
+def _real_table(root: Path, page: Path) -> str | None:
+    """Real hardness and roughness at K=10, each draw and their mean (``bench real --seed``)."""
+    rows = []
+    for title, args in (
+        ("octopi hardness, one frame", ("octopi-train", "hardness", "frame")),
+        ("octopi hardness, the clip", ("octopi-train", "hardness", "clip")),
+        ("billets roughness", ("billets_gsmini_dev", "roughness", None)),
+    ):
+        draws = real_draws(root, *args)
+        if not draws:
+            continue
+        cells = []
+        for key in ("adapted", "adapted_cv", "lora_only", "zero_shot_onboarded"):
+            values = [d["real"]["summary"].get("k10", {}).get(key) for _, d in draws]
+            shown = " / ".join("-" if v is None else f"{v:.3f}" for v in values)
+            mean = _draws_mean(draws, "k10", key)
+            cells.append(shown + (f" (**{mean:.3f}**)" if mean is not None and len(values) > 1 else ""))
+        probes = ("probe_rgb", "probe_touch", "probe_touch_frame")
+        probe = [
+            max(
+                (v for v in (d["real"]["summary"].get("k10", {}).get(k) for k in probes) if v is not None),
+                default=0.0,
+            )
+            for _, d in draws
+        ]
+        files = ", ".join(
+            f"[{_seed(d['real'])}]({Path(os.path.relpath(p, page.parent)).as_posix()})" for p, d in draws
+        )
+        machine = draws[-1][1].get("machine") or {}
+        rows.append(
+            f"| {title} | {files} | {cells[0]} | {cells[1]} | {cells[2]} | "
+            f"{' / '.join(f'{v:.3f}' for v in probe)} | {cells[3]} | "
+            f"{str(machine.get('commit', '?'))[:7]}, {draws[-1][1]['real'].get('checkpoint')} |"
+        )
+    if not rows:
+        return None
+    return "\n".join(
+        [
+            "K=10, each fold held out in turn; one value a draw of the K examples (seed order), the "
+            "mean in bold:",
+            "",
+            "| set | draws (seed: file) | adapted | its own cross-validation | LoRA only | best probe "
+            "| zero-shot, onboarded | commit, model |",
+            "|---|---|---|---|---|---|---|---|",
+            *rows,
+        ]
+    )
+
+
 #: name: ``make(root, page)``, the table ``page`` shows, from the result files under ``root``.
 TABLES: dict[str, Callable[[Path, Path], str | None]] = {
     "reconstruct": _reconstruct_table,
     "latency": _latency_table,
     "storage": _storage_table,
+    "real": _real_table,
 }
 
 

@@ -94,3 +94,39 @@ def test_a_docs_table_is_made_again_from_the_newest_run_of_its_kind(tmp_path):
     assert "(results/2026-01-02-reconstruct.json) (commit abcdef1" in text and text.endswith("after\n")
     page.write_text(text.replace("3.1 ms", "2.0 ms"))  # typed over by hand
     assert status.stale_pages(tmp_path) == [page]
+
+
+def _octopi(root: Path, name: str, date: str, touch: str, seed: int, adapted: float, **extra) -> None:
+    (root / "docs" / "results").mkdir(parents=True, exist_ok=True)
+    run = {
+        "data": "octopi-train", "label_set": "hardness", "touch": touch, "split_by": "fold", "pairs": 194,
+        "checkpoint": "ck.m1", "seed": seed, "settings": {"r": 16, "seed": seed},
+        "summary": {"k10": {"adapted": adapted, "zero_shot_onboarded": 0.6}}, **extra,
+    }  # fmt: skip
+    figures = {"machine": {"date": date, "commit": "abc"}, "real": run}
+    (root / "docs" / "results" / name).write_text(json.dumps(figures))
+
+
+def test_the_real_hardness_row_is_the_mean_of_the_draws_of_one_measurement(tmp_path):
+    """Each seed is a draw of the K examples; the row judges their mean, and a run of another
+    model or with other settings is another measurement, not a draw of this one."""
+    octopi = next(p for p in status.PIECES if p.read is status._octopi)
+    _octopi(tmp_path, "f0.json", "2026-01-01T10:00:00+00:00", "frame", 0, 0.78)
+    _octopi(tmp_path, "c0.json", "2026-01-01T10:00:00+00:00", "clip", 0, 0.78)
+    row = status.table(tmp_path, (octopi,)).splitlines()[-1]
+    assert "under its target" in row and "0.780 from the clip" in row and "draws" not in row
+    _octopi(tmp_path, "c1.json", "2026-01-02T10:00:00+00:00", "clip", 1, 0.84)
+    _octopi(tmp_path, "c2.json", "2026-01-03T10:00:00+00:00", "clip", 2, 0.81)
+    _octopi(tmp_path, "f1.json", "2026-01-02T10:00:00+00:00", "frame", 1, 0.80)
+    _octopi(tmp_path, "old.json", "2025-12-01T10:00:00+00:00", "clip", 3, 0.10, checkpoint="another")
+    row = status.table(tmp_path, (octopi,)).splitlines()[-1]
+    assert "meets its target" in row and "the mean of 2 and 3 draws" in row
+    assert "0.790 from a frame, 0.810 from the clip" in row  # (0.78 + 0.84 + 0.81) / 3
+    assert "[clip seed 2](docs/results/c2.json)" in row and "old.json" not in row
+    # the same seed measured again: the newer run is the draw
+    _octopi(tmp_path, "c2b.json", "2026-01-04T10:00:00+00:00", "clip", 2, 0.72)
+    assert [p.name for p, _ in status.real_draws(tmp_path, "octopi-train", "hardness", "clip")] == [
+        "c0.json",
+        "c1.json",
+        "c2b.json",
+    ]

@@ -1,6 +1,6 @@
 import json
 
-from benchmarks import adapt
+from benchmarks import adapt, defect_sets
 from finetune.jobs import val_per_class
 from tests.commandline import assert_refused_in_one_line, run_cli
 
@@ -70,14 +70,14 @@ def test_the_few_shot_examples_of_a_class_come_from_as_many_parts_as_there_are()
         for t in range(7)
     ]
     for k, parts in ((5, 5), (15, 9), (50, 9)):
-        train, val = adapt._split(rows, "defect", k, seed=k)
+        train, val = defect_sets.split_k(rows, "defect", k, seed=k)
         for c in ("Normal", "Dent"):
             mine = [r for r in train if r["labels"]["defect"] == c]
             assert len(mine) == k and len({r["object_id"] for r in mine}) == parts
             held = [r for r in val if r["labels"]["defect"] == c]  # a quarter of the parts
             assert len(held) == val_per_class(k) and len({r["object_id"] for r in held}) == 3
         assert not {r["object_id"] for r in train} & {r["object_id"] for r in val}  # by part
-    train, _ = adapt._split(rows, "defect", 5, seed=5, spread=False)  # the earlier protocol
+    train, _ = defect_sets.split_k(rows, "defect", 5, seed=5, spread=False)  # the earlier protocol
     assert len({r["object_id"] for r in train if r["labels"]["defect"] == "Dent"}) == 1
 
 

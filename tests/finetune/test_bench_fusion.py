@@ -66,7 +66,7 @@ def test_bench_fusion_runs_from_the_command_line(test_checkpoint, tiny_defects, 
 def test_bench_fusion_refuses_no_draws_or_an_unknown_line_in_one_line(tmp_path):
     out = tmp_path / "fusion.json"
     for args, words in (
-        (["--draws", "0"], "--draws needs 1 or more"),
+        (["--draws", "0"], "--draws must be a whole number of at least 1"),
         (["--lines", "teapots"], "unknown product line 'teapots'"),
     ):
         assert_refused_in_one_line(run_cli("bench", "fusion", "--json", str(out), *args), words)

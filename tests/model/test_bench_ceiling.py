@@ -6,6 +6,14 @@ from vitatouch.errors import VitaTouchError
 from vitatouch.sim.writer import SimConfig, write_dataset
 
 
+def _small_sets(monkeypatch, seed):
+    """Kept line sets of :func:`_sim`'s size are what the bench makes, for this test."""
+    from benchmarks import defect_sets
+
+    small = {"objects": 12, "pairs_per_object": 3, "seed": seed, "defect_rate": 0.6}
+    monkeypatch.setattr(defect_sets, "SET_CONFIG", small)
+
+
 def _sim(path, seed, **kinds):
     cfg = SimConfig(
         objects=12, pairs_per_object=3, seed=seed, defect_rate=0.6, workers=1, baselines=False, **kinds
@@ -35,9 +43,10 @@ def test_ceiling_bench_trains_both_supervised_models_and_reports_each_epoch(tmp_
     assert "defects_lines" not in result  # --quick trains no line's reference unless named
 
 
-def test_the_line_reference_trains_on_the_lines_pool_and_tests_on_its_held_out_parts(tmp_path):
-    from benchmarks.adapt import pair_rows
+def test_the_line_reference_trains_on_the_lines_pool_and_tests_on_its_held_out_parts(tmp_path, monkeypatch):
+    from benchmarks.defect_sets import pair_rows
 
+    _small_sets(monkeypatch, 8)
     line = _sim(tmp_path / "lines" / "cast_iron_housing", 8, line="cast_iron_housing", clips=False)
     result = ceiling.run(
         quick=True,
@@ -104,7 +113,7 @@ def test_the_press_reads_the_frames_the_model_reads(tmp_path):
 
     import numpy as np
 
-    from benchmarks.adapt import pair_rows
+    from benchmarks.defect_sets import pair_rows
     from vitatouch.tactile.clip import read_clip
 
     data = _sim(tmp_path / "p", 6)
@@ -135,14 +144,15 @@ def test_a_deformation_image_saturates_a_pit_deeper_than_the_grit():
     assert img[5, 5, 1] == 60 and img[22, 32, 1] == 0  # depth, 1/600 mm a level
 
 
-def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_path):
+def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_path, monkeypatch):
     """``--source difference,deformation``: the per-line reference again on VitaSim's
     ground-truth deformation, on the same parts and touches; a kept set without maps is
     written again with them (the same pairs), and a missing map is one line."""
     import json
 
-    from benchmarks.adapt import pair_rows
+    from benchmarks.defect_sets import pair_rows
 
+    _small_sets(monkeypatch, 8)
     line = _sim(tmp_path / "lines" / "ceramic_tile", 8, line="ceramic_tile", clips=False)
     result = ceiling.run(
         quick=True,
@@ -181,6 +191,7 @@ def test_the_line_reference_on_the_true_deformation_reads_the_same_touches(tmp_p
 def test_the_line_reference_runs_alone_from_the_command_line(tmp_path, monkeypatch, capsys):
     import json
 
+    _small_sets(monkeypatch, 9)
     _sim(tmp_path / "lines" / "cast_iron_housing", 9, line="cast_iron_housing", clips=False, heightmaps=True)
     monkeypatch.setattr(ceiling, "line_defects", _quick(ceiling.line_defects))
     monkeypatch.setattr(ceiling, "_line_probes", _quick_probes(ceiling._line_probes))
@@ -222,3 +233,19 @@ def _quick_probes(fn):
         return fn(encoders, lines, (2,), (80, 60), read=read)
 
     return run
+
+
+def test_a_kept_line_set_the_bench_would_not_make_is_refused_in_one_line(tmp_path, monkeypatch):
+    """``--lines-dir`` reuses a line's set only if it is the one the bench generates: another
+    seed or size, or another line's set under the name, is refused, not measured."""
+    from benchmarks import defect_sets
+
+    _sim(tmp_path / "lines" / "cast_iron_housing", 9, line="cast_iron_housing", clips=False)
+    _sim(tmp_path / "lines" / "ceramic_tile", 9, line="cast_iron_housing", clips=False)  # misnamed
+    with pytest.raises(VitaTouchError, match="not the cast_iron_housing set the bench makes"):
+        defect_sets.defect_set("cast_iron_housing", lines_dir=tmp_path / "lines")  # seed 9, 12 objects
+    _small_sets(monkeypatch, 9)
+    kept, tmp = defect_sets.defect_set("cast_iron_housing", lines_dir=tmp_path / "lines")
+    assert kept == tmp_path / "lines" / "cast_iron_housing" and tmp is None
+    with pytest.raises(VitaTouchError, match="line 'cast_iron_housing'"):
+        defect_sets.defect_set("ceramic_tile", lines_dir=tmp_path / "lines")
