@@ -3,9 +3,9 @@
 Does a recalibration fitted on one set of new parts hold on another? Each named set (a VitaSim
 folder, one split or every pair) is read once through the checkpoint: the fused logits before any
 recalibration, the answer and the familiarity of every closed-set answer
-(:func:`vitatouch.evaluate.calibration_logits`). Then each calibration, the checkpoint's own and
+(:func:`vitatouch.fitting.calibration_logits`). Then each calibration, the checkpoint's own and
 one fitted on each set named by ``fits`` (the code ``vitatouch recalibrate`` runs:
-:func:`vitatouch.evaluate.fit_confidence_calibration`), is read on every set through the
+:func:`vitatouch.fitting.fit_confidence_calibration`), is read on every set through the
 station's confidence path (:func:`vitatouch.inference.recalibrated`, then the familiarity's
 tempering, as ``vitatouch eval`` shows it): the expected calibration error, what a perfectly
 calibrated model with the same confidences shows by chance, and the spread of the error when
@@ -23,7 +23,7 @@ TASKS = ("hardness", "roughness")
 
 def shown_confidences(got: dict, calibration: dict | None) -> tuple[list[float], list[bool]]:
     """The confidence the station shows for each answer of one task of
-    :func:`~vitatouch.evaluate.calibration_logits`, under ``calibration``, and whether it is right."""
+    :func:`~vitatouch.fitting.calibration_logits`, under ``calibration``, and whether it is right."""
     from vitatouch.familiarity import temper
     from vitatouch.inference import recalibrated
 
@@ -40,7 +40,7 @@ def object_spread(
 ) -> dict[str, float]:
     """The 5th, 50th and 95th percentiles of the expected calibration error over ``draws``
     resamples of whole objects (with replacement, each object's answers together)."""
-    from vitatouch.evaluate import expected_calibration_error
+    from vitatouch.metrics import expected_calibration_error
 
     rng = np.random.default_rng(seed)
     names = sorted(set(objects))
@@ -55,7 +55,7 @@ def object_spread(
 
 def read(logits: dict[str, dict], objects: dict[str, str], calibration: dict, *, draws: int = 1000) -> dict:
     """Each task's figures on one set under one calibration (meta.json's ``calibration`` form)."""
-    from vitatouch.evaluate import calibration_noise, expected_calibration_error
+    from vitatouch.metrics import calibration_noise, expected_calibration_error
 
     out = {}
     for task in TASKS:
@@ -90,7 +90,7 @@ def run(
     from vitatouch.checkpoint import default_checkpoint
     from vitatouch.data import load_pairs
     from vitatouch.errors import VitaTouchError
-    from vitatouch.evaluate import calibration_logits, fit_confidence_calibration
+    from vitatouch.fitting import calibration_logits, fit_confidence_calibration
     from vitatouch.inference import Engine
 
     if unknown := sorted({s for f in fits for s in f.split("+") if s not in sets}):

@@ -31,7 +31,8 @@ def run(
     from vitatouch.checkpoint import checkpoint_revision, default_checkpoint, load_checkpoint
     from vitatouch.data import load_pairs
     from vitatouch.errors import VitaTouchError
-    from vitatouch.evaluate import pair_clip, pair_tactile_embedding
+    from vitatouch.evaluate import pair_clip
+    from vitatouch.fitting import pair_tactile_embedding
     from vitatouch.press import PressReader, press_features
     from vitatouch.tactile.clip import Clip
 

@@ -83,7 +83,8 @@ def _load_engine(args: argparse.Namespace):
 def cmd_eval(args: argparse.Namespace) -> int:
     """The paper's task suite (and ablations) on a dataset's test split."""
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import evaluate_pairs, markdown_table, plot_confusions, plot_reliability
+    from vitatouch.evaluate import evaluate_pairs
+    from vitatouch.report import markdown_table, plot_confusions, plot_reliability
 
     out = Path(args.json)
     check_writable(out, "--json")
@@ -282,7 +283,7 @@ def cmd_familiarity(args: argparse.Namespace) -> int:
     split; the thresholds on its val split) and write them into the checkpoint folder."""
     from vitatouch.checkpoint import default_checkpoint, load_checkpoint, update_meta
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import fit_checkpoint_familiarity
+    from vitatouch.fitting import fit_checkpoint_familiarity
 
     folder = Path(args.checkpoint or default_checkpoint())
     pairs = load_pairs(args.data, splits=("train", "val"))
@@ -303,11 +304,11 @@ def cmd_familiarity(args: argparse.Namespace) -> int:
 def cmd_fusion(args: argparse.Namespace) -> int:
     """Refit a checkpoint's fusion weights (and the temperatures they start from) on the
     validation split of the dataset it was trained on, and a clip model's press reader on its
-    training split (:func:`vitatouch.evaluate.fit_press_readers`), as pretrain does at its end:
+    training split (:func:`vitatouch.fitting.fit_press_readers`), as pretrain does at its end:
     for a checkpoint trained before a change to the fitting rules, without training it again."""
     from vitatouch.checkpoint import default_checkpoint, load_checkpoint, update_meta
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import calibrate, fit_press_readers
+    from vitatouch.fitting import calibrate, fit_press_readers
 
     folder = Path(args.checkpoint or default_checkpoint())
     pairs = load_pairs(args.data, splits=("train", "val"))
@@ -350,7 +351,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     (every pair of ``--data``: generate it with another seed than the training data's)."""
     from vitatouch.checkpoint import default_checkpoint, update_meta
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import fit_confidence_temperatures
+    from vitatouch.fitting import fit_confidence_temperatures
     from vitatouch.inference import Engine
 
     folder = Path(args.checkpoint or default_checkpoint())

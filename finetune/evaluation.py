@@ -96,7 +96,7 @@ def prototype_metrics(train: Sequence[Example], test: Sequence[Example], classes
 
 
 def plot_confusion(metrics: dict, path: str | Path, title: str) -> None:
-    from vitatouch.evaluate import plot_confusions
+    from vitatouch.report import plot_confusions
 
     plot_confusions({"run_confusion": metrics["confusion"]}, Path(path), title)
 

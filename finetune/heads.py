@@ -22,6 +22,8 @@ import torch
 
 from finetune.lora import Example
 from vitatouch.familiarity import fit_familiarity
+from vitatouch.fitting import fit_logistic
+from vitatouch.fitting import fit_weights as _fit_weights
 from vitatouch.heads import FEATURES, HeadSet, LinearHead
 
 STRENGTHS = (0.1, 1.0)  # sklearn's C (inverse L2 strength) tried on each head
@@ -42,34 +44,10 @@ def _matrix(examples: Sequence[Example], name: str) -> np.ndarray | None:
 
 
 def fit_head(x: np.ndarray, y: np.ndarray, n_classes: int, c: float, seed: int = 0) -> LinearHead:
-    """A logistic head on standardised ``x``; a class absent from ``y`` gets a large negative bias."""
-    from sklearn.linear_model import LogisticRegression
-
-    mean = x.mean(axis=0)
-    scale = x.std(axis=0) + 1e-6
-    # Per-feature standardising, then one overall scale so the strength means the same for a
-    # head of 2,560 features and one of 256.
-    z = (x - mean) / scale / math.sqrt(x.shape[1])
-    present = np.unique(y)
-    weight = np.zeros((n_classes, x.shape[1]), np.float32)
-    bias = np.full(n_classes, -30.0, np.float32)
-    if len(present) == 1:
-        bias[present[0]] = 0.0
-    else:
-        lr = LogisticRegression(C=c, max_iter=2000, random_state=seed)
-        lr.fit(z, y)
-        coef, icpt = lr.coef_, lr.intercept_
-        if len(present) == 2 and coef.shape[0] == 1:  # sklearn's binary form: one row
-            coef, icpt = np.vstack([-coef / 2, coef / 2]), np.array([-icpt[0] / 2, icpt[0] / 2])
-        for row, cls in enumerate(lr.classes_):
-            weight[cls], bias[cls] = coef[row], icpt[row]
-    weight = weight / math.sqrt(x.shape[1])  # fold the overall scale into W
-    return LinearHead(
-        torch.from_numpy(mean.astype(np.float32)),
-        torch.from_numpy(scale.astype(np.float32)),
-        torch.from_numpy(weight),
-        torch.from_numpy(bias),
-    )
+    """A logistic head on standardised ``x`` (:func:`vitatouch.fitting.fit_logistic`, its
+    strength the same at any width); a class absent from ``y`` gets a large negative bias."""
+    mean, scale, weight, bias = fit_logistic(x, y, n_classes, c, seed=seed)
+    return LinearHead(*(torch.from_numpy(np.asarray(v, np.float32)) for v in (mean, scale, weight, bias)))
 
 
 def _nll(logp: torch.Tensor, y: torch.Tensor) -> float:
@@ -83,28 +61,9 @@ def _accuracy(logp: torch.Tensor, y: torch.Tensor) -> float:
 def fit_weights(
     parts: Mapping[str, torch.Tensor], y: torch.Tensor, penalty: float = PENALTY
 ) -> dict[str, float]:
-    """Non-negative weights of the given log-probabilities (N, C) minimising the log-loss of
-    their weighted sum plus ``penalty`` times the weights' sum, each at most
-    :data:`MAX_WEIGHT` so a separable split cannot run them away. The problem is convex; it is
-    solved within its bounds (L-BFGS-B), so a component that does not pay its price comes out
-    at exactly 0."""
-    from scipy.optimize import minimize
-
-    names = list(parts)
-    if not names:
-        return {}
-    # A log-probability of -inf times a weight of exactly 0 would be NaN: floor them.
-    stack = torch.stack([parts[n].double().clamp(min=-1e4) for n in names])  # (M, N, C)
-
-    def loss_and_grad(w: np.ndarray):
-        wt = torch.tensor(w, dtype=torch.float64, requires_grad=True)
-        loss = torch.nn.functional.cross_entropy((wt[:, None, None] * stack).sum(0), y) + penalty * wt.sum()
-        loss.backward()
-        return float(loss.detach()), wt.grad.numpy().copy()
-
-    start = np.full(len(names), 1.0 / len(names))
-    fit = minimize(loss_and_grad, start, jac=True, method="L-BFGS-B", bounds=[(0.0, MAX_WEIGHT)] * len(names))
-    return {n: round(float(w), 5) for n, w in zip(names, fit.x, strict=True)}
+    """The heads' weights: :func:`vitatouch.fitting.fit_weights` at the heads' price
+    (:data:`PENALTY`) and bound (:data:`MAX_WEIGHT`)."""
+    return _fit_weights(parts, y, penalty, max_weight=MAX_WEIGHT)
 
 
 def folds(

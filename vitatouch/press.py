@@ -14,7 +14,7 @@ the spread of approach speeds between cells (VitaSim's cork, neoprene and silico
 :class:`PressReader` is a logistic model of a closed-set task (hardness) on the pair's tactile
 shared-space embedding and :func:`press_features` of its clip, fitted on the training split
 (:func:`fit_press_reader`); the checkpoint's fusion gives its log-probabilities a weight fitted
-on validation (:func:`vitatouch.evaluate.calibrate`, meta.json ``fusion.<task>.press``). A clip
+on validation (:func:`vitatouch.fitting.calibrate`, meta.json ``fusion.<task>.press``). A clip
 without forces (a hand-held capture, a sensor without a load cell), a single frame, or a press
 whose force never rises leaves the fusion as it was.
 """
@@ -167,18 +167,15 @@ def fit_press_reader(
     """Fit the reader on training pairs: ``embeddings`` (N, d) their tactile shared-space
     embeddings, ``features`` (N, 5) :func:`press_features`, ``answers`` (N,) class indices.
     None where the pairs cannot fit one (fewer than 8, or a class missing)."""
-    from sklearn.linear_model import LogisticRegression
+    from vitatouch.fitting import fit_logistic
 
     answers = np.asarray(answers)
     if len(answers) < 8 or len(set(answers.tolist())) < len(classes):
         return None
     x = np.concatenate([np.asarray(embeddings, float), np.asarray(features, float)], axis=1)
-    mean, scale = x.mean(0), x.std(0) + 1e-6
-    fit = LogisticRegression(C=READER_C, max_iter=5000).fit((x - mean) / scale, answers)
-    coef, intercept = fit.coef_, fit.intercept_
-    if len(classes) == 2:  # sklearn keeps one row for two classes: the second class's logit
-        coef = np.stack([-coef[0] / 2, coef[0] / 2])
-        intercept = np.array([-intercept[0] / 2, intercept[0] / 2])
+    mean, scale, coef, intercept = fit_logistic(
+        x, answers, len(classes), READER_C, dim_scaled=False, max_iter=5000, seed=None
+    )
     return PressReader(task, list(classes), mean.tolist(), scale.tolist(), coef.tolist(), intercept.tolist())
 
 

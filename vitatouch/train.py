@@ -484,7 +484,7 @@ def alignment_loss(
 @torch.no_grad()
 def validate_stage1(model: VitaTouch, data: TrainData) -> dict[str, float]:
     """Zero-shot score in the shared space: each val pair against every candidate answer text."""
-    from vitatouch.evaluate import descriptor_recall
+    from vitatouch.metrics import descriptor_recall
 
     model.eval()
     val = data.val
@@ -932,7 +932,7 @@ def pretrain(
     """
     from vitatouch.checkpoint import load_checkpoint, round_to_half, save_checkpoint
     from vitatouch.config import preset
-    from vitatouch.evaluate import calibrate, fit_checkpoint_familiarity, fit_press_readers
+    from vitatouch.fitting import calibrate, fit_checkpoint_familiarity, fit_press_readers
     from vitatouch.sim.materials import VOCABULARY
 
     cfg = cfg or TrainConfig()

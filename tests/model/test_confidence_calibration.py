@@ -9,7 +9,7 @@ import shutil
 import pytest
 import torch
 
-from vitatouch.evaluate import calibration_noise, expected_calibration_error, reliability_bins
+from vitatouch.metrics import calibration_noise, expected_calibration_error, reliability_bins
 
 
 def test_reliability_bins_and_the_expected_calibration_error():
@@ -43,7 +43,8 @@ def test_the_calibration_error_is_read_against_what_chance_alone_gives():
 def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_checkpoint, tiny_data, tmp_path):
     from vitatouch.checkpoint import update_meta
     from vitatouch.data import load_pairs
-    from vitatouch.evaluate import _images, fit_confidence_temperatures
+    from vitatouch.evaluate import pair_images
+    from vitatouch.fitting import fit_confidence_temperatures
     from vitatouch.inference import Engine
 
     folder = tmp_path / "ckpt"
@@ -63,7 +64,7 @@ def test_a_recalibrated_checkpoint_moves_the_confidence_never_the_label(test_che
     # (issue 50: a stored answer or a result file names the behaviour it shows).
     assert hot.revision != engine.revision and hot.revision.startswith(engine.meta["id"] + ".m")
     assert hot.version_for("hardness")["checkpoint"] == hot.revision
-    rgb, tac, bg = _images(pairs[0], ("vision", "tactile"))
+    rgb, tac, bg = pair_images(pairs[0], ("vision", "tactile"))
     classes = engine.tasks["hardness"]
     q = "Is this object hard or soft?"
     before, _ = engine.class_scores(engine.encode(rgb, tac, background=bg), "hardness", q, classes)

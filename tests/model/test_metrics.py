@@ -2,14 +2,14 @@
 
 import pytest
 
-from vitatouch.evaluate import (
+from vitatouch.evaluate import score_rows
+from vitatouch.metrics import (
     descriptor_recall,
     descriptors_in,
     expected_calibration_error,
-    markdown_table,
-    score_rows,
     semantic_similarity,
 )
+from vitatouch.report import markdown_table
 
 VOCAB = ("metallic", "polished", "reflective", "cold", "hard", "soft", "warm", "rough", "matte")
 
@@ -73,7 +73,7 @@ def test_expected_calibration_error():
 def test_the_llm_scores_descriptions_only_where_it_makes_significantly_more_choices_right():
     import torch
 
-    from vitatouch.evaluate import _llm_only_if_it_helps
+    from vitatouch.fitting import _llm_only_if_it_helps
 
     # Twelve validation pairs, two candidates each, the truth candidate 0 every time; the
     # shared space gets the first six wrong and the last six right.
@@ -177,7 +177,7 @@ def test_the_fusion_fit_stays_bounded_on_a_set_it_separates():
     weights of 1e11 and then an overflow; the fit now stops at its bound."""
     import torch
 
-    from vitatouch.evaluate import _fit_fusion
+    from vitatouch.fitting import _fit_fusion
 
     llm = torch.tensor([[-10.8636, -10.5680, -10.7032], [-10.8600, -10.5719, -10.6998]] * 2)
     align = torch.tensor(

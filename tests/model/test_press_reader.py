@@ -101,7 +101,8 @@ def test_the_fusion_weighs_the_reader_for_a_press_with_forces_and_only_then(
     clip_model, tiny_data, test_model
 ):
     from vitatouch.data import load_pairs, task_labels
-    from vitatouch.evaluate import _images, calibrate, fit_press_readers, pair_clip
+    from vitatouch.evaluate import pair_clip, pair_images
+    from vitatouch.fitting import calibrate, fit_press_readers
     from vitatouch.inference import Engine
 
     pairs = load_pairs(tiny_data)
@@ -123,7 +124,7 @@ def test_the_fusion_weighs_the_reader_for_a_press_with_forces_and_only_then(
     }
     engine = Engine(clip_model, meta)
     pair = pairs[0]
-    rgb, tac, bg = _images(pair, ("vision", "tactile"))
+    rgb, tac, bg = pair_images(pair, ("vision", "tactile"))
     clip = pair_clip(pair, ("tactile",), clip_model)
     q, classes = pair.questions["hardness"].instruction, tasks["hardness"]
     ctx = engine.encode(rgb, tac, background=bg, clip=clip)
@@ -162,7 +163,7 @@ def test_the_press_reader_benchmark_reads_a_checkpoints_reader_under_noise(
     from benchmarks import press_reader
     from vitatouch.checkpoint import save_checkpoint
     from vitatouch.data import load_pairs, task_labels
-    from vitatouch.evaluate import calibrate, fit_press_readers
+    from vitatouch.fitting import calibrate, fit_press_readers
 
     pairs = load_pairs(tiny_data)
     tasks = task_labels(pairs)

@@ -393,7 +393,7 @@ def test_a_clip_preset_trains_one_frame_then_the_press_as_the_two_commands_do(
 
     # The references (temperatures, fusion, familiarity) are fitted once, on the press model:
     # the one-frame model is read by the press step only.
-    import vitatouch.evaluate as E
+    import vitatouch.fitting as E
 
     fitted: list[str] = []
 

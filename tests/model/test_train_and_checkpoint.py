@@ -374,7 +374,7 @@ def test_a_description_is_chosen_among_the_trained_ones(test_checkpoint, tiny_da
     train = {p.questions["material"].answer for p in load_pairs(tiny_data) if p.split == "train"}
     assert engine.descriptions and set(engine.descriptions) == train
     # Calibration fits the description fusion where the true descriptions are known ones.
-    from vitatouch.evaluate import calibrate
+    from vitatouch.fitting import calibrate
 
     pairs = [p for p in load_pairs(tiny_data) if p.split == "train"][:6]
     temps, fusion = calibrate(engine.model, pairs, engine.tasks, engine.descriptions)
