@@ -203,7 +203,8 @@ def _octopi(root: Path) -> Figure | None:
     else:
         draws = f", the mean of {len(frame)} and {len(clip)} draws"
     return Figure(
-        f"unseen objects, K=10{draws}: {f:.3f} from a frame, {c:.3f} from the clip "
+        f"unseen objects ({clip[-1][1]['real'].get('pairs', '?')} presses), K=10{draws}: {f:.3f} from a "
+        f"frame, {c:.3f} from the clip "
         f"(targets 0.75 / 0.80), zero-shot onboarded {onboarded:.2f} (> 0.55)",
         met,
         tuple(p for p, _ in frame + clip),
