@@ -741,3 +741,43 @@ def test_the_labels_tab_picks_a_sample_from_the_newest_of_a_part(demo_station, t
     assert pics[0][0] is not None  # a touch alone still has a picture
     assert handler(demo, "on_pick")(ids, SimpleNamespace(index=1)) == a1
     assert handler(demo, "on_recent")("no such part", ana) == ([], [])
+
+
+def test_backup_cancel_run_without_adapter_and_prev_do_what_they_say(demo_station, tmp_path):
+    """Four controls no test pressed (issue 50): Backup writes a copy of the store an engineer
+    can restore, Cancel stops the station's queued run, Run without adapter takes the adapter
+    off, and Prev steps back through the review queue."""
+    demo, station = demo_station
+    eve = SimpleNamespace(username="eve", session_hash="e")
+    ana = SimpleNamespace(username="ana", session_hash="a")
+    ins = station.start("ana", png(tmp_path / "r.png", 1), png(tmp_path / "t.png", 2))
+    for q in ("Is it hard or soft?", "Is it smooth or rough?"):
+        station.ask("ana", ins, q)
+
+    said = handler(demo, "on_backup")(eve)
+    folder = Path(re.search(r"Backup in (\S+):", said).group(1))
+    assert folder.is_dir() and any(folder.iterdir()), said
+    with pytest.raises(Exception, match="may not export"):  # an operator may not take the store away
+        handler(demo, "on_backup")(ana)
+
+    station.store.create_label_set("defect", ["Normal", "Scratch"], exist_ok=True)
+    station.set_label("ana", ins.sample_id, "defect", "Normal")
+    run = station.store.create_run(
+        "defect", base_model=station.base_model, samples=[(ins.sample_id, "train")], hyperparameters={}
+    )
+    text, _ = handler(demo, "on_cancel")(None, eve)
+    assert text == f"Run {run}: cancelled." and station.store.get_run(run).status == "cancelled"
+    with pytest.raises(Exception, match="no queued or running run to cancel"):
+        handler(demo, "on_cancel")(None, eve)
+
+    adapter = tiny_adapter(station, "starter-like")
+    station.activate("eve", adapter, override=True)
+    assert station.engine.adapter_id is not None
+    text, _ = handler(demo, "on_none")(None, eve)
+    assert text.startswith("Active adapter: none") and station.engine.adapter_id is None
+
+    pos, _, _, _ = handler(demo, "on_next")(-1, ana)
+    pos, _, _, _ = handler(demo, "on_next")(pos, ana)
+    assert pos == 1
+    back, item, _, table = handler(demo, "on_prev")(pos, ana)
+    assert back == 0 and item.startswith("**1/2**") and list(table[""]) == ["▶", ""]
