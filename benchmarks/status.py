@@ -37,6 +37,9 @@ class Figure:
     met: bool | None
     sources: tuple[Path, ...]
     labels: tuple[str, ...] = ()  # the links' words where there are several files (else their names)
+    #: Where many files make one figure: one link (words, target relative to the root) to the
+    #: page's generated table of them, in the row instead of a link a file.
+    table: tuple[str, str] | None = None
 
 
 @dataclass(frozen=True)
@@ -213,6 +216,7 @@ def _octopi(root: Path) -> Figure | None:
             for kind, got in (("frame", frame), ("clip", clip))
             for _, d in got
         ),
+        ("the draws' files", "docs/benchmarks.md#k-means-k") if len(frame) + len(clip) > 2 else None,
     )
 
 
@@ -370,6 +374,8 @@ def table(root: Path = ROOT, pieces: tuple[Piece, ...] = PIECES) -> str:
         files = ", ".join(
             f"[{w}]({p.relative_to(root).as_posix()})" for w, p in zip(words, figure.sources, strict=True)
         )
+        if figure.table is not None:
+            files = f"[{figure.table[0]}]({figure.table[1]})"
         lines.append(f"| {name} | {state} | {_cell(figure.text)} ({files}) |")
     return "\n".join(lines)
 

@@ -122,7 +122,8 @@ def test_the_real_hardness_row_is_the_mean_of_the_draws_of_one_measurement(tmp_p
     row = status.table(tmp_path, (octopi,)).splitlines()[-1]
     assert "meets its target" in row and "the mean of 2 and 3 draws" in row
     assert "0.790 from a frame, 0.810 from the clip" in row  # (0.78 + 0.84 + 0.81) / 3
-    assert "[clip seed 2](docs/results/c2.json)" in row and "old.json" not in row
+    assert "[the draws' files](docs/benchmarks.md#k-means-k)" in row and "old.json" not in row
+    assert "clip seed 2" in status._octopi(tmp_path).labels
     # the same seed measured again: the newer run is the draw
     _octopi(tmp_path, "c2b.json", "2026-01-04T10:00:00+00:00", "clip", 2, 0.72)
     assert [p.name for p, _ in status.real_draws(tmp_path, "octopi-train", "hardness", "clip")] == [
