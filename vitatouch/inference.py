@@ -124,8 +124,8 @@ class PairContext:
     # The press's mechanics (vitatouch.press.press_features) where its clip recorded forces.
     press: np.ndarray | None = None
     # The LLM's scores of a closed set's candidates, by (LLM state, question, candidates): a
-    # closed-set answer is scored on its task's fixed wording, so a pair's follow-up on another
-    # property was often scored already, with the first question (Engine.score).
+    # closed-set answer is scored on its task's fixed wording, so the same property asked again
+    # in other words ("would it scratch easily?" after "is it hard?") was scored already.
     scores: dict = field(default_factory=dict)
 
 
@@ -399,7 +399,9 @@ class Engine:
     def _select(self, task: str | None) -> str | None:
         """Run the LLM as the given task needs (under the lock): the adapter for its task (or for
         everything when it names none), the base model otherwise. Returns the state's key."""
-        want = self._select_key(task)
+        want = self._adapter_name
+        if want is not None and self._adapter_task is not None and task != self._adapter_task:
+            want = None
         if want != self._live and self._peft is not None:
             if want is None:
                 self._peft.base_model.disable_adapter_layers()
@@ -579,10 +581,6 @@ class Engine:
             key = (self._select(task), _bounded(question), tuple(candidates), bool(exact), tuple(history))
             if key in ctx.scores:
                 return ctx.scores[key].clone()
-            if not history and not exact:
-                self._score_alike(ctx, task, key)
-                if key in ctx.scores:
-                    return ctx.scores[key].clone()
             logits, cache, length = self._run(ctx, self._continuation(ctx, history, _bounded(question)), task)
             first = torch.log_softmax(logits.float(), dim=-1)
             cands = scored_tokens(tok, candidates, self.eos_id, exact=exact)
@@ -606,46 +604,6 @@ class Engine:
                         scores[i] += logp[i, j, t]
             ctx.scores[key] = scores.clone()
         return scores
-
-    def _score_alike(self, ctx: PairContext, task: str | None, key: tuple) -> None:
-        """Score every closed-set task the LLM answers in the same state as ``task`` (and whose
-        candidates its first token decides) in one batched pass over their fixed wordings
-        (:data:`SCORED_AS`), into ``ctx.scores``: the first question of a pair pays a little
-        more, its follow-ups on the other properties nothing. Each continuation is padded on
-        the right, after its own last token, so its scores are those of a pass of its own (to
-        float rounding). Under the lock."""
-        state = key[0]
-        tok = self.model.tokenizer
-        rows = []
-        for t, classes in self.tasks.items():
-            if t not in SCORED_AS or self._select_key(t) != state:
-                continue
-            k = (state, _bounded(SCORED_AS[t]), tuple(classes), False, ())
-            cands = scored_tokens(tok, classes, self.eos_id)
-            if k not in ctx.scores and all(len(c) == 1 for c in cands):
-                rows.append((k, self._continuation(ctx, (), k[1]), cands))
-        if key not in {r[0] for r in rows} or len(rows) < 2:
-            return  # nothing to share a pass with: the ordinary path
-        self._select(task)
-        cache = copy.deepcopy(self._cache(ctx, task))
-        past = len(ctx.head) + ctx.prefix.shape[1]
-        longest = max(len(ids) for _, ids, _ in rows)
-        cache.batch_repeat_interleave(len(rows))
-        inp = torch.full((len(rows), longest), self.eos_id, dtype=torch.long)
-        for i, (_, ids, _) in enumerate(rows):
-            inp[i, : len(ids)] = torch.tensor(ids)
-        attn = torch.ones(len(rows), past + longest, dtype=torch.long)
-        out = self.model.llm(input_ids=inp, attention_mask=attn, cache=cache)
-        for i, (k, ids, cands) in enumerate(rows):
-            first = torch.log_softmax(out.logits[i, len(ids) - 1].float(), dim=-1)
-            ctx.scores[k] = torch.tensor([float(first[c[0]]) for c in cands])
-
-    def _select_key(self, task: str | None) -> str | None:
-        """The LLM state ``task`` is answered in (:meth:`_select`'s key), without switching to it."""
-        want = self._adapter_name
-        if want is not None and self._adapter_task is not None and task != self._adapter_task:
-            want = None
-        return want
 
     def _generate_ids(
         self,
