@@ -25,7 +25,8 @@ def _check_kept(folder: Path, line: str) -> None:
     try:
         sheet = json.loads((folder / "datasheet.json").read_text())
         made = {key: sheet[key] for key in SET_CONFIG}
-        first = json.loads(next(ln for ln in open(folder / "pairs.jsonl", encoding="utf-8") if ln.strip()))
+        with open(folder / "pairs.jsonl", encoding="utf-8") as f:
+            first = json.loads(next(ln for ln in f if ln.strip()))
     except (OSError, ValueError, KeyError, StopIteration) as exc:
         raise VitaTouchError(f"--lines-dir {folder}: cannot tell how the set was made ({exc})") from None
     if made != SET_CONFIG or first.get("line") != line:

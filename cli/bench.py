@@ -283,6 +283,7 @@ def register(sub) -> None:
     p.add_argument(
         "--k",
         dest="ks",
+        metavar="K[,K]",
         help="real: training examples per class, comma-separated (default 5,10); familiarity: "
         "the largest (default 10)",
     )
@@ -290,7 +291,7 @@ def register(sub) -> None:
     adapt = p.add_argument_group("adapt, fusion, ceiling: the defect sets")
     adapt.add_argument(
         "--lines",
-        help="product lines, comma-separated (default the four of benchmarks.adapt.DEFAULT_LINES; "
+        help="product lines, comma-separated (default the four of benchmarks.defect_sets.DEFAULT_LINES; "
         "none: the mixed set alone)",
     )
     adapt.add_argument("--defect-data", help="a ready mixed-material defect set (default: generated)")
@@ -309,6 +310,7 @@ def register(sub) -> None:
     adapt.add_argument(
         "--partial",
         dest="partial_json",
+        metavar="CELLS.json",
         help="adapt: rewrite the cells measured so far to this JSON after each",
     )
     adapt.add_argument(
@@ -319,6 +321,7 @@ def register(sub) -> None:
     ceiling.add_argument(
         "--source",
         dest="sources",
+        metavar="SOURCE[,SOURCE]",
         help="what the per-line reference reads: difference, deformation (VitaSim's true gel "
         "deformation), comma-separated (default difference)",
     )
@@ -339,6 +342,7 @@ def register(sub) -> None:
     cal.add_argument(
         "--fit",
         dest="fits",
+        metavar="NAME[,A+B]",
         help="set names, comma-separated, to fit a calibration on each as recalibrate does "
         "(a+b: on both together)",
     )

@@ -483,7 +483,7 @@ def test_a_full_disk_refuses_uploads_as_json_before_gradio_writes_them(served):
 def test_an_open_station_refuses_the_network_before_creating_anything(tmp_path, capsys):
     """Finding 6: serve --host 0.0.0.0 without an auth file refused only after creating the data
     dir and its database."""
-    from app import cli
+    import cli
 
     code = cli.main(["serve", "--host", "0.0.0.0", "--data-dir", str(tmp_path / "data")])
     err = capsys.readouterr().err.strip().splitlines()

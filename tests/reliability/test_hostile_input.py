@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from app import cli
+import cli
 from app.services import Station
 from storage.errors import StorageError
 from storage.importers import import_dataset
