@@ -8,7 +8,6 @@ import json
 import os
 import sys
 
-from app.services import read_clip_for_store
 from cli.common import open_store, store_args
 from vitatouch.errors import one_line
 
@@ -31,6 +30,8 @@ def _decoders_quiet():
 
 def _read_clip_quietly(path):
     with _decoders_quiet():
+        from app.services import read_clip_for_store
+
         return read_clip_for_store(path)
 
 

@@ -113,3 +113,15 @@ def test_a_test_that_reads_beside_the_clone_fails_here_as_it_would_on_a_fresh_cl
         open(BESIDE / "data" / "real" / "README.md")
     (tmp_path / "ok.txt").write_text("inside the test's own folder")  # elsewhere is fine
     assert (tmp_path / "ok.txt").read_text()
+
+
+def test_the_command_line_loads_no_model_code_until_a_command_runs():
+    """``vitatouch --help`` (and a typo's error) answers at once: the command line imports what a
+    command needs inside that command, never torch, the app or the store at its top."""
+    import subprocess
+    import sys
+
+    code = "import sys, cli; cli.build_parser(); print(sorted(m for m in sys.modules if m.split('.')[0] in " \
+        "('torch', 'app', 'storage', 'finetune', 'benchmarks', 'gradio', 'numpy')))"  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
