@@ -17,26 +17,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from vitatouch.imageio import load_rgb
-from vitatouch.tactile import contact, optics
+from vitatouch.tactile import optics
 from vitatouch.tactile.calibration import Circle, fit_calibration
 from vitatouch.tactile.reconstruct import Reconstructor
 from vitatouch.tactile.shapes import fit_sphere
+from vitatouch.tactile.sim_units import rendered_ball_presses
 from vitatouch.tactile.specs import DIGIT, GELSIGHT_MINI, SensorSpec
-
-
-def rendered_ball_presses(spec: SensorSpec, unit: optics.Optics, n: int, radius_mm: float,
-                          rng: np.random.Generator) -> list[tuple[np.ndarray, Circle, np.ndarray]]:
-    """Ball presses at random places and depths: (image, true contact circle, true height)."""
-    h, w = spec.shape
-    out = []
-    for _ in range(n):
-        c = (rng.uniform(0.2 * w, 0.8 * w), rng.uniform(0.2 * h, 0.8 * h))
-        depth = rng.uniform(0.25, 0.75) * radius_mm * 0.5
-        surf = contact.sphere_surface(spec.shape, c, radius_mm, spec.mm_per_px)
-        height = contact.press(surf, spec, depth_mm=depth).deformation_mm
-        a = np.sqrt(radius_mm**2 - (radius_mm - depth) ** 2) / spec.mm_per_px
-        out.append((optics.render_tactile(height, spec, unit, rng=rng), Circle(*c, a), height))
-    return out
 
 
 def _speed(spec: SensorSpec, repeats: int, epochs: int) -> dict:

@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 import pytest
 
-from benchmarks.reconstruct import rendered_ball_presses
 from tests.realdata import TAXIM
 from vitatouch.errors import CalibrationError, ImageError
 from vitatouch.imageio import load_rgb
@@ -26,6 +25,7 @@ from vitatouch.tactile.calibration import (
 )
 from vitatouch.tactile.reconstruct import Reconstructor, reconstruct
 from vitatouch.tactile.shapes import fit_sphere
+from vitatouch.tactile.sim_units import rendered_ball_presses
 from vitatouch.tactile.specs import GELSIGHT_MINI
 
 SPEC = GELSIGHT_MINI

@@ -26,7 +26,9 @@ import cv2
 import numpy as np
 
 from vitatouch.errors import CalibrationError
-from vitatouch.tactile.calibration import Calibration, remove_markers
+from vitatouch.tactile import contact, optics
+from vitatouch.tactile.calibration import Calibration, Circle, remove_markers
+from vitatouch.tactile.specs import SensorSpec
 
 #: The shipped calibrations of the simulated GelSight Mini units (see the module's text).
 DEFAULT_CALIBRATION_DIR = (
@@ -89,6 +91,24 @@ def _thumbnail(background: np.ndarray) -> np.ndarray:
     )
 
 
+def rendered_ball_presses(
+    spec: SensorSpec, unit: optics.Optics, n: int, radius_mm: float, rng: np.random.Generator
+) -> list[tuple[np.ndarray, Circle, np.ndarray]]:
+    """Ball presses at random places and depths, rendered with ``unit``'s optics: (image, true
+    contact circle, true height). What the shipped calibrations were fitted on, and what
+    ``bench reconstruct`` measures against."""
+    h, w = spec.shape
+    out = []
+    for _ in range(n):
+        c = (rng.uniform(0.2 * w, 0.8 * w), rng.uniform(0.2 * h, 0.8 * h))
+        depth = rng.uniform(0.25, 0.75) * radius_mm * 0.5
+        surf = contact.sphere_surface(spec.shape, c, radius_mm, spec.mm_per_px)
+        height = contact.press(surf, spec, depth_mm=depth).deformation_mm
+        a = np.sqrt(radius_mm**2 - (radius_mm - depth) ** 2) / spec.mm_per_px
+        out.append((optics.render_tactile(height, spec, unit, rng=rng), Circle(*c, a), height))
+    return out
+
+
 def fit_sim_calibrations(
     out_dir: str | os.PathLike,
     *,
@@ -108,13 +128,11 @@ def fit_sim_calibrations(
     from PIL import Image
 
     from vitatouch.sim.writer import SimConfig, sensor_units
-    from vitatouch.tactile import contact, optics
-    from vitatouch.tactile.calibration import Circle, fit_calibration
+    from vitatouch.tactile.calibration import fit_calibration
     from vitatouch.tactile.specs import get_sensor
 
     cfg = SimConfig(seed=sim_seed)
     spec = get_sensor(cfg.sensor)
-    h, w = spec.shape
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -128,14 +146,10 @@ def fit_sim_calibrations(
         # The same generator as vitatouch.sim.writer.write_dataset uses for background_unit{k}.png.
         bg = optics.render_background(spec, unit, rng=np.random.default_rng([sim_seed, 3_000_017, k]))
         rng = np.random.default_rng([sim_seed, 5_000_011, k])
-        shots = []
-        for _ in range(presses):
-            c = (rng.uniform(0.2 * w, 0.8 * w), rng.uniform(0.2 * h, 0.8 * h))
-            depth = rng.uniform(0.25, 0.75) * ball_radius_mm * 0.5
-            surf = contact.sphere_surface(spec.shape, c, ball_radius_mm, spec.mm_per_px)
-            height = contact.press(surf, spec, depth_mm=depth).deformation_mm
-            a = np.sqrt(ball_radius_mm**2 - (ball_radius_mm - depth) ** 2) / spec.mm_per_px
-            shots.append((as_saved(optics.render_tactile(height, spec, unit, rng=rng)), Circle(*c, a)))
+        shots = [
+            (as_saved(im), circle)
+            for im, circle, _ in rendered_ball_presses(spec, unit, presses, ball_radius_mm, rng)
+        ]
         cal = fit_calibration(
             shots, bg, ball_radius_mm, spec.mm_per_px, epochs=epochs, seed=k, progress=progress
         )
